@@ -1,0 +1,11 @@
+//! cathnav: the operator console for a three-axis robotic catheter rig and
+//! its learned pilot, DINO-CVA. See DESIGN.md in the shared folder and
+//! `manual/` for the operator's view.
+
+pub mod cli;
+pub mod console;
+pub mod devices;
+pub mod logging;
+pub mod policy;
+pub mod rig;
+pub mod sim;

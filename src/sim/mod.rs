@@ -1,0 +1,343 @@
+//! The simulated rig (DESIGN.md section 6): phantom, catheter, camera and a
+//! scripted expert. Seeded and deterministic: the same seed gives the same
+//! frames and states, bit for bit.
+
+pub mod catheter;
+pub mod expert;
+pub mod geom;
+pub mod phantom;
+pub mod render;
+pub mod sheet;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::rig::{AxisLimits, AxisSpeeds, Frame, JoystickState, Target, Timestamp};
+pub use catheter::{Catheter, CatheterState};
+pub use expert::Expert;
+pub use phantom::Phantom;
+pub use render::Renderer;
+
+#[derive(Debug, Error)]
+pub enum SimError {
+    #[error("simulator setting {field} = {value} is out of range: {fix}")]
+    BadConfig { field: &'static str, value: String, fix: &'static str },
+    #[error("cannot read simulator config {path}: {source}")]
+    ReadConfig { path: String, source: std::io::Error },
+    #[error("simulator config {path} is not valid: {message}")]
+    ParseConfig { path: String, message: String },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CatheterConfig {
+    /// Outer diameter, mm (the paper's Blazer XP: 2.5 mm).
+    pub diameter_mm: f64,
+    /// Length of the steerable distal section, mm.
+    pub bend_length_mm: f64,
+    /// Tip bend at the knob's stop, degrees.
+    pub max_bend_deg: f64,
+    /// Advance speed factor while the tip presses on a wall.
+    pub contact_slowdown: f64,
+}
+
+impl Default for CatheterConfig {
+    fn default() -> Self {
+        Self { diameter_mm: 2.5, bend_length_mm: 10.0, max_bend_deg: 90.0, contact_slowdown: 0.35 }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraConfig {
+    pub width: u32,
+    pub height: u32,
+    /// Sensor noise, grey levels (about one standard deviation).
+    pub noise: f64,
+    /// Strength of the lighting gradient and vignetting (0 = flat light).
+    pub lighting: f64,
+    /// Per-episode camera pose jitter: shift (mm), roll (deg), scale (fraction).
+    pub jitter_mm: f64,
+    pub jitter_deg: f64,
+    pub jitter_scale: f64,
+    /// Per-episode colour jitter (fraction of each colour).
+    pub colour_jitter: f64,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self {
+            width: 224,
+            height: 224,
+            noise: 3.0,
+            lighting: 0.25,
+            jitter_mm: 3.0,
+            jitter_deg: 1.5,
+            jitter_scale: 0.02,
+            colour_jitter: 0.04,
+        }
+    }
+}
+
+impl CameraConfig {
+    /// A camera with no noise, jitter or lighting: exact pixels for tests.
+    pub fn ideal() -> Self {
+        Self { noise: 0.0, lighting: 0.0, jitter_mm: 0.0, jitter_deg: 0.0, jitter_scale: 0.0, colour_jitter: 0.0, ..Self::default() }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// Tick rate, Hz (the recording rate).
+    pub fps: f64,
+    pub speeds: AxisSpeeds,
+    pub limits: AxisLimits,
+    pub catheter: CatheterConfig,
+    pub camera: CameraConfig,
+    /// A target is reached when the tip is this close to its dot, mm.
+    pub reach_radius_mm: f64,
+    /// An expert episode gives up after this long, s.
+    pub episode_timeout_s: f64,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            fps: 30.0,
+            speeds: AxisSpeeds::default(),
+            limits: AxisLimits::default(),
+            catheter: CatheterConfig::default(),
+            camera: CameraConfig::default(),
+            reach_radius_mm: 5.0,
+            episode_timeout_s: 60.0,
+        }
+    }
+}
+
+impl SimConfig {
+    /// Reads a TOML file of simulator settings (any left out keep their defaults).
+    pub fn load(path: &Path) -> Result<Self, SimError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| SimError::ReadConfig { path: path.display().to_string(), source })?;
+        let cfg: SimConfig = toml::from_str(&text)
+            .map_err(|e| SimError::ParseConfig { path: path.display().to_string(), message: e.to_string() })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), SimError> {
+        fn check(ok: bool, field: &'static str, value: impl ToString, fix: &'static str) -> Result<(), SimError> {
+            if ok { Ok(()) } else { Err(SimError::BadConfig { field, value: value.to_string(), fix }) }
+        }
+        let c = &self.camera;
+        check(self.fps > 0.0 && self.fps <= 240.0, "fps", self.fps, "use a rate between 1 and 240 Hz")?;
+        check((16..=4096).contains(&c.width), "camera.width", c.width, "use 16 to 4096 pixels")?;
+        check((16..=4096).contains(&c.height), "camera.height", c.height, "use 16 to 4096 pixels")?;
+        check((0.0..=64.0).contains(&c.noise), "camera.noise", c.noise, "use 0 to 64 grey levels")?;
+        check((0.0..=1.0).contains(&c.lighting), "camera.lighting", c.lighting, "use 0 to 1")?;
+        for (f, v) in [
+            ("speeds.translation_mm_s", self.speeds.translation_mm_s),
+            ("speeds.rotation_deg_s", self.speeds.rotation_deg_s),
+            ("speeds.knob_deg_s", self.speeds.knob_deg_s),
+        ] {
+            check(v > 0.0 && v.is_finite(), f, v, "use a positive speed")?;
+        }
+        let l = &self.limits;
+        check(l.translation_mm.min == 0.0 && l.translation_mm.max > 0.0, "limits.translation_mm", format!("{:?}", l.translation_mm), "travel starts at 0 mm (tip at the entry)")?;
+        check(l.knob_deg.min < 0.0 && l.knob_deg.max > 0.0, "limits.knob_deg", format!("{:?}", l.knob_deg), "the knob's stops lie either side of 0 (straight)")?;
+        check(l.rotation_deg.min < 0.0 && l.rotation_deg.max > 0.0, "limits.rotation_deg", format!("{:?}", l.rotation_deg), "rotation limits lie either side of 0")?;
+        let k = &self.catheter;
+        check(k.diameter_mm > 0.0 && k.diameter_mm < 8.0, "catheter.diameter_mm", k.diameter_mm, "use 0 to 8 mm")?;
+        check(k.bend_length_mm > 0.0, "catheter.bend_length_mm", k.bend_length_mm, "use a positive length")?;
+        check(k.max_bend_deg > 0.0 && k.max_bend_deg <= 180.0, "catheter.max_bend_deg", k.max_bend_deg, "use 1 to 180 degrees")?;
+        check((0.0..=1.0).contains(&k.contact_slowdown), "catheter.contact_slowdown", k.contact_slowdown, "use 0 to 1")?;
+        check(self.reach_radius_mm > 0.0, "reach_radius_mm", self.reach_radius_mm, "use a positive radius")?;
+        check(self.episode_timeout_s > 0.0, "episode_timeout_s", self.episode_timeout_s, "use a positive time")?;
+        Ok(())
+    }
+
+    pub fn dt(&self) -> f64 {
+        1.0 / self.fps
+    }
+}
+
+/// Mixes a seed with a stream name, so each random part of an episode (camera,
+/// expert, noise) has its own stream and adding one never shifts another.
+pub fn sub_seed(seed: u64, stream: &str) -> u64 {
+    let mut h = seed ^ 0x9e37_79b9_7f4a_7c15;
+    for b in stream.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        h ^= h >> 29;
+    }
+    h
+}
+
+/// The simulated rig: the catheter in the phantom under a camera.
+pub struct SimRig {
+    cfg: SimConfig,
+    phantom: Arc<Phantom>,
+    catheter: Catheter,
+    renderer: Renderer,
+    body: Vec<geom::Vec2>,
+    tick: u64,
+    wall_start_ns: u64,
+}
+
+impl SimRig {
+    pub fn new(cfg: SimConfig, phantom: Arc<Phantom>, seed: u64) -> Result<Self, SimError> {
+        cfg.validate()?;
+        let renderer = Renderer::new(&cfg.camera, cfg.catheter.diameter_mm, &phantom, sub_seed(seed, "camera"));
+        Ok(Self { cfg, phantom, catheter: Catheter::new(), renderer, body: Vec::new(), tick: 0, wall_start_ns: 0 })
+    }
+
+    /// Stamps ticks with wall-clock time from `wall_start_ns` on (default 0,
+    /// so that files made from the same seed are identical).
+    pub fn set_wall_start(&mut self, wall_start_ns: u64) {
+        self.wall_start_ns = wall_start_ns;
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+    pub fn phantom(&self) -> &Arc<Phantom> {
+        &self.phantom
+    }
+    pub fn renderer(&self) -> &Renderer {
+        &self.renderer
+    }
+    pub fn tick_index(&self) -> u64 {
+        self.tick
+    }
+    pub fn time(&self) -> Timestamp {
+        let ns = (self.tick as f64 * 1e9 / self.cfg.fps).round() as u64;
+        Timestamp::simulated(ns, self.wall_start_ns)
+    }
+    pub fn state(&self) -> CatheterState {
+        self.catheter.state(&self.cfg, &self.phantom)
+    }
+    pub fn catheter(&self) -> &Catheter {
+        &self.catheter
+    }
+
+    /// The camera's frame of the rig as it is now.
+    pub fn render(&mut self, frame: &mut Frame) {
+        self.catheter.body(&self.cfg, &self.phantom, 2.0, &mut self.body);
+        self.renderer.render(&self.body, frame);
+        frame.time = self.time();
+    }
+
+    /// Applies a joystick state for one tick.
+    pub fn apply(&mut self, command: JoystickState) {
+        self.catheter.step(&self.cfg, &self.phantom, command, self.cfg.dt());
+        self.tick += 1;
+    }
+
+    pub fn reached(&self, target: Target) -> bool {
+        self.state().tip.dist(self.phantom.target(target).point) <= self.cfg.reach_radius_mm
+    }
+}
+
+/// One tick of the simulated rig: what the camera saw, the rig's telemetry at
+/// that moment, and the joystick state sent in response.
+#[derive(Clone, Debug)]
+pub struct SimTick {
+    pub index: u64,
+    pub time: Timestamp,
+    pub frame: Option<Frame>,
+    pub state: CatheterState,
+    pub command: JoystickState,
+    pub reached: bool,
+}
+
+/// How an episode went.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Outcome {
+    pub target: Target,
+    pub seed: u64,
+    pub reached: bool,
+    /// Seconds until the target was first reached (or the episode's length).
+    pub time_s: f64,
+    pub frames: u64,
+    pub wall_contacts: u32,
+    pub mean_centreline_distance_mm: f64,
+    /// The vessel the tip ended in.
+    pub final_vessel: String,
+}
+
+/// An expert episode to one target, tick by tick.
+pub struct ExpertEpisode {
+    pub rig: SimRig,
+    pub expert: Expert,
+    target: Target,
+    seed: u64,
+    render: bool,
+    frame: Frame,
+    reached_at: Option<u64>,
+    centreline_sum: f64,
+    max_ticks: u64,
+}
+
+impl ExpertEpisode {
+    /// `render`: whether ticks carry camera frames (kinematics alone is much faster).
+    pub fn new(cfg: SimConfig, phantom: Arc<Phantom>, target: Target, seed: u64, render: bool) -> Result<Self, SimError> {
+        let expert = Expert::new(&cfg, &phantom, target, sub_seed(seed, "expert"));
+        let max_ticks = (cfg.episode_timeout_s * cfg.fps).ceil() as u64;
+        let rig = SimRig::new(cfg, phantom, seed)?;
+        Ok(Self { rig, expert, target, seed, render, frame: Frame::default(), reached_at: None, centreline_sum: 0.0, max_ticks })
+    }
+
+    /// The next tick, or None when the expert is done or time ran out.
+    pub fn next_tick(&mut self) -> Option<SimTick> {
+        if self.expert.done() || self.rig.tick_index() >= self.max_ticks {
+            return None;
+        }
+        let frame = if self.render {
+            self.rig.render(&mut self.frame);
+            Some(self.frame.clone())
+        } else {
+            None
+        };
+        let state = self.rig.state();
+        let time = self.rig.time();
+        let index = self.rig.tick_index();
+        let reached = self.rig.reached(self.target);
+        if reached && self.reached_at.is_none() {
+            self.reached_at = Some(index);
+        }
+        self.centreline_sum += state.centreline_distance_mm;
+        let command = self.expert.act(self.rig.config(), &state);
+        self.rig.apply(command);
+        Some(SimTick { index, time, frame, state, command, reached })
+    }
+
+    pub fn outcome(&self) -> Outcome {
+        let frames = self.rig.tick_index();
+        let state = self.rig.state();
+        let fps = self.rig.config().fps;
+        Outcome {
+            target: self.target,
+            seed: self.seed,
+            reached: self.reached_at.is_some(),
+            time_s: self.reached_at.unwrap_or(frames) as f64 / fps,
+            frames,
+            wall_contacts: state.contacts,
+            mean_centreline_distance_mm: if frames > 0 { self.centreline_sum / frames as f64 } else { 0.0 },
+            final_vessel: self.rig.phantom().vessels[state.vessel].name.to_string(),
+        }
+    }
+
+    /// Runs the episode to its end, handing each tick to `on_tick`.
+    pub fn run(mut self, mut on_tick: impl FnMut(&SimTick)) -> Outcome {
+        while let Some(t) = self.next_tick() {
+            on_tick(&t);
+        }
+        self.outcome()
+    }
+}
+
+#[cfg(test)]
+mod tests;

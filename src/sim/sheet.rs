@@ -1,0 +1,88 @@
+//! Pictures of the simulated rig for people: the nine-target contact sheet
+//! (like the paper's Fig. 4) and the frames of one run.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use image::{Rgb, RgbImage};
+
+use super::{ExpertEpisode, Outcome, Phantom, SimConfig, SimError};
+use crate::rig::{Frame, Target};
+
+#[derive(Debug, thiserror::Error)]
+pub enum SheetError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error("cannot write {path}: {source}")]
+    Write { path: PathBuf, source: image::ImageError },
+    #[error("cannot create folder {path}: {source}")]
+    Folder { path: PathBuf, source: std::io::Error },
+}
+
+/// The last frame of an expert run to each target, in a 3 x 3 grid (P1 top
+/// left, row by row), each with a yellow ring around its target dot.
+pub fn contact_sheet(cfg: &SimConfig, phantom: &Arc<Phantom>, seed: u64) -> Result<(RgbImage, Vec<Outcome>), SimError> {
+    let (w, h) = (cfg.camera.width, cfg.camera.height);
+    let gap = 4;
+    let mut sheet = RgbImage::from_pixel(3 * w + 4 * gap, 3 * h + 4 * gap, Rgb([24, 24, 28]));
+    let mut outcomes = Vec::new();
+    for t in Target::all() {
+        let mut ep = ExpertEpisode::new(*cfg, phantom.clone(), t, seed, false)?;
+        while ep.next_tick().is_some() {}
+        let mut frame = Frame::default();
+        ep.rig.render(&mut frame);
+        let mut img = frame.to_image();
+        let (cx, cy) = ep.rig.renderer().pose.project(phantom.target(t).point);
+        let r = ep.rig.renderer().pose.scale() * cfg.reach_radius_mm * 1.6;
+        ring(&mut img, cx, cy, r, Rgb([255, 214, 0]));
+        let (col, row) = (t.index() as u32 % 3, t.index() as u32 / 3);
+        image::imageops::replace(&mut sheet, &img, (gap + col * (w + gap)) as i64, (gap + row * (h + gap)) as i64);
+        outcomes.push(ep.outcome());
+    }
+    Ok((sheet, outcomes))
+}
+
+fn ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, c: Rgb<u8>) {
+    let (w, h) = img.dimensions();
+    let steps = (r * 8.0).max(32.0) as usize;
+    for i in 0..steps {
+        let a = i as f64 / steps as f64 * std::f64::consts::TAU;
+        for dr in [0.0, 0.7] {
+            let (x, y) = (cx + (r + dr) * a.cos(), cy + (r + dr) * a.sin());
+            if x >= 0.0 && y >= 0.0 && (x as u32) < w && (y as u32) < h {
+                img.put_pixel(x as u32, y as u32, c);
+            }
+        }
+    }
+}
+
+pub fn save_png(img: &RgbImage, path: &Path) -> Result<(), SheetError> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|source| SheetError::Folder { path: dir.to_path_buf(), source })?;
+    }
+    img.save(path).map_err(|source| SheetError::Write { path: path.to_path_buf(), source })
+}
+
+/// Writes every `every`th frame of one expert run to `dir` as
+/// `frame-NNNNN.png`; returns the run's outcome and the number of files.
+pub fn write_run_frames(
+    cfg: &SimConfig,
+    phantom: &Arc<Phantom>,
+    target: Target,
+    seed: u64,
+    every: u64,
+    dir: &Path,
+) -> Result<(Outcome, usize), SheetError> {
+    std::fs::create_dir_all(dir).map_err(|source| SheetError::Folder { path: dir.to_path_buf(), source })?;
+    let mut ep = ExpertEpisode::new(*cfg, phantom.clone(), target, seed, true)?;
+    let mut written = 0;
+    while let Some(t) = ep.next_tick() {
+        if t.index % every.max(1) == 0 {
+            if let Some(f) = &t.frame {
+                save_png(&f.to_image(), &dir.join(format!("frame-{:05}.png", t.index)))?;
+                written += 1;
+            }
+        }
+    }
+    Ok((ep.outcome(), written))
+}

@@ -1,0 +1,82 @@
+//! End-to-end runs of the binary.
+
+use std::process::Command;
+
+fn cathnav() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cathnav"));
+    // The binary must find libtorch by itself.
+    c.env_remove("LD_LIBRARY_PATH");
+    c
+}
+
+#[test]
+fn doctor_finds_libtorch_without_ld_library_path() {
+    let out = cathnav().arg("doctor").output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("libtorch check: 54"), "{text}");
+}
+
+#[test]
+fn sim_run_prints_the_outcome() {
+    let out = cathnav().args(["sim", "run", "--target", "P3", "--seed", "1"]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    for key in ["frames ", "reached yes", "time ", "wall contacts ", "tip ended in right internal iliac"] {
+        assert!(text.contains(key), "{key} missing:\n{text}");
+    }
+    // Same seed, same episode.
+    let again = cathnav().args(["sim", "run", "--target", "P3", "--seed", "1"]).output().unwrap();
+    assert_eq!(out.stdout, again.stdout);
+    let json = cathnav().args(["sim", "run", "--target", "p3", "--seed", "1", "--json", "--render"]).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
+    assert_eq!(v["target"], "P3");
+    assert_eq!(v["reached"], true);
+}
+
+#[test]
+fn a_bad_target_is_one_clear_error() {
+    let out = cathnav().args(["sim", "run", "--target", "P12"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("'P12' is not a target: use P1 to P9"), "{err}");
+    assert!(!err.contains("panicked"));
+}
+
+#[test]
+fn a_bad_sim_config_names_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("rig.toml");
+    std::fs::write(&p, "fps = -3\n").unwrap();
+    let out = cathnav().args(["sim", "run", "--target", "P1", "--sim-config"]).arg(&p).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("fps = -3") && err.contains("between 1 and 240"), "{err}");
+    let out = cathnav().args(["sim", "run", "--target", "P1", "--sim-config", "/nonexistent/rig.toml"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/rig.toml"), "{err}");
+}
+
+#[test]
+fn sim_show_writes_the_contact_sheet_and_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = cathnav()
+        .args(["sim", "show", "--seed", "2", "--frames", "P5", "--every", "100", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let sheet = image::open(dir.path().join("targets.png")).unwrap();
+    assert_eq!((sheet.width(), sheet.height()), (3 * 224 + 16, 3 * 224 + 16));
+    let frames: Vec<_> = std::fs::read_dir(dir.path().join("run-P5-seed2")).unwrap().collect();
+    assert!(frames.len() >= 3, "{} frames", frames.len());
+}
+
+#[test]
+fn sim_bench_reports_figures() {
+    let out = cathnav().args(["sim", "bench", "--frames", "200", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["render_fps"].as_f64().unwrap() > 0.0);
+    assert!(v["expert_step_fps"].as_f64().unwrap() > 0.0);
+}

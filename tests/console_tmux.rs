@@ -1,0 +1,101 @@
+//! The console as an operator meets it: in a real terminal (tmux), keys in,
+//! screen out.
+
+use std::process::Command;
+use std::thread::sleep;
+use std::time::{Duration, Instant};
+
+struct Tmux {
+    name: String,
+}
+
+impl Tmux {
+    fn start(cmd: &str, w: u16, h: u16) -> Option<Self> {
+        if Command::new("tmux").arg("-V").output().is_err() {
+            eprintln!("tmux is not installed: skipping (scripts/setup.sh installs it)");
+            return None;
+        }
+        let name = format!("cathnav-test-{}", std::process::id());
+        let ok = Command::new("tmux")
+            .args(["new-session", "-d", "-s", &name, "-x", &w.to_string(), "-y", &h.to_string()])
+            .arg(cmd)
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "tmux new-session failed");
+        Some(Self { name })
+    }
+
+    fn screen(&self) -> String {
+        let out = Command::new("tmux").args(["capture-pane", "-p", "-t", &self.name]).output().unwrap();
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
+    fn keys(&self, keys: &[&str]) {
+        Command::new("tmux").args(["send-keys", "-t", &self.name]).args(keys).status().unwrap();
+    }
+
+    fn wait_for(&self, what: &str) -> String {
+        let t = Instant::now();
+        loop {
+            let s = self.screen();
+            if s.contains(what) {
+                return s;
+            }
+            assert!(t.elapsed() < Duration::from_secs(20), "waited for {what:?}; screen:\n{s}");
+            sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn alive(&self) -> bool {
+        Command::new("tmux").args(["has-session", "-t", &self.name]).output().map(|o| o.status.success()).unwrap_or(false)
+    }
+}
+
+impl Drop for Tmux {
+    fn drop(&mut self) {
+        let _ = Command::new("tmux").args(["kill-session", "-t", &self.name]).output();
+    }
+}
+
+#[test]
+fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
+    let logs = tempfile::tempdir().unwrap();
+    let cmd = format!(
+        "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console --target P4; sleep 30",
+        logs.path().display(),
+        env!("CARGO_BIN_EXE_cathnav")
+    );
+    let Some(t) = Tmux::start(&cmd, 100, 30) else { return };
+    let s = t.wait_for("MANUAL · simulated rig · goal P4");
+    assert!(s.contains("translation") && s.contains("right femoral"), "{s}");
+    // Choose another goal; hold "advance" by repeating the key.
+    t.keys(&["7"]);
+    t.wait_for("goal P7");
+    for _ in 0..15 {
+        t.keys(&["w"]);
+        sleep(Duration::from_millis(60));
+    }
+    let s = t.screen();
+    let depth_line = s.lines().find(|l| l.contains(" mm") && l.contains('●')).unwrap_or_default().to_string();
+    assert!(!depth_line.contains("    0.0 mm"), "translation did not move: {depth_line}\n{s}");
+    t.keys(&["?"]);
+    t.wait_for("let go of the stick");
+    t.keys(&["Escape"]);
+    sleep(Duration::from_millis(700));
+    assert!(t.screen().contains("MANUAL"), "Esc closes the help, not the console");
+    t.keys(&["q"]);
+    // The terminal is given back: the shell's `sleep` is what remains.
+    let start = Instant::now();
+    loop {
+        let s = t.screen();
+        if !s.contains("MANUAL") {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(10), "console did not quit:\n{s}");
+        sleep(Duration::from_millis(100));
+    }
+    assert!(t.alive());
+    let log_files: Vec<_> = std::fs::read_dir(logs.path()).unwrap().collect();
+    assert!(!log_files.is_empty(), "no log file written");
+}
