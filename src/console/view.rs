@@ -101,7 +101,7 @@ pub fn draw(app: &App, theme: &Theme, f: &mut TermFrame) {
     let state = app.rig.state();
     let cfg = app.rig.config();
     let mut lines = Vec::new();
-    let bar_w = (gauges.width as usize).saturating_sub(24).clamp(6, 30) & !1;
+    let bar_w = (gauges.width as usize).saturating_sub(28).clamp(6, 30) & !1; // label 12, value 12, borders
     for (i, axis) in Axis::ALL.iter().enumerate() {
         let v = app.command.get(*axis);
         let (l, r) = centred_bar(v, bar_w);

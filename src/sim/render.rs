@@ -1,11 +1,11 @@
-//! The simulated top camera: the phantom drawn once per episode (with that
-//! episode's camera pose and colours), then per frame the catheter, the
-//! lighting gradient and sensor noise. Drawing is tiny-skia's; the per-frame
-//! work is one copy, one stroke and one pass over the pixels.
+//! The simulated top camera: the phantom drawn and lit once per episode (with
+//! that episode's camera pose and colours); per frame, one copy of that, one
+//! pass adding sensor noise, and the catheter blended in through a coverage
+//! mask, touching only the pixels it covers. Drawing is tiny-skia's.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tiny_skia::{Color, FillRule, LineCap, LineJoin, Paint, PathBuilder, Pixmap, Stroke, Transform};
+use tiny_skia::{Color, FillRule, LineCap, LineJoin, Mask, Paint, PathBuilder, Pixmap, Stroke, Transform};
 
 use super::CameraConfig;
 use super::geom::Vec2;
@@ -108,8 +108,12 @@ pub struct Renderer {
     height: u32,
     palette: Palette,
     catheter_width_mm: f64,
+    /// The phantom as drawn, unlit (RGBA).
     background: Pixmap,
-    canvas: Pixmap,
+    /// The phantom lit, RGB: every frame starts as a copy of it.
+    lit: Vec<u8>,
+    /// The catheter's coverage in this frame.
+    mask: Mask,
     /// Lighting gain per pixel, 256 = 1.0.
     gain: Vec<u16>,
     noise: Vec<i8>,
@@ -150,8 +154,15 @@ impl Renderer {
                 (s * amp).round().clamp(-127.0, 127.0) as i8
             })
             .collect();
-        let canvas = background.clone();
-        Self { pose, width: w, height: h, palette, catheter_width_mm: catheter_diameter_mm, background, canvas, gain, noise, rng }
+        let lit = background
+            .data()
+            .chunks_exact(4)
+            .zip(&gain)
+            .flat_map(|(px, g)| [0, 1, 2].map(|c| ((px[c] as u32 * *g as u32) >> 8).min(255) as u8))
+            .collect();
+        // Same size as the background pixmap, which exists.
+        let mask = Mask::new(w, h).unwrap_or_else(|| Mask::new(1, 1).expect("1x1 mask"));
+        Self { pose, width: w, height: h, palette, catheter_width_mm: catheter_diameter_mm, background, lit, mask, gain, noise, rng }
     }
 
     pub fn width(&self) -> u32 {
@@ -163,28 +174,49 @@ impl Renderer {
 
     /// Draws one frame with the catheter's body (entry to tip) into `frame`.
     pub fn render(&mut self, body: &[Vec2], frame: &mut Frame) {
-        self.canvas.data_mut().copy_from_slice(self.background.data());
-        if let Some(path) = polyline(body) {
-            self.canvas.stroke_path(
-                &path,
-                &paint(self.palette.catheter),
-                &round_stroke(self.catheter_width_mm),
-                self.pose.transform,
-                None,
-            );
-        }
+        let (w, h) = (self.width as usize, self.height as usize);
         frame.width = self.width;
         frame.height = self.height;
-        let n = (self.width * self.height) as usize;
-        frame.rgb.resize(n * 3, 0);
+        frame.rgb.resize(w * h * 3, 0);
+        frame.rgb.copy_from_slice(&self.lit);
         let offset = self.rng.random_range(0..=NOISE_SLACK);
-        let noise = &self.noise[offset..offset + n * 3];
-        let src = self.canvas.data();
-        for (i, ((out, px), g)) in frame.rgb.chunks_exact_mut(3).zip(src.chunks_exact(4)).zip(&self.gain).enumerate() {
-            let nz = &noise[i * 3..i * 3 + 3];
-            for c in 0..3 {
-                let v = ((px[c] as u32 * *g as u32) >> 8) as i32 + nz[c] as i32;
-                out[c] = v.clamp(0, 255) as u8;
+        let noise = &self.noise[offset..offset + w * h * 3];
+        for (o, n) in frame.rgb.iter_mut().zip(noise) {
+            *o = o.saturating_add_signed(*n);
+        }
+
+        let Some(path) = polyline(body) else { return };
+        let stroke = round_stroke(self.catheter_width_mm);
+        let Some(outline) = path.stroke(&stroke, self.pose.scale() as f32) else { return };
+        self.mask.data_mut().fill(0);
+        self.mask.fill_path(&outline, FillRule::Winding, true, self.pose.transform);
+
+        // Only the catheter's bounding box can have coverage.
+        let pad = self.catheter_width_mm * self.pose.scale() + 2.0;
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for p in body {
+            let (x, y) = self.pose.project(*p);
+            (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+        }
+        let clamp = |v: f64, hi: usize| (v.max(0.0) as usize).min(hi);
+        let (x0, x1) = (clamp(x0 - pad, w), clamp(x1 + pad + 1.0, w));
+        let (y0, y1) = (clamp(y0 - pad, h), clamp(y1 + pad + 1.0, h));
+        let cath = self.palette.catheter;
+        let mask = self.mask.data();
+        for y in y0..y1 {
+            for x in x0..x1 {
+                let i = y * w + x;
+                let a = mask[i] as u32;
+                if a == 0 {
+                    continue;
+                }
+                let g = self.gain[i] as u32;
+                for c in 0..3 {
+                    let under = self.lit[i * 3 + c] as u32;
+                    let over = ((cath[c] as u32 * g) >> 8).min(255);
+                    let v = (under * (255 - a) + over * a + 127) / 255;
+                    frame.rgb[i * 3 + c] = (v as u8).saturating_add_signed(noise[i * 3 + c]);
+                }
             }
         }
     }
