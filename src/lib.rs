@@ -4,6 +4,7 @@
 
 pub mod cli;
 pub mod console;
+pub mod control;
 pub mod devices;
 pub mod logging;
 pub mod policy;

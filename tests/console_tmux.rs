@@ -5,20 +5,34 @@ use std::process::Command;
 use std::thread::sleep;
 use std::time::{Duration, Instant};
 
+/// A tmux session on a private server socket, so tests never touch the
+/// user's own tmux.
 struct Tmux {
     name: String,
 }
 
+fn tmux(name: &str) -> Command {
+    let mut c = Command::new("tmux");
+    c.args(["-L", name]);
+    c
+}
+
 impl Tmux {
     fn start(cmd: &str, w: u16, h: u16) -> Option<Self> {
+        Self::start_named(&format!("cathnav-test-{}", std::process::id()), cmd, w, h)
+    }
+
+    fn start_named(name: &str, cmd: &str, w: u16, h: u16) -> Option<Self> {
         if Command::new("tmux").arg("-V").output().is_err() {
             eprintln!("tmux is not installed: skipping (scripts/setup.sh installs it)");
             return None;
         }
-        let name = format!("cathnav-test-{}", std::process::id());
-        let ok = Command::new("tmux")
+        let name = name.to_string();
+        // The pane stays after its program ends, so the screen it left can be read.
+        let ok = tmux(&name)
             .args(["new-session", "-d", "-s", &name, "-x", &w.to_string(), "-y", &h.to_string()])
             .arg(cmd)
+            .args([";", "set-option", "-t", &name, "remain-on-exit", "on"])
             .status()
             .unwrap()
             .success();
@@ -27,12 +41,12 @@ impl Tmux {
     }
 
     fn screen(&self) -> String {
-        let out = Command::new("tmux").args(["capture-pane", "-p", "-t", &self.name]).output().unwrap();
+        let out = tmux(&self.name).args(["capture-pane", "-p", "-t", &self.name]).output().unwrap();
         String::from_utf8_lossy(&out.stdout).into_owned()
     }
 
     fn keys(&self, keys: &[&str]) {
-        Command::new("tmux").args(["send-keys", "-t", &self.name]).args(keys).status().unwrap();
+        tmux(&self.name).args(["send-keys", "-t", &self.name]).args(keys).status().unwrap();
     }
 
     fn wait_for(&self, what: &str) -> String {
@@ -48,13 +62,13 @@ impl Tmux {
     }
 
     fn alive(&self) -> bool {
-        Command::new("tmux").args(["has-session", "-t", &self.name]).output().map(|o| o.status.success()).unwrap_or(false)
+        tmux(&self.name).args(["has-session", "-t", &self.name]).output().map(|o| o.status.success()).unwrap_or(false)
     }
 }
 
 impl Drop for Tmux {
     fn drop(&mut self) {
-        let _ = Command::new("tmux").args(["kill-session", "-t", &self.name]).output();
+        let _ = tmux(&self.name).arg("kill-server").output();
     }
 }
 
@@ -98,4 +112,44 @@ fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
     assert!(t.alive());
     let log_files: Vec<_> = std::fs::read_dir(logs.path()).unwrap().collect();
     assert!(!log_files.is_empty(), "no log file written");
+}
+
+#[test]
+fn sigterm_and_sighup_restore_the_terminal() {
+    for sig in ["TERM", "HUP"] {
+        let logs = tempfile::tempdir().unwrap();
+        let marker = format!("--seed {}", 4000 + std::process::id() % 1000 + if sig == "HUP" { 1 } else { 0 });
+        let cmd = format!(
+            "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console {marker}",
+            logs.path().display(),
+            env!("CARGO_BIN_EXE_cathnav")
+        );
+        let name = format!("cathnav-sig-{sig}-{}", std::process::id());
+        let Some(t) = Tmux::start_named(&name, &cmd, 90, 28) else { return };
+        t.wait_for("MANUAL");
+        // Anchored: the tmux server's own command line holds the same words.
+        let pattern = format!("^{} console {marker}$", env!("CARGO_BIN_EXE_cathnav"));
+        let pids = Command::new("pgrep").args(["-f", &pattern]).output().unwrap();
+        let pids = String::from_utf8_lossy(&pids.stdout).split_whitespace().map(String::from).collect::<Vec<_>>();
+        assert!(!pids.is_empty(), "console process not found");
+        for pid in &pids {
+            Command::new("kill").args([&format!("-{sig}"), pid]).status().unwrap();
+        }
+        let start = Instant::now();
+        loop {
+            let dead = tmux(&name)
+                .args(["display-message", "-p", "-t", &name, "#{pane_dead} #{pane_dead_status}"])
+                .output()
+                .unwrap();
+            let dead = String::from_utf8_lossy(&dead.stdout).trim().to_string();
+            if dead.starts_with('1') {
+                assert_eq!(dead, "1 0", "SIG{sig}: the console exits cleanly");
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(10), "SIG{sig}: console still running");
+            sleep(Duration::from_millis(100));
+        }
+        let s = t.screen();
+        assert!(!s.contains("MANUAL"), "SIG{sig}: the alternate screen was not left:\n{s}");
+    }
 }

@@ -103,7 +103,13 @@ impl App {
                 Action::ToggleCamera => self.show_camera = !self.show_camera,
                 Action::ToggleHelp => self.show_help = !self.show_help,
                 Action::Back if self.show_help => self.show_help = false,
-                Action::Back | Action::Quit => self.quit = true,
+                Action::Back | Action::Quit => {
+                    // Leave the rig at rest.
+                    self.stick.centre();
+                    self.command = JoystickState::ZERO;
+                    self.rig.apply(JoystickState::ZERO);
+                    self.quit = true;
+                }
             },
         }
     }

@@ -5,6 +5,8 @@ pub mod app;
 pub mod theme;
 pub mod view;
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
@@ -59,12 +61,18 @@ pub fn run(opts: ConsoleOptions) -> anyhow::Result<()> {
     let mut app = App::new(opts.sim, opts.target, opts.seed)?;
     app.log_file = opts.log_file;
     let theme = Theme::builtin_default();
+    // SIGTERM, SIGHUP (an SSH hang-up) and SIGINT end the console the same
+    // way as the quit key: the rig is brought to zero and the terminal restored.
+    let signalled = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, signalled.clone())?;
+    }
     let mut terminal = ratatui::init(); // installs a panic hook that restores the terminal
     let enhanced = supports_keyboard_enhancement().unwrap_or(false)
         && execute!(std::io::stdout(), PushKeyboardEnhancementFlags(KeyboardEnhancementFlags::REPORT_EVENT_TYPES)).is_ok();
     app.stick.releases_reported = enhanced;
     app.event(if enhanced { "keyboard stick: hold to move".into() } else { "keyboard stick: moves while a key repeats".into() });
-    let result = event_loop(&mut terminal, &mut app, &theme);
+    let result = event_loop(&mut terminal, &mut app, &theme, &signalled);
     if enhanced {
         let _ = execute!(std::io::stdout(), PopKeyboardEnhancementFlags);
     }
@@ -72,11 +80,16 @@ pub fn run(opts: ConsoleOptions) -> anyhow::Result<()> {
     result
 }
 
-fn event_loop(terminal: &mut ratatui::DefaultTerminal, app: &mut App, theme: &Theme) -> anyhow::Result<()> {
+fn event_loop(terminal: &mut ratatui::DefaultTerminal, app: &mut App, theme: &Theme, signalled: &AtomicBool) -> anyhow::Result<()> {
     let start = Instant::now();
     let dt = Duration::from_secs_f64(app.rig.config().dt());
     let mut next_tick = start;
     while !app.quit {
+        if signalled.load(Ordering::Relaxed) {
+            tracing::warn!("signal received: stopping the rig and leaving");
+            app.update(Msg::Action { action: Action::Quit, now_s: start.elapsed().as_secs_f64() });
+            break;
+        }
         let now = Instant::now();
         if now >= next_tick {
             app.update(Msg::Tick { now_s: (now - start).as_secs_f64() });

@@ -99,6 +99,12 @@ impl JoystickState {
         Self::new(c(self.translation), c(self.rotation), c(self.knob))
     }
 
+    /// Two operator inputs (pad and keyboard) as one, clamped.
+    pub fn clamped_sum(self, other: JoystickState) -> JoystickState {
+        JoystickState::new(self.translation + other.translation, self.rotation + other.rotation, self.knob + other.knob)
+            .clamped()
+    }
+
     pub fn is_zero(&self) -> bool {
         self.to_array().iter().all(|v| *v == 0.0)
     }

@@ -19,15 +19,8 @@ use crate::rig::{JoystickState, Target};
 #[derive(Clone, Copy, Debug)]
 struct Junction {
     depth_mm: f64,
-    /// The branch to take.
-    child: usize,
     knob_deg: f64,
     rotation_deg: f64,
-}
-
-#[derive(Clone, Copy, Debug)]
-struct Seen {
-    state: CatheterState,
 }
 
 /// The knob and rotation that point the tip along a branch's first direction.
@@ -57,7 +50,7 @@ pub struct Expert {
     junctions: Vec<Junction>,
     rng: ChaCha8Rng,
     /// What the expert has seen, newest last; it acts on the oldest.
-    seen: VecDeque<Seen>,
+    seen: VecDeque<CatheterState>,
     lag_ticks: usize,
     stick: JoystickState,
     smoothing: f32,
@@ -84,7 +77,7 @@ impl Expert {
             .map(|w| {
                 let child = &phantom.vessels[w[1]];
                 let (knob_deg, rotation_deg) = aim(cfg, child.deviation, child.elevation);
-                Junction { depth_mm: phantom.vessels[w[0]].end_mm(), child: w[1], knob_deg, rotation_deg }
+                Junction { depth_mm: phantom.vessels[w[0]].end_mm(), knob_deg, rotation_deg }
             })
             .collect();
         let dt = 1.0 / cfg.fps;
@@ -128,11 +121,11 @@ impl Expert {
     /// Looks at the rig (now) and moves the stick (acting on what it saw a
     /// reaction time ago).
     pub fn act(&mut self, cfg: &SimConfig, now: &CatheterState) -> JoystickState {
-        self.seen.push_back(Seen { state: *now });
+        self.seen.push_back(*now);
         while self.seen.len() > self.lag_ticks + 1 {
             self.seen.pop_front();
         }
-        let s = self.seen[0].state;
+        let s = self.seen[0];
         let desired = self.decide(cfg, &s);
         let a = self.smoothing;
         let mut next = JoystickState::ZERO;
@@ -267,10 +260,5 @@ impl Expert {
         }
         let tau = 0.4;
         (err / (speed * tau)).clamp(-1.0, 1.0) as f32
-    }
-
-    /// The branch the expert means to take at the `i`th bifurcation.
-    pub fn planned_branch(&self, i: usize) -> Option<usize> {
-        self.junctions.get(i).map(|j| j.child)
     }
 }

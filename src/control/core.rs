@@ -1,0 +1,430 @@
+//! The control loop's decisions, one tick at a time. Pure: everything it
+//! needs arrives in `TickInputs`, the time comes from a `Clock`, and what it
+//! decided leaves as a `TickOutcome`. Threads around it own the I/O.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use super::clock::Clock;
+use super::faults::{Fault, FaultAction};
+use super::gate::{Gate, GateConfig};
+use crate::rig::{AxisPositions, JoystickState, Target};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    Manual,
+    Autonomous,
+    Replay,
+    Stopped,
+}
+
+impl Mode {
+    pub fn banner(self) -> &'static str {
+        match self {
+            Mode::Manual => "MANUAL",
+            Mode::Autonomous => "AUTONOMOUS",
+            Mode::Replay => "REPLAY",
+            Mode::Stopped => "STOPPED",
+        }
+    }
+}
+
+/// Who chose the command of a tick.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Source {
+    Operator,
+    Policy,
+    Replay,
+    /// Nobody: stopped, or zeroed by a fault.
+    Safety,
+}
+
+/// The pad as read this tick (after its dead zone).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PadSample {
+    pub stick: JoystickState,
+    /// Any button held.
+    pub button: bool,
+    pub connected: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Telemetry {
+    pub positions: AxisPositions,
+    /// When it arrived, on the loop's clock.
+    pub at: Duration,
+    /// The rig reports a latched fault of its own.
+    pub rig_fault: bool,
+}
+
+/// The policy's newest answer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Proposal {
+    pub state: JoystickState,
+    /// The tick whose inputs it answers.
+    pub for_tick: u64,
+    /// How long inference took.
+    pub latency: Duration,
+}
+
+/// Everything the loop looks at in one tick: the newest of each input.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TickInputs {
+    pub pad: PadSample,
+    pub keyboard: JoystickState,
+    /// When the newest camera frame was taken, on the loop's clock.
+    pub frame_at: Option<Duration>,
+    pub telemetry: Option<Telemetry>,
+    pub proposal: Option<Proposal>,
+    /// The recorded state for this tick while replaying (None: the recording ended).
+    pub replay: Option<JoystickState>,
+}
+
+/// What the operator (or a script) asks of the loop.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Request {
+    /// Hand the catheter to the policy; `confirmed` is the operator's explicit yes.
+    EngageAutonomy { goal: Target, confirmed: bool },
+    StartReplay,
+    /// Back to manual from autonomy or replay, at the operator's wish.
+    Disengage,
+    Stop,
+    ReArm,
+    PolicyLoaded(bool),
+}
+
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum Refusal {
+    #[error("stopped: re-arm first")]
+    Stopped,
+    #[error("confirm first: autonomy needs an explicit yes")]
+    NotConfirmed,
+    #[error("load a policy first")]
+    NoPolicy,
+    #[error("no camera frames: the policy cannot see")]
+    NoCamera,
+    #[error("only from manual mode (now {0:?})")]
+    WrongMode(Mode),
+    #[error("not stopped: nothing to re-arm")]
+    NotStopped,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoopConfig {
+    pub fps: f64,
+    /// A pad axis beyond this is an operator's input (the override).
+    pub dead_zone: f32,
+    pub frame_budget_ms: u64,
+    pub telemetry_budget_ms: u64,
+    /// A proposal for a tick older than this many ticks is stale.
+    pub proposal_budget_ticks: u64,
+    pub gate: GateConfig,
+}
+
+impl Default for LoopConfig {
+    fn default() -> Self {
+        Self {
+            fps: 30.0,
+            dead_zone: 0.1,
+            frame_budget_ms: 100,
+            telemetry_budget_ms: 100,
+            proposal_budget_ticks: 2,
+            gate: GateConfig::default(),
+        }
+    }
+}
+
+impl LoopConfig {
+    pub fn tick(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / self.fps)
+    }
+}
+
+/// Something the loop did that the operator should know and the recording keeps.
+#[derive(Clone, Debug, PartialEq)]
+pub enum LoopEvent {
+    ModeChanged { from: Mode, to: Mode, reason: Option<Fault> },
+    /// A fault began (faults are reported when they start, not every tick).
+    Fault(Fault),
+    Refused(Refusal),
+}
+
+/// What the loop decided in one tick.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TickOutcome {
+    pub index: u64,
+    pub at: Duration,
+    pub mode: Mode,
+    pub source: Source,
+    /// What the source wanted, before the gate.
+    pub wanted: JoystickState,
+    /// What goes to the rig.
+    pub command: JoystickState,
+    /// The operator took over in this tick.
+    pub intervention: bool,
+    /// Faults active this tick.
+    pub faults: Vec<Fault>,
+    pub events: Vec<LoopEvent>,
+}
+
+pub struct ControlLoop {
+    cfg: LoopConfig,
+    clock: Arc<dyn Clock>,
+    mode: Mode,
+    goal: Option<Target>,
+    policy_loaded: bool,
+    gate: Gate,
+    tick: u64,
+    /// Why the loop last left autonomy or replay, or stopped.
+    last_reason: Option<Fault>,
+    active: Vec<Fault>,
+    pad_seen: bool,
+    frames_seen: bool,
+    last_telemetry: Duration,
+    pending: Vec<LoopEvent>,
+}
+
+impl ControlLoop {
+    pub fn new(cfg: LoopConfig, clock: Arc<dyn Clock>) -> Self {
+        let start = clock.now();
+        Self {
+            gate: Gate::new(cfg.gate),
+            cfg,
+            clock,
+            mode: Mode::Manual,
+            goal: None,
+            policy_loaded: false,
+            tick: 0,
+            last_reason: None,
+            active: Vec::new(),
+            pad_seen: false,
+            frames_seen: false,
+            last_telemetry: start,
+            pending: Vec::new(),
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+    pub fn goal(&self) -> Option<Target> {
+        self.goal
+    }
+    pub fn last_reason(&self) -> Option<Fault> {
+        self.last_reason
+    }
+    pub fn config(&self) -> &LoopConfig {
+        &self.cfg
+    }
+    /// The index the next tick will have.
+    pub fn next_index(&self) -> u64 {
+        self.tick
+    }
+
+    fn set_mode(&mut self, to: Mode, reason: Option<Fault>) {
+        if to != self.mode {
+            self.pending.push(LoopEvent::ModeChanged { from: self.mode, to, reason });
+            if reason.is_some() {
+                self.last_reason = reason;
+            }
+            self.mode = to;
+        }
+    }
+
+    pub fn request(&mut self, r: Request) -> Result<(), Refusal> {
+        let result = match r {
+            Request::PolicyLoaded(yes) => {
+                self.policy_loaded = yes;
+                Ok(())
+            }
+            Request::EngageAutonomy { goal, confirmed } => {
+                if self.mode == Mode::Stopped {
+                    Err(Refusal::Stopped)
+                } else if self.mode != Mode::Manual {
+                    Err(Refusal::WrongMode(self.mode))
+                } else if !confirmed {
+                    Err(Refusal::NotConfirmed)
+                } else if !self.policy_loaded {
+                    Err(Refusal::NoPolicy)
+                } else if !self.frames_seen {
+                    Err(Refusal::NoCamera)
+                } else {
+                    self.goal = Some(goal);
+                    self.set_mode(Mode::Autonomous, None);
+                    Ok(())
+                }
+            }
+            Request::StartReplay => match self.mode {
+                Mode::Manual => {
+                    self.set_mode(Mode::Replay, None);
+                    Ok(())
+                }
+                Mode::Stopped => Err(Refusal::Stopped),
+                m => Err(Refusal::WrongMode(m)),
+            },
+            Request::Disengage => {
+                if matches!(self.mode, Mode::Autonomous | Mode::Replay) {
+                    self.set_mode(Mode::Manual, None);
+                }
+                Ok(())
+            }
+            Request::Stop => {
+                self.set_mode(Mode::Stopped, Some(Fault::OperatorStop));
+                self.gate.reset();
+                Ok(())
+            }
+            Request::ReArm => {
+                if self.mode == Mode::Stopped {
+                    self.set_mode(Mode::Manual, None);
+                    Ok(())
+                } else {
+                    Err(Refusal::NotStopped)
+                }
+            }
+        };
+        if let Err(e) = &result {
+            self.pending.push(LoopEvent::Refused(e.clone()));
+        }
+        result
+    }
+
+    /// One control tick.
+    pub fn tick(&mut self, input: &TickInputs) -> TickOutcome {
+        let now = self.clock.now();
+        let index = self.tick;
+        self.tick += 1;
+        let mut faults = Vec::new();
+        let mut intervention = false;
+
+        // The override comes first: any operator input during autonomy or
+        // replay hands back in this very tick, with a zero command.
+        let dz = self.cfg.dead_zone;
+        let pad_moved = input.pad.stick.to_array().iter().any(|v| !v.is_finite() || v.abs() > dz) || input.pad.button;
+        let keys_moved = !input.keyboard.is_zero();
+        if matches!(self.mode, Mode::Autonomous | Mode::Replay) && (pad_moved || keys_moved) {
+            intervention = true;
+            faults.push(Fault::Override);
+        }
+
+        if input.pad.connected {
+            self.pad_seen = true;
+        } else if self.pad_seen {
+            self.pad_seen = false;
+            faults.push(Fault::PadDisconnected);
+        }
+
+        let budget = |ms: u64| Duration::from_millis(ms);
+        if let Some(t) = &input.telemetry {
+            self.last_telemetry = self.last_telemetry.max(t.at);
+            if t.rig_fault {
+                faults.push(Fault::RigFault);
+            }
+        }
+        if now.saturating_sub(self.last_telemetry) > budget(self.cfg.telemetry_budget_ms) {
+            faults.push(Fault::StaleTelemetry);
+        }
+        let frame_fresh = input.frame_at.is_some_and(|t| now.saturating_sub(t) <= budget(self.cfg.frame_budget_ms));
+        if input.frame_at.is_some() {
+            self.frames_seen = true;
+        }
+        // Without any camera the operator may still drive; a camera that
+        // was there and went stale (or frozen) zeroes the command.
+        if !frame_fresh && (self.frames_seen || self.mode == Mode::Autonomous) {
+            faults.push(Fault::StaleFrame);
+        }
+
+        // What the mode's source wants.
+        let operator = (input.pad.stick.clamped_sum(input.keyboard), Source::Operator);
+        let (wanted, source) = match self.mode {
+            Mode::Manual => operator,
+            Mode::Stopped => (JoystickState::ZERO, Source::Safety),
+            Mode::Replay => match input.replay {
+                Some(s) => (s, Source::Replay),
+                None => {
+                    self.set_mode(Mode::Manual, None); // the recording ended
+                    (JoystickState::ZERO, Source::Safety)
+                }
+            },
+            Mode::Autonomous => match input.proposal {
+                None => {
+                    faults.push(Fault::StaleProposal);
+                    (JoystickState::ZERO, Source::Policy)
+                }
+                Some(p) => {
+                    if index.saturating_sub(p.for_tick) > self.cfg.proposal_budget_ticks {
+                        faults.push(Fault::StaleProposal);
+                    }
+                    if !p.state.is_finite() {
+                        faults.push(Fault::PolicyNonFinite);
+                    } else if p.state.to_array().iter().any(|v| v.abs() > 1.0 + 1e-4) {
+                        faults.push(Fault::PolicyOutOfRange);
+                    }
+                    if p.latency > self.cfg.tick() {
+                        faults.push(Fault::PolicyTooSlow);
+                    }
+                    (p.state, Source::Policy)
+                }
+            },
+        };
+
+        // The fault table decides.
+        let mut zero = false;
+        for f in &faults {
+            match f.action() {
+                FaultAction::Ignore => {}
+                FaultAction::HandBack => {
+                    zero = true;
+                    if matches!(self.mode, Mode::Autonomous | Mode::Replay) {
+                        self.set_mode(Mode::Manual, Some(*f));
+                    }
+                }
+                FaultAction::Stop => {
+                    zero = true;
+                    if self.mode != Mode::Stopped {
+                        self.set_mode(Mode::Stopped, Some(*f));
+                    }
+                }
+            }
+        }
+        let (command, source) = if zero || self.mode == Mode::Stopped {
+            self.gate.reset();
+            (JoystickState::ZERO, Source::Safety)
+        } else {
+            let positions = input.telemetry.map(|t| t.positions);
+            let (c, report) = self.gate.pass(wanted, positions.as_ref());
+            if report.soft_limit.is_some() {
+                faults.push(Fault::SoftLimit);
+            }
+            (c, source)
+        };
+
+        // Report faults as they begin.
+        for f in &faults {
+            if !self.active.contains(f) {
+                self.pending.push(LoopEvent::Fault(*f));
+            }
+        }
+        self.active = faults.clone();
+        TickOutcome {
+            index,
+            at: now,
+            mode: self.mode,
+            source,
+            wanted,
+            command,
+            intervention,
+            faults,
+            events: std::mem::take(&mut self.pending),
+        }
+    }
+
+    /// Events from requests made since the last tick (they also ride on the next tick).
+    pub fn take_events(&mut self) -> Vec<LoopEvent> {
+        std::mem::take(&mut self.pending)
+    }
+}

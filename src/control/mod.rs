@@ -1,0 +1,19 @@
+//! The control loop and its safety (DESIGN.md sections 2 and 3): modes, the
+//! safety gate, the joystick override, the fault table, on a clock tests can
+//! mock. The loop owns the decisions; threads own the I/O.
+
+pub mod clock;
+pub mod core;
+pub mod faults;
+pub mod gate;
+
+pub use clock::{Clock, MockClock, SystemClock};
+pub use core::{
+    ControlLoop, LoopConfig, LoopEvent, Mode, PadSample, Proposal, Refusal, Request, Source, Telemetry, TickInputs,
+    TickOutcome,
+};
+pub use faults::{Fault, FaultAction};
+pub use gate::{Gate, GateConfig};
+
+#[cfg(test)]
+mod tests;

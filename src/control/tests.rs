@@ -1,0 +1,252 @@
+//! The loop's safety, on a mocked clock, without sleeps.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use proptest::prelude::*;
+
+use super::*;
+use crate::rig::{AxisPositions, JoystickState, Target};
+
+const TICK: Duration = Duration::from_nanos(33_333_333);
+
+struct Bench {
+    clock: MockClock,
+    lp: ControlLoop,
+    positions: AxisPositions,
+}
+
+impl Bench {
+    fn new() -> Self {
+        let clock = MockClock::new();
+        clock.set(Duration::from_secs(10));
+        let mut lp = ControlLoop::new(LoopConfig::default(), Arc::new(clock.clone()));
+        lp.request(Request::PolicyLoaded(true)).unwrap();
+        let mut b = Self { clock, lp, positions: AxisPositions { translation_mm: 100.0, ..Default::default() } };
+        for _ in 0..10 {
+            b.step(|_| {}); // the first frames arrive
+        }
+        b
+    }
+
+    /// Inputs as a healthy rig gives them: a fresh frame and telemetry, a
+    /// policy proposal for this tick, a replay state, and a pad at rest.
+    fn healthy(&self) -> TickInputs {
+        let now = self.clock.now();
+        TickInputs {
+            pad: PadSample { connected: true, ..Default::default() },
+            keyboard: JoystickState::ZERO,
+            frame_at: Some(now),
+            telemetry: Some(Telemetry { positions: self.positions, at: now, rig_fault: false }),
+            proposal: Some(Proposal {
+                state: JoystickState::new(0.2, 0.1, -0.2),
+                for_tick: self.lp.next_index(),
+                latency: Duration::from_millis(10),
+            }),
+            replay: Some(JoystickState::new(0.2, 0.0, 0.1)),
+        }
+    }
+
+    fn step(&mut self, edit: impl FnOnce(&mut TickInputs)) -> TickOutcome {
+        self.clock.advance(TICK);
+        let mut i = self.healthy();
+        edit(&mut i);
+        self.lp.tick(&i)
+    }
+
+    fn engage(&mut self) {
+        self.lp.request(Request::EngageAutonomy { goal: Target::new(4).unwrap(), confirmed: true }).unwrap();
+        let o = self.step(|_| {});
+        assert_eq!(o.mode, Mode::Autonomous);
+        assert_eq!(o.source, Source::Policy);
+        assert_eq!(o.command, JoystickState::new(0.2, 0.1, -0.2));
+    }
+}
+
+fn pad_input() -> impl Strategy<Value = (PadSample, JoystickState)> {
+    let axis = prop_oneof![Just(0.0f32), -1.0f32..1.0, Just(f32::NAN)];
+    let key = prop_oneof![Just(0.0f32), Just(1.0f32), Just(-1.0f32)];
+    (axis.clone(), axis.clone(), axis, any::<bool>(), key.clone(), key.clone(), key).prop_map(|(t, r, k, b, kt, kr, kk)| {
+        (
+            PadSample { stick: JoystickState::new(t, r, k), button: b, connected: true },
+            JoystickState::new(kt, kr, kk),
+        )
+    })
+}
+
+proptest! {
+    #[test]
+    fn any_operator_input_during_autonomy_or_replay_takes_over_in_the_same_tick(
+        (pad, keys) in pad_input(),
+        replay in any::<bool>(),
+        warmup in 0usize..20,
+    ) {
+        let mut b = Bench::new();
+        if replay {
+            b.lp.request(Request::StartReplay).unwrap();
+        } else {
+            b.engage();
+        }
+        for _ in 0..warmup {
+            b.step(|_| {});
+        }
+        let o = b.step(|i| { i.pad = pad; i.keyboard = keys; });
+        let dz = b.lp.config().dead_zone;
+        let moved = pad.stick.to_array().iter().any(|v| !v.is_finite() || v.abs() > dz) || pad.button || !keys.is_zero();
+        if moved {
+            prop_assert_eq!(o.command, JoystickState::ZERO);
+            prop_assert_eq!(o.mode, Mode::Manual);
+            prop_assert!(o.intervention);
+            let handed_back = o.events.iter().any(|e| matches!(e, LoopEvent::ModeChanged { to: Mode::Manual, reason: Some(Fault::Override), .. }));
+            prop_assert!(handed_back);
+            prop_assert_eq!(b.lp.last_reason(), Some(Fault::Override));
+        } else {
+            prop_assert!(!o.intervention);
+            prop_assert_eq!(o.mode, if replay { Mode::Replay } else { Mode::Autonomous });
+            prop_assert!(!o.command.is_zero());
+        }
+    }
+
+    #[test]
+    fn no_wrong_number_reaches_the_rig(
+        t in prop_oneof![Just(f32::NAN), Just(f32::INFINITY), Just(f32::NEG_INFINITY), -1e6f32..1e6],
+        r in prop_oneof![Just(f32::NAN), -5.0f32..5.0],
+        k in -3.0f32..3.0,
+    ) {
+        let mut b = Bench::new();
+        b.engage();
+        let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(t, r, k));
+        prop_assert!(o.command.is_finite());
+        prop_assert!(o.command.to_array().iter().all(|v| v.abs() <= 1.0));
+        let bad = !(t.is_finite() && r.is_finite()) || t.abs() > 1.0 || r.abs() > 1.0 || k.abs() > 1.0;
+        if bad {
+            prop_assert_eq!(o.command, JoystickState::ZERO);
+            prop_assert_eq!(o.mode, Mode::Manual);
+            prop_assert!(o.faults.iter().any(|f| matches!(f, Fault::PolicyNonFinite | Fault::PolicyOutOfRange)));
+        }
+    }
+}
+
+#[test]
+fn each_stale_input_gives_zero_and_a_hand_back() {
+    let cases: Vec<(&str, Fault, Box<dyn Fn(&mut TickInputs, Duration)>)> = vec![
+        ("frame", Fault::StaleFrame, Box::new(|i, now| i.frame_at = Some(now - Duration::from_millis(150)))),
+        ("proposal", Fault::StaleProposal, Box::new(|i, _| i.proposal.as_mut().unwrap().for_tick -= 3)),
+        ("no proposal", Fault::StaleProposal, Box::new(|i, _| i.proposal = None)),
+        ("slow policy", Fault::PolicyTooSlow, Box::new(|i, _| i.proposal.as_mut().unwrap().latency = Duration::from_millis(500))),
+        ("rig fault", Fault::RigFault, Box::new(|i, _| i.telemetry.as_mut().unwrap().rig_fault = true)),
+        ("pad gone", Fault::PadDisconnected, Box::new(|i, _| i.pad.connected = false)),
+    ];
+    for (name, fault, edit) in cases {
+        let mut b = Bench::new();
+        b.engage();
+        let now = b.clock.now() + TICK;
+        let o = b.step(|i| edit(i, now));
+        assert_eq!(o.command, JoystickState::ZERO, "{name}");
+        assert!(o.faults.contains(&fault), "{name}: {:?}", o.faults);
+        assert!(o.events.contains(&LoopEvent::Fault(fault)), "{name}");
+        let expect = if fault.action() == FaultAction::Stop { Mode::Stopped } else { Mode::Manual };
+        assert_eq!(o.mode, expect, "{name}");
+        assert_eq!(b.lp.last_reason(), Some(fault), "{name}");
+    }
+}
+
+#[test]
+fn a_stale_frame_in_manual_zeroes_the_command_but_keeps_the_mode() {
+    let mut b = Bench::new();
+    let o = b.step(|i| i.keyboard = JoystickState::new(1.0, 0.0, 0.0));
+    assert_eq!(o.command.translation, 0.25, "rate limited from rest");
+    let o = b.step(|i| {
+        i.keyboard = JoystickState::new(1.0, 0.0, 0.0);
+        i.frame_at = None;
+    });
+    assert_eq!((o.command, o.mode), (JoystickState::ZERO, Mode::Manual));
+}
+
+#[test]
+fn the_stop_latches_and_needs_a_re_arm() {
+    let mut b = Bench::new();
+    b.engage();
+    b.lp.request(Request::Stop).unwrap();
+    for _ in 0..30 {
+        let o = b.step(|i| i.keyboard = JoystickState::new(1.0, 0.0, 0.0));
+        assert_eq!((o.mode, o.command), (Mode::Stopped, JoystickState::ZERO));
+    }
+    assert_eq!(b.lp.request(Request::EngageAutonomy { goal: Target::new(1).unwrap(), confirmed: true }), Err(Refusal::Stopped));
+    assert_eq!(b.lp.request(Request::StartReplay), Err(Refusal::Stopped));
+    b.lp.request(Request::ReArm).unwrap();
+    let o = b.step(|i| i.keyboard = JoystickState::new(1.0, 0.0, 0.0));
+    assert_eq!(o.mode, Mode::Manual);
+    assert_eq!(o.command.translation, 0.25, "after a stop, motion starts again from zero");
+    assert_eq!(b.lp.request(Request::ReArm), Err(Refusal::NotStopped));
+}
+
+#[test]
+fn link_loss_stops_and_does_not_re_arm_by_itself() {
+    let mut b = Bench::new();
+    b.engage();
+    let o = b.step(|i| i.telemetry = None);
+    assert_eq!(o.mode, Mode::Autonomous, "one missed STATUS is within budget");
+    let mut last = o;
+    for _ in 0..3 {
+        last = b.step(|i| i.telemetry = None);
+    }
+    assert_eq!((last.mode, last.command), (Mode::Stopped, JoystickState::ZERO));
+    assert!(last.events.contains(&LoopEvent::Fault(Fault::StaleTelemetry)));
+    assert_eq!(b.lp.last_reason(), Some(Fault::StaleTelemetry));
+    for _ in 0..10 {
+        assert_eq!(b.step(|_| {}).mode, Mode::Stopped, "telemetry back, still stopped");
+    }
+}
+
+#[test]
+fn soft_limits_hold_in_every_mode() {
+    let mut b = Bench::new();
+    b.positions.translation_mm = 549.6;
+    let o = b.step(|i| i.keyboard = JoystickState::new(1.0, 0.0, 0.0));
+    assert_eq!(o.command.translation, 0.0);
+    assert!(o.faults.contains(&Fault::SoftLimit));
+    assert_eq!(o.mode, Mode::Manual, "a soft limit changes no mode");
+    b.lp.request(Request::EngageAutonomy { goal: Target::new(2).unwrap(), confirmed: true }).unwrap();
+    let o = b.step(|_| {});
+    assert_eq!((o.mode, o.command.translation), (Mode::Autonomous, 0.0));
+    let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(-0.2, 0.0, 0.0));
+    assert_eq!(o.command.translation, -0.2, "away from the limit is allowed");
+}
+
+#[test]
+fn autonomy_takes_a_deliberate_act() {
+    let clock = MockClock::new();
+    let mut lp = ControlLoop::new(LoopConfig::default(), Arc::new(clock.clone()));
+    let goal = Target::new(5).unwrap();
+    assert_eq!(lp.request(Request::EngageAutonomy { goal, confirmed: false }), Err(Refusal::NotConfirmed));
+    assert_eq!(lp.request(Request::EngageAutonomy { goal, confirmed: true }), Err(Refusal::NoPolicy));
+    lp.request(Request::PolicyLoaded(true)).unwrap();
+    assert_eq!(lp.request(Request::EngageAutonomy { goal, confirmed: true }), Err(Refusal::NoCamera));
+    assert!(lp.take_events().iter().all(|e| matches!(e, LoopEvent::Refused(_))));
+    assert_eq!(lp.mode(), Mode::Manual);
+}
+
+#[test]
+fn replay_plays_the_recording_and_ends_in_manual() {
+    let mut b = Bench::new();
+    b.lp.request(Request::StartReplay).unwrap();
+    let o = b.step(|_| {});
+    assert_eq!((o.mode, o.source, o.command), (Mode::Replay, Source::Replay, JoystickState::new(0.2, 0.0, 0.1)));
+    let o = b.step(|i| i.replay = None);
+    assert_eq!((o.mode, o.command), (Mode::Manual, JoystickState::ZERO));
+    assert!(!o.intervention, "the end of a recording is not an intervention");
+}
+
+#[test]
+fn faults_are_reported_when_they_begin() {
+    let mut b = Bench::new();
+    b.positions.translation_mm = 550.0;
+    let mut reports = 0;
+    for _ in 0..5 {
+        let o = b.step(|i| i.keyboard = JoystickState::new(1.0, 0.0, 0.0));
+        assert!(o.faults.contains(&Fault::SoftLimit));
+        reports += o.events.iter().filter(|e| matches!(e, LoopEvent::Fault(Fault::SoftLimit))).count();
+    }
+    assert_eq!(reports, 1);
+}
