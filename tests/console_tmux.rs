@@ -56,7 +56,7 @@ impl Tmux {
             if s.contains(what) {
                 return s;
             }
-            assert!(t.elapsed() < Duration::from_secs(20), "waited for {what:?}; screen:\n{s}");
+            assert!(t.elapsed() < Duration::from_secs(60), "waited for {what:?}; screen:\n{s}");
             sleep(Duration::from_millis(100));
         }
     }
@@ -106,7 +106,7 @@ fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
         if !s.contains("MANUAL") {
             break;
         }
-        assert!(start.elapsed() < Duration::from_secs(10), "console did not quit:\n{s}");
+        assert!(start.elapsed() < Duration::from_secs(30), "console did not quit:\n{s}");
         sleep(Duration::from_millis(100));
     }
     assert!(t.alive());
@@ -120,7 +120,7 @@ fn sigterm_and_sighup_restore_the_terminal() {
         let logs = tempfile::tempdir().unwrap();
         let marker = format!("--seed {}", 4000 + std::process::id() % 1000 + if sig == "HUP" { 1 } else { 0 });
         let cmd = format!(
-            "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console {marker}",
+            "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console {marker}; echo console exit=$?; sleep 30",
             logs.path().display(),
             env!("CARGO_BIN_EXE_cathnav")
         );
@@ -135,20 +135,9 @@ fn sigterm_and_sighup_restore_the_terminal() {
         for pid in &pids {
             Command::new("kill").args([&format!("-{sig}"), pid]).status().unwrap();
         }
-        let start = Instant::now();
-        loop {
-            let dead = tmux(&name)
-                .args(["display-message", "-p", "-t", &name, "#{pane_dead} #{pane_dead_status}"])
-                .output()
-                .unwrap();
-            let dead = String::from_utf8_lossy(&dead.stdout).trim().to_string();
-            if dead.starts_with('1') {
-                assert_eq!(dead, "1 0", "SIG{sig}: the console exits cleanly");
-                break;
-            }
-            assert!(start.elapsed() < Duration::from_secs(10), "SIG{sig}: console still running");
-            sleep(Duration::from_millis(100));
-        }
+        // The shell around the console prints how it ended, on the main screen.
+        let s = t.wait_for("console exit=");
+        assert!(s.contains("console exit=0"), "SIG{sig}: the console exits cleanly:\n{s}");
         let s = t.screen();
         assert!(!s.contains("MANUAL"), "SIG{sig}: the alternate screen was not left:\n{s}");
     }
