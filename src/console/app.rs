@@ -5,6 +5,7 @@
 use std::collections::VecDeque;
 use std::sync::Arc;
 
+use crate::control::{ControlLoop, LoopConfig, LoopEvent, MockClock, Mode, PadSample, Request, Telemetry, TickInputs};
 use crate::devices::keyboard::{KeyboardStick, StickKey};
 use crate::rig::{Axis, Frame, JoystickState, Target};
 use crate::sim::{Phantom, SimConfig, SimError, SimRig};
@@ -20,6 +21,10 @@ pub enum Action {
     Reset,
     ToggleCamera,
     ToggleHelp,
+    /// The stop key: zero command, latched until re-armed.
+    Stop,
+    /// Leave the stopped mode (a deliberate act).
+    ReArm,
     /// Close the help if it is open, else quit.
     Back,
     Quit,
@@ -38,6 +43,9 @@ pub const TREND_LEN: usize = 90;
 
 pub struct App {
     pub rig: SimRig,
+    /// The control loop decides every command; its clock follows the ticks.
+    pub control: ControlLoop,
+    clock: MockClock,
     pub frame: Frame,
     pub stick: KeyboardStick,
     pub command: JoystickState,
@@ -58,8 +66,13 @@ impl App {
         let mut rig = SimRig::new(cfg, Arc::new(Phantom::default()), seed)?;
         let mut frame = Frame::default();
         rig.render(&mut frame);
+        let clock = MockClock::new();
+        let loop_cfg = LoopConfig { fps: cfg.fps, ..LoopConfig::default() };
+        let control = ControlLoop::new(loop_cfg, std::sync::Arc::new(clock.clone()));
         let mut app = Self {
             rig,
+            control,
+            clock,
             frame,
             stick: KeyboardStick::default(),
             command: JoystickState::ZERO,
@@ -102,6 +115,14 @@ impl App {
                 Action::Reset => self.reset(),
                 Action::ToggleCamera => self.show_camera = !self.show_camera,
                 Action::ToggleHelp => self.show_help = !self.show_help,
+                Action::Stop => {
+                    let _ = self.control.request(Request::Stop);
+                    self.loop_events();
+                }
+                Action::ReArm => {
+                    let _ = self.control.request(Request::ReArm);
+                    self.loop_events();
+                }
                 Action::Back if self.show_help => self.show_help = false,
                 Action::Back | Action::Quit => {
                     // Leave the rig at rest.
@@ -116,7 +137,21 @@ impl App {
 
     fn tick(&mut self, now_s: f64) {
         let before = self.rig.state().contacts;
-        self.command = self.stick.state(now_s);
+        self.clock.set(std::time::Duration::from_secs_f64(now_s.max(0.0)));
+        let now = self.clock_now();
+        let inputs = TickInputs {
+            pad: PadSample::default(),
+            keyboard: self.stick.state(now_s),
+            frame_at: Some(now),
+            telemetry: Some(Telemetry { positions: self.rig.state().positions, at: now, rig_fault: false }),
+            proposal: None,
+            replay: None,
+        };
+        let outcome = self.control.tick(&inputs);
+        self.command = outcome.command;
+        for e in outcome.events {
+            self.loop_event(e);
+        }
         self.rig.apply(self.command);
         self.rig.render(&mut self.frame);
         for (i, axis) in Axis::ALL.iter().enumerate() {
@@ -134,6 +169,33 @@ impl App {
             self.reached_at = Some(t);
             self.event(format!("{} reached in {t:.1} s", self.target));
         }
+    }
+
+    fn clock_now(&self) -> std::time::Duration {
+        use crate::control::Clock;
+        self.clock.now()
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.control.mode()
+    }
+
+    fn loop_events(&mut self) {
+        for e in self.control.take_events() {
+            self.loop_event(e);
+        }
+    }
+
+    fn loop_event(&mut self, e: LoopEvent) {
+        let text = match e {
+            LoopEvent::ModeChanged { from, to, reason } => match reason {
+                Some(r) => format!("{} -> {}: {r}", from.banner(), to.banner()),
+                None => format!("{} -> {}", from.banner(), to.banner()),
+            },
+            LoopEvent::Fault(f) => format!("fault: {f}"),
+            LoopEvent::Refused(r) => format!("refused: {r}"),
+        };
+        self.event(text);
     }
 
     fn reset(&mut self) {

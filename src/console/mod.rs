@@ -37,9 +37,11 @@ pub fn map_key(key: &KeyEvent) -> Option<Action> {
         KeyCode::Char('j') | KeyCode::Char('J') | KeyCode::Char('z') | KeyCode::Char('Z') => stick(Axis::Knob, -1.0),
         KeyCode::Char('l') | KeyCode::Char('L') | KeyCode::Char('x') | KeyCode::Char('X') => stick(Axis::Knob, 1.0),
         _ if release => None,
-        KeyCode::Char(' ') => Some(Action::Centre),
+        KeyCode::Char(' ') => Some(Action::Stop),
+        KeyCode::Enter => Some(Action::ReArm),
+        KeyCode::Backspace | KeyCode::Char('0') => Some(Action::Centre),
         KeyCode::Char(c @ '1'..='9') => Target::new(c as u8 - b'0').ok().map(Action::SelectTarget),
-        KeyCode::Char('r') | KeyCode::Char('R') => Some(Action::Reset),
+        KeyCode::Char('n') | KeyCode::Char('N') => Some(Action::Reset),
         KeyCode::Char('c') | KeyCode::Char('C') => Some(Action::ToggleCamera),
         KeyCode::Char('?') | KeyCode::Char('h') | KeyCode::F(1) => Some(Action::ToggleHelp),
         KeyCode::Esc => Some(Action::Back),
@@ -167,5 +169,27 @@ mod tests {
         assert!(small.contains("translation") && !small.contains(" camera "), "{small}");
         a.update(Msg::Action { action: Action::ToggleHelp, now_s: 0.0 });
         assert!(screen(&a, 100, 30).contains("let go of the stick"));
+    }
+
+    #[test]
+    fn the_stop_key_latches_until_enter_re_arms() {
+        let mut a = app();
+        let key = |c| map_key(&KeyEvent::from(c)).unwrap();
+        a.update(Msg::Action { action: key(KeyCode::Char(' ')), now_s: 0.0 });
+        a.update(Msg::Action { action: key(KeyCode::Char('w')), now_s: 0.0 });
+        for i in 0..4 {
+            a.update(Msg::Tick { now_s: 0.03 * i as f64 });
+        }
+        assert_eq!(a.mode(), crate::control::Mode::Stopped);
+        assert_eq!(a.command, crate::rig::JoystickState::ZERO);
+        assert_eq!(a.rig.state().positions.translation_mm, 0.0);
+        let s = screen(&a, 100, 30);
+        assert!(s.lines().next().unwrap().contains("STOPPED"), "{s}");
+        assert!(s.contains("Enter re-arms"), "{s}");
+        a.update(Msg::Action { action: key(KeyCode::Enter), now_s: 0.2 });
+        a.update(Msg::Action { action: key(KeyCode::Char('w')), now_s: 0.2 });
+        a.update(Msg::Tick { now_s: 0.2 });
+        assert_eq!(a.mode(), crate::control::Mode::Manual);
+        assert!(a.command.translation > 0.0);
     }
 }

@@ -72,12 +72,18 @@ pub fn draw(app: &App, theme: &Theme, f: &mut TermFrame) {
     let [banner, body, status] = Layout::vertical([Constraint::Length(1), Constraint::Min(0), Constraint::Length(1)]).areas(area);
 
     // The mode banner: cannot be missed.
-    let (fg, bg) = theme.banner_manual;
+    let mode = app.mode();
+    let (fg, bg) = if mode == crate::control::Mode::Stopped { theme.banner_stopped } else { theme.banner_manual };
     let reached = match app.reached_at {
         Some(t) => format!("  {} REACHED in {t:.1} s", app.target),
         None => String::new(),
     };
-    let banner_text = format!(" MANUAL · simulated rig · goal {}{reached} ", app.target);
+    let why = match (mode, app.control.last_reason()) {
+        (crate::control::Mode::Stopped, Some(r)) => format!(" · {r} · Enter re-arms"),
+        (crate::control::Mode::Stopped, None) => " · Enter re-arms".to_string(),
+        _ => String::new(),
+    };
+    let banner_text = format!(" {} · simulated rig · goal {}{reached}{why} ", mode.banner(), app.target);
     f.render_widget(
         Paragraph::new(banner_text).style(Style::default().fg(fg).bg(bg).add_modifier(Modifier::BOLD)),
         banner,
@@ -160,6 +166,8 @@ pub fn draw(app: &App, theme: &Theme, f: &mut TermFrame) {
             Span::raw(" knob "),
             Span::styled("1-9", Style::default().fg(theme.key)),
             Span::raw(" goal "),
+            Span::styled("Space", Style::default().fg(theme.key)),
+            Span::raw(" STOP "),
             Span::styled("?", Style::default().fg(theme.key)),
             Span::raw(" help "),
             Span::styled("Esc", Style::default().fg(theme.key)),
@@ -186,9 +194,11 @@ W / Up      advance (translation +)
 S / Down    retract (translation -)
 A / Left    rotate -      D / Right  rotate +
 J / Z       knob -        L / X      knob +
-Space       let go of the stick (zero command)
+Space       STOP: zero command, latched
+Enter       re-arm after a stop
+0 / Bksp    let go of the stick
 1 .. 9      choose the goal P1 .. P9
-R           new episode from the entry
+N           new episode from the entry
 C           show or hide the camera
 ?           this help
 Esc         close this help; quit
