@@ -1,6 +1,7 @@
 //! The command line: `cathnav [console]`, `cathnav sim ...`, `cathnav doctor`.
 
 mod bench;
+mod rig;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -28,6 +29,9 @@ pub enum Command {
     Sim(SimCommand),
     /// Checks the installation: libtorch, its location, CUDA.
     Doctor,
+    /// The real rig's link: the firmware emulator, status, jog.
+    #[command(subcommand)]
+    Rig(rig::RigCommand),
 }
 
 #[derive(clap::Args, Debug, Default)]
@@ -135,6 +139,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             })
         }
         Command::Sim(c) => run_sim(c),
+        Command::Rig(c) => rig::run(c),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();
             println!("cathnav {}", env!("CARGO_PKG_VERSION"));

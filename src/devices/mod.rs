@@ -1,4 +1,7 @@
-//! Input and sensing devices: the keyboard stick (for SSH sessions without a
-//! pad); the pad and the camera come with the rig-link work.
+//! Input and sensing devices: the camera, the Xbox pad, and the keyboard
+//! stick (for SSH sessions without a pad). Each sits behind a small trait
+//! with a scripted source for tests.
 
+pub mod camera;
 pub mod keyboard;
+pub mod pad;

@@ -1,7 +1,12 @@
 //! The rig's words: the joystick state, the three axes and their limits,
 //! the targets P1..P9 and timestamps. Everything else in cathnav speaks these.
 
+pub mod emulator;
+pub mod faults;
 mod frame;
+pub mod link;
+pub mod lock;
+pub mod protocol;
 pub use frame::Frame;
 
 use std::fmt;
