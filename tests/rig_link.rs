@@ -121,7 +121,10 @@ fn stale_and_duplicate_frames_are_dropped() {
     let st = *s.link.status().expect("STATUS");
     assert_eq!(st.positions, [0, 0, 0], "dropped frames never moved it");
     assert_eq!(st.state, RigState::Armed, "two drops are no LINK fault");
-    assert!(!echoes.contains(&seq.wrapping_sub(3)));
+    // Every echo after the injection is of `seq` or newer: the firmware never
+    // went back to the old frame.
+    assert!(!echoes.is_empty());
+    assert!(echoes.iter().all(|e| e.wrapping_sub(seq) < 32768), "{echoes:?} vs {seq}");
 }
 
 #[test]
@@ -210,4 +213,43 @@ fn the_status_command_reads_the_emulator() {
     assert!(out.status.success(), "{text} {}", String::from_utf8_lossy(&out.stderr));
     assert!(text.contains("fault RESET"), "first STATUS after power-up: {text}");
     assert!(text.contains("not valid"), "{text}");
+}
+
+#[test]
+fn the_emulator_serves_a_given_port_such_as_a_socat_pair() {
+    if Command::new("socat").arg("-V").output().is_err() {
+        eprintln!("socat not installed: skipped");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("fw"), dir.path().join("console"));
+    let mut socat = Command::new("socat")
+        .arg(format!("pty,raw,echo=0,link={}", a.display()))
+        .arg(format!("pty,raw,echo=0,link={}", b.display()))
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !(a.exists() && b.exists()) && t0.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mut emu = Command::new(env!("CARGO_BIN_EXE_cathnav"))
+        .args(["rig", "emulator", "--seconds", "10", "--port"])
+        .arg(&a)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(emu.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    assert_eq!(line.trim(), a.display().to_string());
+    let mut s = open_serial(&b.display().to_string(), dir.path(), Instant::now()).unwrap();
+    s.link.send(Message::Arm, Instant::now()).unwrap();
+    drive(&mut s, Duration::from_millis(200), |_| Some(JoystickState::new(0.0, 1.0, 0.0)), |_, _| false);
+    let st = *s.link.status().expect("STATUS through socat");
+    assert!(st.positions[1] > 0, "{st:?}");
+    let _ = emu.kill();
+    let _ = emu.wait();
+    let _ = socat.kill();
+    let _ = socat.wait();
 }

@@ -189,10 +189,14 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
 
 fn faults(runs: u32, json: bool) -> anyhow::Result<()> {
     use crate::rig::faults::{Injection, run_one};
-    println!("{:<34} {:>5} {:>9} {:>9} {:>9} {:>7}  faults / console", "injection", "runs", "stop max", "budget", "in budget", "drops");
+    println!(
+        "{:<34} {:>5} {:>15} {:>9} {:>7} {:>9} {:>7}  faults / console",
+        "injection", "runs", "trip min..max", "stop max", "budget", "in budget", "drops"
+    );
     let mut all_ok = true;
     for inj in Injection::standard() {
         let mut worst: Option<f64> = None;
+        let mut trips: Vec<f64> = Vec::new();
         let mut ok = 0;
         let mut drops = 0;
         let mut faults = std::collections::BTreeSet::new();
@@ -206,6 +210,7 @@ fn faults(runs: u32, json: bool) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string(&res)?);
             }
             budget = res.budget_ms;
+            trips.extend(res.trip_ms);
             worst = match (worst, res.stop_ms) {
                 (Some(a), Some(b)) => Some(a.max(b)),
                 (a, b) => a.or(b),
@@ -213,13 +218,21 @@ fn faults(runs: u32, json: bool) -> anyhow::Result<()> {
             ok += u32::from(res.within_budget);
             drops += res.firmware_dropped;
             faults.extend(res.faults.iter().cloned());
-            saw.extend(res.console_saw.iter().cloned());
+            // The kind of message, not its varying figures.
+            saw.extend(res.console_saw.iter().map(|s| s.split(" for ").next().unwrap_or(s).to_string()));
         }
         all_ok &= ok == runs;
         println!(
-            "{:<34} {:>5} {:>9} {:>9.0} {:>9} {:>7}  {} / {}",
+            "{:<34} {:>5} {:>15} {:>9} {:>7.0} {:>9} {:>7}  {} / {}",
             format!("{inj:?}"),
             runs,
+            if trips.is_empty() {
+                "-".to_string()
+            } else {
+                let lo = trips.iter().copied().fold(f64::INFINITY, f64::min);
+                let hi = trips.iter().copied().fold(0.0, f64::max);
+                format!("{lo:.0}..{hi:.0} ms")
+            },
             worst.map_or("-".into(), |w| format!("{w:.0} ms")),
             budget,
             format!("{ok}/{runs}"),

@@ -484,6 +484,24 @@ mod tests {
     }
 
     #[test]
+    fn the_motors_drive_the_simulated_rig() {
+        let cfg = crate::sim::SimConfig::default();
+        let rig = crate::sim::SimRig::new(cfg, std::sync::Arc::new(crate::sim::Phantom::default()), 1).unwrap();
+        let mut drive = SimDrive::new(rig);
+        let mut b = Bench::new();
+        let before = drive.rig.state().positions.translation_mm;
+        b.send(Message::Arm);
+        for _ in 0..100 {
+            b.send(Message::Motion([FULL_SCALE, 0, 0]));
+            b.run(10 * MS);
+            drive.advance(&b.fw, b.now);
+        }
+        let after = drive.rig.state().positions.translation_mm;
+        assert!(after > before, "the simulated catheter advanced: {before} -> {after}");
+        assert!(drive.rig.tick_index() >= 29, "about 30 sim ticks a second: {}", drive.rig.tick_index());
+    }
+
+    #[test]
     fn powers_up_in_reset_and_arms() {
         let mut b = Bench::new();
         b.run(MS);

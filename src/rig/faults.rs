@@ -144,6 +144,8 @@ pub struct InjectionResult {
     pub injection: Injection,
     /// The faults the firmware latched, in order.
     pub faults: Vec<String>,
+    /// From the last MOTION the firmware accepted to the first fault.
+    pub trip_ms: Option<f64>,
     /// From the last MOTION the firmware accepted to every axis at rest.
     pub stop_ms: Option<f64>,
     pub budget_ms: f64,
@@ -160,6 +162,7 @@ pub struct InjectionResult {
 struct Timeline {
     faults: Vec<Fault>,
     last_fed_before_fault: Option<Duration>,
+    faulted_at: Option<Duration>,
     stopped_at: Option<Duration>,
     dropped: u64,
     accepted: u64,
@@ -190,6 +193,7 @@ pub fn run_one(injection: Injection, settle: Duration, watch: Duration, seed: u6
                         t.faults.push(f);
                         if t.last_fed_before_fault.is_none() {
                             t.last_fed_before_fault = Some(fw.last_fed());
+                            t.faulted_at = Some(start.elapsed());
                         }
                     }
                     if t.last_fed_before_fault.is_some() && t.stopped_at.is_none() && fw.standstill() {
@@ -251,10 +255,15 @@ pub fn run_one(injection: Injection, settle: Duration, watch: Duration, seed: u6
         (Some(a), Some(b)) => Some(b.saturating_sub(a).as_secs_f64() * 1e3),
         _ => None,
     };
+    let trip_ms = match (t.last_fed_before_fault, t.faulted_at) {
+        (Some(a), Some(b)) => Some(b.saturating_sub(a).as_secs_f64() * 1e3),
+        _ => None,
+    };
     let faulted = !t.faults.is_empty();
     Ok(InjectionResult {
         injection,
         faults: t.faults.iter().map(|f| f.to_string()).collect(),
+        trip_ms,
         stop_ms,
         budget_ms,
         // No fault at all (mild byte errors) is within budget: it kept moving

@@ -9,8 +9,17 @@ use std::time::{Duration, Instant};
 use thiserror::Error;
 
 use crate::rig::lock::{LockError, RigLock};
-use crate::rig::protocol::{AxisConfig, DecodeError, Fault, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode};
+use crate::rig::protocol::{
+    AxisConfig, DecodeError, FULL_SCALE, Fault, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode,
+};
 use crate::rig::{Axis, AxisLimits, AxisPositions, AxisSpeeds, JoystickState};
+
+/// MOTION from a joystick state (clamped; NaN becomes zero).
+pub fn motion_message(s: JoystickState) -> Message {
+    let q = |v: f32| (v * FULL_SCALE as f32).round() as i16;
+    let s = s.clamped();
+    Message::Motion([q(s.translation), q(s.rotation), q(s.knob)])
+}
 
 /// No STATUS for this long: the link is lost (spec, "The console side").
 pub const LOSS_AFTER: Duration = Duration::from_millis(100);
@@ -187,7 +196,7 @@ impl<P: Read + Write> Link<P> {
     /// The control tick's MOTION: zero whenever the link is lost.
     pub fn motion(&mut self, s: JoystickState, now: Instant) -> Result<u16, LinkError> {
         let s = if self.lost.is_some() { JoystickState::ZERO } else { s };
-        self.send(Message::motion(s), now)
+        self.send(motion_message(s), now)
     }
 
     /// Reads what has arrived and checks the loss timer.
@@ -449,6 +458,13 @@ mod tests {
         link.poll(t0);
         let n = link.counters();
         assert_eq!((n.received, n.dropped_stale, n.dropped_crc + n.dropped_framing), (1, 2, 1), "{n:?}");
+    }
+
+    #[test]
+    fn motion_quantises_the_joystick_state() {
+        let m = motion_message(JoystickState::new(1.0, -1.0, f32::NAN));
+        assert_eq!(m, Message::Motion([32767, -32767, 0]));
+        assert_eq!(motion_message(JoystickState::new(9.0, 0.5, 0.0)), Message::Motion([32767, 16384, 0]));
     }
 
     #[test]

@@ -1,11 +1,10 @@
 //! The rig link's wire format, version 1 (`shared/spec/rig-protocol.md`):
 //! COBS-framed packets ending in 0x00, each `ver | seq u16 | type | payload |
 //! CRC-32C`, all little-endian. Both ends (the console's link, the firmware
-//! emulator) use this one module, so they cannot disagree.
+//! emulator) use this one module, so they cannot disagree. It depends on
+//! nothing else in the crate, so the fuzz target (`fuzz/`) builds it alone.
 
 use thiserror::Error;
-
-use crate::rig::JoystickState;
 
 pub const VERSION: u8 = 1;
 /// The firmware drops a valid-looking frame whose seq is not newer than this
@@ -155,13 +154,6 @@ impl Message {
             Message::Ping => "PING",
             Message::Status(_) => "STATUS",
         }
-    }
-
-    /// MOTION from a joystick state (clamped; NaN becomes zero).
-    pub fn motion(s: JoystickState) -> Message {
-        let q = |v: f32| (v * FULL_SCALE as f32).round() as i16;
-        let s = s.clamped();
-        Message::Motion([q(s.translation), q(s.rotation), q(s.knob)])
     }
 
     /// True when every field is within the spec's ranges, so that an encoder
@@ -584,13 +576,6 @@ mod tests {
         let mut l = base.clone();
         l.insert(4, 0);
         assert_eq!(from_bytes(&fix(l)), Err(DecodeError::Length(0x06)));
-    }
-
-    #[test]
-    fn motion_quantises_the_joystick_state() {
-        let m = Message::motion(JoystickState::new(1.0, -1.0, f32::NAN));
-        assert_eq!(m, Message::Motion([32767, -32767, 0]));
-        assert_eq!(Message::motion(JoystickState::new(9.0, 0.5, 0.0)), Message::Motion([32767, 16384, 0]));
     }
 
     #[test]
