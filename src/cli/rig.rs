@@ -35,6 +35,10 @@ pub enum RigCommand {
         /// Stop after this many seconds (default: run until killed).
         #[arg(long)]
         seconds: Option<f64>,
+        /// Watchdog in ms. The spec's is 100; longer only for slow, loaded
+        /// test machines, never in front of a rig.
+        #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(10..=2000))]
+        watchdog_ms: u64,
     },
     /// Opens the rig, prints what it reports, and lets go.
     Status {
@@ -72,8 +76,12 @@ pub enum RigCommand {
 pub fn run(c: RigCommand) -> anyhow::Result<()> {
     match c {
         RigCommand::Faults { runs, json } => faults(runs, json),
-        RigCommand::Emulator { port, sim, seed, status_ms, seconds } => {
-            let cfg = FirmwareConfig { status_period: Duration::from_millis(status_ms), ..Default::default() };
+        RigCommand::Emulator { port, sim, seed, status_ms, seconds, watchdog_ms } => {
+            let cfg = FirmwareConfig {
+                status_period: Duration::from_millis(status_ms),
+                watchdog: Duration::from_millis(watchdog_ms),
+                ..Default::default()
+            };
             let mut fw = Firmware::new(cfg);
             let mut drive = if sim {
                 let rig = crate::sim::SimRig::new(

@@ -272,6 +272,24 @@ impl PadSource for ScriptedPad {
     }
 }
 
+/// `--pad auto | none`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PadChoice {
+    Auto,
+    None,
+}
+
+impl std::str::FromStr for PadChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim() {
+            "auto" => Ok(PadChoice::Auto),
+            "none" => Ok(PadChoice::None),
+            _ => Err(format!("'{s}' is not a pad choice: use auto or none")),
+        }
+    }
+}
+
 /// A pad that is never there (`--pad none`).
 pub struct NoPad;
 
@@ -451,6 +469,13 @@ mod tests {
         assert!(e.to_string().contains("two axes"), "{e}");
         let e = PadMapping::from_toml("[knob]\ninput = \"nose\"", "p.toml").unwrap_err();
         assert!(e.to_string().contains("p.toml"), "{e}");
+    }
+
+    #[test]
+    fn pad_choices_parse() {
+        assert_eq!("auto".parse::<PadChoice>(), Ok(PadChoice::Auto));
+        assert_eq!("none".parse::<PadChoice>(), Ok(PadChoice::None));
+        assert!("xbox".parse::<PadChoice>().unwrap_err().contains("auto or none"));
     }
 
     #[test]

@@ -165,7 +165,10 @@ impl Firmware {
 
     /// Bytes received from the console, at time `now`.
     pub fn receive(&mut self, bytes: &[u8], now: Duration) {
-        self.tick(now);
+        // Motors up to now, but the watchdog only after these frames: they
+        // were waiting in the receive buffer (an emulator that was not
+        // scheduled for a while must not trip on frames it has not read).
+        self.advance(now);
         let mut frames = Vec::new();
         self.reader.push(bytes, |r| frames.push(r));
         for f in frames {
@@ -182,17 +185,21 @@ impl Firmware {
     /// Advances the motors to `now`, checks watchdog and limits, and queues
     /// the periodic STATUS.
     pub fn tick(&mut self, now: Duration) {
-        let dt = now.saturating_sub(self.last_tick).as_secs_f64();
-        self.last_tick = self.last_tick.max(now);
         if self.state == RigState::Armed && now.saturating_sub(self.fed_at) >= self.cfg.watchdog {
             self.trip(Fault::Watchdog);
         }
-        if dt > 0.0 {
-            self.step_motors(dt);
-        }
+        self.advance(now);
         let due = self.last_status.is_none_or(|t| now.saturating_sub(t) >= self.cfg.status_period);
         if due {
             self.send_status(now);
+        }
+    }
+
+    fn advance(&mut self, now: Duration) {
+        let dt = now.saturating_sub(self.last_tick).as_secs_f64();
+        self.last_tick = self.last_tick.max(now);
+        if dt > 0.0 {
+            self.step_motors(dt);
         }
     }
 

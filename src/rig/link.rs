@@ -312,6 +312,32 @@ impl<P: Read + Write> Link<P> {
     }
 }
 
+/// `--rig sim | emulator | serial:/dev/ttyACM0`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum RigChoice {
+    Sim,
+    Emulator,
+    Serial(String),
+}
+
+#[derive(Debug, Error, PartialEq)]
+#[error("'{0}' is not a rig: use sim, emulator or serial:/dev/ttyACM0")]
+pub struct BadRigChoice(pub String);
+
+impl std::str::FromStr for RigChoice {
+    type Err = BadRigChoice;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim() {
+            "sim" => Ok(RigChoice::Sim),
+            "emulator" => Ok(RigChoice::Emulator),
+            t => match t.strip_prefix("serial:").filter(|p| !p.is_empty()) {
+                Some(p) => Ok(RigChoice::Serial(p.to_string())),
+                None => Err(BadRigChoice(s.to_string())),
+            },
+        }
+    }
+}
+
 /// A serial port held exclusively, with the rig lock that names its holder.
 pub struct SerialLink {
     pub link: Link<Box<dyn serialport::SerialPort>>,
@@ -458,6 +484,15 @@ mod tests {
         link.poll(t0);
         let n = link.counters();
         assert_eq!((n.received, n.dropped_stale, n.dropped_crc + n.dropped_framing), (1, 2, 1), "{n:?}");
+    }
+
+    #[test]
+    fn rig_choices_parse() {
+        assert_eq!("sim".parse::<RigChoice>(), Ok(RigChoice::Sim));
+        assert_eq!("emulator".parse::<RigChoice>(), Ok(RigChoice::Emulator));
+        assert_eq!("serial:/dev/ttyACM0".parse::<RigChoice>(), Ok(RigChoice::Serial("/dev/ttyACM0".into())));
+        let e = "serial:".parse::<RigChoice>().unwrap_err();
+        assert!(e.to_string().contains("serial:/dev/ttyACM0"), "{e}");
     }
 
     #[test]
