@@ -80,11 +80,9 @@ impl<P: Read + Write> Write for Faulty<P> {
         match self.mode {
             None => out.push(frame),
             Some(Injection::ByteErrors(rate)) => {
-                for i in 0..frame.len() {
+                for b in frame.iter_mut() {
                     if self.rng.random_bool(rate) {
-                        let mut b = frame[i];
-                        self.corrupt(&mut b);
-                        frame[i] = b;
+                        self.corrupt(b);
                     }
                 }
                 out.push(frame);
@@ -94,10 +92,8 @@ impl<P: Read + Write> Write for Faulty<P> {
                 if self.burst_at.is_none_or(|t| now >= t) {
                     self.burst_at = Some(now + Duration::from_millis(every_ms));
                     let start = self.rng.random_range(0..frame.len());
-                    for i in start..(start + len).min(frame.len()) {
-                        let mut b = frame[i];
-                        self.corrupt(&mut b);
-                        frame[i] = b;
+                    for b in frame.iter_mut().skip(start).take(len) {
+                        self.corrupt(b);
                     }
                 }
                 out.push(frame);
