@@ -231,7 +231,11 @@ fn a_second_console_is_refused_and_told_who_holds_the_rig() {
     }
     // Without the shared lock (another lock folder) the port itself refuses.
     let other = tempfile::tempdir().unwrap();
-    assert!(open_serial(&emu.path, other.path(), Instant::now()).is_err(), "the port is exclusive");
+    match open_serial(&emu.path, other.path(), Instant::now()) {
+        Err(e @ LinkError::Busy { .. }) => assert!(e.to_string().contains("fuser"), "{e}"),
+        Err(e) => panic!("the port refused, but not as busy: {e}"),
+        Ok(_) => panic!("the port is not exclusive"),
+    }
     // The binary says who holds it.
     let out = Command::new(env!("CARGO_BIN_EXE_cathnav"))
         .args(["rig", "status", "--port", &emu.path, "--lock-dir"])

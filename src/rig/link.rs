@@ -349,10 +349,11 @@ pub struct SerialLink {
 pub fn open_serial(port: &str, lock_dir: &std::path::Path, now: Instant) -> Result<SerialLink, LinkError> {
     let lock = RigLock::acquire(lock_dir, port)?;
     let p = serialport::new(port, 115_200).timeout(Duration::ZERO).open().map_err(|e| {
+        // TIOCEXCL gives EBUSY; serialport's flock failure says "exclusive lock".
+        let d = e.description.to_lowercase();
         let busy = matches!(e.kind, serialport::ErrorKind::Io(io::ErrorKind::WouldBlock | io::ErrorKind::ResourceBusy))
-            || e.description.contains("EWOULDBLOCK")
-            || e.description.contains("EBUSY")
-            || e.description.contains("busy");
+            || d.contains("busy")
+            || d.contains("exclusive lock");
         if busy { LinkError::Busy { port: port.to_string() } } else { LinkError::Open { port: port.to_string(), source: e } }
     })?;
     Ok(SerialLink { link: Link::new(p, now), lock })
