@@ -20,4 +20,9 @@ flash: build/cathnav-rig.hex
 clean:
 	rm -rf build
 
-.PHONY: flash clean
+.PHONY: flash clean host-test
+host-test: host_test.c cathnav-rig.c
+	mkdir -p build
+	$(HOSTCC) -DHOST -O1 -Wall -Wextra -Werror -o build/fw-host host_test.c
+
+HOSTCC ?= cc

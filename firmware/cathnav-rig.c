@@ -17,11 +17,23 @@
  * "hit" (fail safe). They sit at the low end of each axis (homing: -).
  */
 
-#include <avr/interrupt.h>
-#include <avr/io.h>
 #include <stdint.h>
 #include <string.h>
+
+#ifdef HOST
+/* Built for the host by host_test.c, which supplies the hardware. */
+static void hw_tx(uint8_t c);
+static uint8_t hw_switch(uint8_t i);
+static void hw_enable(uint8_t on);
+static void hw_step_pins(uint8_t dir_set, uint8_t dir_clear, uint8_t pulse);
+static volatile uint32_t millis_now;
+#define CRITICAL(x) do { x; } while (0)
+#else
+#include <avr/interrupt.h>
+#include <avr/io.h>
 #include <util/atomic.h>
+#define CRITICAL(x) ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { x; }
+#endif
 
 #define F_STEP 20000L /* step interrupt rate, Hz: top speed 20000 steps/s */
 #define WATCHDOG_MS 100
@@ -44,7 +56,9 @@ static struct axis_cfg cfg[3] = {
 /* Shared with the step interrupt. */
 static volatile int32_t position[3];
 static volatile int16_t step_rate[3]; /* steps/s, signed; |v| <= F_STEP */
+#ifndef HOST
 static volatile uint32_t millis_now;
+#endif
 
 static int32_t velocity_milli[3]; /* steps/s * 1000, ramped in the 1 ms loop */
 static int32_t setpoint[3];       /* -32767..32767 */
@@ -57,25 +71,43 @@ static uint32_t drops[LINK_MAX_DROPS + 1];
 static uint8_t drop_head;
 static uint8_t status_now = 1;
 
-/* ---- time and steps ---- */
+/* ---- hardware ---- */
 
-ISR(TIMER0_COMPA_vect) { millis_now++; }
+#ifndef HOST
+static void hw_tx(uint8_t c) {
+    while (!(UCSR0A & _BV(UDRE0))) {}
+    UDR0 = c;
+}
+static uint8_t hw_switch(uint8_t i) { return (PINB & _BV(PB1 + i)) != 0; }
+static void hw_enable(uint8_t on) { if (on) PORTB |= _BV(PB0); else PORTB &= (uint8_t)~_BV(PB0); }
+static void hw_step_pins(uint8_t dir_set, uint8_t dir_clear, uint8_t pulse) {
+    PORTD = (uint8_t)((PORTD | dir_set) & ~dir_clear);
+    PORTD |= pulse;
+    /* TB6600 needs >= 2.2 us high. */
+    for (volatile uint8_t d = 0; d < 8; d++) {}
+    PORTD &= (uint8_t)~pulse;
+}
+#endif
+
+/* ---- time and steps ---- */
 
 static uint32_t millis(void) {
     uint32_t m;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { m = millis_now; }
+    CRITICAL(m = millis_now);
     return m;
 }
 
-ISR(TIMER1_COMPA_vect) {
+/* One step-interrupt tick (F_STEP per second): a pulse per axis when its
+ * accumulator overflows. */
+static void step_tick(void) {
     static uint16_t acc[3];
-    static const uint8_t step_bit[3] = {_BV(PD2), _BV(PD3), _BV(PD4)};
-    static const uint8_t dir_bit[3] = {_BV(PD5), _BV(PD6), _BV(PD7)};
-    uint8_t pulse = 0;
+    static const uint8_t step_bit[3] = {1 << 2, 1 << 3, 1 << 4};
+    static const uint8_t dir_bit[3] = {1 << 5, 1 << 6, 1 << 7};
+    uint8_t pulse = 0, dir_set = 0, dir_clear = 0;
     for (uint8_t i = 0; i < 3; i++) {
         int16_t v = step_rate[i];
         if (v == 0) continue;
-        if (v > 0) PORTD |= dir_bit[i]; else PORTD &= ~dir_bit[i];
+        if (v > 0) dir_set |= dir_bit[i]; else dir_clear |= dir_bit[i];
         acc[i] += (uint16_t)(v > 0 ? v : -v);
         if (acc[i] >= F_STEP) {
             acc[i] -= F_STEP;
@@ -83,38 +115,37 @@ ISR(TIMER1_COMPA_vect) {
             position[i] += v > 0 ? 1 : -1;
         }
     }
-    PORTD |= pulse;
-    /* TB6600 needs >= 2.2 us high; the loop above takes longer than that
-     * on the next interrupt, but be explicit. */
-    for (volatile uint8_t d = 0; d < 8; d++) {}
-    PORTD &= ~pulse;
+    hw_step_pins(dir_set, dir_clear, pulse);
 }
 
-static uint8_t switch_closed(uint8_t i) { return (PINB & _BV(PB1 + i)) != 0; }
+#ifndef HOST
+ISR(TIMER0_COMPA_vect) { millis_now++; }
+ISR(TIMER1_COMPA_vect) { step_tick(); }
+#endif
+
+static uint8_t switch_closed(uint8_t i) { return hw_switch(i); }
 
 /* ---- serial ---- */
 
 static volatile uint8_t rx_buf[128];
 static volatile uint8_t rx_head, rx_tail;
 
-ISR(USART_RX_vect) {
-    uint8_t c = UDR0;
+static void rx_put(uint8_t c) {
     uint8_t n = (uint8_t)((rx_head + 1) & 127);
     if (n != rx_tail) { rx_buf[rx_head] = c; rx_head = n; }
 }
 
+#ifndef HOST
+ISR(USART_RX_vect) { rx_put(UDR0); }
+#endif
+
 static int rx_get(void) {
     int c = -1;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
-        if (rx_tail != rx_head) { c = rx_buf[rx_tail]; rx_tail = (uint8_t)((rx_tail + 1) & 127); }
-    }
+    CRITICAL(if (rx_tail != rx_head) { c = rx_buf[rx_tail]; rx_tail = (uint8_t)((rx_tail + 1) & 127); });
     return c;
 }
 
-static void tx(uint8_t c) {
-    while (!(UCSR0A & _BV(UDRE0))) {}
-    UDR0 = c;
-}
+static void tx(uint8_t c) { hw_tx(c); }
 
 /* ---- frames ---- */
 
@@ -163,7 +194,7 @@ static void send_status(void) {
     p[3] = fault;
     for (uint8_t i = 0; i < 3; i++) {
         int32_t pos;
-        ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { pos = position[i]; }
+        CRITICAL(pos = position[i]);
         put32(p + 4 + 4 * i, (uint32_t)pos);
         int32_t top = cfg[i].max_speed ? cfg[i].max_speed : 1;
         int32_t v = (velocity_milli[i] / 1000) * FULL_SCALE / top;
@@ -226,7 +257,7 @@ static void handle(const uint8_t *b, uint8_t n) {
         for (uint8_t i = 0; i < 3; i++) setpoint[i] = 0;
         fed_at = millis();
         memset(drops, 0, sizeof drops);
-        PORTB |= _BV(PB0);
+        hw_enable(1);
         break;
     case 0x02: /* MOTION */
         if (state == ST_ARMED) {
@@ -278,13 +309,13 @@ static void step_motors(void) {
         else if (velocity_milli[i] < target) velocity_milli[i] = velocity_milli[i] + dv > target ? target : velocity_milli[i] + dv;
         else if (velocity_milli[i] > target) velocity_milli[i] = velocity_milli[i] - dv < target ? target : velocity_milli[i] - dv;
         int32_t pos;
-        ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { pos = position[i]; }
+        CRITICAL(pos = position[i]);
         if (switch_closed(i) && velocity_milli[i] < 0) {
             velocity_milli[i] = 0;
             if (homing_mask & (1 << i)) {
                 homing_mask &= (uint8_t)~(1 << i);
                 homed_mask |= (uint8_t)(1 << i);
-                ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { position[i] = cfg[i].min_pos; }
+                CRITICAL(position[i] = cfg[i].min_pos);
             } else if (moving) hit = 1;
         }
         if (moving && positions_valid() && !(homing_mask & (1 << i)) &&
@@ -295,12 +326,37 @@ static void step_motors(void) {
         int32_t v = velocity_milli[i] / 1000;
         if (v > F_STEP - 1) v = F_STEP - 1;
         if (v < -(F_STEP - 1)) v = -(F_STEP - 1);
-        ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { step_rate[i] = (int16_t)v; }
+        CRITICAL(step_rate[i] = (int16_t)v);
     }
     if (hit) trip(F_LIMIT);
-    if (state != ST_ARMED && !velocity_milli[0] && !velocity_milli[1] && !velocity_milli[2]) PORTB &= ~_BV(PB0);
+    if (state != ST_ARMED && !velocity_milli[0] && !velocity_milli[1] && !velocity_milli[2]) hw_enable(0);
 }
 
+/* One pass of the main loop: frames in, the 1 ms motion update, STATUS. */
+static uint8_t frame[64];
+static uint8_t frame_n, frame_overlong;
+static uint32_t last_ms;
+
+static void poll_once(void) {
+    int c;
+    while ((c = rx_get()) >= 0) {
+        if (c == 0) {
+            if (frame_overlong) dropped();
+            else if (frame_n) { uint8_t len = cobs_decode(frame, frame_n); if (len) handle(frame, len); else dropped(); }
+            frame_n = 0; frame_overlong = 0;
+        } else if (frame_n >= sizeof frame) frame_overlong = 1;
+        else frame[frame_n++] = (uint8_t)c;
+    }
+    uint32_t now = millis();
+    if (now != last_ms) {
+        last_ms = now;
+        if (state == ST_ARMED && now - fed_at >= WATCHDOG_MS) trip(F_WATCHDOG);
+        step_motors();
+    }
+    if (status_now || now - last_status >= STATUS_MS) send_status();
+}
+
+#ifndef HOST
 int main(void) {
     DDRD |= 0xFC;              /* D2..D7 outputs */
     DDRB |= _BV(PB0);          /* enable */
@@ -312,26 +368,7 @@ int main(void) {
     TCCR0A = _BV(WGM01); TCCR0B = _BV(CS01) | _BV(CS00); OCR0A = 249; TIMSK0 = _BV(OCIE0A); /* 1 kHz */
     TCCR1B = _BV(WGM12) | _BV(CS10); OCR1A = (uint16_t)(F_CPU / F_STEP - 1); TIMSK1 = _BV(OCIE1A);
     sei();
-
-    uint8_t frame[64];
-    uint8_t n = 0, overlong = 0;
-    uint32_t last_ms = millis();
-    for (;;) {
-        int c;
-        while ((c = rx_get()) >= 0) {
-            if (c == 0) {
-                if (overlong) dropped();
-                else if (n) { uint8_t len = cobs_decode(frame, n); if (len) handle(frame, len); else dropped(); }
-                n = 0; overlong = 0;
-            } else if (n >= sizeof frame) overlong = 1;
-            else frame[n++] = (uint8_t)c;
-        }
-        uint32_t now = millis();
-        if (now != last_ms) {
-            last_ms = now;
-            if (state == ST_ARMED && now - fed_at >= WATCHDOG_MS) trip(F_WATCHDOG);
-            step_motors();
-        }
-        if (status_now || now - last_status >= STATUS_MS) send_status();
-    }
+    last_ms = millis();
+    for (;;) poll_once();
 }
+#endif
