@@ -440,6 +440,82 @@ pub fn serve<P: Read + Write>(
     Ok(())
 }
 
+/// An emulator running on its own thread behind a new pty, as `--rig
+/// emulator` needs: the console opens `path` like a real port, so the whole
+/// path (pty, framing, watchdog on its own clock) is the real one. With a
+/// simulated rig attached, `sim` is what the camera should render.
+pub struct EmulatorThread {
+    pub path: String,
+    pub sim: Option<std::sync::Arc<std::sync::Mutex<SimDrive>>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    handle: Option<std::thread::JoinHandle<io::Result<()>>>,
+}
+
+impl EmulatorThread {
+    pub fn spawn(cfg: FirmwareConfig, sim: Option<SimDrive>) -> io::Result<Self> {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        use std::sync::{Arc, Mutex};
+        let (mut master, slave) = serialport::TTYPort::pair().map_err(io::Error::other)?;
+        serialport::SerialPort::set_timeout(&mut master, Duration::from_millis(1)).map_err(io::Error::other)?;
+        let path = serialport::SerialPort::name(&slave).unwrap_or_default();
+        let stop = Arc::new(AtomicBool::new(false));
+        let sim = sim.map(|s| Arc::new(Mutex::new(s)));
+        let handle = {
+            let stop = stop.clone();
+            let sim = sim.clone();
+            std::thread::Builder::new().name("rig-emulator".into()).spawn(move || {
+                let _keep_pty_open = slave;
+                let mut fw = Firmware::new(cfg);
+                let start = Instant::now();
+                let mut buf = [0u8; 512];
+                while !stop.load(Ordering::Relaxed) {
+                    let n = match master.read(&mut buf) {
+                        Ok(n) => n,
+                        Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted) => 0,
+                        Err(e) => return Err(e),
+                    };
+                    let now = start.elapsed();
+                    if n > 0 {
+                        fw.receive(&buf[..n], now);
+                    }
+                    fw.tick(now);
+                    if let Some(s) = &sim {
+                        // A poisoned lock means a renderer panicked: keep
+                        // serving the firmware regardless.
+                        let mut d = s.lock().unwrap_or_else(|e| e.into_inner());
+                        d.advance(&fw, now);
+                    }
+                    let out = fw.take_output();
+                    if !out.is_empty() {
+                        master.write_all(&out)?;
+                    }
+                }
+                Ok(())
+            })?
+        };
+        Ok(Self { path, sim, stop, handle: Some(handle) })
+    }
+
+    /// Stops the emulator (as if the board lost power) and reports how it ended.
+    pub fn shutdown(mut self) -> io::Result<()> {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        match self.handle.take().map(|h| h.join()) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(io::Error::other("the emulator thread panicked")),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for EmulatorThread {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -488,6 +564,38 @@ mod tests {
             });
             v
         }
+    }
+
+    #[test]
+    fn an_emulator_thread_serves_a_pty_and_drives_the_simulated_rig() {
+        use crate::rig::link::{LinkEvent, RigLink, open_serial};
+        let cfg = crate::sim::SimConfig::default();
+        let rig = crate::sim::SimRig::new(cfg, std::sync::Arc::new(crate::sim::Phantom::default()), 1).unwrap();
+        let relaxed = FirmwareConfig { watchdog: Duration::from_millis(400), ..Default::default() };
+        let emu = EmulatorThread::spawn(relaxed, Some(SimDrive::new(rig))).unwrap();
+        let sim = emu.sim.clone().unwrap();
+        let before = sim.lock().unwrap().rig.state().positions.translation_mm;
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = open_serial(&emu.path, dir.path(), Instant::now()).unwrap();
+        s.arm(Instant::now()).unwrap();
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_millis(300) {
+            s.command(crate::rig::JoystickState::new(1.0, 0.0, 0.0), Instant::now()).unwrap();
+            s.poll(Instant::now());
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let after = sim.lock().unwrap().rig.state().positions.translation_mm;
+        assert!(after > before, "console -> pty -> firmware -> simulated catheter: {before} -> {after}");
+        assert!(s.status().is_some_and(|st| st.positions[0] > 0));
+        emu.shutdown().unwrap();
+        let t1 = Instant::now();
+        let mut lost = false;
+        while t1.elapsed() < Duration::from_millis(500) && !lost {
+            let _ = s.command(crate::rig::JoystickState::ZERO, Instant::now());
+            lost = s.poll(Instant::now()).iter().any(|e| matches!(e, LinkEvent::Lost(_)));
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(lost, "the console notices the emulator is gone");
     }
 
     #[test]

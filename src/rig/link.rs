@@ -312,6 +312,83 @@ impl<P: Read + Write> Link<P> {
     }
 }
 
+/// The rig as the control loop sees it: one MOTION per tick, the few
+/// commands, and what came back. `Link` over any port, and `SerialLink`
+/// (a held port and its lock), are rigs.
+pub trait RigLink {
+    /// This tick's MOTION (zero while the link is lost).
+    fn command(&mut self, s: JoystickState, now: Instant) -> Result<(), LinkError>;
+    fn arm(&mut self, now: Instant) -> Result<(), LinkError>;
+    fn stop(&mut self, now: Instant) -> Result<(), LinkError>;
+    /// Bit 0 translation, 1 rotation, 2 knob.
+    fn home(&mut self, axes: u8, now: Instant) -> Result<(), LinkError>;
+    fn configure(&mut self, axes: [AxisConfig; 3], now: Instant) -> Result<(), LinkError>;
+    fn poll(&mut self, now: Instant) -> Vec<LinkEvent>;
+    fn status(&self) -> Option<Status>;
+    fn lost(&self) -> Option<LossCause>;
+    fn counters(&self) -> LinkCounters;
+}
+
+impl<P: Read + Write> RigLink for Link<P> {
+    fn command(&mut self, s: JoystickState, now: Instant) -> Result<(), LinkError> {
+        self.motion(s, now).map(|_| ())
+    }
+    fn arm(&mut self, now: Instant) -> Result<(), LinkError> {
+        self.send(Message::Arm, now).map(|_| ())
+    }
+    fn stop(&mut self, now: Instant) -> Result<(), LinkError> {
+        self.send(Message::Stop, now).map(|_| ())
+    }
+    fn home(&mut self, axes: u8, now: Instant) -> Result<(), LinkError> {
+        self.send(Message::Home(axes & 7), now).map(|_| ())
+    }
+    fn configure(&mut self, axes: [AxisConfig; 3], now: Instant) -> Result<(), LinkError> {
+        self.send(Message::Config(axes), now).map(|_| ())
+    }
+    fn poll(&mut self, now: Instant) -> Vec<LinkEvent> {
+        Link::poll(self, now)
+    }
+    fn status(&self) -> Option<Status> {
+        Link::status(self).copied()
+    }
+    fn lost(&self) -> Option<LossCause> {
+        Link::lost(self).cloned()
+    }
+    fn counters(&self) -> LinkCounters {
+        Link::counters(self)
+    }
+}
+
+impl RigLink for SerialLink {
+    fn command(&mut self, s: JoystickState, now: Instant) -> Result<(), LinkError> {
+        self.link.command(s, now)
+    }
+    fn arm(&mut self, now: Instant) -> Result<(), LinkError> {
+        RigLink::arm(&mut self.link, now)
+    }
+    fn stop(&mut self, now: Instant) -> Result<(), LinkError> {
+        RigLink::stop(&mut self.link, now)
+    }
+    fn home(&mut self, axes: u8, now: Instant) -> Result<(), LinkError> {
+        RigLink::home(&mut self.link, axes, now)
+    }
+    fn configure(&mut self, axes: [AxisConfig; 3], now: Instant) -> Result<(), LinkError> {
+        RigLink::configure(&mut self.link, axes, now)
+    }
+    fn poll(&mut self, now: Instant) -> Vec<LinkEvent> {
+        self.link.poll(now)
+    }
+    fn status(&self) -> Option<Status> {
+        self.link.status().copied()
+    }
+    fn lost(&self) -> Option<LossCause> {
+        self.link.lost().cloned()
+    }
+    fn counters(&self) -> LinkCounters {
+        self.link.counters()
+    }
+}
+
 /// `--rig sim | emulator | serial:/dev/ttyACM0`.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum RigChoice {
