@@ -184,7 +184,10 @@ impl<P: Read + Write> Link<P> {
     pub fn send(&mut self, m: Message, now: Instant) -> Result<u16, LinkError> {
         self.seq = self.seq.wrapping_add(1);
         let bytes = encode(&Packet { seq: self.seq, message: m });
-        if let Err(e) = self.port.write_all(&bytes).and_then(|_| self.port.flush()) {
+        // No flush: on a tty that is tcdrain, which would block the control
+        // loop until the USB transfer is done; write hands the bytes to the
+        // kernel already.
+        if let Err(e) = self.port.write_all(&bytes) {
             self.lose(LossCause::PortFailed(e.to_string()));
             return Err(e.into());
         }
