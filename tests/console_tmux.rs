@@ -81,8 +81,10 @@ fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
         env!("CARGO_BIN_EXE_cathnav")
     );
     let Some(t) = Tmux::start(&cmd, 100, 30) else { return };
-    let s = t.wait_for("MANUAL · simulated rig · goal P4");
-    assert!(s.contains("translation") && s.contains("right femoral"), "{s}");
+    t.wait_for("MANUAL · simulated rig · goal P4");
+    // The first frame may still be on its way to the pane: wait for all of it.
+    let s = t.wait_for("right femoral");
+    assert!(s.contains("translation"), "{s}");
     // Choose another goal; hold "advance" by repeating the key.
     t.keys(&["7"]);
     t.wait_for("goal P7");
