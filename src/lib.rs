@@ -7,5 +7,6 @@ pub mod console;
 pub mod devices;
 pub mod logging;
 pub mod policy;
+pub mod record;
 pub mod rig;
 pub mod sim;

@@ -1,6 +1,7 @@
 //! The command line: `cathnav [console]`, `cathnav sim ...`, `cathnav doctor`.
 
 mod bench;
+pub mod record;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -28,6 +29,13 @@ pub enum Command {
     Sim(SimCommand),
     /// Checks the installation: libtorch, its location, CUDA.
     Doctor,
+    /// A recording's summary (or a dataset's splits with --splits); --repair mends a crashed one.
+    Inspect(record::InspectArgs),
+    /// Converts recordings for other tools.
+    #[command(subcommand)]
+    Export(record::ExportCommand),
+    /// The recorder's speed at a camera size: does it keep up?
+    RecordBench(record::RecordBenchArgs),
 }
 
 #[derive(clap::Args, Debug, Default)]
@@ -91,6 +99,13 @@ pub enum SimCommand {
         #[command(flatten)]
         sim: SimArgs,
     },
+    /// Records the expert to every target: a dataset of MCAP episodes.
+    Generate {
+        #[command(flatten)]
+        args: record::GenerateArgs,
+        #[command(flatten)]
+        sim: SimArgs,
+    },
     /// Render and expert-step speed on one core.
     Bench {
         /// Frames per measurement.
@@ -116,7 +131,7 @@ pub fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("cathnav: {e:#}");
-            ExitCode::FAILURE
+            if record::is_bad_input(&e) { ExitCode::from(2) } else { ExitCode::FAILURE }
         }
     }
 }
@@ -135,6 +150,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             })
         }
         Command::Sim(c) => run_sim(c),
+        Command::Inspect(a) => record::inspect(a),
+        Command::Export(c) => record::export(c),
+        Command::RecordBench(a) => record::bench(a),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();
             println!("cathnav {}", env!("CARGO_PKG_VERSION"));
@@ -187,6 +205,7 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        SimCommand::Generate { args, sim } => record::generate(args, sim.load()?),
         SimCommand::Bench { frames, seed, json, sim } => bench::run(sim.load()?, phantom, frames, seed, json),
     }
 }

@@ -2,7 +2,9 @@
 //! the targets P1..P9 and timestamps. Everything else in cathnav speaks these.
 
 mod frame;
+pub mod tick;
 pub use frame::Frame;
+pub use tick::{CommandSource, Event, EventKind, Mode, TickRecord};
 
 use std::fmt;
 use std::str::FromStr;

@@ -1,0 +1,333 @@
+//! `cathnav inspect`, `cathnav export lerobot`, `cathnav sim generate` and
+//! `cathnav record-bench`: the command-line side of recordings.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::record::{self, EpisodeMeta, EpisodeRecorder, ImageFormat, RecordError, reader::EpisodeReader};
+use crate::rig::{Event, EventKind, Frame, Target, TickRecord, Timestamp, parse_targets};
+use crate::sim::{ExpertEpisode, Phantom, SimConfig, sub_seed};
+
+#[derive(clap::Args, Debug)]
+pub struct InspectArgs {
+    /// A recording (.mcap or .mcap.partial), or with --splits a dataset folder.
+    pub path: PathBuf,
+    /// Print the paper's Table I (splits and their statistics) for a dataset folder.
+    #[arg(long)]
+    pub splits: bool,
+    /// Write a repaired, properly closed copy of the recording.
+    #[arg(long)]
+    pub repair: bool,
+    /// With --repair: where the copy goes (default NAME.repaired.mcap beside it).
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(clap::Subcommand, Debug)]
+pub enum ExportCommand {
+    /// A LeRobotDataset v3.0 (meta/, data/; camera frames as images in the parquet).
+    Lerobot {
+        /// The dataset folder to create.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Recordings, or folders of them.
+        #[arg(required = true)]
+        recordings: Vec<PathBuf>,
+    },
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageKind {
+    Jpeg,
+    Png,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ImageArgs {
+    /// How frames are stored: jpeg (small) or png (lossless).
+    #[arg(long, value_enum, default_value = "jpeg")]
+    pub image_format: ImageKind,
+    /// JPEG quality, 1 to 100.
+    #[arg(long, default_value_t = 90, value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub jpeg_quality: u8,
+}
+
+impl ImageArgs {
+    pub fn format(&self) -> ImageFormat {
+        match self.image_format {
+            ImageKind::Jpeg => ImageFormat::Jpeg { quality: self.jpeg_quality },
+            ImageKind::Png => ImageFormat::Png,
+        }
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct GenerateArgs {
+    /// Episodes per target.
+    #[arg(long, default_value_t = 5)]
+    pub episodes: u32,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The dataset folder (created if missing; episodes already in it are kept).
+    #[arg(long, default_value = "recordings/sim-paper")]
+    pub out: PathBuf,
+    /// Targets to record, e.g. P1..P9, P1,P3 or all.
+    #[arg(long, default_value = "all")]
+    pub targets: String,
+    #[command(flatten)]
+    pub image: ImageArgs,
+    /// Print each tick as it is written (for crash tests).
+    #[arg(long, hide = true)]
+    pub log_ticks: bool,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct RecordBenchArgs {
+    #[arg(long, default_value_t = 224)]
+    pub width: u32,
+    #[arg(long, default_value_t = 224)]
+    pub height: u32,
+    /// Frames to write.
+    #[arg(long, default_value_t = 600)]
+    pub frames: u64,
+    /// The rate the recorder must keep up with.
+    #[arg(long, default_value_t = 60.0)]
+    pub fps: f64,
+    #[command(flatten)]
+    pub image: ImageArgs,
+    /// Folder for the scratch recording (default: the system's temp folder).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+}
+
+/// A bad-input error: the CLI exits with code 2.
+pub fn is_bad_input(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.downcast_ref::<RecordError>().is_some_and(|r| r.is_bad_input()))
+}
+
+pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
+    if a.splits {
+        let ds = record::Dataset::open(&a.path)?;
+        for kind in record::SplitKind::ALL {
+            for name in record::SplitName::ALL {
+                ds.split_checked(kind, name)?;
+            }
+        }
+        println!("dataset {} ({} episodes)", a.path.display(), ds.episodes.len());
+        print!("{}", record::dataset::splits_table(&ds)?);
+        return Ok(());
+    }
+    let s = EpisodeReader::open(&a.path)?.summarize()?;
+    print_summary(&s);
+    if a.repair {
+        let out = a.out.clone().unwrap_or_else(|| repaired_name(&a.path));
+        let r = record::reader::repair(&a.path, &out)?;
+        println!("repaired copy {} ({} ticks, {} frames, {:.2} s)", out.display(), r.ticks, r.frames, r.duration_s);
+    }
+    Ok(())
+}
+
+fn repaired_name(p: &Path) -> PathBuf {
+    let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let stem = name.trim_end_matches(".partial").trim_end_matches(".mcap");
+    p.with_file_name(format!("{stem}.repaired.mcap"))
+}
+
+fn print_summary(s: &record::RecordingSummary) {
+    println!("recording  {} ({:.1} MB)", s.path.display(), s.bytes as f64 / 1e6);
+    let state = if s.recovered {
+        match &s.damage {
+            Some(d) => format!("recovered: read up to its last whole chunk ({d})"),
+            None => "recovered: read up to its last whole chunk".to_string(),
+        }
+    } else {
+        "whole (closed properly)".to_string()
+    };
+    println!("state      {state}{}", if s.partial { "; never closed (still .partial): use --repair" } else { "" });
+    if let Some(m) = &s.meta {
+        println!("episode    {}  scenario {}", m.episode_id, m.scenario);
+        println!("goal       {}", m.goal);
+        println!("operator   {}  ({}, seed {})", m.operator, m.source, m.seed);
+        let img = match m.image_format {
+            ImageFormat::Jpeg { quality } => format!("jpeg q{quality}"),
+            ImageFormat::Png => "png".into(),
+        };
+        println!("camera     {}x{} {img}  at {} fps", m.camera_width, m.camera_height, m.fps);
+        println!("software   cathnav {}  format {}", m.software_version, m.format_version);
+    }
+    println!("duration   {:.2} s", s.duration_s);
+    println!("ticks      {}  frames {}  events {}  interventions {}", s.ticks, s.frames, s.events, s.interventions);
+    println!("channels");
+    for c in &s.channels {
+        println!("  {:<12} {:<26} {:<5} {} messages", c.topic, c.schema, c.encoding, c.messages);
+    }
+}
+
+pub fn export(c: ExportCommand) -> anyhow::Result<()> {
+    match c {
+        ExportCommand::Lerobot { out, recordings } => {
+            let bar = bar(0, "exporting");
+            let s = record::lerobot::export(&recordings, &out, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            println!("wrote LeRobotDataset v3.0 {} ({} episodes, {} frames, {} tasks)", s.out.display(), s.episodes, s.frames, s.tasks.len());
+            Ok(())
+        }
+    }
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let b = ProgressBar::new(len);
+    let style = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})")
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    b.set_style(style);
+    b.set_message(what.to_string());
+    b
+}
+
+/// The metadata of a simulated episode.
+pub fn sim_meta(cfg: &SimConfig, target: Target, episode_id: String, seed: u64, image_format: ImageFormat) -> EpisodeMeta {
+    EpisodeMeta {
+        format_version: record::FORMAT_VERSION,
+        scenario: target,
+        episode_id,
+        operator: "expert (scripted)".into(),
+        source: "simulator".into(),
+        config_json: serde_json::to_string(cfg).unwrap_or_default(),
+        seed,
+        fps: cfg.fps,
+        software_version: env!("CARGO_PKG_VERSION").into(),
+        goal: EpisodeMeta::goal_for(target),
+        camera_width: cfg.camera.width,
+        camera_height: cfg.camera.height,
+        image_format,
+    }
+}
+
+pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
+    let targets = parse_targets(&a.targets)?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating the dataset folder {}", a.out.display()))?;
+    let phantom = Arc::new(Phantom::default());
+    let total = targets.len() as u64 * a.episodes as u64;
+    let bar = bar(total, "recording");
+    let started = Instant::now();
+    let (mut written, mut kept, mut reached, mut ticks) = (0u32, 0u32, 0u32, 0u64);
+    let mut stdout = std::io::stdout().lock();
+    for &t in &targets {
+        for e in 0..a.episodes {
+            let id = format!("{t}-ep{e:03}");
+            let path = a.out.join(format!("{id}.mcap"));
+            bar.set_message(format!("recording {id}"));
+            if path.exists() {
+                kept += 1;
+                bar.inc(1);
+                continue;
+            }
+            let seed = sub_seed(a.seed, &format!("episode/{t}/{e}"));
+            let mut ep = ExpertEpisode::new(cfg, phantom.clone(), t, seed, true)?;
+            let mut rec = EpisodeRecorder::create(&path, sim_meta(&cfg, t, id.clone(), seed, a.image.format()))?;
+            let stop = |rec: &EpisodeRecorder, e: RecordError| -> anyhow::Error {
+                if let Some(ev) = rec.stop_event() {
+                    tracing::error!("{}", ev.text);
+                }
+                anyhow::Error::new(e)
+            };
+            rec.write_event(&Event::new(Timestamp::default(), EventKind::Recording, format!("recording {id} started")))
+                .map_err(|e| stop(&rec, e))?;
+            let mut last_time = Timestamp::default();
+            while let Some(tick) = ep.next_tick() {
+                if let Some(f) = &tick.frame {
+                    rec.write_frame(f).map_err(|e| stop(&rec, e))?;
+                }
+                rec.write_tick(&tick.record()).map_err(|e| stop(&rec, e))?;
+                last_time = tick.time;
+                ticks += 1;
+                if a.log_ticks {
+                    let _ = writeln!(stdout, "tick {id} {}", tick.index);
+                    let _ = stdout.flush();
+                }
+            }
+            let o = ep.outcome();
+            if o.reached {
+                reached += 1;
+                rec.write_event(&Event::new(last_time, EventKind::GoalReached, format!("{t} reached after {:.2} s", o.time_s)))
+                    .map_err(|e| stop(&rec, e))?;
+            }
+            rec.write_event(&Event::new(last_time, EventKind::Recording, format!("recording {id} stopped: episode over")))
+                .map_err(|e| stop(&rec, e))?;
+            rec.close()?;
+            written += 1;
+            if a.log_ticks {
+                let _ = writeln!(stdout, "closed {id}");
+                let _ = stdout.flush();
+            }
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    println!(
+        "wrote {written} episodes to {} ({kept} already there kept); {ticks} ticks in {secs:.1} s; the expert reached its target in {reached} of {written}",
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// Writes synthetic frames as fast as it can: the recorder keeps up with
+/// `fps` when its frames per second exceed it.
+pub fn bench(a: RecordBenchArgs) -> anyhow::Result<()> {
+    let dir = a.dir.clone().unwrap_or_else(std::env::temp_dir);
+    let path = dir.join(format!("cathnav-record-bench-{}.mcap", std::process::id()));
+    let mut cfg = SimConfig::default();
+    cfg.camera.width = a.width;
+    cfg.camera.height = a.height;
+    cfg.fps = a.fps;
+    let target = Target::new(1).map_err(anyhow::Error::msg)?;
+    let mut rec = EpisodeRecorder::create(&path, sim_meta(&cfg, target, "bench".into(), 0, a.image.format()))?;
+    // A picture with texture and noise, so JPEG has real work to do.
+    let mut frames = Vec::new();
+    for k in 0..4u32 {
+        let mut f = Frame::new(a.width, a.height);
+        let mut s = 0x9e37_79b9u32.wrapping_add(k);
+        for (i, px) in f.rgb.chunks_exact_mut(3).enumerate() {
+            let (x, y) = (i as u32 % a.width, i as u32 / a.width);
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            let n = (s & 15) as u8;
+            px[0] = ((x * 255 / a.width.max(1)) as u8).wrapping_add(n);
+            px[1] = ((y * 255 / a.height.max(1)) as u8).wrapping_add(n);
+            px[2] = (((x + y + k * 9) / 7 % 2) as u8 * 120).wrapping_add(n);
+        }
+        frames.push(f);
+    }
+    let dt = 1e9 / a.fps;
+    let t0 = Instant::now();
+    let mut worst = 0f64;
+    for i in 0..a.frames {
+        let ts = Timestamp { monotonic_ns: (i as f64 * dt) as u64, wall_ns: (i as f64 * dt) as u64 };
+        let mut f = frames[i as usize % frames.len()].clone();
+        f.time = ts;
+        let s = Instant::now();
+        rec.write_frame(&f)?;
+        rec.write_tick(&TickRecord { tick: i, time: ts, ..Default::default() })?;
+        worst = worst.max(s.elapsed().as_secs_f64());
+    }
+    rec.close()?;
+    let secs = t0.elapsed().as_secs_f64();
+    let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+    let _ = std::fs::remove_file(&path);
+    let rate = a.frames as f64 / secs;
+    println!("{}x{} {}: {} frames in {secs:.2} s = {rate:.1} frames/s on one thread (needs {}); worst frame {:.1} ms (budget {:.1} ms); {:.1} KB/frame",
+        a.width, a.height, a.image.format().name(), a.frames, a.fps, worst * 1e3, 1e3 / a.fps, bytes as f64 / a.frames as f64 / 1e3);
+    println!("keeps up: {}", if rate >= a.fps { "yes" } else { "no" });
+    Ok(())
+}

@@ -1,0 +1,442 @@
+//! A dataset is a folder of episode recordings. This module finds them,
+//! splits them as the paper's Table I does, computes the statistics of each
+//! split, and streams training windows from disk.
+
+use std::collections::VecDeque;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use super::reader::{EpisodeReader, Item};
+use super::{EpisodeMeta, RecordError};
+use crate::rig::{Axis, Frame, Target};
+
+/// One recording in a dataset.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeInfo {
+    pub path: PathBuf,
+    pub meta: EpisodeMeta,
+}
+
+/// How episodes are divided (the paper's two protocols).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
+pub enum SplitKind {
+    /// Unseen targets: train P1-P4, P7; val P5; test P6, P8, P9.
+    Scenario,
+    /// Every target in every split: of each target's episodes, the first
+    /// three fifths train, the next fifth validates, the last fifth tests.
+    Episode,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
+pub enum SplitName {
+    Train,
+    Val,
+    Test,
+}
+
+impl SplitKind {
+    pub const ALL: [SplitKind; 2] = [SplitKind::Scenario, SplitKind::Episode];
+    pub fn name(self) -> &'static str {
+        match self {
+            SplitKind::Scenario => "scenario",
+            SplitKind::Episode => "episode",
+        }
+    }
+}
+
+impl SplitName {
+    pub const ALL: [SplitName; 3] = [SplitName::Train, SplitName::Val, SplitName::Test];
+    pub fn name(self) -> &'static str {
+        match self {
+            SplitName::Train => "train",
+            SplitName::Val => "val",
+            SplitName::Test => "test",
+        }
+    }
+}
+
+/// The split of target `t` in the scenario-based protocol (paper, Table I).
+pub fn scenario_split(t: Target) -> SplitName {
+    match t.number() {
+        5 => SplitName::Val,
+        6 | 8 | 9 => SplitName::Test,
+        _ => SplitName::Train,
+    }
+}
+
+/// The split of the `i`th of `n` episodes of a target in the episode-based
+/// protocol: 3/1/1 of five; in general a fifth each for val and test
+/// (rounded, at least one each from three episodes on), the rest train.
+pub fn episode_split(i: usize, n: usize) -> SplitName {
+    let (val, test) = match n {
+        0 | 1 => (0, 0),
+        2 => (1, 0),
+        _ => {
+            let k = ((n as f64 * 0.2).round() as usize).max(1);
+            (k, k)
+        }
+    };
+    let train = n - val - test;
+    if i < train {
+        SplitName::Train
+    } else if i < train + val {
+        SplitName::Val
+    } else {
+        SplitName::Test
+    }
+}
+
+pub struct Dataset {
+    pub root: PathBuf,
+    /// Sorted by scenario, then episode id: the order every split uses.
+    pub episodes: Vec<EpisodeInfo>,
+}
+
+fn find_recordings(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), RecordError> {
+    let rd = std::fs::read_dir(dir).map_err(|source| RecordError::Open { path: dir.to_path_buf(), source })?;
+    for entry in rd {
+        let entry = entry.map_err(|source| RecordError::Open { path: dir.to_path_buf(), source })?;
+        let p = entry.path();
+        if p.is_dir() {
+            find_recordings(&p, out)?;
+        } else if p.extension().is_some_and(|e| e == "mcap") {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+impl Dataset {
+    /// Finds every closed recording (`*.mcap`) under `root` and reads its
+    /// metadata. A damaged or foreign file is an error naming it.
+    pub fn open(root: &Path) -> Result<Self, RecordError> {
+        let mut paths = Vec::new();
+        if root.is_file() {
+            paths.push(root.to_path_buf());
+        } else {
+            find_recordings(root, &mut paths)?;
+        }
+        if paths.is_empty() {
+            return Err(RecordError::Dataset {
+                path: root.to_path_buf(),
+                message: "holds no recordings (*.mcap); generate some with `cathnav sim generate --out DIR`".into(),
+            });
+        }
+        let mut episodes = Vec::with_capacity(paths.len());
+        for p in paths {
+            let r = EpisodeReader::open(&p)?;
+            episodes.push(EpisodeInfo { meta: r.meta().clone(), path: p });
+        }
+        episodes.sort_by(|a, b| (a.meta.scenario, &a.meta.episode_id, &a.path).cmp(&(b.meta.scenario, &b.meta.episode_id, &b.path)));
+        Ok(Self { root: root.to_path_buf(), episodes })
+    }
+
+    /// Builds a dataset from recordings given one by one.
+    pub fn from_files(files: &[PathBuf]) -> Result<Self, RecordError> {
+        let mut episodes = Vec::new();
+        for f in files {
+            if f.is_dir() {
+                episodes.extend(Dataset::open(f)?.episodes);
+            } else {
+                let r = EpisodeReader::open(f)?;
+                episodes.push(EpisodeInfo { meta: r.meta().clone(), path: f.clone() });
+            }
+        }
+        episodes.sort_by(|a, b| (a.meta.scenario, &a.meta.episode_id, &a.path).cmp(&(b.meta.scenario, &b.meta.episode_id, &b.path)));
+        Ok(Self { root: files.first().cloned().unwrap_or_default(), episodes })
+    }
+
+    /// The episodes of one split, in dataset order.
+    pub fn split(&self, kind: SplitKind, name: SplitName) -> Vec<&EpisodeInfo> {
+        match kind {
+            SplitKind::Scenario => self.episodes.iter().filter(|e| scenario_split(e.meta.scenario) == name).collect(),
+            SplitKind::Episode => {
+                let mut out = Vec::new();
+                for t in Target::all() {
+                    let of_t: Vec<&EpisodeInfo> = self.episodes.iter().filter(|e| e.meta.scenario == t).collect();
+                    let n = of_t.len();
+                    out.extend(of_t.into_iter().enumerate().filter(|(i, _)| episode_split(*i, n) == name).map(|(_, e)| e));
+                }
+                out
+            }
+        }
+    }
+
+    /// Like `split`, but an empty split is an error that says what is missing.
+    pub fn split_checked(&self, kind: SplitKind, name: SplitName) -> Result<Vec<&EpisodeInfo>, RecordError> {
+        let v = self.split(kind, name);
+        if v.is_empty() {
+            let need = match (kind, name) {
+                (SplitKind::Scenario, SplitName::Train) => "episodes of P1-P4 or P7",
+                (SplitKind::Scenario, SplitName::Val) => "episodes of P5",
+                (SplitKind::Scenario, SplitName::Test) => "episodes of P6, P8 or P9",
+                (SplitKind::Episode, SplitName::Train) => "at least one episode of a target",
+                (SplitKind::Episode, SplitName::Val) => "at least two episodes of a target",
+                (SplitKind::Episode, SplitName::Test) => "at least three episodes of a target",
+            };
+            return Err(RecordError::Dataset {
+                path: self.root.clone(),
+                message: format!("has no episode for the {} {} split (it needs {need}); record more episodes", kind.name(), name.name()),
+            });
+        }
+        Ok(v)
+    }
+
+    /// Statistics of the commanded states of a split, read from disk.
+    pub fn stats(&self, kind: SplitKind, name: SplitName) -> Result<SplitStats, RecordError> {
+        let eps = self.split(kind, name);
+        let mut s = SplitStats { episodes: eps.len(), ..Default::default() };
+        let mut acc = [Acc::default(); 3];
+        for e in &eps {
+            if !s.points.contains(&e.meta.scenario) {
+                s.points.push(e.meta.scenario);
+            }
+            let mut r = EpisodeReader::open(&e.path)?;
+            while let Some(item) = r.next_item() {
+                if let Item::Tick(t) = item? {
+                    s.frames += 1;
+                    for (a, v) in acc.iter_mut().zip(t.commanded.to_array()) {
+                        a.add(v as f64);
+                    }
+                }
+            }
+        }
+        s.points.sort();
+        s.axes = acc.map(|a| a.stats());
+        Ok(s)
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+struct Acc {
+    n: u64,
+    sum: f64,
+    sum_sq: f64,
+    min: f64,
+    max: f64,
+}
+
+impl Acc {
+    fn add(&mut self, v: f64) {
+        if self.n == 0 {
+            self.min = v;
+            self.max = v;
+        }
+        self.n += 1;
+        self.sum += v;
+        self.sum_sq += v * v;
+        self.min = self.min.min(v);
+        self.max = self.max.max(v);
+    }
+    fn stats(&self) -> AxisStats {
+        if self.n == 0 {
+            return AxisStats::default();
+        }
+        let n = self.n as f64;
+        let mean = self.sum / n;
+        let var = (self.sum_sq / n - mean * mean).max(0.0);
+        AxisStats { mean, std: var.sqrt(), min: self.min, max: self.max }
+    }
+}
+
+/// Mean, standard deviation (population), min and max of one axis.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct AxisStats {
+    pub mean: f64,
+    pub std: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+/// One row group of the paper's Table I.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SplitStats {
+    /// Ticks (each has one frame).
+    pub frames: u64,
+    pub episodes: usize,
+    pub points: Vec<Target>,
+    /// Translation, rotation, knob.
+    pub axes: [AxisStats; 3],
+}
+
+/// `P1-P4, P7`: consecutive targets as ranges.
+pub fn points_label(points: &[Target]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < points.len() {
+        let mut j = i;
+        while j + 1 < points.len() && points[j + 1].number() == points[j].number() + 1 {
+            j += 1;
+        }
+        out.push(if j > i { format!("{}-{}", points[i], points[j]) } else { points[i].to_string() });
+        i = j + 1;
+    }
+    if out.is_empty() { "-".into() } else { out.join(", ") }
+}
+
+/// The paper's Table I for this dataset.
+pub fn splits_table(ds: &Dataset) -> Result<String, RecordError> {
+    let mut s = String::new();
+    let _ = writeln!(s, "{:<9} {:>8} {:>4}  {:<11} {:<12} {:>6} {:>6} {:>6} {:>6}", "Type", "Frames", "Eps", "Points", "Var", "Mean", "Std", "Min", "Max");
+    for name in SplitName::ALL {
+        let _ = writeln!(s, "--- {} ---", match name {
+            SplitName::Train => "Train",
+            SplitName::Val => "Val",
+            SplitName::Test => "Test",
+        });
+        for kind in SplitKind::ALL {
+            let st = ds.stats(kind, name)?;
+            for (i, axis) in Axis::ALL.iter().enumerate() {
+                let a = st.axes[i];
+                let (ty, fr, ep, pt) = if i == 0 {
+                    (if kind == SplitKind::Scenario { "Scenario" } else { "Episode" }.to_string(), st.frames.to_string(), st.episodes.to_string(), points_label(&st.points))
+                } else {
+                    Default::default()
+                };
+                let _ = writeln!(s, "{ty:<9} {fr:>8} {ep:>4}  {pt:<11} {:<12} {:>6.2} {:>6.2} {:>6.2} {:>6.2}", axis.name(), a.mean, a.std, a.min, a.max);
+            }
+        }
+    }
+    Ok(s)
+}
+
+/// Z-score normalisation of the state, from the training split only.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Normalizer {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl Normalizer {
+    /// A constant axis would divide by zero: its std counts as 1.
+    pub fn from_stats(s: &SplitStats) -> Self {
+        let std = s.axes.map(|a| if a.std > 1e-6 { a.std as f32 } else { 1.0 });
+        Self { mean: s.axes.map(|a| a.mean as f32), std }
+    }
+
+    /// From the training split of `kind`; an empty training split is an error.
+    pub fn from_training(ds: &Dataset, kind: SplitKind) -> Result<Self, RecordError> {
+        ds.split_checked(kind, SplitName::Train)?;
+        Ok(Self::from_stats(&ds.stats(kind, SplitName::Train)?))
+    }
+
+    pub fn normalize(&self, s: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|i| (s[i] - self.mean[i]) / self.std[i])
+    }
+
+    pub fn denormalize(&self, z: [f32; 3]) -> [f32; 3] {
+        [0, 1, 2].map(|i| z[i] * self.std[i] + self.mean[i])
+    }
+}
+
+/// N consecutive ticks of one episode and the state of the tick after them.
+#[derive(Clone, Debug)]
+pub struct Window {
+    pub scenario: Target,
+    /// Which file of the stream it came from.
+    pub episode: usize,
+    /// Tick index of the window's first tick.
+    pub first_tick: u64,
+    /// One frame per tick (None when frames are not decoded).
+    pub frames: Vec<Option<Arc<Frame>>>,
+    /// Normalised commanded states, oldest first.
+    pub states: Vec<[f32; 3]>,
+    /// The normalised commanded state of the next tick: what to predict.
+    pub target: [f32; 3],
+}
+
+/// Sliding windows over a list of episodes, read one message at a time, so
+/// memory holds one window and never the dataset.
+pub struct Windows {
+    files: Vec<PathBuf>,
+    next_file: usize,
+    reader: Option<EpisodeReader>,
+    ring: VecDeque<(Option<Arc<Frame>>, [f32; 3], u64)>,
+    last_frame: Option<Arc<Frame>>,
+    len: usize,
+    norm: Normalizer,
+    decode: bool,
+}
+
+pub const WINDOW_LEN: usize = 50;
+
+impl Windows {
+    /// Windows of `len` ticks over `episodes`; `decode_frames: false` skips
+    /// decompressing the camera (for state-only work).
+    pub fn new(episodes: &[&EpisodeInfo], len: usize, norm: Normalizer, decode_frames: bool) -> Self {
+        Self {
+            files: episodes.iter().map(|e| e.path.clone()).collect(),
+            next_file: 0,
+            reader: None,
+            ring: VecDeque::with_capacity(len + 1),
+            last_frame: None,
+            len: len.max(1),
+            norm,
+            decode: decode_frames,
+        }
+    }
+
+    /// Windows an episode of `ticks` ticks gives.
+    pub fn count_for(ticks: u64, len: usize) -> u64 {
+        ticks.saturating_sub(len as u64)
+    }
+}
+
+impl Iterator for Windows {
+    type Item = Result<Window, RecordError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            if self.reader.is_none() {
+                let path = self.files.get(self.next_file)?.clone();
+                self.next_file += 1;
+                self.ring.clear();
+                self.last_frame = None;
+                match EpisodeReader::open(&path) {
+                    Ok(r) => self.reader = Some(r),
+                    Err(e) => return Some(Err(e)),
+                }
+            }
+            let r = self.reader.as_mut()?;
+            let item = match r.next_item() {
+                None => {
+                    self.reader = None;
+                    continue;
+                }
+                Some(Err(e)) => return Some(Err(e)),
+                Some(Ok(i)) => i,
+            };
+            match item {
+                Item::Frame(f) => {
+                    if self.decode {
+                        match f.decode(r.path(), r.meta()) {
+                            Ok(fr) => self.last_frame = Some(Arc::new(fr)),
+                            Err(e) => return Some(Err(e)),
+                        }
+                    }
+                }
+                Item::Tick(t) => {
+                    if self.decode && self.last_frame.is_none() {
+                        continue; // no picture yet for this tick
+                    }
+                    self.ring.push_back((self.last_frame.clone(), self.norm.normalize(t.commanded.to_array()), t.tick));
+                    if self.ring.len() == self.len + 1 {
+                        let scenario = r.meta().scenario;
+                        let w = Window {
+                            scenario,
+                            episode: self.next_file - 1,
+                            first_tick: self.ring[0].2,
+                            frames: self.ring.iter().take(self.len).map(|x| x.0.clone()).collect(),
+                            states: self.ring.iter().take(self.len).map(|x| x.1).collect(),
+                            target: self.ring[self.len].1,
+                        };
+                        self.ring.pop_front();
+                        return Some(Ok(w));
+                    }
+                }
+                Item::Event(_) => {}
+            }
+        }
+    }
+}

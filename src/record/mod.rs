@@ -1,0 +1,196 @@
+//! Episode recordings (DESIGN.md section 4): one MCAP file per episode,
+//! written crash-safely; the reader that recovers a file a crash cut short;
+//! the dataset of episodes with the paper's splits and training windows; and
+//! the LeRobotDataset v3.0 export.
+
+pub mod dataset;
+pub mod lerobot;
+pub mod reader;
+pub mod writer;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::rig::Target;
+pub use dataset::{Dataset, EpisodeInfo, Normalizer, SplitKind, SplitName, Window, Windows};
+pub use reader::{EncodedFrame, EpisodeReader, Item, RecordingSummary};
+pub use writer::{EpisodeRecorder, EpisodeWriter};
+
+/// The version of our layout inside MCAP (channels, schemas, metadata keys).
+pub const FORMAT_VERSION: u32 = 1;
+/// MCAP profile string written in the header.
+pub const PROFILE: &str = "cathnav";
+pub const TOPIC_CAMERA: &str = "/camera/top";
+pub const TOPIC_TICKS: &str = "/ticks";
+pub const TOPIC_EVENTS: &str = "/events";
+/// The name of the metadata record that describes the episode.
+pub const METADATA_NAME: &str = "cathnav.episode";
+/// A chunk is closed once it holds this much recording time, so a crash loses
+/// at most about this much.
+pub const CHUNK_NS: u64 = 1_000_000_000;
+
+#[derive(Debug, Error)]
+pub enum RecordError {
+    #[error("cannot create recording {path}: {source} (check the folder exists and is writable)")]
+    Create { path: PathBuf, source: std::io::Error },
+    #[error("recording {path} stopped: write failed: {message} (free disk space or choose another folder with --out)")]
+    Write { path: PathBuf, message: String },
+    #[error("recording {path} was already stopped by an earlier error: {message}")]
+    Stopped { path: PathBuf, message: String },
+    #[error("cannot open {path}: {source}")]
+    Open { path: PathBuf, source: std::io::Error },
+    #[error("{path} is not an MCAP recording ({message}); give a .mcap file that cathnav wrote")]
+    Foreign { path: PathBuf, message: String },
+    #[error("{path} has no readable data: {message}; the file is too damaged to recover")]
+    Damaged { path: PathBuf, message: String },
+    #[error("{path} uses recording format version {found}, this cathnav reads version {FORMAT_VERSION}; update cathnav")]
+    Version { path: PathBuf, found: String },
+    #[error("{path} lacks episode metadata ({missing}); it was not written by cathnav's recorder")]
+    MissingMetadata { path: PathBuf, missing: String },
+    #[error("{path}: a frame is {got_w}x{got_h} but the episode's camera is {want_w}x{want_h}; record each episode with one camera size")]
+    FrameSize { path: PathBuf, got_w: u32, got_h: u32, want_w: u32, want_h: u32 },
+    #[error("{path}: message {what} cannot be decoded: {message}")]
+    Decode { path: PathBuf, what: String, message: String },
+    #[error("dataset {path}: {message}")]
+    Dataset { path: PathBuf, message: String },
+    #[error("cannot write {path}: {message}")]
+    Export { path: PathBuf, message: String },
+}
+
+impl RecordError {
+    /// Bad input (a file or folder the user gave), as opposed to a fault here.
+    pub fn is_bad_input(&self) -> bool {
+        !matches!(self, RecordError::Create { .. } | RecordError::Write { .. } | RecordError::Stopped { .. } | RecordError::Export { .. })
+    }
+}
+
+/// How camera frames are compressed in the file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageFormat {
+    /// Lossy; `quality` 1..=100.
+    Jpeg { quality: u8 },
+    /// Lossless.
+    Png,
+}
+
+impl Default for ImageFormat {
+    fn default() -> Self {
+        ImageFormat::Jpeg { quality: 90 }
+    }
+}
+
+impl ImageFormat {
+    /// The foxglove `CompressedImage.format` string.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ImageFormat::Jpeg { .. } => "jpeg",
+            ImageFormat::Png => "png",
+        }
+    }
+}
+
+/// What a recording is: the episode metadata record.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMeta {
+    pub format_version: u32,
+    /// The scenario: the target the episode drives to.
+    pub scenario: Target,
+    /// Unique name of the episode (the file's stem by default).
+    pub episode_id: String,
+    pub operator: String,
+    /// `simulator` or `rig`.
+    pub source: String,
+    /// The rig's or simulator's configuration, as JSON.
+    pub config_json: String,
+    /// The simulator's seed (0 on the real rig).
+    pub seed: u64,
+    pub fps: f64,
+    pub software_version: String,
+    /// The goal in words; it is also the LeRobot task string.
+    pub goal: String,
+    pub camera_width: u32,
+    pub camera_height: u32,
+    pub image_format: ImageFormat,
+}
+
+impl EpisodeMeta {
+    /// The goal phrase used for a target.
+    pub fn goal_for(target: Target) -> String {
+        format!("navigate the catheter tip to target {target}")
+    }
+
+    pub fn to_map(&self) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::new();
+        m.insert("format_version".into(), self.format_version.to_string());
+        m.insert("scenario".into(), self.scenario.to_string());
+        m.insert("episode_id".into(), self.episode_id.clone());
+        m.insert("operator".into(), self.operator.clone());
+        m.insert("source".into(), self.source.clone());
+        m.insert("config".into(), self.config_json.clone());
+        m.insert("seed".into(), self.seed.to_string());
+        m.insert("fps".into(), self.fps.to_string());
+        m.insert("software_version".into(), self.software_version.clone());
+        m.insert("goal".into(), self.goal.clone());
+        m.insert("camera_width".into(), self.camera_width.to_string());
+        m.insert("camera_height".into(), self.camera_height.to_string());
+        let (fmt, q) = match self.image_format {
+            ImageFormat::Jpeg { quality } => ("jpeg", quality.to_string()),
+            ImageFormat::Png => ("png", String::new()),
+        };
+        m.insert("image_format".into(), fmt.into());
+        if !q.is_empty() {
+            m.insert("jpeg_quality".into(), q);
+        }
+        m
+    }
+
+    /// Reads the metadata map, naming the first key missing or wrong.
+    pub fn from_map(path: &Path, m: &BTreeMap<String, String>) -> Result<Self, RecordError> {
+        let missing = |k: &str| RecordError::MissingMetadata { path: path.to_path_buf(), missing: format!("key '{k}'") };
+        let get = |k: &str| m.get(k).cloned().ok_or_else(|| missing(k));
+        let bad = |k: &str, v: &str| RecordError::MissingMetadata { path: path.to_path_buf(), missing: format!("key '{k}' has the unreadable value '{v}'") };
+        let version = get("format_version")?;
+        if version != FORMAT_VERSION.to_string() {
+            return Err(RecordError::Version { path: path.to_path_buf(), found: version });
+        }
+        let parse_u64 = |k: &str| -> Result<u64, RecordError> {
+            let v = get(k)?;
+            v.parse().map_err(|_| bad(k, &v))
+        };
+        let scenario_s = get("scenario")?;
+        let scenario = scenario_s.parse::<Target>().map_err(|_| bad("scenario", &scenario_s))?;
+        let fps_s = get("fps")?;
+        let fps: f64 = fps_s.parse().ok().filter(|f: &f64| *f > 0.0 && f.is_finite()).ok_or_else(|| bad("fps", &fps_s))?;
+        let fmt = get("image_format")?;
+        let image_format = match fmt.as_str() {
+            "png" => ImageFormat::Png,
+            "jpeg" => {
+                let q = m.get("jpeg_quality").and_then(|q| q.parse().ok()).unwrap_or(90);
+                ImageFormat::Jpeg { quality: q }
+            }
+            other => return Err(bad("image_format", other)),
+        };
+        Ok(Self {
+            format_version: FORMAT_VERSION,
+            scenario,
+            episode_id: get("episode_id")?,
+            operator: m.get("operator").cloned().unwrap_or_default(),
+            source: get("source")?,
+            config_json: m.get("config").cloned().unwrap_or_default(),
+            seed: parse_u64("seed")?,
+            fps,
+            software_version: m.get("software_version").cloned().unwrap_or_default(),
+            goal: get("goal")?,
+            camera_width: parse_u64("camera_width")? as u32,
+            camera_height: parse_u64("camera_height")? as u32,
+            image_format,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests;
