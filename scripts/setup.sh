@@ -43,6 +43,12 @@ if ! have_torch; then
   have_torch || { say "torch $TORCH_VERSION did not import from $venv; remove .venv and run again"; exit 1; }
 fi
 
+# Python's MCAP reader, for the test that our recordings open outside cathnav.
+if ! "$venv/bin/python" -c 'import mcap, zstandard' 2>/dev/null; then
+  say "installing mcap and zstandard into .venv (the recordings' Python reader)"
+  "$venv/bin/python" -m pip install -q --disable-pip-version-check "mcap>=1.2" "zstandard>=0.22"
+fi
+
 # 3. the build
 export VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
 case "$profile" in

@@ -81,6 +81,9 @@ pub struct GenerateArgs {
     pub targets: String,
     #[command(flatten)]
     pub image: ImageArgs,
+    /// Fsync every closed chunk (survives a power cut, not only a crash; slow on slow disks).
+    #[arg(long)]
+    pub fsync_chunks: bool,
     /// Print each tick as it is written (for crash tests).
     #[arg(long, hide = true)]
     pub log_ticks: bool,
@@ -233,7 +236,7 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
             }
             let seed = sub_seed(a.seed, &format!("episode/{t}/{e}"));
             let mut ep = ExpertEpisode::new(cfg, phantom.clone(), t, seed, true)?;
-            let mut rec = EpisodeRecorder::create(&path, sim_meta(&cfg, t, id.clone(), seed, a.image.format()))?;
+            let mut rec = EpisodeRecorder::create_with(&path, sim_meta(&cfg, t, id.clone(), seed, a.image.format()), a.fsync_chunks)?;
             let stop = |rec: &EpisodeRecorder, e: RecordError| -> anyhow::Error {
                 if let Some(ev) = rec.stop_event() {
                     tracing::error!("{}", ev.text);

@@ -21,12 +21,14 @@ use crate::rig::{Event, EventKind, Frame, TickRecord, Timestamp};
 pub trait Sink: Write + Seek {}
 impl<T: Write + Seek> Sink for T {}
 
-/// A buffered file whose `flush` also fsyncs its data.
-pub struct DurableFile(BufWriter<File>);
+/// A buffered file whose `flush` hands the bytes to the operating system
+/// (which keeps them through a crash of this process) and, with `fsync`,
+/// also to the disk (which keeps them through a power cut).
+pub struct DurableFile(BufWriter<File>, bool);
 
 impl DurableFile {
-    pub fn new(file: File) -> Self {
-        Self(BufWriter::with_capacity(1 << 20, file))
+    pub fn new(file: File, fsync: bool) -> Self {
+        Self(BufWriter::with_capacity(1 << 20, file), fsync)
     }
     pub fn into_file(self) -> std::io::Result<File> {
         self.0.into_inner().map_err(|e| e.into_error())
@@ -42,7 +44,7 @@ impl Write for DurableFile {
     }
     fn flush(&mut self) -> std::io::Result<()> {
         self.0.flush()?;
-        self.0.get_ref().sync_data()
+        if self.1 { self.0.get_ref().sync_data() } else { Ok(()) }
     }
 }
 
@@ -322,15 +324,23 @@ pub fn partial_path(path: &Path) -> PathBuf {
 }
 
 impl EpisodeRecorder {
-    /// Starts recording to `path` (which must not exist yet).
+    /// Starts recording to `path` (which must not exist yet); every closed
+    /// chunk is fsynced.
     pub fn create(path: &Path, meta: EpisodeMeta) -> Result<Self, RecordError> {
+        Self::create_with(path, meta, true)
+    }
+
+    /// `fsync_chunks: false` fsyncs only on close: a crash of the process
+    /// still loses at most the open chunk, a power cut may lose more. For
+    /// episodes that can be made again (the simulator's), on slow disks.
+    pub fn create_with(path: &Path, meta: EpisodeMeta, fsync_chunks: bool) -> Result<Self, RecordError> {
         let create = |source| RecordError::Create { path: path.to_path_buf(), source };
         if path.exists() {
             return Err(create(std::io::Error::new(std::io::ErrorKind::AlreadyExists, "a recording of that name exists; choose another name")));
         }
         let partial = partial_path(path);
         let file = File::create(&partial).map_err(create)?;
-        let inner = EpisodeWriter::new(DurableFile::new(file), path, meta)?;
+        let inner = EpisodeWriter::new(DurableFile::new(file, fsync_chunks), path, meta)?;
         Ok(Self { inner, partial, path: path.to_path_buf() })
     }
 
