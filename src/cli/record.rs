@@ -103,6 +103,9 @@ pub struct RecordBenchArgs {
     pub fps: f64,
     #[command(flatten)]
     pub image: ImageArgs,
+    /// Write frames that arrive compressed (a camera's own MJPEG), as they are.
+    #[arg(long)]
+    pub passthrough: bool,
     /// Folder for the scratch recording (default: the system's temp folder).
     #[arg(long)]
     pub dir: Option<PathBuf>,
@@ -295,42 +298,86 @@ pub fn bench(a: RecordBenchArgs) -> anyhow::Result<()> {
     cfg.fps = a.fps;
     let target = Target::new(1).map_err(anyhow::Error::msg)?;
     let mut rec = EpisodeRecorder::create(&path, sim_meta(&cfg, target, "bench".into(), 0, a.image.format()))?;
-    // A picture with texture and noise, so JPEG has real work to do.
+    // Real pictures of the simulated rig at this size, at a few moments of
+    // an episode, so JPEG has the work it has when recording.
     let mut frames = Vec::new();
-    for k in 0..4u32 {
-        let mut f = Frame::new(a.width, a.height);
-        let mut s = 0x9e37_79b9u32.wrapping_add(k);
-        for (i, px) in f.rgb.chunks_exact_mut(3).enumerate() {
-            let (x, y) = (i as u32 % a.width, i as u32 / a.width);
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            let n = (s & 15) as u8;
-            px[0] = ((x * 255 / a.width.max(1)) as u8).wrapping_add(n);
-            px[1] = ((y * 255 / a.height.max(1)) as u8).wrapping_add(n);
-            px[2] = (((x + y + k * 9) / 7 % 2) as u8 * 120).wrapping_add(n);
+    let phantom = Arc::new(Phantom::default());
+    let mut ep = ExpertEpisode::new(cfg, phantom, target, 1, false)?;
+    let mut n = 0u64;
+    while frames.len() < 4 {
+        if n % 60 == 0 {
+            let mut f = Frame::default();
+            ep.rig.render(&mut f);
+            frames.push(f);
         }
-        frames.push(f);
+        if ep.next_tick().is_none() {
+            break;
+        }
+        n += 1;
+    }
+    if frames.is_empty() {
+        anyhow::bail!("the simulator gave no frame to record");
+    }
+    let t_enc = Instant::now();
+    let c_enc = cpu_seconds();
+    let mut buf = Vec::new();
+    let reps = 5;
+    for _ in 0..reps {
+        for f in &frames {
+            record::writer::encode_frame(f, a.image.format(), &mut buf).map_err(anyhow::Error::msg)?;
+        }
+    }
+    let n_enc = (reps * frames.len()) as f64;
+    let enc_ms = t_enc.elapsed().as_secs_f64() * 1e3 / n_enc;
+    let enc_cpu_ms = cpu_seconds().zip(c_enc).map(|(b, a)| (b - a) * 1e3 / n_enc).unwrap_or(f64::NAN);
+    let mut encoded = Vec::new();
+    for f in &frames {
+        let mut b = Vec::new();
+        record::writer::encode_frame(f, a.image.format(), &mut b).map_err(anyhow::Error::msg)?;
+        encoded.push(b);
     }
     let dt = 1e9 / a.fps;
+    let cpu0 = cpu_seconds();
     let t0 = Instant::now();
     let mut worst = 0f64;
     for i in 0..a.frames {
         let ts = Timestamp { monotonic_ns: (i as f64 * dt) as u64, wall_ns: (i as f64 * dt) as u64 };
-        let mut f = frames[i as usize % frames.len()].clone();
-        f.time = ts;
         let s = Instant::now();
-        rec.write_frame(&f)?;
+        if a.passthrough {
+            let data = &encoded[i as usize % encoded.len()];
+            rec.writer().write_encoded(ts, a.image.format().name(), data)?;
+        } else {
+            let mut f = frames[i as usize % frames.len()].clone();
+            f.time = ts;
+            rec.write_frame(&f)?;
+        }
         rec.write_tick(&TickRecord { tick: i, time: ts, ..Default::default() })?;
         worst = worst.max(s.elapsed().as_secs_f64());
     }
     rec.close()?;
     let secs = t0.elapsed().as_secs_f64();
+    let cpu = cpu_seconds().zip(cpu0).map(|(b, a)| b - a);
     let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
     let _ = std::fs::remove_file(&path);
     let rate = a.frames as f64 / secs;
-    println!("{}x{} {}: {} frames in {secs:.2} s = {rate:.1} frames/s on one thread (needs {}); worst frame {:.1} ms (budget {:.1} ms); {:.1} KB/frame",
-        a.width, a.height, a.image.format().name(), a.frames, a.fps, worst * 1e3, 1e3 / a.fps, bytes as f64 / a.frames as f64 / 1e3);
+    println!("{}x{} {}{}: {} frames in {secs:.2} s = {rate:.1} frames/s on one thread (needs {}); worst frame {:.1} ms (budget {:.1} ms); {:.1} KB/frame",
+        a.width, a.height, a.image.format().name(), if a.passthrough { " (passed through)" } else { "" }, a.frames, a.fps, worst * 1e3, 1e3 / a.fps, bytes as f64 / a.frames as f64 / 1e3);
+    println!("image compression alone: {enc_ms:.1} ms/frame wall, {enc_cpu_ms:.1} ms CPU");
+    if let Some(cpu) = cpu {
+        // CPU time does not count the time other programs had the core.
+        let per = cpu / a.frames as f64;
+        println!("CPU time {:.2} ms/frame: one core would record {:.0} frames/s (needs {})", per * 1e3, 1.0 / per.max(1e-9), a.fps);
+    }
     println!("keeps up: {}", if rate >= a.fps { "yes" } else { "no" });
     Ok(())
+}
+
+/// This process's user + system CPU seconds (Linux), None elsewhere.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised name: utime and stime are the 12th and 13th.
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
 }

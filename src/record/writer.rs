@@ -78,17 +78,19 @@ pub(crate) struct CompressedImageJson<'a> {
     pub format: Cow<'a, str>,
 }
 
-/// Compresses a frame as the recording stores it.
-pub fn encode_frame(frame: &Frame, format: ImageFormat, out: &mut Vec<u8>) -> Result<(), image::ImageError> {
+/// Compresses a frame as the recording stores it. JPEG uses `jpeg-encoder`
+/// (SIMD): the `image` crate's encoder is several times slower at 1080p.
+pub fn encode_frame(frame: &Frame, format: ImageFormat, out: &mut Vec<u8>) -> Result<(), String> {
     out.clear();
     match format {
         ImageFormat::Jpeg { quality } => {
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut *out, quality.clamp(1, 100)).encode(
-                &frame.rgb,
-                frame.width,
-                frame.height,
-                image::ExtendedColorType::Rgb8,
-            )
+            let (Ok(w), Ok(h)) = (u16::try_from(frame.width), u16::try_from(frame.height)) else {
+                return Err(format!("a {}x{} frame is too large for JPEG; use --image-format png", frame.width, frame.height));
+            };
+            let mut enc = jpeg_encoder::Encoder::new(&mut *out, quality.clamp(1, 100));
+            // 4:2:0 chroma at every quality, as cameras send it: half the work.
+            enc.set_sampling_factor(jpeg_encoder::SamplingFactor::F_2_2);
+            enc.encode(&frame.rgb, w, h, jpeg_encoder::ColorType::Rgb).map_err(|e| e.to_string())
         }
         ImageFormat::Png => {
             use image::ImageEncoder;
@@ -98,6 +100,7 @@ pub fn encode_frame(frame: &Frame, format: ImageFormat, out: &mut Vec<u8>) -> Re
                 image::codecs::png::FilterType::Adaptive,
             )
             .write_image(&frame.rgb, frame.width, frame.height, image::ExtendedColorType::Rgb8)
+            .map_err(|e| e.to_string())
         }
     }
 }
@@ -134,7 +137,9 @@ impl<W: Sink> EpisodeWriter<W> {
             .compression(Some(mcap::Compression::Zstd))
             // The one-second rule closes chunks; this is only a ceiling.
             .chunk_size(Some(256 * 1024 * 1024))
-            .calculate_chunk_crcs(true);
+            .calculate_chunk_crcs(true)
+            // One thread: the recorder must keep up on one core, beside the rest.
+            .compression_threads(0);
         let mut w = opts.create(sink).map_err(err)?;
         let metadata = mcap::records::Metadata { name: METADATA_NAME.into(), metadata: meta.to_map() };
         w.write_metadata(&metadata).map_err(err)?;
@@ -233,7 +238,7 @@ impl<W: Sink> EpisodeWriter<W> {
         let r = encode_frame(frame, self.meta.image_format, &mut image);
         let r = match r {
             Ok(()) => self.write_encoded(frame.time, self.meta.image_format.name(), &image),
-            Err(e) => Err(RecordError::Decode { path: self.path.clone(), what: "camera frame".into(), message: e.to_string() }),
+            Err(message) => Err(RecordError::Decode { path: self.path.clone(), what: "camera frame".into(), message }),
         };
         self.image = image;
         r
