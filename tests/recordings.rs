@@ -76,7 +76,7 @@ fn splits_table_of_a_full_dataset() {
     run_ok(&["sim", "generate", "--episodes", "5", "--out", data.to_str().unwrap(), "--sim-config", cfg.to_str().unwrap()]);
     let text = run_ok(&["inspect", "--splits", data.to_str().unwrap()]);
     assert!(text.contains("(45 episodes)"), "{text}");
-    for want in ["Type", "Frames", "Eps", "Points", "Var", "Mean", "Std", "Min", "Max", "P1-P4, P7", "P6, P8-P9", "P1-P9", "rotation"] {
+    for want in ["Type", "Frames", "Eps", "Points", "Var", "Mean", "Std", "Min", "Max", "P1-P4, P7", "P6, P8, P9", "P1-P9", "rotation"] {
         assert!(text.contains(want), "{want} missing:\n{text}");
     }
     let scen_train = text.lines().find(|l| l.starts_with("Scenario") && l.contains("P1-P4, P7")).unwrap();

@@ -260,7 +260,7 @@ pub struct SplitStats {
     pub axes: [AxisStats; 3],
 }
 
-/// `P1-P4, P7`: consecutive targets as ranges.
+/// `P1-P4, P7`: three or more consecutive targets as a range.
 pub fn points_label(points: &[Target]) -> String {
     let mut out: Vec<String> = Vec::new();
     let mut i = 0;
@@ -269,7 +269,12 @@ pub fn points_label(points: &[Target]) -> String {
         while j + 1 < points.len() && points[j + 1].number() == points[j].number() + 1 {
             j += 1;
         }
-        out.push(if j > i { format!("{}-{}", points[i], points[j]) } else { points[i].to_string() });
+        // Ranges from three on, as the paper writes them (P1-P4, P7; P6, P8, P9).
+        if j >= i + 2 {
+            out.push(format!("{}-{}", points[i], points[j]));
+        } else {
+            out.extend(points[i..=j].iter().map(|p| p.to_string()));
+        }
         i = j + 1;
     }
     if out.is_empty() { "-".into() } else { out.join(", ") }

@@ -386,7 +386,7 @@ fn splits_follow_table_one() {
     // Deterministic: the same again.
     assert_eq!(names(Dataset::open(dir.path()).unwrap().split(SplitKind::Episode, SplitName::Train)), etrain);
     let table = dataset::splits_table(&ds).unwrap();
-    for want in ["Frames", "Eps", "Points", "P1-P4, P7", "P6, P8-P9", "P1-P9", "translation", "knob"] {
+    for want in ["Frames", "Eps", "Points", "P1-P4, P7", "P6, P8, P9", "P1-P9", "translation", "knob"] {
         assert!(table.contains(want), "{want} missing:\n{table}");
     }
     let st = ds.stats(SplitKind::Scenario, SplitName::Val).unwrap();
