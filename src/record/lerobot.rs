@@ -195,7 +195,10 @@ pub fn export(recordings: &[PathBuf], out: &Path, mut progress: impl FnMut(usize
         let mut last: Option<EncodedFrame> = None;
         while let Some(item) = r.next_item() {
             match item? {
-                Item::Frame(f) => last = Some(f),
+                Item::Frame(f) => {
+                    f.check_size(&e.path, &e.meta)?;
+                    last = Some(f);
+                }
                 Item::Tick(t) => {
                     if let Some(f) = &last {
                         rows.push((t, f.clone()));

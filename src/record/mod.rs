@@ -36,6 +36,8 @@ pub const CHUNK_NS: u64 = 1_000_000_000;
 pub enum RecordError {
     #[error("cannot create recording {path}: {source} (check the folder exists and is writable)")]
     Create { path: PathBuf, source: std::io::Error },
+    #[error("{path} exists already; choose another name or move it away")]
+    Exists { path: PathBuf },
     #[error("recording {path} stopped: write failed: {message} (free disk space or choose another folder with --out)")]
     Write { path: PathBuf, message: String },
     #[error("recording {path} was already stopped by an earlier error: {message}")]

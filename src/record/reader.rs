@@ -26,6 +26,20 @@ pub struct EncodedFrame {
 }
 
 impl EncodedFrame {
+    /// Checks the frame's size from its header alone (cheap: no decoding).
+    pub fn check_size(&self, path: &Path, meta: &EpisodeMeta) -> Result<(), RecordError> {
+        let bad = |message: String| RecordError::Decode { path: path.to_path_buf(), what: "camera frame".into(), message };
+        let (w, h) = image::ImageReader::new(std::io::Cursor::new(&self.data))
+            .with_guessed_format()
+            .map_err(|e| bad(e.to_string()))?
+            .into_dimensions()
+            .map_err(|e| bad(e.to_string()))?;
+        if (w, h) != (meta.camera_width, meta.camera_height) {
+            return Err(RecordError::FrameSize { path: path.to_path_buf(), got_w: w, got_h: h, want_w: meta.camera_width, want_h: meta.camera_height });
+        }
+        Ok(())
+    }
+
     /// Decompresses the frame, checking it has the episode's camera size.
     pub fn decode(&self, path: &Path, meta: &EpisodeMeta) -> Result<Frame, RecordError> {
         let img = image::load_from_memory(&self.data)

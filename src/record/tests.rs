@@ -171,7 +171,7 @@ fn closing_renames_the_partial_file() {
     assert!(path.exists());
     assert!(!writer::partial_path(&path).exists());
     // A second recording of the same name is refused, the first kept.
-    assert!(matches!(EpisodeRecorder::create(&path, meta(2, "a", 4, 4, ImageFormat::Png)), Err(RecordError::Create { .. })));
+    assert!(matches!(EpisodeRecorder::create(&path, meta(2, "a", 4, 4, ImageFormat::Png)), Err(RecordError::Exists { .. })));
 }
 
 #[test]
@@ -502,6 +502,21 @@ fn lerobot_export_reads_back() {
     assert_eq!(erows.len(), 4);
     assert_eq!(get(&erows[1], "dataset_from_index"), Field::Long(9));
     assert_eq!(get(&erows[1], "length"), Field::Long(10));
+    // Frames of the wrong size (metadata says 8x8, frames are 8x6) are refused.
+    let odd = dir.path().join("odd");
+    std::fs::create_dir_all(&odd).unwrap();
+    let p = odd.join("P1-ep000.mcap");
+    let mut w = EpisodeRecorder::create(&p, meta(1, "odd", 8, 8, ImageFormat::Png)).unwrap();
+    let mut data = Vec::new();
+    encode_frame(&Frame::new(8, 6), ImageFormat::Png, &mut data).unwrap();
+    for i in 0..3 {
+        w.writer().write_encoded(tick(i, 1, [0.0; 3]).time, "png", &data).unwrap();
+        w.write_tick(&tick(i, 1, [0.0; 3])).unwrap();
+    }
+    w.close().unwrap();
+    let e = lerobot::export(&[odd], &dir.path().join("odd-out"), |_, _| {}).err().unwrap();
+    assert!(matches!(e, RecordError::FrameSize { got_h: 6, .. }), "{e}");
+    assert!(e.is_bad_input());
     // A second export into the same folder is refused.
     assert!(lerobot::export(&[rec], &out, |_, _| {}).is_err());
 }

@@ -341,7 +341,7 @@ impl EpisodeRecorder {
     pub fn create_with(path: &Path, meta: EpisodeMeta, fsync_chunks: bool) -> Result<Self, RecordError> {
         let create = |source| RecordError::Create { path: path.to_path_buf(), source };
         if path.exists() {
-            return Err(create(std::io::Error::new(std::io::ErrorKind::AlreadyExists, "a recording of that name exists; choose another name")));
+            return Err(RecordError::Exists { path: path.to_path_buf() });
         }
         let partial = partial_path(path);
         let file = File::create(&partial).map_err(create)?;
