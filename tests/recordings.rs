@@ -110,6 +110,7 @@ fn killed_recordings_lose_at_most_a_second() {
     let fps = 30u64;
     let mut rng: u64 = 0x2545_f491_4f6c_dd1d;
     let mut recovered_opens = 0;
+    let (mut closed_checked, mut max_lost) = (0u64, 0u64);
     for k in 0..kills {
         rng ^= rng << 13;
         rng ^= rng >> 7;
@@ -164,6 +165,7 @@ fn killed_recordings_lose_at_most_a_second() {
                 let s = EpisodeReader::open(&p).unwrap().summarize().unwrap();
                 assert!(!s.recovered, "closed episode {name} is not whole (kill {k})");
                 assert!(s.ticks > 0);
+                closed_checked += 1;
             } else if name.ends_with(".mcap.partial") {
                 let id = name.trim_end_matches(".mcap.partial");
                 let written = match &last_tick {
@@ -177,6 +179,7 @@ fn killed_recordings_lose_at_most_a_second() {
                         recovered_opens += 1;
                         let have = if s.ticks == 0 { 0 } else { s.ticks - 1 };
                         assert!(written <= have + fps + 1, "kill {k}: {name} lost ticks {have}..{written}, more than a second");
+                        max_lost = max_lost.max(written.saturating_sub(have));
                     }
                     Err(e) => {
                         // Only the very start may be unreadable, less than a second in.
@@ -186,6 +189,7 @@ fn killed_recordings_lose_at_most_a_second() {
             }
         }
     }
+    eprintln!("{kills} kills: {closed_checked} closed episodes read whole, {recovered_opens} open ones recovered, at most {max_lost} ticks ({:.2} s) lost", max_lost as f64 / fps as f64);
     assert!(recovered_opens > 0, "no kill landed inside an episode");
 }
 
