@@ -12,7 +12,7 @@ use base64::Engine;
 use mcap::records::Record;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
-use super::writer::{CompressedImageJson, EpisodeWriter};
+use super::writer::CompressedImageJson;
 use super::{EpisodeMeta, METADATA_NAME, RecordError, TOPIC_CAMERA, TOPIC_EVENTS, TOPIC_TICKS};
 use crate::rig::{Event, Frame, TickRecord, Timestamp};
 
@@ -349,16 +349,4 @@ pub fn repair(path: &Path, out: &Path) -> Result<RecordingSummary, RecordError> 
     }
     let closed = rec.close()?;
     EpisodeReader::open(&closed)?.summarize()
-}
-
-/// Used by tests: read items from an in-memory writer's bytes.
-pub fn write_items<W: super::writer::Sink>(w: &mut EpisodeWriter<W>, items: &[Item]) -> Result<(), RecordError> {
-    for i in items {
-        match i {
-            Item::Frame(f) => w.write_encoded(f.time, &f.format, &f.data)?,
-            Item::Tick(t) => w.write_tick(t)?,
-            Item::Event(e) => w.write_event(e)?,
-        }
-    }
-    Ok(())
 }

@@ -7,7 +7,6 @@ use std::borrow::Cow;
 use std::fs::File;
 use std::io::{BufWriter, Seek, Write};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use base64::Engine;
 use serde::{Deserialize, Serialize};
@@ -392,6 +391,3 @@ pub fn sync_dir(path: &Path) -> std::io::Result<()> {
     };
     File::open(dir)?.sync_all()
 }
-
-/// Shared so that frames written by several threads need not be copied.
-pub type SharedFrame = Arc<Frame>;
