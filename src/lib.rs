@@ -8,5 +8,6 @@ pub mod control;
 pub mod devices;
 pub mod logging;
 pub mod policy;
+pub mod record;
 pub mod rig;
 pub mod sim;

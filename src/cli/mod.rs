@@ -2,6 +2,7 @@
 
 mod bench;
 mod rig;
+pub mod record;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -32,6 +33,13 @@ pub enum Command {
     /// The real rig's link: the firmware emulator, status, jog.
     #[command(subcommand)]
     Rig(rig::RigCommand),
+    /// A recording's summary (or a dataset's splits with --splits); --repair mends a crashed one.
+    Inspect(record::InspectArgs),
+    /// Converts recordings for other tools.
+    #[command(subcommand)]
+    Export(record::ExportCommand),
+    /// The recorder's speed at a camera size: does it keep up?
+    RecordBench(record::RecordBenchArgs),
 }
 
 #[derive(clap::Args, Debug, Default)]
@@ -95,6 +103,13 @@ pub enum SimCommand {
         #[command(flatten)]
         sim: SimArgs,
     },
+    /// Records the expert to every target: a dataset of MCAP episodes.
+    Generate {
+        #[command(flatten)]
+        args: record::GenerateArgs,
+        #[command(flatten)]
+        sim: SimArgs,
+    },
     /// Render and expert-step speed on one core.
     Bench {
         /// Frames per measurement.
@@ -120,7 +135,7 @@ pub fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("cathnav: {e:#}");
-            ExitCode::FAILURE
+            if record::is_bad_input(&e) { ExitCode::from(2) } else { ExitCode::FAILURE }
         }
     }
 }
@@ -140,6 +155,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Sim(c) => run_sim(c),
         Command::Rig(c) => rig::run(c),
+        Command::Inspect(a) => record::inspect(a),
+        Command::Export(c) => record::export(c),
+        Command::RecordBench(a) => record::bench(a),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();
             println!("cathnav {}", env!("CARGO_PKG_VERSION"));
@@ -192,6 +210,7 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        SimCommand::Generate { args, sim } => record::generate(args, sim.load()?),
         SimCommand::Bench { frames, seed, json, sim } => bench::run(sim.load()?, phantom, frames, seed, json),
     }
 }

@@ -10,38 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::clock::Clock;
 use super::faults::{Fault, FaultAction};
 use super::gate::{Gate, GateConfig};
-use crate::rig::{AxisPositions, JoystickState, Target};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Mode {
-    Manual,
-    Autonomous,
-    Replay,
-    Stopped,
-}
-
-impl Mode {
-    pub fn banner(self) -> &'static str {
-        match self {
-            Mode::Manual => "MANUAL",
-            Mode::Autonomous => "AUTONOMOUS",
-            Mode::Replay => "REPLAY",
-            Mode::Stopped => "STOPPED",
-        }
-    }
-}
-
-/// Who chose the command of a tick.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Source {
-    Operator,
-    Policy,
-    Replay,
-    /// Nobody: stopped, or zeroed by a fault.
-    Safety,
-}
+use crate::rig::{AxisPositions, CommandSource, JoystickState, Mode, Target};
 
 /// The pad as read this tick (after its dead zone).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -160,7 +129,7 @@ pub struct TickOutcome {
     pub index: u64,
     pub at: Duration,
     pub mode: Mode,
-    pub source: Source,
+    pub source: CommandSource,
     /// What the source wanted, before the gate.
     pub wanted: JoystickState,
     /// What goes to the rig.
@@ -339,21 +308,21 @@ impl ControlLoop {
         }
 
         // What the mode's source wants.
-        let operator = (input.pad.stick.clamped_sum(input.keyboard), Source::Operator);
+        let operator = (input.pad.stick.clamped_sum(input.keyboard), CommandSource::Operator);
         let (wanted, source) = match self.mode {
             Mode::Manual => operator,
-            Mode::Stopped => (JoystickState::ZERO, Source::Safety),
+            Mode::Stopped => (JoystickState::ZERO, CommandSource::None),
             Mode::Replay => match input.replay {
-                Some(s) => (s, Source::Replay),
+                Some(s) => (s, CommandSource::Replay),
                 None => {
                     self.set_mode(Mode::Manual, None); // the recording ended
-                    (JoystickState::ZERO, Source::Safety)
+                    (JoystickState::ZERO, CommandSource::None)
                 }
             },
             Mode::Autonomous => match input.proposal {
                 None => {
                     faults.push(Fault::StaleProposal);
-                    (JoystickState::ZERO, Source::Policy)
+                    (JoystickState::ZERO, CommandSource::Policy)
                 }
                 Some(p) => {
                     if index.saturating_sub(p.for_tick) > self.cfg.proposal_budget_ticks {
@@ -367,7 +336,7 @@ impl ControlLoop {
                     if p.latency > self.cfg.tick() {
                         faults.push(Fault::PolicyTooSlow);
                     }
-                    (p.state, Source::Policy)
+                    (p.state, CommandSource::Policy)
                 }
             },
         };
@@ -393,7 +362,7 @@ impl ControlLoop {
         }
         let (command, source) = if zero || self.mode == Mode::Stopped {
             self.gate.reset();
-            (JoystickState::ZERO, Source::Safety)
+            (JoystickState::ZERO, CommandSource::None)
         } else {
             let positions = input.telemetry.map(|t| t.positions);
             let (c, report) = self.gate.pass(wanted, positions.as_ref());

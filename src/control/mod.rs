@@ -9,9 +9,9 @@ pub mod gate;
 
 pub use clock::{Clock, MockClock, SystemClock};
 pub use core::{
-    ControlLoop, LoopConfig, LoopEvent, Mode, PadSample, Proposal, Refusal, Request, Source, Telemetry, TickInputs,
-    TickOutcome,
+    ControlLoop, LoopConfig, LoopEvent, PadSample, Proposal, Refusal, Request, Telemetry, TickInputs, TickOutcome,
 };
+pub use crate::rig::{CommandSource, Mode};
 pub use faults::{Fault, FaultAction};
 pub use gate::{Gate, GateConfig};
 

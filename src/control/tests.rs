@@ -58,7 +58,7 @@ impl Bench {
         self.lp.request(Request::EngageAutonomy { goal: Target::new(4).unwrap(), confirmed: true }).unwrap();
         let o = self.step(|_| {});
         assert_eq!(o.mode, Mode::Autonomous);
-        assert_eq!(o.source, Source::Policy);
+        assert_eq!(o.source, CommandSource::Policy);
         assert_eq!(o.command, JoystickState::new(0.2, 0.1, -0.2));
     }
 }
@@ -232,7 +232,7 @@ fn replay_plays_the_recording_and_ends_in_manual() {
     let mut b = Bench::new();
     b.lp.request(Request::StartReplay).unwrap();
     let o = b.step(|_| {});
-    assert_eq!((o.mode, o.source, o.command), (Mode::Replay, Source::Replay, JoystickState::new(0.2, 0.0, 0.1)));
+    assert_eq!((o.mode, o.source, o.command), (Mode::Replay, CommandSource::Replay, JoystickState::new(0.2, 0.0, 0.1)));
     let o = b.step(|i| i.replay = None);
     assert_eq!((o.mode, o.command), (Mode::Manual, JoystickState::ZERO));
     assert!(!o.intervention, "the end of a recording is not an intervention");

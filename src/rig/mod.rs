@@ -7,7 +7,9 @@ mod frame;
 pub mod link;
 pub mod lock;
 pub mod protocol;
+pub mod tick;
 pub use frame::Frame;
+pub use tick::{CommandSource, Event, EventKind, Mode, TickRecord};
 
 use std::fmt;
 use std::str::FromStr;
