@@ -1,6 +1,15 @@
-//! The DINO-CVA policy (encoder, head, checkpoints, real-time engine) lives
-//! here. For now: the libtorch the binary is linked with, so set-up can be
-//! checked end to end (`cathnav doctor`).
+//! The DINO-CVA policy: the frozen DINOv2 encoder, the trainable head,
+//! checkpoints, the cached-keys decomposition and the real-time engine. Also
+//! the libtorch the binary is linked with (`cathnav doctor`).
+
+pub mod encoder;
+pub mod error;
+pub mod head;
+pub mod names;
+
+pub use encoder::{Encoder, EncoderConfig, EncoderSource};
+pub use error::PolicyError;
+pub use head::{Head, HeadConfig};
 
 use serde::Serialize;
 

@@ -1,0 +1,33 @@
+//! The policy's errors: each names the file or tensor at fault and the fix.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error("{file}: cannot read the weights ({reason}); is it a complete safetensors file? Copy it again if it was truncated")]
+    Read { file: PathBuf, reason: String },
+    #[error("{file}: tensor `{name}` is missing; the file does not hold these weights (fix: point at the right file or preset)")]
+    Missing { file: PathBuf, name: String },
+    #[error("{file}: tensor `{name}` has shape {found:?}, expected {expected:?} (fix: the configuration in policy.toml must match the weights)")]
+    Shape { file: PathBuf, name: String, found: Vec<i64>, expected: Vec<i64> },
+    #[error("{file}: tensor `{name}` is {found}, expected float32 (fix: save the weights as float32)")]
+    Dtype { file: PathBuf, name: String, found: String },
+    #[error("{file}: unexpected tensor `{name}`; the file holds a different model (fix: check the preset and the file)")]
+    Unexpected { file: PathBuf, name: String },
+    #[error("{file}: the names are neither official DINOv2 nor Hugging Face Dinov2Model (first: `{first}`)")]
+    UnknownNames { file: PathBuf, first: String },
+    #[error("unknown preset `{0}` (fix: use `paper` or `small`)")]
+    UnknownPreset(String),
+    #[error("{file}: {reason}")]
+    Config { file: PathBuf, reason: String },
+    #[error("image {file}: {reason}")]
+    Image { file: PathBuf, reason: String },
+    #[error("{0}")]
+    Input(String),
+    #[error("the policy worker has stopped")]
+    WorkerGone,
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+pub type Result<T> = std::result::Result<T, PolicyError>;

@@ -1,0 +1,468 @@
+//! The DINO-CVA head (DESIGN.md section 5). Its variables live in a tch
+//! `VarStore` under the names of the equivalent PyTorch module's
+//! `state_dict()` (see scripts/reference/dino_cva_reference.py), so weights
+//! move between the two unchanged.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use tch::{nn, Device, Kind, Tensor};
+
+use super::error::{PolicyError, Result};
+
+/// PyTorch's LayerNorm default, used by every LayerNorm of the head.
+pub const HEAD_LN_EPS: f64 = 1e-5;
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct HeadConfig {
+    /// Token width (the encoder's; 384 for ViT-S).
+    pub dim: i64,
+    /// Window length N (frames and states).
+    pub seq_len: i64,
+    /// Tokens per frame P (257 for ViT-S/14 at 224).
+    pub tokens: i64,
+    /// Cross-attention heads.
+    pub heads: i64,
+    /// Temporal encoder layers and heads, and its feed-forward width.
+    pub layers: i64,
+    pub temporal_heads: i64,
+    pub ffn: i64,
+    /// Hidden widths of the action MLP (3 outputs follow).
+    pub mlp: Vec<i64>,
+}
+
+impl HeadConfig {
+    /// The paper's configuration: 6,814,339 trainable parameters.
+    pub fn paper() -> Self {
+        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128] }
+    }
+    /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
+    pub fn small() -> Self {
+        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16] }
+    }
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "paper" => Ok(Self::paper()),
+            "small" => Ok(Self::small()),
+            other => Err(PolicyError::UnknownPreset(other.to_string())),
+        }
+    }
+
+    pub fn check(&self) -> Result<()> {
+        let ok = self.dim > 0 && self.seq_len > 0 && self.tokens > 0 && self.heads > 0 && self.dim % self.heads == 0 && self.temporal_heads > 0 && self.dim % self.temporal_heads == 0 && self.layers >= 0 && self.ffn > 0 && self.mlp.iter().all(|&m| m > 0);
+        if ok { Ok(()) } else { Err(PolicyError::Input(format!("head configuration {self:?} is not valid (dim must divide by both head counts)"))) }
+    }
+
+    /// Every tensor with its shape, in `state_dict()` order.
+    pub fn expected(&self) -> Vec<(String, Vec<i64>)> {
+        let d = self.dim;
+        let mut v: Vec<(String, Vec<i64>)> = Vec::new();
+        let mut add = |n: &str, s: Vec<i64>| v.push((n.to_string(), s));
+        add("pos_f", vec![self.seq_len, d]);
+        add("pos_s", vec![self.seq_len, d]);
+        add("state_proj.weight", vec![d, 3]);
+        add("state_proj.bias", vec![d]);
+        for ln in ["ln_f", "ln_s"] {
+            add(&format!("{ln}.weight"), vec![d]);
+            add(&format!("{ln}.bias"), vec![d]);
+        }
+        let mha = |p: &str, add: &mut dyn FnMut(&str, Vec<i64>)| {
+            add(&format!("{p}.in_proj_weight"), vec![3 * d, d]);
+            add(&format!("{p}.in_proj_bias"), vec![3 * d]);
+            add(&format!("{p}.out_proj.weight"), vec![d, d]);
+            add(&format!("{p}.out_proj.bias"), vec![d]);
+        };
+        mha("xattn", &mut add);
+        add("ln_x.weight", vec![d]);
+        add("ln_x.bias", vec![d]);
+        for i in 0..self.layers {
+            let p = format!("temporal.layers.{i}");
+            mha(&format!("{p}.self_attn"), &mut add);
+            add(&format!("{p}.linear1.weight"), vec![self.ffn, d]);
+            add(&format!("{p}.linear1.bias"), vec![self.ffn]);
+            add(&format!("{p}.linear2.weight"), vec![d, self.ffn]);
+            add(&format!("{p}.linear2.bias"), vec![d]);
+            for n in ["norm1", "norm2"] {
+                add(&format!("{p}.{n}.weight"), vec![d]);
+                add(&format!("{p}.{n}.bias"), vec![d]);
+            }
+        }
+        add("ln_h.weight", vec![d]);
+        add("ln_h.bias", vec![d]);
+        add("gate.weight", vec![d, 2 * d]);
+        add("gate.bias", vec![d]);
+        let mut widths = vec![d];
+        widths.extend(&self.mlp);
+        widths.push(3);
+        for (k, w) in widths.windows(2).enumerate() {
+            add(&format!("head.{}.weight", 2 * k), vec![w[1], w[0]]);
+            add(&format!("head.{}.bias", 2 * k), vec![w[1]]);
+        }
+        v
+    }
+
+    pub fn parameter_count(&self) -> i64 {
+        self.expected().iter().map(|(_, s)| s.iter().product::<i64>()).sum()
+    }
+}
+
+/// One `nn.MultiheadAttention`'s tensors.
+pub struct Mha {
+    pub in_w: Tensor,
+    pub in_b: Tensor,
+    pub out_w: Tensor,
+    pub out_b: Tensor,
+    pub heads: i64,
+}
+
+impl Mha {
+    /// q [B,Lq,d], k and v [B,Lk,d]; `allowed` [Lq,Lk] true where a query may look.
+    pub fn forward(&self, q: &Tensor, k: &Tensor, v: &Tensor, allowed: Option<&Tensor>, dropout: f64) -> Tensor {
+        let d = self.in_w.size()[1];
+        let w = self.in_w.chunk(3, 0);
+        let b = self.in_b.chunk(3, 0);
+        let q = q.linear(&w[0], Some(&b[0]));
+        let k = k.linear(&w[1], Some(&b[1]));
+        let v = v.linear(&w[2], Some(&b[2]));
+        self.attend(&q, &k, &v, allowed, dropout, d)
+    }
+
+    /// Attention on already projected q, k, v, then the output projection.
+    pub fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, allowed: Option<&Tensor>, dropout: f64, d: i64) -> Tensor {
+        let split = |t: &Tensor| {
+            let s = t.size();
+            t.reshape([s[0], s[1], self.heads, d / self.heads]).transpose(1, 2)
+        };
+        let (bq, lq) = (q.size()[0], q.size()[1]);
+        let a = Tensor::scaled_dot_product_attention(&split(q), &split(k), &split(v), allowed, dropout, false, None, false);
+        a.transpose(1, 2).reshape([bq, lq, d]).linear(&self.out_w, Some(&self.out_b))
+    }
+}
+
+pub struct TemporalLayer {
+    pub attn: Mha,
+    pub linear1: (Tensor, Tensor),
+    pub linear2: (Tensor, Tensor),
+    pub norm1: (Tensor, Tensor),
+    pub norm2: (Tensor, Tensor),
+}
+
+/// The head's tensors, shared with its VarStore (so training updates show).
+pub struct HeadParams {
+    pub pos_f: Tensor,
+    pub pos_s: Tensor,
+    pub state_proj: (Tensor, Tensor),
+    pub ln_f: (Tensor, Tensor),
+    pub ln_s: (Tensor, Tensor),
+    pub xattn: Mha,
+    pub ln_x: (Tensor, Tensor),
+    pub temporal: Vec<TemporalLayer>,
+    pub ln_h: (Tensor, Tensor),
+    pub gate: (Tensor, Tensor),
+    pub mlp: Vec<(Tensor, Tensor)>,
+}
+
+pub fn ln(x: &Tensor, p: &(Tensor, Tensor)) -> Tensor {
+    let d = p.0.size()[0];
+    x.layer_norm([d], Some(&p.0), Some(&p.1), HEAD_LN_EPS, false)
+}
+
+pub struct Head {
+    pub config: HeadConfig,
+    pub vs: nn::VarStore,
+    pub p: HeadParams,
+}
+
+/// `allowed[t, j]`: query t may see key j, whose frame is j / per_frame.
+pub fn causal_frames_mask(n: i64, per_frame: i64, device: Device) -> Tensor {
+    let key_frame = Tensor::arange(n * per_frame, (Kind::Int64, device)).divide_scalar_mode(per_frame, "floor");
+    let t = Tensor::arange(n, (Kind::Int64, device));
+    key_frame.unsqueeze(0).le_tensor(&t.unsqueeze(1))
+}
+
+impl Head {
+    /// A freshly initialised head (PyTorch's default initialisation; libtorch's
+    /// RNG: seed it with `tch::manual_seed` for repeatable training).
+    pub fn new(config: HeadConfig, device: Device) -> Result<Head> {
+        config.check()?;
+        let vs = nn::VarStore::new(device);
+        {
+            let root = vs.root();
+            for (name, shape) in config.expected() {
+                let (path, leaf) = name.rsplit_once('.').map(|(a, b)| (Some(a), b)).unwrap_or((None, name.as_str()));
+                let mut p = root.clone();
+                for seg in path.into_iter().flat_map(|s| s.split('.')) {
+                    p = p / seg;
+                }
+                let fan_in = *shape.last().unwrap_or(&1) as f64;
+                let init = if name.contains("ln_") || name.contains("norm") {
+                    if leaf == "weight" { nn::Init::Const(1.0) } else { nn::Init::Const(0.0) }
+                } else if leaf == "in_proj_weight" {
+                    let a = (6.0 / (shape[0] + shape[1]) as f64).sqrt(); // xavier_uniform
+                    nn::Init::Uniform { lo: -a, up: a }
+                } else if leaf == "in_proj_bias" || name.ends_with("out_proj.bias") {
+                    nn::Init::Const(0.0)
+                } else if leaf == "pos_f" || leaf == "pos_s" {
+                    nn::Init::Randn { mean: 0.0, stdev: 0.02 }
+                } else {
+                    // nn.Linear: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and bias
+                    let fan = if leaf == "bias" { config_fan_in(&config, &name) } else { fan_in };
+                    let a = 1.0 / fan.sqrt();
+                    nn::Init::Uniform { lo: -a, up: a }
+                };
+                let _ = p.var(leaf, &shape, init);
+            }
+        }
+        let p = params(&vs, &config, device)?;
+        Ok(Head { config, vs, p })
+    }
+
+    /// Loads `policy.safetensors`: every tensor present, float32, of the
+    /// configured shape, and nothing else (as PyTorch's strict load).
+    pub fn load(path: &Path, config: HeadConfig, device: Device) -> Result<Head> {
+        let mut head = Head::new(config, device)?;
+        let raw = Tensor::read_safetensors(path).map_err(|e| PolicyError::Read { file: path.to_path_buf(), reason: e.to_string() })?;
+        let mut file: BTreeMap<String, Tensor> = raw.into_iter().collect();
+        let _g = tch::no_grad_guard();
+        for (name, shape) in head.config.expected() {
+            let Some(t) = file.remove(&name) else { return Err(PolicyError::Missing { file: path.to_path_buf(), name }) };
+            if t.kind() != Kind::Float {
+                return Err(PolicyError::Dtype { file: path.to_path_buf(), name, found: format!("{:?}", t.kind()) });
+            }
+            if t.size() != shape {
+                return Err(PolicyError::Shape { file: path.to_path_buf(), name, found: t.size(), expected: shape });
+            }
+            let vars = head.vs.variables();
+            if let Some(mut v) = vars.get(&name).map(|v| v.shallow_clone()) {
+                v.f_copy_(&t)?;
+            }
+        }
+        if let Some(name) = file.keys().next() {
+            return Err(PolicyError::Unexpected { file: path.to_path_buf(), name: name.clone() });
+        }
+        head.p = params(&head.vs, &head.config, device)?;
+        Ok(head)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let vars = self.vs.variables();
+        let v: Vec<(String, Tensor)> = self.config.expected().into_iter().filter_map(|(n, _)| vars.get(&n).map(|t| (n, t.to_device(Device::Cpu)))).collect();
+        Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Read { file: path.to_path_buf(), reason: e.to_string() })
+    }
+
+    pub fn parameter_count(&self) -> i64 {
+        self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum()
+    }
+
+    /// A copy of the parameters in `kind` (for bf16 inference).
+    pub fn params_as(&self, kind: Kind) -> Result<HeadParams> {
+        let p = params(&self.vs, &self.config, self.vs.device())?;
+        Ok(p.map(&|t| t.to_kind(kind)))
+    }
+
+    /// Cross-attention then `ln_x`: frames [B,N,P,d], z-scored states [B,N,3] -> [B,N,d].
+    pub fn fused(&self, frames: &Tensor, states: &Tensor, train: bool) -> Result<Tensor> {
+        fused(&self.p, &self.config, frames, states, train)
+    }
+
+    /// The prediction of the next raw state [B,3].
+    pub fn forward(&self, frames: &Tensor, states: &Tensor, goal: &Tensor, train: bool) -> Result<Tensor> {
+        let h = self.fused(frames, states, train)?;
+        Ok(after_fusion(&self.p, &h, goal, train))
+    }
+}
+
+fn config_fan_in(c: &HeadConfig, name: &str) -> f64 {
+    c.expected().iter().find(|(n, _)| n == &name.replace(".bias", ".weight")).map(|(_, s)| s[1] as f64).unwrap_or(1.0)
+}
+
+impl HeadParams {
+    pub fn map(&self, f: &dyn Fn(&Tensor) -> Tensor) -> HeadParams {
+        let p2 = |p: &(Tensor, Tensor)| (f(&p.0), f(&p.1));
+        let m = |m: &Mha| Mha { in_w: f(&m.in_w), in_b: f(&m.in_b), out_w: f(&m.out_w), out_b: f(&m.out_b), heads: m.heads };
+        HeadParams {
+            pos_f: f(&self.pos_f),
+            pos_s: f(&self.pos_s),
+            state_proj: p2(&self.state_proj),
+            ln_f: p2(&self.ln_f),
+            ln_s: p2(&self.ln_s),
+            xattn: m(&self.xattn),
+            ln_x: p2(&self.ln_x),
+            temporal: self.temporal.iter().map(|l| TemporalLayer { attn: m(&l.attn), linear1: p2(&l.linear1), linear2: p2(&l.linear2), norm1: p2(&l.norm1), norm2: p2(&l.norm2) }).collect(),
+            ln_h: p2(&self.ln_h),
+            gate: p2(&self.gate),
+            mlp: self.mlp.iter().map(p2).collect(),
+        }
+    }
+}
+
+fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadParams> {
+    let vars = vs.variables();
+    let get = |n: &str| vars.get(n).map(|t| t.shallow_clone()).ok_or_else(|| PolicyError::Input(format!("head variable {n} missing")));
+    let pair = |p: &str| -> Result<(Tensor, Tensor)> { Ok((get(&format!("{p}.weight"))?, get(&format!("{p}.bias"))?)) };
+    let mha = |p: &str, heads: i64| -> Result<Mha> {
+        Ok(Mha { in_w: get(&format!("{p}.in_proj_weight"))?, in_b: get(&format!("{p}.in_proj_bias"))?, out_w: get(&format!("{p}.out_proj.weight"))?, out_b: get(&format!("{p}.out_proj.bias"))?, heads })
+    };
+    let temporal = (0..c.layers)
+        .map(|i| {
+            let p = format!("temporal.layers.{i}");
+            Ok(TemporalLayer { attn: mha(&format!("{p}.self_attn"), c.temporal_heads)?, linear1: pair(&format!("{p}.linear1"))?, linear2: pair(&format!("{p}.linear2"))?, norm1: pair(&format!("{p}.norm1"))?, norm2: pair(&format!("{p}.norm2"))? })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mlp = (0..=c.mlp.len()).map(|k| pair(&format!("head.{}", 2 * k))).collect::<Result<Vec<_>>>()?;
+    Ok(HeadParams {
+        pos_f: get("pos_f")?,
+        pos_s: get("pos_s")?,
+        state_proj: pair("state_proj")?,
+        ln_f: pair("ln_f")?,
+        ln_s: pair("ln_s")?,
+        xattn: mha("xattn", c.heads)?,
+        ln_x: pair("ln_x")?,
+        temporal,
+        ln_h: pair("ln_h")?,
+        gate: pair("gate")?,
+        mlp,
+    })
+}
+
+/// The queries: `ln_s(state_proj(s) + pos_s)` for z-scored states [B,N,3].
+pub fn queries(p: &HeadParams, states: &Tensor) -> Tensor {
+    let n = states.size()[1];
+    ln(&(states.linear(&p.state_proj.0, Some(&p.state_proj.1)) + p.pos_s.narrow(0, 0, n)), &p.ln_s)
+}
+
+/// The plain form: every token of every frame normalised and projected.
+pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, train: bool) -> Result<Tensor> {
+    let (fs, ss) = (frames.size(), states.size());
+    if fs.len() != 4 || ss.len() != 3 || fs[0] != ss[0] || fs[1] != ss[1] || fs[1] > c.seq_len || fs[2] != c.tokens || fs[3] != c.dim || ss[2] != 3 {
+        return Err(PolicyError::Input(format!("head inputs: frames {fs:?} and states {ss:?}; expected [B, N<={}, {}, {}] and [B, N, 3]", c.seq_len, c.tokens, c.dim)));
+    }
+    let (b, n) = (fs[0], fs[1]);
+    let kind = p.pos_f.kind();
+    let (frames, states) = (frames.to_kind(kind), states.to_kind(kind));
+    let q = queries(p, &states);
+    let kv = ln(&(frames + p.pos_f.narrow(0, 0, n).unsqueeze(1)), &p.ln_f).reshape([b, n * c.tokens, c.dim]);
+    let allowed = causal_frames_mask(n, c.tokens, frames_device(p));
+    let a = p.xattn.forward(&q, &kv, &kv, Some(&allowed), 0.0);
+    let _ = train; // nn.MultiheadAttention's dropout is 0 in DINO-CVA
+    Ok(ln(&a, &p.ln_x))
+}
+
+fn frames_device(p: &HeadParams) -> Device {
+    p.pos_f.device()
+}
+
+/// Temporal encoder, `ln_h`, gated goal fusion, the MLP on the last step.
+pub fn after_fusion(p: &HeadParams, h: &Tensor, goal: &Tensor, train: bool) -> Tensor {
+    let kind = p.pos_f.kind();
+    let n = h.size()[1];
+    let drop = if train { 0.1 } else { 0.0 };
+    let allowed = causal_frames_mask(n, 1, h.device());
+    let mut x = h.shallow_clone();
+    for l in &p.temporal {
+        // nn.TransformerEncoderLayer, post-norm, GELU
+        let sa = l.attn.forward(&x, &x, &x, Some(&allowed), drop).dropout(drop, train);
+        x = ln(&(x + sa), &l.norm1);
+        let ff = x.linear(&l.linear1.0, Some(&l.linear1.1)).gelu("none").dropout(drop, train).linear(&l.linear2.0, Some(&l.linear2.1)).dropout(drop, train);
+        x = ln(&(x + ff), &l.norm2);
+    }
+    let h = ln(&x, &p.ln_h);
+    let g = goal.to_kind(kind).unsqueeze(1).expand_as(&h);
+    let gate = Tensor::cat(&[&h, &g], -1).linear(&p.gate.0, Some(&p.gate.1)).sigmoid();
+    let z = &gate * &h + (gate.ones_like() - &gate) * &g;
+    let mut y = z.select(1, n - 1);
+    for (k, (w, b)) in p.mlp.iter().enumerate() {
+        y = y.linear(w, Some(b));
+        if k + 1 < p.mlp.len() {
+            y = y.relu();
+        }
+    }
+    y.to_kind(Kind::Float)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::PathBuf;
+
+    fn fixture(name: &str) -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+    }
+    fn fixture_config() -> HeadConfig {
+        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16] }
+    }
+    fn io() -> BTreeMap<String, Tensor> {
+        Tensor::read_safetensors(fixture("head_io.safetensors")).unwrap().into_iter().collect()
+    }
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        assert_eq!(a.size(), b.size());
+        (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn paper_head_has_exactly_the_papers_parameter_count() {
+        assert_eq!(HeadConfig::paper().parameter_count(), 6_814_339);
+        let h = Head::new(HeadConfig::paper(), Device::Cpu).unwrap();
+        assert_eq!(h.parameter_count(), 6_814_339);
+    }
+
+    #[test]
+    fn head_matches_pytorch_module() {
+        let h = Head::load(&fixture("head_small.safetensors"), fixture_config(), Device::Cpu).unwrap();
+        let io = io();
+        let _g = tch::no_grad_guard();
+        let fused = h.fused(&io["frames"], &io["states"], false).unwrap();
+        assert!(max_diff(&fused, &io["fused"]) < 1e-5, "fused {}", max_diff(&fused, &io["fused"]));
+        let pred = h.forward(&io["frames"], &io["states"], &io["goal"], false).unwrap();
+        assert!(max_diff(&pred, &io["pred"]) < 1e-5, "pred {}", max_diff(&pred, &io["pred"]));
+    }
+
+    #[test]
+    fn save_then_load_round_trips_names_and_values() {
+        let h = Head::load(&fixture("head_small.safetensors"), fixture_config(), Device::Cpu).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("policy.safetensors");
+        h.save(&p).unwrap();
+        let mut a: Vec<(String, Tensor)> = Tensor::read_safetensors(&p).unwrap();
+        let mut b: Vec<(String, Tensor)> = Tensor::read_safetensors(fixture("head_small.safetensors")).unwrap();
+        a.sort_by(|x, y| x.0.cmp(&y.0));
+        b.sort_by(|x, y| x.0.cmp(&y.0));
+        assert_eq!(a.iter().map(|x| &x.0).collect::<Vec<_>>(), b.iter().map(|x| &x.0).collect::<Vec<_>>());
+        for ((n, x), (_, y)) in a.iter().zip(&b) {
+            assert_eq!(max_diff(x, y), 0.0, "{n}");
+        }
+    }
+
+    #[test]
+    fn causality_later_frames_do_not_change_earlier_fused_states() {
+        let h = Head::load(&fixture("head_small.safetensors"), fixture_config(), Device::Cpu).unwrap();
+        let io = io();
+        let _g = tch::no_grad_guard();
+        let a = h.fused(&io["frames"], &io["states"], false).unwrap();
+        let f2 = io["frames"].copy();
+        let _ = f2.narrow(1, 3, 3).fill_(5.0);
+        let b = h.fused(&f2, &io["states"], false).unwrap();
+        assert_eq!(max_diff(&a.narrow(1, 0, 3), &b.narrow(1, 0, 3)), 0.0);
+        assert!(max_diff(&a.narrow(1, 3, 3), &b.narrow(1, 3, 3)) > 1e-3);
+    }
+
+    #[test]
+    fn bad_head_files_give_one_error_naming_the_tensor() {
+        let dir = tempfile::tempdir().unwrap();
+        let src: Vec<(String, Tensor)> = Tensor::read_safetensors(fixture("head_small.safetensors")).unwrap();
+        let write = |f: &dyn Fn(&str, &Tensor) -> Option<Tensor>| {
+            let v: Vec<(String, Tensor)> = src.iter().filter_map(|(k, t)| f(k, t).map(|t| (k.clone(), t))).collect();
+            let p = dir.path().join("policy.safetensors");
+            Tensor::write_safetensors(&v, &p).unwrap();
+            Head::load(&p, fixture_config(), Device::Cpu).err().unwrap().to_string()
+        };
+        let e = write(&|k, t| (k != "gate.bias").then(|| t.shallow_clone()));
+        assert!(e.contains("`gate.bias` is missing"), "{e}");
+        let e = write(&|k, t| Some(if k == "head.6.weight" { Tensor::zeros([4, 16], (Kind::Float, Device::Cpu)) } else { t.shallow_clone() }));
+        assert!(e.contains("head.6.weight") && e.contains("[4, 16]"), "{e}");
+        let e = write(&|k, t| Some(if k == "pos_f" { t.to_kind(Kind::Double) } else { t.shallow_clone() }));
+        assert!(e.contains("pos_f") && e.contains("float32"), "{e}");
+        assert!(HeadConfig::preset("huge").err().unwrap().to_string().contains("huge"));
+    }
+}
