@@ -2,14 +2,19 @@
 //! checkpoints, the cached-keys decomposition and the real-time engine. Also
 //! the libtorch the binary is linked with (`cathnav doctor`).
 
+pub mod checkpoint;
 pub mod encoder;
+pub mod engine;
 pub mod error;
+pub mod fast;
 pub mod head;
 pub mod names;
 
 pub use encoder::{Encoder, EncoderConfig, EncoderSource};
 pub use error::PolicyError;
 pub use head::{Head, HeadConfig};
+pub use checkpoint::{Policy, PolicyToml, StateStats};
+pub use engine::{EngineCore, PolicyEngine, Precision, Proposal};
 
 use serde::Serialize;
 

@@ -1,0 +1,216 @@
+//! Checkpoints (DESIGN.md section 4): a directory with `policy.toml` (the
+//! configuration, statistics, encoder reference, metrics) and
+//! `policy.safetensors` (the head, PyTorch `state_dict()` names).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor};
+
+use super::encoder::{Encoder, EncoderConfig, EncoderSource};
+use super::error::{PolicyError, Result};
+use super::head::{Head, HeadConfig};
+use crate::rig::JoystickState;
+
+pub const TOML_NAME: &str = "policy.toml";
+pub const WEIGHTS_NAME: &str = "policy.safetensors";
+
+/// Training-set mean and standard deviation per axis (translation, rotation, knob).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StateStats {
+    pub mean: [f32; 3],
+    pub std: [f32; 3],
+}
+
+impl Default for StateStats {
+    fn default() -> Self {
+        StateStats { mean: [0.0; 3], std: [1.0; 3] }
+    }
+}
+
+impl StateStats {
+    /// z-scores a raw joystick state as training does (a zero std counts as 1).
+    pub fn normalise(&self, s: JoystickState) -> [f32; 3] {
+        let v = [s.translation, s.rotation, s.knob];
+        std::array::from_fn(|i| (v[i] - self.mean[i]) / if self.std[i] > 0.0 { self.std[i] } else { 1.0 })
+    }
+}
+
+/// The head section as written: a preset name, and dimensions that override it.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct HeadSection {
+    /// `paper`, `small`, or `custom` (then every dimension must be given).
+    pub preset: String,
+    #[serde(flatten)]
+    pub dims: BTreeMap<String, toml::Value>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PolicyToml {
+    /// File format version (1).
+    pub format: u32,
+    pub fps: f64,
+    pub head: HeadSection,
+    pub stats: StateStats,
+    pub encoder: EncoderSource,
+    /// Free-form: split, epochs, optimiser, data sets.
+    #[serde(default)]
+    pub training: toml::Table,
+    #[serde(default)]
+    pub metrics: BTreeMap<String, f64>,
+}
+
+impl PolicyToml {
+    pub fn new(preset: &str, config: &HeadConfig, encoder: EncoderSource) -> PolicyToml {
+        let dims = toml::Value::try_from(config).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default().into_iter().collect();
+        PolicyToml { format: 1, fps: 30.0, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), encoder, training: toml::Table::new(), metrics: BTreeMap::new() }
+    }
+
+    /// The head configuration: the preset's, with the stated dimensions over it.
+    pub fn head_config(&self, file: &Path) -> Result<HeadConfig> {
+        let mut base = match self.head.preset.as_str() {
+            "custom" => toml::Table::new(),
+            p => toml::Value::try_from(HeadConfig::preset(p)?).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default(),
+        };
+        for (k, v) in &self.head.dims {
+            base.insert(k.clone(), v.clone());
+        }
+        let c: HeadConfig = toml::Value::Table(base).try_into().map_err(|e: toml::de::Error| PolicyError::Config { file: file.to_path_buf(), reason: format!("[head]: {}", e.message()) })?;
+        c.check().map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: e.to_string() })?;
+        Ok(c)
+    }
+
+    pub fn read(file: &Path) -> Result<PolicyToml> {
+        let text = std::fs::read_to_string(file).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: format!("cannot read: {e}") })?;
+        let t: PolicyToml = toml::from_str(&text).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: e.message().to_string() })?;
+        if t.format != 1 {
+            return Err(PolicyError::Config { file: file.to_path_buf(), reason: format!("format {} is not known to this cathnav (it reads format 1)", t.format) });
+        }
+        Ok(t)
+    }
+}
+
+/// A loaded policy: encoder, head, statistics.
+pub struct Policy {
+    pub dir: Option<PathBuf>,
+    pub toml: PolicyToml,
+    pub encoder: Encoder,
+    pub head: Head,
+}
+
+impl Policy {
+    /// Reads a checkpoint directory.
+    pub fn load(dir: &Path, device: Device) -> Result<Policy> {
+        let file = dir.join(TOML_NAME);
+        if !dir.is_dir() {
+            return Err(PolicyError::Config { file: dir.to_path_buf(), reason: "not a checkpoint directory (it should hold policy.toml and policy.safetensors)".into() });
+        }
+        let toml = PolicyToml::read(&file)?;
+        let config = toml.head_config(&file)?;
+        let encoder = Encoder::from_source(&toml.encoder, dir, device)?;
+        check_fit(&file, &encoder.config, &config)?;
+        let head = Head::load(&dir.join(WEIGHTS_NAME), config, device)?;
+        Ok(Policy { dir: Some(dir.to_path_buf()), toml, encoder, head })
+    }
+
+    /// A fresh (untrained) policy.
+    pub fn new(preset: &str, config: HeadConfig, source: EncoderSource, device: Device) -> Result<Policy> {
+        let encoder = Encoder::from_source(&source, Path::new("."), device)?;
+        check_fit(Path::new("(new policy)"), &encoder.config, &config)?;
+        let head = Head::new(config.clone(), device)?;
+        Ok(Policy { dir: None, toml: PolicyToml::new(preset, &config, source), encoder, head })
+    }
+
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| PolicyError::Config { file: dir.to_path_buf(), reason: format!("cannot create: {e}") })?;
+        let file = dir.join(TOML_NAME);
+        let text = toml::to_string_pretty(&self.toml).map_err(|e| PolicyError::Config { file: file.clone(), reason: e.to_string() })?;
+        std::fs::write(&file, text).map_err(|e| PolicyError::Config { file: file.clone(), reason: format!("cannot write: {e}") })?;
+        self.head.save(&dir.join(WEIGHTS_NAME))
+    }
+
+    pub fn stats(&self) -> StateStats {
+        self.toml.stats
+    }
+
+    /// One prediction from a window of frames' tokens [n, P, d], raw states and the goal's CLS [d].
+    pub fn predict_tokens(&self, tokens: &Tensor, states: &[JoystickState], goal_cls: &Tensor) -> Result<JoystickState> {
+        let n = tokens.size()[0] as usize;
+        if n != states.len() || n == 0 {
+            return Err(PolicyError::Input(format!("{n} frames but {} states; give one state per frame", states.len())));
+        }
+        let n_max = self.head.config.seq_len as usize;
+        if n > n_max {
+            return Err(PolicyError::Input(format!("{n} frames; this policy's window is {n_max}")));
+        }
+        // Short windows are padded at the front with the first frame and state.
+        let pad = n_max - n;
+        let idx: Vec<i64> = (0..n_max).map(|i| i.saturating_sub(pad) as i64).collect();
+        let idx_t = Tensor::from_slice(&idx).to_device(tokens.device());
+        let frames = tokens.index_select(0, &idx_t).unsqueeze(0);
+        let z: Vec<f32> = idx.iter().flat_map(|&i| self.stats().normalise(states[i as usize])).collect();
+        let st = Tensor::from_slice(&z).reshape([1, n_max as i64, 3]).to_device(tokens.device());
+        let _g = tch::no_grad_guard();
+        let y = self.head.forward(&frames, &st, &goal_cls.reshape([1, -1]), false)?;
+        let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
+        Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
+    }
+}
+
+fn check_fit(file: &Path, e: &EncoderConfig, h: &HeadConfig) -> Result<()> {
+    if e.dim != h.dim || e.tokens() != h.tokens {
+        return Err(PolicyError::Config {
+            file: file.to_path_buf(),
+            reason: format!("the encoder gives {} tokens of {} but the head expects {} of {} (fix: pair the paper preset with ViT-S/14, small with the tiny encoder)", e.tokens(), e.dim, h.tokens, h.dim),
+        });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> Policy {
+        tch::manual_seed(1);
+        Policy::new("small", HeadConfig::small(), EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY }, Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn checkpoint_round_trips() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = small();
+        p.toml.stats = StateStats { mean: [0.5, 0.0, -0.1], std: [0.2, 0.3, 0.4] };
+        p.toml.metrics.insert("val_mse".into(), 0.25);
+        p.save(dir.path()).unwrap();
+        let q = Policy::load(dir.path(), Device::Cpu).unwrap();
+        assert_eq!(q.toml.stats, p.toml.stats);
+        assert_eq!(q.head.config, HeadConfig::small());
+        assert_eq!(q.toml.metrics["val_mse"], 0.25);
+        let tokens = Tensor::randn([3, 17, 32], (tch::Kind::Float, Device::Cpu));
+        let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
+        let s = vec![JoystickState::new(0.5, 0.1, 0.0); 3];
+        assert_eq!(p.predict_tokens(&tokens, &s, &goal).unwrap(), q.predict_tokens(&tokens, &s, &goal).unwrap());
+    }
+
+    #[test]
+    fn bad_checkpoints_name_the_file_and_fix() {
+        let dir = tempfile::tempdir().unwrap();
+        small().save(dir.path()).unwrap();
+        let f = dir.path().join(TOML_NAME);
+        let text = std::fs::read_to_string(&f).unwrap();
+        std::fs::write(&f, text.replace("preset = \"small\"", "preset = \"medium\"")).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("unknown preset `medium`"), "{e}");
+        std::fs::write(&f, &text).unwrap();
+        let w = dir.path().join(WEIGHTS_NAME);
+        let bytes = std::fs::read(&w).unwrap();
+        std::fs::write(&w, &bytes[..bytes.len() - 100]).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("policy.safetensors"), "{e}");
+        std::fs::remove_file(&f).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("policy.toml") && e.contains("cannot read"), "{e}");
+    }
+}

@@ -1,0 +1,368 @@
+//! The real-time policy engine: a ring of the last N frames' cached parts
+//! (see `fast`), each frame encoded once, the head run on the cached keys and
+//! values. [`EngineCore`] is the synchronous part; [`PolicyEngine`] runs it
+//! on its own thread, fed one frame and one commanded state per tick.
+
+use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use super::checkpoint::{Policy, StateStats};
+use super::encoder::{preprocess, Encoder};
+use super::error::{PolicyError, Result};
+use super::fast::{Decomposed, FrameCache};
+use super::head::{self, causal_frames_mask, HeadConfig, HeadParams};
+use crate::rig::{Frame, JoystickState};
+
+/// The arithmetic the engine runs in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    F32,
+    Bf16,
+}
+
+/// Whether this CPU computes bf16 natively (AVX512-BF16 or AMX on x86, BF16 on arm64).
+pub fn cpu_has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        std::arch::is_aarch64_feature_detected!("bf16")
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        false
+    }
+}
+
+/// Picks the precision: bf16 only where it is fast (CUDA, or a CPU with
+/// native bf16); otherwise f32, with the reason.
+pub fn choose_precision(want: Precision, device: Device) -> (Precision, Option<String>) {
+    match want {
+        Precision::Bf16 if device == Device::Cpu && !cpu_has_bf16() => (Precision::F32, Some("this CPU has no native bf16; running f32".into())),
+        p => (p, None),
+    }
+}
+
+pub fn kind_of(p: Precision) -> Kind {
+    match p {
+        Precision::F32 => Kind::Float,
+        Precision::Bf16 => Kind::BFloat16,
+    }
+}
+
+/// The engine's state on its thread.
+pub struct EngineCore {
+    config: HeadConfig,
+    stats: StateStats,
+    encoder: Encoder,
+    params: HeadParams,
+    dec: Decomposed,
+    /// Ring of cached frames, slot-major [N, P, *].
+    ring: FrameCache,
+    states: Vec<[f32; 3]>,
+    /// Slot of the oldest frame; frames pushed so far.
+    oldest: usize,
+    pushed: u64,
+    goal: Tensor,
+    kind: Kind,
+    device: Device,
+}
+
+impl EngineCore {
+    pub fn new(policy: &Policy, goal_cls: &Tensor, device: Device, precision: Precision) -> Result<EngineCore> {
+        let kind = kind_of(precision);
+        let params = policy.head.params_as(kind)?.map(&|t| t.to_device(device));
+        let dec = Decomposed::new(&params);
+        let c = policy.head.config.clone();
+        let z = |w: i64| Tensor::zeros([c.seq_len, c.tokens, w], (kind, device));
+        let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([c.seq_len, c.tokens], (kind, device)), ak: z(c.dim), av: z(c.dim) };
+        Ok(EngineCore {
+            states: vec![[0.0; 3]; c.seq_len as usize],
+            config: c,
+            stats: policy.stats(),
+            encoder: policy.encoder.to(device, kind),
+            params,
+            dec,
+            ring,
+            oldest: 0,
+            pushed: 0,
+            goal: goal_cls.reshape([1, -1]).to_device(device).to_kind(kind),
+            kind,
+            device,
+        })
+    }
+
+    pub fn encoder(&self) -> &Encoder {
+        &self.encoder
+    }
+
+    pub fn set_goal(&mut self, goal_cls: &Tensor) {
+        self.goal = goal_cls.reshape([1, -1]).to_device(self.device).to_kind(self.kind);
+    }
+
+    /// Adds one frame's tokens [P, d] and its commanded state.
+    pub fn push_tokens(&mut self, tokens: &Tensor, state: JoystickState) {
+        let _g = tch::no_grad_guard();
+        let c = self.dec.frame(&tokens.to_device(self.device));
+        let z = self.stats.normalise(state);
+        let n = self.config.seq_len as usize;
+        // The first frame fills the whole window (a short window is padded
+        // at the front with its first frame and state).
+        let slots: Vec<usize> = if self.pushed == 0 { (0..n).collect() } else { vec![self.oldest] };
+        for &s in &slots {
+            let s64 = s as i64;
+            self.ring.fc.get(s64).copy_(&c.fc);
+            self.ring.fc2.get(s64).copy_(&c.fc2);
+            self.ring.ak.get(s64).copy_(&c.ak);
+            self.ring.av.get(s64).copy_(&c.av);
+            self.states[s] = z;
+        }
+        if self.pushed > 0 {
+            self.oldest = (self.oldest + 1) % n;
+        }
+        self.pushed += 1;
+    }
+
+    /// Encodes frames (oldest first) and adds them with their states.
+    pub fn push_frames(&mut self, frames: &[(&Frame, JoystickState)]) -> Result<()> {
+        if frames.is_empty() {
+            return Ok(());
+        }
+        let side = self.encoder.config.image;
+        let xs: Vec<Tensor> = frames.iter().map(|(f, _)| preprocess(&f.to_image(), side)).collect();
+        let tokens = self.encoder.forward(&Tensor::stack(&xs, 0))?;
+        for (i, (_, s)) in frames.iter().enumerate() {
+            self.push_tokens(&tokens.get(i as i64), *s);
+        }
+        Ok(())
+    }
+
+    /// Window position of each ring slot (0 = oldest).
+    fn positions(&self) -> Vec<i64> {
+        let n = self.config.seq_len as usize;
+        (0..n).map(|s| ((s + n - self.oldest) % n) as i64).collect()
+    }
+
+    /// The fused states [1, N, d] in window order, from the cached keys and values.
+    pub fn fused(&self) -> Result<Tensor> {
+        if self.pushed == 0 {
+            return Err(PolicyError::Input("no frame yet".into()));
+        }
+        let _g = tch::no_grad_guard();
+        let c = &self.config;
+        let pos_v = self.positions();
+        let pos = Tensor::from_slice(&pos_v).to_device(self.device);
+        let (k, v) = self.dec.keys_values(&self.ring, &pos);
+        // Keys stay in slot order: attention does not care about key order,
+        // only the mask does, so nothing is copied to rotate the ring.
+        let (k, v) = (k.reshape([1, c.seq_len * c.tokens, c.dim]), v.reshape([1, c.seq_len * c.tokens, c.dim]));
+        let mut window = vec![[0f32; 3]; c.seq_len as usize];
+        for (s, &p) in pos_v.iter().enumerate() {
+            window[p as usize] = self.states[s];
+        }
+        let st = Tensor::from_slice(window.as_flattened()).reshape([1, c.seq_len, 3]).to_device(self.device).to_kind(self.kind);
+        let q = head::queries(&self.params, &st);
+        let w = self.params.xattn.in_w.chunk(3, 0);
+        let b = self.params.xattn.in_b.chunk(3, 0);
+        let q = q.linear(&w[0], Some(&b[0]));
+        // allowed[t, key] = position of the key's frame <= t
+        let key_pos = pos.repeat_interleave_self_int(c.tokens, 0, None);
+        let t = Tensor::arange(c.seq_len, (Kind::Int64, self.device));
+        let allowed = key_pos.unsqueeze(0).le_tensor(&t.unsqueeze(1));
+        let a = self.params.xattn.attend(&q, &k, &v, Some(&allowed), 0.0, c.dim);
+        Ok(head::ln(&a, &self.params.ln_x))
+    }
+
+    /// The proposal for the next state (raw units).
+    pub fn predict(&self) -> Result<JoystickState> {
+        let _g = tch::no_grad_guard();
+        let h = self.fused()?;
+        let y = head::after_fusion(&self.params, &h, &self.goal, false);
+        let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
+        Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
+    }
+}
+
+/// The plain form's mask, re-exported for the benchmark.
+pub fn plain_mask(n: i64, p: i64) -> Tensor {
+    causal_frames_mask(n, p, Device::Cpu)
+}
+
+/// One answer of the worker.
+#[derive(Clone, Copy, Debug)]
+pub struct Proposal {
+    /// The tick of the newest frame it saw.
+    pub tick: u64,
+    pub state: JoystickState,
+    /// From receiving that frame to the answer.
+    pub latency: Duration,
+    /// Frames encoded for this answer (more than 1 when the worker fell behind).
+    pub frames_encoded: usize,
+}
+
+enum Input {
+    Tick { tick: u64, frame: Frame, state: JoystickState, at: Instant },
+    Goal(Frame),
+}
+
+/// The policy worker thread.
+pub struct PolicyEngine {
+    tx: Option<Sender<Input>>,
+    rx: Receiver<Result<Proposal>>,
+    handle: Option<JoinHandle<()>>,
+    pub precision: Precision,
+    pub note: Option<String>,
+}
+
+impl PolicyEngine {
+    /// Starts the worker: `policy` moves to it; `goal` is the goal image.
+    pub fn spawn(policy: Policy, goal: &Frame, device: Device, want: Precision) -> Result<PolicyEngine> {
+        let (precision, note) = choose_precision(want, device);
+        let goal_cls = policy.encoder.encode_images(&[goal.to_image()])?.get(0).get(0);
+        let mut core = EngineCore::new(&policy, &goal_cls, device, precision)?;
+        drop(policy);
+        let (tx, in_rx) = mpsc::channel::<Input>();
+        let (out_tx, rx) = mpsc::channel();
+        let handle = std::thread::Builder::new()
+            .name("policy".into())
+            .spawn(move || {
+                while let Ok(first) = in_rx.recv() {
+                    // Take everything waiting: every frame is encoded (the ring
+                    // must hold consecutive frames), the head runs once.
+                    let mut batch = vec![first];
+                    loop {
+                        match in_rx.try_recv() {
+                            Ok(i) => batch.push(i),
+                            Err(TryRecvError::Empty) => break,
+                            Err(TryRecvError::Disconnected) => return,
+                        }
+                    }
+                    let mut ticks = Vec::new();
+                    for i in batch {
+                        match i {
+                            Input::Goal(f) => match core.encoder().encode_images(&[f.to_image()]) {
+                                Ok(t) => core.set_goal(&t.get(0).get(0)),
+                                Err(e) => {
+                                    let _ = out_tx.send(Err(e));
+                                }
+                            },
+                            Input::Tick { tick, frame, state, at } => ticks.push((tick, frame, state, at)),
+                        }
+                    }
+                    let Some(&(tick, _, _, at)) = ticks.last() else { continue };
+                    let pairs: Vec<(&Frame, JoystickState)> = ticks.iter().map(|(_, f, s, _)| (f, *s)).collect();
+                    let r = core.push_frames(&pairs).and_then(|()| core.predict()).map(|state| Proposal { tick, state, latency: at.elapsed(), frames_encoded: pairs.len() });
+                    if out_tx.send(r).is_err() {
+                        return;
+                    }
+                }
+            })
+            .map_err(|e| PolicyError::Input(format!("cannot start the policy thread: {e}")))?;
+        Ok(PolicyEngine { tx: Some(tx), rx, handle: Some(handle), precision, note })
+    }
+
+    /// Feeds one tick (never blocks).
+    pub fn submit(&self, tick: u64, frame: Frame, state: JoystickState) -> Result<()> {
+        let tx = self.tx.as_ref().ok_or(PolicyError::WorkerGone)?;
+        tx.send(Input::Tick { tick, frame, state, at: Instant::now() }).map_err(|_| PolicyError::WorkerGone)
+    }
+
+    pub fn set_goal(&self, goal: Frame) -> Result<()> {
+        let tx = self.tx.as_ref().ok_or(PolicyError::WorkerGone)?;
+        tx.send(Input::Goal(goal)).map_err(|_| PolicyError::WorkerGone)
+    }
+
+    /// The newest answer, if one came since the last call (never blocks).
+    pub fn latest(&self) -> Option<Result<Proposal>> {
+        self.rx.try_iter().last()
+    }
+
+    /// Waits for the next answer.
+    pub fn recv_timeout(&self, d: Duration) -> Option<Result<Proposal>> {
+        self.rx.recv_timeout(d).ok()
+    }
+}
+
+impl Drop for PolicyEngine {
+    fn drop(&mut self) {
+        self.tx.take();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::encoder::{EncoderConfig, EncoderSource};
+
+    fn small() -> Policy {
+        tch::manual_seed(5);
+        let p = Policy::new("small", HeadConfig::small(), EncoderSource::Synthetic { seed: 2, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
+        // Away from initial values so LayerNorm and embeddings matter.
+        let _g = tch::no_grad_guard();
+        for (n, v) in p.head.vs.variables() {
+            if n.starts_with("ln_") || n.starts_with("pos_") {
+                let mut v = v;
+                let _ = v.copy_(&(v.randn_like() * 0.5 + 0.5));
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn engine_equals_the_plain_forward_on_the_same_window() {
+        let mut p = small();
+        p.toml.stats = StateStats { mean: [0.3, 0.0, 0.1], std: [0.5, 0.2, 0.4] };
+        let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
+        let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let n = p.head.config.seq_len as usize;
+        let mut all_t = Vec::new();
+        let mut all_s = Vec::new();
+        // Past one wrap of the ring, checking short windows on the way.
+        for step in 0..(n + 5) {
+            let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu)) * 2.0 + 0.5;
+            let s = JoystickState::new(0.1 * step as f32 % 1.0, -0.05 * step as f32, 0.3);
+            core.push_tokens(&t, s);
+            all_t.push(t);
+            all_s.push(s);
+            let lo = all_t.len().saturating_sub(n);
+            let win = Tensor::stack(&all_t[lo..], 0);
+            let plain = p.predict_tokens(&win, &all_s[lo..], &goal).unwrap();
+            let fast = core.predict().unwrap();
+            let d = [(plain.translation - fast.translation).abs(), (plain.rotation - fast.rotation).abs(), (plain.knob - fast.knob).abs()];
+            assert!(d.iter().all(|&x| x <= 1e-4), "step {step}: plain {plain:?} engine {fast:?}");
+        }
+    }
+
+    #[test]
+    fn engine_thread_answers_every_tick_with_its_latency() {
+        let p = small();
+        let goal = Frame::new(64, 64);
+        let eng = PolicyEngine::spawn(p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut answered = 0;
+        for tick in 0..3 {
+            eng.submit(tick, Frame::new(80, 60), JoystickState::new(0.5, 0.0, 0.0)).unwrap();
+            let r = eng.recv_timeout(Duration::from_secs(60)).unwrap().unwrap();
+            assert_eq!(r.tick, tick);
+            assert!(r.state.translation.is_finite());
+            answered += 1;
+        }
+        assert_eq!(answered, 3);
+    }
+
+    #[test]
+    fn bf16_falls_back_where_the_cpu_lacks_it() {
+        let (p, note) = choose_precision(Precision::Bf16, Device::Cpu);
+        assert_eq!(p == Precision::F32, note.is_some());
+        assert_eq!(choose_precision(Precision::F32, Device::Cpu), (Precision::F32, None));
+    }
+}
