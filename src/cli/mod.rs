@@ -1,6 +1,7 @@
 //! The command line: `cathnav [console]`, `cathnav sim ...`, `cathnav doctor`.
 
 mod bench;
+mod policy;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -28,6 +29,17 @@ pub enum Command {
     Sim(SimCommand),
     /// Checks the installation: libtorch, its location, CUDA.
     Doctor,
+    /// Encodes images with the frozen DINOv2 encoder into a tokens file.
+    Encode(policy::EncodeArgs),
+    /// One prediction of the next state from frames, states and a goal.
+    Predict(policy::PredictArgs),
+    /// Prints a checkpoint: configuration, parameter counts, statistics, metrics.
+    Inspect(policy::InspectArgs),
+    /// Writes an untrained policy checkpoint (a starting point, and for trials).
+    InitPolicy(policy::InitPolicyArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(policy::BenchCommand),
 }
 
 #[derive(clap::Args, Debug, Default)]
@@ -135,6 +147,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             })
         }
         Command::Sim(c) => run_sim(c),
+        Command::Encode(a) => policy::encode(a),
+        Command::Predict(a) => policy::predict(a),
+        Command::Inspect(a) => policy::inspect(a),
+        Command::InitPolicy(a) => policy::init_policy(a),
+        Command::Bench(c) => policy::bench(c),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();
             println!("cathnav {}", env!("CARGO_PKG_VERSION"));

@@ -357,6 +357,12 @@ impl Encoder {
     pub fn device(&self) -> Device {
         self.device
     }
+    pub fn interpolation_name(&self) -> &'static str {
+        match self.interpolation {
+            Interpolation::Official => "official names, official interpolation",
+            Interpolation::HuggingFace => "Hugging Face names, Hugging Face interpolation",
+        }
+    }
     pub fn kind(&self) -> Kind {
         self.kind
     }

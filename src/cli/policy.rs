@@ -1,0 +1,333 @@
+//! `cathnav encode`, `predict`, `inspect`, `init-policy`, `bench policy`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use tch::{Device, Kind, Tensor};
+
+use crate::policy::checkpoint::{Policy, TOML_NAME};
+use crate::policy::encoder::{Encoder, EncoderConfig, EncoderSource};
+use crate::policy::engine::{choose_precision, kind_of, EngineCore, Precision};
+use crate::policy::head::{self, HeadConfig};
+use crate::rig::JoystickState;
+
+#[derive(clap::Args, Debug)]
+pub struct EncodeArgs {
+    /// Encoder weights: a .safetensors file (official or Hugging Face names),
+    /// a checkpoint directory, `synthetic:SEED` (ViT-S/14) or `synthetic-tiny:SEED`.
+    #[arg(long, value_name = "WEIGHTS")]
+    pub encoder: String,
+    /// Output safetensors file; holds `tokens` [n, tokens, dim] (f32).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    #[arg(long, default_value = "auto", value_parser = parse_device)]
+    pub device: Device,
+    #[arg(required = true, value_name = "IMAGE")]
+    pub images: Vec<PathBuf>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PredictArgs {
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: PathBuf,
+    /// The window's frames, oldest first (at most the policy's window).
+    #[arg(long, num_args = 1.., required = true, value_name = "PNG")]
+    pub frames: Vec<PathBuf>,
+    /// CSV with header `translation,rotation,knob` and one raw state per frame.
+    #[arg(long, value_name = "CSV")]
+    pub states: PathBuf,
+    /// The goal image.
+    #[arg(long, value_name = "PNG")]
+    pub goal: PathBuf,
+    #[arg(long, default_value = "auto", value_parser = parse_device)]
+    pub device: Device,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct InspectArgs {
+    /// A checkpoint directory (holding policy.toml).
+    pub path: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct InitPolicyArgs {
+    /// `paper` (ViT-S/14 encoder) or `small` (tiny encoder).
+    #[arg(long, default_value = "small")]
+    pub preset: String,
+    /// Encoder: `synthetic:SEED`, `synthetic-tiny:SEED`, or a weights file
+    /// (recorded by path, relative to the checkpoint).
+    #[arg(long)]
+    pub encoder: Option<String>,
+    /// Seed of the head's initialisation.
+    #[arg(long, default_value_t = 1)]
+    pub seed: i64,
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+}
+
+#[derive(clap::Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Per-step latency of the policy: encoder, head (cached vs plain), engine, plain step.
+    Policy(BenchPolicyArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct BenchPolicyArgs {
+    #[arg(long, default_value = "paper")]
+    pub preset: String,
+    /// Steps per measurement (p50 and p99 over them).
+    #[arg(long, default_value_t = 200)]
+    pub steps: usize,
+    /// Steps of the plain step (re-encodes the whole window: slow).
+    #[arg(long, default_value_t = 5)]
+    pub plain_steps: usize,
+    /// Precisions to measure.
+    #[arg(long, value_enum, num_args = 1.., default_values = ["f32", "bf16"])]
+    pub precision: Vec<Precision>,
+    #[arg(long, default_value = "auto", value_parser = parse_device)]
+    pub device: Device,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_device(s: &str) -> Result<Device, String> {
+    match s {
+        "auto" => Ok(Device::cuda_if_available()),
+        "cpu" => Ok(Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        "cuda" => Err("no CUDA device is available (use cpu)".into()),
+        o => Err(format!("unknown device `{o}` (use auto, cpu or cuda)")),
+    }
+}
+
+/// `synthetic:SEED`, `synthetic-tiny:SEED`, or a path.
+fn encoder_source(spec: &str) -> anyhow::Result<EncoderSource> {
+    for (prefix, config) in [("synthetic-tiny:", EncoderConfig::TINY), ("synthetic:", EncoderConfig::VITS14)] {
+        if let Some(seed) = spec.strip_prefix(prefix) {
+            let seed = seed.parse().with_context(|| format!("encoder `{spec}`: the seed must be a whole number, e.g. {prefix}1"))?;
+            return Ok(EncoderSource::Synthetic { seed, config });
+        }
+    }
+    let path = PathBuf::from(spec);
+    let e = Encoder::load(&path, None, Device::Cpu)?;
+    Ok(EncoderSource::File { path, config: e.config })
+}
+
+fn open_encoder(spec: &str, device: Device) -> anyhow::Result<Encoder> {
+    let p = Path::new(spec);
+    if p.is_dir() && p.join(TOML_NAME).is_file() {
+        return Ok(Policy::load(p, device)?.encoder);
+    }
+    match encoder_source(spec)? {
+        EncoderSource::File { path, .. } => Ok(Encoder::load(&path, None, device)?),
+        s => Ok(Encoder::from_source(&s, Path::new("."), device)?),
+    }
+}
+
+fn read_image(p: &Path) -> anyhow::Result<image::RgbImage> {
+    Ok(image::open(p).with_context(|| format!("image {}: cannot read it (PNG or JPEG expected)", p.display()))?.to_rgb8())
+}
+
+pub fn encode(a: EncodeArgs) -> anyhow::Result<()> {
+    let enc = open_encoder(&a.encoder, a.device)?;
+    let mut all = Vec::new();
+    for chunk in a.images.chunks(8) {
+        let imgs = chunk.iter().map(|p| read_image(p)).collect::<anyhow::Result<Vec<_>>>()?;
+        all.push(enc.encode_images(&imgs)?.to_device(Device::Cpu));
+    }
+    let tokens = Tensor::cat(&all, 0);
+    Tensor::write_safetensors(&[("tokens", &tokens)], &a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    println!("wrote {} ({:?} float32 tokens)", a.out.display(), tokens.size());
+    Ok(())
+}
+
+pub fn read_states(p: &Path) -> anyhow::Result<Vec<JoystickState>> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("states {}: cannot read it", p.display()))?;
+    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+    let header: Vec<String> = lines.next().map(|(_, l)| l.split(',').map(|s| s.trim().to_string()).collect()).unwrap_or_default();
+    if header != ["translation", "rotation", "knob"] {
+        bail!("states {}: the first line must be `translation,rotation,knob`", p.display());
+    }
+    lines
+        .map(|(i, l)| {
+            let v: Vec<f32> = l.split(',').map(|s| s.trim().parse::<f32>()).collect::<Result<_, _>>().ok().filter(|v: &Vec<f32>| v.len() == 3 && v.iter().all(|x| x.is_finite())).with_context(|| format!("states {} line {}: expected three numbers, got `{l}`", p.display(), i + 1))?;
+            Ok(JoystickState::new(v[0], v[1], v[2]))
+        })
+        .collect()
+}
+
+pub fn predict(a: PredictArgs) -> anyhow::Result<()> {
+    let policy = Policy::load(&a.checkpoint, a.device)?;
+    let states = read_states(&a.states)?;
+    if states.len() != a.frames.len() {
+        bail!("{} frames but {} states in {}; give one state per frame", a.frames.len(), states.len(), a.states.display());
+    }
+    let n = policy.head.config.seq_len as usize;
+    if a.frames.len() > n {
+        bail!("{} frames; this policy's window is {n} (give the last {n})", a.frames.len());
+    }
+    let imgs = a.frames.iter().map(|p| read_image(p)).collect::<anyhow::Result<Vec<_>>>()?;
+    let tokens = policy.encoder.encode_images(&imgs)?;
+    let goal = policy.encoder.encode_images(&[read_image(&a.goal)?])?.get(0).get(0);
+    let s = policy.predict_tokens(&tokens, &states, &goal)?;
+    println!("{}", serde_json::json!({"translation": s.translation, "rotation": s.rotation, "knob": s.knob}));
+    Ok(())
+}
+
+pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
+    if !a.path.join(TOML_NAME).is_file() {
+        bail!("{}: not a checkpoint (no {TOML_NAME} in it)", a.path.display());
+    }
+    let p = Policy::load(&a.path, Device::Cpu)?;
+    let t = &p.toml;
+    let (frozen, trainable) = (p.encoder.parameter_count(), p.head.parameter_count());
+    if a.json {
+        let v = serde_json::json!({
+            "preset": t.head.preset, "head": p.head.config, "fps": t.fps, "encoder": t.encoder,
+            "parameters": {"frozen": frozen, "trainable": trainable},
+            "stats": t.stats, "training": t.training, "metrics": t.metrics,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    let c = &p.head.config;
+    println!("checkpoint {}", a.path.display());
+    println!("preset {}  window {} frames at {} fps", t.head.preset, c.seq_len, t.fps);
+    println!("head: dim {}, {} tokens/frame, cross-attention {} heads, temporal {} layers x {} heads, ffn {}, mlp {:?}", c.dim, c.tokens, c.heads, c.layers, c.temporal_heads, c.ffn, c.mlp);
+    match &t.encoder {
+        EncoderSource::Synthetic { seed, config } => println!("encoder: synthetic, seed {seed}, dim {} depth {} ({} tokens)", config.dim, config.depth, config.tokens()),
+        EncoderSource::File { path, config } => println!("encoder: {} ({}, dim {} depth {})", path.display(), p.encoder.interpolation_name(), config.dim, config.depth),
+    }
+    println!("parameters: frozen {frozen}, trainable {trainable}");
+    println!("stats: mean {:?}  std {:?}", t.stats.mean, t.stats.std);
+    if !t.training.is_empty() {
+        println!("training: {}", t.training);
+    }
+    if t.metrics.is_empty() {
+        println!("metrics: none");
+    }
+    for (k, v) in &t.metrics {
+        println!("metric {k} = {v}");
+    }
+    Ok(())
+}
+
+pub fn init_policy(a: InitPolicyArgs) -> anyhow::Result<()> {
+    let config = HeadConfig::preset(&a.preset)?;
+    let spec = a.encoder.unwrap_or_else(|| if a.preset == "paper" { "synthetic:1".into() } else { "synthetic-tiny:1".into() });
+    tch::manual_seed(a.seed);
+    let p = Policy::new(&a.preset, config, encoder_source(&spec)?, Device::Cpu)?;
+    p.save(&a.out)?;
+    println!("wrote an untrained {} policy to {}", a.preset, a.out.display());
+    Ok(())
+}
+
+#[derive(serde::Serialize)]
+struct Row {
+    what: String,
+    precision: String,
+    steps: usize,
+    p50_ms: f64,
+    p99_ms: f64,
+}
+
+fn measure(what: &str, precision: Precision, steps: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Row> {
+    f()?; // warm up
+    let mut t = Vec::with_capacity(steps);
+    for _ in 0..steps.max(1) {
+        let s = Instant::now();
+        f()?;
+        t.push(s.elapsed().as_secs_f64() * 1e3);
+    }
+    t.sort_by(|a, b| a.total_cmp(b));
+    let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
+    Ok(Row { what: what.into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms: q(0.5), p99_ms: q(0.99) })
+}
+
+pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
+    let BenchCommand::Policy(a) = c;
+    let config = HeadConfig::preset(&a.preset)?;
+    let enc_cfg = if a.preset == "paper" { EncoderConfig::VITS14 } else { EncoderConfig::TINY };
+    tch::manual_seed(1);
+    let policy = Policy::new(&a.preset, config.clone(), EncoderSource::Synthetic { seed: 1, config: enc_cfg }, Device::Cpu)?;
+    let dev = a.device;
+    eprintln!("bench policy: preset {}, device {dev:?}, {} libtorch threads, bf16 on this CPU: {}", a.preset, tch::get_num_threads(), crate::policy::engine::cpu_has_bf16());
+    let mut rows = Vec::new();
+    let mut frame = crate::rig::Frame::new(640, 480);
+    for (i, b) in frame.rgb.iter_mut().enumerate() {
+        *b = (i * 7 % 251) as u8;
+    }
+    let (n, p, d) = (config.seq_len, config.tokens, config.dim);
+    for &want in &a.precision {
+        let (prec, note) = choose_precision(want, dev);
+        if let Some(note) = note {
+            eprintln!("{want:?}: {note}");
+            continue;
+        }
+        let kind = kind_of(prec);
+        let _g = tch::no_grad_guard();
+        let goal = Tensor::randn([d], (Kind::Float, dev));
+        let mut core = EngineCore::new(&policy, &goal, dev, prec)?;
+        let enc = policy.encoder.to(dev, kind);
+        let x = crate::policy::encoder::preprocess(&frame.to_image(), enc_cfg.image).unsqueeze(0);
+        let sync = || {
+            if let Device::Cuda(_) = dev {
+                tch::Cuda::synchronize(0);
+            }
+        };
+        rows.push(measure("encoder, one frame", prec, a.steps, || {
+            let _ = enc.forward(&x)?;
+            sync();
+            Ok(())
+        })?);
+        for _ in 0..n {
+            core.push_frames(&[(&frame, JoystickState::new(0.5, 0.0, 0.1))])?;
+        }
+        rows.push(measure("head, cached keys (engine)", prec, a.steps, || {
+            core.predict()?;
+            sync();
+            Ok(())
+        })?);
+        let params = policy.head.params_as(kind)?.map(&|t| t.to_device(dev));
+        let tokens = Tensor::randn([1, n, p, d], (Kind::Float, dev));
+        let states = Tensor::randn([1, n, 3], (Kind::Float, dev));
+        rows.push(measure("head, plain form", prec, a.steps, || {
+            let h = head::fused(&params, &config, &tokens, &states, false)?;
+            let _ = head::after_fusion(&params, &h, &goal.unsqueeze(0), false);
+            sync();
+            Ok(())
+        })?);
+        let mut tick = 0u32;
+        rows.push(measure("engine step (encode new frame + cached head)", prec, a.steps, || {
+            tick += 1;
+            core.push_frames(&[(&frame, JoystickState::new(0.5, 0.0, (tick % 10) as f32 / 10.0))])?;
+            core.predict()?;
+            sync();
+            Ok(())
+        })?);
+        let window = x.repeat([n, 1, 1, 1]);
+        rows.push(measure("plain step (encode whole window + plain head)", prec, a.plain_steps, || {
+            let mut ts = Vec::new();
+            for c in window.split(10, 0) {
+                ts.push(enc.forward(&c)?);
+            }
+            let t = Tensor::cat(&ts, 0).unsqueeze(0);
+            let h = head::fused(&params, &config, &t, &states, false)?;
+            let _ = head::after_fusion(&params, &h, &goal.unsqueeze(0), false);
+            sync();
+            Ok(())
+        })?);
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!("{:<48} {:>6} {:>6} {:>10} {:>10}", "measurement", "prec", "steps", "p50 ms", "p99 ms");
+        for r in &rows {
+            println!("{:<48} {:>6} {:>6} {:>10.2} {:>10.2}", r.what, r.precision, r.steps, r.p50_ms, r.p99_ms);
+        }
+    }
+    Ok(())
+}
