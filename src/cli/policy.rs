@@ -111,9 +111,10 @@ fn encoder_source(spec: &str) -> anyhow::Result<EncoderSource> {
             return Ok(EncoderSource::Synthetic { seed, config });
         }
     }
-    let path = PathBuf::from(spec);
+    // Absolute, since a checkpoint resolves relative paths against itself.
+    let path = std::fs::canonicalize(spec).unwrap_or_else(|_| PathBuf::from(spec));
     let e = Encoder::load(&path, None, Device::Cpu)?;
-    Ok(EncoderSource::File { path, config: e.config })
+    Ok(EncoderSource::File { path, config: Some(e.config) })
 }
 
 fn open_encoder(spec: &str, device: Device) -> anyhow::Result<Encoder> {
@@ -199,7 +200,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     println!("head: dim {}, {} tokens/frame, cross-attention {} heads, temporal {} layers x {} heads, ffn {}, mlp {:?}", c.dim, c.tokens, c.heads, c.layers, c.temporal_heads, c.ffn, c.mlp);
     match &t.encoder {
         EncoderSource::Synthetic { seed, config } => println!("encoder: synthetic, seed {seed}, dim {} depth {} ({} tokens)", config.dim, config.depth, config.tokens()),
-        EncoderSource::File { path, config } => println!("encoder: {} ({}, dim {} depth {})", path.display(), p.encoder.interpolation_name(), config.dim, config.depth),
+        EncoderSource::File { path, .. } => println!("encoder: {} ({}, dim {} depth {})", path.display(), p.encoder.interpolation_name(), p.encoder.config.dim, p.encoder.config.depth),
     }
     println!("parameters: frozen {frozen}, trainable {trainable}");
     println!("stats: mean {:?}  std {:?}", t.stats.mean, t.stats.std);
@@ -244,7 +245,10 @@ fn measure(what: &str, precision: Precision, steps: usize, mut f: impl FnMut() -
     }
     t.sort_by(|a, b| a.total_cmp(b));
     let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
-    Ok(Row { what: what.into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms: q(0.5), p99_ms: q(0.99) })
+    let r = Row { what: what.into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms: q(0.5), p99_ms: q(0.99) };
+    // Progress on stderr: a paper-size run takes minutes.
+    eprintln!("  {} {}: p50 {:.2} ms, p99 {:.2} ms", r.what, r.precision, r.p50_ms, r.p99_ms);
+    Ok(r)
 }
 
 pub fn bench(c: BenchCommand) -> anyhow::Result<()> {

@@ -99,8 +99,14 @@ impl EncoderConfig {
 pub enum EncoderSource {
     /// Seeded synthetic weights (see [`Encoder::synthetic`]).
     Synthetic { seed: u64, config: EncoderConfig },
-    /// A weights file (official or Hugging Face names).
-    File { path: PathBuf, config: EncoderConfig },
+    /// A weights file (official or Hugging Face names); a relative path is
+    /// relative to the checkpoint. Without `config` it is read off the
+    /// weights (heads = dim / 64, input 224).
+    File {
+        path: PathBuf,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        config: Option<EncoderConfig>,
+    },
 }
 
 /// How the position embeddings are resampled to the input's patch grid.
@@ -189,7 +195,16 @@ pub fn read_tensors(path: &Path) -> Result<Vec<(String, Tensor)>> {
         return Err(PolicyError::Read { file: path.to_path_buf(), reason: "no such file".into() });
     }
     match path.extension().and_then(|e| e.to_str()) {
-        Some("pth" | "pt" | "bin") => Tensor::loadz_multi(path).or_else(|_| Tensor::load_multi(path)).map_err(err),
+        // libtorch reads tensors saved by tch or TorchScript, not Python's
+        // pickled `torch.save(state_dict)`: say how to convert those.
+        Some("pth" | "pt" | "bin") => Tensor::loadz_multi(path).or_else(|_| Tensor::load_multi(path)).map_err(|e| PolicyError::Read {
+            file: path.to_path_buf(),
+            reason: format!(
+                "libtorch cannot read this PyTorch pickle ({}); convert it once with `python scripts/reference/pth_to_safetensors.py {} OUT.safetensors` and use OUT.safetensors",
+                e.to_string().lines().next().unwrap_or("").chars().take(120).collect::<String>(),
+                path.display()
+            ),
+        }),
         _ => Tensor::read_safetensors(path).map_err(err),
     }
 }
@@ -296,7 +311,7 @@ impl Encoder {
     pub fn from_source(src: &EncoderSource, base: &Path, device: Device) -> Result<Encoder> {
         match src {
             EncoderSource::Synthetic { seed, config } => Self::synthetic(*seed, *config, device),
-            EncoderSource::File { path, config } => Self::load(&base.join(path), Some(*config), device),
+            EncoderSource::File { path, config } => Self::load(&base.join(path), *config, device),
         }
     }
 
@@ -502,6 +517,36 @@ mod tests {
         b.pos = interpolate_pos(&b.weights["pos_embed"], 4, Interpolation::Official).unwrap();
         let x = io()["images"].shallow_clone();
         assert_eq!(max_diff(&a.forward(&x).unwrap(), &b.forward(&x).unwrap()), 0.0);
+    }
+
+    #[test]
+    fn newer_transformers_names_and_prefix_load_the_same_weights() {
+        // q_proj/k_proj/v_proj/o_proj as current `transformers` writes them, under `dinov2.`.
+        let src: Vec<(String, Tensor)> = Tensor::read_safetensors(fixture("encoder_hf.safetensors")).unwrap();
+        let renamed: Vec<(String, Tensor)> = src
+            .iter()
+            .map(|(k, t)| {
+                let k = k.replace("attention.attention.query", "attention.q_proj").replace("attention.attention.key", "attention.k_proj").replace("attention.attention.value", "attention.v_proj").replace("attention.output.dense", "attention.o_proj");
+                (format!("dinov2.{k}"), t.shallow_clone())
+            })
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("new.safetensors");
+        Tensor::write_safetensors(&renamed, &p).unwrap();
+        let a = Encoder::load(&p, Some(EncoderConfig::TINY), Device::Cpu).unwrap();
+        let b = Encoder::load(&fixture("encoder_hf.safetensors"), Some(EncoderConfig::TINY), Device::Cpu).unwrap();
+        let x = io()["images"].shallow_clone();
+        assert_eq!(max_diff(&a.forward(&x).unwrap(), &b.forward(&x).unwrap()), 0.0);
+        assert_eq!(a.interpolation, Interpolation::HuggingFace);
+    }
+
+    #[test]
+    fn a_python_pickle_gets_the_conversion_hint() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("w.pth");
+        std::fs::write(&p, b"PK\x03\x04 not a libtorch archive").unwrap();
+        let e = Encoder::load(&p, None, Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("w.pth") && e.contains("pth_to_safetensors.py"), "{e}");
     }
 
     #[test]
