@@ -89,6 +89,9 @@ pub struct BenchPolicyArgs {
     pub precision: Vec<Precision>,
     #[arg(long, default_value = "auto", value_parser = parse_device)]
     pub device: Device,
+    /// libtorch threads (default: libtorch's choice, one per core).
+    #[arg(long)]
+    pub threads: Option<i32>,
     #[arg(long)]
     pub json: bool,
 }
@@ -253,6 +256,9 @@ fn measure(what: &str, precision: Precision, steps: usize, mut f: impl FnMut() -
 
 pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
     let BenchCommand::Policy(a) = c;
+    if let Some(n) = a.threads {
+        tch::set_num_threads(n.max(1));
+    }
     let config = HeadConfig::preset(&a.preset)?;
     let enc_cfg = if a.preset == "paper" { EncoderConfig::VITS14 } else { EncoderConfig::TINY };
     tch::manual_seed(1);

@@ -150,34 +150,53 @@ impl EngineCore {
         (0..n).map(|s| ((s + n - self.oldest) % n) as i64).collect()
     }
 
-    /// The fused states [1, N, d] in window order, from the cached keys and values.
+    /// The fused states [1, N, d] in window order, from the cached parts.
+    ///
+    /// Keys and values are never formed: with K_j = (A_j + B_pj) s_j + c and
+    /// s_j the per-token factor, q.K_j = s_j (q.A_j + q.B_pj) + q.c, and
+    /// sum_j a_j V_j = (a*s) A^v + (per-frame sums of a*s) B^v + c^v. Keys
+    /// stay in ring-slot order: attention does not care about key order, only
+    /// the mask does, so nothing is copied to rotate the ring.
     pub fn fused(&self) -> Result<Tensor> {
         if self.pushed == 0 {
             return Err(PolicyError::Input("no frame yet".into()));
         }
         let _g = tch::no_grad_guard();
         let c = &self.config;
+        let (n, p, d, h) = (c.seq_len, c.tokens, c.dim, c.heads);
+        let hd = d / h;
         let pos_v = self.positions();
         let pos = Tensor::from_slice(&pos_v).to_device(self.device);
-        let (k, v) = self.dec.keys_values(&self.ring, &pos);
-        // Keys stay in slot order: attention does not care about key order,
-        // only the mask does, so nothing is copied to rotate the ring.
-        let (k, v) = (k.reshape([1, c.seq_len * c.tokens, c.dim]), v.reshape([1, c.seq_len * c.tokens, c.dim]));
-        let mut window = vec![[0f32; 3]; c.seq_len as usize];
-        for (s, &p) in pos_v.iter().enumerate() {
-            window[p as usize] = self.states[s];
+        let dec = &self.dec;
+        // The per-token factor 1/sigma for every cached token at its position.
+        let ec = dec.ec.index_select(0, &pos); // [n, d]
+        let dot = self.ring.fc.matmul(&ec.unsqueeze(-1)).squeeze_dim(-1); // [n, P]
+        let var = (&self.ring.fc2 + dot * 2.0 + dec.ec2.index_select(0, &pos).unsqueeze(-1)) / d as f64 + head::HEAD_LN_EPS;
+        let inv = var.rsqrt().reshape([1, 1, n, p]);
+        // Queries in window order.
+        let mut window = vec![[0f32; 3]; n as usize];
+        for (s, &q) in pos_v.iter().enumerate() {
+            window[q as usize] = self.states[s];
         }
-        let st = Tensor::from_slice(window.as_flattened()).reshape([1, c.seq_len, 3]).to_device(self.device).to_kind(self.kind);
-        let q = head::queries(&self.params, &st);
+        let st = Tensor::from_slice(window.as_flattened()).reshape([1, n, 3]).to_device(self.device).to_kind(self.kind);
         let w = self.params.xattn.in_w.chunk(3, 0);
         let b = self.params.xattn.in_b.chunk(3, 0);
-        let q = q.linear(&w[0], Some(&b[0]));
-        // allowed[t, key] = position of the key's frame <= t
-        let key_pos = pos.repeat_interleave_self_int(c.tokens, 0, None);
-        let t = Tensor::arange(c.seq_len, (Kind::Int64, self.device));
-        let allowed = key_pos.unsqueeze(0).le_tensor(&t.unsqueeze(1));
-        let a = self.params.xattn.attend(&q, &k, &v, Some(&allowed), 0.0, c.dim);
-        Ok(head::ln(&a, &self.params.ln_x))
+        let q = head::queries(&self.params, &st).linear(&w[0], Some(&b[0])).reshape([n, h, hd]).transpose(0, 1); // [h, n, hd]
+        let per_head = |t: &Tensor, rows: i64| t.reshape([rows, h, hd]).transpose(0, 1); // [h, rows, hd]
+        let s1 = q.matmul(&per_head(&self.ring.ak, n * p).transpose(1, 2)).reshape([h, n, n, p]);
+        let s2 = q.matmul(&per_head(&dec.bk.index_select(0, &pos), n).transpose(1, 2)).unsqueeze(-1); // [h, n, n, 1]
+        let qc = q.matmul(&dec.ck.reshape([h, hd, 1])).unsqueeze(-1); // [h, n, 1, 1]
+        let scores = ((s1 + s2) * &inv + qc) * (1.0 / (hd as f64).sqrt());
+        // allowed[t, slot] = position of the slot's frame <= t
+        let t = Tensor::arange(n, (Kind::Int64, self.device));
+        let hidden = pos.unsqueeze(0).gt_tensor(&t.unsqueeze(1)).reshape([1, n, n, 1]);
+        let scores = scores.masked_fill(&hidden, f64::NEG_INFINITY).reshape([h, n, n * p]);
+        let a = scores.softmax(-1, scores.kind()).reshape([h, n, n, p]) * &inv; // a * s
+        let o1 = a.reshape([h, n, n * p]).matmul(&per_head(&self.ring.av, n * p));
+        let o2 = a.sum_dim_intlist(-1, false, a.kind()).matmul(&per_head(&dec.bv.index_select(0, &pos), n));
+        let o = o1 + o2 + dec.cv.reshape([h, 1, hd]);
+        let o = o.transpose(0, 1).reshape([1, n, d]).linear(&self.params.xattn.out_w, Some(&self.params.xattn.out_b));
+        Ok(head::ln(&o, &self.params.ln_x))
     }
 
     /// The proposal for the next state (raw units).
@@ -341,6 +360,15 @@ mod tests {
             let d = [(plain.translation - fast.translation).abs(), (plain.rotation - fast.rotation).abs(), (plain.knob - fast.knob).abs()];
             assert!(d.iter().all(|&x| x <= 1e-4), "step {step}: plain {plain:?} engine {fast:?}");
         }
+        // The fused states themselves, on the last (wrapped) window.
+        let lo = all_t.len() - n;
+        let win = Tensor::stack(&all_t[lo..], 0).unsqueeze(0);
+        let z: Vec<f32> = all_s[lo..].iter().flat_map(|s| p.stats().normalise(*s)).collect();
+        let st = Tensor::from_slice(&z).reshape([1, n as i64, 3]);
+        let _g = tch::no_grad_guard();
+        let plain = p.head.fused(&win, &st, false).unwrap();
+        let diff = (plain - core.fused().unwrap()).abs().max().double_value(&[]);
+        assert!(diff <= 1e-4, "fused states differ by {diff}");
     }
 
     #[test]
