@@ -82,7 +82,9 @@ impl EngineCore {
         let dec = Decomposed::new(&params);
         let c = policy.head.config.clone();
         let z = |w: i64| Tensor::zeros([c.seq_len, c.tokens, w], (kind, device));
-        let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([c.seq_len, c.tokens], (kind, device)), ak: z(c.dim), av: z(c.dim) };
+        // Keys' and values' parts head-major [h, N, P, hd], so attention reads them without a copy.
+        let hm = || Tensor::zeros([c.heads, c.seq_len, c.tokens, c.dim / c.heads], (kind, device));
+        let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([c.seq_len, c.tokens], (kind, device)), ak: hm(), av: hm() };
         Ok(EngineCore {
             states: vec![[0.0; 3]; c.seq_len as usize],
             config: c,
@@ -116,12 +118,15 @@ impl EngineCore {
         // The first frame fills the whole window (a short window is padded
         // at the front with its first frame and state).
         let slots: Vec<usize> = if self.pushed == 0 { (0..n).collect() } else { vec![self.oldest] };
+        let (p, h) = (self.config.tokens, self.config.heads);
+        let hd = self.config.dim / h;
+        let (ak, av) = (c.ak.reshape([p, h, hd]).transpose(0, 1), c.av.reshape([p, h, hd]).transpose(0, 1));
         for &s in &slots {
             let s64 = s as i64;
             self.ring.fc.get(s64).copy_(&c.fc);
             self.ring.fc2.get(s64).copy_(&c.fc2);
-            self.ring.ak.get(s64).copy_(&c.ak);
-            self.ring.av.get(s64).copy_(&c.av);
+            self.ring.ak.select(1, s64).copy_(&ak);
+            self.ring.av.select(1, s64).copy_(&av);
             self.states[s] = z;
         }
         if self.pushed > 0 {
@@ -181,18 +186,24 @@ impl EngineCore {
         let st = Tensor::from_slice(window.as_flattened()).reshape([1, n, 3]).to_device(self.device).to_kind(self.kind);
         let w = self.params.xattn.in_w.chunk(3, 0);
         let b = self.params.xattn.in_b.chunk(3, 0);
-        let q = head::queries(&self.params, &st).linear(&w[0], Some(&b[0])).reshape([n, h, hd]).transpose(0, 1); // [h, n, hd]
+        // Scaled queries, per head [h, n, hd].
+        let q = (head::queries(&self.params, &st).linear(&w[0], Some(&b[0])) * (1.0 / (hd as f64).sqrt())).reshape([n, h, hd]).transpose(0, 1);
         let per_head = |t: &Tensor, rows: i64| t.reshape([rows, h, hd]).transpose(0, 1); // [h, rows, hd]
-        let s1 = q.matmul(&per_head(&self.ring.ak, n * p).transpose(1, 2)).reshape([h, n, n, p]);
+        let (ak, av) = (self.ring.ak.reshape([h, n * p, hd]), self.ring.av.reshape([h, n * p, hd]));
+        let mut scores = q.matmul(&ak.transpose(1, 2)).reshape([h, n, n, p]);
         let s2 = q.matmul(&per_head(&dec.bk.index_select(0, &pos), n).transpose(1, 2)).unsqueeze(-1); // [h, n, n, 1]
         let qc = q.matmul(&dec.ck.reshape([h, hd, 1])).unsqueeze(-1); // [h, n, 1, 1]
-        let scores = ((s1 + s2) * &inv + qc) * (1.0 / (hd as f64).sqrt());
         // allowed[t, slot] = position of the slot's frame <= t
         let t = Tensor::arange(n, (Kind::Int64, self.device));
         let hidden = pos.unsqueeze(0).gt_tensor(&t.unsqueeze(1)).reshape([1, n, n, 1]);
-        let scores = scores.masked_fill(&hidden, f64::NEG_INFINITY).reshape([h, n, n * p]);
-        let a = scores.softmax(-1, scores.kind()).reshape([h, n, n, p]) * &inv; // a * s
-        let o1 = a.reshape([h, n, n * p]).matmul(&per_head(&self.ring.av, n * p));
+        // In place: these are the big [h, n, n*P] passes.
+        let _ = scores.g_add_(&s2);
+        let _ = scores.g_mul_(&inv);
+        let _ = scores.g_add_(&qc);
+        let _ = scores.masked_fill_(&hidden, f64::NEG_INFINITY);
+        let mut a = scores.reshape([h, n, n * p]).softmax(-1, scores.kind()).reshape([h, n, n, p]);
+        let _ = a.g_mul_(&inv); // a * s
+        let o1 = a.reshape([h, n, n * p]).matmul(&av);
         let o2 = a.sum_dim_intlist(-1, false, a.kind()).matmul(&per_head(&dec.bv.index_select(0, &pos), n));
         let o = o1 + o2 + dec.cv.reshape([h, 1, hd]);
         let o = o.transpose(0, 1).reshape([1, n, d]).linear(&self.params.xattn.out_w, Some(&self.params.xattn.out_b));
