@@ -135,7 +135,7 @@ class DinoV2(nn.Module):
         else:  # transformers Dinov2Embeddings.interpolate_pos_encoding
             grid = F.interpolate(grid, size=(h0, w0), mode="bicubic", align_corners=False)
         grid = grid.permute(0, 2, 3, 1).reshape(1, -1, dim)
-        return torch.cat([cls, grid], dim=1)
+        return torch.cat([cls, grid], dim=1).to(self.pos_embed.dtype)
 
     def forward(self, x, source="official"):
         B, _, H, W = x.shape

@@ -288,6 +288,11 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
                 tch::Cuda::synchronize(0);
             }
         };
+        let img = frame.to_image();
+        rows.push(measure("preprocess a 640x480 frame (resize, crop, normalise)", prec, a.steps, || {
+            let _ = crate::policy::encoder::preprocess(&img, enc_cfg.image);
+            Ok(())
+        })?);
         rows.push(measure("encoder, one frame", prec, a.steps, || {
             let _ = enc.forward(&x)?;
             sync();
@@ -334,9 +339,9 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
-        println!("{:<48} {:>6} {:>6} {:>10} {:>10}", "measurement", "prec", "steps", "p50 ms", "p99 ms");
+        println!("{:<54} {:>6} {:>6} {:>10} {:>10}", "measurement", "prec", "steps", "p50 ms", "p99 ms");
         for r in &rows {
-            println!("{:<48} {:>6} {:>6} {:>10.2} {:>10.2}", r.what, r.precision, r.steps, r.p50_ms, r.p99_ms);
+            println!("{:<54} {:>6} {:>6} {:>10.2} {:>10.2}", r.what, r.precision, r.steps, r.p50_ms, r.p99_ms);
         }
     }
     Ok(())

@@ -447,26 +447,26 @@ fn infer_config(path: &Path, w: &BTreeMap<String, Tensor>) -> Result<EncoderConf
 }
 
 /// RGB image -> normalised float tensor [3, side, side]: the short side is
-/// resized to `side` (Catmull-Rom bicubic), then the centre is cropped.
+/// resized to `side` (bicubic with antialiasing, as torchvision's Resize,
+/// rounded and clamped to 8 bits as its PIL path), then the centre is cropped.
 pub fn preprocess(img: &image::RgbImage, side: i64) -> Tensor {
-    let side_u = side.max(1) as u32;
     let (w, h) = img.dimensions();
-    let img = if (w, h) == (side_u, side_u) {
-        img.clone()
-    } else {
-        let s = side_u as f64 / w.min(h).max(1) as f64;
-        let (nw, nh) = (((w as f64 * s).round() as u32).max(side_u), ((h as f64 * s).round() as u32).max(side_u));
-        let r = image::imageops::resize(img, nw, nh, image::imageops::FilterType::CatmullRom);
-        image::imageops::crop_imm(&r, (nw - side_u) / 2, (nh - side_u) / 2, side_u, side_u).to_image()
-    };
-    let n = (side_u * side_u) as usize;
-    let mut v = vec![0f32; 3 * n];
-    for (i, p) in img.pixels().enumerate() {
-        for c in 0..3 {
-            v[c * n + i] = (p.0[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
-        }
+    let (w, h) = (w as i64, h as i64);
+    if w == 0 || h == 0 {
+        return Tensor::zeros([3, side, side], (Kind::Float, Device::Cpu));
     }
-    Tensor::from_slice(&v).reshape([3, side, side])
+    let _g = tch::no_grad_guard();
+    let x = Tensor::from_slice(img.as_raw()).reshape([h, w, 3]).permute([2, 0, 1]).to_kind(Kind::Float).unsqueeze(0);
+    let x = if (w, h) == (side, side) {
+        x
+    } else {
+        let s = side as f64 / w.min(h) as f64;
+        let (nw, nh) = (((w as f64 * s).round() as i64).max(side), ((h as f64 * s).round() as i64).max(side));
+        x.internal_upsample_bicubic2d_aa([nh, nw], false, None::<f64>, None::<f64>).round().clamp(0.0, 255.0).narrow(2, (nh - side) / 2, side).narrow(3, (nw - side) / 2, side)
+    };
+    let mean = Tensor::from_slice(&IMAGENET_MEAN).reshape([1, 3, 1, 1]);
+    let std = Tensor::from_slice(&IMAGENET_STD).reshape([1, 3, 1, 1]);
+    ((x / 255.0 - mean) / std).squeeze_dim(0)
 }
 
 #[cfg(test)]
@@ -625,5 +625,10 @@ mod tests {
         assert_eq!(t.size(), vec![3, 56, 56]);
         // ImageNet mean colour maps to about zero.
         assert!(t.abs().max().double_value(&[]) < 0.01);
+        // A left-to-right ramp keeps its centre after the crop.
+        let ramp = image::RgbImage::from_fn(200, 100, |x, _| image::Rgb([x as u8, x as u8, x as u8]));
+        let t = preprocess(&ramp, 50);
+        let centre = t.get(0).get(25).get(25).double_value(&[]) * 0.229 + 0.485;
+        assert!((centre - 100.0 / 255.0).abs() < 0.02, "{centre}");
     }
 }
