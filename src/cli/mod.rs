@@ -3,6 +3,7 @@
 mod bench;
 mod rig;
 pub mod record;
+mod policy;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -33,13 +34,23 @@ pub enum Command {
     /// The real rig's link: the firmware emulator, status, jog.
     #[command(subcommand)]
     Rig(rig::RigCommand),
-    /// A recording's summary (or a dataset's splits with --splits); --repair mends a crashed one.
+    /// A recording's summary (or a dataset's splits with --splits; --repair
+    /// mends a crashed one), or a checkpoint's configuration and metrics.
     Inspect(record::InspectArgs),
     /// Converts recordings for other tools.
     #[command(subcommand)]
     Export(record::ExportCommand),
     /// The recorder's speed at a camera size: does it keep up?
     RecordBench(record::RecordBenchArgs),
+    /// Encodes images with the frozen DINOv2 encoder into a tokens file.
+    Encode(policy::EncodeArgs),
+    /// One prediction of the next state from frames, states and a goal.
+    Predict(policy::PredictArgs),
+    /// Writes an untrained policy checkpoint (a starting point, and for trials).
+    InitPolicy(policy::InitPolicyArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(policy::BenchCommand),
 }
 
 #[derive(clap::Args, Debug, Default)]
@@ -155,9 +166,21 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Sim(c) => run_sim(c),
         Command::Rig(c) => rig::run(c),
+        Command::Inspect(a) if a.path.join(crate::policy::checkpoint::TOML_NAME).is_file() => {
+            policy::inspect(policy::InspectArgs { path: a.path, json: a.json })
+        }
+        Command::Inspect(a) if a.path.is_dir() && !a.splits => anyhow::bail!(
+            "{}: a folder that is not a checkpoint (no {}); for a dataset folder add --splits, for a recording give its .mcap file",
+            a.path.display(),
+            crate::policy::checkpoint::TOML_NAME
+        ),
         Command::Inspect(a) => record::inspect(a),
         Command::Export(c) => record::export(c),
         Command::RecordBench(a) => record::bench(a),
+        Command::Encode(a) => policy::encode(a),
+        Command::Predict(a) => policy::predict(a),
+        Command::InitPolicy(a) => policy::init_policy(a),
+        Command::Bench(c) => policy::bench(c),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();
             println!("cathnav {}", env!("CARGO_PKG_VERSION"));

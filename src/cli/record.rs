@@ -15,8 +15,12 @@ use crate::sim::{ExpertEpisode, Phantom, SimConfig, sub_seed};
 
 #[derive(clap::Args, Debug)]
 pub struct InspectArgs {
-    /// A recording (.mcap or .mcap.partial), or with --splits a dataset folder.
+    /// A recording (.mcap or .mcap.partial), with --splits a dataset folder,
+    /// or a checkpoint folder (holding policy.toml).
     pub path: PathBuf,
+    /// For a checkpoint: print it as JSON.
+    #[arg(long)]
+    pub json: bool,
     /// Print the paper's Table I (splits and their statistics) for a dataset folder.
     #[arg(long)]
     pub splits: bool,
