@@ -80,3 +80,18 @@ fn sim_bench_reports_figures() {
     assert!(v["render_fps"].as_f64().unwrap() > 0.0);
     assert!(v["expert_step_fps"].as_f64().unwrap() > 0.0);
 }
+
+#[test]
+fn a_closed_pipe_ends_quietly() {
+    use std::process::Stdio;
+    let mut child = cathnav()
+        .args(["sim", "run", "--target", "P3"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // the reader goes away before anything is written
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+}

@@ -141,6 +141,12 @@ fn parse_target(s: &str) -> Result<Target, String> {
 }
 
 pub fn main() -> ExitCode {
+    // Like any Unix tool: output into a closed pipe (`cathnav ... | head`)
+    // ends the program quietly instead of panicking in println!.
+    // SAFETY: called first thing, before any thread exists; SIG_DFL is a valid disposition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
