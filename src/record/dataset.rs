@@ -299,7 +299,8 @@ pub fn splits_table(ds: &Dataset) -> Result<String, RecordError> {
                 } else {
                     Default::default()
                 };
-                let _ = writeln!(s, "{ty:<9} {fr:>8} {ep:>4}  {pt:<11} {:<12} {:>6.2} {:>6.2} {:>6.2} {:>6.2}", axis.name(), a.mean, a.std, a.min, a.max);
+                let r = table_value;
+                let _ = writeln!(s, "{ty:<9} {fr:>8} {ep:>4}  {pt:<11} {:<12} {:>6.2} {:>6.2} {:>6.2} {:>6.2}", axis.name(), r(a.mean), r(a.std), r(a.min), r(a.max));
             }
         }
     }
@@ -445,3 +446,19 @@ impl Iterator for Windows {
         }
     }
 }
+/// A Table I figure rounded to two places first, so a tiny negative mean
+/// prints `0.00`, not `-0.00` (adding 0.0 turns -0.0 into 0.0).
+fn table_value(v: f64) -> f64 {
+    (v * 100.0).round() / 100.0 + 0.0
+}
+
+#[cfg(test)]
+mod table_value_tests {
+    #[test]
+    fn no_negative_zero_in_the_table() {
+        assert_eq!(format!("{:.2}", super::table_value(-0.001)), "0.00");
+        assert_eq!(format!("{:.2}", super::table_value(-0.006)), "-0.01");
+        assert_eq!(format!("{:.2}", super::table_value(0.634)), "0.63");
+    }
+}
+
