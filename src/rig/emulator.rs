@@ -414,7 +414,25 @@ pub fn serve<P: Read + Write>(
     fw: &mut Firmware,
     mut sim: Option<&mut SimDrive>,
     start: Instant,
+    stop: impl FnMut(&Firmware) -> bool,
+) -> io::Result<()> {
+    let advance = |fw: &Firmware, now: Duration| {
+        if let Some(s) = sim.as_deref_mut() {
+            s.advance(fw, now);
+        }
+    };
+    serve_loop(port, fw, start, stop, advance, true)
+}
+
+/// The firmware's main loop, shared by `serve` and `EmulatorThread`: read
+/// what came, run the firmware's clock, move the simulated rig, answer.
+fn serve_loop<P: Read + Write>(
+    port: &mut P,
+    fw: &mut Firmware,
+    start: Instant,
     mut stop: impl FnMut(&Firmware) -> bool,
+    mut advance: impl FnMut(&Firmware, Duration),
+    flush_each: bool,
 ) -> io::Result<()> {
     let mut buf = [0u8; 512];
     while !stop(fw) {
@@ -428,13 +446,13 @@ pub fn serve<P: Read + Write>(
             fw.receive(&buf[..n], now);
         }
         fw.tick(now);
-        if let Some(s) = sim.as_deref_mut() {
-            s.advance(fw, now);
-        }
+        advance(fw, now);
         let out = fw.take_output();
         if !out.is_empty() {
             port.write_all(&out)?;
-            port.flush()?;
+            if flush_each {
+                port.flush()?;
+            }
         }
     }
     Ok(())
@@ -466,31 +484,15 @@ impl EmulatorThread {
             std::thread::Builder::new().name("rig-emulator".into()).spawn(move || {
                 let _keep_pty_open = slave;
                 let mut fw = Firmware::new(cfg);
-                let start = Instant::now();
-                let mut buf = [0u8; 512];
-                while !stop.load(Ordering::Relaxed) {
-                    let n = match master.read(&mut buf) {
-                        Ok(n) => n,
-                        Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted) => 0,
-                        Err(e) => return Err(e),
-                    };
-                    let now = start.elapsed();
-                    if n > 0 {
-                        fw.receive(&buf[..n], now);
-                    }
-                    fw.tick(now);
+                let advance = |fw: &Firmware, now: Duration| {
                     if let Some(s) = &sim {
                         // A poisoned lock means a renderer panicked: keep
                         // serving the firmware regardless.
                         let mut d = s.lock().unwrap_or_else(|e| e.into_inner());
-                        d.advance(&fw, now);
+                        d.advance(fw, now);
                     }
-                    let out = fw.take_output();
-                    if !out.is_empty() {
-                        master.write_all(&out)?;
-                    }
-                }
-                Ok(())
+                };
+                serve_loop(&mut master, &mut fw, Instant::now(), |_| stop.load(Ordering::Relaxed), advance, false)
             })?
         };
         Ok(Self { path, sim, stop, handle: Some(handle) })
