@@ -28,11 +28,9 @@ impl Tmux {
             return None;
         }
         let name = name.to_string();
-        // The pane stays after its program ends, so the screen it left can be read.
         let ok = tmux(&name)
             .args(["new-session", "-d", "-s", &name, "-x", &w.to_string(), "-y", &h.to_string()])
             .arg(cmd)
-            .args([";", "set-option", "-t", &name, "remain-on-exit", "on"])
             .status()
             .unwrap()
             .success();
