@@ -237,7 +237,12 @@ impl SimRig {
     }
 
     pub fn reached(&self, target: Target) -> bool {
-        self.state().tip.dist(self.phantom.target(target).point) <= self.cfg.reach_radius_mm
+        self.tip_on(&self.state(), target)
+    }
+
+    /// Whether the tip of `state` is within the reach radius of `target`.
+    pub fn tip_on(&self, state: &CatheterState, target: Target) -> bool {
+        state.tip.dist(self.phantom.target(target).point) <= self.cfg.reach_radius_mm
     }
 }
 
@@ -320,7 +325,7 @@ impl ExpertEpisode {
         let state = self.rig.state();
         let time = self.rig.time();
         let index = self.rig.tick_index();
-        let reached = self.rig.reached(self.target);
+        let reached = self.rig.tip_on(&state, self.target);
         if reached && self.reached_at.is_none() {
             self.reached_at = Some(index);
         }
