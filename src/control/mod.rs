@@ -6,6 +6,7 @@ pub mod clock;
 pub mod core;
 pub mod faults;
 pub mod gate;
+pub mod session;
 
 pub use clock::{Clock, MockClock, SystemClock};
 pub use core::{
