@@ -10,7 +10,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 profile="${1:-release}"
 TORCH_VERSION="2.13.0"
-APT_PACKAGES=(libudev-dev libclang-dev nasm socat tmux pkg-config)
+APT_PACKAGES=(libudev-dev libclang-dev nasm socat tmux pkg-config libturbojpeg0-dev)
 
 say() { printf '\033[1mcathnav setup:\033[0m %s\n' "$*" >&2; }
 

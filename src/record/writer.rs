@@ -77,19 +77,39 @@ pub(crate) struct CompressedImageJson<'a> {
     pub format: Cow<'a, str>,
 }
 
-/// Compresses a frame as the recording stores it. JPEG uses `jpeg-encoder`
-/// (SIMD): the `image` crate's encoder is several times slower at 1080p.
+thread_local! {
+    // One TurboJPEG compressor per recording thread: creating one per frame
+    // costs more than encoding a small frame.
+    static JPEG: std::cell::RefCell<Option<turbojpeg::Compressor>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Compresses a frame as the recording stores it. JPEG uses libjpeg-turbo
+/// (SIMD, 4:2:0 as cameras send it): it keeps up with 1080p at 30 fps on one
+/// core, where the pure-Rust encoders manage about 20.
 pub fn encode_frame(frame: &Frame, format: ImageFormat, out: &mut Vec<u8>) -> Result<(), String> {
     out.clear();
     match format {
         ImageFormat::Jpeg { quality } => {
-            let (Ok(w), Ok(h)) = (u16::try_from(frame.width), u16::try_from(frame.height)) else {
-                return Err(format!("a {}x{} frame is too large for JPEG; use --image-format png", frame.width, frame.height));
-            };
-            let mut enc = jpeg_encoder::Encoder::new(&mut *out, quality.clamp(1, 100));
-            // 4:2:0 chroma at every quality, as cameras send it: half the work.
-            enc.set_sampling_factor(jpeg_encoder::SamplingFactor::F_2_2);
-            enc.encode(&frame.rgb, w, h, jpeg_encoder::ColorType::Rgb).map_err(|e| e.to_string())
+            let (w, h) = (frame.width as usize, frame.height as usize);
+            if frame.rgb.len() != w * h * 3 || w == 0 || h == 0 || w > 65_500 || h > 65_500 {
+                return Err(format!("a {}x{} frame cannot be stored as JPEG; use --image-format png", frame.width, frame.height));
+            }
+            let image = turbojpeg::Image { pixels: frame.rgb.as_slice(), width: w, pitch: w * 3, height: h, format: turbojpeg::PixelFormat::RGB };
+            JPEG.with(|cell| {
+                let mut slot = cell.borrow_mut();
+                if slot.is_none() {
+                    let mut c = turbojpeg::Compressor::new().map_err(|e| format!("cannot start the JPEG encoder: {e}"))?;
+                    c.set_subsamp(turbojpeg::Subsamp::Sub2x2);
+                    *slot = Some(c);
+                }
+                let Some(c) = slot.as_mut() else { return Err("no JPEG encoder".to_string()) };
+                c.set_quality(i32::from(quality.clamp(1, 100)));
+                let len = c.buf_len(w, h).map_err(|e| e.to_string())?;
+                out.resize(len, 0);
+                let n = c.compress_to_slice(image, out).map_err(|e| e.to_string())?;
+                out.truncate(n);
+                Ok(())
+            })
         }
         ImageFormat::Png => {
             use image::ImageEncoder;
