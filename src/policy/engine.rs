@@ -399,6 +399,36 @@ mod tests {
     }
 
     #[test]
+    fn bf16_engine_stays_close_to_fp32() {
+        let (precision, note) = choose_precision(Precision::Bf16, Device::Cpu);
+        if precision != Precision::Bf16 {
+            eprintln!("skipped: {}", note.unwrap_or_default());
+            return;
+        }
+        let mut p = small();
+        p.toml.stats = StateStats { mean: [0.3, 0.0, 0.1], std: [0.5, 0.2, 0.4] };
+        let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
+        let mut f32_core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut bf16_core = EngineCore::new(&p, &goal, Device::Cpu, Precision::Bf16).unwrap();
+        let mut worst: f32 = 0.0;
+        let mut scale: f32 = 0.0;
+        for step in 0..(p.head.config.seq_len as usize + 3) {
+            let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+            let s = JoystickState::new((0.07 * step as f32).sin(), -0.02 * step as f32 % 1.0, 0.2);
+            f32_core.push_tokens(&t, s);
+            bf16_core.push_tokens(&t, s);
+            let (a, b) = (f32_core.predict().unwrap(), bf16_core.predict().unwrap());
+            assert!(b.is_finite(), "step {step}: bf16 gave {b:?}");
+            for (x, y) in a.to_array().iter().zip(b.to_array()) {
+                worst = worst.max((x - y).abs());
+                scale = scale.max(x.abs());
+            }
+        }
+        // bf16 keeps 8 bits of mantissa: a few parts in a hundred of the output's size.
+        assert!(worst <= 0.05 * scale.max(0.1), "bf16 differs from fp32 by {worst} (outputs up to {scale})");
+    }
+
+    #[test]
     fn bf16_falls_back_where_the_cpu_lacks_it() {
         let (p, note) = choose_precision(Precision::Bf16, Device::Cpu);
         assert_eq!(p == Precision::F32, note.is_some());
