@@ -7,6 +7,13 @@ pub mod core;
 pub mod faults;
 pub mod gate;
 pub mod session;
+pub mod camio;
+pub mod padio;
+pub mod pilot;
+pub mod recorder;
+pub mod rigio;
+pub mod runtime;
+pub mod stats;
 
 pub use clock::{Clock, MockClock, SystemClock};
 pub use core::{
@@ -15,6 +22,7 @@ pub use core::{
 pub use crate::rig::{CommandSource, Mode};
 pub use faults::{Fault, FaultAction};
 pub use gate::{Gate, GateConfig};
+pub use runtime::{DeviceChoices, Injections, ReplayTarget, Runtime, Session, SessionConfig, SessionError, SessionReport};
 
 #[cfg(test)]
 mod tests;

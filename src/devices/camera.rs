@@ -64,6 +64,15 @@ pub trait CameraSource {
     fn describe(&self) -> String;
 }
 
+impl<S: CameraSource + ?Sized> CameraSource for Box<S> {
+    fn next_frame(&mut self, timeout: Duration) -> Result<Option<Frame>, CameraError> {
+        (**self).next_frame(timeout)
+    }
+    fn describe(&self) -> String {
+        (**self).describe()
+    }
+}
+
 /// Scripted frames for tests: each poll hands out the next one, or nothing.
 #[derive(Default)]
 pub struct ScriptedCamera {

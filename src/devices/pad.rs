@@ -58,6 +58,12 @@ pub trait PadSource {
     fn poll(&mut self) -> Vec<PadInput>;
 }
 
+impl<S: PadSource + ?Sized> PadSource for Box<S> {
+    fn poll(&mut self) -> Vec<PadInput> {
+        (**self).poll()
+    }
+}
+
 /// A pad input mapped to one axis of the stick.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -95,6 +95,9 @@ pub struct Firmware {
     reader: FrameReader,
     out: Vec<u8>,
     pub counters: FirmwareCounters,
+    /// A tap on the wire: every accepted MOTION, stamped when it was taken
+    /// (tests and the override benchmark watch what reaches the motors).
+    pub tap: Option<std::sync::mpsc::Sender<(Instant, [i16; 3])>>,
 }
 
 impl Firmware {
@@ -122,6 +125,7 @@ impl Firmware {
             reader: FrameReader::new(),
             out: Vec::new(),
             counters: FirmwareCounters::default(),
+            tap: None,
         }
     }
 
@@ -243,6 +247,9 @@ impl Firmware {
                 self.drops.clear();
             }
             Message::Motion(v) => {
+                if let Some(t) = &self.tap {
+                    let _ = t.send((Instant::now(), v));
+                }
                 if self.state == RigState::Armed {
                     self.setpoint = v.map(|x| x as f64 / FULL_SCALE as f64);
                     self.fed_at = now;
@@ -471,6 +478,15 @@ pub struct EmulatorThread {
 
 impl EmulatorThread {
     pub fn spawn(cfg: FirmwareConfig, sim: Option<SimDrive>) -> io::Result<Self> {
+        Self::spawn_tapped(cfg, sim, None)
+    }
+
+    /// As `spawn`, with every accepted MOTION also sent to `tap`.
+    pub fn spawn_tapped(
+        cfg: FirmwareConfig,
+        sim: Option<SimDrive>,
+        tap: Option<std::sync::mpsc::Sender<(Instant, [i16; 3])>>,
+    ) -> io::Result<Self> {
         use std::sync::atomic::{AtomicBool, Ordering};
         use std::sync::{Arc, Mutex};
         let (mut master, slave) = serialport::TTYPort::pair().map_err(io::Error::other)?;
@@ -484,6 +500,7 @@ impl EmulatorThread {
             std::thread::Builder::new().name("rig-emulator".into()).spawn(move || {
                 let _keep_pty_open = slave;
                 let mut fw = Firmware::new(cfg);
+                fw.tap = tap;
                 let advance = |fw: &Firmware, now: Duration| {
                     if let Some(s) = &sim {
                         // A poisoned lock means a renderer panicked: keep

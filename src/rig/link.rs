@@ -330,6 +330,8 @@ pub trait RigLink {
     fn status(&self) -> Option<Status>;
     fn lost(&self) -> Option<LossCause>;
     fn counters(&self) -> LinkCounters;
+    /// The operator saw the loss; the link may be used again (the rig still needs ARM).
+    fn acknowledge_loss(&mut self, now: Instant);
 }
 
 impl<P: Read + Write> RigLink for Link<P> {
@@ -360,6 +362,9 @@ impl<P: Read + Write> RigLink for Link<P> {
     fn counters(&self) -> LinkCounters {
         Link::counters(self)
     }
+    fn acknowledge_loss(&mut self, now: Instant) {
+        Link::acknowledge_loss(self, now)
+    }
 }
 
 impl RigLink for SerialLink {
@@ -389,6 +394,9 @@ impl RigLink for SerialLink {
     }
     fn counters(&self) -> LinkCounters {
         self.link.counters()
+    }
+    fn acknowledge_loss(&mut self, now: Instant) {
+        self.link.acknowledge_loss(now)
     }
 }
 

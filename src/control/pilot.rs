@@ -1,0 +1,124 @@
+//! The pilot behind the loop: the policy engine (its own worker thread), or
+//! a scripted one for tests and fault runs (NaN, out of range, a stall).
+//! The loop only submits frames with the state it actually sent and takes
+//! the newest answer; it never waits, except in lockstep.
+
+use std::path::Path;
+use std::sync::mpsc::{self, Receiver, Sender};
+use std::time::{Duration, Instant};
+
+use crate::policy::{Policy, PolicyEngine, Precision};
+use crate::rig::{Frame, JoystickState};
+
+/// An answer of the pilot: the state it proposes for the tick whose frame it saw.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PilotAnswer {
+    pub tick: u64,
+    pub state: JoystickState,
+    pub latency: Duration,
+}
+
+/// Anything that proposes commands from frames.
+pub trait Pilot: Send {
+    /// Feeds one tick (never blocks): the frame and the state sent last tick.
+    fn submit(&mut self, tick: u64, frame: &Frame, sent: JoystickState) -> Result<(), String>;
+    /// The newest answer since the last call.
+    fn latest(&mut self) -> Option<Result<PilotAnswer, String>>;
+    /// Waits for the next answer (lockstep).
+    fn wait(&mut self, timeout: Duration) -> Option<Result<PilotAnswer, String>>;
+    fn set_goal(&mut self, goal: &Frame) -> Result<(), String>;
+    fn describe(&self) -> String;
+}
+
+/// The DINO-CVA engine as a pilot.
+pub struct EnginePilot {
+    pub engine: PolicyEngine,
+    pub name: String,
+}
+
+fn answer(r: crate::policy::error::Result<crate::policy::Proposal>) -> Result<PilotAnswer, String> {
+    r.map(|p| PilotAnswer { tick: p.tick, state: p.state, latency: p.latency }).map_err(|e| e.to_string())
+}
+
+impl Pilot for EnginePilot {
+    fn submit(&mut self, tick: u64, frame: &Frame, sent: JoystickState) -> Result<(), String> {
+        self.engine.submit(tick, frame.clone(), sent).map_err(|e| e.to_string())
+    }
+    fn latest(&mut self) -> Option<Result<PilotAnswer, String>> {
+        self.engine.latest().map(answer)
+    }
+    fn wait(&mut self, timeout: Duration) -> Option<Result<PilotAnswer, String>> {
+        self.engine.recv_timeout(timeout).map(answer)
+    }
+    fn set_goal(&mut self, goal: &Frame) -> Result<(), String> {
+        self.engine.set_goal(goal.clone()).map_err(|e| e.to_string())
+    }
+    fn describe(&self) -> String {
+        self.name.clone()
+    }
+}
+
+/// Loads a checkpoint and starts its engine with `goal` as the goal image.
+pub fn load_engine(dir: &Path, goal: &Frame) -> Result<EnginePilot, String> {
+    let device = tch::Device::Cpu;
+    let policy = Policy::load(dir, device).map_err(|e| e.to_string())?;
+    let engine = PolicyEngine::spawn(policy, goal, device, Precision::F32).map_err(|e| e.to_string())?;
+    Ok(EnginePilot { engine, name: dir.display().to_string() })
+}
+
+/// A pilot whose answer for each tick is `script(tick)`, given after `delay(tick)`
+/// on its own thread, as the engine would.
+pub struct ScriptedPilot {
+    tx: Sender<(u64, Instant)>,
+    rx: Receiver<PilotAnswer>,
+    name: String,
+}
+
+impl ScriptedPilot {
+    pub fn new(
+        name: &str,
+        script: impl Fn(u64) -> JoystickState + Send + 'static,
+        delay: impl Fn(u64) -> Duration + Send + 'static,
+    ) -> Self {
+        let (tx, in_rx) = mpsc::channel::<(u64, Instant)>();
+        let (out_tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            while let Ok(mut job) = in_rx.recv() {
+                // Like the engine: a pilot that fell behind answers the newest tick.
+                while let Ok(j) = in_rx.try_recv() {
+                    job = j;
+                }
+                let (tick, at) = job;
+                std::thread::sleep(delay(tick));
+                let a = PilotAnswer { tick, state: script(tick), latency: at.elapsed() };
+                if out_tx.send(a).is_err() {
+                    return;
+                }
+            }
+        });
+        Self { tx, rx, name: name.into() }
+    }
+
+    /// A pilot that always proposes `s` at once.
+    pub fn constant(s: JoystickState) -> Self {
+        Self::new("constant", move |_| s, |_| Duration::ZERO)
+    }
+}
+
+impl Pilot for ScriptedPilot {
+    fn submit(&mut self, tick: u64, _frame: &Frame, _sent: JoystickState) -> Result<(), String> {
+        self.tx.send((tick, Instant::now())).map_err(|_| "the scripted pilot is gone".to_string())
+    }
+    fn latest(&mut self) -> Option<Result<PilotAnswer, String>> {
+        self.rx.try_iter().last().map(Ok)
+    }
+    fn wait(&mut self, timeout: Duration) -> Option<Result<PilotAnswer, String>> {
+        self.rx.recv_timeout(timeout).ok().map(Ok)
+    }
+    fn set_goal(&mut self, _goal: &Frame) -> Result<(), String> {
+        Ok(())
+    }
+    fn describe(&self) -> String {
+        format!("scripted pilot ({})", self.name)
+    }
+}

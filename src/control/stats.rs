@@ -1,0 +1,66 @@
+//! Rolling percentiles for the loop's health (jitter, inference latency).
+
+use std::collections::VecDeque;
+
+/// The last `cap` samples, in milliseconds.
+#[derive(Clone, Debug)]
+pub struct Rolling {
+    cap: usize,
+    samples: VecDeque<f64>,
+}
+
+impl Rolling {
+    pub fn new(cap: usize) -> Self {
+        Self { cap: cap.max(1), samples: VecDeque::with_capacity(cap.max(1)) }
+    }
+
+    pub fn push(&mut self, v: f64) {
+        if self.samples.len() == self.cap {
+            self.samples.pop_front();
+        }
+        self.samples.push_back(v);
+    }
+
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    /// Percentiles (0..=100) of the samples held, nearest rank; 0 when empty.
+    pub fn percentiles<const N: usize>(&self, ps: [f64; N]) -> [f64; N] {
+        percentiles(self.samples.iter().copied().collect(), ps)
+    }
+}
+
+/// Nearest-rank percentiles of `v` (0 when empty).
+pub fn percentiles<const N: usize>(mut v: Vec<f64>, ps: [f64; N]) -> [f64; N] {
+    v.retain(|x| x.is_finite());
+    if v.is_empty() {
+        return [0.0; N];
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    ps.map(|p| {
+        let rank = ((p / 100.0) * v.len() as f64).ceil() as usize;
+        v[rank.clamp(1, v.len()) - 1]
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_rank_percentiles() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(percentiles(v, [50.0, 99.0, 100.0]), [50.0, 99.0, 100.0]);
+        assert_eq!(percentiles(Vec::new(), [50.0]), [0.0]);
+        let mut r = Rolling::new(3);
+        for x in [9.0, 1.0, 2.0, 3.0] {
+            r.push(x);
+        }
+        assert_eq!(r.percentiles([100.0]), [3.0], "the oldest sample left");
+    }
+}
