@@ -14,6 +14,7 @@ pub mod recorder;
 pub mod rigio;
 pub mod runtime;
 pub mod stats;
+pub mod bench;
 
 pub use clock::{Clock, MockClock, SystemClock};
 pub use core::{
@@ -26,3 +27,5 @@ pub use runtime::{DeviceChoices, Injections, ReplayTarget, Runtime, Session, Ses
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod session_tests;

@@ -1,0 +1,352 @@
+//! The session with its devices: lockstep runs on a mocked clock (no
+//! sleeps in the loop's logic), and short real-time runs for the faults
+//! that only time shows (a stall, a frozen camera).
+
+use std::path::Path;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use super::core::Request;
+use super::faults::Fault;
+use super::padio::PadFeed;
+use super::pilot::ScriptedPilot;
+use super::runtime::{Injections, ReplayTarget, Runtime, Session, SessionConfig};
+use super::session::{SessionCommand, TickUpdate};
+use crate::devices::keyboard::StickKey;
+use crate::devices::pad::{PadAxis, PadButton, PadInput};
+use crate::rig::{Axis, CommandSource, EventKind, JoystickState, Mode, Target};
+
+fn goal() -> Target {
+    Target::new(3).unwrap()
+}
+
+fn lockstep(pilot: Option<ScriptedPilot>) -> SessionConfig {
+    let mut cfg = SessionConfig { lockstep: true, goal: Some(goal()), ..Default::default() };
+    cfg.sim.camera.width = 64;
+    cfg.sim.camera.height = 64;
+    cfg.model_input = 64;
+    cfg.pilot = pilot.map(|p| Box::new(p) as Box<dyn super::pilot::Pilot>);
+    cfg
+}
+
+fn engage(rt: &mut Runtime) -> TickUpdate {
+    rt.handle(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true }));
+    rt.step()
+}
+
+fn texts(rt: &mut Runtime) -> Vec<String> {
+    rt.take_events().into_iter().map(|e| e.text).collect()
+}
+
+#[test]
+fn lockstep_drives_the_simulated_rig_with_the_pilot_tick_by_tick() {
+    let mut rt = Runtime::new(lockstep(Some(ScriptedPilot::constant(JoystickState::new(0.5, 0.0, 0.0))))).unwrap();
+    let t0 = rt.clock().now();
+    for _ in 0..3 {
+        rt.step();
+    }
+    let u = engage(&mut rt);
+    assert_eq!(u.record.mode, Mode::Autonomous);
+    assert_eq!(u.record.source, CommandSource::Policy);
+    let seq: Vec<f32> = (0..3).map(|_| rt.step().record.commanded.translation).collect();
+    assert_eq!(seq, vec![0.5, 0.5, 0.5], "the gate's ramp (0.25 per tick) reached 0.5 on the first autonomous tick");
+    assert_eq!(u.record.commanded.translation, 0.25);
+    // The mocked clock moved exactly one tick per step.
+    let ticks = (rt.clock().now() - t0).as_secs_f64() * rt.loop_config().fps;
+    assert!((ticks - 7.0).abs() < 1e-6, "{ticks}");
+    let p = rt.step().policy.unwrap();
+    assert!(p.kept_up_ticks >= 4, "{p:?}");
+}
+
+#[test]
+fn the_keyboard_stick_drives_and_the_stop_latches_until_re_armed() {
+    let mut rt = Runtime::new(lockstep(None)).unwrap();
+    let x0 = rt.step().record.positions.translation_mm;
+    rt.handle(SessionCommand::KeyReleases(true));
+    rt.handle(SessionCommand::StickKey(StickKey::Press(Axis::Translation, 1.0)));
+    let mut u = rt.step();
+    for _ in 0..10 {
+        u = rt.step();
+    }
+    assert_eq!(u.record.commanded.translation, 1.0);
+    assert!(u.record.positions.translation_mm > x0, "the catheter advanced");
+    rt.handle(SessionCommand::Loop(Request::Stop));
+    let u = rt.step();
+    assert_eq!((u.record.mode, u.record.commanded), (Mode::Stopped, JoystickState::ZERO));
+    assert_eq!(rt.step().record.mode, Mode::Stopped, "latched");
+    rt.handle(SessionCommand::Loop(Request::ReArm));
+    let u = rt.step();
+    assert_eq!(u.record.mode, Mode::Manual);
+    assert_eq!(u.record.commanded.translation, 0.25, "after a re-arm motion starts from zero again");
+}
+
+#[test]
+fn autonomy_is_refused_without_a_policy_and_a_keyboard_key_takes_over() {
+    let mut rt = Runtime::new(lockstep(None)).unwrap();
+    rt.step();
+    let u = engage(&mut rt);
+    assert_eq!(u.record.mode, Mode::Manual);
+    assert!(texts(&mut rt).iter().any(|t| t.contains("load a policy")));
+
+    let mut rt = Runtime::new(lockstep(Some(ScriptedPilot::constant(JoystickState::new(0.2, 0.0, 0.0))))).unwrap();
+    rt.step();
+    engage(&mut rt);
+    rt.step();
+    rt.handle(SessionCommand::StickKey(StickKey::Press(Axis::Knob, -1.0)));
+    let u = rt.step();
+    assert!(u.record.intervention);
+    assert_eq!((u.record.mode, u.record.commanded), (Mode::Manual, JoystickState::ZERO), "zero and manual in the same tick");
+    assert_eq!(u.last_reason, Some(Fault::Override));
+    assert!(rt.take_events().iter().any(|e| e.kind == EventKind::Intervention));
+}
+
+fn pilot_fault(bad: JoystickState) -> (TickUpdate, Vec<String>) {
+    let p = ScriptedPilot::new("bad at tick 6", move |t| if t >= 6 { bad } else { JoystickState::new(0.3, 0.0, 0.0) }, |_| Duration::ZERO);
+    let mut rt = Runtime::new(lockstep(Some(p))).unwrap();
+    rt.step();
+    engage(&mut rt);
+    let mut last = rt.step();
+    for _ in 0..10 {
+        let u = rt.step();
+        assert!(u.record.commanded.is_finite() && u.record.commanded.to_array().iter().all(|v| v.abs() <= 1.0));
+        if u.record.mode != Mode::Autonomous {
+            last = u;
+            break;
+        }
+    }
+    (last, texts(&mut rt))
+}
+
+#[test]
+fn a_policy_nan_hands_back_with_zero() {
+    let (u, ev) = pilot_fault(JoystickState::new(f32::NAN, 0.0, 0.0));
+    assert_eq!((u.record.mode, u.record.commanded), (Mode::Manual, JoystickState::ZERO));
+    assert_eq!(u.last_reason, Some(Fault::PolicyNonFinite));
+    assert!(ev.iter().any(|t| t.contains("NaN")), "{ev:?}");
+}
+
+#[test]
+fn an_out_of_range_proposal_hands_back_with_zero() {
+    let (u, _) = pilot_fault(JoystickState::new(0.3, 4.0, 0.0));
+    assert_eq!((u.record.mode, u.record.commanded), (Mode::Manual, JoystickState::ZERO));
+    assert_eq!(u.last_reason, Some(Fault::PolicyOutOfRange));
+}
+
+#[test]
+fn a_corrupt_checkpoint_is_refused_and_autonomy_stays_off() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("broken");
+    std::fs::create_dir_all(&ck).unwrap();
+    std::fs::write(ck.join("policy.toml"), "format = 1\n[head]\npreset = 'small'\n").unwrap();
+    std::fs::write(ck.join("policy.safetensors"), b"\x08\x00\x00\x00\x00\x00\x00\x00{garbage").unwrap();
+    let mut rt = Runtime::new(lockstep(None)).unwrap();
+    rt.handle(SessionCommand::LoadPolicy(ck.clone()));
+    assert!(!rt.wait_policy(Duration::from_secs(30)));
+    rt.step();
+    let u = engage(&mut rt);
+    assert_eq!(u.record.mode, Mode::Manual);
+    assert!(u.policy.is_none());
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|t| t.contains("cannot load the policy") && t.contains("broken")), "{ev:?}");
+}
+
+#[test]
+fn a_full_disk_stops_the_recording_and_the_loop_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = lockstep(Some(ScriptedPilot::constant(JoystickState::new(0.3, 0.0, 0.0))));
+    cfg.inject = Injections { recording_full_after: Some(30_000), ..Default::default() };
+    cfg.recordings = dir.path().to_path_buf();
+    let mut rt = Runtime::new(cfg).unwrap();
+    rt.step();
+    engage(&mut rt);
+    rt.handle(SessionCommand::StartRecording { operator: None });
+    let mut failed_at = None;
+    for i in 0..120 {
+        let u = rt.step();
+        if u.faults.contains(&Fault::RecordingFailed) {
+            failed_at = Some(i);
+        }
+        if failed_at.is_some() && i > failed_at.unwrap_or(0) + 5 {
+            assert_eq!(u.record.mode, Mode::Autonomous, "driving goes on");
+            assert!(u.recording.open.is_none());
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1)); // the recorder runs on its own thread
+    }
+    assert!(failed_at.is_some(), "the write error reached the loop");
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|t| t.contains("stopped") && t.contains("No space left")), "{ev:?}");
+}
+
+#[test]
+fn a_recording_replays_through_the_same_gate_to_the_rig_or_only_to_the_view() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = lockstep(None);
+    cfg.recordings = dir.path().to_path_buf();
+    let mut rt = Runtime::new(cfg).unwrap();
+    rt.handle(SessionCommand::KeyReleases(true));
+    rt.step();
+    rt.handle(SessionCommand::StartRecording { operator: Some("test".into()) });
+    rt.handle(SessionCommand::StickKey(StickKey::Press(Axis::Translation, 1.0)));
+    let mut sent = Vec::new();
+    for _ in 0..20 {
+        sent.push(rt.step().record.commanded);
+    }
+    rt.handle(SessionCommand::StopRecording { outcome: super::session::EpisodeOutcome::Succeeded });
+    drop(rt); // the recorder closes the episode
+    let file = walk(dir.path()).into_iter().find(|p| p.extension().is_some_and(|e| e == "mcap")).expect("a closed recording");
+
+    for to in [ReplayTarget::Rig, ReplayTarget::View] {
+        let mut cfg = lockstep(None);
+        cfg.replay_to = to;
+        let mut rt = Runtime::new(cfg).unwrap();
+        let x0 = rt.step().record.positions.translation_mm;
+        rt.handle(SessionCommand::LoadReplay(file.clone()));
+        rt.handle(SessionCommand::Loop(Request::StartReplay));
+        let mut got = Vec::new();
+        let mut u = rt.step();
+        while u.record.mode == Mode::Replay {
+            got.push(u.record.commanded);
+            u = rt.step();
+        }
+        let moved = u.record.positions.translation_mm - x0;
+        match to {
+            ReplayTarget::Rig => {
+                assert_eq!(got, sent, "the recorded commands, through the same gate");
+                assert!(moved > 1.0, "{moved}");
+            }
+            ReplayTarget::View => {
+                assert!(got.iter().all(|c| c.is_zero()), "nothing moves");
+                assert!(moved.abs() < 1e-9);
+            }
+        }
+        assert_eq!(u.record.mode, Mode::Manual, "the replay ended in manual");
+    }
+}
+
+fn walk(d: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// A real-time session on the simulated rig with a scripted pad.
+fn realtime(pilot: ScriptedPilot, inject: Injections) -> (super::session::SessionHandle, std::thread::JoinHandle<super::runtime::SessionReport>, mpsc::Sender<PadInput>) {
+    let (tx, rx) = mpsc::channel();
+    let mut cfg = lockstep(Some(pilot));
+    cfg.lockstep = false;
+    cfg.inject = inject;
+    cfg.pad_feed = Some(PadFeed::Channel(rx));
+    let (h, j) = Session::spawn(cfg).unwrap();
+    tx.send(PadInput::Connected { name: "scripted".into() }).unwrap();
+    (h, j, tx)
+}
+
+fn until(h: &super::session::SessionHandle, secs: f64, mut f: impl FnMut(&TickUpdate) -> bool) -> Option<TickUpdate> {
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < secs {
+        if let Some(u) = h.take_update()
+            && f(&u)
+        {
+            return Some(u);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    None
+}
+
+fn engage_live(h: &super::session::SessionHandle) {
+    until(h, 2.0, |u| u.frame.is_some()).expect("frames");
+    h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
+    until(h, 2.0, |u| u.record.mode == Mode::Autonomous).expect("autonomy");
+}
+
+#[test]
+fn a_500_ms_inference_stall_hands_back_within_the_proposal_budget() {
+    let stall_from = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(u64::MAX));
+    let s2 = stall_from.clone();
+    let p = ScriptedPilot::new(
+        "stalls",
+        |_| JoystickState::new(0.3, 0.0, 0.0),
+        move |t| if t >= s2.load(std::sync::atomic::Ordering::Relaxed) { Duration::from_millis(500) } else { Duration::ZERO },
+    );
+    let (h, j, _pad) = realtime(p, Injections::default());
+    engage_live(&h);
+    let u = until(&h, 1.0, |u| u.record.mode == Mode::Autonomous).unwrap();
+    stall_from.store(u.record.tick, std::sync::atomic::Ordering::Relaxed);
+    let back = until(&h, 2.0, |u| u.record.mode != Mode::Autonomous).expect("handed back");
+    assert_eq!(back.record.commanded, JoystickState::ZERO);
+    assert!(matches!(back.last_reason, Some(Fault::StaleProposal | Fault::PolicyTooSlow)), "{:?}", back.last_reason);
+    let ticks = back.record.tick - u.record.tick;
+    assert!(ticks <= 6, "handed back {ticks} ticks after the stall began");
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+}
+
+#[test]
+fn a_frozen_camera_hands_back() {
+    let (h, j, _pad) = realtime(ScriptedPilot::constant(JoystickState::new(0.3, 0.0, 0.0)), Injections { camera_freeze_after: Some(20), ..Default::default() });
+    engage_live(&h);
+    let back = until(&h, 3.0, |u| u.record.mode != Mode::Autonomous).expect("handed back");
+    assert_eq!(back.last_reason, Some(Fault::StaleFrame));
+    assert_eq!(back.record.commanded, JoystickState::ZERO);
+    std::thread::sleep(Duration::from_millis(300)); // the freeze check's own 200 ms
+    let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
+    assert!(ev.iter().any(|t| t.contains("camera frozen")), "{ev:?}");
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+}
+
+#[test]
+fn pad_disconnect_stops_and_a_stuck_button_keeps_autonomy_from_driving() {
+    let (h, j, pad) = realtime(ScriptedPilot::constant(JoystickState::new(0.3, 0.0, 0.0)), Injections::default());
+    // A stuck button: autonomy hands back on its first tick.
+    pad.send(PadInput::Button(PadButton::X, true)).unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    until(&h, 2.0, |u| u.frame.is_some()).unwrap();
+    h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
+    let mut drove = false;
+    let u = until(&h, 1.0, |u| {
+        drove |= u.record.mode == Mode::Autonomous && !u.record.commanded.is_zero();
+        u.last_reason == Some(Fault::Override)
+    })
+    .expect("handed back");
+    assert!(!drove, "autonomy never moved the rig");
+    assert_eq!(u.record.commanded, JoystickState::ZERO);
+    pad.send(PadInput::Button(PadButton::X, false)).unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    // A pad that goes away during autonomy stops the rig (latched).
+    engage_live(&h);
+    pad.send(PadInput::Disconnected { name: "scripted".into() }).unwrap();
+    let u = until(&h, 1.0, |u| u.record.mode == Mode::Stopped).expect("stopped");
+    assert_eq!(u.last_reason, Some(Fault::PadDisconnected));
+    assert_eq!(u.record.commanded, JoystickState::ZERO);
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(until(&h, 1.0, |_| true).unwrap().record.mode, Mode::Stopped, "latched");
+    h.send(SessionCommand::Shutdown).unwrap();
+    let r = j.join().unwrap();
+    assert!(r.ticks > 3, "{r:?}");
+}
+
+#[test]
+fn a_pad_deflection_past_the_dead_zone_takes_over_in_the_same_tick() {
+    let (h, j, pad) = realtime(ScriptedPilot::constant(JoystickState::new(0.3, 0.0, 0.0)), Injections::default());
+    engage_live(&h);
+    pad.send(PadInput::Axis(PadAxis::RightStickX, 0.05)).unwrap(); // inside the dead zone
+    std::thread::sleep(Duration::from_millis(150));
+    assert_eq!(until(&h, 1.0, |_| true).unwrap().record.mode, Mode::Autonomous);
+    pad.send(PadInput::Axis(PadAxis::RightStickX, 0.5)).unwrap();
+    let u = until(&h, 1.0, |u| u.record.mode != Mode::Autonomous).expect("handed back");
+    assert!(u.record.intervention);
+    assert_eq!(u.record.commanded, JoystickState::ZERO);
+    assert_eq!(u.last_reason, Some(Fault::Override));
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+}
