@@ -9,7 +9,7 @@ fn autonomy_over_the_emulator_then_a_pad_override_puts_zero_on_the_wire() {
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("policy");
     write_small_checkpoint(&ck, 3).unwrap();
-    let r = run_override_bench(5, &ck, dir.path(), |_| {}).unwrap();
+    let r = run_override_bench(5, Some(&ck), dir.path(), |_| {}).unwrap();
     assert_eq!(r.overrides, 5, "{r:?}");
     // Only a frame already on its way (sent by the tick before the loop saw
     // the pad) may precede the zero: the tick that sees the pad sends zero.

@@ -4,6 +4,7 @@ mod bench;
 mod rig;
 pub mod record;
 mod policy;
+mod runtime;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -51,6 +52,13 @@ pub enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(policy::BenchCommand),
+    /// Plays a recording through the control loop and its gate, to the view or to the rig.
+    Replay(runtime::ReplayArgs),
+    /// A headless session: the loop without the console (scripted runs, trials).
+    Run(runtime::RunArgs),
+    /// The control loop's benchmarks: the override latency, the tick jitter.
+    #[command(subcommand)]
+    BenchLoop(runtime::BenchLoopCommand),
 }
 
 #[derive(clap::Args, Debug, Default)]
@@ -187,6 +195,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Predict(a) => policy::predict(a),
         Command::InitPolicy(a) => policy::init_policy(a),
         Command::Bench(c) => policy::bench(c),
+        Command::Replay(a) => runtime::replay(a),
+        Command::Run(a) => runtime::run(a),
+        Command::BenchLoop(c) => runtime::bench(c),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();
             println!("cathnav {}", env!("CARGO_PKG_VERSION"));

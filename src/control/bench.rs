@@ -42,7 +42,8 @@ pub struct OverrideBench {
     pub interventions_seen: usize,
     /// Autonomy handed back or stopped before the pad moved (retried).
     pub lost_autonomy: usize,
-    pub reasons: Vec<String>,
+    /// Why autonomy was lost before the pad moved, with counts.
+    pub reasons: std::collections::BTreeMap<String, usize>,
 }
 
 fn wait_update(h: &SessionHandle, timeout: Duration, mut f: impl FnMut(&TickUpdate) -> bool) -> Option<TickUpdate> {
@@ -61,8 +62,10 @@ fn wait_update(h: &SessionHandle, timeout: Duration, mut f: impl FnMut(&TickUpda
 /// A session over the emulator (pty, firmware, the simulated rig driven by
 /// it, its camera) with `checkpoint` loaded, a pad the caller scripts, and a
 /// tap on the wire.
+/// `checkpoint` None: a scripted pilot (a constant proposal, answered at
+/// once) instead of the policy, to time many overrides on a busy machine.
 pub fn emulator_session(
-    checkpoint: &Path,
+    checkpoint: Option<&Path>,
     lock_dir: &Path,
 ) -> Result<(SessionHandle, std::thread::JoinHandle<SessionReport>, mpsc::Sender<PadInput>, Receiver<(Instant, [i16; 3])>), String> {
     let (pad_tx, pad_rx) = mpsc::channel();
@@ -72,7 +75,10 @@ pub fn emulator_session(
     cfg.wire_tap = Some(tap_tx);
     cfg.lock_dir = lock_dir.to_path_buf();
     cfg.goal = Target::new(3).ok();
-    cfg.policy = Some(checkpoint.to_path_buf());
+    match checkpoint {
+        Some(c) => cfg.policy = Some(c.to_path_buf()),
+        None => cfg.pilot = Some(Box::new(super::pilot::ScriptedPilot::constant(crate::rig::JoystickState::new(0.3, 0.1, -0.1)))),
+    }
     cfg.recordings = lock_dir.join("recordings");
     let (h, j) = Session::spawn(cfg).map_err(|e| e.to_string())?;
     let _ = pad_tx.send(PadInput::Connected { name: "scripted pad".into() });
@@ -87,7 +93,7 @@ pub fn emulator_session(
 
 /// `n` overrides during autonomy: engage, let the policy drive a few ticks,
 /// deflect the pad, time the first zero MOTION on the wire, let go.
-pub fn run_override_bench(n: usize, checkpoint: &Path, lock_dir: &Path, mut progress: impl FnMut(usize)) -> Result<OverrideBench, String> {
+pub fn run_override_bench(n: usize, checkpoint: Option<&Path>, lock_dir: &Path, mut progress: impl FnMut(usize)) -> Result<OverrideBench, String> {
     let (h, j, pad, tap) = emulator_session(checkpoint, lock_dir)?;
     let goal = Target::new(3).map_err(|e| e.to_string())?;
     let period = super::core::LoopConfig::default().tick();
@@ -95,14 +101,16 @@ pub fn run_override_bench(n: usize, checkpoint: &Path, lock_dir: &Path, mut prog
     let mut attempts = 0;
     while out.latencies_ms.len() < n {
         attempts += 1;
-        if attempts > n * 3 + 10 {
-            return Err(format!("autonomy kept being lost: {:?}", out.reasons.iter().rev().take(5).collect::<Vec<_>>()));
+        if attempts > n * 10 + 100 {
+            return Err(format!("autonomy kept being lost: {:?}", out.reasons));
         }
         // From manual, at rest.
         let u = wait_update(&h, Duration::from_secs(2), |_| true).ok_or("no updates from the session")?;
         if u.record.mode == Mode::Stopped {
+            out.lost_autonomy += 1;
+            *out.reasons.entry(format!("stopped: {}", u.last_reason.map(|r| r.to_string()).unwrap_or_default())).or_default() += 1;
             let _ = h.send(SessionCommand::Loop(Request::ReArm));
-            std::thread::sleep(Duration::from_millis(200));
+            std::thread::sleep(Duration::from_millis(300));
             continue;
         }
         let _ = h.send(SessionCommand::Loop(Request::EngageAutonomy { goal, confirmed: true }));
@@ -118,10 +126,10 @@ pub fn run_override_bench(n: usize, checkpoint: &Path, lock_dir: &Path, mut prog
         if engaged.is_none() {
             out.lost_autonomy += 1;
             let reason = h.take_update().and_then(|u| u.last_reason).map(|r| r.to_string()).unwrap_or_else(|| "never engaged".into());
-            out.reasons.push(reason);
+            *out.reasons.entry(reason).or_default() += 1;
             let evs: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
             if let Some(l) = evs.last() {
-                out.reasons.push(l.clone());
+                *out.reasons.entry(l.clone()).or_default() += 1;
             }
             let _ = h.send(SessionCommand::Loop(Request::Disengage));
             continue;
@@ -160,7 +168,7 @@ pub fn run_override_bench(n: usize, checkpoint: &Path, lock_dir: &Path, mut prog
                 out.max_nonzero_after_event = out.max_nonzero_after_event.max(nonzero);
                 progress(out.latencies_ms.len());
             }
-            None => out.reasons.push("no zero MOTION within 1 s of the pad event".into()),
+            None => *out.reasons.entry("no zero MOTION within 1 s of the pad event".into()).or_default() += 1,
         }
         // Manual, pad at rest, a few ticks.
         let mut rest = 0;

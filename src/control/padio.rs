@@ -102,6 +102,7 @@ impl PadThread {
         let handle = std::thread::Builder::new()
             .name("pad".into())
             .spawn(move || {
+                super::runtime::raise_priority();
                 let held = Arc::new(Mutex::new(HashSet::new()));
                 let mut pad = Pad::new(Held { inner: make(), held: held.clone() }, mapping);
                 while !st2.load(Ordering::Relaxed) {

@@ -118,6 +118,7 @@ fn lock(s: &Mutex<LinkState>) -> std::sync::MutexGuard<'_, LinkState> {
 /// The link thread: commands go out as they come; between them, STATUS is
 /// read every millisecond.
 fn run(mut link: Box<dyn RigLink + Send>, rx: Receiver<RigCmd>, shared: Arc<Mutex<LinkState>>, clock: Arc<dyn Clock>, describe: String) {
+    super::runtime::raise_priority();
     let g = RigGeometry::default();
     // After ARM the rig still reports its old fault until the ARM is read:
     // that is not a new fault.

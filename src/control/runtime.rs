@@ -780,6 +780,16 @@ impl Runtime {
         }
         if self.recording_since.take().is_some() {
             self.recorder.send(RecMsg::Close { note: Some("the session ended".into()) });
+            // Wait (briefly) for the episode to be closed, so its event is the last word.
+            let t0 = Instant::now();
+            while t0.elapsed() < Duration::from_secs(5) {
+                let open = self.recorder.shared.lock().map(|s| s.open.is_some() || s.closed == 0 && !s.failed && s.events.is_empty()).unwrap_or(false);
+                if !open {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            self.collect_device_events();
         }
         self.note(EventKind::Info, "session ended: rig at rest");
         self.ended = true;
@@ -1224,7 +1234,7 @@ fn run(mut rt: Runtime, ends: SessionEnds) -> SessionReport {
 /// A loop thread that shares two cores with a console and a policy wants to
 /// be first: ask for a higher priority where the system allows it (no
 /// error if not: a normal user may not raise it).
-fn raise_priority() {
+pub(crate) fn raise_priority() {
     // SAFETY: setpriority on the calling thread (tid 0 = self) has no memory effects.
     unsafe {
         let _ = libc::setpriority(libc::PRIO_PROCESS, 0, -5);

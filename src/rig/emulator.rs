@@ -499,6 +499,12 @@ impl EmulatorThread {
             let sim = sim.clone();
             std::thread::Builder::new().name("rig-emulator".into()).spawn(move || {
                 let _keep_pty_open = slave;
+                // The emulator stands in for a board of its own: ask to be
+                // scheduled first (refused quietly without the privilege).
+                // SAFETY: setpriority on the calling thread has no memory effects.
+                unsafe {
+                    let _ = libc::setpriority(libc::PRIO_PROCESS, 0, -5);
+                }
                 let mut fw = Firmware::new(cfg);
                 fw.tap = tap;
                 let advance = |fw: &Firmware, now: Duration| {

@@ -1,0 +1,138 @@
+//! The console process and its signals, over the emulator as its own
+//! process on a pty: SIGKILL (the firmware's watchdog stops the motors),
+//! SIGSTOP (the watchdog trips; after SIGCONT the session sees the rig's
+//! fault and stops, latched), SIGHUP (an SSH hang-up: the session brings the
+//! rig to rest itself and exits).
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_cathnav");
+
+struct Emulator {
+    child: Child,
+    path: String,
+    lines: mpsc::Receiver<String>,
+}
+
+impl Emulator {
+    fn start() -> Self {
+        let mut child = Command::new(BIN)
+            .args(["rig", "emulator", "--sim"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut out = BufReader::new(child.stdout.take().unwrap());
+        let mut path = String::new();
+        out.read_line(&mut path).unwrap();
+        let (tx, lines) = mpsc::channel();
+        let err = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for l in BufReader::new(err).lines().map_while(Result::ok) {
+                let _ = tx.send(l);
+            }
+        });
+        Self { child, path: path.trim().to_string(), lines }
+    }
+
+    /// The firmware's state lines (one a second) until `f` holds.
+    fn until(&self, secs: u64, f: impl Fn(&str) -> bool) -> Option<String> {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(secs) {
+            if let Ok(l) = self.lines.recv_timeout(Duration::from_millis(100))
+                && f(&l)
+            {
+                return Some(l);
+            }
+        }
+        None
+    }
+}
+
+impl Drop for Emulator {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn recording(dir: &std::path::Path) -> std::path::PathBuf {
+    let out = Command::new(BIN)
+        .args(["run", "--pad", "none", "--drive", "0.3,0,0", "--seconds", "1", "--record"])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let line = text.lines().find_map(|l| l.strip_prefix("recorded ")).unwrap_or_else(|| panic!("{text}"));
+    line.into()
+}
+
+/// A console-less session driving the emulated rig: the camera plays a recording.
+fn session(emu: &Emulator, dir: &std::path::Path, rec: &std::path::Path) -> Child {
+    Command::new(BIN)
+        .args(["run", "--pad", "none", "--drive", "0.5,0,0", "--seconds", "30", "--rig"])
+        .arg(format!("serial:{}", emu.path))
+        .arg("--camera")
+        .arg(format!("file:{}", rec.display()))
+        .arg("--lock-dir")
+        .arg(dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn signal(c: &Child, sig: i32) {
+    // SAFETY: kill(2) on a child we started.
+    assert_eq!(unsafe { libc::kill(c.id() as i32, sig) }, 0);
+}
+
+#[test]
+fn console_signals_leave_the_motors_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = recording(&dir.path().join("rec"));
+
+    // SIGKILL: nothing of the console is left; the firmware's watchdog stops the motors.
+    let emu = Emulator::start();
+    let mut s = session(&emu, dir.path(), &rec);
+    assert!(emu.until(10, |l| l.contains("Armed")).is_some(), "the session armed the rig");
+    signal(&s, libc::SIGKILL);
+    let _ = s.wait();
+    let l = emu.until(5, |l| l.contains("WATCHDOG"));
+    assert!(l.is_some(), "the firmware's watchdog tripped");
+    drop(emu);
+
+    // SIGHUP: the session brings the rig to rest itself (STOP, not the watchdog) and exits.
+    let emu = Emulator::start();
+    let mut s = session(&emu, dir.path(), &rec);
+    assert!(emu.until(10, |l| l.contains("Armed")).is_some());
+    signal(&s, libc::SIGHUP);
+    let status = s.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+    let mut out = String::new();
+    std::io::Read::read_to_string(s.stdout.as_mut().unwrap(), &mut out).unwrap();
+    assert!(out.contains("signal: bringing the rig to rest"), "{out}");
+    assert!(emu.until(5, |l| l.contains("fault STOP")).is_some(), "the console sent STOP");
+    drop(emu);
+
+    // SIGSTOP for half a second: the watchdog trips; after SIGCONT the
+    // session sees the rig's fault and stops (latched until re-armed).
+    let emu = Emulator::start();
+    let mut s = session(&emu, dir.path(), &rec);
+    assert!(emu.until(10, |l| l.contains("Armed")).is_some());
+    signal(&s, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(emu.until(5, |l| l.contains("WATCHDOG")).is_some(), "the watchdog tripped while the console was stopped");
+    signal(&s, libc::SIGCONT);
+    std::thread::sleep(Duration::from_millis(1500));
+    signal(&s, libc::SIGTERM);
+    let _ = s.wait();
+    let mut out = String::new();
+    std::io::Read::read_to_string(s.stdout.as_mut().unwrap(), &mut out).unwrap();
+    assert!(out.contains("-> STOPPED"), "the session stopped on the rig's fault: {out}");
+    assert!(out.contains("WATCHDOG") || out.contains("rig reports a fault"), "{out}");
+}
