@@ -135,4 +135,19 @@ fn console_signals_leave_the_motors_stopped() {
     std::io::Read::read_to_string(s.stdout.as_mut().unwrap(), &mut out).unwrap();
     assert!(out.contains("-> STOPPED"), "the session stopped on the rig's fault: {out}");
     assert!(out.contains("WATCHDOG") || out.contains("rig reports a fault"), "{out}");
+
+    // The cable pulled (the emulator killed): the session sees the port fail
+    // or STATUS stop, commands zero and stops, latched.
+    let mut emu = Emulator::start();
+    let mut s = session(&emu, dir.path(), &rec);
+    assert!(emu.until(10, |l| l.contains("Armed")).is_some());
+    let _ = emu.child.kill();
+    let _ = emu.child.wait();
+    std::thread::sleep(Duration::from_millis(800));
+    signal(&s, libc::SIGTERM);
+    let _ = s.wait();
+    let mut out = String::new();
+    std::io::Read::read_to_string(s.stdout.as_mut().unwrap(), &mut out).unwrap();
+    assert!(out.contains("rig link lost"), "{out}");
+    assert!(out.contains("-> STOPPED"), "{out}");
 }

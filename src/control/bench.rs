@@ -5,6 +5,8 @@
 
 use std::path::Path;
 use std::sync::mpsc::{self, Receiver};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use super::core::Request;
@@ -14,7 +16,7 @@ use super::session::{SessionCommand, SessionHandle, TickUpdate};
 use super::stats::percentiles;
 use crate::devices::pad::{PadAxis, PadInput};
 use crate::policy::{EncoderConfig, EncoderSource, HeadConfig, Policy, StateStats};
-use crate::rig::{Mode, Target};
+use crate::rig::{JoystickState, Mode, Target};
 
 /// Writes a small, untrained checkpoint (small head, tiny synthetic encoder)
 /// whose outputs stay well inside [-1, 1]: enough to drive autonomy in tests.
@@ -67,6 +69,7 @@ fn wait_update(h: &SessionHandle, timeout: Duration, mut f: impl FnMut(&TickUpda
 pub fn emulator_session(
     checkpoint: Option<&Path>,
     lock_dir: &Path,
+    flip: Arc<AtomicBool>,
 ) -> Result<(SessionHandle, std::thread::JoinHandle<SessionReport>, mpsc::Sender<PadInput>, Receiver<(Instant, [i16; 3])>), String> {
     let (pad_tx, pad_rx) = mpsc::channel();
     let (tap_tx, tap_rx) = mpsc::channel();
@@ -77,7 +80,15 @@ pub fn emulator_session(
     cfg.goal = Target::new(3).ok();
     match checkpoint {
         Some(c) => cfg.policy = Some(c.to_path_buf()),
-        None => cfg.pilot = Some(Box::new(super::pilot::ScriptedPilot::constant(crate::rig::JoystickState::new(0.3, 0.1, -0.1)))),
+        None => {
+            // It drives one way, then the other (as the bench flips it), so
+            // a thousand runs stay clear of the soft limits.
+            let f = flip.clone();
+            let s = crate::rig::JoystickState::new(0.3, 0.1, -0.1);
+            let sign = move || if f.load(std::sync::atomic::Ordering::Relaxed) { -1.0 } else { 1.0 };
+            let p = super::pilot::ScriptedPilot::new("constant, flipped per run", move |_| JoystickState::new(s.translation * sign(), s.rotation * sign(), s.knob * sign()), |_| Duration::ZERO);
+            cfg.pilot = Some(Box::new(p));
+        }
     }
     cfg.recordings = lock_dir.join("recordings");
     let (h, j) = Session::spawn(cfg).map_err(|e| e.to_string())?;
@@ -94,16 +105,21 @@ pub fn emulator_session(
 /// `n` overrides during autonomy: engage, let the policy drive a few ticks,
 /// deflect the pad, time the first zero MOTION on the wire, let go.
 pub fn run_override_bench(n: usize, checkpoint: Option<&Path>, lock_dir: &Path, mut progress: impl FnMut(usize)) -> Result<OverrideBench, String> {
-    let (h, j, pad, tap) = emulator_session(checkpoint, lock_dir)?;
+    let flip = Arc::new(AtomicBool::new(false));
+    let (h, j, pad, tap) = emulator_session(checkpoint, lock_dir, flip.clone())?;
+    let mut failures_in_a_row = 0;
     let goal = Target::new(3).map_err(|e| e.to_string())?;
     let period = super::core::LoopConfig::default().tick();
     let mut out = OverrideBench::default();
     let mut attempts = 0;
     while out.latencies_ms.len() < n {
         attempts += 1;
-        if attempts > n * 10 + 100 {
-            return Err(format!("autonomy kept being lost: {:?}", out.reasons));
+        if failures_in_a_row >= 30 || attempts > n * 10 + 100 {
+            // Report what was measured, with the reasons, rather than nothing.
+            *out.reasons.entry(format!("gave up after {failures_in_a_row} failed attempts in a row")).or_default() += 1;
+            break;
         }
+        failures_in_a_row += 1;
         // From manual, at rest.
         let u = wait_update(&h, Duration::from_secs(2), |_| true).ok_or("no updates from the session")?;
         if u.record.mode == Mode::Stopped {
@@ -164,6 +180,8 @@ pub fn run_override_bench(n: usize, checkpoint: Option<&Path>, lock_dir: &Path, 
         }
         match zero_at {
             Some(z) => {
+                failures_in_a_row = 0;
+                flip.store(!flip.load(Ordering::Relaxed), Ordering::Relaxed);
                 out.latencies_ms.push(z.duration_since(t0).as_secs_f64() * 1e3);
                 out.max_nonzero_after_event = out.max_nonzero_after_event.max(nonzero);
                 progress(out.latencies_ms.len());

@@ -350,3 +350,21 @@ fn a_pad_deflection_past_the_dead_zone_takes_over_in_the_same_tick() {
     h.send(SessionCommand::Shutdown).unwrap();
     j.join().unwrap();
 }
+
+#[test]
+fn device_words_parse_into_a_session_config_and_bad_ones_name_the_choices() {
+    let c = SessionConfig::from_choices("emulator", "file:ep.mcap", "none").unwrap();
+    assert_eq!(c.devices.rig, crate::rig::link::RigChoice::Emulator);
+    assert!(matches!(c.devices.camera, crate::devices::camera::CameraChoice::File(_)));
+    for (r, cam, p, want) in [
+        ("usb", "sim", "auto", "serial:/dev/ttyACM0"),
+        ("sim", "webcam", "auto", "v4l:INDEX"),
+        ("sim", "sim", "xbox", "auto or none"),
+        ("serial:/dev/ttyACM0", "sim", "auto", "v4l:0"),
+    ] {
+        let e = SessionConfig::from_choices(r, cam, p).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains(want), "{r} {cam} {p}: {e}");
+    }
+    let e = Runtime::new(SessionConfig { lockstep: true, ..SessionConfig::from_choices("emulator", "sim", "none").unwrap() }).err().map(|e| e.to_string());
+    assert!(e.is_some_and(|e| e.contains("lockstep needs --rig sim")));
+}
