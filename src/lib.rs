@@ -3,6 +3,7 @@
 //! `manual/` for the operator's view.
 
 pub mod cli;
+pub mod config;
 pub mod console;
 pub mod control;
 pub mod devices;

@@ -1,6 +1,7 @@
 //! The command line: `cathnav [console]`, `cathnav sim ...`, `cathnav doctor`.
 
 mod bench;
+mod console;
 mod rig;
 pub mod record;
 mod policy;
@@ -69,17 +70,7 @@ impl SimArgs {
     }
 }
 
-#[derive(clap::Args, Debug, Default)]
-pub struct ConsoleArgs {
-    /// The goal at start.
-    #[arg(long, default_value = "P1", value_parser = parse_target)]
-    pub target: Option<Target>,
-    /// Seed of the simulated rig's camera jitter and noise.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    #[command(flatten)]
-    pub sim: SimArgs,
-}
+pub use console::ConsoleArgs;
 
 #[derive(Subcommand, Debug)]
 pub enum SimCommand {
@@ -136,7 +127,7 @@ pub enum SimCommand {
     },
 }
 
-fn parse_target(s: &str) -> Result<Target, String> {
+pub(crate) fn parse_target(s: &str) -> Result<Target, String> {
     s.parse::<Target>().map_err(|e| e.to_string())
 }
 
@@ -158,18 +149,8 @@ pub fn main() -> ExitCode {
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command.unwrap_or(Command::Console(ConsoleArgs { target: Target::new(1).ok(), seed: 1, ..Default::default() })) {
-        Command::Console(a) => {
-            let log = crate::logging::init();
-            let log_file = log.as_ref().map(|(_, d)| d.join("cathnav.log.*").display().to_string());
-            tracing::info!("console starting");
-            crate::console::run(crate::console::ConsoleOptions {
-                sim: a.sim.load()?,
-                target: a.target.unwrap_or(Target::new(1).map_err(anyhow::Error::msg)?),
-                seed: a.seed,
-                log_file,
-            })
-        }
+    match cli.command.unwrap_or(Command::Console(ConsoleArgs { seed: 1, ..Default::default() })) {
+        Command::Console(a) => console::run(a),
         Command::Sim(c) => run_sim(c),
         Command::Rig(c) => rig::run(c),
         Command::Inspect(a) if a.path.join(crate::policy::checkpoint::TOML_NAME).is_file() => {
@@ -186,6 +167,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Encode(a) => policy::encode(a),
         Command::Predict(a) => policy::predict(a),
         Command::InitPolicy(a) => policy::init_policy(a),
+        Command::Bench(policy::BenchCommand::Console(a)) => console::bench(a),
         Command::Bench(c) => policy::bench(c),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();

@@ -72,6 +72,8 @@ pub struct InitPolicyArgs {
 pub enum BenchCommand {
     /// Per-step latency of the policy: encoder, head (cached vs plain), engine, plain step.
     Policy(BenchPolicyArgs),
+    /// The console: a full redraw's time and the bytes sent to the terminal per second.
+    Console(super::console::BenchConsoleArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -255,7 +257,7 @@ fn measure(what: &str, precision: Precision, steps: usize, mut f: impl FnMut() -
 }
 
 pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
-    let BenchCommand::Policy(a) = c;
+    let BenchCommand::Policy(a) = c else { return super::console::bench_from(c) };
     if let Some(n) = a.threads {
         tch::set_num_threads(n.max(1));
     }

@@ -1,214 +1,681 @@
 //! The console's state, its messages and the one `update` that changes it.
-//! (This first console drives the simulated rig directly; the control loop
-//! takes that job when it lands, and the console then talks to it in messages.)
+//! `update` is pure: what should happen outside (a command to the session, a
+//! look at the recordings folder) comes back as `Effect`s for the shell to do.
 
 use std::collections::VecDeque;
+use std::path::PathBuf;
 use std::sync::Arc;
 
-use crate::control::{ControlLoop, LoopConfig, LoopEvent, MockClock, Mode, PadSample, Request, Telemetry, TickInputs};
-use crate::devices::keyboard::{KeyboardStick, StickKey};
-use crate::rig::{Axis, Frame, JoystickState, Target};
-use crate::sim::{Phantom, SimConfig, SimError, SimRig};
+use ratatui::crossterm::event::KeyEvent;
+use ratatui::layout::Rect;
 
-/// What the operator asked for, from a key.
+use super::camera::CameraState;
+use super::keys::{Action, KeyMap};
+use super::theme::{ColourDepth, Theme};
+use crate::control::Request;
+use crate::control::session::{EpisodeOutcome, SessionCommand, TickUpdate};
+use crate::rig::{Axis, AxisLimits, AxisPositions, Event, EventKind, Frame, Mode, Target, Timestamp};
+
+/// How many ticks of each axis the trend lines keep.
+pub const TREND_LEN: usize = 120;
+/// How many events the log keeps.
+pub const EVENTS_KEPT: usize = 200;
+/// Replay speeds the slower/faster keys step through.
+pub const REPLAY_SPEEDS: [f32; 6] = [0.25, 0.5, 1.0, 2.0, 4.0, 8.0];
+
+/// A recording the replay list offers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordingEntry {
+    pub name: String,
+    pub path: PathBuf,
+    pub bytes: u64,
+}
+
+/// A question the operator must answer before something happens.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub enum Action {
-    Stick(StickKey),
-    /// Let go of the stick at once.
-    Centre,
-    SelectTarget(Target),
-    /// A fresh episode from the entry (new camera jitter).
-    Reset,
-    ToggleCamera,
-    ToggleHelp,
-    /// The stop key: zero command, latched until re-armed.
-    Stop,
-    /// Leave the stopped mode (a deliberate act).
-    ReArm,
-    /// Close the help if it is open, else quit.
-    Back,
-    Quit,
+pub enum Question {
+    Engage(Target),
+    Discard,
+    ReRecord,
+}
+
+/// What is open over the screen.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Dialog {
+    Ask(Question),
+    /// The list of recordings to replay.
+    ReplayList,
 }
 
 /// Everything that happens to the console is one of these.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug)]
 pub enum Msg {
-    /// The control tick; `now_s` on the console's monotonic clock.
+    Key(KeyEvent),
+    /// The console's own clock (seconds since it started): camera refresh.
     Tick { now_s: f64 },
-    Action { action: Action, now_s: f64 },
+    Update(Box<TickUpdate>),
+    Event(Event),
+    Resize { width: u16, height: u16 },
+    Recordings(Vec<RecordingEntry>),
+    GoalImage(Target, Arc<Frame>),
+    /// SIGTERM or SIGHUP: stop the rig and leave.
+    Signal(&'static str),
 }
 
-/// How many ticks of each axis the trend lines show.
-pub const TREND_LEN: usize = 90;
+/// What `update` asks the shell to do.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Effect {
+    Session(SessionCommand),
+    /// Read the recordings folder and answer with `Msg::Recordings`.
+    ScanRecordings,
+}
+
+/// What the console knows about the rig at start (the session's words).
+#[derive(Clone, Debug)]
+pub struct AppSetup {
+    pub rig: String,
+    pub limits: AxisLimits,
+    pub goal: Target,
+    pub policy: PathBuf,
+    pub recordings: PathBuf,
+    pub operator: Option<String>,
+    pub camera_fps: f64,
+    pub show_camera: bool,
+    pub log_file: Option<String>,
+    pub key_releases: bool,
+}
+
+impl Default for AppSetup {
+    fn default() -> Self {
+        Self {
+            rig: "sim".into(),
+            limits: AxisLimits::default(),
+            goal: Target::new(1).unwrap_or_else(|_| unreachable!()),
+            policy: PathBuf::from("policies/demo"),
+            recordings: PathBuf::from("recordings"),
+            operator: None,
+            camera_fps: 5.0,
+            show_camera: true,
+            log_file: None,
+            key_releases: false,
+        }
+    }
+}
 
 pub struct App {
-    pub rig: SimRig,
-    /// The control loop decides every command; its clock follows the ticks.
-    pub control: ControlLoop,
-    clock: MockClock,
-    pub frame: Frame,
-    pub stick: KeyboardStick,
-    pub command: JoystickState,
-    pub target: Target,
-    pub seed: u64,
-    /// Seconds into the episode when the target was first reached.
-    pub reached_at: Option<f64>,
+    pub setup: AppSetup,
+    pub keys: KeyMap,
+    pub size: Rect,
+    pub now_s: f64,
+    /// The newest snapshot from the session (default until the first arrives).
+    pub latest: TickUpdate,
+    pub connected: bool,
+    prev: Option<(Timestamp, AxisPositions)>,
+    /// Axis speeds from the last two snapshots, in the axis's unit per second.
+    pub velocity: [f64; 3],
+    /// The commanded state of each axis, newest last.
+    pub trend: [VecDeque<f32>; 3],
+    pub events: VecDeque<Event>,
+    pub goal: Target,
+    pub goal_images: [Option<Arc<Frame>>; 9],
     pub show_camera: bool,
     pub show_help: bool,
+    pub dialog: Option<Dialog>,
+    pub recordings: Vec<RecordingEntry>,
+    pub list_index: usize,
+    pub replay_speed: f32,
+    pub camera: CameraState,
+    pub theme: Theme,
+    pub depth: ColourDepth,
     pub quit: bool,
-    pub events: VecDeque<String>,
-    pub trend: [VecDeque<f32>; 3],
-    pub log_file: Option<String>,
+}
+
+fn note(kind: EventKind, text: impl Into<String>) -> Event {
+    Event::new(Timestamp::default(), kind, text)
 }
 
 impl App {
-    pub fn new(cfg: SimConfig, target: Target, seed: u64) -> Result<Self, SimError> {
-        let mut rig = SimRig::new(cfg, Arc::new(Phantom::default()), seed)?;
-        let mut frame = Frame::default();
-        rig.render(&mut frame);
-        let clock = MockClock::new();
-        let loop_cfg = LoopConfig { fps: cfg.fps, ..LoopConfig::default() };
-        let control = ControlLoop::new(loop_cfg, std::sync::Arc::new(clock.clone()));
-        let mut app = Self {
-            rig,
-            control,
-            clock,
-            frame,
-            stick: KeyboardStick::default(),
-            command: JoystickState::ZERO,
-            target,
-            seed,
-            reached_at: None,
-            show_camera: true,
-            show_help: false,
-            quit: false,
-            events: VecDeque::new(),
+    pub fn new(setup: AppSetup, keys: KeyMap) -> Self {
+        let goal = setup.goal;
+        let show_camera = setup.show_camera;
+        let camera = CameraState::new(setup.camera_fps);
+        Self {
+            setup,
+            keys,
+            size: Rect::new(0, 0, 80, 24),
+            now_s: 0.0,
+            latest: TickUpdate::default(),
+            connected: false,
+            prev: None,
+            velocity: [0.0; 3],
             trend: Default::default(),
-            log_file: None,
-        };
-        app.event(format!("simulated rig ready (seed {seed}); goal {target}"));
-        Ok(app)
-    }
-
-    pub fn event(&mut self, text: String) {
-        tracing::info!(target: "console", "{text}");
-        let t = self.rig.time().seconds();
-        self.events.push_back(format!("{t:7.2}s {text}"));
-        while self.events.len() > 50 {
-            self.events.pop_front();
+            events: VecDeque::new(),
+            goal,
+            goal_images: Default::default(),
+            show_camera,
+            show_help: false,
+            dialog: None,
+            recordings: Vec::new(),
+            list_index: 0,
+            replay_speed: 1.0,
+            camera,
+            theme: Theme::builtin_default(),
+            depth: ColourDepth::TrueColour,
+            quit: false,
         }
     }
 
-    pub fn update(&mut self, msg: Msg) {
-        match msg {
-            Msg::Tick { now_s } => self.tick(now_s),
-            Msg::Action { action, now_s } => match action {
-                Action::Stick(k) => self.stick.key(k, now_s),
-                Action::Centre => self.stick.centre(),
-                Action::SelectTarget(t) => {
-                    if t != self.target {
-                        self.target = t;
-                        self.reached_at = None;
-                        self.event(format!("goal set to {t}"));
-                    }
-                }
-                Action::Reset => self.reset(),
-                Action::ToggleCamera => self.show_camera = !self.show_camera,
-                Action::ToggleHelp => self.show_help = !self.show_help,
-                Action::Stop => {
-                    let _ = self.control.request(Request::Stop);
-                    self.loop_events();
-                }
-                Action::ReArm => {
-                    let _ = self.control.request(Request::ReArm);
-                    self.loop_events();
-                }
-                Action::Back if self.show_help => self.show_help = false,
-                Action::Back | Action::Quit => {
-                    // Leave the rig at rest.
-                    self.stick.centre();
-                    self.command = JoystickState::ZERO;
-                    self.rig.apply(JoystickState::ZERO);
-                    self.quit = true;
-                }
-            },
-        }
-    }
-
-    fn tick(&mut self, now_s: f64) {
-        let before = self.rig.state().contacts;
-        self.clock.set(std::time::Duration::from_secs_f64(now_s.max(0.0)));
-        let now = self.clock_now();
-        let inputs = TickInputs {
-            pad: PadSample::default(),
-            keyboard: self.stick.state(now_s),
-            frame_at: Some(now),
-            telemetry: Some(Telemetry { positions: self.rig.state().positions, at: now, rig_fault: false }),
-            proposal: None,
-            replay: None,
-        };
-        let outcome = self.control.tick(&inputs);
-        self.command = outcome.command;
-        for e in outcome.events {
-            self.loop_event(e);
-        }
-        self.rig.apply(self.command);
-        self.rig.render(&mut self.frame);
-        for (i, axis) in Axis::ALL.iter().enumerate() {
-            self.trend[i].push_back(self.command.get(*axis));
-            if self.trend[i].len() > TREND_LEN {
-                self.trend[i].pop_front();
-            }
-        }
-        let state = self.rig.state();
-        if state.contacts > before {
-            self.event("wall contact".into());
-        }
-        if self.reached_at.is_none() && self.rig.reached(self.target) {
-            let t = self.rig.time().seconds();
-            self.reached_at = Some(t);
-            self.event(format!("{} reached in {t:.1} s", self.target));
-        }
-    }
-
-    fn clock_now(&self) -> std::time::Duration {
-        use crate::control::Clock;
-        self.clock.now()
+    /// What the shell does once, at start.
+    pub fn start(&self) -> Vec<Effect> {
+        vec![
+            Effect::Session(SessionCommand::KeyReleases(self.setup.key_releases)),
+            Effect::Session(SessionCommand::SetGoal(self.goal)),
+            Effect::ScanRecordings,
+        ]
     }
 
     pub fn mode(&self) -> Mode {
-        self.control.mode()
+        self.latest.record.mode
     }
 
-    fn loop_events(&mut self) {
-        for e in self.control.take_events() {
-            self.loop_event(e);
+    pub fn recording_open(&self) -> bool {
+        self.latest.recording.open.is_some()
+    }
+
+    /// A note of the console's own in the event log (stamped with the session's latest time).
+    pub fn note(&mut self, kind: EventKind, text: impl Into<String>) {
+        let mut e = note(kind, text);
+        e.time = self.latest.record.time;
+        self.push_event(e);
+    }
+
+    fn push_event(&mut self, e: Event) {
+        tracing::info!(target: "console", kind = ?e.kind, "{}", e.text);
+        self.events.push_back(e);
+        while self.events.len() > EVENTS_KEPT {
+            self.events.pop_front();
         }
     }
+}
 
-    fn loop_event(&mut self, e: LoopEvent) {
-        let text = match e {
-            LoopEvent::ModeChanged { from, to, reason } => match reason {
-                Some(r) => format!("{} -> {}: {r}", from.banner(), to.banner()),
-                None => format!("{} -> {}", from.banner(), to.banner()),
-            },
-            LoopEvent::Fault(f) => format!("fault: {f}"),
-            LoopEvent::Refused(r) => format!("refused: {r}"),
-        };
-        self.event(text);
-    }
+fn send(c: SessionCommand) -> Effect {
+    Effect::Session(c)
+}
 
-    fn reset(&mut self) {
-        self.seed = self.seed.wrapping_add(1);
-        match SimRig::new(*self.rig.config(), self.rig.phantom().clone(), self.seed) {
-            Ok(rig) => {
-                self.rig = rig;
-                self.rig.render(&mut self.frame);
-                self.reached_at = None;
-                self.stick.centre();
-                self.event(format!("new episode from the entry (seed {})", self.seed));
+/// The one place the console's state changes.
+pub fn update(app: &mut App, msg: Msg) -> Vec<Effect> {
+    match msg {
+        Msg::Key(k) => match app.keys.action(&k) {
+            Some((action, release)) => on_action(app, action, release),
+            None => Vec::new(),
+        },
+        Msg::Tick { now_s } => {
+            app.now_s = now_s;
+            let area = super::view::camera_area(app);
+            match (app.show_camera, area, app.latest.frame.clone()) {
+                (true, Some(area), Some(frame)) => app.camera.refresh(&frame, area, now_s),
+                _ => app.camera.clear(),
             }
-            Err(e) => self.event(format!("cannot reset: {e}")),
+            Vec::new()
         }
+        Msg::Update(u) => {
+            on_update(app, *u);
+            Vec::new()
+        }
+        Msg::Event(e) => {
+            let rescan = e.kind == EventKind::Recording;
+            app.push_event(e);
+            if rescan { vec![Effect::ScanRecordings] } else { Vec::new() }
+        }
+        Msg::Resize { width, height } => {
+            app.size = Rect::new(0, 0, width, height);
+            app.camera.invalidate();
+            Vec::new()
+        }
+        Msg::Recordings(list) => {
+            app.recordings = list;
+            app.list_index = app.list_index.min(app.recordings.len().saturating_sub(1));
+            Vec::new()
+        }
+        Msg::GoalImage(t, f) => {
+            app.goal_images[t.index()] = Some(f);
+            Vec::new()
+        }
+        Msg::Signal(name) => {
+            app.note(EventKind::Warning, format!("{name}: stopping the rig and leaving"));
+            quit(app)
+        }
+    }
+}
+
+fn quit(app: &mut App) -> Vec<Effect> {
+    app.quit = true;
+    // The rig comes to rest before the terminal is given back.
+    vec![send(SessionCommand::CentreStick), send(SessionCommand::Loop(Request::Stop)), send(SessionCommand::Shutdown)]
+}
+
+fn on_update(app: &mut App, u: TickUpdate) {
+    let first = !app.connected;
+    app.connected = true;
+    let now = (u.record.time, u.record.positions);
+    if let Some((t0, p0)) = app.prev {
+        let dt = now.0.monotonic_ns.saturating_sub(t0.monotonic_ns) as f64 * 1e-9;
+        if dt > 0.0 {
+            for (i, axis) in Axis::ALL.iter().enumerate() {
+                app.velocity[i] = (now.1.get(*axis) - p0.get(*axis)) / dt;
+            }
+        }
+    }
+    app.prev = Some(now);
+    for (i, axis) in Axis::ALL.iter().enumerate() {
+        app.trend[i].push_back(u.record.commanded.get(*axis));
+        while app.trend[i].len() > TREND_LEN {
+            app.trend[i].pop_front();
+        }
+    }
+    if let Some(r) = &u.replay {
+        app.replay_speed = r.speed;
+    }
+    // A question about engaging only makes sense from manual.
+    if matches!(app.dialog, Some(Dialog::Ask(Question::Engage(_))) | Some(Dialog::ReplayList)) && u.record.mode != Mode::Manual {
+        app.dialog = None;
+    }
+    app.latest = u;
+    if first {
+        let rig = app.setup.rig.clone();
+        app.note(EventKind::Info, format!("session up: rig {rig}"));
+    }
+}
+
+fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
+    // The stop key always acts, whatever is open.
+    if action == Action::Stop {
+        app.dialog = None;
+        return vec![send(SessionCommand::CentreStick), send(SessionCommand::Loop(Request::Stop))];
+    }
+    if let Some(d) = app.dialog {
+        match d {
+            Dialog::Ask(q) => match action {
+                Action::Confirm | Action::ReArm => {
+                    app.dialog = None;
+                    return answer_yes(app, q);
+                }
+                Action::Stick(..) => {
+                    // Never swallowed: the question goes, the stick key goes on.
+                    app.dialog = None;
+                    app.note(EventKind::Info, "question cancelled");
+                }
+                _ => {
+                    app.dialog = None;
+                    app.note(EventKind::Info, "question cancelled");
+                    return Vec::new();
+                }
+            },
+            Dialog::ReplayList => match action {
+                Action::Stick(Axis::Translation, v) if app.mode() == Mode::Manual => {
+                    if !release {
+                        let n = app.recordings.len();
+                        if n > 0 {
+                            app.list_index = if v > 0.0 { app.list_index.saturating_sub(1) } else { (app.list_index + 1).min(n - 1) };
+                        }
+                    }
+                    return Vec::new();
+                }
+                Action::ReArm | Action::Confirm | Action::Replay => {
+                    app.dialog = None;
+                    return match app.recordings.get(app.list_index).cloned() {
+                        Some(r) => {
+                            app.note(EventKind::Info, format!("replay {}", r.name));
+                            vec![
+                                send(SessionCommand::LoadReplay(r.path)),
+                                send(SessionCommand::ReplaySpeed(app.replay_speed)),
+                                send(SessionCommand::Loop(Request::StartReplay)),
+                            ]
+                        }
+                        None => Vec::new(),
+                    };
+                }
+                Action::Back => {
+                    app.dialog = None;
+                    return Vec::new();
+                }
+                Action::Stick(..) => {}
+                Action::Quit => {}
+                _ => return Vec::new(),
+            },
+        }
+    }
+    let mode = app.mode();
+    match action {
+        Action::Stick(..) => KeyMap::stick_key(action, release).map(|k| vec![send(SessionCommand::StickKey(k))]).unwrap_or_default(),
+        Action::Centre => vec![send(SessionCommand::CentreStick)],
+        Action::Stop => Vec::new(), // handled above
+        Action::ReArm => {
+            if mode == Mode::Stopped {
+                vec![send(SessionCommand::Loop(Request::ReArm))]
+            } else {
+                Vec::new()
+            }
+        }
+        Action::Goal(t) => {
+            app.goal = t;
+            vec![send(SessionCommand::SetGoal(t))]
+        }
+        Action::CaptureGoal => match app.latest.frame.clone() {
+            Some(f) => {
+                app.goal_images[app.goal.index()] = Some(f);
+                app.note(EventKind::Info, format!("{}: goal image set from the current frame", app.goal));
+                vec![send(SessionCommand::CaptureGoal(app.goal))]
+            }
+            None => {
+                app.note(EventKind::Warning, "no camera frame yet: no goal image taken");
+                Vec::new()
+            }
+        },
+        Action::Reset => vec![send(SessionCommand::ResetEpisode)],
+        Action::Record => {
+            if app.recording_open() {
+                vec![send(SessionCommand::StopRecording { outcome: EpisodeOutcome::Unmarked })]
+            } else {
+                vec![send(SessionCommand::StartRecording { operator: app.setup.operator.clone() })]
+            }
+        }
+        Action::MarkSucceeded => mark(app, EpisodeOutcome::Succeeded),
+        Action::MarkFailed => mark(app, EpisodeOutcome::Failed),
+        Action::Discard | Action::ReRecord => {
+            if app.latest.recording.last.is_none() {
+                app.note(EventKind::Info, "no closed episode to discard");
+            } else {
+                app.dialog = Some(Dialog::Ask(if action == Action::Discard { Question::Discard } else { Question::ReRecord }));
+            }
+            Vec::new()
+        }
+        Action::Replay => match mode {
+            Mode::Replay => {
+                let paused = app.latest.replay.as_ref().is_some_and(|r| r.paused);
+                vec![send(SessionCommand::ReplayPause(!paused))]
+            }
+            Mode::Manual => {
+                app.dialog = Some(Dialog::ReplayList);
+                vec![Effect::ScanRecordings]
+            }
+            _ => Vec::new(),
+        },
+        Action::ReplayStep => vec![send(SessionCommand::ReplayStep)],
+        Action::ReplaySlower | Action::ReplayFaster => {
+            let i = REPLAY_SPEEDS.iter().position(|s| *s >= app.replay_speed).unwrap_or(2);
+            let j = if action == Action::ReplayFaster { (i + 1).min(REPLAY_SPEEDS.len() - 1) } else { i.saturating_sub(1) };
+            app.replay_speed = REPLAY_SPEEDS[j];
+            vec![send(SessionCommand::ReplaySpeed(app.replay_speed))]
+        }
+        Action::Engage => {
+            match mode {
+                Mode::Manual => app.dialog = Some(Dialog::Ask(Question::Engage(app.goal))),
+                Mode::Stopped => app.note(EventKind::Info, "stopped: re-arm first (Enter)"),
+                _ => {}
+            }
+            Vec::new()
+        }
+        Action::Disengage => vec![send(SessionCommand::Loop(Request::Disengage))],
+        Action::Confirm => Vec::new(),
+        Action::ToggleCamera => {
+            app.show_camera = !app.show_camera;
+            app.camera.invalidate();
+            Vec::new()
+        }
+        Action::ToggleHelp => {
+            app.show_help = !app.show_help;
+            Vec::new()
+        }
+        Action::Back if app.show_help => {
+            app.show_help = false;
+            Vec::new()
+        }
+        Action::Back | Action::Quit => quit(app),
+    }
+}
+
+fn mark(app: &mut App, outcome: EpisodeOutcome) -> Vec<Effect> {
+    if app.latest.recording.last.is_none() && !app.recording_open() {
+        app.note(EventKind::Info, "no episode to mark");
+        return Vec::new();
+    }
+    if app.recording_open() {
+        // Marking the open episode closes it with that outcome.
+        vec![send(SessionCommand::StopRecording { outcome })]
+    } else {
+        vec![send(SessionCommand::MarkLastRecording(outcome))]
+    }
+}
+
+fn answer_yes(app: &mut App, q: Question) -> Vec<Effect> {
+    match q {
+        Question::Engage(goal) => {
+            let mut out = Vec::new();
+            let loaded = app.latest.policy.as_ref().is_some_and(|p| p.checkpoint == app.setup.policy);
+            if !loaded {
+                out.push(send(SessionCommand::LoadPolicy(app.setup.policy.clone())));
+            }
+            out.push(send(SessionCommand::SetGoal(goal)));
+            out.push(send(SessionCommand::Loop(Request::EngageAutonomy { goal, confirmed: true })));
+            out
+        }
+        Question::Discard => vec![send(SessionCommand::DiscardLastRecording)],
+        Question::ReRecord => vec![
+            send(SessionCommand::DiscardLastRecording),
+            send(SessionCommand::ResetEpisode),
+            send(SessionCommand::StartRecording { operator: app.setup.operator.clone() }),
+        ],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::session::{PolicyStatus, RecordingStatus, ReplayStatus};
+    use crate::devices::keyboard::StickKey;
+    use crate::rig::{JoystickState, TickRecord};
+    use ratatui::crossterm::event::{KeyCode, KeyEventKind};
+
+    fn app() -> App {
+        App::new(AppSetup { goal: Target::new(3).unwrap(), ..Default::default() }, KeyMap::default())
+    }
+    fn key(a: &mut App, c: KeyCode) -> Vec<Effect> {
+        update(a, Msg::Key(KeyEvent::from(c)))
+    }
+    fn ch(a: &mut App, c: char) -> Vec<Effect> {
+        key(a, KeyCode::Char(c))
+    }
+    fn in_mode(a: &mut App, mode: Mode) {
+        let mut u = a.latest.clone();
+        u.record.mode = mode;
+        update(a, Msg::Update(Box::new(u)));
+    }
+    fn s(c: SessionCommand) -> Effect {
+        Effect::Session(c)
+    }
+
+    #[test]
+    fn start_sends_the_goal_and_how_keys_behave() {
+        let a = app();
+        let e = a.start();
+        assert!(e.contains(&s(SessionCommand::SetGoal(Target::new(3).unwrap()))));
+        assert!(e.contains(&s(SessionCommand::KeyReleases(false))));
+        assert!(e.contains(&Effect::ScanRecordings));
+    }
+
+    #[test]
+    fn stick_keys_go_to_the_session_in_every_mode() {
+        for mode in [Mode::Manual, Mode::Autonomous, Mode::Replay, Mode::Stopped] {
+            let mut a = app();
+            in_mode(&mut a, mode);
+            assert_eq!(ch(&mut a, 'w'), vec![s(SessionCommand::StickKey(StickKey::Press(Axis::Translation, 1.0)))], "{mode:?}");
+            let mut r = KeyEvent::from(KeyCode::Left);
+            r.kind = KeyEventKind::Release;
+            assert_eq!(update(&mut a, Msg::Key(r)), vec![s(SessionCommand::StickKey(StickKey::Release(Axis::Rotation, -1.0)))]);
+        }
+    }
+
+    #[test]
+    fn a_stick_key_during_a_question_cancels_it_and_still_goes_on() {
+        let mut a = app();
+        assert!(ch(&mut a, 'e').is_empty());
+        assert_eq!(a.dialog, Some(Dialog::Ask(Question::Engage(Target::new(3).unwrap()))));
+        assert_eq!(ch(&mut a, 'd'), vec![s(SessionCommand::StickKey(StickKey::Press(Axis::Rotation, 1.0)))]);
+        assert_eq!(a.dialog, None);
+    }
+
+    #[test]
+    fn goal_keys_select_and_capture() {
+        let mut a = app();
+        assert_eq!(ch(&mut a, '7'), vec![s(SessionCommand::SetGoal(Target::new(7).unwrap()))]);
+        assert_eq!(a.goal.number(), 7);
+        assert!(ch(&mut a, 'g').is_empty(), "no frame yet: nothing captured");
+        let mut u = TickUpdate::default();
+        u.frame = Some(Arc::new(Frame::new(4, 4)));
+        update(&mut a, Msg::Update(Box::new(u)));
+        assert_eq!(ch(&mut a, 'g'), vec![s(SessionCommand::CaptureGoal(Target::new(7).unwrap()))]);
+        assert!(a.goal_images[6].is_some());
+    }
+
+    #[test]
+    fn engaging_asks_first_then_loads_the_policy_and_engages() {
+        let mut a = app();
+        ch(&mut a, 'e');
+        let e = ch(&mut a, 'y');
+        let goal = Target::new(3).unwrap();
+        assert_eq!(
+            e,
+            vec![
+                s(SessionCommand::LoadPolicy(PathBuf::from("policies/demo"))),
+                s(SessionCommand::SetGoal(goal)),
+                s(SessionCommand::Loop(Request::EngageAutonomy { goal, confirmed: true })),
+            ]
+        );
+        // With the policy already loaded, Enter says yes too and nothing is reloaded.
+        let mut u = a.latest.clone();
+        u.policy = Some(PolicyStatus { checkpoint: PathBuf::from("policies/demo"), ..Default::default() });
+        update(&mut a, Msg::Update(Box::new(u)));
+        ch(&mut a, 'e');
+        let e = key(&mut a, KeyCode::Enter);
+        assert_eq!(e.len(), 2);
+        // Any other key says no.
+        ch(&mut a, 'e');
+        assert!(ch(&mut a, 'c').is_empty());
+        assert_eq!(a.dialog, None);
+        // Not from stopped.
+        in_mode(&mut a, Mode::Stopped);
+        ch(&mut a, 'e');
+        assert_eq!(a.dialog, None);
+    }
+
+    #[test]
+    fn stop_always_acts_and_rearm_only_when_stopped() {
+        let mut a = app();
+        ch(&mut a, 'e');
+        assert_eq!(ch(&mut a, ' '), vec![s(SessionCommand::CentreStick), s(SessionCommand::Loop(Request::Stop))]);
+        assert_eq!(a.dialog, None);
+        assert!(key(&mut a, KeyCode::Enter).is_empty(), "manual: nothing to re-arm");
+        in_mode(&mut a, Mode::Stopped);
+        assert_eq!(key(&mut a, KeyCode::Enter), vec![s(SessionCommand::Loop(Request::ReArm))]);
+        in_mode(&mut a, Mode::Autonomous);
+        assert_eq!(ch(&mut a, 'm'), vec![s(SessionCommand::Loop(Request::Disengage))]);
+    }
+
+    #[test]
+    fn recording_keys() {
+        let mut a = app();
+        assert_eq!(ch(&mut a, 'r'), vec![s(SessionCommand::StartRecording { operator: None })]);
+        assert!(ch(&mut a, '+').is_empty(), "nothing to mark yet");
+        let mut u = a.latest.clone();
+        u.recording = RecordingStatus { open: Some("recordings/ep-0001.mcap".into()), ..Default::default() };
+        update(&mut a, Msg::Update(Box::new(u.clone())));
+        assert_eq!(ch(&mut a, 'r'), vec![s(SessionCommand::StopRecording { outcome: EpisodeOutcome::Unmarked })]);
+        assert_eq!(ch(&mut a, '+'), vec![s(SessionCommand::StopRecording { outcome: EpisodeOutcome::Succeeded })]);
+        u.recording = RecordingStatus { open: None, closed: 1, last: Some("recordings/ep-0001.mcap".into()), ..Default::default() };
+        update(&mut a, Msg::Update(Box::new(u)));
+        assert_eq!(ch(&mut a, '-'), vec![s(SessionCommand::MarkLastRecording(EpisodeOutcome::Failed))]);
+        assert!(ch(&mut a, 'u').is_empty());
+        assert_eq!(a.dialog, Some(Dialog::Ask(Question::Discard)));
+        assert_eq!(ch(&mut a, 'y'), vec![s(SessionCommand::DiscardLastRecording)]);
+        ch(&mut a, 'R');
+        assert_eq!(
+            ch(&mut a, 'y'),
+            vec![
+                s(SessionCommand::DiscardLastRecording),
+                s(SessionCommand::ResetEpisode),
+                s(SessionCommand::StartRecording { operator: None })
+            ]
+        );
+        // A recording event makes the console look at the folder again.
+        let e = update(&mut a, Msg::Event(Event::new(Timestamp::default(), EventKind::Recording, "closed")));
+        assert_eq!(e, vec![Effect::ScanRecordings]);
+    }
+
+    #[test]
+    fn replay_list_choose_play_pause_speed_step() {
+        let mut a = app();
+        assert_eq!(ch(&mut a, 'p'), vec![Effect::ScanRecordings]);
+        assert_eq!(a.dialog, Some(Dialog::ReplayList));
+        let list: Vec<RecordingEntry> = (1..=3)
+            .map(|i| RecordingEntry { name: format!("ep-{i}.mcap"), path: format!("recordings/ep-{i}.mcap").into(), bytes: 1000 })
+            .collect();
+        update(&mut a, Msg::Recordings(list));
+        assert!(key(&mut a, KeyCode::Down).is_empty(), "in the list, arrows move the choice");
+        assert_eq!(a.list_index, 1);
+        assert_eq!(
+            key(&mut a, KeyCode::Enter),
+            vec![
+                s(SessionCommand::LoadReplay("recordings/ep-2.mcap".into())),
+                s(SessionCommand::ReplaySpeed(1.0)),
+                s(SessionCommand::Loop(Request::StartReplay)),
+            ]
+        );
+        let mut u = a.latest.clone();
+        u.record.mode = Mode::Replay;
+        u.replay = Some(ReplayStatus { path: "recordings/ep-2.mcap".into(), tick: 5, ticks: 90, speed: 1.0, paused: false });
+        update(&mut a, Msg::Update(Box::new(u)));
+        assert_eq!(ch(&mut a, 'p'), vec![s(SessionCommand::ReplayPause(true))]);
+        assert_eq!(ch(&mut a, ']'), vec![s(SessionCommand::ReplaySpeed(2.0))]);
+        assert_eq!(ch(&mut a, '['), vec![s(SessionCommand::ReplaySpeed(1.0))]);
+        assert_eq!(ch(&mut a, '.'), vec![s(SessionCommand::ReplayStep)]);
+        // In replay the arrows are the operator's override, not the list.
+        assert_eq!(key(&mut a, KeyCode::Down), vec![s(SessionCommand::StickKey(StickKey::Press(Axis::Translation, -1.0)))]);
+    }
+
+    #[test]
+    fn updates_feed_trends_velocity_and_events() {
+        let mut a = app();
+        for i in 0..3u64 {
+            let mut u = TickUpdate::default();
+            u.record = TickRecord {
+                tick: i,
+                time: Timestamp { monotonic_ns: i * 100_000_000, wall_ns: 0 },
+                commanded: JoystickState::new(0.5, 0.0, 0.0),
+                positions: AxisPositions { translation_mm: i as f64 * 2.0, rotation_deg: 0.0, knob_deg: 0.0 },
+                ..Default::default()
+            };
+            update(&mut a, Msg::Update(Box::new(u)));
+        }
+        assert!((a.velocity[0] - 20.0).abs() < 1e-9, "{:?}", a.velocity);
+        assert_eq!(a.trend[0].len(), 3);
+        assert!(a.connected);
+        assert!(a.events.iter().any(|e| e.text.contains("session up")));
+    }
+
+    #[test]
+    fn esc_closes_help_first_then_quits_bringing_the_rig_to_rest() {
+        let mut a = app();
+        ch(&mut a, '?');
+        assert!(a.show_help);
+        assert!(key(&mut a, KeyCode::Esc).is_empty());
+        assert!(!a.show_help && !a.quit);
+        let e = key(&mut a, KeyCode::Esc);
+        assert!(a.quit);
+        assert_eq!(e.last(), Some(&s(SessionCommand::Shutdown)));
+        assert!(e.contains(&s(SessionCommand::Loop(Request::Stop))));
+        let mut b = app();
+        let e = update(&mut b, Msg::Signal("SIGHUP"));
+        assert!(b.quit && e.contains(&s(SessionCommand::Shutdown)));
     }
 }

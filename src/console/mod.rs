@@ -1,195 +1,254 @@
 //! The operator console: a terminal UI in the Elm style (state, messages, a
-//! pure update, a draw that only reads).
+//! pure update, a draw that only reads), on tokio. It talks to the session
+//! (the control loop and its devices) in messages only: it never touches a
+//! device.
 
 pub mod app;
+pub mod bench;
+pub mod camera;
+pub mod keys;
 pub mod theme;
 pub mod view;
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+#[cfg(test)]
+mod snapshots;
+
+use std::io;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use ratatui::crossterm::event::{self, Event, KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
-use ratatui::crossterm::{
-    event::{KeyboardEnhancementFlags, PopKeyboardEnhancementFlags, PushKeyboardEnhancementFlags},
-    execute,
-    terminal::supports_keyboard_enhancement,
+use futures_util::StreamExt;
+use ratatui::crossterm::event::{
+    Event as TermEvent, EventStream, KeyboardEnhancementFlags, PopKeyboardEnhancementFlags, PushKeyboardEnhancementFlags,
 };
+use ratatui::crossterm::execute;
+use ratatui::crossterm::terminal::supports_keyboard_enhancement;
 
-use crate::devices::keyboard::StickKey;
-use crate::rig::{Axis, Target};
-use crate::sim::SimConfig;
-pub use app::{Action, App, Msg};
-pub use theme::Theme;
+pub use app::{App, AppSetup, Effect, Msg, RecordingEntry, update};
+pub use keys::{Action, KeyMap};
+pub use theme::{ColourDepth, Theme};
 
-/// The key map: which action a key stands for.
-pub fn map_key(key: &KeyEvent) -> Option<Action> {
-    let release = key.kind == KeyEventKind::Release;
-    let stick = |axis, v| Some(Action::Stick(if release { StickKey::Release(axis, v) } else { StickKey::Press(axis, v) }));
-    if key.modifiers.contains(KeyModifiers::CONTROL) && matches!(key.code, KeyCode::Char('c')) {
-        return Some(Action::Quit);
-    }
-    match key.code {
-        KeyCode::Up | KeyCode::Char('w') | KeyCode::Char('W') => stick(Axis::Translation, 1.0),
-        KeyCode::Down | KeyCode::Char('s') | KeyCode::Char('S') => stick(Axis::Translation, -1.0),
-        KeyCode::Left | KeyCode::Char('a') | KeyCode::Char('A') => stick(Axis::Rotation, -1.0),
-        KeyCode::Right | KeyCode::Char('d') | KeyCode::Char('D') => stick(Axis::Rotation, 1.0),
-        KeyCode::Char('j') | KeyCode::Char('J') | KeyCode::Char('z') | KeyCode::Char('Z') => stick(Axis::Knob, -1.0),
-        KeyCode::Char('l') | KeyCode::Char('L') | KeyCode::Char('x') | KeyCode::Char('X') => stick(Axis::Knob, 1.0),
-        _ if release => None,
-        KeyCode::Char(' ') => Some(Action::Stop),
-        KeyCode::Enter => Some(Action::ReArm),
-        KeyCode::Backspace | KeyCode::Char('0') => Some(Action::Centre),
-        KeyCode::Char(c @ '1'..='9') => Target::new(c as u8 - b'0').ok().map(Action::SelectTarget),
-        KeyCode::Char('n') | KeyCode::Char('N') => Some(Action::Reset),
-        KeyCode::Char('c') | KeyCode::Char('C') => Some(Action::ToggleCamera),
-        KeyCode::Char('?') | KeyCode::Char('h') | KeyCode::F(1) => Some(Action::ToggleHelp),
-        KeyCode::Esc => Some(Action::Back),
-        KeyCode::Char('q') | KeyCode::Char('Q') => Some(Action::Quit),
-        _ => None,
-    }
-}
+use crate::config::Config;
+use crate::control::session::{SessionCommand, SessionHandle};
+use crate::control::Request;
+use crate::rig::{EventKind, Frame, Target};
+
+/// The console redraws at most this often (and only when something changed).
+pub const REDRAW_HZ: f64 = 30.0;
 
 pub struct ConsoleOptions {
-    pub sim: SimConfig,
-    pub target: Target,
-    pub seed: u64,
-    pub log_file: Option<String>,
+    pub config: Config,
+    /// The folder user themes are looked up in (`<config dir>/themes/`).
+    pub config_dir: PathBuf,
+    pub setup: AppSetup,
 }
 
-/// Runs the console until the operator quits. The terminal is restored on
-/// return and on panic.
-pub fn run(opts: ConsoleOptions) -> anyhow::Result<()> {
-    let mut app = App::new(opts.sim, opts.target, opts.seed)?;
-    app.log_file = opts.log_file;
-    let theme = Theme::builtin_default();
-    // SIGTERM, SIGHUP (an SSH hang-up) and SIGINT end the console the same
-    // way as the quit key: the rig is brought to zero and the terminal restored.
-    let signalled = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(sig, signalled.clone())?;
+/// Builds the app as the terminal will show it: key map, theme (with
+/// NO_COLOR and the terminal's colour depth), warnings as events.
+pub fn build_app(opts: &ConsoleOptions, no_colour: bool, depth: ColourDepth) -> App {
+    // The config was checked when it was read; a key map that fails here is the defaults.
+    let keys = KeyMap::from_config(&opts.config.keys).unwrap_or_default();
+    let mut app = App::new(opts.setup.clone(), keys);
+    let (theme, warning) = Theme::load(&opts.config.theme, &opts.config_dir, no_colour, depth);
+    app.theme = theme;
+    app.depth = depth;
+    if let Some(w) = warning {
+        app.note(EventKind::Warning, w);
     }
-    let mut terminal = ratatui::init(); // installs a panic hook that restores the terminal
+    app
+}
+
+/// The recordings in `dir` (and one level of folders below), newest name first.
+pub fn scan_recordings(dir: &Path) -> Vec<RecordingEntry> {
+    fn mcaps(d: &Path, root: &Path, out: &mut Vec<RecordingEntry>, folders: &mut Vec<PathBuf>) {
+        let Ok(rd) = std::fs::read_dir(d) else { return };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                folders.push(p);
+            } else if p.extension().is_some_and(|x| x == "mcap") {
+                let bytes = e.metadata().map(|m| m.len()).unwrap_or(0);
+                let name = p.strip_prefix(root).unwrap_or(&p).display().to_string();
+                out.push(RecordingEntry { name, path: p, bytes });
+            }
+        }
+    }
+    let mut out = Vec::new();
+    let mut folders = Vec::new();
+    mcaps(dir, dir, &mut out, &mut folders);
+    for f in folders {
+        mcaps(&f, dir, &mut out, &mut Vec::new());
+    }
+    out.sort_by(|a, b| b.name.cmp(&a.name));
+    out
+}
+
+/// Goal images kept for the rig: `<dir>/P1.png` .. `P9.png`.
+pub fn load_goal_images(dir: &Path) -> Vec<(Target, Arc<Frame>)> {
+    let mut out = Vec::new();
+    for t in Target::all() {
+        let p = dir.join(format!("{t}.png"));
+        if let Ok(img) = image::open(&p) {
+            let rgb = img.to_rgb8();
+            out.push((t, Arc::new(Frame { width: rgb.width(), height: rgb.height(), rgb: rgb.into_raw(), ..Default::default() })));
+        }
+    }
+    out
+}
+
+/// Runs the console on `handle` until the operator quits or a signal comes.
+/// The terminal is restored on return, on panic, SIGTERM and SIGHUP, and the
+/// rig is told to stop before.
+pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<()> {
+    let signalled = Arc::new(AtomicUsize::new(0));
+    for (i, sig) in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP, signal_hook::consts::SIGINT].into_iter().enumerate() {
+        signal_hook::flag::register_usize(sig, signalled.clone(), i + 1)?;
+    }
+    let handle = Arc::new(Mutex::new(handle));
+    // A panic stops the rig first (then ratatui's hook restores the terminal).
+    let mut terminal = ratatui::init();
+    {
+        let h = handle.clone();
+        let prev = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if let Ok(g) = h.try_lock() {
+                let _ = g.send(SessionCommand::CentreStick);
+                let _ = g.send(SessionCommand::Loop(Request::Stop));
+                let _ = g.send(SessionCommand::Shutdown);
+            }
+            prev(info);
+        }));
+    }
     let enhanced = supports_keyboard_enhancement().unwrap_or(false)
-        && execute!(std::io::stdout(), PushKeyboardEnhancementFlags(KeyboardEnhancementFlags::REPORT_EVENT_TYPES)).is_ok();
-    app.stick.releases_reported = enhanced;
-    app.event(if enhanced { "keyboard stick: hold to move".into() } else { "keyboard stick: moves while a key repeats".into() });
-    let result = event_loop(&mut terminal, &mut app, &theme, &signalled);
+        && execute!(io::stdout(), PushKeyboardEnhancementFlags(KeyboardEnhancementFlags::REPORT_EVENT_TYPES)).is_ok();
+    let mut opts = opts;
+    opts.setup.key_releases = enhanced;
+    let no_colour = std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty());
+    let mut app = build_app(&opts, no_colour, ColourDepth::from_env());
+    if opts.config.camera.protocol != "halfblocks" {
+        // Asks the terminal (before anything else reads its answers).
+        match ratatui_image::picker::Picker::from_query_stdio() {
+            Ok(mut p) => {
+                match opts.config.camera.protocol.as_str() {
+                    "sixel" => p.set_protocol_type(ratatui_image::picker::ProtocolType::Sixel),
+                    "kitty" => p.set_protocol_type(ratatui_image::picker::ProtocolType::Kitty),
+                    _ => {}
+                }
+                app.camera = camera::CameraState::with_picker(p, opts.config.camera.fps);
+            }
+            Err(e) => app.note(EventKind::Warning, format!("camera view: the terminal did not answer ({e}); using halfblocks")),
+        }
+    }
+    if let Ok(size) = terminal.size() {
+        update(&mut app, Msg::Resize { width: size.width, height: size.height });
+    }
+    app.note(EventKind::Info, if enhanced { "keyboard stick: hold to move" } else { "keyboard stick: moves while a key repeats" });
+    let goal_dir = opts.config.goal_dir(&opts.setup.rig);
+    for (t, f) in load_goal_images(&goal_dir) {
+        update(&mut app, Msg::GoalImage(t, f));
+    }
+    let result = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .build()
+        .and_then(|rt| rt.block_on(event_loop(&mut terminal, &mut app, &handle, &signalled, &opts.config.recordings)));
+    // Whatever ended the loop, the rig is at rest before the terminal is given back.
+    if !app.quit {
+        let effects = update(&mut app, Msg::Signal("console error"));
+        perform(&mut app, &handle, effects, &opts.config.recordings);
+    }
+    wait_for_session_end(&handle, Duration::from_millis(500));
     if enhanced {
-        let _ = execute!(std::io::stdout(), PopKeyboardEnhancementFlags);
+        let _ = execute!(io::stdout(), PopKeyboardEnhancementFlags);
     }
     ratatui::restore();
     result
 }
 
-fn event_loop(terminal: &mut ratatui::DefaultTerminal, app: &mut App, theme: &Theme, signalled: &AtomicBool) -> anyhow::Result<()> {
+/// Waits a little for the session to end after Shutdown (it closes the recording and stops the rig).
+fn wait_for_session_end(handle: &Mutex<SessionHandle>, within: Duration) {
     let start = Instant::now();
-    let dt = Duration::from_secs_f64(app.rig.config().dt());
-    let mut next_tick = start;
-    while !app.quit {
-        if signalled.load(Ordering::Relaxed) {
-            tracing::warn!("signal received: stopping the rig and leaving");
-            app.update(Msg::Action { action: Action::Quit, now_s: start.elapsed().as_secs_f64() });
-            break;
+    while start.elapsed() < within {
+        let gone = handle.lock().map(|h| h.send(SessionCommand::CentreStick).is_err()).unwrap_or(true);
+        if gone {
+            return;
         }
-        let now = Instant::now();
-        if now >= next_tick {
-            app.update(Msg::Tick { now_s: (now - start).as_secs_f64() });
-            terminal.draw(|f| view::draw(app, theme, f))?;
-            next_tick += dt;
-            if next_tick < now {
-                next_tick = now + dt; // fell behind (a slow terminal): skip, do not burst
-            }
-        }
-        let wait = next_tick.saturating_duration_since(Instant::now());
-        if event::poll(wait)? {
-            match event::read()? {
-                Event::Key(k) => {
-                    if let Some(action) = map_key(&k) {
-                        app.update(Msg::Action { action, now_s: start.elapsed().as_secs_f64() });
-                    }
-                }
-                Event::Resize(..) => terminal.draw(|f| view::draw(app, theme, f)).map(|_| ())?,
-                _ => {}
-            }
-        }
+        std::thread::sleep(Duration::from_millis(10));
     }
-    Ok(())
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use ratatui::Terminal;
-    use ratatui::backend::TestBackend;
-
-    fn screen(app: &App, w: u16, h: u16) -> String {
-        let mut t = Terminal::new(TestBackend::new(w, h)).unwrap();
-        t.draw(|f| view::draw(app, &Theme::builtin_default(), f)).unwrap();
-        let buf = t.backend().buffer().clone();
-        (0..h).map(|y| (0..w).map(|x| buf[(x, y)].symbol().to_string()).collect::<String>() + "\n").collect()
-    }
-
-    fn app() -> App {
-        App::new(SimConfig::default(), Target::new(3).unwrap(), 1).unwrap()
-    }
-
-    #[test]
-    fn keys_drive_the_stick_and_the_rig() {
-        let mut a = app();
-        a.update(Msg::Action { action: map_key(&KeyEvent::from(KeyCode::Char('w'))).unwrap(), now_s: 0.0 });
-        for i in 0..4 {
-            a.update(Msg::Tick { now_s: 0.03 * i as f64 });
+fn perform(app: &mut App, handle: &Mutex<SessionHandle>, effects: Vec<Effect>, recordings: &Path) {
+    let mut queue = effects;
+    while !queue.is_empty() {
+        let mut next = Vec::new();
+        for e in queue {
+            match e {
+                Effect::Session(c) => {
+                    let shutdown = c == SessionCommand::Shutdown;
+                    let sent = handle.lock().map(|h| h.send(c).is_ok()).unwrap_or(false);
+                    if !sent && !shutdown && !app.quit {
+                        app.note(EventKind::Fault, "the session has ended: quit (q) and start the console again");
+                    }
+                }
+                Effect::ScanRecordings => next.extend(update(app, Msg::Recordings(scan_recordings(recordings)))),
+            }
         }
-        assert_eq!(a.command.translation, 1.0);
-        assert!(a.rig.state().positions.translation_mm > 2.0);
-        a.update(Msg::Tick { now_s: 1.0 }); // no repeat: the stick has let go
-        assert_eq!(a.command.translation, 0.0);
-        a.update(Msg::Action { action: map_key(&KeyEvent::from(KeyCode::Char('7'))).unwrap(), now_s: 1.0 });
-        assert_eq!(a.target.number(), 7);
-        // Esc closes the help first, then quits.
-        a.update(Msg::Action { action: Action::ToggleHelp, now_s: 1.0 });
-        a.update(Msg::Action { action: map_key(&KeyEvent::from(KeyCode::Esc)).unwrap(), now_s: 1.0 });
-        assert!(!a.show_help && !a.quit);
-        a.update(Msg::Action { action: map_key(&KeyEvent::from(KeyCode::Esc)).unwrap(), now_s: 1.0 });
-        assert!(a.quit);
+        queue = next;
     }
+}
 
-    #[test]
-    fn screen_shows_the_mode_the_goal_and_the_axes() {
-        let mut a = app();
-        a.update(Msg::Tick { now_s: 0.0 });
-        let s = screen(&a, 100, 30);
-        assert!(s.lines().next().unwrap().contains("MANUAL · simulated rig · goal P3"), "{s}");
-        for word in ["translation", "rotation", "knob", "camera", "right femoral", "contacts"] {
-            assert!(s.contains(word), "{word} missing:\n{s}");
-        }
-        // At 80x24 without room for the camera, the axes still show.
-        let small = screen(&a, 60, 24);
-        assert!(small.contains("translation") && !small.contains(" camera "), "{small}");
-        a.update(Msg::Action { action: Action::ToggleHelp, now_s: 0.0 });
-        assert!(screen(&a, 100, 30).contains("let go of the stick"));
+async fn event_loop(
+    terminal: &mut ratatui::DefaultTerminal,
+    app: &mut App,
+    handle: &Mutex<SessionHandle>,
+    signalled: &AtomicUsize,
+    recordings: &Path,
+) -> io::Result<()> {
+    let start = Instant::now();
+    let effects = app.start();
+    perform(app, handle, effects, recordings);
+    let mut events = EventStream::new();
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / REDRAW_HZ));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let dirty = AtomicBool::new(true);
+    while !app.quit {
+        let effects = tokio::select! {
+            ev = events.next() => match ev {
+                Some(Ok(TermEvent::Key(k))) => { dirty.store(true, Ordering::Relaxed); update(app, Msg::Key(k)) }
+                Some(Ok(TermEvent::Resize(w, h))) => { dirty.store(true, Ordering::Relaxed); update(app, Msg::Resize { width: w, height: h }) }
+                Some(Ok(_)) => Vec::new(),
+                Some(Err(e)) => return Err(e),
+                None => update(app, Msg::Signal("the terminal closed")),
+            },
+            _ = tick.tick() => {
+                let mut out = Vec::new();
+                match signalled.swap(0, Ordering::Relaxed) {
+                    0 => {}
+                    1 => out.extend(update(app, Msg::Signal("SIGTERM"))),
+                    2 => out.extend(update(app, Msg::Signal("SIGHUP"))),
+                    _ => out.extend(update(app, Msg::Signal("SIGINT"))),
+                }
+                let (u, evs) = match handle.lock() {
+                    Ok(h) => (h.take_update(), h.drain_events()),
+                    Err(_) => (None, Vec::new()),
+                };
+                if let Some(u) = u {
+                    out.extend(update(app, Msg::Update(Box::new(u))));
+                    dirty.store(true, Ordering::Relaxed);
+                }
+                for e in evs {
+                    out.extend(update(app, Msg::Event(e)));
+                    dirty.store(true, Ordering::Relaxed);
+                }
+                out.extend(update(app, Msg::Tick { now_s: start.elapsed().as_secs_f64() }));
+                if dirty.swap(false, Ordering::Relaxed) {
+                    terminal.draw(|f| view::draw(app, f))?;
+                }
+                out
+            }
+        };
+        perform(app, handle, effects, recordings);
     }
-
-    #[test]
-    fn the_stop_key_latches_until_enter_re_arms() {
-        let mut a = app();
-        let key = |c| map_key(&KeyEvent::from(c)).unwrap();
-        a.update(Msg::Action { action: key(KeyCode::Char(' ')), now_s: 0.0 });
-        a.update(Msg::Action { action: key(KeyCode::Char('w')), now_s: 0.0 });
-        for i in 0..4 {
-            a.update(Msg::Tick { now_s: 0.03 * i as f64 });
-        }
-        assert_eq!(a.mode(), crate::control::Mode::Stopped);
-        assert_eq!(a.command, crate::rig::JoystickState::ZERO);
-        assert_eq!(a.rig.state().positions.translation_mm, 0.0);
-        let s = screen(&a, 100, 30);
-        assert!(s.lines().next().unwrap().contains("STOPPED"), "{s}");
-        assert!(s.contains("Enter re-arms"), "{s}");
-        a.update(Msg::Action { action: key(KeyCode::Enter), now_s: 0.2 });
-        a.update(Msg::Action { action: key(KeyCode::Char('w')), now_s: 0.2 });
-        a.update(Msg::Tick { now_s: 0.2 });
-        assert_eq!(a.mode(), crate::control::Mode::Manual);
-        assert!(a.command.translation > 0.0);
-    }
+    Ok(())
 }

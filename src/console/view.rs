@@ -1,205 +1,544 @@
-//! Drawing the console: reads the state, changes nothing.
+//! Drawing the console: reads the state, changes nothing. The layout is a
+//! pure function of the terminal's size, so `update` can know where the
+//! camera goes (it encodes the view) without drawing.
 
 use ratatui::Frame as TermFrame;
-use ratatui::buffer::Buffer;
 use ratatui::layout::{Constraint, Layout, Rect};
-use ratatui::style::{Color, Modifier, Style};
+use ratatui::style::{Modifier, Style};
 use ratatui::text::{Line, Span};
-use ratatui::widgets::{Block, Borders, Clear, Paragraph, Widget, Wrap};
+use ratatui::widgets::{Block, Borders, Clear, Paragraph, Wrap};
 
-use super::app::App;
-use super::theme::Theme;
-use crate::rig::{Axis, Frame};
+use super::app::{App, Dialog, Question};
+use super::camera;
+use crate::rig::{Axis, EventKind, Mode, Target};
 
-/// The camera frame in half-block cells: each cell shows two pixels, the top
-/// one as the glyph's colour and the bottom one as its background.
-pub struct CameraView<'a>(pub &'a Frame);
+/// Where each pane goes at a size.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Areas {
+    pub banner: Rect,
+    /// The camera pane, border included.
+    pub camera: Option<Rect>,
+    pub gauges: Rect,
+    /// Lines of each axis in the gauges (2 or 3: the trend line folds away first).
+    pub axis_lines: u16,
+    pub goals: Option<Rect>,
+    /// Recording, replay, autonomy panes (wide screens).
+    pub panes: Option<[Rect; 3]>,
+    /// The same three folded into a few lines (small screens).
+    pub summary: Option<Rect>,
+    pub events: Rect,
+    pub status: Rect,
+}
 
-impl Widget for CameraView<'_> {
-    fn render(self, area: Rect, buf: &mut Buffer) {
-        let f = self.0;
-        if f.width == 0 || f.height == 0 || area.width == 0 || area.height == 0 {
-            return;
-        }
-        // Keep the frame's aspect: a cell is about twice as tall as wide.
-        let rows_px = area.height as u32 * 2;
-        let scale = (area.width as f64 / f.width as f64).min(rows_px as f64 / f.height as f64);
-        let (w, h) = ((f.width as f64 * scale) as u16, ((f.height as f64 * scale) / 2.0) as u16);
-        let x0 = area.x + (area.width - w.min(area.width)) / 2;
-        for cy in 0..h.min(area.height) {
-            for cx in 0..w.min(area.width) {
-                let px = ((cx as f64 + 0.5) / scale) as u32;
-                let top = ((cy as f64 * 2.0 + 0.5) / scale) as u32;
-                let bottom = ((cy as f64 * 2.0 + 1.5) / scale) as u32;
-                let c = |y: u32| {
-                    let p = f.pixel(px.min(f.width - 1), y.min(f.height - 1));
-                    Color::Rgb(p[0], p[1], p[2])
-                };
-                if let Some(cell) = buf.cell_mut((x0 + cx, area.y + cy)) {
-                    cell.set_char('▀').set_fg(c(top)).set_bg(c(bottom));
-                }
-            }
-        }
+/// Wide enough for every pane side by side.
+pub fn is_wide(size: Rect) -> bool {
+    size.width >= 120 && size.height >= 36
+}
+
+pub fn layout(size: Rect, show_camera: bool) -> Areas {
+    let [banner, body, status] = Layout::vertical([Constraint::Length(1), Constraint::Min(0), Constraint::Length(1)]).areas(size);
+    let mut a = Areas { banner, status, ..Default::default() };
+    if is_wide(size) {
+        let ev_h = (size.height / 5).max(6);
+        let [top, events] = Layout::vertical([Constraint::Min(0), Constraint::Length(ev_h)]).areas(body);
+        a.events = events;
+        let right = if show_camera {
+            let cam_w = (top.height * 2 + 2).min(top.width.saturating_sub(80));
+            let [cam, right] = Layout::horizontal([Constraint::Length(cam_w), Constraint::Min(0)]).areas(top);
+            a.camera = Some(cam);
+            right
+        } else {
+            top
+        };
+        a.axis_lines = 3;
+        let [gauges, goals, panes] = Layout::vertical([Constraint::Length(11), Constraint::Length(8), Constraint::Min(0)]).areas(right);
+        a.gauges = gauges;
+        a.goals = Some(goals);
+        let [r, p, t] = Layout::horizontal([Constraint::Ratio(1, 3), Constraint::Ratio(1, 3), Constraint::Ratio(1, 3)]).areas(panes);
+        a.panes = Some([r, p, t]);
+    } else {
+        let left = if show_camera && size.width >= 100 && size.height >= 26 {
+            let cam_w = (body.height * 2 + 2).min(body.width.saturating_sub(62));
+            let [cam, left] = Layout::horizontal([Constraint::Length(cam_w), Constraint::Min(0)]).areas(body);
+            a.camera = Some(cam);
+            left
+        } else {
+            body
+        };
+        a.axis_lines = if size.height >= 30 { 3 } else { 2 };
+        let [gauges, summary, events] =
+            Layout::vertical([Constraint::Length(a.axis_lines * 3 + 2), Constraint::Length(6), Constraint::Min(0)]).areas(left);
+        a.gauges = gauges;
+        a.summary = Some(summary);
+        a.events = events;
     }
+    a
+}
+
+fn inner(r: Rect) -> Rect {
+    Block::default().borders(Borders::ALL).inner(r)
+}
+
+/// The rectangle the camera view is encoded for, if it shows.
+pub fn camera_area(app: &App) -> Option<Rect> {
+    layout(app.size, app.show_camera).camera.map(inner)
+}
+
+fn block<'a>(app: &App, title: &'a str) -> Block<'a> {
+    Block::default()
+        .borders(Borders::ALL)
+        .title(Span::styled(title, app.theme.fg(app.theme.title)))
+        .border_style(app.theme.fg(app.theme.border))
+}
+
+fn mmss(s: f64) -> String {
+    let s = s.max(0.0) as u64;
+    format!("{:02}:{:02}", s / 60, s % 60)
+}
+
+fn bytes(n: u64) -> String {
+    let n = n as f64;
+    if n >= 1e12 {
+        format!("{:.1} TB", n / 1e12)
+    } else if n >= 1e9 {
+        format!("{:.1} GB", n / 1e9)
+    } else if n >= 1e6 {
+        format!("{:.1} MB", n / 1e6)
+    } else {
+        format!("{:.0} kB", n / 1e3)
+    }
+}
+
+fn file_name(p: &std::path::Path) -> String {
+    p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| p.display().to_string())
 }
 
 /// A bar centred on zero for a value in [-1, 1].
 fn centred_bar(v: f32, width: usize) -> (String, String) {
     let half = width / 2;
-    let n = ((v.abs().min(1.0) * half as f32).round()) as usize;
-    let mut left = " ".repeat(half);
-    let mut right = " ".repeat(half);
+    let n = (v.abs().min(1.0) * half as f32).round() as usize;
     if v < 0.0 {
-        left = format!("{}{}", " ".repeat(half - n), "█".repeat(n));
+        (format!("{}{}", " ".repeat(half - n), "█".repeat(n)), " ".repeat(half))
     } else {
-        right = format!("{}{}", "█".repeat(n), " ".repeat(half - n));
+        (" ".repeat(half), format!("{}{}", "█".repeat(n), " ".repeat(half - n)))
     }
-    (left, right)
 }
 
 fn position_bar(frac: f64, width: usize) -> String {
-    let i = ((frac.clamp(0.0, 1.0)) * (width.saturating_sub(1)) as f64).round() as usize;
+    let i = (frac.clamp(0.0, 1.0) * width.saturating_sub(1) as f64).round() as usize;
     (0..width).map(|k| if k == i { '●' } else { '─' }).collect()
 }
 
 fn sparkline(values: impl Iterator<Item = f32>) -> String {
     const LEVELS: [char; 8] = ['▁', '▂', '▃', '▄', '▅', '▆', '▇', '█'];
-    values.map(|v| LEVELS[(((v.clamp(-1.0, 1.0) + 1.0) / 2.0 * 7.0).round()) as usize]).collect()
+    values.map(|v| LEVELS[((v.clamp(-1.0, 1.0) + 1.0) / 2.0 * 7.0).round() as usize]).collect()
 }
 
-pub fn draw(app: &App, theme: &Theme, f: &mut TermFrame) {
+pub fn draw(app: &App, f: &mut TermFrame) {
     let area = f.area();
-    let [banner, body, status] = Layout::vertical([Constraint::Length(1), Constraint::Min(0), Constraint::Length(1)]).areas(area);
-
-    // The mode banner: cannot be missed.
-    let mode = app.mode();
-    let (fg, bg) = if mode == crate::control::Mode::Stopped { theme.banner_stopped } else { theme.banner_manual };
-    let reached = match app.reached_at {
-        Some(t) => format!("  {} REACHED in {t:.1} s", app.target),
-        None => String::new(),
-    };
-    let why = match (mode, app.control.last_reason()) {
-        (crate::control::Mode::Stopped, Some(r)) => format!(" · {r} · Enter re-arms"),
-        (crate::control::Mode::Stopped, None) => " · Enter re-arms".to_string(),
-        _ => String::new(),
-    };
-    let banner_text = format!(" {} · simulated rig · goal {}{reached}{why} ", mode.banner(), app.target);
-    f.render_widget(
-        Paragraph::new(banner_text).style(Style::default().fg(fg).bg(bg).add_modifier(Modifier::BOLD)),
-        banner,
-    );
-
-    let wide = body.width >= 70 && app.show_camera;
-    let [camera_area, side] = if wide {
-        let cam_w = (body.height.saturating_mul(2)).min(body.width.saturating_sub(36));
-        Layout::horizontal([Constraint::Length(cam_w), Constraint::Min(30)]).areas(body)
-    } else {
-        [Rect::default(), body]
-    };
-    if wide {
-        let block = Block::default().borders(Borders::ALL).title(" camera ").border_style(Style::default().fg(theme.border));
-        let inner = block.inner(camera_area);
-        f.render_widget(block, camera_area);
-        f.render_widget(CameraView(&app.frame), inner);
+    let a = layout(area, app.show_camera);
+    let t = &app.theme;
+    if !t.monochrome {
+        f.render_widget(Block::default().style(Style::default().fg(t.text).bg(t.background)), area);
     }
-
-    let [gauges, events] = Layout::vertical([Constraint::Length(16), Constraint::Min(0)]).areas(side);
-    let state = app.rig.state();
-    let cfg = app.rig.config();
-    let mut lines = Vec::new();
-    let bar_w = (gauges.width as usize).saturating_sub(28).clamp(6, 30) & !1; // label 12, value 12, borders
-    for (i, axis) in Axis::ALL.iter().enumerate() {
-        let v = app.command.get(*axis);
-        let (l, r) = centred_bar(v, bar_w);
-        lines.push(Line::from(vec![
-            Span::styled(format!("{:<12}", axis.name()), Style::default().fg(theme.title)),
-            Span::styled(l, Style::default().fg(theme.bar_negative)),
-            Span::styled("│", Style::default().fg(theme.dim)),
-            Span::styled(r, Style::default().fg(theme.bar_positive)),
-            Span::raw(format!(" {v:+.2}")),
-        ]));
-        let range = cfg.limits.get(*axis);
-        let pos = state.positions.get(*axis);
-        lines.push(Line::from(vec![
-            Span::raw(format!("{:<12}", "")),
-            Span::styled(position_bar((pos - range.min) / range.span(), bar_w + 1), Style::default().fg(theme.position)),
-            Span::raw(format!(" {pos:7.1} {}", axis.unit())),
-        ]));
-        lines.push(Line::from(vec![
-            Span::raw(format!("{:<12}", "")),
-            Span::styled(sparkline(app.trend[i].iter().copied().rev().take(bar_w + 1).collect::<Vec<_>>().into_iter().rev()), Style::default().fg(theme.dim)),
-        ]));
+    draw_banner(app, f, a.banner);
+    if let Some(cam) = a.camera {
+        let title = format!(" camera · {} ≤{:.0}/s · {} hides ", app.camera.protocol_name(), app.camera.fps_cap, app.keys.first_key("camera"));
+        let b = block(app, &title);
+        let inner = b.inner(cam);
+        f.render_widget(b, cam);
+        if app.latest.frame.is_none() {
+            f.render_widget(Paragraph::new("no camera frames").style(t.fg(t.dim)), inner);
+        }
+        app.camera.render(inner, f.buffer_mut(), app.depth);
     }
-    let vessel = app.rig.phantom().vessels[state.vessel].name;
-    let to_goal = state.tip.dist(app.rig.phantom().target(app.target).point);
-    lines.push(Line::raw(""));
-    lines.push(Line::from(vec![Span::styled("tip in      ", Style::default().fg(theme.title)), Span::raw(vessel)]));
-    lines.push(Line::from(vec![
-        Span::styled("to goal     ", Style::default().fg(theme.title)),
-        Span::raw(format!("{to_goal:.0} mm   centreline {:.1} mm", state.centreline_distance_mm)),
-    ]));
-    let contact_style = if state.in_contact { Style::default().fg(theme.warning) } else { Style::default() };
-    lines.push(Line::from(vec![
-        Span::styled("contacts    ", Style::default().fg(theme.title)),
-        Span::styled(format!("{}{}", state.contacts, if state.in_contact { "  (pressing on the wall)" } else { "" }), contact_style),
-    ]));
-    f.render_widget(
-        Paragraph::new(lines).block(Block::default().borders(Borders::ALL).title(" axes ").border_style(Style::default().fg(theme.border))),
-        gauges,
-    );
-
-    let shown = events.height.saturating_sub(2) as usize;
-    let ev: Vec<Line> = app.events.iter().rev().take(shown).rev().map(|e| Line::raw(e.as_str())).collect();
-    f.render_widget(
-        Paragraph::new(ev).block(Block::default().borders(Borders::ALL).title(" events ").border_style(Style::default().fg(theme.border))),
-        events,
-    );
-
-    let log = app.log_file.as_deref().unwrap_or("no log file");
-    f.render_widget(
-        Paragraph::new(Line::from(vec![
-            Span::styled(" W/S", Style::default().fg(theme.key)),
-            Span::raw(" advance/retract "),
-            Span::styled("A/D", Style::default().fg(theme.key)),
-            Span::raw(" rotate "),
-            Span::styled("J/L", Style::default().fg(theme.key)),
-            Span::raw(" knob "),
-            Span::styled("1-9", Style::default().fg(theme.key)),
-            Span::raw(" goal "),
-            Span::styled("Space", Style::default().fg(theme.key)),
-            Span::raw(" STOP "),
-            Span::styled("?", Style::default().fg(theme.key)),
-            Span::raw(" help "),
-            Span::styled("Esc", Style::default().fg(theme.key)),
-            Span::raw(format!(" quit · log {log}")),
-        ]))
-        .style(Style::default().fg(theme.dim)),
-        status,
-    );
-
+    draw_gauges(app, f, a.gauges, a.axis_lines);
+    if let Some(g) = a.goals {
+        draw_goals(app, f, g);
+    }
+    if let Some([r, p, au]) = a.panes {
+        let b = block(app, " recording ");
+        f.render_widget(Paragraph::new(recording_lines(app, false)).block(b), r);
+        let b = block(app, " replay ");
+        f.render_widget(Paragraph::new(replay_lines(app, p.height.saturating_sub(2) as usize)).block(b), p);
+        let b = block(app, " autonomy ");
+        f.render_widget(Paragraph::new(autonomy_lines(app, false)).wrap(Wrap { trim: false }).block(b), au);
+    }
+    if let Some(s) = a.summary {
+        f.render_widget(Paragraph::new(summary_lines(app)).block(block(app, " goal · recording · autonomy · replay ")), s);
+    }
+    draw_events(app, f, a.events);
+    draw_status(app, f, a.status);
+    match app.dialog {
+        Some(Dialog::Ask(q)) => draw_question(app, f, q),
+        Some(Dialog::ReplayList) => draw_replay_list(app, f),
+        None => {}
+    }
     if app.show_help {
-        let w = 56.min(area.width);
-        let h = 16.min(area.height);
-        let r = Rect { x: area.x + (area.width - w) / 2, y: area.y + (area.height - h) / 2, width: w, height: h };
-        f.render_widget(Clear, r);
-        f.render_widget(
-            Paragraph::new(HELP).wrap(Wrap { trim: false }).block(Block::default().borders(Borders::ALL).title(" keys ")),
-            r,
-        );
+        draw_help(app, f);
     }
 }
 
-pub const HELP: &str = "\
-W / Up      advance (translation +)
-S / Down    retract (translation -)
-A / Left    rotate -      D / Right  rotate +
-J / Z       knob -        L / X      knob +
-Space       STOP: zero command, latched
-Enter       re-arm after a stop
-0 / Bksp    let go of the stick
-1 .. 9      choose the goal P1 .. P9
-N           new episode from the entry
-C           show or hide the camera
-?           this help
-Esc         close this help; quit
-Q, Ctrl-C   quit";
+fn draw_banner(app: &App, f: &mut TermFrame, r: Rect) {
+    let u = &app.latest;
+    let mode = app.mode();
+    let k = |n: &str| app.keys.first_key(n);
+    let mut parts: Vec<String> = vec![mode.banner().to_string()];
+    if !app.connected {
+        parts.push("waiting for the session".into());
+    }
+    parts.push(format!("rig {}", app.setup.rig));
+    let goal = u.goal.unwrap_or(app.goal);
+    match mode {
+        Mode::Manual => parts.push(format!("goal {goal}{}", if u.goal_reached { " REACHED" } else { "" })),
+        Mode::Autonomous => {
+            parts.push(format!("policy drives to {goal}{}", if u.goal_reached { " REACHED" } else { "" }));
+            parts.push("any stick key takes over".into());
+        }
+        Mode::Replay => {
+            if let Some(rp) = &u.replay {
+                parts.push(format!("{} {}/{}", file_name(&rp.path), rp.tick, rp.ticks));
+            }
+            parts.push("any stick key takes over".into());
+        }
+        Mode::Stopped => parts.push(format!("{} re-arms", k("rearm"))),
+    }
+    if u.recording.open.is_some() {
+        parts.push(format!("● REC {}", mmss(u.recording.elapsed_s)));
+    }
+    if let Some(reason) = u.last_reason {
+        parts.push(format!("last hand-back: {reason}"));
+    }
+    let text = format!(" {} ", parts.join(" · "));
+    f.render_widget(Paragraph::new(text).style(app.theme.banner(mode)), r);
+}
+
+fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
+    let t = &app.theme;
+    let u = &app.latest;
+    let w = inner(r).width as usize;
+    let label = 12;
+    let bar_w = (w.saturating_sub(label + 8 + if w > 70 { 12 } else { 0 })).clamp(6, 60) & !1;
+    let mut lines = Vec::new();
+    for (i, axis) in Axis::ALL.iter().enumerate() {
+        let v = u.record.commanded.get(*axis);
+        let (l, rr) = centred_bar(v, bar_w);
+        let mut first = vec![
+            Span::styled(format!("{:<label$}", axis.name()), t.fg(t.title)),
+            Span::styled(l, t.fg(t.bar_negative)),
+            Span::styled("│", t.fg(t.dim)),
+            Span::styled(rr, t.fg(t.bar_positive)),
+            Span::raw(format!(" {v:+.2}")),
+        ];
+        if w > 70 {
+            first.push(Span::styled(format!("  stick {:+.2}", u.record.joystick.get(*axis)), t.fg(t.dim)));
+        }
+        lines.push(Line::from(first));
+        let range = app.setup.limits.get(*axis);
+        let pos = u.record.positions.get(*axis);
+        let frac = if range.span() > 0.0 { (pos - range.min) / range.span() } else { 0.5 };
+        let near = !(range.min + 0.02 * range.span()..=range.max - 0.02 * range.span()).contains(&pos);
+        lines.push(Line::from(vec![
+            Span::styled(format!("{:>label$}", format!("{:.0} ", range.min)), t.fg(t.dim)),
+            Span::styled(position_bar(frac, bar_w + 1), t.fg(if near { t.warning } else { t.position })),
+            Span::raw(format!(" {pos:.1} {}", axis.unit())),
+            Span::styled(format!(" (max {:.0})", range.max), t.fg(t.dim)),
+        ]));
+        if lines_per_axis >= 3 {
+            let trend: Vec<f32> = app.trend[i].iter().rev().take(bar_w + 1).copied().collect();
+            lines.push(Line::from(vec![
+                Span::styled(format!("{:>label$}", format!("{:+.1}/s ", app.velocity[i])), t.fg(t.dim)),
+                Span::styled(sparkline(trend.into_iter().rev()), t.fg(t.dim)),
+            ]));
+        }
+    }
+    f.render_widget(Paragraph::new(lines).block(block(app, " motors: command, position, velocity ")), r);
+}
+
+fn draw_goals(app: &App, f: &mut TermFrame, r: Rect) {
+    let t = &app.theme;
+    let b = block(app, " goals ");
+    let inner = b.inner(r);
+    f.render_widget(b, r);
+    let session_goal = app.latest.goal.map(|g| g.to_string()).unwrap_or_else(|| "-".into());
+    let have = app.goal_images.iter().filter(|g| g.is_some()).count();
+    let head = Line::from(vec![
+        Span::raw("goal "),
+        Span::styled(app.goal.to_string(), t.fg(t.good).add_modifier(Modifier::BOLD)),
+        Span::styled(format!(" (session {session_goal}) · images {have}/9 · "), t.fg(t.dim)),
+        Span::styled(app.keys.first_key("capture-goal"), t.fg(t.key)),
+        Span::styled(" sets this goal's image from the current frame", t.fg(t.dim)),
+    ]);
+    let [hr, body] = Layout::vertical([Constraint::Length(1), Constraint::Min(0)]).areas(inner);
+    f.render_widget(Paragraph::new(head), hr);
+    let cell_w = (body.width / 9).max(4);
+    for target in Target::all() {
+        let x = body.x + cell_w * target.index() as u16;
+        if x + cell_w > body.x + body.width {
+            break;
+        }
+        let cell = Rect { x, y: body.y, width: cell_w - 1, height: body.height };
+        let [img, lab] = Layout::vertical([Constraint::Min(0), Constraint::Length(1)]).areas(cell);
+        match &app.goal_images[target.index()] {
+            Some(frame) => camera::thumbnail(frame, img, f.buffer_mut(), app.depth),
+            None => f.render_widget(Paragraph::new("·").style(t.fg(t.dim)), img),
+        }
+        let chosen = target == app.goal;
+        let style = if chosen { t.fg(t.good).add_modifier(Modifier::BOLD | Modifier::REVERSED) } else { t.fg(t.text) };
+        f.render_widget(Paragraph::new(Span::styled(format!("{target}"), style)), lab);
+    }
+}
+
+fn recording_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
+    let t = &app.theme;
+    let r = &app.latest.recording;
+    let k = |n: &str| app.keys.first_key(n);
+    let mut l = Vec::new();
+    match &r.open {
+        Some(p) => {
+            l.push(Line::from(Span::styled(format!("● REC {}", mmss(r.elapsed_s)), t.fg(t.recording).add_modifier(Modifier::BOLD))));
+            l.push(Line::raw(file_name(p)));
+        }
+        None => {
+            l.push(Line::styled("not recording", t.fg(t.dim)));
+            l.push(Line::raw(""));
+        }
+    }
+    l.push(Line::raw(format!("episodes this session {}", r.closed)));
+    l.push(Line::raw(format!("last {}", r.last.as_deref().map(file_name).unwrap_or_else(|| "-".into()))));
+    l.push(Line::raw(format!("free disk {}", r.free_disk_bytes.map(bytes).unwrap_or_else(|| "?".into()))));
+    l.push(Line::raw(""));
+    l.push(Line::styled(format!("{} start/stop · {} {} mark ok/failed", k("record"), k("mark-succeeded"), k("mark-failed")), t.fg(t.key)));
+    l.push(Line::styled(format!("{} discard · {} re-record", k("discard"), k("rerecord")), t.fg(t.key)));
+    l
+}
+
+fn replay_lines(app: &App, rows: usize) -> Vec<Line<'static>> {
+    let t = &app.theme;
+    let k = |n: &str| app.keys.first_key(n);
+    let mut l = Vec::new();
+    match &app.latest.replay {
+        Some(rp) if app.mode() == Mode::Replay => {
+            l.push(Line::styled(if rp.paused { "❚❚ paused" } else { "▶ playing" }, t.fg(t.good).add_modifier(Modifier::BOLD)));
+            l.push(Line::raw(file_name(&rp.path)));
+            l.push(Line::raw(format!("tick {} / {} · speed ×{}", rp.tick, rp.ticks, rp.speed)));
+            let frac = if rp.ticks > 0 { rp.tick as f64 / rp.ticks as f64 } else { 0.0 };
+            l.push(Line::styled(position_bar(frac, 20), t.fg(t.position)));
+            l.push(Line::raw(""));
+            l.push(Line::styled(format!("{} pause · {} step · {} {} speed", k("replay"), k("replay-step"), k("replay-slower"), k("replay-faster")), t.fg(t.key)));
+            l.push(Line::styled(format!("{} manual · stick keys take over", k("disengage")), t.fg(t.key)));
+        }
+        _ => {
+            l.push(Line::styled(format!("{} recordings in {}", app.recordings.len(), app.setup.recordings.display()), t.fg(t.dim)));
+            for r in app.recordings.iter().take(rows.saturating_sub(3)) {
+                l.push(Line::raw(format!("{} ({})", r.name, bytes(r.bytes))));
+            }
+            while l.len() < rows.saturating_sub(1) {
+                l.push(Line::raw(""));
+            }
+            l.push(Line::styled(format!("{} choose one and play", k("replay")), t.fg(t.key)));
+        }
+    }
+    l
+}
+
+fn autonomy_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
+    let t = &app.theme;
+    let k = |n: &str| app.keys.first_key(n);
+    let mut l = Vec::new();
+    match &app.latest.policy {
+        Some(p) => {
+            l.push(Line::raw(format!("policy {}", p.checkpoint.display())));
+            match p.proposal {
+                Some(s) => l.push(Line::raw(format!("proposal {:+.2} {:+.2} {:+.2}", s.translation, s.rotation, s.knob))),
+                None => l.push(Line::styled("proposal -", t.fg(t.dim))),
+            }
+            l.push(Line::raw(format!("latency p50 {:.1} ms p99 {:.1} ms", p.latency_p50_ms, p.latency_p99_ms)));
+            l.push(Line::raw(format!("kept up {} ticks", p.kept_up_ticks)));
+        }
+        None => {
+            l.push(Line::raw(format!("policy {} (not loaded)", app.setup.policy.display())));
+            l.push(Line::styled("proposal -", t.fg(t.dim)));
+            l.push(Line::raw(""));
+            l.push(Line::raw(""));
+        }
+    }
+    let goal = app.latest.goal.unwrap_or(app.goal);
+    l.push(if app.latest.goal_reached {
+        Line::styled(format!("goal {goal} reached"), t.fg(t.good).add_modifier(Modifier::BOLD))
+    } else {
+        Line::raw(format!("goal {goal}"))
+    });
+    l.push(Line::raw(""));
+    l.push(Line::styled(format!("{} engage (asks) · {} manual", k("engage"), k("disengage")), t.fg(t.key)));
+    l.push(Line::styled("stick keys or the pad take over", t.fg(t.key)));
+    l
+}
+
+fn summary_lines(app: &App) -> Vec<Line<'static>> {
+    let t = &app.theme;
+    let u = &app.latest;
+    let k = |n: &str| app.keys.first_key(n);
+    let have = app.goal_images.iter().filter(|g| g.is_some()).count();
+    let mut l = vec![Line::from(vec![
+        Span::styled("goal   ", t.fg(t.title)),
+        Span::styled(app.goal.to_string(), t.fg(t.good).add_modifier(Modifier::BOLD)),
+        Span::raw(format!("{} · images {have}/9 · {} capture", if u.goal_reached { " REACHED" } else { "" }, k("capture-goal"))),
+    ])];
+    let r = &u.recording;
+    let free = r.free_disk_bytes.map(bytes).unwrap_or_else(|| "?".into());
+    l.push(Line::from(match &r.open {
+        Some(p) => vec![
+            Span::styled("rec    ", t.fg(t.title)),
+            Span::styled(format!("● {} ", mmss(r.elapsed_s)), t.fg(t.recording).add_modifier(Modifier::BOLD)),
+            Span::raw(format!("{} · {} done · {free} free", file_name(p), r.closed)),
+        ],
+        None => vec![
+            Span::styled("rec    ", t.fg(t.title)),
+            Span::raw(format!(
+                "{} start · {} done · last {} · {free} free",
+                k("record"),
+                r.closed,
+                r.last.as_deref().map(file_name).unwrap_or_else(|| "-".into())
+            )),
+        ],
+    }));
+    l.push(Line::from(match &u.policy {
+        Some(p) => vec![
+            Span::styled("auto   ", t.fg(t.title)),
+            Span::raw(format!(
+                "p50 {:.1} p99 {:.1} ms · kept up {} · {}",
+                p.latency_p50_ms,
+                p.latency_p99_ms,
+                p.kept_up_ticks,
+                p.proposal.map(|s| format!("{:+.2} {:+.2} {:+.2}", s.translation, s.rotation, s.knob)).unwrap_or_else(|| "-".into())
+            )),
+        ],
+        None => vec![Span::styled("auto   ", t.fg(t.title)), Span::raw(format!("{} engage (asks) · {}", k("engage"), app.setup.policy.display()))],
+    }));
+    l.push(Line::from(match &u.replay {
+        Some(rp) if app.mode() == Mode::Replay => vec![
+            Span::styled("replay ", t.fg(t.title)),
+            Span::raw(format!("{} {}/{} ×{} {}", file_name(&rp.path), rp.tick, rp.ticks, rp.speed, if rp.paused { "paused" } else { "playing" })),
+        ],
+        _ => vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} choose · {} recordings", k("replay"), app.recordings.len()))],
+    }));
+    l
+}
+
+fn draw_events(app: &App, f: &mut TermFrame, r: Rect) {
+    let t = &app.theme;
+    let shown = r.height.saturating_sub(2) as usize;
+    let lines: Vec<Line> = app
+        .events
+        .iter()
+        .rev()
+        .take(shown)
+        .rev()
+        .map(|e| {
+            let style = match e.kind {
+                EventKind::Warning | EventKind::Fault => t.fg(t.warning),
+                EventKind::ModeChange | EventKind::Intervention => t.fg(t.title),
+                EventKind::GoalReached => t.fg(t.good),
+                EventKind::Recording => t.fg(t.recording),
+                EventKind::Info => t.fg(t.text),
+            };
+            Line::from(vec![Span::styled(format!("{:8.2}s ", e.time.seconds()), t.fg(t.dim)), Span::styled(e.text.clone(), style)])
+        })
+        .collect();
+    f.render_widget(Paragraph::new(lines).block(block(app, " events ")), r);
+}
+
+fn draw_status(app: &App, f: &mut TermFrame, r: Rect) {
+    let t = &app.theme;
+    let h = &app.latest.health;
+    let rig_style = if h.rig_ok { t.fg(t.good) } else { t.fg(t.warning) };
+    let log = h.log_file.as_ref().map(|p| p.display().to_string()).or_else(|| app.setup.log_file.clone()).unwrap_or_else(|| "no log file".into());
+    let line = Line::from(vec![
+        Span::raw(" rig "),
+        Span::styled(if h.rig.is_empty() { app.setup.rig.clone() } else { h.rig.clone() }, rig_style),
+        Span::raw(format!(" · cam {:.1} fps", h.camera_fps)),
+        Span::raw(format!(" · pad {}", h.pad.as_deref().unwrap_or("none"))),
+        Span::raw(format!(" · jitter {:.1}/{:.1} ms", h.jitter_p50_ms, h.jitter_p99_ms)),
+        Span::raw(if h.overruns > 0 { format!(" · {} overruns", h.overruns) } else { String::new() }),
+        Span::raw(" · "),
+        Span::styled(app.keys.first_key("help"), t.fg(t.key)),
+        Span::raw(" help · log "),
+        Span::raw(log),
+    ]);
+    f.render_widget(Paragraph::new(line).style(t.fg(t.dim)), r);
+}
+
+fn centred(area: Rect, w: u16, h: u16) -> Rect {
+    let (w, h) = (w.min(area.width), h.min(area.height));
+    Rect { x: area.x + (area.width - w) / 2, y: area.y + (area.height - h) / 2, width: w, height: h }
+}
+
+fn draw_question(app: &App, f: &mut TermFrame, q: Question) {
+    let t = &app.theme;
+    let last = app.latest.recording.last.as_deref().map(file_name).unwrap_or_else(|| "-".into());
+    let (title, body): (&str, Vec<String>) = match q {
+        Question::Engage(goal) => (
+            " engage autonomy? ",
+            vec![
+                format!("The policy {} drives to {goal}.", app.setup.policy.display()),
+                "Any stick key or pad input takes over;".into(),
+                format!("{} stops. The hardwired e-stop cuts motor power.", app.keys.first_key("stop")),
+            ],
+        ),
+        Question::Discard => (" discard the last episode? ", vec![format!("{last} is deleted.")]),
+        Question::ReRecord => (" record the last episode again? ", vec![format!("{last} is deleted and a new episode starts")]),
+    };
+    let mut lines: Vec<Line> = body.into_iter().map(Line::raw).collect();
+    lines.push(Line::raw(""));
+    lines.push(Line::styled(format!("{} / Enter: yes    any other key: no", app.keys.first_key("confirm")), t.fg(t.key).add_modifier(Modifier::BOLD)));
+    let r = centred(f.area(), 60, lines.len() as u16 + 2);
+    f.render_widget(Clear, r);
+    f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }).block(block(app, title)), r);
+}
+
+fn draw_replay_list(app: &App, f: &mut TermFrame) {
+    let t = &app.theme;
+    let area = f.area();
+    let r = centred(area, 64, (app.recordings.len() as u16 + 4).clamp(6, area.height.saturating_sub(2)));
+    let rows = r.height.saturating_sub(4) as usize;
+    let first = app.list_index.saturating_sub(rows.saturating_sub(1));
+    let mut lines: Vec<Line> = Vec::new();
+    if app.recordings.is_empty() {
+        lines.push(Line::raw(format!("no recordings in {}", app.setup.recordings.display())));
+    }
+    for (i, rec) in app.recordings.iter().enumerate().skip(first).take(rows) {
+        let text = format!("{:<44} {:>9}", rec.name, bytes(rec.bytes));
+        lines.push(if i == app.list_index { Line::styled(format!("▶ {text}"), Style::default().add_modifier(Modifier::REVERSED)) } else { Line::raw(format!("  {text}")) });
+    }
+    while lines.len() < rows {
+        lines.push(Line::raw(""));
+    }
+    lines.push(Line::raw(""));
+    lines.push(Line::styled("↑/↓ choose · Enter play · Esc close", t.fg(t.key)));
+    f.render_widget(Clear, r);
+    f.render_widget(Paragraph::new(lines).block(block(app, " replay a recording ")), r);
+}
+
+fn draw_help(app: &App, f: &mut TermFrame) {
+    let t = &app.theme;
+    let rows = app.keys.help_rows();
+    let area = f.area();
+    let two = area.width >= 100 || rows.len() + 2 > area.height as usize;
+    let per_col = if two { rows.len().div_ceil(2) } else { rows.len() };
+    let col_w: u16 = if two { (area.width.saturating_sub(4) / 2).min(58) } else { 58 };
+    let r = centred(area, if two { col_w * 2 + 3 } else { col_w + 2 }, per_col as u16 + 3);
+    f.render_widget(Clear, r);
+    let b = block(app, " keys (remap them in config.toml [keys]) · Esc closes ");
+    let inner = b.inner(r);
+    f.render_widget(b, r);
+    let cols = if two { Layout::horizontal([Constraint::Length(col_w), Constraint::Length(1), Constraint::Length(col_w)]).split(inner) } else { Layout::horizontal([Constraint::Min(0)]).split(inner) };
+    for (c, chunk) in rows.chunks(per_col.max(1)).enumerate() {
+        let lines: Vec<Line> = chunk
+            .iter()
+            .map(|(k, w)| Line::from(vec![Span::styled(format!("{k:<14}"), t.fg(t.key)), Span::raw(*w)]))
+            .collect();
+        let target = if two { cols[c * 2] } else { cols[0] };
+        f.render_widget(Paragraph::new(lines), target);
+    }
+}

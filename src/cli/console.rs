@@ -1,0 +1,183 @@
+//! `cathnav console` (the default) and `cathnav bench console`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::config::{self, Config};
+use crate::console::{self, AppSetup, ColourDepth, ConsoleOptions};
+use crate::control::session::SessionHandle;
+use crate::rig::Target;
+
+#[derive(clap::Args, Debug, Default)]
+pub struct ConsoleArgs {
+    /// The goal at start (default P1).
+    #[arg(long, value_parser = super::parse_target)]
+    pub target: Option<Target>,
+    /// Seed of the simulated rig's camera jitter and noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// The config file (default ~/.config/cathnav/config.toml; a missing default file is the defaults).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// The rig: `sim`, `emulator`, or a serial port (overrides the config's devices.rig).
+    #[arg(long)]
+    pub rig: Option<String>,
+    /// The camera: `sim` or a camera (overrides devices.camera).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// The pad: `auto`, `none` or a pad's name (overrides devices.pad).
+    #[arg(long)]
+    pub pad: Option<String>,
+    /// A theme (overrides the config's theme).
+    #[arg(long)]
+    pub theme: Option<String>,
+    /// Where recordings go and replay looks (overrides the config's recordings).
+    #[arg(long, value_name = "DIR")]
+    pub recordings: Option<PathBuf>,
+    /// The policy checkpoint autonomy loads (overrides the config's policy).
+    #[arg(long, value_name = "DIR")]
+    pub policy: Option<PathBuf>,
+    #[command(flatten)]
+    pub sim: super::SimArgs,
+}
+
+/// The config file with the command line's flags over it.
+pub fn load_config(a: &ConsoleArgs) -> anyhow::Result<(Config, PathBuf)> {
+    let (path, must) = match &a.config {
+        Some(p) => (p.clone(), true),
+        None => (config::default_path(), false),
+    };
+    let mut cfg = Config::load(&path, must)?;
+    let dir = path.parent().map(PathBuf::from).unwrap_or_else(config::config_dir);
+    if let Some(r) = &a.rig {
+        cfg.devices.rig = r.clone();
+    }
+    if let Some(c) = &a.camera {
+        cfg.devices.camera = c.clone();
+    }
+    if let Some(p) = &a.pad {
+        cfg.devices.pad = p.clone();
+    }
+    if let Some(t) = &a.theme {
+        cfg.theme = t.clone();
+    }
+    if let Some(r) = &a.recordings {
+        cfg.recordings = r.clone();
+    }
+    if let Some(p) = &a.policy {
+        cfg.policy = p.clone();
+    }
+    Ok((cfg, dir))
+}
+
+pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
+    let (cfg, config_dir) = load_config(&a)?;
+    let sim = a.sim.load()?;
+    let log = crate::logging::init();
+    let log_file = log.as_ref().map(|(_, d)| d.join("cathnav.log.*").display().to_string());
+    tracing::info!("console starting: rig {} camera {} pad {}", cfg.devices.rig, cfg.devices.camera, cfg.devices.pad);
+    let goal = a.target.unwrap_or(Target::new(1).map_err(anyhow::Error::msg)?);
+    let (handle, join) = spawn_session(&cfg, sim, a.seed, goal, log_file.clone())?;
+    let setup = AppSetup {
+        rig: cfg.devices.rig.clone(),
+        limits: sim.limits,
+        goal,
+        policy: cfg.policy.clone(),
+        recordings: cfg.recordings.clone(),
+        operator: cfg.operator.clone(),
+        camera_fps: cfg.camera.fps,
+        show_camera: cfg.camera.show,
+        log_file,
+        key_releases: false,
+    };
+    let result = console::run(handle, ConsoleOptions { config: cfg, config_dir, setup });
+    if let Some(j) = join {
+        let _ = j.join();
+    }
+    result.context("the console's terminal")
+}
+
+/// Until the session lands: a session end that answers nothing (the console
+/// shows "waiting for the session").
+fn spawn_session(
+    _cfg: &Config,
+    _sim: crate::sim::SimConfig,
+    _seed: u64,
+    _goal: Target,
+    _log_file: Option<String>,
+) -> anyhow::Result<(SessionHandle, Option<std::thread::JoinHandle<()>>)> {
+    let (handle, ends) = crate::control::session::channels();
+    let j = std::thread::spawn(move || {
+        while let Ok(c) = ends.commands.recv() {
+            if c == crate::control::session::SessionCommand::Shutdown {
+                break;
+            }
+        }
+    });
+    Ok((handle, Some(j)))
+}
+
+#[derive(clap::Args, Debug)]
+pub struct BenchConsoleArgs {
+    /// Redraws to time.
+    #[arg(long, default_value_t = 300)]
+    pub iterations: usize,
+    /// Seconds of the simulated episode for the bytes figure.
+    #[arg(long, default_value_t = 10.0)]
+    pub seconds: f64,
+    /// The camera view's refresh cap for the bytes figure.
+    #[arg(long, default_value_t = 5.0)]
+    pub camera_fps: f64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(serde::Serialize)]
+struct BenchFigures {
+    redraw_160x48_p50_us: f64,
+    redraw_160x48_max_us: f64,
+    redraw_80x24_p50_us: f64,
+    bytes_per_s_160x48_truecolour: f64,
+    bytes_per_s_160x48_256: f64,
+    bytes_per_s_160x48_camera_off: f64,
+    bytes_per_s_80x24: f64,
+    camera_fps: f64,
+}
+
+pub fn bench(a: BenchConsoleArgs) -> anyhow::Result<()> {
+    use console::bench::{bytes_per_second, redraw_us};
+    let (p50, max) = redraw_us(160, 48, a.iterations.max(10));
+    let (small, _) = redraw_us(80, 24, a.iterations.max(10));
+    let f = BenchFigures {
+        redraw_160x48_p50_us: p50,
+        redraw_160x48_max_us: max,
+        redraw_80x24_p50_us: small,
+        bytes_per_s_160x48_truecolour: bytes_per_second(160, 48, a.seconds, a.camera_fps, true, ColourDepth::TrueColour),
+        bytes_per_s_160x48_256: bytes_per_second(160, 48, a.seconds, a.camera_fps, true, ColourDepth::Ansi256),
+        bytes_per_s_160x48_camera_off: bytes_per_second(160, 48, a.seconds, a.camera_fps, false, ColourDepth::TrueColour),
+        bytes_per_s_80x24: bytes_per_second(80, 24, a.seconds, a.camera_fps, true, ColourDepth::TrueColour),
+        camera_fps: a.camera_fps,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&f)?);
+    } else {
+        println!("console redraw (update + draw of every cell + diff, TestBackend):");
+        println!("  160x48: p50 {:.0} us, worst {:.0} us (goal <= 2000 us)", f.redraw_160x48_p50_us, f.redraw_160x48_max_us);
+        println!("  80x24:  p50 {:.0} us", f.redraw_80x24_p50_us);
+        println!("bytes to the terminal per second, expert episode at 30 ticks/s, camera view capped at {} fps:", a.camera_fps);
+        println!("  160x48 truecolour: {:>8.0} B/s (goal <= 300000)", f.bytes_per_s_160x48_truecolour);
+        println!("  160x48 256 colours:{:>8.0} B/s", f.bytes_per_s_160x48_256);
+        println!("  160x48 camera off: {:>8.0} B/s", f.bytes_per_s_160x48_camera_off);
+        println!("  80x24 (no camera): {:>8.0} B/s", f.bytes_per_s_80x24);
+    }
+    Ok(())
+}
+
+/// `bench console` reached through the policy bench's dispatch.
+pub fn bench_from(c: super::policy::BenchCommand) -> anyhow::Result<()> {
+    match c {
+        super::policy::BenchCommand::Console(a) => bench(a),
+        other => super::policy::bench(other),
+    }
+}

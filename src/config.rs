@@ -1,0 +1,230 @@
+//! The operator's configuration file: `$XDG_CONFIG_HOME/cathnav/config.toml`
+//! (usually `~/.config/cathnav/config.toml`). Every key is optional; a file
+//! that is missing is the defaults. A bad file gets one error that names the
+//! file, the key and the fix.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::console::keys::KeyMap;
+
+/// Which devices a session opens, as strings the session parses
+/// (`rig = "sim"` or a serial port such as `"/dev/ttyACM0"`, `camera = "sim"`
+/// or a camera index, `pad = "auto"`, `"none"` or a pad's name).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Devices {
+    pub rig: String,
+    pub camera: String,
+    pub pad: String,
+}
+
+impl Default for Devices {
+    fn default() -> Self {
+        Self { rig: "sim".into(), camera: "sim".into(), pad: "auto".into() }
+    }
+}
+
+/// How the camera view is drawn.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraView {
+    /// `auto` asks the terminal (sixel or kitty where it has them),
+    /// `halfblocks` never asks (safe everywhere, the default over SSH).
+    pub protocol: String,
+    /// The view's refresh cap, frames per second (keeps it light over SSH).
+    pub fps: f64,
+    /// Shown at start (the camera key hides and shows it).
+    pub show: bool,
+}
+
+impl Default for CameraView {
+    fn default() -> Self {
+        Self { protocol: "halfblocks".into(), fps: 5.0, show: true }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// A built-in theme (`default`, `high-contrast`, `light`, `colour-blind`)
+    /// or the name of a file `<name>.toml` in the config folder's `themes/`.
+    pub theme: String,
+    /// Where episodes are recorded and where replay looks for them.
+    pub recordings: PathBuf,
+    /// The policy checkpoint autonomy loads.
+    pub policy: PathBuf,
+    /// Where goal images are kept, one folder per rig.
+    pub goals: Option<PathBuf>,
+    /// The operator's name written into recordings.
+    pub operator: Option<String>,
+    pub devices: Devices,
+    pub camera: CameraView,
+    /// Action name -> keys, e.g. `advance = ["w", "Up"]`. Actions left out keep their defaults.
+    pub keys: BTreeMap<String, Vec<String>>,
+    /// Pad button -> action, e.g. `south = "record"`: the session reads these.
+    pub pad_buttons: BTreeMap<String, String>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            theme: "default".into(),
+            recordings: PathBuf::from("recordings"),
+            policy: PathBuf::from("policies/demo"),
+            goals: None,
+            operator: None,
+            devices: Devices::default(),
+            camera: CameraView::default(),
+            keys: BTreeMap::new(),
+            pad_buttons: default_pad_buttons(),
+        }
+    }
+}
+
+/// The pad's buttons by default (names as gilrs gives them).
+pub fn default_pad_buttons() -> BTreeMap<String, String> {
+    [("south", "record"), ("east", "stop"), ("north", "mark-succeeded"), ("west", "mark-failed")]
+        .into_iter()
+        .map(|(b, a)| (b.to_string(), a.to_string()))
+        .collect()
+}
+
+/// What a pad button may do in manual mode (in autonomy and replay any pad
+/// input is the override, whatever the button).
+pub const PAD_ACTIONS: [&str; 5] = ["record", "stop", "mark-succeeded", "mark-failed", "none"];
+pub const PAD_BUTTONS: [&str; 8] = ["south", "east", "north", "west", "left-trigger", "right-trigger", "select", "start"];
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: cannot read: {source}")]
+    Read { file: PathBuf, source: std::io::Error },
+    #[error("{file}: {message}")]
+    Parse { file: PathBuf, message: String },
+    #[error("{file}: {key} = {value}: {problem}; fix: {fix}")]
+    Value { file: PathBuf, key: String, value: String, problem: String, fix: String },
+}
+
+/// `$XDG_CONFIG_HOME/cathnav` (or `~/.config/cathnav`).
+pub fn config_dir() -> PathBuf {
+    dirs::config_dir().unwrap_or_else(std::env::temp_dir).join("cathnav")
+}
+
+pub fn default_path() -> PathBuf {
+    config_dir().join("config.toml")
+}
+
+impl Config {
+    /// Reads `path`; a missing file at the default place is the defaults.
+    pub fn load(path: &Path, must_exist: bool) -> Result<Self, ConfigError> {
+        let text = match std::fs::read_to_string(path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound && !must_exist => return Ok(Self::default()),
+            Err(e) => return Err(ConfigError::Read { file: path.to_path_buf(), source: e }),
+        };
+        Self::parse(&text, path)
+    }
+
+    /// Parses and checks a config file's text; `file` names it in errors.
+    pub fn parse(text: &str, file: &Path) -> Result<Self, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            file: file.to_path_buf(),
+            message: format!("{}; fix: correct that line (every key is listed in manual/console.md)", e.to_string().trim_end()),
+        })?;
+        cfg.check(file)?;
+        Ok(cfg)
+    }
+
+    fn check(&self, file: &Path) -> Result<(), ConfigError> {
+        let bad = |key: String, value: String, problem: String, fix: String| ConfigError::Value {
+            file: file.to_path_buf(),
+            key,
+            value,
+            problem,
+            fix,
+        };
+        if !(self.camera.fps.is_finite() && self.camera.fps > 0.0 && self.camera.fps <= 60.0) {
+            return Err(bad("camera.fps".into(), self.camera.fps.to_string(), "out of range".into(), "a number of frames per second from 0.5 to 60 (default 5)".into()));
+        }
+        if !["auto", "halfblocks", "sixel", "kitty"].contains(&self.camera.protocol.as_str()) {
+            return Err(bad(
+                "camera.protocol".into(),
+                format!("\"{}\"", self.camera.protocol),
+                "unknown protocol".into(),
+                "one of \"halfblocks\" (default), \"auto\", \"sixel\", \"kitty\"".into(),
+            ));
+        }
+        for (button, action) in &self.pad_buttons {
+            if !PAD_BUTTONS.contains(&button.as_str()) {
+                return Err(bad(format!("pad_buttons.{button}"), format!("\"{action}\""), "no such button".into(), format!("one of {}", PAD_BUTTONS.join(", "))));
+            }
+            if !PAD_ACTIONS.contains(&action.as_str()) {
+                return Err(bad(format!("pad_buttons.{button}"), format!("\"{action}\""), "no such pad action".into(), format!("one of {}", PAD_ACTIONS.join(", "))));
+            }
+        }
+        if let Err(e) = KeyMap::from_config(&self.keys) {
+            return Err(bad(format!("keys.{}", e.action), e.value, e.problem, e.fix));
+        }
+        Ok(())
+    }
+
+    /// The folder of goal images for `rig`.
+    pub fn goal_dir(&self, rig: &str) -> PathBuf {
+        let base = self.goals.clone().unwrap_or_else(|| {
+            dirs::data_dir().unwrap_or_else(std::env::temp_dir).join("cathnav").join("goals")
+        });
+        let safe: String = rig.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+        base.join(safe)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(t: &str) -> Result<Config, ConfigError> {
+        Config::parse(t, Path::new("/home/op/.config/cathnav/config.toml"))
+    }
+
+    #[test]
+    fn an_empty_file_is_the_defaults() {
+        let c = parse("").unwrap();
+        assert_eq!(c, Config::default());
+        assert_eq!(c.devices.rig, "sim");
+        assert_eq!(c.policy, PathBuf::from("policies/demo"));
+    }
+
+    #[test]
+    fn keys_and_devices_are_read() {
+        let c = parse("theme = \"light\"\n[devices]\nrig = \"/dev/ttyACM0\"\n[keys]\nadvance = [\"i\"]\n").unwrap();
+        assert_eq!(c.theme, "light");
+        assert_eq!(c.devices.rig, "/dev/ttyACM0");
+        assert_eq!(c.devices.pad, "auto");
+        assert_eq!(c.keys["advance"], vec!["i".to_string()]);
+    }
+
+    #[test]
+    fn a_bad_file_names_file_key_and_fix() {
+        let e = parse("[camera]\nfps = 0\n").unwrap_err().to_string();
+        assert!(e.contains("config.toml") && e.contains("camera.fps") && e.contains("fix:"), "{e}");
+        let e = parse("[keys]\nadvance = [\"Hyper-q\"]\n").unwrap_err().to_string();
+        assert!(e.contains("keys.advance") && e.contains("Hyper-q") && e.contains("fix:"), "{e}");
+        let e = parse("[keys]\nfly = [\"f\"]\n").unwrap_err().to_string();
+        assert!(e.contains("keys.fly") && e.contains("fix:"), "{e}");
+        let e = parse("colour = \"red\"\n").unwrap_err().to_string();
+        assert!(e.contains("config.toml") && e.contains("colour") && e.contains("fix:"), "{e}");
+        let e = parse("[pad_buttons]\nsouth = \"launch\"\n").unwrap_err().to_string();
+        assert!(e.contains("pad_buttons.south") && e.contains("record"), "{e}");
+    }
+
+    #[test]
+    fn a_missing_file_is_the_defaults_unless_named() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("config.toml");
+        assert_eq!(Config::load(&p, false).unwrap(), Config::default());
+        let e = Config::load(&p, true).unwrap_err().to_string();
+        assert!(e.contains("config.toml") && e.contains("cannot read"), "{e}");
+    }
+}

@@ -1,0 +1,184 @@
+//! The camera view: the newest frame through ratatui-image (halfblocks by
+//! default; sixel or kitty where the terminal has them), refreshed at most
+//! `fps` times a second so it stays light over SSH.
+
+use image::{DynamicImage, RgbImage, imageops::FilterType};
+use ratatui::buffer::Buffer;
+use ratatui::layout::{Rect, Size};
+use ratatui::style::Color;
+use ratatui_image::picker::{Picker, ProtocolType};
+use ratatui_image::protocol::Protocol;
+use ratatui_image::protocol::halfblocks::Halfblocks;
+use ratatui_image::{Image, Resize};
+
+use super::theme::{ColourDepth, rgb_to_256};
+use crate::rig::Frame;
+
+/// Colour levels kept per channel in halfblocks: the camera's sensor noise
+/// (a few grey levels) then no longer repaints every cell of a still scene,
+/// which is most of the bytes over SSH.
+pub const QUANTUM: u8 = 16;
+
+pub struct CameraState {
+    picker: Picker,
+    pub fps_cap: f64,
+    protocol: Option<Protocol>,
+    area: Rect,
+    last_refresh_s: f64,
+    last_frame_ns: Option<u64>,
+    /// How many times the view was re-encoded (the view's own frame count).
+    pub refreshes: u64,
+}
+
+impl CameraState {
+    pub fn new(fps_cap: f64) -> Self {
+        Self::with_picker(Picker::halfblocks(), fps_cap)
+    }
+
+    pub fn with_picker(picker: Picker, fps_cap: f64) -> Self {
+        Self { picker, fps_cap, protocol: None, area: Rect::default(), last_refresh_s: f64::NEG_INFINITY, last_frame_ns: None, refreshes: 0 }
+    }
+
+    /// Which protocol the view uses ("halfblocks", "sixel", "kitty", "iterm2").
+    pub fn protocol_name(&self) -> &'static str {
+        match self.picker.protocol_type() {
+            ProtocolType::Halfblocks => "halfblocks",
+            ProtocolType::Sixel => "sixel",
+            ProtocolType::Kitty => "kitty",
+            ProtocolType::Iterm2 => "iterm2",
+        }
+    }
+
+    pub fn clear(&mut self) {
+        self.protocol = None;
+        self.last_frame_ns = None;
+    }
+
+    /// The next refresh re-encodes whatever the frame (a resize, the view shown again).
+    pub fn invalidate(&mut self) {
+        self.protocol = None;
+        self.last_refresh_s = f64::NEG_INFINITY;
+    }
+
+    /// Re-encodes `frame` for `area` if the cap allows and there is something new.
+    pub fn refresh(&mut self, frame: &Frame, area: Rect, now_s: f64) {
+        let new_frame = self.last_frame_ns != Some(frame.time.monotonic_ns);
+        let moved = area != self.area || self.protocol.is_none();
+        let due = now_s - self.last_refresh_s >= 1.0 / self.fps_cap.max(0.1) - 1e-9;
+        if !(moved || (new_frame && due)) || frame.width == 0 || frame.height == 0 || area.width == 0 || area.height == 0 {
+            return;
+        }
+        let Some(img) = RgbImage::from_raw(frame.width, frame.height, frame.rgb.clone()) else { return };
+        self.protocol = match self.picker.protocol_type() {
+            ProtocolType::Halfblocks => halfblocks(&img, area),
+            _ => self.picker.new_protocol(DynamicImage::ImageRgb8(img), Size::new(area.width, area.height), Resize::Scale(Some(FilterType::Triangle))).ok(),
+        };
+        self.area = area;
+        self.last_refresh_s = now_s;
+        self.last_frame_ns = Some(frame.time.monotonic_ns);
+        self.refreshes += 1;
+    }
+
+    /// Draws the view centred in `area` (which must be the area it was encoded for).
+    pub fn render(&self, area: Rect, buf: &mut Buffer, depth: ColourDepth) {
+        let Some(p) = &self.protocol else { return };
+        let size = p.size();
+        let x = area.x + area.width.saturating_sub(size.width) / 2;
+        let r = Rect { x, y: area.y, width: size.width.min(area.width), height: size.height.min(area.height) };
+        ratatui::widgets::Widget::render(Image::new(p), r, buf);
+        if depth == ColourDepth::Ansi256 && matches!(p, Protocol::Halfblocks(_)) {
+            to_256(r, buf);
+        }
+    }
+}
+
+/// The frame in half-block cells that keep its aspect (a cell is about twice as tall as wide).
+fn halfblocks(img: &RgbImage, area: Rect) -> Option<Protocol> {
+    let (fw, fh) = (img.width() as f64, img.height() as f64);
+    let scale = (area.width as f64 / fw).min(area.height as f64 * 2.0 / fh);
+    let w = ((fw * scale).floor() as u32).clamp(1, area.width as u32);
+    let rows = (((fh * scale) / 2.0).floor() as u32).clamp(1, area.height as u32);
+    let mut small = image::imageops::resize(img, w, rows * 2, FilterType::Triangle);
+    for p in small.pixels_mut() {
+        for c in p.0.iter_mut() {
+            // Round to the nearest level, keeping white white.
+            *c = ((*c as u16 + QUANTUM as u16 / 2) / QUANTUM as u16 * QUANTUM as u16).min(255) as u8;
+        }
+    }
+    Halfblocks::new(DynamicImage::ImageRgb8(small), Size::new(w as u16, rows as u16)).ok().map(Protocol::Halfblocks)
+}
+
+fn to_256(r: Rect, buf: &mut Buffer) {
+    for y in r.y..r.y + r.height {
+        for x in r.x..r.x + r.width {
+            if let Some(cell) = buf.cell_mut((x, y)) {
+                if let Color::Rgb(a, b, c) = cell.fg {
+                    cell.fg = Color::Indexed(rgb_to_256(a, b, c));
+                }
+                if let Color::Rgb(a, b, c) = cell.bg {
+                    cell.bg = Color::Indexed(rgb_to_256(a, b, c));
+                }
+            }
+        }
+    }
+}
+
+/// A goal image as a small thumbnail in half-block cells (the same sampling,
+/// without ratatui-image: nine of them are redrawn every frame).
+pub fn thumbnail(f: &Frame, area: Rect, buf: &mut Buffer, depth: ColourDepth) {
+    if f.width == 0 || f.height == 0 || area.width == 0 || area.height == 0 {
+        return;
+    }
+    let scale = (area.width as f64 / f.width as f64).min(area.height as f64 * 2.0 / f.height as f64);
+    let (w, h) = ((f.width as f64 * scale) as u16, ((f.height as f64 * scale) / 2.0) as u16);
+    let x0 = area.x + (area.width - w.min(area.width)) / 2;
+    for cy in 0..h.min(area.height) {
+        for cx in 0..w.min(area.width) {
+            let px = ((cx as f64 + 0.5) / scale) as u32;
+            let c = |y: f64| {
+                let p = f.pixel(px.min(f.width - 1), ((y / scale) as u32).min(f.height - 1));
+                match depth {
+                    ColourDepth::TrueColour => Color::Rgb(p[0], p[1], p[2]),
+                    ColourDepth::Ansi256 => Color::Indexed(rgb_to_256(p[0], p[1], p[2])),
+                }
+            };
+            let (top, bottom) = (c(cy as f64 * 2.0 + 0.5), c(cy as f64 * 2.0 + 1.5));
+            if let Some(cell) = buf.cell_mut((x0 + cx, area.y + cy)) {
+                cell.set_char('▀').set_fg(top).set_bg(bottom);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(t: u64) -> Frame {
+        let mut f = Frame::new(64, 48);
+        for (i, b) in f.rgb.iter_mut().enumerate() {
+            *b = (i % 251) as u8;
+        }
+        f.time.monotonic_ns = t;
+        f
+    }
+
+    #[test]
+    fn the_refresh_cap_holds_and_a_resize_redraws_at_once() {
+        let mut c = CameraState::new(5.0);
+        let area = Rect::new(0, 0, 40, 20);
+        c.refresh(&frame(1), area, 0.0);
+        assert_eq!(c.refreshes, 1);
+        c.refresh(&frame(2), area, 0.1);
+        assert_eq!(c.refreshes, 1, "within 200 ms: no re-encode");
+        c.refresh(&frame(3), area, 0.2);
+        assert_eq!(c.refreshes, 2);
+        c.refresh(&frame(3), area, 0.5);
+        assert_eq!(c.refreshes, 2, "the same frame is not encoded twice");
+        c.refresh(&frame(3), Rect::new(0, 0, 30, 10), 0.51);
+        assert_eq!(c.refreshes, 3, "a new size redraws now");
+        let size = c.protocol.as_ref().unwrap().size();
+        // 64x48 in 30x10 cells at two pixels per cell's height: 26x10.
+        assert_eq!((size.width, size.height), (26, 10));
+    }
+}
