@@ -9,10 +9,11 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::console::keys::KeyMap;
+use crate::devices::pad::PadMapping;
 
-/// Which devices a session opens, as strings the session parses
-/// (`rig = "sim"` or a serial port such as `"/dev/ttyACM0"`, `camera = "sim"`
-/// or a camera index, `pad = "auto"`, `"none"` or a pad's name).
+/// Which devices a session opens, as strings the session parses:
+/// `rig` is `sim`, `emulator` or `serial:/dev/ttyACM0`; `camera` is `sim`,
+/// `v4l:0`, `v4l:NAME` or `file:RECORDING`; `pad` is `auto` or `none`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Devices {
@@ -64,8 +65,8 @@ pub struct Config {
     pub camera: CameraView,
     /// Action name -> keys, e.g. `advance = ["w", "Up"]`. Actions left out keep their defaults.
     pub keys: BTreeMap<String, Vec<String>>,
-    /// Pad button -> action, e.g. `south = "record"`: the session reads these.
-    pub pad_buttons: BTreeMap<String, String>,
+    /// The pad map (axes, dead zone, buttons), as the session reads it.
+    pub pad: PadMapping,
 }
 
 impl Default for Config {
@@ -79,23 +80,10 @@ impl Default for Config {
             devices: Devices::default(),
             camera: CameraView::default(),
             keys: BTreeMap::new(),
-            pad_buttons: default_pad_buttons(),
+            pad: PadMapping::default(),
         }
     }
 }
-
-/// The pad's buttons by default (names as gilrs gives them).
-pub fn default_pad_buttons() -> BTreeMap<String, String> {
-    [("south", "record"), ("east", "stop"), ("north", "mark-succeeded"), ("west", "mark-failed")]
-        .into_iter()
-        .map(|(b, a)| (b.to_string(), a.to_string()))
-        .collect()
-}
-
-/// What a pad button may do in manual mode (in autonomy and replay any pad
-/// input is the override, whatever the button).
-pub const PAD_ACTIONS: [&str; 5] = ["record", "stop", "mark-succeeded", "mark-failed", "none"];
-pub const PAD_BUTTONS: [&str; 8] = ["south", "east", "north", "west", "left-trigger", "right-trigger", "select", "start"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -156,13 +144,8 @@ impl Config {
                 "one of \"halfblocks\" (default), \"auto\", \"sixel\", \"kitty\"".into(),
             ));
         }
-        for (button, action) in &self.pad_buttons {
-            if !PAD_BUTTONS.contains(&button.as_str()) {
-                return Err(bad(format!("pad_buttons.{button}"), format!("\"{action}\""), "no such button".into(), format!("one of {}", PAD_BUTTONS.join(", "))));
-            }
-            if !PAD_ACTIONS.contains(&action.as_str()) {
-                return Err(bad(format!("pad_buttons.{button}"), format!("\"{action}\""), "no such pad action".into(), format!("one of {}", PAD_ACTIONS.join(", "))));
-            }
+        if !(0.0..0.9).contains(&self.pad.dead_zone) {
+            return Err(bad("pad.dead_zone".into(), self.pad.dead_zone.to_string(), "out of range".into(), "a deflection from 0 to 0.9 (default 0.1)".into()));
         }
         if let Err(e) = KeyMap::from_config(&self.keys) {
             return Err(bad(format!("keys.{}", e.action), e.value, e.problem, e.fix));
@@ -198,9 +181,9 @@ mod tests {
 
     #[test]
     fn keys_and_devices_are_read() {
-        let c = parse("theme = \"light\"\n[devices]\nrig = \"/dev/ttyACM0\"\n[keys]\nadvance = [\"i\"]\n").unwrap();
+        let c = parse("theme = \"light\"\n[devices]\nrig = \"serial:/dev/ttyACM0\"\n[keys]\nadvance = [\"i\"]\n").unwrap();
         assert_eq!(c.theme, "light");
-        assert_eq!(c.devices.rig, "/dev/ttyACM0");
+        assert_eq!(c.devices.rig, "serial:/dev/ttyACM0");
         assert_eq!(c.devices.pad, "auto");
         assert_eq!(c.keys["advance"], vec!["i".to_string()]);
     }
@@ -215,8 +198,10 @@ mod tests {
         assert!(e.contains("keys.fly") && e.contains("fix:"), "{e}");
         let e = parse("colour = \"red\"\n").unwrap_err().to_string();
         assert!(e.contains("config.toml") && e.contains("colour") && e.contains("fix:"), "{e}");
-        let e = parse("[pad_buttons]\nsouth = \"launch\"\n").unwrap_err().to_string();
-        assert!(e.contains("pad_buttons.south") && e.contains("record"), "{e}");
+        let e = parse("[pad]\nstop = \"launch\"\n").unwrap_err().to_string();
+        assert!(e.contains("config.toml") && e.contains("launch") && e.contains("fix:"), "{e}");
+        let c = parse("[pad]\nstop = \"x\"\n").unwrap();
+        assert_eq!(c.pad.stop, crate::devices::pad::PadButton::X);
     }
 
     #[test]

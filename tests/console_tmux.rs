@@ -79,9 +79,9 @@ fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
         env!("CARGO_BIN_EXE_cathnav")
     );
     let Some(t) = Tmux::start(&cmd, 100, 30) else { return };
-    t.wait_for("MANUAL · simulated rig · goal P4");
+    t.wait_for("MANUAL · rig sim · goal P4");
     // The first frame may still be on its way to the pane: wait for all of it.
-    let s = t.wait_for("right femoral");
+    let s = t.wait_for("session up");
     assert!(s.contains("translation"), "{s}");
     // Choose another goal; hold "advance" by repeating the key.
     t.keys(&["7"]);
@@ -91,8 +91,8 @@ fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
         sleep(Duration::from_millis(60));
     }
     let s = t.screen();
-    let depth_line = s.lines().find(|l| l.contains(" mm") && l.contains('●')).unwrap_or_default().to_string();
-    assert!(!depth_line.contains("    0.0 mm"), "translation did not move: {depth_line}\n{s}");
+    let depth_line = s.lines().find(|l| l.contains(" mm (max")).unwrap_or_default().to_string();
+    assert!(!depth_line.contains(" 0.0 mm"), "translation did not move: {depth_line}\n{s}");
     t.keys(&["?"]);
     t.wait_for("let go of the stick");
     t.keys(&["Escape"]);
@@ -141,4 +141,131 @@ fn sigterm_and_sighup_restore_the_terminal() {
         let s = t.screen();
         assert!(!s.contains("MANUAL"), "SIG{sig}: the alternate screen was not left:\n{s}");
     }
+}
+
+/// The whole operator's round on the simulated rig, read off the screen at
+/// each step: drive, choose P3, record an episode, stop, see it listed,
+/// engage autonomy with a policy, take over with the keyboard stick (from
+/// autonomy where the machine keeps up, and from a replay).
+#[test]
+fn drive_record_list_engage_and_take_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let bin = env!("CARGO_BIN_EXE_cathnav");
+    // The demo policy when it is there, else a small untrained checkpoint.
+    let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/demo");
+    let policy = if demo.join("policy.toml").is_file() {
+        demo
+    } else {
+        let p = root.join("policy");
+        let out = Command::new(bin).args(["init-policy", "--preset", "small", "--out"]).arg(&p).env_remove("LD_LIBRARY_PATH").output().unwrap();
+        assert!(out.status.success(), "init-policy: {}", String::from_utf8_lossy(&out.stderr));
+        p
+    };
+    let recordings = root.join("recordings");
+    let config = root.join("config.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "recordings = \"{}\"\npolicy = \"{}\"\ngoals = \"{}\"\n[devices]\npad = \"none\"\n[camera]\nprotocol = \"halfblocks\"\n",
+            recordings.display(),
+            policy.display(),
+            root.join("goals").display()
+        ),
+    )
+    .unwrap();
+    let cmd = format!(
+        "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} XDG_CONFIG_HOME={} XDG_DATA_HOME={} {bin} console --config {} --target P1; sleep 30",
+        root.join("logs").display(),
+        root.join("xdg").display(),
+        root.join("xdg").display(),
+        config.display()
+    );
+    let name = format!("cathnav-e2e-{}", std::process::id());
+    let Some(t) = Tmux::start_named(&name, &cmd, 160, 48) else { return };
+    let mut steps = Vec::new();
+    let mut step = |what: &str, s: String| {
+        eprintln!("--- {what}\n{s}");
+        steps.push((what.to_string(), s));
+    };
+    // 1. The console is up on the simulated rig, with the policy loaded.
+    step("start", t.wait_for("session up"));
+    step("policy loaded", t.wait_for("latency p50"));
+    // 2. Drive: hold advance (the key repeats) and see translation move.
+    for _ in 0..15 {
+        t.keys(&["w"]);
+        sleep(Duration::from_millis(50));
+    }
+    sleep(Duration::from_millis(300));
+    let s = t.screen();
+    let line = s.lines().find(|l| l.contains(" mm (max")).unwrap_or_default().to_string();
+    assert!(!line.contains(" 0.0 mm"), "translation did not move: {line}\n{s}");
+    step("driven", s);
+    // 3. Choose P3.
+    t.keys(&["3"]);
+    step("goal P3", t.wait_for("goal P3"));
+    // 4. Record an episode, drive a little, stop it.
+    t.keys(&["r"]);
+    step("recording", t.wait_for("● REC"));
+    for _ in 0..10 {
+        t.keys(&["w"]);
+        sleep(Duration::from_millis(50));
+    }
+    sleep(Duration::from_millis(500));
+    t.keys(&["r"]);
+    step("stopped", t.wait_for("episodes this session 1"));
+    // 5. It is listed in the replay pane (the recordings folder).
+    let s = t.wait_for("1 recordings in");
+    assert!(s.contains(".mcap"), "the episode is not listed:\n{s}");
+    step("listed", s);
+    // 6. Engage autonomy: a question first, then the banner.
+    t.keys(&["e"]);
+    step("question", t.wait_for("engage autonomy?"));
+    t.keys(&["y"]);
+    let s = t.wait_for("AUTONOMOUS");
+    step("autonomous", s);
+    // 7. Take over with the keyboard stick: back to manual, and the banner says why.
+    let first = t.screen().lines().next().unwrap_or_default().to_string();
+    if first.contains("AUTONOMOUS") {
+        t.keys(&["a"]);
+        let s = t.wait_for("operator took over");
+        assert!(s.lines().next().unwrap_or_default().contains("MANUAL"), "{s}");
+        step("taken over", s);
+    } else {
+        // The loop handed back on its own (a slow machine: the policy could
+        // not keep up); the banner must say why.
+        assert!(first.contains("last hand-back"), "left autonomy without a reason:\n{}", t.screen());
+        eprintln!("autonomy ended before the take-over: {first}");
+        t.keys(&["a"]);
+    }
+    // 8. Replay the episode slowly and take over from it with the keyboard stick.
+    sleep(Duration::from_millis(300));
+    t.keys(&["["]);
+    t.keys(&["["]);
+    t.keys(&["p"]);
+    step("replay list", t.wait_for("replay a recording"));
+    t.keys(&["Enter"]);
+    let s = t.wait_for("▶ playing");
+    assert!(s.lines().next().unwrap_or_default().contains("REPLAY"), "{s}");
+    step("replaying", s);
+    t.keys(&["d"]);
+    let s = t.wait_for("operator took over");
+    assert!(s.lines().next().unwrap_or_default().contains("MANUAL"), "{s}");
+    step("replay taken over", s);
+    // 9. Quit: the terminal is given back.
+    t.keys(&["q"]);
+    let start = Instant::now();
+    while t.screen().contains("MANUAL") {
+        assert!(start.elapsed() < Duration::from_secs(30), "console did not quit:\n{}", t.screen());
+        sleep(Duration::from_millis(100));
+    }
+    assert!(steps.len() >= 11);
+    let mut files: Vec<std::path::PathBuf> = Vec::new();
+    for e in std::fs::read_dir(&recordings).unwrap().flatten() {
+        match std::fs::read_dir(e.path()) {
+            Ok(sub) => files.extend(sub.flatten().map(|f| f.path())),
+            Err(_) => files.push(e.path()),
+        }
+    }
+    assert!(files.iter().any(|f| f.extension().is_some_and(|e| e == "mcap")), "no episode in {}: {files:?}", recordings.display());
 }

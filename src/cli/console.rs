@@ -6,6 +6,7 @@ use anyhow::Context;
 
 use crate::config::{self, Config};
 use crate::console::{self, AppSetup, ColourDepth, ConsoleOptions};
+use crate::control::runtime::{Session, SessionConfig, SessionReport};
 use crate::control::session::SessionHandle;
 use crate::rig::Target;
 
@@ -20,13 +21,13 @@ pub struct ConsoleArgs {
     /// The config file (default ~/.config/cathnav/config.toml; a missing default file is the defaults).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// The rig: `sim`, `emulator`, or a serial port (overrides the config's devices.rig).
+    /// The rig: `sim`, `emulator` or `serial:/dev/ttyACM0` (overrides the config's devices.rig).
     #[arg(long)]
     pub rig: Option<String>,
-    /// The camera: `sim` or a camera (overrides devices.camera).
+    /// The camera: `sim`, `v4l:0`, `v4l:NAME` or `file:RECORDING` (overrides devices.camera).
     #[arg(long)]
     pub camera: Option<String>,
-    /// The pad: `auto`, `none` or a pad's name (overrides devices.pad).
+    /// The pad: `auto` or `none` (overrides devices.pad).
     #[arg(long)]
     pub pad: Option<String>,
     /// A theme (overrides the config's theme).
@@ -93,29 +94,38 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
     };
     let result = console::run(handle, ConsoleOptions { config: cfg, config_dir, setup });
     if let Some(j) = join {
-        let _ = j.join();
+        if let Ok(r) = j.join() {
+            tracing::info!("session ended: {} ticks, {} overruns, jitter p50 {:.2} p99 {:.2} ms", r.ticks, r.overruns, r.jitter_p50_ms, r.jitter_p99_ms);
+        }
     }
     result.context("the console's terminal")
 }
 
-/// Until the session lands: a session end that answers nothing (the console
-/// shows "waiting for the session").
+/// The session on the configured devices (errors name the device and the fix).
 fn spawn_session(
-    _cfg: &Config,
-    _sim: crate::sim::SimConfig,
-    _seed: u64,
-    _goal: Target,
-    _log_file: Option<String>,
-) -> anyhow::Result<(SessionHandle, Option<std::thread::JoinHandle<()>>)> {
-    let (handle, ends) = crate::control::session::channels();
-    let j = std::thread::spawn(move || {
-        while let Ok(c) = ends.commands.recv() {
-            if c == crate::control::session::SessionCommand::Shutdown {
-                break;
-            }
-        }
-    });
-    Ok((handle, Some(j)))
+    cfg: &Config,
+    sim: crate::sim::SimConfig,
+    seed: u64,
+    goal: Target,
+    log_file: Option<String>,
+) -> anyhow::Result<(SessionHandle, Option<std::thread::JoinHandle<SessionReport>>)> {
+    let mut sc = SessionConfig::from_choices(&cfg.devices.rig, &cfg.devices.camera, &cfg.devices.pad)?;
+    sc.sim = sim;
+    sc.seed = seed;
+    sc.goal = Some(goal);
+    // A checkpoint that is there is loaded at start; one that is not is named when engaging.
+    sc.policy = cfg.policy.join(crate::policy::checkpoint::TOML_NAME).is_file().then(|| cfg.policy.clone());
+    sc.recordings = cfg.recordings.clone();
+    if let Some(op) = &cfg.operator {
+        sc.operator = op.clone();
+    }
+    sc.pad_mapping = cfg.pad.clone();
+    let goals = cfg.goal_dir(&cfg.devices.rig);
+    let _ = std::fs::create_dir_all(&goals);
+    sc.goal_library = Some(goals);
+    sc.log_file = log_file.map(PathBuf::from);
+    let (h, j) = Session::spawn(sc)?;
+    Ok((h, Some(j)))
 }
 
 #[derive(clap::Args, Debug)]
@@ -162,7 +172,7 @@ pub fn bench(a: BenchConsoleArgs) -> anyhow::Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&f)?);
     } else {
-        println!("console redraw (update + draw of every cell + diff, TestBackend):");
+        println!("console redraw (draw of every cell into a cleared buffer + diff, TestBackend):");
         println!("  160x48: p50 {:.0} us, worst {:.0} us (goal <= 2000 us)", f.redraw_160x48_p50_us, f.redraw_160x48_max_us);
         println!("  80x24:  p50 {:.0} us", f.redraw_80x24_p50_us);
         println!("bytes to the terminal per second, expert episode at 30 ticks/s, camera view capped at {} fps:", a.camera_fps);

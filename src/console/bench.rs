@@ -138,7 +138,7 @@ pub fn fixture(mode: Mode, w: u16, h: u16, ticks: u64) -> App {
     for e in [
         ev(EventKind::Info, "simulated rig ready (seed 1)", 2_000_000_000),
         ev(EventKind::Recording, "recording recordings/ep-0004.mcap", 1_500_000_000),
-        ev(EventKind::ModeChange, &format!("MANUAL -> {}", mode.banner()), 500_000_000),
+        ev(EventKind::ModeChange, &format!("{} -> {}", if mode == Mode::Manual { "STOPPED" } else { "MANUAL" }, mode.banner()), 500_000_000),
     ] {
         update(&mut app, Msg::Event(e));
     }
