@@ -63,32 +63,32 @@ pub fn table() -> Vec<(String, Action, Vec<&'static str>, &'static str)> {
         ("knob-minus".into(), Stick(Axis::Knob, -1.0), vec!["j", "J", "z", "Z"], "knob - (bend)"),
         ("knob-plus".into(), Stick(Axis::Knob, 1.0), vec!["l", "L", "x", "X"], "knob + (bend)"),
         ("centre".into(), Centre, vec!["0", "Backspace"], "let go of the stick"),
-        ("stop".into(), Stop, vec!["Space"], "STOP: zero command, latched (not an e-stop)"),
-        ("rearm".into(), ReArm, vec!["Enter"], "re-arm after a stop; yes to a question"),
+        ("stop".into(), Stop, vec!["Space"], "STOP (latched; not e-stop)"),
+        ("rearm".into(), ReArm, vec!["Enter"], "re-arm; yes to a question"),
     ];
     const GOAL_KEYS: [&str; 9] = ["1", "2", "3", "4", "5", "6", "7", "8", "9"];
     for t_ in Target::all() {
-        t.push((format!("goal-{}", t_.number()), Goal(t_), vec![GOAL_KEYS[t_.index()]], "choose the goal P1 .. P9"));
+        t.push((format!("goal-{}", t_.number()), Goal(t_), vec![GOAL_KEYS[t_.index()]], "choose the goal P1..P9"));
     }
     t.extend([
-        ("capture-goal".into(), CaptureGoal, vec!["g", "G"], "this goal's image := the current frame"),
+        ("capture-goal".into(), CaptureGoal, vec!["g", "G"], "goal image := this frame"),
         ("reset".into(), Reset, vec!["n", "N"], "new episode from the entry"),
         ("record".into(), Record, vec!["r"], "start / stop recording"),
-        ("mark-succeeded".into(), MarkSucceeded, vec!["+", "="], "mark the last episode succeeded"),
-        ("mark-failed".into(), MarkFailed, vec!["-"], "mark the last episode failed"),
-        ("discard".into(), Discard, vec!["u", "U"], "discard the last episode (asks)"),
-        ("rerecord".into(), ReRecord, vec!["R"], "discard the last episode and record again (asks)"),
-        ("replay".into(), Replay, vec!["p", "P"], "replay: choose a recording / pause, resume"),
-        ("replay-step".into(), ReplayStep, vec!["."], "replay: one tick forward (paused)"),
+        ("mark-succeeded".into(), MarkSucceeded, vec!["+", "="], "mark last episode ok"),
+        ("mark-failed".into(), MarkFailed, vec!["-"], "mark last episode failed"),
+        ("discard".into(), Discard, vec!["u", "U"], "discard last episode"),
+        ("rerecord".into(), ReRecord, vec!["R"], "discard + record again"),
+        ("replay".into(), Replay, vec!["p", "P"], "replay: choose / pause"),
+        ("replay-step".into(), ReplayStep, vec!["."], "replay: one tick (paused)"),
         ("replay-slower".into(), ReplaySlower, vec!["["], "replay: slower"),
         ("replay-faster".into(), ReplayFaster, vec!["]"], "replay: faster"),
-        ("engage".into(), Engage, vec!["e", "E"], "engage autonomy to the goal (asks)"),
+        ("engage".into(), Engage, vec!["e", "E"], "engage autonomy (asks)"),
         ("disengage".into(), Disengage, vec!["m", "M"], "back to manual"),
-        ("confirm".into(), Confirm, vec!["y", "Y"], "yes to the question on screen"),
-        ("camera".into(), ToggleCamera, vec!["c", "C"], "show or hide the camera"),
+        ("confirm".into(), Confirm, vec!["y", "Y"], "yes to the question"),
+        ("camera".into(), ToggleCamera, vec!["c", "C"], "show / hide the camera"),
         ("help".into(), ToggleHelp, vec!["?", "h", "F1"], "this help"),
-        ("back".into(), Back, vec!["Esc"], "close help / question / list; else quit"),
-        ("quit".into(), Quit, vec!["q", "Q", "Ctrl-c"], "quit (the rig is stopped first)"),
+        ("back".into(), Back, vec!["Esc"], "close overlay; else quit"),
+        ("quit".into(), Quit, vec!["q", "Q", "Ctrl-c"], "quit (rig stopped first)"),
     ]);
     t
 }

@@ -252,3 +252,50 @@ async fn event_loop(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recordings_are_found_one_folder_deep_newest_name_first() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(d.path().join("P3")).unwrap();
+        std::fs::write(d.path().join("P3/P3-2026-01-02.mcap"), b"12345").unwrap();
+        std::fs::write(d.path().join("a-2026-01-01.mcap"), b"1").unwrap();
+        std::fs::write(d.path().join("notes.txt"), b"x").unwrap();
+        let list = scan_recordings(d.path());
+        let names: Vec<&str> = list.iter().map(|r| r.name.as_str()).collect();
+        // Sorted by name, descending: lower case after upper case in byte order.
+        assert_eq!(names, ["a-2026-01-01.mcap", "P3/P3-2026-01-02.mcap"]);
+        assert_eq!(list.iter().find(|r| r.name.starts_with("P3")).map(|r| r.bytes), Some(5));
+        assert!(scan_recordings(&d.path().join("missing")).is_empty());
+    }
+
+    #[test]
+    fn a_broken_theme_gives_the_default_and_a_warning_event() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(d.path().join("themes")).unwrap();
+        std::fs::write(d.path().join("themes/mine.toml"), "not a theme").unwrap();
+        let opts = ConsoleOptions {
+            config: Config { theme: "mine".into(), ..Default::default() },
+            config_dir: d.path().to_path_buf(),
+            setup: AppSetup::default(),
+        };
+        let app = build_app(&opts, false, ColourDepth::Ansi256);
+        assert_eq!(app.theme.name, "default");
+        assert!(app.events.iter().any(|e| e.kind == EventKind::Warning && e.text.contains("mine.toml")));
+        let app = build_app(&opts, true, ColourDepth::TrueColour);
+        assert!(app.theme.monochrome, "NO_COLOR");
+    }
+
+    #[test]
+    fn goal_images_are_read_from_the_library() {
+        let d = tempfile::tempdir().unwrap();
+        image::RgbImage::from_pixel(8, 6, image::Rgb([10, 20, 30])).save(d.path().join("P4.png")).unwrap();
+        let got = load_goal_images(d.path());
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].0.number(), 4);
+        assert_eq!((got[0].1.width, got[0].1.height, got[0].1.pixel(0, 0)), (8, 6, [10, 20, 30]));
+    }
+}

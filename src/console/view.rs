@@ -536,7 +536,7 @@ fn draw_help(app: &App, f: &mut TermFrame) {
     for (c, chunk) in rows.chunks(per_col.max(1)).enumerate() {
         let lines: Vec<Line> = chunk
             .iter()
-            .map(|(k, w)| Line::from(vec![Span::styled(format!("{k:<14}"), t.fg(t.key)), Span::raw(*w)]))
+            .map(|(k, w)| Line::from(vec![Span::styled(format!("{k:<12}"), t.fg(t.key)), Span::raw(*w)]))
             .collect();
         let target = if two { cols[c * 2] } else { cols[0] };
         f.render_widget(Paragraph::new(lines), target);
