@@ -6,6 +6,7 @@ pub mod cli;
 pub mod console;
 pub mod control;
 pub mod devices;
+pub mod learn;
 pub mod logging;
 pub mod policy;
 pub mod record;

@@ -1,6 +1,7 @@
 //! The command line: `cathnav [console]`, `cathnav sim ...`, `cathnav doctor`.
 
 mod bench;
+mod learn;
 mod rig;
 pub mod record;
 mod policy;
@@ -51,6 +52,9 @@ pub enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(policy::BenchCommand),
+    /// Learning: cache, train, eval, trial, train-bench (manual/training.md).
+    #[command(flatten)]
+    Learn(learn::LearnCommand),
 }
 
 #[derive(clap::Args, Debug, Default)]
@@ -152,7 +156,7 @@ pub fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("cathnav: {e:#}");
-            if record::is_bad_input(&e) { ExitCode::from(2) } else { ExitCode::FAILURE }
+            if record::is_bad_input(&e) || learn::is_bad_input(&e) { ExitCode::from(2) } else { ExitCode::FAILURE }
         }
     }
 }
@@ -187,6 +191,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Predict(a) => policy::predict(a),
         Command::InitPolicy(a) => policy::init_policy(a),
         Command::Bench(c) => policy::bench(c),
+        Command::Learn(c) => learn::run(c),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();
             println!("cathnav {}", env!("CARGO_PKG_VERSION"));

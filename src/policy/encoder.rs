@@ -40,6 +40,17 @@ impl EncoderConfig {
     pub const VITS14: EncoderConfig = EncoderConfig { dim: 384, depth: 12, heads: 6, mlp: 1536, patch: 14, image: 224, grid: 37 };
     /// A tiny one for tests: 56x56 input, 17 tokens of 32.
     pub const TINY: EncoderConfig = EncoderConfig { dim: 32, depth: 2, heads: 2, mlp: 128, patch: 14, image: 56, grid: 5 };
+    /// The demo policy's: 112x112 input, 65 tokens of 64 (a CPU keeps 30 Hz).
+    pub const DEMO: EncoderConfig = EncoderConfig { dim: 64, depth: 2, heads: 2, mlp: 128, patch: 14, image: 112, grid: 8 };
+
+    /// The encoder a head preset pairs with.
+    pub fn for_preset(preset: &str) -> EncoderConfig {
+        match preset {
+            "paper" => Self::VITS14,
+            "demo" => Self::DEMO,
+            _ => Self::TINY,
+        }
+    }
 
     pub fn patches_per_side(&self) -> i64 {
         self.image / self.patch

@@ -16,7 +16,7 @@ pub enum PolicyError {
     Unexpected { file: PathBuf, name: String },
     #[error("{file}: the names are neither official DINOv2 nor Hugging Face Dinov2Model (first: `{first}`)")]
     UnknownNames { file: PathBuf, first: String },
-    #[error("unknown preset `{0}` (fix: use `paper` or `small`)")]
+    #[error("unknown preset `{0}` (fix: use `paper`, `demo` or `small`)")]
     UnknownPreset(String),
     #[error("{file}: {reason}")]
     Config { file: PathBuf, reason: String },

@@ -41,10 +41,16 @@ impl HeadConfig {
     pub fn small() -> Self {
         HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16] }
     }
+    /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
+    /// window of 50, narrower and shallower so a CPU steps it at 30 Hz.
+    pub fn demo() -> Self {
+        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32] }
+    }
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "paper" => Ok(Self::paper()),
             "small" => Ok(Self::small()),
+            "demo" => Ok(Self::demo()),
             other => Err(PolicyError::UnknownPreset(other.to_string())),
         }
     }

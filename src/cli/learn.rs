@@ -1,0 +1,428 @@
+//! `cathnav cache`, `train`, `eval`, `trial`, `train-bench`: learning from
+//! demonstrations (manual/training.md).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use tch::{Device, Kind, Tensor};
+
+use crate::learn::adam::Adam;
+use crate::learn::cache::{default_cache_root, Bar, FeatureCache};
+use crate::learn::eval::{free_running, targets_of, teacher_forced};
+use crate::learn::metrics::{self, Row};
+use crate::learn::model::{fused_shared, Batch, Model, ModelKind, Variant};
+use crate::learn::plots;
+use crate::learn::train::{self, split_episodes, Batching, Goals, TrainOptions};
+use crate::learn::trial::{self, TrialMode, TrialOptions};
+use crate::policy::encoder::{Encoder, EncoderConfig, EncoderSource};
+use crate::policy::head::{self, HeadConfig};
+use crate::record::dataset::{Dataset, SplitKind, SplitName};
+use crate::rig::parse_targets;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum LearnCommand {
+    /// Encodes every frame of a dataset once into the feature cache (resumable).
+    Cache(CacheArgs),
+    /// Trains DINO-CVA (or the LSTM baseline, or an ablation) as the paper.
+    Train(TrainArgs),
+    /// Per-axis MSE, RMSE, MAE, R2 on a split's test set (Tables II and III).
+    Eval(EvalArgs),
+    /// Closed-loop trials: the policy steers the simulated rig to its goals.
+    Trial(TrialArgs),
+    /// Training throughput (windows/s) on synthetic cached tokens.
+    TrainBench(TrainBenchArgs),
+}
+
+pub fn run(c: LearnCommand) -> anyhow::Result<()> {
+    match c {
+        LearnCommand::Cache(a) => cache(a),
+        LearnCommand::Train(a) => train(a),
+        LearnCommand::Eval(a) => eval(a),
+        LearnCommand::Trial(a) => trial(a),
+        LearnCommand::TrainBench(a) => train_bench(a),
+    }
+}
+
+/// Whether a failure is the user's input (exit code 2).
+pub fn is_bad_input(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.downcast_ref::<crate::learn::LearnError>().is_some_and(|l| l.is_bad_input()))
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct DataArgs {
+    /// The dataset: a folder of recordings (`cathnav sim generate --out DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub data: PathBuf,
+    /// Where feature caches live [default: DATA/.cathnav-cache].
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// libtorch threads (keep 1-2 on a shared machine).
+    #[arg(long, default_value_t = 2)]
+    pub threads: i32,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct CacheArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// The head preset the encoder pairs with: paper (ViT-S/14), demo, small.
+    #[arg(long, default_value = "demo")]
+    pub preset: String,
+    /// Encoder: `synthetic:SEED` (the preset's shape) or a DINOv2 weights file.
+    #[arg(long)]
+    pub encoder: Option<String>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    #[arg(long, value_enum)]
+    pub split: SplitKind,
+    /// paper (the paper's head, ViT-S/14 tokens), demo (CPU real-time), small (tests).
+    #[arg(long, default_value = "demo")]
+    pub preset: String,
+    #[arg(long, value_enum, default_value = "dino-cva")]
+    pub model: ModelKind,
+    /// An ablation of Table III to train instead of the full model.
+    #[arg(long, value_enum, default_value = "full")]
+    pub variant: Variant,
+    #[arg(long)]
+    pub encoder: Option<String>,
+    /// The checkpoint folder to write (and resume from).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 50)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 9e-5)]
+    pub lr: f64,
+    /// Early stopping: epochs without a better validation loss.
+    #[arg(long, default_value_t = 5)]
+    pub patience: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, value_enum, default_value = "neighbours")]
+    pub batching: Batching,
+    /// Every how many ticks a training window starts (1: all windows, as the paper).
+    #[arg(long, default_value_t = 1)]
+    pub window_stride: usize,
+    /// Every how many ticks a validation window starts.
+    #[arg(long, default_value_t = 5)]
+    pub val_stride: usize,
+    /// Ignore a resumable run in --out and start over.
+    #[arg(long)]
+    pub restart: bool,
+    /// Stop after this many epochs (resume later with the same command).
+    #[arg(long)]
+    pub stop_after: Option<usize>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Checkpoints to compare (DINO-CVA, the LSTM, ablation variants).
+    #[arg(long, required = true, num_args = 1.., value_name = "DIR")]
+    pub checkpoint: Vec<PathBuf>,
+    #[arg(long, value_enum)]
+    pub split: SplitKind,
+    /// Table III: adds the false-goal condition for each full DINO-CVA
+    /// checkpoint (give the no-goal, no-vision, no-states checkpoints too).
+    #[arg(long)]
+    pub ablations: bool,
+    /// Also free-running rollouts (the model's outputs fed back as its states).
+    #[arg(long)]
+    pub free_running: bool,
+    /// Every how many ticks a test window starts.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Folder for table.md, table.csv and the PNG figures.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrialArgs {
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: PathBuf,
+    /// Targets, e.g. P1..P9, P1,P3 or all.
+    #[arg(long, default_value = "all")]
+    pub targets: String,
+    #[arg(long, default_value_t = 20)]
+    pub runs: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub mode: TrialMode,
+    /// Give up a run after this long (s) [default: the simulator's episode timeout].
+    #[arg(long)]
+    pub timeout_s: Option<f64>,
+    /// Folder for trials.md, trials.csv, trials.json and trajectories.png.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    #[arg(long, default_value_t = 1)]
+    pub threads: i32,
+    #[command(flatten)]
+    pub sim: super::SimArgs,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainBenchArgs {
+    #[arg(long, default_value = "paper")]
+    pub preset: String,
+    #[arg(long, value_enum, num_args = 1.., default_values = ["neighbours", "random"])]
+    pub batching: Vec<Batching>,
+    /// Batches per measurement (after one warm-up batch).
+    #[arg(long, default_value_t = 3)]
+    pub batches: usize,
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 2)]
+    pub threads: i32,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn encoder_of(preset: &str, spec: Option<&str>) -> anyhow::Result<EncoderSource> {
+    let config = EncoderConfig::for_preset(preset);
+    match spec {
+        None => Ok(EncoderSource::Synthetic { seed: 1, config }),
+        Some(s) => match s.strip_prefix("synthetic:") {
+            Some(seed) => Ok(EncoderSource::Synthetic { seed: seed.parse().with_context(|| format!("encoder `{s}`: the seed must be a whole number"))?, config }),
+            None => {
+                let path = std::fs::canonicalize(s).unwrap_or_else(|_| PathBuf::from(s));
+                let e = Encoder::load(&path, None, Device::Cpu)?;
+                Ok(EncoderSource::File { path, config: Some(e.config) })
+            }
+        },
+    }
+}
+
+fn open_cache(d: &DataArgs, ds: &Dataset, src: &EncoderSource) -> anyhow::Result<FeatureCache> {
+    let root = d.cache.clone().unwrap_or_else(|| default_cache_root(&d.data));
+    let started = Instant::now();
+    let c = FeatureCache::open_or_build(ds, &root, src, &mut Bar(None))?;
+    eprintln!("feature cache {} ({} frames, {} tokens of {}; ready in {:.1} s)", c.dir.display(), c.frames(), c.index.tokens, c.index.dim, started.elapsed().as_secs_f64());
+    Ok(c)
+}
+
+pub fn cache(a: CacheArgs) -> anyhow::Result<()> {
+    tch::set_num_threads(a.data.threads.max(1));
+    let ds = Dataset::open(&a.data.data)?;
+    let src = encoder_of(&a.preset, a.encoder.as_deref())?;
+    let c = open_cache(&a.data, &ds, &src)?;
+    println!("{}", c.dir.display());
+    Ok(())
+}
+
+pub fn train(a: TrainArgs) -> anyhow::Result<()> {
+    tch::set_num_threads(a.data.threads.max(1));
+    HeadConfig::preset(&a.preset)?;
+    let ds = Dataset::open(&a.data.data)?;
+    let src = encoder_of(&a.preset, a.encoder.as_deref())?;
+    let cache = open_cache(&a.data, &ds, &src)?;
+    let o = TrainOptions {
+        data: a.data.data.clone(),
+        cache_root: a.data.cache.clone().unwrap_or_else(|| default_cache_root(&a.data.data)),
+        split: a.split,
+        preset: a.preset.clone(),
+        model: a.model,
+        variant: a.variant,
+        encoder: src,
+        out: a.out.clone(),
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        patience: a.patience,
+        seed: a.seed,
+        batching: a.batching,
+        stride: a.window_stride,
+        val_stride: a.val_stride,
+        restart: a.restart,
+        progress: true,
+        stop_after: a.stop_after,
+    };
+    let r = train::train(&o, &ds, &cache)?;
+    if r.resumed_from > 0 {
+        println!("resumed after epoch {}", r.resumed_from);
+    }
+    println!(
+        "trained {} epochs{}; best validation MSE {:.5} at epoch {}; {:.1} windows/s",
+        r.epochs_run,
+        if r.stopped_early { " (early stop)" } else { "" },
+        r.best_val,
+        r.best_epoch,
+        r.windows_per_s
+    );
+    println!("train loss by epoch: {}", r.train_loss.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(" "));
+    println!("val loss by epoch:   {}", r.val_loss.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(" "));
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    tch::set_num_threads(a.data.threads.max(1));
+    let ds = Dataset::open(&a.data.data)?;
+    let models: Vec<(PathBuf, Model)> = a.checkpoint.iter().map(|c| Ok((c.clone(), Model::load(c, Device::Cpu)?))).collect::<anyhow::Result<_>>()?;
+    // Every model with frames must share one encoder: that is the cache.
+    let src = models.iter().find(|(_, m)| m.uses_frames()).map(|(_, m)| m.toml().encoder.clone()).unwrap_or_else(|| models[0].1.toml().encoder.clone());
+    for (c, m) in &models {
+        if m.uses_frames() && m.toml().encoder != src {
+            bail!("{}: its encoder differs from the other checkpoints'; evaluate it on its own", c.display());
+        }
+    }
+    let cache = open_cache(&a.data, &ds, &src)?;
+    let test = split_episodes(&ds, &cache, a.split, SplitName::Test)?;
+    let title = match a.split {
+        SplitKind::Episode => "Episode-based",
+        SplitKind::Scenario => "Scenario-based",
+    };
+    let targets = targets_of(&cache, &test).iter().map(|t| t.to_string()).collect::<Vec<_>>().join(", ");
+    let mut tf_rows = Vec::new();
+    let mut fr_rows = Vec::new();
+    let mut figs = Vec::new();
+    for (c, m) in &models {
+        let p = teacher_forced(m, &cache, &test, a.stride, &Goals::True)?;
+        tf_rows.push(Row { label: m.label(), metrics: p.metrics() });
+        figs.push((m.label(), p));
+        if a.ablations && matches!(m, Model::Dino { variant: Variant::Full, .. }) {
+            let p = teacher_forced(m, &cache, &test, a.stride, &Goals::False)?;
+            tf_rows.push(Row { label: "False goal".into(), metrics: p.metrics() });
+        }
+        if a.free_running {
+            let p = free_running(m, &cache, &test, &Goals::True)?;
+            fr_rows.push(Row { label: m.label(), metrics: p.metrics() });
+        }
+        eprintln!("evaluated {}", c.display());
+    }
+    let first = if a.ablations { "Condition" } else { "Model" };
+    let mut md = metrics::markdown(&format!("{title} test set ({targets}; {} episodes), teacher-forced windows of {}", test.len(), models[0].1.seq_len()), first, &tf_rows);
+    let mut csv = String::from(metrics::CSV_HEADER);
+    csv += &metrics::csv(&format!("{}-teacher-forced", a.split.name()), &tf_rows);
+    if a.free_running {
+        md += "\n";
+        md += &metrics::markdown(&format!("{title} test set, free-running (outputs fed back as states)"), first, &fr_rows);
+        csv += &metrics::csv(&format!("{}-free-running", a.split.name()), &fr_rows);
+    }
+    println!("{md}");
+    if let Some(out) = &a.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        std::fs::write(out.join("table.md"), &md).with_context(|| format!("writing {}", out.join("table.md").display()))?;
+        std::fs::write(out.join("table.csv"), &csv).with_context(|| format!("writing {}", out.join("table.csv").display()))?;
+        for (label, p) in &figs {
+            let name = format!("fig6-{}-{}.png", a.split.name(), label.to_lowercase().replace(' ', "-"));
+            plots::fig6(p, &format!("{label}, {title} test set: true vs predicted, error histograms"), &out.join(&name), 1500)?;
+        }
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
+    tch::set_num_threads(a.threads.max(1));
+    let model = Model::load(&a.checkpoint, Device::Cpu)?;
+    let sim = a.sim.load()?;
+    let targets = parse_targets(&a.targets)?;
+    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s) };
+    let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs) as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("trials {bar:30} {pos}/{len} {msg} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let results = trial::run_trials(&model, &o, |r| {
+        bar.inc(1);
+        bar.set_message(format!("{} run {}: {}", r.target, r.run, if r.reached { "reached" } else { "missed" }));
+    })?;
+    bar.finish_and_clear();
+    let s = trial::summarise(&results);
+    let steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
+    let title = format!("{} closed-loop trials ({:?}, seed {}), {}; policy step p50 {:.1} ms", model.label(), a.mode, a.seed, a.checkpoint.display(), median(&steps));
+    let md = trial::markdown(&title, &s);
+    println!("{md}");
+    if let Some(out) = &a.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        std::fs::write(out.join("trials.md"), &md)?;
+        std::fs::write(out.join("trials.csv"), trial::csv(&results))?;
+        std::fs::write(out.join("trials.json"), serde_json::to_string_pretty(&s)?)?;
+        trial::plot(&results, &sim, &title, &out.join("trajectories.png"))?;
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    v.get(v.len() / 2).copied().unwrap_or(0.0)
+}
+
+/// Training throughput on synthetic cached tokens: windows per second of
+/// full training steps (forward, backward, Adam), batches of neighbouring
+/// windows against random ones, and the plain form (every window's keys
+/// projected on its own, as a straightforward PyTorch model does).
+pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
+    tch::set_num_threads(a.threads.max(1));
+    let c = HeadConfig::preset(&a.preset)?;
+    tch::manual_seed(1);
+    let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::for_preset(&a.preset) };
+    let model = Model::new(ModelKind::DinoCva, Variant::Full, &a.preset, c.clone(), src, Device::Cpu)?;
+    let Model::Dino { policy, .. } = &model else { bail!("not a DINO-CVA model") };
+    let vars: std::collections::BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
+    let mut adam = Adam::new(9e-5, &vars);
+    let (n, b) = (c.seq_len, a.batch as i64);
+    let mut rows = Vec::new();
+    let mut step = |label: &str, frames: &Tensor, idx: &Tensor, plain: bool| -> anyhow::Result<f64> {
+        let states = Tensor::randn([b, n, 3], (Kind::Float, Device::Cpu));
+        let goal = Tensor::randn([b, c.dim], (Kind::Float, Device::Cpu));
+        let target = Tensor::randn([b, 3], (Kind::Float, Device::Cpu));
+        let mut run = || -> anyhow::Result<()> {
+            let y = if plain {
+                let g = frames.index_select(0, &idx.reshape([-1])).reshape([b, n, c.tokens, c.dim]);
+                let h = policy.head.fused(&g, &states, true)?;
+                head::after_fusion(&policy.head.p, &h, &goal, true)
+            } else {
+                let batch = Batch { frames: frames.shallow_clone(), idx: idx.shallow_clone(), states: states.shallow_clone(), goal: goal.shallow_clone(), target: target.shallow_clone() };
+                model.forward(&batch, true)?
+            };
+            let loss = (y - &target).square().mean(Kind::Float);
+            loss.backward();
+            adam.step(&vars);
+            Ok(())
+        };
+        run()?;
+        let t = Instant::now();
+        for _ in 0..a.batches {
+            run()?;
+        }
+        let wps = (a.batches as f64 * b as f64) / t.elapsed().as_secs_f64();
+        eprintln!("{label}: {wps:.2} windows/s");
+        Ok(wps)
+    };
+    for how in &a.batching {
+        // Neighbours: windows s..s+B over B+N-1 frames; random: B windows over B*N frames.
+        let (nf, idx): (i64, Vec<i64>) = match how {
+            Batching::Neighbours => (b + n - 1, (0..b).flat_map(|w| (0..n).map(move |p| w + p)).collect()),
+            Batching::Random => (b * n, (0..b * n).collect()),
+        };
+        let frames = Tensor::randn([nf, c.tokens, c.dim], (Kind::Float, Device::Cpu));
+        let idx = Tensor::from_slice(&idx).reshape([b, n]);
+        let label = format!("{how:?} batches, shared-frame keys").to_lowercase();
+        let w = step(&label, &frames, &idx, false)?;
+        rows.push((label, w));
+        if *how == Batching::Random {
+            let w = step("random batches, plain form (per-window keys)", &frames, &idx, true)?;
+            rows.push(("random batches, plain form (per-window keys)".into(), w));
+        }
+    }
+    let _ = fused_shared;
+    if a.json {
+        let v: Vec<serde_json::Value> = rows.iter().map(|(l, w)| serde_json::json!({"what": l, "windows_per_s": w})).collect();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!("training throughput, preset {}, batch {}, {} libtorch threads, fp32, CPU:", a.preset, a.batch, tch::get_num_threads());
+        for (l, w) in &rows {
+            println!("  {l:<48} {w:8.2} windows/s  ({:.1}x the 2.7 windows/s PyTorch reference)", w / 2.7);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,366 @@
+//! The feature cache: every frame of a dataset encoded once by the frozen
+//! encoder, stored as f16 and memory-mapped, with each episode's commanded
+//! states beside it (so training never decodes a recording again).
+//!
+//! Layout: `<cache>/<key>/` holding `tokens.f16` ([frames, tokens, dim],
+//! little-endian f16, episode after episode), `index.json` (the episodes done
+//! so far) and `complete` once every episode is in. The key is a hash of the
+//! encoder source and of every recording's name, size and content, so a
+//! changed recording or encoder gets a fresh cache and an unchanged one is
+//! reused. An interrupted build resumes after its last whole episode.
+
+use std::fs::OpenOptions;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use super::{LearnError, Result};
+use crate::policy::encoder::{preprocess, Encoder, EncoderSource};
+use crate::record::dataset::Dataset;
+use crate::record::reader::{EpisodeReader, Item};
+use crate::rig::{Frame, Target};
+
+pub const TOKENS_NAME: &str = "tokens.f16";
+pub const INDEX_NAME: &str = "index.json";
+pub const COMPLETE_NAME: &str = "complete";
+/// Frames encoded per forward pass while building.
+const ENCODE_BATCH: usize = 32;
+
+/// One episode in the cache.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CachedEpisode {
+    /// The recording's path as found in the dataset.
+    pub path: PathBuf,
+    pub episode_id: String,
+    pub scenario: Target,
+    /// Its first frame in `tokens.f16`.
+    pub first_frame: u64,
+    pub frames: u64,
+    /// Raw commanded state of every tick that has a picture (translation, rotation, knob).
+    pub states: Vec<[f32; 3]>,
+    /// For each such tick, its frame (episode-local: 0 .. frames).
+    pub frame_of_tick: Vec<u32>,
+}
+
+impl CachedEpisode {
+    pub fn ticks(&self) -> usize {
+        self.states.len()
+    }
+    /// The global frame index of tick `t`.
+    pub fn frame(&self, t: usize) -> i64 {
+        (self.first_frame + self.frame_of_tick[t] as u64) as i64
+    }
+    /// The last frame: the tip at the target, used as the scenario's goal image.
+    pub fn last_frame(&self) -> i64 {
+        (self.first_frame + self.frames.saturating_sub(1)) as i64
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CacheIndex {
+    pub key: String,
+    pub encoder: EncoderSource,
+    pub tokens: i64,
+    pub dim: i64,
+    pub episodes: Vec<CachedEpisode>,
+}
+
+/// A built cache, its tokens memory-mapped.
+pub struct FeatureCache {
+    pub dir: PathBuf,
+    pub index: CacheIndex,
+    /// All tokens [frames, tokens, dim], f16, viewing `_map` (no copy).
+    tokens: Tensor,
+    _map: Option<memmap2::Mmap>,
+}
+
+/// The cache key: encoder source and every recording's name, size and content.
+pub fn cache_key(ds: &Dataset, encoder: &EncoderSource) -> Result<String> {
+    let mut crc = crc32c::crc32c(serde_json::to_string(encoder).unwrap_or_default().as_bytes());
+    let mut total = 0u64;
+    for e in &ds.episodes {
+        let name = e.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        crc = crc32c::crc32c_append(crc, name.as_bytes());
+        let mut f = std::fs::File::open(&e.path).map_err(|err| LearnError::file(&e.path, format!("cannot read: {err}")))?;
+        let mut buf = vec![0u8; 1 << 20];
+        loop {
+            let n = f.read(&mut buf).map_err(|err| LearnError::file(&e.path, format!("cannot read: {err}")))?;
+            if n == 0 {
+                break;
+            }
+            total += n as u64;
+            crc = crc32c::crc32c_append(crc, &buf[..n]);
+        }
+        crc = crc32c::crc32c_append(crc, &total.to_le_bytes());
+    }
+    Ok(format!("{crc:08x}-{:x}-{}", total, ds.episodes.len()))
+}
+
+/// Where a dataset's caches live unless told otherwise.
+pub fn default_cache_root(data: &Path) -> PathBuf {
+    if data.is_dir() { data.join(".cathnav-cache") } else { data.with_extension("cathnav-cache") }
+}
+
+/// What `build` reports as it goes.
+pub trait Progress {
+    fn start(&mut self, total_frames: u64, done_frames: u64);
+    fn advance(&mut self, frames: u64);
+    fn finish(&mut self);
+}
+
+/// No progress shown.
+pub struct Quiet;
+impl Progress for Quiet {
+    fn start(&mut self, _: u64, _: u64) {}
+    fn advance(&mut self, _: u64) {}
+    fn finish(&mut self) {}
+}
+
+/// An indicatif bar on stderr (hidden when stderr is not a terminal).
+pub struct Bar(pub Option<indicatif::ProgressBar>);
+impl Progress for Bar {
+    fn start(&mut self, total: u64, done: u64) {
+        let b = indicatif::ProgressBar::new(total);
+        b.set_style(indicatif::ProgressStyle::with_template("caching {bar:30} {pos}/{len} frames {per_sec} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+        b.set_position(done);
+        self.0 = Some(b);
+    }
+    fn advance(&mut self, n: u64) {
+        if let Some(b) = &self.0 {
+            b.inc(n);
+        }
+    }
+    fn finish(&mut self) {
+        if let Some(b) = self.0.take() {
+            b.finish_and_clear();
+        }
+    }
+}
+
+impl FeatureCache {
+    /// Opens the cache of `ds` under `root` for `encoder`, building (or
+    /// finishing) it first if needed.
+    pub fn open_or_build(ds: &Dataset, root: &Path, source: &EncoderSource, progress: &mut dyn Progress) -> Result<FeatureCache> {
+        let key = cache_key(ds, source)?;
+        let dir = root.join(&key);
+        if !dir.join(COMPLETE_NAME).is_file() {
+            build(ds, &dir, &key, source, progress)?;
+        }
+        Self::open(&dir)
+    }
+
+    /// Opens a complete cache folder.
+    pub fn open(dir: &Path) -> Result<FeatureCache> {
+        if !dir.join(COMPLETE_NAME).is_file() {
+            return Err(LearnError::file(dir, "is not a complete feature cache (build it with `cathnav cache --data DATASET`)"));
+        }
+        let index = read_index(&dir.join(INDEX_NAME))?;
+        let frames: u64 = index.episodes.iter().map(|e| e.frames).sum();
+        let path = dir.join(TOKENS_NAME);
+        let want = frames * (index.tokens * index.dim) as u64 * 2;
+        let file = std::fs::File::open(&path).map_err(|e| LearnError::file(&path, format!("cannot open: {e}")))?;
+        let len = file.metadata().map(|m| m.len()).unwrap_or(0);
+        if len != want {
+            return Err(LearnError::file(&path, format!("holds {len} bytes, the index needs {want}; delete the cache folder to rebuild it")));
+        }
+        let shape = [frames as i64, index.tokens, index.dim];
+        if frames == 0 {
+            return Ok(FeatureCache { dir: dir.to_path_buf(), index, tokens: Tensor::zeros(shape, (Kind::Half, Device::Cpu)), _map: None });
+        }
+        // SAFETY: the map is read-only and lives as long as `tokens`, which
+        // views it (both are fields of the cache and dropped together); the
+        // file is ours and is not written while a cache is open.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| LearnError::file(&path, format!("cannot map: {e}")))?;
+        let strides = [index.tokens * index.dim, index.dim, 1];
+        // SAFETY: the map holds exactly frames * tokens * dim f16 values
+        // (checked above) and outlives the tensor; the tensor is only read.
+        let tokens = unsafe { Tensor::from_blob(map.as_ptr(), &shape, &strides, Kind::Half, Device::Cpu) };
+        Ok(FeatureCache { dir: dir.to_path_buf(), index, tokens, _map: Some(map) })
+    }
+
+    pub fn frames(&self) -> i64 {
+        self.tokens.size()[0]
+    }
+
+    /// Tokens of the given global frames, float32 [n, tokens, dim].
+    pub fn gather(&self, frames: &[i64]) -> Tensor {
+        let idx = Tensor::from_slice(frames);
+        self.tokens.index_select(0, &idx).to_kind(Kind::Float)
+    }
+
+    /// The CLS token of one frame [dim].
+    pub fn cls(&self, frame: i64) -> Tensor {
+        self.tokens.get(frame).get(0).to_kind(Kind::Float)
+    }
+}
+
+fn read_index(path: &Path) -> Result<CacheIndex> {
+    let text = std::fs::read_to_string(path).map_err(|e| LearnError::file(path, format!("cannot read: {e}")))?;
+    serde_json::from_str(&text).map_err(|e| LearnError::file(path, format!("is not a cache index ({e}); delete the cache folder to rebuild it")))
+}
+
+fn write_index(path: &Path, index: &CacheIndex) -> Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    super::write_file(&tmp, serde_json::to_string(index).unwrap_or_default())?;
+    std::fs::rename(&tmp, path).map_err(|e| LearnError::file(path, format!("cannot write: {e}")))
+}
+
+/// Encodes every episode not yet in the cache at `dir`, one whole episode at
+/// a time: the index is rewritten after each, so an interruption loses at
+/// most the episode being encoded.
+fn build(ds: &Dataset, dir: &Path, key: &str, source: &EncoderSource, progress: &mut dyn Progress) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| LearnError::file(dir, format!("cannot create the cache folder: {e}")))?;
+    let encoder = Encoder::from_source(source, Path::new("."), Device::Cpu)?;
+    let (p, d) = (encoder.config.tokens(), encoder.config.dim);
+    let index_path = dir.join(INDEX_NAME);
+    let mut index = match read_index(&index_path) {
+        Ok(i) if i.key == key && i.tokens == p && i.dim == d => i,
+        _ => CacheIndex { key: key.to_string(), encoder: source.clone(), tokens: p, dim: d, episodes: Vec::new() },
+    };
+    // Resume: keep the episodes the index names, in dataset order, drop the rest.
+    let keep = index.episodes.iter().zip(&ds.episodes).take_while(|(c, e)| c.path == e.path).count();
+    index.episodes.truncate(keep);
+    let frame_bytes = (p * d) as u64 * 2;
+    let done_frames: u64 = index.episodes.iter().map(|e| e.frames).sum();
+    let tokens_path = dir.join(TOKENS_NAME);
+    let mut out = OpenOptions::new().create(true).write(true).truncate(false).open(&tokens_path).map_err(|e| LearnError::file(&tokens_path, format!("cannot open: {e}")))?;
+    out.set_len(done_frames * frame_bytes).map_err(|e| LearnError::file(&tokens_path, format!("cannot resize: {e}")))?;
+    use std::io::Seek;
+    out.seek(std::io::SeekFrom::End(0)).map_err(|e| LearnError::file(&tokens_path, format!("cannot seek: {e}")))?;
+    // Ticks are a good estimate of frames (one each) and need no decoding.
+    let total: u64 = done_frames + ds.episodes[keep..].len() as u64 * 500;
+    progress.start(total.max(done_frames), done_frames);
+    let mut first_frame = done_frames;
+    for info in &ds.episodes[keep..] {
+        let mut r = EpisodeReader::open(&info.path)?;
+        let mut ep = CachedEpisode { path: info.path.clone(), episode_id: info.meta.episode_id.clone(), scenario: info.meta.scenario, first_frame, frames: 0, states: Vec::new(), frame_of_tick: Vec::new() };
+        let mut pending: Vec<Frame> = Vec::new();
+        let encode = |pending: &mut Vec<Frame>, out: &mut std::fs::File| -> Result<u64> {
+            if pending.is_empty() {
+                return Ok(0);
+            }
+            let xs: Vec<Tensor> = pending.iter().map(|f| preprocess(&f.to_image(), encoder.config.image)).collect();
+            let t = encoder.forward(&Tensor::stack(&xs, 0))?.to_kind(Kind::Half).contiguous();
+            let n = t.numel();
+            let mut buf = vec![0u8; n * 2];
+            t.copy_data_u8(&mut buf, n);
+            out.write_all(&buf).map_err(|e| LearnError::file(&tokens_path, format!("cannot write: {e} (free disk space)")))?;
+            let k = pending.len() as u64;
+            pending.clear();
+            Ok(k)
+        };
+        let mut have_frame = false;
+        while let Some(item) = r.next_item() {
+            match item? {
+                Item::Frame(f) => {
+                    pending.push(f.decode(r.path(), r.meta())?);
+                    ep.frames += 1;
+                    have_frame = true;
+                    if pending.len() >= ENCODE_BATCH {
+                        let k = encode(&mut pending, &mut out)?;
+                        progress.advance(k);
+                    }
+                }
+                Item::Tick(t) if have_frame => {
+                    ep.states.push(t.commanded.to_array());
+                    ep.frame_of_tick.push((ep.frames - 1) as u32);
+                }
+                _ => {}
+            }
+        }
+        let k = encode(&mut pending, &mut out)?;
+        progress.advance(k);
+        out.flush().map_err(|e| LearnError::file(&tokens_path, format!("cannot write: {e}")))?;
+        out.sync_data().map_err(|e| LearnError::file(&tokens_path, format!("cannot sync: {e}")))?;
+        first_frame += ep.frames;
+        index.episodes.push(ep);
+        write_index(&index_path, &index)?;
+    }
+    progress.finish();
+    super::write_file(&dir.join(COMPLETE_NAME), b"")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::EncoderConfig;
+
+    fn dataset(dir: &Path, targets: &str) -> Dataset {
+        super::super::test_dataset(dir, 1, targets)
+    }
+
+    #[test]
+    fn cache_is_reused_rebuilt_on_change_and_resumes() {
+        let tmp = tempfile::tempdir().unwrap();
+        let data = tmp.path().join("data");
+        let ds = dataset(&data, "P1,P2");
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let root = tmp.path().join("cache");
+        let c = FeatureCache::open_or_build(&ds, &root, &src, &mut Quiet).unwrap();
+        assert_eq!(c.index.episodes.len(), 2);
+        let frames = c.frames();
+        assert_eq!(frames as u64, c.index.episodes.iter().map(|e| e.frames).sum::<u64>());
+        assert!(c.index.episodes.iter().all(|e| e.ticks() > 50 && e.ticks() == e.frame_of_tick.len()));
+        // Tokens as the encoder gives them (to f16 precision).
+        let enc = Encoder::from_source(&src, Path::new("."), Device::Cpu).unwrap();
+        let mut r = EpisodeReader::open(&c.index.episodes[0].path).unwrap();
+        let f = loop {
+            if let Some(Ok(Item::Frame(f))) = r.next_item() {
+                break f.decode(r.path(), r.meta()).unwrap();
+            }
+        };
+        let want = enc.encode_images(&[f.to_image()]).unwrap().get(0);
+        let got = c.gather(&[0]).get(0);
+        assert!((want - got).abs().max().double_value(&[]) < 2e-2);
+        let key = c.index.key.clone();
+        drop(c);
+        // Same recordings and encoder: the same folder, not rebuilt.
+        let stamp = std::fs::metadata(root.join(&key).join(TOKENS_NAME)).unwrap().modified().unwrap();
+        let c = FeatureCache::open_or_build(&ds, &root, &src, &mut Quiet).unwrap();
+        assert_eq!(c.index.key, key);
+        assert_eq!(std::fs::metadata(root.join(&key).join(TOKENS_NAME)).unwrap().modified().unwrap(), stamp);
+        drop(c);
+        // Another encoder seed: another key.
+        let src2 = EncoderSource::Synthetic { seed: 2, config: EncoderConfig::TINY };
+        assert_ne!(cache_key(&ds, &src2).unwrap(), key);
+        // A changed recording: another key.
+        let mut bytes = std::fs::read(&ds.episodes[0].path).unwrap();
+        let copy = tmp.path().join("data2");
+        std::fs::create_dir_all(&copy).unwrap();
+        for e in &ds.episodes {
+            std::fs::copy(&e.path, copy.join(e.path.file_name().unwrap())).unwrap();
+        }
+        let ds2 = Dataset::open(&copy).unwrap();
+        assert_eq!(cache_key(&ds2, &src).unwrap(), key, "a copy of the same recordings keeps the key");
+        let n = bytes.len();
+        bytes[n / 2] ^= 1;
+        std::fs::write(&ds2.episodes[0].path, &bytes).unwrap();
+        assert_ne!(cache_key(&ds2, &src).unwrap(), key);
+        // Resume: drop the second episode and the completion mark, as if cut short.
+        let dir = root.join(&key);
+        let mut idx = read_index(&dir.join(INDEX_NAME)).unwrap();
+        let full = std::fs::read(dir.join(TOKENS_NAME)).unwrap();
+        idx.episodes.truncate(1);
+        write_index(&dir.join(INDEX_NAME), &idx).unwrap();
+        std::fs::remove_file(dir.join(COMPLETE_NAME)).unwrap();
+        // A half-written tail beyond the last whole episode is cut off on resume.
+        std::fs::OpenOptions::new().append(true).open(dir.join(TOKENS_NAME)).unwrap().write_all(&[7u8; 100]).unwrap();
+        struct Count(u64, u64);
+        impl Progress for Count {
+            fn start(&mut self, _: u64, done: u64) {
+                self.0 = done;
+            }
+            fn advance(&mut self, n: u64) {
+                self.1 += n;
+            }
+            fn finish(&mut self) {}
+        }
+        let mut count = Count(0, 0);
+        let c = FeatureCache::open_or_build(&ds, &root, &src, &mut count).unwrap();
+        assert_eq!(count.0, idx.episodes[0].frames, "resumed after the first episode");
+        assert_eq!(count.1, c.index.episodes[1].frames, "encoded only the second");
+        assert_eq!(std::fs::read(dir.join(TOKENS_NAME)).unwrap(), full);
+    }
+}

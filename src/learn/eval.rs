@@ -1,0 +1,101 @@
+//! `cathnav eval`: a checkpoint's per-axis metrics on a split's test episodes,
+//! teacher-forced (every window of recorded states, as the paper) and free
+//! running (after the first window, the model's own outputs are its states).
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+use tch::Tensor;
+
+use super::cache::FeatureCache;
+use super::metrics::{metrics, Metrics};
+use super::model::Model;
+use super::train::{goal_frames, make_batch, windows, Goals, WindowRef};
+use super::Result;
+use crate::rig::Target;
+
+/// Predictions and truths of one evaluation, in window order.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Predictions {
+    pub pred: Vec<[f32; 3]>,
+    pub truth: Vec<[f32; 3]>,
+    /// Episode (cache index) of each prediction.
+    pub episode: Vec<usize>,
+}
+
+impl Predictions {
+    pub fn metrics(&self) -> Metrics {
+        metrics(&self.pred, &self.truth)
+    }
+}
+
+fn rows(t: &Tensor) -> Vec<[f32; 3]> {
+    let v: Vec<f32> = Vec::try_from(t.reshape([-1])).unwrap_or_default();
+    v.chunks(3).map(|c| [c[0], c[1], c[2]]).collect()
+}
+
+/// Teacher-forced: every window of the episodes (every `stride` ticks).
+pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], stride: usize, goals: &Goals) -> Result<Predictions> {
+    let _g = tch::no_grad_guard();
+    let n = model.seq_len() as usize;
+    let stats = model.stats();
+    let g = goal_frames(cache);
+    let ws = windows(cache, episodes, n, stride);
+    let mut out = Predictions::default();
+    for chunk in ws.chunks(64) {
+        let b = make_batch(cache, chunk, n, &stats, &g, goals, model.uses_frames(), None);
+        let y = model.forward(&b, false)?;
+        out.pred.extend(rows(&y));
+        out.truth.extend(rows(&b.target));
+        out.episode.extend(chunk.iter().map(|w| w.episode));
+    }
+    Ok(out)
+}
+
+/// Free-running: the first window holds recorded states; from then on each
+/// prediction becomes the state of its tick (frames stay the recorded ones).
+/// All episodes step together, one batch per tick.
+pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goals: &Goals) -> Result<Predictions> {
+    let _g = tch::no_grad_guard();
+    let n = model.seq_len() as usize;
+    let stats = model.stats();
+    let g = goal_frames(cache);
+    let eps: Vec<usize> = episodes.iter().copied().filter(|&e| cache.index.episodes[e].ticks() > n).collect();
+    // The states each episode has seen so far (recorded, then predicted).
+    let mut hist: Vec<Vec<[f32; 3]>> = eps.iter().map(|&e| cache.index.episodes[e].states[..n].to_vec()).collect();
+    let longest = eps.iter().map(|&e| cache.index.episodes[e].ticks()).max().unwrap_or(0);
+    let mut per_ep: BTreeMap<usize, (Vec<[f32; 3]>, Vec<[f32; 3]>)> = BTreeMap::new();
+    for start in 0..longest.saturating_sub(n) {
+        let live: Vec<usize> = (0..eps.len()).filter(|&i| start + n < cache.index.episodes[eps[i]].ticks()).collect();
+        if live.is_empty() {
+            break;
+        }
+        let ws: Vec<WindowRef> = live.iter().map(|&i| WindowRef { episode: eps[i], start }).collect();
+        let over: Vec<Vec<[f32; 3]>> = live.iter().map(|&i| hist[i][start..start + n].to_vec()).collect();
+        let b = make_batch(cache, &ws, n, &stats, &g, goals, model.uses_frames(), Some(&over));
+        let y = rows(&model.forward(&b, false)?);
+        for (k, &i) in live.iter().enumerate() {
+            // Predictions stay within the stick's range, as the gate keeps them.
+            let p = y[k].map(|v| v.clamp(-1.0, 1.0));
+            hist[i].push(p);
+            let e = per_ep.entry(eps[i]).or_default();
+            e.0.push(y[k]);
+            e.1.push(cache.index.episodes[eps[i]].states[start + n]);
+        }
+    }
+    let mut out = Predictions::default();
+    for (e, (p, t)) in per_ep {
+        out.episode.extend(std::iter::repeat_n(e, p.len()));
+        out.pred.extend(p);
+        out.truth.extend(t);
+    }
+    Ok(out)
+}
+
+/// The targets of the episodes, for the report.
+pub fn targets_of(cache: &FeatureCache, episodes: &[usize]) -> Vec<Target> {
+    let mut t: Vec<Target> = episodes.iter().map(|&e| cache.index.episodes[e].scenario).collect();
+    t.sort();
+    t.dedup();
+    t
+}

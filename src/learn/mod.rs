@@ -1,0 +1,65 @@
+//! Learning from demonstrations (DESIGN.md section 5): the feature cache,
+//! training DINO-CVA and the LSTM baseline, evaluation in the paper's table
+//! layout, closed-loop trials on the simulated rig.
+
+pub mod adam;
+pub mod cache;
+pub mod eval;
+pub mod metrics;
+pub mod model;
+pub mod plots;
+pub mod train;
+pub mod trial;
+
+use std::path::PathBuf;
+
+/// The learning room's errors: each names the file or value and the fix.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnError {
+    #[error(transparent)]
+    Record(#[from] crate::record::RecordError),
+    #[error(transparent)]
+    Policy(#[from] crate::policy::PolicyError),
+    #[error(transparent)]
+    Sim(#[from] crate::sim::SimError),
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    #[error("{path}: {message}")]
+    File { path: PathBuf, message: String },
+    #[error("{0}")]
+    Input(String),
+}
+
+impl LearnError {
+    pub fn file(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        LearnError::File { path: path.into(), message: message.into() }
+    }
+    /// A mistake in what the user gave (exit code 2), not a failure of ours.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            LearnError::Record(e) => e.is_bad_input(),
+            LearnError::Policy(_) | LearnError::File { .. } | LearnError::Input(_) => true,
+            _ => false,
+        }
+    }
+}
+
+pub type Result<T> = std::result::Result<T, LearnError>;
+
+/// Writes a file, naming it on failure.
+pub(crate) fn write_file(path: &std::path::Path, bytes: impl AsRef<[u8]>) -> Result<()> {
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).map_err(|e| LearnError::file(d, format!("cannot create the folder: {e}")))?;
+    }
+    std::fs::write(path, bytes).map_err(|e| LearnError::file(path, format!("cannot write: {e}")))
+}
+
+/// A small simulated dataset for tests: `episodes` per target of `targets`.
+#[cfg(test)]
+pub(crate) fn test_dataset(dir: &std::path::Path, episodes: u32, targets: &str) -> crate::record::dataset::Dataset {
+    use crate::cli::record::{generate, GenerateArgs, ImageArgs, ImageKind};
+    let image = ImageArgs { image_format: ImageKind::Jpeg, jpeg_quality: 90 };
+    let args = GenerateArgs { episodes, seed: 1, out: dir.to_path_buf(), targets: targets.into(), image, fsync_chunks: false, log_ticks: false };
+    generate(args, crate::sim::SimConfig::default()).unwrap();
+    crate::record::dataset::Dataset::open(dir).unwrap()
+}

@@ -1,0 +1,399 @@
+//! The models training and evaluation work with: DINO-CVA (and its ablation
+//! variants) on cached tokens, and the kinematics-only LSTM baseline.
+//!
+//! Training batches hold each frame once: `frames` [F, P, d] are the distinct
+//! frames of the batch and `idx` [B, N] says which frame sits at each window
+//! position. The cross-attention keys and values come from the exact
+//! decomposition of `LN(f + e_p)` (policy::fast): the d x d projections run
+//! once per distinct frame, not once per window position, so a batch of
+//! neighbouring windows (which share 49 of 50 frames) projects 65 frames
+//! instead of 800. Autograd runs through it; it equals the plain form.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::{nn, nn::Module, nn::RNN, Device, Kind, Tensor};
+
+use super::{LearnError, Result};
+use crate::policy::checkpoint::{Policy, PolicyToml, StateStats, TOML_NAME, WEIGHTS_NAME};
+use crate::policy::encoder::EncoderSource;
+use crate::policy::head::{self, causal_frames_mask, HeadConfig, HeadParams, HEAD_LN_EPS};
+
+/// Which model: the paper's or the baseline.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelKind {
+    /// DINO-CVA: frames, states and the goal.
+    DinoCva,
+    /// Kinematics-only behaviour cloning: an LSTM over the states.
+    Lstm,
+}
+
+/// DINO-CVA's ablation variants (the paper's Table III), trained as such.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    Full,
+    /// Without the gated goal fusion: the temporal features go straight to the MLP.
+    NoGoal,
+    /// Frames replaced by zeros (the keys carry only their positions).
+    NoVision,
+    /// States replaced by zeros (the queries carry only their positions).
+    NoStates,
+}
+
+impl Variant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Full => "full",
+            Variant::NoGoal => "no-goal",
+            Variant::NoVision => "no-vision",
+            Variant::NoStates => "no-states",
+        }
+    }
+    /// The row label of the paper's Table III.
+    pub fn label(self) -> &'static str {
+        match self {
+            Variant::Full => "DINO-CVA",
+            Variant::NoGoal => "No goal",
+            Variant::NoVision => "No vision",
+            Variant::NoStates => "No states",
+        }
+    }
+}
+
+/// A batch of windows.
+pub struct Batch {
+    /// Distinct frames' tokens [F, P, d] (float32; empty for the LSTM).
+    pub frames: Tensor,
+    /// Frame of each window position [B, N] (int64 into `frames`).
+    pub idx: Tensor,
+    /// z-scored states [B, N, 3].
+    pub states: Tensor,
+    /// Goal CLS tokens [B, d].
+    pub goal: Tensor,
+    /// The next raw state [B, 3].
+    pub target: Tensor,
+}
+
+/// Cross-attention and `ln_x` for windows over shared frames; equals
+/// `head::fused` on the gathered windows `frames[idx]`.
+pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tensor, states: &Tensor) -> Result<Tensor> {
+    let (fs, is) = (frames.size(), idx.size());
+    if fs.len() != 3 || fs[1] != c.tokens || fs[2] != c.dim || is.len() != 2 || is[1] > c.seq_len {
+        return Err(LearnError::Input(format!("batch: frames {fs:?}, positions {is:?}; expected [F, {}, {}] and [B, N<={}]", c.tokens, c.dim, c.seq_len)));
+    }
+    let (b, n, pt, d) = (is[0], is[1], c.tokens, c.dim);
+    let w = p.xattn.in_w.chunk(3, 0);
+    let bias = p.xattn.in_b.chunk(3, 0);
+    let (gamma, beta) = (&p.ln_f.0, &p.ln_f.1);
+    let wk = &w[1] * gamma.unsqueeze(0);
+    let wv = &w[2] * gamma.unsqueeze(0);
+    let fc = frames - frames.mean_dim(-1, true, Kind::Float); // [F, P, d]
+    let fc2 = (&fc * &fc).sum_dim_intlist(-1, false, Kind::Float); // [F, P]
+    let e = p.pos_f.narrow(0, 0, n);
+    let ec = &e - e.mean_dim(-1, true, Kind::Float); // [N, d]
+    let ec2 = (&ec * &ec).sum_dim_intlist(-1, false, Kind::Float); // [N]
+    let flat = idx.reshape([-1]);
+    // sigma per (window, position, token) needs fc.ec_p for the frame at
+    // position p: all frames against all positions, then the diagonal.
+    let cross = fc.matmul(&ec.tr()).index_select(0, &flat).reshape([b, n, pt, n]).diagonal(0, 1, 3).permute([0, 2, 1]); // [B, N, P]
+    let var = (fc2.index_select(0, &flat).reshape([b, n, pt]) + cross * 2.0 + ec2.reshape([1, n, 1])) / d as f64 + HEAD_LN_EPS;
+    let inv = var.rsqrt().unsqueeze(-1); // [B, N, P, 1]
+    let kv = |wg: &Tensor, wraw: &Tensor, bm: &Tensor| {
+        let a = fc.matmul(&wg.tr()).index_select(0, &flat).reshape([b, n, pt, d]); // once per distinct frame
+        let bp = ec.matmul(&wg.tr()).reshape([1, n, 1, d]); // once per position
+        let cst = wraw.matmul(beta) + bm;
+        ((a + bp) * &inv + cst).reshape([b, n * pt, d])
+    };
+    let k = kv(&wk, &w[1], &bias[1]);
+    let v = kv(&wv, &w[2], &bias[2]);
+    let q = head::queries(p, states).linear(&w[0], Some(&bias[0]));
+    let allowed = causal_frames_mask(n, pt, frames.device());
+    let a = p.xattn.attend(&q, &k, &v, Some(&allowed), 0.0, d);
+    Ok(head::ln(&a, &p.ln_x))
+}
+
+/// The temporal encoder and MLP without the goal fusion (the no-goal variant).
+pub fn after_fusion_no_goal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
+    let n = h.size()[1];
+    let drop = if train { 0.1 } else { 0.0 };
+    let allowed = causal_frames_mask(n, 1, h.device());
+    let mut x = h.shallow_clone();
+    for l in &p.temporal {
+        let sa = l.attn.forward(&x, &x, &x, Some(&allowed), drop).dropout(drop, train);
+        x = head::ln(&(x + sa), &l.norm1);
+        let ff = x.linear(&l.linear1.0, Some(&l.linear1.1)).gelu("none").dropout(drop, train).linear(&l.linear2.0, Some(&l.linear2.1)).dropout(drop, train);
+        x = head::ln(&(x + ff), &l.norm2);
+    }
+    let mut y = head::ln(&x, &p.ln_h).select(1, n - 1);
+    for (k, (w, b)) in p.mlp.iter().enumerate() {
+        y = y.linear(w, Some(b));
+        if k + 1 < p.mlp.len() {
+            y = y.relu();
+        }
+    }
+    y
+}
+
+/// The LSTM baseline's shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LstmConfig {
+    pub hidden: i64,
+    pub layers: i64,
+    pub seq_len: i64,
+}
+
+impl LstmConfig {
+    pub fn new(seq_len: i64) -> Self {
+        LstmConfig { hidden: 128, layers: 2, seq_len }
+    }
+}
+
+/// `nn.LSTM(3, hidden, layers, batch_first=True)` then `nn.Linear(hidden, 3)`
+/// on the last step; names as PyTorch (`lstm.weight_ih_l0`, `fc.weight`).
+pub struct Lstm {
+    pub config: LstmConfig,
+    pub vs: nn::VarStore,
+    lstm: nn::LSTM,
+    fc: nn::Linear,
+}
+
+impl Lstm {
+    pub fn new(config: LstmConfig, device: Device) -> Lstm {
+        let vs = nn::VarStore::new(device);
+        let cfg = nn::RNNConfig { num_layers: config.layers, batch_first: true, ..Default::default() };
+        let lstm = nn::lstm(vs.root() / "lstm", 3, config.hidden, cfg);
+        let fc = nn::linear(vs.root() / "fc", config.hidden, 3, Default::default());
+        Lstm { config, vs, lstm, fc }
+    }
+    /// z-scored states [B, N, 3] -> next raw state [B, 3].
+    pub fn forward(&self, states: &Tensor) -> Tensor {
+        let (out, _) = self.lstm.seq(states);
+        let n = out.size()[1];
+        self.fc.forward(&out.select(1, n - 1))
+    }
+}
+
+/// A trained (or training) model of either kind.
+pub enum Model {
+    Dino { policy: Policy, variant: Variant },
+    Lstm { lstm: Lstm, toml: PolicyToml },
+}
+
+impl Model {
+    pub fn kind(&self) -> ModelKind {
+        match self {
+            Model::Dino { .. } => ModelKind::DinoCva,
+            Model::Lstm { .. } => ModelKind::Lstm,
+        }
+    }
+    pub fn toml(&self) -> &PolicyToml {
+        match self {
+            Model::Dino { policy, .. } => &policy.toml,
+            Model::Lstm { toml, .. } => toml,
+        }
+    }
+    pub fn toml_mut(&mut self) -> &mut PolicyToml {
+        match self {
+            Model::Dino { policy, .. } => &mut policy.toml,
+            Model::Lstm { toml, .. } => toml,
+        }
+    }
+    pub fn seq_len(&self) -> i64 {
+        match self {
+            Model::Dino { policy, .. } => policy.head.config.seq_len,
+            Model::Lstm { lstm, .. } => lstm.config.seq_len,
+        }
+    }
+    pub fn stats(&self) -> StateStats {
+        self.toml().stats
+    }
+    /// A row label for tables.
+    pub fn label(&self) -> String {
+        match self {
+            Model::Dino { variant: Variant::Full, .. } => "DINO-CVA".into(),
+            Model::Dino { variant, .. } => variant.label().into(),
+            Model::Lstm { .. } => "LSTM-based".into(),
+        }
+    }
+    pub fn vs(&self) -> &nn::VarStore {
+        match self {
+            Model::Dino { policy, .. } => &policy.head.vs,
+            Model::Lstm { lstm, .. } => &lstm.vs,
+        }
+    }
+    pub fn uses_frames(&self) -> bool {
+        matches!(self, Model::Dino { .. })
+    }
+
+    /// The prediction of the next raw state [B, 3] for a batch.
+    pub fn forward(&self, b: &Batch, train: bool) -> Result<Tensor> {
+        match self {
+            Model::Lstm { lstm, .. } => Ok(lstm.forward(&b.states)),
+            Model::Dino { policy, variant } => {
+                let p = &policy.head.p;
+                let c = &policy.head.config;
+                let frames = if *variant == Variant::NoVision { b.frames.zeros_like() } else { b.frames.shallow_clone() };
+                let states = if *variant == Variant::NoStates { b.states.zeros_like() } else { b.states.shallow_clone() };
+                let h = fused_shared(p, c, &frames, &b.idx, &states)?;
+                Ok(if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &b.goal, train) })
+            }
+        }
+    }
+
+    /// Writes `policy.toml` and `policy.safetensors` into `dir`.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        match self {
+            Model::Dino { policy, .. } => Ok(policy.save(dir)?),
+            Model::Lstm { lstm, toml } => {
+                let text = toml::to_string_pretty(toml).map_err(|e| LearnError::file(dir.join(TOML_NAME), e.to_string()))?;
+                super::write_file(&dir.join(TOML_NAME), text)?;
+                let vars: Vec<(String, Tensor)> = lstm.vs.variables().into_iter().collect();
+                Tensor::write_safetensors(&vars, dir.join(WEIGHTS_NAME)).map_err(|e| LearnError::file(dir.join(WEIGHTS_NAME), e.to_string()))
+            }
+        }
+    }
+
+    /// Reads a checkpoint written by `cathnav train` (either kind).
+    pub fn load(dir: &Path, device: Device) -> Result<Model> {
+        let file = dir.join(TOML_NAME);
+        let toml = PolicyToml::read(&file)?;
+        match model_of(&toml) {
+            ModelKind::DinoCva => {
+                let policy = Policy::load(dir, device)?;
+                let variant = variant_of(&toml, &file)?;
+                Ok(Model::Dino { policy, variant })
+            }
+            ModelKind::Lstm => {
+                let get = |k: &str| toml.head.dims.get(k).and_then(|v| v.as_integer()).ok_or_else(|| LearnError::file(&file, format!("[head] lacks `{k}` (an LSTM checkpoint names hidden, layers and seq_len)")));
+                let config = LstmConfig { hidden: get("hidden")?, layers: get("layers")?, seq_len: get("seq_len")? };
+                let lstm = Lstm::new(config, device);
+                load_vars(&lstm.vs, &dir.join(WEIGHTS_NAME))?;
+                Ok(Model::Lstm { lstm, toml })
+            }
+        }
+    }
+
+    /// A fresh model for training.
+    pub fn new(kind: ModelKind, variant: Variant, preset: &str, head: HeadConfig, encoder: EncoderSource, device: Device) -> Result<Model> {
+        match kind {
+            ModelKind::DinoCva => {
+                let mut policy = Policy::new(preset, head, encoder, device)?;
+                policy.toml.training.insert("model".into(), "dino-cva".into());
+                policy.toml.training.insert("variant".into(), variant.name().into());
+                Ok(Model::Dino { policy, variant })
+            }
+            ModelKind::Lstm => {
+                let config = LstmConfig::new(head.seq_len);
+                let lstm = Lstm::new(config, device);
+                let mut toml = PolicyToml::new("lstm", &head, encoder);
+                toml.head.dims = [("hidden", config.hidden), ("layers", config.layers), ("seq_len", config.seq_len)].into_iter().map(|(k, v)| (k.to_string(), toml::Value::Integer(v))).collect();
+                toml.training.insert("model".into(), "lstm".into());
+                Ok(Model::Lstm { lstm, toml })
+            }
+        }
+    }
+}
+
+pub fn model_of(toml: &PolicyToml) -> ModelKind {
+    match toml.training.get("model").and_then(|v| v.as_str()) {
+        Some("lstm") => ModelKind::Lstm,
+        _ if toml.head.preset == "lstm" => ModelKind::Lstm,
+        _ => ModelKind::DinoCva,
+    }
+}
+
+fn variant_of(toml: &PolicyToml, file: &Path) -> Result<Variant> {
+    match toml.training.get("variant").and_then(|v| v.as_str()).unwrap_or("full") {
+        "full" => Ok(Variant::Full),
+        "no-goal" => Ok(Variant::NoGoal),
+        "no-vision" => Ok(Variant::NoVision),
+        "no-states" => Ok(Variant::NoStates),
+        other => Err(LearnError::file(file, format!("[training] variant `{other}` is not known (full, no-goal, no-vision, no-states)"))),
+    }
+}
+
+/// Copies every variable of `vs` from a safetensors file (all must be there).
+pub fn load_vars(vs: &nn::VarStore, path: &PathBuf) -> Result<()> {
+    let raw = Tensor::read_safetensors(path).map_err(|e| LearnError::file(path, format!("cannot read the weights: {e}")))?;
+    let file: BTreeMap<String, Tensor> = raw.into_iter().collect();
+    let _g = tch::no_grad_guard();
+    for (name, mut v) in vs.variables() {
+        let t = file.get(&name).ok_or_else(|| LearnError::file(path, format!("tensor `{name}` is missing")))?;
+        if t.size() != v.size() {
+            return Err(LearnError::file(path, format!("tensor `{name}` has shape {:?}, expected {:?}", t.size(), v.size())));
+        }
+        v.copy_(&t.to_kind(v.kind()));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::EncoderConfig;
+
+    #[test]
+    fn shared_frames_equal_the_plain_form_with_gradients() {
+        tch::manual_seed(3);
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", HeadConfig::small(), src, Device::Cpu).unwrap();
+        let Model::Dino { policy, .. } = &model else { unreachable!() };
+        {
+            // Away from the initial LayerNorm so gamma and beta matter.
+            let _g = tch::no_grad_guard();
+            for (n, mut v) in policy.head.vs.variables() {
+                if n.starts_with("ln_f") || n.starts_with("pos_") {
+                    let _ = v.copy_(&(v.randn_like() * 0.5 + 0.5));
+                }
+            }
+        }
+        let c = policy.head.config.clone();
+        let frames = Tensor::randn([12, c.tokens, c.dim], (Kind::Float, Device::Cpu)) * 2.0 + 0.3;
+        // Three windows: two neighbours and one elsewhere.
+        let idx: Vec<i64> = [0i64, 1, 4].iter().flat_map(|&s| (0..c.seq_len).map(move |p| s + p)).collect();
+        let idx = Tensor::from_slice(&idx).reshape([3, c.seq_len]);
+        let states = Tensor::randn([3, c.seq_len, 3], (Kind::Float, Device::Cpu));
+        let shared = fused_shared(&policy.head.p, &c, &frames, &idx, &states).unwrap();
+        let gathered = frames.index_select(0, &idx.reshape([-1])).reshape([3, c.seq_len, c.tokens, c.dim]);
+        let plain = policy.head.fused(&gathered, &states, false).unwrap();
+        let diff = (&shared - &plain).abs().max().double_value(&[]);
+        assert!(diff < 1e-4, "shared vs plain differ by {diff}");
+        // Gradients agree too.
+        let grad = |y: &Tensor| {
+            for (_, v) in policy.head.vs.variables() {
+                let mut g = v.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            }
+            y.sum(Kind::Float).backward();
+            policy.head.p.pos_f.grad().copy()
+        };
+        let g1 = grad(&fused_shared(&policy.head.p, &c, &frames, &idx, &states).unwrap());
+        let g2 = grad(&policy.head.fused(&gathered, &states, false).unwrap());
+        let gd = (&g1 - &g2).abs().max().double_value(&[]);
+        assert!(gd < 1e-3, "gradients differ by {gd}");
+    }
+
+    #[test]
+    fn lstm_checkpoint_round_trips_with_pytorch_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let m = Model::new(ModelKind::Lstm, Variant::Full, "small", HeadConfig::small(), src, Device::Cpu).unwrap();
+        m.save(dir.path()).unwrap();
+        let names: Vec<String> = Tensor::read_safetensors(dir.path().join(WEIGHTS_NAME)).unwrap().into_iter().map(|(n, _)| n).collect();
+        for n in ["lstm.weight_ih_l0", "lstm.weight_hh_l1", "lstm.bias_ih_l0", "fc.weight", "fc.bias"] {
+            assert!(names.iter().any(|x| x == n), "{n} missing from {names:?}");
+        }
+        let q = Model::load(dir.path(), Device::Cpu).unwrap();
+        assert_eq!(q.kind(), ModelKind::Lstm);
+        let s = Tensor::randn([2, 8, 3], (Kind::Float, Device::Cpu));
+        let b = Batch { frames: Tensor::zeros([0], (Kind::Float, Device::Cpu)), idx: Tensor::zeros([2, 8], (Kind::Int64, Device::Cpu)), states: s, goal: Tensor::zeros([2, 1], (Kind::Float, Device::Cpu)), target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)) };
+        let _g = tch::no_grad_guard();
+        let d = (m.forward(&b, false).unwrap() - q.forward(&b, false).unwrap()).abs().max().double_value(&[]);
+        assert_eq!(d, 0.0);
+    }
+}

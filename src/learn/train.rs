@@ -1,0 +1,529 @@
+//! `cathnav train`: the paper's protocol (Adam 9e-5, cosine annealing per
+//! epoch, batch 16, up to 50 epochs, early stopping on the validation loss,
+//! MSE on the next raw state, windows of 50) on the feature cache; seeded,
+//! resumable after any whole epoch, with progress.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use super::adam::{cosine_lr, Adam};
+use super::cache::FeatureCache;
+use super::model::{Batch, Model, ModelKind, Variant};
+use super::{LearnError, Result};
+use crate::policy::checkpoint::StateStats;
+use crate::policy::encoder::EncoderSource;
+use crate::policy::head::HeadConfig;
+use crate::record::dataset::{Dataset, SplitKind, SplitName};
+use crate::rig::Target;
+
+/// How windows are grouped into batches.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Batching {
+    /// Consecutive windows of one episode (they share all but one frame), batches shuffled.
+    Neighbours,
+    /// Windows drawn at random from the whole split (the paper's DataLoader).
+    Random,
+}
+
+/// One window: an episode of the cache and the tick it starts at.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WindowRef {
+    pub episode: usize,
+    pub start: usize,
+}
+
+/// The episodes of a split, as indices into the cache.
+pub fn split_episodes(ds: &Dataset, cache: &FeatureCache, kind: SplitKind, name: SplitName) -> Result<Vec<usize>> {
+    let eps = ds.split_checked(kind, name)?;
+    eps.iter()
+        .map(|e| {
+            cache.index.episodes.iter().position(|c| c.path == e.path).ok_or_else(|| LearnError::file(&e.path, "is not in the feature cache; rebuild it (the dataset changed)"))
+        })
+        .collect()
+}
+
+/// Every window of length `n` of the episodes, every `stride` ticks.
+pub fn windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize) -> Vec<WindowRef> {
+    let mut out = Vec::new();
+    for &e in episodes {
+        let ticks = cache.index.episodes[e].ticks();
+        // As record::Windows: an episode of T ticks gives T - N windows.
+        let count = ticks.saturating_sub(n);
+        out.extend((0..count).step_by(stride.max(1)).map(|start| WindowRef { episode: e, start }));
+    }
+    out
+}
+
+/// Statistics of the commanded states of the episodes (population std; a
+/// constant axis gets std 1), as `record::dataset::Normalizer`.
+pub fn state_stats(cache: &FeatureCache, episodes: &[usize]) -> StateStats {
+    let mut sum = [0f64; 3];
+    let mut sq = [0f64; 3];
+    let mut n = 0f64;
+    for &e in episodes {
+        for s in &cache.index.episodes[e].states {
+            for a in 0..3 {
+                sum[a] += s[a] as f64;
+                sq[a] += (s[a] as f64).powi(2);
+            }
+            n += 1.0;
+        }
+    }
+    let n = n.max(1.0);
+    let mean = sum.map(|v| v / n);
+    let std: [f64; 3] = std::array::from_fn(|a| (sq[a] / n - mean[a] * mean[a]).max(0.0).sqrt());
+    StateStats { mean: mean.map(|v| v as f32), std: std.map(|v| if v > 1e-6 { v as f32 } else { 1.0 }) }
+}
+
+/// Each target's goal image: the last frame of its first episode in the
+/// dataset (the tip on the target), as a frame of the cache.
+pub fn goal_frames(cache: &FeatureCache) -> BTreeMap<Target, i64> {
+    let mut g = BTreeMap::new();
+    for e in &cache.index.episodes {
+        g.entry(e.scenario).or_insert_with(|| e.last_frame());
+    }
+    g
+}
+
+/// Which goal each scenario is shown.
+#[derive(Clone, Debug)]
+pub enum Goals {
+    True,
+    /// Another scenario's goal (the false-goal ablation): the next target that has one.
+    False,
+}
+
+pub fn goal_for(goals: &BTreeMap<Target, i64>, t: Target, which: &Goals) -> i64 {
+    match which {
+        Goals::True => goals.get(&t).copied().unwrap_or(0),
+        Goals::False => {
+            let keys: Vec<Target> = goals.keys().copied().collect();
+            let i = keys.iter().position(|k| *k == t).unwrap_or(0);
+            goals[&keys[(i + 1) % keys.len()]]
+        }
+    }
+}
+
+/// Builds a batch: distinct frames once, positions into them.
+pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, stats: &StateStats, goals: &BTreeMap<Target, i64>, which: &Goals, frames: bool, states_override: Option<&[Vec<[f32; 3]>]>) -> Batch {
+    let mut unique: BTreeMap<i64, i64> = BTreeMap::new();
+    let mut idx = Vec::with_capacity(ws.len() * n);
+    let mut st = Vec::with_capacity(ws.len() * n * 3);
+    let mut target = Vec::with_capacity(ws.len() * 3);
+    let mut goal_frames = Vec::with_capacity(ws.len());
+    for (wi, w) in ws.iter().enumerate() {
+        let ep = &cache.index.episodes[w.episode];
+        for p in 0..n {
+            if frames {
+                let f = ep.frame(w.start + p);
+                let next = unique.len() as i64;
+                idx.push(*unique.entry(f).or_insert(next));
+            } else {
+                idx.push(0);
+            }
+            let s = match states_override {
+                Some(o) => o[wi][p],
+                None => ep.states[w.start + p],
+            };
+            let z = stats.normalise(crate::rig::JoystickState::new(s[0], s[1], s[2]));
+            st.extend(z);
+        }
+        target.extend(ep.states.get(w.start + n).copied().unwrap_or([0.0; 3]));
+        goal_frames.push(goal_for(goals, ep.scenario, which));
+    }
+    let b = ws.len() as i64;
+    let (frames_t, goal) = if frames {
+        // Frames in first-seen order: `unique` maps frame -> position.
+        let mut order: Vec<(i64, i64)> = unique.into_iter().collect();
+        order.sort_by_key(|x| x.1);
+        let list: Vec<i64> = order.into_iter().map(|x| x.0).collect();
+        (cache.gather(&list), cache.gather(&goal_frames).select(1, 0))
+    } else {
+        (Tensor::zeros([0], (Kind::Float, Device::Cpu)), Tensor::zeros([b, 1], (Kind::Float, Device::Cpu)))
+    };
+    Batch {
+        frames: frames_t,
+        idx: Tensor::from_slice(&idx).reshape([b, n as i64]),
+        states: Tensor::from_slice(&st).reshape([b, n as i64, 3]),
+        goal,
+        target: Tensor::from_slice(&target).reshape([b, 3]),
+    }
+}
+
+/// Groups windows into batches.
+pub fn batches(ws: &[WindowRef], size: usize, how: Batching, seed: u64) -> Vec<Vec<WindowRef>> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let size = size.max(1);
+    let mut out: Vec<Vec<WindowRef>> = match how {
+        Batching::Random => {
+            let mut all = ws.to_vec();
+            all.shuffle(&mut rng);
+            all.chunks(size).map(|c| c.to_vec()).collect()
+        }
+        Batching::Neighbours => {
+            let mut out = Vec::new();
+            let mut cur: Vec<WindowRef> = Vec::new();
+            for w in ws {
+                if cur.len() == size || cur.last().is_some_and(|l| l.episode != w.episode) {
+                    out.push(std::mem::take(&mut cur));
+                }
+                cur.push(*w);
+            }
+            if !cur.is_empty() {
+                out.push(cur);
+            }
+            out
+        }
+    };
+    out.shuffle(&mut rng);
+    out
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub data: PathBuf,
+    pub cache_root: PathBuf,
+    pub split: SplitKind,
+    pub preset: String,
+    pub model: ModelKind,
+    pub variant: Variant,
+    pub encoder: EncoderSource,
+    pub out: PathBuf,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    /// Epochs without a better validation loss before stopping.
+    pub patience: usize,
+    pub seed: u64,
+    pub batching: Batching,
+    /// Every how many ticks a training window starts (1 = every window).
+    pub stride: usize,
+    pub val_stride: usize,
+    /// Start over even if a resumable run is in `out`.
+    pub restart: bool,
+    pub progress: bool,
+    /// Stop (resumably) after this many epochs of this invocation.
+    pub stop_after: Option<usize>,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct TrainState {
+    /// What the run is (a resume must match it).
+    pub fingerprint: String,
+    pub epochs_done: usize,
+    pub adam_step: i64,
+    pub best_val: f64,
+    pub best_epoch: usize,
+    pub since_best: usize,
+    pub train_loss: Vec<f64>,
+    pub val_loss: Vec<f64>,
+    pub train_seconds: f64,
+    pub train_windows: u64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    pub epochs_run: usize,
+    pub best_epoch: usize,
+    pub best_val: f64,
+    pub train_loss: Vec<f64>,
+    pub val_loss: Vec<f64>,
+    pub windows_per_s: f64,
+    pub stopped_early: bool,
+    pub resumed_from: usize,
+}
+
+const RESUME_DIR: &str = "resume";
+
+fn mse(pred: &Tensor, target: &Tensor) -> Tensor {
+    (pred - target).square().mean(Kind::Float)
+}
+
+/// Mean squared error over windows (no gradients), in batches of 64.
+pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], stats: &StateStats, goals: &BTreeMap<Target, i64>) -> f64 {
+    let _g = tch::no_grad_guard();
+    let n = model.seq_len() as usize;
+    let (mut sum, mut count) = (0.0, 0usize);
+    for chunk in ws.chunks(64) {
+        let b = make_batch(cache, chunk, n, stats, goals, &Goals::True, model.uses_frames(), None);
+        if let Ok(y) = model.forward(&b, false) {
+            sum += (y - &b.target).square().sum(Kind::Double).double_value(&[]);
+            count += chunk.len() * 3;
+        }
+    }
+    if count == 0 { f64::NAN } else { sum / count as f64 }
+}
+
+/// Trains a model on an opened cache; writes the best checkpoint to `o.out`.
+pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
+    let head = HeadConfig::preset(&o.preset)?;
+    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, ..head };
+    if cache.index.encoder != o.encoder {
+        return Err(LearnError::Input("the feature cache was built with another encoder than the run asks for".into()));
+    }
+    let n = head.seq_len as usize;
+    let train_eps = split_episodes(ds, cache, o.split, SplitName::Train)?;
+    let val_eps = split_episodes(ds, cache, o.split, SplitName::Val)?;
+    let stats = state_stats(cache, &train_eps);
+    let goals = goal_frames(cache);
+    let train_ws = windows(cache, &train_eps, n, o.stride);
+    let val_ws = windows(cache, &val_eps, n, o.val_stride);
+    if train_ws.is_empty() || val_ws.is_empty() {
+        return Err(LearnError::file(&o.data, format!("gives {} training and {} validation windows of {n} ticks; record longer or more episodes", train_ws.len(), val_ws.len())));
+    }
+    tch::manual_seed(o.seed as i64);
+    let mut model = Model::new(o.model, o.variant, &o.preset, head.clone(), o.encoder.clone(), Device::Cpu)?;
+    model.toml_mut().stats = stats;
+    let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
+    let mut adam = Adam::new(o.lr, &vars);
+    let fingerprint = format!("{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr);
+    let resume = o.out.join(RESUME_DIR);
+    let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
+    if !o.restart && resume.join("state.json").is_file() {
+        let text = std::fs::read_to_string(resume.join("state.json")).map_err(|e| LearnError::file(resume.join("state.json"), e.to_string()))?;
+        let saved: TrainState = serde_json::from_str(&text).map_err(|e| LearnError::file(resume.join("state.json"), format!("unreadable ({e}); start over with --restart")))?;
+        if saved.fingerprint != fingerprint {
+            return Err(LearnError::file(&o.out, "holds a run with other settings or data; choose another --out or start over with --restart"));
+        }
+        let t: BTreeMap<String, Tensor> = Tensor::read_safetensors(resume.join("state.safetensors")).map_err(|e| LearnError::file(resume.join("state.safetensors"), e.to_string()))?.into_iter().collect();
+        let _g = tch::no_grad_guard();
+        for (k, v) in &vars {
+            if let Some(s) = t.get(&format!("p.{k}")) {
+                let mut v = v.shallow_clone();
+                v.copy_(s);
+            }
+        }
+        adam.load_state(&t, saved.adam_step);
+        st = saved;
+    }
+    let resumed_from = st.epochs_done;
+    let per_epoch = batches(&train_ws, o.batch, o.batching, 0).len() as u64;
+    let bar = if o.progress {
+        let b = indicatif::ProgressBar::new(per_epoch * o.epochs as u64);
+        b.set_style(indicatif::ProgressStyle::with_template("{msg} {bar:24} {pos}/{len} batches {per_sec} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+        b.set_position(per_epoch * st.epochs_done as u64);
+        Some(b)
+    } else {
+        None
+    };
+    let mut stopped_early = false;
+    while st.epochs_done < o.epochs {
+        let epoch = st.epochs_done;
+        if o.stop_after.is_some_and(|k| epoch - resumed_from >= k) {
+            break;
+        }
+        if st.since_best >= o.patience && epoch > 0 {
+            stopped_early = true;
+            break;
+        }
+        adam.lr = cosine_lr(o.lr, epoch, o.epochs);
+        // Dropout and batch order depend only on the seed and the epoch, so a resumed run is the same run.
+        tch::manual_seed((o.seed as i64).wrapping_mul(1000).wrapping_add(epoch as i64));
+        let bs = batches(&train_ws, o.batch, o.batching, o.seed.wrapping_mul(7919).wrapping_add(epoch as u64));
+        let started = Instant::now();
+        let (mut sum, mut count) = (0.0, 0usize);
+        for (bi, bw) in bs.iter().enumerate() {
+            let b = make_batch(cache, bw, n, &stats, &goals, &Goals::True, model.uses_frames(), None);
+            let y = model.forward(&b, true)?;
+            let loss = mse(&y, &b.target);
+            for v in vars.values() {
+                let mut g = v.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            }
+            loss.backward();
+            adam.step(&vars);
+            let l = loss.double_value(&[]);
+            if !l.is_finite() {
+                return Err(LearnError::Input(format!("the training loss became {l} in epoch {}; lower --lr", epoch + 1)));
+            }
+            sum += l * bw.len() as f64;
+            count += bw.len();
+            if let Some(bar) = &bar {
+                bar.inc(1);
+                if bi % 10 == 0 {
+                    bar.set_message(format!("epoch {}/{} train {:.5}", epoch + 1, o.epochs, sum / count.max(1) as f64));
+                }
+            }
+        }
+        st.train_seconds += started.elapsed().as_secs_f64();
+        st.train_windows += count as u64;
+        let train_loss = sum / count.max(1) as f64;
+        let val = loss_over(&model, cache, &val_ws, &stats, &goals);
+        st.train_loss.push(train_loss);
+        st.val_loss.push(val);
+        st.epochs_done += 1;
+        st.adam_step = adam.step;
+        let better = val < st.best_val;
+        if better {
+            st.best_val = val;
+            st.best_epoch = st.epochs_done;
+            st.since_best = 0;
+            write_checkpoint(&mut model, o, &st, false)?;
+        } else {
+            st.since_best += 1;
+        }
+        let line = format!(
+            "epoch {}/{}  train {:.5}  val {:.5}{}  lr {:.2e}  {:.1} windows/s",
+            st.epochs_done,
+            o.epochs,
+            train_loss,
+            val,
+            if better { " (best)" } else { "" },
+            adam.lr,
+            st.train_windows as f64 / st.train_seconds.max(1e-9)
+        );
+        match &bar {
+            Some(b) => b.println(&line),
+            None => eprintln!("{line}"),
+        }
+        // The resume point: weights, moments and the state, after every epoch.
+        let mut named: Vec<(String, Tensor)> = vars.iter().map(|(k, v)| (format!("p.{k}"), v.detach())).collect();
+        named.extend(adam.state());
+        std::fs::create_dir_all(&resume).map_err(|e| LearnError::file(&resume, e.to_string()))?;
+        Tensor::write_safetensors(&named, resume.join("state.safetensors")).map_err(|e| LearnError::file(resume.join("state.safetensors"), e.to_string()))?;
+        super::write_file(&resume.join("state.json"), serde_json::to_string_pretty(&st).unwrap_or_default())?;
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    // The checkpoint on disk holds the best epoch's weights; complete its record.
+    let best = Model::load(&o.out, Device::Cpu)?;
+    let mut best = best;
+    write_checkpoint(&mut best, o, &st, true)?;
+    Ok(TrainReport {
+        epochs_run: st.epochs_done,
+        best_epoch: st.best_epoch,
+        best_val: st.best_val,
+        train_loss: st.train_loss.clone(),
+        val_loss: st.val_loss.clone(),
+        windows_per_s: st.train_windows as f64 / st.train_seconds.max(1e-9),
+        stopped_early,
+        resumed_from,
+    })
+}
+
+fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_: bool) -> Result<()> {
+    let t = &mut model.toml_mut().training;
+    let mut set = |k: &str, v: toml::Value| {
+        t.insert(k.to_string(), v);
+    };
+    set("split", o.split.name().into());
+    set("data", o.data.display().to_string().into());
+    set("optimiser", "adam".into());
+    set("lr", o.lr.into());
+    set("schedule", "cosine annealing per epoch".into());
+    set("batch", (o.batch as i64).into());
+    set("batching", format!("{:?}", o.batching).to_lowercase().into());
+    set("window_stride", (o.stride as i64).into());
+    set("epochs_max", (o.epochs as i64).into());
+    set("patience", (o.patience as i64).into());
+    set("seed", (o.seed as i64).into());
+    set("epochs_run", (st.epochs_done as i64).into());
+    set("best_epoch", (st.best_epoch as i64).into());
+    set("finished", final_.into());
+    let m = &mut model.toml_mut().metrics;
+    m.insert("val_mse".into(), st.best_val);
+    if let Some(l) = st.train_loss.get(st.best_epoch.saturating_sub(1)) {
+        m.insert("train_mse".into(), *l);
+    }
+    m.insert("train_windows_per_s".into(), st.train_windows as f64 / st.train_seconds.max(1e-9));
+    model.save(&o.out)
+}
+
+/// Where a checkpoint's training record says its data came from.
+pub fn trained_on(dir: &Path) -> Option<PathBuf> {
+    let t = crate::policy::checkpoint::PolicyToml::read(&dir.join(crate::policy::checkpoint::TOML_NAME)).ok()?;
+    t.training.get("data").and_then(|v| v.as_str()).map(PathBuf::from)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::EncoderConfig;
+    use crate::record::dataset::Normalizer;
+
+    #[test]
+    fn splits_stats_windows_and_resume() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = super::super::test_dataset(&tmp.path().join("data"), 3, "P1,P2");
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let cache = FeatureCache::open_or_build(&ds, &tmp.path().join("cache"), &src, &mut super::super::cache::Quiet).unwrap();
+        // Episode split: of three episodes per target, the first trains, the next validates, the last tests.
+        let tr = split_episodes(&ds, &cache, SplitKind::Episode, SplitName::Train).unwrap();
+        let va = split_episodes(&ds, &cache, SplitKind::Episode, SplitName::Val).unwrap();
+        let te = split_episodes(&ds, &cache, SplitKind::Episode, SplitName::Test).unwrap();
+        assert_eq!((tr.len(), va.len(), te.len()), (2, 2, 2));
+        assert!(tr.iter().all(|e| !va.contains(e) && !te.contains(e)));
+        // Statistics from the training split only, as the dataset's Normalizer.
+        let s = state_stats(&cache, &tr);
+        let nz = Normalizer::from_training(&ds, SplitKind::Episode).unwrap();
+        for a in 0..3 {
+            assert!((s.mean[a] - nz.mean[a]).abs() < 1e-4 && (s.std[a] - nz.std[a]).abs() < 1e-4, "axis {a}: {s:?} vs {nz:?}");
+        }
+        // The scenario split of P1, P2 has no validation target: a clear error.
+        let e = split_episodes(&ds, &cache, SplitKind::Scenario, SplitName::Val).err().unwrap().to_string();
+        assert!(e.contains("P5"), "{e}");
+        // Windows: T - N per episode, the target the next tick's state.
+        let ws = windows(&cache, &tr[..1], 8, 1);
+        assert_eq!(ws.len(), cache.index.episodes[tr[0]].ticks() - 8);
+        let goals = goal_frames(&cache);
+        let b = make_batch(&cache, &ws[..4], 8, &s, &goals, &Goals::True, true, None);
+        assert_eq!(b.frames.size()[0], 11, "four neighbouring windows of 8 share frames: 11 distinct");
+        let want = cache.index.episodes[tr[0]].states[8];
+        let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
+        assert_eq!(got, want.to_vec());
+        // Neighbour batches stay within an episode; random ones cover every window once.
+        let all = windows(&cache, &tr, 8, 1);
+        for bt in batches(&all, 16, Batching::Neighbours, 1) {
+            assert!(bt.iter().all(|w| w.episode == bt[0].episode));
+        }
+        assert_eq!(batches(&all, 16, Batching::Random, 1).iter().map(|b| b.len()).sum::<usize>(), all.len());
+
+        // Two epochs in one go equal one epoch, then a resumed second one.
+        let opts = |out: &Path, epochs: usize| TrainOptions {
+            data: ds.root.clone(),
+            cache_root: tmp.path().join("cache"),
+            split: SplitKind::Episode,
+            preset: "small".into(),
+            model: ModelKind::DinoCva,
+            variant: Variant::Full,
+            encoder: src.clone(),
+            out: out.to_path_buf(),
+            epochs,
+            batch: 16,
+            lr: 1e-3,
+            patience: 10,
+            seed: 4,
+            batching: Batching::Neighbours,
+            stride: 8,
+            val_stride: 8,
+            restart: false,
+            progress: false,
+            stop_after: None,
+        };
+        let a = tmp.path().join("a");
+        let ra = train(&opts(&a, 2), &ds, &cache).unwrap();
+        let b = tmp.path().join("b");
+        let mut cut = opts(&b, 2);
+        cut.stop_after = Some(1);
+        let r1 = train(&cut, &ds, &cache).unwrap();
+        assert_eq!(r1.epochs_run, 1);
+        let r2 = train(&opts(&b, 2), &ds, &cache).unwrap();
+        assert_eq!(r2.resumed_from, 1);
+        assert_eq!(r2.val_loss, ra.val_loss, "resumed after epoch 1 = the uninterrupted run");
+        assert!(ra.val_loss.iter().all(|v| v.is_finite()));
+        // A resume with other settings is refused.
+        let mut other = opts(&b, 3);
+        other.seed = 5;
+        assert!(train(&other, &ds, &cache).err().unwrap().to_string().contains("--restart"));
+    }
+}

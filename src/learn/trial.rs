@@ -1,0 +1,348 @@
+//! `cathnav trial`: the policy steers the simulated rig from the entry to a
+//! goal through the real control loop and its safety gate, in autonomous
+//! mode. Lockstep: the simulator waits for the policy (the loop's clock is a
+//! mock that moves one tick per step, so the CPU's speed does not matter).
+//! Real time: the policy runs on its worker thread and the loop ticks on the
+//! wall clock at the simulator's rate; a late policy is handed back as on the
+//! rig.
+//!
+//! Tick k: the camera frame k is rendered; the command of tick k is the
+//! policy's proposal from the window ending at (frame k-1, command k-1), as
+//! in training (a window's last frame shows the rig before its command);
+//! then frame k and command k join the window.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+use super::model::{Lstm, Model};
+use super::plots::{trajectories, Track};
+use super::{LearnError, Result};
+use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, Proposal, Request, SystemClock, Telemetry, TickInputs};
+use crate::policy::checkpoint::{Policy, StateStats};
+use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
+use crate::rig::{Frame, JoystickState, Target};
+use crate::sim::geom::Vec2;
+use crate::sim::{sub_seed, CameraConfig, ExpertEpisode, Phantom, SimConfig, SimRig};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrialMode {
+    Lockstep,
+    Realtime,
+}
+
+/// The goal image of a target: the last frame of an expert run to it (the
+/// tip on the target), seen by a camera of seed `seed`.
+pub fn goal_frame(cfg: &SimConfig, phantom: &Arc<Phantom>, target: Target, seed: u64) -> Result<Frame> {
+    let mut ep = ExpertEpisode::new(*cfg, phantom.clone(), target, seed, false)?;
+    while ep.next_tick().is_some() {}
+    let mut f = Frame::default();
+    ep.rig.render(&mut f);
+    Ok(f)
+}
+
+/// A policy stepping one tick at a time.
+trait Pilot {
+    /// Adds frame k and the command of tick k.
+    fn push(&mut self, frame: &Frame, command: JoystickState) -> Result<()>;
+    /// The proposal for the next tick.
+    fn propose(&mut self) -> Result<JoystickState>;
+}
+
+struct DinoPilot(EngineCore);
+impl Pilot for DinoPilot {
+    fn push(&mut self, frame: &Frame, command: JoystickState) -> Result<()> {
+        Ok(self.0.push_frames(&[(frame, command)])?)
+    }
+    fn propose(&mut self) -> Result<JoystickState> {
+        Ok(self.0.predict()?)
+    }
+}
+
+/// The LSTM over the last N commands (a short start padded with the first, as the engine does).
+struct LstmPilot<'a> {
+    lstm: &'a Lstm,
+    stats: StateStats,
+    states: Vec<[f32; 3]>,
+}
+impl Pilot for LstmPilot<'_> {
+    fn push(&mut self, _frame: &Frame, command: JoystickState) -> Result<()> {
+        self.states.push(self.stats.normalise(command));
+        Ok(())
+    }
+    fn propose(&mut self) -> Result<JoystickState> {
+        let _g = tch::no_grad_guard();
+        let n = self.lstm.config.seq_len as usize;
+        let len = self.states.len();
+        let w: Vec<f32> = (0..n).flat_map(|i| self.states[(len + i).saturating_sub(n).min(len - 1)]).collect();
+        let y = self.lstm.forward(&Tensor::from_slice(&w).reshape([1, n as i64, 3]));
+        let v: Vec<f32> = Vec::try_from(y.reshape([-1]).to_kind(Kind::Float))?;
+        Ok(JoystickState::new(v[0], v[1], v[2]))
+    }
+}
+
+/// A regression output a hair past full deflection is full deflection; well
+/// past it (or not finite) it goes to the gate as it is, which hands back.
+fn stick_range(s: JoystickState) -> JoystickState {
+    let f = |v: f32| if v.abs() <= 1.05 { v.clamp(-1.0, 1.0) } else { v };
+    JoystickState::new(f(s.translation), f(s.rotation), f(s.knob))
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct RunResult {
+    pub target: Target,
+    pub run: usize,
+    pub seed: u64,
+    pub reached: bool,
+    /// Seconds from the entry to the target (or to the end of the run).
+    pub time_s: f64,
+    pub wall_contacts: u32,
+    pub mean_centreline_mm: f64,
+    /// Why the loop left autonomy, if it did.
+    pub handed_back: Option<String>,
+    /// Policy step (push + propose) per tick, milliseconds: median.
+    pub step_ms_p50: f64,
+    #[serde(skip)]
+    pub track: Vec<Vec2>,
+}
+
+#[derive(Clone, Debug)]
+pub struct TrialOptions {
+    pub targets: Vec<Target>,
+    pub runs: usize,
+    pub seed: u64,
+    pub mode: TrialMode,
+    pub sim: SimConfig,
+    /// Give up after this long, s (the expert's timeout by default).
+    pub timeout_s: f64,
+}
+
+/// Runs every trial of every target.
+pub fn run_trials(model: &Model, o: &TrialOptions, mut on_run: impl FnMut(&RunResult)) -> Result<Vec<RunResult>> {
+    let phantom = Arc::new(Phantom::default());
+    let mut out = Vec::new();
+    for &t in &o.targets {
+        let goal = goal_frame(&o.sim, &phantom, t, sub_seed(o.seed, &format!("goal/{t}")))?;
+        for r in 0..o.runs {
+            let seed = sub_seed(o.seed, &format!("trial/{t}/{r}"));
+            let res = match o.mode {
+                TrialMode::Lockstep => lockstep(model, o, &phantom, t, &goal, r, seed)?,
+                TrialMode::Realtime => realtime(model, o, &phantom, t, &goal, r, seed)?,
+            };
+            on_run(&res);
+            out.push(res);
+        }
+    }
+    Ok(out)
+}
+
+fn goal_cls(policy: &Policy, goal: &Frame) -> Result<Tensor> {
+    Ok(policy.encoder.encode_images(&[goal.to_image()])?.get(0).get(0))
+}
+
+struct Run {
+    rig: SimRig,
+    lp: ControlLoop,
+    frame: Frame,
+    track: Vec<Vec2>,
+    centre_sum: f64,
+    handed_back: Option<String>,
+}
+
+impl Run {
+    fn new(o: &TrialOptions, phantom: &Arc<Phantom>, seed: u64, clock: Arc<dyn Clock>) -> Result<Run> {
+        let rig = SimRig::new(o.sim, phantom.clone(), seed)?;
+        let mut lp = ControlLoop::new(LoopConfig { fps: o.sim.fps, ..LoopConfig::default() }, clock);
+        let _ = lp.request(Request::PolicyLoaded(true));
+        Ok(Run { rig, lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None })
+    }
+    /// One loop tick with this proposal; the rig moves by its command.
+    fn tick(&mut self, now: Duration, proposal: Option<Proposal>) -> JoystickState {
+        let inputs = TickInputs { frame_at: Some(now), telemetry: Some(Telemetry { positions: self.rig.state().positions, at: now, rig_fault: false }), proposal, ..Default::default() };
+        let was = self.lp.mode();
+        let out = self.lp.tick(&inputs);
+        if was == Mode::Autonomous && out.mode != Mode::Autonomous && self.handed_back.is_none() {
+            self.handed_back = Some(self.lp.last_reason().map(|f| format!("{f:?}")).unwrap_or_else(|| "left autonomy".into()));
+        }
+        self.rig.apply(out.command);
+        let s = self.rig.state();
+        self.track.push(s.tip);
+        self.centre_sum += s.centreline_distance_mm;
+        out.command
+    }
+    fn result(self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64]) -> RunResult {
+        steps.sort_by(|a, b| a.total_cmp(b));
+        let p50 = steps.get(steps.len() / 2).copied().unwrap_or(0.0);
+        RunResult {
+            target: t,
+            run,
+            seed,
+            reached,
+            time_s: ticks as f64 / fps,
+            wall_contacts: self.rig.state().contacts,
+            mean_centreline_mm: self.centre_sum / self.track.len().max(1) as f64,
+            handed_back: self.handed_back,
+            step_ms_p50: p50,
+            track: self.track,
+        }
+    }
+}
+
+fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
+    let clock = MockClock::new();
+    let mut r = Run::new(o, phantom, seed, Arc::new(clock.clone()))?;
+    let mut pilot: Box<dyn Pilot> = match model {
+        Model::Dino { policy, .. } => Box::new(DinoPilot(EngineCore::new(policy, &goal_cls(policy, goal)?, Device::Cpu, Precision::F32)?)),
+        Model::Lstm { lstm, toml } => Box::new(LstmPilot { lstm, stats: toml.stats, states: Vec::new() }),
+    };
+    let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
+    let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
+    let mut steps = Vec::new();
+    // Tick 0 in manual mode with a zero stick: the camera is seen, then the operator engages.
+    r.rig.render(&mut r.frame);
+    let c0 = r.tick(clock.now(), None);
+    let started = Instant::now();
+    pilot.push(&r.frame, c0)?;
+    let mut next = stick_range(pilot.propose()?);
+    steps.push(started.elapsed().as_secs_f64() * 1e3);
+    r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
+    let mut reached = r.rig.reached(t);
+    let mut k = 1u64;
+    while !reached && k < max_ticks && r.lp.mode() == Mode::Autonomous {
+        clock.advance(dt);
+        r.rig.render(&mut r.frame);
+        // The simulator waited for the policy: its answer is on time.
+        let c = r.tick(clock.now(), Some(Proposal { state: next, for_tick: k, latency: Duration::ZERO }));
+        reached = r.rig.reached(t);
+        k += 1;
+        if reached {
+            break;
+        }
+        let s = Instant::now();
+        pilot.push(&r.frame, c)?;
+        next = stick_range(pilot.propose()?);
+        steps.push(s.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps))
+}
+
+fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
+    let Model::Dino { policy, .. } = model else {
+        return Err(LearnError::Input("real-time trials run DINO-CVA checkpoints (the LSTM has no worker thread); use --mode lockstep".into()));
+    };
+    // The worker owns its own copy of the policy, as in the console.
+    let dir = policy.dir.clone().ok_or_else(|| LearnError::Input("the policy has no checkpoint folder".into()))?;
+    let engine = PolicyEngine::spawn(Policy::load(&dir, Device::Cpu)?, goal, Device::Cpu, Precision::F32)?;
+    let clock = Arc::new(SystemClock::new());
+    let mut r = Run::new(o, phantom, seed, clock.clone())?;
+    let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
+    let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
+    let mut steps = Vec::new();
+    let mut latest: Option<Proposal> = None;
+    r.rig.render(&mut r.frame);
+    let c0 = r.tick(clock.now(), None);
+    engine.submit(1, r.frame.clone(), c0)?;
+    // Wait for the first answer (the window's first frame) before engaging.
+    if let Some(p) = engine.recv_timeout(Duration::from_secs(10)) {
+        let p = p?;
+        latest = Some(Proposal { state: stick_range(p.state), for_tick: p.tick, latency: p.latency });
+    }
+    r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
+    let mut reached = r.rig.reached(t);
+    let mut k = 1u64;
+    let start = Instant::now();
+    while !reached && k < max_ticks && r.lp.mode() == Mode::Autonomous {
+        let due = start + dt * k as u32;
+        if let Some(w) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(w);
+        }
+        if let Some(p) = engine.latest() {
+            let p = p?;
+            steps.push(p.latency.as_secs_f64() * 1e3);
+            latest = Some(Proposal { state: stick_range(p.state), for_tick: p.tick, latency: p.latency });
+        }
+        r.rig.render(&mut r.frame);
+        let c = r.tick(clock.now(), latest);
+        reached = r.rig.reached(t);
+        k += 1;
+        engine.submit(k, r.frame.clone(), c)?;
+    }
+    Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps))
+}
+
+/// Per target: runs, successes, mean time to target of the successful runs,
+/// mean wall contacts and centreline distance.
+#[derive(Clone, Debug, Serialize)]
+pub struct TargetSummary {
+    pub target: Target,
+    pub runs: usize,
+    pub reached: usize,
+    pub success: f64,
+    pub mean_time_s: Option<f64>,
+    pub mean_contacts: f64,
+    pub mean_centreline_mm: f64,
+    pub handbacks: usize,
+}
+
+pub fn summarise(results: &[RunResult]) -> Vec<TargetSummary> {
+    let mut by: BTreeMap<Target, Vec<&RunResult>> = BTreeMap::new();
+    for r in results {
+        by.entry(r.target).or_default().push(r);
+    }
+    by.into_iter()
+        .map(|(target, rs)| {
+            let ok: Vec<&&RunResult> = rs.iter().filter(|r| r.reached).collect();
+            let n = rs.len().max(1) as f64;
+            TargetSummary {
+                target,
+                runs: rs.len(),
+                reached: ok.len(),
+                success: ok.len() as f64 / n,
+                mean_time_s: (!ok.is_empty()).then(|| ok.iter().map(|r| r.time_s).sum::<f64>() / ok.len() as f64),
+                mean_contacts: rs.iter().map(|r| r.wall_contacts as f64).sum::<f64>() / n,
+                mean_centreline_mm: rs.iter().map(|r| r.mean_centreline_mm).sum::<f64>() / n,
+                handbacks: rs.iter().filter(|r| r.handed_back.is_some()).count(),
+            }
+        })
+        .collect()
+}
+
+/// The summary as a markdown table with a total row.
+pub fn markdown(title: &str, s: &[TargetSummary]) -> String {
+    let mut out = String::new();
+    let _ = writeln!(out, "**{title}**\n");
+    let _ = writeln!(out, "| Target | Runs | Reached | Success | Time to target (s) | Wall contacts | Centreline (mm) | Hand-backs |");
+    let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|");
+    for t in s {
+        let time = t.mean_time_s.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
+        let _ = writeln!(out, "| {} | {} | {} | {:.0} % | {time} | {:.2} | {:.2} | {} |", t.target, t.runs, t.reached, t.success * 100.0, t.mean_contacts, t.mean_centreline_mm, t.handbacks);
+    }
+    let runs: usize = s.iter().map(|t| t.runs).sum();
+    let reached: usize = s.iter().map(|t| t.reached).sum();
+    let _ = writeln!(out, "| all | {runs} | {reached} | {:.1} % | | | | {} |", 100.0 * reached as f64 / runs.max(1) as f64, s.iter().map(|t| t.handbacks).sum::<usize>());
+    out
+}
+
+pub fn csv(results: &[RunResult]) -> String {
+    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,handed_back,step_ms_p50\n");
+    for r in results {
+        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.handed_back.clone().unwrap_or_default(), r.step_ms_p50);
+    }
+    s
+}
+
+/// Every trial's tip path over an ideal picture of the phantom.
+pub fn plot(results: &[RunResult], sim: &SimConfig, title: &str, path: &Path) -> Result<()> {
+    let cam = CameraConfig { width: 600, height: 600, ..CameraConfig::ideal() };
+    let phantom = Phantom::default();
+    let renderer = crate::sim::render::Renderer::new(&cam, sim.catheter.diameter_mm, &phantom, 0);
+    let bg = renderer.background_rgb();
+    let tracks: Vec<Track> = results.iter().map(|r| Track { points: r.track.iter().map(|p| renderer.pose.project(*p)).collect(), reached: r.reached }).collect();
+    trajectories(&bg, cam.width, cam.height, &tracks, title, path)
+}

@@ -1,0 +1,70 @@
+//! End to end through the binary: a small simulated dataset, the feature
+//! cache, DINO-CVA and the LSTM trained for a few epochs (the loss falls),
+//! the evaluation table, a closed-loop trial. Small preset, tiny encoder.
+
+use std::path::Path;
+use std::process::Command;
+
+fn cathnav(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(args).output().expect("run cathnav");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+fn ok(args: &[&str]) -> String {
+    let (ok, out, err) = cathnav(args);
+    assert!(ok, "cathnav {args:?} failed:\n{out}\n{err}");
+    out
+}
+
+fn losses(out: &str, which: &str) -> Vec<f64> {
+    let line = out.lines().find(|l| l.starts_with(which)).unwrap_or_else(|| panic!("no `{which}` line in:\n{out}"));
+    line.split(':').nth(1).unwrap().split_whitespace().map(|v| v.parse().unwrap()).collect()
+}
+
+#[test]
+fn train_eval_and_trial_on_a_small_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let d = data.to_str().unwrap();
+    ok(&["sim", "generate", "--episodes", "3", "--targets", "P1,P2", "--seed", "3", "--out", d]);
+    let ck = tmp.path().join("dino");
+    let c = ck.to_str().unwrap();
+    let common = ["--data", d, "--split", "episode", "--preset", "small", "--window-stride", "4", "--val-stride", "4", "--threads", "2"];
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--out", c, "--epochs", "4", "--lr", "2e-3", "--patience", "10"]);
+    let out = ok(&args);
+    let train = losses(&out, "train loss by epoch");
+    assert_eq!(train.len(), 4, "{out}");
+    assert!(train[3] < train[0], "the training loss falls: {train:?}");
+    assert!(Path::new(c).join("policy.toml").is_file() && Path::new(c).join("policy.safetensors").is_file());
+    let toml = std::fs::read_to_string(ck.join("policy.toml")).unwrap();
+    assert!(toml.contains("val_mse") && toml.contains("split = \"episode\"") && toml.contains("[stats]"), "{toml}");
+
+    // Run again: the run is complete, so it resumes after its last epoch and trains no more.
+    let out = ok(&args);
+    assert!(out.contains("resumed after epoch 4"), "{out}");
+
+    let lstm = tmp.path().join("lstm");
+    let l = lstm.to_str().unwrap();
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--model", "lstm", "--out", l, "--epochs", "2", "--lr", "2e-3"]);
+    ok(&args);
+
+    let figs = tmp.path().join("eval");
+    let out = ok(&["eval", "--checkpoint", c, l, "--data", d, "--split", "episode", "--stride", "4", "--free-running", "--ablations", "--out", figs.to_str().unwrap()]);
+    for want in ["| Condition | Task | MSE | RMSE | MAE | R² |", "| DINO-CVA | Translation |", "| LSTM-based | Translation |", "| False goal | Translation |", "free-running"] {
+        assert!(out.contains(want), "eval output lacks `{want}`:\n{out}");
+    }
+    assert!(figs.join("table.csv").is_file() && figs.join("fig6-episode-dino-cva.png").is_file());
+
+    let trials = tmp.path().join("trials");
+    let out = ok(&["trial", "--checkpoint", c, "--targets", "P1", "--runs", "1", "--timeout-s", "3", "--out", trials.to_str().unwrap()]);
+    assert!(out.contains("| P1 | 1 |"), "{out}");
+    assert!(trials.join("trajectories.png").is_file() && trials.join("trials.csv").is_file());
+
+    // A dataset without a validation split for the scenario protocol: one clear error.
+    let (good, _, err) = cathnav(&["train", "--data", d, "--split", "scenario", "--preset", "small", "--out", tmp.path().join("x").to_str().unwrap()]);
+    assert!(!good && err.contains("P5"), "{err}");
+}
