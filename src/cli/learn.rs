@@ -336,7 +336,8 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let s = trial::summarise(&results);
     let steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
-    let title = format!("{} closed-loop trials ({:?}, seed {}), {}; policy step p50 {:.1} ms", model.label(), a.mode, a.seed, a.checkpoint.display(), median(&steps));
+    let cpu: Vec<f64> = results.iter().map(|r| r.step_cpu_ms_p50).collect();
+    let title = format!("{} closed-loop trials ({:?}, seed {}), {}; policy step p50 {:.1} ms wall, {:.1} ms CPU", model.label(), a.mode, a.seed, a.checkpoint.display(), median(&steps), median(&cpu));
     let md = trial::markdown(&title, &s);
     println!("{md}");
     if let Some(out) = &a.out {

@@ -260,7 +260,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         tch::set_num_threads(n.max(1));
     }
     let config = HeadConfig::preset(&a.preset)?;
-    let enc_cfg = if a.preset == "paper" { EncoderConfig::VITS14 } else { EncoderConfig::TINY };
+    let enc_cfg = EncoderConfig::for_preset(&a.preset);
     tch::manual_seed(1);
     let policy = Policy::new(&a.preset, config.clone(), EncoderSource::Synthetic { seed: 1, config: enc_cfg }, Device::Cpu)?;
     let dev = a.device;

@@ -31,7 +31,8 @@ const ENCODE_BATCH: usize = 32;
 /// One episode in the cache.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CachedEpisode {
-    /// The recording's path as found in the dataset.
+    /// The recording's path when the cache was built (episodes are matched
+    /// by file name and episode id, so a moved dataset keeps its cache).
     pub path: PathBuf,
     pub episode_id: String,
     pub scenario: Target,
@@ -220,7 +221,7 @@ fn build(ds: &Dataset, dir: &Path, key: &str, source: &EncoderSource, progress: 
         _ => CacheIndex { key: key.to_string(), encoder: source.clone(), tokens: p, dim: d, episodes: Vec::new() },
     };
     // Resume: keep the episodes the index names, in dataset order, drop the rest.
-    let keep = index.episodes.iter().zip(&ds.episodes).take_while(|(c, e)| c.path == e.path).count();
+    let keep = index.episodes.iter().zip(&ds.episodes).take_while(|(c, e)| c.episode_id == e.meta.episode_id && c.path.file_name() == e.path.file_name()).count();
     index.episodes.truncate(keep);
     let frame_bytes = (p * d) as u64 * 2;
     let done_frames: u64 = index.episodes.iter().map(|e| e.frames).sum();

@@ -44,7 +44,7 @@ pub fn split_episodes(ds: &Dataset, cache: &FeatureCache, kind: SplitKind, name:
     let eps = ds.split_checked(kind, name)?;
     eps.iter()
         .map(|e| {
-            cache.index.episodes.iter().position(|c| c.path == e.path).ok_or_else(|| LearnError::file(&e.path, "is not in the feature cache; rebuild it (the dataset changed)"))
+            cache.index.episodes.iter().position(|c| c.episode_id == e.meta.episode_id && c.path.file_name() == e.path.file_name()).ok_or_else(|| LearnError::file(&e.path, "is not in the feature cache; rebuild it (the dataset changed)"))
         })
         .collect()
 }
@@ -382,8 +382,8 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
             st.train_windows as f64 / st.train_seconds.max(1e-9)
         );
         match &bar {
-            Some(b) => b.println(&line),
-            None => eprintln!("{line}"),
+            Some(b) if !b.is_hidden() => b.println(&line),
+            _ => eprintln!("{line}"),
         }
         // The resume point: weights, moments and the state, after every epoch.
         let mut named: Vec<(String, Tensor)> = vars.iter().map(|(k, v)| (format!("p.{k}"), v.detach())).collect();

@@ -87,6 +87,18 @@ impl Pilot for LstmPilot<'_> {
     }
 }
 
+/// CPU time of this thread, ms: the policy's cost without the other
+/// programs sharing the cores (wall time includes their share).
+pub fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into the valid pointer given.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0.0;
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
+}
+
 /// A regression output a hair past full deflection is full deflection; well
 /// past it (or not finite) it goes to the gate as it is, which hands back.
 fn stick_range(s: JoystickState) -> JoystickState {
@@ -106,8 +118,10 @@ pub struct RunResult {
     pub mean_centreline_mm: f64,
     /// Why the loop left autonomy, if it did.
     pub handed_back: Option<String>,
-    /// Policy step (push + propose) per tick, milliseconds: median.
+    /// Policy step (push + propose) per tick, milliseconds: median of wall time.
     pub step_ms_p50: f64,
+    /// The same in CPU time of the stepping thread (lockstep only).
+    pub step_cpu_ms_p50: f64,
     #[serde(skip)]
     pub track: Vec<Vec2>,
 }
@@ -176,9 +190,9 @@ impl Run {
         self.centre_sum += s.centreline_distance_mm;
         out.command
     }
-    fn result(self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64]) -> RunResult {
-        steps.sort_by(|a, b| a.total_cmp(b));
-        let p50 = steps.get(steps.len() / 2).copied().unwrap_or(0.0);
+    fn result(self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64], cpu: &mut [f64]) -> RunResult {
+        let p50 = median(steps);
+        let cpu50 = median(cpu);
         RunResult {
             target: t,
             run,
@@ -189,6 +203,7 @@ impl Run {
             mean_centreline_mm: self.centre_sum / self.track.len().max(1) as f64,
             handed_back: self.handed_back,
             step_ms_p50: p50,
+            step_cpu_ms_p50: cpu50,
             track: self.track,
         }
     }
@@ -204,13 +219,12 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
+    let mut cpu = Vec::new();
     // Tick 0 in manual mode with a zero stick: the camera is seen, then the operator engages.
     r.rig.render(&mut r.frame);
     let c0 = r.tick(clock.now(), None);
-    let started = Instant::now();
     pilot.push(&r.frame, c0)?;
     let mut next = stick_range(pilot.propose()?);
-    steps.push(started.elapsed().as_secs_f64() * 1e3);
     r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
     let mut reached = r.rig.reached(t);
     let mut k = 1u64;
@@ -224,12 +238,13 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
         if reached {
             break;
         }
-        let s = Instant::now();
+        let (s, c0) = (Instant::now(), thread_cpu_ms());
         pilot.push(&r.frame, c)?;
         next = stick_range(pilot.propose()?);
         steps.push(s.elapsed().as_secs_f64() * 1e3);
+        cpu.push(thread_cpu_ms() - c0);
     }
-    Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps))
+    Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut cpu))
 }
 
 fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
@@ -273,7 +288,12 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
         k += 1;
         engine.submit(k, r.frame.clone(), c)?;
     }
-    Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps))
+    Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut []))
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v.get(v.len() / 2).copied().unwrap_or(0.0)
 }
 
 /// Per target: runs, successes, mean time to target of the successful runs,
@@ -330,9 +350,9 @@ pub fn markdown(title: &str, s: &[TargetSummary]) -> String {
 }
 
 pub fn csv(results: &[RunResult]) -> String {
-    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,handed_back,step_ms_p50\n");
+    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,handed_back,step_ms_p50,step_cpu_ms_p50\n");
     for r in results {
-        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.handed_back.clone().unwrap_or_default(), r.step_ms_p50);
+        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{},{:.3},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.handed_back.clone().unwrap_or_default(), r.step_ms_p50, r.step_cpu_ms_p50);
     }
     s
 }
