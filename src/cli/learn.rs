@@ -331,7 +331,11 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     bar.set_style(indicatif::ProgressStyle::with_template("trials {bar:30} {pos}/{len} {msg} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     let results = trial::run_trials(&model, &o, |r| {
         bar.inc(1);
-        bar.set_message(format!("{} run {}: {}", r.target, r.run, if r.reached { "reached" } else { "missed" }));
+        let msg = format!("{} run {}: {} in {:.1} s", r.target, r.run, if r.reached { "reached" } else { "missed" }, r.time_s);
+        if bar.is_hidden() {
+            eprintln!("{msg}");
+        }
+        bar.set_message(msg);
     })?;
     bar.finish_and_clear();
     let s = trial::summarise(&results);

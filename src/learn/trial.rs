@@ -366,3 +366,45 @@ pub fn plot(results: &[RunResult], sim: &SimConfig, title: &str, path: &Path) ->
     let tracks: Vec<Track> = results.iter().map(|r| Track { points: r.track.iter().map(|p| renderer.pose.project(*p)).collect(), reached: r.reached }).collect();
     trajectories(&bg, cam.width, cam.height, &tracks, title, path)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn demo_policy_is_in_the_repository_small_and_steps() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/demo");
+        let size: u64 = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().metadata().unwrap().len()).sum();
+        assert!(size <= 30 * 1024 * 1024, "the demo policy is {size} bytes");
+        let model = Model::load(&dir, Device::Cpu).unwrap();
+        let Model::Dino { policy, .. } = &model else { panic!("the demo is DINO-CVA") };
+        let mut f = Frame::new(224, 224);
+        f.rgb.iter_mut().enumerate().for_each(|(i, b)| *b = (i % 251) as u8);
+        let mut core = EngineCore::new(policy, &goal_cls(policy, &f).unwrap(), Device::Cpu, Precision::F32).unwrap();
+        core.push_frames(&[(&f, JoystickState::ZERO)]).unwrap();
+        let s = core.predict().unwrap();
+        assert!(s.is_finite(), "{s:?}");
+    }
+
+    #[test]
+    fn proposals_a_hair_past_full_deflection_are_clamped_only() {
+        let s = stick_range(JoystickState::new(1.03, -1.04, 0.5));
+        assert_eq!(s, JoystickState::new(1.0, -1.0, 0.5));
+        let s = stick_range(JoystickState::new(1.5, f32::NAN, 0.0));
+        assert_eq!(s.translation, 1.5);
+        assert!(s.rotation.is_nan());
+    }
+
+    #[test]
+    fn summary_counts_successes_per_target() {
+        let r = |t: u8, reached: bool, time_s: f64| RunResult { target: Target::new(t).unwrap(), run: 0, seed: 0, reached, time_s, wall_contacts: 2, mean_centreline_mm: 1.0, handed_back: None, step_ms_p50: 1.0, step_cpu_ms_p50: 1.0, track: vec![] };
+        let s = summarise(&[r(1, true, 10.0), r(1, false, 30.0), r(1, true, 12.0), r(2, false, 30.0)]);
+        assert_eq!(s.len(), 2);
+        assert_eq!((s[0].runs, s[0].reached), (3, 2));
+        assert!((s[0].success - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(s[0].mean_time_s, Some(11.0));
+        assert_eq!(s[1].mean_time_s, None);
+        let md = markdown("t", &s);
+        assert!(md.contains("| P1 | 3 | 2 | 67 % | 11.0 |") && md.contains("| all | 4 | 2 | 50.0 % |"), "{md}");
+    }
+}
