@@ -7,6 +7,7 @@ pub mod config;
 pub mod console;
 pub mod control;
 pub mod devices;
+pub mod learn;
 pub mod logging;
 pub mod policy;
 pub mod record;

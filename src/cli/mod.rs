@@ -2,6 +2,7 @@
 
 mod bench;
 mod console;
+mod learn;
 mod rig;
 pub mod record;
 mod policy;
@@ -60,6 +61,9 @@ pub enum Command {
     /// The control loop's benchmarks: the override latency, the tick jitter.
     #[command(subcommand)]
     BenchLoop(runtime::BenchLoopCommand),
+    /// Learning: cache, train, eval, trial, train-bench (manual/training.md).
+    #[command(flatten)]
+    Learn(learn::LearnCommand),
 }
 
 #[derive(clap::Args, Debug, Default)]
@@ -151,7 +155,7 @@ pub fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("cathnav: {e:#}");
-            if record::is_bad_input(&e) { ExitCode::from(2) } else { ExitCode::FAILURE }
+            if record::is_bad_input(&e) || learn::is_bad_input(&e) { ExitCode::from(2) } else { ExitCode::FAILURE }
         }
     }
 }
@@ -180,6 +184,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Replay(a) => runtime::replay(a),
         Command::Run(a) => runtime::run(a),
         Command::BenchLoop(c) => runtime::bench(c),
+        Command::Learn(c) => learn::run(c),
         Command::Doctor => {
             let info = crate::policy::libtorch_info();
             println!("cathnav {}", env!("CARGO_PKG_VERSION"));
