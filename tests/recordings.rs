@@ -175,8 +175,11 @@ fn killed_recordings_lose_at_most_a_second() {
                 match EpisodeReader::open(&p) {
                     Ok(r) => {
                         let s = r.summarize().unwrap();
-                        assert!(s.recovered, "{name}");
-                        recovered_opens += 1;
+                        // A whole .partial: the kill landed after the footer
+                        // was written and before the rename. Nothing is lost.
+                        if s.recovered {
+                            recovered_opens += 1;
+                        }
                         let have = if s.ticks == 0 { 0 } else { s.ticks - 1 };
                         assert!(written <= have + fps + 1, "kill {k}: {name} lost ticks {have}..{written}, more than a second");
                         max_lost = max_lost.max(written.saturating_sub(have));
