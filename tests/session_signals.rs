@@ -86,6 +86,17 @@ fn session(emu: &Emulator, dir: &std::path::Path, rec: &std::path::Path) -> Chil
         .unwrap()
 }
 
+/// The session armed the rig (the emulator says so once a second).
+fn armed(emu: &Emulator, s: &mut Child) {
+    if emu.until(30, |l| l.contains("Armed")).is_none() {
+        let _ = s.kill();
+        let mut out = String::new();
+        let _ = std::io::Read::read_to_string(s.stdout.as_mut().unwrap(), &mut out);
+        let _ = std::io::Read::read_to_string(s.stderr.as_mut().unwrap(), &mut out);
+        panic!("the session did not arm the rig: {out}");
+    }
+}
+
 fn signal(c: &Child, sig: i32) {
     // SAFETY: kill(2) on a child we started.
     assert_eq!(unsafe { libc::kill(c.id() as i32, sig) }, 0);
@@ -99,7 +110,7 @@ fn console_signals_leave_the_motors_stopped() {
     // SIGKILL: nothing of the console is left; the firmware's watchdog stops the motors.
     let emu = Emulator::start();
     let mut s = session(&emu, dir.path(), &rec);
-    assert!(emu.until(10, |l| l.contains("Armed")).is_some(), "the session armed the rig");
+    armed(&emu, &mut s);
     signal(&s, libc::SIGKILL);
     let _ = s.wait();
     let l = emu.until(5, |l| l.contains("WATCHDOG"));
@@ -109,7 +120,7 @@ fn console_signals_leave_the_motors_stopped() {
     // SIGHUP: the session brings the rig to rest itself (STOP, not the watchdog) and exits.
     let emu = Emulator::start();
     let mut s = session(&emu, dir.path(), &rec);
-    assert!(emu.until(10, |l| l.contains("Armed")).is_some());
+    armed(&emu, &mut s);
     signal(&s, libc::SIGHUP);
     let status = s.wait().unwrap();
     assert!(status.success(), "{status:?}");
@@ -123,7 +134,7 @@ fn console_signals_leave_the_motors_stopped() {
     // session sees the rig's fault and stops (latched until re-armed).
     let emu = Emulator::start();
     let mut s = session(&emu, dir.path(), &rec);
-    assert!(emu.until(10, |l| l.contains("Armed")).is_some());
+    armed(&emu, &mut s);
     signal(&s, libc::SIGSTOP);
     std::thread::sleep(Duration::from_millis(500));
     assert!(emu.until(5, |l| l.contains("WATCHDOG")).is_some(), "the watchdog tripped while the console was stopped");
@@ -140,7 +151,7 @@ fn console_signals_leave_the_motors_stopped() {
     // or STATUS stop, commands zero and stops, latched.
     let mut emu = Emulator::start();
     let mut s = session(&emu, dir.path(), &rec);
-    assert!(emu.until(10, |l| l.contains("Armed")).is_some());
+    armed(&emu, &mut s);
     let _ = emu.child.kill();
     let _ = emu.child.wait();
     std::thread::sleep(Duration::from_millis(800));

@@ -1231,12 +1231,18 @@ fn run(mut rt: Runtime, ends: SessionEnds) -> SessionReport {
     rt.report(ticks)
 }
 
-/// A loop thread that shares two cores with a console and a policy wants to
-/// be first: ask for a higher priority where the system allows it (no
-/// error if not: a normal user may not raise it).
+/// A loop thread that shares its cores with a console, a policy and
+/// whatever else runs wants to be first: a real-time priority (SCHED_FIFO)
+/// where the system allows it (root, CAP_SYS_NICE or an rtprio limit), else
+/// a higher nice level, else nothing (no error: a normal user may not). The
+/// threads that ask never spin for more than a fraction of a millisecond.
 pub(crate) fn raise_priority() {
-    // SAFETY: setpriority on the calling thread (tid 0 = self) has no memory effects.
+    // SAFETY: sched_param is plain data; pthread_self is always valid; both
+    // calls only change the calling thread's scheduling.
     unsafe {
-        let _ = libc::setpriority(libc::PRIO_PROCESS, 0, -5);
+        let param = libc::sched_param { sched_priority: 10 };
+        if libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) != 0 {
+            let _ = libc::setpriority(libc::PRIO_PROCESS, 0, -5);
+        }
     }
 }

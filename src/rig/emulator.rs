@@ -501,9 +501,12 @@ impl EmulatorThread {
                 let _keep_pty_open = slave;
                 // The emulator stands in for a board of its own: ask to be
                 // scheduled first (refused quietly without the privilege).
-                // SAFETY: setpriority on the calling thread has no memory effects.
+                // SAFETY: sched_param is plain data; these change only the calling thread's scheduling.
                 unsafe {
-                    let _ = libc::setpriority(libc::PRIO_PROCESS, 0, -5);
+                    let param = libc::sched_param { sched_priority: 10 };
+                    if libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) != 0 {
+                        let _ = libc::setpriority(libc::PRIO_PROCESS, 0, -5);
+                    }
                 }
                 let mut fw = Firmware::new(cfg);
                 fw.tap = tap;
