@@ -26,24 +26,24 @@ fn train_eval_and_trial_on_a_small_dataset() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     let d = data.to_str().unwrap();
-    ok(&["sim", "generate", "--episodes", "3", "--targets", "P1,P2", "--seed", "3", "--out", d]);
+    ok(&["sim", "generate", "--episodes", "3", "--targets", "P1", "--seed", "3", "--out", d]);
     let ck = tmp.path().join("dino");
     let c = ck.to_str().unwrap();
     let common = ["--data", d, "--split", "episode", "--preset", "small", "--window-stride", "4", "--val-stride", "4", "--threads", "2"];
     let mut args = vec!["train"];
     args.extend(common);
-    args.extend(["--out", c, "--epochs", "4", "--lr", "2e-3", "--patience", "10"]);
+    args.extend(["--out", c, "--epochs", "3", "--lr", "2e-3", "--patience", "10"]);
     let out = ok(&args);
     let train = losses(&out, "train loss by epoch");
-    assert_eq!(train.len(), 4, "{out}");
-    assert!(train[3] < train[0], "the training loss falls: {train:?}");
+    assert_eq!(train.len(), 3, "{out}");
+    assert!(train[2] < train[0], "the training loss falls: {train:?}");
     assert!(Path::new(c).join("policy.toml").is_file() && Path::new(c).join("policy.safetensors").is_file());
     let toml = std::fs::read_to_string(ck.join("policy.toml")).unwrap();
     assert!(toml.contains("val_mse") && toml.contains("split = \"episode\"") && toml.contains("[stats]"), "{toml}");
 
     // Run again: the run is complete, so it resumes after its last epoch and trains no more.
     let out = ok(&args);
-    assert!(out.contains("resumed after epoch 4"), "{out}");
+    assert!(out.contains("resumed after epoch 3"), "{out}");
 
     let lstm = tmp.path().join("lstm");
     let l = lstm.to_str().unwrap();

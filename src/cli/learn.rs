@@ -118,6 +118,10 @@ pub struct TrainArgs {
     /// Stop after this many epochs (resume later with the same command).
     #[arg(long)]
     pub stop_after: Option<usize>,
+    /// Leave out the pre-roll windows (the rig at rest before the first
+    /// command); a policy trained without them may never start from rest.
+    #[arg(long)]
+    pub no_preroll: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -244,6 +248,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         restart: a.restart,
         progress: true,
         stop_after: a.stop_after,
+        preroll: !a.no_preroll,
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {

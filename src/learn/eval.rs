@@ -70,7 +70,7 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goa
         if live.is_empty() {
             break;
         }
-        let ws: Vec<WindowRef> = live.iter().map(|&i| WindowRef { episode: eps[i], start }).collect();
+        let ws: Vec<WindowRef> = live.iter().map(|&i| WindowRef { episode: eps[i], start, pre: 0 }).collect();
         let over: Vec<Vec<[f32; 3]>> = live.iter().map(|&i| hist[i][start..start + n].to_vec()).collect();
         let b = make_batch(cache, &ws, n, &stats, &g, goals, model.uses_frames(), Some(&over));
         let y = rows(&model.forward(&b, false)?);

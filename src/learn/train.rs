@@ -32,11 +32,29 @@ pub enum Batching {
     Random,
 }
 
-/// One window: an episode of the cache and the tick it starts at.
+/// One window: an episode of the cache and the tick it starts at. A
+/// pre-roll window begins `pre` ticks before the episode: those positions
+/// show the rig at rest at the entry (the first frame, a zero state), as
+/// when autonomy is engaged; its target is tick `start + N - pre`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct WindowRef {
     pub episode: usize,
     pub start: usize,
+    pub pre: usize,
+}
+
+/// The pre-roll windows of the episodes (`pre` = 1 .. N-1, every `stride`):
+/// without them no window shows the rig at rest before the first command,
+/// and a policy started from rest stays at rest (all-zero states occur only
+/// at the end of a demonstration, on the target).
+pub fn preroll_windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize) -> Vec<WindowRef> {
+    let mut out = Vec::new();
+    for &e in episodes {
+        if cache.index.episodes[e].ticks() > n {
+            out.extend((1..n).rev().step_by(stride.max(1)).map(|pre| WindowRef { episode: e, start: 0, pre }));
+        }
+    }
+    out
 }
 
 /// The episodes of a split, as indices into the cache.
@@ -56,7 +74,7 @@ pub fn windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize
         let ticks = cache.index.episodes[e].ticks();
         // As record::Windows: an episode of T ticks gives T - N windows.
         let count = ticks.saturating_sub(n);
-        out.extend((0..count).step_by(stride.max(1)).map(|start| WindowRef { episode: e, start }));
+        out.extend((0..count).step_by(stride.max(1)).map(|start| WindowRef { episode: e, start, pre: 0 }));
     }
     out
 }
@@ -121,21 +139,24 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, stats: &Stat
     for (wi, w) in ws.iter().enumerate() {
         let ep = &cache.index.episodes[w.episode];
         for p in 0..n {
+            // Positions before the episode: the rig at rest on the first frame.
+            let tick = (w.start + p).checked_sub(w.pre);
             if frames {
-                let f = ep.frame(w.start + p);
+                let f = ep.frame(tick.unwrap_or(0));
                 let next = unique.len() as i64;
                 idx.push(*unique.entry(f).or_insert(next));
             } else {
                 idx.push(0);
             }
-            let s = match states_override {
-                Some(o) => o[wi][p],
-                None => ep.states[w.start + p],
+            let s = match (states_override, tick) {
+                (Some(o), _) => o[wi][p],
+                (None, Some(t)) => ep.states[t],
+                (None, None) => [0.0; 3],
             };
             let z = stats.normalise(crate::rig::JoystickState::new(s[0], s[1], s[2]));
             st.extend(z);
         }
-        target.extend(ep.states.get(w.start + n).copied().unwrap_or([0.0; 3]));
+        target.extend(ep.states.get(w.start + n - w.pre).copied().unwrap_or([0.0; 3]));
         goal_frames.push(goal_for(goals, ep.scenario, which));
     }
     let b = ws.len() as i64;
@@ -211,6 +232,8 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Stop (resumably) after this many epochs of this invocation.
     pub stop_after: Option<usize>,
+    /// Add the pre-roll windows (the rig at rest before the first command).
+    pub preroll: bool,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -273,7 +296,10 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     let val_eps = split_episodes(ds, cache, o.split, SplitName::Val)?;
     let stats = state_stats(cache, &train_eps);
     let goals = goal_frames(cache);
-    let train_ws = windows(cache, &train_eps, n, o.stride);
+    let mut train_ws = windows(cache, &train_eps, n, o.stride);
+    if o.preroll {
+        train_ws.extend(preroll_windows(cache, &train_eps, n, o.stride));
+    }
     let val_ws = windows(cache, &val_eps, n, o.val_stride);
     if train_ws.is_empty() || val_ws.is_empty() {
         return Err(LearnError::file(&o.data, format!("gives {} training and {} validation windows of {n} ticks; record longer or more episodes", train_ws.len(), val_ws.len())));
@@ -283,7 +309,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     model.toml_mut().stats = stats;
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr);
+    let fingerprint = format!("{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll);
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
@@ -424,6 +450,7 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     set("batch", (o.batch as i64).into());
     set("batching", format!("{:?}", o.batching).to_lowercase().into());
     set("window_stride", (o.stride as i64).into());
+    set("preroll", o.preroll.into());
     set("epochs_max", (o.epochs as i64).into());
     set("patience", (o.patience as i64).into());
     set("seed", (o.seed as i64).into());
@@ -481,6 +508,19 @@ mod tests {
         let want = cache.index.episodes[tr[0]].states[8];
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
         assert_eq!(got, want.to_vec());
+        // A pre-roll window: the rig at rest on the first frame, then the episode's first ticks.
+        let pre = preroll_windows(&cache, &tr[..1], 8, 1);
+        assert_eq!(pre.len(), 7);
+        let w = WindowRef { episode: tr[0], start: 0, pre: 3 };
+        let b = make_batch(&cache, &[w], 8, &s, &goals, &Goals::True, true, None);
+        let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
+        let zero = s.normalise(crate::rig::JoystickState::ZERO);
+        assert_eq!(&st[..3], &zero[..]);
+        assert_eq!(&st[6..9], &zero[..]);
+        assert_eq!(&st[9..12], &s.normalise(crate::rig::JoystickState::new(cache.index.episodes[tr[0]].states[0][0], cache.index.episodes[tr[0]].states[0][1], cache.index.episodes[tr[0]].states[0][2]))[..]);
+        assert_eq!(b.frames.size()[0], 5, "frame 0 (pre-roll and tick 0) and ticks 1..4");
+        let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
+        assert_eq!(got, cache.index.episodes[tr[0]].states[5].to_vec());
         // Neighbour batches stay within an episode; random ones cover every window once.
         let all = windows(&cache, &tr, 8, 1);
         for bt in batches(&all, 16, Batching::Neighbours, 1) {
@@ -509,6 +549,7 @@ mod tests {
             restart: false,
             progress: false,
             stop_after: None,
+            preroll: true,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();
