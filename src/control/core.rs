@@ -92,6 +92,9 @@ pub struct LoopConfig {
     pub telemetry_budget_ms: u64,
     /// A proposal for a tick older than this many ticks is stale.
     pub proposal_budget_ticks: u64,
+    /// A proposal up to this far past full deflection is clamped by the gate
+    /// (a regression's output overshoots a little); beyond it is a fault.
+    pub range_margin: f32,
     pub gate: GateConfig,
 }
 
@@ -103,6 +106,7 @@ impl Default for LoopConfig {
             frame_budget_ms: 100,
             telemetry_budget_ms: 100,
             proposal_budget_ticks: 2,
+            range_margin: 0.05,
             gate: GateConfig::default(),
         }
     }
@@ -330,7 +334,7 @@ impl ControlLoop {
                     }
                     if !p.state.is_finite() {
                         faults.push(Fault::PolicyNonFinite);
-                    } else if p.state.to_array().iter().any(|v| v.abs() > 1.0 + 1e-4) {
+                    } else if p.state.to_array().iter().any(|v| v.abs() > 1.0 + self.cfg.range_margin.max(0.0)) {
                         faults.push(Fault::PolicyOutOfRange);
                     }
                     if p.latency > self.cfg.tick() {

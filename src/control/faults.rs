@@ -20,7 +20,7 @@ pub enum Fault {
     StaleTelemetry,
     /// The policy proposed NaN or infinity.
     PolicyNonFinite,
-    /// The policy proposed a value outside [-1, 1].
+    /// The policy proposed a value past full deflection (beyond 1 + `range_margin`).
     PolicyOutOfRange,
     /// The policy cannot keep up with the tick.
     PolicyTooSlow,
@@ -91,7 +91,7 @@ impl Fault {
             Fault::StaleProposal => "policy proposal too old",
             Fault::StaleTelemetry => "no telemetry from the rig (link lost)",
             Fault::PolicyNonFinite => "policy proposed NaN or infinity",
-            Fault::PolicyOutOfRange => "policy proposed a value outside [-1, 1]",
+            Fault::PolicyOutOfRange => "policy proposed a value past full deflection (beyond 1.05)",
             Fault::PolicyTooSlow => "policy cannot keep up with the tick",
             Fault::SoftLimit => "soft position limit",
             Fault::PadDisconnected => "pad disconnected",

@@ -118,7 +118,8 @@ proptest! {
         let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(t, r, k));
         prop_assert!(o.command.is_finite());
         prop_assert!(o.command.to_array().iter().all(|v| v.abs() <= 1.0));
-        let bad = !(t.is_finite() && r.is_finite()) || t.abs() > 1.0 || r.abs() > 1.0 || k.abs() > 1.0;
+        let m = 1.0 + LoopConfig::default().range_margin;
+        let bad = !(t.is_finite() && r.is_finite()) || t.abs() > m || r.abs() > m || k.abs() > m;
         if bad {
             prop_assert_eq!(o.command, JoystickState::ZERO);
             prop_assert_eq!(o.mode, Mode::Manual);
