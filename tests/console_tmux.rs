@@ -59,6 +59,19 @@ impl Tmux {
         }
     }
 
+    /// Waits until the banner (the first line) says `what`.
+    fn wait_for_banner(&self, what: &str) -> String {
+        let t = Instant::now();
+        loop {
+            let s = self.screen();
+            if s.lines().next().is_some_and(|l| l.contains(what)) {
+                return s;
+            }
+            assert!(t.elapsed() < Duration::from_secs(60), "waited for {what:?} on the banner; screen:\n{s}");
+            sleep(Duration::from_millis(100));
+        }
+    }
+
     fn alive(&self) -> bool {
         tmux(&self.name).args(["has-session", "-t", &self.name]).output().map(|o| o.status.success()).unwrap_or(false)
     }
@@ -249,8 +262,9 @@ fn drive_record_list_engage_and_take_over() {
     assert!(s.lines().next().unwrap_or_default().contains("REPLAY"), "{s}");
     step("replaying", s);
     t.keys(&["d"]);
-    let s = t.wait_for("operator took over");
-    assert!(s.lines().next().unwrap_or_default().contains("MANUAL"), "{s}");
+    // (The autonomy take-over above already put "operator took over" on screen.)
+    let s = t.wait_for_banner("MANUAL");
+    assert!(s.lines().next().unwrap_or_default().contains("operator took over"), "{s}");
     step("replay taken over", s);
     // 9. Quit: the terminal is given back.
     t.keys(&["q"]);

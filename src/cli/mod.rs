@@ -151,13 +151,26 @@ pub fn main() -> ExitCode {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
     let cli = Cli::parse();
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+    let console = matches!(cli.command, None | Some(Command::Console(_)));
+    let code: u8 = match run(cli) {
+        Ok(()) => 0,
         Err(e) => {
             eprintln!("cathnav: {e:#}");
-            if record::is_bad_input(&e) || learn::is_bad_input(&e) { ExitCode::from(2) } else { ExitCode::FAILURE }
+            if record::is_bad_input(&e) || learn::is_bad_input(&e) { 2 } else { 1 }
         }
+    };
+    if console {
+        // The rig is at rest, the session joined, the terminal restored and
+        // the log flushed. Leave now: libtorch's static destructors racing a
+        // device thread that is still winding down (the pad's, the camera's)
+        // crashed a console ending on SIGHUP about one time in eight.
+        use std::io::Write as _;
+        let _ = std::io::stdout().flush();
+        let _ = std::io::stderr().flush();
+        // SAFETY: _exit ends the process at once; nothing after it runs.
+        unsafe { libc::_exit(i32::from(code)) }
     }
+    ExitCode::from(code)
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
