@@ -118,23 +118,7 @@ pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tenso
 /// The temporal encoder and MLP without the goal fusion (the no-goal variant).
 pub fn after_fusion_no_goal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
     let n = h.size()[1];
-    let drop = if train { 0.1 } else { 0.0 };
-    let allowed = causal_frames_mask(n, 1, h.device());
-    let mut x = h.shallow_clone();
-    for l in &p.temporal {
-        let sa = l.attn.forward(&x, &x, &x, Some(&allowed), drop).dropout(drop, train);
-        x = head::ln(&(x + sa), &l.norm1);
-        let ff = x.linear(&l.linear1.0, Some(&l.linear1.1)).gelu("none").dropout(drop, train).linear(&l.linear2.0, Some(&l.linear2.1)).dropout(drop, train);
-        x = head::ln(&(x + ff), &l.norm2);
-    }
-    let mut y = head::ln(&x, &p.ln_h).select(1, n - 1);
-    for (k, (w, b)) in p.mlp.iter().enumerate() {
-        y = y.linear(w, Some(b));
-        if k + 1 < p.mlp.len() {
-            y = y.relu();
-        }
-    }
-    y
+    head::mlp(p, head::temporal(p, h, train).select(1, n - 1))
 }
 
 /// The LSTM baseline's shape.

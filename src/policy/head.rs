@@ -359,32 +359,43 @@ fn frames_device(p: &HeadParams) -> Device {
     p.pos_f.device()
 }
 
-/// Temporal encoder, `ln_h`, gated goal fusion, the MLP on the last step.
-pub fn after_fusion(p: &HeadParams, h: &Tensor, goal: &Tensor, train: bool) -> Tensor {
-    let kind = p.pos_f.kind();
+/// The causal temporal encoder (`nn.TransformerEncoderLayer`, post-norm,
+/// GELU) and `ln_h`, at every step.
+pub fn temporal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
     let n = h.size()[1];
     let drop = if train { 0.1 } else { 0.0 };
     let allowed = causal_frames_mask(n, 1, h.device());
     let mut x = h.shallow_clone();
     for l in &p.temporal {
-        // nn.TransformerEncoderLayer, post-norm, GELU
         let sa = l.attn.forward(&x, &x, &x, Some(&allowed), drop).dropout(drop, train);
         x = ln(&(x + sa), &l.norm1);
         let ff = x.linear(&l.linear1.0, Some(&l.linear1.1)).gelu("none").dropout(drop, train).linear(&l.linear2.0, Some(&l.linear2.1)).dropout(drop, train);
         x = ln(&(x + ff), &l.norm2);
     }
-    let h = ln(&x, &p.ln_h);
-    let g = goal.to_kind(kind).unsqueeze(1).expand_as(&h);
-    let gate = Tensor::cat(&[&h, &g], -1).linear(&p.gate.0, Some(&p.gate.1)).sigmoid();
-    let z = &gate * &h + (gate.ones_like() - &gate) * &g;
-    let mut y = z.select(1, n - 1);
+    ln(&x, &p.ln_h)
+}
+
+/// The MLP head (ReLU between its layers) on one step's features.
+pub fn mlp(p: &HeadParams, y: Tensor) -> Tensor {
+    let mut y = y;
     for (k, (w, b)) in p.mlp.iter().enumerate() {
         y = y.linear(w, Some(b));
         if k + 1 < p.mlp.len() {
             y = y.relu();
         }
     }
-    y.to_kind(Kind::Float)
+    y
+}
+
+/// Temporal encoder, `ln_h`, gated goal fusion, the MLP on the last step.
+pub fn after_fusion(p: &HeadParams, h: &Tensor, goal: &Tensor, train: bool) -> Tensor {
+    let kind = p.pos_f.kind();
+    let n = h.size()[1];
+    let h = temporal(p, h, train);
+    let g = goal.to_kind(kind).unsqueeze(1).expand_as(&h);
+    let gate = Tensor::cat(&[&h, &g], -1).linear(&p.gate.0, Some(&p.gate.1)).sigmoid();
+    let z = &gate * &h + (gate.ones_like() - &gate) * &g;
+    mlp(p, z.select(1, n - 1)).to_kind(Kind::Float)
 }
 
 #[cfg(test)]
