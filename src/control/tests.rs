@@ -74,6 +74,29 @@ fn pad_input() -> impl Strategy<Value = (PadSample, JoystickState)> {
     })
 }
 
+/// A regression overshoots a little: up to the margin it is full deflection
+/// (the gate clamps it, autonomy goes on); past it, or not finite, it hands back.
+#[test]
+fn proposals_a_hair_past_full_deflection_are_clamped_only() {
+    let mut b = Bench::new();
+    b.engage();
+    // Ramp up under the rate limit first, so the clamp alone is seen.
+    let mut o = b.step(|_| {});
+    for _ in 0..8 {
+        o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(1.03, -1.04, 0.5));
+    }
+    assert_eq!(o.mode, Mode::Autonomous, "{:?}", o.faults);
+    assert!(!o.faults.contains(&Fault::PolicyOutOfRange));
+    assert_eq!(o.command, JoystickState::new(1.0, -1.0, 0.5));
+    let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(1.5, 0.0, 0.0));
+    assert_eq!((o.mode, o.command), (Mode::Manual, JoystickState::ZERO));
+    assert!(o.faults.contains(&Fault::PolicyOutOfRange));
+    let mut b = Bench::new();
+    b.engage();
+    let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(0.0, f32::NAN, 0.0));
+    assert_eq!((o.mode, o.command), (Mode::Manual, JoystickState::ZERO));
+}
+
 proptest! {
     #[test]
     fn any_operator_input_during_autonomy_or_replay_takes_over_in_the_same_tick(

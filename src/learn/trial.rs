@@ -99,13 +99,6 @@ pub fn thread_cpu_ms() -> f64 {
     ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
 }
 
-/// A regression output a hair past full deflection is full deflection; well
-/// past it (or not finite) it goes to the gate as it is, which hands back.
-fn stick_range(s: JoystickState) -> JoystickState {
-    let f = |v: f32| if v.abs() <= 1.05 { v.clamp(-1.0, 1.0) } else { v };
-    JoystickState::new(f(s.translation), f(s.rotation), f(s.knob))
-}
-
 #[derive(Clone, Debug, Serialize)]
 pub struct RunResult {
     pub target: Target,
@@ -224,7 +217,7 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     r.rig.render(&mut r.frame);
     let c0 = r.tick(clock.now(), None);
     pilot.push(&r.frame, c0)?;
-    let mut next = stick_range(pilot.propose()?);
+    let mut next = pilot.propose()?;
     r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
     let mut reached = r.rig.reached(t);
     let mut k = 1u64;
@@ -240,7 +233,7 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
         }
         let (s, c0) = (Instant::now(), thread_cpu_ms());
         pilot.push(&r.frame, c)?;
-        next = stick_range(pilot.propose()?);
+        next = pilot.propose()?;
         steps.push(s.elapsed().as_secs_f64() * 1e3);
         cpu.push(thread_cpu_ms() - c0);
     }
@@ -266,7 +259,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     // Wait for the first answer (the window's first frame) before engaging.
     if let Some(p) = engine.recv_timeout(Duration::from_secs(10)) {
         let p = p?;
-        latest = Some(Proposal { state: stick_range(p.state), for_tick: p.tick, latency: p.latency });
+        latest = Some(Proposal { state: p.state, for_tick: p.tick, latency: p.latency });
     }
     r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
     let mut reached = r.rig.reached(t);
@@ -280,7 +273,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
         if let Some(p) = engine.latest() {
             let p = p?;
             steps.push(p.latency.as_secs_f64() * 1e3);
-            latest = Some(Proposal { state: stick_range(p.state), for_tick: p.tick, latency: p.latency });
+            latest = Some(Proposal { state: p.state, for_tick: p.tick, latency: p.latency });
         }
         r.rig.render(&mut r.frame);
         let c = r.tick(clock.now(), latest);
@@ -384,15 +377,6 @@ mod tests {
         core.push_frames(&[(&f, JoystickState::ZERO)]).unwrap();
         let s = core.predict().unwrap();
         assert!(s.is_finite(), "{s:?}");
-    }
-
-    #[test]
-    fn proposals_a_hair_past_full_deflection_are_clamped_only() {
-        let s = stick_range(JoystickState::new(1.03, -1.04, 0.5));
-        assert_eq!(s, JoystickState::new(1.0, -1.0, 0.5));
-        let s = stick_range(JoystickState::new(1.5, f32::NAN, 0.0));
-        assert_eq!(s.translation, 1.5);
-        assert!(s.rotation.is_nan());
     }
 
     #[test]
