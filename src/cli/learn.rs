@@ -336,7 +336,17 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     bar.set_style(indicatif::ProgressStyle::with_template("trials {bar:30} {pos}/{len} {msg} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     let results = trial::run_trials(&model, &o, |r| {
         bar.inc(1);
-        let msg = format!("{} run {}: {} in {:.1} s", r.target, r.run, if r.reached { "reached" } else { "missed" }, r.time_s);
+        let mut msg = format!("{} run {}: {} in {:.1} s", r.target, r.run, if r.reached { "reached" } else { "missed" }, r.time_s);
+        if !r.reached {
+            msg.push_str(&format!(" (closest {:.1} mm", r.closest_mm));
+            if let Some(t) = r.ended_near.filter(|t| *t != r.target) {
+                msg.push_str(&format!("; ended near {t}"));
+            }
+            if let Some(h) = &r.handed_back {
+                msg.push_str(&format!("; handed back: {h}"));
+            }
+            msg.push(')');
+        }
         if bar.is_hidden() {
             eprintln!("{msg}");
         }

@@ -240,6 +240,29 @@ struct Row {
     p99_ms: f64,
 }
 
+/// Two measurements taken in turn, step by step.
+fn measure_alternately(what: [&str; 2], precision: Precision, steps: usize, mut f: impl FnMut(usize) -> anyhow::Result<()>) -> anyhow::Result<[Row; 2]> {
+    f(0)?;
+    f(1)?;
+    let mut t = [Vec::with_capacity(steps), Vec::with_capacity(steps)];
+    for _ in 0..steps.max(1) {
+        for (i, ti) in t.iter_mut().enumerate() {
+            let s = Instant::now();
+            f(i)?;
+            ti.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let row = |i: usize, t: &mut Vec<f64>| {
+        t.sort_by(|a, b| a.total_cmp(b));
+        let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
+        let r = Row { what: what[i].into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms: q(0.5), p99_ms: q(0.99) };
+        eprintln!("  {} {}: p50 {:.2} ms, p99 {:.2} ms", r.what, r.precision, r.p50_ms, r.p99_ms);
+        r
+    };
+    let [mut a, mut b] = t;
+    Ok([row(0, &mut a), row(1, &mut b)])
+}
+
 fn measure(what: &str, precision: Precision, steps: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Row> {
     f()?; // warm up
     let mut t = Vec::with_capacity(steps);
@@ -295,6 +318,22 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
             let _ = crate::policy::encoder::preprocess(&img, enc_cfg.image);
             Ok(())
         })?);
+        // What this machine's matrix products reach at the encoder's own
+        // shapes (one frame: tokens x width against width x 4 width), and
+        // so the fastest one frame could be encoded if nothing else cost.
+        let (tok, wd) = (enc_cfg.tokens(), enc_cfg.dim);
+        let (xa, wa) = (Tensor::randn([tok, wd], (kind, dev)), Tensor::randn([4 * wd, wd], (kind, dev)));
+        let ba = Tensor::randn([4 * wd], (kind, dev));
+        let gemm = measure("matrix product [tokens x width] x [width x 4 width]", prec, a.steps, || {
+            let _ = xa.linear(&wa, Some(&ba));
+            sync();
+            Ok(())
+        })?;
+        let rate = 2.0 * (tok * wd * 4 * wd) as f64 / (gemm.p50_ms * 1e-3);
+        let floor_ms = enc_cfg.flops() / rate * 1e3;
+        eprintln!("  {prec:?}: {:.0} GFLOP/s at that shape; the encoder's {:.2} GFLOP take at least {floor_ms:.1} ms at that rate", rate / 1e9, enc_cfg.flops() / 1e9);
+        rows.push(gemm);
+        rows.push(Row { what: "encoder floor at that rate (its FLOPs / the product's rate)".into(), precision: format!("{prec:?}").to_lowercase(), steps: 0, p50_ms: floor_ms, p99_ms: floor_ms });
         rows.push(measure("encoder, one frame", prec, a.steps, || {
             let _ = enc.forward(&x)?;
             sync();
@@ -303,11 +342,16 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         for _ in 0..n {
             core.push_frames(&[(&frame, JoystickState::new(0.5, 0.0, 0.1))])?;
         }
-        rows.push(measure("head, cached keys (engine)", prec, a.steps, || {
-            core.predict()?;
+        // The causal blocks against one block over the whole window, taken
+        // in turn so that a noisy machine slows both alike.
+        let block = crate::policy::engine::QUERY_BLOCK;
+        let [blocks, whole] = measure_alternately(["head, cached keys (engine)", "head, cached keys, one block (no causal skipping)"], prec, a.steps, |i| {
+            core.predict_with_block(if i == 0 { block } else { n })?;
             sync();
             Ok(())
-        })?);
+        })?;
+        rows.push(blocks);
+        rows.push(whole);
         let params = policy.head.params_as(kind)?.map(&|t| t.to_device(dev));
         let tokens = Tensor::randn([1, n, p, d], (Kind::Float, dev));
         let states = Tensor::randn([1, n, 3], (Kind::Float, dev));

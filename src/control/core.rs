@@ -93,7 +93,8 @@ pub struct LoopConfig {
     /// A proposal for a tick older than this many ticks is stale.
     pub proposal_budget_ticks: u64,
     /// A proposal up to this far past full deflection is clamped by the gate
-    /// (a regression's output overshoots a little); beyond it is a fault.
+    /// (a regression head overshoots where the expert held the stick at full
+    /// deflection: the demo policy proposed 1.06 to 1.10); beyond it is a fault.
     pub range_margin: f32,
     pub gate: GateConfig,
 }
@@ -106,7 +107,7 @@ impl Default for LoopConfig {
             frame_budget_ms: 100,
             telemetry_budget_ms: 100,
             proposal_budget_ticks: 2,
-            range_margin: 0.05,
+            range_margin: 0.25,
             gate: GateConfig::default(),
         }
     }

@@ -18,7 +18,7 @@ use super::model::{Batch, Model, ModelKind, Variant};
 use super::{LearnError, Result};
 use crate::policy::checkpoint::StateStats;
 use crate::policy::encoder::EncoderSource;
-use crate::policy::head::HeadConfig;
+use crate::policy::head::{GoalStats, HeadConfig};
 use crate::record::dataset::{Dataset, SplitKind, SplitName};
 use crate::rig::Target;
 
@@ -307,9 +307,21 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     tch::manual_seed(o.seed as i64);
     let mut model = Model::new(o.model, o.variant, &o.preset, head.clone(), o.encoder.clone(), Device::Cpu)?;
     model.toml_mut().stats = stats;
+    // The goal embedding is z-scored with the training targets' goals: the
+    // CLS tokens of two goal images differ by a few hundredths per feature
+    // (the phantom dominates them), too little for the gate to learn from.
+    if let Model::Dino { policy, .. } = &mut model {
+        let seen: std::collections::BTreeSet<Target> = train_eps.iter().map(|&e| cache.index.episodes[e].scenario).collect();
+        let list: Vec<i64> = goals.iter().filter(|(t, _)| seen.contains(t)).map(|(_, &f)| f).collect();
+        if !list.is_empty() {
+            let gs = GoalStats::of(&cache.gather(&list).select(1, 0));
+            policy.head.set_goal_norm(Some(&gs))?;
+            policy.toml.goal_stats = Some(gs);
+        }
+    }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll);
+    let fingerprint = format!("goal-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll);
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {

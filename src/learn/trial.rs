@@ -109,6 +109,11 @@ pub struct RunResult {
     pub time_s: f64,
     pub wall_contacts: u32,
     pub mean_centreline_mm: f64,
+    /// The tip's closest approach to the target's dot, mm.
+    pub closest_mm: f64,
+    /// The target whose dot was nearest the tip when the run ended (another
+    /// target than asked: the policy took the wrong branch).
+    pub ended_near: Option<Target>,
     /// Why the loop left autonomy, if it did.
     pub handed_back: Option<String>,
     /// Policy step (push + propose) per tick, milliseconds: median of wall time.
@@ -175,7 +180,12 @@ impl Run {
         let was = self.lp.mode();
         let out = self.lp.tick(&inputs);
         if was == Mode::Autonomous && out.mode != Mode::Autonomous && self.handed_back.is_none() {
-            self.handed_back = Some(self.lp.last_reason().map(|f| format!("{f:?}")).unwrap_or_else(|| "left autonomy".into()));
+            let mut why = self.lp.last_reason().map(|f| format!("{f:?}")).unwrap_or_else(|| "left autonomy".into());
+            if let Some(p) = &inputs.proposal {
+                let s = p.state;
+                why.push_str(&format!(" after proposing translation {:.3}, rotation {:.3}, knob {:.3}", s.translation, s.rotation, s.knob));
+            }
+            self.handed_back = Some(why);
         }
         self.rig.apply(out.command);
         let s = self.rig.state();
@@ -186,7 +196,13 @@ impl Run {
     fn result(self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64], cpu: &mut [f64]) -> RunResult {
         let p50 = median(steps);
         let cpu50 = median(cpu);
+        let phantom = Phantom::default();
+        let dot = phantom.target(t).point;
+        let closest_mm = self.track.iter().map(|p| p.dist(dot)).fold(f64::INFINITY, f64::min);
+        let ended_near = self.track.last().and_then(|tip| Target::all().min_by(|a, b| tip.dist(phantom.target(*a).point).total_cmp(&tip.dist(phantom.target(*b).point))));
         RunResult {
+            closest_mm,
+            ended_near,
             target: t,
             run,
             seed,
@@ -343,9 +359,10 @@ pub fn markdown(title: &str, s: &[TargetSummary]) -> String {
 }
 
 pub fn csv(results: &[RunResult]) -> String {
-    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,handed_back,step_ms_p50,step_cpu_ms_p50\n");
+    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,handed_back,step_ms_p50,step_cpu_ms_p50\n");
     for r in results {
-        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{},{:.3},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.handed_back.clone().unwrap_or_default(), r.step_ms_p50, r.step_cpu_ms_p50);
+        let near = r.ended_near.map(|t| t.to_string()).unwrap_or_default();
+        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{},{:.3},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.handed_back.clone().unwrap_or_default(), r.step_ms_p50, r.step_cpu_ms_p50);
     }
     s
 }
@@ -381,7 +398,7 @@ mod tests {
 
     #[test]
     fn summary_counts_successes_per_target() {
-        let r = |t: u8, reached: bool, time_s: f64| RunResult { target: Target::new(t).unwrap(), run: 0, seed: 0, reached, time_s, wall_contacts: 2, mean_centreline_mm: 1.0, handed_back: None, step_ms_p50: 1.0, step_cpu_ms_p50: 1.0, track: vec![] };
+        let r = |t: u8, reached: bool, time_s: f64| RunResult { target: Target::new(t).unwrap(), run: 0, seed: 0, reached, time_s, wall_contacts: 2, mean_centreline_mm: 1.0, closest_mm: 1.0, ended_near: None, handed_back: None, step_ms_p50: 1.0, step_cpu_ms_p50: 1.0, track: vec![] };
         let s = summarise(&[r(1, true, 10.0), r(1, false, 30.0), r(1, true, 12.0), r(2, false, 30.0)]);
         assert_eq!(s.len(), 2);
         assert_eq!((s[0].runs, s[0].reached), (3, 2));

@@ -10,7 +10,7 @@ use tch::{Device, Tensor};
 
 use super::encoder::{Encoder, EncoderConfig, EncoderSource};
 use super::error::{PolicyError, Result};
-use super::head::{Head, HeadConfig};
+use super::head::{GoalStats, Head, HeadConfig};
 use crate::rig::JoystickState;
 
 pub const TOML_NAME: &str = "policy.toml";
@@ -53,6 +53,10 @@ pub struct PolicyToml {
     pub fps: f64,
     pub head: HeadSection,
     pub stats: StateStats,
+    /// The training goals' CLS statistics (the goal embedding is z-scored
+    /// with them); absent in checkpoints from before they existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal_stats: Option<GoalStats>,
     pub encoder: EncoderSource,
     /// Free-form: split, epochs, optimiser, data sets.
     #[serde(default)]
@@ -64,7 +68,7 @@ pub struct PolicyToml {
 impl PolicyToml {
     pub fn new(preset: &str, config: &HeadConfig, encoder: EncoderSource) -> PolicyToml {
         let dims = toml::Value::try_from(config).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default().into_iter().collect();
-        PolicyToml { format: 1, fps: 30.0, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), encoder, training: toml::Table::new(), metrics: BTreeMap::new() }
+        PolicyToml { format: 1, fps: 30.0, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), goal_stats: None, encoder, training: toml::Table::new(), metrics: BTreeMap::new() }
     }
 
     /// The head configuration: the preset's, with the stated dimensions over it.
@@ -110,7 +114,8 @@ impl Policy {
         let config = toml.head_config(&file)?;
         let encoder = Encoder::from_source(&toml.encoder, dir, device)?;
         check_fit(&file, &encoder.config, &config)?;
-        let head = Head::load(&dir.join(WEIGHTS_NAME), config, device)?;
+        let mut head = Head::load(&dir.join(WEIGHTS_NAME), config, device)?;
+        head.set_goal_norm(toml.goal_stats.as_ref()).map_err(|e| PolicyError::Config { file: file.clone(), reason: e.to_string() })?;
         Ok(Policy { dir: Some(dir.to_path_buf()), toml, encoder, head })
     }
 
@@ -192,6 +197,36 @@ mod tests {
         let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
         let s = vec![JoystickState::new(0.5, 0.1, 0.0); 3];
         assert_eq!(p.predict_tokens(&tokens, &s, &goal).unwrap(), q.predict_tokens(&tokens, &s, &goal).unwrap());
+    }
+
+    #[test]
+    fn goal_statistics_round_trip_and_z_score_the_goal() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = small();
+        let goals = Tensor::randn([5, 32], (tch::Kind::Float, Device::Cpu)) * 0.01 + 1.0;
+        let gs = GoalStats::of(&goals);
+        assert!(gs.std.iter().all(|&v| v > 1e-4 && v < 0.05), "{:?}", gs.std);
+        let tokens = Tensor::randn([3, 17, 32], (tch::Kind::Float, Device::Cpu));
+        let s = vec![JoystickState::new(0.5, 0.1, 0.0); 3];
+        let (g0, g1) = (goals.get(0), goals.get(1));
+        let raw = (p.predict_tokens(&tokens, &s, &g0).unwrap(), p.predict_tokens(&tokens, &s, &g1).unwrap());
+        p.head.set_goal_norm(Some(&gs)).unwrap();
+        p.toml.goal_stats = Some(gs.clone());
+        let normed = (p.predict_tokens(&tokens, &s, &g0).unwrap(), p.predict_tokens(&tokens, &s, &g1).unwrap());
+        // Two goals a hundredth apart barely move the raw head; z-scored, they do.
+        let spread = |a: &(JoystickState, JoystickState)| (a.0.translation - a.1.translation).abs() + (a.0.rotation - a.1.rotation).abs() + (a.0.knob - a.1.knob).abs();
+        assert!(spread(&normed) > 10.0 * spread(&raw), "raw {raw:?} normed {normed:?}");
+        p.save(dir.path()).unwrap();
+        let q = Policy::load(dir.path(), Device::Cpu).unwrap();
+        assert_eq!(q.toml.goal_stats.as_ref(), Some(&gs));
+        assert_eq!(q.predict_tokens(&tokens, &s, &g0).unwrap(), normed.0);
+        // A width that does not fit the head is refused, naming the file.
+        let f = dir.path().join(TOML_NAME);
+        let mut t = PolicyToml::read(&f).unwrap();
+        t.goal_stats.as_mut().unwrap().mean.pop();
+        std::fs::write(&f, toml::to_string_pretty(&t).unwrap()).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("policy.toml") && e.contains("goal_stats"), "{e}");
     }
 
     #[test]

@@ -56,6 +56,16 @@ impl EncoderConfig {
         self.image / self.patch
     }
     /// Tokens per frame, CLS included.
+    /// Floating-point operations of one frame's forward pass (multiply and
+    /// add counted apart): the patch projection, and per block the four
+    /// linear layers and attention's two products.
+    pub fn flops(&self) -> f64 {
+        let (p, d) = (self.tokens() as f64, self.dim as f64);
+        let patch = 2.0 * (p - 1.0) * (3.0 * (self.patch * self.patch) as f64) * d;
+        let block = 2.0 * p * d * (3.0 * d + d + 2.0 * self.mlp as f64) + 2.0 * 2.0 * p * p * d;
+        patch + self.depth as f64 * block
+    }
+
     pub fn tokens(&self) -> i64 {
         self.patches_per_side() * self.patches_per_side() + 1
     }
@@ -495,6 +505,13 @@ mod tests {
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
         assert_eq!(a.size(), b.size());
         (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn vit_s14_costs_12_25_gflop_a_frame() {
+        // 256 patches x 588 x 384 x 2, and 12 blocks of four linear layers
+        // and attention's two products over 257 tokens.
+        assert_eq!(EncoderConfig::VITS14.flops(), 12_247_123_968.0);
     }
 
     #[test]

@@ -60,40 +60,54 @@ pub fn kind_of(p: Precision) -> Kind {
 /// The engine's state on its thread.
 pub struct EngineCore {
     config: HeadConfig,
-    stats: StateStats,
+    stats: Stats,
     encoder: Encoder,
     params: HeadParams,
     dec: Decomposed,
-    /// Ring of cached frames, slot-major [N, P, *].
+    /// Cached frames, each written twice (slots s and s + N) so that the
+    /// window, oldest first, is always the contiguous slots
+    /// `start..start + N`: no copy to rotate, and causal blocks are slices.
     ring: FrameCache,
+    /// z-scored states, doubled the same way.
     states: Vec<[f32; 3]>,
-    /// Slot of the oldest frame; frames pushed so far.
-    oldest: usize,
+    /// Window start (the oldest frame's slot); frames pushed so far.
+    start: usize,
     pushed: u64,
     goal: Tensor,
     kind: Kind,
     device: Device,
 }
 
+type Stats = StateStats;
+
+/// Queries per causal block: block c attends only to the frames up to its
+/// last query, so about 60 % of the full score matrix is computed.
+pub const QUERY_BLOCK: i64 = 10;
+
 impl EngineCore {
     pub fn new(policy: &Policy, goal_cls: &Tensor, device: Device, precision: Precision) -> Result<EngineCore> {
-        let kind = kind_of(precision);
+        let enc_kind = kind_of(precision);
+        // On a CPU the head stays f32 whatever the encoder runs in: its
+        // small, skinny products and softmax are no faster in bf16 there
+        // (measured: 33 ms bf16 against 29 ms f32), and f32 is exact.
+        let kind = if device == Device::Cpu { Kind::Float } else { enc_kind };
         let params = policy.head.params_as(kind)?.map(&|t| t.to_device(device));
         let dec = Decomposed::new(&params);
         let c = policy.head.config.clone();
-        let z = |w: i64| Tensor::zeros([c.seq_len, c.tokens, w], (kind, device));
-        // Keys' and values' parts head-major [h, N, P, hd], so attention reads them without a copy.
-        let hm = || Tensor::zeros([c.heads, c.seq_len, c.tokens, c.dim / c.heads], (kind, device));
-        let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([c.seq_len, c.tokens], (kind, device)), ak: hm(), av: hm() };
+        let slots = 2 * c.seq_len;
+        let z = |w: i64| Tensor::zeros([slots, c.tokens, w], (kind, device));
+        // Keys' and values' parts head-major [h, 2N, P, hd], so attention reads them without a copy.
+        let hm = || Tensor::zeros([c.heads, slots, c.tokens, c.dim / c.heads], (kind, device));
+        let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
         Ok(EngineCore {
-            states: vec![[0.0; 3]; c.seq_len as usize],
+            states: vec![[0.0; 3]; slots as usize],
             config: c,
             stats: policy.stats(),
-            encoder: policy.encoder.to(device, kind),
+            encoder: policy.encoder.to(device, enc_kind),
             params,
             dec,
             ring,
-            oldest: 0,
+            start: 0,
             pushed: 0,
             goal: goal_cls.reshape([1, -1]).to_device(device).to_kind(kind),
             kind,
@@ -116,8 +130,9 @@ impl EngineCore {
         let z = self.stats.normalise(state);
         let n = self.config.seq_len as usize;
         // The first frame fills the whole window (a short window is padded
-        // at the front with its first frame and state).
-        let slots: Vec<usize> = if self.pushed == 0 { (0..n).collect() } else { vec![self.oldest] };
+        // at the front with its first frame and state). Later frames go to
+        // the slot after the window's end, and the window moves on by one.
+        let slots: Vec<usize> = if self.pushed == 0 { (0..2 * n).collect() } else { vec![self.start, self.start + n] };
         let (p, h) = (self.config.tokens, self.config.heads);
         let hd = self.config.dim / h;
         let (ak, av) = (c.ak.reshape([p, h, hd]).transpose(0, 1), c.av.reshape([p, h, hd]).transpose(0, 1));
@@ -130,7 +145,9 @@ impl EngineCore {
             self.states[s] = z;
         }
         if self.pushed > 0 {
-            self.oldest = (self.oldest + 1) % n;
+            // Slot `start` (and its twin) now hold the newest frame: the
+            // window is start+1 .. start+1+N.
+            self.start = (self.start + 1) % n;
         }
         self.pushed += 1;
     }
@@ -149,20 +166,21 @@ impl EngineCore {
         Ok(())
     }
 
-    /// Window position of each ring slot (0 = oldest).
-    fn positions(&self) -> Vec<i64> {
-        let n = self.config.seq_len as usize;
-        (0..n).map(|s| ((s + n - self.oldest) % n) as i64).collect()
-    }
-
     /// The fused states [1, N, d] in window order, from the cached parts.
     ///
     /// Keys and values are never formed: with K_j = (A_j + B_pj) s_j + c and
     /// s_j the per-token factor, q.K_j = s_j (q.A_j + q.B_pj) + q.c, and
-    /// sum_j a_j V_j = (a*s) A^v + (per-frame sums of a*s) B^v + c^v. Keys
-    /// stay in ring-slot order: attention does not care about key order, only
-    /// the mask does, so nothing is copied to rotate the ring.
+    /// sum_j a_j V_j = (a*s) A^v + (per-frame sums of a*s) B^v + c^v. The
+    /// term q.c is the same for every key of a query, so softmax drops it.
+    /// Queries go in causal blocks: block [t0, t1) reads frames 0..t1 only.
     pub fn fused(&self) -> Result<Tensor> {
+        self.fused_with_block(QUERY_BLOCK)
+    }
+
+    /// `fused` with queries in blocks of `block` (the window's length: one
+    /// block, every score computed and the later half masked).
+    pub fn fused_with_block(&self, block: i64) -> Result<Tensor> {
+        let block = block.max(1);
         if self.pushed == 0 {
             return Err(PolicyError::Input("no frame yet".into()));
         }
@@ -170,50 +188,58 @@ impl EngineCore {
         let c = &self.config;
         let (n, p, d, h) = (c.seq_len, c.tokens, c.dim, c.heads);
         let hd = d / h;
-        let pos_v = self.positions();
-        let pos = Tensor::from_slice(&pos_v).to_device(self.device);
+        let w0 = self.start as i64;
         let dec = &self.dec;
-        // The per-token factor 1/sigma for every cached token at its position.
-        let ec = dec.ec.index_select(0, &pos); // [n, d]
-        let dot = self.ring.fc.matmul(&ec.unsqueeze(-1)).squeeze_dim(-1); // [n, P]
-        let var = (&self.ring.fc2 + dot * 2.0 + dec.ec2.index_select(0, &pos).unsqueeze(-1)) / d as f64 + head::HEAD_LN_EPS;
-        let inv = var.rsqrt().reshape([1, 1, n, p]);
-        // Queries in window order.
-        let mut window = vec![[0f32; 3]; n as usize];
-        for (s, &q) in pos_v.iter().enumerate() {
-            window[q as usize] = self.states[s];
-        }
+        // The window, oldest first: contiguous views of the doubled ring.
+        let fc = self.ring.fc.narrow(0, w0, n); // [n, P, d]
+        let fc2 = self.ring.fc2.narrow(0, w0, n); // [n, P]
+        let ak = self.ring.ak.narrow(1, w0, n).reshape([h, n * p, hd]);
+        let av = self.ring.av.narrow(1, w0, n).reshape([h, n * p, hd]);
+        // The per-token factor 1/sigma for every token at its position.
+        let dot = fc.matmul(&dec.ec.unsqueeze(-1)).squeeze_dim(-1); // [n, P]
+        let inv = ((fc2 + dot * 2.0 + dec.ec2.unsqueeze(-1)) / d as f64 + head::HEAD_LN_EPS).rsqrt(); // [n, P]
+        let window = &self.states[self.start..self.start + n as usize];
         let st = Tensor::from_slice(window.as_flattened()).reshape([1, n, 3]).to_device(self.device).to_kind(self.kind);
         let w = self.params.xattn.in_w.chunk(3, 0);
         let b = self.params.xattn.in_b.chunk(3, 0);
         // Scaled queries, per head [h, n, hd].
         let q = (head::queries(&self.params, &st).linear(&w[0], Some(&b[0])) * (1.0 / (hd as f64).sqrt())).reshape([n, h, hd]).transpose(0, 1);
-        let per_head = |t: &Tensor, rows: i64| t.reshape([rows, h, hd]).transpose(0, 1); // [h, rows, hd]
-        let (ak, av) = (self.ring.ak.reshape([h, n * p, hd]), self.ring.av.reshape([h, n * p, hd]));
-        let mut scores = q.matmul(&ak.transpose(1, 2)).reshape([h, n, n, p]);
-        let s2 = q.matmul(&per_head(&dec.bk.index_select(0, &pos), n).transpose(1, 2)).unsqueeze(-1); // [h, n, n, 1]
-        let qc = q.matmul(&dec.ck.reshape([h, hd, 1])).unsqueeze(-1); // [h, n, 1, 1]
-        // allowed[t, slot] = position of the slot's frame <= t
-        let t = Tensor::arange(n, (Kind::Int64, self.device));
-        let hidden = pos.unsqueeze(0).gt_tensor(&t.unsqueeze(1)).reshape([1, n, n, 1]);
-        // In place: these are the big [h, n, n*P] passes.
-        let _ = scores.g_add_(&s2);
-        let _ = scores.g_mul_(&inv);
-        let _ = scores.g_add_(&qc);
-        let _ = scores.masked_fill_(&hidden, f64::NEG_INFINITY);
-        let mut a = scores.reshape([h, n, n * p]).softmax(-1, scores.kind()).reshape([h, n, n, p]);
-        let _ = a.g_mul_(&inv); // a * s
-        let o1 = a.reshape([h, n, n * p]).matmul(&av);
-        let o2 = a.sum_dim_intlist(-1, false, a.kind()).matmul(&per_head(&dec.bv.index_select(0, &pos), n));
-        let o = o1 + o2 + dec.cv.reshape([h, 1, hd]);
+        let per_head = |t: &Tensor| t.reshape([n, h, hd]).transpose(0, 1); // [h, n, hd]
+        let (bk, bv) = (per_head(&dec.bk), per_head(&dec.bv));
+        let s2 = q.matmul(&bk.transpose(1, 2)); // [h, n(queries), n(frames)]
+        let mut outs = Vec::new();
+        let mut t0 = 0;
+        while t0 < n {
+            let m = block.min(n - t0);
+            let f = t0 + m; // frames this block may see
+            let qb = q.narrow(1, t0, m);
+            let inv_b = inv.narrow(0, 0, f).reshape([1, 1, f, p]);
+            let mut scores = qb.matmul(&ak.narrow(1, 0, f * p).transpose(1, 2)).reshape([h, m, f, p]);
+            let _ = scores.g_add_(&s2.narrow(1, t0, m).narrow(2, 0, f).unsqueeze(-1));
+            let _ = scores.g_mul_(&inv_b);
+            // Within the block's own frames, query t0+i sees frames <= t0+i.
+            let later = Tensor::ones([m, m], (Kind::Bool, self.device)).triu(1).reshape([1, m, m, 1]);
+            let _ = scores.narrow(2, t0, m).masked_fill_(&later, f64::NEG_INFINITY);
+            let mut a = scores.reshape([h, m, f * p]).softmax(-1, scores.kind()).reshape([h, m, f, p]);
+            let _ = a.g_mul_(&inv_b); // a * s
+            let o1 = a.reshape([h, m, f * p]).matmul(&av.narrow(1, 0, f * p));
+            let o2 = a.sum_dim_intlist(-1, false, a.kind()).matmul(&bv.narrow(1, 0, f));
+            outs.push(o1 + o2);
+            t0 = f;
+        }
+        let o = Tensor::cat(&outs, 1) + dec.cv.reshape([h, 1, hd]);
         let o = o.transpose(0, 1).reshape([1, n, d]).linear(&self.params.xattn.out_w, Some(&self.params.xattn.out_b));
         Ok(head::ln(&o, &self.params.ln_x))
     }
 
     /// The proposal for the next state (raw units).
     pub fn predict(&self) -> Result<JoystickState> {
+        self.predict_with_block(QUERY_BLOCK)
+    }
+
+    pub fn predict_with_block(&self, block: i64) -> Result<JoystickState> {
         let _g = tch::no_grad_guard();
-        let h = self.fused()?;
+        let h = self.fused_with_block(block)?;
         let y = head::after_fusion(&self.params, &h, &self.goal, false);
         let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
         Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
@@ -378,8 +404,13 @@ mod tests {
         let st = Tensor::from_slice(&z).reshape([1, n as i64, 3]);
         let _g = tch::no_grad_guard();
         let plain = p.head.fused(&win, &st, false).unwrap();
-        let diff = (plain - core.fused().unwrap()).abs().max().double_value(&[]);
+        let diff = (&plain - core.fused().unwrap()).abs().max().double_value(&[]);
         assert!(diff <= 1e-4, "fused states differ by {diff}");
+        // Any causal block size gives the same states (uneven last blocks too).
+        for block in [1, 3, n as i64 - 1, n as i64, 4 * n as i64] {
+            let diff = (&plain - core.fused_with_block(block).unwrap()).abs().max().double_value(&[]);
+            assert!(diff <= 1e-4, "blocks of {block}: fused states differ by {diff}");
+        }
     }
 
     #[test]
@@ -412,11 +443,15 @@ mod tests {
         let mut bf16_core = EngineCore::new(&p, &goal, Device::Cpu, Precision::Bf16).unwrap();
         let mut worst: f32 = 0.0;
         let mut scale: f32 = 0.0;
+        // Whole frames: the bf16 engine encodes in bf16 (its head stays f32 on a CPU).
+        let mut frame = Frame::new(96, 80);
         for step in 0..(p.head.config.seq_len as usize + 3) {
-            let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+            for (i, b) in frame.rgb.iter_mut().enumerate() {
+                *b = ((i * 31 + step * 57) % 253) as u8;
+            }
             let s = JoystickState::new((0.07 * step as f32).sin(), -0.02 * step as f32 % 1.0, 0.2);
-            f32_core.push_tokens(&t, s);
-            bf16_core.push_tokens(&t, s);
+            f32_core.push_frames(&[(&frame, s)]).unwrap();
+            bf16_core.push_frames(&[(&frame, s)]).unwrap();
             let (a, b) = (f32_core.predict().unwrap(), bf16_core.predict().unwrap());
             assert!(b.is_finite(), "step {step}: bf16 gave {b:?}");
             for (x, y) in a.to_array().iter().zip(b.to_array()) {

@@ -167,11 +167,32 @@ pub struct HeadParams {
     pub ln_h: (Tensor, Tensor),
     pub gate: (Tensor, Tensor),
     pub mlp: Vec<(Tensor, Tensor)>,
+    /// The goal embedding's z-scoring: per-feature mean and 1/std of the
+    /// training goals' CLS tokens (policy.toml `[goal_stats]`; none in older
+    /// checkpoints). Not trained: a fixed input normalisation, as for states.
+    pub goal_norm: Option<(Tensor, Tensor)>,
 }
 
 pub fn ln(x: &Tensor, p: &(Tensor, Tensor)) -> Tensor {
     let d = p.0.size()[0];
     x.layer_norm([d], Some(&p.0), Some(&p.1), HEAD_LN_EPS, false)
+}
+
+/// Per-feature statistics of the training goals' CLS tokens.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GoalStats {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+impl GoalStats {
+    /// From goal CLS tokens [G, d].
+    pub fn of(goals: &Tensor) -> GoalStats {
+        let g = goals.to_kind(Kind::Float).to_device(tch::Device::Cpu);
+        let mean = g.mean_dim(0, false, Kind::Float);
+        let std = if g.size()[0] > 1 { g.std_dim(0, false, false) } else { mean.ones_like() };
+        GoalStats { mean: Vec::<f32>::try_from(&mean).unwrap_or_default(), std: Vec::<f32>::try_from(&std).unwrap_or_default() }
+    }
 }
 
 pub struct Head {
@@ -261,9 +282,28 @@ impl Head {
         self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum()
     }
 
+    /// Sets the goal embedding's z-scoring from per-feature mean and std
+    /// (a std below 1e-6 counts as 1, as for states).
+    pub fn set_goal_norm(&mut self, stats: Option<&GoalStats>) -> Result<()> {
+        self.p.goal_norm = match stats {
+            None => None,
+            Some(s) => {
+                let d = self.config.dim as usize;
+                if s.mean.len() != d || s.std.len() != d {
+                    return Err(PolicyError::Input(format!("[goal_stats] has {} means and {} stds; the head is {d} wide", s.mean.len(), s.std.len())));
+                }
+                let inv: Vec<f32> = s.std.iter().map(|&v| if v > 1e-6 { 1.0 / v } else { 1.0 }).collect();
+                let dev = self.vs.device();
+                Some((Tensor::from_slice(&s.mean).to_device(dev), Tensor::from_slice(&inv).to_device(dev)))
+            }
+        };
+        Ok(())
+    }
+
     /// A copy of the parameters in `kind` (for bf16 inference).
     pub fn params_as(&self, kind: Kind) -> Result<HeadParams> {
-        let p = params(&self.vs, &self.config, self.vs.device())?;
+        let mut p = params(&self.vs, &self.config, self.vs.device())?;
+        p.goal_norm = self.p.goal_norm.as_ref().map(|(m, i)| (m.shallow_clone(), i.shallow_clone()));
         Ok(p.map(&|t| t.to_kind(kind)))
     }
 
@@ -299,6 +339,7 @@ impl HeadParams {
             ln_h: p2(&self.ln_h),
             gate: p2(&self.gate),
             mlp: self.mlp.iter().map(p2).collect(),
+            goal_norm: self.goal_norm.as_ref().map(p2),
         }
     }
 }
@@ -329,6 +370,7 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         ln_h: pair("ln_h")?,
         gate: pair("gate")?,
         mlp,
+        goal_norm: None,
     })
 }
 
@@ -387,12 +429,21 @@ pub fn mlp(p: &HeadParams, y: Tensor) -> Tensor {
     y
 }
 
+/// The goal's CLS tokens [B, d] as the gate sees them: z-scored with the
+/// training goals' statistics where the checkpoint has them.
+pub fn goal_embedding(p: &HeadParams, goal: &Tensor) -> Tensor {
+    match &p.goal_norm {
+        Some((mean, inv)) => (goal.to_kind(mean.kind()) - mean) * inv,
+        None => goal.shallow_clone(),
+    }
+}
+
 /// Temporal encoder, `ln_h`, gated goal fusion, the MLP on the last step.
 pub fn after_fusion(p: &HeadParams, h: &Tensor, goal: &Tensor, train: bool) -> Tensor {
     let kind = p.pos_f.kind();
     let n = h.size()[1];
     let h = temporal(p, h, train);
-    let g = goal.to_kind(kind).unsqueeze(1).expand_as(&h);
+    let g = goal_embedding(p, goal).to_kind(kind).unsqueeze(1).expand_as(&h);
     let gate = Tensor::cat(&[&h, &g], -1).linear(&p.gate.0, Some(&p.gate.1)).sigmoid();
     let z = &gate * &h + (gate.ones_like() - &gate) * &g;
     mlp(p, z.select(1, n - 1)).to_kind(Kind::Float)

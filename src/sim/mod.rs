@@ -60,11 +60,17 @@ pub struct CameraConfig {
     /// Strength of the lighting gradient and vignetting (0 = flat light).
     pub lighting: f64,
     /// Per-episode camera pose jitter: shift (mm), roll (deg), scale (fraction).
+    /// None by default: the lab's camera is bolted above the bench. Jitter and
+    /// colour jitter, or a random light, move the whole image and with it
+    /// every token of the synthetic encoder by more than the catheter does.
     pub jitter_mm: f64,
     pub jitter_deg: f64,
     pub jitter_scale: f64,
     /// Per-episode colour jitter (fraction of each colour).
     pub colour_jitter: f64,
+    /// The lighting gradient comes from a random side in each episode
+    /// (false: always from the upper left, as a lamp fixed over the bench).
+    pub random_light: bool,
 }
 
 impl Default for CameraConfig {
@@ -74,10 +80,11 @@ impl Default for CameraConfig {
             height: 224,
             noise: 3.0,
             lighting: 0.25,
-            jitter_mm: 3.0,
-            jitter_deg: 1.5,
-            jitter_scale: 0.02,
-            colour_jitter: 0.04,
+            jitter_mm: 0.0,
+            jitter_deg: 0.0,
+            jitter_scale: 0.0,
+            colour_jitter: 0.0,
+            random_light: false,
         }
     }
 }

@@ -131,7 +131,8 @@ impl Renderer {
         draw_phantom(&mut background, phantom, &pose, &palette);
 
         // Lighting: a gradient across the plate from a random side, and vignetting.
-        let dir = rng.random_range(0.0..std::f64::consts::TAU);
+        let random_dir = rng.random_range(0.0..std::f64::consts::TAU);
+        let dir = if cfg.random_light { random_dir } else { 1.25 * std::f64::consts::PI };
         let (dx, dy) = (dir.cos(), dir.sin());
         let mut gain = Vec::with_capacity((w * h) as usize);
         for y in 0..h {
