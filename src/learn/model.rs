@@ -115,11 +115,7 @@ pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tenso
     Ok(head::ln(&a, &p.ln_x))
 }
 
-/// The temporal encoder and MLP without the goal fusion (the no-goal variant).
-pub fn after_fusion_no_goal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
-    let n = h.size()[1];
-    head::mlp(p, head::temporal(p, h, train).select(1, n - 1))
-}
+pub use crate::policy::head::after_fusion_no_goal;
 
 /// The LSTM baseline's shape.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

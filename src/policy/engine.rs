@@ -76,9 +76,37 @@ pub struct EngineCore {
     goal: Tensor,
     kind: Kind,
     device: Device,
+    /// An ablation checkpoint's missing input (`[training] variant`): it
+    /// was trained without it, so the engine leaves it out the same way.
+    ablation: Ablation,
 }
 
 type Stats = StateStats;
+
+/// What an ablation checkpoint was trained without (DESIGN.md section 5, Table III).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Ablation {
+    None,
+    /// Every frame's tokens are zeros.
+    NoVision,
+    /// Every state is zero (z-scored).
+    NoStates,
+    /// No gated goal fusion: the temporal features go to the MLP.
+    NoGoal,
+}
+
+impl Ablation {
+    /// From `policy.toml`'s `[training] variant` (absent: the full model).
+    pub fn of(policy: &Policy) -> Result<Ablation> {
+        match policy.toml.training.get("variant").and_then(|v| v.as_str()).unwrap_or("full") {
+            "full" => Ok(Ablation::None),
+            "no-vision" => Ok(Ablation::NoVision),
+            "no-states" => Ok(Ablation::NoStates),
+            "no-goal" => Ok(Ablation::NoGoal),
+            other => Err(PolicyError::Input(format!("policy.toml [training] variant `{other}` is not known (full, no-goal, no-vision, no-states)"))),
+        }
+    }
+}
 
 /// Queries per causal block: block c attends only to the frames up to its
 /// last query, so about 60 % of the full score matrix is computed.
@@ -112,6 +140,7 @@ impl EngineCore {
             goal: goal_cls.reshape([1, -1]).to_device(device).to_kind(kind),
             kind,
             device,
+            ablation: Ablation::of(policy)?,
         })
     }
 
@@ -126,8 +155,9 @@ impl EngineCore {
     /// Adds one frame's tokens [P, d] and its commanded state.
     pub fn push_tokens(&mut self, tokens: &Tensor, state: JoystickState) {
         let _g = tch::no_grad_guard();
+        let tokens = if self.ablation == Ablation::NoVision { tokens.zeros_like() } else { tokens.shallow_clone() };
         let c = self.dec.frame(&tokens.to_device(self.device));
-        let z = self.stats.normalise(state);
+        let z = if self.ablation == Ablation::NoStates { [0.0; 3] } else { self.stats.normalise(state) };
         let n = self.config.seq_len as usize;
         // The first frame fills the whole window (a short window is padded
         // at the front with its first frame and state). Later frames go to
@@ -240,7 +270,11 @@ impl EngineCore {
     pub fn predict_with_block(&self, block: i64) -> Result<JoystickState> {
         let _g = tch::no_grad_guard();
         let h = self.fused_with_block(block)?;
-        let y = head::after_fusion(&self.params, &h, &self.goal, false);
+        let y = if self.ablation == Ablation::NoGoal {
+            head::after_fusion_no_goal(&self.params, &h, false)
+        } else {
+            head::after_fusion(&self.params, &h, &self.goal, false)
+        };
         let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
         Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
     }
@@ -427,6 +461,30 @@ mod tests {
             answered += 1;
         }
         assert_eq!(answered, 3);
+    }
+
+    #[test]
+    fn ablation_checkpoints_leave_out_what_they_were_trained_without() {
+        // One set of weights, read as the full model and as a no-states checkpoint.
+        let mut p = small();
+        let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
+        let mut b = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut c = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        p.toml.training.insert("variant".into(), "no-states".into());
+        let mut a = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        for step in 0..5 {
+            let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+            let s = JoystickState::new(0.9, -0.5 + 0.2 * step as f32, 0.7);
+            a.push_tokens(&t, s);
+            b.push_tokens(&t, JoystickState::ZERO); // default statistics: zero z-scores
+            c.push_tokens(&t, s);
+        }
+        let (pa, pb, pc) = (a.predict().unwrap(), b.predict().unwrap(), c.predict().unwrap());
+        assert_eq!(pa, pb);
+        assert_ne!(pa, pc);
+        p.toml.training.insert("variant".into(), "no-eyes".into());
+        let e = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).err().unwrap().to_string();
+        assert!(e.contains("no-eyes"), "{e}");
     }
 
     #[test]

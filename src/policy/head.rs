@@ -438,6 +438,12 @@ pub fn goal_embedding(p: &HeadParams, goal: &Tensor) -> Tensor {
     }
 }
 
+/// The temporal encoder and MLP without the goal fusion (the no-goal variant).
+pub fn after_fusion_no_goal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
+    let n = h.size()[1];
+    mlp(p, temporal(p, h, train).select(1, n - 1)).to_kind(Kind::Float)
+}
+
 /// Temporal encoder, `ln_h`, gated goal fusion, the MLP on the last step.
 pub fn after_fusion(p: &HeadParams, h: &Tensor, goal: &Tensor, train: bool) -> Tensor {
     let kind = p.pos_f.kind();
