@@ -240,11 +240,13 @@ struct Row {
     p99_ms: f64,
 }
 
-/// Two measurements taken in turn, step by step.
-fn measure_alternately(what: [&str; 2], precision: Precision, steps: usize, mut f: impl FnMut(usize) -> anyhow::Result<()>) -> anyhow::Result<[Row; 2]> {
-    f(0)?;
-    f(1)?;
-    let mut t = [Vec::with_capacity(steps), Vec::with_capacity(steps)];
+/// Several measurements taken in turn, step by step, so that a machine
+/// whose speed drifts (a shared host) slows them all alike.
+fn measure_alternately<const N: usize>(what: [&str; N], precision: Precision, steps: usize, mut f: impl FnMut(usize) -> anyhow::Result<()>) -> anyhow::Result<[Row; N]> {
+    for i in 0..N {
+        f(i)?; // warm up
+    }
+    let mut t: [Vec<f64>; N] = std::array::from_fn(|_| Vec::with_capacity(steps));
     for _ in 0..steps.max(1) {
         for (i, ti) in t.iter_mut().enumerate() {
             let s = Instant::now();
@@ -252,15 +254,14 @@ fn measure_alternately(what: [&str; 2], precision: Precision, steps: usize, mut 
             ti.push(s.elapsed().as_secs_f64() * 1e3);
         }
     }
-    let row = |i: usize, t: &mut Vec<f64>| {
+    Ok(std::array::from_fn(|i| {
+        let t = &mut t[i];
         t.sort_by(|a, b| a.total_cmp(b));
         let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
         let r = Row { what: what[i].into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms: q(0.5), p99_ms: q(0.99) };
         eprintln!("  {} {}: p50 {:.2} ms, p99 {:.2} ms", r.what, r.precision, r.p50_ms, r.p99_ms);
         r
-    };
-    let [mut a, mut b] = t;
-    Ok([row(0, &mut a), row(1, &mut b)])
+    }))
 }
 
 fn measure(what: &str, precision: Precision, steps: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Row> {
@@ -334,24 +335,34 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         eprintln!("  {prec:?}: {:.0} GFLOP/s at that shape; the encoder's {:.2} GFLOP take at least {floor_ms:.1} ms at that rate", rate / 1e9, enc_cfg.flops() / 1e9);
         rows.push(gemm);
         rows.push(Row { what: "encoder floor at that rate (its FLOPs / the product's rate)".into(), precision: format!("{prec:?}").to_lowercase(), steps: 0, p50_ms: floor_ms, p99_ms: floor_ms });
-        rows.push(measure("encoder, one frame", prec, a.steps, || {
-            let _ = enc.forward(&x)?;
-            sync();
-            Ok(())
-        })?);
         for _ in 0..n {
             core.push_frames(&[(&frame, JoystickState::new(0.5, 0.0, 0.1))])?;
         }
-        // The causal blocks against one block over the whole window, taken
-        // in turn so that a noisy machine slows both alike.
+        // The encoder, the cached head in causal blocks and in one block over
+        // the whole window, and the engine's whole step, taken in turn.
         let block = crate::policy::engine::QUERY_BLOCK;
-        let [blocks, whole] = measure_alternately(["head, cached keys (engine)", "head, cached keys, one block (no causal skipping)"], prec, a.steps, |i| {
-            core.predict_with_block(if i == 0 { block } else { n })?;
-            sync();
-            Ok(())
-        })?;
-        rows.push(blocks);
-        rows.push(whole);
+        let mut tick = 0u32;
+        let measured = measure_alternately(
+            ["encoder, one frame", "head, cached keys (engine)", "head, cached keys, one block (no causal skipping)", "engine step (encode new frame + cached head)"],
+            prec,
+            a.steps,
+            |i| {
+                match i {
+                    0 => drop(enc.forward(&x)?),
+                    1 => drop(core.predict_with_block(block)?),
+                    2 => drop(core.predict_with_block(n)?),
+                    _ => {
+                        tick += 1;
+                        core.push_frames(&[(&frame, JoystickState::new(0.5, 0.0, (tick % 10) as f32 / 10.0))])?;
+                        core.predict()?;
+                    }
+                }
+                sync();
+                Ok(())
+            },
+        )?;
+        let [encoder, blocks, whole, step] = measured;
+        rows.extend([encoder, blocks, whole]);
         let params = policy.head.params_as(kind)?.map(&|t| t.to_device(dev));
         let tokens = Tensor::randn([1, n, p, d], (Kind::Float, dev));
         let states = Tensor::randn([1, n, 3], (Kind::Float, dev));
@@ -361,14 +372,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
             sync();
             Ok(())
         })?);
-        let mut tick = 0u32;
-        rows.push(measure("engine step (encode new frame + cached head)", prec, a.steps, || {
-            tick += 1;
-            core.push_frames(&[(&frame, JoystickState::new(0.5, 0.0, (tick % 10) as f32 / 10.0))])?;
-            core.predict()?;
-            sync();
-            Ok(())
-        })?);
+        rows.push(step);
         let window = x.repeat([n, 1, 1, 1]);
         rows.push(measure("plain step (encode whole window + plain head)", prec, a.plain_steps, || {
             let mut ts = Vec::new();
