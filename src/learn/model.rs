@@ -30,38 +30,7 @@ pub enum ModelKind {
     Lstm,
 }
 
-/// DINO-CVA's ablation variants (the paper's Table III), trained as such.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum Variant {
-    Full,
-    /// Without the gated goal fusion: the temporal features go straight to the MLP.
-    NoGoal,
-    /// Frames replaced by zeros (the keys carry only their positions).
-    NoVision,
-    /// States replaced by zeros (the queries carry only their positions).
-    NoStates,
-}
-
-impl Variant {
-    pub fn name(self) -> &'static str {
-        match self {
-            Variant::Full => "full",
-            Variant::NoGoal => "no-goal",
-            Variant::NoVision => "no-vision",
-            Variant::NoStates => "no-states",
-        }
-    }
-    /// The row label of the paper's Table III.
-    pub fn label(self) -> &'static str {
-        match self {
-            Variant::Full => "DINO-CVA",
-            Variant::NoGoal => "No goal",
-            Variant::NoVision => "No vision",
-            Variant::NoStates => "No states",
-        }
-    }
-}
+pub use crate::policy::checkpoint::Variant;
 
 /// A batch of windows.
 pub struct Batch {
@@ -243,7 +212,7 @@ impl Model {
         match model_of(&toml) {
             ModelKind::DinoCva => {
                 let policy = Policy::load(dir, device)?;
-                let variant = variant_of(&toml, &file)?;
+                let variant = Variant::of(&toml).map_err(|reason| LearnError::file(&file, reason))?;
                 Ok(Model::Dino { policy, variant })
             }
             ModelKind::Lstm => {
@@ -282,16 +251,6 @@ pub fn model_of(toml: &PolicyToml) -> ModelKind {
         Some("lstm") => ModelKind::Lstm,
         _ if toml.head.preset == "lstm" => ModelKind::Lstm,
         _ => ModelKind::DinoCva,
-    }
-}
-
-fn variant_of(toml: &PolicyToml, file: &Path) -> Result<Variant> {
-    match toml.training.get("variant").and_then(|v| v.as_str()).unwrap_or("full") {
-        "full" => Ok(Variant::Full),
-        "no-goal" => Ok(Variant::NoGoal),
-        "no-vision" => Ok(Variant::NoVision),
-        "no-states" => Ok(Variant::NoStates),
-        other => Err(LearnError::file(file, format!("[training] variant `{other}` is not known (full, no-goal, no-vision, no-states)"))),
     }
 }
 

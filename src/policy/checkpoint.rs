@@ -37,6 +37,53 @@ impl StateStats {
     }
 }
 
+/// DINO-CVA's ablation variants (the paper's Table III), trained as such.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    Full,
+    /// Without the gated goal fusion: the temporal features go straight to the MLP.
+    NoGoal,
+    /// Frames replaced by zeros (the keys carry only their positions).
+    NoVision,
+    /// States replaced by zeros (the queries carry only their positions).
+    NoStates,
+}
+
+impl Variant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Full => "full",
+            Variant::NoGoal => "no-goal",
+            Variant::NoVision => "no-vision",
+            Variant::NoStates => "no-states",
+        }
+    }
+    /// The row label of the paper's Table III.
+    pub fn label(self) -> &'static str {
+        match self {
+            Variant::Full => "DINO-CVA",
+            Variant::NoGoal => "No goal",
+            Variant::NoVision => "No vision",
+            Variant::NoStates => "No states",
+        }
+    }
+}
+
+impl Variant {
+    /// A checkpoint's variant: `policy.toml` `[training] variant` (absent:
+    /// the full model). The error is the reason, for the caller to place.
+    pub fn of(toml: &PolicyToml) -> std::result::Result<Variant, String> {
+        match toml.training.get("variant").and_then(|v| v.as_str()).unwrap_or("full") {
+            "full" => Ok(Variant::Full),
+            "no-goal" => Ok(Variant::NoGoal),
+            "no-vision" => Ok(Variant::NoVision),
+            "no-states" => Ok(Variant::NoStates),
+            other => Err(format!("[training] variant `{other}` is not known (full, no-goal, no-vision, no-states)")),
+        }
+    }
+}
+
 /// The head section as written: a preset name, and dimensions that override it.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct HeadSection {

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use super::checkpoint::{Policy, StateStats};
+use super::checkpoint::{Policy, StateStats, Variant};
 use super::encoder::{preprocess, Encoder};
 use super::error::{PolicyError, Result};
 use super::fast::{Decomposed, FrameCache};
@@ -60,7 +60,7 @@ pub fn kind_of(p: Precision) -> Kind {
 /// The engine's state on its thread.
 pub struct EngineCore {
     config: HeadConfig,
-    stats: Stats,
+    stats: StateStats,
     encoder: Encoder,
     params: HeadParams,
     dec: Decomposed,
@@ -78,34 +78,7 @@ pub struct EngineCore {
     device: Device,
     /// An ablation checkpoint's missing input (`[training] variant`): it
     /// was trained without it, so the engine leaves it out the same way.
-    ablation: Ablation,
-}
-
-type Stats = StateStats;
-
-/// What an ablation checkpoint was trained without (DESIGN.md section 5, Table III).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Ablation {
-    None,
-    /// Every frame's tokens are zeros.
-    NoVision,
-    /// Every state is zero (z-scored).
-    NoStates,
-    /// No gated goal fusion: the temporal features go to the MLP.
-    NoGoal,
-}
-
-impl Ablation {
-    /// From `policy.toml`'s `[training] variant` (absent: the full model).
-    pub fn of(policy: &Policy) -> Result<Ablation> {
-        match policy.toml.training.get("variant").and_then(|v| v.as_str()).unwrap_or("full") {
-            "full" => Ok(Ablation::None),
-            "no-vision" => Ok(Ablation::NoVision),
-            "no-states" => Ok(Ablation::NoStates),
-            "no-goal" => Ok(Ablation::NoGoal),
-            other => Err(PolicyError::Input(format!("policy.toml [training] variant `{other}` is not known (full, no-goal, no-vision, no-states)"))),
-        }
-    }
+    variant: Variant,
 }
 
 /// Queries per causal block: block c attends only to the frames up to its
@@ -140,7 +113,7 @@ impl EngineCore {
             goal: goal_cls.reshape([1, -1]).to_device(device).to_kind(kind),
             kind,
             device,
-            ablation: Ablation::of(policy)?,
+            variant: Variant::of(&policy.toml).map_err(|reason| PolicyError::Input(format!("policy.toml {reason}")))?,
         })
     }
 
@@ -155,9 +128,9 @@ impl EngineCore {
     /// Adds one frame's tokens [P, d] and its commanded state.
     pub fn push_tokens(&mut self, tokens: &Tensor, state: JoystickState) {
         let _g = tch::no_grad_guard();
-        let tokens = if self.ablation == Ablation::NoVision { tokens.zeros_like() } else { tokens.shallow_clone() };
+        let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { tokens.shallow_clone() };
         let c = self.dec.frame(&tokens.to_device(self.device));
-        let z = if self.ablation == Ablation::NoStates { [0.0; 3] } else { self.stats.normalise(state) };
+        let z = if self.variant == Variant::NoStates { [0.0; 3] } else { self.stats.normalise(state) };
         let n = self.config.seq_len as usize;
         // The first frame fills the whole window (a short window is padded
         // at the front with its first frame and state). Later frames go to
@@ -270,7 +243,7 @@ impl EngineCore {
     pub fn predict_with_block(&self, block: i64) -> Result<JoystickState> {
         let _g = tch::no_grad_guard();
         let h = self.fused_with_block(block)?;
-        let y = if self.ablation == Ablation::NoGoal {
+        let y = if self.variant == Variant::NoGoal {
             head::after_fusion_no_goal(&self.params, &h, false)
         } else {
             head::after_fusion(&self.params, &h, &self.goal, false)
