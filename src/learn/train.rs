@@ -314,9 +314,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let seen: std::collections::BTreeSet<Target> = train_eps.iter().map(|&e| cache.index.episodes[e].scenario).collect();
         let list: Vec<i64> = goals.iter().filter(|(t, _)| seen.contains(t)).map(|(_, &f)| f).collect();
         if !list.is_empty() {
-            let gs = GoalStats::of(&cache.gather(&list).select(1, 0));
-            policy.head.set_goal_norm(Some(&gs))?;
-            policy.toml.goal_stats = Some(gs);
+            policy.set_goal_stats(Some(GoalStats::of(&cache.gather(&list).select(1, 0))))?;
         }
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();

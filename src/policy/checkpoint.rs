@@ -186,6 +186,14 @@ impl Policy {
         self.toml.stats
     }
 
+    /// Sets the goal statistics in both places that hold them: `policy.toml`
+    /// (what is saved) and the head (what z-scores the goal).
+    pub fn set_goal_stats(&mut self, stats: Option<GoalStats>) -> Result<()> {
+        self.head.set_goal_norm(stats.as_ref())?;
+        self.toml.goal_stats = stats;
+        Ok(())
+    }
+
     /// One prediction from a window of frames' tokens [n, P, d], raw states and the goal's CLS [d].
     pub fn predict_tokens(&self, tokens: &Tensor, states: &[JoystickState], goal_cls: &Tensor) -> Result<JoystickState> {
         let n = tokens.size()[0] as usize;
@@ -257,8 +265,7 @@ mod tests {
         let s = vec![JoystickState::new(0.5, 0.1, 0.0); 3];
         let (g0, g1) = (goals.get(0), goals.get(1));
         let raw = (p.predict_tokens(&tokens, &s, &g0).unwrap(), p.predict_tokens(&tokens, &s, &g1).unwrap());
-        p.head.set_goal_norm(Some(&gs)).unwrap();
-        p.toml.goal_stats = Some(gs.clone());
+        p.set_goal_stats(Some(gs.clone())).unwrap();
         let normed = (p.predict_tokens(&tokens, &s, &g0).unwrap(), p.predict_tokens(&tokens, &s, &g1).unwrap());
         // Two goals a hundredth apart barely move the raw head; z-scored, they do.
         let spread = |a: &(JoystickState, JoystickState)| (a.0.translation - a.1.translation).abs() + (a.0.rotation - a.1.rotation).abs() + (a.0.knob - a.1.knob).abs();
