@@ -354,9 +354,9 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     })?;
     bar.finish_and_clear();
     let s = trial::summarise(&results);
-    let steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
-    let cpu: Vec<f64> = results.iter().map(|r| r.step_cpu_ms_p50).collect();
-    let title = format!("{} closed-loop trials ({:?}, seed {}), {}; policy step p50 {:.1} ms wall, {:.1} ms CPU", model.label(), a.mode, a.seed, a.checkpoint.display(), median(&steps), median(&cpu));
+    let mut steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
+    let mut cpu: Vec<f64> = results.iter().map(|r| r.step_cpu_ms_p50).collect();
+    let title = format!("{} closed-loop trials ({:?}, seed {}), {}; policy step p50 {:.1} ms wall, {:.1} ms CPU", model.label(), a.mode, a.seed, a.checkpoint.display(), trial::median(&mut steps), trial::median(&mut cpu));
     let md = trial::markdown(&title, &s);
     println!("{md}");
     if let Some(out) = &a.out {
@@ -368,12 +368,6 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         println!("wrote {}", out.display());
     }
     Ok(())
-}
-
-fn median(v: &[f64]) -> f64 {
-    let mut v = v.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    v.get(v.len() / 2).copied().unwrap_or(0.0)
 }
 
 /// Training throughput on synthetic cached tokens: windows per second of

@@ -259,24 +259,14 @@ fn measure_alternately<const N: usize>(what: [&str; N], precision: Precision, st
         t.sort_by(|a, b| a.total_cmp(b));
         let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
         let r = Row { what: what[i].into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms: q(0.5), p99_ms: q(0.99) };
+        // Progress on stderr: a paper-size run takes minutes.
         eprintln!("  {} {}: p50 {:.2} ms, p99 {:.2} ms", r.what, r.precision, r.p50_ms, r.p99_ms);
         r
     }))
 }
 
 fn measure(what: &str, precision: Precision, steps: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Row> {
-    f()?; // warm up
-    let mut t = Vec::with_capacity(steps);
-    for _ in 0..steps.max(1) {
-        let s = Instant::now();
-        f()?;
-        t.push(s.elapsed().as_secs_f64() * 1e3);
-    }
-    t.sort_by(|a, b| a.total_cmp(b));
-    let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
-    let r = Row { what: what.into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms: q(0.5), p99_ms: q(0.99) };
-    // Progress on stderr: a paper-size run takes minutes.
-    eprintln!("  {} {}: p50 {:.2} ms, p99 {:.2} ms", r.what, r.precision, r.p50_ms, r.p99_ms);
+    let [r] = measure_alternately([what], precision, steps, |_| f())?;
     Ok(r)
 }
 

@@ -36,7 +36,7 @@ use crate::record::{EpisodeMeta, ImageFormat};
 use crate::rig::emulator::SimDrive;
 use crate::rig::link::RigChoice;
 use crate::rig::{Event, EventKind, Frame, JoystickState, Mode, Target, TickRecord, Timestamp};
-use crate::sim::{ExpertEpisode, Phantom, SimConfig, SimRig};
+use crate::sim::{goal_view, Phantom, SimConfig, SimRig};
 
 /// `--rig`, `--camera`, `--pad` as parsed.
 #[derive(Clone, Debug, PartialEq)]
@@ -483,7 +483,7 @@ impl Runtime {
             }
         }
         let simulated = matches!(self.rig, RigBackend::Sim(_)) || matches!(&self.rig, RigBackend::Link(l) if l.sim().is_some());
-        if simulated && let Ok(f) = sim_goal_view(&self.sim_cfg, t, self.seed) {
+        if simulated && let Ok(f) = goal_view(&self.sim_cfg, Arc::new(Phantom::default()), t, self.seed) {
             self.goals.insert(t, f.clone());
             return f;
         }
@@ -1135,16 +1135,6 @@ fn load_replay(p: &Path) -> Result<ReplayState, crate::record::RecordError> {
         }
     }
     Ok(ReplayState { path: p.to_path_buf(), meta, ticks, frame_of, frames, cursor: 0.0, speed: 1.0, paused: false, step_once: false })
-}
-
-/// The simulated camera's view with the tip at `t`, as the scripted expert
-/// gets there (the goal image on the simulated rig).
-pub fn sim_goal_view(cfg: &SimConfig, t: Target, seed: u64) -> Result<Frame, crate::sim::SimError> {
-    let mut ep = ExpertEpisode::new(*cfg, Arc::new(Phantom::default()), t, seed, false)?;
-    while ep.next_tick().is_some() {}
-    let mut f = Frame::default();
-    ep.rig.render(&mut f);
-    Ok(f)
 }
 
 /// The session on its own thread.

@@ -28,23 +28,13 @@ use crate::policy::checkpoint::{Policy, StateStats};
 use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
 use crate::rig::{Frame, JoystickState, Target};
 use crate::sim::geom::Vec2;
-use crate::sim::{sub_seed, CameraConfig, ExpertEpisode, Phantom, SimConfig, SimRig};
+use crate::sim::{goal_view, sub_seed, CameraConfig, Phantom, SimConfig, SimRig};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum TrialMode {
     Lockstep,
     Realtime,
-}
-
-/// The goal image of a target: the last frame of an expert run to it (the
-/// tip on the target), seen by a camera of seed `seed`.
-pub fn goal_frame(cfg: &SimConfig, phantom: &Arc<Phantom>, target: Target, seed: u64) -> Result<Frame> {
-    let mut ep = ExpertEpisode::new(*cfg, phantom.clone(), target, seed, false)?;
-    while ep.next_tick().is_some() {}
-    let mut f = Frame::default();
-    ep.rig.render(&mut f);
-    Ok(f)
 }
 
 /// A policy stepping one tick at a time.
@@ -140,7 +130,7 @@ pub fn run_trials(model: &Model, o: &TrialOptions, mut on_run: impl FnMut(&RunRe
     let phantom = Arc::new(Phantom::default());
     let mut out = Vec::new();
     for &t in &o.targets {
-        let goal = goal_frame(&o.sim, &phantom, t, sub_seed(o.seed, &format!("goal/{t}")))?;
+        let goal = goal_view(&o.sim, phantom.clone(), t, sub_seed(o.seed, &format!("goal/{t}")))?;
         for r in 0..o.runs {
             let seed = sub_seed(o.seed, &format!("trial/{t}/{r}"));
             let res = match o.mode {
@@ -160,6 +150,7 @@ fn goal_cls(policy: &Policy, goal: &Frame) -> Result<Tensor> {
 
 struct Run {
     rig: SimRig,
+    phantom: Arc<Phantom>,
     lp: ControlLoop,
     frame: Frame,
     track: Vec<Vec2>,
@@ -172,7 +163,7 @@ impl Run {
         let rig = SimRig::new(o.sim, phantom.clone(), seed)?;
         let mut lp = ControlLoop::new(LoopConfig { fps: o.sim.fps, ..LoopConfig::default() }, clock);
         let _ = lp.request(Request::PolicyLoaded(true));
-        Ok(Run { rig, lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None })
+        Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None })
     }
     /// One loop tick with this proposal; the rig moves by its command.
     fn tick(&mut self, now: Duration, proposal: Option<Proposal>) -> JoystickState {
@@ -196,7 +187,7 @@ impl Run {
     fn result(self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64], cpu: &mut [f64]) -> RunResult {
         let p50 = median(steps);
         let cpu50 = median(cpu);
-        let phantom = Phantom::default();
+        let phantom = &self.phantom;
         let dot = phantom.target(t).point;
         let closest_mm = self.track.iter().map(|p| p.dist(dot)).fold(f64::INFINITY, f64::min);
         let ended_near = self.track.last().and_then(|tip| Target::all().min_by(|a, b| tip.dist(phantom.target(*a).point).total_cmp(&tip.dist(phantom.target(*b).point))));
@@ -300,7 +291,8 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut []))
 }
 
-fn median(v: &mut [f64]) -> f64 {
+/// The upper median (element n/2 once sorted; 0 when empty), sorting `v`.
+pub fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v.get(v.len() / 2).copied().unwrap_or(0.0)
 }

@@ -309,6 +309,16 @@ pub struct ExpertEpisode {
     max_ticks: u64,
 }
 
+/// The camera's view with the tip on `target`, as the scripted expert gets
+/// there: the goal image on the simulated rig (its camera of seed `seed`).
+pub fn goal_view(cfg: &SimConfig, phantom: Arc<Phantom>, target: Target, seed: u64) -> Result<Frame, SimError> {
+    let mut ep = ExpertEpisode::new(*cfg, phantom, target, seed, false)?;
+    while ep.next_tick().is_some() {}
+    let mut f = Frame::default();
+    ep.rig.render(&mut f);
+    Ok(f)
+}
+
 impl ExpertEpisode {
     /// `render`: whether ticks carry camera frames (kinematics alone is much faster).
     pub fn new(cfg: SimConfig, phantom: Arc<Phantom>, target: Target, seed: u64, render: bool) -> Result<Self, SimError> {
