@@ -60,9 +60,14 @@ fn train_eval_and_trial_on_a_small_dataset() {
     assert!(figs.join("table.csv").is_file() && figs.join("fig6-episode-dino-cva.png").is_file());
 
     let trials = tmp.path().join("trials");
-    let out = ok(&["trial", "--checkpoint", c, "--targets", "P1", "--runs", "1", "--timeout-s", "3", "--out", trials.to_str().unwrap()]);
+    let out = ok(&["trial", "--checkpoint", c, "--targets", "P1", "--runs", "1", "--timeout-s", "3", "--out", trials.to_str().unwrap(), "--traces"]);
     assert!(out.contains("| P1 | 1 |"), "{out}");
     assert!(trials.join("trajectories.png").is_file() && trials.join("trials.csv").is_file());
+    // The trace: a header and one row per tick of the 3 s run (30 Hz), the expert beside the policy.
+    let trace = std::fs::read_to_string(trials.join("traces/P1-run0.csv")).unwrap();
+    assert!(trace.starts_with("tick,translation_mm,") && trace.contains("expert_translation"), "{trace}");
+    assert!((85..=92).contains(&trace.lines().count()), "{} lines", trace.lines().count());
+    assert!(trace.lines().nth(1).is_some_and(|l| l.contains("right femoral")), "{trace}");
 
     // A dataset without a validation split for the scenario protocol: one clear error.
     let (good, _, err) = cathnav(&["train", "--data", d, "--split", "scenario", "--preset", "small", "--out", tmp.path().join("x").to_str().unwrap()]);

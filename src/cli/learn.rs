@@ -122,6 +122,11 @@ pub struct TrainArgs {
     /// command); a policy trained without them may never start from rest.
     #[arg(long)]
     pub no_preroll: bool,
+    /// Shift the state history of half the training windows by this much
+    /// (z-units, one offset per window and axis), so the policy cannot
+    /// steer by copying its last command (0: the paper's training).
+    #[arg(long, default_value_t = 0.0)]
+    pub history_noise: f64,
 }
 
 #[derive(clap::Args, Debug)]
@@ -167,6 +172,10 @@ pub struct TrialArgs {
     /// Folder for trials.md, trials.csv, trials.json and trajectories.png.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Also write each run's tick-by-tick trace beside the scripted
+    /// expert's answer (`--out`/traces/P4-run0.csv).
+    #[arg(long, requires = "out")]
+    pub traces: bool,
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
     #[command(flatten)]
@@ -249,6 +258,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         progress: true,
         stop_after: a.stop_after,
         preroll: !a.no_preroll,
+        history_noise: a.history_noise,
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {
@@ -342,6 +352,9 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
             if let Some(t) = r.ended_near.filter(|t| *t != r.target) {
                 msg.push_str(&format!("; ended near {t}"));
             }
+            if let Some((v, at)) = &r.wrong_branch {
+                msg.push_str(&format!("; into the {v} at {at:.1} s"));
+            }
             if let Some(h) = &r.handed_back {
                 msg.push_str(&format!("; handed back: {h}"));
             }
@@ -365,6 +378,14 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         std::fs::write(out.join("trials.csv"), trial::csv(&results))?;
         std::fs::write(out.join("trials.json"), serde_json::to_string_pretty(&s)?)?;
         trial::plot(&results, &sim, &title, &out.join("trajectories.png"))?;
+        if a.traces {
+            let dir = out.join("traces");
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let phantom = crate::sim::Phantom::default();
+            for r in &results {
+                std::fs::write(dir.join(format!("{}-run{}.csv", r.target, r.run)), trial::trace_csv(&r.trace, &phantom))?;
+            }
+        }
         println!("wrote {}", out.display());
     }
     Ok(())

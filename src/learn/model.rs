@@ -184,7 +184,7 @@ impl Model {
             Model::Dino { policy, variant } => {
                 let p = &policy.head.p;
                 let c = &policy.head.config;
-                let frames = if *variant == Variant::NoVision { b.frames.zeros_like() } else { b.frames.shallow_clone() };
+                let frames = if *variant == Variant::NoVision { b.frames.zeros_like() } else { head::frame_tokens(p, &b.frames) };
                 let states = if *variant == Variant::NoStates { b.states.zeros_like() } else { b.states.shallow_clone() };
                 let h = fused_shared(p, c, &frames, &b.idx, &states)?;
                 Ok(if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &b.goal, train) })

@@ -18,7 +18,7 @@ use super::model::{Batch, Model, ModelKind, Variant};
 use super::{LearnError, Result};
 use crate::policy::checkpoint::StateStats;
 use crate::policy::encoder::EncoderSource;
-use crate::policy::head::{GoalStats, HeadConfig};
+use crate::policy::head::{FrameStats, GoalStats, HeadConfig};
 use crate::record::dataset::{Dataset, SplitKind, SplitName};
 use crate::rig::Target;
 
@@ -43,15 +43,17 @@ pub struct WindowRef {
     pub pre: usize,
 }
 
-/// The pre-roll windows of the episodes (`pre` = 1 .. N-1, every `stride`):
-/// without them no window shows the rig at rest before the first command,
-/// and a policy started from rest stays at rest (all-zero states occur only
-/// at the end of a demonstration, on the target).
+/// The pre-roll windows of the episodes (`pre` = N down to 1, every
+/// `stride`): without them no window shows the rig at rest before the first
+/// command, and a policy started from rest stays at rest (all-zero states
+/// occur only at the end of a demonstration, on the target). `pre` = N is
+/// the window a policy sees when autonomy is engaged at the entry (every
+/// position at rest) and its target is the demonstration's first command.
 pub fn preroll_windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize) -> Vec<WindowRef> {
     let mut out = Vec::new();
     for &e in episodes {
         if cache.index.episodes[e].ticks() > n {
-            out.extend((1..n).rev().step_by(stride.max(1)).map(|pre| WindowRef { episode: e, start: 0, pre }));
+            out.extend((1..=n).rev().step_by(stride.max(1)).map(|pre| WindowRef { episode: e, start: 0, pre }));
         }
     }
     out
@@ -234,6 +236,31 @@ pub struct TrainOptions {
     pub stop_after: Option<usize>,
     /// Add the pre-roll windows (the rig at rest before the first command).
     pub preroll: bool,
+    /// Perturb the state history of half the training windows by this much
+    /// (z-units): one offset per window and axis, and a tenth of it per tick.
+    /// The target stays clean. 0: the paper's training.
+    pub history_noise: f64,
+}
+
+/// The perturbed state history of a training batch [B, N, 3] (z-units): in
+/// half the windows every state is shifted by one offset per axis drawn with
+/// std `sigma`, plus independent noise a tenth as large. A model trained on
+/// clean histories learns to copy its last state (the next command is the
+/// last one plus a little), and in closed loop, where the history is its own
+/// output, that copy is a fixed point it never leaves. Shifted histories make
+/// the last state an unreliable guide to the next, so the frames and the goal
+/// must carry the prediction. The offset cannot be averaged away over the
+/// window, unlike noise per tick.
+pub fn perturb_history(states: &Tensor, sigma: f64) -> Tensor {
+    if sigma <= 0.0 {
+        return states.shallow_clone();
+    }
+    let s = states.size();
+    let opts = (Kind::Float, states.device());
+    let offset = Tensor::randn([s[0], 1, s[2]], opts) * sigma;
+    let tick = Tensor::randn([s[0], s[1], s[2]], opts) * (sigma * 0.1);
+    let which = Tensor::rand([s[0], 1, 1], opts).lt(0.5).to_kind(Kind::Float);
+    states + (offset + tick) * which
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -316,10 +343,19 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         if !list.is_empty() {
             policy.set_goal_stats(Some(GoalStats::of(&cache.gather(&list).select(1, 0))))?;
         }
+        // The frame tokens are normalised per position and feature with the
+        // training frames' statistics (every 4th frame): with the camera
+        // fixed, the catheter is a small change on a token the phantom fills.
+        let frames: Vec<i64> = train_eps.iter().flat_map(|&e| {
+            let ep = &cache.index.episodes[e];
+            (0..ep.frames).step_by(4).map(move |f| (ep.first_frame + f) as i64)
+        }).collect();
+        let stats = FrameStats::of(frames.chunks(256).map(|c| cache.gather(c)));
+        policy.set_frame_stats(stats.as_ref())?;
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("goal-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll);
+    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise);
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
@@ -366,7 +402,10 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let started = Instant::now();
         let (mut sum, mut count) = (0.0, 0usize);
         for (bi, bw) in bs.iter().enumerate() {
-            let b = make_batch(cache, bw, n, &stats, &goals, &Goals::True, model.uses_frames(), None);
+            let mut b = make_batch(cache, bw, n, &stats, &goals, &Goals::True, model.uses_frames(), None);
+            if o.history_noise > 0.0 {
+                b.states = perturb_history(&b.states, o.history_noise);
+            }
             let y = model.forward(&b, true)?;
             let loss = mse(&y, &b.target);
             for v in vars.values() {
@@ -461,6 +500,7 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     set("batching", format!("{:?}", o.batching).to_lowercase().into());
     set("window_stride", (o.stride as i64).into());
     set("preroll", o.preroll.into());
+    set("history_noise", o.history_noise.into());
     set("epochs_max", (o.epochs as i64).into());
     set("patience", (o.patience as i64).into());
     set("seed", (o.seed as i64).into());
@@ -487,6 +527,25 @@ mod tests {
     use super::*;
     use crate::policy::EncoderConfig;
     use crate::record::dataset::Normalizer;
+
+    #[test]
+    fn history_noise_shifts_half_the_windows_by_one_offset_each() {
+        tch::manual_seed(3);
+        let clean = Tensor::zeros([400, 50, 3], (Kind::Float, Device::Cpu));
+        let noisy = perturb_history(&clean, 0.5);
+        let d = &noisy - &clean;
+        // Per window: untouched, or shifted by an offset that dominates the per-tick noise.
+        let mean = d.mean_dim(1, false, Kind::Float); // [400, 3]
+        let spread = d.std_dim(1, false, false); // [400, 3]
+        let moved: Vec<f32> = Vec::try_from(d.abs().amax(&[1i64, 2][..], false)).unwrap();
+        let shifted = moved.iter().filter(|m| **m > 0.0).count();
+        assert!((140..260).contains(&shifted), "{shifted} of 400 windows shifted");
+        let offset_std = mean.square().sum(Kind::Float).double_value(&[]) / (shifted as f64 * 3.0);
+        assert!((offset_std.sqrt() - 0.5).abs() < 0.06, "offset std {}", offset_std.sqrt());
+        let tick_std = spread.square().sum(Kind::Float).double_value(&[]) / (shifted as f64 * 3.0);
+        assert!((tick_std.sqrt() - 0.05).abs() < 0.01, "per-tick std {}", tick_std.sqrt());
+        assert_eq!(perturb_history(&clean, 0.0).abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
 
     #[test]
     fn splits_stats_windows_and_resume() {
@@ -520,7 +579,16 @@ mod tests {
         assert_eq!(got, want.to_vec());
         // A pre-roll window: the rig at rest on the first frame, then the episode's first ticks.
         let pre = preroll_windows(&cache, &tr[..1], 8, 1);
-        assert_eq!(pre.len(), 7);
+        assert_eq!(pre.len(), 8);
+        // The window seen when autonomy is engaged at rest: all positions at rest, target the first command.
+        let b = make_batch(&cache, &[pre[0]], 8, &s, &goals, &Goals::True, true, None);
+        assert_eq!(pre[0].pre, 8);
+        assert_eq!(b.frames.size()[0], 1, "only the first frame");
+        let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
+        let zero = s.normalise(crate::rig::JoystickState::ZERO);
+        assert!(st.chunks(3).all(|c| c == &zero[..]));
+        let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
+        assert_eq!(got, cache.index.episodes[tr[0]].states[0].to_vec());
         let w = WindowRef { episode: tr[0], start: 0, pre: 3 };
         let b = make_batch(&cache, &[w], 8, &s, &goals, &Goals::True, true, None);
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
@@ -560,6 +628,7 @@ mod tests {
             progress: false,
             stop_after: None,
             preroll: true,
+            history_noise: 0.0,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();

@@ -28,7 +28,7 @@ use crate::policy::checkpoint::{Policy, StateStats};
 use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
 use crate::rig::{Frame, JoystickState, Target};
 use crate::sim::geom::Vec2;
-use crate::sim::{goal_view, sub_seed, CameraConfig, Phantom, SimConfig, SimRig};
+use crate::sim::{goal_view, sub_seed, CameraConfig, Expert, Phantom, SimConfig, SimRig};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -104,6 +104,9 @@ pub struct RunResult {
     /// The target whose dot was nearest the tip when the run ended (another
     /// target than asked: the policy took the wrong branch).
     pub ended_near: Option<Target>,
+    /// The first vessel off the way to the target that the tip entered, and
+    /// when (s): where the run went wrong.
+    pub wrong_branch: Option<(String, f64)>,
     /// Why the loop left autonomy, if it did.
     pub handed_back: Option<String>,
     /// Policy step (push + propose) per tick, milliseconds: median of wall time.
@@ -112,6 +115,43 @@ pub struct RunResult {
     pub step_cpu_ms_p50: f64,
     #[serde(skip)]
     pub track: Vec<Vec2>,
+    /// Tick by tick: where the catheter was, what the loop sent and what the
+    /// scripted expert would have done there (`trace_csv`).
+    #[serde(skip)]
+    pub trace: Vec<TraceRow>,
+}
+
+/// One tick of a run beside the scripted expert's answer in the same place:
+/// the expert rides along in shadow (it sees the rig the policy drives and
+/// its stick moves nothing), so the first tick where the two part is where
+/// the policy left the demonstrations' way.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TraceRow {
+    pub tick: u64,
+    pub translation_mm: f64,
+    pub rotation_deg: f64,
+    pub knob_deg: f64,
+    pub vessel: usize,
+    pub tip: Vec2,
+    pub in_contact: bool,
+    /// What the loop sent to the rig this tick (the policy's proposal through the gate).
+    pub sent: JoystickState,
+    /// The expert's stick in this situation.
+    pub expert: JoystickState,
+}
+
+/// A run's trace as CSV, one row per tick, vessels by name.
+pub fn trace_csv(rows: &[TraceRow], phantom: &Phantom) -> String {
+    let mut s = String::from("tick,translation_mm,rotation_deg,knob_deg,vessel,tip_x_mm,tip_y_mm,in_contact,sent_translation,sent_rotation,sent_knob,expert_translation,expert_rotation,expert_knob\n");
+    for r in rows {
+        let name = phantom.vessels.get(r.vessel).map(|v| v.name).unwrap_or("?");
+        let _ = writeln!(
+            s,
+            "{},{:.2},{:.2},{:.2},{},{:.2},{:.2},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}",
+            r.tick, r.translation_mm, r.rotation_deg, r.knob_deg, name, r.tip.x, r.tip.y, r.in_contact, r.sent.translation, r.sent.rotation, r.sent.knob, r.expert.translation, r.expert.rotation, r.expert.knob
+        );
+    }
+    s
 }
 
 #[derive(Clone, Debug)]
@@ -156,14 +196,21 @@ struct Run {
     track: Vec<Vec2>,
     centre_sum: f64,
     handed_back: Option<String>,
+    shadow: Expert,
+    trace: Vec<TraceRow>,
+    /// The vessels from the entry to the target's.
+    way: Vec<usize>,
+    wrong_branch: Option<(String, f64)>,
 }
 
 impl Run {
-    fn new(o: &TrialOptions, phantom: &Arc<Phantom>, seed: u64, clock: Arc<dyn Clock>) -> Result<Run> {
+    fn new(o: &TrialOptions, phantom: &Arc<Phantom>, target: Target, seed: u64, clock: Arc<dyn Clock>) -> Result<Run> {
         let rig = SimRig::new(o.sim, phantom.clone(), seed)?;
         let mut lp = ControlLoop::new(LoopConfig { fps: o.sim.fps, ..LoopConfig::default() }, clock);
         let _ = lp.request(Request::PolicyLoaded(true));
-        Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None })
+        let shadow = Expert::new(&o.sim, phantom, target, sub_seed(seed, "expert"));
+        let way = phantom.path_to(phantom.target(target).vessel);
+        Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, trace: Vec::new(), way, wrong_branch: None })
     }
     /// One loop tick with this proposal; the rig moves by its command.
     fn tick(&mut self, now: Duration, proposal: Option<Proposal>) -> JoystickState {
@@ -178,8 +225,26 @@ impl Run {
             }
             self.handed_back = Some(why);
         }
+        let before = self.rig.state();
+        let expert = self.shadow.act(self.rig.config(), &before);
+        let p = before.positions;
+        self.trace.push(TraceRow {
+            tick: self.rig.tick_index(),
+            translation_mm: p.translation_mm,
+            rotation_deg: p.rotation_deg,
+            knob_deg: p.knob_deg,
+            vessel: before.vessel,
+            tip: before.tip,
+            in_contact: before.in_contact,
+            sent: out.command,
+            expert,
+        });
         self.rig.apply(out.command);
         let s = self.rig.state();
+        if self.wrong_branch.is_none() && !self.way.contains(&s.vessel) {
+            let name = self.phantom.vessels.get(s.vessel).map(|v| v.name).unwrap_or("?");
+            self.wrong_branch = Some((name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps));
+        }
         self.track.push(s.tip);
         self.centre_sum += s.centreline_distance_mm;
         out.command
@@ -205,17 +270,24 @@ impl Run {
             step_ms_p50: p50,
             step_cpu_ms_p50: cpu50,
             track: self.track,
+            trace: self.trace,
+            wrong_branch: self.wrong_branch,
         }
     }
 }
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
-    let clock = MockClock::new();
-    let mut r = Run::new(o, phantom, seed, Arc::new(clock.clone()))?;
     let mut pilot: Box<dyn Pilot> = match model {
         Model::Dino { policy, .. } => Box::new(DinoPilot(EngineCore::new(policy, &goal_cls(policy, goal)?, Device::Cpu, Precision::F32)?)),
         Model::Lstm { lstm, toml } => Box::new(LstmPilot { lstm, stats: toml.stats, states: Vec::new() }),
     };
+    drive(pilot.as_mut(), o, phantom, t, run, seed)
+}
+
+/// One lockstep run of a pilot to target `t`.
+fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, run: usize, seed: u64) -> Result<RunResult> {
+    let clock = MockClock::new();
+    let mut r = Run::new(o, phantom, t, seed, Arc::new(clock.clone()))?;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
@@ -255,7 +327,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let dir = policy.dir.clone().ok_or_else(|| LearnError::Input("the policy has no checkpoint folder".into()))?;
     let engine = PolicyEngine::spawn(Policy::load(&dir, Device::Cpu)?, goal, Device::Cpu, Precision::F32)?;
     let clock = Arc::new(SystemClock::new());
-    let mut r = Run::new(o, phantom, seed, clock.clone())?;
+    let mut r = Run::new(o, phantom, t, seed, clock.clone())?;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
@@ -351,10 +423,14 @@ pub fn markdown(title: &str, s: &[TargetSummary]) -> String {
 }
 
 pub fn csv(results: &[RunResult]) -> String {
-    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,handed_back,step_ms_p50,step_cpu_ms_p50\n");
+    // Text fields are quoted: a hand-back's reason holds commas.
+    let quote = |t: &str| if t.is_empty() { String::new() } else { format!("\"{}\"", t.replace('"', "\"\"")) };
+    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,handed_back,step_ms_p50,step_cpu_ms_p50\n");
     for r in results {
         let near = r.ended_near.map(|t| t.to_string()).unwrap_or_default();
-        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{},{:.3},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.handed_back.clone().unwrap_or_default(), r.step_ms_p50, r.step_cpu_ms_p50);
+        let (wb, wb_s) = r.wrong_branch.as_ref().map(|(v, t)| (quote(v), format!("{t:.2}"))).unwrap_or_default();
+        let hb = quote(r.handed_back.as_deref().unwrap_or(""));
+        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{hb},{:.3},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.step_ms_p50, r.step_cpu_ms_p50);
     }
     s
 }
@@ -389,8 +465,41 @@ mod tests {
     }
 
     #[test]
+    fn a_trace_rides_the_expert_in_shadow_and_names_a_wrong_branch() {
+        // A pilot that only advances, the tip straight: it takes whatever branch is straight ahead.
+        struct Straight;
+        impl Pilot for Straight {
+            fn push(&mut self, _: &Frame, _: JoystickState) -> Result<()> {
+                Ok(())
+            }
+            fn propose(&mut self) -> Result<JoystickState> {
+                Ok(JoystickState::new(1.0, 0.0, 0.0))
+            }
+        }
+        let sim = SimConfig::default();
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0 };
+        let ph = Arc::new(Phantom::default());
+        // P3 (right internal iliac) is off to the side of the first bifurcation.
+        let t = Target::new(3).unwrap();
+        let r = drive(&mut Straight, &o, &ph, t, 0, 1).unwrap();
+        assert!(!r.reached);
+        assert_eq!(r.trace.len() as f64, (r.time_s * sim.fps).round(), "one row a tick");
+        let (v, at) = r.wrong_branch.clone().expect("went straight past the turn");
+        assert_eq!(v, "right common iliac");
+        assert!(at > 1.0 && at < 20.0, "{at}");
+        // The expert in shadow steers the knob toward the side branch while the pilot goes straight.
+        let sent: Vec<f32> = r.trace.iter().take(8).map(|row| row.sent.translation).collect();
+        assert!(r.trace[0].sent == JoystickState::ZERO && r.trace[4..].iter().all(|row| row.sent.translation > 0.9), "manual at rest on tick 0, then the pilot through the gate's ramp: {sent:?}");
+        assert!(r.trace.iter().any(|row| row.expert.knob.abs() > 0.3), "the expert never bent the tip");
+        let csv_text = trace_csv(&r.trace, &ph);
+        assert_eq!(csv_text.lines().count(), r.trace.len() + 1);
+        let line = csv(&[r]);
+        assert!(line.contains(",\"right common iliac\","), "{line}");
+    }
+
+    #[test]
     fn summary_counts_successes_per_target() {
-        let r = |t: u8, reached: bool, time_s: f64| RunResult { target: Target::new(t).unwrap(), run: 0, seed: 0, reached, time_s, wall_contacts: 2, mean_centreline_mm: 1.0, closest_mm: 1.0, ended_near: None, handed_back: None, step_ms_p50: 1.0, step_cpu_ms_p50: 1.0, track: vec![] };
+        let r = |t: u8, reached: bool, time_s: f64| RunResult { target: Target::new(t).unwrap(), run: 0, seed: 0, reached, time_s, wall_contacts: 2, mean_centreline_mm: 1.0, closest_mm: 1.0, ended_near: None, wrong_branch: None, handed_back: None, step_ms_p50: 1.0, step_cpu_ms_p50: 1.0, track: vec![], trace: vec![] };
         let s = summarise(&[r(1, true, 10.0), r(1, false, 30.0), r(1, true, 12.0), r(2, false, 30.0)]);
         assert_eq!(s.len(), 2);
         assert_eq!((s[0].runs, s[0].reached), (3, 2));

@@ -10,11 +10,15 @@ use tch::{Device, Tensor};
 
 use super::encoder::{Encoder, EncoderConfig, EncoderSource};
 use super::error::{PolicyError, Result};
-use super::head::{GoalStats, Head, HeadConfig};
+use super::head::{FrameStats, GoalStats, Head, HeadConfig};
 use crate::rig::JoystickState;
 
 pub const TOML_NAME: &str = "policy.toml";
 pub const WEIGHTS_NAME: &str = "policy.safetensors";
+/// The frame tokens' statistics (`mean`, `std`, each [P, d]) beside the
+/// weights: kept out of `policy.safetensors` so that stays the head's
+/// `state_dict()`.
+pub const FRAME_STATS_NAME: &str = "frame_stats.safetensors";
 
 /// Training-set mean and standard deviation per axis (translation, rotation, knob).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -163,6 +167,14 @@ impl Policy {
         check_fit(&file, &encoder.config, &config)?;
         let mut head = Head::load(&dir.join(WEIGHTS_NAME), config, device)?;
         head.set_goal_norm(toml.goal_stats.as_ref()).map_err(|e| PolicyError::Config { file: file.clone(), reason: e.to_string() })?;
+        let fs = dir.join(FRAME_STATS_NAME);
+        if fs.is_file() {
+            let bad = |reason: String| PolicyError::Config { file: fs.clone(), reason };
+            let t: BTreeMap<String, Tensor> = Tensor::read_safetensors(&fs).map_err(|e| bad(format!("unreadable ({e}); delete it to run without frame normalisation, or retrain")))?.into_iter().collect();
+            let (Some(mean), Some(std)) = (t.get("mean"), t.get("std")) else { return Err(bad("should hold `mean` and `std`; retrain the policy".into())) };
+            let stats = FrameStats { mean: mean.shallow_clone(), std: std.shallow_clone() };
+            head.set_frame_norm(Some(&stats)).map_err(|e| bad(format!("{e}; it belongs to another checkpoint")))?;
+        }
         Ok(Policy { dir: Some(dir.to_path_buf()), toml, encoder, head })
     }
 
@@ -179,6 +191,12 @@ impl Policy {
         let file = dir.join(TOML_NAME);
         let text = toml::to_string_pretty(&self.toml).map_err(|e| PolicyError::Config { file: file.clone(), reason: e.to_string() })?;
         std::fs::write(&file, text).map_err(|e| PolicyError::Config { file: file.clone(), reason: format!("cannot write: {e}") })?;
+        let fs = dir.join(FRAME_STATS_NAME);
+        match self.head.frame_stats() {
+            Some(s) => Tensor::write_safetensors(&[("mean", s.mean), ("std", s.std)], &fs).map_err(|e| PolicyError::Config { file: fs.clone(), reason: format!("cannot write: {e}") })?,
+            None if fs.is_file() => std::fs::remove_file(&fs).map_err(|e| PolicyError::Config { file: fs.clone(), reason: format!("cannot remove: {e}") })?,
+            None => {}
+        }
         self.head.save(&dir.join(WEIGHTS_NAME))
     }
 
@@ -192,6 +210,11 @@ impl Policy {
         self.head.set_goal_norm(stats.as_ref())?;
         self.toml.goal_stats = stats;
         Ok(())
+    }
+
+    /// Sets the frame tokens' normalisation (`frame_stats.safetensors` on save).
+    pub fn set_frame_stats(&mut self, stats: Option<&FrameStats>) -> Result<()> {
+        self.head.set_frame_norm(stats)
     }
 
     /// One prediction from a window of frames' tokens [n, P, d], raw states and the goal's CLS [d].
@@ -252,6 +275,42 @@ mod tests {
         let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
         let s = vec![JoystickState::new(0.5, 0.1, 0.0); 3];
         assert_eq!(p.predict_tokens(&tokens, &s, &goal).unwrap(), q.predict_tokens(&tokens, &s, &goal).unwrap());
+    }
+
+    #[test]
+    fn frame_statistics_round_trip_normalise_the_frames_and_a_wrong_file_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = small();
+        // Tokens that are mostly a fixed picture, with a small change on top.
+        let base = Tensor::randn([1, 17, 32], (tch::Kind::Float, Device::Cpu));
+        let frames = &base + Tensor::randn([40, 17, 32], (tch::Kind::Float, Device::Cpu)) * 0.01;
+        let fs = FrameStats::of(frames.chunk(3, 0).into_iter()).unwrap();
+        assert_eq!(fs.mean.size(), vec![17, 32]);
+        let m = (&fs.mean - base.get(0)).abs().max().double_value(&[]);
+        assert!(m < 0.01, "the mean is the fixed picture: off by {m}");
+        let sd = fs.std.mean(tch::Kind::Float).double_value(&[]);
+        assert!((0.007..0.013).contains(&sd), "std {sd}");
+        let s = vec![JoystickState::new(0.5, 0.1, 0.0); 2];
+        let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
+        let (a, b) = (frames.narrow(0, 0, 2), frames.narrow(0, 2, 2));
+        let raw = (p.predict_tokens(&a, &s, &goal).unwrap(), p.predict_tokens(&b, &s, &goal).unwrap());
+        p.set_frame_stats(Some(&fs)).unwrap();
+        let normed = (p.predict_tokens(&a, &s, &goal).unwrap(), p.predict_tokens(&b, &s, &goal).unwrap());
+        let spread = |x: &(JoystickState, JoystickState)| (x.0.translation - x.1.translation).abs() + (x.0.rotation - x.1.rotation).abs() + (x.0.knob - x.1.knob).abs();
+        assert!(spread(&normed) > 10.0 * spread(&raw), "frames a hundredth apart: raw {raw:?} normed {normed:?}");
+        p.save(dir.path()).unwrap();
+        assert!(dir.path().join(FRAME_STATS_NAME).is_file());
+        let q = Policy::load(dir.path(), Device::Cpu).unwrap();
+        assert_eq!(q.predict_tokens(&a, &s, &goal).unwrap(), normed.0);
+        // Statistics of another head's shape: refused, naming the file.
+        Tensor::write_safetensors(&[("mean", Tensor::zeros([5, 32], (tch::Kind::Float, Device::Cpu))), ("std", Tensor::ones([5, 32], (tch::Kind::Float, Device::Cpu)))], dir.path().join(FRAME_STATS_NAME)).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains(FRAME_STATS_NAME) && e.contains("another checkpoint"), "{e}");
+        // Saving a policy without them removes a stale file.
+        let mut r = small();
+        r.set_frame_stats(None).unwrap();
+        r.save(dir.path()).unwrap();
+        assert!(!dir.path().join(FRAME_STATS_NAME).exists());
     }
 
     #[test]

@@ -128,7 +128,7 @@ impl EngineCore {
     /// Adds one frame's tokens [P, d] and its commanded state.
     pub fn push_tokens(&mut self, tokens: &Tensor, state: JoystickState) {
         let _g = tch::no_grad_guard();
-        let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { tokens.shallow_clone() };
+        let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { head::frame_tokens(&self.params, &tokens.to_device(self.device).to_kind(self.kind)) };
         let c = self.dec.frame(&tokens.to_device(self.device));
         let z = if self.variant == Variant::NoStates { [0.0; 3] } else { self.stats.normalise(state) };
         let n = self.config.seq_len as usize;
@@ -385,6 +385,9 @@ mod tests {
     fn engine_equals_the_plain_forward_on_the_same_window() {
         let mut p = small();
         p.toml.stats = StateStats { mean: [0.3, 0.0, 0.1], std: [0.5, 0.2, 0.4] };
+        // With the frame tokens normalised, as a trained policy has them.
+        let fs = head::FrameStats { mean: Tensor::randn([17, 32], (Kind::Float, Device::Cpu)) * 0.5, std: Tensor::rand([17, 32], (Kind::Float, Device::Cpu)) + 0.5 };
+        p.set_frame_stats(Some(&fs)).unwrap();
         let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
         let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
         let n = p.head.config.seq_len as usize;

@@ -171,6 +171,56 @@ pub struct HeadParams {
     /// training goals' CLS tokens (policy.toml `[goal_stats]`; none in older
     /// checkpoints). Not trained: a fixed input normalisation, as for states.
     pub goal_norm: Option<(Tensor, Tensor)>,
+    /// The frame tokens' normalisation: per token position and feature, the
+    /// mean and 1/std of the training frames' tokens [P, d]
+    /// (`frame_stats.safetensors`; none in older checkpoints).
+    pub frame_norm: Option<(Tensor, Tensor)>,
+}
+
+/// Per token position and feature statistics of frame tokens [P, d].
+#[derive(Debug)]
+pub struct FrameStats {
+    pub mean: Tensor,
+    pub std: Tensor,
+}
+
+impl FrameStats {
+    /// From frames' tokens, given in chunks of [F, P, d]. A std is floored at
+    /// a quarter of the mean std, so a patch the catheter never crosses (its
+    /// tokens move only with the camera's noise) is not blown up to unit size.
+    pub fn of(chunks: impl Iterator<Item = Tensor>) -> Option<FrameStats> {
+        let (mut sum, mut sq, mut n): (Option<Tensor>, Option<Tensor>, i64) = (None, None, 0);
+        for c in chunks {
+            let c = c.to_kind(Kind::Double).to_device(tch::Device::Cpu);
+            n += c.size()[0];
+            let (s1, s2) = (c.sum_dim_intlist(0, false, Kind::Double), c.square().sum_dim_intlist(0, false, Kind::Double));
+            sum = Some(match sum { Some(a) => a + s1, None => s1 });
+            sq = Some(match sq { Some(a) => a + s2, None => s2 });
+        }
+        let (sum, sq) = (sum?, sq?);
+        if n < 2 {
+            return None;
+        }
+        let mean = sum / n as f64;
+        let var = (sq / n as f64 - mean.square()).clamp_min(0.0);
+        let std = var.sqrt();
+        let floor = std.mean(Kind::Double).double_value(&[]) * 0.25;
+        let std = std.clamp_min(floor.max(1e-6));
+        Some(FrameStats { mean: mean.to_kind(Kind::Float), std: std.to_kind(Kind::Float) })
+    }
+}
+
+/// Frame tokens [.., P, d] as the head sees them: normalised per token
+/// position and feature where the checkpoint has the statistics. The camera
+/// is fixed, so most of every token is the phantom, the same in every frame;
+/// the catheter is a small change on top, which the normalisation brings to
+/// unit scale (a linear probe finds the tip's depth in the normalised tokens
+/// of the demo encoder with R² 0.998).
+pub fn frame_tokens(p: &HeadParams, frames: &Tensor) -> Tensor {
+    match &p.frame_norm {
+        Some((mean, inv)) => (frames.to_kind(mean.kind()) - mean) * inv,
+        None => frames.shallow_clone(),
+    }
 }
 
 pub fn ln(x: &Tensor, p: &(Tensor, Tensor)) -> Tensor {
@@ -300,10 +350,32 @@ impl Head {
         Ok(())
     }
 
+    /// Sets the frame tokens' normalisation (mean and std [P, d]).
+    pub fn set_frame_norm(&mut self, stats: Option<&FrameStats>) -> Result<()> {
+        self.p.frame_norm = match stats {
+            None => None,
+            Some(s) => {
+                let want = vec![self.config.tokens, self.config.dim];
+                if s.mean.size() != want || s.std.size() != want {
+                    return Err(PolicyError::Input(format!("frame statistics of shape {:?} and {:?}; the head takes {want:?}", s.mean.size(), s.std.size())));
+                }
+                let dev = self.vs.device();
+                Some((s.mean.to_kind(Kind::Float).to_device(dev), s.std.to_kind(Kind::Float).clamp_min(1e-6).reciprocal().to_device(dev)))
+            }
+        };
+        Ok(())
+    }
+
+    /// The frame statistics, as set (std, not its inverse).
+    pub fn frame_stats(&self) -> Option<FrameStats> {
+        self.p.frame_norm.as_ref().map(|(m, inv)| FrameStats { mean: m.to_device(Device::Cpu), std: inv.reciprocal().to_device(Device::Cpu) })
+    }
+
     /// A copy of the parameters in `kind` (for bf16 inference).
     pub fn params_as(&self, kind: Kind) -> Result<HeadParams> {
         let mut p = params(&self.vs, &self.config, self.vs.device())?;
         p.goal_norm = self.p.goal_norm.as_ref().map(|(m, i)| (m.shallow_clone(), i.shallow_clone()));
+        p.frame_norm = self.p.frame_norm.as_ref().map(|(m, i)| (m.shallow_clone(), i.shallow_clone()));
         Ok(p.map(&|t| t.to_kind(kind)))
     }
 
@@ -340,6 +412,7 @@ impl HeadParams {
             gate: p2(&self.gate),
             mlp: self.mlp.iter().map(p2).collect(),
             goal_norm: self.goal_norm.as_ref().map(p2),
+            frame_norm: self.frame_norm.as_ref().map(p2),
         }
     }
 }
@@ -371,6 +444,7 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         gate: pair("gate")?,
         mlp,
         goal_norm: None,
+        frame_norm: None,
     })
 }
 
@@ -388,7 +462,7 @@ pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, t
     }
     let (b, n) = (fs[0], fs[1]);
     let kind = p.pos_f.kind();
-    let (frames, states) = (frames.to_kind(kind), states.to_kind(kind));
+    let (frames, states) = (frame_tokens(p, &frames.to_kind(kind)).to_kind(kind), states.to_kind(kind));
     let q = queries(p, &states);
     let kv = ln(&(frames + p.pos_f.narrow(0, 0, n).unsqueeze(1)), &p.ln_f).reshape([b, n * c.tokens, c.dim]);
     let allowed = causal_frames_mask(n, c.tokens, frames_device(p));
