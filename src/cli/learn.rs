@@ -299,17 +299,24 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let mut tf_rows = Vec::new();
     let mut fr_rows = Vec::new();
     let mut figs = Vec::new();
-    for (c, m) in &models {
+    // Two checkpoints of one kind are told apart by their folder names (and their figures do not overwrite each other).
+    let labels: Vec<String> = models.iter().map(|(c, m)| {
+        let twins = models.iter().filter(|(_, o)| o.label() == m.label()).count();
+        let name = c.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        if twins > 1 { format!("{} ({name})", m.label()) } else { m.label() }
+    }).collect();
+    for ((c, m), label) in models.iter().zip(&labels) {
         let p = teacher_forced(m, &cache, &test, a.stride, &Goals::True)?;
-        tf_rows.push(Row { label: m.label(), metrics: p.metrics() });
-        figs.push((m.label(), p));
+        tf_rows.push(Row { label: label.clone(), metrics: p.metrics() });
+        figs.push((label.clone(), p));
         if a.ablations && matches!(m, Model::Dino { variant: Variant::Full, .. }) {
             let p = teacher_forced(m, &cache, &test, a.stride, &Goals::False)?;
-            tf_rows.push(Row { label: "False goal".into(), metrics: p.metrics() });
+            let suffix = label.strip_prefix(&m.label()).unwrap_or("");
+            tf_rows.push(Row { label: format!("False goal{suffix}"), metrics: p.metrics() });
         }
         if a.free_running {
             let p = free_running(m, &cache, &test, &Goals::True)?;
-            fr_rows.push(Row { label: m.label(), metrics: p.metrics() });
+            fr_rows.push(Row { label: label.clone(), metrics: p.metrics() });
         }
         eprintln!("evaluated {}", c.display());
     }
@@ -328,7 +335,8 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         std::fs::write(out.join("table.md"), &md).with_context(|| format!("writing {}", out.join("table.md").display()))?;
         std::fs::write(out.join("table.csv"), &csv).with_context(|| format!("writing {}", out.join("table.csv").display()))?;
         for (label, p) in &figs {
-            let name = format!("fig6-{}-{}.png", a.split.name(), label.to_lowercase().replace(' ', "-"));
+            let slug: String = label.to_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '-' }).collect();
+            let name = format!("fig6-{}-{}.png", a.split.name(), slug.split('-').filter(|p| !p.is_empty()).collect::<Vec<_>>().join("-"));
             plots::fig6(p, &format!("{label}, {title} test set: true vs predicted, error histograms"), &out.join(&name), 1500)?;
         }
         println!("wrote {}", out.display());
