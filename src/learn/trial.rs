@@ -170,8 +170,12 @@ pub fn run_trials(model: &Model, o: &TrialOptions, mut on_run: impl FnMut(&RunRe
     let phantom = Arc::new(Phantom::default());
     let mut out = Vec::new();
     for &t in &o.targets {
-        let goal = goal_view(&o.sim, phantom.clone(), t, sub_seed(o.seed, &format!("goal/{t}")))?;
         for r in 0..o.runs {
+            // Each run its own goal image (an expert run of its own to the
+            // target): a policy that reaches the target from one render of
+            // it and not from another is fragile, and one goal for every run
+            // would hide that (the rig's seed alone changes only the camera's noise).
+            let goal = goal_view(&o.sim, phantom.clone(), t, sub_seed(o.seed, &format!("goal/{t}/{r}")))?;
             let seed = sub_seed(o.seed, &format!("trial/{t}/{r}"));
             let res = match o.mode {
                 TrialMode::Lockstep => lockstep(model, o, &phantom, t, &goal, r, seed)?,
