@@ -40,6 +40,10 @@ fn train_eval_and_trial_on_a_small_dataset() {
     assert!(Path::new(c).join("policy.toml").is_file() && Path::new(c).join("policy.safetensors").is_file());
     let toml = std::fs::read_to_string(ck.join("policy.toml")).unwrap();
     assert!(toml.contains("val_mse") && toml.contains("split = \"episode\"") && toml.contains("[stats]"), "{toml}");
+    // Training normalises the frames and the goal; inspect says so.
+    assert!(ck.join("frame_stats.safetensors").is_file());
+    let out = ok(&["inspect", c]);
+    assert!(out.contains("frame tokens: normalised") && out.contains("goal embedding: z-scored"), "{out}");
 
     // Run again: the run is complete, so it resumes after its last epoch and trains no more.
     let out = ok(&args);

@@ -195,6 +195,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
             "preset": t.head.preset, "head": p.head.config, "fps": t.fps, "encoder": t.encoder,
             "parameters": {"frozen": frozen, "trainable": trainable},
             "stats": t.stats, "training": t.training, "metrics": t.metrics,
+            "goal_normalised": t.goal_stats.is_some(), "frames_normalised": p.head.p.frame_norm.is_some(),
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
@@ -209,6 +210,9 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     }
     println!("parameters: frozen {frozen}, trainable {trainable}");
     println!("stats: mean {:?}  std {:?}", t.stats.mean, t.stats.std);
+    let yes = |b: bool, how: &str| if b { how.to_string() } else { "raw (the paper's form)".to_string() };
+    println!("goal embedding: {}", yes(t.goal_stats.is_some(), "z-scored ([goal_stats])"));
+    println!("frame tokens: {}", yes(p.head.p.frame_norm.is_some(), "normalised (frame_stats.safetensors)"));
     if !t.training.is_empty() {
         println!("training: {}", t.training);
     }
