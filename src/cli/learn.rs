@@ -349,7 +349,7 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     let model = Model::load(&a.checkpoint, Device::Cpu)?;
     let sim = a.sim.load()?;
     let targets = parse_targets(&a.targets)?;
-    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s) };
+    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces };
     let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs) as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("trials {bar:30} {pos}/{len} {msg} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     let results = trial::run_trials(&model, &o, |r| {
@@ -389,9 +389,8 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         if a.traces {
             let dir = out.join("traces");
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-            let phantom = crate::sim::Phantom::default();
             for r in &results {
-                std::fs::write(dir.join(format!("{}-run{}.csv", r.target, r.run)), trial::trace_csv(&r.trace, &phantom))?;
+                std::fs::write(dir.join(format!("{}-run{}.csv", r.target, r.run)), trial::trace_csv(&r.trace))?;
             }
         }
         println!("wrote {}", out.display());

@@ -116,7 +116,8 @@ pub struct RunResult {
     #[serde(skip)]
     pub track: Vec<Vec2>,
     /// Tick by tick: where the catheter was, what the loop sent and what the
-    /// scripted expert would have done there (`trace_csv`).
+    /// scripted expert would have done there (`trace_csv`); empty unless
+    /// the trials keep traces.
     #[serde(skip)]
     pub trace: Vec<TraceRow>,
 }
@@ -131,7 +132,8 @@ pub struct TraceRow {
     pub translation_mm: f64,
     pub rotation_deg: f64,
     pub knob_deg: f64,
-    pub vessel: usize,
+    /// The vessel the tip is in, by name.
+    pub vessel: &'static str,
     pub tip: Vec2,
     pub in_contact: bool,
     /// What the loop sent to the rig this tick (the policy's proposal through the gate).
@@ -140,15 +142,14 @@ pub struct TraceRow {
     pub expert: JoystickState,
 }
 
-/// A run's trace as CSV, one row per tick, vessels by name.
-pub fn trace_csv(rows: &[TraceRow], phantom: &Phantom) -> String {
+/// A run's trace as CSV, one row per tick.
+pub fn trace_csv(rows: &[TraceRow]) -> String {
     let mut s = String::from("tick,translation_mm,rotation_deg,knob_deg,vessel,tip_x_mm,tip_y_mm,in_contact,sent_translation,sent_rotation,sent_knob,expert_translation,expert_rotation,expert_knob\n");
     for r in rows {
-        let name = phantom.vessels.get(r.vessel).map(|v| v.name).unwrap_or("?");
         let _ = writeln!(
             s,
             "{},{:.2},{:.2},{:.2},{},{:.2},{:.2},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}",
-            r.tick, r.translation_mm, r.rotation_deg, r.knob_deg, name, r.tip.x, r.tip.y, r.in_contact, r.sent.translation, r.sent.rotation, r.sent.knob, r.expert.translation, r.expert.rotation, r.expert.knob
+            r.tick, r.translation_mm, r.rotation_deg, r.knob_deg, r.vessel, r.tip.x, r.tip.y, r.in_contact, r.sent.translation, r.sent.rotation, r.sent.knob, r.expert.translation, r.expert.rotation, r.expert.knob
         );
     }
     s
@@ -163,6 +164,8 @@ pub struct TrialOptions {
     pub sim: SimConfig,
     /// Give up after this long, s (the expert's timeout by default).
     pub timeout_s: f64,
+    /// Keep each run's trace beside the scripted expert in shadow.
+    pub traces: bool,
 }
 
 /// Runs every trial of every target.
@@ -200,7 +203,8 @@ struct Run {
     track: Vec<Vec2>,
     centre_sum: f64,
     handed_back: Option<String>,
-    shadow: Expert,
+    /// The scripted expert in shadow, when the run keeps a trace.
+    shadow: Option<Expert>,
     trace: Vec<TraceRow>,
     /// The vessels from the entry to the target's.
     way: Vec<usize>,
@@ -212,7 +216,7 @@ impl Run {
         let rig = SimRig::new(o.sim, phantom.clone(), seed)?;
         let mut lp = ControlLoop::new(LoopConfig { fps: o.sim.fps, ..LoopConfig::default() }, clock);
         let _ = lp.request(Request::PolicyLoaded(true));
-        let shadow = Expert::new(&o.sim, phantom, target, sub_seed(seed, "expert"));
+        let shadow = o.traces.then(|| Expert::new(&o.sim, phantom, target, sub_seed(seed, "expert")));
         let way = phantom.path_to(phantom.target(target).vessel);
         Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, trace: Vec::new(), way, wrong_branch: None })
     }
@@ -229,25 +233,26 @@ impl Run {
             }
             self.handed_back = Some(why);
         }
-        let before = self.rig.state();
-        let expert = self.shadow.act(self.rig.config(), &before);
-        let p = before.positions;
-        self.trace.push(TraceRow {
-            tick: self.rig.tick_index(),
-            translation_mm: p.translation_mm,
-            rotation_deg: p.rotation_deg,
-            knob_deg: p.knob_deg,
-            vessel: before.vessel,
-            tip: before.tip,
-            in_contact: before.in_contact,
-            sent: out.command,
-            expert,
-        });
+        if let Some(shadow) = &mut self.shadow {
+            let before = self.rig.state();
+            let expert = shadow.act(self.rig.config(), &before);
+            let p = before.positions;
+            self.trace.push(TraceRow {
+                tick: self.rig.tick_index(),
+                translation_mm: p.translation_mm,
+                rotation_deg: p.rotation_deg,
+                knob_deg: p.knob_deg,
+                vessel: self.phantom.vessels[before.vessel].name,
+                tip: before.tip,
+                in_contact: before.in_contact,
+                sent: out.command,
+                expert,
+            });
+        }
         self.rig.apply(out.command);
         let s = self.rig.state();
         if self.wrong_branch.is_none() && !self.way.contains(&s.vessel) {
-            let name = self.phantom.vessels.get(s.vessel).map(|v| v.name).unwrap_or("?");
-            self.wrong_branch = Some((name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps));
+            self.wrong_branch = Some((self.phantom.vessels[s.vessel].name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps));
         }
         self.track.push(s.tip);
         self.centre_sum += s.centreline_distance_mm;
@@ -481,7 +486,7 @@ mod tests {
             }
         }
         let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0 };
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true };
         let ph = Arc::new(Phantom::default());
         // P3 (right internal iliac) is off to the side of the first bifurcation.
         let t = Target::new(3).unwrap();
@@ -495,7 +500,7 @@ mod tests {
         let sent: Vec<f32> = r.trace.iter().take(8).map(|row| row.sent.translation).collect();
         assert!(r.trace[0].sent == JoystickState::ZERO && r.trace[4..].iter().all(|row| row.sent.translation > 0.9), "manual at rest on tick 0, then the pilot through the gate's ramp: {sent:?}");
         assert!(r.trace.iter().any(|row| row.expert.knob.abs() > 0.3), "the expert never bent the tip");
-        let csv_text = trace_csv(&r.trace, &ph);
+        let csv_text = trace_csv(&r.trace);
         assert_eq!(csv_text.lines().count(), r.trace.len() + 1);
         let line = csv(&[r]);
         assert!(line.contains(",\"right common iliac\","), "{line}");

@@ -128,8 +128,9 @@ impl EngineCore {
     /// Adds one frame's tokens [P, d] and its commanded state.
     pub fn push_tokens(&mut self, tokens: &Tensor, state: JoystickState) {
         let _g = tch::no_grad_guard();
-        let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { head::frame_tokens(&self.params, &tokens.to_device(self.device).to_kind(self.kind)) };
-        let c = self.dec.frame(&tokens.to_device(self.device));
+        let tokens = tokens.to_device(self.device).to_kind(self.kind);
+        let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { head::frame_tokens(&self.params, &tokens) };
+        let c = self.dec.frame(&tokens);
         let z = if self.variant == Variant::NoStates { [0.0; 3] } else { self.stats.normalise(state) };
         let n = self.config.seq_len as usize;
         // The first frame fills the whole window (a short window is padded

@@ -462,7 +462,7 @@ pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, t
     }
     let (b, n) = (fs[0], fs[1]);
     let kind = p.pos_f.kind();
-    let (frames, states) = (frame_tokens(p, &frames.to_kind(kind)).to_kind(kind), states.to_kind(kind));
+    let (frames, states) = (frame_tokens(p, &frames.to_kind(kind)), states.to_kind(kind));
     let q = queries(p, &states);
     let kv = ln(&(frames + p.pos_f.narrow(0, 0, n).unsqueeze(1)), &p.ln_f).reshape([b, n * c.tokens, c.dim]);
     let allowed = causal_frames_mask(n, c.tokens, frames_device(p));
