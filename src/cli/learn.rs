@@ -127,6 +127,11 @@ pub struct TrainArgs {
     /// steer by copying its last command (0: the paper's training).
     #[arg(long, default_value_t = 0.0)]
     pub history_noise: f64,
+    /// Show each training window the goal image of a random training
+    /// demonstration of its target (its last frame) instead of always the
+    /// first one's, so the policy does not learn one rendering of the goal.
+    #[arg(long)]
+    pub goal_augment: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -176,6 +181,12 @@ pub struct TrialArgs {
     /// expert's answer (`--out`/traces/P4-run0.csv).
     #[arg(long, requires = "out")]
     pub traces: bool,
+    /// Record every run into DIR as a relabelled rollout for DAgger: the
+    /// scripted expert's stick in shadow is each tick's label, and it takes
+    /// over when the tip enters a wrong branch. Put DIR inside the dataset
+    /// (or train on both) and retrain.
+    #[arg(long, value_name = "DIR")]
+    pub relabel: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
     #[command(flatten)]
@@ -259,6 +270,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         stop_after: a.stop_after,
         preroll: !a.no_preroll,
         history_noise: a.history_noise,
+        goal_augment: a.goal_augment,
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {
@@ -349,7 +361,9 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     let model = Model::load(&a.checkpoint, Device::Cpu)?;
     let sim = a.sim.load()?;
     let targets = parse_targets(&a.targets)?;
-    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces };
+    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None };
+    let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
+    let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot }), ..o };
     let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs) as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("trials {bar:30} {pos}/{len} {msg} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     let results = trial::run_trials(&model, &o, |r| {
@@ -394,6 +408,10 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
             }
         }
         println!("wrote {}", out.display());
+    }
+    if let Some(dir) = &a.relabel {
+        let taken = results.iter().filter(|r| r.wrong_branch.is_some()).count();
+        println!("recorded {} relabelled rollouts in {} (the expert took over {taken} of them on a wrong branch)", results.len(), dir.display());
     }
     Ok(())
 }

@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::record::{self, EpisodeMeta, EpisodeRecorder, ImageFormat, RecordError, reader::EpisodeReader};
+use crate::record::{self, EpisodeRecorder, ImageFormat, RecordError, reader::EpisodeReader};
 use crate::rig::{Event, EventKind, Frame, Target, TickRecord, Timestamp, parse_targets};
 use crate::sim::{ExpertEpisode, Phantom, SimConfig, sub_seed};
 
@@ -203,25 +203,6 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     b
 }
 
-/// The metadata of a simulated episode.
-pub fn sim_meta(cfg: &SimConfig, target: Target, episode_id: String, seed: u64, image_format: ImageFormat) -> EpisodeMeta {
-    EpisodeMeta {
-        format_version: record::FORMAT_VERSION,
-        scenario: target,
-        episode_id,
-        operator: "expert (scripted)".into(),
-        source: "simulator".into(),
-        config_json: serde_json::to_string(cfg).unwrap_or_default(),
-        seed,
-        fps: cfg.fps,
-        software_version: env!("CARGO_PKG_VERSION").into(),
-        goal: EpisodeMeta::goal_for(target),
-        camera_width: cfg.camera.width,
-        camera_height: cfg.camera.height,
-        image_format,
-    }
-}
-
 pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
     let targets = parse_targets(&a.targets)?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating the dataset folder {}", a.out.display()))?;
@@ -243,7 +224,7 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
             }
             let seed = sub_seed(a.seed, &format!("episode/{t}/{e}"));
             let mut ep = ExpertEpisode::new(cfg, phantom.clone(), t, seed, true)?;
-            let mut rec = EpisodeRecorder::create_with(&path, sim_meta(&cfg, t, id.clone(), seed, a.image.format()), a.fsync_chunks)?;
+            let mut rec = EpisodeRecorder::create_with(&path, crate::sim::episode_meta(&cfg, t, id.clone(), seed, a.image.format()), a.fsync_chunks)?;
             let stop = |rec: &EpisodeRecorder, e: RecordError| -> anyhow::Error {
                 if let Some(ev) = rec.stop_event() {
                     tracing::error!("{}", ev.text);
@@ -301,7 +282,7 @@ pub fn bench(a: RecordBenchArgs) -> anyhow::Result<()> {
     cfg.camera.height = a.height;
     cfg.fps = a.fps;
     let target = Target::new(1).map_err(anyhow::Error::msg)?;
-    let mut rec = EpisodeRecorder::create(&path, sim_meta(&cfg, target, "bench".into(), 0, a.image.format()))?;
+    let mut rec = EpisodeRecorder::create(&path, crate::sim::episode_meta(&cfg, target, "bench".into(), 0, a.image.format()))?;
     // Real pictures of the simulated rig at this size, at a few moments of
     // an episode, so JPEG has the work it has when recording.
     let mut frames = Vec::new();

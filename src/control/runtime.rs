@@ -762,6 +762,7 @@ impl Runtime {
             camera_width: size,
             camera_height: size,
             image_format: ImageFormat::default(),
+            labels: Default::default(),
         };
         self.recorder.send(RecMsg::Open { path, meta });
         self.recording_since = Some(self.clock.now());

@@ -43,6 +43,17 @@ pub struct CachedEpisode {
     pub states: Vec<[f32; 3]>,
     /// For each such tick, its frame (episode-local: 0 .. frames).
     pub frame_of_tick: Vec<u32>,
+    /// A relabelled rollout's training targets: the supervising operator's
+    /// stick of every such tick (the state input stays `states`, what the
+    /// rig was sent). None for a demonstration, whose target is the next
+    /// commanded state.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub labels: Option<Vec<[f32; 3]>>,
+    /// The recording's content (CRC-32C and length, hex): another cache of
+    /// the same encoder copies this episode's tokens instead of encoding it
+    /// again (a dataset that grew by a few rollouts re-encodes only those).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub content: Option<String>,
 }
 
 impl CachedEpisode {
@@ -52,6 +63,14 @@ impl CachedEpisode {
     /// The global frame index of tick `t`.
     pub fn frame(&self, t: usize) -> i64 {
         (self.first_frame + self.frame_of_tick[t] as u64) as i64
+    }
+    /// The training target of the window whose next tick is `t`: the
+    /// operator's stick there in a relabelled rollout, else the state sent.
+    pub fn target(&self, t: usize) -> Option<[f32; 3]> {
+        match &self.labels {
+            Some(l) => l.get(t).copied(),
+            None => self.states.get(t).copied(),
+        }
     }
     /// The last frame: the tip at the target, used as the scenario's goal image.
     pub fn last_frame(&self) -> i64 {
@@ -79,24 +98,53 @@ pub struct FeatureCache {
 
 /// The cache key: encoder source and every recording's name, size and content.
 pub fn cache_key(ds: &Dataset, encoder: &EncoderSource) -> Result<String> {
+    Ok(cache_key_and_contents(ds, encoder)?.0)
+}
+
+/// The cache key, and each recording's content (`CachedEpisode::content`).
+fn cache_key_and_contents(ds: &Dataset, encoder: &EncoderSource) -> Result<(String, Vec<String>)> {
     let mut crc = crc32c::crc32c(serde_json::to_string(encoder).unwrap_or_default().as_bytes());
     let mut total = 0u64;
+    let mut contents = Vec::with_capacity(ds.episodes.len());
+    let mut buf = vec![0u8; 1 << 20];
     for e in &ds.episodes {
         let name = e.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         crc = crc32c::crc32c_append(crc, name.as_bytes());
         let mut f = std::fs::File::open(&e.path).map_err(|err| LearnError::file(&e.path, format!("cannot read: {err}")))?;
-        let mut buf = vec![0u8; 1 << 20];
+        let (mut own, mut len) = (0u32, 0u64);
         loop {
             let n = f.read(&mut buf).map_err(|err| LearnError::file(&e.path, format!("cannot read: {err}")))?;
             if n == 0 {
                 break;
             }
             total += n as u64;
+            len += n as u64;
             crc = crc32c::crc32c_append(crc, &buf[..n]);
+            own = crc32c::crc32c_append(own, &buf[..n]);
         }
         crc = crc32c::crc32c_append(crc, &total.to_le_bytes());
+        contents.push(format!("{own:08x}-{len:x}"));
     }
-    Ok(format!("{crc:08x}-{:x}-{}", total, ds.episodes.len()))
+    Ok((format!("{crc:08x}-{:x}-{}", total, ds.episodes.len()), contents))
+}
+
+/// Episodes already encoded in the other complete caches under `root` for
+/// the same encoder, by content: (their cache folder, the episode).
+fn donors(root: &Path, own: &Path, source: &EncoderSource, tokens: i64, dim: i64) -> std::collections::HashMap<String, (PathBuf, CachedEpisode)> {
+    let mut out = std::collections::HashMap::new();
+    let Ok(rd) = std::fs::read_dir(root) else { return out };
+    for d in rd.flatten().map(|e| e.path()).filter(|d| d != own && d.join(COMPLETE_NAME).is_file()) {
+        let Ok(index) = read_index(&d.join(INDEX_NAME)) else { continue };
+        if &index.encoder != source || index.tokens != tokens || index.dim != dim {
+            continue;
+        }
+        for e in index.episodes {
+            if let Some(c) = e.content.clone() {
+                out.entry(c).or_insert_with(|| (d.clone(), e));
+            }
+        }
+    }
+    out
 }
 
 /// Where a dataset's caches live unless told otherwise.
@@ -144,10 +192,10 @@ impl FeatureCache {
     /// Opens the cache of `ds` under `root` for `encoder`, building (or
     /// finishing) it first if needed.
     pub fn open_or_build(ds: &Dataset, root: &Path, source: &EncoderSource, progress: &mut dyn Progress) -> Result<FeatureCache> {
-        let key = cache_key(ds, source)?;
+        let (key, contents) = cache_key_and_contents(ds, source)?;
         let dir = root.join(&key);
         if !dir.join(COMPLETE_NAME).is_file() {
-            build(ds, &dir, &key, source, progress)?;
+            build(ds, &contents, &dir, &key, source, progress)?;
         }
         Self::open(&dir)
     }
@@ -211,7 +259,7 @@ fn write_index(path: &Path, index: &CacheIndex) -> Result<()> {
 /// Encodes every episode not yet in the cache at `dir`, one whole episode at
 /// a time: the index is rewritten after each, so an interruption loses at
 /// most the episode being encoded.
-fn build(ds: &Dataset, dir: &Path, key: &str, source: &EncoderSource, progress: &mut dyn Progress) -> Result<()> {
+fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &EncoderSource, progress: &mut dyn Progress) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| LearnError::file(dir, format!("cannot create the cache folder: {e}")))?;
     let encoder = Encoder::from_source(source, Path::new("."), Device::Cpu)?;
     let (p, d) = (encoder.config.tokens(), encoder.config.dim);
@@ -234,9 +282,30 @@ fn build(ds: &Dataset, dir: &Path, key: &str, source: &EncoderSource, progress: 
     let total: u64 = done_frames + ds.episodes[keep..].len() as u64 * 500;
     progress.start(total.max(done_frames), done_frames);
     let mut first_frame = done_frames;
-    for info in &ds.episodes[keep..] {
+    let donors = dir.parent().map(|root| donors(root, dir, source, p, d)).unwrap_or_default();
+    for (info, content) in ds.episodes[keep..].iter().zip(&contents[keep..]) {
+        if let Some((from, e)) = donors.get(content).filter(|(_, e)| e.episode_id == info.meta.episode_id) {
+            // Encoded before: copy its tokens.
+            let src_path = from.join(TOKENS_NAME);
+            let mut src = std::fs::File::open(&src_path).map_err(|err| LearnError::file(&src_path, format!("cannot read: {err}")))?;
+            src.seek(std::io::SeekFrom::Start(e.first_frame * frame_bytes)).map_err(|err| LearnError::file(&src_path, format!("cannot seek: {err}")))?;
+            let want = e.frames * frame_bytes;
+            let copied = std::io::copy(&mut Read::by_ref(&mut src).take(want), &mut out).map_err(|err| LearnError::file(&tokens_path, format!("cannot write: {err} (free disk space)")))?;
+            if copied != want {
+                return Err(LearnError::file(&src_path, "is shorter than its index says; delete that cache folder"));
+            }
+            out.sync_data().map_err(|err| LearnError::file(&tokens_path, format!("cannot sync: {err}")))?;
+            let ep = CachedEpisode { path: info.path.clone(), first_frame, ..e.clone() };
+            progress.advance(ep.frames);
+            first_frame += ep.frames;
+            index.episodes.push(ep);
+            write_index(&index_path, &index)?;
+            continue;
+        }
         let mut r = EpisodeReader::open(&info.path)?;
-        let mut ep = CachedEpisode { path: info.path.clone(), episode_id: info.meta.episode_id.clone(), scenario: info.meta.scenario, first_frame, frames: 0, states: Vec::new(), frame_of_tick: Vec::new() };
+        let mut ep = CachedEpisode { path: info.path.clone(), episode_id: info.meta.episode_id.clone(), scenario: info.meta.scenario, first_frame, frames: 0, states: Vec::new(), frame_of_tick: Vec::new(), labels: None, content: Some(content.clone()) };
+        let relabelled = info.meta.labels == crate::record::Labels::Stick;
+        let mut labels = Vec::new();
         let mut pending: Vec<Frame> = Vec::new();
         let encode = |pending: &mut Vec<Frame>, out: &mut std::fs::File| -> Result<u64> {
             if pending.is_empty() {
@@ -266,6 +335,9 @@ fn build(ds: &Dataset, dir: &Path, key: &str, source: &EncoderSource, progress: 
                 }
                 Item::Tick(t) if have_frame => {
                     ep.states.push(t.commanded.to_array());
+                    if relabelled {
+                        labels.push(t.joystick.to_array());
+                    }
                     ep.frame_of_tick.push((ep.frames - 1) as u32);
                 }
                 _ => {}
@@ -275,6 +347,9 @@ fn build(ds: &Dataset, dir: &Path, key: &str, source: &EncoderSource, progress: 
         progress.advance(k);
         out.flush().map_err(|e| LearnError::file(&tokens_path, format!("cannot write: {e}")))?;
         out.sync_data().map_err(|e| LearnError::file(&tokens_path, format!("cannot sync: {e}")))?;
+        if relabelled {
+            ep.labels = Some(labels);
+        }
         first_frame += ep.frames;
         index.episodes.push(ep);
         write_index(&index_path, &index)?;
@@ -363,5 +438,32 @@ mod tests {
         assert_eq!(count.0, idx.episodes[0].frames, "resumed after the first episode");
         assert_eq!(count.1, c.index.episodes[1].frames, "encoded only the second");
         assert_eq!(std::fs::read(dir.join(TOKENS_NAME)).unwrap(), full);
+        drop(c);
+        // A dataset that grew by an episode: a new cache, which copies the
+        // episodes the old one holds instead of encoding them again. (The old
+        // cache's first episode is blanked here, so a copy shows as zeros.)
+        let frame_bytes = (idx.tokens * idx.dim) as usize * 2;
+        let mut blank = full.clone();
+        blank[..idx.episodes[0].frames as usize * frame_bytes].fill(0);
+        std::fs::write(dir.join(TOKENS_NAME), &blank).unwrap();
+        let more = tmp.path().join("more");
+        dataset(&more, "P3");
+        let grown = Dataset::from_files(&[data.clone(), more]).unwrap();
+        let g = FeatureCache::open_or_build(&grown, &root, &src, &mut Quiet).unwrap();
+        assert_ne!(g.index.key, key);
+        assert_eq!(g.index.episodes.len(), 3);
+        assert_eq!(g.gather(&[0]).abs().max().double_value(&[]), 0.0, "the first episode's tokens were copied");
+        let second = g.index.episodes[1].first_frame as i64;
+        assert!((g.gather(&[second]) - c_second(&full, &idx, frame_bytes)).abs().max().double_value(&[]) < 1e-6, "the second's too");
+        let third = &g.index.episodes[2];
+        assert_eq!(third.scenario, Target::new(3).unwrap());
+        assert!(g.gather(&[third.first_frame as i64]).abs().max().double_value(&[]) > 0.0, "the new episode was encoded");
+    }
+
+    /// The first frame of the second episode in a cache's raw tokens, as f32 [1, tokens, dim].
+    fn c_second(full: &[u8], idx: &CacheIndex, frame_bytes: usize) -> Tensor {
+        let at = idx.episodes[0].frames as usize * frame_bytes;
+        let t = Tensor::from_data_size(&full[at..at + frame_bytes], &[1, idx.tokens, idx.dim], Kind::Half);
+        t.to_kind(Kind::Float)
     }
 }

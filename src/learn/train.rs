@@ -102,11 +102,12 @@ pub fn state_stats(cache: &FeatureCache, episodes: &[usize]) -> StateStats {
     StateStats { mean: mean.map(|v| v as f32), std: std.map(|v| if v > 1e-6 { v as f32 } else { 1.0 }) }
 }
 
-/// Each target's goal image: the last frame of its first episode in the
-/// dataset (the tip on the target), as a frame of the cache.
+/// Each target's goal image: the last frame of its first demonstration in
+/// the dataset (the tip on the target), as a frame of the cache. A
+/// relabelled rollout may end anywhere, so it gives none.
 pub fn goal_frames(cache: &FeatureCache) -> BTreeMap<Target, i64> {
     let mut g = BTreeMap::new();
-    for e in &cache.index.episodes {
+    for e in cache.index.episodes.iter().filter(|e| e.labels.is_none()) {
         g.entry(e.scenario).or_insert_with(|| e.last_frame());
     }
     g
@@ -158,7 +159,7 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, stats: &Stat
             let z = stats.normalise(crate::rig::JoystickState::new(s[0], s[1], s[2]));
             st.extend(z);
         }
-        target.extend(ep.states.get(w.start + n - w.pre).copied().unwrap_or([0.0; 3]));
+        target.extend(ep.target(w.start + n - w.pre).unwrap_or([0.0; 3]));
         goal_frames.push(goal_for(goals, ep.scenario, which));
     }
     let b = ws.len() as i64;
@@ -240,6 +241,37 @@ pub struct TrainOptions {
     /// (z-units): one offset per window and axis, and a tenth of it per tick.
     /// The target stays clean. 0: the paper's training.
     pub history_noise: f64,
+    /// Each training window's goal is the last frame of a random training
+    /// demonstration of its target (else always the first one's).
+    pub goal_augment: bool,
+}
+
+/// Every training demonstration's goal image (its last frame), by target.
+pub fn goal_pool(cache: &FeatureCache, episodes: &[usize]) -> BTreeMap<Target, Vec<i64>> {
+    let mut pool: BTreeMap<Target, Vec<i64>> = BTreeMap::new();
+    for &e in episodes {
+        let ep = &cache.index.episodes[e];
+        if ep.labels.is_none() {
+            pool.entry(ep.scenario).or_default().push(ep.last_frame());
+        }
+    }
+    pool
+}
+
+/// One goal frame per window, drawn from its target's pool (the fixed goal
+/// where the pool has none), as the batch's goal CLS tokens [B, dim].
+pub fn augmented_goals(cache: &FeatureCache, ws: &[WindowRef], pool: &BTreeMap<Target, Vec<i64>>, goals: &BTreeMap<Target, i64>, rng: &mut impl rand::Rng) -> Tensor {
+    let frames: Vec<i64> = ws
+        .iter()
+        .map(|w| {
+            let t = cache.index.episodes[w.episode].scenario;
+            match pool.get(&t) {
+                Some(p) if !p.is_empty() => p[rng.random_range(0..p.len())],
+                _ => goal_for(goals, t, &Goals::True),
+            }
+        })
+        .collect();
+    cache.gather(&frames).select(1, 0)
 }
 
 /// The perturbed state history of a training batch [B, N, 3] (z-units): in
@@ -323,6 +355,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     let val_eps = split_episodes(ds, cache, o.split, SplitName::Val)?;
     let stats = state_stats(cache, &train_eps);
     let goals = goal_frames(cache);
+    let pool = goal_pool(cache, &train_eps);
     let mut train_ws = windows(cache, &train_eps, n, o.stride);
     if o.preroll {
         train_ws.extend(preroll_windows(cache, &train_eps, n, o.stride));
@@ -355,7 +388,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise);
+    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" });
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
@@ -399,12 +432,16 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         // Dropout and batch order depend only on the seed and the epoch, so a resumed run is the same run.
         tch::manual_seed((o.seed as i64).wrapping_mul(1000).wrapping_add(epoch as i64));
         let bs = batches(&train_ws, o.batch, o.batching, o.seed.wrapping_mul(7919).wrapping_add(epoch as u64));
+        let mut goal_rng = rand_chacha::ChaCha8Rng::seed_from_u64(o.seed.wrapping_mul(104_729).wrapping_add(epoch as u64));
         let started = Instant::now();
         let (mut sum, mut count) = (0.0, 0usize);
         for (bi, bw) in bs.iter().enumerate() {
             let mut b = make_batch(cache, bw, n, &stats, &goals, &Goals::True, model.uses_frames(), None);
             if o.history_noise > 0.0 {
                 b.states = perturb_history(&b.states, o.history_noise);
+            }
+            if o.goal_augment && model.uses_frames() {
+                b.goal = augmented_goals(cache, bw, &pool, &goals, &mut goal_rng);
             }
             let y = model.forward(&b, true)?;
             let loss = mse(&y, &b.target);
@@ -501,6 +538,7 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     set("window_stride", (o.stride as i64).into());
     set("preroll", o.preroll.into());
     set("history_noise", o.history_noise.into());
+    set("goal_augment", o.goal_augment.into());
     set("epochs_max", (o.epochs as i64).into());
     set("patience", (o.patience as i64).into());
     set("seed", (o.seed as i64).into());
@@ -572,6 +610,18 @@ mod tests {
         let ws = windows(&cache, &tr[..1], 8, 1);
         assert_eq!(ws.len(), cache.index.episodes[tr[0]].ticks() - 8);
         let goals = goal_frames(&cache);
+        // Goal augmentation: each window one of its target's demonstrations' last frames, not always the first's.
+        let all: Vec<usize> = (0..cache.index.episodes.len()).collect();
+        let pool = goal_pool(&cache, &all);
+        let p1 = cache.index.episodes[tr[0]].scenario;
+        assert_eq!(pool[&p1].len(), 3);
+        assert_eq!(pool[&p1][0], goals[&p1], "the fixed goal is the pool's first");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let g = augmented_goals(&cache, &ws[..40], &pool, &goals, &mut rng);
+        let picked: std::collections::BTreeSet<i64> = (0..40)
+            .map(|i| *pool[&p1].iter().find(|&&f| g.get(i).equal(&cache.cls(f))).expect("a goal from the pool"))
+            .collect();
+        assert!(picked.len() >= 2, "one goal for every window: {picked:?}");
         let b = make_batch(&cache, &ws[..4], 8, &s, &goals, &Goals::True, true, None);
         assert_eq!(b.frames.size()[0], 11, "four neighbouring windows of 8 share frames: 11 distinct");
         let want = cache.index.episodes[tr[0]].states[8];
@@ -629,6 +679,7 @@ mod tests {
             stop_after: None,
             preroll: true,
             history_noise: 0.0,
+            goal_augment: false,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();

@@ -26,7 +26,8 @@ use super::{LearnError, Result};
 use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, Proposal, Request, SystemClock, Telemetry, TickInputs};
 use crate::policy::checkpoint::{Policy, StateStats};
 use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
-use crate::rig::{Frame, JoystickState, Target};
+use crate::record::{EpisodeRecorder, ImageFormat, Labels};
+use crate::rig::{CommandSource, Event, EventKind, Frame, JoystickState, Target, TickRecord};
 use crate::sim::geom::Vec2;
 use crate::sim::{goal_view, sub_seed, CameraConfig, Expert, Phantom, SimConfig, SimRig};
 
@@ -138,7 +139,7 @@ pub struct TraceRow {
     pub in_contact: bool,
     /// What the loop sent to the rig this tick (the policy's proposal through the gate).
     pub sent: JoystickState,
-    /// The expert's stick in this situation.
+    /// The expert's stick in this situation, taken from where the last command left it.
     pub expert: JoystickState,
 }
 
@@ -166,6 +167,20 @@ pub struct TrialOptions {
     pub timeout_s: f64,
     /// Keep each run's trace beside the scripted expert in shadow.
     pub traces: bool,
+    /// Record each run as a relabelled rollout (DAgger).
+    pub relabel: Option<Relabel>,
+}
+
+/// Where and how the trials record their runs as relabelled rollouts: the
+/// scripted expert rides in shadow and its stick is each tick's label
+/// (`Labels::Stick`); when the tip first enters a wrong branch, the expert
+/// takes over (an intervention) and drives back out and on to the target, so
+/// the rollout also shows the way back. Such a run does not count as reached.
+#[derive(Clone, Debug)]
+pub struct Relabel {
+    pub dir: std::path::PathBuf,
+    /// The policy's name, for the episode's `operator`.
+    pub pilot: String,
 }
 
 /// Runs every trial of every target.
@@ -203,28 +218,58 @@ struct Run {
     track: Vec<Vec2>,
     centre_sum: f64,
     handed_back: Option<String>,
-    /// The scripted expert in shadow, when the run keeps a trace.
+    /// The scripted expert in shadow, when the run keeps a trace or is recorded.
     shadow: Option<Expert>,
+    keep_trace: bool,
     trace: Vec<TraceRow>,
+    /// The relabelled rollout being written, and whether the expert takes over on a wrong branch.
+    recorder: Option<EpisodeRecorder>,
+    /// When the expert took over (s).
+    taken_over: Option<f64>,
     /// The vessels from the entry to the target's.
     way: Vec<usize>,
     wrong_branch: Option<(String, f64)>,
 }
 
 impl Run {
-    fn new(o: &TrialOptions, phantom: &Arc<Phantom>, target: Target, seed: u64, clock: Arc<dyn Clock>) -> Result<Run> {
+    fn new(o: &TrialOptions, phantom: &Arc<Phantom>, target: Target, run: usize, seed: u64, clock: Arc<dyn Clock>) -> Result<Run> {
         let rig = SimRig::new(o.sim, phantom.clone(), seed)?;
         let mut lp = ControlLoop::new(LoopConfig { fps: o.sim.fps, ..LoopConfig::default() }, clock);
         let _ = lp.request(Request::PolicyLoaded(true));
-        let shadow = o.traces.then(|| Expert::new(&o.sim, phantom, target, sub_seed(seed, "expert")));
+        let shadow = (o.traces || o.relabel.is_some()).then(|| Expert::new(&o.sim, phantom, target, sub_seed(seed, "expert")));
         let way = phantom.path_to(phantom.target(target).vessel);
-        Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, trace: Vec::new(), way, wrong_branch: None })
+        let recorder = match &o.relabel {
+            Some(rl) => {
+                std::fs::create_dir_all(&rl.dir).map_err(|e| LearnError::file(&rl.dir, format!("cannot create the rollouts' folder: {e}")))?;
+                let id = format!("{target}-relabel-s{}-r{run:03}", o.seed);
+                let mut meta = crate::sim::episode_meta(&o.sim, target, id.clone(), seed, ImageFormat::default());
+                meta.operator = format!("policy {} (stick: expert, scripted, in shadow)", rl.pilot);
+                meta.labels = Labels::Stick;
+                Some(EpisodeRecorder::create(&rl.dir.join(format!("{id}.mcap")), meta)?)
+            }
+            None => None,
+        };
+        Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, way, wrong_branch: None })
+    }
+    /// Whether the pilot's proposals are still asked for (not once the expert took over).
+    fn pilot_drives(&self) -> bool {
+        self.taken_over.is_none()
     }
     /// One loop tick with this proposal; the rig moves by its command.
-    fn tick(&mut self, now: Duration, proposal: Option<Proposal>) -> JoystickState {
-        let inputs = TickInputs { frame_at: Some(now), telemetry: Some(Telemetry { positions: self.rig.state().positions, at: now, rig_fault: false }), proposal, ..Default::default() };
+    fn tick(&mut self, now: Duration, proposal: Option<Proposal>) -> Result<JoystickState> {
+        let before = self.rig.state();
+        // The expert looks at the rig as the policy does, before this tick's command.
+        let expert = self.shadow.as_mut().map(|sh| sh.act(self.rig.config(), &before));
+        let proposal = match (self.taken_over, expert, proposal) {
+            (Some(_), Some(e), Some(p)) => Some(Proposal { state: e, ..p }),
+            (_, _, p) => p,
+        };
+        let inputs = TickInputs { frame_at: Some(now), telemetry: Some(Telemetry { positions: before.positions, at: now, rig_fault: false }), proposal, ..Default::default() };
         let was = self.lp.mode();
         let out = self.lp.tick(&inputs);
+        if let Some(sh) = &mut self.shadow {
+            sh.hold(out.command);
+        }
         if was == Mode::Autonomous && out.mode != Mode::Autonomous && self.handed_back.is_none() {
             let mut why = self.lp.last_reason().map(|f| format!("{f:?}")).unwrap_or_else(|| "left autonomy".into());
             if let Some(p) = &inputs.proposal {
@@ -233,9 +278,21 @@ impl Run {
             }
             self.handed_back = Some(why);
         }
-        if let Some(shadow) = &mut self.shadow {
-            let before = self.rig.state();
-            let expert = shadow.act(self.rig.config(), &before);
+        if let (Some(expert), Some(rec)) = (expert, &mut self.recorder) {
+            rec.write_frame(&self.frame)?;
+            let taken = self.taken_over.is_some();
+            rec.write_tick(&TickRecord {
+                tick: self.rig.tick_index(),
+                time: self.rig.time(),
+                joystick: expert,
+                commanded: out.command,
+                mode: out.mode,
+                source: if taken { CommandSource::Expert } else { out.source },
+                intervention: taken,
+                positions: before.positions,
+            })?;
+        }
+        if let (Some(expert), true) = (expert, self.keep_trace) {
             let p = before.positions;
             self.trace.push(TraceRow {
                 tick: self.rig.tick_index(),
@@ -252,20 +309,34 @@ impl Run {
         self.rig.apply(out.command);
         let s = self.rig.state();
         if self.wrong_branch.is_none() && !self.way.contains(&s.vessel) {
-            self.wrong_branch = Some((self.phantom.vessels[s.vessel].name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps));
+            let (vessel, at) = (self.phantom.vessels[s.vessel].name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps);
+            if self.recorder.is_some() {
+                self.taken_over = Some(at);
+                self.handed_back.get_or_insert_with(|| format!("the scripted expert took over on entering the {vessel} at {at:.1} s"));
+            }
+            self.wrong_branch = Some((vessel, at));
         }
         self.track.push(s.tip);
         self.centre_sum += s.centreline_distance_mm;
-        out.command
+        Ok(out.command)
     }
-    fn result(self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64], cpu: &mut [f64]) -> RunResult {
+    fn result(mut self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64], cpu: &mut [f64]) -> Result<RunResult> {
+        if let Some(mut rec) = self.recorder.take() {
+            let at = self.rig.time();
+            let text = if reached { format!("{t} reached") } else { format!("{t} not reached") };
+            rec.write_event(&Event::new(at, if reached { EventKind::GoalReached } else { EventKind::Info }, text))?;
+            rec.write_event(&Event::new(at, EventKind::Recording, "recording stopped: trial run over".to_string()))?;
+            rec.close()?;
+        }
+        // Reached by the policy only: a run the expert took over is the expert's.
+        let reached = reached && self.taken_over.is_none();
         let p50 = median(steps);
         let cpu50 = median(cpu);
         let phantom = &self.phantom;
         let dot = phantom.target(t).point;
         let closest_mm = self.track.iter().map(|p| p.dist(dot)).fold(f64::INFINITY, f64::min);
         let ended_near = self.track.last().and_then(|tip| Target::all().min_by(|a, b| tip.dist(phantom.target(*a).point).total_cmp(&tip.dist(phantom.target(*b).point))));
-        RunResult {
+        Ok(RunResult {
             closest_mm,
             ended_near,
             target: t,
@@ -281,7 +352,7 @@ impl Run {
             track: self.track,
             trace: self.trace,
             wrong_branch: self.wrong_branch,
-        }
+        })
     }
 }
 
@@ -296,14 +367,14 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
 /// One lockstep run of a pilot to target `t`.
 fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, run: usize, seed: u64) -> Result<RunResult> {
     let clock = MockClock::new();
-    let mut r = Run::new(o, phantom, t, seed, Arc::new(clock.clone()))?;
+    let mut r = Run::new(o, phantom, t, run, seed, Arc::new(clock.clone()))?;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
     let mut cpu = Vec::new();
     // Tick 0 in manual mode with a zero stick: the camera is seen, then the operator engages.
     r.rig.render(&mut r.frame);
-    let c0 = r.tick(clock.now(), None);
+    let c0 = r.tick(clock.now(), None)?;
     pilot.push(&r.frame, c0)?;
     let mut next = pilot.propose()?;
     r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
@@ -313,11 +384,11 @@ fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Tar
         clock.advance(dt);
         r.rig.render(&mut r.frame);
         // The simulator waited for the policy: its answer is on time.
-        let c = r.tick(clock.now(), Some(Proposal { state: next, for_tick: k, latency: Duration::ZERO }));
+        let c = r.tick(clock.now(), Some(Proposal { state: next, for_tick: k, latency: Duration::ZERO }))?;
         reached = r.rig.reached(t);
         k += 1;
-        if reached {
-            break;
+        if reached || !r.pilot_drives() {
+            continue;
         }
         let (s, c0) = (Instant::now(), thread_cpu_ms());
         pilot.push(&r.frame, c)?;
@@ -325,7 +396,7 @@ fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Tar
         steps.push(s.elapsed().as_secs_f64() * 1e3);
         cpu.push(thread_cpu_ms() - c0);
     }
-    Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut cpu))
+    r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut cpu)
 }
 
 fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
@@ -336,13 +407,13 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let dir = policy.dir.clone().ok_or_else(|| LearnError::Input("the policy has no checkpoint folder".into()))?;
     let engine = PolicyEngine::spawn(Policy::load(&dir, Device::Cpu)?, goal, Device::Cpu, Precision::F32)?;
     let clock = Arc::new(SystemClock::new());
-    let mut r = Run::new(o, phantom, t, seed, clock.clone())?;
+    let mut r = Run::new(o, phantom, t, run, seed, clock.clone())?;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
     let mut latest: Option<Proposal> = None;
     r.rig.render(&mut r.frame);
-    let c0 = r.tick(clock.now(), None);
+    let c0 = r.tick(clock.now(), None)?;
     engine.submit(1, r.frame.clone(), c0)?;
     // Wait for the first answer (the window's first frame) before engaging.
     if let Some(p) = engine.recv_timeout(Duration::from_secs(10)) {
@@ -364,12 +435,12 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
             latest = Some(Proposal { state: p.state, for_tick: p.tick, latency: p.latency });
         }
         r.rig.render(&mut r.frame);
-        let c = r.tick(clock.now(), latest);
+        let c = r.tick(clock.now(), latest)?;
         reached = r.rig.reached(t);
         k += 1;
         engine.submit(k, r.frame.clone(), c)?;
     }
-    Ok(r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut []))
+    r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut [])
 }
 
 /// The upper median (element n/2 once sorted; 0 when empty), sorting `v`.
@@ -486,7 +557,7 @@ mod tests {
             }
         }
         let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true };
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true, relabel: None };
         let ph = Arc::new(Phantom::default());
         // P3 (right internal iliac) is off to the side of the first bifurcation.
         let t = Target::new(3).unwrap();
@@ -504,6 +575,57 @@ mod tests {
         assert_eq!(csv_text.lines().count(), r.trace.len() + 1);
         let line = csv(&[r]);
         assert!(line.contains(",\"right common iliac\","), "{line}");
+    }
+
+    #[test]
+    fn a_relabelled_rollout_records_the_expert_as_label_and_its_takeover() {
+        struct Straight;
+        impl Pilot for Straight {
+            fn push(&mut self, _: &Frame, _: JoystickState) -> Result<()> {
+                Ok(())
+            }
+            fn propose(&mut self) -> Result<JoystickState> {
+                Ok(JoystickState::new(1.0, 0.0, 0.0))
+            }
+        }
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("rollouts");
+        let sim = SimConfig::default();
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 5, mode: TrialMode::Lockstep, sim, timeout_s: 60.0, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into() }) };
+        let ph = Arc::new(Phantom::default());
+        let t = Target::new(3).unwrap();
+        let r = drive(&mut Straight, &o, &ph, t, 0, 1).unwrap();
+        // The pilot went straight into the right common iliac; the expert took over there and drove to P3.
+        let (v, at) = r.wrong_branch.clone().unwrap();
+        assert_eq!(v, "right common iliac");
+        assert!(!r.reached, "the expert's arrival is not the pilot's");
+        assert!(r.handed_back.as_deref().unwrap_or("").contains("took over"), "{:?}", r.handed_back);
+        assert!(r.closest_mm <= sim.reach_radius_mm, "the expert did not reach P3 after taking over: {r:?}");
+        // One recording, marked as relabelled, its ticks the sent command beside the expert's stick.
+        let ds = crate::record::Dataset::open(&dir).unwrap();
+        assert_eq!(ds.episodes.len(), 1);
+        let e = &ds.episodes[0];
+        assert_eq!((e.meta.labels, e.meta.scenario, e.meta.episode_id.as_str()), (Labels::Stick, t, "P3-relabel-s5-r000"));
+        let (_, items, _) = crate::record::reader::read_all(&e.path).unwrap();
+        let ticks: Vec<TickRecord> = items.iter().filter_map(|i| if let crate::record::Item::Tick(t) = i { Some(t.clone()) } else { None }).collect();
+        let frames = items.iter().filter(|i| matches!(i, crate::record::Item::Frame(_))).count();
+        assert_eq!((ticks.len(), frames), ((r.time_s * sim.fps).round() as usize, ticks.len()), "a frame and a tick every tick");
+        let cut = (at * sim.fps).round() as usize;
+        let before = &ticks[5..cut - 1];
+        assert!(before.iter().all(|k| k.commanded.translation > 0.9 && !k.intervention && k.source == CommandSource::Policy), "the pilot drove before the wrong branch");
+        assert!(before.iter().any(|k| (k.joystick.knob - k.commanded.knob).abs() > 0.3), "the label is the expert's stick, not the command");
+        let after = &ticks[cut + 1..];
+        assert!(after.iter().all(|k| k.intervention && k.source == CommandSource::Expert), "the expert drove after");
+        assert!(after.iter().any(|k| k.commanded.translation < -0.5), "the expert backed out");
+        // The cache keeps the labels; a window's target is the label, its state input what was sent.
+        let src = crate::policy::encoder::EncoderSource::Synthetic { seed: 1, config: crate::policy::EncoderConfig::TINY };
+        let cache = super::super::cache::FeatureCache::open_or_build(&ds, &tmp.path().join("cache"), &src, &mut super::super::cache::Quiet).unwrap();
+        let c = &cache.index.episodes[0];
+        let labels = c.labels.as_ref().expect("labels cached");
+        assert_eq!(labels.len(), c.states.len());
+        assert!((0..c.ticks()).all(|k| labels[k] == ticks[k].joystick.to_array() && c.states[k] == ticks[k].commanded.to_array() && c.target(k) == Some(labels[k])));
+        // A relabelled rollout gives no goal image: it may end anywhere.
+        assert!(super::super::train::goal_frames(&cache).is_empty());
     }
 
     #[test]

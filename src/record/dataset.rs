@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use super::reader::{EpisodeReader, Item};
-use super::{EpisodeMeta, RecordError};
+use super::{EpisodeMeta, Labels, RecordError};
 use crate::rig::{Axis, Frame, Target};
 
 /// One recording in a dataset.
@@ -147,16 +147,32 @@ impl Dataset {
         Ok(Self { root: files.first().cloned().unwrap_or_default(), episodes })
     }
 
-    /// The episodes of one split, in dataset order.
+    /// The episodes of one split, in dataset order. A relabelled rollout
+    /// (`Labels::Stick`) only ever trains: with the scenario split, only if
+    /// its target trains (else it would show a held-out target); with the
+    /// episode split, always, and the demonstrations split among themselves
+    /// as if it were not there.
     pub fn split(&self, kind: SplitKind, name: SplitName) -> Vec<&EpisodeInfo> {
+        let relabelled = |e: &EpisodeInfo| e.meta.labels == Labels::Stick;
         match kind {
-            SplitKind::Scenario => self.episodes.iter().filter(|e| scenario_split(e.meta.scenario) == name).collect(),
+            SplitKind::Scenario => self.episodes.iter().filter(|e| scenario_split(e.meta.scenario) == name && (name == SplitName::Train || !relabelled(e))).collect(),
             SplitKind::Episode => {
                 let mut out = Vec::new();
                 for t in Target::all() {
                     let of_t: Vec<&EpisodeInfo> = self.episodes.iter().filter(|e| e.meta.scenario == t).collect();
-                    let n = of_t.len();
-                    out.extend(of_t.into_iter().enumerate().filter(|(i, _)| episode_split(*i, n) == name).map(|(_, e)| e));
+                    let n = of_t.iter().filter(|e| !relabelled(e)).count();
+                    let mut i = 0;
+                    for e in of_t {
+                        let split = if relabelled(e) {
+                            SplitName::Train
+                        } else {
+                            i += 1;
+                            episode_split(i - 1, n)
+                        };
+                        if split == name {
+                            out.push(e);
+                        }
+                    }
                 }
                 out
             }

@@ -95,6 +95,20 @@ impl ImageFormat {
     }
 }
 
+/// What a policy learns to answer from an episode.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Labels {
+    /// What the rig was sent: a demonstration (the operator drove).
+    #[default]
+    Commanded,
+    /// The operator's stick beside what was sent: a rollout relabelled by a
+    /// supervising operator (the policy drove; the stick says what the
+    /// operator would have done in each place it went, as in DAgger). Such an
+    /// episode only ever trains, and never gives its target's goal image.
+    Stick,
+}
+
 /// What a recording is: the episode metadata record.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeMeta {
@@ -117,6 +131,9 @@ pub struct EpisodeMeta {
     pub camera_width: u32,
     pub camera_height: u32,
     pub image_format: ImageFormat,
+    /// The training target (key `labels`, absent for a demonstration).
+    #[serde(default)]
+    pub labels: Labels,
 }
 
 impl EpisodeMeta {
@@ -147,6 +164,9 @@ impl EpisodeMeta {
         if !q.is_empty() {
             m.insert("jpeg_quality".into(), q);
         }
+        if self.labels == Labels::Stick {
+            m.insert("labels".into(), "stick".into());
+        }
         m
     }
 
@@ -176,6 +196,11 @@ impl EpisodeMeta {
             }
             other => return Err(bad("image_format", other)),
         };
+        let labels = match m.get("labels").map(String::as_str) {
+            None | Some("commanded") => Labels::Commanded,
+            Some("stick") => Labels::Stick,
+            Some(other) => return Err(bad("labels", other)),
+        };
         Ok(Self {
             format_version: FORMAT_VERSION,
             scenario,
@@ -190,6 +215,7 @@ impl EpisodeMeta {
             camera_width: parse_u64("camera_width")? as u32,
             camera_height: parse_u64("camera_height")? as u32,
             image_format,
+            labels,
         })
     }
 }

@@ -23,6 +23,7 @@ pub(crate) fn meta(target: u8, id: &str, w: u32, h: u32, format: ImageFormat) ->
         camera_width: w,
         camera_height: h,
         image_format: format,
+        labels: Default::default(),
     }
 }
 
@@ -519,4 +520,38 @@ fn lerobot_export_reads_back() {
     assert!(e.is_bad_input());
     // A second export into the same folder is refused.
     assert!(lerobot::export(&[rec], &out, |_, _| {}).is_err());
+}
+
+#[test]
+fn labels_are_absent_for_a_demonstration_and_read_back_for_a_relabelled_rollout() {
+    let p = Path::new("x.mcap");
+    let demo = meta(1, "d", 4, 4, ImageFormat::Png);
+    assert!(!demo.to_map().contains_key("labels"), "a demonstration's metadata is as before");
+    assert_eq!(EpisodeMeta::from_map(p, &demo.to_map()).unwrap().labels, Labels::Commanded);
+    let rollout = EpisodeMeta { labels: Labels::Stick, ..demo };
+    assert_eq!(rollout.to_map()["labels"], "stick");
+    assert_eq!(EpisodeMeta::from_map(p, &rollout.to_map()).unwrap(), rollout);
+    let mut bad = rollout.to_map();
+    bad.insert("labels".into(), "joystick".into());
+    let e = EpisodeMeta::from_map(p, &bad).unwrap_err().to_string();
+    assert!(e.contains("x.mcap") && e.contains("'labels'") && e.contains("'joystick'"), "{e}");
+}
+
+#[test]
+fn a_relabelled_rollout_only_ever_trains_and_leaves_the_demonstrations_split_as_they_were() {
+    let info = |t: u8, id: &str, labels: Labels| EpisodeInfo { meta: EpisodeMeta { labels, ..meta(t, id, 4, 4, ImageFormat::Png) }, path: PathBuf::from(format!("{id}.mcap")) };
+    let mut eps: Vec<EpisodeInfo> = (0..5).map(|i| info(1, &format!("P1-ep{i:03}"), Labels::Commanded)).collect();
+    eps.push(info(1, "P1-relabel-s1-r000", Labels::Stick));
+    eps.insert(2, info(1, "P1-ep001a-relabel", Labels::Stick));
+    eps.push(info(6, "P6-relabel-s1-r000", Labels::Stick));
+    eps.push(info(6, "P6-ep000", Labels::Commanded));
+    let ds = Dataset { root: PathBuf::from("d"), episodes: eps };
+    let ids = |kind, name| ds.split(kind, name).iter().map(|e| e.meta.episode_id.clone()).collect::<Vec<_>>();
+    // Episode split: the five demonstrations of P1 split 3/1/1 as without the rollouts; every rollout trains.
+    assert_eq!(ids(SplitKind::Episode, SplitName::Train), ["P1-ep000", "P1-ep001", "P1-ep001a-relabel", "P1-ep002", "P1-relabel-s1-r000", "P6-relabel-s1-r000", "P6-ep000"]);
+    assert_eq!(ids(SplitKind::Episode, SplitName::Val), ["P1-ep003"]);
+    assert_eq!(ids(SplitKind::Episode, SplitName::Test), ["P1-ep004"]);
+    // Scenario split: P6 is held out, and so is its rollout.
+    assert!(ids(SplitKind::Scenario, SplitName::Train).contains(&"P1-relabel-s1-r000".to_string()));
+    assert_eq!(ids(SplitKind::Scenario, SplitName::Test), ["P6-ep000"]);
 }

@@ -118,6 +118,14 @@ impl Expert {
         self.done
     }
 
+    /// The stick is where the rig's command put it: an expert riding in
+    /// shadow beside another pilot takes the stick from there, not from
+    /// where its own last answer would have left it (in a demonstration the
+    /// two are the same), so its next answer continues what was sent.
+    pub fn hold(&mut self, stick: JoystickState) {
+        self.stick = stick;
+    }
+
     /// Looks at the rig (now) and moves the stick (acting on what it saw a
     /// reaction time ago).
     pub fn act(&mut self, cfg: &SimConfig, now: &CatheterState) -> JoystickState {

@@ -253,6 +253,26 @@ impl SimRig {
     }
 }
 
+/// The metadata of a simulated episode.
+pub fn episode_meta(cfg: &SimConfig, target: Target, episode_id: String, seed: u64, image_format: crate::record::ImageFormat) -> crate::record::EpisodeMeta {
+    crate::record::EpisodeMeta {
+        format_version: crate::record::FORMAT_VERSION,
+        scenario: target,
+        episode_id,
+        operator: "expert (scripted)".into(),
+        source: "simulator".into(),
+        config_json: serde_json::to_string(cfg).unwrap_or_default(),
+        seed,
+        fps: cfg.fps,
+        software_version: env!("CARGO_PKG_VERSION").into(),
+        goal: crate::record::EpisodeMeta::goal_for(target),
+        camera_width: cfg.camera.width,
+        camera_height: cfg.camera.height,
+        image_format,
+        labels: Default::default(),
+    }
+}
+
 /// One tick of the simulated rig: what the camera saw, the rig's telemetry at
 /// that moment, and the joystick state sent in response.
 #[derive(Clone, Debug)]
