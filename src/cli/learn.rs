@@ -132,6 +132,11 @@ pub struct TrainArgs {
     /// first one's, so the policy does not learn one rendering of the goal.
     #[arg(long)]
     pub goal_augment: bool,
+    /// Start from this checkpoint's weights and normalisation instead of
+    /// fresh ones (the same preset, model and variant): fine-tune a policy on
+    /// a grown dataset, e.g. another DAgger round.
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub init: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -271,6 +276,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         preroll: !a.no_preroll,
         history_noise: a.history_noise,
         goal_augment: a.goal_augment,
+        init: a.init.clone(),
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {

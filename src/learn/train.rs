@@ -244,6 +244,34 @@ pub struct TrainOptions {
     /// Each training window's goal is the last frame of a random training
     /// demonstration of its target (else always the first one's).
     pub goal_augment: bool,
+    /// Start from this checkpoint's weights and normalisation (its state,
+    /// goal and frame statistics) instead of fresh ones: another DAgger
+    /// round fine-tunes the last policy on the grown dataset.
+    pub init: Option<PathBuf>,
+}
+
+/// Loads `init`'s weights and normalisation into the fresh `model` (the
+/// same kind, variant and head); returns the state statistics to train with.
+fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateStats> {
+    let from = Model::load(init, Device::Cpu)?;
+    let file = init.join(crate::policy::checkpoint::TOML_NAME);
+    let from_variant = match &from {
+        Model::Dino { variant, .. } => Some(*variant),
+        Model::Lstm { .. } => None,
+    };
+    let want_variant = matches!(model, Model::Dino { .. }).then_some(variant);
+    if from.kind() != model.kind() || from_variant != want_variant {
+        return Err(LearnError::file(&file, format!("is a {} checkpoint; --init needs one of the model and variant being trained ({})", from.label(), model.label())));
+    }
+    super::model::load_vars(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME))
+        .map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset and encoder)")))?;
+    let stats = from.stats();
+    model.toml_mut().stats = stats;
+    if let (Model::Dino { policy, .. }, Model::Dino { policy: f, .. }) = (model, &from) {
+        policy.set_goal_stats(f.toml.goal_stats.clone())?;
+        policy.set_frame_stats(f.head.frame_stats().as_ref())?;
+    }
+    Ok(stats)
 }
 
 /// Every training demonstration's goal image (its last frame), by target.
@@ -353,7 +381,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     let n = head.seq_len as usize;
     let train_eps = split_episodes(ds, cache, o.split, SplitName::Train)?;
     let val_eps = split_episodes(ds, cache, o.split, SplitName::Val)?;
-    let stats = state_stats(cache, &train_eps);
+    let mut stats = state_stats(cache, &train_eps);
     let goals = goal_frames(cache);
     let pool = goal_pool(cache, &train_eps);
     let mut train_ws = windows(cache, &train_eps, n, o.stride);
@@ -386,9 +414,12 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let stats = FrameStats::of(frames.chunks(256).map(|c| cache.gather(c)));
         policy.set_frame_stats(stats.as_ref())?;
     }
+    if let Some(init) = &o.init {
+        stats = start_from(&mut model, init, o.variant)?;
+    }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" });
+    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default());
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
@@ -539,6 +570,9 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     set("preroll", o.preroll.into());
     set("history_noise", o.history_noise.into());
     set("goal_augment", o.goal_augment.into());
+    if let Some(init) = &o.init {
+        set("init", init.display().to_string().into());
+    }
     set("epochs_max", (o.epochs as i64).into());
     set("patience", (o.patience as i64).into());
     set("seed", (o.seed as i64).into());
@@ -680,6 +714,7 @@ mod tests {
             preroll: true,
             history_noise: 0.0,
             goal_augment: false,
+            init: None,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();
@@ -696,5 +731,24 @@ mod tests {
         let mut other = opts(&b, 3);
         other.seed = 5;
         assert!(train(&other, &ds, &cache).err().unwrap().to_string().contains("--restart"));
+        // --init: a run that starts from `a` with a learning rate too small to
+        // move it validates as `a`'s best epoch did, and keeps `a`'s normalisation.
+        let c = tmp.path().join("c");
+        let mut from_a = opts(&c, 1);
+        from_a.init = Some(a.clone());
+        from_a.lr = 1e-12;
+        from_a.history_noise = 0.3;
+        let rc = train(&from_a, &ds, &cache).unwrap();
+        let last_a = ra.val_loss.iter().copied().fold(f64::INFINITY, f64::min);
+        assert!((rc.val_loss[0] - last_a).abs() < 1e-6 * last_a.max(1e-6), "{} vs {last_a}", rc.val_loss[0]);
+        let (ma, mc) = (Model::load(&a, Device::Cpu).unwrap(), Model::load(&c, Device::Cpu).unwrap());
+        assert_eq!(ma.stats(), mc.stats());
+        assert_eq!(ma.toml().goal_stats, mc.toml().goal_stats);
+        // A checkpoint of another variant is refused, naming it.
+        let mut wrong = opts(&tmp.path().join("d"), 1);
+        wrong.variant = Variant::NoGoal;
+        wrong.init = Some(a.clone());
+        let e = train(&wrong, &ds, &cache).err().unwrap().to_string();
+        assert!(e.contains("policy.toml") && e.contains("--init"), "{e}");
     }
 }

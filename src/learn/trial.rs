@@ -222,7 +222,7 @@ struct Run {
     shadow: Option<Expert>,
     keep_trace: bool,
     trace: Vec<TraceRow>,
-    /// The relabelled rollout being written, and whether the expert takes over on a wrong branch.
+    /// The relabelled rollout being written (the expert then takes over on a wrong branch).
     recorder: Option<EpisodeRecorder>,
     /// When the expert took over (s).
     taken_over: Option<f64>,
