@@ -220,7 +220,9 @@ pub fn export(recordings: &[PathBuf], out: &Path, mut progress: impl FnMut(usize
         let idx: Vec<i64> = (index..index + n as i64).collect();
         let task_col = vec![task_index; n];
         let state: Vec<f32> = rows[..n].iter().flat_map(|(t, _)| t.commanded.to_array()).collect();
-        let action: Vec<f32> = rows[1..].iter().flat_map(|(t, _)| t.commanded.to_array()).collect();
+        // A relabelled rollout's action is the supervising operator's stick (what trains), not what the policy sent.
+        let relabelled = e.meta.labels == super::Labels::Stick;
+        let action: Vec<f32> = rows[1..].iter().flat_map(|(t, _)| if relabelled { t.joystick.to_array() } else { t.commanded.to_array() }).collect();
         let images: Vec<ByteArray> = rows[..n].iter().map(|(_, f)| ByteArray::from(f.data.clone())).collect();
         let (ldef, lrep) = list_levels(n, 3);
         col::<FloatType>(&mut rg, &data_path, &ts, None, None)?;

@@ -555,3 +555,42 @@ fn a_relabelled_rollout_only_ever_trains_and_leaves_the_demonstrations_split_as_
     assert!(ids(SplitKind::Scenario, SplitName::Train).contains(&"P1-relabel-s1-r000".to_string()));
     assert_eq!(ids(SplitKind::Scenario, SplitName::Test), ["P6-ep000"]);
 }
+
+#[test]
+fn a_relabelled_rollout_exports_the_operators_stick_as_the_action() {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::record::Field;
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    std::fs::create_dir_all(&rec).unwrap();
+    let m = EpisodeMeta { labels: Labels::Stick, ..meta(2, "P2-relabel-s1-r000", 8, 8, ImageFormat::Png) };
+    let mut w = EpisodeRecorder::create(&rec.join("P2-relabel-s1-r000.mcap"), m).unwrap();
+    let mut data = Vec::new();
+    encode_frame(&Frame::new(8, 8), ImageFormat::Png, &mut data).unwrap();
+    for i in 0..4u64 {
+        // The policy sent 0.1 i; the operator's stick said 0.5 + 0.1 i.
+        let mut t = tick(i, 1, [0.1 * i as f32, 0.0, 0.0]);
+        t.joystick = JoystickState::new(0.5 + 0.1 * i as f32, 0.0, 0.0);
+        w.writer().write_encoded(t.time, "png", &data).unwrap();
+        w.write_tick(&t).unwrap();
+    }
+    w.close().unwrap();
+    let out = dir.path().join("lerobot");
+    lerobot::export(&[rec], &out, |_, _| {}).unwrap();
+    let r = SerializedFileReader::new(std::fs::File::open(out.join("data/chunk-000/file-000.parquet")).unwrap()).unwrap();
+    let rows: Vec<parquet::record::Row> = r.get_row_iter(None).unwrap().map(|r| r.unwrap()).collect();
+    let first = |row: &parquet::record::Row, name: &str| -> f32 {
+        match row.get_column_iter().find(|(n, _)| n.as_str() == name).map(|(_, f)| f.clone()) {
+            Some(Field::ListInternal(l)) => match l.elements()[0] {
+                Field::Float(v) => v,
+                ref other => panic!("{other:?}"),
+            },
+            other => panic!("{other:?}"),
+        }
+    };
+    assert_eq!(rows.len(), 3);
+    for (k, row) in rows.iter().enumerate() {
+        assert!((first(row, "observation.state") - 0.1 * k as f32).abs() < 1e-6, "the state is what was sent");
+        assert!((first(row, "action") - (0.5 + 0.1 * (k + 1) as f32)).abs() < 1e-6, "the action is the next tick's stick");
+    }
+}
