@@ -544,18 +544,19 @@ mod tests {
         assert!(s.is_finite(), "{s:?}");
     }
 
+    /// A pilot that only advances, the tip straight: it takes whatever branch is straight ahead.
+    struct Straight;
+    impl Pilot for Straight {
+        fn push(&mut self, _: &Frame, _: JoystickState) -> Result<()> {
+            Ok(())
+        }
+        fn propose(&mut self) -> Result<JoystickState> {
+            Ok(JoystickState::new(1.0, 0.0, 0.0))
+        }
+    }
+
     #[test]
     fn a_trace_rides_the_expert_in_shadow_and_names_a_wrong_branch() {
-        // A pilot that only advances, the tip straight: it takes whatever branch is straight ahead.
-        struct Straight;
-        impl Pilot for Straight {
-            fn push(&mut self, _: &Frame, _: JoystickState) -> Result<()> {
-                Ok(())
-            }
-            fn propose(&mut self) -> Result<JoystickState> {
-                Ok(JoystickState::new(1.0, 0.0, 0.0))
-            }
-        }
         let sim = SimConfig::default();
         let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true, relabel: None };
         let ph = Arc::new(Phantom::default());
@@ -579,15 +580,6 @@ mod tests {
 
     #[test]
     fn a_relabelled_rollout_records_the_expert_as_label_and_its_takeover() {
-        struct Straight;
-        impl Pilot for Straight {
-            fn push(&mut self, _: &Frame, _: JoystickState) -> Result<()> {
-                Ok(())
-            }
-            fn propose(&mut self) -> Result<JoystickState> {
-                Ok(JoystickState::new(1.0, 0.0, 0.0))
-            }
-        }
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("rollouts");
         let sim = SimConfig::default();
