@@ -73,6 +73,28 @@ fn train_eval_and_trial_on_a_small_dataset() {
     assert!((85..=92).contains(&trace.lines().count()), "{} lines", trace.lines().count());
     assert!(trace.lines().nth(1).is_some_and(|l| l.contains("right femoral")), "{trace}");
 
+    // The variant that also reads the rig's axis positions: trains, says so, evaluates and drives.
+    let pos = tmp.path().join("positions");
+    let pc = pos.to_str().unwrap();
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--positions", "--out", pc, "--epochs", "2", "--lr", "2e-3"]);
+    ok(&args);
+    let toml = std::fs::read_to_string(pos.join("policy.toml")).unwrap();
+    assert!(toml.contains("positions = true") && toml.contains("[position_stats]"), "{toml}");
+    let out = ok(&["inspect", pc]);
+    assert!(out.contains("state input: commands and axis positions"), "{out}");
+    let out = ok(&["eval", "--checkpoint", pc, "--data", d, "--split", "episode", "--stride", "4"]);
+    assert!(out.contains("| DINO-CVA | Translation |"), "{out}");
+    let out = ok(&["trial", "--checkpoint", pc, "--targets", "P1", "--runs", "1", "--timeout-s", "2", "--out", tmp.path().join("pos-trials").to_str().unwrap()]);
+    assert!(out.contains("| P1 | 1 |"), "{out}");
+    let refused = tmp.path().join("y");
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--positions", "--model", "lstm", "--out", refused.to_str().unwrap(), "--epochs", "1"]);
+    let (good, _, err) = cathnav(&args);
+    assert!(!good && err.contains("--positions") && err.contains("LSTM"), "{err}");
+
     // A dataset without a validation split for the scenario protocol: one clear error.
     let (good, _, err) = cathnav(&["train", "--data", d, "--split", "scenario", "--preset", "small", "--out", tmp.path().join("x").to_str().unwrap()]);
     assert!(!good && err.contains("P5"), "{err}");

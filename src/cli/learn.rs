@@ -137,6 +137,11 @@ pub struct TrainArgs {
     /// a grown dataset, e.g. another DAgger round.
     #[arg(long, value_name = "CHECKPOINT")]
     pub init: Option<PathBuf>,
+    /// The policy also reads the rig's axis positions (telemetry: depth,
+    /// rotation, knob angle) beside its commands. Beyond the paper, whose
+    /// state is the command alone; such a policy needs telemetry to drive.
+    #[arg(long)]
+    pub positions: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -277,6 +282,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         history_noise: a.history_noise,
         goal_augment: a.goal_augment,
         init: a.init.clone(),
+        positions: a.positions,
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {

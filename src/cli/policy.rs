@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use tch::{Device, Kind, Tensor};
 
-use crate::policy::checkpoint::{Policy, TOML_NAME};
+use crate::policy::checkpoint::{Policy, TickState, TOML_NAME};
 use crate::policy::encoder::{Encoder, EncoderConfig, EncoderSource};
 use crate::policy::engine::{choose_precision, kind_of, EngineCore, Precision};
 use crate::policy::head::{self, HeadConfig};
@@ -178,6 +178,10 @@ pub fn predict(a: PredictArgs) -> anyhow::Result<()> {
     let imgs = a.frames.iter().map(|p| read_image(p)).collect::<anyhow::Result<Vec<_>>>()?;
     let tokens = policy.encoder.encode_images(&imgs)?;
     let goal = policy.encoder.encode_images(&[read_image(&a.goal)?])?.get(0).get(0);
+    if policy.head.config.positions {
+        bail!("{}: this policy reads the rig's axis positions, which `policy predict` does not take; use `cathnav eval` or `cathnav trial`", a.checkpoint.display());
+    }
+    let states: Vec<TickState> = states.into_iter().map(TickState::from).collect();
     let s = policy.predict_tokens(&tokens, &states, &goal)?;
     println!("{}", serde_json::json!({"translation": s.translation, "rotation": s.rotation, "knob": s.knob}));
     Ok(())
@@ -196,6 +200,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
             "parameters": {"frozen": frozen, "trainable": trainable},
             "stats": t.stats, "training": t.training, "metrics": t.metrics,
             "goal_normalised": t.goal_stats.is_some(), "frames_normalised": p.head.p.frame_norm.is_some(),
+            "position_stats": t.position_stats,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
@@ -210,6 +215,10 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     }
     println!("parameters: frozen {frozen}, trainable {trainable}");
     println!("stats: mean {:?}  std {:?}", t.stats.mean, t.stats.std);
+    match (&t.position_stats, c.positions) {
+        (Some(ps), true) => println!("state input: commands and axis positions (needs telemetry); positions mean {:?}  std {:?} (mm, deg, deg)", ps.mean, ps.std),
+        _ => println!("state input: commands (the paper's form)"),
+    }
     let yes = |b: bool, how: &str| if b { how.to_string() } else { "raw (the paper's form)".to_string() };
     println!("goal embedding: {}", yes(t.goal_stats.is_some(), "z-scored ([goal_stats])"));
     println!("frame tokens: {}", yes(p.head.p.frame_norm.is_some(), "normalised (frame_stats.safetensors)"));
@@ -330,7 +339,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         rows.push(gemm);
         rows.push(Row { what: "encoder floor at that rate (its FLOPs / the product's rate)".into(), precision: format!("{prec:?}").to_lowercase(), steps: 0, p50_ms: floor_ms, p99_ms: floor_ms });
         for _ in 0..n {
-            core.push_frames(&[(&frame, JoystickState::new(0.5, 0.0, 0.1))])?;
+            core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, 0.1), Default::default()))])?;
         }
         // The encoder, the cached head in causal blocks and in one block over
         // the whole window, and the engine's whole step, taken in turn.
@@ -347,7 +356,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
                     2 => drop(core.predict_with_block(n)?),
                     _ => {
                         tick += 1;
-                        core.push_frames(&[(&frame, JoystickState::new(0.5, 0.0, (tick % 10) as f32 / 10.0))])?;
+                        core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, (tick % 10) as f32 / 10.0), Default::default()))])?;
                         core.predict()?;
                     }
                 }

@@ -7,8 +7,9 @@ use std::path::Path;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::time::{Duration, Instant};
 
+use crate::policy::checkpoint::TickState;
 use crate::policy::{Policy, PolicyEngine, Precision};
-use crate::rig::{Frame, JoystickState};
+use crate::rig::{AxisPositions, Frame, JoystickState};
 
 /// An answer of the pilot: the state it proposes for the tick whose frame it saw.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -20,8 +21,9 @@ pub struct PilotAnswer {
 
 /// Anything that proposes commands from frames.
 pub trait Pilot: Send {
-    /// Feeds one tick (never blocks): the frame and the state sent last tick.
-    fn submit(&mut self, tick: u64, frame: &Frame, sent: JoystickState) -> Result<(), String>;
+    /// Feeds one tick (never blocks): the frame, the state sent and the axis
+    /// positions from telemetry when the tick began (none without telemetry).
+    fn submit(&mut self, tick: u64, frame: &Frame, sent: JoystickState, positions: Option<AxisPositions>) -> Result<(), String>;
     /// The newest answer since the last call.
     fn latest(&mut self) -> Option<Result<PilotAnswer, String>>;
     /// Waits for the next answer (lockstep).
@@ -41,8 +43,8 @@ fn answer(r: crate::policy::error::Result<crate::policy::Proposal>) -> Result<Pi
 }
 
 impl Pilot for EnginePilot {
-    fn submit(&mut self, tick: u64, frame: &Frame, sent: JoystickState) -> Result<(), String> {
-        self.engine.submit(tick, frame.clone(), sent).map_err(|e| e.to_string())
+    fn submit(&mut self, tick: u64, frame: &Frame, sent: JoystickState, positions: Option<AxisPositions>) -> Result<(), String> {
+        self.engine.submit(tick, frame.clone(), TickState { command: sent, positions }).map_err(|e| e.to_string())
     }
     fn latest(&mut self) -> Option<Result<PilotAnswer, String>> {
         self.engine.latest().map(answer)
@@ -106,7 +108,7 @@ impl ScriptedPilot {
 }
 
 impl Pilot for ScriptedPilot {
-    fn submit(&mut self, tick: u64, _frame: &Frame, _sent: JoystickState) -> Result<(), String> {
+    fn submit(&mut self, tick: u64, _frame: &Frame, _sent: JoystickState, _positions: Option<AxisPositions>) -> Result<(), String> {
         self.tx.send((tick, Instant::now())).map_err(|_| "the scripted pilot is gone".to_string())
     }
     fn latest(&mut self) -> Option<Result<PilotAnswer, String>> {

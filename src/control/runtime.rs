@@ -949,7 +949,7 @@ impl Runtime {
         if let (Some(p), Some(f)) = (&mut self.pilot, &frame)
             && (frame_is_new || self.lockstep)
         {
-            match p.submit(outcome.index, f, to_rig) {
+            match p.submit(outcome.index, f, to_rig, telemetry.map(|t| t.positions)) {
                 Ok(()) => self.awaiting = Some(outcome.index),
                 Err(e) => {
                     let text = format!("policy: {e}");

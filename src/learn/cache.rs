@@ -54,6 +54,11 @@ pub struct CachedEpisode {
     /// again (a dataset that grew by a few rollouts re-encodes only those).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub content: Option<String>,
+    /// The axes' positions when each such tick began (telemetry: depth mm,
+    /// rotation and knob degrees), for a policy that reads them. None in a
+    /// cache from before they were kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub positions: Option<Vec<[f32; 3]>>,
 }
 
 impl CachedEpisode {
@@ -103,7 +108,9 @@ pub fn cache_key(ds: &Dataset, encoder: &EncoderSource) -> Result<String> {
 
 /// The cache key, and each recording's content (`CachedEpisode::content`).
 fn cache_key_and_contents(ds: &Dataset, encoder: &EncoderSource) -> Result<(String, Vec<String>)> {
-    let mut crc = crc32c::crc32c(serde_json::to_string(encoder).unwrap_or_default().as_bytes());
+    // The layout's version: a cache that lacks what this one keeps (the axis
+    // positions since v2) is built afresh, copying its tokens.
+    let mut crc = crc32c::crc32c(format!("v2{}", serde_json::to_string(encoder).unwrap_or_default()).as_bytes());
     let mut total = 0u64;
     let mut contents = Vec::with_capacity(ds.episodes.len());
     let mut buf = vec![0u8; 1 << 20];
@@ -295,7 +302,11 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 return Err(LearnError::file(&src_path, "is shorter than its index says; delete that cache folder"));
             }
             out.sync_data().map_err(|err| LearnError::file(&tokens_path, format!("cannot sync: {err}")))?;
-            let ep = CachedEpisode { path: info.path.clone(), first_frame, ..e.clone() };
+            let mut ep = CachedEpisode { path: info.path.clone(), first_frame, ..e.clone() };
+            if ep.positions.is_none() {
+                // A donor from before positions were kept: read them (no frame is decoded).
+                ep.positions = Some(tick_positions(&info.path)?);
+            }
             progress.advance(ep.frames);
             first_frame += ep.frames;
             index.episodes.push(ep);
@@ -303,7 +314,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             continue;
         }
         let mut r = EpisodeReader::open(&info.path)?;
-        let mut ep = CachedEpisode { path: info.path.clone(), episode_id: info.meta.episode_id.clone(), scenario: info.meta.scenario, first_frame, frames: 0, states: Vec::new(), frame_of_tick: Vec::new(), labels: None, content: Some(content.clone()) };
+        let mut ep = CachedEpisode { path: info.path.clone(), episode_id: info.meta.episode_id.clone(), scenario: info.meta.scenario, first_frame, frames: 0, states: Vec::new(), frame_of_tick: Vec::new(), labels: None, content: Some(content.clone()), positions: Some(Vec::new()) };
         let relabelled = info.meta.labels == crate::record::Labels::Stick;
         let mut labels = Vec::new();
         let mut pending: Vec<Frame> = Vec::new();
@@ -335,6 +346,9 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 }
                 Item::Tick(t) if have_frame => {
                     ep.states.push(t.commanded.to_array());
+                    if let Some(p) = &mut ep.positions {
+                        p.push(crate::policy::checkpoint::position_array(&t.positions));
+                    }
                     if relabelled {
                         labels.push(t.joystick.to_array());
                     }
@@ -356,6 +370,20 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
     }
     progress.finish();
     super::write_file(&dir.join(COMPLETE_NAME), b"")
+}
+
+/// The axis positions of every tick that has a picture, as `build` keeps them.
+fn tick_positions(path: &Path) -> Result<Vec<[f32; 3]>> {
+    let mut r = EpisodeReader::open(path)?;
+    let (mut out, mut have_frame) = (Vec::new(), false);
+    while let Some(item) = r.next_item() {
+        match item? {
+            Item::Frame(_) => have_frame = true,
+            Item::Tick(t) if have_frame => out.push(crate::policy::checkpoint::position_array(&t.positions)),
+            _ => {}
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -38,12 +38,12 @@ fn rows(t: &Tensor) -> Vec<[f32; 3]> {
 pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], stride: usize, goals: &Goals) -> Result<Predictions> {
     let _g = tch::no_grad_guard();
     let n = model.seq_len() as usize;
-    let stats = model.stats();
+    let input = model.state_input();
     let g = goal_frames(cache);
     let ws = windows(cache, episodes, n, stride);
     let mut out = Predictions::default();
     for chunk in ws.chunks(64) {
-        let b = make_batch(cache, chunk, n, &stats, &g, goals, model.uses_frames(), None);
+        let b = make_batch(cache, chunk, n, &input, &g, goals, model.uses_frames(), None);
         let y = model.forward(&b, false)?;
         out.pred.extend(rows(&y));
         out.truth.extend(rows(&b.target));
@@ -58,7 +58,7 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
 pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goals: &Goals) -> Result<Predictions> {
     let _g = tch::no_grad_guard();
     let n = model.seq_len() as usize;
-    let stats = model.stats();
+    let input = model.state_input();
     let g = goal_frames(cache);
     let eps: Vec<usize> = episodes.iter().copied().filter(|&e| cache.index.episodes[e].ticks() > n).collect();
     // The states each episode has seen so far (recorded, then predicted).
@@ -72,7 +72,7 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goa
         }
         let ws: Vec<WindowRef> = live.iter().map(|&i| WindowRef { episode: eps[i], start, pre: 0 }).collect();
         let over: Vec<Vec<[f32; 3]>> = live.iter().map(|&i| hist[i][start..start + n].to_vec()).collect();
-        let b = make_batch(cache, &ws, n, &stats, &g, goals, model.uses_frames(), Some(&over));
+        let b = make_batch(cache, &ws, n, &input, &g, goals, model.uses_frames(), Some(&over));
         let y = rows(&model.forward(&b, false)?);
         for (k, &i) in live.iter().enumerate() {
             // Predictions stay within the stick's range, as the gate keeps them.

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, nn::RNN, Device, Kind, Tensor};
 
 use super::{LearnError, Result};
-use crate::policy::checkpoint::{Policy, PolicyToml, StateStats, TOML_NAME, WEIGHTS_NAME};
+use crate::policy::checkpoint::{Policy, PolicyToml, StateInput, StateStats, TOML_NAME, WEIGHTS_NAME};
 use crate::policy::encoder::EncoderSource;
 use crate::policy::head::{self, causal_frames_mask, HeadConfig, HeadParams, HEAD_LN_EPS};
 
@@ -38,7 +38,7 @@ pub struct Batch {
     pub frames: Tensor,
     /// Frame of each window position [B, N] (int64 into `frames`).
     pub idx: Tensor,
-    /// z-scored states [B, N, 3].
+    /// z-scored states [B, N, 3], or [B, N, 6] with the axis positions.
     pub states: Tensor,
     /// Goal CLS tokens [B, d].
     pub goal: Tensor,
@@ -158,6 +158,13 @@ impl Model {
     }
     pub fn stats(&self) -> StateStats {
         self.toml().stats
+    }
+    /// How ticks become this model's state input.
+    pub fn state_input(&self) -> StateInput {
+        match self {
+            Model::Dino { policy, .. } => policy.state_input(),
+            Model::Lstm { toml, .. } => StateInput { stats: toml.stats, positions: None, zero: false },
+        }
     }
     /// A row label for tables.
     pub fn label(&self) -> String {

@@ -16,7 +16,7 @@ use super::adam::{cosine_lr, Adam};
 use super::cache::FeatureCache;
 use super::model::{Batch, Model, ModelKind, Variant};
 use super::{LearnError, Result};
-use crate::policy::checkpoint::StateStats;
+use crate::policy::checkpoint::{StateInput, StateStats};
 use crate::policy::encoder::EncoderSource;
 use crate::policy::head::{FrameStats, GoalStats, HeadConfig};
 use crate::record::dataset::{Dataset, SplitKind, SplitName};
@@ -84,17 +84,26 @@ pub fn windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize
 /// Statistics of the commanded states of the episodes (population std; a
 /// constant axis gets std 1), as `record::dataset::Normalizer`.
 pub fn state_stats(cache: &FeatureCache, episodes: &[usize]) -> StateStats {
+    stats_of(episodes.iter().flat_map(|&e| cache.index.episodes[e].states.iter()))
+}
+
+/// Statistics of the axis positions of the episodes (depth mm, rotation and
+/// knob degrees), the same way; none where an episode has no positions.
+pub fn position_stats(cache: &FeatureCache, episodes: &[usize]) -> Option<StateStats> {
+    let eps: Vec<&Vec<[f32; 3]>> = episodes.iter().map(|&e| cache.index.episodes[e].positions.as_ref()).collect::<Option<_>>()?;
+    Some(stats_of(eps.into_iter().flatten()))
+}
+
+fn stats_of<'a>(rows: impl Iterator<Item = &'a [f32; 3]>) -> StateStats {
     let mut sum = [0f64; 3];
     let mut sq = [0f64; 3];
     let mut n = 0f64;
-    for &e in episodes {
-        for s in &cache.index.episodes[e].states {
-            for a in 0..3 {
-                sum[a] += s[a] as f64;
-                sq[a] += (s[a] as f64).powi(2);
-            }
-            n += 1.0;
+    for s in rows {
+        for a in 0..3 {
+            sum[a] += s[a] as f64;
+            sq[a] += (s[a] as f64).powi(2);
         }
+        n += 1.0;
     }
     let n = n.max(1.0);
     let mean = sum.map(|v| v / n);
@@ -133,10 +142,13 @@ pub fn goal_for(goals: &BTreeMap<Target, i64>, t: Target, which: &Goals) -> i64 
 }
 
 /// Builds a batch: distinct frames once, positions into them.
-pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, stats: &StateStats, goals: &BTreeMap<Target, i64>, which: &Goals, frames: bool, states_override: Option<&[Vec<[f32; 3]>]>) -> Batch {
+/// The state input of each position is the command (`states_override`'s
+/// where given) and, for a head that reads them, the recorded positions.
+pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &StateInput, goals: &BTreeMap<Target, i64>, which: &Goals, frames: bool, states_override: Option<&[Vec<[f32; 3]>]>) -> Batch {
     let mut unique: BTreeMap<i64, i64> = BTreeMap::new();
     let mut idx = Vec::with_capacity(ws.len() * n);
-    let mut st = Vec::with_capacity(ws.len() * n * 3);
+    let width = input.width();
+    let mut st = Vec::with_capacity(ws.len() * n * width);
     let mut target = Vec::with_capacity(ws.len() * 3);
     let mut goal_frames = Vec::with_capacity(ws.len());
     for (wi, w) in ws.iter().enumerate() {
@@ -156,8 +168,11 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, stats: &Stat
                 (None, Some(t)) => ep.states[t],
                 (None, None) => [0.0; 3],
             };
-            let z = stats.normalise(crate::rig::JoystickState::new(s[0], s[1], s[2]));
-            st.extend(z);
+            // Before the episode the rig rests where the first tick began.
+            let at = ep.positions.as_ref().and_then(|p| p.get(tick.unwrap_or(0))).copied().unwrap_or([0.0; 3]);
+            let positions = crate::rig::AxisPositions { translation_mm: at[0] as f64, rotation_deg: at[1] as f64, knob_deg: at[2] as f64 };
+            let row = input.row(&crate::policy::checkpoint::TickState::new(crate::rig::JoystickState::new(s[0], s[1], s[2]), positions));
+            st.extend(row.unwrap_or_else(|_| vec![0.0; width]));
         }
         target.extend(ep.target(w.start + n - w.pre).unwrap_or([0.0; 3]));
         goal_frames.push(goal_for(goals, ep.scenario, which));
@@ -175,7 +190,7 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, stats: &Stat
     Batch {
         frames: frames_t,
         idx: Tensor::from_slice(&idx).reshape([b, n as i64]),
-        states: Tensor::from_slice(&st).reshape([b, n as i64, 3]),
+        states: Tensor::from_slice(&st).reshape([b, n as i64, width as i64]),
         goal,
         target: Tensor::from_slice(&target).reshape([b, 3]),
     }
@@ -244,6 +259,8 @@ pub struct TrainOptions {
     /// Each training window's goal is the last frame of a random training
     /// demonstration of its target (else always the first one's).
     pub goal_augment: bool,
+    /// The head also reads the rig's axis positions (beyond the paper).
+    pub positions: bool,
     /// Start from this checkpoint's weights and normalisation (its state,
     /// goal and frame statistics) instead of fresh ones: another DAgger
     /// round fine-tunes the last policy on the grown dataset.
@@ -251,8 +268,8 @@ pub struct TrainOptions {
 }
 
 /// Loads `init`'s weights and normalisation into the fresh `model` (the
-/// same kind, variant and head); returns the state statistics to train with.
-fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateStats> {
+/// same kind, variant and head); returns the state input to train with.
+fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateInput> {
     let from = Model::load(init, Device::Cpu)?;
     let file = init.join(crate::policy::checkpoint::TOML_NAME);
     let from_variant = match &from {
@@ -265,13 +282,13 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateS
     }
     super::model::load_vars(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME))
         .map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset and encoder)")))?;
-    let stats = from.stats();
-    model.toml_mut().stats = stats;
-    if let (Model::Dino { policy, .. }, Model::Dino { policy: f, .. }) = (model, &from) {
+    model.toml_mut().stats = from.stats();
+    model.toml_mut().position_stats = from.toml().position_stats;
+    if let (Model::Dino { policy, .. }, Model::Dino { policy: f, .. }) = (&mut *model, &from) {
         policy.set_goal_stats(f.toml.goal_stats.clone())?;
         policy.set_frame_stats(f.head.frame_stats().as_ref())?;
     }
-    Ok(stats)
+    Ok(model.state_input())
 }
 
 /// Every training demonstration's goal image (its last frame), by target.
@@ -311,16 +328,24 @@ pub fn augmented_goals(cache: &FeatureCache, ws: &[WindowRef], pool: &BTreeMap<T
 /// the last state an unreliable guide to the next, so the frames and the goal
 /// must carry the prediction. The offset cannot be averaged away over the
 /// window, unlike noise per tick.
+///
+/// Only the commands are shifted: axis positions (a head's last three
+/// numbers, where it reads them) are measured, not the policy's own output,
+/// and stay as recorded.
 pub fn perturb_history(states: &Tensor, sigma: f64) -> Tensor {
     if sigma <= 0.0 {
         return states.shallow_clone();
     }
     let s = states.size();
     let opts = (Kind::Float, states.device());
-    let offset = Tensor::randn([s[0], 1, s[2]], opts) * sigma;
-    let tick = Tensor::randn([s[0], s[1], s[2]], opts) * (sigma * 0.1);
+    let offset = Tensor::randn([s[0], 1, 3], opts) * sigma;
+    let tick = Tensor::randn([s[0], s[1], 3], opts) * (sigma * 0.1);
     let which = Tensor::rand([s[0], 1, 1], opts).lt(0.5).to_kind(Kind::Float);
-    states + (offset + tick) * which
+    let mut noise = (offset + tick) * which;
+    if s[2] > 3 {
+        noise = Tensor::cat(&[noise, Tensor::zeros([s[0], s[1], s[2] - 3], opts)], 2);
+    }
+    states + noise
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -357,12 +382,12 @@ fn mse(pred: &Tensor, target: &Tensor) -> Tensor {
 }
 
 /// Mean squared error over windows (no gradients), in batches of 64.
-pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], stats: &StateStats, goals: &BTreeMap<Target, i64>) -> f64 {
+pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &StateInput, goals: &BTreeMap<Target, i64>) -> f64 {
     let _g = tch::no_grad_guard();
     let n = model.seq_len() as usize;
     let (mut sum, mut count) = (0.0, 0usize);
     for chunk in ws.chunks(64) {
-        let b = make_batch(cache, chunk, n, stats, goals, &Goals::True, model.uses_frames(), None);
+        let b = make_batch(cache, chunk, n, input, goals, &Goals::True, model.uses_frames(), None);
         if let Ok(y) = model.forward(&b, false) {
             sum += (y - &b.target).square().sum(Kind::Double).double_value(&[]);
             count += chunk.len() * 3;
@@ -374,14 +399,21 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], stats: &
 /// Trains a model on an opened cache; writes the best checkpoint to `o.out`.
 pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
     let head = HeadConfig::preset(&o.preset)?;
-    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, ..head };
+    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, ..head };
+    if o.positions && o.model == super::model::ModelKind::Lstm {
+        return Err(LearnError::Input("--positions is a DINO-CVA input; the LSTM baseline reads the commands alone, as the paper's".into()));
+    }
     if cache.index.encoder != o.encoder {
         return Err(LearnError::Input("the feature cache was built with another encoder than the run asks for".into()));
     }
     let n = head.seq_len as usize;
     let train_eps = split_episodes(ds, cache, o.split, SplitName::Train)?;
     let val_eps = split_episodes(ds, cache, o.split, SplitName::Val)?;
-    let mut stats = state_stats(cache, &train_eps);
+    let stats = state_stats(cache, &train_eps);
+    let positions = match o.positions {
+        false => None,
+        true => Some(position_stats(cache, &train_eps).ok_or_else(|| LearnError::file(&cache.dir, "keeps no axis positions (it is older than them); delete it to rebuild"))?),
+    };
     let goals = goal_frames(cache);
     let pool = goal_pool(cache, &train_eps);
     let mut train_ws = windows(cache, &train_eps, n, o.stride);
@@ -395,6 +427,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     tch::manual_seed(o.seed as i64);
     let mut model = Model::new(o.model, o.variant, &o.preset, head.clone(), o.encoder.clone(), Device::Cpu)?;
     model.toml_mut().stats = stats;
+    model.toml_mut().position_stats = positions;
     // The goal embedding is z-scored with the training targets' goals: the
     // CLS tokens of two goal images differ by a few hundredths per feature
     // (the phantom dominates them), too little for the gate to learn from.
@@ -414,12 +447,13 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let stats = FrameStats::of(frames.chunks(256).map(|c| cache.gather(c)));
         policy.set_frame_stats(stats.as_ref())?;
     }
+    let mut input = model.state_input();
     if let Some(init) = &o.init {
-        stats = start_from(&mut model, init, o.variant)?;
+        input = start_from(&mut model, init, o.variant)?;
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default());
+    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" });
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
@@ -467,7 +501,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let started = Instant::now();
         let (mut sum, mut count) = (0.0, 0usize);
         for (bi, bw) in bs.iter().enumerate() {
-            let mut b = make_batch(cache, bw, n, &stats, &goals, &Goals::True, model.uses_frames(), None);
+            let mut b = make_batch(cache, bw, n, &input, &goals, &Goals::True, model.uses_frames(), None);
             if o.history_noise > 0.0 {
                 b.states = perturb_history(&b.states, o.history_noise);
             }
@@ -500,7 +534,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         st.train_seconds += started.elapsed().as_secs_f64();
         st.train_windows += count as u64;
         let train_loss = sum / count.max(1) as f64;
-        let val = loss_over(&model, cache, &val_ws, &stats, &goals);
+        let val = loss_over(&model, cache, &val_ws, &input, &goals);
         st.train_loss.push(train_loss);
         st.val_loss.push(val);
         st.epochs_done += 1;
@@ -617,6 +651,11 @@ mod tests {
         let tick_std = spread.square().sum(Kind::Float).double_value(&[]) / (shifted as f64 * 3.0);
         assert!((tick_std.sqrt() - 0.05).abs() < 0.01, "per-tick std {}", tick_std.sqrt());
         assert_eq!(perturb_history(&clean, 0.0).abs().sum(Kind::Float).double_value(&[]), 0.0);
+        // With axis positions: the commands shifted, the positions as recorded.
+        let six = Tensor::ones([400, 50, 6], (Kind::Float, Device::Cpu));
+        let d = perturb_history(&six, 0.5) - &six;
+        assert!(d.narrow(2, 0, 3).abs().max().double_value(&[]) > 0.1);
+        assert_eq!(d.narrow(2, 3, 3).abs().max().double_value(&[]), 0.0);
     }
 
     #[test]
@@ -656,7 +695,8 @@ mod tests {
             .map(|i| *pool[&p1].iter().find(|&&f| g.get(i).equal(&cache.cls(f))).expect("a goal from the pool"))
             .collect();
         assert!(picked.len() >= 2, "one goal for every window: {picked:?}");
-        let b = make_batch(&cache, &ws[..4], 8, &s, &goals, &Goals::True, true, None);
+        let plain = StateInput { stats: s, positions: None, zero: false };
+        let b = make_batch(&cache, &ws[..4], 8, &plain, &goals, &Goals::True, true, None);
         assert_eq!(b.frames.size()[0], 11, "four neighbouring windows of 8 share frames: 11 distinct");
         let want = cache.index.episodes[tr[0]].states[8];
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
@@ -665,7 +705,7 @@ mod tests {
         let pre = preroll_windows(&cache, &tr[..1], 8, 1);
         assert_eq!(pre.len(), 8);
         // The window seen when autonomy is engaged at rest: all positions at rest, target the first command.
-        let b = make_batch(&cache, &[pre[0]], 8, &s, &goals, &Goals::True, true, None);
+        let b = make_batch(&cache, &[pre[0]], 8, &plain, &goals, &Goals::True, true, None);
         assert_eq!(pre[0].pre, 8);
         assert_eq!(b.frames.size()[0], 1, "only the first frame");
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
@@ -674,7 +714,7 @@ mod tests {
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
         assert_eq!(got, cache.index.episodes[tr[0]].states[0].to_vec());
         let w = WindowRef { episode: tr[0], start: 0, pre: 3 };
-        let b = make_batch(&cache, &[w], 8, &s, &goals, &Goals::True, true, None);
+        let b = make_batch(&cache, &[w], 8, &plain, &goals, &Goals::True, true, None);
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
         let zero = s.normalise(crate::rig::JoystickState::ZERO);
         assert_eq!(&st[..3], &zero[..]);
@@ -683,6 +723,22 @@ mod tests {
         assert_eq!(b.frames.size()[0], 5, "frame 0 (pre-roll and tick 0) and ticks 1..4");
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
         assert_eq!(got, cache.index.episodes[tr[0]].states[5].to_vec());
+        // With the axis positions: six numbers a tick, the last three the
+        // recorded positions z-scored (the pre-roll at the first tick's).
+        let ep = &cache.index.episodes[tr[0]];
+        let recorded = ep.positions.as_ref().expect("the cache keeps positions");
+        assert_eq!(recorded.len(), ep.ticks());
+        assert!(recorded.iter().any(|p| p[0] > recorded[0][0] + 1.0), "the catheter advanced");
+        let ps = position_stats(&cache, &tr).unwrap();
+        assert!(ps.std[0] > 1.0, "{ps:?}");
+        let with = StateInput { stats: s, positions: Some(ps), zero: false };
+        let b = make_batch(&cache, &[w], 8, &with, &goals, &Goals::True, true, None);
+        assert_eq!(b.states.size(), vec![1, 8, 6]);
+        let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
+        let z = |p: [f32; 3]| ps.normalise(crate::rig::JoystickState::new(p[0], p[1], p[2]));
+        assert_eq!(&st[..3], &zero[..]);
+        assert_eq!(&st[3..6], &z(recorded[0])[..], "pre-roll: where the first tick began");
+        assert_eq!(&st[6 * 7 + 3..6 * 8], &z(recorded[4])[..], "the window's last position is tick 4");
         // Neighbour batches stay within an episode; random ones cover every window once.
         let all = windows(&cache, &tr, 8, 1);
         for bt in batches(&all, 16, Batching::Neighbours, 1) {
@@ -715,6 +771,7 @@ mod tests {
             history_noise: 0.0,
             goal_augment: false,
             init: None,
+            positions: false,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();

@@ -24,7 +24,7 @@ use super::model::{Lstm, Model};
 use super::plots::{trajectories, Track};
 use super::{LearnError, Result};
 use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, Proposal, Request, SystemClock, Telemetry, TickInputs};
-use crate::policy::checkpoint::{Policy, StateStats};
+use crate::policy::checkpoint::{Policy, StateStats, TickState};
 use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
 use crate::record::{EpisodeRecorder, ImageFormat, Labels};
 use crate::rig::{CommandSource, Event, EventKind, Frame, JoystickState, Target, TickRecord};
@@ -40,16 +40,16 @@ pub enum TrialMode {
 
 /// A policy stepping one tick at a time.
 trait Pilot {
-    /// Adds frame k and the command of tick k.
-    fn push(&mut self, frame: &Frame, command: JoystickState) -> Result<()>;
+    /// Adds frame k and tick k's state (its command, the positions it began at).
+    fn push(&mut self, frame: &Frame, state: TickState) -> Result<()>;
     /// The proposal for the next tick.
     fn propose(&mut self) -> Result<JoystickState>;
 }
 
 struct DinoPilot(EngineCore);
 impl Pilot for DinoPilot {
-    fn push(&mut self, frame: &Frame, command: JoystickState) -> Result<()> {
-        Ok(self.0.push_frames(&[(frame, command)])?)
+    fn push(&mut self, frame: &Frame, state: TickState) -> Result<()> {
+        Ok(self.0.push_frames(&[(frame, state)])?)
     }
     fn propose(&mut self) -> Result<JoystickState> {
         Ok(self.0.predict()?)
@@ -63,8 +63,8 @@ struct LstmPilot<'a> {
     states: Vec<[f32; 3]>,
 }
 impl Pilot for LstmPilot<'_> {
-    fn push(&mut self, _frame: &Frame, command: JoystickState) -> Result<()> {
-        self.states.push(self.stats.normalise(command));
+    fn push(&mut self, _frame: &Frame, state: TickState) -> Result<()> {
+        self.states.push(self.stats.normalise(state.command));
         Ok(())
     }
     fn propose(&mut self) -> Result<JoystickState> {
@@ -256,7 +256,7 @@ impl Run {
         self.taken_over.is_none()
     }
     /// One loop tick with this proposal; the rig moves by its command.
-    fn tick(&mut self, now: Duration, proposal: Option<Proposal>) -> Result<JoystickState> {
+    fn tick(&mut self, now: Duration, proposal: Option<Proposal>) -> Result<TickState> {
         let before = self.rig.state();
         // The expert looks at the rig as the policy does, before this tick's command.
         let expert = self.shadow.as_mut().map(|sh| sh.act(self.rig.config(), &before));
@@ -318,7 +318,7 @@ impl Run {
         }
         self.track.push(s.tip);
         self.centre_sum += s.centreline_distance_mm;
-        Ok(out.command)
+        Ok(TickState::new(out.command, before.positions))
     }
     fn result(mut self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64], cpu: &mut [f64]) -> Result<RunResult> {
         if let Some(mut rec) = self.recorder.take() {
@@ -539,7 +539,7 @@ mod tests {
         let mut f = Frame::new(224, 224);
         f.rgb.iter_mut().enumerate().for_each(|(i, b)| *b = (i % 251) as u8);
         let mut core = EngineCore::new(policy, &goal_cls(policy, &f).unwrap(), Device::Cpu, Precision::F32).unwrap();
-        core.push_frames(&[(&f, JoystickState::ZERO)]).unwrap();
+        core.push_frames(&[(&f, TickState::new(JoystickState::ZERO, Default::default()))]).unwrap();
         let s = core.predict().unwrap();
         assert!(s.is_finite(), "{s:?}");
     }
@@ -547,7 +547,7 @@ mod tests {
     /// A pilot that only advances, the tip straight: it takes whatever branch is straight ahead.
     struct Straight;
     impl Pilot for Straight {
-        fn push(&mut self, _: &Frame, _: JoystickState) -> Result<()> {
+        fn push(&mut self, _: &Frame, _: TickState) -> Result<()> {
             Ok(())
         }
         fn propose(&mut self) -> Result<JoystickState> {

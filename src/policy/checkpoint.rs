@@ -11,7 +11,7 @@ use tch::{Device, Tensor};
 use super::encoder::{Encoder, EncoderConfig, EncoderSource};
 use super::error::{PolicyError, Result};
 use super::head::{FrameStats, GoalStats, Head, HeadConfig};
-use crate::rig::JoystickState;
+use crate::rig::{AxisPositions, JoystickState};
 
 pub const TOML_NAME: &str = "policy.toml";
 pub const WEIGHTS_NAME: &str = "policy.safetensors";
@@ -38,6 +38,66 @@ impl StateStats {
     pub fn normalise(&self, s: JoystickState) -> [f32; 3] {
         let v = [s.translation, s.rotation, s.knob];
         std::array::from_fn(|i| (v[i] - self.mean[i]) / if self.std[i] > 0.0 { self.std[i] } else { 1.0 })
+    }
+}
+
+/// What the policy is told of one tick besides its frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TickState {
+    /// The command the rig was sent.
+    pub command: JoystickState,
+    /// The axes' positions from telemetry when the tick began; none when
+    /// the rig reported none. Only a head with `positions` reads them.
+    pub positions: Option<AxisPositions>,
+}
+
+impl From<JoystickState> for TickState {
+    fn from(command: JoystickState) -> Self {
+        TickState { command, positions: None }
+    }
+}
+
+impl TickState {
+    pub fn new(command: JoystickState, positions: AxisPositions) -> Self {
+        TickState { command, positions: Some(positions) }
+    }
+}
+
+/// Axis positions as the state input holds them: depth mm, rotation and knob degrees.
+pub fn position_array(p: &AxisPositions) -> [f32; 3] {
+    [p.translation_mm as f32, p.rotation_deg as f32, p.knob_deg as f32]
+}
+
+/// How a tick becomes a row of the head's state input: the command
+/// z-scored, then (for a head that reads them) the axis positions z-scored
+/// with their own statistics; all zeros for the no-states ablation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StateInput {
+    pub stats: StateStats,
+    pub positions: Option<StateStats>,
+    pub zero: bool,
+}
+
+/// A positions policy was given a tick without them.
+pub const NO_POSITIONS: &str = "this policy reads the rig's axis positions and the rig reported none this tick (telemetry lost, or the axes not homed)";
+
+impl StateInput {
+    pub fn width(&self) -> usize {
+        if self.positions.is_some() { 6 } else { 3 }
+    }
+    /// The row for one tick; an error (`NO_POSITIONS`) when the head reads
+    /// positions and the tick has none.
+    pub fn row(&self, s: &TickState) -> std::result::Result<Vec<f32>, &'static str> {
+        let mut v = self.stats.normalise(s.command).to_vec();
+        if let Some(ps) = &self.positions {
+            let p = s.positions.ok_or(NO_POSITIONS)?;
+            let a = position_array(&p);
+            v.extend(ps.normalise(JoystickState::new(a[0], a[1], a[2])));
+        }
+        if self.zero {
+            v.iter_mut().for_each(|x| *x = 0.0);
+        }
+        Ok(v)
     }
 }
 
@@ -108,6 +168,10 @@ pub struct PolicyToml {
     /// with them); absent in checkpoints from before they existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub goal_stats: Option<GoalStats>,
+    /// The training set's axis positions' statistics (depth mm, rotation
+    /// and knob degrees): present exactly when the head reads positions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position_stats: Option<StateStats>,
     pub encoder: EncoderSource,
     /// Free-form: split, epochs, optimiser, data sets.
     #[serde(default)]
@@ -119,7 +183,7 @@ pub struct PolicyToml {
 impl PolicyToml {
     pub fn new(preset: &str, config: &HeadConfig, encoder: EncoderSource) -> PolicyToml {
         let dims = toml::Value::try_from(config).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default().into_iter().collect();
-        PolicyToml { format: 1, fps: 30.0, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), goal_stats: None, encoder, training: toml::Table::new(), metrics: BTreeMap::new() }
+        PolicyToml { format: 1, fps: 30.0, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), goal_stats: None, position_stats: None, encoder, training: toml::Table::new(), metrics: BTreeMap::new() }
     }
 
     /// The head configuration: the preset's, with the stated dimensions over it.
@@ -163,6 +227,9 @@ impl Policy {
         }
         let toml = PolicyToml::read(&file)?;
         let config = toml.head_config(&file)?;
+        if config.positions && toml.position_stats.is_none() {
+            return Err(PolicyError::Config { file, reason: "the head reads axis positions but [position_stats] is missing; retrain the policy".into() });
+        }
         let encoder = Encoder::from_source(&toml.encoder, dir, device)?;
         check_fit(&file, &encoder.config, &config)?;
         let mut head = Head::load(&dir.join(WEIGHTS_NAME), config, device)?;
@@ -204,6 +271,13 @@ impl Policy {
         self.toml.stats
     }
 
+    /// How ticks become the head's state input (its variant included).
+    pub fn state_input(&self) -> StateInput {
+        let zero = Variant::of(&self.toml) == Ok(Variant::NoStates);
+        let positions = if self.head.config.positions { Some(self.toml.position_stats.unwrap_or_default()) } else { None };
+        StateInput { stats: self.stats(), positions, zero }
+    }
+
     /// Sets the goal statistics in both places that hold them: `policy.toml`
     /// (what is saved) and the head (what z-scores the goal).
     pub fn set_goal_stats(&mut self, stats: Option<GoalStats>) -> Result<()> {
@@ -218,7 +292,7 @@ impl Policy {
     }
 
     /// One prediction from a window of frames' tokens [n, P, d], raw states and the goal's CLS [d].
-    pub fn predict_tokens(&self, tokens: &Tensor, states: &[JoystickState], goal_cls: &Tensor) -> Result<JoystickState> {
+    pub fn predict_tokens(&self, tokens: &Tensor, states: &[TickState], goal_cls: &Tensor) -> Result<JoystickState> {
         let n = tokens.size()[0] as usize;
         if n != states.len() || n == 0 {
             return Err(PolicyError::Input(format!("{n} frames but {} states; give one state per frame", states.len())));
@@ -232,8 +306,12 @@ impl Policy {
         let idx: Vec<i64> = (0..n_max).map(|i| i.saturating_sub(pad) as i64).collect();
         let idx_t = Tensor::from_slice(&idx).to_device(tokens.device());
         let frames = tokens.index_select(0, &idx_t).unsqueeze(0);
-        let z: Vec<f32> = idx.iter().flat_map(|&i| self.stats().normalise(states[i as usize])).collect();
-        let st = Tensor::from_slice(&z).reshape([1, n_max as i64, 3]).to_device(tokens.device());
+        let input = self.state_input();
+        let mut z: Vec<f32> = Vec::with_capacity(n_max * input.width());
+        for &i in &idx {
+            z.extend(input.row(&states[i as usize]).map_err(|e| PolicyError::Input(e.into()))?);
+        }
+        let st = Tensor::from_slice(&z).reshape([1, n_max as i64, input.width() as i64]).to_device(tokens.device());
         let _g = tch::no_grad_guard();
         let y = self.head.forward(&frames, &st, &goal_cls.reshape([1, -1]), false)?;
         let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
@@ -273,7 +351,7 @@ mod tests {
         assert_eq!(q.toml.metrics["val_mse"], 0.25);
         let tokens = Tensor::randn([3, 17, 32], (tch::Kind::Float, Device::Cpu));
         let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
-        let s = vec![JoystickState::new(0.5, 0.1, 0.0); 3];
+        let s = vec![TickState::from(JoystickState::new(0.5, 0.1, 0.0)); 3];
         assert_eq!(p.predict_tokens(&tokens, &s, &goal).unwrap(), q.predict_tokens(&tokens, &s, &goal).unwrap());
     }
 
@@ -290,7 +368,7 @@ mod tests {
         assert!(m < 0.01, "the mean is the fixed picture: off by {m}");
         let sd = fs.std.mean(tch::Kind::Float).double_value(&[]);
         assert!((0.007..0.013).contains(&sd), "std {sd}");
-        let s = vec![JoystickState::new(0.5, 0.1, 0.0); 2];
+        let s = vec![TickState::from(JoystickState::new(0.5, 0.1, 0.0)); 2];
         let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
         let (a, b) = (frames.narrow(0, 0, 2), frames.narrow(0, 2, 2));
         let raw = (p.predict_tokens(&a, &s, &goal).unwrap(), p.predict_tokens(&b, &s, &goal).unwrap());
@@ -321,7 +399,7 @@ mod tests {
         let gs = GoalStats::of(&goals);
         assert!(gs.std.iter().all(|&v| v > 1e-4 && v < 0.05), "{:?}", gs.std);
         let tokens = Tensor::randn([3, 17, 32], (tch::Kind::Float, Device::Cpu));
-        let s = vec![JoystickState::new(0.5, 0.1, 0.0); 3];
+        let s = vec![TickState::from(JoystickState::new(0.5, 0.1, 0.0)); 3];
         let (g0, g1) = (goals.get(0), goals.get(1));
         let raw = (p.predict_tokens(&tokens, &s, &g0).unwrap(), p.predict_tokens(&tokens, &s, &g1).unwrap());
         p.set_goal_stats(Some(gs.clone())).unwrap();
@@ -340,6 +418,41 @@ mod tests {
         std::fs::write(&f, toml::to_string_pretty(&t).unwrap()).unwrap();
         let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
         assert!(e.contains("policy.toml") && e.contains("goal_stats"), "{e}");
+    }
+
+    #[test]
+    fn a_positions_checkpoint_round_trips_reads_the_positions_and_needs_its_statistics() {
+        let dir = tempfile::tempdir().unwrap();
+        tch::manual_seed(1);
+        let config = HeadConfig { positions: true, ..HeadConfig::small() };
+        assert!(config.expected().iter().any(|(n, s)| n == "axis_proj.weight" && s == &vec![32, 3]));
+        assert!(!HeadConfig::small().expected().iter().any(|(n, _)| n.starts_with("axis_proj")), "the paper's names are unchanged");
+        let mut p = Policy::new("small", config, EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
+        p.toml.position_stats = Some(StateStats { mean: [120.0, 0.0, 10.0], std: [60.0, 20.0, 30.0] });
+        p.save(dir.path()).unwrap();
+        let q = Policy::load(dir.path(), Device::Cpu).unwrap();
+        assert!(q.head.config.positions);
+        assert_eq!(q.toml.position_stats, p.toml.position_stats);
+        let tokens = Tensor::randn([3, 17, 32], (tch::Kind::Float, Device::Cpu));
+        let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
+        let at = |mm: f64| vec![TickState::new(JoystickState::new(0.5, 0.1, 0.0), AxisPositions { translation_mm: mm, rotation_deg: 5.0, knob_deg: 0.0 }); 3];
+        let (near, far) = (q.predict_tokens(&tokens, &at(20.0), &goal).unwrap(), q.predict_tokens(&tokens, &at(220.0), &goal).unwrap());
+        assert_ne!(near, far, "the positions move the answer");
+        assert_eq!(p.predict_tokens(&tokens, &at(20.0), &goal).unwrap(), near);
+        let e = q.predict_tokens(&tokens, &[JoystickState::ZERO.into(); 3], &goal).err().unwrap().to_string();
+        assert!(e.contains("axis positions"), "{e}");
+        // Its statistics gone from policy.toml: refused, naming the file.
+        let f = dir.path().join(TOML_NAME);
+        let mut t = PolicyToml::read(&f).unwrap();
+        t.position_stats = None;
+        std::fs::write(&f, toml::to_string_pretty(&t).unwrap()).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("policy.toml") && e.contains("[position_stats]"), "{e}");
+        // A paper-form checkpoint read as a positions head: its weights lack `axis_proj`.
+        let plain = tempfile::tempdir().unwrap();
+        small().save(plain.path()).unwrap();
+        let e = Head::load(&plain.path().join(WEIGHTS_NAME), HeadConfig { positions: true, ..HeadConfig::small() }, Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("axis_proj"), "{e}");
     }
 
     #[test]

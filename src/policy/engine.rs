@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use super::checkpoint::{Policy, StateStats, Variant};
+use super::checkpoint::{Policy, StateInput, TickState, Variant};
 use super::encoder::{preprocess, Encoder};
 use super::error::{PolicyError, Result};
 use super::fast::{Decomposed, FrameCache};
@@ -60,7 +60,7 @@ pub fn kind_of(p: Precision) -> Kind {
 /// The engine's state on its thread.
 pub struct EngineCore {
     config: HeadConfig,
-    stats: StateStats,
+    input: StateInput,
     encoder: Encoder,
     params: HeadParams,
     dec: Decomposed,
@@ -68,8 +68,8 @@ pub struct EngineCore {
     /// window, oldest first, is always the contiguous slots
     /// `start..start + N`: no copy to rotate, and causal blocks are slices.
     ring: FrameCache,
-    /// z-scored states, doubled the same way.
-    states: Vec<[f32; 3]>,
+    /// z-scored state rows (`StateInput::width` each), doubled the same way.
+    states: Vec<Vec<f32>>,
     /// Window start (the oldest frame's slot); frames pushed so far.
     start: usize,
     pushed: u64,
@@ -101,9 +101,9 @@ impl EngineCore {
         let hm = || Tensor::zeros([c.heads, slots, c.tokens, c.dim / c.heads], (kind, device));
         let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
         Ok(EngineCore {
-            states: vec![[0.0; 3]; slots as usize],
+            states: vec![vec![0.0; policy.state_input().width()]; slots as usize],
             config: c,
-            stats: policy.stats(),
+            input: policy.state_input(),
             encoder: policy.encoder.to(device, enc_kind),
             params,
             dec,
@@ -125,13 +125,14 @@ impl EngineCore {
         self.goal = goal_cls.reshape([1, -1]).to_device(self.device).to_kind(self.kind);
     }
 
-    /// Adds one frame's tokens [P, d] and its commanded state.
-    pub fn push_tokens(&mut self, tokens: &Tensor, state: JoystickState) {
+    /// Adds one frame's tokens [P, d] and its tick's state. A positions
+    /// policy given a tick without positions refuses it and keeps its window.
+    pub fn push_tokens(&mut self, tokens: &Tensor, state: TickState) -> Result<()> {
+        let z = self.input.row(&state).map_err(|e| PolicyError::Input(e.into()))?;
         let _g = tch::no_grad_guard();
         let tokens = tokens.to_device(self.device).to_kind(self.kind);
         let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { head::frame_tokens(&self.params, &tokens) };
         let c = self.dec.frame(&tokens);
-        let z = if self.variant == Variant::NoStates { [0.0; 3] } else { self.stats.normalise(state) };
         let n = self.config.seq_len as usize;
         // The first frame fills the whole window (a short window is padded
         // at the front with its first frame and state). Later frames go to
@@ -146,7 +147,7 @@ impl EngineCore {
             self.ring.fc2.get(s64).copy_(&c.fc2);
             self.ring.ak.select(1, s64).copy_(&ak);
             self.ring.av.select(1, s64).copy_(&av);
-            self.states[s] = z;
+            self.states[s].clone_from(&z);
         }
         if self.pushed > 0 {
             // Slot `start` (and its twin) now hold the newest frame: the
@@ -154,10 +155,11 @@ impl EngineCore {
             self.start = (self.start + 1) % n;
         }
         self.pushed += 1;
+        Ok(())
     }
 
     /// Encodes frames (oldest first) and adds them with their states.
-    pub fn push_frames(&mut self, frames: &[(&Frame, JoystickState)]) -> Result<()> {
+    pub fn push_frames(&mut self, frames: &[(&Frame, TickState)]) -> Result<()> {
         if frames.is_empty() {
             return Ok(());
         }
@@ -165,7 +167,7 @@ impl EngineCore {
         let xs: Vec<Tensor> = frames.iter().map(|(f, _)| preprocess(&f.to_image(), side)).collect();
         let tokens = self.encoder.forward(&Tensor::stack(&xs, 0))?;
         for (i, (_, s)) in frames.iter().enumerate() {
-            self.push_tokens(&tokens.get(i as i64), *s);
+            self.push_tokens(&tokens.get(i as i64), *s)?;
         }
         Ok(())
     }
@@ -202,8 +204,8 @@ impl EngineCore {
         // The per-token factor 1/sigma for every token at its position.
         let dot = fc.matmul(&dec.ec.unsqueeze(-1)).squeeze_dim(-1); // [n, P]
         let inv = ((fc2 + dot * 2.0 + dec.ec2.unsqueeze(-1)) / d as f64 + head::HEAD_LN_EPS).rsqrt(); // [n, P]
-        let window = &self.states[self.start..self.start + n as usize];
-        let st = Tensor::from_slice(window.as_flattened()).reshape([1, n, 3]).to_device(self.device).to_kind(self.kind);
+        let window: Vec<f32> = self.states[self.start..self.start + n as usize].concat();
+        let st = Tensor::from_slice(&window).reshape([1, n, self.input.width() as i64]).to_device(self.device).to_kind(self.kind);
         let w = self.params.xattn.in_w.chunk(3, 0);
         let b = self.params.xattn.in_b.chunk(3, 0);
         // Scaled queries, per head [h, n, hd].
@@ -272,7 +274,7 @@ pub struct Proposal {
 }
 
 enum Input {
-    Tick { tick: u64, frame: Frame, state: JoystickState, at: Instant },
+    Tick { tick: u64, frame: Frame, state: TickState, at: Instant },
     Goal(Frame),
 }
 
@@ -321,7 +323,7 @@ impl PolicyEngine {
                         }
                     }
                     let Some(&(tick, _, _, at)) = ticks.last() else { continue };
-                    let pairs: Vec<(&Frame, JoystickState)> = ticks.iter().map(|(_, f, s, _)| (f, *s)).collect();
+                    let pairs: Vec<(&Frame, TickState)> = ticks.iter().map(|(_, f, s, _)| (f, *s)).collect();
                     let r = core.push_frames(&pairs).and_then(|()| core.predict()).map(|state| Proposal { tick, state, latency: at.elapsed(), frames_encoded: pairs.len() });
                     if out_tx.send(r).is_err() {
                         return;
@@ -333,7 +335,7 @@ impl PolicyEngine {
     }
 
     /// Feeds one tick (never blocks).
-    pub fn submit(&self, tick: u64, frame: Frame, state: JoystickState) -> Result<()> {
+    pub fn submit(&self, tick: u64, frame: Frame, state: TickState) -> Result<()> {
         let tx = self.tx.as_ref().ok_or(PolicyError::WorkerGone)?;
         tx.send(Input::Tick { tick, frame, state, at: Instant::now() }).map_err(|_| PolicyError::WorkerGone)
     }
@@ -366,11 +368,16 @@ impl Drop for PolicyEngine {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::checkpoint::StateStats;
     use crate::policy::encoder::{EncoderConfig, EncoderSource};
 
     fn small() -> Policy {
+        small_with(HeadConfig::small())
+    }
+
+    fn small_with(config: HeadConfig) -> Policy {
         tch::manual_seed(5);
-        let p = Policy::new("small", HeadConfig::small(), EncoderSource::Synthetic { seed: 2, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
+        let p = Policy::new("small", config, EncoderSource::Synthetic { seed: 2, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
         // Away from initial values so LayerNorm and embeddings matter.
         let _g = tch::no_grad_guard();
         for (n, v) in p.head.vs.variables() {
@@ -384,8 +391,35 @@ mod tests {
 
     #[test]
     fn engine_equals_the_plain_forward_on_the_same_window() {
-        let mut p = small();
+        engine_equals_the_plain_forward(false);
+    }
+
+    #[test]
+    fn a_positions_engine_equals_the_plain_forward_and_refuses_a_tick_without_positions() {
+        engine_equals_the_plain_forward(true);
+        let mut p = small_with(HeadConfig { positions: true, ..HeadConfig::small() });
+        p.toml.position_stats = Some(StateStats { mean: [100.0, 0.0, 0.0], std: [50.0, 30.0, 40.0] });
+        let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
+        let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+        let e = core.push_tokens(&t, JoystickState::new(0.5, 0.0, 0.0).into()).err().unwrap().to_string();
+        assert!(e.contains("axis positions"), "{e}");
+        assert!(core.predict().is_err(), "the refused tick left the window empty");
+        // The positions move the answer: the head reads them.
+        let at = |mm: f64| TickState::new(JoystickState::new(0.5, 0.0, 0.0), crate::rig::AxisPositions { translation_mm: mm, rotation_deg: 10.0, knob_deg: -5.0 });
+        core.push_tokens(&t, at(50.0)).unwrap();
+        let near = core.predict().unwrap();
+        let mut far = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        far.push_tokens(&t, at(250.0)).unwrap();
+        assert_ne!(near, far.predict().unwrap());
+    }
+
+    fn engine_equals_the_plain_forward(positions: bool) {
+        let mut p = small_with(HeadConfig { positions, ..HeadConfig::small() });
         p.toml.stats = StateStats { mean: [0.3, 0.0, 0.1], std: [0.5, 0.2, 0.4] };
+        if positions {
+            p.toml.position_stats = Some(StateStats { mean: [100.0, 0.0, 0.0], std: [50.0, 30.0, 40.0] });
+        }
         // With the frame tokens normalised, as a trained policy has them.
         let fs = head::FrameStats { mean: Tensor::randn([17, 32], (Kind::Float, Device::Cpu)) * 0.5, std: Tensor::rand([17, 32], (Kind::Float, Device::Cpu)) + 0.5 };
         p.set_frame_stats(Some(&fs)).unwrap();
@@ -397,8 +431,9 @@ mod tests {
         // Past one wrap of the ring, checking short windows on the way.
         for step in 0..(n + 5) {
             let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu)) * 2.0 + 0.5;
-            let s = JoystickState::new(0.1 * step as f32 % 1.0, -0.05 * step as f32, 0.3);
-            core.push_tokens(&t, s);
+            let command = JoystickState::new(0.1 * step as f32 % 1.0, -0.05 * step as f32, 0.3);
+            let s = TickState::new(command, crate::rig::AxisPositions { translation_mm: 3.0 * step as f64, rotation_deg: -2.0 * step as f64, knob_deg: 20.0 });
+            core.push_tokens(&t, s).unwrap();
             all_t.push(t);
             all_s.push(s);
             let lo = all_t.len().saturating_sub(n);
@@ -411,8 +446,9 @@ mod tests {
         // The fused states themselves, on the last (wrapped) window.
         let lo = all_t.len() - n;
         let win = Tensor::stack(&all_t[lo..], 0).unsqueeze(0);
-        let z: Vec<f32> = all_s[lo..].iter().flat_map(|s| p.stats().normalise(*s)).collect();
-        let st = Tensor::from_slice(&z).reshape([1, n as i64, 3]);
+        let input = p.state_input();
+        let z: Vec<f32> = all_s[lo..].iter().flat_map(|s| input.row(s).unwrap()).collect();
+        let st = Tensor::from_slice(&z).reshape([1, n as i64, input.width() as i64]);
         let _g = tch::no_grad_guard();
         let plain = p.head.fused(&win, &st, false).unwrap();
         let diff = (&plain - core.fused().unwrap()).abs().max().double_value(&[]);
@@ -431,7 +467,7 @@ mod tests {
         let eng = PolicyEngine::spawn(p, &goal, Device::Cpu, Precision::F32).unwrap();
         let mut answered = 0;
         for tick in 0..3 {
-            eng.submit(tick, Frame::new(80, 60), JoystickState::new(0.5, 0.0, 0.0)).unwrap();
+            eng.submit(tick, Frame::new(80, 60), JoystickState::new(0.5, 0.0, 0.0).into()).unwrap();
             let r = eng.recv_timeout(Duration::from_secs(60)).unwrap().unwrap();
             assert_eq!(r.tick, tick);
             assert!(r.state.translation.is_finite());
@@ -452,9 +488,9 @@ mod tests {
         for step in 0..5 {
             let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
             let s = JoystickState::new(0.9, -0.5 + 0.2 * step as f32, 0.7);
-            a.push_tokens(&t, s);
-            b.push_tokens(&t, JoystickState::ZERO); // default statistics: zero z-scores
-            c.push_tokens(&t, s);
+            a.push_tokens(&t, s.into()).unwrap();
+            b.push_tokens(&t, JoystickState::ZERO.into()).unwrap(); // default statistics: zero z-scores
+            c.push_tokens(&t, s.into()).unwrap();
         }
         let (pa, pb, pc) = (a.predict().unwrap(), b.predict().unwrap(), c.predict().unwrap());
         assert_eq!(pa, pb);
@@ -485,8 +521,8 @@ mod tests {
                 *b = ((i * 31 + step * 57) % 253) as u8;
             }
             let s = JoystickState::new((0.07 * step as f32).sin(), -0.02 * step as f32 % 1.0, 0.2);
-            f32_core.push_frames(&[(&frame, s)]).unwrap();
-            bf16_core.push_frames(&[(&frame, s)]).unwrap();
+            f32_core.push_frames(&[(&frame, s.into())]).unwrap();
+            bf16_core.push_frames(&[(&frame, s.into())]).unwrap();
             let (a, b) = (f32_core.predict().unwrap(), bf16_core.predict().unwrap());
             assert!(b.is_finite(), "step {step}: bf16 gave {b:?}");
             for (x, y) in a.to_array().iter().zip(b.to_array()) {

@@ -30,21 +30,27 @@ pub struct HeadConfig {
     pub ffn: i64,
     /// Hidden widths of the action MLP (3 outputs follow).
     pub mlp: Vec<i64>,
+    /// The state input also carries the rig's axis positions (telemetry:
+    /// depth, rotation and knob angle), z-scored, through their own
+    /// projection `axis_proj` added to `state_proj`'s. Beyond the paper,
+    /// whose state is the command alone; absent in older checkpoints.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub positions: bool,
 }
 
 impl HeadConfig {
     /// The paper's configuration: 6,814,339 trainable parameters.
     pub fn paper() -> Self {
-        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128] }
+        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false }
     }
     /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
     pub fn small() -> Self {
-        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16] }
+        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false }
     }
     /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
     /// window of 50, narrower and shallower so a CPU steps it at 30 Hz.
     pub fn demo() -> Self {
-        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32] }
+        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false }
     }
     pub fn preset(name: &str) -> Result<Self> {
         match name {
@@ -53,6 +59,12 @@ impl HeadConfig {
             "demo" => Ok(Self::demo()),
             other => Err(PolicyError::UnknownPreset(other.to_string())),
         }
+    }
+
+    /// Numbers per tick in the state input: the command, and the axis
+    /// positions where the head reads them.
+    pub fn state_width(&self) -> i64 {
+        if self.positions { 6 } else { 3 }
     }
 
     pub fn check(&self) -> Result<()> {
@@ -69,6 +81,10 @@ impl HeadConfig {
         add("pos_s", vec![self.seq_len, d]);
         add("state_proj.weight", vec![d, 3]);
         add("state_proj.bias", vec![d]);
+        if self.positions {
+            add("axis_proj.weight", vec![d, 3]);
+            add("axis_proj.bias", vec![d]);
+        }
         for ln in ["ln_f", "ln_s"] {
             add(&format!("{ln}.weight"), vec![d]);
             add(&format!("{ln}.bias"), vec![d]);
@@ -159,6 +175,8 @@ pub struct HeadParams {
     pub pos_f: Tensor,
     pub pos_s: Tensor,
     pub state_proj: (Tensor, Tensor),
+    /// The axis positions' projection (`HeadConfig::positions`).
+    pub axis_proj: Option<(Tensor, Tensor)>,
     pub ln_f: (Tensor, Tensor),
     pub ln_s: (Tensor, Tensor),
     pub xattn: Mha,
@@ -403,6 +421,7 @@ impl HeadParams {
             pos_f: f(&self.pos_f),
             pos_s: f(&self.pos_s),
             state_proj: p2(&self.state_proj),
+            axis_proj: self.axis_proj.as_ref().map(p2),
             ln_f: p2(&self.ln_f),
             ln_s: p2(&self.ln_s),
             xattn: m(&self.xattn),
@@ -435,6 +454,7 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         pos_f: get("pos_f")?,
         pos_s: get("pos_s")?,
         state_proj: pair("state_proj")?,
+        axis_proj: if c.positions { Some(pair("axis_proj")?) } else { None },
         ln_f: pair("ln_f")?,
         ln_s: pair("ln_s")?,
         xattn: mha("xattn", c.heads)?,
@@ -448,17 +468,24 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
     })
 }
 
-/// The queries: `ln_s(state_proj(s) + pos_s)` for z-scored states [B,N,3].
+/// The queries: `ln_s(state_proj(s) + pos_s)` for z-scored states [B,N,3];
+/// with axis positions, states are [B,N,6] (command, then positions) and
+/// `axis_proj(positions)` is added.
 pub fn queries(p: &HeadParams, states: &Tensor) -> Tensor {
     let n = states.size()[1];
-    ln(&(states.linear(&p.state_proj.0, Some(&p.state_proj.1)) + p.pos_s.narrow(0, 0, n)), &p.ln_s)
+    let command = states.narrow(-1, 0, 3);
+    let mut e = command.linear(&p.state_proj.0, Some(&p.state_proj.1)) + p.pos_s.narrow(0, 0, n);
+    if let Some(a) = &p.axis_proj {
+        e = e + states.narrow(-1, 3, 3).linear(&a.0, Some(&a.1));
+    }
+    ln(&e, &p.ln_s)
 }
 
 /// The plain form: every token of every frame normalised and projected.
 pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, train: bool) -> Result<Tensor> {
     let (fs, ss) = (frames.size(), states.size());
-    if fs.len() != 4 || ss.len() != 3 || fs[0] != ss[0] || fs[1] != ss[1] || fs[1] > c.seq_len || fs[2] != c.tokens || fs[3] != c.dim || ss[2] != 3 {
-        return Err(PolicyError::Input(format!("head inputs: frames {fs:?} and states {ss:?}; expected [B, N<={}, {}, {}] and [B, N, 3]", c.seq_len, c.tokens, c.dim)));
+    if fs.len() != 4 || ss.len() != 3 || fs[0] != ss[0] || fs[1] != ss[1] || fs[1] > c.seq_len || fs[2] != c.tokens || fs[3] != c.dim || ss[2] != c.state_width() {
+        return Err(PolicyError::Input(format!("head inputs: frames {fs:?} and states {ss:?}; expected [B, N<={}, {}, {}] and [B, N, {}]", c.seq_len, c.tokens, c.dim, c.state_width())));
     }
     let (b, n) = (fs[0], fs[1]);
     let kind = p.pos_f.kind();
@@ -538,7 +565,7 @@ mod tests {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
     }
     fn fixture_config() -> HeadConfig {
-        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16] }
+        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false }
     }
     fn io() -> BTreeMap<String, Tensor> {
         Tensor::read_safetensors(fixture("head_io.safetensors")).unwrap().into_iter().collect()

@@ -163,9 +163,10 @@ impl EpisodeReader {
     }
 
     /// True once the whole file was read and it lacked its summary and footer
-    /// (a crash), or had a damaged chunk.
+    /// (a crash), or had a damaged chunk or end (a cut in its last bytes,
+    /// after the footer, loses nothing but leaves a file others refuse).
     pub fn recovered(&self) -> bool {
-        self.done && !self.raw.footer
+        self.done && (!self.raw.footer || self.damage.is_some())
     }
 
     /// Every metadata record seen so far (name -> map).

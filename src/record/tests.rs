@@ -229,6 +229,30 @@ proptest! {
     }
 }
 
+/// A cut in the end magic, after the footer: every item is there, and the
+/// file still counts as recovered (found once by the property test above).
+#[test]
+fn a_file_cut_in_its_end_magic_reads_whole_and_counts_as_recovered() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = dir.path().join("full.mcap");
+    let items = write_episode(&full, meta(4, "m", 8, 8, ImageFormat::Png), 20, 100_000_000, true);
+    let bytes = std::fs::read(&full).unwrap();
+    for cut in [1, 3, 7] {
+        let p = dir.path().join(format!("cut{cut}.mcap.partial"));
+        std::fs::write(&p, &bytes[..bytes.len() - cut]).unwrap();
+        let mut r = EpisodeReader::open(&p).unwrap();
+        let mut got = Vec::new();
+        while let Some(i) = r.next_item() {
+            got.push(i.unwrap());
+        }
+        assert_eq!(got, items, "cut {cut}");
+        assert!(r.recovered(), "cut {cut} bytes off the end: {:?}", r.damage());
+    }
+    let mut r = EpisodeReader::open(&full).unwrap();
+    while r.next_item().is_some() {}
+    assert!(!r.recovered(), "the whole file is not recovered");
+}
+
 #[test]
 fn repair_writes_a_whole_copy() {
     let dir = tempfile::tempdir().unwrap();
