@@ -471,6 +471,12 @@ mod tests {
         // episodes the old one holds instead of encoding them again. (The old
         // cache's first episode is blanked here, so a copy shows as zeros.)
         let frame_bytes = (idx.tokens * idx.dim) as usize * 2;
+        // The old cache also predates the axis positions: the copy reads them from the recording.
+        let mut old = read_index(&dir.join(INDEX_NAME)).unwrap();
+        let positions = old.episodes[0].positions.take().expect("a new cache keeps positions");
+        assert_eq!(positions.len(), old.episodes[0].ticks());
+        old.episodes.iter_mut().for_each(|e| e.positions = None);
+        write_index(&dir.join(INDEX_NAME), &old).unwrap();
         let mut blank = full.clone();
         blank[..idx.episodes[0].frames as usize * frame_bytes].fill(0);
         std::fs::write(dir.join(TOKENS_NAME), &blank).unwrap();
@@ -481,6 +487,7 @@ mod tests {
         assert_ne!(g.index.key, key);
         assert_eq!(g.index.episodes.len(), 3);
         assert_eq!(g.gather(&[0]).abs().max().double_value(&[]), 0.0, "the first episode's tokens were copied");
+        assert_eq!(g.index.episodes[0].positions.as_ref(), Some(&positions), "and its positions read from the recording");
         let second = g.index.episodes[1].first_frame as i64;
         assert!((g.gather(&[second]) - c_second(&full, &idx, frame_bytes)).abs().max().double_value(&[]) < 1e-6, "the second's too");
         let third = &g.index.episodes[2];
