@@ -78,12 +78,13 @@ fn train_eval_and_trial_on_a_small_dataset() {
     let pc = pos.to_str().unwrap();
     let mut args = vec!["train"];
     args.extend(common);
-    args.extend(["--positions", "--out", pc, "--epochs", "2", "--lr", "2e-3"]);
+    // It also predicts the next 3 commands per window (the horizon).
+    args.extend(["--positions", "--horizon", "3", "--out", pc, "--epochs", "2", "--lr", "2e-3"]);
     ok(&args);
     let toml = std::fs::read_to_string(pos.join("policy.toml")).unwrap();
-    assert!(toml.contains("positions = true") && toml.contains("[position_stats]"), "{toml}");
+    assert!(toml.contains("positions = true") && toml.contains("horizon = 3") && toml.contains("[position_stats]"), "{toml}");
     let out = ok(&["inspect", pc]);
-    assert!(out.contains("state input: commands and axis positions"), "{out}");
+    assert!(out.contains("state input: commands and axis positions") && out.contains("predicts the next 3 commands"), "{out}");
     let out = ok(&["eval", "--checkpoint", pc, "--data", d, "--split", "episode", "--stride", "4"]);
     assert!(out.contains("| DINO-CVA | Translation |"), "{out}");
     let out = ok(&["trial", "--checkpoint", pc, "--targets", "P1", "--runs", "1", "--timeout-s", "2", "--out", tmp.path().join("pos-trials").to_str().unwrap()]);

@@ -142,6 +142,11 @@ pub struct TrainArgs {
     /// state is the command alone; such a policy needs telemetry to drive.
     #[arg(long)]
     pub positions: bool,
+    /// The head predicts this many commands per window, the next one and
+    /// those after it, all trained; the proposal is the first. Beyond the
+    /// paper (1): a turn's first ticks then show where it is going.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=60))]
+    pub horizon: u16,
 }
 
 #[derive(clap::Args, Debug)]
@@ -283,6 +288,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         goal_augment: a.goal_augment,
         init: a.init.clone(),
         positions: a.positions,
+        horizon: a.horizon as usize,
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {

@@ -209,6 +209,9 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     println!("checkpoint {}", a.path.display());
     println!("preset {}  window {} frames at {} fps", t.head.preset, c.seq_len, t.fps);
     println!("head: dim {}, {} tokens/frame, cross-attention {} heads, temporal {} layers x {} heads, ffn {}, mlp {:?}", c.dim, c.tokens, c.heads, c.layers, c.temporal_heads, c.ffn, c.mlp);
+    if c.horizon > 1 {
+        println!("horizon: predicts the next {} commands per window (trained on all; the first is the proposal)", c.horizon);
+    }
     match &t.encoder {
         EncoderSource::Synthetic { seed, config } => println!("encoder: synthetic, seed {seed}, dim {} depth {} ({} tokens)", config.dim, config.depth, config.tokens()),
         EncoderSource::File { path, .. } => println!("encoder: {} ({}, dim {} depth {})", path.display(), p.encoder.interpolation_name(), p.encoder.config.dim, p.encoder.config.depth),

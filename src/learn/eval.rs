@@ -44,7 +44,7 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
     let mut out = Predictions::default();
     for chunk in ws.chunks(64) {
         let b = make_batch(cache, chunk, n, &input, &g, goals, model.uses_frames(), None);
-        let y = model.forward(&b, false)?;
+        let y = model.forward_next(&b, false)?;
         out.pred.extend(rows(&y));
         out.truth.extend(rows(&b.target));
         out.episode.extend(chunk.iter().map(|w| w.episode));
@@ -73,7 +73,7 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goa
         let ws: Vec<WindowRef> = live.iter().map(|&i| WindowRef { episode: eps[i], start, pre: 0 }).collect();
         let over: Vec<Vec<[f32; 3]>> = live.iter().map(|&i| hist[i][start..start + n].to_vec()).collect();
         let b = make_batch(cache, &ws, n, &input, &g, goals, model.uses_frames(), Some(&over));
-        let y = rows(&model.forward(&b, false)?);
+        let y = rows(&model.forward_next(&b, false)?);
         for (k, &i) in live.iter().enumerate() {
             // Predictions stay within the stick's range, as the gate keeps them.
             let p = y[k].map(|v| v.clamp(-1.0, 1.0));

@@ -184,7 +184,8 @@ impl Model {
         matches!(self, Model::Dino { .. })
     }
 
-    /// The prediction of the next raw state [B, 3] for a batch.
+    /// The prediction of the next raw state [B, 3] for a batch ([B, 3K]
+    /// for a head with horizon K: the next K commands).
     pub fn forward(&self, b: &Batch, train: bool) -> Result<Tensor> {
         match self {
             Model::Lstm { lstm, .. } => Ok(lstm.forward(&b.states)),
@@ -197,6 +198,12 @@ impl Model {
                 Ok(if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &b.goal, train) })
             }
         }
+    }
+
+    /// The prediction of the next raw state [B, 3] alone (a head with a
+    /// longer horizon predicts more; the first is the proposal).
+    pub fn forward_next(&self, b: &Batch, train: bool) -> Result<Tensor> {
+        Ok(self.forward(b, train)?.narrow(1, 0, 3))
     }
 
     /// Writes `policy.toml` and `policy.safetensors` into `dir`.

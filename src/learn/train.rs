@@ -196,6 +196,22 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
     }
 }
 
+/// The training targets of a head that predicts `k` commands per window
+/// [B, 3k]: the next tick's target and the k - 1 after it, the episode's
+/// last held where it ends (the rig at rest on the target).
+pub fn ahead_targets(cache: &FeatureCache, ws: &[WindowRef], n: usize, k: usize) -> Tensor {
+    let mut v = Vec::with_capacity(ws.len() * 3 * k);
+    for w in ws {
+        let ep = &cache.index.episodes[w.episode];
+        let next = w.start + n - w.pre;
+        let last = ep.ticks().saturating_sub(1);
+        for j in 0..k {
+            v.extend(ep.target((next + j).min(last)).unwrap_or([0.0; 3]));
+        }
+    }
+    Tensor::from_slice(&v).reshape([ws.len() as i64, 3 * k as i64])
+}
+
 /// Groups windows into batches.
 pub fn batches(ws: &[WindowRef], size: usize, how: Batching, seed: u64) -> Vec<Vec<WindowRef>> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -261,6 +277,8 @@ pub struct TrainOptions {
     pub goal_augment: bool,
     /// The head also reads the rig's axis positions (beyond the paper).
     pub positions: bool,
+    /// Commands predicted per window, all trained (1: the paper's).
+    pub horizon: usize,
     /// Start from this checkpoint's weights and normalisation (its state,
     /// goal and frame statistics) instead of fresh ones: another DAgger
     /// round fine-tunes the last policy on the grown dataset.
@@ -388,7 +406,7 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
     let (mut sum, mut count) = (0.0, 0usize);
     for chunk in ws.chunks(64) {
         let b = make_batch(cache, chunk, n, input, goals, &Goals::True, model.uses_frames(), None);
-        if let Ok(y) = model.forward(&b, false) {
+        if let Ok(y) = model.forward_next(&b, false) {
             sum += (y - &b.target).square().sum(Kind::Double).double_value(&[]);
             count += chunk.len() * 3;
         }
@@ -399,9 +417,12 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
 /// Trains a model on an opened cache; writes the best checkpoint to `o.out`.
 pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
     let head = HeadConfig::preset(&o.preset)?;
-    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, ..head };
+    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, ..head };
     if o.positions && o.model == super::model::ModelKind::Lstm {
         return Err(LearnError::Input("--positions is a DINO-CVA input; the LSTM baseline reads the commands alone, as the paper's".into()));
+    }
+    if o.horizon > 1 && o.model == super::model::ModelKind::Lstm {
+        return Err(LearnError::Input("--horizon is a DINO-CVA head's; the LSTM baseline predicts the next command alone, as the paper's".into()));
     }
     if cache.index.encoder != o.encoder {
         return Err(LearnError::Input("the feature cache was built with another encoder than the run asks for".into()));
@@ -453,7 +474,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" });
+    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" }) + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() };
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
@@ -509,7 +530,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
                 b.goal = augmented_goals(cache, bw, &pool, &goals, &mut goal_rng);
             }
             let y = model.forward(&b, true)?;
-            let loss = mse(&y, &b.target);
+            let loss = if head.horizon > 1 { mse(&y, &ahead_targets(cache, bw, n, head.horizon as usize)) } else { mse(&y, &b.target) };
             for v in vars.values() {
                 let mut g = v.grad();
                 if g.defined() {
@@ -723,6 +744,14 @@ mod tests {
         assert_eq!(b.frames.size()[0], 5, "frame 0 (pre-roll and tick 0) and ticks 1..4");
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
         assert_eq!(got, cache.index.episodes[tr[0]].states[5].to_vec());
+        // A longer horizon: the next command first, then those after it; the last held at the end.
+        let ep0 = &cache.index.episodes[tr[0]];
+        let ahead: Vec<f32> = Vec::try_from(ahead_targets(&cache, &[w], 8, 3).reshape([-1])).unwrap();
+        assert_eq!(ahead, [ep0.states[5], ep0.states[6], ep0.states[7]].concat());
+        let end = WindowRef { episode: tr[0], start: ep0.ticks() - 9, pre: 0 };
+        let ahead: Vec<f32> = Vec::try_from(ahead_targets(&cache, &[end], 8, 3).reshape([-1])).unwrap();
+        let last = ep0.states[ep0.ticks() - 1];
+        assert_eq!(ahead, [last, last, last].concat());
         // With the axis positions: six numbers a tick, the last three the
         // recorded positions z-scored (the pre-roll at the first tick's).
         let ep = &cache.index.episodes[tr[0]];
@@ -772,6 +801,7 @@ mod tests {
             goal_augment: false,
             init: None,
             positions: false,
+            horizon: 1,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();

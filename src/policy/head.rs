@@ -36,21 +36,33 @@ pub struct HeadConfig {
     /// whose state is the command alone; absent in older checkpoints.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub positions: bool,
+    /// Commands predicted per window: the next one (the proposal) and the
+    /// K - 1 after it, trained as targets too (beyond the paper, whose
+    /// head predicts the next alone: 1).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub horizon: i64,
+}
+
+fn one() -> i64 {
+    1
+}
+fn is_one(v: &i64) -> bool {
+    *v == 1
 }
 
 impl HeadConfig {
     /// The paper's configuration: 6,814,339 trainable parameters.
     pub fn paper() -> Self {
-        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false }
+        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1 }
     }
     /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
     pub fn small() -> Self {
-        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false }
+        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1 }
     }
     /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
     /// window of 50, narrower and shallower so a CPU steps it at 30 Hz.
     pub fn demo() -> Self {
-        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false }
+        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1 }
     }
     pub fn preset(name: &str) -> Result<Self> {
         match name {
@@ -68,7 +80,7 @@ impl HeadConfig {
     }
 
     pub fn check(&self) -> Result<()> {
-        let ok = self.dim > 0 && self.seq_len > 0 && self.tokens > 0 && self.heads > 0 && self.dim % self.heads == 0 && self.temporal_heads > 0 && self.dim % self.temporal_heads == 0 && self.layers >= 0 && self.ffn > 0 && self.mlp.iter().all(|&m| m > 0);
+        let ok = self.horizon >= 1 && self.dim > 0 && self.seq_len > 0 && self.tokens > 0 && self.heads > 0 && self.dim % self.heads == 0 && self.temporal_heads > 0 && self.dim % self.temporal_heads == 0 && self.layers >= 0 && self.ffn > 0 && self.mlp.iter().all(|&m| m > 0);
         if ok { Ok(()) } else { Err(PolicyError::Input(format!("head configuration {self:?} is not valid (dim must divide by both head counts)"))) }
     }
 
@@ -116,7 +128,7 @@ impl HeadConfig {
         add("gate.bias", vec![d]);
         let mut widths = vec![d];
         widths.extend(&self.mlp);
-        widths.push(3);
+        widths.push(3 * self.horizon);
         for (k, w) in widths.windows(2).enumerate() {
             add(&format!("head.{}.weight", 2 * k), vec![w[1], w[0]]);
             add(&format!("head.{}.bias", 2 * k), vec![w[1]]);
@@ -565,7 +577,7 @@ mod tests {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
     }
     fn fixture_config() -> HeadConfig {
-        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false }
+        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1 }
     }
     fn io() -> BTreeMap<String, Tensor> {
         Tensor::read_safetensors(fixture("head_io.safetensors")).unwrap().into_iter().collect()
