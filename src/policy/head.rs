@@ -486,10 +486,11 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
 pub fn queries(p: &HeadParams, states: &Tensor) -> Tensor {
     let n = states.size()[1];
     let command = states.narrow(-1, 0, 3);
-    let mut e = command.linear(&p.state_proj.0, Some(&p.state_proj.1)) + p.pos_s.narrow(0, 0, n);
-    if let Some(a) = &p.axis_proj {
-        e = e + states.narrow(-1, 3, 3).linear(&a.0, Some(&a.1));
-    }
+    let e = command.linear(&p.state_proj.0, Some(&p.state_proj.1)) + p.pos_s.narrow(0, 0, n);
+    let e = match &p.axis_proj {
+        Some(a) => e + states.narrow(-1, 3, 3).linear(&a.0, Some(&a.1)),
+        None => e,
+    };
     ln(&e, &p.ln_s)
 }
 
