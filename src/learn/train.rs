@@ -170,9 +170,7 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
             };
             // Before the episode the rig rests where the first tick began.
             let at = ep.positions.as_ref().and_then(|p| p.get(tick.unwrap_or(0))).copied().unwrap_or([0.0; 3]);
-            let positions = crate::rig::AxisPositions { translation_mm: at[0] as f64, rotation_deg: at[1] as f64, knob_deg: at[2] as f64 };
-            let row = input.row(&crate::policy::checkpoint::TickState::new(crate::rig::JoystickState::new(s[0], s[1], s[2]), positions));
-            st.extend(row.unwrap_or_else(|_| vec![0.0; width]));
+            st.extend(input.row_of(s, Some(at)).unwrap_or_else(|_| vec![0.0; width]));
         }
         target.extend(ep.target(w.start + n - w.pre).unwrap_or([0.0; 3]));
         goal_frames.push(goal_for(goals, ep.scenario, which));
@@ -764,7 +762,7 @@ mod tests {
         let b = make_batch(&cache, &[w], 8, &with, &goals, &Goals::True, true, None);
         assert_eq!(b.states.size(), vec![1, 8, 6]);
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
-        let z = |p: [f32; 3]| ps.normalise(crate::rig::JoystickState::new(p[0], p[1], p[2]));
+        let z = |p: [f32; 3]| ps.z(p);
         assert_eq!(&st[..3], &zero[..]);
         assert_eq!(&st[3..6], &z(recorded[0])[..], "pre-roll: where the first tick began");
         assert_eq!(&st[6 * 7 + 3..6 * 8], &z(recorded[4])[..], "the window's last position is tick 4");

@@ -36,7 +36,10 @@ impl Default for StateStats {
 impl StateStats {
     /// z-scores a raw joystick state as training does (a zero std counts as 1).
     pub fn normalise(&self, s: JoystickState) -> [f32; 3] {
-        let v = [s.translation, s.rotation, s.knob];
+        self.z(s.to_array())
+    }
+    /// z-scores three raw numbers (a command's axes, or the axis positions).
+    pub fn z(&self, v: [f32; 3]) -> [f32; 3] {
         std::array::from_fn(|i| (v[i] - self.mean[i]) / if self.std[i] > 0.0 { self.std[i] } else { 1.0 })
     }
 }
@@ -88,11 +91,14 @@ impl StateInput {
     /// The row for one tick; an error (`NO_POSITIONS`) when the head reads
     /// positions and the tick has none.
     pub fn row(&self, s: &TickState) -> std::result::Result<Vec<f32>, &'static str> {
-        let mut v = self.stats.normalise(s.command).to_vec();
+        self.row_of(s.command.to_array(), s.positions.as_ref().map(position_array))
+    }
+    /// `row` from raw numbers: the command's axes and the positions as
+    /// `position_array` gives them (as the feature cache holds both).
+    pub fn row_of(&self, command: [f32; 3], positions: Option<[f32; 3]>) -> std::result::Result<Vec<f32>, &'static str> {
+        let mut v = self.stats.z(command).to_vec();
         if let Some(ps) = &self.positions {
-            let p = s.positions.ok_or(NO_POSITIONS)?;
-            let a = position_array(&p);
-            v.extend(ps.normalise(JoystickState::new(a[0], a[1], a[2])));
+            v.extend(ps.z(positions.ok_or(NO_POSITIONS)?));
         }
         if self.zero {
             v.iter_mut().for_each(|x| *x = 0.0);

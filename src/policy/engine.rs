@@ -68,8 +68,9 @@ pub struct EngineCore {
     /// window, oldest first, is always the contiguous slots
     /// `start..start + N`: no copy to rotate, and causal blocks are slices.
     ring: FrameCache,
-    /// z-scored state rows (`StateInput::width` each), doubled the same way.
-    states: Vec<Vec<f32>>,
+    /// z-scored state rows (`StateInput::width` numbers each, slot after
+    /// slot), doubled the same way, so the window's rows are one slice.
+    states: Vec<f32>,
     /// Window start (the oldest frame's slot); frames pushed so far.
     start: usize,
     pushed: u64,
@@ -100,10 +101,11 @@ impl EngineCore {
         // Keys' and values' parts head-major [h, 2N, P, hd], so attention reads them without a copy.
         let hm = || Tensor::zeros([c.heads, slots, c.tokens, c.dim / c.heads], (kind, device));
         let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
+        let input = policy.state_input();
         Ok(EngineCore {
-            states: vec![vec![0.0; policy.state_input().width()]; slots as usize],
+            states: vec![0.0; slots as usize * input.width()],
             config: c,
-            input: policy.state_input(),
+            input,
             encoder: policy.encoder.to(device, enc_kind),
             params,
             dec,
@@ -147,7 +149,7 @@ impl EngineCore {
             self.ring.fc2.get(s64).copy_(&c.fc2);
             self.ring.ak.select(1, s64).copy_(&ak);
             self.ring.av.select(1, s64).copy_(&av);
-            self.states[s].clone_from(&z);
+            self.states[s * z.len()..(s + 1) * z.len()].copy_from_slice(&z);
         }
         if self.pushed > 0 {
             // Slot `start` (and its twin) now hold the newest frame: the
@@ -204,8 +206,9 @@ impl EngineCore {
         // The per-token factor 1/sigma for every token at its position.
         let dot = fc.matmul(&dec.ec.unsqueeze(-1)).squeeze_dim(-1); // [n, P]
         let inv = ((fc2 + dot * 2.0 + dec.ec2.unsqueeze(-1)) / d as f64 + head::HEAD_LN_EPS).rsqrt(); // [n, P]
-        let window: Vec<f32> = self.states[self.start..self.start + n as usize].concat();
-        let st = Tensor::from_slice(&window).reshape([1, n, self.input.width() as i64]).to_device(self.device).to_kind(self.kind);
+        let width = self.input.width();
+        let window = &self.states[self.start * width..(self.start + n as usize) * width];
+        let st = Tensor::from_slice(window).reshape([1, n, width as i64]).to_device(self.device).to_kind(self.kind);
         let w = self.params.xattn.in_w.chunk(3, 0);
         let b = self.params.xattn.in_b.chunk(3, 0);
         // Scaled queries, per head [h, n, hd].

@@ -240,17 +240,11 @@ fn a_file_cut_in_its_end_magic_reads_whole_and_counts_as_recovered() {
     for cut in [1, 3, 7] {
         let p = dir.path().join(format!("cut{cut}.mcap.partial"));
         std::fs::write(&p, &bytes[..bytes.len() - cut]).unwrap();
-        let mut r = EpisodeReader::open(&p).unwrap();
-        let mut got = Vec::new();
-        while let Some(i) = r.next_item() {
-            got.push(i.unwrap());
-        }
+        let (_, got, recovered) = read_all(&p).unwrap();
         assert_eq!(got, items, "cut {cut}");
-        assert!(r.recovered(), "cut {cut} bytes off the end: {:?}", r.damage());
+        assert!(recovered, "cut {cut} bytes off the end");
     }
-    let mut r = EpisodeReader::open(&full).unwrap();
-    while r.next_item().is_some() {}
-    assert!(!r.recovered(), "the whole file is not recovered");
+    assert!(!read_all(&full).unwrap().2, "the whole file is not recovered");
 }
 
 #[test]
