@@ -147,6 +147,14 @@ pub struct TrainArgs {
     /// paper (1): a turn's first ticks then show where it is going.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=60))]
     pub horizon: u16,
+    /// With --horizon: the first command's weight in the loss against each
+    /// later command's 1, so the proposal stays accurate while the rest
+    /// teaches the plan.
+    #[arg(long, default_value_t = 1.0, value_name = "W")]
+    pub first_weight: f64,
+    /// The action MLP's hidden widths instead of the preset's, e.g. 256,256,128.
+    #[arg(long, value_delimiter = ',', value_name = "W,W,..")]
+    pub mlp: Option<Vec<i64>>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -202,6 +210,11 @@ pub struct TrialArgs {
     /// (or train on both) and retrain.
     #[arg(long, value_name = "DIR")]
     pub relabel: Option<PathBuf>,
+    /// A horizon policy's temporal ensembling for these trials (overrides
+    /// policy.toml's `[runtime] ensemble`): each proposal is the weighted
+    /// mean of the last K answers about that tick, weight exp(-M * age).
+    #[arg(long, value_name = "M", allow_negative_numbers = true)]
+    pub ensemble: Option<f64>,
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
     #[command(flatten)]
@@ -289,6 +302,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         init: a.init.clone(),
         positions: a.positions,
         horizon: a.horizon as usize,
+        first_weight: a.first_weight,
+        mlp: a.mlp.clone(),
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {
@@ -376,7 +391,15 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
 
 pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
-    let model = Model::load(&a.checkpoint, Device::Cpu)?;
+    let mut model = Model::load(&a.checkpoint, Device::Cpu)?;
+    if let Some(m) = a.ensemble {
+        let Model::Dino { policy, .. } = &mut model else { anyhow::bail!("--ensemble is for a DINO-CVA policy with a horizon; {} is an LSTM", a.checkpoint.display()) };
+        let r = crate::policy::checkpoint::RuntimeSection { ensemble: Some(m) };
+        if let Some(reason) = r.problem(policy.head.config.horizon) {
+            anyhow::bail!("--ensemble {m}: {} ({})", reason.replace("[runtime] ensemble", "the ensembling"), a.checkpoint.display());
+        }
+        policy.toml.runtime = r;
+    }
     let sim = a.sim.load()?;
     let targets = parse_targets(&a.targets)?;
     let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None };

@@ -277,6 +277,11 @@ pub struct TrainOptions {
     pub positions: bool,
     /// Commands predicted per window, all trained (1: the paper's).
     pub horizon: usize,
+    /// With a horizon: the first command's weight in the loss against each
+    /// later one's 1 (1: all alike).
+    pub first_weight: f64,
+    /// The action MLP's hidden widths instead of the preset's.
+    pub mlp: Option<Vec<i64>>,
     /// Start from this checkpoint's weights and normalisation (its state,
     /// goal and frame statistics) instead of fresh ones: another DAgger
     /// round fine-tunes the last policy on the grown dataset.
@@ -397,6 +402,19 @@ fn mse(pred: &Tensor, target: &Tensor) -> Tensor {
     (pred - target).square().mean(Kind::Float)
 }
 
+/// A horizon's per-output loss weights [3K]: the first command's three at
+/// `first`, the rest at 1, scaled to mean 1 (so the loss stays an MSE).
+pub fn horizon_weights(k: usize, first: f64) -> Tensor {
+    let mut w: Vec<f32> = (0..3 * k).map(|i| if i < 3 { first as f32 } else { 1.0 }).collect();
+    let mean = w.iter().sum::<f32>() / w.len() as f32;
+    w.iter_mut().for_each(|v| *v /= mean);
+    Tensor::from_slice(&w)
+}
+
+fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> Tensor {
+    ((pred - target).square() * w).mean(Kind::Float)
+}
+
 /// Mean squared error over windows (no gradients), in batches of 64.
 pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &StateInput, goals: &BTreeMap<Target, i64>) -> f64 {
     let _g = tch::no_grad_guard();
@@ -415,7 +433,18 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
 /// Trains a model on an opened cache; writes the best checkpoint to `o.out`.
 pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
     let head = HeadConfig::preset(&o.preset)?;
-    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, ..head };
+    let mlp = o.mlp.clone().unwrap_or_else(|| head.mlp.clone());
+    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, mlp, ..head };
+    head.check().map_err(|e| LearnError::Input(format!("--mlp: {e}")))?;
+    if !(o.first_weight.is_finite() && o.first_weight > 0.0) {
+        return Err(LearnError::Input(format!("--first-weight {} should be a number above 0", o.first_weight)));
+    }
+    if o.first_weight != 1.0 && o.horizon < 2 {
+        return Err(LearnError::Input("--first-weight weighs the first of a horizon's commands; give --horizon 2 or more".into()));
+    }
+    if o.mlp.is_some() && o.model == super::model::ModelKind::Lstm {
+        return Err(LearnError::Input("--mlp sets a DINO-CVA head's widths; the LSTM baseline has none".into()));
+    }
     if o.positions && o.model == super::model::ModelKind::Lstm {
         return Err(LearnError::Input("--positions is a DINO-CVA input; the LSTM baseline reads the commands alone, as the paper's".into()));
     }
@@ -472,7 +501,11 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" }) + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() };
+    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" })
+        + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() }
+        + &if o.first_weight != 1.0 { format!("|first-weight {}", o.first_weight) } else { String::new() }
+        + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default();
+    let ahead_weights = (head.horizon > 1).then(|| horizon_weights(head.horizon as usize, o.first_weight));
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
@@ -528,7 +561,10 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
                 b.goal = augmented_goals(cache, bw, &pool, &goals, &mut goal_rng);
             }
             let y = model.forward(&b, true)?;
-            let loss = if head.horizon > 1 { mse(&y, &ahead_targets(cache, bw, n, head.horizon as usize)) } else { mse(&y, &b.target) };
+            let loss = match &ahead_weights {
+                Some(w) => weighted_mse(&y, &ahead_targets(cache, bw, n, head.horizon as usize), w),
+                None => mse(&y, &b.target),
+            };
             for v in vars.values() {
                 let mut g = v.grad();
                 if g.defined() {
@@ -623,6 +659,9 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     set("preroll", o.preroll.into());
     set("history_noise", o.history_noise.into());
     set("goal_augment", o.goal_augment.into());
+    if o.first_weight != 1.0 {
+        set("first_weight", o.first_weight.into());
+    }
     if let Some(init) = &o.init {
         set("init", init.display().to_string().into());
     }
@@ -652,6 +691,16 @@ mod tests {
     use super::*;
     use crate::policy::EncoderConfig;
     use crate::record::dataset::Normalizer;
+
+    #[test]
+    fn horizon_weights_put_the_first_command_at_its_weight_and_keep_the_mean() {
+        let w: Vec<f32> = Vec::try_from(horizon_weights(4, 3.0)).unwrap();
+        assert_eq!(w.len(), 12);
+        assert!((w.iter().sum::<f32>() / 12.0 - 1.0).abs() < 1e-6);
+        assert!((w[0] / w[3] - 3.0).abs() < 1e-6 && w[0] == w[2] && w[3] == w[11]);
+        let plain: Vec<f32> = Vec::try_from(horizon_weights(4, 1.0)).unwrap();
+        assert!(plain.iter().all(|&v| (v - 1.0).abs() < 1e-6));
+    }
 
     #[test]
     fn history_noise_shifts_half_the_windows_by_one_offset_each() {
@@ -800,6 +849,8 @@ mod tests {
             init: None,
             positions: false,
             horizon: 1,
+            first_weight: 1.0,
+            mlp: None,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();

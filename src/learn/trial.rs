@@ -52,7 +52,7 @@ impl Pilot for DinoPilot {
         Ok(self.0.push_frames(&[(frame, state)])?)
     }
     fn propose(&mut self) -> Result<JoystickState> {
-        Ok(self.0.predict()?)
+        Ok(self.0.propose()?)
     }
 }
 

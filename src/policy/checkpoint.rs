@@ -163,6 +163,34 @@ pub struct HeadSection {
     pub dims: BTreeMap<String, toml::Value>,
 }
 
+/// `[runtime]` of `policy.toml`: how the engine turns the head's answers
+/// into proposals.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeSection {
+    /// A horizon head's temporal ensembling (ACT's): each proposal is the
+    /// weighted mean of what the last K answers said about that tick, an
+    /// answer made `a` ticks ago weighing exp(-ensemble * a). Absent: the
+    /// newest answer's first command alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ensemble: Option<f64>,
+}
+
+impl RuntimeSection {
+    fn is_default(&self) -> bool {
+        *self == RuntimeSection::default()
+    }
+
+    /// What is wrong with these settings for a head of this horizon.
+    pub fn problem(&self, horizon: i64) -> Option<String> {
+        match self.ensemble {
+            Some(m) if !m.is_finite() || m.abs() > 10.0 => Some(format!("[runtime] ensemble = {m} should be a number between -10 and 10 (0.1 is a usual choice)")),
+            Some(_) if horizon < 2 => Some("[runtime] ensemble needs a head with a horizon of 2 or more (its [head] horizon is 1); remove the key".into()),
+            _ => None,
+        }
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PolicyToml {
     /// File format version (1).
@@ -179,6 +207,9 @@ pub struct PolicyToml {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub position_stats: Option<StateStats>,
     pub encoder: EncoderSource,
+    /// How the policy runs (not how it was trained); absent: the defaults.
+    #[serde(default, skip_serializing_if = "RuntimeSection::is_default")]
+    pub runtime: RuntimeSection,
     /// Free-form: split, epochs, optimiser, data sets.
     #[serde(default)]
     pub training: toml::Table,
@@ -189,7 +220,7 @@ pub struct PolicyToml {
 impl PolicyToml {
     pub fn new(preset: &str, config: &HeadConfig, encoder: EncoderSource) -> PolicyToml {
         let dims = toml::Value::try_from(config).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default().into_iter().collect();
-        PolicyToml { format: 1, fps: 30.0, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), goal_stats: None, position_stats: None, encoder, training: toml::Table::new(), metrics: BTreeMap::new() }
+        PolicyToml { format: 1, fps: 30.0, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), goal_stats: None, position_stats: None, encoder, runtime: RuntimeSection::default(), training: toml::Table::new(), metrics: BTreeMap::new() }
     }
 
     /// The head configuration: the preset's, with the stated dimensions over it.
@@ -235,6 +266,9 @@ impl Policy {
         let config = toml.head_config(&file)?;
         if config.positions && toml.position_stats.is_none() {
             return Err(PolicyError::Config { file, reason: "the head reads axis positions but [position_stats] is missing; retrain the policy".into() });
+        }
+        if let Some(reason) = toml.runtime.problem(config.horizon) {
+            return Err(PolicyError::Config { file, reason });
         }
         let encoder = Encoder::from_source(&toml.encoder, dir, device)?;
         check_fit(&file, &encoder.config, &config)?;
@@ -359,6 +393,31 @@ mod tests {
         let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
         let s = vec![TickState::from(JoystickState::new(0.5, 0.1, 0.0)); 3];
         assert_eq!(p.predict_tokens(&tokens, &s, &goal).unwrap(), q.predict_tokens(&tokens, &s, &goal).unwrap());
+    }
+
+    #[test]
+    fn the_runtime_ensemble_round_trips_and_a_bad_one_is_refused_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = Policy::new("small", HeadConfig { horizon: 4, mlp: vec![40, 20], ..HeadConfig::small() }, EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
+        p.toml.runtime.ensemble = Some(0.1);
+        p.save(dir.path()).unwrap();
+        let text = std::fs::read_to_string(dir.path().join(TOML_NAME)).unwrap();
+        assert!(text.contains("[runtime]") && text.contains("ensemble = 0.1"), "{text}");
+        let q = Policy::load(dir.path(), Device::Cpu).unwrap();
+        assert_eq!(q.toml.runtime.ensemble, Some(0.1));
+        assert_eq!(q.head.config.mlp, vec![40, 20], "a head's own MLP widths load");
+        std::fs::write(dir.path().join(TOML_NAME), text.replace("ensemble = 0.1", "ensemble = 1e9")).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("policy.toml") && e.contains("ensemble"), "{e}");
+        // A plain head (horizon 1) has no answers to ensemble.
+        let mut one = small();
+        one.toml.runtime.ensemble = Some(0.1);
+        one.save(dir.path()).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("horizon"), "{e}");
+        // Without the key nothing is written.
+        small().save(dir.path()).unwrap();
+        assert!(!std::fs::read_to_string(dir.path().join(TOML_NAME)).unwrap().contains("[runtime]"));
     }
 
     #[test]

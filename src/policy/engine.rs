@@ -80,6 +80,12 @@ pub struct EngineCore {
     /// An ablation checkpoint's missing input (`[training] variant`): it
     /// was trained without it, so the engine leaves it out the same way.
     variant: Variant,
+    /// Temporal ensembling of a horizon head's answers (`[runtime]
+    /// ensemble`): the decay per tick of an answer's age.
+    ensemble: Option<f64>,
+    /// The answers still covering the next tick: the frame count when each
+    /// was made, and its K commands (raw units, 3 numbers each).
+    answers: std::collections::VecDeque<(u64, Vec<f32>)>,
 }
 
 /// Queries per causal block: block c attends only to the frames up to its
@@ -116,7 +122,20 @@ impl EngineCore {
             kind,
             device,
             variant: Variant::of(&policy.toml).map_err(|reason| PolicyError::Input(format!("policy.toml {reason}")))?,
+            ensemble: policy.toml.runtime.ensemble,
+            answers: std::collections::VecDeque::new(),
         })
+    }
+
+    /// Sets (or turns off) the temporal ensembling, as `[runtime] ensemble`.
+    pub fn set_ensemble(&mut self, decay: Option<f64>) -> Result<()> {
+        let r = super::checkpoint::RuntimeSection { ensemble: decay };
+        if let Some(reason) = r.problem(self.config.horizon) {
+            return Err(PolicyError::Input(reason.replace("[runtime] ensemble", "the ensemble decay")));
+        }
+        self.ensemble = decay;
+        self.answers.clear();
+        Ok(())
     }
 
     pub fn encoder(&self) -> &Encoder {
@@ -241,12 +260,18 @@ impl EngineCore {
         Ok(head::ln(&o, &self.params.ln_x))
     }
 
-    /// The proposal for the next state (raw units).
+    /// The head's answer on the window: the next state (raw units), first.
     pub fn predict(&self) -> Result<JoystickState> {
         self.predict_with_block(QUERY_BLOCK)
     }
 
     pub fn predict_with_block(&self, block: i64) -> Result<JoystickState> {
+        let v = self.answer(block)?;
+        Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
+    }
+
+    /// The head's K commands (3 numbers each) on the window.
+    fn answer(&self, block: i64) -> Result<Vec<f32>> {
         let _g = tch::no_grad_guard();
         let h = self.fused_with_block(block)?;
         let y = if self.variant == Variant::NoGoal {
@@ -254,8 +279,30 @@ impl EngineCore {
         } else {
             head::after_fusion(&self.params, &h, &self.goal, false)
         };
-        let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
-        Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
+        Ok(Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?)
+    }
+
+    /// The proposal for the next tick: `predict`, or with ensembling the
+    /// weighted mean of what this and the earlier answers (those made less
+    /// than K frames ago) said about that tick.
+    pub fn propose(&mut self) -> Result<JoystickState> {
+        let Some(decay) = self.ensemble else { return self.predict() };
+        let v = self.answer(QUERY_BLOCK)?;
+        let k = (v.len() / 3) as u64;
+        let now = self.pushed;
+        self.answers.retain(|(at, _)| *at <= now && now - *at < k);
+        self.answers.push_back((now, v));
+        let (mut sum, mut weight) = ([0.0f64; 3], 0.0f64);
+        for (at, a) in &self.answers {
+            let age = now - at;
+            let w = (-decay * age as f64).exp();
+            for (i, s) in sum.iter_mut().enumerate() {
+                *s += w * a[3 * age as usize + i] as f64;
+            }
+            weight += w;
+        }
+        let m = |i: usize| (sum[i] / weight) as f32;
+        Ok(JoystickState { translation: m(0), rotation: m(1), knob: m(2) })
     }
 }
 
@@ -327,7 +374,7 @@ impl PolicyEngine {
                     }
                     let Some(&(tick, _, _, at)) = ticks.last() else { continue };
                     let pairs: Vec<(&Frame, TickState)> = ticks.iter().map(|(_, f, s, _)| (f, *s)).collect();
-                    let r = core.push_frames(&pairs).and_then(|()| core.predict()).map(|state| Proposal { tick, state, latency: at.elapsed(), frames_encoded: pairs.len() });
+                    let r = core.push_frames(&pairs).and_then(|()| core.propose()).map(|state| Proposal { tick, state, latency: at.elapsed(), frames_encoded: pairs.len() });
                     if out_tx.send(r).is_err() {
                         return;
                     }
@@ -390,6 +437,42 @@ mod tests {
             }
         }
         p
+    }
+
+    #[test]
+    fn ensembling_averages_what_the_answers_said_about_the_next_tick() {
+        let p = small_with(HeadConfig { horizon: 3, ..HeadConfig::small() });
+        let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
+        let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        core.set_ensemble(Some(0.5)).unwrap();
+        let mut answers = Vec::new();
+        for i in 0..5usize {
+            core.push_tokens(&Tensor::randn([17, 32], (Kind::Float, Device::Cpu)), JoystickState::new(0.1 * i as f32, 0.0, 0.0).into()).unwrap();
+            answers.push(core.answer(QUERY_BLOCK).unwrap());
+            let got = core.propose().unwrap();
+            // Answers 0, 1 and 2 ticks old (K = 3), the newest weighing most.
+            let (mut sum, mut weight) = ([0.0f64; 3], 0.0);
+            for age in 0..=i.min(2) {
+                let w = (-0.5 * age as f64).exp();
+                for (j, s) in sum.iter_mut().enumerate() {
+                    *s += w * answers[i - age][3 * age + j] as f64;
+                }
+                weight += w;
+            }
+            let want = [sum[0] / weight, sum[1] / weight, sum[2] / weight];
+            let got = [got.translation as f64, got.rotation as f64, got.knob as f64];
+            for j in 0..3 {
+                assert!((got[j] - want[j]).abs() < 1e-6, "tick {i} axis {j}: {} vs {}", got[j], want[j]);
+            }
+            if i > 0 {
+                assert!((got[1] - core.predict().unwrap().rotation as f64).abs() > 1e-6, "tick {i}: the older answers count");
+            }
+        }
+        core.set_ensemble(None).unwrap();
+        assert_eq!(core.propose().unwrap(), core.predict().unwrap(), "off: the newest answer's first command");
+        assert!(core.set_ensemble(Some(f64::NAN)).is_err());
+        let e = EngineCore::new(&small(), &goal, Device::Cpu, Precision::F32).unwrap().set_ensemble(Some(0.1)).err().unwrap().to_string();
+        assert!(e.contains("horizon"), "a head of horizon 1 has nothing to ensemble: {e}");
     }
 
     #[test]
