@@ -155,6 +155,10 @@ pub struct TrainArgs {
     /// The action MLP's hidden widths instead of the preset's, e.g. 256,256,128.
     #[arg(long, value_delimiter = ',', value_name = "W,W,..")]
     pub mlp: Option<Vec<i64>>,
+    /// The MLP also reads the goal embedding itself beside the gated
+    /// fusion's output. Beyond the paper; see training.md, *Goal skip*.
+    #[arg(long)]
+    pub goal_skip: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -304,6 +308,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         horizon: a.horizon as usize,
         first_weight: a.first_weight,
         mlp: a.mlp.clone(),
+        goal_skip: a.goal_skip,
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {

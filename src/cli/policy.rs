@@ -209,6 +209,9 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     println!("checkpoint {}", a.path.display());
     println!("preset {}  window {} frames at {} fps", t.head.preset, c.seq_len, t.fps);
     println!("head: dim {}, {} tokens/frame, cross-attention {} heads, temporal {} layers x {} heads, ffn {}, mlp {:?}", c.dim, c.tokens, c.heads, c.layers, c.temporal_heads, c.ffn, c.mlp);
+    if c.goal_skip {
+        println!("goal skip: the MLP also reads the goal embedding beside the gated fusion");
+    }
     if c.horizon > 1 {
         println!("horizon: predicts the next {} commands per window (trained on all; the first is the proposal)", c.horizon);
     }

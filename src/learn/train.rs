@@ -282,6 +282,8 @@ pub struct TrainOptions {
     pub first_weight: f64,
     /// The action MLP's hidden widths instead of the preset's.
     pub mlp: Option<Vec<i64>>,
+    /// The MLP also reads the goal embedding beside the fusion (beyond the paper).
+    pub goal_skip: bool,
     /// Start from this checkpoint's weights and normalisation (its state,
     /// goal and frame statistics) instead of fresh ones: another DAgger
     /// round fine-tunes the last policy on the grown dataset.
@@ -434,13 +436,16 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
 pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
     let head = HeadConfig::preset(&o.preset)?;
     let mlp = o.mlp.clone().unwrap_or_else(|| head.mlp.clone());
-    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, mlp, ..head };
+    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, mlp, goal_skip: o.goal_skip, ..head };
     head.check().map_err(|e| LearnError::Input(format!("--mlp: {e}")))?;
     if !(o.first_weight.is_finite() && o.first_weight > 0.0) {
         return Err(LearnError::Input(format!("--first-weight {} should be a number above 0", o.first_weight)));
     }
     if o.first_weight != 1.0 && o.horizon < 2 {
         return Err(LearnError::Input("--first-weight weighs the first of a horizon's commands; give --horizon 2 or more".into()));
+    }
+    if o.goal_skip && (o.model == super::model::ModelKind::Lstm || o.variant == Variant::NoGoal) {
+        return Err(LearnError::Input("--goal-skip feeds the goal to a DINO-CVA head's MLP; the LSTM and the no-goal variant read no goal".into()));
     }
     if o.mlp.is_some() && o.model == super::model::ModelKind::Lstm {
         return Err(LearnError::Input("--mlp sets a DINO-CVA head's widths; the LSTM baseline has none".into()));
@@ -504,7 +509,8 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" })
         + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() }
         + &if o.first_weight != 1.0 { format!("|first-weight {}", o.first_weight) } else { String::new() }
-        + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default();
+        + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default()
+        + if o.goal_skip { "|goal-skip" } else { "" };
     let ahead_weights = (head.horizon > 1).then(|| horizon_weights(head.horizon as usize, o.first_weight));
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
@@ -851,6 +857,7 @@ mod tests {
             horizon: 1,
             first_weight: 1.0,
             mlp: None,
+            goal_skip: false,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();

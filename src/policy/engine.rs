@@ -500,8 +500,27 @@ mod tests {
         assert_ne!(near, far.predict().unwrap());
     }
 
+    #[test]
+    fn a_goal_skip_engine_equals_the_plain_forward_and_reads_the_goal() {
+        engine_equals_the_plain_forward_with(HeadConfig { goal_skip: true, ..HeadConfig::small() });
+        let p = small_with(HeadConfig { goal_skip: true, ..HeadConfig::small() });
+        assert_eq!(p.head.vs.variables()["head.0.weight"].size(), vec![64, 64], "the first layer reads fusion and goal");
+        let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+        let answer = |goal: &Tensor| {
+            let mut core = EngineCore::new(&p, goal, Device::Cpu, Precision::F32).unwrap();
+            core.push_tokens(&t, JoystickState::new(0.2, 0.0, 0.1).into()).unwrap();
+            core.predict().unwrap()
+        };
+        assert_ne!(answer(&Tensor::randn([32], (Kind::Float, Device::Cpu))), answer(&Tensor::randn([32], (Kind::Float, Device::Cpu))));
+    }
+
     fn engine_equals_the_plain_forward(positions: bool) {
-        let mut p = small_with(HeadConfig { positions, ..HeadConfig::small() });
+        engine_equals_the_plain_forward_with(HeadConfig { positions, ..HeadConfig::small() });
+    }
+
+    fn engine_equals_the_plain_forward_with(config: HeadConfig) {
+        let positions = config.positions;
+        let mut p = small_with(config);
         p.toml.stats = StateStats { mean: [0.3, 0.0, 0.1], std: [0.5, 0.2, 0.4] };
         if positions {
             p.toml.position_stats = Some(StateStats { mean: [100.0, 0.0, 0.0], std: [50.0, 30.0, 40.0] });

@@ -41,6 +41,12 @@ pub struct HeadConfig {
     /// head predicts the next alone: 1).
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub horizon: i64,
+    /// The MLP also reads the goal embedding itself, beside the gated
+    /// fusion's output (its first layer is twice as wide). Beyond the paper:
+    /// the gate blends goal and temporal features into the same numbers,
+    /// so the goal reaches the MLP only where the gate gives up history.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub goal_skip: bool,
 }
 
 fn one() -> i64 {
@@ -53,16 +59,16 @@ fn is_one(v: &i64) -> bool {
 impl HeadConfig {
     /// The paper's configuration: 6,814,339 trainable parameters.
     pub fn paper() -> Self {
-        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1 }
+        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1, goal_skip: false }
     }
     /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
     pub fn small() -> Self {
-        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1 }
+        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1, goal_skip: false }
     }
     /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
     /// window of 50, narrower and shallower so a CPU steps it at 30 Hz.
     pub fn demo() -> Self {
-        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1 }
+        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1, goal_skip: false }
     }
     pub fn preset(name: &str) -> Result<Self> {
         match name {
@@ -126,7 +132,7 @@ impl HeadConfig {
         add("ln_h.bias", vec![d]);
         add("gate.weight", vec![d, 2 * d]);
         add("gate.bias", vec![d]);
-        let mut widths = vec![d];
+        let mut widths = vec![if self.goal_skip { 2 * d } else { d }];
         widths.extend(&self.mlp);
         widths.push(3 * self.horizon);
         for (k, w) in widths.windows(2).enumerate() {
@@ -566,7 +572,11 @@ pub fn after_fusion(p: &HeadParams, h: &Tensor, goal: &Tensor, train: bool) -> T
     let g = goal_embedding(p, goal).to_kind(kind).unsqueeze(1).expand_as(&h);
     let gate = Tensor::cat(&[&h, &g], -1).linear(&p.gate.0, Some(&p.gate.1)).sigmoid();
     let z = &gate * &h + (gate.ones_like() - &gate) * &g;
-    mlp(p, z.select(1, n - 1)).to_kind(Kind::Float)
+    let last = z.select(1, n - 1);
+    // A goal-skip head (`HeadConfig::goal_skip`) has a first layer as wide as
+    // the fused features and the goal together.
+    let last = if p.mlp[0].0.size()[1] == 2 * h.size()[2] { Tensor::cat(&[&last, &g.select(1, n - 1)], -1) } else { last };
+    mlp(p, last).to_kind(Kind::Float)
 }
 
 #[cfg(test)]
@@ -578,7 +588,7 @@ mod tests {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
     }
     fn fixture_config() -> HeadConfig {
-        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1 }
+        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1, goal_skip: false }
     }
     fn io() -> BTreeMap<String, Tensor> {
         Tensor::read_safetensors(fixture("head_io.safetensors")).unwrap().into_iter().collect()
