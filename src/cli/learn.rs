@@ -219,6 +219,10 @@ pub struct TrialArgs {
     /// mean of the last K answers about that tick, weight exp(-M * age).
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     pub ensemble: Option<f64>,
+    /// Show the policy the raw renders instead of the frames as a recording
+    /// holds them (JPEG q90, the recorder's default, as it was trained on).
+    #[arg(long)]
+    pub raw_frames: bool,
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
     #[command(flatten)]
@@ -407,7 +411,7 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     }
     let sim = a.sim.load()?;
     let targets = parse_targets(&a.targets)?;
-    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None };
+    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None, frames_as_recorded: (!a.raw_frames).then(crate::record::ImageFormat::default) };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
     let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot }), ..o };
     let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs) as u64);

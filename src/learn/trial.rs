@@ -169,6 +169,19 @@ pub struct TrialOptions {
     pub traces: bool,
     /// Record each run as a relabelled rollout (DAgger).
     pub relabel: Option<Relabel>,
+    /// Show the policy each frame (and the goal image) compressed and
+    /// decompressed as a recording holds it, instead of the raw render.
+    pub frames_as_recorded: Option<ImageFormat>,
+}
+
+/// The frame as the policy sees it: the render, or the render as a
+/// recording of `format` holds it (what a policy trained on recordings saw).
+fn seen(frame: &Frame, format: Option<ImageFormat>) -> Result<std::borrow::Cow<'_, Frame>> {
+    let Some(format) = format else { return Ok(std::borrow::Cow::Borrowed(frame)) };
+    let mut bytes = Vec::new();
+    crate::record::writer::encode_frame(frame, format, &mut bytes).map_err(LearnError::Input)?;
+    let img = image::load_from_memory(&bytes).map_err(|e| LearnError::Input(format!("the camera frame does not decode again: {e}")))?.into_rgb8();
+    Ok(std::borrow::Cow::Owned(Frame { width: img.width(), height: img.height(), rgb: img.into_raw(), time: frame.time }))
 }
 
 /// Where and how the trials record their runs as relabelled rollouts: the
@@ -194,6 +207,7 @@ pub fn run_trials(model: &Model, o: &TrialOptions, mut on_run: impl FnMut(&RunRe
             // it and not from another is fragile, and one goal for every run
             // would hide that (the rig's seed alone changes only the camera's noise).
             let goal = goal_view(&o.sim, phantom.clone(), t, sub_seed(o.seed, &format!("goal/{t}/{r}")))?;
+            let goal = seen(&goal, o.frames_as_recorded)?.into_owned();
             let seed = sub_seed(o.seed, &format!("trial/{t}/{r}"));
             let res = match o.mode {
                 TrialMode::Lockstep => lockstep(model, o, &phantom, t, &goal, r, seed)?,
@@ -375,7 +389,7 @@ fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Tar
     // Tick 0 in manual mode with a zero stick: the camera is seen, then the operator engages.
     r.rig.render(&mut r.frame);
     let c0 = r.tick(clock.now(), None)?;
-    pilot.push(&r.frame, c0)?;
+    pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c0)?;
     let mut next = pilot.propose()?;
     r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
     let mut reached = r.rig.reached(t);
@@ -391,7 +405,7 @@ fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Tar
             continue;
         }
         let (s, c0) = (Instant::now(), thread_cpu_ms());
-        pilot.push(&r.frame, c)?;
+        pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c)?;
         next = pilot.propose()?;
         steps.push(s.elapsed().as_secs_f64() * 1e3);
         cpu.push(thread_cpu_ms() - c0);
@@ -414,7 +428,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let mut latest: Option<Proposal> = None;
     r.rig.render(&mut r.frame);
     let c0 = r.tick(clock.now(), None)?;
-    engine.submit(1, r.frame.clone(), c0)?;
+    engine.submit(1, seen(&r.frame, o.frames_as_recorded)?.into_owned(), c0)?;
     // Wait for the first answer (the window's first frame) before engaging.
     if let Some(p) = engine.recv_timeout(Duration::from_secs(10)) {
         let p = p?;
@@ -438,7 +452,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
         let c = r.tick(clock.now(), latest)?;
         reached = r.rig.reached(t);
         k += 1;
-        engine.submit(k, r.frame.clone(), c)?;
+        engine.submit(k, seen(&r.frame, o.frames_as_recorded)?.into_owned(), c)?;
     }
     r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut [])
 }
@@ -544,6 +558,23 @@ mod tests {
         assert!(s.is_finite(), "{s:?}");
     }
 
+    #[test]
+    fn the_policy_sees_a_frame_as_the_recordings_hold_it() {
+        let cfg = SimConfig::default();
+        let raw = goal_view(&cfg, Arc::new(Phantom::default()), Target::new(4).unwrap(), 3).unwrap();
+        assert!(matches!(seen(&raw, None).unwrap(), std::borrow::Cow::Borrowed(f) if f == &raw));
+        let format = ImageFormat::default();
+        let shown = seen(&raw, Some(format)).unwrap().into_owned();
+        // What the dataset reader decodes from a recording of this frame.
+        let mut bytes = Vec::new();
+        crate::record::writer::encode_frame(&raw, format, &mut bytes).unwrap();
+        let meta = crate::sim::episode_meta(&cfg, Target::new(4).unwrap(), "t".into(), 3, format);
+        let recorded = crate::record::reader::EncodedFrame { time: raw.time, format: "jpeg".into(), data: bytes }.decode(Path::new("t.mcap"), &meta).unwrap();
+        assert_eq!(shown, recorded);
+        let diff: f64 = raw.rgb.iter().zip(&shown.rgb).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / raw.rgb.len() as f64;
+        assert!(diff > 0.0 && diff < 8.0, "JPEG q90 changes the render a little: {diff}");
+    }
+
     /// A pilot that only advances, the tip straight: it takes whatever branch is straight ahead.
     struct Straight;
     impl Pilot for Straight {
@@ -558,7 +589,7 @@ mod tests {
     #[test]
     fn a_trace_rides_the_expert_in_shadow_and_names_a_wrong_branch() {
         let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true, relabel: None };
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true, relabel: None, frames_as_recorded: None };
         let ph = Arc::new(Phantom::default());
         // P3 (right internal iliac) is off to the side of the first bifurcation.
         let t = Target::new(3).unwrap();
@@ -583,7 +614,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("rollouts");
         let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 5, mode: TrialMode::Lockstep, sim, timeout_s: 60.0, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into() }) };
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 5, mode: TrialMode::Lockstep, sim, timeout_s: 60.0, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into() }), frames_as_recorded: None };
         let ph = Arc::new(Phantom::default());
         let t = Target::new(3).unwrap();
         let r = drive(&mut Straight, &o, &ph, t, 0, 1).unwrap();
