@@ -219,10 +219,11 @@ pub struct TrialArgs {
     /// mean of the last K answers about that tick, weight exp(-M * age).
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     pub ensemble: Option<f64>,
-    /// Show the policy the raw renders instead of the frames as a recording
-    /// holds them (JPEG q90, the recorder's default, as it was trained on).
+    /// Show the policy each frame and the goal image as a recording holds
+    /// them (JPEG q90, the recorder's default: what `train` read) instead of
+    /// the raw render (what the console's policy sees on the simulated rig).
     #[arg(long)]
-    pub raw_frames: bool,
+    pub frames_as_recorded: bool,
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
     #[command(flatten)]
@@ -411,7 +412,7 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     }
     let sim = a.sim.load()?;
     let targets = parse_targets(&a.targets)?;
-    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None, frames_as_recorded: (!a.raw_frames).then(crate::record::ImageFormat::default) };
+    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None, frames_as_recorded: a.frames_as_recorded.then(crate::record::ImageFormat::default) };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
     let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot }), ..o };
     let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs) as u64);
