@@ -78,13 +78,20 @@ fn train_eval_and_trial_on_a_small_dataset() {
     let pc = pos.to_str().unwrap();
     let mut args = vec!["train"];
     args.extend(common);
-    // It also predicts the next 3 commands per window (the horizon).
-    args.extend(["--positions", "--horizon", "3", "--out", pc, "--epochs", "2", "--lr", "2e-3"]);
+    // It also predicts the next 3 commands per window (the horizon), the
+    // first weighing twice the others, with its own MLP that reads the goal too.
+    args.extend(["--positions", "--horizon", "3", "--first-weight", "2", "--mlp", "24,12", "--goal-skip", "--out", pc, "--epochs", "2", "--lr", "2e-3"]);
     ok(&args);
     let toml = std::fs::read_to_string(pos.join("policy.toml")).unwrap();
     assert!(toml.contains("positions = true") && toml.contains("horizon = 3") && toml.contains("[position_stats]"), "{toml}");
+    assert!(toml.contains("goal_skip = true") && toml.replace([' ', '\n'], "").contains("mlp=[24,12,]") && toml.contains("first_weight = 2"), "{toml}");
     let out = ok(&["inspect", pc]);
-    assert!(out.contains("state input: commands and axis positions") && out.contains("predicts the next 3 commands"), "{out}");
+    assert!(out.contains("state input: commands and axis positions") && out.contains("predicts the next 3 commands") && out.contains("goal skip"), "{out}");
+    // Ensembled trials, and on the recordings' view of the frames.
+    let out = ok(&["trial", "--checkpoint", pc, "--targets", "P1", "--runs", "1", "--timeout-s", "2", "--ensemble", "0.2", "--frames-as-recorded"]);
+    assert!(out.contains("| P1 | 1 |"), "{out}");
+    let (good, _, err) = cathnav(&["trial", "--checkpoint", c, "--targets", "P1", "--runs", "1", "--ensemble", "0.2"]);
+    assert!(!good && err.contains("horizon"), "a horizon-1 policy has nothing to ensemble: {err}");
     let out = ok(&["eval", "--checkpoint", pc, "--data", d, "--split", "episode", "--stride", "4"]);
     assert!(out.contains("| DINO-CVA | Translation |"), "{out}");
     let out = ok(&["trial", "--checkpoint", pc, "--targets", "P1", "--runs", "1", "--timeout-s", "2", "--out", tmp.path().join("pos-trials").to_str().unwrap()]);
