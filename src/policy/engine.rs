@@ -144,6 +144,8 @@ impl EngineCore {
 
     pub fn set_goal(&mut self, goal_cls: &Tensor) {
         self.goal = goal_cls.reshape([1, -1]).to_device(self.device).to_kind(self.kind);
+        // Earlier answers steered for the old goal.
+        self.answers.clear();
     }
 
     /// Adds one frame's tokens [P, d] and its tick's state. A positions
@@ -468,6 +470,8 @@ mod tests {
                 assert!((got[1] - core.predict().unwrap().rotation as f64).abs() > 1e-6, "tick {i}: the older answers count");
             }
         }
+        core.set_goal(&Tensor::randn([32], (Kind::Float, Device::Cpu)));
+        assert_eq!(core.propose().unwrap(), core.predict().unwrap(), "a new goal: the answers for the old one are gone");
         core.set_ensemble(None).unwrap();
         assert_eq!(core.propose().unwrap(), core.predict().unwrap(), "off: the newest answer's first command");
         assert!(core.set_ensemble(Some(f64::NAN)).is_err());
