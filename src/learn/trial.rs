@@ -108,6 +108,10 @@ pub struct RunResult {
     /// The first vessel off the way to the target that the tip entered, and
     /// when (s): where the run went wrong.
     pub wrong_branch: Option<(String, f64)>,
+    /// Bifurcations on the way to the target, and how many of them the tip
+    /// passed into the right branch (a run that reached it: all of them).
+    pub bifurcations: usize,
+    pub bifurcations_right: usize,
     /// Why the loop left autonomy, if it did.
     pub handed_back: Option<String>,
     /// Policy step (push + propose) per tick, milliseconds: median of wall time.
@@ -243,6 +247,8 @@ struct Run {
     /// The vessels from the entry to the target's.
     way: Vec<usize>,
     wrong_branch: Option<(String, f64)>,
+    /// The deepest vessel of the way the tip reached before any wrong branch (its index in `way`).
+    deepest_on_way: usize,
 }
 
 impl Run {
@@ -263,7 +269,7 @@ impl Run {
             }
             None => None,
         };
-        Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, way, wrong_branch: None })
+        Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, way, wrong_branch: None, deepest_on_way: 0 })
     }
     /// Whether the pilot's proposals are still asked for (not once the expert took over).
     fn pilot_drives(&self) -> bool {
@@ -322,6 +328,11 @@ impl Run {
         }
         self.rig.apply(out.command);
         let s = self.rig.state();
+        if self.wrong_branch.is_none() {
+            if let Some(i) = self.way.iter().position(|&v| v == s.vessel) {
+                self.deepest_on_way = self.deepest_on_way.max(i);
+            }
+        }
         if self.wrong_branch.is_none() && !self.way.contains(&s.vessel) {
             let (vessel, at) = (self.phantom.vessels[s.vessel].name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps);
             if self.recorder.is_some() {
@@ -366,7 +377,18 @@ impl Run {
             track: self.track,
             trace: self.trace,
             wrong_branch: self.wrong_branch,
+            bifurcations: self.way.len().saturating_sub(1),
+            // The tip in vessel i of the way has passed the i bifurcations before it.
+            bifurcations_right: self.deepest_on_way,
         })
+    }
+}
+
+impl RunResult {
+    /// Bifurcations where the policy chose: those it passed rightly, and
+    /// the one where it took the wrong branch.
+    pub fn bifurcations_tried(&self) -> usize {
+        self.bifurcations_right + usize::from(self.wrong_branch.is_some())
     }
 }
 
@@ -475,6 +497,9 @@ pub struct TargetSummary {
     pub mean_contacts: f64,
     pub mean_centreline_mm: f64,
     pub handbacks: usize,
+    /// Bifurcations passed into the right branch, of those the runs chose at.
+    pub bifurcations_right: usize,
+    pub bifurcations_tried: usize,
 }
 
 pub fn summarise(results: &[RunResult]) -> Vec<TargetSummary> {
@@ -495,6 +520,8 @@ pub fn summarise(results: &[RunResult]) -> Vec<TargetSummary> {
                 mean_contacts: rs.iter().map(|r| r.wall_contacts as f64).sum::<f64>() / n,
                 mean_centreline_mm: rs.iter().map(|r| r.mean_centreline_mm).sum::<f64>() / n,
                 handbacks: rs.iter().filter(|r| r.handed_back.is_some()).count(),
+                bifurcations_right: rs.iter().map(|r| r.bifurcations_right).sum(),
+                bifurcations_tried: rs.iter().map(|r| r.bifurcations_tried()).sum(),
             }
         })
         .collect()
@@ -504,27 +531,30 @@ pub fn summarise(results: &[RunResult]) -> Vec<TargetSummary> {
 pub fn markdown(title: &str, s: &[TargetSummary]) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "**{title}**\n");
-    let _ = writeln!(out, "| Target | Runs | Reached | Success | Time to target (s) | Wall contacts | Centreline (mm) | Hand-backs |");
-    let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(out, "| Target | Runs | Reached | Success | Time to target (s) | Wall contacts | Centreline (mm) | Hand-backs | Bifurcations right |");
+    let _ = writeln!(out, "|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let right = |r: usize, tried: usize| if tried == 0 { "-".to_string() } else { format!("{r} of {tried}") };
     for t in s {
         let time = t.mean_time_s.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
-        let _ = writeln!(out, "| {} | {} | {} | {:.0} % | {time} | {:.2} | {:.2} | {} |", t.target, t.runs, t.reached, t.success * 100.0, t.mean_contacts, t.mean_centreline_mm, t.handbacks);
+        let _ = writeln!(out, "| {} | {} | {} | {:.0} % | {time} | {:.2} | {:.2} | {} | {} |", t.target, t.runs, t.reached, t.success * 100.0, t.mean_contacts, t.mean_centreline_mm, t.handbacks, right(t.bifurcations_right, t.bifurcations_tried));
     }
     let runs: usize = s.iter().map(|t| t.runs).sum();
     let reached: usize = s.iter().map(|t| t.reached).sum();
-    let _ = writeln!(out, "| all | {runs} | {reached} | {:.1} % | | | | {} |", 100.0 * reached as f64 / runs.max(1) as f64, s.iter().map(|t| t.handbacks).sum::<usize>());
+    let (br, bt): (usize, usize) = (s.iter().map(|t| t.bifurcations_right).sum(), s.iter().map(|t| t.bifurcations_tried).sum());
+    let share = if bt == 0 { String::new() } else { format!(" ({:.0} %)", 100.0 * br as f64 / bt as f64) };
+    let _ = writeln!(out, "| all | {runs} | {reached} | {:.1} % | | | | {} | {}{share} |", 100.0 * reached as f64 / runs.max(1) as f64, s.iter().map(|t| t.handbacks).sum::<usize>(), right(br, bt));
     out
 }
 
 pub fn csv(results: &[RunResult]) -> String {
     // Text fields are quoted: a hand-back's reason holds commas.
     let quote = |t: &str| if t.is_empty() { String::new() } else { format!("\"{}\"", t.replace('"', "\"\"")) };
-    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,handed_back,step_ms_p50,step_cpu_ms_p50\n");
+    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,bifurcations,bifurcations_right,handed_back,step_ms_p50,step_cpu_ms_p50\n");
     for r in results {
         let near = r.ended_near.map(|t| t.to_string()).unwrap_or_default();
         let (wb, wb_s) = r.wrong_branch.as_ref().map(|(v, t)| (quote(v), format!("{t:.2}"))).unwrap_or_default();
         let hb = quote(r.handed_back.as_deref().unwrap_or(""));
-        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{hb},{:.3},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.step_ms_p50, r.step_cpu_ms_p50);
+        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50, r.step_cpu_ms_p50);
     }
     s
 }
@@ -599,6 +629,8 @@ mod tests {
         let (v, at) = r.wrong_branch.clone().expect("went straight past the turn");
         assert_eq!(v, "right common iliac");
         assert!(at > 1.0 && at < 20.0, "{at}");
+        // P3's way has one bifurcation, and the pilot chose wrongly there.
+        assert_eq!((r.bifurcations, r.bifurcations_right, r.bifurcations_tried()), (1, 0, 1));
         // The expert in shadow steers the knob toward the side branch while the pilot goes straight.
         let sent: Vec<f32> = r.trace.iter().take(8).map(|row| row.sent.translation).collect();
         assert!(r.trace[0].sent == JoystickState::ZERO && r.trace[4..].iter().all(|row| row.sent.translation > 0.9), "manual at rest on tick 0, then the pilot through the gate's ramp: {sent:?}");
@@ -653,7 +685,7 @@ mod tests {
 
     #[test]
     fn summary_counts_successes_per_target() {
-        let r = |t: u8, reached: bool, time_s: f64| RunResult { target: Target::new(t).unwrap(), run: 0, seed: 0, reached, time_s, wall_contacts: 2, mean_centreline_mm: 1.0, closest_mm: 1.0, ended_near: None, wrong_branch: None, handed_back: None, step_ms_p50: 1.0, step_cpu_ms_p50: 1.0, track: vec![], trace: vec![] };
+        let r = |t: u8, reached: bool, time_s: f64| RunResult { target: Target::new(t).unwrap(), run: 0, seed: 0, reached, time_s, wall_contacts: 2, mean_centreline_mm: 1.0, closest_mm: 1.0, ended_near: None, wrong_branch: (!reached).then(|| ("left renal".to_string(), 9.0)), bifurcations: 3, bifurcations_right: if reached { 3 } else { 1 }, handed_back: None, step_ms_p50: 1.0, step_cpu_ms_p50: 1.0, track: vec![], trace: vec![] };
         let s = summarise(&[r(1, true, 10.0), r(1, false, 30.0), r(1, true, 12.0), r(2, false, 30.0)]);
         assert_eq!(s.len(), 2);
         assert_eq!((s[0].runs, s[0].reached), (3, 2));
@@ -662,5 +694,7 @@ mod tests {
         assert_eq!(s[1].mean_time_s, None);
         let md = markdown("t", &s);
         assert!(md.contains("| P1 | 3 | 2 | 67 % | 11.0 |") && md.contains("| all | 4 | 2 | 50.0 % |"), "{md}");
+        // Bifurcations: a miss chose rightly at 1 and wrongly at the next.
+        assert!(md.contains("| 7 of 8 |") && md.contains("| 1 of 2 |") && md.contains("| 8 of 10 (80 %) |"), "{md}");
     }
 }
