@@ -109,7 +109,9 @@ pub struct RunResult {
     /// when (s): where the run went wrong.
     pub wrong_branch: Option<(String, f64)>,
     /// Bifurcations on the way to the target, and how many of them the tip
-    /// passed into the right branch (a run that reached it: all of them).
+    /// passed into the right branch before it first took a wrong one (a run
+    /// that never took one and reached the target: all of them). A run that
+    /// backs out of a wrong branch and goes on is counted at its first choice.
     pub bifurcations: usize,
     pub bifurcations_right: usize,
     /// Why the loop left autonomy, if it did.
