@@ -330,10 +330,8 @@ impl Run {
         }
         self.rig.apply(out.command);
         let s = self.rig.state();
-        if self.wrong_branch.is_none() {
-            if let Some(i) = self.way.iter().position(|&v| v == s.vessel) {
-                self.deepest_on_way = self.deepest_on_way.max(i);
-            }
+        if let (None, Some(i)) = (&self.wrong_branch, self.way.iter().position(|&v| v == s.vessel)) {
+            self.deepest_on_way = self.deepest_on_way.max(i);
         }
         if self.wrong_branch.is_none() && !self.way.contains(&s.vessel) {
             let (vessel, at) = (self.phantom.vessels[s.vessel].name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps);
