@@ -441,7 +441,10 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     };
     // The worker owns its own copy of the policy, as in the console.
     let dir = policy.dir.clone().ok_or_else(|| LearnError::Input("the policy has no checkpoint folder".into()))?;
-    let engine = PolicyEngine::spawn(Policy::load(&dir, Device::Cpu)?, goal, Device::Cpu, Precision::F32)?;
+    let mut own = Policy::load(&dir, Device::Cpu)?;
+    // How it runs is the trials' (`--ensemble` overrides the file), not only the file's.
+    own.toml.runtime = policy.toml.runtime.clone();
+    let engine = PolicyEngine::spawn(own, goal, Device::Cpu, Precision::F32)?;
     let clock = Arc::new(SystemClock::new());
     let mut r = Run::new(o, phantom, t, run, seed, clock.clone())?;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
