@@ -14,6 +14,18 @@ APT_PACKAGES=(libudev-dev libclang-dev nasm socat tmux pkg-config libturbojpeg0-
 
 say() { printf '\033[1mcathnav setup:\033[0m %s\n' "$*" >&2; }
 
+# Refuses early, naming the folder, when its disk cannot hold the next step:
+# a full disk otherwise fails deep inside pip or the linker, long after the start.
+need_space() { # folder, GiB, what for
+  local dir="$1" gib="$2" what="$3" free_kib
+  while [ ! -d "$dir" ]; do dir="$(dirname "$dir")"; done
+  free_kib="$(df -Pk "$dir" | awk 'NR==2 {print $4}')"
+  if [ -n "$free_kib" ] && [ "$free_kib" -lt $((gib * 1024 * 1024)) ]; then
+    say "$what needs about $gib GiB free on the disk of $dir; it has $((free_kib / 1024 / 1024)) GiB. Free some space (df -h $dir) and run again"
+    exit 1
+  fi
+}
+
 # 1. Debian packages
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
@@ -38,8 +50,12 @@ have_torch() {
 }
 if ! have_torch; then
   say "installing torch==$TORCH_VERSION into .venv (libtorch for tch; a few minutes, about 4.7 GB)"
+  # pip unpacks its wheels in the temporary folder, then installs them into .venv.
+  need_space "$venv" 6 "torch==$TORCH_VERSION in .venv"
+  need_space "${TMPDIR:-/tmp}" 4 "pip's download of torch==$TORCH_VERSION (TMPDIR)"
   [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check "torch==$TORCH_VERSION"
+  # No pip cache: it would keep a second copy of the 4.7 GB.
+  "$venv/bin/python" -m pip install -q --no-cache-dir --disable-pip-version-check "torch==$TORCH_VERSION"
   have_torch || { say "torch $TORCH_VERSION did not import from $venv; remove .venv and run again"; exit 1; }
 fi
 
@@ -51,6 +67,11 @@ fi
 
 # 3. the build
 export VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
+# A first build fills target/ with about 7 GB (the tests) or 3 GB (release).
+case "$profile" in
+  release) [ -d "$root/target/release/deps" ] || need_space "$root" 4 "the first release build (target/)" ;;
+  dev) [ -d "$root/target/debug/deps" ] || need_space "$root" 8 "the first build of the tests (target/)" ;;
+esac
 case "$profile" in
   release) cargo build --release --locked --quiet ;;
   dev) cargo build --locked --quiet --all-targets ;;
