@@ -435,16 +435,21 @@ fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Tar
     r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut cpu)
 }
 
+/// The worker thread's own copy of the trials' policy, as in the console:
+/// loaded again from its folder, and run as the trials say (`--ensemble`
+/// overrides the file's `[runtime]`), not only as the file says.
+fn worker_policy(policy: &Policy) -> Result<Policy> {
+    let dir = policy.dir.clone().ok_or_else(|| LearnError::Input("the policy has no checkpoint folder".into()))?;
+    let mut own = Policy::load(&dir, Device::Cpu)?;
+    own.toml.runtime = policy.toml.runtime.clone();
+    Ok(own)
+}
+
 fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
     let Model::Dino { policy, .. } = model else {
         return Err(LearnError::Input("real-time trials run DINO-CVA checkpoints (the LSTM has no worker thread); use --mode lockstep".into()));
     };
-    // The worker owns its own copy of the policy, as in the console.
-    let dir = policy.dir.clone().ok_or_else(|| LearnError::Input("the policy has no checkpoint folder".into()))?;
-    let mut own = Policy::load(&dir, Device::Cpu)?;
-    // How it runs is the trials' (`--ensemble` overrides the file), not only the file's.
-    own.toml.runtime = policy.toml.runtime.clone();
-    let engine = PolicyEngine::spawn(own, goal, Device::Cpu, Precision::F32)?;
+    let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, Device::Cpu, Precision::F32)?;
     let clock = Arc::new(SystemClock::new());
     let mut r = Run::new(o, phantom, t, run, seed, clock.clone())?;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
@@ -589,6 +594,29 @@ mod tests {
         core.push_frames(&[(&f, TickState::new(JoystickState::ZERO, Default::default()))]).unwrap();
         let s = core.predict().unwrap();
         assert!(s.is_finite(), "{s:?}");
+    }
+
+    #[test]
+    fn the_real_time_worker_runs_the_trials_ensembling_not_only_the_files() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/dagger-h15");
+        let Model::Dino { mut policy, .. } = Model::load(&dir, Device::Cpu).unwrap() else { panic!("DINO-CVA") };
+        assert_eq!(policy.toml.runtime.ensemble, None, "the file sets none");
+        policy.toml.runtime.ensemble = Some(0.3); // what `trial --ensemble 0.3` does
+        let own = worker_policy(&policy).unwrap();
+        assert_eq!(own.toml.runtime.ensemble, Some(0.3));
+        assert_eq!(own.head.config.horizon, 15);
+        // And an engine made from it (as PolicyEngine::spawn makes one) ensembles: its proposal is not the newest answer alone.
+        let mut f = Frame::new(224, 224);
+        let goal = goal_cls(&own, &f).unwrap();
+        let mut core = EngineCore::new(&own, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut differs = false;
+        for k in 0..4u8 {
+            f.rgb.iter_mut().enumerate().for_each(|(i, b)| *b = ((i + 37 * k as usize) % 251) as u8);
+            core.push_frames(&[(&f, TickState::new(JoystickState::new(0.5, 0.1 * k as f32, 0.0), Default::default()))]).unwrap();
+            let (newest, proposed) = (core.predict().unwrap(), core.propose().unwrap());
+            differs |= (newest.translation - proposed.translation).abs() + (newest.knob - proposed.knob).abs() > 1e-6;
+        }
+        assert!(differs, "the ensembled proposal never differed from the newest answer");
     }
 
     #[test]
