@@ -59,6 +59,15 @@ pub struct ReplayArgs {
     pub devices: DeviceArgs,
 }
 
+impl RunArgs {
+    /// The run's length: `--seconds`, else 10 s, or with `--until-done` as
+    /// long as a trial gives a run (60 s, the simulator's default episode
+    /// timeout): a policy that pauses on its way is not done.
+    pub fn run_seconds(&self) -> f64 {
+        self.seconds.unwrap_or(if self.until_done { crate::sim::SimConfig::default().episode_timeout_s } else { 10.0 })
+    }
+}
+
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
     #[command(flatten)]
@@ -75,16 +84,16 @@ pub struct RunArgs {
     /// A constant stick in manual mode: translation,rotation,knob.
     #[arg(long, value_name = "T,R,K", value_parser = parse_stick)]
     pub drive: Option<JoystickState>,
-    /// How long to run (seconds of loop time).
-    #[arg(long, default_value_t = 10.0)]
-    pub seconds: f64,
+    /// How long to run (seconds of loop time) [default: 10, or 60 with --until-done].
+    #[arg(long)]
+    pub seconds: Option<f64>,
     /// Record the run as an episode into this folder.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
     /// The simulated rig waits for the policy every tick (as fast as it answers).
     #[arg(long)]
     pub lockstep: bool,
-    /// End when autonomy hands back or the goal is reached.
+    /// End when autonomy hands back or the goal is reached (or after --seconds).
     #[arg(long)]
     pub until_done: bool,
     /// Print the summary as JSON.
@@ -278,7 +287,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             let ev: Vec<String> = rt.take_events().into_iter().map(|e| e.text).collect();
             anyhow::bail!("the policy did not load: {}", ev.join("; "));
         }
-        let n = (a.seconds * rt.loop_config().fps).ceil() as u64;
+        let n = (a.run_seconds() * rt.loop_config().fps).ceil() as u64;
         rt.step();
         if a.record.is_some() {
             rt.handle(SessionCommand::StartRecording { operator: None });
@@ -330,10 +339,11 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         let mut engaged = false;
         let mut last_print = Instant::now();
         let mut events = Vec::new();
-        while start.elapsed().as_secs_f64() < a.seconds && !stop.load(Ordering::Relaxed) {
+        while start.elapsed().as_secs_f64() < a.run_seconds() && !stop.load(Ordering::Relaxed) {
             events.extend(h.drain_events());
             if let Some(u) = h.take_update() {
-                engaged |= u.record.mode == Mode::Autonomous;
+                // Updates are sampled: a hand-back within one poll shows only as its reason.
+                engaged |= u.record.mode == Mode::Autonomous || (a.autonomous && u.last_reason.is_some());
                 count(&u, &mut s);
                 if !a.json && last_print.elapsed() > Duration::from_secs(1) {
                     last_print = Instant::now();
@@ -441,4 +451,25 @@ fn tempfile_dir() -> anyhow::Result<PathBuf> {
     let d = std::env::temp_dir().join(format!("cathnav-bench-{}", std::process::id()));
     std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
     Ok(d)
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    fn run_args(args: &[&str]) -> super::RunArgs {
+        let cli = crate::cli::Cli::try_parse_from(["cathnav", "run"].iter().chain(args)).unwrap();
+        match cli.command {
+            Some(crate::cli::Command::Run(a)) => a,
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn until_done_runs_as_long_as_a_trial_unless_told() {
+        assert_eq!(run_args(&[]).run_seconds(), 10.0);
+        assert_eq!(run_args(&["--until-done"]).run_seconds(), 60.0);
+        assert_eq!(run_args(&["--until-done", "--seconds", "5"]).run_seconds(), 5.0);
+        assert_eq!(run_args(&["--seconds", "2.5"]).run_seconds(), 2.5);
+    }
 }
