@@ -94,7 +94,10 @@ pub struct LoopConfig {
     pub proposal_budget_ticks: u64,
     /// A proposal up to this far past full deflection is clamped by the gate
     /// (a regression head overshoots where the expert held the stick at full
-    /// deflection: the demo policy proposed 1.06 to 1.10); beyond it is a fault.
+    /// deflection: the horizon-1 demo proposed 1.06 to 1.10, the DAgger
+    /// policies, whose labels back out at full stick, 1.25 to 1.30); beyond
+    /// it is a fault: half a deflection past full means a broken policy (its
+    /// statistics are wrong), not a keen one.
     pub range_margin: f32,
     pub gate: GateConfig,
 }
@@ -107,7 +110,7 @@ impl Default for LoopConfig {
             frame_budget_ms: 100,
             telemetry_budget_ms: 100,
             proposal_budget_ticks: 2,
-            range_margin: 0.25,
+            range_margin: 0.5,
             gate: GateConfig::default(),
         }
     }

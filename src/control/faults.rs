@@ -91,7 +91,7 @@ impl Fault {
             Fault::StaleProposal => "policy proposal too old",
             Fault::StaleTelemetry => "no telemetry from the rig (link lost)",
             Fault::PolicyNonFinite => "policy proposed NaN or infinity",
-            Fault::PolicyOutOfRange => "policy proposed a value past full deflection (beyond 1.25)",
+            Fault::PolicyOutOfRange => "policy proposed a value past full deflection (beyond 1.5)",
             Fault::PolicyTooSlow => "policy cannot keep up with the tick",
             Fault::SoftLimit => "soft position limit",
             Fault::PadDisconnected => "pad disconnected",

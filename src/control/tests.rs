@@ -88,7 +88,13 @@ fn proposals_a_hair_past_full_deflection_are_clamped_only() {
     assert_eq!(o.mode, Mode::Autonomous, "{:?}", o.faults);
     assert!(!o.faults.contains(&Fault::PolicyOutOfRange));
     assert_eq!(o.command, JoystickState::new(1.0, -1.0, 0.5));
-    let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(1.5, 0.0, 0.0));
+    // What the DAgger policies propose at full stick is clamped too.
+    let mut o = b.step(|_| {});
+    for _ in 0..4 {
+        o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(1.0, -1.0, 1.3));
+    }
+    assert_eq!((o.mode, o.command), (Mode::Autonomous, JoystickState::new(1.0, -1.0, 1.0)), "{:?}", o.faults);
+    let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(1.6, 0.0, 0.0));
     assert_eq!((o.mode, o.command), (Mode::Manual, JoystickState::ZERO));
     assert!(o.faults.contains(&Fault::PolicyOutOfRange));
     let mut b = Bench::new();
