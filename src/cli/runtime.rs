@@ -319,8 +319,12 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         let (h, j) = Session::spawn(cfg)?;
         let t0 = Instant::now();
         if a.policy.is_some() {
+            // Until the worker answers, not only until it has loaded: engaged
+            // before its first (slow, warming-up) answers, the loop hands back
+            // at once on a stale proposal.
             while t0.elapsed() < Duration::from_secs(120) {
-                if h.take_update().is_some_and(|u| u.policy.is_some()) {
+                if h.take_update().is_some_and(|u| u.policy.is_some_and(|p| p.proposal.is_some())) {
+                    std::thread::sleep(Duration::from_millis(500));
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(20));
