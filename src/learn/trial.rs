@@ -598,7 +598,7 @@ mod tests {
 
     #[test]
     fn the_real_time_worker_runs_the_trials_ensembling_not_only_the_files() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/dagger-h15");
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/demo");
         let Model::Dino { mut policy, .. } = Model::load(&dir, Device::Cpu).unwrap() else { panic!("DINO-CVA") };
         assert_eq!(policy.toml.runtime.ensemble, None, "the file sets none");
         policy.toml.runtime.ensemble = Some(0.3); // what `trial --ensemble 0.3` does
