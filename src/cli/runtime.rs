@@ -85,7 +85,7 @@ pub struct RunArgs {
     #[arg(long, value_name = "T,R,K", value_parser = parse_stick)]
     pub drive: Option<JoystickState>,
     /// How long to run (seconds of loop time) [default: 10, or 60 with --until-done].
-    #[arg(long)]
+    #[arg(long, value_parser = parse_seconds)]
     pub seconds: Option<f64>,
     /// Record the run as an episode into this folder.
     #[arg(long, value_name = "DIR")]
@@ -131,6 +131,13 @@ pub enum BenchLoopCommand {
         #[arg(long)]
         json: bool,
     },
+}
+
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a length of time; give a positive number of seconds, e.g. 30")),
+    }
 }
 
 fn parse_stick(s: &str) -> Result<JoystickState, String> {
@@ -476,5 +483,9 @@ mod tests {
         assert_eq!(run_args(&["--until-done"]).run_seconds(), 60.0);
         assert_eq!(run_args(&["--until-done", "--seconds", "5"]).run_seconds(), 5.0);
         assert_eq!(run_args(&["--seconds", "2.5"]).run_seconds(), 2.5);
+        for bad in ["-5", "0", "NaN", "inf", "soon"] {
+            let e = crate::cli::Cli::try_parse_from(["cathnav".to_string(), "run".into(), format!("--seconds={bad}")]).err().expect(bad).to_string();
+            assert!(e.contains("positive number of seconds"), "{bad}: {e}");
+        }
     }
 }
