@@ -484,7 +484,7 @@ mod tests {
         assert_eq!(run_args(&["--until-done", "--seconds", "5"]).run_seconds(), 5.0);
         assert_eq!(run_args(&["--seconds", "2.5"]).run_seconds(), 2.5);
         for bad in ["-5", "0", "NaN", "inf", "soon"] {
-            let e = crate::cli::Cli::try_parse_from(["cathnav".to_string(), "run".into(), format!("--seconds={bad}")]).err().expect(bad).to_string();
+            let e = crate::cli::Cli::try_parse_from(["cathnav".to_string(), "run".into(), format!("--seconds={bad}")]).expect_err(bad).to_string();
             assert!(e.contains("positive number of seconds"), "{bad}: {e}");
         }
     }
