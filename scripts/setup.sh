@@ -69,12 +69,12 @@ fi
 export VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
 # A first build fills target/ with about 7 GB (the tests) or 3 GB (release).
 case "$profile" in
-  release) [ -d "$root/target/release/deps" ] || need_space "$root" 4 "the first release build (target/)" ;;
-  dev) [ -d "$root/target/debug/deps" ] || need_space "$root" 8 "the first build of the tests (target/)" ;;
-esac
-case "$profile" in
-  release) cargo build --release --locked --quiet ;;
-  dev) cargo build --locked --quiet --all-targets ;;
+  release)
+    [ -d "$root/target/release/deps" ] || need_space "$root" 4 "the first release build (target/)"
+    cargo build --release --locked --quiet ;;
+  dev)
+    [ -d "$root/target/debug/deps" ] || need_space "$root" 8 "the first build of the tests (target/)"
+    cargo build --locked --quiet --all-targets ;;
   none) ;;
   *) say "unknown profile '$profile' (release, dev or none)"; exit 2 ;;
 esac

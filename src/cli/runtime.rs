@@ -289,13 +289,18 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         }
     };
     let done = |u: &TickUpdate, engaged: bool| a.until_done && (u.goal_reached || (engaged && u.record.mode != Mode::Autonomous));
+    // Whether autonomy has been on. A hand-back in the first tick after the
+    // engage (or, in real time, between two polls of the sampled updates)
+    // shows only as its reason.
+    let engaged_by = |u: &TickUpdate| u.record.mode == Mode::Autonomous || (a.autonomous && u.last_reason.is_some());
+    let seconds = a.run_seconds();
     if a.lockstep {
         let mut rt = Runtime::new(cfg)?;
         if a.policy.is_some() && !rt.wait_policy(Duration::from_secs(120)) {
             let ev: Vec<String> = rt.take_events().into_iter().map(|e| e.text).collect();
             anyhow::bail!("the policy did not load: {}", ev.join("; "));
         }
-        let n = (a.run_seconds() * rt.loop_config().fps).ceil() as u64;
+        let n = (seconds * rt.loop_config().fps).ceil() as u64;
         rt.step();
         if a.record.is_some() {
             rt.handle(SessionCommand::StartRecording { operator: None });
@@ -309,7 +314,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         let mut engaged = false;
         for _ in 0..n {
             let u = rt.step();
-            engaged |= u.record.mode == Mode::Autonomous;
+            engaged |= engaged_by(&u);
             count(&u, &mut s);
             if !a.json && u.record.tick % 30 == 0 {
                 println!("{}", describe(&u));
@@ -351,11 +356,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         let mut engaged = false;
         let mut last_print = Instant::now();
         let mut events = Vec::new();
-        while start.elapsed().as_secs_f64() < a.run_seconds() && !stop.load(Ordering::Relaxed) {
+        while start.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
             events.extend(h.drain_events());
             if let Some(u) = h.take_update() {
-                // Updates are sampled: a hand-back within one poll shows only as its reason.
-                engaged |= u.record.mode == Mode::Autonomous || (a.autonomous && u.last_reason.is_some());
+                engaged |= engaged_by(&u);
                 count(&u, &mut s);
                 if !a.json && last_print.elapsed() > Duration::from_secs(1) {
                     last_print = Instant::now();
