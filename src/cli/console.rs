@@ -134,7 +134,7 @@ pub struct BenchConsoleArgs {
     #[arg(long, default_value_t = 300)]
     pub iterations: usize,
     /// Seconds of the simulated episode for the bytes figure.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = super::parse_seconds)]
     pub seconds: f64,
     /// The camera view's refresh cap for the bytes figure.
     #[arg(long, default_value_t = 5.0)]

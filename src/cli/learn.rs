@@ -199,7 +199,7 @@ pub struct TrialArgs {
     #[arg(long, value_enum, default_value = "lockstep")]
     pub mode: TrialMode,
     /// Give up a run after this long (s) [default: the simulator's episode timeout].
-    #[arg(long)]
+    #[arg(long, value_parser = super::parse_seconds)]
     pub timeout_s: Option<f64>,
     /// Folder for trials.md, trials.csv, trials.json and trajectories.png.
     #[arg(long, value_name = "DIR")]

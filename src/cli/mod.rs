@@ -143,6 +143,15 @@ pub(crate) fn parse_target(s: &str) -> Result<Target, String> {
     s.parse::<Target>().map_err(|e| e.to_string())
 }
 
+/// A length of time in seconds: finite and positive (0 or less would end a
+/// run before its first tick).
+pub(crate) fn parse_seconds(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a length of time; give a positive number of seconds, e.g. 30")),
+    }
+}
+
 pub fn main() -> ExitCode {
     // Like any Unix tool: output into a closed pipe (`cathnav ... | head`)
     // ends the program quietly instead of panicking in println!.
@@ -252,5 +261,26 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
         }
         SimCommand::Generate { args, sim } => record::generate(args, sim.load()?),
         SimCommand::Bench { frames, seed, json, sim } => bench::run(sim.load()?, phantom, frames, seed, json),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    /// `trial --timeout-s` and `bench console --seconds` refuse what `run --seconds` refuses.
+    #[test]
+    fn lengths_of_time_are_positive_seconds_everywhere() {
+        for bad in ["-5", "0", "NaN", "soon"] {
+            for args in [vec!["trial", "--checkpoint", "c", "--timeout-s"], vec!["bench", "console", "--seconds"]] {
+                let mut argv: Vec<String> = std::iter::once("cathnav").chain(args.iter().copied()).map(String::from).collect();
+                let last = argv.pop().unwrap_or_default();
+                argv.push(format!("{last}={bad}"));
+                let e = super::Cli::try_parse_from(&argv).expect_err(bad).to_string();
+                assert!(e.contains("positive number of seconds"), "{argv:?}: {e}");
+            }
+        }
+        assert!(super::Cli::try_parse_from(["cathnav", "trial", "--checkpoint", "c", "--timeout-s", "20"]).is_ok());
+        assert!(super::Cli::try_parse_from(["cathnav", "bench", "console", "--seconds", "2.5"]).is_ok());
     }
 }

@@ -85,7 +85,7 @@ pub struct RunArgs {
     #[arg(long, value_name = "T,R,K", value_parser = parse_stick)]
     pub drive: Option<JoystickState>,
     /// How long to run (seconds of loop time) [default: 10, or 60 with --until-done].
-    #[arg(long, value_parser = parse_seconds)]
+    #[arg(long, value_parser = super::parse_seconds)]
     pub seconds: Option<f64>,
     /// Record the run as an episode into this folder.
     #[arg(long, value_name = "DIR")]
@@ -131,13 +131,6 @@ pub enum BenchLoopCommand {
         #[arg(long)]
         json: bool,
     },
-}
-
-fn parse_seconds(s: &str) -> Result<f64, String> {
-    match s.trim().parse::<f64>() {
-        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
-        _ => Err(format!("`{s}` is not a length of time; give a positive number of seconds, e.g. 30")),
-    }
 }
 
 fn parse_stick(s: &str) -> Result<JoystickState, String> {
