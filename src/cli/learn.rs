@@ -159,6 +159,19 @@ pub struct TrainArgs {
     /// fusion's output. Beyond the paper; see training.md, *Goal skip*.
     #[arg(long)]
     pub goal_skip: bool,
+    /// Every state query also reads the goal embedding, before the
+    /// cross-attention (its projection starts at zero, so `--init` from a
+    /// checkpoint without it works). Beyond the paper; see training.md, *Goal query*.
+    #[arg(long)]
+    pub goal_query: bool,
+    /// The loss weight of a relabelled rollout's windows in the
+    /// `--takeover-lead` seconds before the expert took over (where the
+    /// policy was heading into the wrong branch). 1: every window alike.
+    #[arg(long, default_value_t = 1.0)]
+    pub takeover_weight: f64,
+    /// Seconds before each expert takeover that `--takeover-weight` covers.
+    #[arg(long, default_value_t = 2.0)]
+    pub takeover_lead: f64,
 }
 
 #[derive(clap::Args, Debug)]
@@ -314,6 +327,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         first_weight: a.first_weight,
         mlp: a.mlp.clone(),
         goal_skip: a.goal_skip,
+        goal_query: a.goal_query,
+        takeover_weight: a.takeover_weight,
+        takeover_lead_s: a.takeover_lead,
     };
     let r = train::train(&o, &ds, &cache)?;
     if r.resumed_from > 0 {
@@ -327,6 +343,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         r.best_epoch,
         r.windows_per_s
     );
+    if let Some(k) = r.takeover_windows {
+        println!("{k} training windows lie within {} s before an expert takeover and weigh {}", a.takeover_lead, a.takeover_weight);
+    }
     println!("train loss by epoch: {}", r.train_loss.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(" "));
     println!("val loss by epoch:   {}", r.val_loss.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(" "));
     println!("wrote {}", a.out.display());
@@ -489,7 +508,7 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
         let mut run = || -> anyhow::Result<()> {
             let y = if plain {
                 let g = frames.index_select(0, &idx.reshape([-1])).reshape([b, n, c.tokens, c.dim]);
-                let h = policy.head.fused(&g, &states, true)?;
+                let h = policy.head.fused(&g, &states, Some(&goal), true)?;
                 head::after_fusion(&policy.head.p, &h, &goal, true)
             } else {
                 let batch = Batch { frames: frames.shallow_clone(), idx: idx.shallow_clone(), states: states.shallow_clone(), goal: goal.shallow_clone(), target: target.shallow_clone() };

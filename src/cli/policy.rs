@@ -212,6 +212,9 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     if c.goal_skip {
         println!("goal skip: the MLP also reads the goal embedding beside the gated fusion");
     }
+    if c.goal_query {
+        println!("goal query: every state query also reads the goal embedding (before the cross-attention)");
+    }
     if c.horizon > 1 {
         println!("horizon: predicts the next {} commands per window (trained on all; the first is the proposal)", c.horizon);
     }
@@ -376,7 +379,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         let tokens = Tensor::randn([1, n, p, d], (Kind::Float, dev));
         let states = Tensor::randn([1, n, 3], (Kind::Float, dev));
         rows.push(measure("head, plain form", prec, a.steps, || {
-            let h = head::fused(&params, &config, &tokens, &states, false)?;
+            let h = head::fused(&params, &config, &tokens, &states, Some(&goal.unsqueeze(0)), false)?;
             let _ = head::after_fusion(&params, &h, &goal.unsqueeze(0), false);
             sync();
             Ok(())
@@ -389,7 +392,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
                 ts.push(enc.forward(&c)?);
             }
             let t = Tensor::cat(&ts, 0).unsqueeze(0);
-            let h = head::fused(&params, &config, &t, &states, false)?;
+            let h = head::fused(&params, &config, &t, &states, Some(&goal.unsqueeze(0)), false)?;
             let _ = head::after_fusion(&params, &h, &goal.unsqueeze(0), false);
             sync();
             Ok(())

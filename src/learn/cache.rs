@@ -59,6 +59,11 @@ pub struct CachedEpisode {
     /// cache from before they were kept.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub positions: Option<Vec<[f32; 3]>>,
+    /// The ticks (of those with a picture) where an intervention began: a
+    /// relabelled rollout's expert took over there. Empty for a
+    /// demonstration; None in a cache from before they were kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub takeovers: Option<Vec<u32>>,
 }
 
 impl CachedEpisode {
@@ -109,8 +114,9 @@ pub fn cache_key(ds: &Dataset, encoder: &EncoderSource) -> Result<String> {
 /// The cache key, and each recording's content (`CachedEpisode::content`).
 fn cache_key_and_contents(ds: &Dataset, encoder: &EncoderSource) -> Result<(String, Vec<String>)> {
     // The layout's version: a cache that lacks what this one keeps (the axis
-    // positions since v2) is built afresh, copying its tokens.
-    let mut crc = crc32c::crc32c(format!("v2{}", serde_json::to_string(encoder).unwrap_or_default()).as_bytes());
+    // positions since v2, the expert takeovers since v3) is built afresh,
+    // copying its tokens.
+    let mut crc = crc32c::crc32c(format!("v3{}", serde_json::to_string(encoder).unwrap_or_default()).as_bytes());
     let mut total = 0u64;
     let mut contents = Vec::with_capacity(ds.episodes.len());
     let mut buf = vec![0u8; 1 << 20];
@@ -303,9 +309,11 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             }
             out.sync_data().map_err(|err| LearnError::file(&tokens_path, format!("cannot sync: {err}")))?;
             let mut ep = CachedEpisode { path: info.path.clone(), first_frame, ..e.clone() };
-            if ep.positions.is_none() {
-                // A donor from before positions were kept: read them (no frame is decoded).
-                ep.positions = Some(tick_positions(&info.path)?);
+            if ep.positions.is_none() || ep.takeovers.is_none() {
+                // A donor from before positions (or takeovers) were kept: read them (no frame is decoded).
+                let (positions, takeovers) = tick_extras(&info.path)?;
+                ep.positions = Some(positions);
+                ep.takeovers = Some(takeovers);
             }
             progress.advance(ep.frames);
             first_frame += ep.frames;
@@ -314,7 +322,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             continue;
         }
         let mut r = EpisodeReader::open(&info.path)?;
-        let mut ep = CachedEpisode { path: info.path.clone(), episode_id: info.meta.episode_id.clone(), scenario: info.meta.scenario, first_frame, frames: 0, states: Vec::new(), frame_of_tick: Vec::new(), labels: None, content: Some(content.clone()), positions: Some(Vec::new()) };
+        let mut ep = CachedEpisode { path: info.path.clone(), episode_id: info.meta.episode_id.clone(), scenario: info.meta.scenario, first_frame, frames: 0, states: Vec::new(), frame_of_tick: Vec::new(), labels: None, content: Some(content.clone()), positions: Some(Vec::new()), takeovers: Some(Vec::new()) };
         let relabelled = info.meta.labels == crate::record::Labels::Stick;
         let mut labels = Vec::new();
         let mut pending: Vec<Frame> = Vec::new();
@@ -332,7 +340,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             pending.clear();
             Ok(k)
         };
-        let mut have_frame = false;
+        let (mut have_frame, mut intervening) = (false, false);
         while let Some(item) = r.next_item() {
             match item? {
                 Item::Frame(f) => {
@@ -352,6 +360,12 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                     if relabelled {
                         labels.push(t.joystick.to_array());
                     }
+                    if t.intervention && !intervening {
+                        if let Some(k) = &mut ep.takeovers {
+                            k.push(ep.frame_of_tick.len() as u32);
+                        }
+                    }
+                    intervening = t.intervention;
                     ep.frame_of_tick.push((ep.frames - 1) as u32);
                 }
                 _ => {}
@@ -372,18 +386,25 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
     super::write_file(&dir.join(COMPLETE_NAME), b"")
 }
 
-/// The axis positions of every tick that has a picture, as `build` keeps them.
-fn tick_positions(path: &Path) -> Result<Vec<[f32; 3]>> {
+/// The axis positions of every tick that has a picture and the ticks where
+/// an intervention began, as `build` keeps them.
+fn tick_extras(path: &Path) -> Result<(Vec<[f32; 3]>, Vec<u32>)> {
     let mut r = EpisodeReader::open(path)?;
-    let (mut out, mut have_frame) = (Vec::new(), false);
+    let (mut out, mut takeovers, mut have_frame, mut intervening) = (Vec::new(), Vec::new(), false, false);
     while let Some(item) = r.next_item() {
         match item? {
             Item::Frame(_) => have_frame = true,
-            Item::Tick(t) if have_frame => out.push(crate::policy::checkpoint::position_array(&t.positions)),
+            Item::Tick(t) if have_frame => {
+                if t.intervention && !intervening {
+                    takeovers.push(out.len() as u32);
+                }
+                intervening = t.intervention;
+                out.push(crate::policy::checkpoint::position_array(&t.positions));
+            }
             _ => {}
         }
     }
-    Ok(out)
+    Ok((out, takeovers))
 }
 
 #[cfg(test)]

@@ -48,7 +48,7 @@ pub struct Batch {
 
 /// Cross-attention and `ln_x` for windows over shared frames; equals
 /// `head::fused` on the gathered windows `frames[idx]`.
-pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tensor, states: &Tensor) -> Result<Tensor> {
+pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tensor, states: &Tensor, goal: Option<&Tensor>) -> Result<Tensor> {
     let (fs, is) = (frames.size(), idx.size());
     if fs.len() != 3 || fs[1] != c.tokens || fs[2] != c.dim || is.len() != 2 || is[1] > c.seq_len {
         return Err(LearnError::Input(format!("batch: frames {fs:?}, positions {is:?}; expected [F, {}, {}] and [B, N<={}]", c.tokens, c.dim, c.seq_len)));
@@ -78,7 +78,7 @@ pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tenso
     };
     let k = kv(&wk, &w[1], &bias[1]);
     let v = kv(&wv, &w[2], &bias[2]);
-    let q = head::queries(p, states).linear(&w[0], Some(&bias[0]));
+    let q = head::queries(p, states, goal).linear(&w[0], Some(&bias[0]));
     let allowed = causal_frames_mask(n, pt, frames.device());
     let a = p.xattn.attend(&q, &k, &v, Some(&allowed), 0.0, d);
     Ok(head::ln(&a, &p.ln_x))
@@ -194,7 +194,8 @@ impl Model {
                 let c = &policy.head.config;
                 let frames = if *variant == Variant::NoVision { b.frames.zeros_like() } else { head::frame_tokens(p, &b.frames) };
                 let states = if *variant == Variant::NoStates { b.states.zeros_like() } else { b.states.shallow_clone() };
-                let h = fused_shared(p, c, &frames, &b.idx, &states)?;
+                let goal = (*variant != Variant::NoGoal).then_some(&b.goal);
+                let h = fused_shared(p, c, &frames, &b.idx, &states, goal)?;
                 Ok(if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &b.goal, train) })
             }
         }
@@ -270,11 +271,22 @@ pub fn model_of(toml: &PolicyToml) -> ModelKind {
 
 /// Copies every variable of `vs` from a safetensors file (all must be there).
 pub fn load_vars(vs: &nn::VarStore, path: &PathBuf) -> Result<()> {
+    load_vars_except(vs, path, &|_| false)
+}
+
+/// `load_vars`, where a variable that `may_lack` names may be missing from
+/// the file (it keeps its value).
+pub fn load_vars_except(vs: &nn::VarStore, path: &PathBuf, may_lack: &dyn Fn(&str) -> bool) -> Result<()> {
     let raw = Tensor::read_safetensors(path).map_err(|e| LearnError::file(path, format!("cannot read the weights: {e}")))?;
     let file: BTreeMap<String, Tensor> = raw.into_iter().collect();
     let _g = tch::no_grad_guard();
     for (name, mut v) in vs.variables() {
-        let t = file.get(&name).ok_or_else(|| LearnError::file(path, format!("tensor `{name}` is missing")))?;
+        let Some(t) = file.get(&name) else {
+            if may_lack(&name) {
+                continue;
+            }
+            return Err(LearnError::file(path, format!("tensor `{name}` is missing")));
+        };
         if t.size() != v.size() {
             return Err(LearnError::file(path, format!("tensor `{name}` has shape {:?}, expected {:?}", t.size(), v.size())));
         }
@@ -292,13 +304,14 @@ mod tests {
     fn shared_frames_equal_the_plain_form_with_gradients() {
         tch::manual_seed(3);
         let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
-        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", HeadConfig::small(), src, Device::Cpu).unwrap();
+        // With the goal in the queries too, so that term is checked as well.
+        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", HeadConfig { goal_query: true, ..HeadConfig::small() }, src, Device::Cpu).unwrap();
         let Model::Dino { policy, .. } = &model else { unreachable!() };
         {
             // Away from the initial LayerNorm so gamma and beta matter.
             let _g = tch::no_grad_guard();
             for (n, mut v) in policy.head.vs.variables() {
-                if n.starts_with("ln_f") || n.starts_with("pos_") {
+                if n.starts_with("ln_f") || n.starts_with("pos_") || n.starts_with("goal_proj") {
                     let _ = v.copy_(&(v.randn_like() * 0.5 + 0.5));
                 }
             }
@@ -309,9 +322,10 @@ mod tests {
         let idx: Vec<i64> = [0i64, 1, 4].iter().flat_map(|&s| (0..c.seq_len).map(move |p| s + p)).collect();
         let idx = Tensor::from_slice(&idx).reshape([3, c.seq_len]);
         let states = Tensor::randn([3, c.seq_len, 3], (Kind::Float, Device::Cpu));
-        let shared = fused_shared(&policy.head.p, &c, &frames, &idx, &states).unwrap();
+        let goal = Tensor::randn([3, c.dim], (Kind::Float, Device::Cpu));
+        let shared = fused_shared(&policy.head.p, &c, &frames, &idx, &states, Some(&goal)).unwrap();
         let gathered = frames.index_select(0, &idx.reshape([-1])).reshape([3, c.seq_len, c.tokens, c.dim]);
-        let plain = policy.head.fused(&gathered, &states, false).unwrap();
+        let plain = policy.head.fused(&gathered, &states, Some(&goal), false).unwrap();
         let diff = (&shared - &plain).abs().max().double_value(&[]);
         assert!(diff < 1e-4, "shared vs plain differ by {diff}");
         // Gradients agree too.
@@ -325,8 +339,8 @@ mod tests {
             y.sum(Kind::Float).backward();
             policy.head.p.pos_f.grad().copy()
         };
-        let g1 = grad(&fused_shared(&policy.head.p, &c, &frames, &idx, &states).unwrap());
-        let g2 = grad(&policy.head.fused(&gathered, &states, false).unwrap());
+        let g1 = grad(&fused_shared(&policy.head.p, &c, &frames, &idx, &states, Some(&goal)).unwrap());
+        let g2 = grad(&policy.head.fused(&gathered, &states, Some(&goal), false).unwrap());
         let gd = (&g1 - &g2).abs().max().double_value(&[]);
         assert!(gd < 1e-3, "gradients differ by {gd}");
     }

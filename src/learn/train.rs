@@ -284,6 +284,12 @@ pub struct TrainOptions {
     pub mlp: Option<Vec<i64>>,
     /// The MLP also reads the goal embedding beside the fusion (beyond the paper).
     pub goal_skip: bool,
+    /// Every state query also reads the goal embedding (beyond the paper).
+    pub goal_query: bool,
+    /// The loss weight of a rollout's windows whose target lies in the
+    /// `takeover_lead_s` seconds before an expert takeover (1: all alike).
+    pub takeover_weight: f64,
+    pub takeover_lead_s: f64,
     /// Start from this checkpoint's weights and normalisation (its state,
     /// goal and frame statistics) instead of fresh ones: another DAgger
     /// round fine-tunes the last policy on the grown dataset.
@@ -303,7 +309,10 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateI
     if from.kind() != model.kind() || from_variant != want_variant {
         return Err(LearnError::file(&file, format!("is a {} checkpoint; --init needs one of the model and variant being trained ({})", from.label(), model.label())));
     }
-    super::model::load_vars(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME))
+    // A goal-query head may start from one without it: `goal_proj` stays at
+    // its zero start, so the fine-tune begins from the same answers.
+    let fresh_goal_proj = |name: &str| name.starts_with("goal_proj.");
+    super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &fresh_goal_proj)
         .map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset and encoder)")))?;
     model.toml_mut().stats = from.stats();
     model.toml_mut().position_stats = from.toml().position_stats;
@@ -396,13 +405,12 @@ pub struct TrainReport {
     pub windows_per_s: f64,
     pub stopped_early: bool,
     pub resumed_from: usize,
+    /// With `--takeover-weight`: the training windows that weigh more.
+    pub takeover_windows: Option<usize>,
 }
 
 const RESUME_DIR: &str = "resume";
 
-fn mse(pred: &Tensor, target: &Tensor) -> Tensor {
-    (pred - target).square().mean(Kind::Float)
-}
 
 /// A horizon's per-output loss weights [3K]: the first command's three at
 /// `first`, the rest at 1, scaled to mean 1 (so the loss stays an MSE).
@@ -411,6 +419,54 @@ pub fn horizon_weights(k: usize, first: f64) -> Tensor {
     let mean = w.iter().sum::<f32>() / w.len() as f32;
     w.iter_mut().for_each(|v| *v /= mean);
     Tensor::from_slice(&w)
+}
+
+/// Which training windows weigh more: those of a relabelled rollout whose
+/// target tick lies in the `lead` ticks before one of its expert takeovers.
+/// There the policy was heading into the wrong branch and the expert's
+/// answers say how to turn: the few ticks where the goal decides.
+pub struct TakeoverWeights {
+    /// Per episode, the ticks [from, to) of each window before a takeover.
+    spans: BTreeMap<usize, Vec<(usize, usize)>>,
+    weight: f32,
+    /// The mean weight over the training windows.
+    pub mean: f64,
+    /// Training windows in a span.
+    pub weighted: usize,
+    /// The window length (a window's target is the tick after it).
+    n: usize,
+}
+
+impl TakeoverWeights {
+    pub fn of(&self, w: &WindowRef) -> f32 {
+        let target = (w.start + self.n).saturating_sub(w.pre);
+        match self.spans.get(&w.episode) {
+            Some(s) if s.iter().any(|&(a, b)| target >= a && target < b) => self.weight,
+            _ => 1.0,
+        }
+    }
+}
+
+pub fn takeover_weights(cache: &FeatureCache, episodes: &[usize], ws: &[WindowRef], n: usize, lead: usize, weight: f64) -> Result<TakeoverWeights> {
+    let mut spans = BTreeMap::new();
+    let mut known = false;
+    for &e in episodes {
+        let ep = &cache.index.episodes[e];
+        if ep.labels.is_none() {
+            continue;
+        }
+        let Some(k) = &ep.takeovers else { continue };
+        known = true;
+        spans.insert(e, k.iter().map(|&t| ((t as usize).saturating_sub(lead), t as usize)).collect::<Vec<_>>());
+    }
+    if !known {
+        return Err(LearnError::file(&cache.dir, "keeps no expert takeovers for --takeover-weight (no relabelled rollout in the training split, or the cache is older than them: delete that cache folder and it is rebuilt)"));
+    }
+    let mut tw = TakeoverWeights { spans, weight: weight as f32, mean: 1.0, weighted: 0, n };
+    let all: Vec<f32> = ws.iter().map(|w| tw.of(w)).collect();
+    tw.weighted = all.iter().filter(|&&v| v != 1.0).count();
+    tw.mean = all.iter().map(|&v| v as f64).sum::<f64>() / all.len().max(1) as f64;
+    Ok(tw)
 }
 
 fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> Tensor {
@@ -436,7 +492,7 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
 pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
     let head = HeadConfig::preset(&o.preset)?;
     let mlp = o.mlp.clone().unwrap_or_else(|| head.mlp.clone());
-    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, mlp, goal_skip: o.goal_skip, ..head };
+    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, mlp, goal_skip: o.goal_skip, goal_query: o.goal_query, ..head };
     head.check().map_err(|e| LearnError::Input(format!("--mlp: {e}")))?;
     if !(o.first_weight.is_finite() && o.first_weight > 0.0) {
         return Err(LearnError::Input(format!("--first-weight {} should be a number above 0", o.first_weight)));
@@ -446,6 +502,15 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     if o.goal_skip && (o.model == super::model::ModelKind::Lstm || o.variant == Variant::NoGoal) {
         return Err(LearnError::Input("--goal-skip feeds the goal to a DINO-CVA head's MLP; the LSTM and the no-goal variant read no goal".into()));
+    }
+    if !(o.takeover_weight.is_finite() && o.takeover_weight > 0.0) {
+        return Err(LearnError::Input(format!("--takeover-weight {} should be a number above 0 (1: every window alike)", o.takeover_weight)));
+    }
+    if !(o.takeover_lead_s.is_finite() && o.takeover_lead_s > 0.0) {
+        return Err(LearnError::Input(format!("--takeover-lead {} should be a positive number of seconds", o.takeover_lead_s)));
+    }
+    if o.goal_query && (o.model == super::model::ModelKind::Lstm || o.variant == Variant::NoGoal) {
+        return Err(LearnError::Input("--goal-query feeds the goal to a DINO-CVA head's state queries; the LSTM and the no-goal variant read no goal".into()));
     }
     if o.mlp.is_some() && o.model == super::model::ModelKind::Lstm {
         return Err(LearnError::Input("--mlp sets a DINO-CVA head's widths; the LSTM baseline has none".into()));
@@ -510,7 +575,16 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() }
         + &if o.first_weight != 1.0 { format!("|first-weight {}", o.first_weight) } else { String::new() }
         + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default()
-        + if o.goal_skip { "|goal-skip" } else { "" };
+        + if o.goal_skip { "|goal-skip" } else { "" }
+        + if o.goal_query { "|goal-query" } else { "" }
+        + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() };
+    let weights = match o.takeover_weight != 1.0 {
+        false => None,
+        true => {
+            let lead = (o.takeover_lead_s * model.toml().fps).round().max(1.0) as usize;
+            Some(takeover_weights(cache, &train_eps, &train_ws, n, lead, o.takeover_weight)?)
+        }
+    };
     let ahead_weights = (head.horizon > 1).then(|| horizon_weights(head.horizon as usize, o.first_weight));
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
@@ -567,9 +641,23 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
                 b.goal = augmented_goals(cache, bw, &pool, &goals, &mut goal_rng);
             }
             let y = model.forward(&b, true)?;
-            let loss = match &ahead_weights {
-                Some(w) => weighted_mse(&y, &ahead_targets(cache, bw, n, head.horizon as usize), w),
-                None => mse(&y, &b.target),
+            let targets = match &ahead_weights {
+                Some(_) => ahead_targets(cache, bw, n, head.horizon as usize),
+                None => b.target.shallow_clone(),
+            };
+            let per_output = match &ahead_weights {
+                Some(w) => w.shallow_clone(),
+                None => Tensor::ones([y.size()[1]], (Kind::Float, Device::Cpu)),
+            };
+            let loss = match &weights {
+                Some(ww) => {
+                    // Each window at its weight, over the mean weight of all
+                    // training windows (so the loss keeps an MSE's scale).
+                    let wv: Vec<f32> = bw.iter().map(|w| ww.of(w)).collect();
+                    let wv = Tensor::from_slice(&wv).reshape([-1, 1]) * (1.0 / ww.mean);
+                    weighted_mse(&y, &targets, &(wv * per_output.reshape([1, -1])))
+                }
+                None => weighted_mse(&y, &targets, &per_output),
             };
             for v in vars.values() {
                 let mut g = v.grad();
@@ -646,6 +734,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         windows_per_s: st.train_windows as f64 / st.train_seconds.max(1e-9),
         stopped_early,
         resumed_from,
+        takeover_windows: weights.as_ref().map(|w| w.weighted),
     })
 }
 
@@ -670,6 +759,10 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     }
     if let Some(init) = &o.init {
         set("init", init.display().to_string().into());
+    }
+    if o.takeover_weight != 1.0 {
+        set("takeover_weight", o.takeover_weight.into());
+        set("takeover_lead_s", o.takeover_lead_s.into());
     }
     set("epochs_max", (o.epochs as i64).into());
     set("patience", (o.patience as i64).into());
@@ -858,6 +951,9 @@ mod tests {
             first_weight: 1.0,
             mlp: None,
             goal_skip: false,
+            goal_query: false,
+            takeover_weight: 1.0,
+            takeover_lead_s: 2.0,
         };
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();
@@ -887,6 +983,20 @@ mod tests {
         let (ma, mc) = (Model::load(&a, Device::Cpu).unwrap(), Model::load(&c, Device::Cpu).unwrap());
         assert_eq!(ma.stats(), mc.stats());
         assert_eq!(ma.toml().goal_stats, mc.toml().goal_stats);
+        // --goal-query from `a` (which has no goal projection): it starts at
+        // zero, so the run starts from `a`'s answers, and it is saved.
+        let gq = tmp.path().join("gq");
+        let mut from_a_gq = from_a.clone();
+        from_a_gq.out = gq.clone();
+        from_a_gq.goal_query = true;
+        let rq = train(&from_a_gq, &ds, &cache).unwrap();
+        assert!((rq.val_loss[0] - last_a).abs() < 1e-6 * last_a.max(1e-6), "goal query from a: {} vs {last_a}", rq.val_loss[0]);
+        let mq = Model::load(&gq, Device::Cpu).unwrap();
+        assert!(mq.vs().variables().contains_key("goal_proj.weight"), "the goal projection is saved");
+        let mut no_goal_gq = opts(&tmp.path().join("e"), 1);
+        no_goal_gq.goal_query = true;
+        no_goal_gq.variant = Variant::NoGoal;
+        assert!(train(&no_goal_gq, &ds, &cache).err().unwrap().to_string().contains("--goal-query"));
         // A checkpoint of another variant is refused, naming it.
         let mut wrong = opts(&tmp.path().join("d"), 1);
         wrong.variant = Variant::NoGoal;

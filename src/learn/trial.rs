@@ -712,6 +712,24 @@ mod tests {
         assert!((0..c.ticks()).all(|k| labels[k] == ticks[k].joystick.to_array() && c.states[k] == ticks[k].commanded.to_array() && c.target(k) == Some(labels[k])));
         // A relabelled rollout gives no goal image: it may end anywhere.
         assert!(super::super::train::goal_frames(&cache).is_empty());
+        // The cache keeps where the expert took over: the first intervening tick.
+        let first = ticks.iter().position(|k| k.intervention).unwrap();
+        assert_eq!(c.takeovers.as_deref(), Some(&[first as u32][..]));
+        // --takeover-weight: the windows whose target lies in the lead before it weigh more.
+        use super::super::train::{takeover_weights, WindowRef};
+        let n = 8;
+        let ws: Vec<WindowRef> = (0..c.ticks() - n).map(|start| WindowRef { episode: 0, start, pre: 0 }).collect();
+        let tw = takeover_weights(&cache, &[0], &ws, n, 30, 4.0).unwrap();
+        for w in &ws {
+            let target = w.start + n;
+            let want = if target + 30 >= first && target < first { 4.0 } else { 1.0 };
+            assert_eq!(tw.of(w), want, "window at {}", w.start);
+        }
+        assert_eq!(tw.weighted, 30.min(first - n));
+        assert!(tw.mean > 1.0);
+        // Demonstrations alone have no takeover to weigh: one clear error.
+        let e = takeover_weights(&cache, &[], &ws, n, 30, 4.0).err().unwrap().to_string();
+        assert!(e.contains("--takeover-weight") && e.contains("takeovers"), "{e}");
     }
 
     #[test]

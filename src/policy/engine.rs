@@ -233,7 +233,8 @@ impl EngineCore {
         let w = self.params.xattn.in_w.chunk(3, 0);
         let b = self.params.xattn.in_b.chunk(3, 0);
         // Scaled queries, per head [h, n, hd].
-        let q = (head::queries(&self.params, &st).linear(&w[0], Some(&b[0])) * (1.0 / (hd as f64).sqrt())).reshape([n, h, hd]).transpose(0, 1);
+        let goal = (self.variant != Variant::NoGoal).then_some(&self.goal);
+        let q = (head::queries(&self.params, &st, goal).linear(&w[0], Some(&b[0])) * (1.0 / (hd as f64).sqrt())).reshape([n, h, hd]).transpose(0, 1);
         let per_head = |t: &Tensor| t.reshape([n, h, hd]).transpose(0, 1); // [h, n, hd]
         let (bk, bv) = (per_head(&dec.bk), per_head(&dec.bv));
         let s2 = q.matmul(&bk.transpose(1, 2)); // [h, n(queries), n(frames)]
@@ -433,7 +434,7 @@ mod tests {
         // Away from initial values so LayerNorm and embeddings matter.
         let _g = tch::no_grad_guard();
         for (n, v) in p.head.vs.variables() {
-            if n.starts_with("ln_") || n.starts_with("pos_") {
+            if n.starts_with("ln_") || n.starts_with("pos_") || n.starts_with("goal_proj") {
                 let mut v = v;
                 let _ = v.copy_(&(v.randn_like() * 0.5 + 0.5));
             }
@@ -518,6 +519,27 @@ mod tests {
         assert_ne!(answer(&Tensor::randn([32], (Kind::Float, Device::Cpu))), answer(&Tensor::randn([32], (Kind::Float, Device::Cpu))));
     }
 
+    #[test]
+    fn a_goal_query_engine_equals_the_plain_forward_and_its_queries_read_the_goal() {
+        let config = HeadConfig { goal_query: true, positions: true, ..HeadConfig::small() };
+        engine_equals_the_plain_forward_with(config.clone());
+        let p = small_with(config);
+        assert_eq!(p.head.vs.variables()["goal_proj.weight"].size(), vec![32, 32]);
+        // The fused states (before the gate) depend on the goal.
+        let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+        let fused = |goal: &Tensor| {
+            let mut core = EngineCore::new(&p, goal, Device::Cpu, Precision::F32).unwrap();
+            let s = TickState::new(JoystickState::new(0.2, 0.0, 0.1), crate::rig::AxisPositions { translation_mm: 5.0, rotation_deg: 0.0, knob_deg: 0.0 });
+            core.push_tokens(&t, s).unwrap();
+            core.fused().unwrap()
+        };
+        let d = (fused(&Tensor::randn([32], (Kind::Float, Device::Cpu))) - fused(&Tensor::randn([32], (Kind::Float, Device::Cpu)))).abs().max().double_value(&[]);
+        assert!(d > 1e-3, "the goal moved the fused states by {d}");
+        // A fresh goal-query head starts with a zero projection: the paper's queries.
+        let fresh = Policy::new("small", HeadConfig { goal_query: true, ..HeadConfig::small() }, EncoderSource::Synthetic { seed: 2, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
+        assert_eq!(fresh.head.vs.variables()["goal_proj.weight"].abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+
     fn engine_equals_the_plain_forward(positions: bool) {
         engine_equals_the_plain_forward_with(HeadConfig { positions, ..HeadConfig::small() });
     }
@@ -559,7 +581,7 @@ mod tests {
         let z: Vec<f32> = all_s[lo..].iter().flat_map(|s| input.row(s).unwrap()).collect();
         let st = Tensor::from_slice(&z).reshape([1, n as i64, input.width() as i64]);
         let _g = tch::no_grad_guard();
-        let plain = p.head.fused(&win, &st, false).unwrap();
+        let plain = p.head.fused(&win, &st, Some(&goal.reshape([1, -1])), false).unwrap();
         let diff = (&plain - core.fused().unwrap()).abs().max().double_value(&[]);
         assert!(diff <= 1e-4, "fused states differ by {diff}");
         // Any causal block size gives the same states (uneven last blocks too).

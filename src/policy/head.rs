@@ -47,6 +47,14 @@ pub struct HeadConfig {
     /// so the goal reaches the MLP only where the gate gives up history.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub goal_skip: bool,
+    /// The goal embedding also enters every state query, through its own
+    /// projection `goal_proj` added before `ln_s`, so the cross-attention
+    /// and the temporal encoder read the frames knowing where to go.
+    /// Beyond the paper, whose goal enters only at the gated fusion after
+    /// them (so the temporal features are goal-blind); `goal_proj` starts
+    /// at zero, so a head fine-tuned from one without it starts as it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub goal_query: bool,
 }
 
 fn one() -> i64 {
@@ -59,16 +67,16 @@ fn is_one(v: &i64) -> bool {
 impl HeadConfig {
     /// The paper's configuration: 6,814,339 trainable parameters.
     pub fn paper() -> Self {
-        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1, goal_skip: false }
+        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1, goal_skip: false, goal_query: false }
     }
     /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
     pub fn small() -> Self {
-        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1, goal_skip: false }
+        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false }
     }
     /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
     /// window of 50, narrower and shallower so a CPU steps it at 30 Hz.
     pub fn demo() -> Self {
-        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1, goal_skip: false }
+        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1, goal_skip: false, goal_query: false }
     }
     pub fn preset(name: &str) -> Result<Self> {
         match name {
@@ -102,6 +110,10 @@ impl HeadConfig {
         if self.positions {
             add("axis_proj.weight", vec![d, 3]);
             add("axis_proj.bias", vec![d]);
+        }
+        if self.goal_query {
+            add("goal_proj.weight", vec![d, d]);
+            add("goal_proj.bias", vec![d]);
         }
         for ln in ["ln_f", "ln_s"] {
             add(&format!("{ln}.weight"), vec![d]);
@@ -195,6 +207,8 @@ pub struct HeadParams {
     pub state_proj: (Tensor, Tensor),
     /// The axis positions' projection (`HeadConfig::positions`).
     pub axis_proj: Option<(Tensor, Tensor)>,
+    /// The goal embedding's projection into the queries (`HeadConfig::goal_query`).
+    pub goal_proj: Option<(Tensor, Tensor)>,
     pub ln_f: (Tensor, Tensor),
     pub ln_s: (Tensor, Tensor),
     pub xattn: Mha,
@@ -309,7 +323,10 @@ impl Head {
                     p = p / seg;
                 }
                 let fan_in = *shape.last().unwrap_or(&1) as f64;
-                let init = if name.contains("ln_") || name.contains("norm") {
+                let init = if name.starts_with("goal_proj.") {
+                    // Zero: the queries start as the paper's (see `goal_query`).
+                    nn::Init::Const(0.0)
+                } else if name.contains("ln_") || name.contains("norm") {
                     if leaf == "weight" { nn::Init::Const(1.0) } else { nn::Init::Const(0.0) }
                 } else if leaf == "in_proj_weight" {
                     let a = (6.0 / (shape[0] + shape[1]) as f64).sqrt(); // xavier_uniform
@@ -415,14 +432,15 @@ impl Head {
         Ok(p.map(&|t| t.to_kind(kind)))
     }
 
-    /// Cross-attention then `ln_x`: frames [B,N,P,d], z-scored states [B,N,3] -> [B,N,d].
-    pub fn fused(&self, frames: &Tensor, states: &Tensor, train: bool) -> Result<Tensor> {
-        fused(&self.p, &self.config, frames, states, train)
+    /// Cross-attention then `ln_x`: frames [B,N,P,d], z-scored states [B,N,3]
+    /// (and the goal, for a `goal_query` head) -> [B,N,d].
+    pub fn fused(&self, frames: &Tensor, states: &Tensor, goal: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        fused(&self.p, &self.config, frames, states, goal, train)
     }
 
     /// The prediction of the next raw state [B,3].
     pub fn forward(&self, frames: &Tensor, states: &Tensor, goal: &Tensor, train: bool) -> Result<Tensor> {
-        let h = self.fused(frames, states, train)?;
+        let h = self.fused(frames, states, Some(goal), train)?;
         Ok(after_fusion(&self.p, &h, goal, train))
     }
 }
@@ -440,6 +458,7 @@ impl HeadParams {
             pos_s: f(&self.pos_s),
             state_proj: p2(&self.state_proj),
             axis_proj: self.axis_proj.as_ref().map(p2),
+            goal_proj: self.goal_proj.as_ref().map(p2),
             ln_f: p2(&self.ln_f),
             ln_s: p2(&self.ln_s),
             xattn: m(&self.xattn),
@@ -473,6 +492,7 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         pos_s: get("pos_s")?,
         state_proj: pair("state_proj")?,
         axis_proj: if c.positions { Some(pair("axis_proj")?) } else { None },
+        goal_proj: if c.goal_query { Some(pair("goal_proj")?) } else { None },
         ln_f: pair("ln_f")?,
         ln_s: pair("ln_s")?,
         xattn: mha("xattn", c.heads)?,
@@ -488,8 +508,10 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
 
 /// The queries: `ln_s(state_proj(s) + pos_s)` for z-scored states [B,N,3];
 /// with axis positions, states are [B,N,6] (command, then positions) and
-/// `axis_proj(positions)` is added.
-pub fn queries(p: &HeadParams, states: &Tensor) -> Tensor {
+/// `axis_proj(positions)` is added; with `goal_query`, `goal_proj(g)` of the
+/// goal's CLS tokens [B, d] (z-scored as the gate's) is added at every step.
+/// `goal` None (the no-goal variant) leaves that term out.
+pub fn queries(p: &HeadParams, states: &Tensor, goal: Option<&Tensor>) -> Tensor {
     let n = states.size()[1];
     let command = states.narrow(-1, 0, 3);
     let e = command.linear(&p.state_proj.0, Some(&p.state_proj.1)) + p.pos_s.narrow(0, 0, n);
@@ -497,11 +519,16 @@ pub fn queries(p: &HeadParams, states: &Tensor) -> Tensor {
         Some(a) => e + states.narrow(-1, 3, 3).linear(&a.0, Some(&a.1)),
         None => e,
     };
+    let e = match (&p.goal_proj, goal) {
+        (Some(gp), Some(g)) => e + goal_embedding(p, g).to_kind(gp.0.kind()).linear(&gp.0, Some(&gp.1)).unsqueeze(1),
+        _ => e,
+    };
     ln(&e, &p.ln_s)
 }
 
 /// The plain form: every token of every frame normalised and projected.
-pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, train: bool) -> Result<Tensor> {
+/// `goal`: the goal's CLS tokens [B, d], read by a `goal_query` head's queries.
+pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, goal: Option<&Tensor>, train: bool) -> Result<Tensor> {
     let (fs, ss) = (frames.size(), states.size());
     if fs.len() != 4 || ss.len() != 3 || fs[0] != ss[0] || fs[1] != ss[1] || fs[1] > c.seq_len || fs[2] != c.tokens || fs[3] != c.dim || ss[2] != c.state_width() {
         return Err(PolicyError::Input(format!("head inputs: frames {fs:?} and states {ss:?}; expected [B, N<={}, {}, {}] and [B, N, {}]", c.seq_len, c.tokens, c.dim, c.state_width())));
@@ -509,7 +536,7 @@ pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, t
     let (b, n) = (fs[0], fs[1]);
     let kind = p.pos_f.kind();
     let (frames, states) = (frame_tokens(p, &frames.to_kind(kind)), states.to_kind(kind));
-    let q = queries(p, &states);
+    let q = queries(p, &states, goal);
     let kv = ln(&(frames + p.pos_f.narrow(0, 0, n).unsqueeze(1)), &p.ln_f).reshape([b, n * c.tokens, c.dim]);
     let allowed = causal_frames_mask(n, c.tokens, frames_device(p));
     let a = p.xattn.forward(&q, &kv, &kv, Some(&allowed), 0.0);
@@ -588,7 +615,7 @@ mod tests {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
     }
     fn fixture_config() -> HeadConfig {
-        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1, goal_skip: false }
+        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false }
     }
     fn io() -> BTreeMap<String, Tensor> {
         Tensor::read_safetensors(fixture("head_io.safetensors")).unwrap().into_iter().collect()
@@ -610,7 +637,7 @@ mod tests {
         let h = Head::load(&fixture("head_small.safetensors"), fixture_config(), Device::Cpu).unwrap();
         let io = io();
         let _g = tch::no_grad_guard();
-        let fused = h.fused(&io["frames"], &io["states"], false).unwrap();
+        let fused = h.fused(&io["frames"], &io["states"], None, false).unwrap();
         assert!(max_diff(&fused, &io["fused"]) < 1e-5, "fused {}", max_diff(&fused, &io["fused"]));
         let pred = h.forward(&io["frames"], &io["states"], &io["goal"], false).unwrap();
         assert!(max_diff(&pred, &io["pred"]) < 1e-5, "pred {}", max_diff(&pred, &io["pred"]));
@@ -637,10 +664,10 @@ mod tests {
         let h = Head::load(&fixture("head_small.safetensors"), fixture_config(), Device::Cpu).unwrap();
         let io = io();
         let _g = tch::no_grad_guard();
-        let a = h.fused(&io["frames"], &io["states"], false).unwrap();
+        let a = h.fused(&io["frames"], &io["states"], None, false).unwrap();
         let f2 = io["frames"].copy();
         let _ = f2.narrow(1, 3, 3).fill_(5.0);
-        let b = h.fused(&f2, &io["states"], false).unwrap();
+        let b = h.fused(&f2, &io["states"], None, false).unwrap();
         assert_eq!(max_diff(&a.narrow(1, 0, 3), &b.narrow(1, 0, 3)), 0.0);
         assert!(max_diff(&a.narrow(1, 3, 3), &b.narrow(1, 3, 3)) > 1e-3);
     }
