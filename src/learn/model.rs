@@ -275,12 +275,17 @@ pub fn load_vars(vs: &nn::VarStore, path: &PathBuf) -> Result<()> {
 }
 
 /// `load_vars`, where a variable that `may_lack` names may be missing from
-/// the file (it keeps its value).
+/// the file (it keeps its value). A tensor of the file that `vs` lacks is
+/// refused, as PyTorch's strict load: it would be dropped unseen.
 pub fn load_vars_except(vs: &nn::VarStore, path: &PathBuf, may_lack: &dyn Fn(&str) -> bool) -> Result<()> {
     let raw = Tensor::read_safetensors(path).map_err(|e| LearnError::file(path, format!("cannot read the weights: {e}")))?;
     let file: BTreeMap<String, Tensor> = raw.into_iter().collect();
+    let vars = vs.variables();
+    if let Some(name) = file.keys().find(|n| !vars.contains_key(*n)) {
+        return Err(LearnError::file(path, format!("holds tensor `{name}`, which this model has not")));
+    }
     let _g = tch::no_grad_guard();
-    for (name, mut v) in vs.variables() {
+    for (name, mut v) in vars {
         let Some(t) = file.get(&name) else {
             if may_lack(&name) {
                 continue;

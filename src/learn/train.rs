@@ -309,6 +309,13 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateI
     if from.kind() != model.kind() || from_variant != want_variant {
         return Err(LearnError::file(&file, format!("is a {} checkpoint; --init needs one of the model and variant being trained ({})", from.label(), model.label())));
     }
+    // The other way round would drop the checkpoint's goal projection
+    // unseen (every other change of head shows as a missing or misshapen tensor).
+    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model) {
+        if f.head.config.goal_query && !m.head.config.goal_query {
+            return Err(LearnError::file(&file, "has its goal in the state queries; add --goal-query to fine-tune it"));
+        }
+    }
     // A goal-query head may start from one without it: `goal_proj` stays at
     // its zero start, so the fine-tune begins from the same answers.
     let fresh_goal_proj = |name: &str| name.starts_with("goal_proj.");
@@ -993,6 +1000,11 @@ mod tests {
         assert!((rq.val_loss[0] - last_a).abs() < 1e-6 * last_a.max(1e-6), "goal query from a: {} vs {last_a}", rq.val_loss[0]);
         let mq = Model::load(&gq, Device::Cpu).unwrap();
         assert!(mq.vs().variables().contains_key("goal_proj.weight"), "the goal projection is saved");
+        // And a goal-query checkpoint without --goal-query is refused, not cut down.
+        let mut from_gq = opts(&tmp.path().join("f"), 1);
+        from_gq.init = Some(gq.clone());
+        let e = train(&from_gq, &ds, &cache).err().unwrap().to_string();
+        assert!(e.contains("--goal-query") && e.contains("policy.toml"), "{e}");
         let mut no_goal_gq = opts(&tmp.path().join("e"), 1);
         no_goal_gq.goal_query = true;
         no_goal_gq.variant = Variant::NoGoal;
