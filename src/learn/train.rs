@@ -309,8 +309,8 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateI
     if from.kind() != model.kind() || from_variant != want_variant {
         return Err(LearnError::file(&file, format!("is a {} checkpoint; --init needs one of the model and variant being trained ({})", from.label(), model.label())));
     }
-    // The other way round the strict load below refuses it too, naming the
-    // tensor; this names the option to add instead.
+    // The other way round would drop the checkpoint's goal projection
+    // unseen (every other change of head shows as a missing or misshapen tensor).
     if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model) {
         if f.head.config.goal_query && !m.head.config.goal_query {
             return Err(LearnError::file(&file, "has its goal in the state queries; add --goal-query to fine-tune it"));
@@ -592,9 +592,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
             Some(takeover_weights(cache, &train_eps, &train_ws, n, lead, o.takeover_weight)?)
         }
     };
-    // Per-output loss weights [3K]: all ones for a horizon of 1 (whose
-    // --first-weight is refused above), so one weighted MSE serves both.
-    let per_output = horizon_weights(head.horizon as usize, o.first_weight);
+    let ahead_weights = (head.horizon > 1).then(|| horizon_weights(head.horizon as usize, o.first_weight));
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
@@ -650,7 +648,14 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
                 b.goal = augmented_goals(cache, bw, &pool, &goals, &mut goal_rng);
             }
             let y = model.forward(&b, true)?;
-            let targets = if head.horizon > 1 { ahead_targets(cache, bw, n, head.horizon as usize) } else { b.target.shallow_clone() };
+            let targets = match &ahead_weights {
+                Some(_) => ahead_targets(cache, bw, n, head.horizon as usize),
+                None => b.target.shallow_clone(),
+            };
+            let per_output = match &ahead_weights {
+                Some(w) => w.shallow_clone(),
+                None => Tensor::ones([y.size()[1]], (Kind::Float, Device::Cpu)),
+            };
             let loss = match &weights {
                 Some(ww) => {
                     // Each window at its weight, over the mean weight of all
