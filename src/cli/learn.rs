@@ -293,6 +293,7 @@ pub fn cache(a: CacheArgs) -> anyhow::Result<()> {
 }
 
 pub fn train(a: TrainArgs) -> anyhow::Result<()> {
+    crate::learn::keep_freed_memory();
     tch::set_num_threads(a.data.threads.max(1));
     HeadConfig::preset(&a.preset)?;
     let ds = Dataset::open(&a.data.data)?;
@@ -488,9 +489,12 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
 
 /// Training throughput on synthetic cached tokens: windows per second of
 /// full training steps (forward, backward, Adam), batches of neighbouring
-/// windows against random ones, and the plain form (every window's keys
-/// projected on its own, as a straightforward PyTorch model does).
+/// windows against random ones: the factored kernel (what `train` runs), the
+/// shared-frame keys through autograd (the release before), and the plain
+/// form (every window's keys projected on its own, as a straightforward
+/// PyTorch model does).
 pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
+    crate::learn::keep_freed_memory();
     tch::set_num_threads(a.threads.max(1));
     let c = HeadConfig::preset(&a.preset)?;
     tch::manual_seed(1);
@@ -501,21 +505,41 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
     let mut adam = Adam::new(9e-5, &vars);
     let (n, b) = (c.seq_len, a.batch as i64);
     let mut rows = Vec::new();
-    let mut step = |label: &str, frames: &Tensor, idx: &Tensor, plain: bool| -> anyhow::Result<f64> {
+    #[derive(Clone, Copy)]
+    enum Form {
+        Plain,
+        Shared,
+        Kernel,
+    }
+    let mut step = |label: &str, frames: &Tensor, idx: &Tensor, how: Form| -> anyhow::Result<f64> {
         let states = Tensor::randn([b, n, 3], (Kind::Float, Device::Cpu));
         let goal = Tensor::randn([b, c.dim], (Kind::Float, Device::Cpu));
         let target = Tensor::randn([b, 3], (Kind::Float, Device::Cpu));
         let mut run = || -> anyhow::Result<()> {
-            let y = if plain {
-                let g = frames.index_select(0, &idx.reshape([-1])).reshape([b, n, c.tokens, c.dim]);
-                let h = policy.head.fused(&g, &states, Some(&goal), true)?;
-                head::after_fusion(&policy.head.p, &h, &goal, true)
-            } else {
-                let batch = Batch { frames: frames.shallow_clone(), idx: idx.shallow_clone(), states: states.shallow_clone(), goal: goal.shallow_clone(), target: target.shallow_clone() };
-                model.forward(&batch, true)?
+            for v in vars.values() {
+                let mut g = v.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            }
+            let batch = Batch { frames: frames.shallow_clone(), idx: idx.shallow_clone(), states: states.shallow_clone(), goal: goal.shallow_clone(), target: target.shallow_clone() };
+            let (y, pass) = match how {
+                Form::Plain => {
+                    let g = frames.index_select(0, &idx.reshape([-1])).reshape([b, n, c.tokens, c.dim]);
+                    let h = policy.head.fused(&g, &states, Some(&goal), true)?;
+                    (head::after_fusion(&policy.head.p, &h, &goal, true), None)
+                }
+                Form::Shared => (model.forward(&batch, true)?, None),
+                Form::Kernel => {
+                    let (y, pass) = model.forward_train(&batch)?;
+                    (y, Some(pass))
+                }
             };
             let loss = (y - &target).square().mean(Kind::Float);
-            loss.backward();
+            match pass {
+                Some(p) => p.backward(&loss)?,
+                None => loss.backward(),
+            }
             adam.step(&vars);
             Ok(())
         };
@@ -536,12 +560,15 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
         };
         let frames = Tensor::randn([nf, c.tokens, c.dim], (Kind::Float, Device::Cpu));
         let idx = Tensor::from_slice(&idx).reshape([b, n]);
-        let label = format!("{how:?} batches, shared-frame keys").to_lowercase();
-        let w = step(&label, &frames, &idx, false)?;
-        rows.push((label, w));
-        if *how == Batching::Random {
-            let w = step("random batches, plain form (per-window keys)", &frames, &idx, true)?;
-            rows.push(("random batches, plain form (per-window keys)".into(), w));
+        let name = format!("{how:?}").to_lowercase();
+        let forms: &[(&str, Form)] = match how {
+            Batching::Neighbours => &[("factored kernel", Form::Kernel), ("shared-frame keys, autograd", Form::Shared)],
+            Batching::Random => &[("factored kernel", Form::Kernel), ("plain form (per-window keys)", Form::Plain)],
+        };
+        for (what, form) in forms {
+            let label = format!("{name} batches, {what}");
+            let w = step(&label, &frames, &idx, *form)?;
+            rows.push((label, w));
         }
     }
     let _ = fused_shared;

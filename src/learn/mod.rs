@@ -10,6 +10,7 @@ pub mod model;
 pub mod plots;
 pub mod train;
 pub mod trial;
+pub mod xattn;
 
 use std::path::PathBuf;
 
@@ -62,4 +63,19 @@ pub(crate) fn test_dataset(dir: &std::path::Path, episodes: u32, targets: &str) 
     let args = GenerateArgs { episodes, seed: 1, out: dir.to_path_buf(), targets: targets.into(), image, fsync_chunks: false, log_ticks: false };
     generate(args, crate::sim::SimConfig::default()).unwrap();
     crate::record::dataset::Dataset::open(dir).unwrap()
+}
+
+/// Keeps freed memory in the process for the next batch. glibc hands large
+/// blocks back to the system as they are freed, so every batch's tensors were
+/// paged in (and zeroed by the kernel) again: a tenth of a training step.
+/// Allocations up to 32 MiB (glibc's largest threshold) now come from the
+/// heap, and the heap is not trimmed below 1 GiB.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator tunables; it is safe to call at
+    // any time (glibc serialises it with allocation).
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
 }

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, nn::RNN, Device, Kind, Tensor};
 
-use super::{LearnError, Result};
+use super::{xattn, LearnError, Result};
 use crate::policy::checkpoint::{Policy, PolicyToml, StateInput, StateStats, TOML_NAME, WEIGHTS_NAME};
 use crate::policy::encoder::EncoderSource;
 use crate::policy::head::{self, causal_frames_mask, HeadConfig, HeadParams, HEAD_LN_EPS};
@@ -82,6 +82,160 @@ pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tenso
     let allowed = causal_frames_mask(n, pt, frames.device());
     let a = p.xattn.attend(&q, &k, &v, Some(&allowed), 0.0, d);
     Ok(head::ln(&a, &p.ln_x))
+}
+
+/// The factored cross-attention's inputs and its output, held from the
+/// forward pass until the loss's backward has reached the output: libtorch
+/// cannot call a custom backward, so the kernel's runs after it, and its
+/// gradients are sent into the graph that made the inputs.
+pub struct Deferred {
+    /// Graph tensors: the queries, the position projections and 1/sigma.
+    q: Tensor,
+    bk: Tensor,
+    bv: Tensor,
+    inv: Tensor,
+    /// The key and value weights with LayerNorm's gain folded in, and the
+    /// centred frame tokens [F*P, d]: a frame projection's gradient becomes
+    /// theirs at once, so the [F, P, d] projections need no graph.
+    wk: Tensor,
+    wv: Tensor,
+    fc: Tensor,
+    /// The kernel's inputs, contiguous f32 (the slices it reads).
+    values: [Tensor; 6],
+    dims: (usize, usize, usize, usize, usize, usize),
+    idx: Vec<usize>,
+    saved: xattn::Saved,
+    /// The output as a leaf: the loss's backward stops here.
+    out: Tensor,
+    threads: usize,
+}
+
+/// A contiguous f32 CPU copy (or the tensor itself, where it is one already).
+fn contiguous_f32(t: &Tensor) -> Tensor {
+    t.detach().to_kind(Kind::Float).to_device(Device::Cpu).contiguous()
+}
+
+/// The f32 values of a tensor made by `contiguous_f32`.
+fn as_slice(t: &Tensor) -> &[f32] {
+    assert!(t.kind() == Kind::Float && t.device() == Device::Cpu && t.is_contiguous(), "as_slice needs a contiguous f32 CPU tensor");
+    let n = t.numel();
+    if n == 0 {
+        return &[];
+    }
+    // SAFETY: the tensor is contiguous f32 on the CPU (checked), so its data
+    // are n f32s; the slice borrows the tensor, which keeps them alive, and
+    // nothing writes to these tensors while the kernel reads them.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) }
+}
+
+impl Deferred {
+    fn inputs(&self) -> xattn::Inputs<'_> {
+        let (b, n, p, d, heads, f) = self.dims;
+        let v = &self.values;
+        xattn::Inputs { b, n, p, d, heads, f, q: as_slice(&v[0]), ak: as_slice(&v[1]), av: as_slice(&v[2]), bk: as_slice(&v[3]), bv: as_slice(&v[4]), inv: as_slice(&v[5]), idx: &self.idx }
+    }
+
+    /// After `loss.backward()`: the kernel's backward, then its gradients
+    /// into the inputs' graph (so into the head's parameters).
+    pub fn backward(self) -> Result<()> {
+        let dout = self.out.grad();
+        if !dout.defined() {
+            return Ok(()); // the loss did not read the cross-attention
+        }
+        let dout = contiguous_f32(&dout);
+        let g = xattn::backward(&self.inputs(), &self.saved, as_slice(&dout), self.threads).map_err(LearnError::Input)?;
+        let (_, n, p, d, heads, f) = self.dims;
+        let t = |v: &[f32], shape: &[i64]| Tensor::from_slice(v).reshape(shape);
+        // Head-major [H, F, P, hd] back to [F*P, d], then W's gradient.
+        let frame_grad = |v: &[f32]| t(v, &[heads as i64, f as i64, p as i64, (d / heads) as i64]).permute([1, 2, 0, 3]).reshape([(f * p) as i64, d as i64]);
+        let gk = frame_grad(&g.ak).tr().matmul(&self.fc);
+        let gv = frame_grad(&g.av).tr().matmul(&self.fc);
+        let terms = [(&self.q, t(&g.q, &self.q.size())), (&self.bk, t(&g.bk, &[n as i64, d as i64])), (&self.bv, t(&g.bv, &[n as i64, d as i64])), (&self.inv, t(&g.inv, &self.inv.size())), (&self.wk, gk), (&self.wv, gv)];
+        let mut surrogate: Option<Tensor> = None;
+        for (x, gx) in terms {
+            if !x.requires_grad() {
+                continue;
+            }
+            let term = (x * gx.to_kind(x.kind())).sum(Kind::Float);
+            surrogate = Some(match surrogate { Some(s) => s + term, None => term });
+        }
+        if let Some(s) = surrogate {
+            s.backward();
+        }
+        Ok(())
+    }
+}
+
+/// As `fused_shared`, through the factored kernel (`xattn`): the same
+/// values, several times faster to train. With gradients wanted, it returns
+/// the `Deferred` backward to run after the loss's; with `defer` false it
+/// then takes `fused_shared`'s autograd path instead, so a caller that only
+/// calls `loss.backward()` still gets every gradient.
+pub fn fused_factored(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tensor, states: &Tensor, goal: Option<&Tensor>, defer: bool) -> Result<(Tensor, Option<Deferred>)> {
+    let (fs, is) = (frames.size(), idx.size());
+    if fs.len() != 3 || fs[1] != c.tokens || fs[2] != c.dim || is.len() != 2 || is[1] > c.seq_len {
+        return Err(LearnError::Input(format!("batch: frames {fs:?}, positions {is:?}; expected [F, {}, {}] and [B, N<={}]", c.tokens, c.dim, c.seq_len)));
+    }
+    let (b, n, pt, d, heads) = (is[0], is[1], c.tokens, c.dim, c.heads);
+    let w = p.xattn.in_w.chunk(3, 0);
+    let bias = p.xattn.in_b.chunk(3, 0);
+    let (gamma, beta) = (&p.ln_f.0, &p.ln_f.1);
+    let wk = (&w[1] * gamma.unsqueeze(0)).to_kind(Kind::Float);
+    let wv = (&w[2] * gamma.unsqueeze(0)).to_kind(Kind::Float);
+    let needs_grad = wk.requires_grad();
+    let frames = frames.to_kind(Kind::Float).detach();
+    if (needs_grad && !defer) || frames.requires_grad() {
+        return Ok((fused_shared(p, c, &frames, idx, states, goal)?, None));
+    }
+    let fc = &frames - frames.mean_dim(-1, true, Kind::Float); // [F, P, d]
+    let fc2 = (&fc * &fc).sum_dim_intlist(-1, false, Kind::Float); // [F, P]
+    let e = p.pos_f.narrow(0, 0, n).to_kind(Kind::Float);
+    let ec = &e - e.mean_dim(-1, true, Kind::Float); // [N, d]
+    let ec2 = (&ec * &ec).sum_dim_intlist(-1, false, Kind::Float); // [N]
+    let flat = idx.reshape([-1]);
+    let cross = fc.matmul(&ec.tr()).index_select(0, &flat).reshape([b, n, pt, n]).diagonal(0, 1, 3).permute([0, 2, 1]); // [B, N, P]
+    let var = (fc2.index_select(0, &flat).reshape([b, n, pt]) + cross * 2.0 + ec2.reshape([1, n, 1])) / d as f64 + HEAD_LN_EPS;
+    let inv = var.rsqrt(); // [B, N, P]
+    let scale = 1.0 / ((d / heads) as f64).sqrt();
+    let q = head::queries(p, states, goal).linear(&w[0], Some(&bias[0])).to_kind(Kind::Float) * scale;
+    let (bk, bv) = (ec.matmul(&wk.tr()), ec.matmul(&wv.tr()));
+    let fc = fc.reshape([-1, d]);
+    let head_major = |wg: &Tensor| {
+        let _g = tch::no_grad_guard();
+        fc.matmul(&wg.tr()).reshape([fs[0], pt, heads, d / heads]).permute([2, 0, 1, 3]).contiguous()
+    };
+    let values = [contiguous_f32(&q), head_major(&wk), head_major(&wv), contiguous_f32(&bk), contiguous_f32(&bv), contiguous_f32(&inv)];
+    let index: Vec<i64> = Vec::<i64>::try_from(flat.to_kind(Kind::Int64).contiguous()).map_err(|e| LearnError::Input(format!("window positions: {e}")))?;
+    let index: Vec<usize> = index.into_iter().map(|i| usize::try_from(i).unwrap_or(usize::MAX)).collect();
+    let dims = (b as usize, n as usize, pt as usize, d as usize, heads as usize, fs[0] as usize);
+    let threads = tch::get_num_threads().max(1) as usize;
+    let saved = {
+        let v = &values;
+        let x = xattn::Inputs { b: dims.0, n: dims.1, p: dims.2, d: dims.3, heads: dims.4, f: dims.5, q: as_slice(&v[0]), ak: as_slice(&v[1]), av: as_slice(&v[2]), bk: as_slice(&v[3]), bv: as_slice(&v[4]), inv: as_slice(&v[5]), idx: &index };
+        xattn::forward(&x, threads).map_err(LearnError::Input)?
+    };
+    let out = Tensor::from_slice(&saved.out).reshape([b, n, d]);
+    let out = if needs_grad { out.set_requires_grad(true) } else { out };
+    let cv = w[2].matmul(beta) + &bias[2];
+    let kind = p.pos_f.kind();
+    let a = (out.to_kind(kind) + cv).linear(&p.xattn.out_w, Some(&p.xattn.out_b));
+    let h = head::ln(&a, &p.ln_x);
+    let deferred = needs_grad.then(|| Deferred { q, bk, bv, inv, wk, wv, fc, values, dims, idx: index, saved, out, threads });
+    Ok((h, deferred))
+}
+
+/// A forward pass's pending backward (`Model::forward_train`).
+pub struct Pass(Option<Deferred>);
+
+impl Pass {
+    /// `loss.backward()`, then the factored cross-attention's.
+    pub fn backward(self, loss: &Tensor) -> Result<()> {
+        loss.backward();
+        match self.0 {
+            Some(d) => d.backward(),
+            None => Ok(()),
+        }
+    }
 }
 
 pub use crate::policy::head::after_fusion_no_goal;
@@ -186,17 +340,34 @@ impl Model {
 
     /// The prediction of the next raw state [B, 3] for a batch ([B, 3K]
     /// for a head with horizon K: the next K commands).
+    /// With gradients wanted, this takes the autograd path (slower); a
+    /// training step uses `forward_train`.
     pub fn forward(&self, b: &Batch, train: bool) -> Result<Tensor> {
+        Ok(self.forward_with(b, train, false)?.0)
+    }
+
+    /// As `forward`, through the factored cross-attention kernel; the
+    /// returned pass's `backward(&loss)` does the whole backward.
+    /// `CATHNAV_XATTN=autograd` in the environment takes the autograd path
+    /// instead (the same values, slower): to check the kernel on your data.
+    pub fn forward_train(&self, b: &Batch) -> Result<(Tensor, Pass)> {
+        let defer = std::env::var_os("CATHNAV_XATTN").is_none_or(|v| v != "autograd");
+        let (y, d) = self.forward_with(b, true, defer)?;
+        Ok((y, Pass(d)))
+    }
+
+    fn forward_with(&self, b: &Batch, train: bool, defer: bool) -> Result<(Tensor, Option<Deferred>)> {
         match self {
-            Model::Lstm { lstm, .. } => Ok(lstm.forward(&b.states)),
+            Model::Lstm { lstm, .. } => Ok((lstm.forward(&b.states), None)),
             Model::Dino { policy, variant } => {
                 let p = &policy.head.p;
                 let c = &policy.head.config;
                 let frames = if *variant == Variant::NoVision { b.frames.zeros_like() } else { head::frame_tokens(p, &b.frames) };
                 let states = if *variant == Variant::NoStates { b.states.zeros_like() } else { b.states.shallow_clone() };
                 let goal = (*variant != Variant::NoGoal).then_some(&b.goal);
-                let h = fused_shared(p, c, &frames, &b.idx, &states, goal)?;
-                Ok(if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &b.goal, train) })
+                let (h, deferred) = fused_factored(p, c, &frames, &b.idx, &states, goal, defer)?;
+                let y = if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &b.goal, train) };
+                Ok((y, deferred))
             }
         }
     }
@@ -348,6 +519,62 @@ mod tests {
         let g2 = grad(&policy.head.fused(&gathered, &states, Some(&goal), false).unwrap());
         let gd = (&g1 - &g2).abs().max().double_value(&[]);
         assert!(gd < 1e-3, "gradients differ by {gd}");
+    }
+
+    #[test]
+    fn the_factored_kernel_equals_the_plain_form_with_every_gradient() {
+        tch::manual_seed(5);
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let config = HeadConfig { goal_query: true, positions: true, ..HeadConfig::small() };
+        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", config, src, Device::Cpu).unwrap();
+        let Model::Dino { policy, .. } = &model else { unreachable!() };
+        {
+            let _g = tch::no_grad_guard();
+            for (n, mut v) in policy.head.vs.variables() {
+                if n.starts_with("ln_f") || n.starts_with("pos_") || n.starts_with("goal_proj") || n.starts_with("xattn.in_proj_bias") {
+                    let _ = v.copy_(&(v.randn_like() * 0.5 + 0.5));
+                }
+            }
+        }
+        let c = policy.head.config.clone();
+        let frames = Tensor::randn([14, c.tokens, c.dim], (Kind::Float, Device::Cpu)) * 2.0 + 0.3;
+        // Four windows: neighbours, one elsewhere, one repeating its first frame (pre-roll).
+        let mut idx: Vec<i64> = [0i64, 1, 5].iter().flat_map(|&s| (0..c.seq_len).map(move |p| s + p)).collect();
+        idx.extend((0..c.seq_len).map(|p| (p - 3).max(0)));
+        let idx = Tensor::from_slice(&idx).reshape([4, c.seq_len]);
+        let states = Tensor::randn([4, c.seq_len, 6], (Kind::Float, Device::Cpu));
+        let goal = Tensor::randn([4, c.dim], (Kind::Float, Device::Cpu));
+        let weights = Tensor::randn([4, c.seq_len, c.dim], (Kind::Float, Device::Cpu));
+        let zero = || {
+            for (_, v) in policy.head.vs.variables() {
+                let mut g = v.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            }
+        };
+        let grads = || -> BTreeMap<String, Tensor> { policy.head.vs.variables().into_iter().filter(|(_, v)| v.grad().defined()).map(|(n, v)| (n, v.grad().copy())).collect() };
+        zero();
+        let reference = fused_shared(&policy.head.p, &c, &frames, &idx, &states, Some(&goal)).unwrap();
+        (&reference * &weights).sum(Kind::Float).backward();
+        let want = grads();
+        zero();
+        let (h, deferred) = fused_factored(&policy.head.p, &c, &frames, &idx, &states, Some(&goal), true).unwrap();
+        let diff = (&h - &reference).abs().max().double_value(&[]);
+        assert!(diff < 1e-4, "outputs differ by {diff}");
+        Pass(deferred).backward(&(&h * &weights).sum(Kind::Float)).unwrap();
+        let got = grads();
+        for name in ["pos_f", "pos_s", "xattn.in_proj_weight", "xattn.in_proj_bias", "xattn.out_proj.weight", "ln_f.weight", "ln_f.bias", "ln_s.weight", "state_proj.weight", "axis_proj.weight", "goal_proj.weight", "ln_x.weight"] {
+            let (w, g) = (&want[name], got.get(name).unwrap_or_else(|| panic!("no gradient for {name}")));
+            let scale = w.abs().max().double_value(&[]).max(1e-3);
+            let d = (w - g).abs().max().double_value(&[]) / scale;
+            assert!(d < 1e-3, "{name}: gradients differ by {d} of their largest");
+        }
+        // Without gradients (validation), no deferred pass, the same values.
+        let _g = tch::no_grad_guard();
+        let (h2, none) = fused_factored(&policy.head.p, &c, &frames, &idx, &states, Some(&goal), true).unwrap();
+        assert!(none.is_none());
+        assert!((&h2 - &reference).abs().max().double_value(&[]) < 1e-4);
     }
 
     #[test]

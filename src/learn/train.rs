@@ -647,7 +647,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
             if o.goal_augment && model.uses_frames() {
                 b.goal = augmented_goals(cache, bw, &pool, &goals, &mut goal_rng);
             }
-            let y = model.forward(&b, true)?;
+            let (y, pass) = model.forward_train(&b)?;
             let targets = match &ahead_weights {
                 Some(_) => ahead_targets(cache, bw, n, head.horizon as usize),
                 None => b.target.shallow_clone(),
@@ -672,7 +672,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
                     let _ = g.zero_();
                 }
             }
-            loss.backward();
+            pass.backward(&loss)?;
             adam.step(&vars);
             let l = loss.double_value(&[]);
             if !l.is_finite() {

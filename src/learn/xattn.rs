@@ -1,0 +1,554 @@
+//! The training cross-attention as one CPU kernel over factored keys,
+//! forward and backward, with no per-window keys or values in memory.
+//!
+//! In a batch of windows over shared frames, the key of token j of the frame
+//! at window position p is `LN(f + e_p) W_k` = `inv[w,p,j] (A_k[f,j] + B_k[p]) + c_k`
+//! (policy::fast's decomposition): `A` is each distinct frame's projection,
+//! `B` each position's, `inv` the LayerNorm's 1/sigma per (window, position,
+//! token). The constant `c_k` adds the same to every score of a query, which
+//! softmax ignores, so it is left out; `c_v` is added after (every row of
+//! weights sums to one). So the kernel reads only `A` [F, P, d], `B` [N, d]
+//! and `inv` [B, N, P], and never writes the [B, N*P, d] keys and values
+//! that libtorch's attention needs (two 316 MB tensors per batch of the paper
+//! preset, and their gradients): those passes over memory, not the
+//! arithmetic, were most of a training step.
+//!
+//! Per head and window, query t sees frames 0..=t (block-causal), so each
+//! frame position p is one block of rows t = p..N: six small GEMMs per block
+//! (two forward, four backward, on the forward's saved weights and scores).
+//! Heads run on their own threads; each owns its columns of every output.
+
+use std::ops::Range;
+use std::sync::Mutex;
+
+/// Buffers kept between batches. A fresh allocation of hundreds of MB is
+/// paged in on first write, and two threads faulting pages at once contend
+/// for the process's memory map: that doubled a backward pass. Reused ones
+/// are only overwritten.
+static POOL: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
+const POOL_KEEP: usize = 48;
+
+/// A buffer of n floats, its contents unspecified (callers write or zero it).
+fn take(n: usize) -> Vec<f32> {
+    let pooled = POOL.lock().ok().and_then(|mut pool| {
+        let best = pool.iter().enumerate().filter(|(_, v)| v.capacity() >= n).min_by_key(|(_, v)| v.capacity()).map(|(i, _)| i)?;
+        Some(pool.swap_remove(best))
+    });
+    match pooled {
+        Some(mut v) => {
+            // SAFETY: capacity >= n, and f32 has no invalid bit patterns, so
+            // the stale values are only unspecified numbers.
+            unsafe { v.set_len(n) };
+            v
+        }
+        None => vec![0f32; n],
+    }
+}
+
+fn give(v: Vec<f32>) {
+    if v.capacity() < 4096 {
+        return;
+    }
+    if let Ok(mut pool) = POOL.lock() {
+        if pool.len() < POOL_KEEP {
+            pool.push(v);
+        }
+    }
+}
+
+/// The factored inputs, f32, row-major.
+pub struct Inputs<'a> {
+    /// Windows, positions per window, tokens per frame, width, heads.
+    pub b: usize,
+    pub n: usize,
+    pub p: usize,
+    pub d: usize,
+    pub heads: usize,
+    /// Distinct frames.
+    pub f: usize,
+    /// Queries [B, N, d], already multiplied by 1/sqrt(d / heads).
+    pub q: &'a [f32],
+    /// Frame projections for keys and values, head-major [heads, F, P, d/heads]
+    /// (so each head's rows are contiguous, and so are their gradients).
+    pub ak: &'a [f32],
+    pub av: &'a [f32],
+    /// Position projections [N, d].
+    pub bk: &'a [f32],
+    pub bv: &'a [f32],
+    /// LayerNorm 1/sigma [B, N, P].
+    pub inv: &'a [f32],
+    /// Frame of each window position [B, N], each < F.
+    pub idx: &'a [usize],
+}
+
+/// What the backward pass needs from the forward: per head, every block's
+/// attention weights and unscaled scores.
+pub struct Saved {
+    /// The output without `c_v` [B, N, d].
+    pub out: Vec<f32>,
+    weights: Vec<Vec<f32>>,
+    scores: Vec<Vec<f32>>,
+}
+
+impl Drop for Saved {
+    fn drop(&mut self) {
+        for v in self.weights.drain(..).chain(self.scores.drain(..)) {
+            give(v);
+        }
+    }
+}
+
+/// Gradients of a scalar with respect to each input, given its gradient
+/// with respect to the output.
+pub struct Grads {
+    pub q: Vec<f32>,
+    /// Head-major, as the inputs.
+    pub ak: Vec<f32>,
+    pub av: Vec<f32>,
+    pub bk: Vec<f32>,
+    pub bv: Vec<f32>,
+    pub inv: Vec<f32>,
+}
+
+impl Drop for Grads {
+    fn drop(&mut self) {
+        give(std::mem::take(&mut self.ak));
+        give(std::mem::take(&mut self.av));
+    }
+}
+
+impl Inputs<'_> {
+    /// Refuses inconsistent shapes or an index past the frames (a bug in
+    /// the caller, but the kernel must not read out of bounds).
+    pub fn check(&self) -> Result<(), String> {
+        let (b, n, p, d, f) = (self.b, self.n, self.p, self.d, self.f);
+        let ok = self.heads > 0
+            && d % self.heads == 0
+            && self.q.len() == b * n * d
+            && self.ak.len() == f * p * d
+            && self.av.len() == f * p * d
+            && p > 0
+            && self.bk.len() == n * d
+            && self.bv.len() == n * d
+            && self.inv.len() == b * n * p
+            && self.idx.len() == b * n;
+        if !ok {
+            return Err(format!("cross-attention kernel: inconsistent shapes (B {b}, N {n}, P {p}, d {d}, F {f}, heads {})", self.heads));
+        }
+        match self.idx.iter().find(|&&i| i >= f) {
+            Some(i) => Err(format!("cross-attention kernel: frame index {i} is past the batch's {f} frames")),
+            None => Ok(()),
+        }
+    }
+    fn hd(&self) -> usize {
+        self.d / self.heads
+    }
+    /// Where frame f's rows for head h start in `ak` and `av`.
+    fn frame(&self, h: usize, f: usize) -> usize {
+        (h * self.f + f) * self.p * self.hd()
+    }
+    /// Rows in all blocks of one window: N + (N-1) + ... + 1.
+    fn tri(&self) -> usize {
+        self.n * (self.n + 1) / 2
+    }
+    /// First row of position p's block within a window's blocks.
+    fn block_row(&self, p: usize) -> usize {
+        p * self.n - p * p.saturating_sub(1) / 2
+    }
+}
+
+/// C = A B + beta C over strided matrices; the slices bound every access.
+#[allow(clippy::too_many_arguments)]
+fn gemm(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f32], rsb: usize, csb: usize, beta: f32, c: &mut [f32], rsc: usize, csc: usize) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let last = |r: usize, rs: usize, cols: usize, cs: usize| (r - 1) * rs + (cols - 1) * cs;
+    assert!(k == 0 || (last(m, rsa, k, csa) < a.len() && last(k, rsb, n, csb) < b.len()), "gemm operand out of bounds");
+    assert!(last(m, rsc, n, csc) < c.len(), "gemm output out of bounds");
+    // SAFETY: every index touched is within the slices (checked above), and
+    // C's strides are non-zero and C does not alias A or B (&mut borrow).
+    unsafe {
+        matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), rsa as isize, csa as isize, b.as_ptr(), rsb as isize, csb as isize, beta, c.as_mut_ptr(), rsc as isize, csc as isize);
+    }
+}
+
+// Sums and maxima in eight lanes: a float reduction in one accumulator is
+// a chain the compiler must keep in order, so it stays scalar.
+const LANES: usize = 8;
+
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..LANES {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+#[inline(always)]
+fn sum(v: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let c = v.chunks_exact(LANES);
+    let tail: f32 = c.remainder().iter().sum();
+    for x in c {
+        for l in 0..LANES {
+            acc[l] += x[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+#[inline(always)]
+fn max(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let c = v.chunks_exact(LANES);
+    let tail = c.remainder().iter().fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
+    for x in c {
+        for l in 0..LANES {
+            acc[l] = if x[l] > acc[l] { x[l] } else { acc[l] };
+        }
+    }
+    acc.iter().fold(tail, |m, &x| if x > m { x } else { m })
+}
+
+/// Heads split among threads, as even as they go.
+fn head_groups(heads: usize, threads: usize) -> Vec<Range<usize>> {
+    let t = threads.clamp(1, heads);
+    (0..t).map(|i| (i * heads / t)..((i + 1) * heads / t)).collect()
+}
+
+/// Per head: output columns [B, N, hd], weights and scores of every block.
+struct HeadForward {
+    out: Vec<f32>,
+    weights: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+fn forward_head(x: &Inputs, h: usize) -> HeadForward {
+    let (n, pt, d, hd) = (x.n, x.p, x.d, x.hd());
+    let tri = x.tri();
+    let col = h * hd;
+    let mut out = vec![0f32; x.b * n * hd];
+    // Every block row of both is written before it is read.
+    let mut weights = take(x.b * tri * pt);
+    let mut scores = take(x.b * tri * pt);
+    let mut rowmax = vec![f32::NEG_INFINITY; n];
+    let mut rowsum = vec![0f32; n];
+    let mut scratch = vec![0f32; n * pt];
+    for w in 0..x.b {
+        let wbase = w * tri * pt;
+        rowmax.iter_mut().for_each(|m| *m = f32::NEG_INFINITY);
+        rowsum.iter_mut().for_each(|s| *s = 0.0);
+        // Scores, block by block: Y = Q A^T + q.B_p, S = Y inv.
+        for p in 0..n {
+            let f = x.idx[w * n + p];
+            let rows = n - p;
+            let base = wbase + x.block_row(p) * pt;
+            let y = &mut scores[base..base + rows * pt];
+            let qrow = (w * n + p) * d + col;
+            gemm(rows, hd, pt, &x.q[qrow..], d, 1, &x.ak[x.frame(h, f)..], 1, hd, 0.0, y, pt, 1);
+            let inv = &x.inv[(w * n + p) * pt..(w * n + p + 1) * pt];
+            let s = &mut weights[base..base + rows * pt];
+            let bk = &x.bk[p * d + col..p * d + col + hd];
+            for r in 0..rows {
+                let t = p + r;
+                let qt = &x.q[(w * n + t) * d + col..(w * n + t) * d + col + hd];
+                let c = dot(qt, bk);
+                let (yr, sr) = (&mut y[r * pt..(r + 1) * pt], &mut s[r * pt..(r + 1) * pt]);
+                for ((yj, sj), ij) in yr.iter_mut().zip(sr.iter_mut()).zip(inv) {
+                    *yj += c;
+                    *sj = *yj * ij;
+                }
+                rowmax[t] = rowmax[t].max(max(sr));
+            }
+        }
+        for p in 0..n {
+            let rows = n - p;
+            let base = wbase + x.block_row(p) * pt;
+            for r in 0..rows {
+                let m = rowmax[p + r];
+                let sr = &mut weights[base + r * pt..base + (r + 1) * pt];
+                for v in sr.iter_mut() {
+                    *v = exp_nonpositive(*v - m);
+                }
+                rowsum[p + r] += sum(sr);
+            }
+        }
+        // Weights, then O = sum over blocks of (P inv) A_v + r B_v.
+        for p in 0..n {
+            let f = x.idx[w * n + p];
+            let rows = n - p;
+            let base = wbase + x.block_row(p) * pt;
+            let inv = &x.inv[(w * n + p) * pt..(w * n + p + 1) * pt];
+            let bv = &x.bv[p * d + col..p * d + col + hd];
+            for r in 0..rows {
+                let l = 1.0 / rowsum[p + r];
+                let pr = &mut weights[base + r * pt..base + (r + 1) * pt];
+                let sc = &mut scratch[r * pt..(r + 1) * pt];
+                for ((pj, sj), ij) in pr.iter_mut().zip(sc.iter_mut()).zip(inv) {
+                    *pj *= l;
+                    *sj = *pj * ij;
+                }
+                let rs = sum(sc);
+                let o = &mut out[(w * n + p + r) * hd..(w * n + p + r + 1) * hd];
+                for (ok, bk) in o.iter_mut().zip(bv) {
+                    *ok += rs * bk;
+                }
+            }
+            gemm(rows, pt, hd, &scratch, pt, 1, &x.av[x.frame(h, f)..], hd, 1, 1.0, &mut out[(w * n + p) * hd..], hd, 1);
+        }
+    }
+    HeadForward { out, weights, scores }
+}
+
+/// exp(x) for x <= 0, to about 2 ulp; a polynomial the compiler vectorises
+/// (libm's expf is a call per element, and this loop runs 40 million times
+/// per batch of the paper preset).
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    let x = x.max(-87.0);
+    // x = k ln2 + r, |r| <= ln2 / 2
+    // Adding 1.5 * 2^23 rounds to an integer, which then sits in the low
+    // bits of the sum: k comes out as a float and as an integer with no
+    // float-to-int conversion (a scalar instruction and a branch per element).
+    const ROUND: f32 = 12_582_912.0;
+    let t = x * std::f32::consts::LOG2_E + ROUND;
+    let k = t - ROUND;
+    let ki = t.to_bits().wrapping_sub(ROUND.to_bits());
+    let r = x - k * 0.693_145_75 - k * 1.428_606_8e-6;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (0.166_666_67 + r * (0.041_666_41 + r * (0.008_333_452 + r * (0.001_394_796_2 + r * 0.000_198_527_6))))));
+    p * f32::from_bits(ki.wrapping_add(127) << 23)
+}
+
+/// The attention's output (without `c_v`) and what its backward needs;
+/// `threads` threads, each taking whole heads.
+pub fn forward(x: &Inputs, threads: usize) -> Result<Saved, String> {
+    x.check()?;
+    let (hd, d) = (x.hd(), x.d);
+    let groups = head_groups(x.heads, threads);
+    let per_head: Vec<HeadForward> = std::thread::scope(|s| {
+        let handles: Vec<_> = groups.iter().map(|g| s.spawn(|| g.clone().map(|h| forward_head(x, h)).collect::<Vec<_>>())).collect();
+        handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
+    });
+    if per_head.len() != x.heads {
+        return Err("cross-attention kernel: a worker thread failed".into());
+    }
+    let mut out = vec![0f32; x.b * x.n * d];
+    for (h, hf) in per_head.iter().enumerate() {
+        for (row, src) in hf.out.chunks(hd).enumerate() {
+            out[row * d + h * hd..row * d + (h + 1) * hd].copy_from_slice(src);
+        }
+    }
+    let (weights, scores) = per_head.into_iter().map(|hf| (hf.weights, hf.scores)).unzip();
+    Ok(Saved { out, weights, scores })
+}
+
+/// Per head: the gradients' columns, and this head's part of d inv (its
+/// frame gradients go straight into its chunk of the head-major output).
+struct HeadGrads {
+    q: Vec<f32>,
+    bk: Vec<f32>,
+    bv: Vec<f32>,
+    inv: Vec<f32>,
+}
+
+fn backward_head(x: &Inputs, saved: &Saved, dout: &[f32], h: usize, gak: &mut [f32], gav: &mut [f32]) -> HeadGrads {
+    let (n, pt, d, hd) = (x.n, x.p, x.d, x.hd());
+    let tri = x.tri();
+    let col = h * hd;
+    let mut g = HeadGrads { q: vec![0f32; x.b * n * hd], bk: vec![0f32; n * hd], bv: vec![0f32; n * hd], inv: vec![0f32; x.b * n * pt] };
+    let (weights, scores) = (&saved.weights[h], &saved.scores[h]);
+    let mut pinv = vec![0f32; n * pt];
+    let mut dp = vec![0f32; n * pt];
+    let mut dsum = vec![0f32; n];
+    for w in 0..x.b {
+        let wbase = w * tri * pt;
+        // D_t = dO_t . O_t: softmax's row term.
+        let drow: Vec<f32> = (0..n).map(|t| dot(&dout[(w * n + t) * d + col..(w * n + t) * d + col + hd], &saved.out[(w * n + t) * d + col..(w * n + t) * d + col + hd])).collect();
+        for p in 0..n {
+            let f = x.idx[w * n + p];
+            let rows = n - p;
+            let base = wbase + x.block_row(p) * pt;
+            let pw = &weights[base..base + rows * pt];
+            let yb = &scores[base..base + rows * pt];
+            let inv = &x.inv[(w * n + p) * pt..(w * n + p + 1) * pt];
+            let orow = (w * n + p) * d + col;
+            let (bk, bv) = (&x.bk[p * d + col..p * d + col + hd], &x.bv[p * d + col..p * d + col + hd]);
+            // dP' = dO (A_v + B_v)^T
+            gemm(rows, hd, pt, &dout[orow..], d, 1, &x.av[x.frame(h, f)..], 1, hd, 0.0, &mut dp, pt, 1);
+            for r in 0..rows {
+                let dot_o = &dout[(w * n + p + r) * d + col..(w * n + p + r) * d + col + hd];
+                let e = dot(dot_o, bv);
+                let (pr, pir) = (&pw[r * pt..(r + 1) * pt], &mut pinv[r * pt..(r + 1) * pt]);
+                for ((a, pj), ij) in pir.iter_mut().zip(pr).zip(inv) {
+                    *a = pj * ij;
+                }
+                let rs = sum(pir);
+                for (gb, o) in g.bv[p * hd..(p + 1) * hd].iter_mut().zip(dot_o) {
+                    *gb += rs * o;
+                }
+                let dpr = &mut dp[r * pt..(r + 1) * pt];
+                let (yr, dinv) = (&yb[r * pt..(r + 1) * pt], &mut g.inv[(w * n + p) * pt..(w * n + p + 1) * pt]);
+                let dt = drow[p + r];
+                for j in 0..pt {
+                    let dpp = dpr[j] + e;
+                    let ds = pr[j] * (dpp * inv[j] - dt);
+                    dinv[j] += dpp * pr[j] + ds * yr[j];
+                    dpr[j] = ds * inv[j];
+                }
+                dsum[r] = sum(dpr);
+            }
+            // dA_v[f] += (P inv)^T dO
+            gemm(pt, rows, hd, &pinv, 1, pt, &dout[orow..], d, 1, 1.0, &mut gav[f * pt * hd..], hd, 1);
+            // dQ += E (A_k + B_k); dA_k[f] += E^T Q; dB_k += sum_j E q
+            gemm(rows, pt, hd, &dp, pt, 1, &x.ak[x.frame(h, f)..], hd, 1, 1.0, &mut g.q[(w * n + p) * hd..], hd, 1);
+            gemm(pt, rows, hd, &dp, 1, pt, &x.q[orow..], d, 1, 1.0, &mut gak[f * pt * hd..], hd, 1);
+            for r in 0..rows {
+                let t = p + r;
+                let qt = &x.q[(w * n + t) * d + col..(w * n + t) * d + col + hd];
+                for ((gq, gbk), (b, q)) in g.q[(w * n + t) * hd..(w * n + t + 1) * hd].iter_mut().zip(g.bk[p * hd..(p + 1) * hd].iter_mut()).zip(bk.iter().zip(qt)) {
+                    *gq += dsum[r] * b;
+                    *gbk += dsum[r] * q;
+                }
+            }
+        }
+    }
+    g
+}
+
+/// Gradients of the inputs given the output's gradient `dout` [B, N, d].
+pub fn backward(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Result<Grads, String> {
+    x.check()?;
+    if dout.len() != x.b * x.n * x.d || saved.weights.len() != x.heads {
+        return Err("cross-attention kernel: the output gradient does not match the forward".into());
+    }
+    let (hd, d) = (x.hd(), x.d);
+    let groups = head_groups(x.heads, threads);
+    let chunk = x.f * x.p * hd;
+    let (mut ak, mut av) = (take(x.heads * chunk), take(x.heads * chunk));
+    let per_head: Vec<HeadGrads> = std::thread::scope(|s| {
+        let (mut rest_k, mut rest_v) = (&mut ak[..], &mut av[..]);
+        let mut handles = Vec::new();
+        for g in &groups {
+            let (mine_k, k) = std::mem::take(&mut rest_k).split_at_mut(g.len() * chunk);
+            let (mine_v, v) = std::mem::take(&mut rest_v).split_at_mut(g.len() * chunk);
+            (rest_k, rest_v) = (k, v);
+            let g = g.clone();
+            handles.push(s.spawn(move || {
+                // Each thread zeroes its own heads' chunks (they accumulate).
+                mine_k.fill(0.0);
+                mine_v.fill(0.0);
+                g.zip(mine_k.chunks_mut(chunk).zip(mine_v.chunks_mut(chunk))).map(|(h, (gk, gv))| backward_head(x, saved, dout, h, gk, gv)).collect::<Vec<_>>()
+            }));
+        }
+        handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
+    });
+    if per_head.len() != x.heads {
+        return Err("cross-attention kernel: a worker thread failed".into());
+    }
+    let interleave = |rows: usize, part: &dyn Fn(&HeadGrads) -> &Vec<f32>| {
+        let mut full = vec![0f32; rows * d];
+        for (h, hg) in per_head.iter().enumerate() {
+            for (row, src) in part(hg).chunks(hd).enumerate() {
+                full[row * d + h * hd..row * d + (h + 1) * hd].copy_from_slice(src);
+            }
+        }
+        full
+    };
+    let mut inv = vec![0f32; x.inv.len()];
+    for hg in &per_head {
+        for (a, b) in inv.iter_mut().zip(&hg.inv) {
+            *a += b;
+        }
+    }
+    Ok(Grads {
+        q: interleave(x.b * x.n, &|g| &g.q),
+        ak,
+        av,
+        bk: interleave(x.n, &|g| &g.bk),
+        bv: interleave(x.n, &|g| &g.bv),
+        inv,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_libm_where_softmax_reads_it() {
+        for i in 0..=86_900 {
+            let x = -(i as f32) * 0.001;
+            let (a, b) = (exp_nonpositive(x), x.exp());
+            assert!((a - b).abs() <= 4.0 * f32::EPSILON * b, "exp({x}): {a} against {b}");
+        }
+        // Below, a weight of 1e-38 against a row maximum's 1: nothing.
+        for x in [-87.5f32, -100.0, -1e30, f32::NEG_INFINITY] {
+            assert!(exp_nonpositive(x) <= 1.7e-38, "exp({x})");
+        }
+    }
+
+    #[test]
+    fn block_rows_start_where_the_previous_block_ends() {
+        let x = Inputs { b: 1, n: 7, p: 1, d: 1, heads: 1, f: 1, q: &[], ak: &[], av: &[], bk: &[], bv: &[], inv: &[], idx: &[] };
+        let mut row = 0;
+        for p in 0..7 {
+            assert_eq!(x.block_row(p), row, "block {p}");
+            row += 7 - p;
+        }
+        assert_eq!(row, x.tri());
+    }
+
+    #[test]
+    fn head_groups_cover_every_head_once() {
+        for (heads, threads) in [(8, 2), (4, 3), (1, 4), (5, 1)] {
+            let all: Vec<usize> = head_groups(heads, threads).into_iter().flatten().collect();
+            assert_eq!(all, (0..heads).collect::<Vec<_>>());
+        }
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        let (b, n, p, d, heads, f) = (3, 5, 7, 12, 4, 6);
+        let mut seed = 7u64;
+        let mut rnd = |len: usize| -> Vec<f32> {
+            (0..len)
+                .map(|_| {
+                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+                })
+                .collect()
+        };
+        let (q, ak, av, bk, bv) = (rnd(b * n * d), rnd(f * p * d), rnd(f * p * d), rnd(n * d), rnd(n * d));
+        let inv: Vec<f32> = rnd(b * n * p).into_iter().map(|v| v.abs() + 0.5).collect();
+        let idx: Vec<usize> = (0..b * n).map(|i| (i / n + i % n) % f).collect();
+        let dout = rnd(b * n * d);
+        let x = Inputs { b, n, p, d, heads, f, q: &q, ak: &ak, av: &av, bk: &bk, bv: &bv, inv: &inv, idx: &idx };
+        let run = |threads| {
+            let s = forward(&x, threads).unwrap();
+            let g = backward(&x, &s, &dout, threads).unwrap();
+            (s.out.clone(), g.q.clone(), g.ak.clone(), g.inv.clone())
+        };
+        let one = run(1);
+        assert!(one.0.iter().chain(&one.1).chain(&one.2).chain(&one.3).all(|v| v.is_finite()));
+        assert!(one.2.iter().any(|&v| v != 0.0), "no frame gradient");
+        for threads in [2, 3, 8] {
+            assert!(run(threads) == one, "{threads} threads differ from one");
+        }
+    }
+
+    #[test]
+    fn a_bad_index_is_refused() {
+        let z = [0f32; 4];
+        let x = Inputs { b: 1, n: 1, p: 1, d: 4, heads: 2, f: 1, q: &z, ak: &z, av: &z, bk: &z, bv: &z, inv: &[1.0], idx: &[1] };
+        let Err(e) = forward(&x, 1) else { panic!("a frame index past the frames was taken") };
+        assert!(e.contains("past the batch's 1 frames"), "{e}");
+    }
+}
