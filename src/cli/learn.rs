@@ -578,7 +578,13 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
     } else {
         println!("training throughput, preset {}, batch {}, {} libtorch threads, fp32, CPU:", a.preset, a.batch, tch::get_num_threads());
         for (l, w) in &rows {
-            println!("  {l:<48} {w:8.2} windows/s  ({:.1}x the 2.7 windows/s PyTorch reference)", w / 2.7);
+            // The reference figure is for the paper preset; measure
+            // yours beside it (scripts/reference/train_reference.py).
+            if a.preset == "paper" && a.batch == 16 {
+                println!("  {l:<48} {w:8.2} windows/s  ({:.1}x the 2.7 windows/s PyTorch reference)", w / 2.7);
+            } else {
+                println!("  {l:<48} {w:8.2} windows/s");
+            }
         }
     }
     Ok(())

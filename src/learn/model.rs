@@ -46,6 +46,25 @@ pub struct Batch {
     pub target: Tensor,
 }
 
+/// `LN(f + e_p)` of every window's tokens, in parts: the centred frames
+/// [F, P, d], the centred position embeddings [N, d] and 1/sigma per
+/// (window, position, token) [B, N, P].
+fn layer_norm_parts(p: &HeadParams, frames: &Tensor, idx: &Tensor, d: i64) -> (Tensor, Tensor, Tensor) {
+    let (b, n) = (idx.size()[0], idx.size()[1]);
+    let pt = frames.size()[1];
+    let fc = frames - frames.mean_dim(-1, true, Kind::Float); // [F, P, d]
+    let fc2 = (&fc * &fc).sum_dim_intlist(-1, false, Kind::Float); // [F, P]
+    let e = p.pos_f.narrow(0, 0, n).to_kind(Kind::Float);
+    let ec = &e - e.mean_dim(-1, true, Kind::Float); // [N, d]
+    let ec2 = (&ec * &ec).sum_dim_intlist(-1, false, Kind::Float); // [N]
+    let flat = idx.reshape([-1]);
+    // sigma per (window, position, token) needs fc.ec_p for the frame at
+    // position p: all frames against all positions, then the diagonal.
+    let cross = fc.matmul(&ec.tr()).index_select(0, &flat).reshape([b, n, pt, n]).diagonal(0, 1, 3).permute([0, 2, 1]); // [B, N, P]
+    let var = (fc2.index_select(0, &flat).reshape([b, n, pt]) + cross * 2.0 + ec2.reshape([1, n, 1])) / d as f64 + HEAD_LN_EPS;
+    (fc, ec, var.rsqrt())
+}
+
 /// Cross-attention and `ln_x` for windows over shared frames; equals
 /// `head::fused` on the gathered windows `frames[idx]`.
 pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tensor, states: &Tensor, goal: Option<&Tensor>) -> Result<Tensor> {
@@ -59,17 +78,9 @@ pub fn fused_shared(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Tenso
     let (gamma, beta) = (&p.ln_f.0, &p.ln_f.1);
     let wk = &w[1] * gamma.unsqueeze(0);
     let wv = &w[2] * gamma.unsqueeze(0);
-    let fc = frames - frames.mean_dim(-1, true, Kind::Float); // [F, P, d]
-    let fc2 = (&fc * &fc).sum_dim_intlist(-1, false, Kind::Float); // [F, P]
-    let e = p.pos_f.narrow(0, 0, n);
-    let ec = &e - e.mean_dim(-1, true, Kind::Float); // [N, d]
-    let ec2 = (&ec * &ec).sum_dim_intlist(-1, false, Kind::Float); // [N]
+    let (fc, ec, inv) = layer_norm_parts(p, frames, idx, d);
+    let inv = inv.unsqueeze(-1); // [B, N, P, 1]
     let flat = idx.reshape([-1]);
-    // sigma per (window, position, token) needs fc.ec_p for the frame at
-    // position p: all frames against all positions, then the diagonal.
-    let cross = fc.matmul(&ec.tr()).index_select(0, &flat).reshape([b, n, pt, n]).diagonal(0, 1, 3).permute([0, 2, 1]); // [B, N, P]
-    let var = (fc2.index_select(0, &flat).reshape([b, n, pt]) + cross * 2.0 + ec2.reshape([1, n, 1])) / d as f64 + HEAD_LN_EPS;
-    let inv = var.rsqrt().unsqueeze(-1); // [B, N, P, 1]
     let kv = |wg: &Tensor, wraw: &Tensor, bm: &Tensor| {
         let a = fc.matmul(&wg.tr()).index_select(0, &flat).reshape([b, n, pt, d]); // once per distinct frame
         let bp = ec.matmul(&wg.tr()).reshape([1, n, 1, d]); // once per position
@@ -187,15 +198,8 @@ pub fn fused_factored(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Ten
     if (needs_grad && !defer) || frames.requires_grad() {
         return Ok((fused_shared(p, c, &frames, idx, states, goal)?, None));
     }
-    let fc = &frames - frames.mean_dim(-1, true, Kind::Float); // [F, P, d]
-    let fc2 = (&fc * &fc).sum_dim_intlist(-1, false, Kind::Float); // [F, P]
-    let e = p.pos_f.narrow(0, 0, n).to_kind(Kind::Float);
-    let ec = &e - e.mean_dim(-1, true, Kind::Float); // [N, d]
-    let ec2 = (&ec * &ec).sum_dim_intlist(-1, false, Kind::Float); // [N]
+    let (fc, ec, inv) = layer_norm_parts(p, &frames, idx, d);
     let flat = idx.reshape([-1]);
-    let cross = fc.matmul(&ec.tr()).index_select(0, &flat).reshape([b, n, pt, n]).diagonal(0, 1, 3).permute([0, 2, 1]); // [B, N, P]
-    let var = (fc2.index_select(0, &flat).reshape([b, n, pt]) + cross * 2.0 + ec2.reshape([1, n, 1])) / d as f64 + HEAD_LN_EPS;
-    let inv = var.rsqrt(); // [B, N, P]
     let scale = 1.0 / ((d / heads) as f64).sqrt();
     let q = head::queries(p, states, goal).linear(&w[0], Some(&bias[0])).to_kind(Kind::Float) * scale;
     let (bk, bv) = (ec.matmul(&wk.tr()), ec.matmul(&wv.tr()));

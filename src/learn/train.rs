@@ -320,7 +320,7 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateI
     // its zero start, so the fine-tune begins from the same answers.
     let fresh_goal_proj = |name: &str| name.starts_with("goal_proj.");
     super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &fresh_goal_proj)
-        .map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset and encoder)")))?;
+        .map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset, encoder and head options)")))?;
     model.toml_mut().stats = from.stats();
     model.toml_mut().position_stats = from.toml().position_stats;
     if let (Model::Dino { policy, .. }, Model::Dino { policy: f, .. }) = (&mut *model, &from) {
