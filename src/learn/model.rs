@@ -195,7 +195,9 @@ pub fn fused_factored(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Ten
     let wv = (&w[2] * gamma.unsqueeze(0)).to_kind(Kind::Float);
     let needs_grad = wk.requires_grad();
     let frames = frames.to_kind(Kind::Float).detach();
-    if (needs_grad && !defer) || frames.requires_grad() {
+    // The kernel runs on the CPU; elsewhere (and for gradients into the
+    // frames themselves) autograd does it all.
+    if (needs_grad && !defer) || frames.requires_grad() || p.pos_f.device() != Device::Cpu {
         return Ok((fused_shared(p, c, &frames, idx, states, goal)?, None));
     }
     let (fc, ec, inv) = layer_norm_parts(p, &frames, idx, d);
