@@ -36,9 +36,9 @@ fn take(n: usize) -> Vec<f32> {
     });
     match pooled {
         Some(mut v) => {
-            // SAFETY: capacity >= n, and f32 has no invalid bit patterns, so
-            // the stale values are only unspecified numbers.
-            unsafe { v.set_len(n) };
+            // Within the capacity: no allocation, and only the elements past
+            // the old length are written.
+            v.resize(n, 0.0);
             v
         }
         None => vec![0f32; n],
