@@ -516,12 +516,6 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
         let goal = Tensor::randn([b, c.dim], (Kind::Float, Device::Cpu));
         let target = Tensor::randn([b, 3], (Kind::Float, Device::Cpu));
         let mut run = || -> anyhow::Result<()> {
-            for v in vars.values() {
-                let mut g = v.grad();
-                if g.defined() {
-                    let _ = g.zero_();
-                }
-            }
             let batch = Batch { frames: frames.shallow_clone(), idx: idx.shallow_clone(), states: states.shallow_clone(), goal: goal.shallow_clone(), target: target.shallow_clone() };
             let (y, pass) = match how {
                 Form::Plain => {

@@ -139,11 +139,16 @@ fn as_slice(t: &Tensor) -> &[f32] {
     unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) }
 }
 
+/// The kernel's view of its inputs: queries, head-major frame projections,
+/// position projections and 1/sigma, as made by `fused_factored`.
+fn kernel_inputs<'a>(v: &'a [Tensor; 6], dims: (usize, usize, usize, usize, usize, usize), idx: &'a [usize]) -> xattn::Inputs<'a> {
+    let (b, n, p, d, heads, f) = dims;
+    xattn::Inputs { b, n, p, d, heads, f, q: as_slice(&v[0]), ak: as_slice(&v[1]), av: as_slice(&v[2]), bk: as_slice(&v[3]), bv: as_slice(&v[4]), inv: as_slice(&v[5]), idx }
+}
+
 impl Deferred {
     fn inputs(&self) -> xattn::Inputs<'_> {
-        let (b, n, p, d, heads, f) = self.dims;
-        let v = &self.values;
-        xattn::Inputs { b, n, p, d, heads, f, q: as_slice(&v[0]), ak: as_slice(&v[1]), av: as_slice(&v[2]), bk: as_slice(&v[3]), bv: as_slice(&v[4]), inv: as_slice(&v[5]), idx: &self.idx }
+        kernel_inputs(&self.values, self.dims, &self.idx)
     }
 
     /// After `loss.backward()`: the kernel's backward, then its gradients
@@ -215,11 +220,7 @@ pub fn fused_factored(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Ten
     let index: Vec<usize> = index.into_iter().map(|i| usize::try_from(i).unwrap_or(usize::MAX)).collect();
     let dims = (b as usize, n as usize, pt as usize, d as usize, heads as usize, fs[0] as usize);
     let threads = tch::get_num_threads().max(1) as usize;
-    let saved = {
-        let v = &values;
-        let x = xattn::Inputs { b: dims.0, n: dims.1, p: dims.2, d: dims.3, heads: dims.4, f: dims.5, q: as_slice(&v[0]), ak: as_slice(&v[1]), av: as_slice(&v[2]), bk: as_slice(&v[3]), bv: as_slice(&v[4]), inv: as_slice(&v[5]), idx: &index };
-        xattn::forward(&x, threads).map_err(LearnError::Input)?
-    };
+    let saved = xattn::forward(&kernel_inputs(&values, dims, &index), threads).map_err(LearnError::Input)?;
     let out = Tensor::from_slice(&saved.out).reshape([b, n, d]);
     let out = if needs_grad { out.set_requires_grad(true) } else { out };
     let cv = w[2].matmul(beta) + &bias[2];
@@ -357,7 +358,9 @@ impl Model {
     /// `CATHNAV_XATTN=autograd` in the environment takes the autograd path
     /// instead (the same values, slower): to check the kernel on your data.
     pub fn forward_train(&self, b: &Batch) -> Result<(Tensor, Pass)> {
-        let defer = std::env::var_os("CATHNAV_XATTN").is_none_or(|v| v != "autograd");
+        // Read once: this runs every batch.
+        static KERNEL: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        let defer = *KERNEL.get_or_init(|| std::env::var_os("CATHNAV_XATTN").is_none_or(|v| v != "autograd"));
         let (y, d) = self.forward_with(b, true, defer)?;
         Ok((y, Pass(d)))
     }

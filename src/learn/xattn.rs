@@ -218,6 +218,17 @@ fn max(v: &[f32]) -> f32 {
     acc.iter().fold(tail, |m, &x| if x > m { x } else { m })
 }
 
+/// Per-head column blocks [rows, hd], in head order, as one [rows, d].
+fn interleave<'a>(parts: impl Iterator<Item = &'a [f32]>, rows: usize, d: usize, hd: usize) -> Vec<f32> {
+    let mut full = vec![0f32; rows * d];
+    for (h, part) in parts.enumerate() {
+        for (row, src) in part.chunks(hd).enumerate() {
+            full[row * d + h * hd..row * d + (h + 1) * hd].copy_from_slice(src);
+        }
+    }
+    full
+}
+
 /// Heads split among threads, as even as they go.
 fn head_groups(heads: usize, threads: usize) -> Vec<Range<usize>> {
     let t = threads.clamp(1, heads);
@@ -340,12 +351,7 @@ pub fn forward(x: &Inputs, threads: usize) -> Result<Saved, String> {
     if per_head.len() != x.heads {
         return Err("cross-attention kernel: a worker thread failed".into());
     }
-    let mut out = vec![0f32; x.b * x.n * d];
-    for (h, hf) in per_head.iter().enumerate() {
-        for (row, src) in hf.out.chunks(hd).enumerate() {
-            out[row * d + h * hd..row * d + (h + 1) * hd].copy_from_slice(src);
-        }
-    }
+    let out = interleave(per_head.iter().map(|hf| &hf.out[..]), x.b * x.n, d, hd);
     let (weights, scores) = per_head.into_iter().map(|hf| (hf.weights, hf.scores)).unzip();
     Ok(Saved { out, weights, scores })
 }
@@ -453,15 +459,6 @@ pub fn backward(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Resu
     if per_head.len() != x.heads {
         return Err("cross-attention kernel: a worker thread failed".into());
     }
-    let interleave = |rows: usize, part: &dyn Fn(&HeadGrads) -> &Vec<f32>| {
-        let mut full = vec![0f32; rows * d];
-        for (h, hg) in per_head.iter().enumerate() {
-            for (row, src) in part(hg).chunks(hd).enumerate() {
-                full[row * d + h * hd..row * d + (h + 1) * hd].copy_from_slice(src);
-            }
-        }
-        full
-    };
     let mut inv = vec![0f32; x.inv.len()];
     for hg in &per_head {
         for (a, b) in inv.iter_mut().zip(&hg.inv) {
@@ -469,11 +466,11 @@ pub fn backward(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Resu
         }
     }
     Ok(Grads {
-        q: interleave(x.b * x.n, &|g| &g.q),
+        q: interleave(per_head.iter().map(|g| &g.q[..]), x.b * x.n, d, hd),
         ak,
         av,
-        bk: interleave(x.n, &|g| &g.bk),
-        bv: interleave(x.n, &|g| &g.bv),
+        bk: interleave(per_head.iter().map(|g| &g.bk[..]), x.n, d, hd),
+        bv: interleave(per_head.iter().map(|g| &g.bv[..]), x.n, d, hd),
         inv,
     })
 }
