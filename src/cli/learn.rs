@@ -258,6 +258,10 @@ pub struct TrainBenchArgs {
     pub threads: i32,
     #[arg(long)]
     pub json: bool,
+    /// Measure the factored kernel alone (skip the slower forms it is
+    /// compared with).
+    #[arg(long)]
+    pub kernel_only: bool,
 }
 
 fn encoder_of(preset: &str, spec: Option<&str>) -> anyhow::Result<EncoderSource> {
@@ -560,6 +564,9 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
             Batching::Random => &[("factored kernel", Form::Kernel), ("plain form (per-window keys)", Form::Plain)],
         };
         for (what, form) in forms {
+            if a.kernel_only && !matches!(form, Form::Kernel) {
+                continue;
+            }
             let label = format!("{name} batches, {what}");
             let w = step(&label, &frames, &idx, *form)?;
             rows.push((label, w));

@@ -157,6 +157,81 @@ impl Inputs<'_> {
     }
 }
 
+/// MKL's sgemm, from the libtorch the binary already loads (PyTorch's
+/// x86 wheels carry it): on these small operands its no-copy kernels beat
+/// matrixmultiply's pack-then-multiply. Looked up at run time, so a
+/// libtorch without MKL falls back to matrixmultiply.
+type FortranSgemm = unsafe extern "C" fn(*const libc::c_char, *const libc::c_char, *const libc::c_int, *const libc::c_int, *const libc::c_int, *const f32, *const f32, *const libc::c_int, *const f32, *const libc::c_int, *const f32, *mut f32, *const libc::c_int);
+// The exported name is the Fortran binding: its argument by reference.
+type SetThreadsLocal = unsafe extern "C" fn(*const libc::c_int) -> libc::c_int;
+
+struct Mkl {
+    sgemm: FortranSgemm,
+    threads_local: SetThreadsLocal,
+}
+
+fn mkl() -> Option<&'static Mkl> {
+    static MKL: std::sync::OnceLock<Option<Mkl>> = std::sync::OnceLock::new();
+    MKL.get_or_init(|| {
+        if std::env::var_os("CATHNAV_GEMM").is_some_and(|v| v == "matrixmultiply") {
+            return None;
+        }
+        // SAFETY: dlsym with RTLD_DEFAULT only looks a name up; the two
+        // symbols are MKL's LP64 Fortran sgemm and its per-thread setting,
+        // whose C signatures are the types above. A 2x2 product checks it.
+        let mkl = unsafe {
+            let g = libc::dlsym(libc::RTLD_DEFAULT, c"sgemm_".as_ptr());
+            let t = libc::dlsym(libc::RTLD_DEFAULT, c"mkl_set_num_threads_local".as_ptr());
+            if g.is_null() || t.is_null() {
+                return None;
+            }
+            Mkl { sgemm: std::mem::transmute::<*mut libc::c_void, FortranSgemm>(g), threads_local: std::mem::transmute::<*mut libc::c_void, SetThreadsLocal>(t) }
+        };
+        let (a, b) = ([1f32, 2.0, 3.0, 4.0], [5f32, 6.0, 7.0, 8.0]);
+        let mut c = [0f32; 4];
+        mkl_gemm(&mkl, 2, 2, 2, &a, 2, 1, &b, 1, 2, 0.0, &mut c, 2);
+        (c == [17.0, 23.0, 39.0, 53.0]).then_some(mkl)
+    })
+    .as_ref()
+}
+
+/// Each kernel thread multiplies on its own: MKL must not open a team of
+/// its own inside it.
+fn single_threaded_gemm() {
+    if let Some(m) = mkl() {
+        // SAFETY: sets a thread-local MKL setting; no memory is touched.
+        unsafe {
+            (m.threads_local)(&1);
+        }
+    }
+}
+
+/// Row-major C [m, n] (unit column stride) = A B + beta C through MKL's
+/// column-major sgemm: C^T = B^T A^T. Each operand has one unit stride.
+#[allow(clippy::too_many_arguments)]
+fn mkl_gemm(m_: &Mkl, m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f32], rsb: usize, csb: usize, beta: f32, c: &mut [f32], rsc: usize) -> bool {
+    let (ta, lda) = match (csb, rsb) {
+        (1, r) => (b'N', r),
+        (cs, 1) => (b'T', cs),
+        _ => return false,
+    };
+    let (tb, ldb) = match (csa, rsa) {
+        (1, r) => (b'N', r),
+        (cs, 1) => (b'T', cs),
+        _ => return false,
+    };
+    let int = |v: usize| libc::c_int::try_from(v.max(1)).ok();
+    let (Some(mi), Some(ni), Some(ki), Some(lda), Some(ldb), Some(ldc)) = (int(n), int(m), int(k), int(lda), int(ldb), int(rsc)) else { return false };
+    let (ta, tb) = (ta as libc::c_char, tb as libc::c_char);
+    let alpha = 1f32;
+    // SAFETY: the caller has checked every index against the slices; the
+    // leading dimensions are the strides, so MKL reads and writes only those.
+    unsafe {
+        (m_.sgemm)(&ta, &tb, &mi, &ni, &ki, &alpha, b.as_ptr(), &lda, a.as_ptr(), &ldb, &beta, c.as_mut_ptr(), &ldc);
+    }
+    true
+}
+
 /// C = A B + beta C over strided matrices; the slices bound every access.
 #[allow(clippy::too_many_arguments)]
 fn gemm(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f32], rsb: usize, csb: usize, beta: f32, c: &mut [f32], rsc: usize, csc: usize) {
@@ -166,6 +241,13 @@ fn gemm(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f3
     let last = |r: usize, rs: usize, cols: usize, cs: usize| (r - 1) * rs + (cols - 1) * cs;
     assert!(k == 0 || (last(m, rsa, k, csa) < a.len() && last(k, rsb, n, csb) < b.len()), "gemm operand out of bounds");
     assert!(last(m, rsc, n, csc) < c.len(), "gemm output out of bounds");
+    if k > 0 && csc == 1 {
+        if let Some(mk) = mkl() {
+            if mkl_gemm(mk, m, k, n, a, rsa, csa, b, rsb, csb, beta, c, rsc) {
+                return;
+            }
+        }
+    }
     // SAFETY: every index touched is within the slices (checked above), and
     // C's strides are non-zero and C does not alias A or B (&mut borrow).
     unsafe {
@@ -345,7 +427,10 @@ pub fn forward(x: &Inputs, threads: usize) -> Result<Saved, String> {
     let (hd, d) = (x.hd(), x.d);
     let groups = head_groups(x.heads, threads);
     let per_head: Vec<HeadForward> = std::thread::scope(|s| {
-        let handles: Vec<_> = groups.iter().map(|g| s.spawn(|| g.clone().map(|h| forward_head(x, h)).collect::<Vec<_>>())).collect();
+        let handles: Vec<_> = groups.iter().map(|g| s.spawn(|| {
+            single_threaded_gemm();
+            g.clone().map(|h| forward_head(x, h)).collect::<Vec<_>>()
+        })).collect();
         handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
     });
     if per_head.len() != x.heads {
@@ -448,6 +533,7 @@ pub fn backward(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Resu
             (rest_k, rest_v) = (k, v);
             let g = g.clone();
             handles.push(s.spawn(move || {
+                single_threaded_gemm();
                 // Each thread zeroes its own heads' chunks (they accumulate).
                 mine_k.fill(0.0);
                 mine_v.fill(0.0);
@@ -478,6 +564,35 @@ pub fn backward(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Resu
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mkl_is_found_and_agrees_with_matrixmultiply_on_every_layout_the_kernel_uses() {
+        // PyTorch's x86 wheels carry MKL: losing it would silently cost a
+        // seventh of a training step.
+        let Some(mk) = mkl() else { panic!("MKL's sgemm_ was not found in the loaded libtorch") };
+        let (m, k, n) = (7, 5, 9);
+        let a: Vec<f32> = (0..m * k * 3).map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0).collect();
+        let b: Vec<f32> = (0..k * n * 3).map(|i| ((i * 19 % 29) as f32 - 14.0) / 9.0).collect();
+        // (rsa, csa) and (rsb, csb): row-major, transposed, and with a row stride past the width.
+        let a_layouts = [(k, 1), (1, m), (2 * k, 1), (1, 2 * m)];
+        let b_layouts = [(n, 1), (1, k), (3 * n, 1), (1, 2 * k)];
+        for &(rsa, csa) in &a_layouts {
+            for &(rsb, csb) in &b_layouts {
+                for beta in [0.0, 1.0] {
+                    let rsc = n + 2;
+                    let c0: Vec<f32> = (0..m * rsc).map(|i| (i % 5) as f32).collect();
+                    let (mut c1, mut c2) = (c0.clone(), c0.clone());
+                    assert!(mkl_gemm(mk, m, k, n, &a, rsa, csa, &b, rsb, csb, beta, &mut c1, rsc));
+                    unsafe {
+                        matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), rsa as isize, csa as isize, b.as_ptr(), rsb as isize, csb as isize, beta, c2.as_mut_ptr(), rsc as isize, 1);
+                    }
+                    for (i, (x, y)) in c1.iter().zip(&c2).enumerate() {
+                        assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "layout a ({rsa},{csa}) b ({rsb},{csb}) beta {beta}: element {i} {x} against {y}");
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn exp_matches_libm_where_softmax_reads_it() {

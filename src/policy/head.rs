@@ -549,19 +549,27 @@ fn frames_device(p: &HeadParams) -> Device {
 }
 
 /// The causal temporal encoder (`nn.TransformerEncoderLayer`, post-norm,
-/// GELU) and `ln_h`, at every step.
+/// GELU) and `ln_h`, at the last step [B, d]: all the head reads. Every
+/// layer but the last runs at every step (the last step attends to them
+/// all); the last runs its query, feed-forward and norms at the last step
+/// alone, the same numbers for a quarter of the paper encoder's work.
 pub fn temporal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
     let n = h.size()[1];
     let drop = if train { 0.1 } else { 0.0 };
     let allowed = causal_frames_mask(n, 1, h.device());
     let mut x = h.shallow_clone();
-    for l in &p.temporal {
-        let sa = l.attn.forward(&x, &x, &x, Some(&allowed), drop).dropout(drop, train);
-        x = ln(&(x + sa), &l.norm1);
+    let layers = p.temporal.len();
+    for (i, l) in p.temporal.iter().enumerate() {
+        let last = i + 1 == layers;
+        // The last step's query sees every step: no mask.
+        let (q, mask) = if last { (x.narrow(1, n - 1, 1), None) } else { (x.shallow_clone(), Some(&allowed)) };
+        let sa = l.attn.forward(&q, &x, &x, mask, drop).dropout(drop, train);
+        x = ln(&(q + sa), &l.norm1);
         let ff = x.linear(&l.linear1.0, Some(&l.linear1.1)).gelu("none").dropout(drop, train).linear(&l.linear2.0, Some(&l.linear2.1)).dropout(drop, train);
         x = ln(&(x + ff), &l.norm2);
     }
-    ln(&x, &p.ln_h)
+    let x = if layers == 0 { x.narrow(1, n - 1, 1) } else { x };
+    ln(&x.squeeze_dim(1), &p.ln_h)
 }
 
 /// The MLP head (ReLU between its layers) on one step's features.
@@ -587,23 +595,20 @@ pub fn goal_embedding(p: &HeadParams, goal: &Tensor) -> Tensor {
 
 /// The temporal encoder and MLP without the goal fusion (the no-goal variant).
 pub fn after_fusion_no_goal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
-    let n = h.size()[1];
-    mlp(p, temporal(p, h, train).select(1, n - 1)).to_kind(Kind::Float)
+    mlp(p, temporal(p, h, train)).to_kind(Kind::Float)
 }
 
 /// Temporal encoder, `ln_h`, gated goal fusion, the MLP on the last step.
 pub fn after_fusion(p: &HeadParams, h: &Tensor, goal: &Tensor, train: bool) -> Tensor {
     let kind = p.pos_f.kind();
-    let n = h.size()[1];
-    let h = temporal(p, h, train);
-    let g = goal_embedding(p, goal).to_kind(kind).unsqueeze(1).expand_as(&h);
-    let gate = Tensor::cat(&[&h, &g], -1).linear(&p.gate.0, Some(&p.gate.1)).sigmoid();
-    let z = &gate * &h + (gate.ones_like() - &gate) * &g;
-    let last = z.select(1, n - 1);
+    let last = temporal(p, h, train);
+    let g = goal_embedding(p, goal).to_kind(kind);
+    let gate = Tensor::cat(&[&last, &g], -1).linear(&p.gate.0, Some(&p.gate.1)).sigmoid();
+    let z = &gate * &last + (gate.ones_like() - &gate) * &g;
     // A goal-skip head (`HeadConfig::goal_skip`) has a first layer as wide as
     // the fused features and the goal together.
-    let last = if p.mlp[0].0.size()[1] == 2 * h.size()[2] { Tensor::cat(&[&last, &g.select(1, n - 1)], -1) } else { last };
-    mlp(p, last).to_kind(Kind::Float)
+    let z = if p.mlp[0].0.size()[1] == 2 * last.size()[1] { Tensor::cat(&[&z, &g], -1) } else { z };
+    mlp(p, z).to_kind(Kind::Float)
 }
 
 #[cfg(test)]
