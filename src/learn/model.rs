@@ -59,8 +59,12 @@ fn layer_norm_parts(p: &HeadParams, frames: &Tensor, idx: &Tensor, d: i64) -> (T
     let ec2 = (&ec * &ec).sum_dim_intlist(-1, false, Kind::Float); // [N]
     let flat = idx.reshape([-1]);
     // sigma per (window, position, token) needs fc.ec_p for the frame at
-    // position p: all frames against all positions, then the diagonal.
-    let cross = fc.matmul(&ec.tr()).index_select(0, &flat).reshape([b, n, pt, n]).diagonal(0, 1, 3).permute([0, 2, 1]); // [B, N, P]
+    // position p: all frames against all positions [F, N, P], then row
+    // f N + p for each window position (not every window against every
+    // position: that was a [B N, P, N] tensor, 41 MB for the paper preset).
+    let all = fc.matmul(&ec.tr()).permute([0, 2, 1]).reshape([-1, pt]); // [F N, P]
+    let at = &flat * n + Tensor::arange(n, (Kind::Int64, idx.device())).repeat([b]);
+    let cross = all.index_select(0, &at).reshape([b, n, pt]); // [B, N, P]
     let var = (fc2.index_select(0, &flat).reshape([b, n, pt]) + cross * 2.0 + ec2.reshape([1, n, 1])) / d as f64 + HEAD_LN_EPS;
     (fc, ec, var.rsqrt())
 }

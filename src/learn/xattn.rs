@@ -14,9 +14,12 @@
 //! arithmetic, were most of a training step.
 //!
 //! Per head and window, query t sees frames 0..=t (block-causal), so each
-//! frame position p is one block of rows t = p..N: six small GEMMs per block
-//! (two forward, four backward, on the forward's saved weights and scores).
-//! Heads run on their own threads; each owns its columns of every output.
+//! frame position p is one block of rows t = p..N. The blocks that read one
+//! frame (in up to B windows of neighbouring windows) are stacked, so each
+//! frame is six GEMMs (two forward, four backward, on the forward's saved
+//! weights and scores) of all its blocks' rows together, through MKL where
+//! the loaded libtorch has it. Heads run on their own threads; each owns its
+//! columns of every output.
 
 use std::ops::Range;
 use std::sync::Mutex;
@@ -88,6 +91,8 @@ pub struct Saved {
     pub out: Vec<f32>,
     weights: Vec<Vec<f32>>,
     scores: Vec<Vec<f32>>,
+    /// The layout of both.
+    plan: Plan,
 }
 
 impl Drop for Saved {
@@ -146,14 +151,6 @@ impl Inputs<'_> {
     /// Where frame f's rows for head h start in `ak` and `av`.
     fn frame(&self, h: usize, f: usize) -> usize {
         (h * self.f + f) * self.p * self.hd()
-    }
-    /// Rows in all blocks of one window: N + (N-1) + ... + 1.
-    fn tri(&self) -> usize {
-        self.n * (self.n + 1) / 2
-    }
-    /// First row of position p's block within a window's blocks.
-    fn block_row(&self, p: usize) -> usize {
-        p * self.n - p * p.saturating_sub(1) / 2
     }
 }
 
@@ -317,6 +314,64 @@ fn head_groups(heads: usize, threads: usize) -> Vec<Range<usize>> {
     (0..t).map(|i| (i * heads / t)..((i + 1) * heads / t)).collect()
 }
 
+/// One block: window w's queries t = p..N against the frame at its position p.
+struct Block {
+    w: usize,
+    p: usize,
+    /// First row in the stacked layout (of weights and scores).
+    row: usize,
+}
+
+/// Every block that reads one frame, stacked: their rows are consecutive.
+struct Group {
+    f: usize,
+    blocks: Range<usize>,
+    row: usize,
+    rows: usize,
+}
+
+/// The batch's blocks grouped by the frame they read, so each frame's
+/// operand is multiplied once for all its blocks (one GEMM of up to B*N
+/// rows, not up to B of N - p): in a batch of neighbouring windows a frame
+/// sits in up to B windows. Frames in first-seen order.
+struct Plan {
+    blocks: Vec<Block>,
+    groups: Vec<Group>,
+    max_rows: usize,
+}
+
+impl Plan {
+    fn of(x: &Inputs) -> Plan {
+        let n = x.n;
+        let mut by_frame: Vec<Vec<(usize, usize)>> = vec![Vec::new(); x.f];
+        let mut order = Vec::new();
+        for w in 0..x.b {
+            for p in 0..n {
+                let f = x.idx[w * n + p];
+                if by_frame[f].is_empty() {
+                    order.push(f);
+                }
+                by_frame[f].push((w, p));
+            }
+        }
+        let (mut blocks, mut groups, mut row, mut max_rows) = (Vec::with_capacity(x.b * n), Vec::with_capacity(order.len()), 0, 0);
+        for f in order {
+            let (first, row0) = (blocks.len(), row);
+            for &(w, p) in &by_frame[f] {
+                blocks.push(Block { w, p, row });
+                row += n - p;
+            }
+            groups.push(Group { f, blocks: first..blocks.len(), row: row0, rows: row - row0 });
+            max_rows = max_rows.max(row - row0);
+        }
+        Plan { blocks, groups, max_rows }
+    }
+    /// Every block's rows: B * (N + (N-1) + ... + 1).
+    fn rows(&self) -> usize {
+        self.groups.last().map_or(0, |g| g.row + g.rows)
+    }
+}
+
 /// Per head: output columns [B, N, hd], weights and scores of every block.
 struct HeadForward {
     out: Vec<f32>,
@@ -324,79 +379,103 @@ struct HeadForward {
     scores: Vec<f32>,
 }
 
-fn forward_head(x: &Inputs, h: usize) -> HeadForward {
+/// Copies query rows t = p..N of each block in `g` (columns col..col+hd of
+/// a [B, N, d] matrix) into `dst` as consecutive [rows, hd].
+fn gather(src: &[f32], plan: &Plan, g: &Group, n: usize, d: usize, col: usize, hd: usize, dst: &mut [f32]) {
+    let mut r = 0;
+    for blk in &plan.blocks[g.blocks.clone()] {
+        for t in blk.p..n {
+            let s = (blk.w * n + t) * d + col;
+            dst[r * hd..(r + 1) * hd].copy_from_slice(&src[s..s + hd]);
+            r += 1;
+        }
+    }
+}
+
+/// Adds consecutive [rows, hd] rows of `src` back onto the rows `gather` took them from ([B, N, hd]).
+fn scatter_add(src: &[f32], plan: &Plan, g: &Group, n: usize, hd: usize, dst: &mut [f32]) {
+    let mut r = 0;
+    for blk in &plan.blocks[g.blocks.clone()] {
+        for t in blk.p..n {
+            let o = (blk.w * n + t) * hd;
+            for (a, b) in dst[o..o + hd].iter_mut().zip(&src[r * hd..(r + 1) * hd]) {
+                *a += b;
+            }
+            r += 1;
+        }
+    }
+}
+
+fn forward_head(x: &Inputs, plan: &Plan, h: usize) -> HeadForward {
     let (n, pt, d, hd) = (x.n, x.p, x.d, x.hd());
-    let tri = x.tri();
     let col = h * hd;
+    let total = plan.rows();
     let mut out = vec![0f32; x.b * n * hd];
-    // Every block row of both is written before it is read.
-    let mut weights = take(x.b * tri * pt);
-    let mut scores = take(x.b * tri * pt);
-    let mut rowmax = vec![f32::NEG_INFINITY; n];
-    let mut rowsum = vec![0f32; n];
-    let mut scratch = vec![0f32; n * pt];
-    for w in 0..x.b {
-        let wbase = w * tri * pt;
-        rowmax.iter_mut().for_each(|m| *m = f32::NEG_INFINITY);
-        rowsum.iter_mut().for_each(|s| *s = 0.0);
-        // Scores, block by block: Y = Q A^T + q.B_p, S = Y inv.
-        for p in 0..n {
-            let f = x.idx[w * n + p];
-            let rows = n - p;
-            let base = wbase + x.block_row(p) * pt;
-            let y = &mut scores[base..base + rows * pt];
-            let qrow = (w * n + p) * d + col;
-            gemm(rows, hd, pt, &x.q[qrow..], d, 1, &x.ak[x.frame(h, f)..], 1, hd, 0.0, y, pt, 1);
+    // Every row of both is written before it is read.
+    let mut weights = take(total * pt);
+    let mut scores = take(total * pt);
+    let mut rowmax = vec![f32::NEG_INFINITY; x.b * n];
+    let mut rowsum = vec![0f32; x.b * n];
+    let mut qs = vec![0f32; plan.max_rows * hd];
+    let mut os = vec![0f32; plan.max_rows * hd];
+    let mut scratch = vec![0f32; plan.max_rows * pt];
+    // Scores, a frame at a time: Y = Q A^T + q.B_p, S = Y inv.
+    for g in &plan.groups {
+        gather(x.q, plan, g, n, d, col, hd, &mut qs);
+        let y = &mut scores[g.row * pt..(g.row + g.rows) * pt];
+        gemm(g.rows, hd, pt, &qs, hd, 1, &x.ak[x.frame(h, g.f)..], 1, hd, 0.0, y, pt, 1);
+        for blk in &plan.blocks[g.blocks.clone()] {
+            let (w, p) = (blk.w, blk.p);
             let inv = &x.inv[(w * n + p) * pt..(w * n + p + 1) * pt];
-            let s = &mut weights[base..base + rows * pt];
             let bk = &x.bk[p * d + col..p * d + col + hd];
-            for r in 0..rows {
-                let t = p + r;
+            for t in p..n {
+                let row = blk.row + t - p;
                 let qt = &x.q[(w * n + t) * d + col..(w * n + t) * d + col + hd];
                 let c = dot(qt, bk);
-                let (yr, sr) = (&mut y[r * pt..(r + 1) * pt], &mut s[r * pt..(r + 1) * pt]);
+                let (yr, sr) = (&mut scores[row * pt..(row + 1) * pt], &mut weights[row * pt..(row + 1) * pt]);
                 for ((yj, sj), ij) in yr.iter_mut().zip(sr.iter_mut()).zip(inv) {
                     *yj += c;
                     *sj = *yj * ij;
                 }
-                rowmax[t] = rowmax[t].max(max(sr));
+                rowmax[w * n + t] = rowmax[w * n + t].max(max(sr));
             }
         }
-        for p in 0..n {
-            let rows = n - p;
-            let base = wbase + x.block_row(p) * pt;
-            for r in 0..rows {
-                let m = rowmax[p + r];
-                let sr = &mut weights[base + r * pt..base + (r + 1) * pt];
-                for v in sr.iter_mut() {
-                    *v = exp_nonpositive(*v - m);
-                }
-                rowsum[p + r] += sum(sr);
+    }
+    for blk in &plan.blocks {
+        for t in blk.p..x.n {
+            let row = blk.row + t - blk.p;
+            let m = rowmax[blk.w * n + t];
+            let sr = &mut weights[row * pt..(row + 1) * pt];
+            for v in sr.iter_mut() {
+                *v = exp_nonpositive(*v - m);
             }
+            rowsum[blk.w * n + t] += sum(sr);
         }
-        // Weights, then O = sum over blocks of (P inv) A_v + r B_v.
-        for p in 0..n {
-            let f = x.idx[w * n + p];
-            let rows = n - p;
-            let base = wbase + x.block_row(p) * pt;
+    }
+    // Weights, then O = sum over blocks of (P inv) A_v + r B_v.
+    for g in &plan.groups {
+        for blk in &plan.blocks[g.blocks.clone()] {
+            let (w, p) = (blk.w, blk.p);
             let inv = &x.inv[(w * n + p) * pt..(w * n + p + 1) * pt];
             let bv = &x.bv[p * d + col..p * d + col + hd];
-            for r in 0..rows {
-                let l = 1.0 / rowsum[p + r];
-                let pr = &mut weights[base + r * pt..base + (r + 1) * pt];
-                let sc = &mut scratch[r * pt..(r + 1) * pt];
+            for t in p..n {
+                let (row, local) = (blk.row + t - p, blk.row - g.row + t - p);
+                let l = 1.0 / rowsum[w * n + t];
+                let pr = &mut weights[row * pt..(row + 1) * pt];
+                let sc = &mut scratch[local * pt..(local + 1) * pt];
                 for ((pj, sj), ij) in pr.iter_mut().zip(sc.iter_mut()).zip(inv) {
                     *pj *= l;
                     *sj = *pj * ij;
                 }
                 let rs = sum(sc);
-                let o = &mut out[(w * n + p + r) * hd..(w * n + p + r + 1) * hd];
+                let o = &mut out[(w * n + t) * hd..(w * n + t + 1) * hd];
                 for (ok, bk) in o.iter_mut().zip(bv) {
                     *ok += rs * bk;
                 }
             }
-            gemm(rows, pt, hd, &scratch, pt, 1, &x.av[x.frame(h, f)..], hd, 1, 1.0, &mut out[(w * n + p) * hd..], hd, 1);
         }
+        gemm(g.rows, pt, hd, &scratch, pt, 1, &x.av[x.frame(h, g.f)..], hd, 1, 0.0, &mut os, hd, 1);
+        scatter_add(&os, plan, g, n, hd, &mut out);
     }
     HeadForward { out, weights, scores }
 }
@@ -420,16 +499,38 @@ fn exp_nonpositive(x: f32) -> f32 {
     p * f32::from_bits(ki.wrapping_add(127) << 23)
 }
 
+/// Microseconds spent in `forward` and `backward` since the last `take_timings`.
+static SPENT: [std::sync::atomic::AtomicU64; 2] = [std::sync::atomic::AtomicU64::new(0), std::sync::atomic::AtomicU64::new(0)];
+
+fn spent(which: usize, since: std::time::Instant) {
+    SPENT[which].fetch_add(since.elapsed().as_micros() as u64, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Seconds spent in the kernel's forward and backward passes since the
+/// last call (for `train-bench`'s breakdown of a step).
+pub fn take_timings() -> (f64, f64) {
+    let take = |i: usize| SPENT[i].swap(0, std::sync::atomic::Ordering::Relaxed) as f64 / 1e6;
+    (take(0), take(1))
+}
+
 /// The attention's output (without `c_v`) and what its backward needs;
 /// `threads` threads, each taking whole heads.
 pub fn forward(x: &Inputs, threads: usize) -> Result<Saved, String> {
+    let started = std::time::Instant::now();
+    let r = forward_heads(x, threads);
+    spent(0, started);
+    r
+}
+
+fn forward_heads(x: &Inputs, threads: usize) -> Result<Saved, String> {
     x.check()?;
     let (hd, d) = (x.hd(), x.d);
     let groups = head_groups(x.heads, threads);
+    let plan = Plan::of(x);
     let per_head: Vec<HeadForward> = std::thread::scope(|s| {
         let handles: Vec<_> = groups.iter().map(|g| s.spawn(|| {
             single_threaded_gemm();
-            g.clone().map(|h| forward_head(x, h)).collect::<Vec<_>>()
+            g.clone().map(|h| forward_head(x, &plan, h)).collect::<Vec<_>>()
         })).collect();
         handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
     });
@@ -438,7 +539,7 @@ pub fn forward(x: &Inputs, threads: usize) -> Result<Saved, String> {
     }
     let out = interleave(per_head.iter().map(|hf| &hf.out[..]), x.b * x.n, d, hd);
     let (weights, scores) = per_head.into_iter().map(|hf| (hf.weights, hf.scores)).unzip();
-    Ok(Saved { out, weights, scores })
+    Ok(Saved { out, weights, scores, plan })
 }
 
 /// Per head: the gradients' columns, and this head's part of d inv (its
@@ -450,34 +551,33 @@ struct HeadGrads {
     inv: Vec<f32>,
 }
 
-fn backward_head(x: &Inputs, saved: &Saved, dout: &[f32], h: usize, gak: &mut [f32], gav: &mut [f32]) -> HeadGrads {
+fn backward_head(x: &Inputs, plan: &Plan, saved: &Saved, dout: &[f32], h: usize, gak: &mut [f32], gav: &mut [f32]) -> HeadGrads {
     let (n, pt, d, hd) = (x.n, x.p, x.d, x.hd());
-    let tri = x.tri();
     let col = h * hd;
     let mut g = HeadGrads { q: vec![0f32; x.b * n * hd], bk: vec![0f32; n * hd], bv: vec![0f32; n * hd], inv: vec![0f32; x.b * n * pt] };
     let (weights, scores) = (&saved.weights[h], &saved.scores[h]);
-    let mut pinv = vec![0f32; n * pt];
-    let mut dp = vec![0f32; n * pt];
-    let mut dsum = vec![0f32; n];
-    for w in 0..x.b {
-        let wbase = w * tri * pt;
-        // D_t = dO_t . O_t: softmax's row term.
-        let drow: Vec<f32> = (0..n).map(|t| dot(&dout[(w * n + t) * d + col..(w * n + t) * d + col + hd], &saved.out[(w * n + t) * d + col..(w * n + t) * d + col + hd])).collect();
-        for p in 0..n {
-            let f = x.idx[w * n + p];
-            let rows = n - p;
-            let base = wbase + x.block_row(p) * pt;
-            let pw = &weights[base..base + rows * pt];
-            let yb = &scores[base..base + rows * pt];
+    let rows = plan.max_rows;
+    let (mut pinv, mut dp) = (vec![0f32; rows * pt], vec![0f32; rows * pt]);
+    let (mut qs, mut dos, mut dqs) = (vec![0f32; rows * hd], vec![0f32; rows * hd], vec![0f32; rows * hd]);
+    let mut dsum = vec![0f32; rows];
+    // D_t = dO_t . O_t: softmax's row term.
+    let drow: Vec<f32> = (0..x.b * n).map(|r| dot(&dout[r * d + col..r * d + col + hd], &saved.out[r * d + col..r * d + col + hd])).collect();
+    for grp in &plan.groups {
+        let (f, m) = (grp.f, grp.rows);
+        gather(dout, plan, grp, n, d, col, hd, &mut dos);
+        gather(x.q, plan, grp, n, d, col, hd, &mut qs);
+        // dP' = dO (A_v + B_v)^T
+        gemm(m, hd, pt, &dos, hd, 1, &x.av[x.frame(h, f)..], 1, hd, 0.0, &mut dp, pt, 1);
+        for blk in &plan.blocks[grp.blocks.clone()] {
+            let (w, p) = (blk.w, blk.p);
             let inv = &x.inv[(w * n + p) * pt..(w * n + p + 1) * pt];
-            let orow = (w * n + p) * d + col;
-            let (bk, bv) = (&x.bk[p * d + col..p * d + col + hd], &x.bv[p * d + col..p * d + col + hd]);
-            // dP' = dO (A_v + B_v)^T
-            gemm(rows, hd, pt, &dout[orow..], d, 1, &x.av[x.frame(h, f)..], 1, hd, 0.0, &mut dp, pt, 1);
-            for r in 0..rows {
-                let dot_o = &dout[(w * n + p + r) * d + col..(w * n + p + r) * d + col + hd];
+            let bv = &x.bv[p * d + col..p * d + col + hd];
+            for t in p..n {
+                let (row, local) = (blk.row + t - p, blk.row - grp.row + t - p);
+                let dot_o = &dos[local * hd..(local + 1) * hd];
                 let e = dot(dot_o, bv);
-                let (pr, pir) = (&pw[r * pt..(r + 1) * pt], &mut pinv[r * pt..(r + 1) * pt]);
+                let pr = &weights[row * pt..(row + 1) * pt];
+                let pir = &mut pinv[local * pt..(local + 1) * pt];
                 for ((a, pj), ij) in pir.iter_mut().zip(pr).zip(inv) {
                     *a = pj * ij;
                 }
@@ -485,28 +585,33 @@ fn backward_head(x: &Inputs, saved: &Saved, dout: &[f32], h: usize, gak: &mut [f
                 for (gb, o) in g.bv[p * hd..(p + 1) * hd].iter_mut().zip(dot_o) {
                     *gb += rs * o;
                 }
-                let dpr = &mut dp[r * pt..(r + 1) * pt];
-                let (yr, dinv) = (&yb[r * pt..(r + 1) * pt], &mut g.inv[(w * n + p) * pt..(w * n + p + 1) * pt]);
-                let dt = drow[p + r];
+                let dpr = &mut dp[local * pt..(local + 1) * pt];
+                let (yr, dinv) = (&scores[row * pt..(row + 1) * pt], &mut g.inv[(w * n + p) * pt..(w * n + p + 1) * pt]);
+                let dt = drow[w * n + t];
                 for j in 0..pt {
                     let dpp = dpr[j] + e;
                     let ds = pr[j] * (dpp * inv[j] - dt);
                     dinv[j] += dpp * pr[j] + ds * yr[j];
                     dpr[j] = ds * inv[j];
                 }
-                dsum[r] = sum(dpr);
+                dsum[local] = sum(dpr);
             }
-            // dA_v[f] += (P inv)^T dO
-            gemm(pt, rows, hd, &pinv, 1, pt, &dout[orow..], d, 1, 1.0, &mut gav[f * pt * hd..], hd, 1);
-            // dQ += E (A_k + B_k); dA_k[f] += E^T Q; dB_k += sum_j E q
-            gemm(rows, pt, hd, &dp, pt, 1, &x.ak[x.frame(h, f)..], hd, 1, 1.0, &mut g.q[(w * n + p) * hd..], hd, 1);
-            gemm(pt, rows, hd, &dp, 1, pt, &x.q[orow..], d, 1, 1.0, &mut gak[f * pt * hd..], hd, 1);
-            for r in 0..rows {
-                let t = p + r;
-                let qt = &x.q[(w * n + t) * d + col..(w * n + t) * d + col + hd];
+        }
+        // dA_v[f] += (P inv)^T dO
+        gemm(pt, m, hd, &pinv, 1, pt, &dos, hd, 1, 1.0, &mut gav[f * pt * hd..], hd, 1);
+        // dQ += E (A_k + B_k); dA_k[f] += E^T Q; dB_k += sum_j E q
+        gemm(m, pt, hd, &dp, pt, 1, &x.ak[x.frame(h, f)..], hd, 1, 0.0, &mut dqs, hd, 1);
+        scatter_add(&dqs, plan, grp, n, hd, &mut g.q);
+        gemm(pt, m, hd, &dp, 1, pt, &qs, hd, 1, 1.0, &mut gak[f * pt * hd..], hd, 1);
+        for blk in &plan.blocks[grp.blocks.clone()] {
+            let (w, p) = (blk.w, blk.p);
+            let bk = &x.bk[p * d + col..p * d + col + hd];
+            for t in p..n {
+                let local = blk.row - grp.row + t - p;
+                let qt = &qs[local * hd..(local + 1) * hd];
                 for ((gq, gbk), (b, q)) in g.q[(w * n + t) * hd..(w * n + t + 1) * hd].iter_mut().zip(g.bk[p * hd..(p + 1) * hd].iter_mut()).zip(bk.iter().zip(qt)) {
-                    *gq += dsum[r] * b;
-                    *gbk += dsum[r] * q;
+                    *gq += dsum[local] * b;
+                    *gbk += dsum[local] * q;
                 }
             }
         }
@@ -516,12 +621,20 @@ fn backward_head(x: &Inputs, saved: &Saved, dout: &[f32], h: usize, gak: &mut [f
 
 /// Gradients of the inputs given the output's gradient `dout` [B, N, d].
 pub fn backward(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Result<Grads, String> {
+    let started = std::time::Instant::now();
+    let r = backward_heads(x, saved, dout, threads);
+    spent(1, started);
+    r
+}
+
+fn backward_heads(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Result<Grads, String> {
     x.check()?;
-    if dout.len() != x.b * x.n * x.d || saved.weights.len() != x.heads {
+    if dout.len() != x.b * x.n * x.d || saved.weights.len() != x.heads || saved.plan.blocks.len() != x.b * x.n || saved.weights.iter().any(|w| w.len() != saved.plan.rows() * x.p) {
         return Err("cross-attention kernel: the output gradient does not match the forward".into());
     }
     let (hd, d) = (x.hd(), x.d);
     let groups = head_groups(x.heads, threads);
+    let plan = &saved.plan;
     let chunk = x.f * x.p * hd;
     let (mut ak, mut av) = (take(x.heads * chunk), take(x.heads * chunk));
     let per_head: Vec<HeadGrads> = std::thread::scope(|s| {
@@ -537,7 +650,7 @@ pub fn backward(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Resu
                 // Each thread zeroes its own heads' chunks (they accumulate).
                 mine_k.fill(0.0);
                 mine_v.fill(0.0);
-                g.zip(mine_k.chunks_mut(chunk).zip(mine_v.chunks_mut(chunk))).map(|(h, (gk, gv))| backward_head(x, saved, dout, h, gk, gv)).collect::<Vec<_>>()
+                g.zip(mine_k.chunks_mut(chunk).zip(mine_v.chunks_mut(chunk))).map(|(h, (gk, gv))| backward_head(x, plan, saved, dout, h, gk, gv)).collect::<Vec<_>>()
             }));
         }
         handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
@@ -608,14 +721,29 @@ mod tests {
     }
 
     #[test]
-    fn block_rows_start_where_the_previous_block_ends() {
-        let x = Inputs { b: 1, n: 7, p: 1, d: 1, heads: 1, f: 1, q: &[], ak: &[], av: &[], bk: &[], bv: &[], inv: &[], idx: &[] };
+    fn the_plan_stacks_every_block_of_a_frame_once_in_consecutive_rows() {
+        // Two windows of four over five frames, the second repeating a frame (a pre-roll).
+        let idx = [0, 1, 2, 3, 1, 1, 3, 4];
+        let x = Inputs { b: 2, n: 4, p: 1, d: 1, heads: 1, f: 5, q: &[], ak: &[], av: &[], bk: &[], bv: &[], inv: &[], idx: &idx };
+        let plan = Plan::of(&x);
+        assert_eq!(plan.blocks.len(), 8);
+        assert_eq!(plan.rows(), 2 * (4 + 3 + 2 + 1));
+        let frames: Vec<usize> = plan.groups.iter().map(|g| g.f).collect();
+        assert_eq!(frames, [0, 1, 2, 3, 4]);
         let mut row = 0;
-        for p in 0..7 {
-            assert_eq!(x.block_row(p), row, "block {p}");
-            row += 7 - p;
+        for g in &plan.groups {
+            assert_eq!(g.row, row, "frame {} starts where the previous one ends", g.f);
+            for blk in &plan.blocks[g.blocks.clone()] {
+                assert_eq!(idx[blk.w * 4 + blk.p], g.f, "block ({}, {}) reads frame {}", blk.w, blk.p, g.f);
+                assert_eq!(blk.row, row);
+                row += 4 - blk.p;
+            }
+            assert_eq!(row - g.row, g.rows);
+            assert!(g.rows <= plan.max_rows);
         }
-        assert_eq!(row, x.tri());
+        // Frame 1: window 0 at 1 (3 rows), window 1 at 0 and 1 (4 + 3).
+        assert_eq!(plan.groups[1].rows, 10);
+        assert_eq!(plan.max_rows, 10);
     }
 
     #[test]
