@@ -51,6 +51,8 @@ pub enum Command {
     Predict(policy::PredictArgs),
     /// Writes an untrained policy checkpoint (a starting point, and for trials).
     InitPolicy(policy::InitPolicyArgs),
+    /// Averages the weights of checkpoints fine-tuned from one another (a model soup).
+    AveragePolicy(policy::AveragePolicyArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(policy::BenchCommand),
@@ -201,6 +203,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Encode(a) => policy::encode(a),
         Command::Predict(a) => policy::predict(a),
         Command::InitPolicy(a) => policy::init_policy(a),
+        Command::AveragePolicy(a) => policy::average_policy(a),
         Command::Bench(policy::BenchCommand::Console(a)) => console::bench(a),
         Command::Bench(c) => policy::bench(c),
         Command::Replay(a) => runtime::replay(a),

@@ -68,6 +68,17 @@ pub struct InitPolicyArgs {
     pub out: PathBuf,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct AveragePolicyArgs {
+    /// The checkpoints (two or more, fine-tuned from one another: the same
+    /// head options, encoder and statistics).
+    #[arg(long, value_name = "DIR", num_args = 2.., required = true)]
+    pub checkpoint: Vec<PathBuf>,
+    /// Where the averaged checkpoint goes (a new or empty folder).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+}
+
 #[derive(clap::Subcommand, Debug)]
 pub enum BenchCommand {
     /// Per-step latency of the policy: encoder, head (cached vs plain), engine, plain step.
@@ -250,6 +261,16 @@ pub fn init_policy(a: InitPolicyArgs) -> anyhow::Result<()> {
     let p = Policy::new(&a.preset, config, encoder_source(&spec)?, Device::Cpu)?;
     p.save(&a.out)?;
     println!("wrote an untrained {} policy to {}", a.preset, a.out.display());
+    Ok(())
+}
+
+pub fn average_policy(a: AveragePolicyArgs) -> anyhow::Result<()> {
+    if a.out.exists() && std::fs::read_dir(&a.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
+        anyhow::bail!("{} already exists and is not empty; choose a new --out (nothing was written)", a.out.display());
+    }
+    let p = Policy::average(&a.checkpoint, Device::Cpu)?;
+    p.save(&a.out)?;
+    println!("wrote the average of {} checkpoints to {}", a.checkpoint.len(), a.out.display());
     Ok(())
 }
 

@@ -217,6 +217,13 @@ fn mkl_gemm(m_: &Mkl, m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: 
         (cs, 1) => (b'T', cs),
         _ => return false,
     };
+    // MKL refuses (with a message, leaving C) a leading dimension shorter
+    // than the stored matrix's rows: leave those to matrixmultiply.
+    let first_rows = if ta == b'N' { n } else { k };
+    let second_rows = if tb == b'N' { k } else { m };
+    if lda < first_rows || ldb < second_rows || rsc < n {
+        return false;
+    }
     let int = |v: usize| libc::c_int::try_from(v.max(1)).ok();
     let (Some(mi), Some(ni), Some(ki), Some(lda), Some(ldb), Some(ldc)) = (int(n), int(m), int(k), int(lda), int(ldb), int(rsc)) else { return false };
     let (ta, tb) = (ta as libc::c_char, tb as libc::c_char);
@@ -238,12 +245,8 @@ fn gemm(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f3
     let last = |r: usize, rs: usize, cols: usize, cs: usize| (r - 1) * rs + (cols - 1) * cs;
     assert!(k == 0 || (last(m, rsa, k, csa) < a.len() && last(k, rsb, n, csb) < b.len()), "gemm operand out of bounds");
     assert!(last(m, rsc, n, csc) < c.len(), "gemm output out of bounds");
-    if k > 0 && csc == 1 {
-        if let Some(mk) = mkl() {
-            if mkl_gemm(mk, m, k, n, a, rsa, csa, b, rsb, csb, beta, c, rsc) {
-                return;
-            }
-        }
+    if k > 0 && csc == 1 && let Some(mk) = mkl() && mkl_gemm(mk, m, k, n, a, rsa, csa, b, rsb, csb, beta, c, rsc) {
+        return;
     }
     // SAFETY: every index touched is within the slices (checked above), and
     // C's strides are non-zero and C does not alias A or B (&mut borrow).
@@ -381,6 +384,7 @@ struct HeadForward {
 
 /// Copies query rows t = p..N of each block in `g` (columns col..col+hd of
 /// a [B, N, d] matrix) into `dst` as consecutive [rows, hd].
+#[allow(clippy::too_many_arguments)]
 fn gather(src: &[f32], plan: &Plan, g: &Group, n: usize, d: usize, col: usize, hd: usize, dst: &mut [f32]) {
     let mut r = 0;
     for blk in &plan.blocks[g.blocks.clone()] {
@@ -689,6 +693,9 @@ mod tests {
         // (rsa, csa) and (rsb, csb): row-major, transposed, and with a row stride past the width.
         let a_layouts = [(k, 1), (1, m), (2 * k, 1), (1, 2 * m)];
         let b_layouts = [(n, 1), (1, k), (3 * n, 1), (1, 2 * k)];
+        // A row stride below the width (rows overlapping) is MKL's to refuse: matrixmultiply takes it.
+        let mut c = vec![0f32; m * n];
+        assert!(!mkl_gemm(mk, m, k, n, &a, k, 1, &b, n - 1, 1, 0.0, &mut c, n), "a short leading dimension reached MKL");
         for &(rsa, csa) in &a_layouts {
             for &(rsb, csb) in &b_layouts {
                 for beta in [0.0, 1.0] {

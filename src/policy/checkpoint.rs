@@ -307,6 +307,50 @@ impl Policy {
         self.head.save(&dir.join(WEIGHTS_NAME))
     }
 
+    /// The weight average of checkpoints fine-tuned from one another (a
+    /// "model soup": DAgger rounds, or runs from one `--init`): one policy
+    /// whose weights are each the mean of theirs. They must agree on
+    /// everything but the weights (head options, encoder, variant and every
+    /// normalisation), or the mean would be no policy any of them trained.
+    /// The first's `policy.toml` is kept, its metrics dropped (they were
+    /// the first's alone), and `[training] averaged` lists the checkpoints.
+    pub fn average(dirs: &[PathBuf], device: Device) -> Result<Policy> {
+        let [first_dir, rest @ ..] = dirs else { return Err(PolicyError::Input("give two or more checkpoints to average".into())) };
+        if rest.is_empty() {
+            return Err(PolicyError::Input(format!("only {} was given: give two or more checkpoints to average", first_dir.display())));
+        }
+        let mut first = Policy::load(first_dir, device)?;
+        let mut others = Vec::with_capacity(rest.len());
+        for dir in rest {
+            let p = Policy::load(dir, device)?;
+            let differs = |what: &str| PolicyError::Config { file: dir.join(TOML_NAME), reason: format!("its {what} differ from {}'s; only checkpoints fine-tuned from one another average into a policy (same preset, head options, encoder, variant and statistics)", first_dir.display()) };
+            let frames_same = match (first.head.frame_stats(), p.head.frame_stats()) {
+                (None, None) => true,
+                (Some(a), Some(b)) => a.mean.equal(&b.mean) && a.std.equal(&b.std),
+                _ => false,
+            };
+            if p.head.config != first.head.config || p.toml.head.preset != first.toml.head.preset {
+                return Err(differs("head options"));
+            }
+            if p.toml.encoder != first.toml.encoder {
+                return Err(differs("encoder settings"));
+            }
+            if Variant::of(&p.toml) != Variant::of(&first.toml) {
+                return Err(differs("variant settings"));
+            }
+            if p.toml.stats != first.toml.stats || p.toml.position_stats != first.toml.position_stats || p.toml.goal_stats != first.toml.goal_stats || !frames_same {
+                return Err(differs("state, position, goal or frame statistics"));
+            }
+            others.push(p);
+        }
+        first.head.average_with(&others.iter().map(|p| &p.head).collect::<Vec<_>>())?;
+        let names: Vec<toml::Value> = dirs.iter().map(|d| toml::Value::String(d.display().to_string())).collect();
+        first.toml.training.insert("averaged".into(), toml::Value::Array(names));
+        first.toml.metrics.clear();
+        first.dir = None;
+        Ok(first)
+    }
+
     pub fn stats(&self) -> StateStats {
         self.toml.stats
     }
@@ -376,6 +420,51 @@ mod tests {
     fn small() -> Policy {
         tch::manual_seed(1);
         Policy::new("small", HeadConfig::small(), EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY }, Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn averaging_gives_each_weights_mean_and_refuses_checkpoints_that_differ() {
+        let dir = tempfile::tempdir().unwrap();
+        let dirs: Vec<PathBuf> = (0..3).map(|i| dir.path().join(format!("c{i}"))).collect();
+        for (i, d) in dirs.iter().enumerate() {
+            tch::manual_seed(i as i64 + 1);
+            let mut p = Policy::new("small", HeadConfig::small(), EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
+            p.toml.metrics.insert("val_mse".into(), 0.1);
+            p.save(d).unwrap();
+        }
+        let all: Vec<Policy> = dirs.iter().map(|d| Policy::load(d, Device::Cpu).unwrap()).collect();
+        let avg = Policy::average(&dirs, Device::Cpu).unwrap();
+        let out = dir.path().join("avg");
+        avg.save(&out).unwrap();
+        let back = Policy::load(&out, Device::Cpu).unwrap();
+        let vars = back.head.vs.variables();
+        let inputs: Vec<_> = all.iter().map(|p| p.head.vs.variables()).collect();
+        for (name, v) in &vars {
+            let mean = (&inputs[0][name] + &inputs[1][name] + &inputs[2][name]) / 3.0;
+            let diff = (v - &mean).abs().max().double_value(&[]);
+            assert!(diff < 1e-6, "{name}: {diff} from the mean");
+        }
+        // The weights moved (the inputs differ), the record says where from, and the first's metrics are gone.
+        let w = "xattn.in_proj_weight";
+        assert!(vars[w].not_equal_tensor(&inputs[0][w]).any().int64_value(&[]) == 1);
+        assert_eq!(back.toml.training.get("averaged").and_then(|v| v.as_array()).map(|a| a.len()), Some(3));
+        assert!(back.toml.metrics.is_empty());
+        // One checkpoint is not an average.
+        let Err(e) = Policy::average(&dirs[..1], Device::Cpu) else { panic!("one checkpoint was averaged") };
+        assert!(e.to_string().contains("two or more"), "{e}");
+        // Other statistics: refused, naming the file.
+        let mut odd = Policy::load(&dirs[2], Device::Cpu).unwrap();
+        odd.toml.stats = StateStats { mean: [0.5, 0.0, -0.1], std: [0.2, 0.3, 0.4] };
+        odd.save(&dirs[2]).unwrap();
+        let Err(e) = Policy::average(&dirs, Device::Cpu) else { panic!("checkpoints with other statistics were averaged") };
+        let e = e.to_string();
+        assert!(e.contains("c2") && e.contains("statistics differ from"), "{e}");
+        // Another head: refused.
+        let other = dir.path().join("wide");
+        tch::manual_seed(4);
+        Policy::new("small", HeadConfig { mlp: vec![40, 20], ..HeadConfig::small() }, EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY }, Device::Cpu).unwrap().save(&other).unwrap();
+        let Err(e) = Policy::average(&[dirs[0].clone(), other], Device::Cpu) else { panic!("heads of other shapes were averaged") };
+        assert!(e.to_string().contains("head options differ"), "{e}");
     }
 
     #[test]

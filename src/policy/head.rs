@@ -381,6 +381,25 @@ impl Head {
         Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Read { file: path.to_path_buf(), reason: e.to_string() })
     }
 
+    /// Sets every weight to its mean over this head and `others` (heads of
+    /// the same configuration), computed in double precision.
+    pub fn average_with(&mut self, others: &[&Head]) -> Result<()> {
+        let mine = self.vs.variables();
+        let theirs: Vec<_> = others.iter().map(|h| h.vs.variables()).collect();
+        let count = (1 + others.len()) as f64;
+        let _g = tch::no_grad_guard();
+        for (name, v) in &mine {
+            let mut sum = v.to_kind(Kind::Double);
+            for t in &theirs {
+                let Some(o) = t.get(name).filter(|o| o.size() == v.size()) else { return Err(PolicyError::Input(format!("head variable {name}: missing or of another shape in a head to average"))) };
+                sum += o.to_device(v.device()).to_kind(Kind::Double);
+            }
+            let mut v = v.shallow_clone();
+            v.f_copy_(&(sum / count).to_kind(v.kind()))?;
+        }
+        Ok(())
+    }
+
     pub fn parameter_count(&self) -> i64 {
         self.vs.trainable_variables().iter().map(|t| t.numel() as i64).sum()
     }
