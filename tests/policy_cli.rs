@@ -88,3 +88,26 @@ fn bad_policy_inputs_are_one_clear_error() {
     let (ok, _, err) = run(&["encode", "--encoder", "/no/such.safetensors", "--out", "/tmp/x.safetensors", "a.png"]);
     assert!(!ok && err.contains("/no/such.safetensors"), "{err}");
 }
+
+#[test]
+fn average_policy_writes_a_loadable_average_and_refuses_a_used_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = |name: &str| dir.path().join(name).display().to_string();
+    for (name, seed) in [("a", "1"), ("b", "2")] {
+        let (ok, out, err) = run(&["init-policy", "--preset", "small", "--seed", seed, "--out", &ck(name)]);
+        assert!(ok, "{out}{err}");
+    }
+    let (ok, out, err) = run(&["average-policy", "--checkpoint", &ck("a"), &ck("b"), "--out", &ck("avg")]);
+    assert!(ok && out.contains("average of 2 checkpoints"), "{out}{err}");
+    let (ok, out, err) = run(&["inspect", &ck("avg")]);
+    assert!(ok && out.contains("preset small"), "{out}{err}");
+    let toml = std::fs::read_to_string(dir.path().join("avg/policy.toml")).unwrap();
+    assert!(toml.contains("averaged"), "{toml}");
+    // The folder is now used: refused, and it is left as it was.
+    let (ok, _, err) = run(&["average-policy", "--checkpoint", &ck("a"), &ck("b"), "--out", &ck("avg")]);
+    assert!(!ok && err.contains("already exists and is not empty"), "{err}");
+    assert_eq!(std::fs::read_to_string(dir.path().join("avg/policy.toml")).unwrap(), toml);
+    // One checkpoint: clap's error names the option.
+    let (ok, _, err) = run(&["average-policy", "--checkpoint", &ck("a"), "--out", &ck("one")]);
+    assert!(!ok && err.contains("--checkpoint"), "{err}");
+}
