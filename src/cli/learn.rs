@@ -465,8 +465,9 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let s = trial::summarise(&results);
     let mut steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
-    let mut cpu: Vec<f64> = results.iter().map(|r| r.step_cpu_ms_p50).collect();
-    let title = format!("{} closed-loop trials ({:?}, seed {}), {}; policy step p50 {:.1} ms wall, {:.1} ms CPU", model.label(), a.mode, a.seed, a.checkpoint.display(), trial::median(&mut steps), trial::median(&mut cpu));
+    let mut cpu: Vec<f64> = results.iter().map(|r| r.step_cpu_ms_p50).filter(|v| v.is_finite()).collect();
+    let cpu = if cpu.is_empty() { "CPU not measured (the step runs on the policy worker)".to_string() } else { format!("{:.1} ms CPU", trial::median(&mut cpu)) };
+    let title = format!("{} closed-loop trials ({:?}, seed {}), {}; policy step p50 {:.1} ms wall, {cpu}", model.label(), a.mode, a.seed, a.checkpoint.display(), trial::median(&mut steps));
     let md = trial::markdown(&title, &s);
     println!("{md}");
     if let Some(out) = &a.out {

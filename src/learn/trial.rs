@@ -356,7 +356,8 @@ impl Run {
         // Reached by the policy only: a run the expert took over is the expert's.
         let reached = reached && self.taken_over.is_none();
         let p50 = median(steps);
-        let cpu50 = median(cpu);
+        // Real time: the step runs on the policy worker, whose CPU clock this thread cannot read.
+        let cpu50 = if cpu.is_empty() { f64::NAN } else { median(cpu) };
         let phantom = &self.phantom;
         let dot = phantom.target(t).point;
         let closest_mm = self.track.iter().map(|p| p.dist(dot)).fold(f64::INFINITY, f64::min);
@@ -562,7 +563,8 @@ pub fn csv(results: &[RunResult]) -> String {
         let near = r.ended_near.map(|t| t.to_string()).unwrap_or_default();
         let (wb, wb_s) = r.wrong_branch.as_ref().map(|(v, t)| (quote(v), format!("{t:.2}"))).unwrap_or_default();
         let hb = quote(r.handed_back.as_deref().unwrap_or(""));
-        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{:.3}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50, r.step_cpu_ms_p50);
+        let cpu = if r.step_cpu_ms_p50.is_finite() { format!("{:.3}", r.step_cpu_ms_p50) } else { String::new() };
+        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50);
     }
     s
 }
