@@ -203,6 +203,29 @@ fn single_threaded_gemm() {
     }
 }
 
+/// Runs `work` on every item (a group of heads, with what it owns), each
+/// on its own thread; the results in item order, None if any panicked.
+/// (Running the last on the calling thread instead measured no faster.)
+fn on_threads<I: Send, T: Send>(items: Vec<I>, work: impl Fn(I) -> Vec<T> + Sync) -> Option<Vec<T>> {
+    let work = &work;
+    std::thread::scope(|s| {
+        let handles: Vec<_> = items
+            .into_iter()
+            .map(|item| {
+                s.spawn(move || {
+                    single_threaded_gemm();
+                    work(item)
+                })
+            })
+            .collect();
+        let mut all = Vec::new();
+        for h in handles {
+            all.extend(h.join().ok()?);
+        }
+        Some(all)
+    })
+}
+
 /// Row-major C [m, n] (unit column stride) = A B + beta C through MKL's
 /// column-major sgemm: C^T = B^T A^T. Each operand has one unit stride.
 #[allow(clippy::too_many_arguments)]
@@ -531,13 +554,7 @@ fn forward_heads(x: &Inputs, threads: usize) -> Result<Saved, String> {
     let (hd, d) = (x.hd(), x.d);
     let groups = head_groups(x.heads, threads);
     let plan = Plan::of(x);
-    let per_head: Vec<HeadForward> = std::thread::scope(|s| {
-        let handles: Vec<_> = groups.iter().map(|g| s.spawn(|| {
-            single_threaded_gemm();
-            g.clone().map(|h| forward_head(x, &plan, h)).collect::<Vec<_>>()
-        })).collect();
-        handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
-    });
+    let per_head: Vec<HeadForward> = on_threads(groups, |g| g.map(|h| forward_head(x, &plan, h)).collect()).unwrap_or_default();
     if per_head.len() != x.heads {
         return Err("cross-attention kernel: a worker thread failed".into());
     }
@@ -641,24 +658,21 @@ fn backward_heads(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Re
     let plan = &saved.plan;
     let chunk = x.f * x.p * hd;
     let (mut ak, mut av) = (take(x.heads * chunk), take(x.heads * chunk));
-    let per_head: Vec<HeadGrads> = std::thread::scope(|s| {
-        let (mut rest_k, mut rest_v) = (&mut ak[..], &mut av[..]);
-        let mut handles = Vec::new();
-        for g in &groups {
-            let (mine_k, k) = std::mem::take(&mut rest_k).split_at_mut(g.len() * chunk);
-            let (mine_v, v) = std::mem::take(&mut rest_v).split_at_mut(g.len() * chunk);
-            (rest_k, rest_v) = (k, v);
-            let g = g.clone();
-            handles.push(s.spawn(move || {
-                single_threaded_gemm();
-                // Each thread zeroes its own heads' chunks (they accumulate).
-                mine_k.fill(0.0);
-                mine_v.fill(0.0);
-                g.zip(mine_k.chunks_mut(chunk).zip(mine_v.chunks_mut(chunk))).map(|(h, (gk, gv))| backward_head(x, plan, saved, dout, h, gk, gv)).collect::<Vec<_>>()
-            }));
-        }
-        handles.into_iter().flat_map(|h| h.join().unwrap_or_default()).collect()
-    });
+    let mut items = Vec::with_capacity(groups.len());
+    let (mut rest_k, mut rest_v) = (&mut ak[..], &mut av[..]);
+    for g in &groups {
+        let (mine_k, k) = std::mem::take(&mut rest_k).split_at_mut(g.len() * chunk);
+        let (mine_v, v) = std::mem::take(&mut rest_v).split_at_mut(g.len() * chunk);
+        (rest_k, rest_v) = (k, v);
+        items.push((g.clone(), mine_k, mine_v));
+    }
+    let per_head: Vec<HeadGrads> = on_threads(items, |(g, mine_k, mine_v)| {
+        // Each thread zeroes its own heads' chunks (they accumulate).
+        mine_k.fill(0.0);
+        mine_v.fill(0.0);
+        g.zip(mine_k.chunks_mut(chunk).zip(mine_v.chunks_mut(chunk))).map(|(h, (gk, gv))| backward_head(x, plan, saved, dout, h, gk, gv)).collect()
+    })
+    .unwrap_or_default();
     if per_head.len() != x.heads {
         return Err("cross-attention kernel: a worker thread failed".into());
     }
