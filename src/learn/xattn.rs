@@ -17,8 +17,8 @@
 //! frame position p is one block of rows t = p..N. The blocks that read one
 //! frame (in up to B windows of neighbouring windows) are stacked, so each
 //! frame is six GEMMs (two forward, four backward, on the forward's saved
-//! weights and scores) of all its blocks' rows together, through MKL where
-//! the loaded libtorch has it. Heads run on their own threads; each owns its
+//! weights and scores) of all its blocks' rows together (through MKL with
+//! `CATHNAV_GEMM=mkl`). Heads run on their own threads; each owns its
 //! columns of every output.
 
 use std::ops::Range;
@@ -156,8 +156,13 @@ impl Inputs<'_> {
 
 /// MKL's sgemm, from the libtorch the binary already loads (PyTorch's
 /// x86 wheels carry it): on these small operands its no-copy kernels beat
-/// matrixmultiply's pack-then-multiply. Looked up at run time, so a
-/// libtorch without MKL falls back to matrixmultiply.
+/// matrixmultiply's pack-then-multiply, by about a tenth of a paper step.
+/// Used only with `CATHNAV_GEMM=mkl`: MKL picks its kernels by the
+/// operands' memory alignment, so two runs of one seed can differ in the
+/// last bits (a resumed training then no longer equals an uninterrupted
+/// one), while matrixmultiply packs into its own buffers and always adds
+/// in the same order. Looked up at run time, so a libtorch without MKL
+/// falls back to matrixmultiply.
 type FortranSgemm = unsafe extern "C" fn(*const libc::c_char, *const libc::c_char, *const libc::c_int, *const libc::c_int, *const libc::c_int, *const f32, *const f32, *const libc::c_int, *const f32, *const libc::c_int, *const f32, *mut f32, *const libc::c_int);
 // The exported name is the Fortran binding: its argument by reference.
 type SetThreadsLocal = unsafe extern "C" fn(*const libc::c_int) -> libc::c_int;
@@ -170,9 +175,6 @@ struct Mkl {
 fn mkl() -> Option<&'static Mkl> {
     static MKL: std::sync::OnceLock<Option<Mkl>> = std::sync::OnceLock::new();
     MKL.get_or_init(|| {
-        if std::env::var_os("CATHNAV_GEMM").is_some_and(|v| v == "matrixmultiply") {
-            return None;
-        }
         // SAFETY: dlsym with RTLD_DEFAULT only looks a name up; the two
         // symbols are MKL's LP64 Fortran sgemm and its per-thread setting,
         // whose C signatures are the types above. A 2x2 product checks it.
@@ -192,10 +194,16 @@ fn mkl() -> Option<&'static Mkl> {
     .as_ref()
 }
 
+/// MKL when asked for (`CATHNAV_GEMM=mkl`) and found.
+fn use_mkl() -> Option<&'static Mkl> {
+    static WANTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    if *WANTED.get_or_init(|| std::env::var_os("CATHNAV_GEMM").is_some_and(|v| v == "mkl")) { mkl() } else { None }
+}
+
 /// Each kernel thread multiplies on its own: MKL must not open a team of
 /// its own inside it.
 fn single_threaded_gemm() {
-    if let Some(m) = mkl() {
+    if let Some(m) = use_mkl() {
         // SAFETY: sets a thread-local MKL setting; no memory is touched.
         unsafe {
             (m.threads_local)(&1);
@@ -268,7 +276,7 @@ fn gemm(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f3
     let last = |r: usize, rs: usize, cols: usize, cs: usize| (r - 1) * rs + (cols - 1) * cs;
     assert!(k == 0 || (last(m, rsa, k, csa) < a.len() && last(k, rsb, n, csb) < b.len()), "gemm operand out of bounds");
     assert!(last(m, rsc, n, csc) < c.len(), "gemm output out of bounds");
-    if k > 0 && csc == 1 && let Some(mk) = mkl() && mkl_gemm(mk, m, k, n, a, rsa, csa, b, rsb, csb, beta, c, rsc) {
+    if k > 0 && csc == 1 && let Some(mk) = use_mkl() && mkl_gemm(mk, m, k, n, a, rsa, csa, b, rsb, csb, beta, c, rsc) {
         return;
     }
     // SAFETY: every index touched is within the slices (checked above), and
@@ -698,8 +706,7 @@ mod tests {
 
     #[test]
     fn mkl_is_found_and_agrees_with_matrixmultiply_on_every_layout_the_kernel_uses() {
-        // PyTorch's x86 wheels carry MKL: losing it would silently cost a
-        // seventh of a training step.
+        // PyTorch's x86 wheels carry MKL (`CATHNAV_GEMM=mkl` uses it).
         let Some(mk) = mkl() else { panic!("MKL's sgemm_ was not found in the loaded libtorch") };
         let (m, k, n) = (7, 5, 9);
         let a: Vec<f32> = (0..m * k * 3).map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0).collect();
