@@ -548,10 +548,11 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
         for _ in 0..a.batches {
             run()?;
         }
-        let wps = (a.batches as f64 * b as f64) / t.elapsed().as_secs_f64();
+        let secs = t.elapsed().as_secs_f64();
+        let wps = (a.batches as f64 * b as f64) / secs;
         let (fwd, bwd) = crate::learn::xattn::take_timings();
         let per = |s: f64| s / a.batches.max(1) as f64;
-        let step_s = t.elapsed().as_secs_f64() / a.batches as f64;
+        let step_s = per(secs);
         if matches!(how, Form::Kernel) {
             eprintln!("{label}: {wps:.2} windows/s, {step_s:.3} s a batch, of which the kernel {:.3} s forward and {:.3} s backward", per(fwd), per(bwd));
         } else {

@@ -211,6 +211,8 @@ fn single_threaded_gemm() {
     }
 }
 
+const WORKER_FAILED: &str = "cross-attention kernel: a worker thread failed";
+
 /// Runs `work` on every item (a group of heads, with what it owns), each
 /// on its own thread; the results in item order, None if any panicked.
 /// (Running the last on the calling thread instead measured no faster.)
@@ -464,9 +466,8 @@ fn forward_head(x: &Inputs, plan: &Plan, h: usize) -> HeadForward {
             let inv = &x.inv[(w * n + p) * pt..(w * n + p + 1) * pt];
             let bk = &x.bk[p * d + col..p * d + col + hd];
             for t in p..n {
-                let row = blk.row + t - p;
-                let qt = &x.q[(w * n + t) * d + col..(w * n + t) * d + col + hd];
-                let c = dot(qt, bk);
+                let (row, local) = (blk.row + t - p, blk.row - g.row + t - p);
+                let c = dot(&qs[local * hd..(local + 1) * hd], bk);
                 let (yr, sr) = (&mut scores[row * pt..(row + 1) * pt], &mut weights[row * pt..(row + 1) * pt]);
                 for ((yj, sj), ij) in yr.iter_mut().zip(sr.iter_mut()).zip(inv) {
                     *yj += c;
@@ -562,10 +563,7 @@ fn forward_heads(x: &Inputs, threads: usize) -> Result<Saved, String> {
     let (hd, d) = (x.hd(), x.d);
     let groups = head_groups(x.heads, threads);
     let plan = Plan::of(x);
-    let per_head: Vec<HeadForward> = on_threads(groups, |g| g.map(|h| forward_head(x, &plan, h)).collect()).unwrap_or_default();
-    if per_head.len() != x.heads {
-        return Err("cross-attention kernel: a worker thread failed".into());
-    }
+    let per_head: Vec<HeadForward> = on_threads(groups, |g| g.map(|h| forward_head(x, &plan, h)).collect()).ok_or(WORKER_FAILED)?;
     let out = interleave(per_head.iter().map(|hf| &hf.out[..]), x.b * x.n, d, hd);
     let (weights, scores) = per_head.into_iter().map(|hf| (hf.weights, hf.scores)).unzip();
     Ok(Saved { out, weights, scores, plan })
@@ -680,10 +678,7 @@ fn backward_heads(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Re
         mine_v.fill(0.0);
         g.zip(mine_k.chunks_mut(chunk).zip(mine_v.chunks_mut(chunk))).map(|(h, (gk, gv))| backward_head(x, plan, saved, dout, h, gk, gv)).collect()
     })
-    .unwrap_or_default();
-    if per_head.len() != x.heads {
-        return Err("cross-attention kernel: a worker thread failed".into());
-    }
+    .ok_or(WORKER_FAILED)?;
     let mut inv = vec![0f32; x.inv.len()];
     for hg in &per_head {
         for (a, b) in inv.iter_mut().zip(&hg.inv) {
