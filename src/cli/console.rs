@@ -93,10 +93,8 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
         key_releases: false,
     };
     let result = console::run(handle, ConsoleOptions { config: cfg, config_dir, setup });
-    if let Some(j) = join {
-        if let Ok(r) = j.join() {
-            tracing::info!("session ended: {} ticks, {} overruns, jitter p50 {:.2} p99 {:.2} ms", r.ticks, r.overruns, r.jitter_p50_ms, r.jitter_p99_ms);
-        }
+    if let Some(j) = join && let Ok(r) = j.join() {
+        tracing::info!("session ended: {} ticks, {} overruns, jitter p50 {:.2} p99 {:.2} ms", r.ticks, r.overruns, r.jitter_p50_ms, r.jitter_p99_ms);
     }
     result.context("the console's terminal")
 }

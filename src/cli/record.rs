@@ -290,7 +290,7 @@ pub fn bench(a: RecordBenchArgs) -> anyhow::Result<()> {
     let mut ep = ExpertEpisode::new(cfg, phantom, target, 1, false)?;
     let mut n = 0u64;
     while frames.len() < 4 {
-        if n % 60 == 0 {
+        if n.is_multiple_of(60) {
             let mut f = Frame::default();
             ep.rig.render(&mut f);
             frames.push(f);

@@ -125,10 +125,8 @@ pub fn fixture(mode: Mode, w: u16, h: u16, ticks: u64) -> App {
     let mut last = None;
     for i in 0..ticks {
         let Some(u) = feed.next(mode) else { break };
-        if i == 20 {
-            if let Some(f) = &u.frame {
-                update(&mut app, Msg::GoalImage(Target::new(3).unwrap_or_else(|_| unreachable!()), f.clone()));
-            }
+        if i == 20 && let Some(f) = &u.frame {
+            update(&mut app, Msg::GoalImage(Target::new(3).unwrap_or_else(|_| unreachable!()), f.clone()));
         }
         last = Some(u.record.time);
         update(&mut app, Msg::Update(Box::new(u)));

@@ -321,10 +321,8 @@ impl KeyMap {
                 .collect();
             let keys = shown.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(" ");
             if name.starts_with("goal-") && name != "goal-1" {
-                if name == "goal-9" {
-                    if let Some((k, _)) = out.last_mut() {
-                        *k = format!("{k} .. {keys}");
-                    }
+                if name == "goal-9" && let Some((k, _)) = out.last_mut() {
+                    *k = format!("{k} .. {keys}");
                 }
                 continue;
             }

@@ -34,12 +34,14 @@ impl Adam {
             if !g.defined() {
                 continue;
             }
-            let (Some(m), Some(v)) = (self.m.get_mut(name), self.v.get_mut(name)) else { continue };
-            let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
-            let _ = v.g_mul_scalar_(self.beta2).g_add_(&(&g * &g * (1.0 - self.beta2)));
-            let denom = (&*v / bc2).sqrt() + self.eps;
-            let mut p = p.shallow_clone();
-            let _ = p.g_sub_(&(&*m / &denom * (self.lr / bc1)));
+            if let (Some(m), Some(v)) = (self.m.get_mut(name), self.v.get_mut(name)) {
+                let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&g * (1.0 - self.beta1)));
+                let _ = v.g_mul_scalar_(self.beta2).g_add_(&(&g * &g * (1.0 - self.beta2)));
+                let denom = (&*v / bc2).sqrt() + self.eps;
+                let mut p = p.shallow_clone();
+                let _ = p.g_sub_(&(&*m / &denom * (self.lr / bc1)));
+            }
+            // Every gradient is zeroed here, so the next backward starts clean.
             let mut g = g;
             let _ = g.zero_();
         }

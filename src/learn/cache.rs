@@ -340,7 +340,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             pending.clear();
             Ok(k)
         };
-        let (mut have_frame, mut intervening) = (false, false);
+        let (mut have_frame, mut takeover) = (false, TakeoverStart::default());
         while let Some(item) = r.next_item() {
             match item? {
                 Item::Frame(f) => {
@@ -360,12 +360,9 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                     if relabelled {
                         labels.push(t.joystick.to_array());
                     }
-                    if t.intervention && !intervening {
-                        if let Some(k) = &mut ep.takeovers {
-                            k.push(ep.frame_of_tick.len() as u32);
-                        }
+                    if let (true, Some(k)) = (takeover.begins(t.intervention), &mut ep.takeovers) {
+                        k.push(ep.frame_of_tick.len() as u32);
                     }
-                    intervening = t.intervention;
                     ep.frame_of_tick.push((ep.frames - 1) as u32);
                 }
                 _ => {}
@@ -386,19 +383,33 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
     super::write_file(&dir.join(COMPLETE_NAME), b"")
 }
 
+/// Finds the ticks where an expert takeover begins: the first tick of each
+/// run of intervention ticks.
+#[derive(Default)]
+struct TakeoverStart {
+    intervening: bool,
+}
+
+impl TakeoverStart {
+    fn begins(&mut self, intervention: bool) -> bool {
+        let begins = intervention && !self.intervening;
+        self.intervening = intervention;
+        begins
+    }
+}
+
 /// The axis positions of every tick that has a picture and the ticks where
 /// an intervention began, as `build` keeps them.
 fn tick_extras(path: &Path) -> Result<(Vec<[f32; 3]>, Vec<u32>)> {
     let mut r = EpisodeReader::open(path)?;
-    let (mut out, mut takeovers, mut have_frame, mut intervening) = (Vec::new(), Vec::new(), false, false);
+    let (mut out, mut takeovers, mut have_frame, mut takeover) = (Vec::new(), Vec::new(), false, TakeoverStart::default());
     while let Some(item) = r.next_item() {
         match item? {
             Item::Frame(_) => have_frame = true,
             Item::Tick(t) if have_frame => {
-                if t.intervention && !intervening {
+                if takeover.begins(t.intervention) {
                     takeovers.push(out.len() as u32);
                 }
-                intervening = t.intervention;
                 out.push(crate::policy::checkpoint::position_array(&t.positions));
             }
             _ => {}

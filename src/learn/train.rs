@@ -311,10 +311,8 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateI
     }
     // The other way round would drop the checkpoint's goal projection
     // unseen (every other change of head shows as a missing or misshapen tensor).
-    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model) {
-        if f.head.config.goal_query && !m.head.config.goal_query {
-            return Err(LearnError::file(&file, "has its goal in the state queries; add --goal-query to fine-tune it"));
-        }
+    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model) && f.head.config.goal_query && !m.head.config.goal_query {
+        return Err(LearnError::file(&file, "has its goal in the state queries; add --goal-query to fine-tune it"));
     }
     // A goal-query head may start from one without it: `goal_proj` stays at
     // its zero start, so the fine-tune begins from the same answers.
@@ -666,12 +664,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
                 }
                 None => weighted_mse(&y, &targets, &per_output),
             };
-            for v in vars.values() {
-                let mut g = v.grad();
-                if g.defined() {
-                    let _ = g.zero_();
-                }
-            }
+            // Adam::step zeroed the last batch's gradients.
             pass.backward(&loss)?;
             adam.step(&vars);
             let l = loss.double_value(&[]);
@@ -784,12 +777,6 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     }
     m.insert("train_windows_per_s".into(), st.train_windows as f64 / st.train_seconds.max(1e-9));
     model.save(&o.out)
-}
-
-/// Where a checkpoint's training record says its data came from.
-pub fn trained_on(dir: &Path) -> Option<PathBuf> {
-    let t = crate::policy::checkpoint::PolicyToml::read(&dir.join(crate::policy::checkpoint::TOML_NAME)).ok()?;
-    t.training.get("data").and_then(|v| v.as_str()).map(PathBuf::from)
 }
 
 #[cfg(test)]

@@ -52,10 +52,8 @@ fn give(v: Vec<f32>) {
     if v.capacity() < 4096 {
         return;
     }
-    if let Ok(mut pool) = POOL.lock() {
-        if pool.len() < POOL_KEEP {
-            pool.push(v);
-        }
+    if let Ok(mut pool) = POOL.lock() && pool.len() < POOL_KEEP {
+        pool.push(v);
     }
 }
 

@@ -419,6 +419,8 @@ impl Encoder {
     }
 
     /// Normalised images [B, 3, image, image] -> tokens [B, tokens, dim] (float32 out).
+    // `t += ..` on a Tensor adds in place; the residual sums stay out of place.
+    #[allow(clippy::assign_op_pattern)]
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let c = self.config;
         let s = x.size();

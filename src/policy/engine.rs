@@ -75,6 +75,9 @@ pub struct EngineCore {
     start: usize,
     pushed: u64,
     goal: Tensor,
+    /// A goal-query head's goal term of the queries (`head::goal_query_term`),
+    /// kept with the goal it was computed from.
+    goal_term: Option<Tensor>,
     kind: Kind,
     device: Device,
     /// An ablation checkpoint's missing input (`[training] variant`): it
@@ -108,7 +111,7 @@ impl EngineCore {
         let hm = || Tensor::zeros([c.heads, slots, c.tokens, c.dim / c.heads], (kind, device));
         let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
         let input = policy.state_input();
-        Ok(EngineCore {
+        let mut core = EngineCore {
             states: vec![0.0; slots as usize * input.width()],
             config: c,
             input,
@@ -118,13 +121,16 @@ impl EngineCore {
             ring,
             start: 0,
             pushed: 0,
-            goal: goal_cls.reshape([1, -1]).to_device(device).to_kind(kind),
+            goal: Tensor::new(),
+            goal_term: None,
             kind,
             device,
             variant: Variant::of(&policy.toml).map_err(|reason| PolicyError::Input(format!("policy.toml {reason}")))?,
             ensemble: policy.toml.runtime.ensemble,
             answers: std::collections::VecDeque::new(),
-        })
+        };
+        core.set_goal(goal_cls);
+        Ok(core)
     }
 
     /// Sets (or turns off) the temporal ensembling, as `[runtime] ensemble`.
@@ -144,6 +150,8 @@ impl EngineCore {
 
     pub fn set_goal(&mut self, goal_cls: &Tensor) {
         self.goal = goal_cls.reshape([1, -1]).to_device(self.device).to_kind(self.kind);
+        let _g = tch::no_grad_guard();
+        self.goal_term = if self.variant == Variant::NoGoal { None } else { head::goal_query_term(&self.params, Some(&self.goal)) };
         // Earlier answers steered for the old goal.
         self.answers.clear();
     }
@@ -233,8 +241,7 @@ impl EngineCore {
         let w = self.params.xattn.in_w.chunk(3, 0);
         let b = self.params.xattn.in_b.chunk(3, 0);
         // Scaled queries, per head [h, n, hd].
-        let goal = (self.variant != Variant::NoGoal).then_some(&self.goal);
-        let q = (head::queries(&self.params, &st, goal).linear(&w[0], Some(&b[0])) * (1.0 / (hd as f64).sqrt())).reshape([n, h, hd]).transpose(0, 1);
+        let q = (head::queries_with(&self.params, &st, self.goal_term.as_ref()).linear(&w[0], Some(&b[0])) * (1.0 / (hd as f64).sqrt())).reshape([n, h, hd]).transpose(0, 1);
         let per_head = |t: &Tensor| t.reshape([n, h, hd]).transpose(0, 1); // [h, n, hd]
         let (bk, bv) = (per_head(&dec.bk), per_head(&dec.bv));
         let s2 = q.matmul(&bk.transpose(1, 2)); // [h, n(queries), n(frames)]

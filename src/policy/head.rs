@@ -531,6 +531,21 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
 /// goal's CLS tokens [B, d] (z-scored as the gate's) is added at every step.
 /// `goal` None (the no-goal variant) leaves that term out.
 pub fn queries(p: &HeadParams, states: &Tensor, goal: Option<&Tensor>) -> Tensor {
+    queries_with(p, states, goal_query_term(p, goal).as_ref())
+}
+
+/// A `goal_query` head's goal term of the queries, `goal_proj(g)` [B, d];
+/// None for other heads or no goal. It changes only with the goal, so the
+/// engine computes it once per goal.
+pub fn goal_query_term(p: &HeadParams, goal: Option<&Tensor>) -> Option<Tensor> {
+    match (&p.goal_proj, goal) {
+        (Some(gp), Some(g)) => Some(goal_embedding(p, g).to_kind(gp.0.kind()).linear(&gp.0, Some(&gp.1))),
+        _ => None,
+    }
+}
+
+/// `queries` with the goal term already computed (`goal_query_term`).
+pub fn queries_with(p: &HeadParams, states: &Tensor, goal_term: Option<&Tensor>) -> Tensor {
     let n = states.size()[1];
     let command = states.narrow(-1, 0, 3);
     let e = command.linear(&p.state_proj.0, Some(&p.state_proj.1)) + p.pos_s.narrow(0, 0, n);
@@ -538,9 +553,9 @@ pub fn queries(p: &HeadParams, states: &Tensor, goal: Option<&Tensor>) -> Tensor
         Some(a) => e + states.narrow(-1, 3, 3).linear(&a.0, Some(&a.1)),
         None => e,
     };
-    let e = match (&p.goal_proj, goal) {
-        (Some(gp), Some(g)) => e + goal_embedding(p, g).to_kind(gp.0.kind()).linear(&gp.0, Some(&gp.1)).unsqueeze(1),
-        _ => e,
+    let e = match goal_term {
+        Some(g) => e + g.unsqueeze(1),
+        None => e,
     };
     ln(&e, &p.ln_s)
 }
@@ -575,13 +590,14 @@ fn frames_device(p: &HeadParams) -> Device {
 pub fn temporal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
     let n = h.size()[1];
     let drop = if train { 0.1 } else { 0.0 };
-    let allowed = causal_frames_mask(n, 1, h.device());
-    let mut x = h.shallow_clone();
     let layers = p.temporal.len();
+    // Only the layers before the last read the causal mask.
+    let allowed = (layers > 1).then(|| causal_frames_mask(n, 1, h.device()));
+    let mut x = h.shallow_clone();
     for (i, l) in p.temporal.iter().enumerate() {
         let last = i + 1 == layers;
         // The last step's query sees every step: no mask.
-        let (q, mask) = if last { (x.narrow(1, n - 1, 1), None) } else { (x.shallow_clone(), Some(&allowed)) };
+        let (q, mask) = if last { (x.narrow(1, n - 1, 1), None) } else { (x.shallow_clone(), allowed.as_ref()) };
         let sa = l.attn.forward(&q, &x, &x, mask, drop).dropout(drop, train);
         x = ln(&(q + sa), &l.norm1);
         let ff = x.linear(&l.linear1.0, Some(&l.linear1.1)).gelu("none").dropout(drop, train).linear(&l.linear2.0, Some(&l.linear2.1)).dropout(drop, train);

@@ -171,11 +171,9 @@ impl Expert {
         self.hold_ticks = 0;
 
         // A wrong branch: back out past the bifurcation, then try again.
-        if !self.path.contains(&s.vessel) {
-            if self.retreat_to.is_none() {
-                let j = self.junctions.iter().rev().find(|j| j.depth_mm < depth).map(|j| j.depth_mm).unwrap_or(0.0);
-                self.retreat_to = Some((j - 12.0).max(0.0));
-            }
+        if !self.path.contains(&s.vessel) && self.retreat_to.is_none() {
+            let j = self.junctions.iter().rev().find(|j| j.depth_mm < depth).map(|j| j.depth_mm).unwrap_or(0.0);
+            self.retreat_to = Some((j - 12.0).max(0.0));
         }
         if let Some(to) = self.retreat_to {
             if depth > to {

@@ -77,11 +77,9 @@ pub fn write_run_frames(
     let mut ep = ExpertEpisode::new(*cfg, phantom.clone(), target, seed, true)?;
     let mut written = 0;
     while let Some(t) = ep.next_tick() {
-        if t.index % every.max(1) == 0 {
-            if let Some(f) = &t.frame {
-                save_png(&f.to_image(), &dir.join(format!("frame-{:05}.png", t.index)))?;
-                written += 1;
-            }
+        if t.index % every.max(1) == 0 && let Some(f) = &t.frame {
+            save_png(&f.to_image(), &dir.join(format!("frame-{:05}.png", t.index)))?;
+            written += 1;
         }
     }
     Ok((ep.outcome(), written))
