@@ -819,8 +819,28 @@ mod tests {
         assert_eq!(d.narrow(2, 3, 3).abs().max().double_value(&[]), 0.0);
     }
 
+    /// True in a process of this test alone (then run the test's body);
+    /// otherwise runs the test binary again for this test alone, checks that
+    /// it passed, and gives false. Dropout draws from libtorch's one global
+    /// generator, so a test that other tests run beside (the harness's
+    /// threads) draws other numbers, and two trainings of one seed differ.
+    fn in_a_process_alone(test: &str) -> bool {
+        if std::env::var_os("CATHNAV_TEST_ALONE").is_some() {
+            return true;
+        }
+        let exe = std::env::current_exe().expect("the test binary's path");
+        let out = std::process::Command::new(exe).args([test, "--exact", "--test-threads=1"]).env("CATHNAV_TEST_ALONE", "1").output().expect("the test binary runs again");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success() && stdout.contains("1 passed"), "{test} alone:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+        false
+    }
+
     #[test]
     fn splits_stats_windows_and_resume() {
+        // Two trainings of one seed must match to the bit.
+        if !in_a_process_alone("learn::train::tests::splits_stats_windows_and_resume") {
+            return;
+        }
         let tmp = tempfile::tempdir().unwrap();
         let ds = super::super::test_dataset(&tmp.path().join("data"), 3, "P1,P2");
         let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
