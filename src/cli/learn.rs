@@ -20,6 +20,15 @@ use crate::policy::head::{self, HeadConfig};
 use crate::record::dataset::{Dataset, SplitKind, SplitName};
 use crate::rig::parse_targets;
 
+/// How `train` z-scores the goal's CLS tokens (`--goal-norm`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum GoalNorm {
+    /// Each feature with its own spread over the training goals.
+    Feature,
+    /// Every feature with one spread, the root mean square of theirs.
+    Pooled,
+}
+
 #[derive(clap::Subcommand, Debug)]
 pub enum LearnCommand {
     /// Encodes every frame of a dataset once into the feature cache (resumable).
@@ -132,6 +141,17 @@ pub struct TrainArgs {
     /// first one's, so the policy does not learn one rendering of the goal.
     #[arg(long)]
     pub goal_augment: bool,
+    /// How the goal's CLS tokens are z-scored: each feature with its own
+    /// spread over the training goals (feature), or all with one pooled
+    /// spread (pooled), so an unseen goal is not magnified along features
+    /// the few training goals happen to share.
+    #[arg(long, value_enum, default_value = "feature")]
+    pub goal_norm: GoalNorm,
+    /// Add noise of this size (z-units, per window and feature) to each
+    /// training window's goal, so the policy cannot steer by goal features
+    /// an unseen target's goal does not share (0: none)
+    #[arg(long, default_value_t = 0.0)]
+    pub goal_noise: f64,
     /// Start from this checkpoint's weights and normalisation instead of
     /// fresh ones (the same preset, model and variant): fine-tune a policy on
     /// a grown dataset, e.g. another DAgger round.
@@ -326,6 +346,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         preroll: !a.no_preroll,
         history_noise: a.history_noise,
         goal_augment: a.goal_augment,
+        goal_norm_pooled: a.goal_norm == GoalNorm::Pooled,
+        goal_noise: a.goal_noise,
         init: a.init.clone(),
         positions: a.positions,
         horizon: a.horizon as usize,

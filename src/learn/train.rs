@@ -273,6 +273,11 @@ pub struct TrainOptions {
     /// Each training window's goal is the last frame of a random training
     /// demonstration of its target (else always the first one's).
     pub goal_augment: bool,
+    /// Noise added to each training window's goal, in z-units (0: none).
+    pub goal_noise: f64,
+    /// The goal's z-score: per feature (false), or every feature over one
+    /// pooled spread (`GoalStats::pooled`).
+    pub goal_norm_pooled: bool,
     /// The head also reads the rig's axis positions (beyond the paper).
     pub positions: bool,
     /// Commands predicted per window, all trained (1: the paper's).
@@ -383,6 +388,18 @@ pub fn perturb_history(states: &Tensor, sigma: f64) -> Tensor {
         noise = Tensor::cat(&[noise, Tensor::zeros([s[0], s[1], s[2] - 3], opts)], 2);
     }
     states + noise
+}
+
+/// Goal CLS tokens [B, d] with noise of `sigma` z-units added, per window
+/// and feature (`std`: the goal statistics' spreads, so the noise is the
+/// same size in every feature as the gate sees it). A policy trained on
+/// them cannot steer by the exact goal features, which an unseen target's
+/// goal does not share.
+pub fn noisy_goals(goal: &Tensor, std: &Tensor, sigma: f64) -> Tensor {
+    if sigma <= 0.0 {
+        return goal.shallow_clone();
+    }
+    goal + goal.randn_like() * std.to_kind(goal.kind()) * sigma
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -511,6 +528,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     if !(o.takeover_weight.is_finite() && o.takeover_weight > 0.0) {
         return Err(LearnError::Input(format!("--takeover-weight {} should be a number above 0 (1: every window alike)", o.takeover_weight)));
     }
+    if !(o.goal_noise.is_finite() && o.goal_noise >= 0.0) {
+        return Err(LearnError::Input(format!("--goal-noise {} should be 0 or more (z-units of the goal)", o.goal_noise)));
+    }
     if !(o.takeover_lead_s.is_finite() && o.takeover_lead_s > 0.0) {
         return Err(LearnError::Input(format!("--takeover-lead {} should be a positive number of seconds", o.takeover_lead_s)));
     }
@@ -558,7 +578,8 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let seen: std::collections::BTreeSet<Target> = train_eps.iter().map(|&e| cache.index.episodes[e].scenario).collect();
         let list: Vec<i64> = goals.iter().filter(|(t, _)| seen.contains(t)).map(|(_, &f)| f).collect();
         if !list.is_empty() {
-            policy.set_goal_stats(Some(GoalStats::of(&cache.gather(&list).select(1, 0))))?;
+            let tokens = cache.gather(&list).select(1, 0);
+            policy.set_goal_stats(Some(if o.goal_norm_pooled { GoalStats::pooled(&tokens) } else { GoalStats::of(&tokens) }))?;
         }
         // The frame tokens are normalised per position and feature with the
         // training frames' statistics (every 4th frame): with the camera
@@ -576,7 +597,12 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
-    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" })
+    // --goal-noise: the spreads the goal is z-scored with.
+    let goal_std = match (&model, o.goal_noise > 0.0) {
+        (Model::Dino { policy, .. }, true) => policy.toml.goal_stats.as_ref().map(|g| Tensor::from_slice(&g.std)),
+        _ => None,
+    };
+    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" }, if o.goal_norm_pooled { "|goal-pooled" } else { "" }, if o.goal_noise > 0.0 { format!("|goal-noise {}", o.goal_noise) } else { String::new() })
         + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() }
         + &if o.first_weight != 1.0 { format!("|first-weight {}", o.first_weight) } else { String::new() }
         + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default()
@@ -644,6 +670,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
             }
             if o.goal_augment && model.uses_frames() {
                 b.goal = augmented_goals(cache, bw, &pool, &goals, &mut goal_rng);
+            }
+            if let Some(std) = &goal_std {
+                b.goal = noisy_goals(&b.goal, std, o.goal_noise);
             }
             let (y, pass) = model.forward_train(&b)?;
             let targets = match &ahead_weights {
@@ -754,6 +783,12 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     set("preroll", o.preroll.into());
     set("history_noise", o.history_noise.into());
     set("goal_augment", o.goal_augment.into());
+    if o.goal_norm_pooled {
+        set("goal_norm", "pooled".into());
+    }
+    if o.goal_noise > 0.0 {
+        set("goal_noise", o.goal_noise.into());
+    }
     if o.first_weight != 1.0 {
         set("first_weight", o.first_weight.into());
     }
@@ -793,6 +828,19 @@ mod tests {
         assert!((w[0] / w[3] - 3.0).abs() < 1e-6 && w[0] == w[2] && w[3] == w[11]);
         let plain: Vec<f32> = Vec::try_from(horizon_weights(4, 1.0)).unwrap();
         assert!(plain.iter().all(|&v| (v - 1.0).abs() < 1e-6));
+    }
+
+    #[test]
+    fn goal_noise_is_its_size_in_z_units_in_every_feature() {
+        tch::manual_seed(2);
+        let goal = Tensor::ones([4000, 2], (Kind::Float, Device::Cpu));
+        let std = Tensor::from_slice(&[0.01f32, 2.0]);
+        assert_eq!(noisy_goals(&goal, &std, 0.0), goal, "no noise: the goals as they are");
+        let z = (noisy_goals(&goal, &std, 0.5) - &goal) / &std;
+        let (m, s) = (z.mean_dim(0, false, Kind::Float), z.std_dim(0, false, false));
+        for f in 0..2 {
+            assert!(m.double_value(&[f]).abs() < 0.05 && (s.double_value(&[f]) - 0.5).abs() < 0.05, "feature {f}: mean {m}, std {s}");
+        }
     }
 
     #[test]
@@ -959,6 +1007,8 @@ mod tests {
             preroll: true,
             history_noise: 0.0,
             goal_augment: false,
+            goal_norm_pooled: false,
+            goal_noise: 0.0,
             init: None,
             positions: false,
             horizon: 1,

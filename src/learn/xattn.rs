@@ -155,11 +155,11 @@ impl Inputs<'_> {
 /// MKL's sgemm, from the libtorch the binary already loads (PyTorch's
 /// x86 wheels carry it): on these small operands its no-copy kernels beat
 /// matrixmultiply's pack-then-multiply, by about a tenth of a paper step.
-/// Used only with `CATHNAV_GEMM=mkl`: MKL picks its kernels by the
-/// operands' memory alignment, so two runs of one seed can differ in the
-/// last bits (a resumed training then no longer equals an uninterrupted
-/// one), while matrixmultiply packs into its own buffers and always adds
-/// in the same order. Looked up at run time, so a libtorch without MKL
+/// Used only with `CATHNAV_GEMM=mkl`: MKL may pick its kernels by the
+/// operands' memory alignment (short of its process-wide reproducibility
+/// mode), which the pooled buffers do not fix, so two runs of one seed
+/// could differ in the last bits; matrixmultiply packs into its own
+/// buffers and always adds in the same order. Looked up at run time, so a libtorch without MKL
 /// falls back to matrixmultiply.
 type FortranSgemm = unsafe extern "C" fn(*const libc::c_char, *const libc::c_char, *const libc::c_int, *const libc::c_int, *const libc::c_int, *const f32, *const f32, *const libc::c_int, *const f32, *const libc::c_int, *const f32, *mut f32, *const libc::c_int);
 // The exported name is the Fortran binding: its argument by reference.

@@ -293,6 +293,19 @@ impl GoalStats {
         let std = if g.size()[0] > 1 { g.std_dim(0, false, false) } else { mean.ones_like() };
         GoalStats { mean: Vec::<f32>::try_from(&mean).unwrap_or_default(), std: Vec::<f32>::try_from(&std).unwrap_or_default() }
     }
+
+    /// As `of`, but every feature divided by one spread, the root mean
+    /// square of the per-feature ones. With a handful of training goals a
+    /// feature's own spread is a guess, and a feature the training goals
+    /// hardly move would blow up an unseen goal's differences.
+    pub fn pooled(goals: &Tensor) -> GoalStats {
+        let mut s = GoalStats::of(goals);
+        let n = s.std.len().max(1) as f64;
+        let rms = (s.std.iter().map(|&v| (v as f64) * (v as f64)).sum::<f64>() / n).sqrt() as f32;
+        let rms = if rms.is_finite() && rms > 0.0 { rms } else { 1.0 };
+        s.std.iter_mut().for_each(|v| *v = rms);
+        s
+    }
 }
 
 pub struct Head {
@@ -663,6 +676,19 @@ mod tests {
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
         assert_eq!(a.size(), b.size());
         (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn pooled_goal_stats_keep_the_means_and_share_one_spread() {
+        // Feature 0 spreads a hundred times as far as feature 1: pooled, both by their RMS.
+        let goals = Tensor::from_slice(&[1.0f32, 5.0, 3.0, 5.02, 5.0, 5.04]).reshape([3, 2]);
+        let (own, pooled) = (GoalStats::of(&goals), GoalStats::pooled(&goals));
+        assert_eq!(own.mean, pooled.mean);
+        assert!((own.std[0] / own.std[1] - 100.0).abs() < 0.1, "{:?}", own.std);
+        let rms = ((own.std[0].powi(2) + own.std[1].powi(2)) / 2.0).sqrt();
+        assert!(pooled.std.iter().all(|&v| (v - rms).abs() < 1e-6), "{:?} against {rms}", pooled.std);
+        // One goal alone has no spread: 1, as `of` gives.
+        assert_eq!(GoalStats::pooled(&goals.narrow(0, 0, 1)).std, vec![1.0, 1.0]);
     }
 
     #[test]
