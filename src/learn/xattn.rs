@@ -159,8 +159,8 @@ impl Inputs<'_> {
 /// operands' memory alignment (short of its process-wide reproducibility
 /// mode), which the pooled buffers do not fix, so two runs of one seed
 /// could differ in the last bits; matrixmultiply packs into its own
-/// buffers and always adds in the same order. Looked up at run time, so a libtorch without MKL
-/// falls back to matrixmultiply.
+/// buffers and always adds in the same order. Looked up at run time, so a
+/// libtorch without MKL falls back to matrixmultiply.
 type FortranSgemm = unsafe extern "C" fn(*const libc::c_char, *const libc::c_char, *const libc::c_int, *const libc::c_int, *const libc::c_int, *const f32, *const f32, *const libc::c_int, *const f32, *const libc::c_int, *const f32, *mut f32, *const libc::c_int);
 // The exported name is the Fortran binding: its argument by reference.
 type SetThreadsLocal = unsafe extern "C" fn(*const libc::c_int) -> libc::c_int;
