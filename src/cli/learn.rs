@@ -13,21 +13,12 @@ use crate::learn::eval::{free_running, targets_of, teacher_forced};
 use crate::learn::metrics::{self, Row};
 use crate::learn::model::{fused_shared, Batch, Model, ModelKind, Variant};
 use crate::learn::plots;
-use crate::learn::train::{self, split_episodes, Batching, Goals, TrainOptions};
+use crate::learn::train::{self, split_episodes, Batching, GoalNorm, Goals, TrainOptions};
 use crate::learn::trial::{self, TrialMode, TrialOptions};
 use crate::policy::encoder::{Encoder, EncoderConfig, EncoderSource};
 use crate::policy::head::{self, HeadConfig};
 use crate::record::dataset::{Dataset, SplitKind, SplitName};
 use crate::rig::parse_targets;
-
-/// How `train` z-scores the goal's CLS tokens (`--goal-norm`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum GoalNorm {
-    /// Each feature with its own spread over the training goals.
-    Feature,
-    /// Every feature with one spread, the root mean square of theirs.
-    Pooled,
-}
 
 #[derive(clap::Subcommand, Debug)]
 pub enum LearnCommand {
@@ -346,7 +337,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         preroll: !a.no_preroll,
         history_noise: a.history_noise,
         goal_augment: a.goal_augment,
-        goal_norm_pooled: a.goal_norm == GoalNorm::Pooled,
+        goal_norm: a.goal_norm,
         goal_noise: a.goal_noise,
         init: a.init.clone(),
         positions: a.positions,

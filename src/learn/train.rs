@@ -22,6 +22,25 @@ use crate::policy::head::{FrameStats, GoalStats, HeadConfig};
 use crate::record::dataset::{Dataset, SplitKind, SplitName};
 use crate::rig::Target;
 
+/// How the goal's CLS tokens are z-scored with the training goals (`--goal-norm`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum GoalNorm {
+    /// Each feature with its own spread over the training goals.
+    Feature,
+    /// Every feature with one spread, the root mean square of theirs.
+    Pooled,
+}
+
+impl GoalNorm {
+    /// The statistics of goal CLS tokens [G, d] this way.
+    pub fn stats(self, goals: &Tensor) -> GoalStats {
+        match self {
+            GoalNorm::Feature => GoalStats::of(goals),
+            GoalNorm::Pooled => GoalStats::pooled(goals),
+        }
+    }
+}
+
 /// How windows are grouped into batches.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -275,9 +294,8 @@ pub struct TrainOptions {
     pub goal_augment: bool,
     /// Noise added to each training window's goal, in z-units (0: none).
     pub goal_noise: f64,
-    /// The goal's z-score: per feature (false), or every feature over one
-    /// pooled spread (`GoalStats::pooled`).
-    pub goal_norm_pooled: bool,
+    /// How the goal is z-scored.
+    pub goal_norm: GoalNorm,
     /// The head also reads the rig's axis positions (beyond the paper).
     pub positions: bool,
     /// Commands predicted per window, all trained (1: the paper's).
@@ -579,7 +597,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let list: Vec<i64> = goals.iter().filter(|(t, _)| seen.contains(t)).map(|(_, &f)| f).collect();
         if !list.is_empty() {
             let tokens = cache.gather(&list).select(1, 0);
-            policy.set_goal_stats(Some(if o.goal_norm_pooled { GoalStats::pooled(&tokens) } else { GoalStats::of(&tokens) }))?;
+            policy.set_goal_stats(Some(o.goal_norm.stats(&tokens)))?;
         }
         // The frame tokens are normalised per position and feature with the
         // training frames' statistics (every 4th frame): with the camera
@@ -602,7 +620,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         (Model::Dino { policy, .. }, true) => policy.toml.goal_stats.as_ref().map(|g| Tensor::from_slice(&g.std)),
         _ => None,
     };
-    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" }, if o.goal_norm_pooled { "|goal-pooled" } else { "" }, if o.goal_noise > 0.0 { format!("|goal-noise {}", o.goal_noise) } else { String::new() })
+    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" }, if o.goal_norm == GoalNorm::Pooled { "|goal-pooled" } else { "" }, if o.goal_noise > 0.0 { format!("|goal-noise {}", o.goal_noise) } else { String::new() })
         + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() }
         + &if o.first_weight != 1.0 { format!("|first-weight {}", o.first_weight) } else { String::new() }
         + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default()
@@ -783,7 +801,7 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     set("preroll", o.preroll.into());
     set("history_noise", o.history_noise.into());
     set("goal_augment", o.goal_augment.into());
-    if o.goal_norm_pooled {
+    if o.goal_norm == GoalNorm::Pooled {
         set("goal_norm", "pooled".into());
     }
     if o.goal_noise > 0.0 {
@@ -1007,7 +1025,7 @@ mod tests {
             preroll: true,
             history_noise: 0.0,
             goal_augment: false,
-            goal_norm_pooled: false,
+            goal_norm: GoalNorm::Feature,
             goal_noise: 0.0,
             init: None,
             positions: false,
