@@ -549,6 +549,11 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     if !(o.goal_noise.is_finite() && o.goal_noise >= 0.0) {
         return Err(LearnError::Input(format!("--goal-noise {} should be 0 or more (z-units of the goal)", o.goal_noise)));
     }
+    // --init keeps the init checkpoint's goal statistics (`start_from`), so
+    // a pooled spread would be recorded but never used.
+    if o.goal_norm == GoalNorm::Pooled && o.init.is_some() {
+        return Err(LearnError::Input("--goal-norm pooled sets how a new head z-scores the goal, but --init keeps the init checkpoint's goal statistics: drop one of the two".into()));
+    }
     if !(o.takeover_lead_s.is_finite() && o.takeover_lead_s > 0.0) {
         return Err(LearnError::Input(format!("--takeover-lead {} should be a positive number of seconds", o.takeover_lead_s)));
     }
@@ -1059,6 +1064,10 @@ mod tests {
         from_a.init = Some(a.clone());
         from_a.lr = 1e-12;
         from_a.history_noise = 0.3;
+        let mut pooled = from_a.clone();
+        pooled.goal_norm = GoalNorm::Pooled;
+        let e = train(&pooled, &ds, &cache).err().unwrap().to_string();
+        assert!(e.contains("--goal-norm pooled") && e.contains("--init"), "{e}");
         let rc = train(&from_a, &ds, &cache).unwrap();
         let last_a = ra.val_loss.iter().copied().fold(f64::INFINITY, f64::min);
         assert!((rc.val_loss[0] - last_a).abs() < 1e-6 * last_a.max(1e-6), "{} vs {last_a}", rc.val_loss[0]);
