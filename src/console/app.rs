@@ -531,8 +531,7 @@ mod tests {
         assert_eq!(ch(&mut a, '7'), vec![s(SessionCommand::SetGoal(Target::new(7).unwrap()))]);
         assert_eq!(a.goal.number(), 7);
         assert!(ch(&mut a, 'g').is_empty(), "no frame yet: nothing captured");
-        let mut u = TickUpdate::default();
-        u.frame = Some(Arc::new(Frame::new(4, 4)));
+        let u = TickUpdate { frame: Some(Arc::new(Frame::new(4, 4))), ..Default::default() };
         update(&mut a, Msg::Update(Box::new(u)));
         assert_eq!(ch(&mut a, 'g'), vec![s(SessionCommand::CaptureGoal(Target::new(7).unwrap()))]);
         assert!(a.goal_images[6].is_some());
@@ -647,14 +646,14 @@ mod tests {
     fn updates_feed_trends_velocity_and_events() {
         let mut a = app();
         for i in 0..3u64 {
-            let mut u = TickUpdate::default();
-            u.record = TickRecord {
+            let record = TickRecord {
                 tick: i,
                 time: Timestamp { monotonic_ns: i * 100_000_000, wall_ns: 0 },
                 commanded: JoystickState::new(0.5, 0.0, 0.0),
                 positions: AxisPositions { translation_mm: i as f64 * 2.0, rotation_deg: 0.0, knob_deg: 0.0 },
                 ..Default::default()
             };
+            let u = TickUpdate { record, ..Default::default() };
             update(&mut a, Msg::Update(Box::new(u)));
         }
         assert!((a.velocity[0] - 20.0).abs() < 1e-9, "{:?}", a.velocity);

@@ -61,6 +61,10 @@ fn wait_update(h: &SessionHandle, timeout: Duration, mut f: impl FnMut(&TickUpda
     None
 }
 
+/// The session, its thread, the pad it reads, and the wire tap (when each
+/// command frame left, and its three axes).
+type EmulatorSession = (SessionHandle, std::thread::JoinHandle<SessionReport>, mpsc::Sender<PadInput>, Receiver<(Instant, [i16; 3])>);
+
 /// A session over the emulator (pty, firmware, the simulated rig driven by
 /// it, its camera) with `checkpoint` loaded, a pad the caller scripts, and a
 /// tap on the wire.
@@ -70,7 +74,7 @@ pub fn emulator_session(
     checkpoint: Option<&Path>,
     lock_dir: &Path,
     flip: Arc<AtomicBool>,
-) -> Result<(SessionHandle, std::thread::JoinHandle<SessionReport>, mpsc::Sender<PadInput>, Receiver<(Instant, [i16; 3])>), String> {
+) -> Result<EmulatorSession, String> {
     let (pad_tx, pad_rx) = mpsc::channel();
     let (tap_tx, tap_rx) = mpsc::channel();
     let mut cfg = SessionConfig::from_choices("emulator", "sim", "none").map_err(|e| e.to_string())?;

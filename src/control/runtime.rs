@@ -222,6 +222,9 @@ pub struct SessionReport {
     pub jitter_max_ms: f64,
 }
 
+/// The answer of a policy loading on its own thread: the pilot, or why not.
+type PilotLoading = Receiver<Result<Box<dyn Pilot>, String>>;
+
 /// The loop thread's state.
 pub struct Runtime {
     clock: Arc<dyn Clock>,
@@ -239,7 +242,7 @@ pub struct Runtime {
     pad: Option<PadThread>,
     pilot: Option<Box<dyn Pilot>>,
     pilot_path: PathBuf,
-    loading: Option<(PathBuf, Receiver<Result<Box<dyn Pilot>, String>>)>,
+    loading: Option<(PathBuf, PilotLoading)>,
     /// Ticks submitted to the pilot that it has not answered (lockstep).
     awaiting: Option<u64>,
     proposal: Option<Proposal>,

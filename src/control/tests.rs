@@ -159,7 +159,8 @@ proptest! {
 
 #[test]
 fn each_stale_input_gives_zero_and_a_hand_back() {
-    let cases: Vec<(&str, Fault, Box<dyn Fn(&mut TickInputs, Duration)>)> = vec![
+    type MakeStale = Box<dyn Fn(&mut TickInputs, Duration)>;
+    let cases: Vec<(&str, Fault, MakeStale)> = vec![
         ("frame", Fault::StaleFrame, Box::new(|i, now| i.frame_at = Some(now - Duration::from_millis(150)))),
         ("proposal", Fault::StaleProposal, Box::new(|i, _| i.proposal.as_mut().unwrap().for_tick -= 3)),
         ("no proposal", Fault::StaleProposal, Box::new(|i, _| i.proposal = None)),

@@ -52,6 +52,9 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
     Ok(out)
 }
 
+/// One episode's true states and predictions, tick by tick.
+type TruePredicted = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
 /// Free-running: the first window holds recorded states; from then on each
 /// prediction becomes the state of its tick (frames stay the recorded ones).
 /// All episodes step together, one batch per tick.
@@ -64,7 +67,7 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goa
     // The states each episode has seen so far (recorded, then predicted).
     let mut hist: Vec<Vec<[f32; 3]>> = eps.iter().map(|&e| cache.index.episodes[e].states[..n].to_vec()).collect();
     let longest = eps.iter().map(|&e| cache.index.episodes[e].ticks()).max().unwrap_or(0);
-    let mut per_ep: BTreeMap<usize, (Vec<[f32; 3]>, Vec<[f32; 3]>)> = BTreeMap::new();
+    let mut per_ep: BTreeMap<usize, TruePredicted> = BTreeMap::new();
     for start in 0..longest.saturating_sub(n) {
         let live: Vec<usize> = (0..eps.len()).filter(|&i| start + n < cache.index.episodes[eps[i]].ticks()).collect();
         if live.is_empty() {

@@ -291,6 +291,9 @@ impl Lstm {
 }
 
 /// A trained (or training) model of either kind.
+// One or two live at a time, so the Dino variant's size is not worth a Box
+// (and the deref at every match on it).
+#[allow(clippy::large_enum_variant)]
 pub enum Model {
     Dino { policy: Policy, variant: Variant },
     Lstm { lstm: Lstm, toml: PolicyToml },
@@ -501,7 +504,7 @@ mod tests {
             let _g = tch::no_grad_guard();
             for (n, mut v) in policy.head.vs.variables() {
                 if n.starts_with("ln_f") || n.starts_with("pos_") || n.starts_with("goal_proj") {
-                    let _ = v.copy_(&(v.randn_like() * 0.5 + 0.5));
+                    v.copy_(&(v.randn_like() * 0.5 + 0.5));
                 }
             }
         }
@@ -545,7 +548,7 @@ mod tests {
             let _g = tch::no_grad_guard();
             for (n, mut v) in policy.head.vs.variables() {
                 if n.starts_with("ln_f") || n.starts_with("pos_") || n.starts_with("goal_proj") || n.starts_with("xattn.in_proj_bias") {
-                    let _ = v.copy_(&(v.randn_like() * 0.5 + 0.5));
+                    v.copy_(&(v.randn_like() * 0.5 + 0.5));
                 }
             }
         }

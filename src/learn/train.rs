@@ -163,6 +163,8 @@ pub fn goal_for(goals: &BTreeMap<Target, i64>, t: Target, which: &Goals) -> i64 
 /// Builds a batch: distinct frames once, positions into them.
 /// The state input of each position is the command (`states_override`'s
 /// where given) and, for a head that reads them, the recorded positions.
+// Each argument is its own choice of the callers (training, validation, eval, free running).
+#[allow(clippy::too_many_arguments)]
 pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &StateInput, goals: &BTreeMap<Target, i64>, which: &Goals, frames: bool, states_override: Option<&[Vec<[f32; 3]>]>) -> Batch {
     let mut unique: BTreeMap<i64, i64> = BTreeMap::new();
     let mut idx = Vec::with_capacity(ws.len() * n);

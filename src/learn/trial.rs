@@ -231,6 +231,10 @@ fn goal_cls(policy: &Policy, goal: &Frame) -> Result<Tensor> {
 }
 
 struct Run {
+    target: Target,
+    /// The run's number among the target's, and the rig's seed.
+    run: usize,
+    seed: u64,
     rig: SimRig,
     phantom: Arc<Phantom>,
     lp: ControlLoop,
@@ -271,7 +275,7 @@ impl Run {
             }
             None => None,
         };
-        Ok(Run { rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, way, wrong_branch: None, deepest_on_way: 0 })
+        Ok(Run { target, run, seed, rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, way, wrong_branch: None, deepest_on_way: 0 })
     }
     /// Whether the pilot's proposals are still asked for (not once the expert took over).
     fn pilot_drives(&self) -> bool {
@@ -345,7 +349,8 @@ impl Run {
         self.centre_sum += s.centreline_distance_mm;
         Ok(TickState::new(out.command, before.positions))
     }
-    fn result(mut self, t: Target, run: usize, seed: u64, reached: bool, ticks: u64, fps: f64, steps: &mut [f64], cpu: &mut [f64]) -> Result<RunResult> {
+    fn result(mut self, reached: bool, ticks: u64, steps: &mut [f64], cpu: &mut [f64]) -> Result<RunResult> {
+        let t = self.target;
         if let Some(mut rec) = self.recorder.take() {
             let at = self.rig.time();
             let text = if reached { format!("{t} reached") } else { format!("{t} not reached") };
@@ -366,10 +371,10 @@ impl Run {
             closest_mm,
             ended_near,
             target: t,
-            run,
-            seed,
+            run: self.run,
+            seed: self.seed,
             reached,
-            time_s: ticks as f64 / fps,
+            time_s: ticks as f64 / self.rig.config().fps,
             wall_contacts: self.rig.state().contacts,
             mean_centreline_mm: self.centre_sum / self.track.len().max(1) as f64,
             handed_back: self.handed_back,
@@ -433,7 +438,7 @@ fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Tar
         steps.push(s.elapsed().as_secs_f64() * 1e3);
         cpu.push(thread_cpu_ms() - c0);
     }
-    r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut cpu)
+    r.result(reached, k, &mut steps, &mut cpu)
 }
 
 /// The worker thread's own copy of the trials' policy, as in the console:
@@ -485,7 +490,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
         k += 1;
         engine.submit(k, seen(&r.frame, o.frames_as_recorded)?.into_owned(), c)?;
     }
-    r.result(t, run, seed, reached, k, o.sim.fps, &mut steps, &mut [])
+    r.result(reached, k, &mut steps, &mut [])
 }
 
 /// The upper median (element n/2 once sorted; 0 when empty), sorting `v`.
@@ -695,7 +700,7 @@ mod tests {
         let e = &ds.episodes[0];
         assert_eq!((e.meta.labels, e.meta.scenario, e.meta.episode_id.as_str()), (Labels::Stick, t, "P3-relabel-s5-r000"));
         let (_, items, _) = crate::record::reader::read_all(&e.path).unwrap();
-        let ticks: Vec<TickRecord> = items.iter().filter_map(|i| if let crate::record::Item::Tick(t) = i { Some(t.clone()) } else { None }).collect();
+        let ticks: Vec<TickRecord> = items.iter().filter_map(|i| if let crate::record::Item::Tick(t) = i { Some(*t) } else { None }).collect();
         let frames = items.iter().filter(|i| matches!(i, crate::record::Item::Frame(_))).count();
         assert_eq!((ticks.len(), frames), ((r.time_s * sim.fps).round() as usize, ticks.len()), "a frame and a tick every tick");
         let cut = (at * sim.fps).round() as usize;

@@ -443,7 +443,7 @@ mod tests {
         for (n, v) in p.head.vs.variables() {
             if n.starts_with("ln_") || n.starts_with("pos_") || n.starts_with("goal_proj") {
                 let mut v = v;
-                let _ = v.copy_(&(v.randn_like() * 0.5 + 0.5));
+                v.copy_(&(v.randn_like() * 0.5 + 0.5));
             }
         }
         p

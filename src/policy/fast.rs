@@ -115,7 +115,7 @@ mod tests {
         for (n, v) in h.vs.variables() {
             if n.starts_with("ln_f") || n == "pos_f" {
                 let mut v = v;
-                let _ = v.copy_(&(v.randn_like() * 0.7 + 0.3));
+                v.copy_(&(v.randn_like() * 0.7 + 0.3));
             }
         }
         let d = Decomposed::new(&h.p);

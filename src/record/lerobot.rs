@@ -142,6 +142,9 @@ fn finish(w: SerializedFileWriter<File>, path: &Path) -> Result<(), RecordError>
     f.sync_all().map_err(ioerr(path))
 }
 
+/// A row of meta/episodes: index, task, length, first and one past the last frame index.
+type EpisodeRow = (i64, String, i64, i64, i64);
+
 /// Exports the recordings (files or folders of them) to `out`.
 /// `progress(done, total)` is called after each episode.
 pub fn export(recordings: &[PathBuf], out: &Path, mut progress: impl FnMut(usize, usize)) -> Result<ExportSummary, RecordError> {
@@ -176,7 +179,7 @@ pub fn export(recordings: &[PathBuf], out: &Path, mut progress: impl FnMut(usize
     let mut st_index = Stats::new(1);
     let mut st_task = Stats::new(1);
     let mut st_image = Stats::new(3);
-    let mut episodes_rows: Vec<(i64, String, i64, i64, i64)> = Vec::new(); // index, task, length, from, to
+    let mut episodes_rows: Vec<EpisodeRow> = Vec::new();
     let mut index: i64 = 0;
     let total = ds.episodes.len();
 
@@ -284,7 +287,7 @@ pub fn export(recordings: &[PathBuf], out: &Path, mut progress: impl FnMut(usize
     {
         let m = episodes_rows.len();
         let mut rg = epw.next_row_group().map_err(perr(&ep_path))?;
-        let ints = |f: &dyn Fn(&(i64, String, i64, i64, i64)) -> i64| -> Vec<i64> { episodes_rows.iter().map(f).collect() };
+        let ints = |f: &dyn Fn(&EpisodeRow) -> i64| -> Vec<i64> { episodes_rows.iter().map(f).collect() };
         col::<Int64Type>(&mut rg, &ep_path, &ints(&|r| r.0), None, None)?;
         let names: Vec<ByteArray> = episodes_rows.iter().map(|r| ByteArray::from(r.1.as_str())).collect();
         col::<ByteArrayType>(&mut rg, &ep_path, &names, Some(&vec![1; m]), Some(&vec![0; m]))?;

@@ -473,7 +473,7 @@ fn lerobot_export_reads_back() {
     std::fs::create_dir_all(&rec).unwrap();
     small_dataset(&rec, &[2, 6], 2, 10, true);
     let out = dir.path().join("lerobot");
-    let s = lerobot::export(&[rec.clone()], &out, |_, _| {}).unwrap();
+    let s = lerobot::export(std::slice::from_ref(&rec), &out, |_, _| {}).unwrap();
     assert_eq!(s.episodes, 4);
     assert_eq!(s.frames, 9 + 10 + 9 + 10);
     assert_eq!(s.tasks.len(), 2);

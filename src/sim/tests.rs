@@ -102,8 +102,7 @@ fn a_tip_pointed_into_the_wrong_branch_ends_in_the_wrong_branch() {
 
 #[test]
 fn the_rendered_tip_is_where_the_kinematics_put_it() {
-    let mut cfg = SimConfig::default();
-    cfg.camera = CameraConfig::ideal();
+    let cfg = SimConfig { camera: CameraConfig::ideal(), ..SimConfig::default() };
     let ph = phantom();
     let mut ep = ExpertEpisode::new(cfg, ph.clone(), Target::new(6).unwrap(), 3, true).unwrap();
     let mut checked = 0;
@@ -132,8 +131,7 @@ fn the_rendered_tip_is_where_the_kinematics_put_it() {
 
 #[test]
 fn ticks_come_at_the_configured_rate() {
-    let mut cfg = SimConfig::default();
-    cfg.fps = 20.0;
+    let cfg = SimConfig { fps: 20.0, ..SimConfig::default() };
     let mut ep = ExpertEpisode::new(cfg, phantom(), Target::new(1).unwrap(), 1, false).unwrap();
     let t0 = ep.next_tick().unwrap();
     let t1 = ep.next_tick().unwrap();
