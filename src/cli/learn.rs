@@ -238,6 +238,19 @@ pub struct TrialArgs {
     /// (or train on both) and retrain.
     #[arg(long, value_name = "DIR")]
     pub relabel: Option<PathBuf>,
+    /// With --relabel: the expert takes over S seconds after the tip entered
+    /// a wrong branch (if it is still off the way), not at once. Meanwhile
+    /// the policy drives on with the expert's stick as its label, which
+    /// backs out: the rollout teaches the way back from where the policy
+    /// goes wrong.
+    #[arg(long, value_name = "S", requires = "relabel", value_parser = super::parse_seconds)]
+    pub takeover_after: Option<f64>,
+    /// Multiply the policy's translation proposals by K (clamped to full
+    /// stick). Above 1, the policy drives faster and misses more turns: for
+    /// rollouts with more wrong branches to learn the way back from. The
+    /// trials' table then says so: it is no longer the policy as trained.
+    #[arg(long, value_name = "K", default_value_t = 1.0)]
+    pub translation_gain: f64,
     /// A horizon policy's temporal ensembling for these trials (overrides
     /// policy.toml's `[runtime] ensemble`): each proposal is the weighted
     /// mean of the last K answers about that tick, weight exp(-M * age).
@@ -438,6 +451,9 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
 
 pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
+    if !(a.translation_gain.is_finite() && a.translation_gain > 0.0) {
+        anyhow::bail!("--translation-gain {} should be a number above 0 (1: the policy as trained)", a.translation_gain);
+    }
     let mut model = Model::load(&a.checkpoint, Device::Cpu)?;
     if let Some(m) = a.ensemble {
         let Model::Dino { policy, .. } = &mut model else { anyhow::bail!("--ensemble is for a DINO-CVA policy with a horizon; {} is an LSTM", a.checkpoint.display()) };
@@ -449,9 +465,9 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     }
     let sim = a.sim.load()?;
     let targets = parse_targets(&a.targets)?;
-    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None, frames_as_recorded: a.frames_as_recorded.then(crate::record::ImageFormat::default) };
+    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None, frames_as_recorded: a.frames_as_recorded.then(crate::record::ImageFormat::default), translation_gain: a.translation_gain };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
-    let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot }), ..o };
+    let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot, takeover_after_s: a.takeover_after.unwrap_or(0.0) }), ..o };
     let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs) as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("trials {bar:30} {pos}/{len} {msg} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
     let results = trial::run_trials(&model, &o, |r| {
@@ -480,7 +496,8 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     let mut steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
     let mut cpu: Vec<f64> = results.iter().map(|r| r.step_cpu_ms_p50).filter(|v| v.is_finite()).collect();
     let cpu = if cpu.is_empty() { "CPU not measured (the step runs on the policy worker)".to_string() } else { format!("{:.1} ms CPU", trial::median(&mut cpu)) };
-    let title = format!("{} closed-loop trials ({:?}, seed {}), {}; policy step p50 {:.1} ms wall, {cpu}", model.label(), a.mode, a.seed, a.checkpoint.display(), trial::median(&mut steps));
+    let gain = if a.translation_gain != 1.0 { format!(", translation x {}", a.translation_gain) } else { String::new() };
+    let title = format!("{} closed-loop trials ({:?}, seed {}{gain}), {}; policy step p50 {:.1} ms wall, {cpu}", model.label(), a.mode, a.seed, a.checkpoint.display(), trial::median(&mut steps));
     let md = trial::markdown(&title, &s);
     println!("{md}");
     if let Some(out) = &a.out {

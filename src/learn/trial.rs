@@ -178,6 +178,10 @@ pub struct TrialOptions {
     /// Show the policy each frame (and the goal image) compressed and
     /// decompressed as a recording holds it, instead of the raw render.
     pub frames_as_recorded: Option<ImageFormat>,
+    /// The policy's translation proposals are multiplied by this (then
+    /// clamped to full stick): 1 for trials of the policy as it is; above 1,
+    /// rollouts that miss more turns, for DAgger data of the way back.
+    pub translation_gain: f64,
 }
 
 /// The frame as the policy sees it: the render, or the render as a
@@ -200,6 +204,11 @@ pub struct Relabel {
     pub dir: std::path::PathBuf,
     /// The policy's name, for the episode's `operator`.
     pub pilot: String,
+    /// The expert takes over this long (s) after the tip entered a wrong
+    /// branch, if it is still off the way then: 0 at once. Meanwhile the
+    /// policy drives on, labelled with the expert's stick, which backs out:
+    /// what the policy should do where it goes wrong, from where it does.
+    pub takeover_after_s: f64,
 }
 
 /// Runs every trial of every target.
@@ -250,6 +259,9 @@ struct Run {
     recorder: Option<EpisodeRecorder>,
     /// When the expert took over (s).
     taken_over: Option<f64>,
+    /// How long after a wrong branch the expert takes over (s); None: it never does (not recording).
+    takeover_after_s: Option<f64>,
+    translation_gain: f64,
     /// The vessels from the entry to the target's.
     way: Vec<usize>,
     wrong_branch: Option<(String, f64)>,
@@ -275,7 +287,7 @@ impl Run {
             }
             None => None,
         };
-        Ok(Run { target, run, seed, rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, way, wrong_branch: None, deepest_on_way: 0 })
+        Ok(Run { target, run, seed, rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, takeover_after_s: o.relabel.as_ref().map(|r| r.takeover_after_s), translation_gain: o.translation_gain, way, wrong_branch: None, deepest_on_way: 0 })
     }
     /// Whether the pilot's proposals are still asked for (not once the expert took over).
     fn pilot_drives(&self) -> bool {
@@ -288,6 +300,10 @@ impl Run {
         let expert = self.shadow.as_mut().map(|sh| sh.act(self.rig.config(), &before));
         let proposal = match (self.taken_over, expert, proposal) {
             (Some(_), Some(e), Some(p)) => Some(Proposal { state: e, ..p }),
+            (None, _, Some(p)) if self.translation_gain != 1.0 => {
+                let translation = (p.state.translation as f64 * self.translation_gain).clamp(-1.0, 1.0) as f32;
+                Some(Proposal { state: JoystickState { translation, ..p.state }, ..p })
+            }
             (_, _, p) => p,
         };
         let inputs = TickInputs { frame_at: Some(now), telemetry: Some(Telemetry { positions: before.positions, at: now, rig_fault: false }), proposal, ..Default::default() };
@@ -339,11 +355,15 @@ impl Run {
         }
         if self.wrong_branch.is_none() && !self.way.contains(&s.vessel) {
             let (vessel, at) = (self.phantom.vessels[s.vessel].name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps);
-            if self.recorder.is_some() {
-                self.taken_over = Some(at);
-                self.handed_back.get_or_insert_with(|| format!("the scripted expert took over on entering the {vessel} at {at:.1} s"));
-            }
             self.wrong_branch = Some((vessel, at));
+        }
+        if let (Some(after), None, Some((vessel, at))) = (self.takeover_after_s, self.taken_over, &self.wrong_branch) {
+            let now_s = self.rig.tick_index() as f64 / self.rig.config().fps;
+            if now_s >= at + after && !self.way.contains(&s.vessel) {
+                self.taken_over = Some(now_s);
+                let when = if after > 0.0 { format!("{:.1} s after entering", now_s - at) } else { "on entering".to_string() };
+                self.handed_back.get_or_insert_with(|| format!("the scripted expert took over {when} the {vessel} at {at:.1} s"));
+            }
         }
         self.track.push(s.tip);
         self.centre_sum += s.centreline_distance_mm;
@@ -657,7 +677,7 @@ mod tests {
     #[test]
     fn a_trace_rides_the_expert_in_shadow_and_names_a_wrong_branch() {
         let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true, relabel: None, frames_as_recorded: None };
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true, relabel: None, frames_as_recorded: None, translation_gain: 1.0 };
         let ph = Arc::new(Phantom::default());
         // P3 (right internal iliac) is off to the side of the first bifurcation.
         let t = Target::new(3).unwrap();
@@ -684,7 +704,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("rollouts");
         let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 5, mode: TrialMode::Lockstep, sim, timeout_s: 60.0, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into() }), frames_as_recorded: None };
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 5, mode: TrialMode::Lockstep, sim, timeout_s: 60.0, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: 0.0 }), frames_as_recorded: None, translation_gain: 1.0 };
         let ph = Arc::new(Phantom::default());
         let t = Target::new(3).unwrap();
         let r = drive(&mut Straight, &o, &ph, t, 0, 1).unwrap();
@@ -737,6 +757,43 @@ mod tests {
         // Demonstrations alone have no takeover to weigh: one clear error.
         let e = takeover_weights(&cache, &[], &ws, n, 30, 4.0).err().unwrap().to_string();
         assert!(e.contains("--takeover-weight") && e.contains("takeovers"), "{e}");
+    }
+
+    #[test]
+    fn a_delayed_takeover_lets_the_pilot_drive_on_labelled_with_the_way_back() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("rollouts");
+        let sim = SimConfig::default();
+        let after = 1.5;
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 5, mode: TrialMode::Lockstep, sim, timeout_s: 60.0, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: after }), frames_as_recorded: None, translation_gain: 1.0 };
+        let ph = Arc::new(Phantom::default());
+        let r = drive(&mut Straight, &o, &ph, Target::new(3).unwrap(), 0, 1).unwrap();
+        let (v, at) = r.wrong_branch.clone().unwrap();
+        assert_eq!(v, "right common iliac");
+        assert!(r.handed_back.as_deref().unwrap_or("").contains("took over 1.5 s after entering"), "{:?}", r.handed_back);
+        assert!(r.closest_mm <= sim.reach_radius_mm, "the expert did not reach P3 after taking over: {r:?}");
+        let ds = crate::record::Dataset::open(&dir).unwrap();
+        let (_, items, _) = crate::record::reader::read_all(&ds.episodes[0].path).unwrap();
+        let ticks: Vec<TickRecord> = items.iter().filter_map(|i| if let crate::record::Item::Tick(t) = i { Some(*t) } else { None }).collect();
+        let entry = (at * sim.fps).round() as usize;
+        let first = ticks.iter().position(|k| k.intervention).unwrap();
+        assert!(first.abs_diff(((at + after) * sim.fps).round() as usize) <= 1, "took over at tick {first}, entered at {entry}");
+        let between = &ticks[entry + 1..first];
+        assert!(between.iter().all(|k| !k.intervention && k.source == CommandSource::Policy && k.commanded.translation > 0.9), "the pilot drove on in the wrong branch");
+        assert!(between.iter().any(|k| k.joystick.translation < 0.3), "the expert's stick, the label, pulls back meanwhile (from where the pilot's stick is, toward backing out)");
+    }
+
+    #[test]
+    fn the_translation_gain_scales_the_pilots_proposals() {
+        let sim = SimConfig::default();
+        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 3.0, traces: true, relabel: None, frames_as_recorded: None, translation_gain: 0.5 };
+        let r = drive(&mut Straight, &o, &Arc::new(Phantom::default()), Target::new(3).unwrap(), 0, 1).unwrap();
+        let sent: Vec<f32> = r.trace.iter().map(|row| row.sent.translation).collect();
+        assert!(sent[10..].iter().all(|&t| (t - 0.5).abs() < 1e-6), "{sent:?}");
+        // Above 1 it is clamped to full stick, as the gate would.
+        let o = TrialOptions { translation_gain: 1.5, ..o };
+        let r = drive(&mut Straight, &o, &Arc::new(Phantom::default()), Target::new(3).unwrap(), 0, 1).unwrap();
+        assert!(r.handed_back.is_none() && r.trace[10..].iter().all(|row| row.sent.translation == 1.0));
     }
 
     #[test]
