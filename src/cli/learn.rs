@@ -240,9 +240,9 @@ pub struct TrialArgs {
     pub relabel: Option<PathBuf>,
     /// With --relabel: the expert takes over S seconds after the tip entered
     /// a wrong branch (if it is still off the way), not at once. Meanwhile
-    /// the policy drives on with the expert's stick as its label, which
-    /// backs out: the rollout teaches the way back from where the policy
-    /// goes wrong.
+    /// the policy drives on with the expert's stick as its label, pulling
+    /// back to back out: the rollout teaches the way back from where the
+    /// policy goes wrong.
     #[arg(long, value_name = "S", requires = "relabel", value_parser = super::parse_seconds)]
     pub takeover_after: Option<f64>,
     /// Multiply the policy's translation proposals by K (clamped to full

@@ -206,8 +206,8 @@ pub struct Relabel {
     pub pilot: String,
     /// The expert takes over this long (s) after the tip entered a wrong
     /// branch, if it is still off the way then: 0 at once. Meanwhile the
-    /// policy drives on, labelled with the expert's stick, which backs out:
-    /// what the policy should do where it goes wrong, from where it does.
+    /// policy drives on, labelled with the expert's stick pulling back to
+    /// back out: what the policy should do where it goes wrong, from where it does.
     pub takeover_after_s: f64,
 }
 
@@ -261,6 +261,7 @@ struct Run {
     taken_over: Option<f64>,
     /// How long after a wrong branch the expert takes over (s); None: it never does (not recording).
     takeover_after_s: Option<f64>,
+    /// The policy's translation proposals are multiplied by this (`TrialOptions`).
     translation_gain: f64,
     /// The vessels from the entry to the target's.
     way: Vec<usize>,
