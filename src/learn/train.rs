@@ -599,7 +599,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     // The goal embedding is z-scored with the training targets' goals: the
     // CLS tokens of two goal images differ by a few hundredths per feature
     // (the phantom dominates them), too little for the gate to learn from.
-    if let Model::Dino { policy, .. } = &mut model {
+    // --init brings its checkpoint's goal and frame statistics instead
+    // (`start_from`), so they are not computed for it.
+    if let (Model::Dino { policy, .. }, None) = (&mut model, &o.init) {
         let seen: std::collections::BTreeSet<Target> = train_eps.iter().map(|&e| cache.index.episodes[e].scenario).collect();
         let list: Vec<i64> = goals.iter().filter(|(t, _)| seen.contains(t)).map(|(_, &f)| f).collect();
         if !list.is_empty() {

@@ -259,8 +259,8 @@ struct Run {
     recorder: Option<EpisodeRecorder>,
     /// When the expert took over (s).
     taken_over: Option<f64>,
-    /// How long after a wrong branch the expert takes over (s); None: it never does (not recording).
-    takeover_after_s: Option<f64>,
+    /// How long after a wrong branch the expert takes over a recorded rollout (s).
+    takeover_after_s: f64,
     /// The policy's translation proposals are multiplied by this (`TrialOptions`).
     translation_gain: f64,
     /// The vessels from the entry to the target's.
@@ -288,7 +288,7 @@ impl Run {
             }
             None => None,
         };
-        Ok(Run { target, run, seed, rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, takeover_after_s: o.relabel.as_ref().map(|r| r.takeover_after_s), translation_gain: o.translation_gain, way, wrong_branch: None, deepest_on_way: 0 })
+        Ok(Run { target, run, seed, rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, takeover_after_s: o.relabel.as_ref().map_or(0.0, |r| r.takeover_after_s), translation_gain: o.translation_gain, way, wrong_branch: None, deepest_on_way: 0 })
     }
     /// Whether the pilot's proposals are still asked for (not once the expert took over).
     fn pilot_drives(&self) -> bool {
@@ -354,13 +354,14 @@ impl Run {
         if let (None, Some(i)) = (&self.wrong_branch, self.way.iter().position(|&v| v == s.vessel)) {
             self.deepest_on_way = self.deepest_on_way.max(i);
         }
-        if self.wrong_branch.is_none() && !self.way.contains(&s.vessel) {
-            let (vessel, at) = (self.phantom.vessels[s.vessel].name.to_string(), self.rig.tick_index() as f64 / self.rig.config().fps);
-            self.wrong_branch = Some((vessel, at));
+        let (now_s, off_way) = (self.rig.tick_index() as f64 / self.rig.config().fps, !self.way.contains(&s.vessel));
+        if self.wrong_branch.is_none() && off_way {
+            self.wrong_branch = Some((self.phantom.vessels[s.vessel].name.to_string(), now_s));
         }
-        if let (Some(after), None, Some((vessel, at))) = (self.takeover_after_s, self.taken_over, &self.wrong_branch) {
-            let now_s = self.rig.tick_index() as f64 / self.rig.config().fps;
-            if now_s >= at + after && !self.way.contains(&s.vessel) {
+        // A recorded rollout: the expert takes over once the tip has been off the way long enough.
+        if let (true, None, Some((vessel, at))) = (self.recorder.is_some(), self.taken_over, &self.wrong_branch) {
+            let after = self.takeover_after_s;
+            if now_s >= at + after && off_way {
                 self.taken_over = Some(now_s);
                 let when = if after > 0.0 { format!("{:.1} s after entering", now_s - at) } else { "on entering".to_string() };
                 self.handed_back.get_or_insert_with(|| format!("the scripted expert took over {when} the {vessel} at {at:.1} s"));
