@@ -13,3 +13,6 @@ pub mod policy;
 pub mod record;
 pub mod rig;
 pub mod sim;
+
+#[cfg(test)]
+mod fuzz;

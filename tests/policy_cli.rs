@@ -105,7 +105,7 @@ fn average_policy_writes_a_loadable_average_and_refuses_a_used_folder() {
     assert!(toml.contains("averaged"), "{toml}");
     // The folder is now used: refused, and it is left as it was.
     let (ok, _, err) = run(&["average-policy", "--checkpoint", &ck("a"), &ck("b"), "--out", &ck("avg")]);
-    assert!(!ok && err.contains("already exists and is not empty"), "{err}");
+    assert!(!ok && err.contains("already holds") && err.contains("nothing was written"), "{err}");
     assert_eq!(std::fs::read_to_string(dir.path().join("avg/policy.toml")).unwrap(), toml);
     // One checkpoint: clap's error names the option.
     let (ok, _, err) = run(&["average-policy", "--checkpoint", &ck("a"), "--out", &ck("one")]);

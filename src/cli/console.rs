@@ -16,7 +16,7 @@ pub struct ConsoleArgs {
     #[arg(long, value_parser = super::parse_target)]
     pub target: Option<Target>,
     /// Seed of the simulated rig's camera jitter and noise.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::seed, allow_negative_numbers = true)]
     pub seed: u64,
     /// The config file (default ~/.config/cathnav/config.toml; a missing default file is the defaults).
     #[arg(long, value_name = "FILE")]

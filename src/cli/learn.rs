@@ -17,7 +17,7 @@ use crate::learn::train::{self, split_episodes, Batching, GoalNorm, Goals, Train
 use crate::learn::trial::{self, TrialMode, TrialOptions};
 use crate::policy::encoder::{Encoder, EncoderConfig, EncoderSource};
 use crate::policy::head::{self, HeadConfig};
-use crate::record::dataset::{Dataset, SplitKind, SplitName};
+use crate::record::dataset::{Damaged, Dataset, SplitKind, SplitName};
 use crate::rig::parse_targets;
 
 #[derive(clap::Subcommand, Debug)]
@@ -44,11 +44,6 @@ pub fn run(c: LearnCommand) -> anyhow::Result<()> {
     }
 }
 
-/// Whether a failure is the user's input (exit code 2).
-pub fn is_bad_input(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| c.downcast_ref::<crate::learn::LearnError>().is_some_and(|l| l.is_bad_input()))
-}
-
 #[derive(clap::Args, Debug, Clone)]
 pub struct DataArgs {
     /// The dataset: a folder of recordings (`cathnav sim generate --out DIR`).
@@ -57,8 +52,13 @@ pub struct DataArgs {
     /// Where feature caches live [default: DATA/.cathnav-cache].
     #[arg(long, value_name = "DIR")]
     pub cache: Option<PathBuf>,
-    /// libtorch threads (keep 1-2 on a shared machine).
-    #[arg(long, default_value_t = 2)]
+    /// Recordings that are not whole (cut short, never closed, failing
+    /// their CRC): skip them, or use what of them can be read. Either way
+    /// each is named.
+    #[arg(long, value_enum, default_value = "skip")]
+    pub damaged: Damaged,
+    /// libtorch threads, 1 to 256 (keep 1-2 on a shared machine).
+    #[arg(long, default_value_t = 2, value_parser = super::threads)]
     pub threads: i32,
 }
 
@@ -93,24 +93,26 @@ pub struct TrainArgs {
     /// The checkpoint folder to write (and resume from).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    #[arg(long, default_value_t = 50)]
+    /// Epochs at most (1 or more).
+    #[arg(long, default_value_t = 50, value_parser = super::count::<usize>)]
     pub epochs: usize,
-    #[arg(long, default_value_t = 16)]
+    /// Windows per batch (1 or more).
+    #[arg(long, default_value_t = 16, value_parser = super::count::<usize>)]
     pub batch: usize,
     #[arg(long, default_value_t = 9e-5)]
     pub lr: f64,
-    /// Early stopping: epochs without a better validation loss.
-    #[arg(long, default_value_t = 5)]
+    /// Early stopping: epochs without a better validation loss (1 or more).
+    #[arg(long, default_value_t = 5, value_parser = super::count::<usize>)]
     pub patience: usize,
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::seed, allow_negative_numbers = true)]
     pub seed: u64,
     #[arg(long, value_enum, default_value = "neighbours")]
     pub batching: Batching,
-    /// Every how many ticks a training window starts (1: all windows, as the paper).
-    #[arg(long, default_value_t = 1)]
+    /// Every how many ticks a training window starts (1 or more; 1: all windows, as the paper).
+    #[arg(long, default_value_t = 1, value_parser = super::count::<usize>)]
     pub window_stride: usize,
-    /// Every how many ticks a validation window starts.
-    #[arg(long, default_value_t = 5)]
+    /// Every how many ticks a validation window starts (1 or more).
+    #[arg(long, default_value_t = 5, value_parser = super::count::<usize>)]
     pub val_stride: usize,
     /// Ignore a resumable run in --out and start over.
     #[arg(long)]
@@ -201,8 +203,8 @@ pub struct EvalArgs {
     /// Also free-running rollouts (the model's outputs fed back as its states).
     #[arg(long)]
     pub free_running: bool,
-    /// Every how many ticks a test window starts.
-    #[arg(long, default_value_t = 1)]
+    /// Every how many ticks a test window starts (1 or more).
+    #[arg(long, default_value_t = 1, value_parser = super::count::<usize>)]
     pub stride: usize,
     /// Folder for table.md, table.csv and the PNG figures.
     #[arg(long, value_name = "DIR")]
@@ -214,11 +216,12 @@ pub struct TrialArgs {
     #[arg(long, value_name = "DIR")]
     pub checkpoint: PathBuf,
     /// Targets, e.g. P1..P9, P1,P3 or all.
-    #[arg(long, default_value = "all")]
+    #[arg(long, default_value = "all", value_parser = super::targets)]
     pub targets: String,
-    #[arg(long, default_value_t = 20)]
+    /// Runs per target (1 or more).
+    #[arg(long, default_value_t = 20, value_parser = super::count::<usize>)]
     pub runs: usize,
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::seed, allow_negative_numbers = true)]
     pub seed: u64,
     #[arg(long, value_enum, default_value = "lockstep")]
     pub mode: TrialMode,
@@ -261,7 +264,8 @@ pub struct TrialArgs {
     /// the raw render (what the console's policy sees on the simulated rig).
     #[arg(long)]
     pub frames_as_recorded: bool,
-    #[arg(long, default_value_t = 1)]
+    /// libtorch threads (1 to 256).
+    #[arg(long, default_value_t = 1, value_parser = super::threads)]
     pub threads: i32,
     #[command(flatten)]
     pub sim: super::SimArgs,
@@ -273,12 +277,14 @@ pub struct TrainBenchArgs {
     pub preset: String,
     #[arg(long, value_enum, num_args = 1.., default_values = ["neighbours", "random"])]
     pub batching: Vec<Batching>,
-    /// Batches per measurement (after one warm-up batch).
-    #[arg(long, default_value_t = 3)]
+    /// Batches per measurement (after one warm-up batch) (1 or more).
+    #[arg(long, default_value_t = 3, value_parser = super::count::<usize>)]
     pub batches: usize,
-    #[arg(long, default_value_t = 16)]
+    /// Windows per batch (1 or more).
+    #[arg(long, default_value_t = 16, value_parser = super::count::<usize>)]
     pub batch: usize,
-    #[arg(long, default_value_t = 2)]
+    /// libtorch threads (1 to 256).
+    #[arg(long, default_value_t = 2, value_parser = super::threads)]
     pub threads: i32,
     #[arg(long)]
     pub json: bool,
@@ -311,9 +317,16 @@ fn open_cache(d: &DataArgs, ds: &Dataset, src: &EncoderSource) -> anyhow::Result
     Ok(c)
 }
 
+/// The dataset, screened for damaged recordings as `--damaged` says.
+fn open_dataset(d: &DataArgs) -> anyhow::Result<Dataset> {
+    let mut ds = Dataset::open(&d.data)?;
+    super::record::screened(&mut ds, d.damaged)?;
+    Ok(ds)
+}
+
 pub fn cache(a: CacheArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.data.threads.max(1));
-    let ds = Dataset::open(&a.data.data)?;
+    let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
     let c = open_cache(&a.data, &ds, &src)?;
     println!("{}", c.dir.display());
@@ -324,7 +337,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     crate::learn::keep_freed_memory();
     tch::set_num_threads(a.data.threads.max(1));
     HeadConfig::preset(&a.preset)?;
-    let ds = Dataset::open(&a.data.data)?;
+    let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
     let cache = open_cache(&a.data, &ds, &src)?;
     let o = TrainOptions {
@@ -385,13 +398,13 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.data.threads.max(1));
-    let ds = Dataset::open(&a.data.data)?;
+    let ds = open_dataset(&a.data)?;
     let models: Vec<(PathBuf, Model)> = a.checkpoint.iter().map(|c| Ok((c.clone(), Model::load(c, Device::Cpu)?))).collect::<anyhow::Result<_>>()?;
     // Every model with frames must share one encoder: that is the cache.
     let src = models.iter().find(|(_, m)| m.uses_frames()).map(|(_, m)| m.toml().encoder.clone()).unwrap_or_else(|| models[0].1.toml().encoder.clone());
     for (c, m) in &models {
         if m.uses_frames() && m.toml().encoder != src {
-            bail!("{}: its encoder differs from the other checkpoints'; evaluate it on its own", c.display());
+            super::exit::bad_input!("{}: its encoder differs from the other checkpoints'; evaluate it on its own", c.display());
         }
     }
     let cache = open_cache(&a.data, &ds, &src)?;
@@ -452,14 +465,14 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
 pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
     if !(a.translation_gain.is_finite() && a.translation_gain > 0.0) {
-        anyhow::bail!("--translation-gain {} should be a number above 0 (1: the policy as trained)", a.translation_gain);
+        super::exit::bad_input!("--translation-gain {} should be a number above 0 (1: the policy as trained)", a.translation_gain);
     }
     let mut model = Model::load(&a.checkpoint, Device::Cpu)?;
     if let Some(m) = a.ensemble {
-        let Model::Dino { policy, .. } = &mut model else { anyhow::bail!("--ensemble is for a DINO-CVA policy with a horizon; {} is an LSTM", a.checkpoint.display()) };
+        let Model::Dino { policy, .. } = &mut model else { super::exit::bad_input!("--ensemble is for a DINO-CVA policy with a horizon; {} is an LSTM", a.checkpoint.display()) };
         let r = crate::policy::checkpoint::RuntimeSection { ensemble: Some(m) };
         if let Some(reason) = r.problem(policy.head.config.horizon) {
-            anyhow::bail!("--ensemble {m}: {} ({})", reason.replace("[runtime] ensemble", "the ensembling"), a.checkpoint.display());
+            super::exit::bad_input!("--ensemble {m}: {} ({})", reason.replace("[runtime] ensemble", "the ensembling"), a.checkpoint.display());
         }
         policy.toml.runtime = r;
     }

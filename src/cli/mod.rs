@@ -2,6 +2,7 @@
 
 mod bench;
 mod console;
+pub mod exit;
 mod learn;
 mod rig;
 pub mod record;
@@ -92,7 +93,7 @@ pub enum SimCommand {
     Run {
         #[arg(long, value_parser = parse_target)]
         target: Target,
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = seed, allow_negative_numbers = true)]
         seed: u64,
         /// Render the camera too (slower; the outcome is the same).
         #[arg(long)]
@@ -108,13 +109,13 @@ pub enum SimCommand {
         /// Folder for the pictures.
         #[arg(long, default_value = "out/sim")]
         out: PathBuf,
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = seed, allow_negative_numbers = true)]
         seed: u64,
         /// Also write the frames of a run to this target.
         #[arg(long, value_parser = parse_target)]
         frames: Option<Target>,
-        /// With --frames: every how many ticks a frame is written.
-        #[arg(long, default_value_t = 10)]
+        /// With --frames: every how many ticks a frame is written (1 or more).
+        #[arg(long, default_value_t = 10, value_parser = count::<u64>)]
         every: u64,
         #[command(flatten)]
         sim: SimArgs,
@@ -128,10 +129,10 @@ pub enum SimCommand {
     },
     /// Render and expert-step speed on one core.
     Bench {
-        /// Frames per measurement.
-        #[arg(long, default_value_t = 3000)]
+        /// Frames per measurement (1 or more).
+        #[arg(long, default_value_t = 3000, value_parser = count::<u64>)]
         frames: u64,
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = seed, allow_negative_numbers = true)]
         seed: u64,
         /// Print the figures as JSON.
         #[arg(long)]
@@ -154,6 +155,65 @@ pub(crate) fn parse_seconds(s: &str) -> Result<f64, String> {
     }
 }
 
+/// Refuses an output folder that already holds something (nothing is
+/// overwritten without `--force`); with `force`, says what it replaces.
+pub(crate) fn refuse_used_folder(dir: &std::path::Path, force: bool, what: &str) -> anyhow::Result<()> {
+    if dir.exists() && !dir.is_dir() {
+        exit::bad_input!("--out {}: is a file, not a folder; choose a folder for the {what}", dir.display());
+    }
+    let held: Vec<String> = match std::fs::read_dir(dir) {
+        Ok(d) => d.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect(),
+        Err(_) => return Ok(()),
+    };
+    if held.is_empty() {
+        return Ok(());
+    }
+    let mut names = held.clone();
+    names.sort();
+    let shown = if names.len() > 4 { format!("{} and {} more", names[..4].join(", "), names.len() - 4) } else { names.join(", ") };
+    if force {
+        eprintln!("cathnav: --force: writing the {what} over {} (it held {shown})", dir.display());
+        return Ok(());
+    }
+    exit::bad_input!("--out {}: already holds {shown}; nothing was written. Choose a new or empty folder, or add --force to write the {what} over it", dir.display())
+}
+
+/// A count: a whole number of 1 or more (0 runs, batches or threads would
+/// do nothing, or divide by zero).
+pub(crate) fn count<T: TryFrom<u64>>(s: &str) -> Result<T, String> {
+    match s.trim().parse::<u64>() {
+        Ok(v) if v >= 1 => T::try_from(v).map_err(|_| format!("`{s}` is too large")),
+        _ => Err(format!("`{s}` is not a count: give a whole number of 1 or more")),
+    }
+}
+
+/// libtorch threads: 1 to 256.
+pub(crate) fn threads(s: &str) -> Result<i32, String> {
+    match s.trim().parse::<i32>() {
+        Ok(v) if (1..=256).contains(&v) => Ok(v),
+        _ => Err(format!("`{s}` is not a thread count: give a whole number from 1 to 256 (the machine has {})", std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))),
+    }
+}
+
+/// A seed: a whole number from 0 to 2^64 - 1 (the flag takes `-1` to this
+/// parser, not as an unknown option, so the message says what a seed is).
+pub(crate) fn seed(s: &str) -> Result<u64, String> {
+    s.trim().parse::<u64>().map_err(|_| format!("`{s}` is not a seed: give a whole number from 0 to {}", u64::MAX))
+}
+
+/// A frame rate: 1 to 240 frames per second.
+pub(crate) fn fps(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && (1.0..=240.0).contains(&v) => Ok(v),
+        _ => Err(format!("`{s}` is not a frame rate: give a number from 1 to 240 (frames per second)")),
+    }
+}
+
+/// A target list (`P1..P9`, `P1,P3`, `all`), checked as the flag is read.
+pub(crate) fn targets(s: &str) -> Result<String, String> {
+    crate::rig::parse_targets(s).map(|_| s.to_string()).map_err(|e| e.to_string())
+}
+
 pub fn main() -> ExitCode {
     // Like any Unix tool: output into a closed pipe (`cathnav ... | head`)
     // ends the program quietly instead of panicking in println!.
@@ -167,7 +227,7 @@ pub fn main() -> ExitCode {
         Ok(()) => 0,
         Err(e) => {
             eprintln!("cathnav: {e:#}");
-            if record::is_bad_input(&e) || learn::is_bad_input(&e) { 2 } else { 1 }
+            exit::code(&e)
         }
     };
     if console {
@@ -192,7 +252,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Inspect(a) if a.path.join(crate::policy::checkpoint::TOML_NAME).is_file() => {
             policy::inspect(policy::InspectArgs { path: a.path, json: a.json })
         }
-        Command::Inspect(a) if a.path.is_dir() && !a.splits => anyhow::bail!(
+        Command::Inspect(a) if a.path.is_dir() && !a.splits => exit::bad_input!(
             "{}: a folder that is not a checkpoint (no {}); for a dataset folder add --splits, for a recording give its .mcap file",
             a.path.display(),
             crate::policy::checkpoint::TOML_NAME

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use tch::{Device, Kind, Tensor};
 
 use crate::policy::checkpoint::{Policy, TickState, TOML_NAME};
@@ -62,10 +62,15 @@ pub struct InitPolicyArgs {
     #[arg(long)]
     pub encoder: Option<String>,
     /// Seed of the head's initialisation.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true)]
     pub seed: i64,
+    /// A new or empty folder.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Write over a folder that already holds files (a trained checkpoint's
+    /// weights and statistics are replaced).
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -91,19 +96,19 @@ pub enum BenchCommand {
 pub struct BenchPolicyArgs {
     #[arg(long, default_value = "paper")]
     pub preset: String,
-    /// Steps per measurement (p50 and p99 over them).
-    #[arg(long, default_value_t = 200)]
+    /// Steps per measurement (p50 and p99 over them) (1 or more).
+    #[arg(long, default_value_t = 200, value_parser = super::count::<usize>)]
     pub steps: usize,
-    /// Steps of the plain step (re-encodes the whole window: slow).
-    #[arg(long, default_value_t = 5)]
+    /// Steps of the plain step (re-encodes the whole window: slow) (1 or more).
+    #[arg(long, default_value_t = 5, value_parser = super::count::<usize>)]
     pub plain_steps: usize,
     /// Precisions to measure.
     #[arg(long, value_enum, num_args = 1.., default_values = ["f32", "bf16"])]
     pub precision: Vec<Precision>,
     #[arg(long, default_value = "auto", value_parser = parse_device)]
     pub device: Device,
-    /// libtorch threads (default: libtorch's choice, one per core).
-    #[arg(long)]
+    /// libtorch threads (default: libtorch's choice, one per core) (1 to 256).
+    #[arg(long, value_parser = super::threads)]
     pub threads: Option<i32>,
     #[arg(long)]
     pub json: bool,
@@ -166,7 +171,7 @@ pub fn read_states(p: &Path) -> anyhow::Result<Vec<JoystickState>> {
     let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
     let header: Vec<String> = lines.next().map(|(_, l)| l.split(',').map(|s| s.trim().to_string()).collect()).unwrap_or_default();
     if header != ["translation", "rotation", "knob"] {
-        bail!("states {}: the first line must be `translation,rotation,knob`", p.display());
+        super::exit::bad_input!("states {}: the first line must be `translation,rotation,knob`", p.display());
     }
     lines
         .map(|(i, l)| {
@@ -180,17 +185,17 @@ pub fn predict(a: PredictArgs) -> anyhow::Result<()> {
     let policy = Policy::load(&a.checkpoint, a.device)?;
     let states = read_states(&a.states)?;
     if states.len() != a.frames.len() {
-        bail!("{} frames but {} states in {}; give one state per frame", a.frames.len(), states.len(), a.states.display());
+        super::exit::bad_input!("{} frames but {} states in {}; give one state per frame", a.frames.len(), states.len(), a.states.display());
     }
     let n = policy.head.config.seq_len as usize;
     if a.frames.len() > n {
-        bail!("{} frames; this policy's window is {n} (give the last {n})", a.frames.len());
+        super::exit::bad_input!("{} frames; this policy's window is {n} (give the last {n})", a.frames.len());
     }
     let imgs = a.frames.iter().map(|p| read_image(p)).collect::<anyhow::Result<Vec<_>>>()?;
     let tokens = policy.encoder.encode_images(&imgs)?;
     let goal = policy.encoder.encode_images(&[read_image(&a.goal)?])?.get(0).get(0);
     if policy.head.config.positions {
-        bail!("{}: this policy reads the rig's axis positions, which `policy predict` does not take; use `cathnav eval` or `cathnav trial`", a.checkpoint.display());
+        super::exit::bad_input!("{}: this policy reads the rig's axis positions, which `policy predict` does not take; use `cathnav eval` or `cathnav trial`", a.checkpoint.display());
     }
     let states: Vec<TickState> = states.into_iter().map(TickState::from).collect();
     let s = policy.predict_tokens(&tokens, &states, &goal)?;
@@ -200,7 +205,7 @@ pub fn predict(a: PredictArgs) -> anyhow::Result<()> {
 
 pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     if !a.path.join(TOML_NAME).is_file() {
-        bail!("{}: not a checkpoint (no {TOML_NAME} in it)", a.path.display());
+        super::exit::bad_input!("{}: not a checkpoint (no {TOML_NAME} in it)", a.path.display());
     }
     let p = Policy::load(&a.path, Device::Cpu)?;
     let t = &p.toml;
@@ -256,6 +261,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
 
 pub fn init_policy(a: InitPolicyArgs) -> anyhow::Result<()> {
     let config = HeadConfig::preset(&a.preset)?;
+    super::refuse_used_folder(&a.out, a.force, "untrained policy")?;
     let spec = a.encoder.unwrap_or_else(|| if a.preset == "paper" { "synthetic:1".into() } else { "synthetic-tiny:1".into() });
     tch::manual_seed(a.seed);
     let p = Policy::new(&a.preset, config, encoder_source(&spec)?, Device::Cpu)?;
@@ -265,9 +271,7 @@ pub fn init_policy(a: InitPolicyArgs) -> anyhow::Result<()> {
 }
 
 pub fn average_policy(a: AveragePolicyArgs) -> anyhow::Result<()> {
-    if a.out.exists() && std::fs::read_dir(&a.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
-        anyhow::bail!("{} already exists and is not empty; choose a new --out (nothing was written)", a.out.display());
-    }
+    super::refuse_used_folder(&a.out, false, "averaged policy")?;
     let p = Policy::average(&a.checkpoint, Device::Cpu)?;
     p.save(&a.out)?;
     println!("wrote the average of {} checkpoints to {}", a.checkpoint.len(), a.out.display());

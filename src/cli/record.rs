@@ -24,11 +24,12 @@ pub struct InspectArgs {
     /// Print the paper's Table I (splits and their statistics) for a dataset folder.
     #[arg(long)]
     pub splits: bool,
-    /// Write a repaired, properly closed copy of the recording.
-    #[arg(long)]
+    /// Write a repaired, properly closed copy of the recording to --out.
+    #[arg(long, requires = "out")]
     pub repair: bool,
-    /// With --repair: where the copy goes (default NAME.repaired.mcap beside it).
-    #[arg(long, value_name = "FILE")]
+    /// With --repair: the new file for the copy, in another folder than the
+    /// recording's (a copy beside it would count as a second episode there).
+    #[arg(long, value_name = "FILE", requires = "repair")]
     pub out: Option<PathBuf>,
 }
 
@@ -36,9 +37,13 @@ pub struct InspectArgs {
 pub enum ExportCommand {
     /// A LeRobotDataset v3.0 (meta/, data/; camera frames as images in the parquet).
     Lerobot {
-        /// The dataset folder to create.
+        /// The dataset folder to create (new or empty).
         #[arg(long, value_name = "DIR")]
         out: PathBuf,
+        /// Recordings that are not whole: skip them, or export what of
+        /// them can be read.
+        #[arg(long, value_enum, default_value = "skip")]
+        damaged: record::Damaged,
         /// Recordings, or folders of them.
         #[arg(required = true)]
         recordings: Vec<PathBuf>,
@@ -72,16 +77,16 @@ impl ImageArgs {
 
 #[derive(clap::Args, Debug)]
 pub struct GenerateArgs {
-    /// Episodes per target.
-    #[arg(long, default_value_t = 5)]
+    /// Episodes per target (1 or more).
+    #[arg(long, default_value_t = 5, value_parser = super::count::<u32>)]
     pub episodes: u32,
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::seed, allow_negative_numbers = true)]
     pub seed: u64,
     /// The dataset folder (created if missing; episodes already in it are kept).
     #[arg(long, default_value = "recordings/sim-paper")]
     pub out: PathBuf,
     /// Targets to record, e.g. P1..P9, P1,P3 or all.
-    #[arg(long, default_value = "all")]
+    #[arg(long, default_value = "all", value_parser = super::targets)]
     pub targets: String,
     #[command(flatten)]
     pub image: ImageArgs,
@@ -99,11 +104,11 @@ pub struct RecordBenchArgs {
     pub width: u32,
     #[arg(long, default_value_t = 224)]
     pub height: u32,
-    /// Frames to write.
-    #[arg(long, default_value_t = 600)]
+    /// Frames to write (1 or more).
+    #[arg(long, default_value_t = 600, value_parser = super::count::<u64>)]
     pub frames: u64,
-    /// The rate the recorder must keep up with.
-    #[arg(long, default_value_t = 60.0)]
+    /// The rate the recorder must keep up with (1 to 240).
+    #[arg(long, default_value_t = 60.0, value_parser = super::fps)]
     pub fps: f64,
     #[command(flatten)]
     pub image: ImageArgs,
@@ -113,11 +118,6 @@ pub struct RecordBenchArgs {
     /// Folder for the scratch recording (default: the system's temp folder).
     #[arg(long)]
     pub dir: Option<PathBuf>,
-}
-
-/// A bad-input error: the CLI exits with code 2.
-pub fn is_bad_input(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| c.downcast_ref::<RecordError>().is_some_and(|r| r.is_bad_input()))
 }
 
 pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
@@ -132,29 +132,69 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
         print!("{}", record::dataset::splits_table(&ds)?);
         return Ok(());
     }
+    if let (true, Some(out)) = (a.repair, &a.out) {
+        repair_target_ok(&a.path, out)?;
+    }
     let s = EpisodeReader::open(&a.path)?.summarize()?;
     print_summary(&s);
-    if a.repair {
-        let out = a.out.clone().unwrap_or_else(|| repaired_name(&a.path));
-        let r = record::reader::repair(&a.path, &out)?;
-        println!("repaired copy {} ({} ticks, {} frames, {:.2} s)", out.display(), r.ticks, r.frames, r.duration_s);
+    if let (true, Some(out)) = (a.repair, &a.out) {
+        if !s.recovered && !s.partial {
+            super::exit::bad_input!("{}: is whole; there is nothing to repair (no copy was written)", a.path.display());
+        }
+        if s.ticks == 0 {
+            super::exit::bad_input!("{}: no tick of it can be read; there is nothing to keep (no copy was written)", a.path.display());
+        }
+        let r = record::reader::repair(&a.path, out)?;
+        println!(
+            "repaired copy {}: kept {} ticks and {} frames ({:.2} s); lost {} ticks and {} frames",
+            out.display(),
+            r.ticks,
+            r.frames,
+            r.duration_s,
+            s.ticks_lost,
+            s.loss.frames
+        );
     }
     Ok(())
 }
 
-fn repaired_name(p: &Path) -> PathBuf {
-    let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let stem = name.trim_end_matches(".partial").trim_end_matches(".mcap");
-    p.with_file_name(format!("{stem}.repaired.mcap"))
+/// A repaired copy goes to a new file in another folder than the damaged
+/// one: beside it, a dataset would hold the episode twice, in two splits.
+fn repair_target_ok(path: &Path, out: &Path) -> anyhow::Result<()> {
+    let dir = |p: &Path| std::fs::canonicalize(p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."))).ok();
+    if out.exists() {
+        super::exit::bad_input!("--out {}: already exists; nothing was written. Give a new file for the repaired copy", out.display());
+    }
+    if dir(path).is_some() && dir(path) == dir(out) {
+        super::exit::bad_input!(
+            "--out {}: is in the recording's own folder, where a dataset would count the copy as a second episode; write it to another folder (then move it over {} if it should replace it)",
+            out.display(),
+            path.display()
+        );
+    }
+    Ok(())
 }
 
 fn print_summary(s: &record::RecordingSummary) {
     println!("recording  {} ({:.1} MB)", s.path.display(), s.bytes as f64 / 1e6);
     let state = if s.recovered {
-        match &s.damage {
-            Some(d) => format!("recovered: read up to its last whole chunk ({d})"),
-            None => "recovered: read up to its last whole chunk".to_string(),
+        let mut parts = Vec::new();
+        if !s.loss.is_empty() {
+            parts.push(format!(
+                "{} damaged chunks and {} undecodable messages dropped, {} ticks and {} frames lost{}",
+                s.loss.chunks,
+                s.loss.messages,
+                s.ticks_lost,
+                s.loss.frames,
+                s.loss.first.as_deref().map(|w| format!(" (first: {w})")).unwrap_or_default()
+            ));
         }
+        match &s.damage {
+            Some(d) => parts.push(format!("read up to its last whole chunk ({d})")),
+            None if !s.loss.is_empty() => {}
+            None => parts.push("read up to its last whole chunk".to_string()),
+        }
+        format!("recovered: {}; every readable tick kept", parts.join("; "))
     } else {
         "whole (closed properly)".to_string()
     };
@@ -180,9 +220,12 @@ fn print_summary(s: &record::RecordingSummary) {
 
 pub fn export(c: ExportCommand) -> anyhow::Result<()> {
     match c {
-        ExportCommand::Lerobot { out, recordings } => {
+        ExportCommand::Lerobot { out, recordings, damaged } => {
+            super::refuse_used_folder(&out, false, "LeRobot dataset")?;
+            let mut ds = record::Dataset::from_files(&recordings)?;
+            screened(&mut ds, damaged)?;
             let bar = bar(0, "exporting");
-            let s = record::lerobot::export(&recordings, &out, |done, total| {
+            let s = record::lerobot::export_dataset(&ds, &out, |done, total| {
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
             })?;
@@ -191,6 +234,27 @@ pub fn export(c: ExportCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// Screens a dataset for damaged recordings, naming each and what was done
+/// with it; an error when none is left.
+pub(crate) fn screened(ds: &mut record::Dataset, policy: record::Damaged) -> anyhow::Result<()> {
+    let damaged = ds.screen(policy);
+    if damaged.is_empty() {
+        return Ok(());
+    }
+    let done = match policy {
+        record::Damaged::Skip => "skipped (--damaged use reads what of them is readable)",
+        record::Damaged::Use => "used for what of them is readable (--damaged use)",
+    };
+    eprintln!("cathnav: {} damaged recordings {done}; {} whole ones used:", damaged.len(), ds.episodes.len() - if policy == record::Damaged::Use { damaged.len() } else { 0 });
+    for (p, why) in &damaged {
+        eprintln!("  {}: {why}", p.display());
+    }
+    if ds.episodes.is_empty() {
+        super::exit::bad_input!("every recording is damaged; nothing is left to use (repair them with `cathnav inspect FILE --repair --out NEW`, or add --damaged use)");
+    }
+    Ok(())
 }
 
 fn bar(len: u64, what: &str) -> ProgressBar {
@@ -210,7 +274,7 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
     let total = targets.len() as u64 * a.episodes as u64;
     let bar = bar(total, "recording");
     let started = Instant::now();
-    let (mut written, mut kept, mut reached, mut ticks) = (0u32, 0u32, 0u32, 0u64);
+    let (mut written, mut kept, mut redone, mut reached, mut ticks) = (0u32, 0u32, 0u32, 0u32, 0u64);
     let mut stdout = std::io::stdout().lock();
     for &t in &targets {
         for e in 0..a.episodes {
@@ -218,9 +282,25 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
             let path = a.out.join(format!("{id}.mcap"));
             bar.set_message(format!("recording {id}"));
             if path.exists() {
-                kept += 1;
-                bar.inc(1);
-                continue;
+                // Kept only if it reads whole: a damaged one is moved aside
+                // (nothing is deleted) and recorded again.
+                match EpisodeReader::open(&path).and_then(|r| r.summarize()) {
+                    Ok(s) if !s.recovered => {
+                        kept += 1;
+                        bar.inc(1);
+                        continue;
+                    }
+                    found => {
+                        let why = match found {
+                            Ok(s) => s.damage.or(s.loss.first).unwrap_or_else(|| "cut short".into()),
+                            Err(e) => e.to_string(),
+                        };
+                        let aside = path.with_extension("mcap.damaged");
+                        std::fs::rename(&path, &aside).with_context(|| format!("moving the damaged {} aside", path.display()))?;
+                        bar.suspend(|| eprintln!("{}: damaged ({why}); moved to {} and recorded again", path.display(), aside.display()));
+                        redone += 1;
+                    }
+                }
             }
             let seed = sub_seed(a.seed, &format!("episode/{t}/{e}"));
             let mut ep = ExpertEpisode::new(cfg, phantom.clone(), t, seed, true)?;
@@ -266,7 +346,7 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64();
     println!(
-        "wrote {written} episodes to {} ({kept} already there kept); {ticks} ticks in {secs:.1} s; the expert reached its target in {reached} of {written}",
+        "wrote {written} episodes to {} ({kept} already there kept, {redone} damaged ones recorded again); {ticks} ticks in {secs:.1} s; the expert reached its target in {reached} of {written}",
         a.out.display()
     );
     Ok(())

@@ -27,7 +27,7 @@ pub enum RigCommand {
         #[arg(long)]
         sim: bool,
         /// Seed of the simulated rig.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = super::seed, allow_negative_numbers = true)]
         seed: u64,
         /// STATUS period in ms (the spec allows at most 20).
         #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=20))]

@@ -11,7 +11,8 @@ use anyhow::Context;
 use crate::control::bench::{run_jitter_bench, run_override_bench, write_small_checkpoint};
 use crate::control::session::{SessionCommand, TickUpdate};
 use crate::control::{ReplayTarget, Request, Runtime, Session, SessionConfig};
-use crate::rig::{JoystickState, Mode, Target};
+use crate::control::runtime::POLICY_LOAD_FAILED;
+use crate::rig::{EventKind, JoystickState, Mode, Target};
 
 /// The devices, as on every command that drives a rig.
 #[derive(clap::Args, Debug, Clone)]
@@ -29,7 +30,7 @@ pub struct DeviceArgs {
     #[arg(long, value_name = "DIR")]
     pub lock_dir: Option<PathBuf>,
     /// Seed of the simulated rig.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::seed, allow_negative_numbers = true)]
     pub seed: u64,
 }
 
@@ -53,7 +54,7 @@ pub struct ReplayArgs {
     #[arg(long, default_value = "view")]
     pub to: ReplayTarget,
     /// Playback speed (0.1 to 10).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = parse_speed)]
     pub speed: f32,
     #[command(flatten)]
     pub devices: DeviceArgs,
@@ -105,7 +106,8 @@ pub struct RunArgs {
 pub enum BenchLoopCommand {
     /// Pad event to the zero MOTION on the wire, over the emulator, during autonomy.
     Override {
-        #[arg(long, default_value_t = 1000)]
+        /// 1 or more.
+        #[arg(long, default_value_t = 1000, value_parser = super::count::<usize>)]
         n: usize,
         /// The checkpoint (default: a small untrained one written for the run).
         #[arg(long, value_name = "DIR")]
@@ -119,9 +121,10 @@ pub enum BenchLoopCommand {
     },
     /// How late each tick starts behind its deadline.
     Jitter {
-        #[arg(long, default_value_t = 30.0)]
+        #[arg(long, default_value_t = 30.0, value_parser = super::parse_seconds)]
         seconds: f64,
-        #[arg(long, default_value_t = 30.0)]
+        /// 1 to 240.
+        #[arg(long, default_value_t = 30.0, value_parser = super::fps)]
         fps: f64,
         #[command(flatten)]
         devices: DeviceArgs,
@@ -138,6 +141,14 @@ fn parse_stick(s: &str) -> Result<JoystickState, String> {
     match v.as_slice() {
         [t, r, k] if v.iter().all(|x| x.is_finite() && x.abs() <= 1.0) => Ok(JoystickState::new(*t, *r, *k)),
         _ => Err(format!("'{s}': give three numbers T,R,K in -1..1, e.g. 0.5,0,0")),
+    }
+}
+
+/// A replay speed: 0.1 to 10 (0 would never end, NaN never start).
+fn parse_speed(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(v) if v.is_finite() && (0.1..=10.0).contains(&v) => Ok(v),
+        _ => Err(format!("`{s}` is not a replay speed: give a number from 0.1 to 10 (1 is real time)")),
     }
 }
 
@@ -170,6 +181,9 @@ fn describe(u: &TickUpdate) -> String {
 }
 
 pub fn replay(a: ReplayArgs) -> anyhow::Result<()> {
+    // Checked at the door: a missing or unreadable recording is the input's
+    // fault (exit 2), named with the reader's own reason.
+    crate::record::EpisodeReader::open(&a.recording)?;
     let stop = hangup_flag()?;
     let mut cfg = a.devices.config()?;
     cfg.replay_to = a.to;
@@ -291,7 +305,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         let mut rt = Runtime::new(cfg)?;
         if a.policy.is_some() && !rt.wait_policy(Duration::from_secs(120)) {
             let ev: Vec<String> = rt.take_events().into_iter().map(|e| e.text).collect();
-            anyhow::bail!("the policy did not load: {}", ev.join("; "));
+            return policy_failed(ev.join("; "));
         }
         let n = (seconds * rt.loop_config().fps).ceil() as u64;
         rt.step();
@@ -324,17 +338,28 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     } else {
         let (h, j) = Session::spawn(cfg)?;
         let t0 = Instant::now();
+        let mut events = Vec::new();
         if a.policy.is_some() {
             // Until the worker answers, not only until it has loaded: engaged
             // before its first (slow, warming-up) answers, the loop hands back
-            // at once on a stale proposal.
-            while t0.elapsed() < Duration::from_secs(120) {
-                if h.take_update().is_some_and(|u| u.policy.is_some_and(|p| p.proposal.is_some())) {
-                    std::thread::sleep(Duration::from_millis(500));
+            // at once on a stale proposal. A policy that cannot load ends the
+            // run at once; the wait is bounded by --seconds and by signals.
+            let mut failed = None;
+            while t0.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
+                let new = h.drain_events();
+                failed = new.iter().find(|e| e.kind == EventKind::Fault && e.text.starts_with(POLICY_LOAD_FAILED)).map(|e| e.text.clone());
+                events.extend(new);
+                if failed.is_some() || h.take_update().is_some_and(|u| u.policy.is_some_and(|p| p.proposal.is_some())) {
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(20));
             }
+            if let Some(why) = failed {
+                h.send(SessionCommand::Shutdown)?;
+                let _ = j.join();
+                return policy_failed(why);
+            }
+            std::thread::sleep(Duration::from_millis(500));
         }
         if a.record.is_some() {
             h.send(SessionCommand::StartRecording { operator: None })?;
@@ -348,7 +373,6 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         let start = Instant::now();
         let mut engaged = false;
         let mut last_print = Instant::now();
-        let mut events = Vec::new();
         while start.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
             events.extend(h.drain_events());
             if let Some(u) = h.take_update() {
@@ -403,7 +427,17 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             println!("recorded {}", p.display());
         }
     }
+    // An autonomous run is for its goal: missing it is the run failing (exit 1).
+    if a.autonomous && !s.goal_reached {
+        return Err(super::exit::RunFailed(format!("goal {} not reached (last reason: {})", a.target, s.last_reason.as_deref().unwrap_or("none"))).into());
+    }
     Ok(())
+}
+
+/// A policy that did not load ends a headless run: its checkpoint is the
+/// input at fault (exit code 2), the reason names the file.
+fn policy_failed(why: String) -> anyhow::Result<()> {
+    super::exit::bad_input!("the policy did not load, so the run did not start: {why}")
 }
 
 pub fn bench(c: BenchLoopCommand) -> anyhow::Result<()> {

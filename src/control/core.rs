@@ -321,6 +321,12 @@ impl ControlLoop {
             Mode::Manual => operator,
             Mode::Stopped => (JoystickState::ZERO, CommandSource::None),
             Mode::Replay => match input.replay {
+                // A recorded command is checked as a policy's proposal is:
+                // read from a file, it may be damaged.
+                Some(s) if !s.is_finite() || s.to_array().iter().any(|v| v.abs() > 1.0 + self.cfg.range_margin.max(0.0)) => {
+                    faults.push(Fault::ReplayOutOfRange);
+                    (JoystickState::ZERO, CommandSource::Replay)
+                }
                 Some(s) => (s, CommandSource::Replay),
                 None => {
                     self.set_mode(Mode::Manual, None); // the recording ended

@@ -32,6 +32,10 @@ pub enum Fault {
     RigFault,
     /// The recording stopped on a write error; driving goes on.
     RecordingFailed,
+    /// A replayed tick's command is NaN, infinite or past full deflection
+    /// (beyond 1 + `range_margin`): the recording is damaged, and a damaged
+    /// recording must not drive the rig at full speed.
+    ReplayOutOfRange,
 }
 
 /// What a fault does.
@@ -47,7 +51,7 @@ pub enum FaultAction {
 }
 
 impl Fault {
-    pub const ALL: [Fault; 12] = [
+    pub const ALL: [Fault; 13] = [
         Fault::Override,
         Fault::OperatorStop,
         Fault::StaleFrame,
@@ -60,6 +64,7 @@ impl Fault {
         Fault::PadDisconnected,
         Fault::RigFault,
         Fault::RecordingFailed,
+        Fault::ReplayOutOfRange,
     ];
 
     /// The fault table: the one place that decides what a fault does.
@@ -80,6 +85,7 @@ impl Fault {
             Fault::PadDisconnected => Stop,
             Fault::RigFault => Stop,
             Fault::RecordingFailed => Ignore,
+            Fault::ReplayOutOfRange => HandBack,
         }
     }
 
@@ -97,6 +103,7 @@ impl Fault {
             Fault::PadDisconnected => "pad disconnected",
             Fault::RigFault => "the rig reports a fault",
             Fault::RecordingFailed => "recording stopped on a write error",
+            Fault::ReplayOutOfRange => "the recording holds a command that is not a number or past full deflection (damaged); replay ended",
         }
     }
 }

@@ -222,6 +222,9 @@ pub struct SessionReport {
     pub jitter_max_ms: f64,
 }
 
+/// How the event that a policy failed to load begins (headless runs end on it).
+pub const POLICY_LOAD_FAILED: &str = "cannot load the policy";
+
 /// The answer of a policy loading on its own thread: the pilot, or why not.
 type PilotLoading = Receiver<Result<Box<dyn Pilot>, String>>;
 
@@ -735,7 +738,7 @@ impl Runtime {
                 self.pilot = None;
                 let _ = self.control.request(Request::PolicyLoaded(false));
                 self.loop_events();
-                self.note(EventKind::Fault, format!("cannot load the policy {}: {e}; autonomy stays off", dir.display()));
+                self.note(EventKind::Fault, format!("{POLICY_LOAD_FAILED} {}: {e}; autonomy stays off", dir.display()));
             }
         }
     }

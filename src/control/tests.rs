@@ -74,6 +74,22 @@ fn pad_input() -> impl Strategy<Value = (PadSample, JoystickState)> {
     })
 }
 
+/// A damaged recording's command (far past full deflection, or NaN) is a
+/// fault in replay as a policy's would be: zero in that tick and the replay
+/// handed back, never clamped into full speed.
+#[test]
+fn a_replayed_command_past_full_deflection_ends_the_replay_with_zero() {
+    for bad in [JoystickState::new(9_999_999.0, 0.0, 0.0), JoystickState::new(0.2, f32::NAN, 0.0)] {
+        let mut b = Bench::new();
+        b.lp.request(Request::StartReplay).unwrap();
+        let o = b.step(|_| {});
+        assert_eq!((o.mode, o.source), (Mode::Replay, CommandSource::Replay));
+        let o = b.step(|i| i.replay = Some(bad));
+        assert_eq!((o.mode, o.command), (Mode::Manual, JoystickState::ZERO), "{bad:?}: {:?}", o.faults);
+        assert!(o.faults.contains(&Fault::ReplayOutOfRange), "{:?}", o.faults);
+    }
+}
+
 /// A regression overshoots a little: up to the margin it is full deflection
 /// (the gate clamps it, autonomy goes on); past it, or not finite, it hands back.
 #[test]

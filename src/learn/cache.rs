@@ -266,14 +266,14 @@ fn read_index(path: &Path) -> Result<CacheIndex> {
 fn write_index(path: &Path, index: &CacheIndex) -> Result<()> {
     let tmp = path.with_extension("json.tmp");
     super::write_file(&tmp, serde_json::to_string(index).unwrap_or_default())?;
-    std::fs::rename(&tmp, path).map_err(|e| LearnError::file(path, format!("cannot write: {e}")))
+    std::fs::rename(&tmp, path).map_err(|e| LearnError::write(path, format!("cannot write: {e}")))
 }
 
 /// Encodes every episode not yet in the cache at `dir`, one whole episode at
 /// a time: the index is rewritten after each, so an interruption loses at
 /// most the episode being encoded.
 fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &EncoderSource, progress: &mut dyn Progress) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| LearnError::file(dir, format!("cannot create the cache folder: {e}")))?;
+    std::fs::create_dir_all(dir).map_err(|e| LearnError::write(dir, format!("cannot create the cache folder: {e}")))?;
     let encoder = Encoder::from_source(source, Path::new("."), Device::Cpu)?;
     let (p, d) = (encoder.config.tokens(), encoder.config.dim);
     let index_path = dir.join(INDEX_NAME);
@@ -287,7 +287,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
     let frame_bytes = (p * d) as u64 * 2;
     let done_frames: u64 = index.episodes.iter().map(|e| e.frames).sum();
     let tokens_path = dir.join(TOKENS_NAME);
-    let mut out = OpenOptions::new().create(true).write(true).truncate(false).open(&tokens_path).map_err(|e| LearnError::file(&tokens_path, format!("cannot open: {e}")))?;
+    let mut out = OpenOptions::new().create(true).write(true).truncate(false).open(&tokens_path).map_err(|e| LearnError::write(&tokens_path, format!("cannot open: {e}")))?;
     out.set_len(done_frames * frame_bytes).map_err(|e| LearnError::file(&tokens_path, format!("cannot resize: {e}")))?;
     use std::io::Seek;
     out.seek(std::io::SeekFrom::End(0)).map_err(|e| LearnError::file(&tokens_path, format!("cannot seek: {e}")))?;
@@ -303,11 +303,11 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             let mut src = std::fs::File::open(&src_path).map_err(|err| LearnError::file(&src_path, format!("cannot read: {err}")))?;
             src.seek(std::io::SeekFrom::Start(e.first_frame * frame_bytes)).map_err(|err| LearnError::file(&src_path, format!("cannot seek: {err}")))?;
             let want = e.frames * frame_bytes;
-            let copied = std::io::copy(&mut Read::by_ref(&mut src).take(want), &mut out).map_err(|err| LearnError::file(&tokens_path, format!("cannot write: {err} (free disk space)")))?;
+            let copied = std::io::copy(&mut Read::by_ref(&mut src).take(want), &mut out).map_err(|err| LearnError::write(&tokens_path, format!("cannot write: {err} (free disk space)")))?;
             if copied != want {
                 return Err(LearnError::file(&src_path, "is shorter than its index says; delete that cache folder"));
             }
-            out.sync_data().map_err(|err| LearnError::file(&tokens_path, format!("cannot sync: {err}")))?;
+            out.sync_data().map_err(|err| LearnError::write(&tokens_path, format!("cannot sync: {err}")))?;
             let mut ep = CachedEpisode { path: info.path.clone(), first_frame, ..e.clone() };
             if ep.positions.is_none() || ep.takeovers.is_none() {
                 // A donor from before positions (or takeovers) were kept: read them (no frame is decoded).
@@ -335,7 +335,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             let n = t.numel();
             let mut buf = vec![0u8; n * 2];
             t.copy_data_u8(&mut buf, n);
-            out.write_all(&buf).map_err(|e| LearnError::file(&tokens_path, format!("cannot write: {e} (free disk space)")))?;
+            out.write_all(&buf).map_err(|e| LearnError::write(&tokens_path, format!("cannot write: {e} (free disk space)")))?;
             let k = pending.len() as u64;
             pending.clear();
             Ok(k)
@@ -370,8 +370,8 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
         }
         let k = encode(&mut pending, &mut out)?;
         progress.advance(k);
-        out.flush().map_err(|e| LearnError::file(&tokens_path, format!("cannot write: {e}")))?;
-        out.sync_data().map_err(|e| LearnError::file(&tokens_path, format!("cannot sync: {e}")))?;
+        out.flush().map_err(|e| LearnError::write(&tokens_path, format!("cannot write: {e}")))?;
+        out.sync_data().map_err(|e| LearnError::write(&tokens_path, format!("cannot sync: {e}")))?;
         if relabelled {
             ep.labels = Some(labels);
         }

@@ -27,6 +27,9 @@ pub enum LearnError {
     Torch(#[from] tch::TchError),
     #[error("{path}: {message}")]
     File { path: PathBuf, message: String },
+    /// Writing failed (a full disk, no permission): the machine, not the input.
+    #[error("{path}: {message}; check the disk's free space (df -h) and the folder's permissions")]
+    Write { path: PathBuf, message: String },
     #[error("{0}")]
     Input(String),
 }
@@ -35,11 +38,16 @@ impl LearnError {
     pub fn file(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
         LearnError::File { path: path.into(), message: message.into() }
     }
+    pub fn write(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        LearnError::Write { path: path.into(), message: message.into() }
+    }
     /// A mistake in what the user gave (exit code 2), not a failure of ours.
     pub fn is_bad_input(&self) -> bool {
         match self {
             LearnError::Record(e) => e.is_bad_input(),
-            LearnError::Policy(_) | LearnError::File { .. } | LearnError::Input(_) => true,
+            LearnError::Policy(e) => e.is_bad_input(),
+            LearnError::Sim(e) => e.is_bad_input(),
+            LearnError::File { .. } | LearnError::Input(_) => true,
             _ => false,
         }
     }
@@ -50,9 +58,9 @@ pub type Result<T> = std::result::Result<T, LearnError>;
 /// Writes a file, naming it on failure.
 pub(crate) fn write_file(path: &std::path::Path, bytes: impl AsRef<[u8]>) -> Result<()> {
     if let Some(d) = path.parent() {
-        std::fs::create_dir_all(d).map_err(|e| LearnError::file(d, format!("cannot create the folder: {e}")))?;
+        std::fs::create_dir_all(d).map_err(|e| LearnError::write(d, format!("cannot create the folder: {e}")))?;
     }
-    std::fs::write(path, bytes).map_err(|e| LearnError::file(path, format!("cannot write: {e}")))
+    std::fs::write(path, bytes).map_err(|e| LearnError::write(path, format!("cannot write: {e}")))
 }
 
 /// A small simulated dataset for tests: `episodes` per target of `targets`.

@@ -402,7 +402,7 @@ impl Model {
                 let text = toml::to_string_pretty(toml).map_err(|e| LearnError::file(dir.join(TOML_NAME), e.to_string()))?;
                 super::write_file(&dir.join(TOML_NAME), text)?;
                 let vars: Vec<(String, Tensor)> = lstm.vs.variables().into_iter().collect();
-                Tensor::write_safetensors(&vars, dir.join(WEIGHTS_NAME)).map_err(|e| LearnError::file(dir.join(WEIGHTS_NAME), e.to_string()))
+                Tensor::write_safetensors(&vars, dir.join(WEIGHTS_NAME)).map_err(|e| LearnError::write(dir.join(WEIGHTS_NAME), e.to_string()))
             }
         }
     }
@@ -418,8 +418,15 @@ impl Model {
                 Ok(Model::Dino { policy, variant })
             }
             ModelKind::Lstm => {
-                let get = |k: &str| toml.head.dims.get(k).and_then(|v| v.as_integer()).ok_or_else(|| LearnError::file(&file, format!("[head] lacks `{k}` (an LSTM checkpoint names hidden, layers and seq_len)")));
-                let config = LstmConfig { hidden: get("hidden")?, layers: get("layers")?, seq_len: get("seq_len")? };
+                // Bounded before the LSTM is allocated, as a DINO-CVA head's dimensions are.
+                let get = |k: &str, hi: i64| {
+                    let v = toml.head.dims.get(k).and_then(|v| v.as_integer()).ok_or_else(|| LearnError::file(&file, format!("[head] lacks `{k}` (an LSTM checkpoint names hidden, layers and seq_len)")))?;
+                    if (1..=hi).contains(&v) { Ok(v) } else { Err(LearnError::file(&file, format!("[head] {k} = {v} is out of range: a whole number from 1 to {hi}"))) }
+                };
+                if let Some(k) = toml.head.dims.keys().find(|k| !["hidden", "layers", "seq_len"].contains(&k.as_str())) {
+                    return Err(LearnError::file(&file, format!("[head] has an unknown key `{k}` (an LSTM checkpoint names hidden, layers and seq_len)")));
+                }
+                let config = LstmConfig { hidden: get("hidden", 4096)?, layers: get("layers", 16)?, seq_len: get("seq_len", 256)? };
                 let lstm = Lstm::new(config, device);
                 load_vars(&lstm.vs, &dir.join(WEIGHTS_NAME))?;
                 Ok(Model::Lstm { lstm, toml })
@@ -482,6 +489,7 @@ pub fn load_vars_except(vs: &nn::VarStore, path: &PathBuf, may_lack: &dyn Fn(&st
         if t.size() != v.size() {
             return Err(LearnError::file(path, format!("tensor `{name}` has shape {:?}, expected {:?}", t.size(), v.size())));
         }
+        crate::policy::checkpoint::finite_or(path, &name, t)?;
         v.copy_(&t.to_kind(v.kind()));
     }
     Ok(())

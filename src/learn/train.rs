@@ -725,6 +725,14 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
             adam.step(&vars);
             let l = loss.double_value(&[]);
             if !l.is_finite() {
+                // Inputs that are not finite are damaged data, not a step too large.
+                let finite = |t: &Tensor| t.numel() == 0 || t.isfinite().all().int64_value(&[]) == 1;
+                if let Some((what, fix)) = [(&b.frames, "frame tokens"), (&b.goal, "goal tokens")].into_iter().find(|(t, _)| !finite(t)).map(|(_, w)| (w, format!("the feature cache {} is damaged: delete it and run again (it is rebuilt from the recordings)", cache.dir.display()))) {
+                    return Err(LearnError::Input(format!("the training loss became {l} in epoch {}: the batch's {what} hold NaN or infinite values; {fix}", epoch + 1)));
+                }
+                if !finite(&b.states) || !finite(&b.target) {
+                    return Err(LearnError::Input(format!("the training loss became {l} in epoch {}: the batch's states or targets hold NaN or infinite values; a recording is damaged (check them with `cathnav inspect FILE`)", epoch + 1)));
+                }
                 return Err(LearnError::Input(format!("the training loss became {l} in epoch {}; lower --lr", epoch + 1)));
             }
             sum += l * bw.len() as f64;
@@ -770,8 +778,8 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         // The resume point: weights, moments and the state, after every epoch.
         let mut named: Vec<(String, Tensor)> = vars.iter().map(|(k, v)| (format!("p.{k}"), v.detach())).collect();
         named.extend(adam.state());
-        std::fs::create_dir_all(&resume).map_err(|e| LearnError::file(&resume, e.to_string()))?;
-        Tensor::write_safetensors(&named, resume.join("state.safetensors")).map_err(|e| LearnError::file(resume.join("state.safetensors"), e.to_string()))?;
+        std::fs::create_dir_all(&resume).map_err(|e| LearnError::write(&resume, e.to_string()))?;
+        Tensor::write_safetensors(&named, resume.join("state.safetensors")).map_err(|e| LearnError::write(resume.join("state.safetensors"), e.to_string()))?;
         super::write_file(&resume.join("state.json"), serde_json::to_string_pretty(&st).unwrap_or_default())?;
     }
     if let Some(b) = bar {

@@ -279,7 +279,7 @@ impl Run {
         let way = phantom.path_to(phantom.target(target).vessel);
         let recorder = match &o.relabel {
             Some(rl) => {
-                std::fs::create_dir_all(&rl.dir).map_err(|e| LearnError::file(&rl.dir, format!("cannot create the rollouts' folder: {e}")))?;
+                std::fs::create_dir_all(&rl.dir).map_err(|e| LearnError::write(&rl.dir, format!("cannot create the rollouts' folder: {e}")))?;
                 let id = format!("{target}-relabel-s{}-r{run:03}", o.seed);
                 let mut meta = crate::sim::episode_meta(&o.sim, target, id.clone(), seed, ImageFormat::default());
                 meta.operator = format!("policy {} (stick: expert, scripted, in shadow)", rl.pilot);

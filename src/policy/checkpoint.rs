@@ -22,6 +22,7 @@ pub const FRAME_STATS_NAME: &str = "frame_stats.safetensors";
 
 /// Training-set mean and standard deviation per axis (translation, rotation, knob).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct StateStats {
     pub mean: [f32; 3],
     pub std: [f32; 3],
@@ -192,10 +193,16 @@ impl RuntimeSection {
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PolicyToml {
     /// File format version (1).
     pub format: u32,
     pub fps: f64,
+    /// The head was trained on normalised frame tokens: the checkpoint
+    /// needs its `frame_stats.safetensors` (absent in checkpoints from
+    /// before this key, which load with or without the file).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub frame_stats: bool,
     pub head: HeadSection,
     pub stats: StateStats,
     /// The training goals' CLS statistics (the goal embedding is z-scored
@@ -220,14 +227,17 @@ pub struct PolicyToml {
 impl PolicyToml {
     pub fn new(preset: &str, config: &HeadConfig, encoder: EncoderSource) -> PolicyToml {
         let dims = toml::Value::try_from(config).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default().into_iter().collect();
-        PolicyToml { format: 1, fps: 30.0, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), goal_stats: None, position_stats: None, encoder, runtime: RuntimeSection::default(), training: toml::Table::new(), metrics: BTreeMap::new() }
+        PolicyToml { format: 1, fps: 30.0, frame_stats: false, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), goal_stats: None, position_stats: None, encoder, runtime: RuntimeSection::default(), training: toml::Table::new(), metrics: BTreeMap::new() }
     }
 
     /// The head configuration: the preset's, with the stated dimensions over it.
     pub fn head_config(&self, file: &Path) -> Result<HeadConfig> {
         let mut base = match self.head.preset.as_str() {
             "custom" => toml::Table::new(),
-            p => toml::Value::try_from(HeadConfig::preset(p)?).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default(),
+            p => {
+                let preset = HeadConfig::preset(p).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: format!("[head] {e}") })?;
+                toml::Value::try_from(preset).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default()
+            }
         };
         for (k, v) in &self.head.dims {
             base.insert(k.clone(), v.clone());
@@ -239,11 +249,40 @@ impl PolicyToml {
 
     pub fn read(file: &Path) -> Result<PolicyToml> {
         let text = std::fs::read_to_string(file).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: format!("cannot read: {e}") })?;
-        let t: PolicyToml = toml::from_str(&text).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: e.message().to_string() })?;
+        // The whole error, not its message alone: it shows the line and the
+        // table (a missing `std` says which statistics lack it).
+        let t: PolicyToml = toml::from_str(&text).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: e.to_string().trim_end().to_string() })?;
         if t.format != 1 {
             return Err(PolicyError::Config { file: file.to_path_buf(), reason: format!("format {} is not known to this cathnav (it reads format 1)", t.format) });
         }
+        t.check().map_err(|reason| PolicyError::Config { file: file.to_path_buf(), reason })?;
         Ok(t)
+    }
+
+    /// Every number outside the head's dimensions (checked by
+    /// `head_config`): the window's frame rate, and every statistic finite
+    /// with a spread above zero (a zero spread would divide by zero, a NaN
+    /// would reach the gate as the first autonomous command).
+    pub fn check(&self) -> std::result::Result<(), String> {
+        if !(self.fps.is_finite() && (1.0..=240.0).contains(&self.fps)) {
+            // 1e300 as 1e300, not three hundred digits.
+            let fps = if self.fps.abs() >= 1e6 { format!("{:e}", self.fps) } else { self.fps.to_string() };
+            return Err(format!("fps = {fps} is out of range: the window's frame rate, from 1 to 240 (recordings are 30)"));
+        }
+        spread_ok("[stats]", &self.stats.mean, &self.stats.std)?;
+        if let Some(p) = &self.position_stats {
+            spread_ok("[position_stats]", &p.mean, &p.std)?;
+        }
+        if let Some(g) = &self.goal_stats {
+            if g.mean.len() != g.std.len() {
+                return Err(format!("[goal_stats] has {} means but {} spreads; retrain the policy", g.mean.len(), g.std.len()));
+            }
+            spread_ok("[goal_stats]", &g.mean, &g.std)?;
+        }
+        if let EncoderSource::Synthetic { config, .. } | EncoderSource::File { config: Some(config), .. } = &self.encoder {
+            config.check().map_err(|e| format!("[encoder]: {e}"))?;
+        }
+        Ok(())
     }
 }
 
@@ -275,10 +314,18 @@ impl Policy {
         let mut head = Head::load(&dir.join(WEIGHTS_NAME), config, device)?;
         head.set_goal_norm(toml.goal_stats.as_ref()).map_err(|e| PolicyError::Config { file: file.clone(), reason: e.to_string() })?;
         let fs = dir.join(FRAME_STATS_NAME);
+        if toml.frame_stats && !fs.is_file() {
+            return Err(PolicyError::Config { file: fs, reason: format!("is missing; this head was trained on normalised frame tokens ({TOML_NAME} says `frame_stats = true`) and steers wrong without them: copy the whole checkpoint folder again") });
+        }
         if fs.is_file() {
             let bad = |reason: String| PolicyError::Config { file: fs.clone(), reason };
-            let t: BTreeMap<String, Tensor> = Tensor::read_safetensors(&fs).map_err(|e| bad(format!("unreadable ({e}); delete it to run without frame normalisation, or retrain")))?.into_iter().collect();
+            let t: BTreeMap<String, Tensor> = Tensor::read_safetensors(&fs).map_err(|e| bad(format!("unreadable ({e}); copy the checkpoint again, or retrain")))?.into_iter().collect();
             let (Some(mean), Some(std)) = (t.get("mean"), t.get("std")) else { return Err(bad("should hold `mean` and `std`; retrain the policy".into())) };
+            finite_or(&fs, "mean", mean)?;
+            finite_or(&fs, "std", std)?;
+            if std.le(0.0).any().int64_value(&[]) == 1 {
+                return Err(bad("`std` holds a zero or negative spread; the file is damaged: copy it again or retrain".into()));
+            }
             let stats = FrameStats { mean: mean.shallow_clone(), std: std.shallow_clone() };
             head.set_frame_norm(Some(&stats)).map_err(|e| bad(format!("{e}; it belongs to another checkpoint")))?;
         }
@@ -294,14 +341,16 @@ impl Policy {
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| PolicyError::Config { file: dir.to_path_buf(), reason: format!("cannot create: {e}") })?;
-        let file = dir.join(TOML_NAME);
-        let text = toml::to_string_pretty(&self.toml).map_err(|e| PolicyError::Config { file: file.clone(), reason: e.to_string() })?;
-        std::fs::write(&file, text).map_err(|e| PolicyError::Config { file: file.clone(), reason: format!("cannot write: {e}") })?;
+        std::fs::create_dir_all(dir).map_err(|e| PolicyError::Write { file: dir.to_path_buf(), reason: format!("cannot create the folder: {e}") })?;
         let fs = dir.join(FRAME_STATS_NAME);
+        let mut toml = self.toml.clone();
+        toml.frame_stats = self.head.frame_stats().is_some();
+        let file = dir.join(TOML_NAME);
+        let text = toml::to_string_pretty(&toml).map_err(|e| PolicyError::Write { file: file.clone(), reason: e.to_string() })?;
+        std::fs::write(&file, text).map_err(|e| PolicyError::Write { file: file.clone(), reason: e.to_string() })?;
         match self.head.frame_stats() {
-            Some(s) => Tensor::write_safetensors(&[("mean", s.mean), ("std", s.std)], &fs).map_err(|e| PolicyError::Config { file: fs.clone(), reason: format!("cannot write: {e}") })?,
-            None if fs.is_file() => std::fs::remove_file(&fs).map_err(|e| PolicyError::Config { file: fs.clone(), reason: format!("cannot remove: {e}") })?,
+            Some(s) => Tensor::write_safetensors(&[("mean", s.mean), ("std", s.std)], &fs).map_err(|e| PolicyError::Write { file: fs.clone(), reason: e.to_string() })?,
+            None if fs.is_file() => std::fs::remove_file(&fs).map_err(|e| PolicyError::Write { file: fs.clone(), reason: format!("cannot remove the stale file: {e}") })?,
             None => {}
         }
         self.head.save(&dir.join(WEIGHTS_NAME))
@@ -401,6 +450,26 @@ impl Policy {
         let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
         Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
     }
+}
+
+/// Means finite, spreads finite and above zero.
+fn spread_ok(table: &str, mean: &[f32], std: &[f32]) -> std::result::Result<(), String> {
+    if let Some((i, v)) = mean.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(format!("{table} mean[{i}] = {v} is not a finite number; the checkpoint is damaged: copy it again or retrain"));
+    }
+    if let Some((i, v)) = std.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v > 0.0)) {
+        return Err(format!("{table} std[{i}] = {v} should be a finite number above 0; the checkpoint is damaged: copy it again or retrain"));
+    }
+    Ok(())
+}
+
+/// Every value of a tensor read from a file finite (NaN or infinite
+/// weights would reach the gate as the first autonomous command).
+pub(crate) fn finite_or(file: &Path, name: &str, t: &Tensor) -> Result<()> {
+    if t.isfinite().all().int64_value(&[]) == 1 {
+        return Ok(());
+    }
+    Err(PolicyError::Config { file: file.to_path_buf(), reason: format!("tensor `{name}` holds NaN or infinite values; the file is damaged: copy it again or retrain") })
 }
 
 fn check_fit(file: &Path, e: &EncoderConfig, h: &HeadConfig) -> Result<()> {
@@ -607,6 +676,45 @@ mod tests {
         small().save(plain.path()).unwrap();
         let e = Head::load(&plain.path().join(WEIGHTS_NAME), HeadConfig { positions: true, ..HeadConfig::small() }, Device::Cpu).err().unwrap().to_string();
         assert!(e.contains("axis_proj"), "{e}");
+    }
+
+    /// NaN or infinite numbers anywhere a checkpoint holds them are refused
+    /// at load, naming the file and the tensor or key (they used to load and
+    /// reach the gate as the first autonomous command).
+    #[test]
+    fn non_finite_weights_and_statistics_are_refused_at_load() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = small();
+        // A weight.
+        {
+            let vars = p.head.vs.variables();
+            let mut w = vars["ln_x.weight"].shallow_clone();
+            tch::no_grad(|| {
+                let _ = w.fill_(f64::NAN);
+            });
+        }
+        p.save(dir.path()).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains(WEIGHTS_NAME) && e.contains("`ln_x.weight`") && e.contains("NaN or infinite"), "{e}");
+        // Frame statistics: infinite, then a zero spread.
+        let mut p = small();
+        let mean = Tensor::zeros([17, 32], (tch::Kind::Float, Device::Cpu));
+        p.set_frame_stats(Some(&FrameStats { mean: mean.shallow_clone(), std: mean.ones_like() })).unwrap();
+        p.save(dir.path()).unwrap();
+        assert!(Policy::load(dir.path(), Device::Cpu).is_ok());
+        let fs = dir.path().join(FRAME_STATS_NAME);
+        Tensor::write_safetensors(&[("mean", mean.fill(f64::INFINITY)), ("std", mean.ones_like())], &fs).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains(FRAME_STATS_NAME) && e.contains("`mean`"), "{e}");
+        Tensor::write_safetensors(&[("mean", mean.zeros_like()), ("std", mean.zeros_like())], &fs).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains(FRAME_STATS_NAME) && e.contains("zero or negative"), "{e}");
+        // Goal and position statistics.
+        let mut p = small();
+        p.toml.goal_stats = Some(GoalStats { mean: vec![0.0; 32], std: { let mut v = vec![1.0; 32]; v[5] = -1.0; v } });
+        p.save(dir.path()).unwrap();
+        let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains("[goal_stats] std[5] = -1"), "{e}");
     }
 
     #[test]

@@ -23,6 +23,7 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 const LN_EPS: f64 = 1e-6;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EncoderConfig {
     pub dim: i64,
     pub depth: i64,
@@ -108,9 +109,25 @@ impl EncoderConfig {
         self.expected().iter().map(|(_, s)| s.iter().product::<i64>()).sum()
     }
 
-    fn check(&self) -> Result<()> {
-        let ok = self.dim > 0 && self.depth >= 0 && self.heads > 0 && self.dim % self.heads == 0 && self.mlp > 0 && self.patch > 0 && self.image >= self.patch && self.grid > 0;
-        if ok { Ok(()) } else { Err(PolicyError::Input(format!("encoder configuration {self:?} is not valid (dim must divide by heads, image >= patch)"))) }
+    /// The first thing wrong with these dimensions, checked before anything
+    /// is allocated: within the DINOv2 family (ViT-S/14 is dim 384, depth
+    /// 12, 6 heads, MLP 1,536, patch 14, grid 37; ViT-g/14 is 1,536 wide and
+    /// 40 deep), input at most 518 pixels as DINOv2 was trained.
+    pub fn check(&self) -> Result<()> {
+        let range = |key: &str, v: i64, lo: i64, hi: i64| -> Result<()> {
+            if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("encoder {key} = {v} is out of range: a whole number from {lo} to {hi}"))) }
+        };
+        range("dim", self.dim, 1, 1536)?;
+        range("depth", self.depth, 0, 40)?;
+        range("heads", self.heads, 1, 64)?;
+        range("mlp", self.mlp, 1, 8192)?;
+        range("patch", self.patch, 1, 32)?;
+        range("image", self.image, self.patch, 518)?;
+        range("grid", self.grid, 1, 64)?;
+        if self.dim % self.heads != 0 {
+            return Err(PolicyError::Input(format!("encoder dim = {} does not divide by heads = {}", self.dim, self.heads)));
+        }
+        Ok(())
     }
 }
 
@@ -342,7 +359,10 @@ impl Encoder {
         for (name, shape) in &expected {
             match w.get(name) {
                 None => return Err(PolicyError::Missing { file: file.to_path_buf(), name: name.clone() }),
-                Some(t) => shape_ok(file, name, t, shape)?,
+                Some(t) => {
+                    shape_ok(file, name, t, shape)?;
+                    super::checkpoint::finite_or(file, name, t)?;
+                }
             }
         }
         // Keep only what the model uses (the names file may hold more).
@@ -415,7 +435,7 @@ impl Encoder {
     /// Writes the weights in official names (safetensors).
     pub fn save(&self, path: &Path) -> Result<()> {
         let v: Vec<(&str, &Tensor)> = self.weights.iter().map(|(k, t)| (k.as_str(), t)).collect();
-        Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Read { file: path.to_path_buf(), reason: e.to_string() })
+        Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Write { file: path.to_path_buf(), reason: e.to_string() })
     }
 
     /// Normalised images [B, 3, image, image] -> tokens [B, tokens, dim] (float32 out).

@@ -20,6 +20,10 @@ pub enum PolicyError {
     UnknownPreset(String),
     #[error("{file}: {reason}")]
     Config { file: PathBuf, reason: String },
+    /// Writing a checkpoint failed (a full disk, a folder without write
+    /// permission): not the input's fault.
+    #[error("{file}: cannot write ({reason}); check the disk's free space (df -h) and the folder's permissions")]
+    Write { file: PathBuf, reason: String },
     #[error("image {file}: {reason}")]
     Image { file: PathBuf, reason: String },
     #[error("{0}")]
@@ -28,6 +32,14 @@ pub enum PolicyError {
     WorkerGone,
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
+}
+
+impl PolicyError {
+    /// Whether the user's input is at fault (a file, a value), not the
+    /// machine: the command line exits 2 for these.
+    pub fn is_bad_input(&self) -> bool {
+        !matches!(self, PolicyError::Write { .. } | PolicyError::WorkerGone | PolicyError::Torch(_))
+    }
 }
 
 pub type Result<T> = std::result::Result<T, PolicyError>;

@@ -15,6 +15,7 @@ use super::error::{PolicyError, Result};
 pub const HEAD_LN_EPS: f64 = 1e-5;
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct HeadConfig {
     /// Token width (the encoder's; 384 for ViT-S).
     pub dim: i64,
@@ -93,9 +94,36 @@ impl HeadConfig {
         if self.positions { 6 } else { 3 }
     }
 
+    /// The first thing wrong with these dimensions, checked before anything
+    /// is allocated: each within the sizes a checkpoint of this project can
+    /// have (the paper's head is dim 384, window 50, 257 tokens, 8 heads, 4
+    /// layers, FFN 1024; a DINOv2 ViT-L/14 at 518 gives 1,370 tokens of
+    /// 1,024), so a mistyped or corrupted number is an error, not a
+    /// many-gigabyte allocation that aborts the process.
     pub fn check(&self) -> Result<()> {
-        let ok = self.horizon >= 1 && self.dim > 0 && self.seq_len > 0 && self.tokens > 0 && self.heads > 0 && self.dim % self.heads == 0 && self.temporal_heads > 0 && self.dim % self.temporal_heads == 0 && self.layers >= 0 && self.ffn > 0 && self.mlp.iter().all(|&m| m > 0);
-        if ok { Ok(()) } else { Err(PolicyError::Input(format!("head configuration {self:?} is not valid (dim must divide by both head counts)"))) }
+        let range = |key: &str, v: i64, lo: i64, hi: i64| -> Result<()> {
+            if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("[head] {key} = {v} is out of range: a whole number from {lo} to {hi}"))) }
+        };
+        range("dim", self.dim, 1, 1024)?;
+        range("seq_len", self.seq_len, 1, 256)?;
+        range("tokens", self.tokens, 1, 1370)?;
+        range("heads", self.heads, 1, 64)?;
+        range("layers", self.layers, 0, 16)?;
+        range("temporal_heads", self.temporal_heads, 1, 64)?;
+        range("ffn", self.ffn, 1, 8192)?;
+        range("horizon", self.horizon, 1, 60)?;
+        if self.mlp.len() > 8 {
+            return Err(PolicyError::Input(format!("[head] mlp has {} hidden layers; at most 8", self.mlp.len())));
+        }
+        for &m in &self.mlp {
+            range("mlp's width", m, 1, 4096)?;
+        }
+        for (key, h) in [("heads", self.heads), ("temporal_heads", self.temporal_heads)] {
+            if self.dim % h != 0 {
+                return Err(PolicyError::Input(format!("[head] dim = {} does not divide by {key} = {h}; give a head count that divides dim", self.dim)));
+            }
+        }
+        Ok(())
     }
 
     /// Every tensor with its shape, in `state_dict()` order.
@@ -280,6 +308,7 @@ pub fn ln(x: &Tensor, p: &(Tensor, Tensor)) -> Tensor {
 
 /// Per-feature statistics of the training goals' CLS tokens.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GoalStats {
     pub mean: Vec<f32>,
     pub std: Vec<f32>,
@@ -376,6 +405,7 @@ impl Head {
             if t.size() != shape {
                 return Err(PolicyError::Shape { file: path.to_path_buf(), name, found: t.size(), expected: shape });
             }
+            super::checkpoint::finite_or(path, &name, &t)?;
             let vars = head.vs.variables();
             if let Some(mut v) = vars.get(&name).map(|v| v.shallow_clone()) {
                 v.f_copy_(&t)?;
@@ -391,7 +421,7 @@ impl Head {
     pub fn save(&self, path: &Path) -> Result<()> {
         let vars = self.vs.variables();
         let v: Vec<(String, Tensor)> = self.config.expected().into_iter().filter_map(|(n, _)| vars.get(&n).map(|t| (n, t.to_device(Device::Cpu)))).collect();
-        Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Read { file: path.to_path_buf(), reason: e.to_string() })
+        Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Write { file: path.to_path_buf(), reason: e.to_string() })
     }
 
     /// Sets every weight to its mean over this head and `others` (heads of

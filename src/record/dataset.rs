@@ -107,7 +107,32 @@ fn find_recordings(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), RecordError
     Ok(())
 }
 
+/// What a dataset command does with a recording that is not whole (cut
+/// short, never closed, or failing its CRC): leave it out, or use what of it
+/// can be read. Either way it is named and counted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Damaged {
+    #[default]
+    Skip,
+    Use,
+}
+
 impl Dataset {
+    /// Checks every recording whole (`reader::check_whole`) and leaves the
+    /// damaged ones out or keeps them as `policy` says. Returns each damaged
+    /// recording with what is wrong with it.
+    pub fn screen(&mut self, policy: Damaged) -> Vec<(PathBuf, String)> {
+        let mut damaged = Vec::new();
+        self.episodes.retain(|e| match super::reader::check_whole(&e.path) {
+            Ok(()) => true,
+            Err(why) => {
+                damaged.push((e.path.clone(), why));
+                policy == Damaged::Use
+            }
+        });
+        damaged
+    }
+
     /// Finds every closed recording (`*.mcap`) under `root` and reads its
     /// metadata. A damaged or foreign file is an error naming it.
     pub fn open(root: &Path) -> Result<Self, RecordError> {
@@ -141,6 +166,15 @@ impl Dataset {
             } else {
                 let r = EpisodeReader::open(f)?;
                 episodes.push(EpisodeInfo { meta: r.meta().clone(), path: f.clone() });
+            }
+        }
+        // A file named twice (itself and its folder, or a path and a link
+        // to it) would be one episode counted, trained and exported twice.
+        let mut seen = std::collections::BTreeMap::new();
+        for e in &episodes {
+            let key = std::fs::canonicalize(&e.path).unwrap_or_else(|_| e.path.clone());
+            if let Some(first) = seen.insert(key, e.path.clone()) {
+                return Err(RecordError::Dataset { path: e.path.clone(), message: format!("is given twice (also as {}); name each recording once", first.display()) });
             }
         }
         episodes.sort_by(|a, b| (a.meta.scenario, &a.meta.episode_id, &a.path).cmp(&(b.meta.scenario, &b.meta.episode_id, &b.path)));

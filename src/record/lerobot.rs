@@ -147,8 +147,12 @@ type EpisodeRow = (i64, String, i64, i64, i64);
 
 /// Exports the recordings (files or folders of them) to `out`.
 /// `progress(done, total)` is called after each episode.
-pub fn export(recordings: &[PathBuf], out: &Path, mut progress: impl FnMut(usize, usize)) -> Result<ExportSummary, RecordError> {
-    let ds = Dataset::from_files(recordings)?;
+pub fn export(recordings: &[PathBuf], out: &Path, progress: impl FnMut(usize, usize)) -> Result<ExportSummary, RecordError> {
+    export_dataset(&Dataset::from_files(recordings)?, out, progress)
+}
+
+/// `export` of a dataset already opened (and screened).
+pub fn export_dataset(ds: &Dataset, out: &Path, mut progress: impl FnMut(usize, usize)) -> Result<ExportSummary, RecordError> {
     let Some(first) = ds.episodes.first() else {
         return Err(RecordError::Dataset { path: out.to_path_buf(), message: "no recordings were given; name .mcap files or folders of them".into() });
     };

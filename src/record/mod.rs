@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::rig::Target;
-pub use dataset::{Dataset, EpisodeInfo, Normalizer, SplitKind, SplitName, Window, Windows};
-pub use reader::{EncodedFrame, EpisodeReader, Item, RecordingSummary};
+pub use dataset::{Damaged, Dataset, EpisodeInfo, Normalizer, SplitKind, SplitName, Window, Windows};
+pub use reader::{EncodedFrame, EpisodeReader, Item, Loss, RecordingSummary};
 pub use writer::{EpisodeRecorder, EpisodeWriter};
 
 /// The version of our layout inside MCAP (channels, schemas, metadata keys).
@@ -221,4 +221,4 @@ impl EpisodeMeta {
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -83,6 +83,34 @@ pub struct ChannelInfo {
     pub messages: u64,
 }
 
+/// What a damaged file lost while the rest of it was read: whole chunks
+/// that failed their CRC or would not decompress, and single messages that
+/// would not decode. Everything else is kept.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Loss {
+    /// Chunks dropped whole.
+    pub chunks: u64,
+    /// The dropped chunks' spans of log time (ns), for an estimate of the
+    /// ticks in them when the file has no statistics to count them.
+    pub chunk_span_ns: u64,
+    /// Messages dropped one at a time (undecodable, or on no channel).
+    pub messages: u64,
+    /// Of those, ticks and camera frames.
+    pub ticks: u64,
+    pub frames: u64,
+    /// Why the first thing was dropped.
+    pub first: Option<String>,
+}
+
+impl Loss {
+    pub fn is_empty(&self) -> bool {
+        self.chunks == 0 && self.messages == 0
+    }
+    fn note(&mut self, why: String) {
+        self.first.get_or_insert(why);
+    }
+}
+
 /// The MCAP records of a file, one at a time.
 struct Raw {
     source: BufReader<File>,
@@ -92,6 +120,12 @@ struct Raw {
     channels: HashMap<u16, (Topic, usize)>,
     channel_info: Vec<ChannelInfo>,
     footer: bool,
+    /// The records of the chunk being read (a chunk is checked whole, CRC
+    /// included, before any of its records is handed out).
+    pending: std::collections::VecDeque<Record<'static>>,
+    loss: Loss,
+    /// Messages per channel id, from the file's statistics (a whole file's).
+    counted: Option<BTreeMap<u16, u64>>,
 }
 
 /// Streams the messages of one recording.
@@ -107,6 +141,9 @@ fn options() -> LinearReaderOptions {
     LinearReaderOptions::default()
         .with_prevalidate_chunk_crcs(true)
         .with_validate_chunk_crcs(true)
+        // Chunks come whole, to be checked and read one by one: a damaged
+        // chunk is skipped, not the end of what can be read.
+        .with_emit_chunks(true)
         // A foreign file's garbage "length" must not allocate gigabytes.
         .with_record_length_limit(1 << 30)
 }
@@ -129,7 +166,13 @@ impl EpisodeReader {
             channels: HashMap::new(),
             channel_info: Vec::new(),
             footer: false,
+            pending: Default::default(),
+            loss: Loss::default(),
+            counted: None,
         };
+        if let Ok(f) = File::open(path) {
+            r.read_summary(path, &f);
+        }
         let mut seen_header = false;
         loop {
             match r.step() {
@@ -166,7 +209,20 @@ impl EpisodeReader {
     /// (a crash), or had a damaged chunk or end (a cut in its last bytes,
     /// after the footer, loses nothing but leaves a file others refuse).
     pub fn recovered(&self) -> bool {
-        self.done && (!self.raw.footer || self.damage.is_some())
+        self.done && (!self.raw.footer || self.damage.is_some() || !self.raw.loss.is_empty())
+    }
+
+    /// What was dropped so far (damaged chunks, undecodable messages).
+    pub fn loss(&self) -> &Loss {
+        &self.raw.loss
+    }
+
+    /// The ticks the file says it holds (its statistics), once read to the
+    /// end of a file that has them.
+    pub fn ticks_counted(&self) -> Option<u64> {
+        let counted = self.raw.counted.as_ref()?;
+        let ids: Vec<u16> = self.raw.channels.iter().filter(|(_, (t, _))| *t == Topic::Ticks).map(|(id, _)| *id).collect();
+        Some(ids.iter().filter_map(|id| counted.get(id)).sum())
     }
 
     /// Every metadata record seen so far (name -> map).
@@ -222,6 +278,12 @@ impl EpisodeReader {
         }
         s.recovered = self.recovered();
         s.damage = self.damage.clone();
+        s.loss = self.raw.loss.clone();
+        s.ticks_lost = match self.ticks_counted() {
+            Some(n) => n.saturating_sub(s.ticks),
+            // No statistics (a crash): the dropped chunks' spans at the episode's rate.
+            None => s.loss.ticks + (s.loss.chunk_span_ns as f64 * 1e-9 * self.meta.fps).round() as u64 + s.loss.chunks,
+        };
         s.partial = self.path.extension().is_some_and(|e| e == "partial");
         s.channels = self.raw.channel_info.clone();
         s.bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
@@ -230,10 +292,15 @@ impl EpisodeReader {
 }
 
 impl Raw {
-    /// Reads one record. Decode errors of our own messages are errors of
-    /// the file, reported as damage.
+    /// Reads one record. A chunk is read whole and dropped whole if it is
+    /// damaged; a message that does not decode is dropped alone; both are
+    /// counted in `loss`. A damaged record outside the chunks (its length,
+    /// a cut) ends what can be read: the error.
     fn step(&mut self) -> Result<Step, String> {
         loop {
+            if let Some(rec) = self.pending.pop_front() {
+                return Ok(self.handle(rec));
+            }
             let ev = match self.lin.next_event() {
                 None => return Ok(Step::End),
                 Some(Err(e)) => return Err(e.to_string()),
@@ -252,58 +319,204 @@ impl Raw {
                 }
                 LinearReadEvent::Record { data, opcode } => {
                     let rec = mcap::parse_record(opcode, data).map_err(|e| e.to_string())?;
-                    return Ok(match rec {
-                        Record::Footer(_) => {
-                            self.footer = true;
-                            Step::Nothing
-                        }
-                        Record::Metadata(m) => {
-                            self.metadata.insert(m.name, m.metadata);
-                            Step::Nothing
-                        }
-                        Record::Schema { header, .. } => {
-                            self.schemas.insert(header.id, header.name);
-                            Step::Nothing
-                        }
-                        Record::Channel(c) => {
-                            if !self.channels.contains_key(&c.id) {
-                                let topic = match c.topic.as_str() {
-                                    TOPIC_CAMERA => Topic::Camera,
-                                    TOPIC_TICKS => Topic::Ticks,
-                                    TOPIC_EVENTS => Topic::Events,
-                                    _ => Topic::Other,
-                                };
-                                let schema = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                                self.channel_info.push(ChannelInfo { topic: c.topic, schema, encoding: c.message_encoding, messages: 0 });
-                                self.channels.insert(c.id, (topic, self.channel_info.len() - 1));
-                            }
-                            Step::Nothing
-                        }
-                        Record::Message { header, data } => {
-                            let Some(&(topic, idx)) = self.channels.get(&header.channel_id) else {
-                                return Err(format!("a message on channel {} that was never defined", header.channel_id));
-                            };
-                            self.channel_info[idx].messages += 1;
-                            let time = Timestamp { monotonic_ns: header.publish_time, wall_ns: header.log_time };
-                            let bad = |what: &str, e: String| format!("a {what} message cannot be decoded: {e}");
-                            match topic {
-                                Topic::Camera => {
-                                    let m: CompressedImageJson = serde_json::from_slice(&data).map_err(|e| bad("camera", e.to_string()))?;
-                                    let bytes = base64::engine::general_purpose::STANDARD.decode(m.data.as_bytes()).map_err(|e| bad("camera", e.to_string()))?;
-                                    Step::Item(Item::Frame(EncodedFrame { time, format: m.format.into_owned(), data: bytes }))
-                                }
-                                Topic::Ticks => Step::Item(Item::Tick(serde_json::from_slice(&data).map_err(|e| bad("tick", e.to_string()))?)),
-                                Topic::Events => Step::Item(Item::Event(serde_json::from_slice(&data).map_err(|e| bad("event", e.to_string()))?)),
-                                Topic::Other => Step::Nothing,
+                    if let Record::Chunk { header, data } = &rec {
+                        match chunk_records(header, data) {
+                            Ok(records) => self.pending.extend(records),
+                            Err(e) => {
+                                self.loss.chunks += 1;
+                                self.loss.chunk_span_ns += header.message_end_time.saturating_sub(header.message_start_time);
+                                self.loss.note(format!("a chunk was dropped: {e}"));
                             }
                         }
-                        _ => Step::Nothing,
-                    });
+                        continue;
+                    }
+                    // One record at a time, as `open` reads the metadata.
+                    let rec = rec.into_owned();
+                    return Ok(self.handle(rec));
                 }
             }
         }
     }
 
+    /// Registers a channel (once: the summary and the chunks both define it).
+    fn channel(&mut self, id: u16, topic: String, schema: String, encoding: String) {
+        if self.channels.contains_key(&id) {
+            return;
+        }
+        let kind = match topic.as_str() {
+            TOPIC_CAMERA => Topic::Camera,
+            TOPIC_TICKS => Topic::Ticks,
+            TOPIC_EVENTS => Topic::Events,
+            _ => Topic::Other,
+        };
+        self.channel_info.push(ChannelInfo { topic, schema, encoding, messages: 0 });
+        self.channels.insert(id, (kind, self.channel_info.len() - 1));
+    }
+
+    /// A closed file's summary, read before its data: every channel is then
+    /// known even if the chunk that first defined it is damaged, and the
+    /// statistics count what should be there. A file still being written
+    /// (`.partial`) has none and is not mapped.
+    fn read_summary(&mut self, path: &Path, file: &File) {
+        if path.extension().is_some_and(|e| e == "partial") {
+            return;
+        }
+        // SAFETY: a closed recording is not written again; were it changed
+        // under the map, what is read is bytes of a file, checked by the
+        // parser like any others.
+        let Ok(map) = (unsafe { memmap2::Mmap::map(file) }) else { return };
+        let Ok(Some(summary)) = mcap::Summary::read(&map) else { return };
+        let mut channels: Vec<_> = summary.channels.values().collect();
+        channels.sort_by_key(|c| c.id);
+        for c in channels {
+            let schema = c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default();
+            self.channel(c.id, c.topic.clone(), schema, c.message_encoding.clone());
+        }
+        self.counted = summary.stats.map(|st| st.channel_message_counts);
+    }
+
+    /// One record's meaning. Our own messages that do not decode are
+    /// dropped and counted.
+    fn handle(&mut self, rec: Record<'static>) -> Step {
+        match rec {
+            Record::Footer(_) => {
+                self.footer = true;
+                Step::Nothing
+            }
+            Record::Metadata(m) => {
+                self.metadata.insert(m.name, m.metadata);
+                Step::Nothing
+            }
+            Record::Statistics(st) => {
+                self.counted = Some(st.channel_message_counts);
+                Step::Nothing
+            }
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, header.name);
+                Step::Nothing
+            }
+            Record::Channel(c) => {
+                let schema = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                self.channel(c.id, c.topic, schema, c.message_encoding);
+                Step::Nothing
+            }
+            Record::Message { header, data } => {
+                let Some(&(topic, idx)) = self.channels.get(&header.channel_id) else {
+                    self.loss.messages += 1;
+                    self.loss.note(format!("a message on channel {} that was never defined was dropped", header.channel_id));
+                    return Step::Nothing;
+                };
+                self.channel_info[idx].messages += 1;
+                let time = Timestamp { monotonic_ns: header.publish_time, wall_ns: header.log_time };
+                match decode(topic, time, &data) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        self.loss.messages += 1;
+                        match topic {
+                            Topic::Ticks => self.loss.ticks += 1,
+                            Topic::Camera => self.loss.frames += 1,
+                            _ => {}
+                        }
+                        self.loss.note(e);
+                        Step::Nothing
+                    }
+                }
+            }
+            _ => Step::Nothing,
+        }
+    }
+}
+
+/// The records of one chunk, checked whole before any is handed out: its
+/// sizes bounded, decompressed, its CRC matched, each record's length
+/// bounded. (mcap's own chunk reader trusts a chunk's sizes and reserves
+/// them whole: a damaged size aborted the process.)
+fn chunk_records(header: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<Record<'static>>, String> {
+    // No real chunk compresses 256-fold; none is over a GiB.
+    let plausible = (data.len() as u64).saturating_mul(256).saturating_add(1 << 20).min(1 << 30);
+    if header.uncompressed_size > plausible {
+        return Err(format!("its header claims {} bytes uncompressed from {} (damaged)", header.uncompressed_size, data.len()));
+    }
+    let size = header.uncompressed_size as usize;
+    let bytes = match header.compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => zstd::bulk::decompress(data, size).map_err(|e| format!("it does not decompress: {e}"))?,
+        other => return Err(format!("its compression `{other}` is not one cathnav writes")),
+    };
+    if bytes.len() != size {
+        return Err(format!("it holds {} bytes where its header says {size}", bytes.len()));
+    }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&bytes) != header.uncompressed_crc {
+        return Err("it fails its CRC".into());
+    }
+    let opts = LinearReaderOptions::default().with_skip_start_magic(true).with_skip_end_magic(true).with_record_length_limit(1 << 30);
+    let mut lin = LinearReader::new_with_options(opts);
+    let mut rest = &bytes[..];
+    let mut out = Vec::new();
+    while let Some(ev) = lin.next_event() {
+        match ev.map_err(|e| e.to_string())? {
+            LinearReadEvent::ReadRequest(need) => {
+                let n = need.min(rest.len());
+                lin.insert(n).copy_from_slice(&rest[..n]);
+                lin.notify_read(n);
+                rest = &rest[n..];
+            }
+            LinearReadEvent::Record { data, opcode } => out.push(mcap::parse_record(opcode, data).map_err(|e| e.to_string())?.into_owned()),
+        }
+    }
+    Ok(out)
+}
+
+/// One of our messages, decoded; the error says which kind failed.
+fn decode(topic: Topic, time: Timestamp, data: &[u8]) -> Result<Step, String> {
+    let bad = |what: &str, e: String| format!("a {what} message cannot be decoded and was dropped: {e}");
+    Ok(match topic {
+        Topic::Camera => {
+            let m: CompressedImageJson = serde_json::from_slice(data).map_err(|e| bad("camera", e.to_string()))?;
+            let bytes = base64::engine::general_purpose::STANDARD.decode(m.data.as_bytes()).map_err(|e| bad("camera", e.to_string()))?;
+            Step::Item(Item::Frame(EncodedFrame { time, format: m.format.into_owned(), data: bytes }))
+        }
+        Topic::Ticks => Step::Item(Item::Tick(serde_json::from_slice(data).map_err(|e| bad("tick", e.to_string()))?)),
+        Topic::Events => Step::Item(Item::Event(serde_json::from_slice(data).map_err(|e| bad("event", e.to_string()))?)),
+        Topic::Other => Step::Nothing,
+    })
+}
+
+/// Checks that a recording is whole without decoding it: closed (not
+/// `.partial`, its footer there) and its data section matching the CRC
+/// written at its end, so no chunk was cut or changed. One pass over the
+/// bytes with no decompression: cheap enough to screen a dataset before it
+/// is used. The error says what is wrong.
+pub fn check_whole(path: &Path) -> Result<(), String> {
+    if path.extension().is_some_and(|e| e == "partial") {
+        return Err("never closed (still .partial): a crash or a recording in progress".into());
+    }
+    let file = File::open(path).map_err(|e| e.to_string())?;
+    let mut source = BufReader::with_capacity(1 << 20, file);
+    let opts = LinearReaderOptions::default().with_emit_chunks(true).with_validate_data_section_crc(true).with_record_length_limit(1 << 30);
+    let mut lin = LinearReader::new_with_options(opts);
+    let mut footer = false;
+    while let Some(ev) = lin.next_event() {
+        match ev {
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let n = loop {
+                    match source.read(lin.insert(need)) {
+                        Ok(n) => break n,
+                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                        Err(e) => return Err(e.to_string()),
+                    }
+                };
+                lin.notify_read(n);
+            }
+            Ok(LinearReadEvent::Record { opcode, .. }) => footer |= opcode == mcap::records::op::FOOTER,
+            Err(mcap::McapError::BadDataCrc { .. }) => return Err("its data fails the CRC written at its end (a chunk was changed on disk)".into()),
+            Err(e) => return Err(format!("damaged: {e}")),
+        }
+    }
+    if !footer {
+        return Err("cut short (no footer): the recording was not closed".into());
+    }
+    Ok(())
 }
 
 /// What `cathnav inspect` prints about one recording.
@@ -322,6 +535,10 @@ pub struct RecordingSummary {
     pub damage: Option<String>,
     /// The file still has its `.partial` name: it was never closed.
     pub partial: bool,
+    /// What was dropped, and the ticks lost with it (exact where the file
+    /// has its statistics, else estimated from the dropped chunks' spans).
+    pub loss: Loss,
+    pub ticks_lost: u64,
     pub channels: Vec<ChannelInfo>,
     pub bytes: u64,
 }

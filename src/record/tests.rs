@@ -247,6 +247,74 @@ fn a_file_cut_in_its_end_magic_reads_whole_and_counts_as_recovered() {
     assert!(!read_all(&full).unwrap().2, "the whole file is not recovered");
 }
 
+/// A damaged chunk in the middle loses that chunk alone: every chunk after
+/// it is read, and the loss is counted exactly (the file has its statistics).
+#[test]
+fn a_corrupt_chunk_loses_itself_and_nothing_after_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = dir.path().join("full.mcap");
+    let items = write_episode(&full, meta(4, "c", 8, 8, ImageFormat::Png), 90, 100_000_000, true);
+    let mut bytes = std::fs::read(&full).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    assert!(summary.chunk_indexes.len() >= 4, "{} chunks", summary.chunk_indexes.len());
+    let bad = &summary.chunk_indexes[1];
+    let at = (bad.chunk_start_offset + bad.chunk_length * 3 / 4) as usize;
+    for b in &mut bytes[at..at + 8] {
+        *b ^= 0x5a;
+    }
+    let p = dir.path().join("flipped.mcap");
+    std::fs::write(&p, &bytes).unwrap();
+    let mut r = EpisodeReader::open(&p).unwrap();
+    let mut got = Vec::new();
+    while let Some(i) = r.next_item() {
+        got.push(i.unwrap());
+    }
+    let time = |i: &Item| match i {
+        Item::Tick(t) => t.time.wall_ns,
+        Item::Frame(f) => f.time.wall_ns,
+        Item::Event(e) => e.time.wall_ns,
+    };
+    let kept: Vec<Item> = items.iter().filter(|i| !(bad.message_start_time..=bad.message_end_time).contains(&time(i))).cloned().collect();
+    assert!(kept.len() < items.len());
+    assert_eq!(got, kept, "everything outside the damaged chunk is read");
+    assert!(r.recovered());
+    assert_eq!(r.loss().chunks, 1);
+    let s = EpisodeReader::open(&p).unwrap().summarize().unwrap();
+    let ticks = |v: &[Item]| v.iter().filter(|i| matches!(i, Item::Tick(_))).count() as u64;
+    assert_eq!(s.ticks, ticks(&kept));
+    assert_eq!(s.ticks_lost, ticks(&items) - ticks(&kept), "counted from the file's statistics");
+}
+
+/// A tick that does not decode (a NaN is written as JSON null) is dropped
+/// alone; the ticks after it are kept.
+#[test]
+fn an_undecodable_tick_loses_itself_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("nan.mcap");
+    let mut rec = EpisodeRecorder::create(&p, meta(2, "n", 8, 8, ImageFormat::Png)).unwrap();
+    let mut want = Vec::new();
+    for i in 0..60 {
+        let mut t = tick(i, 33_333_333, [0.5, 0.0, 0.0]);
+        if i == 7 {
+            t.commanded.translation = f32::NAN;
+        } else {
+            want.push(Item::Tick(t.clone()));
+        }
+        rec.write_tick(&t).unwrap();
+    }
+    let p = rec.close().unwrap();
+    let mut r = EpisodeReader::open(&p).unwrap();
+    let mut got = Vec::new();
+    while let Some(i) = r.next_item() {
+        got.push(i.unwrap());
+    }
+    assert_eq!(got, want, "59 of 60 ticks kept");
+    assert_eq!((r.loss().messages, r.loss().ticks), (1, 1));
+    assert!(r.loss().first.as_deref().unwrap_or("").contains("tick message cannot be decoded"), "{:?}", r.loss());
+    let s = EpisodeReader::open(&p).unwrap().summarize().unwrap();
+    assert_eq!((s.ticks, s.ticks_lost), (59, 1));
+}
+
 #[test]
 fn repair_writes_a_whole_copy() {
     let dir = tempfile::tempdir().unwrap();

@@ -455,14 +455,29 @@ fn serve_loop<P: Read + Write>(
         fw.tick(now);
         advance(fw, now);
         let out = fw.take_output();
-        if !out.is_empty() {
-            port.write_all(&out)?;
-            if flush_each {
-                port.flush()?;
-            }
+        if !out.is_empty() && write_or_drop(port, &out)? == 0 && flush_each {
+            port.flush()?;
         }
     }
     Ok(())
+}
+
+/// Writes what the port takes now and drops the rest, as a UART does when
+/// nobody reads the line: a client that is gone or stops reading fills
+/// the pty's buffer, and the firmware must keep its clock (the watchdog)
+/// rather than wait or give up. The framing's zero delimiters let a reader
+/// that comes back resynchronise at the next packet. Returns the bytes dropped.
+fn write_or_drop<P: Write>(port: &mut P, mut out: &[u8]) -> io::Result<usize> {
+    while !out.is_empty() {
+        match port.write(out) {
+            Ok(0) => break,
+            Ok(n) => out = &out[n..],
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock) => break,
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(out.len())
 }
 
 /// An emulator running on its own thread behind a new pty, as `--rig
@@ -550,6 +565,49 @@ mod tests {
     use crate::rig::protocol::FrameReader;
 
     const MS: Duration = Duration::from_millis(1);
+
+    /// A line whose reader has stopped: it takes `room` bytes, then times out.
+    struct FullLine {
+        room: usize,
+        taken: Vec<u8>,
+    }
+
+    impl Write for FullLine {
+        fn write(&mut self, b: &[u8]) -> io::Result<usize> {
+            if self.room == 0 {
+                return Err(io::Error::new(io::ErrorKind::TimedOut, "Operation timed out"));
+            }
+            let n = b.len().min(self.room).min(7);
+            self.room -= n;
+            self.taken.extend_from_slice(&b[..n]);
+            Ok(n)
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_line_nobody_reads_drops_what_it_cannot_take_instead_of_failing() {
+        let mut line = FullLine { room: 20, taken: Vec::new() };
+        // Partial writes are carried on until the line is full...
+        assert_eq!(write_or_drop(&mut line, &[1; 12]).unwrap(), 0);
+        // ...then the rest is dropped, with no error, as a UART drops it.
+        assert_eq!(write_or_drop(&mut line, &[2; 12]).unwrap(), 4);
+        assert_eq!(write_or_drop(&mut line, &[3; 5]).unwrap(), 5);
+        assert_eq!(line.taken.len(), 20);
+        // A real failure (the port gone) is still an error.
+        struct Gone;
+        impl Write for Gone {
+            fn write(&mut self, _: &[u8]) -> io::Result<usize> {
+                Err(io::Error::new(io::ErrorKind::BrokenPipe, "gone"))
+            }
+            fn flush(&mut self) -> io::Result<()> {
+                Ok(())
+            }
+        }
+        assert!(write_or_drop(&mut Gone, &[1]).is_err());
+    }
 
     /// A console on a mock clock: frames in, STATUS out.
     struct Bench {

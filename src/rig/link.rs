@@ -30,10 +30,8 @@ pub enum LinkError {
     Lock(#[from] LockError),
     #[error("cannot open the rig's port {port}: {source}; check the cable, the path, and that you are in the dialout group")]
     Open { port: String, source: serialport::Error },
-    #[error(
-        "the rig's port {port} is open in another program (not a cathnav holding the lock); find it with `fuser -v {port}`"
-    )]
-    Busy { port: String },
+    #[error("the rig's port {port} is open in {holders}; find it with `fuser -v {port}`")]
+    Busy { port: String, holders: String },
     #[error("the rig's port failed: {0}")]
     Io(#[from] io::Error),
 }
@@ -442,9 +440,35 @@ pub fn open_serial(port: &str, lock_dir: &std::path::Path, now: Instant) -> Resu
         let busy = matches!(e.kind, serialport::ErrorKind::Io(io::ErrorKind::WouldBlock | io::ErrorKind::ResourceBusy))
             || d.contains("busy")
             || d.contains("exclusive lock");
-        if busy { LinkError::Busy { port: port.to_string() } } else { LinkError::Open { port: port.to_string(), source: e } }
+        if busy { LinkError::Busy { port: port.to_string(), holders: port_holders(port) } } else { LinkError::Open { port: port.to_string(), source: e } }
     })?;
     Ok(SerialLink { link: Link::new(p, now), lock })
+}
+
+/// Who has `port` open, in words, from /proc: a cathnav that holds it
+/// without the rig lock here (another lock folder, or the emulator serving
+/// on it) is named as such, not as "another program".
+fn port_holders(port: &str) -> String {
+    let Ok(want) = std::fs::canonicalize(port) else { return "another program".into() };
+    let mut found = Vec::new();
+    for proc_dir in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Some(pid) = proc_dir.file_name().to_str().and_then(|n| n.parse::<u32>().ok()) else { continue };
+        if pid == std::process::id() {
+            continue;
+        }
+        let holds = std::fs::read_dir(proc_dir.path().join("fd")).into_iter().flatten().flatten().any(|fd| std::fs::read_link(fd.path()).is_ok_and(|t| t == want));
+        if holds {
+            let cmd = std::fs::read(proc_dir.path().join("cmdline")).map(|b| b.split(|&c| c == 0).filter(|a| !a.is_empty()).map(|a| String::from_utf8_lossy(a).into_owned()).collect::<Vec<_>>().join(" ")).unwrap_or_default();
+            found.push((pid, cmd));
+        }
+    }
+    if found.is_empty() {
+        return "another program".into();
+    }
+    let is_cathnav = |cmd: &str| cmd.split_whitespace().next().is_some_and(|c| c.ends_with("cathnav"));
+    let named: Vec<String> = found.iter().map(|(pid, cmd)| format!("{} (pid {pid}: `{cmd}`)", if is_cathnav(cmd) { "a cathnav" } else { "another program" })).collect();
+    let why = if found.iter().any(|(_, c)| is_cathnav(c)) { ", holding it without the rig lock in this lock folder (another CATHNAV_LOCK_DIR, or the emulator serving on it)" } else { "" };
+    format!("{}{why}", named.join(" and "))
 }
 
 #[cfg(test)]

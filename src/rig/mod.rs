@@ -285,7 +285,17 @@ impl From<Target> for String {
 }
 
 /// Parses a target list such as `P1..P9`, `P1,P3,P7` or `all`.
-pub fn parse_targets(s: &str) -> Result<Vec<Target>, BadTarget> {
+/// A list of targets that is not one: a name that is no target, a range
+/// backwards, or a target named twice (a trial would run it twice as often).
+#[derive(Debug, Error, PartialEq)]
+pub enum BadTargets {
+    #[error(transparent)]
+    Target(#[from] BadTarget),
+    #[error("{0} is named twice in '{1}'; name each target once (e.g. P1..P9, P1,P3 or all)")]
+    Twice(Target, String),
+}
+
+pub fn parse_targets(s: &str) -> Result<Vec<Target>, BadTargets> {
     let s = s.trim();
     if s.eq_ignore_ascii_case("all") {
         return Ok(Target::all().collect());
@@ -295,7 +305,7 @@ pub fn parse_targets(s: &str) -> Result<Vec<Target>, BadTarget> {
         if let Some((a, b)) = part.split_once("..").or_else(|| part.split_once('-')) {
             let (a, b): (Target, Target) = (a.parse()?, b.parse()?);
             if a > b {
-                return Err(BadTarget(part.to_string()));
+                return Err(BadTarget(part.to_string()).into());
             }
             out.extend((a.0..=b.0).map(Target));
         } else {
@@ -303,7 +313,12 @@ pub fn parse_targets(s: &str) -> Result<Vec<Target>, BadTarget> {
         }
     }
     if out.is_empty() {
-        return Err(BadTarget(s.to_string()));
+        return Err(BadTarget(s.to_string()).into());
+    }
+    for (i, t) in out.iter().enumerate() {
+        if out[..i].contains(t) {
+            return Err(BadTargets::Twice(*t, s.to_string()));
+        }
     }
     Ok(out)
 }
@@ -359,6 +374,9 @@ mod tests {
         assert_eq!(v.iter().map(|t| t.number()).collect::<Vec<_>>(), vec![2, 5, 7]);
         assert_eq!(parse_targets("P3-P5").unwrap().len(), 3);
         assert!(parse_targets("P5..P3").is_err());
+        assert_eq!(parse_targets("P1,P1"), Err(BadTargets::Twice(Target(1), "P1,P1".into())));
+        assert!(parse_targets("P1..P4,P3").unwrap_err().to_string().contains("P3 is named twice"));
+        assert!(parse_targets("P0").unwrap_err().to_string().contains("'P0' is not a target"));
         assert!(parse_targets("").is_err());
     }
 

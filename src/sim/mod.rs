@@ -31,6 +31,13 @@ pub enum SimError {
     ParseConfig { path: String, message: String },
 }
 
+impl SimError {
+    /// A setting or file the user gave (all of them, today): exit code 2.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(self, SimError::BadConfig { .. } | SimError::ReadConfig { .. } | SimError::ParseConfig { .. })
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CatheterConfig {

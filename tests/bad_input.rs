@@ -1,0 +1,249 @@
+//! The bad-input sweep (manual/modes-and-faults.md, *Bad input*), end to
+//! end against the binary: each case gets one clear message that names the
+//! file or value, exit code 2 (1 where the run itself failed), no panic
+//! (101), no hang, and nothing overwritten.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn cathnav() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cathnav"));
+    c.env_remove("LD_LIBRARY_PATH").env("XDG_CONFIG_HOME", "/nonexistent-cathnav-config");
+    c
+}
+
+/// Runs to the end, killed after `limit` (a hang is a failure of its own).
+fn run_within(args: &[&str], limit: Duration) -> (i32, String) {
+    let mut child = cathnav().args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let t0 = Instant::now();
+    loop {
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            let o = child.wait_with_output().unwrap();
+            panic!("{args:?} still running after {limit:?}: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o: Output = child.wait_with_output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    (o.status.code().unwrap_or(-1), text)
+}
+
+fn run(args: &[&str]) -> (i32, String) {
+    run_within(args, Duration::from_secs(120))
+}
+
+/// Exit 2, no panic, and the message holds every one of `words`.
+fn refused(args: &[&str], words: &[&str]) {
+    let (code, text) = run(args);
+    assert_eq!(code, 2, "{args:?}: exit {code}: {text}");
+    assert!(!text.contains("panicked") && !text.contains("RUST_BACKTRACE"), "{args:?}: {text}");
+    for w in words {
+        assert!(text.contains(w), "{args:?}: no `{w}` in: {text}");
+    }
+}
+
+/// An untrained small checkpoint in `dir/name`.
+fn checkpoint(dir: &Path, name: &str) -> PathBuf {
+    let ck = dir.join(name);
+    let (code, text) = run(&["init-policy", "--preset", "small", "--out", ck.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    ck
+}
+
+fn edit_toml(ck: &Path, from: &str, to: &str) {
+    let f = ck.join("policy.toml");
+    let t = std::fs::read_to_string(&f).unwrap();
+    assert!(t.contains(from), "no `{from}` in {t}");
+    std::fs::write(&f, t.replacen(from, to, 1)).unwrap();
+}
+
+#[test]
+fn checkpoint_dimensions_are_bounded_before_anything_is_allocated() {
+    let dir = tempfile::tempdir().unwrap();
+    for (from, to, key) in [
+        ("seq_len = 8", "seq_len = 10000000000", "seq_len"),
+        ("ffn = 64", "ffn = 10000000000", "ffn"),
+        ("layers = 2", "layers = 100000", "layers"),
+        ("dim = 32", "dim = 30", "heads"),
+    ] {
+        let ck = checkpoint(dir.path(), key);
+        edit_toml(&ck, from, to);
+        let t0 = Instant::now();
+        refused(&["inspect", ck.to_str().unwrap()], &["policy.toml", key]);
+        assert!(t0.elapsed() < Duration::from_secs(60), "{key}: {:?}", t0.elapsed());
+    }
+    // horizon = 0 names the horizon, not the head counts.
+    let ck = checkpoint(dir.path(), "h0");
+    edit_toml(&ck, "[head]\n", "[head]\nhorizon = 0\n");
+    refused(&["inspect", ck.to_str().unwrap()], &["horizon = 0", "from 1 to 60"]);
+    // ...and in `trial`, the same file is the same exit code.
+    refused(&["trial", "--checkpoint", ck.to_str().unwrap(), "--runs", "1"], &["horizon = 0"]);
+}
+
+#[test]
+fn checkpoint_numbers_and_keys_are_checked_at_load() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, from, to, words) in [
+        ("unknown", "format = 1\n", "format = 1\nsmoothing = 3\n", vec!["unknown field `smoothing`"]),
+        ("fps0", "fps = 30.0", "fps = 0.0", vec!["fps = 0", "1 to 240"]),
+        ("fpsbig", "fps = 30.0", "fps = 1e300", vec!["fps = 1e300"]),
+        ("stdzero", "std = [\n    1.0,", "std = [\n    0.0,", vec!["[stats] std[0] = 0"]),
+        ("meannan", "mean = [\n    0.0,", "mean = [\n    nan,", vec!["[stats] mean[0] = NaN"]),
+        ("nostd", "std = [\n    1.0,\n    1.0,\n    1.0,\n]", "", vec!["missing field `std`", "[stats]"]),
+        ("headkey", "[head]\n", "[head]\nwidth = 3\n", vec!["unknown field `width`"]),
+    ] {
+        let ck = checkpoint(dir.path(), name);
+        edit_toml(&ck, from, to);
+        let mut w = vec!["policy.toml"];
+        w.extend(words);
+        refused(&["inspect", ck.to_str().unwrap()], &w);
+    }
+}
+
+#[test]
+fn a_checkpoint_trained_with_frame_statistics_refuses_to_load_without_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), "ck");
+    edit_toml(&ck, "format = 1\n", "format = 1\nframe_stats = true\n");
+    refused(&["inspect", ck.to_str().unwrap()], &["frame_stats.safetensors", "is missing", "copy the whole checkpoint"]);
+    // The committed demo says so and has them.
+    let demo = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/demo/policy.toml")).unwrap();
+    assert!(demo.contains("frame_stats = true"));
+}
+
+#[test]
+fn init_policy_never_replaces_a_checkpoint_without_force() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), "ck");
+    let weights = std::fs::read(ck.join("policy.safetensors")).unwrap();
+    std::fs::write(ck.join("frame_stats.safetensors"), b"trained statistics").unwrap();
+    refused(&["init-policy", "--preset", "small", "--seed", "9", "--out", ck.to_str().unwrap()], &["already holds", "frame_stats.safetensors", "nothing was written", "--force"]);
+    assert_eq!(std::fs::read(ck.join("policy.safetensors")).unwrap(), weights);
+    assert!(ck.join("frame_stats.safetensors").is_file());
+    // With --force it is replaced, and says what it replaced.
+    let (code, text) = run(&["init-policy", "--preset", "small", "--seed", "9", "--force", "--out", ck.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("--force") && text.contains("policy.safetensors"), "{text}");
+    assert_ne!(std::fs::read(ck.join("policy.safetensors")).unwrap(), weights);
+}
+
+#[test]
+fn run_with_a_policy_that_cannot_load_ends_at_once_with_its_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let cut = checkpoint(dir.path(), "cut");
+    let w = cut.join("policy.safetensors");
+    let bytes = std::fs::read(&w).unwrap();
+    std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
+    for policy in [PathBuf::from("/nonexistent-policy"), cut] {
+        let t0 = Instant::now();
+        let (code, text) = run_within(&["run", "--pad", "none", "--policy", policy.to_str().unwrap(), "--autonomous", "--seconds", "5"], Duration::from_secs(60));
+        assert_eq!(code, 2, "{policy:?}: {text}");
+        assert!(text.contains("the policy did not load") && text.contains(policy.to_str().unwrap()), "{text}");
+        // Bounded by --seconds (5) and the set-up, not the old 120 s wait.
+        assert!(t0.elapsed() < Duration::from_secs(30), "{policy:?}: {:?}", t0.elapsed());
+    }
+}
+
+#[test]
+fn flags_that_mean_nothing_are_refused_by_their_parsers() {
+    let ck = "/nonexistent-ck";
+    for (args, words) in [
+        (vec!["trial", "--checkpoint", ck, "--runs", "0"], vec!["--runs", "1 or more"]),
+        (vec!["trial", "--checkpoint", ck, "--threads", "0"], vec!["--threads", "1 to 256"]),
+        (vec!["trial", "--checkpoint", ck, "--targets", "P1,P1"], vec!["--targets", "P1 is named twice"]),
+        (vec!["trial", "--checkpoint", ck, "--targets", "P0"], vec!["--targets", "'P0' is not a target"]),
+        (vec!["trial", "--checkpoint", ck, "--seed", "-1"], vec!["--seed", "not a seed"]),
+        (vec!["train", "--data", "d", "--split", "episode", "--out", "o", "--batch", "0"], vec!["--batch", "1 or more"]),
+        (vec!["train", "--data", "d", "--split", "episode", "--out", "o", "--epochs", "0"], vec!["--epochs", "1 or more"]),
+        (vec!["replay", "x.mcap", "--speed", "0"], vec!["--speed", "0.1 to 10"]),
+        (vec!["replay", "x.mcap", "--speed", "100"], vec!["--speed", "0.1 to 10"]),
+        (vec!["replay", "x.mcap", "--speed", "nan"], vec!["--speed", "0.1 to 10"]),
+        (vec!["sim", "generate", "--out", "o", "--episodes", "0"], vec!["--episodes", "1 or more"]),
+        (vec!["sim", "generate", "--out", "o", "--targets", "P3,P1..P4"], vec!["--targets", "P3 is named twice"]),
+    ] {
+        refused(&args, &words);
+    }
+    // A seed that is a seed is taken (negative where the seed is libtorch's).
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("neg");
+    let (code, text) = run(&["init-policy", "--preset", "small", "--seed", "-3", "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+}
+
+#[test]
+fn exports_refuse_a_used_folder_and_a_recording_given_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let (code, text) = run(&["sim", "generate", "--episodes", "1", "--targets", "P1", "--out", data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    let ep = std::fs::read_dir(&data).unwrap().filter_map(|e| e.ok()).map(|e| e.path()).find(|p| p.extension().is_some_and(|x| x == "mcap")).unwrap();
+    let used = dir.path().join("used");
+    std::fs::create_dir_all(&used).unwrap();
+    std::fs::write(used.join("notes.txt"), b"mine").unwrap();
+    refused(&["export", "lerobot", "--out", used.to_str().unwrap(), data.to_str().unwrap()], &["already holds", "notes.txt"]);
+    assert_eq!(std::fs::read(used.join("notes.txt")).unwrap(), b"mine");
+    let out = dir.path().join("lr");
+    refused(&["export", "lerobot", "--out", out.to_str().unwrap(), data.to_str().unwrap(), ep.to_str().unwrap()], &["is given twice"]);
+    assert!(!out.exists());
+}
+
+#[test]
+fn bad_paths_are_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let folder = dir.path().join("x.mcap");
+    std::fs::create_dir_all(&folder).unwrap();
+    refused(&["inspect", folder.to_str().unwrap()], &["x.mcap", "not a checkpoint"]);
+    refused(&["replay", "--pad", "none", dir.path().join("missing.mcap").to_str().unwrap()], &["missing.mcap"]);
+}
+
+#[test]
+fn the_emulator_keeps_serving_with_nobody_reading() {
+    // STATUS every 1 ms fills the pty's buffer within about a second; it
+    // used to end with "Operation timed out" (exit 1) once it was full.
+    let (code, text) = run_within(&["rig", "emulator", "--status-ms", "1", "--seconds", "3"], Duration::from_secs(30));
+    assert_eq!(code, 0, "{text}");
+}
+
+#[test]
+fn a_port_held_by_a_cathnav_without_the_lock_names_that_cathnav() {
+    use std::io::BufRead;
+    let mut emu = cathnav().args(["rig", "emulator"]).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(emu.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let pty = line.trim().to_string();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    // A real rig's session needs a real camera: a recording stands in.
+    let data = a.path().join("data");
+    let (code, text) = run(&["sim", "generate", "--episodes", "1", "--targets", "P1", "--out", data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    let camera = format!("file:{}", data.join("P1-ep000.mcap").display());
+    // One cathnav drives the rig with its lock in one folder...
+    let mut first = cathnav()
+        .args(["run", "--pad", "none", "--rig", &format!("serial:{pty}"), "--camera", &camera, "--seconds", "30"])
+        .env("CATHNAV_LOCK_DIR", a.path())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // ...and `rig status` looks with another lock folder: the port refuses,
+    // and the message says who holds it.
+    let mut text = String::new();
+    for _ in 0..50 {
+        std::thread::sleep(Duration::from_millis(200));
+        let (code, t) = run(&["rig", "status", "--port", &pty, "--lock-dir", b.path().to_str().unwrap()]);
+        text = t;
+        if code != 0 && text.contains("is open in") {
+            break;
+        }
+    }
+    let _ = first.kill();
+    let _ = emu.kill();
+    let _ = (first.wait(), emu.wait());
+    assert!(text.contains("a cathnav (pid") && text.contains("without the rig lock"), "{text}");
+}
