@@ -70,6 +70,7 @@ fn checkpoint_dimensions_are_bounded_before_anything_is_allocated() {
         ("ffn = 64", "ffn = 10000000000", "ffn"),
         ("layers = 2", "layers = 100000", "layers"),
         ("dim = 32", "dim = 30", "heads"),
+        ("[head]\n", "[head]\nhorizon = 10000000000\n", "horizon"),
     ] {
         let ck = checkpoint(dir.path(), key);
         edit_toml(&ck, from, to);
@@ -139,7 +140,9 @@ fn run_with_a_policy_that_cannot_load_ends_at_once_with_its_error() {
     let w = cut.join("policy.safetensors");
     let bytes = std::fs::read(&w).unwrap();
     std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
-    for policy in [PathBuf::from("/nonexistent-policy"), cut] {
+    let toml = checkpoint(dir.path(), "toml");
+    std::fs::write(toml.join("policy.toml"), "format = 1\nfps = [30\n").unwrap();
+    for policy in [PathBuf::from("/nonexistent-policy"), cut, toml] {
         let t0 = Instant::now();
         let (code, text) = run_within(&["run", "--pad", "none", "--policy", policy.to_str().unwrap(), "--autonomous", "--seconds", "5"], Duration::from_secs(60));
         assert_eq!(code, 2, "{policy:?}: {text}");
@@ -246,4 +249,105 @@ fn a_port_held_by_a_cathnav_without_the_lock_names_that_cathnav() {
     let _ = emu.kill();
     let _ = (first.wait(), emu.wait());
     assert!(text.contains("a cathnav (pid") && text.contains("without the rig lock"), "{text}");
+}
+
+/// One episode of `sim generate` in `dir/data`, and its path.
+fn one_episode(dir: &Path) -> (PathBuf, PathBuf) {
+    let data = dir.join("data");
+    let (code, text) = run(&["sim", "generate", "--episodes", "1", "--targets", "P2", "--out", data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    let ep = data.join("P2-ep000.mcap");
+    assert!(ep.is_file());
+    (data, ep)
+}
+
+/// Cuts a recording's last third off (a crash that lost its summary).
+fn cut_tail(p: &Path) {
+    let b = std::fs::read(p).unwrap();
+    std::fs::write(p, &b[..b.len() * 2 / 3]).unwrap();
+}
+
+#[test]
+fn repair_writes_only_where_asked_and_says_what_was_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ep) = one_episode(dir.path());
+    let e = ep.to_str().unwrap();
+    // A whole recording: nothing to repair, nothing written.
+    let fixed = dir.path().join("fixed");
+    std::fs::create_dir_all(&fixed).unwrap();
+    let out = fixed.join("P2.mcap");
+    refused(&["inspect", e, "--repair", "--out", out.to_str().unwrap()], &["is whole", "nothing to repair"]);
+    // --repair needs --out (clap names it).
+    refused(&["inspect", e, "--repair"], &["--out"]);
+    cut_tail(&ep);
+    // Beside the damaged one it would count as a second episode: refused.
+    refused(&["inspect", e, "--repair", "--out", data.join("again.mcap").to_str().unwrap()], &["recording's own folder"]);
+    assert_eq!(std::fs::read_dir(&data).unwrap().count(), 1);
+    let (code, text) = run(&["inspect", e, "--repair", "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("kept") && text.contains("lost") && out.is_file(), "{text}");
+    // An existing file is not overwritten.
+    refused(&["inspect", e, "--repair", "--out", out.to_str().unwrap()], &["already exists"]);
+}
+
+#[test]
+fn dataset_commands_name_damaged_recordings_and_skip_or_use_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ep) = one_episode(dir.path());
+    let (code, text) = run(&["sim", "generate", "--episodes", "1", "--targets", "P3", "--out", data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    cut_tail(&ep);
+    let out = dir.path().join("lr");
+    let (code, text) = run(&["export", "lerobot", "--out", out.to_str().unwrap(), data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("1 damaged recordings skipped") && text.contains("P2-ep000.mcap") && text.contains("cut short"), "{text}");
+    assert!(text.contains("1 episodes"), "{text}");
+    let out = dir.path().join("lr-all");
+    let (code, text) = run(&["export", "lerobot", "--damaged", "use", "--out", out.to_str().unwrap(), data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("1 damaged recordings used") && text.contains("2 episodes"), "{text}");
+    // `sim generate` over the damaged one moves it aside and records it again.
+    let (code, text) = run(&["sim", "generate", "--episodes", "1", "--targets", "P2", "--out", data.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("moved to") && text.contains("1 damaged ones recorded again"), "{text}");
+    assert!(data.join("P2-ep000.mcap.damaged").is_file());
+    let (code, text) = run(&["inspect", ep.to_str().unwrap()]);
+    assert!(code == 0 && text.contains("whole (closed properly)"), "{text}");
+}
+
+/// One bad input per command family: each exits 2, with no panic.
+#[test]
+fn every_command_family_exits_2_for_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad_config = dir.path().join("config.toml");
+    std::fs::write(&bad_config, "[devices]\nrig = \"usb\"\n").unwrap();
+    let png = dir.path().join("not-a-picture.png");
+    std::fs::write(&png, b"text").unwrap();
+    let used = dir.path().join("used");
+    std::fs::create_dir_all(&used).unwrap();
+    std::fs::write(used.join("x"), b"x").unwrap();
+    let (cfg, p, u) = (bad_config.to_str().unwrap(), png.to_str().unwrap(), used.to_str().unwrap());
+    for args in [
+        vec!["sim", "run", "--target", "P10"],
+        vec!["sim", "bench", "--frames", "0"],
+        vec!["rig", "status", "--port", "/dev/cathnav-no-such-port"],
+        vec!["inspect", "/nonexistent.mcap"],
+        vec!["export", "lerobot", "--out", u, "/nonexistent"],
+        vec!["record-bench", "--fps", "0"],
+        vec!["encode", "--encoder", "synthetic-tiny:1", "--out", "/tmp/cathnav-never.safetensors", p],
+        vec!["predict", "--checkpoint", "/nonexistent", "--goal", p, "--states", p, "--frames", p],
+        vec!["init-policy", "--preset", "huge", "--out", "/tmp/cathnav-never"],
+        vec!["average-policy", "--checkpoint", "/nonexistent-a", "/nonexistent-b", "--out", "/tmp/cathnav-never"],
+        vec!["bench", "policy", "--threads", "0"],
+        vec!["replay", "/nonexistent.mcap"],
+        vec!["run", "--config", cfg, "--seconds", "1"],
+        vec!["console", "--config", cfg],
+        vec!["bench-loop", "override", "--n", "0"],
+        vec!["trial", "--checkpoint", "/nonexistent", "--runs", "1"],
+        vec!["eval", "--checkpoint", "/nonexistent", "--data", "/nonexistent", "--split", "episode"],
+    ] {
+        let (code, text) = run(&args);
+        assert_eq!(code, 2, "{args:?}: exit {code}: {text}");
+        assert!(!text.contains("panicked"), "{args:?}: {text}");
+    }
 }

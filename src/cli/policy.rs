@@ -150,7 +150,9 @@ fn open_encoder(spec: &str, device: Device) -> anyhow::Result<Encoder> {
 }
 
 fn read_image(p: &Path) -> anyhow::Result<image::RgbImage> {
-    Ok(image::open(p).with_context(|| format!("image {}: cannot read it (PNG or JPEG expected)", p.display()))?.to_rgb8())
+    // The image error's text once (its Display already holds its source).
+    let img = image::open(p).map_err(|e| crate::policy::PolicyError::Image { file: p.to_path_buf(), reason: format!("cannot read it (PNG or JPEG expected): {e}") })?;
+    Ok(img.to_rgb8())
 }
 
 pub fn encode(a: EncodeArgs) -> anyhow::Result<()> {

@@ -717,6 +717,27 @@ mod tests {
         assert!(e.contains("[goal_stats] std[5] = -1"), "{e}");
     }
 
+    /// A save that cannot write (a full disk, a file where the folder
+    /// should be) says so, and is the machine's failure, not bad input.
+    #[test]
+    fn a_failed_save_says_it_cannot_write() {
+        let dir = tempfile::tempdir().unwrap();
+        let blocker = dir.path().join("file");
+        std::fs::write(&blocker, b"x").unwrap();
+        let e = small().save(&blocker.join("ck")).err().unwrap();
+        assert!(!e.is_bad_input());
+        let e = e.to_string();
+        assert!(e.contains("cannot") && !e.contains("cannot read"), "{e}");
+        // The weights file alone: a folder in the way of the file.
+        let ck = dir.path().join("ck");
+        small().save(&ck).unwrap();
+        std::fs::remove_file(ck.join(WEIGHTS_NAME)).unwrap();
+        std::fs::create_dir_all(ck.join(WEIGHTS_NAME).join("x")).unwrap();
+        let e = small().save(&ck).err().unwrap();
+        assert!(matches!(e, PolicyError::Write { .. }), "{e}");
+        assert!(e.to_string().contains("cannot write") && e.to_string().contains("free space"), "{e}");
+    }
+
     #[test]
     fn bad_checkpoints_name_the_file_and_fix() {
         let dir = tempfile::tempdir().unwrap();

@@ -510,6 +510,7 @@ pub fn check_whole(path: &Path) -> Result<(), String> {
             }
             Ok(LinearReadEvent::Record { opcode, .. }) => footer |= opcode == mcap::records::op::FOOTER,
             Err(mcap::McapError::BadDataCrc { .. }) => return Err("its data fails the CRC written at its end (a chunk was changed on disk)".into()),
+            Err(mcap::McapError::UnexpectedEof | mcap::McapError::UnexpectedEoc) => return Err("cut short: it ends in the middle of a record (a crash, or a copy that stopped)".into()),
             Err(e) => return Err(format!("damaged: {e}")),
         }
     }
