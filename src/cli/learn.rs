@@ -277,7 +277,7 @@ pub struct TrainBenchArgs {
     pub preset: String,
     #[arg(long, value_enum, num_args = 1.., default_values = ["neighbours", "random"])]
     pub batching: Vec<Batching>,
-    /// Batches per measurement (after one warm-up batch) (1 or more).
+    /// Batches per measurement, 1 or more (after one warm-up batch).
     #[arg(long, default_value_t = 3, value_parser = super::count::<usize>)]
     pub batches: usize,
     /// Windows per batch (1 or more).

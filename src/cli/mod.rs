@@ -161,14 +161,13 @@ pub(crate) fn refuse_used_folder(dir: &std::path::Path, force: bool, what: &str)
     if dir.exists() && !dir.is_dir() {
         exit::bad_input!("--out {}: is a file, not a folder; choose a folder for the {what}", dir.display());
     }
-    let held: Vec<String> = match std::fs::read_dir(dir) {
+    let mut names: Vec<String> = match std::fs::read_dir(dir) {
         Ok(d) => d.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect(),
         Err(_) => return Ok(()),
     };
-    if held.is_empty() {
+    if names.is_empty() {
         return Ok(());
     }
-    let mut names = held.clone();
     names.sort();
     let shown = if names.len() > 4 { format!("{} and {} more", names[..4].join(", "), names.len() - 4) } else { names.join(", ") };
     if force {

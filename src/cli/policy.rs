@@ -96,10 +96,10 @@ pub enum BenchCommand {
 pub struct BenchPolicyArgs {
     #[arg(long, default_value = "paper")]
     pub preset: String,
-    /// Steps per measurement (p50 and p99 over them) (1 or more).
+    /// Steps per measurement, 1 or more (p50 and p99 over them).
     #[arg(long, default_value_t = 200, value_parser = super::count::<usize>)]
     pub steps: usize,
-    /// Steps of the plain step (re-encodes the whole window: slow) (1 or more).
+    /// Steps of the plain step, 1 or more (it re-encodes the whole window: slow).
     #[arg(long, default_value_t = 5, value_parser = super::count::<usize>)]
     pub plain_steps: usize,
     /// Precisions to measure.
@@ -107,7 +107,7 @@ pub struct BenchPolicyArgs {
     pub precision: Vec<Precision>,
     #[arg(long, default_value = "auto", value_parser = parse_device)]
     pub device: Device,
-    /// libtorch threads (default: libtorch's choice, one per core) (1 to 256).
+    /// libtorch threads, 1 to 256 (default: libtorch's choice, one per core).
     #[arg(long, value_parser = super::threads)]
     pub threads: Option<i32>,
     #[arg(long)]

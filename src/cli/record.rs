@@ -132,12 +132,13 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
         print!("{}", record::dataset::splits_table(&ds)?);
         return Ok(());
     }
-    if let (true, Some(out)) = (a.repair, &a.out) {
+    // clap gives --repair and --out together or not at all.
+    if let Some(out) = &a.out {
         repair_target_ok(&a.path, out)?;
     }
     let s = EpisodeReader::open(&a.path)?.summarize()?;
     print_summary(&s);
-    if let (true, Some(out)) = (a.repair, &a.out) {
+    if let Some(out) = &a.out {
         if !s.recovered && !s.partial {
             super::exit::bad_input!("{}: is whole; there is nothing to repair (no copy was written)", a.path.display());
         }

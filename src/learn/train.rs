@@ -967,7 +967,7 @@ mod tests {
             takeover_weight: 1.0,
             takeover_lead_s: 2.0,
         };
-        let e = train(&o, &ds, &cache).err().expect("training on NaN tokens fails").to_string();
+        let e = train(&o, &ds, &cache).map(|_| ()).expect_err("training on NaN tokens fails").to_string();
         assert!(e.contains("feature cache") && e.contains("damaged") && !e.contains("lower --lr"), "{e}");
     }
 

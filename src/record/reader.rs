@@ -139,10 +139,9 @@ pub struct EpisodeReader {
 
 fn options() -> LinearReaderOptions {
     LinearReaderOptions::default()
-        .with_prevalidate_chunk_crcs(true)
-        .with_validate_chunk_crcs(true)
-        // Chunks come whole, to be checked and read one by one: a damaged
-        // chunk is skipped, not the end of what can be read.
+        // Chunks come whole, to be checked (CRC included) and read one by
+        // one in `chunk_records`: a damaged chunk is skipped, not the end of
+        // what can be read.
         .with_emit_chunks(true)
         // A foreign file's garbage "length" must not allocate gigabytes.
         .with_record_length_limit(1 << 30)
@@ -158,6 +157,7 @@ impl EpisodeReader {
     /// Opens a recording and reads its metadata.
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         let file = File::open(path).map_err(|source| RecordError::Open { path: path.to_path_buf(), source })?;
+        let summary = Raw::summary(path, &file);
         let mut r = Raw {
             source: BufReader::with_capacity(1 << 20, file),
             lin: LinearReader::new_with_options(options()),
@@ -170,8 +170,8 @@ impl EpisodeReader {
             loss: Loss::default(),
             counted: None,
         };
-        if let Ok(f) = File::open(path) {
-            r.read_summary(path, &f);
+        if let Some(s) = summary {
+            r.use_summary(s);
         }
         let mut seen_header = false;
         loop {
@@ -357,15 +357,18 @@ impl Raw {
     /// known even if the chunk that first defined it is damaged, and the
     /// statistics count what should be there. A file still being written
     /// (`.partial`) has none and is not mapped.
-    fn read_summary(&mut self, path: &Path, file: &File) {
+    fn summary(path: &Path, file: &File) -> Option<mcap::Summary> {
         if path.extension().is_some_and(|e| e == "partial") {
-            return;
+            return None;
         }
         // SAFETY: a closed recording is not written again; were it changed
         // under the map, what is read is bytes of a file, checked by the
         // parser like any others.
-        let Ok(map) = (unsafe { memmap2::Mmap::map(file) }) else { return };
-        let Ok(Some(summary)) = mcap::Summary::read(&map) else { return };
+        let map = unsafe { memmap2::Mmap::map(file) }.ok()?;
+        mcap::Summary::read(&map).ok().flatten()
+    }
+
+    fn use_summary(&mut self, summary: mcap::Summary) {
         let mut channels: Vec<_> = summary.channels.values().collect();
         channels.sort_by_key(|c| c.id);
         for c in channels {

@@ -298,7 +298,7 @@ fn an_undecodable_tick_loses_itself_alone() {
         if i == 7 {
             t.commanded.translation = f32::NAN;
         } else {
-            want.push(Item::Tick(t.clone()));
+            want.push(Item::Tick(t));
         }
         rec.write_tick(&t).unwrap();
     }
