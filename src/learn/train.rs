@@ -918,30 +918,18 @@ mod tests {
         false
     }
 
-    /// A feature cache whose tokens are NaN (a damaged disk) is named as
-    /// damaged; it used to be blamed on the learning rate.
-    #[test]
-    fn a_damaged_feature_cache_is_named_not_blamed_on_the_learning_rate() {
-        let tmp = tempfile::tempdir().unwrap();
-        let ds = super::super::test_dataset(&tmp.path().join("data"), 3, "P1");
-        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
-        let root = tmp.path().join("cache");
-        let cache = FeatureCache::open_or_build(&ds, &root, &src, &mut super::super::cache::Quiet).unwrap();
-        let tokens = cache.dir.join(super::super::cache::TOKENS_NAME);
-        let n = std::fs::metadata(&tokens).unwrap().len() as usize;
-        drop(cache);
-        std::fs::write(&tokens, vec![0xffu8; n]).unwrap(); // f16 0xffff is NaN
-        let cache = FeatureCache::open_or_build(&ds, &root, &src, &mut super::super::cache::Quiet).unwrap();
-        let o = TrainOptions {
-            data: ds.root.clone(),
-            cache_root: root.clone(),
+    /// The small preset's options for a test run of `epochs` into `out`.
+    fn small_options(data: &Path, cache_root: &Path, src: &EncoderSource, out: &Path, epochs: usize) -> TrainOptions {
+        TrainOptions {
+            data: data.to_path_buf(),
+            cache_root: cache_root.to_path_buf(),
             split: SplitKind::Episode,
             preset: "small".into(),
             model: ModelKind::DinoCva,
             variant: Variant::Full,
             encoder: src.clone(),
-            out: tmp.path().join("out"),
-            epochs: 1,
+            out: out.to_path_buf(),
+            epochs,
             batch: 16,
             lr: 1e-3,
             patience: 10,
@@ -966,7 +954,24 @@ mod tests {
             goal_query: false,
             takeover_weight: 1.0,
             takeover_lead_s: 2.0,
-        };
+        }
+    }
+
+    /// A feature cache whose tokens are NaN (a damaged disk) is named as
+    /// damaged; it used to be blamed on the learning rate.
+    #[test]
+    fn a_damaged_feature_cache_is_named_not_blamed_on_the_learning_rate() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = super::super::test_dataset(&tmp.path().join("data"), 3, "P1");
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let root = tmp.path().join("cache");
+        let cache = FeatureCache::open_or_build(&ds, &root, &src, &mut super::super::cache::Quiet).unwrap();
+        let tokens = cache.dir.join(super::super::cache::TOKENS_NAME);
+        let n = std::fs::metadata(&tokens).unwrap().len() as usize;
+        drop(cache);
+        std::fs::write(&tokens, vec![0xffu8; n]).unwrap(); // f16 0xffff is NaN
+        let cache = FeatureCache::open_or_build(&ds, &root, &src, &mut super::super::cache::Quiet).unwrap();
+        let o = small_options(&ds.root, &root, &src, &tmp.path().join("out"), 1);
         let e = train(&o, &ds, &cache).map(|_| ()).expect_err("training on NaN tokens fails").to_string();
         assert!(e.contains("feature cache") && e.contains("damaged") && !e.contains("lower --lr"), "{e}");
     }
@@ -1072,41 +1077,7 @@ mod tests {
         assert_eq!(batches(&all, 16, Batching::Random, 1).iter().map(|b| b.len()).sum::<usize>(), all.len());
 
         // Two epochs in one go equal one epoch, then a resumed second one.
-        let opts = |out: &Path, epochs: usize| TrainOptions {
-            data: ds.root.clone(),
-            cache_root: tmp.path().join("cache"),
-            split: SplitKind::Episode,
-            preset: "small".into(),
-            model: ModelKind::DinoCva,
-            variant: Variant::Full,
-            encoder: src.clone(),
-            out: out.to_path_buf(),
-            epochs,
-            batch: 16,
-            lr: 1e-3,
-            patience: 10,
-            seed: 4,
-            batching: Batching::Neighbours,
-            stride: 8,
-            val_stride: 8,
-            restart: false,
-            progress: false,
-            stop_after: None,
-            preroll: true,
-            history_noise: 0.0,
-            goal_augment: false,
-            goal_norm: GoalNorm::Feature,
-            goal_noise: 0.0,
-            init: None,
-            positions: false,
-            horizon: 1,
-            first_weight: 1.0,
-            mlp: None,
-            goal_skip: false,
-            goal_query: false,
-            takeover_weight: 1.0,
-            takeover_lead_s: 2.0,
-        };
+        let opts = |out: &Path, epochs: usize| small_options(&ds.root, &tmp.path().join("cache"), &src, out, epochs);
         let a = tmp.path().join("a");
         let ra = train(&opts(&a, 2), &ds, &cache).unwrap();
         let b = tmp.path().join("b");
