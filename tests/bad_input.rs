@@ -288,6 +288,13 @@ fn repair_writes_only_where_asked_and_says_what_was_lost() {
     assert!(text.contains("kept") && text.contains("lost") && out.is_file(), "{text}");
     // An existing file is not overwritten.
     refused(&["inspect", e, "--repair", "--out", out.to_str().unwrap()], &["already exists"]);
+    // Cut just after its metadata: no tick is readable, and no empty copy is written.
+    let b = std::fs::read(&ep).unwrap();
+    let early = data.join("early.mcap.partial");
+    std::fs::write(&early, &b[..1200.min(b.len())]).unwrap();
+    let empty = fixed.join("empty.mcap");
+    refused(&["inspect", early.to_str().unwrap(), "--repair", "--out", empty.to_str().unwrap()], &["no tick of it can be read"]);
+    assert!(!empty.exists());
 }
 
 #[test]
