@@ -144,8 +144,8 @@ impl Config {
                 "one of \"halfblocks\" (default), \"auto\", \"sixel\", \"kitty\"".into(),
             ));
         }
-        if !(0.0..0.9).contains(&self.pad.dead_zone) {
-            return Err(bad("pad.dead_zone".into(), self.pad.dead_zone.to_string(), "out of range".into(), "a deflection from 0 to 0.9 (default 0.1)".into()));
+        if !(0.0..crate::devices::pad::MAX_DEAD_ZONE).contains(&self.pad.dead_zone) {
+            return Err(bad("pad.dead_zone".into(), self.pad.dead_zone.to_string(), "out of range".into(), "a deflection from 0 up to (not including) 0.9 (default 0.1)".into()));
         }
         if let Err(e) = KeyMap::from_config(&self.keys) {
             return Err(bad(format!("keys.{}", e.action), e.value, e.problem, e.fix));

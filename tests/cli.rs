@@ -95,3 +95,22 @@ fn a_closed_pipe_ends_quietly() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// Autonomy ends at its goal: the operator has the catheter back (manual,
+/// zero stick) from the tick after "P3 reached", instead of the policy
+/// pushing on against the vessel's end (`run` without --until-done goes on).
+#[test]
+fn autonomy_hands_back_at_its_goal() {
+    let demo = concat!(env!("CARGO_MANIFEST_DIR"), "/policies/demo");
+    let out = cathnav().args(["run", "--pad", "none", "--policy", demo, "--autonomous", "--target", "P3", "--lockstep", "--seconds", "16", "--json"]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["goal_reached"], true, "{text}");
+    let events: Vec<&str> = v["events"].as_array().unwrap().iter().filter_map(|e| e.as_str()).collect();
+    let at = |what: &str| events.iter().find(|e| e.contains(what)).and_then(|e| e.split('s').next()).and_then(|t| t.parse::<f64>().ok());
+    let reached = at("P3 reached").expect("a goal event");
+    assert_eq!(at("autonomy handed back to the operator"), Some(reached), "{events:?}");
+    let (auto, manual) = (v["autonomous_ticks"].as_u64().unwrap(), v["manual_ticks"].as_u64().unwrap());
+    assert!(manual > 30 && (auto as f64) <= reached * 30.0 + 2.0, "{auto} autonomous, {manual} manual ticks; reached at {reached} s");
+}

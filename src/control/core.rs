@@ -12,7 +12,8 @@ use super::faults::{Fault, FaultAction};
 use super::gate::{Gate, GateConfig};
 use crate::rig::{AxisPositions, CommandSource, JoystickState, Mode, Target};
 
-/// The pad as read this tick (after its dead zone).
+/// The pad as read this tick (after its dead zone, applied once to the raw
+/// deflection: any nonzero axis is the operator's input).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PadSample {
     pub stick: JoystickState,
@@ -86,8 +87,6 @@ pub enum Refusal {
 #[serde(default, deny_unknown_fields)]
 pub struct LoopConfig {
     pub fps: f64,
-    /// A pad axis beyond this is an operator's input (the override).
-    pub dead_zone: f32,
     pub frame_budget_ms: u64,
     pub telemetry_budget_ms: u64,
     /// A proposal for a tick older than this many ticks is stale.
@@ -106,7 +105,6 @@ impl Default for LoopConfig {
     fn default() -> Self {
         Self {
             fps: 30.0,
-            dead_zone: 0.1,
             frame_budget_ms: 100,
             telemetry_budget_ms: 100,
             proposal_budget_ticks: 2,
@@ -280,8 +278,11 @@ impl ControlLoop {
 
         // The override comes first: any operator input during autonomy or
         // replay hands back in this very tick, with a zero command.
-        let dz = self.cfg.dead_zone;
-        let pad_moved = input.pad.stick.to_array().iter().any(|v| !v.is_finite() || v.abs() > dz) || input.pad.button;
+        // The pad applied its one dead zone to the raw deflection already
+        // (devices/pad.rs): any stick it reports off zero is past it. A
+        // second test here against a dead zone of the rescaled value made
+        // the override need almost twice the configured deflection.
+        let pad_moved = input.pad.stick.to_array().iter().any(|v| !v.is_finite() || *v != 0.0) || input.pad.button;
         let keys_moved = !input.keyboard.is_zero();
         if matches!(self.mode, Mode::Autonomous | Mode::Replay) && (pad_moved || keys_moved) {
             intervention = true;

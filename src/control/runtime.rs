@@ -1001,6 +1001,12 @@ impl Runtime {
             self.goal_reached = true;
             let g = self.goal.map(|g| g.to_string()).unwrap_or_default();
             self.note(EventKind::GoalReached, format!("{g} reached"));
+            // Autonomy ends at its goal: the operator has the catheter back
+            // from the next tick (a policy left driving pushed against the
+            // vessel's end until it handed back on its own).
+            if self.control.mode() == Mode::Autonomous && self.request(Request::Disengage) {
+                self.note(EventKind::Intervention, format!("goal {g} reached: autonomy handed back to the operator"));
+            }
         }
 
         self.render_inline();

@@ -335,14 +335,18 @@ fn pad_disconnect_stops_and_a_stuck_button_keeps_autonomy_from_driving() {
     assert!(r.ticks > 3, "{r:?}");
 }
 
+/// The real pad path (raw input, the pad map's dead zone of 0.1, the loop):
+/// just under the configured deflection nothing happens, just over it the
+/// operator takes over. (The loop used to test the rescaled value against
+/// the dead zone again: the override fired only past 0.19 raw.)
 #[test]
 fn a_pad_deflection_past_the_dead_zone_takes_over_in_the_same_tick() {
     let (h, j, pad) = realtime(ScriptedPilot::constant(JoystickState::new(0.3, 0.0, 0.0)), Injections::default());
     engage_live(&h);
-    pad.send(PadInput::Axis(PadAxis::RightStickX, 0.05)).unwrap(); // inside the dead zone
+    pad.send(PadInput::Axis(PadAxis::RightStickX, 0.099)).unwrap(); // just inside the dead zone
     std::thread::sleep(Duration::from_millis(150));
     assert_eq!(until(&h, 1.0, |_| true).unwrap().record.mode, Mode::Autonomous);
-    pad.send(PadInput::Axis(PadAxis::RightStickX, 0.5)).unwrap();
+    pad.send(PadInput::Axis(PadAxis::RightStickX, 0.11)).unwrap(); // just past it
     let u = until(&h, 1.0, |u| u.record.mode != Mode::Autonomous).expect("handed back");
     assert!(u.record.intervention);
     assert_eq!(u.record.commanded, JoystickState::ZERO);

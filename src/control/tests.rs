@@ -136,8 +136,8 @@ proptest! {
             b.step(|_| {});
         }
         let o = b.step(|i| { i.pad = pad; i.keyboard = keys; });
-        let dz = b.lp.config().dead_zone;
-        let moved = pad.stick.to_array().iter().any(|v| !v.is_finite() || v.abs() > dz) || pad.button || !keys.is_zero();
+        // The pad's sample is past its dead zone already: anything off zero moved.
+        let moved = pad.stick.to_array().iter().any(|v| !v.is_finite() || *v != 0.0) || pad.button || !keys.is_zero();
         if moved {
             prop_assert_eq!(o.command, JoystickState::ZERO);
             prop_assert_eq!(o.mode, Mode::Manual);

@@ -109,7 +109,7 @@ impl Default for PadMapping {
 pub enum PadMapError {
     #[error("pad map {file}: {msg}; see manual/real-rig.md for the keys")]
     Parse { file: String, msg: String },
-    #[error("pad map: dead_zone {0} must be in 0..1 (default 0.1)")]
+    #[error("pad map: dead_zone {0} must be a deflection from 0 up to (not including) 0.9 (default 0.1)")]
     DeadZone(f32),
     #[error("pad map: {0:?} drives two axes; give each axis its own input")]
     Shared(PadAxis),
@@ -125,7 +125,7 @@ impl PadMapping {
     }
 
     pub fn validate(&self) -> Result<(), PadMapError> {
-        if !(0.0..1.0).contains(&self.dead_zone) {
+        if !(0.0..MAX_DEAD_ZONE).contains(&self.dead_zone) {
             return Err(PadMapError::DeadZone(self.dead_zone));
         }
         let b = [self.translation.input, self.rotation.input, self.knob.input];
@@ -145,6 +145,10 @@ impl PadMapping {
         }
     }
 }
+
+/// The largest dead zone a pad map or the config may set (exclusive): the
+/// one bound everywhere. Past it the override would need most of the stick.
+pub const MAX_DEAD_ZONE: f32 = 0.9;
 
 /// Zero inside the dead zone, rescaled outside it.
 pub fn apply_dead_zone(v: f32, dz: f32) -> f32 {
@@ -469,8 +473,14 @@ mod tests {
 
     #[test]
     fn bad_maps_are_refused_with_the_fix() {
-        let e = PadMapping::from_toml("dead_zone = 1.5", "p.toml").unwrap_err();
-        assert!(e.to_string().contains("0..1"), "{e}");
+        // One bound for the dead zone everywhere: the pad map's is the config's.
+        for dz in ["1.5", "0.95", "0.9"] {
+            let e = PadMapping::from_toml(&format!("dead_zone = {dz}"), "p.toml").unwrap_err();
+            assert!(e.to_string().contains("up to (not including) 0.9"), "{e}");
+            let c = crate::config::Config::parse(&format!("[pad]\ndead_zone = {dz}\n"), std::path::Path::new("c.toml")).unwrap_err();
+            assert!(c.to_string().contains("up to (not including) 0.9"), "{c}");
+        }
+        assert!(PadMapping::from_toml("dead_zone = 0.85", "p.toml").is_ok());
         let e = PadMapping::from_toml("[knob]\ninput = \"left_stick_y\"", "p.toml").unwrap_err();
         assert!(e.to_string().contains("two axes"), "{e}");
         let e = PadMapping::from_toml("[knob]\ninput = \"nose\"", "p.toml").unwrap_err();
