@@ -114,3 +114,17 @@ fn autonomy_hands_back_at_its_goal() {
     let (auto, manual) = (v["autonomous_ticks"].as_u64().unwrap(), v["manual_ticks"].as_u64().unwrap());
     assert!(manual > 30 && (auto as f64) <= reached * 30.0 + 2.0, "{auto} autonomous, {manual} manual ticks; reached at {reached} s");
 }
+
+/// A real-time run's summary adds up: its ticks are the sum of its ticks
+/// per mode (they used to be counted from sampled updates: "49 ticks: 0
+/// autonomous, 2 manual, 0 stopped").
+#[test]
+fn a_real_time_run_s_summary_adds_up() {
+    let out = cathnav().args(["run", "--pad", "none", "--drive", "0.3,0,0", "--seconds", "2", "--json"]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let n = |k: &str| v[k].as_u64().unwrap_or(u64::MAX);
+    assert!(n("ticks") >= 30, "{text}");
+    assert_eq!(n("ticks"), n("autonomous_ticks") + n("manual_ticks") + n("stopped_ticks") + n("replay_ticks"), "{text}");
+}

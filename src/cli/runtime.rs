@@ -397,7 +397,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         if let Some(u) = h.take_update() {
             s.recording = s.recording.or(u.recording.last.clone());
         }
-        s.ticks = report.ticks;
+        // Every tick, counted by the session (the updates above are samples).
+        let m = report.mode_ticks;
+        (s.ticks, s.autonomous_ticks, s.manual_ticks, s.stopped_ticks, s.replay_ticks, s.interventions) = (report.ticks, m.autonomous, m.manual, m.stopped, m.replay, m.interventions);
         s.jitter_p50_ms = report.jitter_p50_ms;
         s.jitter_p99_ms = report.jitter_p99_ms;
         s.overruns = report.overruns;

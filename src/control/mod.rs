@@ -23,7 +23,7 @@ pub use core::{
 pub use crate::rig::{CommandSource, Mode};
 pub use faults::{Fault, FaultAction};
 pub use gate::{Gate, GateConfig};
-pub use runtime::{DeviceChoices, Injections, ReplayTarget, Runtime, Session, SessionConfig, SessionError, SessionReport};
+pub use runtime::{DeviceChoices, Injections, ModeTicks, ReplayTarget, Runtime, Session, SessionConfig, SessionError, SessionReport};
 
 #[cfg(test)]
 mod tests;

@@ -215,11 +215,36 @@ struct ReplayState {
 #[derive(Clone, Debug, Default)]
 pub struct SessionReport {
     pub ticks: u64,
+    /// Ticks per mode (manual, autonomous, replay, stopped) and the ticks
+    /// that were interventions: every tick counted, not a sample.
+    pub mode_ticks: ModeTicks,
     pub overruns: u64,
     /// Lateness of each tick's start behind its deadline (ms), p50 and p99.
     pub jitter_p50_ms: f64,
     pub jitter_p99_ms: f64,
     pub jitter_max_ms: f64,
+}
+
+/// Every tick of a session counted by its mode.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ModeTicks {
+    pub manual: u64,
+    pub autonomous: u64,
+    pub replay: u64,
+    pub stopped: u64,
+    pub interventions: u64,
+}
+
+impl ModeTicks {
+    pub fn count(&mut self, record: &TickRecord) {
+        match record.mode {
+            Mode::Manual => self.manual += 1,
+            Mode::Autonomous => self.autonomous += 1,
+            Mode::Replay => self.replay += 1,
+            Mode::Stopped => self.stopped += 1,
+        }
+        self.interventions += u64::from(record.intervention);
+    }
 }
 
 /// How the event that a policy failed to load begins (headless runs end on it).
@@ -270,6 +295,7 @@ pub struct Runtime {
     last_frame_at: Option<Duration>,
     jitter: Rolling,
     overruns: u64,
+    mode_ticks: ModeTicks,
     events: Vec<Event>,
     recording_failed: bool,
     ended: bool,
@@ -385,6 +411,7 @@ impl Runtime {
             last_frame_at: None,
             jitter: Rolling::new(1000),
             overruns: 0,
+            mode_ticks: ModeTicks::default(),
             events: Vec::new(),
             recording_failed: false,
             ended: false,
@@ -1037,6 +1064,7 @@ impl Runtime {
     }
 
     fn update(&mut self, o: TickOutcome, record: TickRecord, inputs: TickInputs) -> TickUpdate {
+        self.mode_ticks.count(&record);
         let [p50, p99] = self.jitter.percentiles([50.0, 99.0]);
         let [l50, l99] = self.policy_latency.percentiles([50.0, 99.0]);
         let (rig, rig_ok) = match &self.rig {
@@ -1100,7 +1128,7 @@ impl Runtime {
     /// The report of the session so far.
     pub fn report(&self, ticks: u64) -> SessionReport {
         let [p50, p99, max] = self.jitter.percentiles([50.0, 99.0, 100.0]);
-        SessionReport { ticks, overruns: self.overruns, jitter_p50_ms: p50, jitter_p99_ms: p99, jitter_max_ms: max }
+        SessionReport { ticks, mode_ticks: self.mode_ticks, overruns: self.overruns, jitter_p50_ms: p50, jitter_p99_ms: p99, jitter_max_ms: max }
     }
 }
 
@@ -1223,7 +1251,9 @@ fn run(mut rt: Runtime, ends: SessionEnds) -> SessionReport {
             }
         }
         if rt.ended() {
+            // The last tick (zero to the rig) is a tick too: counted as its mode is.
             let u = rt.step();
+            ticks += 1;
             publish(&mut rt, &ends, u);
             break;
         }
