@@ -42,6 +42,7 @@ fn refused(args: &[&str], words: &[&str]) {
     let (code, text) = run(args);
     assert_eq!(code, 2, "{args:?}: exit {code}: {text}");
     assert!(!text.contains("panicked") && !text.contains("RUST_BACKTRACE"), "{args:?}: {text}");
+    assert!(text.matches("(os error").count() <= 1, "{args:?}: an OS error said twice: {text}");
     for w in words {
         assert!(text.contains(w), "{args:?}: no `{w}` in: {text}");
     }
@@ -322,6 +323,19 @@ fn dataset_commands_name_damaged_recordings_and_skip_or_use_them() {
     assert!(code == 0 && text.contains("whole (closed properly)"), "{text}");
 }
 
+/// The console's errors name their place, come before any device opens, and
+/// exit 2: a config's device word (the file and key), no terminal.
+#[test]
+fn the_console_names_a_bad_config_word_and_a_missing_terminal() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("config.toml");
+    std::fs::write(&cfg, "[devices]\nrig = \"usb\"\n").unwrap();
+    refused(&["console", "--config", cfg.to_str().unwrap()], &["config.toml", "devices.rig = \"usb\"", "is not a rig"]);
+    refused(&["console", "--pad", "none"], &["needs a terminal", "cathnav run"]);
+    refused(&["console", "--rig", "serial:/dev/cathnav-no-such-port", "--camera", "v4l:0"], &["needs a terminal"]);
+    refused(&["run", "--rig", "serial:/dev/cathnav-no-such-port", "--seconds", "1"], &["no such port"]);
+}
+
 /// One bad input per command family: each exits 2, with no panic.
 #[test]
 fn every_command_family_exits_2_for_bad_input() {
@@ -347,8 +361,10 @@ fn every_command_family_exits_2_for_bad_input() {
         vec!["average-policy", "--checkpoint", "/nonexistent-a", "/nonexistent-b", "--out", "/tmp/cathnav-never"],
         vec!["bench", "policy", "--threads", "0"],
         vec!["replay", "/nonexistent.mcap"],
-        vec!["run", "--config", cfg, "--seconds", "1"],
+        vec!["run", "--rig", "usb", "--seconds", "1"],
         vec!["console", "--config", cfg],
+        vec!["console", "--pad", "none"],
+        vec!["run", "--rig", "serial:/dev/cathnav-no-such-port", "--seconds", "1"],
         vec!["bench-loop", "override", "--n", "0"],
         vec!["trial", "--checkpoint", "/nonexistent", "--runs", "1"],
         vec!["eval", "--checkpoint", "/nonexistent", "--data", "/nonexistent", "--split", "episode"],
@@ -356,5 +372,6 @@ fn every_command_family_exits_2_for_bad_input() {
         let (code, text) = run(&args);
         assert_eq!(code, 2, "{args:?}: exit {code}: {text}");
         assert!(!text.contains("panicked"), "{args:?}: {text}");
+        assert!(text.matches("(os error").count() <= 1, "{args:?}: an OS error said twice: {text}");
     }
 }

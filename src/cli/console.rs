@@ -50,6 +50,7 @@ pub fn load_config(a: &ConsoleArgs) -> anyhow::Result<(Config, PathBuf)> {
         None => (config::default_path(), false),
     };
     let mut cfg = Config::load(&path, must)?;
+    check_device_words(&cfg, a, &path)?;
     let dir = path.parent().map(PathBuf::from).unwrap_or_else(config::config_dir);
     if let Some(r) = &a.rig {
         cfg.devices.rig = r.clone();
@@ -72,9 +73,36 @@ pub fn load_config(a: &ConsoleArgs) -> anyhow::Result<(Config, PathBuf)> {
     Ok((cfg, dir))
 }
 
+/// Each device word parsed where it was given, so a bad one names its
+/// place: the config file and key, or the flag.
+fn check_device_words(cfg: &Config, a: &ConsoleArgs, file: &std::path::Path) -> anyhow::Result<()> {
+    use crate::devices::camera::CameraChoice;
+    use crate::devices::pad::PadChoice;
+    use crate::rig::link::RigChoice;
+    let words: [(&str, &Option<String>, &str, fn(&str) -> Result<(), String>); 3] = [
+        ("rig", &a.rig, &cfg.devices.rig, |w| w.parse::<RigChoice>().map(|_| ()).map_err(|e| e.to_string())),
+        ("camera", &a.camera, &cfg.devices.camera, |w| w.parse::<CameraChoice>().map(|_| ()).map_err(|e| e.to_string())),
+        ("pad", &a.pad, &cfg.devices.pad, |w| w.parse::<PadChoice>().map(|_| ()).map_err(|e| e.to_string())),
+    ];
+    for (key, flag, from_file, parse) in words {
+        if let Some(w) = flag {
+            parse(w).map_err(|e| super::exit::BadInput(format!("--{key} {w}: {e}")))?;
+        } else if let Err(e) = parse(from_file) {
+            return Err(config::ConfigError::Value { file: file.to_path_buf(), key: format!("devices.{key}"), value: format!("\"{from_file}\""), problem: e, fix: format!("give one of the words it names, or leave devices.{key} out for the default") }.into());
+        }
+    }
+    Ok(())
+}
+
 pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
     let (cfg, config_dir) = load_config(&a)?;
     let sim = a.sim.load()?;
+    // Checked before any device opens: without a terminal there is nothing
+    // to draw on (it used to panic twice and exit 101).
+    use std::io::IsTerminal as _;
+    if !(std::io::stdin().is_terminal() && std::io::stdout().is_terminal()) {
+        super::exit::bad_input!("the console needs a terminal, and its input or output is not one; run it in a terminal (over SSH: `ssh -t`), or use `cathnav run` for a session without one");
+    }
     let log = crate::logging::init();
     let log_file = log.as_ref().map(|(_, d)| d.join("cathnav.log.*").display().to_string());
     tracing::info!("console starting: rig {} camera {} pad {}", cfg.devices.rig, cfg.devices.camera, cfg.devices.pad);

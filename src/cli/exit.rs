@@ -71,6 +71,24 @@ fn no_such_port(e: &crate::rig::link::LinkError) -> bool {
     matches!(e, crate::rig::link::LinkError::Open { source, .. } if matches!(source.kind, ErrorKind::NoDevice | ErrorKind::Io(std::io::ErrorKind::NotFound)))
 }
 
+/// The error as one line: each cause once. Many errors print their source
+/// in their own text (`cannot read: No such file or directory (os error
+/// 2)`), and `{:#}` would print it again after them.
+pub fn message(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for c in e.chain() {
+        let text = c.to_string();
+        if text.is_empty() || out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
 /// The exit code for an error that ended a command.
 pub fn code(e: &anyhow::Error) -> u8 {
     if is_bad_input(e) { BAD_INPUT } else { FAILED }
@@ -80,6 +98,15 @@ pub fn code(e: &anyhow::Error) -> u8 {
 mod tests {
     use super::*;
     use std::path::PathBuf;
+
+    #[test]
+    fn each_cause_is_said_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file or directory (os error 2)");
+        let e = anyhow::Error::new(crate::config::ConfigError::Read { file: PathBuf::from("/x/config.toml"), source: io });
+        assert_eq!(format!("{e:#}").matches("os error 2").count(), 2, "anyhow repeats it: {e:#}");
+        let m = message(&e.context("loading the config"));
+        assert_eq!(m, "loading the config: /x/config.toml: cannot read: No such file or directory (os error 2)");
+    }
 
     #[test]
     fn each_room_s_bad_input_is_2_and_the_rest_1() {

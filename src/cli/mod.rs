@@ -225,7 +225,7 @@ pub fn main() -> ExitCode {
     let code: u8 = match run(cli) {
         Ok(()) => 0,
         Err(e) => {
-            eprintln!("cathnav: {e:#}");
+            eprintln!("cathnav: {}", exit::message(&e));
             exit::code(&e)
         }
     };

@@ -108,7 +108,8 @@ pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<()> {
     }
     let handle = Arc::new(Mutex::new(handle));
     // A panic stops the rig first (then ratatui's hook restores the terminal).
-    let mut terminal = ratatui::init();
+    // try_init: a terminal that cannot be set up is an error, not a panic.
+    let mut terminal = ratatui::try_init()?;
     {
         let h = handle.clone();
         let prev = std::panic::take_hook();

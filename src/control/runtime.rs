@@ -80,6 +80,12 @@ impl DeviceChoices {
 
     /// Combinations that cannot work, refused before anything opens.
     pub fn check(&self) -> Result<(), SessionError> {
+        // The rig first: a port that is not there is the first thing to fix.
+        if let RigChoice::Serial(p) = &self.rig
+            && !std::path::Path::new(p).exists()
+        {
+            return Err(SessionError::Choice(format!("--rig serial:{p}: there is no such port; is the rig plugged in and powered? (`ls /dev/ttyACM* /dev/ttyUSB*` lists the ports)")));
+        }
         if self.camera == CameraChoice::Sim && matches!(self.rig, RigChoice::Serial(_)) {
             return Err(SessionError::Choice(
                 "--camera sim shows the simulated rig, which a real rig on serial does not move: use --camera v4l:0 (or --rig emulator)".into(),

@@ -364,7 +364,10 @@ fn device_words_parse_into_a_session_config_and_bad_ones_name_the_choices() {
         ("usb", "sim", "auto", "serial:/dev/ttyACM0"),
         ("sim", "webcam", "auto", "v4l:INDEX"),
         ("sim", "sim", "xbox", "auto or none"),
-        ("serial:/dev/ttyACM0", "sim", "auto", "v4l:0"),
+        // A port that exists (any file does here): then the camera is the problem.
+        ("serial:/dev/null", "sim", "auto", "v4l:0"),
+        // A port that does not: that is said first, before the camera.
+        ("serial:/dev/cathnav-no-such-port", "sim", "auto", "no such port"),
     ] {
         let e = SessionConfig::from_choices(r, cam, p).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains(want), "{r} {cam} {p}: {e}");
