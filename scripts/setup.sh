@@ -32,7 +32,7 @@ for p in "${APT_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
 if ((${#missing[@]})); then
-  say "installing Debian packages: ${missing[*]}"
+  say "installing Debian packages: ${missing[*]} (about a minute)"
   sudo=""
   if [ "$(id -u)" != 0 ]; then
     command -v sudo >/dev/null || { say "need root (or sudo) to install ${missing[*]}"; exit 1; }
@@ -49,13 +49,14 @@ have_torch() {
     [ "$("$venv/bin/python" -c 'import torch,sys; sys.stdout.write(torch.__version__.split("+")[0])' 2>/dev/null)" = "$TORCH_VERSION" ]
 }
 if ! have_torch; then
-  say "installing torch==$TORCH_VERSION into .venv (libtorch for tch; a few minutes, about 4.7 GB)"
+  say "installing torch==$TORCH_VERSION into .venv (libtorch for tch; about 4.7 GB: 2 to 5 minutes, pip shows each download)"
   # pip unpacks its wheels in the temporary folder, then installs them into .venv.
   need_space "$venv" 6 "torch==$TORCH_VERSION in .venv"
   need_space "${TMPDIR:-/tmp}" 4 "pip's download of torch==$TORCH_VERSION (TMPDIR)"
   [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
   # No pip cache: it would keep a second copy of the 4.7 GB.
-  "$venv/bin/python" -m pip install -q --no-cache-dir --disable-pip-version-check "torch==$TORCH_VERSION"
+  # Not quiet: pip's download lines (a bar on a terminal) show it is moving.
+  "$venv/bin/python" -m pip install --no-cache-dir --disable-pip-version-check "torch==$TORCH_VERSION"
   have_torch || { say "torch $TORCH_VERSION did not import from $venv; remove .venv and run again"; exit 1; }
 fi
 
@@ -67,14 +68,22 @@ fi
 
 # 3. the build
 export VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
-# A first build fills target/ with about 7 GB (the tests) or 3 GB (release).
+# A first build fills target/ with about 7 GB (the tests) or 3 GB (release),
+# and takes about 15 minutes on 2 cores; later ones only what changed.
+# Cargo's own progress shows (a bar on a terminal, a line a crate elsewhere).
 case "$profile" in
   release)
-    [ -d "$root/target/release/deps" ] || need_space "$root" 4 "the first release build (target/)"
-    cargo build --release --locked --quiet ;;
+    if [ ! -d "$root/target/release/deps" ]; then
+      need_space "$root" 4 "the first release build (target/)"
+      say "building cathnav (release; the first build compiles about 400 crates: about 15 minutes on 2 cores)"
+    fi
+    cargo build --release --locked ;;
   dev)
-    [ -d "$root/target/debug/deps" ] || need_space "$root" 8 "the first build of the tests (target/)"
-    cargo build --locked --quiet --all-targets ;;
+    if [ ! -d "$root/target/debug/deps" ]; then
+      need_space "$root" 8 "the first build of the tests (target/)"
+      say "building cathnav and its tests (the first build compiles about 400 crates: about 15 minutes on 2 cores)"
+    fi
+    cargo build --locked --all-targets ;;
   none) ;;
   *) say "unknown profile '$profile' (release, dev or none)"; exit 2 ;;
 esac
