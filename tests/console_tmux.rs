@@ -321,3 +321,42 @@ fn autonomy_in_the_console_hands_back_at_its_goal() {
     eprintln!("{s}");
     t.keys(&["q"]);
 }
+
+/// Recording, one `q` does not end the session: it asks; a second `q`
+/// leaves, and the episode is closed, not lost.
+#[test]
+fn quitting_while_recording_asks_first_and_keeps_the_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let bin = env!("CARGO_BIN_EXE_cathnav");
+    let recordings = root.join("rec");
+    let config = root.join("config.toml");
+    std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", recordings.display())).unwrap();
+    let cmd = format!(
+        "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} XDG_CONFIG_HOME={} XDG_DATA_HOME={} {bin} console --config {}; echo console exit=$?; sleep 30",
+        root.join("logs").display(),
+        root.join("xdg").display(),
+        root.join("xdg").display(),
+        config.display()
+    );
+    let Some(t) = Tmux::start_named(&format!("cathnav-quit-{}", std::process::id()), &cmd, 160, 48) else { return };
+    t.wait_for("session up");
+    t.keys(&["r"]);
+    t.wait_for("● REC");
+    t.keys(&["q"]);
+    let s = t.wait_for("leave the console?");
+    assert!(s.contains("recording is closed"), "{s}");
+    sleep(Duration::from_millis(500));
+    assert!(!t.screen().contains("console exit="), "one q ended the session:\n{}", t.screen());
+    t.keys(&["q"]);
+    let s = t.wait_for("console exit=0");
+    eprintln!("{s}");
+    let mut found = Vec::new();
+    for e in std::fs::read_dir(&recordings).into_iter().flatten().flatten() {
+        match std::fs::read_dir(e.path()) {
+            Ok(sub) => found.extend(sub.flatten().map(|f| f.path())),
+            Err(_) => found.push(e.path()),
+        }
+    }
+    assert!(found.iter().any(|f| f.extension().is_some_and(|x| x == "mcap")), "the episode was not closed: {found:?}");
+}

@@ -37,6 +37,8 @@ pub enum Question {
     Engage(Target),
     Discard,
     ReRecord,
+    /// Leaving while recording or in autonomy: one more key to be sure.
+    Quit,
 }
 
 /// What is open over the screen.
@@ -300,6 +302,11 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
                     app.dialog = None;
                     return answer_yes(app, q);
                 }
+                // Asked to leave, a second quit (q, Ctrl-C) or Esc leaves at once.
+                Action::Quit | Action::Back if q == Question::Quit => {
+                    app.dialog = None;
+                    return quit(app);
+                }
                 Action::Stick(..) => {
                     // Never swallowed: the question goes, the stick key goes on.
                     app.dialog = None;
@@ -431,6 +438,11 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
             app.show_help = false;
             Vec::new()
         }
+        // Leaving would close a recording or end autonomy: asked first.
+        Action::Back | Action::Quit if app.recording_open() || mode == Mode::Autonomous => {
+            app.dialog = Some(Dialog::Ask(Question::Quit));
+            Vec::new()
+        }
         Action::Back | Action::Quit => quit(app),
     }
 }
@@ -460,6 +472,7 @@ fn answer_yes(app: &mut App, q: Question) -> Vec<Effect> {
             out.push(send(SessionCommand::Loop(Request::EngageAutonomy { goal, confirmed: true })));
             out
         }
+        Question::Quit => quit(app),
         Question::Discard => vec![send(SessionCommand::DiscardLastRecording)],
         Question::ReRecord => vec![
             send(SessionCommand::DiscardLastRecording),
@@ -676,5 +689,49 @@ mod tests {
         let mut b = app();
         let e = update(&mut b, Msg::Signal("SIGHUP"));
         assert!(b.quit && e.contains(&s(SessionCommand::Shutdown)));
+    }
+
+    /// Recording or in autonomy, one Esc or q does not end the session: a
+    /// question does; a second quit key, Esc or yes leaves; anything else
+    /// stays. A signal still leaves at once.
+    #[test]
+    fn leaving_while_recording_or_autonomous_is_asked_first() {
+        let recording = |a: &mut App| {
+            let mut u = a.latest.clone();
+            u.recording = RecordingStatus { open: Some("recordings/ep-0001.mcap".into()), ..Default::default() };
+            update(a, Msg::Update(Box::new(u)));
+        };
+        let quits = |e: &[Effect]| e.contains(&s(SessionCommand::Shutdown));
+        for first in [KeyCode::Esc, KeyCode::Char('q')] {
+            for (second, leaves) in [(KeyCode::Esc, true), (KeyCode::Char('q'), true), (KeyCode::Char('y'), true), (KeyCode::Enter, true), (KeyCode::Char('n'), false)] {
+                for autonomous in [false, true] {
+                    let mut a = app();
+                    if autonomous {
+                        in_mode(&mut a, Mode::Autonomous);
+                    } else {
+                        recording(&mut a);
+                    }
+                    let e = key(&mut a, first);
+                    assert!(!a.quit && !quits(&e) && a.dialog == Some(Dialog::Ask(Question::Quit)), "{first:?} left at once");
+                    let e = key(&mut a, second);
+                    assert_eq!((a.quit, quits(&e)), (leaves, leaves), "{first:?} then {second:?}");
+                    assert!(a.dialog.is_none());
+                }
+            }
+        }
+        // Ctrl-C twice leaves.
+        let mut a = app();
+        recording(&mut a);
+        let ctrl_c = || Msg::Key(KeyEvent::new(KeyCode::Char('c'), ratatui::crossterm::event::KeyModifiers::CONTROL));
+        update(&mut a, ctrl_c());
+        assert!(!a.quit);
+        assert!(quits(&update(&mut a, ctrl_c())) && a.quit);
+        // A signal does not ask.
+        let mut a = app();
+        recording(&mut a);
+        assert!(quits(&update(&mut a, Msg::Signal("SIGTERM"))) && a.quit);
+        // Neither recording nor autonomous: q leaves at once, as before.
+        let mut a = app();
+        assert!(quits(&ch(&mut a, 'q')) && a.quit);
     }
 }

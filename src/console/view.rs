@@ -488,6 +488,17 @@ fn draw_question(app: &App, f: &mut TermFrame, q: Question) {
         ),
         Question::Discard => (" discard the last episode? ", vec![format!("{last} is deleted.")]),
         Question::ReRecord => (" record the last episode again? ", vec![format!("{last} is deleted and a new episode starts")]),
+        Question::Quit => {
+            let mut why = Vec::new();
+            if app.recording_open() {
+                why.push("The recording is closed (kept, not lost).".to_string());
+            }
+            if app.mode() == Mode::Autonomous {
+                why.push("Autonomy ends and the rig is stopped.".to_string());
+            }
+            why.push(format!("{} again or Esc: leave at once.", app.keys.first_key("quit")));
+            (" leave the console? ", why)
+        }
     };
     let mut lines: Vec<Line> = body.into_iter().map(Line::raw).collect();
     lines.push(Line::raw(""));
