@@ -280,6 +280,11 @@ pub struct Runtime {
     /// Ticks submitted to the pilot that it has not answered (lockstep).
     awaiting: Option<u64>,
     proposal: Option<Proposal>,
+    /// Autonomy asked for while the policy's newest proposal was not fresh
+    /// (warming up, or a busy machine): engaged at the first tick that has
+    /// one, instead of engaging and handing back a tick later. The goal and
+    /// when it was asked (seconds of the session's clock).
+    engage_when_fresh: Option<(Target, f64)>,
     policy_latency: Rolling,
     kept_up: u64,
     lockstep: bool,
@@ -396,6 +401,7 @@ impl Runtime {
             loading: None,
             awaiting: None,
             proposal: None,
+            engage_when_fresh: None,
             policy_latency: Rolling::new(300),
             kept_up: 0,
             lockstep: cfg.lockstep,
@@ -582,12 +588,24 @@ impl Runtime {
         let now_s = self.clock.now().as_secs_f64();
         match c {
             SessionCommand::Loop(r) => {
+                if matches!(r, Request::Disengage | Request::Stop)
+                    && let Some((goal, _)) = self.engage_when_fresh.take()
+                {
+                    self.note(EventKind::Info, format!("engaging {goal} cancelled; autonomy stays off"));
+                }
                 match r {
                     Request::EngageAutonomy { goal, .. } => {
                         if self.goal != Some(goal) {
                             self.handle(SessionCommand::SetGoal(goal));
                         }
-                        self.request(r);
+                        // In real time the loop takes over only on a fresh
+                        // proposal: asked before one is there, it waits.
+                        if !self.lockstep && self.pilot.is_some() && self.control.mode() == Mode::Manual && !self.proposal_fresh(self.proposal) {
+                            self.engage_when_fresh = Some((goal, now_s));
+                            self.note(EventKind::Info, format!("engaging {goal} as soon as the policy's proposal is fresh (it is warming up or the machine is busy); any stick key or pad input cancels"));
+                        } else {
+                            self.request(r);
+                        }
                     }
                     Request::StartReplay if self.replay.is_none() => {
                         self.note(EventKind::Warning, "refused: load a recording to replay first");
@@ -972,6 +990,7 @@ impl Runtime {
             proposal: self.proposal,
             replay: replay_state,
         };
+        self.engage_if_fresh(&inputs, now.as_secs_f64());
         let mode_before = self.control.mode();
         let outcome = self.control.tick(&inputs);
         let evs = outcome.events.clone();
@@ -1044,6 +1063,39 @@ impl Runtime {
 
         self.render_inline();
         self.update(outcome, record, inputs)
+    }
+
+    /// A proposal the loop would drive on next tick: for a tick within the
+    /// staleness budget, computed within a tick.
+    fn proposal_fresh(&self, p: Option<Proposal>) -> bool {
+        let next = self.control.next_index();
+        p.is_some_and(|p| next.saturating_sub(p.for_tick) <= self.loop_cfg.proposal_budget_ticks && p.latency <= self.loop_cfg.tick())
+    }
+
+    /// A waiting engage: on now if this tick's proposal is fresh; given up
+    /// on operator input, another mode, or after `ENGAGE_WAIT_S`.
+    fn engage_if_fresh(&mut self, inputs: &TickInputs, now_s: f64) {
+        const ENGAGE_WAIT_S: f64 = 5.0;
+        let Some((goal, since)) = self.engage_when_fresh else { return };
+        let operator = !inputs.keyboard.is_zero() || !inputs.pad.stick.is_zero() || inputs.pad.button;
+        let why_not = if operator {
+            Some("the operator drove".to_string())
+        } else if self.control.mode() != Mode::Manual || self.pilot.is_none() {
+            Some("the mode changed".to_string())
+        } else if self.proposal_fresh(inputs.proposal) {
+            self.engage_when_fresh = None;
+            self.request(Request::EngageAutonomy { goal, confirmed: true });
+            return;
+        } else if now_s - since > ENGAGE_WAIT_S {
+            let [p50] = self.policy_latency.percentiles([50.0]);
+            Some(format!("the policy gave no fresh proposal in {ENGAGE_WAIT_S:.0} s (latency p50 {p50:.0} ms, a tick is {:.0} ms): close other programs, or use a smaller policy or a GPU", self.loop_cfg.tick().as_secs_f64() * 1e3))
+        } else {
+            None
+        };
+        if let Some(why) = why_not {
+            self.engage_when_fresh = None;
+            self.note(EventKind::Warning, format!("engaging {goal} cancelled: {why}; autonomy stays off"));
+        }
     }
 
     fn replay_input(&mut self) -> Option<JoystickState> {

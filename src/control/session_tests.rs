@@ -290,6 +290,45 @@ fn a_500_ms_inference_stall_hands_back_within_the_proposal_budget() {
     j.join().unwrap();
 }
 
+/// Engaging while the policy is warming up (its answers slower than a
+/// tick) waits for a fresh proposal instead of engaging and handing back
+/// a tick later ("policy proposal too old" 20 ms after the yes); it
+/// engages once one is there. Operator input cancels the wait.
+#[test]
+fn engaging_waits_for_a_fresh_proposal() {
+    let warm = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let w2 = warm.clone();
+    let p = ScriptedPilot::new("warming", |_| JoystickState::new(0.3, 0.0, 0.0), move |_| if w2.load(std::sync::atomic::Ordering::Relaxed) { Duration::ZERO } else { Duration::from_millis(200) });
+    let (h, j, pad) = realtime(p, Injections::default());
+    until(&h, 2.0, |u| u.frame.is_some()).expect("frames");
+    std::thread::sleep(Duration::from_millis(300)); // a first, slow answer is there
+    h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    let u = until(&h, 1.0, |_| true).unwrap();
+    assert_eq!((u.record.mode, u.last_reason), (Mode::Manual, None), "engaged on a stale proposal and handed back");
+    let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
+    assert!(ev.iter().any(|e| e.contains("as soon as the policy's proposal is fresh")), "{ev:?}");
+    warm.store(true, std::sync::atomic::Ordering::Relaxed);
+    let u = until(&h, 2.0, |u| u.record.mode == Mode::Autonomous).expect("engaged once the proposal was fresh");
+    assert_eq!(u.last_reason, None);
+    // Back to manual; a new wait is cancelled by the operator's stick.
+    h.send(SessionCommand::Loop(Request::Disengage)).unwrap();
+    until(&h, 1.0, |u| u.record.mode == Mode::Manual).unwrap();
+    warm.store(false, std::sync::atomic::Ordering::Relaxed);
+    std::thread::sleep(Duration::from_millis(500));
+    h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    pad.send(PadInput::Axis(PadAxis::RightStickX, 0.5)).unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
+    assert!(ev.iter().any(|e| e.contains("cancelled: the operator drove")), "{ev:?}");
+    warm.store(true, std::sync::atomic::Ordering::Relaxed);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(until(&h, 1.0, |_| true).unwrap().record.mode, Mode::Manual, "a cancelled engage stays cancelled");
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+}
+
 #[test]
 fn a_frozen_camera_hands_back() {
     let (h, j, _pad) = realtime(ScriptedPilot::constant(JoystickState::new(0.3, 0.0, 0.0)), Injections { camera_freeze_after: Some(20), ..Default::default() });
@@ -313,11 +352,15 @@ fn pad_disconnect_stops_and_a_stuck_button_keeps_autonomy_from_driving() {
     until(&h, 2.0, |u| u.frame.is_some()).unwrap();
     h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
     let mut drove = false;
+    let mut events = Vec::new();
+    // Engaged on a fresh proposal, it hands back on its first tick; asked
+    // before one was fresh, the waiting engage is cancelled by the button.
     let u = until(&h, 1.0, |u| {
         drove |= u.record.mode == Mode::Autonomous && !u.record.commanded.is_zero();
-        u.last_reason == Some(Fault::Override)
+        events.extend(h.drain_events().into_iter().map(|e| e.text));
+        u.last_reason == Some(Fault::Override) || events.iter().any(|e| e.contains("cancelled: the operator drove"))
     })
-    .expect("handed back");
+    .expect("handed back, or the engage cancelled");
     assert!(!drove, "autonomy never moved the rig");
     assert_eq!(u.record.commanded, JoystickState::ZERO);
     pad.send(PadInput::Button(PadButton::X, false)).unwrap();
