@@ -108,6 +108,17 @@ impl Fault {
     }
 }
 
+impl FaultAction {
+    /// What the action does, in the operator's words.
+    pub fn describe(self) -> &'static str {
+        match self {
+            FaultAction::Ignore => "noted; driving goes on",
+            FaultAction::HandBack => "the command is zero and the operator drives",
+            FaultAction::Stop => "stopped; re-arm when it is safe",
+        }
+    }
+}
+
 impl fmt::Display for Fault {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.describe())

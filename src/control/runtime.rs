@@ -556,7 +556,10 @@ impl Runtime {
                         None => (kind, format!("{} -> {}", from.banner(), to.banner())),
                     }
                 }
-                LoopEvent::Fault(f) => (EventKind::Fault, format!("fault: {f} ({:?})", f.action())),
+                // The operator taking over is no fault: the mode change
+                // above already says it, in the operator's words.
+                LoopEvent::Fault(Fault::Override) => continue,
+                LoopEvent::Fault(f) => (EventKind::Fault, format!("fault: {f}: {}", f.action().describe())),
                 LoopEvent::Refused(r) => (EventKind::Warning, format!("refused: {r}")),
             };
             self.note(kind, text);

@@ -394,6 +394,11 @@ fn a_pad_deflection_past_the_dead_zone_takes_over_in_the_same_tick() {
     assert!(u.record.intervention);
     assert_eq!(u.record.commanded, JoystickState::ZERO);
     assert_eq!(u.last_reason, Some(Fault::Override));
+    // Information, not a fault: one line in the operator's words.
+    std::thread::sleep(Duration::from_millis(50));
+    let ev = h.drain_events();
+    assert!(ev.iter().any(|e| e.kind == EventKind::Intervention && e.text.contains("operator took over")), "{ev:?}");
+    assert!(!ev.iter().any(|e| e.kind == EventKind::Fault || e.text.contains("HandBack")), "{ev:?}");
     h.send(SessionCommand::Shutdown).unwrap();
     j.join().unwrap();
 }
