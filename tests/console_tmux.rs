@@ -83,6 +83,20 @@ impl Drop for Tmux {
     }
 }
 
+/// The console on `config` in tmux at 160x48, its logs and XDG folders in
+/// `root`, `args` after `console`, and `then` run once it ends.
+fn console_in_tmux(name: &str, root: &std::path::Path, config: &std::path::Path, args: &str, then: &str) -> Option<Tmux> {
+    let cmd = format!(
+        "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} XDG_CONFIG_HOME={} XDG_DATA_HOME={} {} console --config {} {args}; {then}",
+        root.join("logs").display(),
+        root.join("xdg").display(),
+        root.join("xdg").display(),
+        env!("CARGO_BIN_EXE_cathnav"),
+        config.display()
+    );
+    Tmux::start_named(&format!("cathnav-{name}-{}", std::process::id()), &cmd, 160, 48)
+}
+
 #[test]
 fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
     let logs = tempfile::tempdir().unwrap();
@@ -187,15 +201,7 @@ fn drive_record_list_engage_and_take_over() {
         ),
     )
     .unwrap();
-    let cmd = format!(
-        "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} XDG_CONFIG_HOME={} XDG_DATA_HOME={} {bin} console --config {} --target P1; sleep 30",
-        root.join("logs").display(),
-        root.join("xdg").display(),
-        root.join("xdg").display(),
-        config.display()
-    );
-    let name = format!("cathnav-e2e-{}", std::process::id());
-    let Some(t) = Tmux::start_named(&name, &cmd, 160, 48) else { return };
+    let Some(t) = console_in_tmux("e2e", root, &config, "--target P1", "sleep 30") else { return };
     let mut steps = Vec::new();
     let mut step = |what: &str, s: String| {
         eprintln!("--- {what}\n{s}");
@@ -292,18 +298,10 @@ fn drive_record_list_engage_and_take_over() {
 fn autonomy_in_the_console_hands_back_at_its_goal() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let bin = env!("CARGO_BIN_EXE_cathnav");
     let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/demo");
     let config = root.join("config.toml");
     std::fs::write(&config, format!("recordings = \"{}\"\npolicy = \"{}\"\n[devices]\npad = \"none\"\n", root.join("rec").display(), demo.display())).unwrap();
-    let cmd = format!(
-        "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} XDG_CONFIG_HOME={} XDG_DATA_HOME={} {bin} console --config {} --target P3; sleep 30",
-        root.join("logs").display(),
-        root.join("xdg").display(),
-        root.join("xdg").display(),
-        config.display()
-    );
-    let Some(t) = Tmux::start_named(&format!("cathnav-goal-{}", std::process::id()), &cmd, 160, 48) else { return };
+    let Some(t) = console_in_tmux("goal", root, &config, "--target P3", "sleep 30") else { return };
     t.wait_for("latency p50");
     t.keys(&["e"]);
     t.wait_for("engage autonomy?");
@@ -328,18 +326,10 @@ fn autonomy_in_the_console_hands_back_at_its_goal() {
 fn quitting_while_recording_asks_first_and_keeps_the_episode() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let bin = env!("CARGO_BIN_EXE_cathnav");
     let recordings = root.join("rec");
     let config = root.join("config.toml");
     std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", recordings.display())).unwrap();
-    let cmd = format!(
-        "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} XDG_CONFIG_HOME={} XDG_DATA_HOME={} {bin} console --config {}; echo console exit=$?; sleep 30",
-        root.join("logs").display(),
-        root.join("xdg").display(),
-        root.join("xdg").display(),
-        config.display()
-    );
-    let Some(t) = Tmux::start_named(&format!("cathnav-quit-{}", std::process::id()), &cmd, 160, 48) else { return };
+    let Some(t) = console_in_tmux("quit", root, &config, "", "echo console exit=$?; sleep 30") else { return };
     t.wait_for("session up");
     t.keys(&["r"]);
     t.wait_for("● REC");

@@ -79,7 +79,8 @@ fn check_device_words(cfg: &Config, a: &ConsoleArgs, file: &std::path::Path) -> 
     use crate::devices::camera::CameraChoice;
     use crate::devices::pad::PadChoice;
     use crate::rig::link::RigChoice;
-    let words: [(&str, &Option<String>, &str, fn(&str) -> Result<(), String>); 3] = [
+    type Parse = fn(&str) -> Result<(), String>;
+    let words: [(&str, &Option<String>, &str, Parse); 3] = [
         ("rig", &a.rig, &cfg.devices.rig, |w| w.parse::<RigChoice>().map(|_| ()).map_err(|e| e.to_string())),
         ("camera", &a.camera, &cfg.devices.camera, |w| w.parse::<CameraChoice>().map(|_| ()).map_err(|e| e.to_string())),
         ("pad", &a.pad, &cfg.devices.pad, |w| w.parse::<PadChoice>().map(|_| ()).map_err(|e| e.to_string())),
