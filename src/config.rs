@@ -117,32 +117,18 @@ impl Config {
 
     /// Parses and checks a config file's text; `file` names it in errors.
     pub fn parse(text: &str, file: &Path) -> Result<Self, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            file: file.to_path_buf(),
-            message: format!("{}; fix: correct that line (every key is listed in manual/console.md)", e.to_string().trim_end()),
-        })?;
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse { file: file.to_path_buf(), message: format!("{}; fix: correct that line (every key is listed in manual/console.md)", e.to_string().trim_end()) })?;
         cfg.check(file)?;
         Ok(cfg)
     }
 
     fn check(&self, file: &Path) -> Result<(), ConfigError> {
-        let bad = |key: String, value: String, problem: String, fix: String| ConfigError::Value {
-            file: file.to_path_buf(),
-            key,
-            value,
-            problem,
-            fix,
-        };
+        let bad = |key: String, value: String, problem: String, fix: String| ConfigError::Value { file: file.to_path_buf(), key, value, problem, fix };
         if !(self.camera.fps.is_finite() && self.camera.fps > 0.0 && self.camera.fps <= 60.0) {
             return Err(bad("camera.fps".into(), self.camera.fps.to_string(), "out of range".into(), "a number of frames per second from 0.5 to 60 (default 5)".into()));
         }
         if !["auto", "halfblocks", "sixel", "kitty"].contains(&self.camera.protocol.as_str()) {
-            return Err(bad(
-                "camera.protocol".into(),
-                format!("\"{}\"", self.camera.protocol),
-                "unknown protocol".into(),
-                "one of \"halfblocks\" (default), \"auto\", \"sixel\", \"kitty\"".into(),
-            ));
+            return Err(bad("camera.protocol".into(), format!("\"{}\"", self.camera.protocol), "unknown protocol".into(), "one of \"halfblocks\" (default), \"auto\", \"sixel\", \"kitty\"".into()));
         }
         if !(0.0..crate::devices::pad::MAX_DEAD_ZONE).contains(&self.pad.dead_zone) {
             return Err(bad("pad.dead_zone".into(), self.pad.dead_zone.to_string(), "out of range".into(), "a deflection from 0 up to (not including) 0.9 (default 0.1)".into()));
@@ -155,9 +141,7 @@ impl Config {
 
     /// The folder of goal images for `rig`.
     pub fn goal_dir(&self, rig: &str) -> PathBuf {
-        let base = self.goals.clone().unwrap_or_else(|| {
-            dirs::data_dir().unwrap_or_else(std::env::temp_dir).join("cathnav").join("goals")
-        });
+        let base = self.goals.clone().unwrap_or_else(|| dirs::data_dir().unwrap_or_else(std::env::temp_dir).join("cathnav").join("goals"));
         let safe: String = rig.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
         base.join(safe)
     }

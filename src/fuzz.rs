@@ -15,8 +15,8 @@ use std::path::Path;
 
 use proptest::prelude::*;
 
-use crate::record::reader::{EpisodeReader, Item};
 use crate::record::ImageFormat;
+use crate::record::reader::{EpisodeReader, Item};
 
 /// Cases per property: `CATHNAV_FUZZ_CASES`, else `default`.
 fn cases(default: u32) -> u32 {

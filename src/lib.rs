@@ -2,6 +2,8 @@
 //! its learned pilot, DINO-CVA. See DESIGN.md in the shared folder and
 //! `manual/` for the operator's view.
 
+#![cfg_attr(test, allow(clippy::unwrap_used))]
+
 pub mod cli;
 pub mod config;
 pub mod console;

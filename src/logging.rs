@@ -11,11 +11,7 @@ pub fn log_dir() -> PathBuf {
     if let Some(d) = std::env::var_os("CATHNAV_LOG_DIR") {
         return PathBuf::from(d);
     }
-    dirs::state_dir()
-        .or_else(dirs::data_local_dir)
-        .unwrap_or_else(std::env::temp_dir)
-        .join("cathnav")
-        .join("logs")
+    dirs::state_dir().or_else(dirs::data_local_dir).unwrap_or_else(std::env::temp_dir).join("cathnav").join("logs")
 }
 
 /// Starts logging to `log_dir()/cathnav.log.YYYY-MM-DD`. Keep the guard alive
@@ -24,12 +20,7 @@ pub fn log_dir() -> PathBuf {
 pub fn init() -> Option<(WorkerGuard, PathBuf)> {
     let dir = log_dir();
     std::fs::create_dir_all(&dir).ok()?;
-    let appender = tracing_appender::rolling::Builder::new()
-        .rotation(tracing_appender::rolling::Rotation::DAILY)
-        .filename_prefix("cathnav.log")
-        .max_log_files(14)
-        .build(&dir)
-        .ok()?;
+    let appender = tracing_appender::rolling::Builder::new().rotation(tracing_appender::rolling::Rotation::DAILY).filename_prefix("cathnav.log").max_log_files(14).build(&dir).ok()?;
     let (writer, guard) = tracing_appender::non_blocking(appender);
     let filter = EnvFilter::try_from_env("CATHNAV_LOG").unwrap_or_else(|_| EnvFilter::new("info"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(writer).with_ansi(false).try_init().ok()?;

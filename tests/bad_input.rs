@@ -3,6 +3,8 @@
 //! file or value, exit code 2 (1 where the run itself failed), no panic
 //! (101), no hang, and nothing overwritten.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -66,13 +68,9 @@ fn edit_toml(ck: &Path, from: &str, to: &str) {
 #[test]
 fn checkpoint_dimensions_are_bounded_before_anything_is_allocated() {
     let dir = tempfile::tempdir().unwrap();
-    for (from, to, key) in [
-        ("seq_len = 8", "seq_len = 10000000000", "seq_len"),
-        ("ffn = 64", "ffn = 10000000000", "ffn"),
-        ("layers = 2", "layers = 100000", "layers"),
-        ("dim = 32", "dim = 30", "heads"),
-        ("[head]\n", "[head]\nhorizon = 10000000000\n", "horizon"),
-    ] {
+    for (from, to, key) in
+        [("seq_len = 8", "seq_len = 10000000000", "seq_len"), ("ffn = 64", "ffn = 10000000000", "ffn"), ("layers = 2", "layers = 100000", "layers"), ("dim = 32", "dim = 30", "heads"), ("[head]\n", "[head]\nhorizon = 10000000000\n", "horizon")]
+    {
         let ck = checkpoint(dir.path(), key);
         edit_toml(&ck, from, to);
         let t0 = Instant::now();
@@ -227,14 +225,8 @@ fn a_port_held_by_a_cathnav_without_the_lock_names_that_cathnav() {
     assert_eq!(code, 0, "{text}");
     let camera = format!("file:{}", data.join("P1-ep000.mcap").display());
     // One cathnav drives the rig with its lock in one folder...
-    let mut first = cathnav()
-        .args(["run", "--pad", "none", "--rig", &format!("serial:{pty}"), "--camera", &camera, "--seconds", "30"])
-        .env("CATHNAV_LOCK_DIR", a.path())
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut first =
+        cathnav().args(["run", "--pad", "none", "--rig", &format!("serial:{pty}"), "--camera", &camera, "--seconds", "30"]).env("CATHNAV_LOCK_DIR", a.path()).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
     // ...and `rig status` looks with another lock folder: the port refuses,
     // and the message says who holds it.
     let mut text = String::new();

@@ -1,5 +1,7 @@
 //! End-to-end runs of the binary.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::process::Command;
 
 fn cathnav() -> Command {
@@ -60,11 +62,7 @@ fn a_bad_sim_config_names_the_file() {
 #[test]
 fn sim_show_writes_the_contact_sheet_and_frames() {
     let dir = tempfile::tempdir().unwrap();
-    let out = cathnav()
-        .args(["sim", "show", "--seed", "2", "--frames", "P5", "--every", "100", "--out"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let out = cathnav().args(["sim", "show", "--seed", "2", "--frames", "P5", "--every", "100", "--out"]).arg(dir.path()).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let sheet = image::open(dir.path().join("targets.png")).unwrap();
     assert_eq!((sheet.width(), sheet.height()), (3 * 224 + 16, 3 * 224 + 16));
@@ -84,12 +82,7 @@ fn sim_bench_reports_figures() {
 #[test]
 fn a_closed_pipe_ends_quietly() {
     use std::process::Stdio;
-    let mut child = cathnav()
-        .args(["sim", "run", "--target", "P3"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = cathnav().args(["sim", "run", "--target", "P3"]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     drop(child.stdout.take()); // the reader goes away before anything is written
     let out = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

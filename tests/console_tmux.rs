@@ -1,6 +1,8 @@
 //! The console as an operator meets it: in a real terminal (tmux), keys in,
 //! screen out.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::process::Command;
 use std::thread::sleep;
 use std::time::{Duration, Instant};
@@ -28,12 +30,7 @@ impl Tmux {
             return None;
         }
         let name = name.to_string();
-        let ok = tmux(&name)
-            .args(["new-session", "-d", "-s", &name, "-x", &w.to_string(), "-y", &h.to_string()])
-            .arg(cmd)
-            .status()
-            .unwrap()
-            .success();
+        let ok = tmux(&name).args(["new-session", "-d", "-s", &name, "-x", &w.to_string(), "-y", &h.to_string()]).arg(cmd).status().unwrap().success();
         assert!(ok, "tmux new-session failed");
         Some(Self { name })
     }
@@ -100,11 +97,7 @@ fn console_in_tmux(name: &str, root: &std::path::Path, config: &std::path::Path,
 #[test]
 fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
     let logs = tempfile::tempdir().unwrap();
-    let cmd = format!(
-        "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console --target P4; sleep 30",
-        logs.path().display(),
-        env!("CARGO_BIN_EXE_cathnav")
-    );
+    let cmd = format!("env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console --target P4; sleep 30", logs.path().display(), env!("CARGO_BIN_EXE_cathnav"));
     let Some(t) = Tmux::start(&cmd, 100, 30) else { return };
     t.wait_for("MANUAL · rig sim · goal P4");
     // The first frame may still be on its way to the pane: wait for all of it.
@@ -146,11 +139,7 @@ fn sigterm_and_sighup_restore_the_terminal() {
     for sig in ["TERM", "HUP"] {
         let logs = tempfile::tempdir().unwrap();
         let marker = format!("--seed {}", 4000 + std::process::id() % 1000 + if sig == "HUP" { 1 } else { 0 });
-        let cmd = format!(
-            "env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console {marker}; echo console exit=$?; sleep 30",
-            logs.path().display(),
-            env!("CARGO_BIN_EXE_cathnav")
-        );
+        let cmd = format!("env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console {marker}; echo console exit=$?; sleep 30", logs.path().display(), env!("CARGO_BIN_EXE_cathnav"));
         let name = format!("cathnav-sig-{sig}-{}", std::process::id());
         let Some(t) = Tmux::start_named(&name, &cmd, 90, 28) else { return };
         t.wait_for("MANUAL");
@@ -191,16 +180,7 @@ fn drive_record_list_engage_and_take_over() {
     };
     let recordings = root.join("recordings");
     let config = root.join("config.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "recordings = \"{}\"\npolicy = \"{}\"\ngoals = \"{}\"\n[devices]\npad = \"none\"\n[camera]\nprotocol = \"halfblocks\"\n",
-            recordings.display(),
-            policy.display(),
-            root.join("goals").display()
-        ),
-    )
-    .unwrap();
+    std::fs::write(&config, format!("recordings = \"{}\"\npolicy = \"{}\"\ngoals = \"{}\"\n[devices]\npad = \"none\"\n[camera]\nprotocol = \"halfblocks\"\n", recordings.display(), policy.display(), root.join("goals").display())).unwrap();
     let Some(t) = console_in_tmux("e2e", root, &config, "--target P1", "sleep 30") else { return };
     let mut steps = Vec::new();
     let mut step = |what: &str, s: String| {

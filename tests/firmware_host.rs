@@ -3,6 +3,8 @@
 //! speaks it (the crate's encoder and decoder). Needs a C compiler (`cc`);
 //! without one the tests say so and pass.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -18,12 +20,7 @@ fn firmware() -> Option<PathBuf> {
 fn build() -> Option<PathBuf> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("firmware");
     let out = std::env::temp_dir().join(format!("cathnav-fw-host-{}", std::process::id()));
-    let ok = Command::new("cc")
-        .args(["-DHOST", "-O1", "-Wall", "-Wextra", "-Werror", "-o"])
-        .arg(&out)
-        .arg(root.join("host_test.c"))
-        .status()
-        .map(|s| s.success());
+    let ok = Command::new("cc").args(["-DHOST", "-O1", "-Wall", "-Wextra", "-Werror", "-o"]).arg(&out).arg(root.join("host_test.c")).status().map(|s| s.success());
     match ok {
         Ok(true) => Some(out),
         Ok(false) => panic!("the firmware does not build for the host (see the compiler's output)"),

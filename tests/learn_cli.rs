@@ -2,6 +2,8 @@
 //! cache, DINO-CVA and the LSTM trained for a few epochs (the loss falls),
 //! the evaluation table, a closed-loop trial. Small preset, tiny encoder.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::path::Path;
 use std::process::Command;
 

@@ -1,5 +1,7 @@
 //! End-to-end runs of the policy commands: init-policy, inspect, encode, predict.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::path::Path;
 use std::process::Command;
 

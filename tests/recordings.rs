@@ -1,6 +1,8 @@
 //! End-to-end: the binary records the simulated rig, is killed, inspects,
 //! splits and exports.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};

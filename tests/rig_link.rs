@@ -1,6 +1,8 @@
 //! Console and emulated firmware end to end, over a real pseudo-terminal:
 //! `cathnav rig emulator` in its own process, the console's link here.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -34,12 +36,7 @@ impl Emulator {
 
     fn with_watchdog(ms: u64) -> Self {
         let guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-        let mut child = Command::new(env!("CARGO_BIN_EXE_cathnav"))
-            .args(["rig", "emulator", "--seconds", "30", "--watchdog-ms", &ms.to_string()])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("start the emulator");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["rig", "emulator", "--seconds", "30", "--watchdog-ms", &ms.to_string()]).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().expect("start the emulator");
         let mut line = String::new();
         BufReader::new(child.stdout.take().expect("stdout")).read_line(&mut line).expect("its first line");
         let path = line.trim().to_string();
@@ -57,12 +54,7 @@ impl Drop for Emulator {
 
 /// Runs the console's loop: MOTION every 10 ms while `send` says so, polling
 /// in between; stops when `until` returns true or after `limit`.
-fn drive(
-    s: &mut SerialLink,
-    limit: Duration,
-    mut send: impl FnMut(Duration) -> Option<JoystickState>,
-    mut until: impl FnMut(&LinkEvent, Duration) -> bool,
-) -> Option<Duration> {
+fn drive(s: &mut SerialLink, limit: Duration, mut send: impl FnMut(Duration) -> Option<JoystickState>, mut until: impl FnMut(&LinkEvent, Duration) -> bool) -> Option<Duration> {
     let t0 = Instant::now();
     let mut next = t0;
     while t0.elapsed() < limit {
@@ -127,12 +119,7 @@ fn arm_move_then_the_watchdog_stops_it() {
         assert!(st.positions[0] > 0 && st.positions[2] > 0, "positions change: {st:?}");
         // Stop sending; keep listening. The watchdog must trip.
         let last = s.link.last_sent.map(|(_, t)| t).expect("sent");
-        let tripped = drive(
-            &mut s,
-            Duration::from_millis(1000),
-            |_| None,
-            |e, _| matches!(e, LinkEvent::Fault(Fault::Watchdog)),
-        );
+        let tripped = drive(&mut s, Duration::from_millis(1000), |_| None, |e, _| matches!(e, LinkEvent::Fault(Fault::Watchdog)));
         assert!(tripped.is_some(), "the watchdog tripped");
         eprintln!("watchdog seen by the console {} ms after the last MOTION", last.elapsed().as_millis());
         return;
@@ -182,12 +169,7 @@ fn corrupted_frames_lead_to_the_link_fault() {
     for _ in 0..4 {
         s.link.port_mut().write_all(&bad).unwrap();
     }
-    let link = drive(
-        &mut s,
-        Duration::from_millis(500),
-        |_| Some(JoystickState::new(0.5, 0.0, 0.0)),
-        |e, _| matches!(e, LinkEvent::Fault(Fault::Link)),
-    );
+    let link = drive(&mut s, Duration::from_millis(500), |_| Some(JoystickState::new(0.5, 0.0, 0.0)), |e, _| matches!(e, LinkEvent::Fault(Fault::Link)));
     assert!(link.is_some(), "LINK fault after four bad frames");
 }
 
@@ -237,11 +219,7 @@ fn a_second_console_is_refused_and_told_who_holds_the_rig() {
         Ok(_) => panic!("the port is not exclusive"),
     }
     // The binary says who holds it.
-    let out = Command::new(env!("CARGO_BIN_EXE_cathnav"))
-        .args(["rig", "status", "--port", &emu.path, "--lock-dir"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["rig", "status", "--port", &emu.path, "--lock-dir"]).arg(dir.path()).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("held by") && err.contains(&format!("pid {}", std::process::id())), "{err}");
@@ -251,11 +229,7 @@ fn a_second_console_is_refused_and_told_who_holds_the_rig() {
 fn the_status_command_reads_the_emulator() {
     let emu = Emulator::relaxed();
     let dir = tempfile::tempdir().unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_cathnav"))
-        .args(["rig", "status", "--port", &emu.path, "--lock-dir"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["rig", "status", "--port", &emu.path, "--lock-dir"]).arg(dir.path()).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text} {}", String::from_utf8_lossy(&out.stderr));
     assert!(text.contains("fault RESET"), "first STATUS after power-up: {text}");
@@ -271,23 +245,12 @@ fn the_emulator_serves_a_given_port_such_as_a_socat_pair() {
     let _one_at_a_time = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (dir.path().join("fw"), dir.path().join("console"));
-    let mut socat = Command::new("socat")
-        .arg(format!("pty,raw,echo=0,link={}", a.display()))
-        .arg(format!("pty,raw,echo=0,link={}", b.display()))
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut socat = Command::new("socat").arg(format!("pty,raw,echo=0,link={}", a.display())).arg(format!("pty,raw,echo=0,link={}", b.display())).stderr(Stdio::null()).spawn().unwrap();
     let t0 = Instant::now();
     while !(a.exists() && b.exists()) && t0.elapsed() < Duration::from_secs(5) {
         std::thread::sleep(Duration::from_millis(10));
     }
-    let mut emu = Command::new(env!("CARGO_BIN_EXE_cathnav"))
-        .args(["rig", "emulator", "--seconds", "10", "--watchdog-ms", "400", "--port"])
-        .arg(&a)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut emu = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["rig", "emulator", "--seconds", "10", "--watchdog-ms", "400", "--port"]).arg(&a).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let mut line = String::new();
     BufReader::new(emu.stdout.take().unwrap()).read_line(&mut line).unwrap();
     assert_eq!(line.trim(), a.display().to_string());

@@ -2,6 +2,8 @@
 //! (small) policy checkpoint drives in autonomy, a scripted pad overrides,
 //! and the next MOTION frame on the wire is zero.
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use cathnav::control::bench::{run_override_bench, write_small_checkpoint};
 
 #[test]

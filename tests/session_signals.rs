@@ -4,6 +4,8 @@
 //! fault and stops, latched), SIGHUP (an SSH hang-up: the session brings the
 //! rig to rest itself and exits).
 
+#![allow(clippy::unwrap_used)] // tests: a panic is the failure
+
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
@@ -19,12 +21,7 @@ struct Emulator {
 
 impl Emulator {
     fn start() -> Self {
-        let mut child = Command::new(BIN)
-            .args(["rig", "emulator", "--sim"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut child = Command::new(BIN).args(["rig", "emulator", "--sim"]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
         let mut out = BufReader::new(child.stdout.take().unwrap());
         let mut path = String::new();
         out.read_line(&mut path).unwrap();
@@ -60,11 +57,7 @@ impl Drop for Emulator {
 }
 
 fn recording(dir: &std::path::Path) -> std::path::PathBuf {
-    let out = Command::new(BIN)
-        .args(["run", "--pad", "none", "--drive", "0.3,0,0", "--seconds", "1", "--record"])
-        .arg(dir)
-        .output()
-        .unwrap();
+    let out = Command::new(BIN).args(["run", "--pad", "none", "--drive", "0.3,0,0", "--seconds", "1", "--record"]).arg(dir).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     let line = text.lines().find_map(|l| l.strip_prefix("recorded ")).unwrap_or_else(|| panic!("{text}"));

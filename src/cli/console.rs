@@ -89,7 +89,14 @@ fn check_device_words(cfg: &Config, a: &ConsoleArgs, file: &std::path::Path) -> 
         if let Some(w) = flag {
             parse(w).map_err(|e| super::exit::BadInput(format!("--{key} {w}: {e}")))?;
         } else if let Err(e) = parse(from_file) {
-            return Err(config::ConfigError::Value { file: file.to_path_buf(), key: format!("devices.{key}"), value: format!("\"{from_file}\""), problem: e, fix: format!("give one of the words it names, or leave devices.{key} out for the default") }.into());
+            return Err(config::ConfigError::Value {
+                file: file.to_path_buf(),
+                key: format!("devices.{key}"),
+                value: format!("\"{from_file}\""),
+                problem: e,
+                fix: format!("give one of the words it names, or leave devices.{key} out for the default"),
+            }
+            .into());
         }
     }
     Ok(())
@@ -122,20 +129,16 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
         key_releases: false,
     };
     let result = console::run(handle, ConsoleOptions { config: cfg, config_dir, setup });
-    if let Some(j) = join && let Ok(r) = j.join() {
+    if let Some(j) = join
+        && let Ok(r) = j.join()
+    {
         tracing::info!("session ended: {} ticks, {} overruns, jitter p50 {:.2} p99 {:.2} ms", r.ticks, r.overruns, r.jitter_p50_ms, r.jitter_p99_ms);
     }
     result.context("the console's terminal")
 }
 
 /// The session on the configured devices (errors name the device and the fix).
-fn spawn_session(
-    cfg: &Config,
-    sim: crate::sim::SimConfig,
-    seed: u64,
-    goal: Target,
-    log_file: Option<String>,
-) -> anyhow::Result<(SessionHandle, Option<std::thread::JoinHandle<SessionReport>>)> {
+fn spawn_session(cfg: &Config, sim: crate::sim::SimConfig, seed: u64, goal: Target, log_file: Option<String>) -> anyhow::Result<(SessionHandle, Option<std::thread::JoinHandle<SessionReport>>)> {
     let mut sc = SessionConfig::from_choices(&cfg.devices.rig, &cfg.devices.camera, &cfg.devices.pad)?;
     sc.sim = sim;
     sc.seed = seed;

@@ -4,16 +4,16 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::{Context, bail};
 use tch::{Device, Kind, Tensor};
 
 use crate::learn::adam::Adam;
-use crate::learn::cache::{default_cache_root, Bar, FeatureCache};
+use crate::learn::cache::{Bar, FeatureCache, default_cache_root};
 use crate::learn::eval::{free_running, targets_of, teacher_forced};
 use crate::learn::metrics::{self, Row};
-use crate::learn::model::{fused_shared, Batch, Model, ModelKind, Variant};
+use crate::learn::model::{Batch, Model, ModelKind, Variant, fused_shared};
 use crate::learn::plots;
-use crate::learn::train::{self, split_episodes, Batching, GoalNorm, Goals, TrainOptions};
+use crate::learn::train::{self, Batching, GoalNorm, Goals, TrainOptions, split_episodes};
 use crate::learn::trial::{self, TrialMode, TrialOptions};
 use crate::policy::encoder::{Encoder, EncoderConfig, EncoderSource};
 use crate::policy::head::{self, HeadConfig};
@@ -379,14 +379,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     if r.resumed_from > 0 {
         println!("resumed after epoch {}", r.resumed_from);
     }
-    println!(
-        "trained {} epochs{}; best validation MSE {:.5} at epoch {}; {:.1} windows/s",
-        r.epochs_run,
-        if r.stopped_early { " (early stop)" } else { "" },
-        r.best_val,
-        r.best_epoch,
-        r.windows_per_s
-    );
+    println!("trained {} epochs{}; best validation MSE {:.5} at epoch {}; {:.1} windows/s", r.epochs_run, if r.stopped_early { " (early stop)" } else { "" }, r.best_val, r.best_epoch, r.windows_per_s);
     if let Some(k) = r.takeover_windows {
         println!("{k} training windows lie within {} s before an expert takeover and weigh {}", a.takeover_lead, a.takeover_weight);
     }
@@ -418,11 +411,14 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let mut fr_rows = Vec::new();
     let mut figs = Vec::new();
     // Two checkpoints of one kind are told apart by their folder names (and their figures do not overwrite each other).
-    let labels: Vec<String> = models.iter().map(|(c, m)| {
-        let twins = models.iter().filter(|(_, o)| o.label() == m.label()).count();
-        let name = c.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        if twins > 1 { format!("{} ({name})", m.label()) } else { m.label() }
-    }).collect();
+    let labels: Vec<String> = models
+        .iter()
+        .map(|(c, m)| {
+            let twins = models.iter().filter(|(_, o)| o.label() == m.label()).count();
+            let name = c.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if twins > 1 { format!("{} ({name})", m.label()) } else { m.label() }
+        })
+        .collect();
     for ((c, m), label) in models.iter().zip(&labels) {
         let p = teacher_forced(m, &cache, &test, a.stride, &Goals::True)?;
         tf_rows.push(Row { label: label.clone(), metrics: p.metrics() });
@@ -478,7 +474,18 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     }
     let sim = a.sim.load()?;
     let targets = parse_targets(&a.targets)?;
-    let o = TrialOptions { targets, runs: a.runs, seed: a.seed, mode: a.mode, sim, timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s), traces: a.traces, relabel: None, frames_as_recorded: a.frames_as_recorded.then(crate::record::ImageFormat::default), translation_gain: a.translation_gain };
+    let o = TrialOptions {
+        targets,
+        runs: a.runs,
+        seed: a.seed,
+        mode: a.mode,
+        sim,
+        timeout_s: a.timeout_s.unwrap_or(sim.episode_timeout_s),
+        traces: a.traces,
+        relabel: None,
+        frames_as_recorded: a.frames_as_recorded.then(crate::record::ImageFormat::default),
+        translation_gain: a.translation_gain,
+    };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
     let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot, takeover_after_s: a.takeover_after.unwrap_or(0.0) }), ..o };
     let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs) as u64);

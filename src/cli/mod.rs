@@ -4,9 +4,9 @@ mod bench;
 mod console;
 pub mod exit;
 mod learn;
-mod rig;
-pub mod record;
 mod policy;
+pub mod record;
+mod rig;
 mod runtime;
 
 use std::path::PathBuf;
@@ -248,14 +248,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Console(a) => console::run(a),
         Command::Sim(c) => run_sim(c),
         Command::Rig(c) => rig::run(c),
-        Command::Inspect(a) if a.path.join(crate::policy::checkpoint::TOML_NAME).is_file() => {
-            policy::inspect(policy::InspectArgs { path: a.path, json: a.json })
+        Command::Inspect(a) if a.path.join(crate::policy::checkpoint::TOML_NAME).is_file() => policy::inspect(policy::InspectArgs { path: a.path, json: a.json }),
+        Command::Inspect(a) if a.path.is_dir() && !a.splits => {
+            exit::bad_input!("{}: a folder that is not a checkpoint (no {}); for a dataset folder add --splits, for a recording give its .mcap file", a.path.display(), crate::policy::checkpoint::TOML_NAME)
         }
-        Command::Inspect(a) if a.path.is_dir() && !a.splits => exit::bad_input!(
-            "{}: a folder that is not a checkpoint (no {}); for a dataset folder add --splits, for a recording give its .mcap file",
-            a.path.display(),
-            crate::policy::checkpoint::TOML_NAME
-        ),
         Command::Inspect(a) => record::inspect(a),
         Command::Export(c) => record::export(c),
         Command::RecordBench(a) => record::bench(a),
@@ -310,14 +306,8 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             println!("wrote {} (nine targets, seed {seed}; expert reached {reached} of 9)", path.display());
             if let Some(t) = frames {
                 let dir = out.join(format!("run-{t}-seed{seed}"));
-                let (o, n) = sim::sheet::write_run_frames(&cfg, &phantom, t, seed, every, &dir)
-                    .with_context(|| format!("writing the frames of the run to {t}"))?;
-                println!(
-                    "wrote {n} frames of the run to {t} to {} (reached {}, {:.1} s)",
-                    dir.display(),
-                    if o.reached { "yes" } else { "no" },
-                    o.time_s
-                );
+                let (o, n) = sim::sheet::write_run_frames(&cfg, &phantom, t, seed, every, &dir).with_context(|| format!("writing the frames of the run to {t}"))?;
+                println!("wrote {n} frames of the run to {t} to {} (reached {}, {:.1} s)", dir.display(), if o.reached { "yes" } else { "no" }, o.time_s);
             }
             Ok(())
         }

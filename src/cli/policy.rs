@@ -6,9 +6,9 @@ use std::time::Instant;
 use anyhow::Context;
 use tch::{Device, Kind, Tensor};
 
-use crate::policy::checkpoint::{Policy, TickState, TOML_NAME};
+use crate::policy::checkpoint::{Policy, TOML_NAME, TickState};
 use crate::policy::encoder::{Encoder, EncoderConfig, EncoderSource};
-use crate::policy::engine::{choose_precision, kind_of, EngineCore, Precision};
+use crate::policy::engine::{EngineCore, Precision, choose_precision, kind_of};
 use crate::policy::head::{self, HeadConfig};
 use crate::rig::JoystickState;
 
@@ -177,7 +177,13 @@ pub fn read_states(p: &Path) -> anyhow::Result<Vec<JoystickState>> {
     }
     lines
         .map(|(i, l)| {
-            let v: Vec<f32> = l.split(',').map(|s| s.trim().parse::<f32>()).collect::<Result<_, _>>().ok().filter(|v: &Vec<f32>| v.len() == 3 && v.iter().all(|x| x.is_finite())).with_context(|| format!("states {} line {}: expected three numbers, got `{l}`", p.display(), i + 1))?;
+            let v: Vec<f32> = l
+                .split(',')
+                .map(|s| s.trim().parse::<f32>())
+                .collect::<Result<_, _>>()
+                .ok()
+                .filter(|v: &Vec<f32>| v.len() == 3 && v.iter().all(|x| x.is_finite()))
+                .with_context(|| format!("states {} line {}: expected three numbers, got `{l}`", p.display(), i + 1))?;
             Ok(JoystickState::new(v[0], v[1], v[2]))
         })
         .collect()
@@ -381,25 +387,20 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         // the whole window, and the engine's whole step, taken in turn.
         let block = crate::policy::engine::QUERY_BLOCK;
         let mut tick = 0u32;
-        let measured = measure_alternately(
-            ["encoder, one frame", "head, cached keys (engine)", "head, cached keys, one block (no causal skipping)", "engine step (encode new frame + cached head)"],
-            prec,
-            a.steps,
-            |i| {
-                match i {
-                    0 => drop(enc.forward(&x)?),
-                    1 => drop(core.predict_with_block(block)?),
-                    2 => drop(core.predict_with_block(n)?),
-                    _ => {
-                        tick += 1;
-                        core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, (tick % 10) as f32 / 10.0), Default::default()))])?;
-                        core.predict()?;
-                    }
+        let measured = measure_alternately(["encoder, one frame", "head, cached keys (engine)", "head, cached keys, one block (no causal skipping)", "engine step (encode new frame + cached head)"], prec, a.steps, |i| {
+            match i {
+                0 => drop(enc.forward(&x)?),
+                1 => drop(core.predict_with_block(block)?),
+                2 => drop(core.predict_with_block(n)?),
+                _ => {
+                    tick += 1;
+                    core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, (tick % 10) as f32 / 10.0), Default::default()))])?;
+                    core.predict()?;
                 }
-                sync();
-                Ok(())
-            },
-        )?;
+            }
+            sync();
+            Ok(())
+        })?;
         let [encoder, blocks, whole, step] = measured;
         rows.extend([encoder, blocks, whole]);
         let params = policy.head.params_as(kind)?.map(&|t| t.to_device(dev));

@@ -146,15 +146,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
             super::exit::bad_input!("{}: no tick of it can be read; there is nothing to keep (no copy was written)", a.path.display());
         }
         let r = record::reader::repair(&a.path, out)?;
-        println!(
-            "repaired copy {}: kept {} ticks and {} frames ({:.2} s); lost {} ticks and {} frames",
-            out.display(),
-            r.ticks,
-            r.frames,
-            r.duration_s,
-            s.ticks_lost,
-            s.loss.frames
-        );
+        println!("repaired copy {}: kept {} ticks and {} frames ({:.2} s); lost {} ticks and {} frames", out.display(), r.ticks, r.frames, r.duration_s, s.ticks_lost, s.loss.frames);
     }
     Ok(())
 }
@@ -167,11 +159,7 @@ fn repair_target_ok(path: &Path, out: &Path) -> anyhow::Result<()> {
         super::exit::bad_input!("--out {}: already exists; nothing was written. Give a new file for the repaired copy", out.display());
     }
     if dir(path).is_some() && dir(path) == dir(out) {
-        super::exit::bad_input!(
-            "--out {}: is in the recording's own folder, where a dataset would count the copy as a second episode; write it to another folder (then move it over {} if it should replace it)",
-            out.display(),
-            path.display()
-        );
+        super::exit::bad_input!("--out {}: is in the recording's own folder, where a dataset would count the copy as a second episode; write it to another folder (then move it over {} if it should replace it)", out.display(), path.display());
     }
     Ok(())
 }
@@ -260,9 +248,7 @@ pub(crate) fn screened(ds: &mut record::Dataset, policy: record::Damaged) -> any
 
 fn bar(len: u64, what: &str) -> ProgressBar {
     let b = ProgressBar::new(len);
-    let style = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})")
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> ");
+    let style = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> ");
     b.set_style(style);
     b.set_message(what.to_string());
     b
@@ -312,8 +298,7 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
                 }
                 anyhow::Error::new(e)
             };
-            rec.write_event(&Event::new(Timestamp::default(), EventKind::Recording, format!("recording {id} started")))
-                .map_err(|e| stop(&rec, e))?;
+            rec.write_event(&Event::new(Timestamp::default(), EventKind::Recording, format!("recording {id} started"))).map_err(|e| stop(&rec, e))?;
             let mut last_time = Timestamp::default();
             while let Some(tick) = ep.next_tick() {
                 if let Some(f) = &tick.frame {
@@ -330,11 +315,9 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
             let o = ep.outcome();
             if o.reached {
                 reached += 1;
-                rec.write_event(&Event::new(last_time, EventKind::GoalReached, format!("{t} reached after {:.2} s", o.time_s)))
-                    .map_err(|e| stop(&rec, e))?;
+                rec.write_event(&Event::new(last_time, EventKind::GoalReached, format!("{t} reached after {:.2} s", o.time_s))).map_err(|e| stop(&rec, e))?;
             }
-            rec.write_event(&Event::new(last_time, EventKind::Recording, format!("recording {id} stopped: episode over")))
-                .map_err(|e| stop(&rec, e))?;
+            rec.write_event(&Event::new(last_time, EventKind::Recording, format!("recording {id} stopped: episode over"))).map_err(|e| stop(&rec, e))?;
             rec.close()?;
             written += 1;
             if a.log_ticks {
@@ -346,10 +329,7 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64();
-    println!(
-        "wrote {written} episodes to {} ({kept} already there kept, {redone} damaged ones recorded again); {ticks} ticks in {secs:.1} s; the expert reached its target in {reached} of {written}",
-        a.out.display()
-    );
+    println!("wrote {written} episodes to {} ({kept} already there kept, {redone} damaged ones recorded again); {ticks} ticks in {secs:.1} s; the expert reached its target in {reached} of {written}", a.out.display());
     Ok(())
 }
 
@@ -426,8 +406,18 @@ pub fn bench(a: RecordBenchArgs) -> anyhow::Result<()> {
     let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
     let _ = std::fs::remove_file(&path);
     let rate = a.frames as f64 / secs;
-    println!("{}x{} {}{}: {} frames in {secs:.2} s = {rate:.1} frames/s on one thread (needs {}); worst frame {:.1} ms (budget {:.1} ms); {:.1} KB/frame",
-        a.width, a.height, a.image.format().name(), if a.passthrough { " (passed through)" } else { "" }, a.frames, a.fps, worst * 1e3, 1e3 / a.fps, bytes as f64 / a.frames as f64 / 1e3);
+    println!(
+        "{}x{} {}{}: {} frames in {secs:.2} s = {rate:.1} frames/s on one thread (needs {}); worst frame {:.1} ms (budget {:.1} ms); {:.1} KB/frame",
+        a.width,
+        a.height,
+        a.image.format().name(),
+        if a.passthrough { " (passed through)" } else { "" },
+        a.frames,
+        a.fps,
+        worst * 1e3,
+        1e3 / a.fps,
+        bytes as f64 / a.frames as f64 / 1e3
+    );
     println!("image compression alone: {enc_ms:.1} ms/frame wall, {enc_cpu_ms:.1} ms CPU");
     if let Some(cpu) = cpu {
         // CPU time does not count the time other programs had the core.

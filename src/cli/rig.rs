@@ -77,18 +77,10 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
     match c {
         RigCommand::Faults { runs, json } => faults(runs, json),
         RigCommand::Emulator { port, sim, seed, status_ms, seconds, watchdog_ms } => {
-            let cfg = FirmwareConfig {
-                status_period: Duration::from_millis(status_ms),
-                watchdog: Duration::from_millis(watchdog_ms),
-                ..Default::default()
-            };
+            let cfg = FirmwareConfig { status_period: Duration::from_millis(status_ms), watchdog: Duration::from_millis(watchdog_ms), ..Default::default() };
             let mut fw = Firmware::new(cfg);
             let mut drive = if sim {
-                let rig = crate::sim::SimRig::new(
-                    crate::sim::SimConfig::default(),
-                    Arc::new(crate::sim::Phantom::default()),
-                    seed,
-                )?;
+                let rig = crate::sim::SimRig::new(crate::sim::SimConfig::default(), Arc::new(crate::sim::Phantom::default()), seed)?;
                 Some(SimDrive::new(rig))
             } else {
                 None
@@ -111,20 +103,15 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
                     std::io::stdout().flush()?;
                     serialport::SerialPort::set_timeout(&mut master, Duration::from_millis(1))?;
                     // `slave` stays open so the pty lives while no console is attached.
-                    emulator::serve(&mut master, &mut fw, drive.as_mut(), start, stop)
-                        .context("serving the emulated firmware")?;
+                    emulator::serve(&mut master, &mut fw, drive.as_mut(), start, stop).context("serving the emulated firmware")?;
                     drop(slave);
                 }
                 Some(p) => {
                     let path = p.display().to_string();
-                    let mut port = serialport::new(&path, 115_200)
-                        .timeout(Duration::from_millis(1))
-                        .open()
-                        .with_context(|| format!("opening {path} to serve the emulator on"))?;
+                    let mut port = serialport::new(&path, 115_200).timeout(Duration::from_millis(1)).open().with_context(|| format!("opening {path} to serve the emulator on"))?;
                     println!("{path}");
                     std::io::stdout().flush()?;
-                    emulator::serve(&mut port, &mut fw, drive.as_mut(), start, stop)
-                        .context("serving the emulated firmware")?;
+                    emulator::serve(&mut port, &mut fw, drive.as_mut(), start, stop).context("serving the emulated firmware")?;
                 }
             }
             if let Some(d) = &drive {
@@ -147,13 +134,7 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
                     println!("state {:?}  fault {}", st.state, st.fault);
                     println!("steps {:?}  velocities {:?}", st.positions, st.velocities);
                     let p = g.positions(st.positions);
-                    println!(
-                        "positions {:.2} mm, {:.2} deg, {:.2} deg ({})",
-                        p.translation_mm,
-                        p.rotation_deg,
-                        p.knob_deg,
-                        if st.positions_valid() { "valid" } else { "not valid: home the axes" }
-                    );
+                    println!("positions {:.2} mm, {:.2} deg, {:.2} deg ({})", p.translation_mm, p.rotation_deg, p.knob_deg, if st.positions_valid() { "valid" } else { "not valid: home the axes" });
                     println!("limit switches {:03b}", st.flags & 7);
                 }
                 None => anyhow::bail!("no STATUS from {port} in 300 ms: is it the rig, and is the firmware running?"),
@@ -197,10 +178,7 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
 
 fn faults(runs: u32, json: bool) -> anyhow::Result<()> {
     use crate::rig::faults::{Injection, run_one};
-    println!(
-        "{:<34} {:>5} {:>15} {:>9} {:>7} {:>9} {:>7}  faults / console",
-        "injection", "runs", "trip min..max", "stop max", "budget", "in budget", "drops"
-    );
+    println!("{:<34} {:>5} {:>15} {:>9} {:>7} {:>9} {:>7}  faults / console", "injection", "runs", "trip min..max", "stop max", "budget", "in budget", "drops");
     let mut all_ok = true;
     for inj in Injection::standard() {
         let mut worst: Option<f64> = None;

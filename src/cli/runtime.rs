@@ -9,9 +9,9 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 
 use crate::control::bench::{run_jitter_bench, run_override_bench, write_small_checkpoint};
+use crate::control::runtime::POLICY_LOAD_FAILED;
 use crate::control::session::{SessionCommand, TickUpdate};
 use crate::control::{ReplayTarget, Request, Runtime, Session, SessionConfig};
-use crate::control::runtime::POLICY_LOAD_FAILED;
 use crate::rig::{EventKind, JoystickState, Mode, Target};
 
 /// The devices, as on every command that drives a rig.

@@ -54,10 +54,15 @@ pub enum Dialog {
 pub enum Msg {
     Key(KeyEvent),
     /// The console's own clock (seconds since it started): camera refresh.
-    Tick { now_s: f64 },
+    Tick {
+        now_s: f64,
+    },
     Update(Box<TickUpdate>),
     Event(Event),
-    Resize { width: u16, height: u16 },
+    Resize {
+        width: u16,
+        height: u16,
+    },
     Recordings(Vec<RecordingEntry>),
     GoalImage(Target, Arc<Frame>),
     /// SIGTERM or SIGHUP: stop the rig and leave.
@@ -169,11 +174,7 @@ impl App {
 
     /// What the shell does once, at start.
     pub fn start(&self) -> Vec<Effect> {
-        vec![
-            Effect::Session(SessionCommand::KeyReleases(self.setup.key_releases)),
-            Effect::Session(SessionCommand::SetGoal(self.goal)),
-            Effect::ScanRecordings,
-        ]
+        vec![Effect::Session(SessionCommand::KeyReleases(self.setup.key_releases)), Effect::Session(SessionCommand::SetGoal(self.goal)), Effect::ScanRecordings]
     }
 
     pub fn mode(&self) -> Mode {
@@ -333,11 +334,7 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
                     return match app.recordings.get(app.list_index).cloned() {
                         Some(r) => {
                             app.note(EventKind::Info, format!("replay {}", r.name));
-                            vec![
-                                send(SessionCommand::LoadReplay(r.path)),
-                                send(SessionCommand::ReplaySpeed(app.replay_speed)),
-                                send(SessionCommand::Loop(Request::StartReplay)),
-                            ]
+                            vec![send(SessionCommand::LoadReplay(r.path)), send(SessionCommand::ReplaySpeed(app.replay_speed)), send(SessionCommand::Loop(Request::StartReplay))]
                         }
                         None => Vec::new(),
                     };
@@ -474,11 +471,7 @@ fn answer_yes(app: &mut App, q: Question) -> Vec<Effect> {
         }
         Question::Quit => quit(app),
         Question::Discard => vec![send(SessionCommand::DiscardLastRecording)],
-        Question::ReRecord => vec![
-            send(SessionCommand::DiscardLastRecording),
-            send(SessionCommand::ResetEpisode),
-            send(SessionCommand::StartRecording { operator: app.setup.operator.clone() }),
-        ],
+        Question::ReRecord => vec![send(SessionCommand::DiscardLastRecording), send(SessionCommand::ResetEpisode), send(SessionCommand::StartRecording { operator: app.setup.operator.clone() })],
     }
 }
 
@@ -556,14 +549,7 @@ mod tests {
         ch(&mut a, 'e');
         let e = ch(&mut a, 'y');
         let goal = Target::new(3).unwrap();
-        assert_eq!(
-            e,
-            vec![
-                s(SessionCommand::LoadPolicy(PathBuf::from("policies/demo"))),
-                s(SessionCommand::SetGoal(goal)),
-                s(SessionCommand::Loop(Request::EngageAutonomy { goal, confirmed: true })),
-            ]
-        );
+        assert_eq!(e, vec![s(SessionCommand::LoadPolicy(PathBuf::from("policies/demo"))), s(SessionCommand::SetGoal(goal)), s(SessionCommand::Loop(Request::EngageAutonomy { goal, confirmed: true })),]);
         // With the policy already loaded, Enter says yes too and nothing is reloaded.
         let mut u = a.latest.clone();
         u.policy = Some(PolicyStatus { checkpoint: PathBuf::from("policies/demo"), ..Default::default() });
@@ -611,14 +597,7 @@ mod tests {
         assert_eq!(a.dialog, Some(Dialog::Ask(Question::Discard)));
         assert_eq!(ch(&mut a, 'y'), vec![s(SessionCommand::DiscardLastRecording)]);
         ch(&mut a, 'R');
-        assert_eq!(
-            ch(&mut a, 'y'),
-            vec![
-                s(SessionCommand::DiscardLastRecording),
-                s(SessionCommand::ResetEpisode),
-                s(SessionCommand::StartRecording { operator: None })
-            ]
-        );
+        assert_eq!(ch(&mut a, 'y'), vec![s(SessionCommand::DiscardLastRecording), s(SessionCommand::ResetEpisode), s(SessionCommand::StartRecording { operator: None })]);
         // A recording event makes the console look at the folder again.
         let e = update(&mut a, Msg::Event(Event::new(Timestamp::default(), EventKind::Recording, "closed")));
         assert_eq!(e, vec![Effect::ScanRecordings]);
@@ -629,20 +608,11 @@ mod tests {
         let mut a = app();
         assert_eq!(ch(&mut a, 'p'), vec![Effect::ScanRecordings]);
         assert_eq!(a.dialog, Some(Dialog::ReplayList));
-        let list: Vec<RecordingEntry> = (1..=3)
-            .map(|i| RecordingEntry { name: format!("ep-{i}.mcap"), path: format!("recordings/ep-{i}.mcap").into(), bytes: 1000 })
-            .collect();
+        let list: Vec<RecordingEntry> = (1..=3).map(|i| RecordingEntry { name: format!("ep-{i}.mcap"), path: format!("recordings/ep-{i}.mcap").into(), bytes: 1000 }).collect();
         update(&mut a, Msg::Recordings(list));
         assert!(key(&mut a, KeyCode::Down).is_empty(), "in the list, arrows move the choice");
         assert_eq!(a.list_index, 1);
-        assert_eq!(
-            key(&mut a, KeyCode::Enter),
-            vec![
-                s(SessionCommand::LoadReplay("recordings/ep-2.mcap".into())),
-                s(SessionCommand::ReplaySpeed(1.0)),
-                s(SessionCommand::Loop(Request::StartReplay)),
-            ]
-        );
+        assert_eq!(key(&mut a, KeyCode::Enter), vec![s(SessionCommand::LoadReplay("recordings/ep-2.mcap".into())), s(SessionCommand::ReplaySpeed(1.0)), s(SessionCommand::Loop(Request::StartReplay)),]);
         let mut u = a.latest.clone();
         u.record.mode = Mode::Replay;
         u.replay = Some(ReplayStatus { path: "recordings/ep-2.mcap".into(), tick: 5, ticks: 90, speed: 1.0, paused: false });

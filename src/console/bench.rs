@@ -68,38 +68,11 @@ impl Feed {
             goal: Target::new(3).ok(),
             goal_reached: t.reached,
             frame: t.frame.map(Arc::new),
-            health: Health {
-                rig: "sim".into(),
-                rig_ok: true,
-                camera_fps: 30.0,
-                pad: None,
-                jitter_p50_ms: 0.2,
-                jitter_p99_ms: 0.9,
-                overruns: 0,
-                log_file: Some(PathBuf::from("~/.local/state/cathnav/logs/cathnav.log")),
-            },
+            health: Health { rig: "sim".into(), rig_ok: true, camera_fps: 30.0, pad: None, jitter_p50_ms: 0.2, jitter_p99_ms: 0.9, overruns: 0, log_file: Some(PathBuf::from("~/.local/state/cathnav/logs/cathnav.log")) },
             last_reason: (mode == Mode::Stopped).then_some(Fault::OperatorStop),
-            recording: RecordingStatus {
-                open: (mode == Mode::Manual).then(|| PathBuf::from("recordings/ep-0004.mcap")),
-                elapsed_s: s,
-                closed: 3,
-                last: Some(PathBuf::from("recordings/ep-0003.mcap")),
-                free_disk_bytes: Some(123_400_000_000),
-            },
-            replay: (mode == Mode::Replay).then(|| ReplayStatus {
-                path: PathBuf::from("recordings/ep-0002.mcap"),
-                tick: record.tick,
-                ticks: 300,
-                speed: 1.0,
-                paused: false,
-            }),
-            policy: (mode == Mode::Autonomous).then(|| PolicyStatus {
-                checkpoint: PathBuf::from("policies/demo"),
-                proposal: Some(t.command),
-                latency_p50_ms: 4.2,
-                latency_p99_ms: 7.9,
-                kept_up_ticks: record.tick,
-            }),
+            recording: RecordingStatus { open: (mode == Mode::Manual).then(|| PathBuf::from("recordings/ep-0004.mcap")), elapsed_s: s, closed: 3, last: Some(PathBuf::from("recordings/ep-0003.mcap")), free_disk_bytes: Some(123_400_000_000) },
+            replay: (mode == Mode::Replay).then(|| ReplayStatus { path: PathBuf::from("recordings/ep-0002.mcap"), tick: record.tick, ticks: 300, speed: 1.0, paused: false }),
+            policy: (mode == Mode::Autonomous).then(|| PolicyStatus { checkpoint: PathBuf::from("policies/demo"), proposal: Some(t.command), latency_p50_ms: 4.2, latency_p99_ms: 7.9, kept_up_ticks: record.tick }),
             faults: Vec::new(),
         })
     }
@@ -112,20 +85,14 @@ pub fn fixture(mode: Mode, w: u16, h: u16, ticks: u64) -> App {
     let mut app = App::new(setup, KeyMap::default());
     app.depth = ColourDepth::TrueColour;
     update(&mut app, Msg::Resize { width: w, height: h });
-    update(
-        &mut app,
-        Msg::Recordings(
-            (1..=3)
-                .rev()
-                .map(|i| RecordingEntry { name: format!("ep-000{i}.mcap"), path: format!("recordings/ep-000{i}.mcap").into(), bytes: 4_200_000 * i })
-                .collect(),
-        ),
-    );
+    update(&mut app, Msg::Recordings((1..=3).rev().map(|i| RecordingEntry { name: format!("ep-000{i}.mcap"), path: format!("recordings/ep-000{i}.mcap").into(), bytes: 4_200_000 * i }).collect()));
     let Some(mut feed) = Feed::new() else { return app };
     let mut last = None;
     for i in 0..ticks {
         let Some(u) = feed.next(mode) else { break };
-        if i == 20 && let Some(f) = &u.frame {
+        if i == 20
+            && let Some(f) = &u.frame
+        {
             update(&mut app, Msg::GoalImage(Target::new(3).unwrap_or_else(|_| unreachable!()), f.clone()));
         }
         last = Some(u.record.time);

@@ -240,12 +240,7 @@ impl KeyMap {
         let table = table();
         for name in keys.keys() {
             if !table.iter().any(|(n, ..)| n == name) {
-                return Err(KeyError {
-                    action: name.clone(),
-                    value: format!("{:?}", keys[name]),
-                    problem: "no such action".into(),
-                    fix: "use one of the action names in manual/console.md (advance, retract, stop, record, engage, ...)".into(),
-                });
+                return Err(KeyError { action: name.clone(), value: format!("{:?}", keys[name]), problem: "no such action".into(), fix: "use one of the action names in manual/console.md (advance, retract, stop, record, engage, ...)".into() });
             }
         }
         let mut map = BTreeMap::new();
@@ -265,12 +260,7 @@ impl KeyMap {
                     fix: "one character, Space, Enter, Esc, Backspace, Tab, Delete, Up, Down, Left, Right, F1-F12 or Ctrl-<char>".into(),
                 })?;
                 if let Some(other) = owner.get(&spec) {
-                    return Err(KeyError {
-                        action: name.clone(),
-                        value: format!("\"{k}\""),
-                        problem: format!("the key is also bound to {other}"),
-                        fix: format!("bind a different key, or rebind {other} under [keys]"),
-                    });
+                    return Err(KeyError { action: name.clone(), value: format!("\"{k}\""), problem: format!("the key is also bound to {other}"), fix: format!("bind a different key, or rebind {other} under [keys]") });
                 }
                 owner.insert(spec, name.clone());
                 map.insert(spec, action);
@@ -321,7 +311,9 @@ impl KeyMap {
                 .collect();
             let keys = shown.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(" ");
             if name.starts_with("goal-") && name != "goal-1" {
-                if name == "goal-9" && let Some((k, _)) = out.last_mut() {
+                if name == "goal-9"
+                    && let Some((k, _)) = out.last_mut()
+                {
                     *k = format!("{k} .. {keys}");
                 }
                 continue;
@@ -333,12 +325,7 @@ impl KeyMap {
 
     /// The first key bound to `name`, for hints on screen.
     pub fn first_key(&self, name: &str) -> String {
-        self.rows
-            .iter()
-            .find(|(n, ..)| n == name)
-            .and_then(|(_, k, _)| k.first())
-            .map(|k| k.name())
-            .unwrap_or_else(|| "(unbound)".into())
+        self.rows.iter().find(|(n, ..)| n == name).and_then(|(_, k, _)| k.first()).map(|k| k.name()).unwrap_or_else(|| "(unbound)".into())
     }
 }
 

@@ -20,9 +20,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
-use ratatui::crossterm::event::{
-    Event as TermEvent, EventStream, KeyboardEnhancementFlags, PopKeyboardEnhancementFlags, PushKeyboardEnhancementFlags,
-};
+use ratatui::crossterm::event::{Event as TermEvent, EventStream, KeyboardEnhancementFlags, PopKeyboardEnhancementFlags, PushKeyboardEnhancementFlags};
 use ratatui::crossterm::execute;
 use ratatui::crossterm::terminal::supports_keyboard_enhancement;
 
@@ -31,8 +29,8 @@ pub use keys::{Action, KeyMap};
 pub use theme::{ColourDepth, Theme};
 
 use crate::config::Config;
-use crate::control::session::{SessionCommand, SessionHandle};
 use crate::control::Request;
+use crate::control::session::{SessionCommand, SessionHandle};
 use crate::rig::{EventKind, Frame, Target};
 
 /// The console redraws at most this often (and only when something changed).
@@ -122,8 +120,7 @@ pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<()> {
             prev(info);
         }));
     }
-    let enhanced = supports_keyboard_enhancement().unwrap_or(false)
-        && execute!(io::stdout(), PushKeyboardEnhancementFlags(KeyboardEnhancementFlags::REPORT_EVENT_TYPES)).is_ok();
+    let enhanced = supports_keyboard_enhancement().unwrap_or(false) && execute!(io::stdout(), PushKeyboardEnhancementFlags(KeyboardEnhancementFlags::REPORT_EVENT_TYPES)).is_ok();
     let mut opts = opts;
     opts.setup.key_releases = enhanced;
     let no_colour = std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty());
@@ -150,10 +147,7 @@ pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<()> {
     for (t, f) in load_goal_images(&goal_dir) {
         update(&mut app, Msg::GoalImage(t, f));
     }
-    let result = tokio::runtime::Builder::new_current_thread()
-        .enable_time()
-        .build()
-        .and_then(|rt| rt.block_on(event_loop(&mut terminal, &mut app, &handle, &signalled, &opts.config.recordings)));
+    let result = tokio::runtime::Builder::new_current_thread().enable_time().build().and_then(|rt| rt.block_on(event_loop(&mut terminal, &mut app, &handle, &signalled, &opts.config.recordings)));
     // Whatever ended the loop, the rig is at rest before the terminal is given back.
     if !app.quit {
         let effects = update(&mut app, Msg::Signal("console error"));
@@ -199,13 +193,7 @@ fn perform(app: &mut App, handle: &Mutex<SessionHandle>, effects: Vec<Effect>, r
     }
 }
 
-async fn event_loop(
-    terminal: &mut ratatui::DefaultTerminal,
-    app: &mut App,
-    handle: &Mutex<SessionHandle>,
-    signalled: &AtomicUsize,
-    recordings: &Path,
-) -> io::Result<()> {
+async fn event_loop(terminal: &mut ratatui::DefaultTerminal, app: &mut App, handle: &Mutex<SessionHandle>, signalled: &AtomicUsize, recordings: &Path) -> io::Result<()> {
     let start = Instant::now();
     let effects = app.start();
     perform(app, handle, effects, recordings);
@@ -278,11 +266,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         std::fs::create_dir_all(d.path().join("themes")).unwrap();
         std::fs::write(d.path().join("themes/mine.toml"), "not a theme").unwrap();
-        let opts = ConsoleOptions {
-            config: Config { theme: "mine".into(), ..Default::default() },
-            config_dir: d.path().to_path_buf(),
-            setup: AppSetup::default(),
-        };
+        let opts = ConsoleOptions { config: Config { theme: "mine".into(), ..Default::default() }, config_dir: d.path().to_path_buf(), setup: AppSetup::default() };
         let app = build_app(&opts, false, ColourDepth::Ansi256);
         assert_eq!(app.theme.name, "default");
         assert!(app.events.iter().any(|e| e.kind == EventKind::Warning && e.text.contains("mine.toml")));

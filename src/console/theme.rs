@@ -8,12 +8,8 @@ use std::str::FromStr;
 use ratatui::style::{Color, Modifier, Style};
 use serde::Deserialize;
 
-pub const BUILTIN: [(&str, &str); 4] = [
-    ("default", include_str!("../../themes/default.toml")),
-    ("high-contrast", include_str!("../../themes/high-contrast.toml")),
-    ("light", include_str!("../../themes/light.toml")),
-    ("colour-blind", include_str!("../../themes/colour-blind.toml")),
-];
+pub const BUILTIN: [(&str, &str); 4] =
+    [("default", include_str!("../../themes/default.toml")), ("high-contrast", include_str!("../../themes/high-contrast.toml")), ("light", include_str!("../../themes/light.toml")), ("colour-blind", include_str!("../../themes/colour-blind.toml"))];
 pub const DEFAULT_TOML: &str = BUILTIN[0].1;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -96,7 +92,15 @@ impl ColourDepth {
 
 /// The nearest of xterm's 256 colours (cube 16..231, greys 232..255).
 pub fn rgb_to_256(r: u8, g: u8, b: u8) -> u8 {
-    let cube = |v: u8| -> u8 { if v < 48 { 0 } else if v < 115 { 1 } else { ((v as u16 - 35) / 40) as u8 } };
+    let cube = |v: u8| -> u8 {
+        if v < 48 {
+            0
+        } else if v < 115 {
+            1
+        } else {
+            ((v as u16 - 35) / 40) as u8
+        }
+    };
     let level = |i: u8| -> u8 { if i == 0 { 0 } else { 55 + 40 * i } };
     let (cr, cg, cb) = (cube(r), cube(g), cube(b));
     let cube_rgb = (level(cr), level(cg), level(cb));
@@ -123,9 +127,7 @@ impl Theme {
     pub fn parse(text: &str) -> Result<Self, String> {
         let f: ThemeFile = toml::from_str(text).map_err(|e| e.to_string().trim_end().to_string())?;
         let c = &f.colours;
-        let col = |key: &str, v: &str| {
-            Color::from_str(v).map_err(|_| format!("colours.{key} = \"{v}\" is not a colour name, #rrggbb or 0-255"))
-        };
+        let col = |key: &str, v: &str| Color::from_str(v).map_err(|_| format!("colours.{key} = \"{v}\" is not a colour name, #rrggbb or 0-255"));
         Ok(Self {
             name: f.name.clone(),
             text: col("text", &c.text)?,
@@ -170,19 +172,9 @@ impl Theme {
             match std::fs::read_to_string(&path) {
                 Ok(text) => match Self::parse(&text) {
                     Ok(t) => (t, None),
-                    Err(e) => (
-                        Self::builtin_default(),
-                        Some(format!("theme {}: {e}; using the default theme (fix the file, or copy themes/default.toml from the source)", path.display())),
-                    ),
+                    Err(e) => (Self::builtin_default(), Some(format!("theme {}: {e}; using the default theme (fix the file, or copy themes/default.toml from the source)", path.display()))),
                 },
-                Err(e) => (
-                    Self::builtin_default(),
-                    Some(format!(
-                        "theme \"{name}\": not built in ({}) and {} cannot be read ({e}); using the default",
-                        BUILTIN.map(|b| b.0).join(", "),
-                        path.display()
-                    )),
-                ),
+                Err(e) => (Self::builtin_default(), Some(format!("theme \"{name}\": not built in ({}) and {} cannot be read ({e}); using the default", BUILTIN.map(|b| b.0).join(", "), path.display()))),
             }
         };
         (theme.fitted(depth), warning)
@@ -256,11 +248,7 @@ impl Theme {
             Stopped => self.banner_stopped,
         };
         let s = Style::default().add_modifier(Modifier::BOLD);
-        if self.monochrome {
-            s.add_modifier(Modifier::REVERSED)
-        } else {
-            s.fg(fg).bg(bg)
-        }
+        if self.monochrome { s.add_modifier(Modifier::REVERSED) } else { s.fg(fg).bg(bg) }
     }
 }
 

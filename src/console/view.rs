@@ -66,8 +66,7 @@ pub fn layout(size: Rect, show_camera: bool) -> Areas {
             body
         };
         a.axis_lines = if size.height >= 30 { 3 } else { 2 };
-        let [gauges, summary, events] =
-            Layout::vertical([Constraint::Length(a.axis_lines * 3 + 2), Constraint::Length(6), Constraint::Min(0)]).areas(left);
+        let [gauges, summary, events] = Layout::vertical([Constraint::Length(a.axis_lines * 3 + 2), Constraint::Length(6), Constraint::Min(0)]).areas(left);
         a.gauges = gauges;
         a.summary = Some(summary);
         a.events = events;
@@ -85,10 +84,7 @@ pub fn camera_area(app: &App) -> Option<Rect> {
 }
 
 fn block<'a>(app: &App, title: &'a str) -> Block<'a> {
-    Block::default()
-        .borders(Borders::ALL)
-        .title(Span::styled(title, app.theme.fg(app.theme.title)))
-        .border_style(app.theme.fg(app.theme.border))
+    Block::default().borders(Borders::ALL).title(Span::styled(title, app.theme.fg(app.theme.title))).border_style(app.theme.fg(app.theme.border))
 }
 
 fn mmss(s: f64) -> String {
@@ -117,11 +113,7 @@ fn file_name(p: &std::path::Path) -> String {
 fn centred_bar(v: f32, width: usize) -> (String, String) {
     let half = width / 2;
     let n = (v.abs().min(1.0) * half as f32).round() as usize;
-    if v < 0.0 {
-        (format!("{}{}", " ".repeat(half - n), "█".repeat(n)), " ".repeat(half))
-    } else {
-        (" ".repeat(half), format!("{}{}", "█".repeat(n), " ".repeat(half - n)))
-    }
+    if v < 0.0 { (format!("{}{}", " ".repeat(half - n), "█".repeat(n)), " ".repeat(half)) } else { (" ".repeat(half), format!("{}{}", "█".repeat(n), " ".repeat(half - n))) }
 }
 
 fn position_bar(frac: f64, width: usize) -> String {
@@ -223,13 +215,7 @@ fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
     for (i, axis) in Axis::ALL.iter().enumerate() {
         let v = u.record.commanded.get(*axis);
         let (l, rr) = centred_bar(v, bar_w);
-        let mut first = vec![
-            Span::styled(format!("{:<label$}", axis.name()), t.fg(t.title)),
-            Span::styled(l, t.fg(t.bar_negative)),
-            Span::styled("│", t.fg(t.dim)),
-            Span::styled(rr, t.fg(t.bar_positive)),
-            Span::raw(format!(" {v:+.2}")),
-        ];
+        let mut first = vec![Span::styled(format!("{:<label$}", axis.name()), t.fg(t.title)), Span::styled(l, t.fg(t.bar_negative)), Span::styled("│", t.fg(t.dim)), Span::styled(rr, t.fg(t.bar_positive)), Span::raw(format!(" {v:+.2}"))];
         if w > 70 {
             first.push(Span::styled(format!("  stick {:+.2}", u.record.joystick.get(*axis)), t.fg(t.dim)));
         }
@@ -246,10 +232,7 @@ fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
         ]));
         if lines_per_axis >= 3 {
             let trend: Vec<f32> = app.trend[i].iter().rev().take(bar_w + 1).copied().collect();
-            lines.push(Line::from(vec![
-                Span::styled(format!("{:>label$}", format!("{:+.1}/s ", app.velocity[i])), t.fg(t.dim)),
-                Span::styled(sparkline(trend.into_iter().rev()), t.fg(t.dim)),
-            ]));
+            lines.push(Line::from(vec![Span::styled(format!("{:>label$}", format!("{:+.1}/s ", app.velocity[i])), t.fg(t.dim)), Span::styled(sparkline(trend.into_iter().rev()), t.fg(t.dim))]));
         }
     }
     f.render_widget(Paragraph::new(lines).block(block(app, " motors: command, position, velocity ")), r);
@@ -364,11 +347,7 @@ fn autonomy_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
         }
     }
     let goal = app.latest.goal.unwrap_or(app.goal);
-    l.push(if app.latest.goal_reached {
-        Line::styled(format!("goal {goal} reached"), t.fg(t.good).add_modifier(Modifier::BOLD))
-    } else {
-        Line::raw(format!("goal {goal}"))
-    });
+    l.push(if app.latest.goal_reached { Line::styled(format!("goal {goal} reached"), t.fg(t.good).add_modifier(Modifier::BOLD)) } else { Line::raw(format!("goal {goal}")) });
     l.push(Line::raw(""));
     l.push(Line::styled(format!("{} engage (asks) · {} manual", k("engage"), k("disengage")), t.fg(t.key)));
     l.push(Line::styled("stick keys or the pad take over", t.fg(t.key)));
@@ -388,39 +367,18 @@ fn summary_lines(app: &App) -> Vec<Line<'static>> {
     let r = &u.recording;
     let free = r.free_disk_bytes.map(bytes).unwrap_or_else(|| "?".into());
     l.push(Line::from(match &r.open {
-        Some(p) => vec![
-            Span::styled("rec    ", t.fg(t.title)),
-            Span::styled(format!("● {} ", mmss(r.elapsed_s)), t.fg(t.recording).add_modifier(Modifier::BOLD)),
-            Span::raw(format!("{} · {} done · {free} free", file_name(p), r.closed)),
-        ],
-        None => vec![
-            Span::styled("rec    ", t.fg(t.title)),
-            Span::raw(format!(
-                "{} start · {} done · last {} · {free} free",
-                k("record"),
-                r.closed,
-                r.last.as_deref().map(file_name).unwrap_or_else(|| "-".into())
-            )),
-        ],
+        Some(p) => vec![Span::styled("rec    ", t.fg(t.title)), Span::styled(format!("● {} ", mmss(r.elapsed_s)), t.fg(t.recording).add_modifier(Modifier::BOLD)), Span::raw(format!("{} · {} done · {free} free", file_name(p), r.closed))],
+        None => vec![Span::styled("rec    ", t.fg(t.title)), Span::raw(format!("{} start · {} done · last {} · {free} free", k("record"), r.closed, r.last.as_deref().map(file_name).unwrap_or_else(|| "-".into())))],
     }));
     l.push(Line::from(match &u.policy {
         Some(p) => vec![
             Span::styled("auto   ", t.fg(t.title)),
-            Span::raw(format!(
-                "p50 {:.1} p99 {:.1} ms · kept up {} · {}",
-                p.latency_p50_ms,
-                p.latency_p99_ms,
-                p.kept_up_ticks,
-                p.proposal.map(|s| format!("{:+.2} {:+.2} {:+.2}", s.translation, s.rotation, s.knob)).unwrap_or_else(|| "-".into())
-            )),
+            Span::raw(format!("p50 {:.1} p99 {:.1} ms · kept up {} · {}", p.latency_p50_ms, p.latency_p99_ms, p.kept_up_ticks, p.proposal.map(|s| format!("{:+.2} {:+.2} {:+.2}", s.translation, s.rotation, s.knob)).unwrap_or_else(|| "-".into()))),
         ],
         None => vec![Span::styled("auto   ", t.fg(t.title)), Span::raw(format!("{} engage (asks) · {}", k("engage"), app.setup.policy.display()))],
     }));
     l.push(Line::from(match &u.replay {
-        Some(rp) if app.mode() == Mode::Replay => vec![
-            Span::styled("replay ", t.fg(t.title)),
-            Span::raw(format!("{} {}/{} ×{} {}", file_name(&rp.path), rp.tick, rp.ticks, rp.speed, if rp.paused { "paused" } else { "playing" })),
-        ],
+        Some(rp) if app.mode() == Mode::Replay => vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} {}/{} ×{} {}", file_name(&rp.path), rp.tick, rp.ticks, rp.speed, if rp.paused { "paused" } else { "playing" }))],
         _ => vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} choose · {} recordings", k("replay"), app.recordings.len()))],
     }));
     l
@@ -478,14 +436,9 @@ fn draw_question(app: &App, f: &mut TermFrame, q: Question) {
     let t = &app.theme;
     let last = app.latest.recording.last.as_deref().map(file_name).unwrap_or_else(|| "-".into());
     let (title, body): (&str, Vec<String>) = match q {
-        Question::Engage(goal) => (
-            " engage autonomy? ",
-            vec![
-                format!("The policy {} drives to {goal}.", app.setup.policy.display()),
-                "Any stick key or pad input takes over;".into(),
-                format!("{} stops. The hardwired e-stop cuts motor power.", app.keys.first_key("stop")),
-            ],
-        ),
+        Question::Engage(goal) => {
+            (" engage autonomy? ", vec![format!("The policy {} drives to {goal}.", app.setup.policy.display()), "Any stick key or pad input takes over;".into(), format!("{} stops. The hardwired e-stop cuts motor power.", app.keys.first_key("stop"))])
+        }
         Question::Discard => (" discard the last episode? ", vec![format!("{last} is deleted.")]),
         Question::ReRecord => (" record the last episode again? ", vec![format!("{last} is deleted and a new episode starts")]),
         Question::Quit => {
@@ -545,10 +498,7 @@ fn draw_help(app: &App, f: &mut TermFrame) {
     f.render_widget(b, r);
     let cols = if two { Layout::horizontal([Constraint::Length(col_w), Constraint::Length(1), Constraint::Length(col_w)]).split(inner) } else { Layout::horizontal([Constraint::Min(0)]).split(inner) };
     for (c, chunk) in rows.chunks(per_col.max(1)).enumerate() {
-        let lines: Vec<Line> = chunk
-            .iter()
-            .map(|(k, w)| Line::from(vec![Span::styled(format!("{k:<12}"), t.fg(t.key)), Span::raw(*w)]))
-            .collect();
+        let lines: Vec<Line> = chunk.iter().map(|(k, w)| Line::from(vec![Span::styled(format!("{k:<12}"), t.fg(t.key)), Span::raw(*w)])).collect();
         let target = if two { cols[c * 2] } else { cols[0] };
         f.render_widget(Paragraph::new(lines), target);
     }

@@ -4,9 +4,9 @@
 //! `cathnav bench-loop` runs them; the end-to-end tests run them small.
 
 use std::path::Path;
-use std::sync::mpsc::{self, Receiver};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, Receiver};
 use std::time::{Duration, Instant};
 
 use super::core::Request;
@@ -22,8 +22,7 @@ use crate::rig::{JoystickState, Mode, Target};
 /// whose outputs stay well inside [-1, 1]: enough to drive autonomy in tests.
 pub fn write_small_checkpoint(dir: &Path, seed: i64) -> Result<(), String> {
     tch::manual_seed(seed);
-    let mut p = Policy::new("small", HeadConfig::small(), EncoderSource::Synthetic { seed: seed as u64, config: EncoderConfig::TINY }, tch::Device::Cpu)
-        .map_err(|e| e.to_string())?;
+    let mut p = Policy::new("small", HeadConfig::small(), EncoderSource::Synthetic { seed: seed as u64, config: EncoderConfig::TINY }, tch::Device::Cpu).map_err(|e| e.to_string())?;
     p.toml.stats = StateStats { mean: [0.3, 0.1, -0.1], std: [0.1, 0.1, 0.1] };
     p.save(dir).map_err(|e| e.to_string())
 }
@@ -70,11 +69,7 @@ type EmulatorSession = (SessionHandle, std::thread::JoinHandle<SessionReport>, m
 /// tap on the wire.
 /// `checkpoint` None: a scripted pilot (a constant proposal, answered at
 /// once) instead of the policy, to time many overrides on a busy machine.
-pub fn emulator_session(
-    checkpoint: Option<&Path>,
-    lock_dir: &Path,
-    flip: Arc<AtomicBool>,
-) -> Result<EmulatorSession, String> {
+pub fn emulator_session(checkpoint: Option<&Path>, lock_dir: &Path, flip: Arc<AtomicBool>) -> Result<EmulatorSession, String> {
     let (pad_tx, pad_rx) = mpsc::channel();
     let (tap_tx, tap_rx) = mpsc::channel();
     let mut cfg = SessionConfig::from_choices("emulator", "sim", "none").map_err(|e| e.to_string())?;

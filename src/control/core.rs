@@ -58,7 +58,10 @@ pub struct TickInputs {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Request {
     /// Hand the catheter to the policy; `confirmed` is the operator's explicit yes.
-    EngageAutonomy { goal: Target, confirmed: bool },
+    EngageAutonomy {
+        goal: Target,
+        confirmed: bool,
+    },
     StartReplay,
     /// Back to manual from autonomy or replay, at the operator's wish.
     Disengage,
@@ -103,14 +106,7 @@ pub struct LoopConfig {
 
 impl Default for LoopConfig {
     fn default() -> Self {
-        Self {
-            fps: 30.0,
-            frame_budget_ms: 100,
-            telemetry_budget_ms: 100,
-            proposal_budget_ticks: 2,
-            range_margin: 0.5,
-            gate: GateConfig::default(),
-        }
+        Self { fps: 30.0, frame_budget_ms: 100, telemetry_budget_ms: 100, proposal_budget_ticks: 2, range_margin: 0.5, gate: GateConfig::default() }
     }
 }
 
@@ -123,7 +119,11 @@ impl LoopConfig {
 /// Something the loop did that the operator should know and the recording keeps.
 #[derive(Clone, Debug, PartialEq)]
 pub enum LoopEvent {
-    ModeChanged { from: Mode, to: Mode, reason: Option<Fault> },
+    ModeChanged {
+        from: Mode,
+        to: Mode,
+        reason: Option<Fault>,
+    },
     /// A fault began (faults are reported when they start, not every tick).
     Fault(Fault),
     Refused(Refusal),
@@ -167,21 +167,7 @@ pub struct ControlLoop {
 impl ControlLoop {
     pub fn new(cfg: LoopConfig, clock: Arc<dyn Clock>) -> Self {
         let start = clock.now();
-        Self {
-            gate: Gate::new(cfg.gate),
-            cfg,
-            clock,
-            mode: Mode::Manual,
-            goal: None,
-            policy_loaded: false,
-            tick: 0,
-            last_reason: None,
-            active: Vec::new(),
-            pad_seen: false,
-            frames_seen: false,
-            last_telemetry: start,
-            pending: Vec::new(),
-        }
+        Self { gate: Gate::new(cfg.gate), cfg, clock, mode: Mode::Manual, goal: None, policy_loaded: false, tick: 0, last_reason: None, active: Vec::new(), pad_seen: false, frames_seen: false, last_telemetry: start, pending: Vec::new() }
     }
 
     pub fn mode(&self) -> Mode {
@@ -394,17 +380,7 @@ impl ControlLoop {
             }
         }
         self.active = faults.clone();
-        TickOutcome {
-            index,
-            at: now,
-            mode: self.mode,
-            source,
-            wanted,
-            command,
-            intervention,
-            faults,
-            events: std::mem::take(&mut self.pending),
-        }
+        TickOutcome { index, at: now, mode: self.mode, source, wanted, command, intervention, faults, events: std::mem::take(&mut self.pending) }
     }
 
     /// Events from requests made since the last tick (they also ride on the next tick).

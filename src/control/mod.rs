@@ -2,30 +2,28 @@
 //! safety gate, the joystick override, the fault table, on a clock tests can
 //! mock. The loop owns the decisions; threads own the I/O.
 
+pub mod bench;
+pub mod camio;
 pub mod clock;
 pub mod core;
 pub mod faults;
 pub mod gate;
-pub mod session;
-pub mod camio;
 pub mod padio;
 pub mod pilot;
 pub mod recorder;
 pub mod rigio;
 pub mod runtime;
+pub mod session;
 pub mod stats;
-pub mod bench;
 
-pub use clock::{Clock, MockClock, SystemClock};
-pub use core::{
-    ControlLoop, LoopConfig, LoopEvent, PadSample, Proposal, Refusal, Request, Telemetry, TickInputs, TickOutcome,
-};
 pub use crate::rig::{CommandSource, Mode};
+pub use clock::{Clock, MockClock, SystemClock};
+pub use core::{ControlLoop, LoopConfig, LoopEvent, PadSample, Proposal, Refusal, Request, Telemetry, TickInputs, TickOutcome};
 pub use faults::{Fault, FaultAction};
 pub use gate::{Gate, GateConfig};
 pub use runtime::{DeviceChoices, Injections, ModeTicks, ReplayTarget, Runtime, Session, SessionConfig, SessionError, SessionReport};
 
 #[cfg(test)]
-mod tests;
-#[cfg(test)]
 mod session_tests;
+#[cfg(test)]
+mod tests;

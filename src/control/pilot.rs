@@ -77,11 +77,7 @@ pub struct ScriptedPilot {
 }
 
 impl ScriptedPilot {
-    pub fn new(
-        name: &str,
-        script: impl Fn(u64) -> JoystickState + Send + 'static,
-        delay: impl Fn(u64) -> Duration + Send + 'static,
-    ) -> Self {
+    pub fn new(name: &str, script: impl Fn(u64) -> JoystickState + Send + 'static, delay: impl Fn(u64) -> Duration + Send + 'static) -> Self {
         let (tx, in_rx) = mpsc::channel::<(u64, Instant)>();
         let (out_tx, rx) = mpsc::channel();
         std::thread::spawn(move || {

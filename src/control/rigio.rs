@@ -60,12 +60,7 @@ pub enum RigOpenError {
 
 impl LinkThread {
     /// Starts the emulator on a fresh pty (driving `sim`, if given) and links to it.
-    pub fn emulator(
-        sim: Option<SimDrive>,
-        tap: Option<Sender<(Instant, [i16; 3])>>,
-        lock_dir: &std::path::Path,
-        clock: Arc<dyn Clock>,
-    ) -> Result<Self, RigOpenError> {
+    pub fn emulator(sim: Option<SimDrive>, tap: Option<Sender<(Instant, [i16; 3])>>, lock_dir: &std::path::Path, clock: Arc<dyn Clock>) -> Result<Self, RigOpenError> {
         let emu = EmulatorThread::spawn_tapped(FirmwareConfig::default(), sim, tap).map_err(RigOpenError::Emulator)?;
         let mut t = Self::serial(&emu.path, lock_dir, clock, "emulator")?;
         t.emulator = Some(emu);
@@ -83,10 +78,7 @@ impl LinkThread {
         let shared = Arc::new(Mutex::new(LinkState { describe: describe.clone(), ok: true, ..Default::default() }));
         let (tx, rx) = mpsc::channel();
         let s2 = shared.clone();
-        let handle = std::thread::Builder::new()
-            .name("rig-link".into())
-            .spawn(move || run(Box::new(link), rx, s2, clock, describe))
-            .map_err(RigOpenError::Thread)?;
+        let handle = std::thread::Builder::new().name("rig-link".into()).spawn(move || run(Box::new(link), rx, s2, clock, describe)).map_err(RigOpenError::Thread)?;
         Ok(Self { tx, shared, handle: Some(handle), emulator: None })
     }
 
@@ -165,9 +157,7 @@ fn run(mut link: Box<dyn RigLink + Send>, rx: Receiver<RigCmd>, shared: Arc<Mute
                         arm_sent = None;
                     }
                     // STOP is ours and RESET is power-up: neither is news.
-                    let rig_fault = s.state == RigState::Fault
-                        && !matches!(s.fault, RigFaultCode::Stop | RigFaultCode::Reset)
-                        && arm_sent.is_none();
+                    let rig_fault = s.state == RigState::Fault && !matches!(s.fault, RigFaultCode::Stop | RigFaultCode::Reset) && arm_sent.is_none();
                     st.telemetry = Some(Telemetry { positions: g.positions(s.positions), at: clock.now(), rig_fault });
                 }
                 LinkEvent::Fault(f) => st.events.push((EventKind::Fault, format!("rig fault: {f}"))),

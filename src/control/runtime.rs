@@ -23,10 +23,7 @@ use super::padio::{PadFeed, PadThread};
 use super::pilot::{Pilot, load_engine};
 use super::recorder::{RecMsg, RecorderThread};
 use super::rigio::{LinkThread, RigCmd, RigOpenError, SharedSim};
-use super::session::{
-    EpisodeOutcome, Health, PolicyStatus, RecordingStatus, ReplayStatus, SessionCommand, SessionEnds, SessionHandle,
-    TickUpdate, channels,
-};
+use super::session::{EpisodeOutcome, Health, PolicyStatus, RecordingStatus, ReplayStatus, SessionCommand, SessionEnds, SessionHandle, TickUpdate, channels};
 use super::stats::Rolling;
 use crate::devices::camera::{CameraChoice, CameraError, CameraSpec, NokhwaCamera};
 use crate::devices::keyboard::KeyboardStick;
@@ -36,7 +33,7 @@ use crate::record::{EpisodeMeta, ImageFormat};
 use crate::rig::emulator::SimDrive;
 use crate::rig::link::RigChoice;
 use crate::rig::{Event, EventKind, Frame, JoystickState, Mode, Target, TickRecord, Timestamp};
-use crate::sim::{goal_view, Phantom, SimConfig, SimRig};
+use crate::sim::{Phantom, SimConfig, SimRig, goal_view};
 
 /// `--rig`, `--camera`, `--pad` as parsed.
 #[derive(Clone, Debug, PartialEq)]
@@ -87,9 +84,7 @@ impl DeviceChoices {
             return Err(SessionError::Choice(format!("--rig serial:{p}: there is no such port; is the rig plugged in and powered? (`ls /dev/ttyACM* /dev/ttyUSB*` lists the ports)")));
         }
         if self.camera == CameraChoice::Sim && matches!(self.rig, RigChoice::Serial(_)) {
-            return Err(SessionError::Choice(
-                "--camera sim shows the simulated rig, which a real rig on serial does not move: use --camera v4l:0 (or --rig emulator)".into(),
-            ));
+            return Err(SessionError::Choice("--camera sim shows the simulated rig, which a real rig on serial does not move: use --camera v4l:0 (or --rig emulator)".into()));
         }
         Ok(())
     }
@@ -985,14 +980,7 @@ impl Runtime {
         };
 
         let replay_state = self.replay_input();
-        let inputs = TickInputs {
-            pad,
-            keyboard: self.stick.state(now.as_secs_f64()),
-            frame_at,
-            telemetry,
-            proposal: self.proposal,
-            replay: replay_state,
-        };
+        let inputs = TickInputs { pad, keyboard: self.stick.state(now.as_secs_f64()), frame_at, telemetry, proposal: self.proposal, replay: replay_state };
         self.engage_if_fresh(&inputs, now.as_secs_f64());
         let mode_before = self.control.mode();
         let outcome = self.control.tick(&inputs);
@@ -1152,16 +1140,7 @@ impl Runtime {
             goal: self.goal,
             goal_reached: self.goal_reached,
             frame,
-            health: Health {
-                rig,
-                rig_ok,
-                camera_fps,
-                pad: pad_name,
-                jitter_p50_ms: p50 as f32,
-                jitter_p99_ms: p99 as f32,
-                overruns: self.overruns,
-                log_file: self.log_file.clone(),
-            },
+            health: Health { rig, rig_ok, camera_fps, pad: pad_name, jitter_p50_ms: p50 as f32, jitter_p99_ms: p99 as f32, overruns: self.overruns, log_file: self.log_file.clone() },
             recording: RecordingStatus {
                 open: rec.open.clone(),
                 elapsed_s: self.recording_since.map_or(0.0, |t| self.clock.now().saturating_sub(t).as_secs_f64()),
@@ -1169,20 +1148,8 @@ impl Runtime {
                 last: rec.last.clone(),
                 free_disk_bytes: free_bytes(&self.recordings),
             },
-            replay: self.replay.as_ref().map(|r| ReplayStatus {
-                path: r.path.clone(),
-                tick: r.cursor.floor() as u64,
-                ticks: r.ticks.len() as u64,
-                speed: r.speed,
-                paused: r.paused,
-            }),
-            policy: self.pilot.as_ref().map(|_| PolicyStatus {
-                checkpoint: self.pilot_path.clone(),
-                proposal: inputs.proposal.map(|p| p.state),
-                latency_p50_ms: l50 as f32,
-                latency_p99_ms: l99 as f32,
-                kept_up_ticks: self.kept_up,
-            }),
+            replay: self.replay.as_ref().map(|r| ReplayStatus { path: r.path.clone(), tick: r.cursor.floor() as u64, ticks: r.ticks.len() as u64, speed: r.speed, paused: r.paused }),
+            policy: self.pilot.as_ref().map(|_| PolicyStatus { checkpoint: self.pilot_path.clone(), proposal: inputs.proposal.map(|p| p.state), latency_p50_ms: l50 as f32, latency_p99_ms: l99 as f32, kept_up_ticks: self.kept_up }),
         }
     }
 

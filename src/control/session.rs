@@ -12,8 +12,8 @@ use std::path::PathBuf;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
 
-use super::faults::Fault;
 use super::core::Request;
+use super::faults::Fault;
 use crate::devices::keyboard::StickKey;
 use crate::rig::{Event, Frame, JoystickState, Target, TickRecord};
 
@@ -44,8 +44,12 @@ pub enum SessionCommand {
     CaptureGoal(Target),
     /// A fresh episode: the simulated rig back at its entry.
     ResetEpisode,
-    StartRecording { operator: Option<String> },
-    StopRecording { outcome: EpisodeOutcome },
+    StartRecording {
+        operator: Option<String>,
+    },
+    StopRecording {
+        outcome: EpisodeOutcome,
+    },
     /// Delete the last closed episode (to re-record it).
     DiscardLastRecording,
     /// Mark the last closed episode after the fact.
@@ -148,10 +152,7 @@ pub fn channels() -> (SessionHandle, SessionEnds) {
     let (ctx, crx) = mpsc::channel();
     let (etx, erx) = mpsc::channel();
     let latest = Arc::new(Mutex::new(None));
-    (
-        SessionHandle { commands: ctx, latest: latest.clone(), events: erx },
-        SessionEnds { commands: crx, latest, events: etx },
-    )
+    (SessionHandle { commands: ctx, latest: latest.clone(), events: erx }, SessionEnds { commands: crx, latest, events: etx })
 }
 
 impl SessionHandle {

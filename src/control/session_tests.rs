@@ -272,11 +272,7 @@ fn engage_live(h: &super::session::SessionHandle) {
 fn a_500_ms_inference_stall_hands_back_within_the_proposal_budget() {
     let stall_from = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(u64::MAX));
     let s2 = stall_from.clone();
-    let p = ScriptedPilot::new(
-        "stalls",
-        |_| JoystickState::new(0.3, 0.0, 0.0),
-        move |t| if t >= s2.load(std::sync::atomic::Ordering::Relaxed) { Duration::from_millis(500) } else { Duration::ZERO },
-    );
+    let p = ScriptedPilot::new("stalls", |_| JoystickState::new(0.3, 0.0, 0.0), move |t| if t >= s2.load(std::sync::atomic::Ordering::Relaxed) { Duration::from_millis(500) } else { Duration::ZERO });
     let (h, j, _pad) = realtime(p, Injections::default());
     engage_live(&h);
     let u = until(&h, 1.0, |u| u.record.mode == Mode::Autonomous).unwrap();

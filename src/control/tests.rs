@@ -38,11 +38,7 @@ impl Bench {
             keyboard: JoystickState::ZERO,
             frame_at: Some(now),
             telemetry: Some(Telemetry { positions: self.positions, at: now, rig_fault: false }),
-            proposal: Some(Proposal {
-                state: JoystickState::new(0.2, 0.1, -0.2),
-                for_tick: self.lp.next_index(),
-                latency: Duration::from_millis(10),
-            }),
+            proposal: Some(Proposal { state: JoystickState::new(0.2, 0.1, -0.2), for_tick: self.lp.next_index(), latency: Duration::from_millis(10) }),
             replay: Some(JoystickState::new(0.2, 0.0, 0.1)),
         }
     }
@@ -66,12 +62,7 @@ impl Bench {
 fn pad_input() -> impl Strategy<Value = (PadSample, JoystickState)> {
     let axis = prop_oneof![Just(0.0f32), -1.0f32..1.0, Just(f32::NAN)];
     let key = prop_oneof![Just(0.0f32), Just(1.0f32), Just(-1.0f32)];
-    (axis.clone(), axis.clone(), axis, any::<bool>(), key.clone(), key.clone(), key).prop_map(|(t, r, k, b, kt, kr, kk)| {
-        (
-            PadSample { stick: JoystickState::new(t, r, k), button: b, connected: true },
-            JoystickState::new(kt, kr, kk),
-        )
-    })
+    (axis.clone(), axis.clone(), axis, any::<bool>(), key.clone(), key.clone(), key).prop_map(|(t, r, k, b, kt, kr, kk)| (PadSample { stick: JoystickState::new(t, r, k), button: b, connected: true }, JoystickState::new(kt, kr, kk)))
 }
 
 /// A damaged recording's command (far past full deflection, or NaN) is a

@@ -99,11 +99,7 @@ pub fn centre_crop_resize(f: &Frame, size: u32) -> Frame {
     let x = (f.width - side) / 2;
     let y = (f.height - side) / 2;
     let crop = image::imageops::crop_imm(&img, x, y, side, side).to_image();
-    let out = if side == size {
-        crop
-    } else {
-        image::imageops::resize(&crop, size, size, image::imageops::FilterType::Triangle)
-    };
+    let out = if side == size { crop } else { image::imageops::resize(&crop, size, size, image::imageops::FilterType::Triangle) };
     Frame { width: size, height: size, rgb: out.into_raw(), time: f.time }
 }
 
@@ -170,8 +166,7 @@ impl NokhwaCamera {
     /// Cameras nokhwa can see: (index, name).
     pub fn list() -> Result<Vec<(String, String)>, CameraError> {
         let backend = nokhwa::native_api_backend().unwrap_or(nokhwa::utils::ApiBackend::Auto);
-        let infos = nokhwa::query(backend)
-            .map_err(|e| CameraError::Device { device: "(query)".into(), msg: e.to_string() })?;
+        let infos = nokhwa::query(backend).map_err(|e| CameraError::Device { device: "(query)".into(), msg: e.to_string() })?;
         Ok(infos.iter().map(|i| (i.index().to_string(), i.human_name())).collect())
     }
 
@@ -195,8 +190,7 @@ impl NokhwaCamera {
         let label = format!("{:?}", spec.device);
         let fmt = CameraFormat::new(Resolution::new(spec.width, spec.height), FrameFormat::MJPEG, spec.fps);
         let req = RequestedFormat::new::<RgbFormat>(RequestedFormatType::Closest(fmt));
-        let mut camera = nokhwa::Camera::new(index, req)
-            .map_err(|e| CameraError::Device { device: label.clone(), msg: e.to_string() })?;
+        let mut camera = nokhwa::Camera::new(index, req).map_err(|e| CameraError::Device { device: label.clone(), msg: e.to_string() })?;
         camera.open_stream().map_err(|e| CameraError::Device { device: label.clone(), msg: e.to_string() })?;
         let name = camera.info().human_name();
         Ok(Self { camera, name, clock_start })
@@ -209,14 +203,9 @@ impl CameraSource for NokhwaCamera {
         use nokhwa::pixel_format::RgbFormat;
         let buf = self.camera.frame().map_err(|e| CameraError::Device { device: self.name.clone(), msg: e.to_string() })?;
         let now = Instant::now();
-        let img = buf
-            .decode_image::<RgbFormat>()
-            .map_err(|e| CameraError::Device { device: self.name.clone(), msg: e.to_string() })?;
+        let img = buf.decode_image::<RgbFormat>().map_err(|e| CameraError::Device { device: self.name.clone(), msg: e.to_string() })?;
         let (width, height) = (img.width(), img.height());
-        let time = Timestamp {
-            monotonic_ns: now.saturating_duration_since(self.clock_start).as_nanos() as u64,
-            wall_ns: Timestamp::wall_now_ns(),
-        };
+        let time = Timestamp { monotonic_ns: now.saturating_duration_since(self.clock_start).as_nanos() as u64, wall_ns: Timestamp::wall_now_ns() };
         Ok(Some(Frame { width, height, rgb: img.into_raw(), time }))
     }
 
@@ -302,10 +291,7 @@ mod tests {
     fn camera_choices_parse() {
         assert_eq!("sim".parse::<CameraChoice>().unwrap(), CameraChoice::Sim);
         assert_eq!("v4l:0".parse::<CameraChoice>().unwrap(), CameraChoice::V4l(Device::Index(0)));
-        assert_eq!(
-            "v4l:StreamCam".parse::<CameraChoice>().unwrap(),
-            CameraChoice::V4l(Device::Name("StreamCam".into()))
-        );
+        assert_eq!("v4l:StreamCam".parse::<CameraChoice>().unwrap(), CameraChoice::V4l(Device::Name("StreamCam".into())));
         assert!(matches!("file:ep.mcap".parse::<CameraChoice>().unwrap(), CameraChoice::File(_)));
         let e = "usb".parse::<CameraChoice>().unwrap_err();
         assert!(e.to_string().contains("v4l:INDEX"), "{e}");

@@ -45,8 +45,12 @@ pub enum PadButton {
 /// What a pad source reports.
 #[derive(Clone, Debug, PartialEq)]
 pub enum PadInput {
-    Connected { name: String },
-    Disconnected { name: String },
+    Connected {
+        name: String,
+    },
+    Disconnected {
+        name: String,
+    },
     /// -1..=1 (sticks: up and right positive; triggers 0..=1).
     Axis(PadAxis, f32),
     Button(PadButton, bool),
@@ -118,8 +122,7 @@ pub enum PadMapError {
 impl PadMapping {
     /// Reads a TOML pad map; keys left out keep their defaults.
     pub fn from_toml(text: &str, file: &str) -> Result<Self, PadMapError> {
-        let m: PadMapping =
-            toml::from_str(text).map_err(|e| PadMapError::Parse { file: file.into(), msg: e.message().into() })?;
+        let m: PadMapping = toml::from_str(text).map_err(|e| PadMapError::Parse { file: file.into(), msg: e.message().into() })?;
         m.validate()?;
         Ok(m)
     }
@@ -181,14 +184,7 @@ pub struct Pad<S> {
     connected: Option<String>,
 }
 
-const ALL_AXES: [PadAxis; 6] = [
-    PadAxis::LeftStickX,
-    PadAxis::LeftStickY,
-    PadAxis::RightStickX,
-    PadAxis::RightStickY,
-    PadAxis::LeftTrigger,
-    PadAxis::RightTrigger,
-];
+const ALL_AXES: [PadAxis; 6] = [PadAxis::LeftStickX, PadAxis::LeftStickY, PadAxis::RightStickX, PadAxis::RightStickY, PadAxis::LeftTrigger, PadAxis::RightTrigger];
 
 impl<S: PadSource> Pad<S> {
     pub fn new(source: S, mapping: PadMapping) -> Self {
@@ -383,12 +379,8 @@ impl PadSource for GilrsPad {
                         out.push(PadInput::Axis(a, v));
                     }
                 }
-                gilrs::EventType::ButtonChanged(gilrs::Button::LeftTrigger2, v, _) => {
-                    out.push(PadInput::Axis(PadAxis::LeftTrigger, v))
-                }
-                gilrs::EventType::ButtonChanged(gilrs::Button::RightTrigger2, v, _) => {
-                    out.push(PadInput::Axis(PadAxis::RightTrigger, v))
-                }
+                gilrs::EventType::ButtonChanged(gilrs::Button::LeftTrigger2, v, _) => out.push(PadInput::Axis(PadAxis::LeftTrigger, v)),
+                gilrs::EventType::ButtonChanged(gilrs::Button::RightTrigger2, v, _) => out.push(PadInput::Axis(PadAxis::RightTrigger, v)),
                 gilrs::EventType::ButtonPressed(b, _) => {
                     if let Some(b) = map_button(b) {
                         out.push(PadInput::Button(b, true));
@@ -418,14 +410,7 @@ mod tests {
 
     #[test]
     fn default_map_and_dead_zone() {
-        let mut pad = Pad::new(
-            ScriptedPad::new([plugged(vec![
-                PadInput::Axis(PadAxis::LeftStickY, 1.0),
-                PadInput::Axis(PadAxis::LeftStickX, 0.05),
-                PadInput::Axis(PadAxis::RightStickX, -0.55),
-            ])]),
-            PadMapping::default(),
-        );
+        let mut pad = Pad::new(ScriptedPad::new([plugged(vec![PadInput::Axis(PadAxis::LeftStickY, 1.0), PadInput::Axis(PadAxis::LeftStickX, 0.05), PadInput::Axis(PadAxis::RightStickX, -0.55)])]), PadMapping::default());
         assert_eq!(pad.update(), vec![PadEvent::Connected("Xbox 360 Controller".into())]);
         let s = pad.state();
         assert_eq!(s.translation, 1.0);
@@ -437,11 +422,7 @@ mod tests {
     #[test]
     fn disconnect_zeroes_the_stick_and_says_so() {
         let mut pad = Pad::new(
-            ScriptedPad::new([
-                plugged(vec![PadInput::Axis(PadAxis::LeftStickY, 0.8)]),
-                vec![PadInput::Disconnected { name: "Xbox 360 Controller".into() }],
-                vec![PadInput::Connected { name: "Xbox 360 Controller".into() }],
-            ]),
+            ScriptedPad::new([plugged(vec![PadInput::Axis(PadAxis::LeftStickY, 0.8)]), vec![PadInput::Disconnected { name: "Xbox 360 Controller".into() }], vec![PadInput::Connected { name: "Xbox 360 Controller".into() }]]),
             PadMapping::default(),
         );
         pad.update();
@@ -457,15 +438,7 @@ mod tests {
     fn remapped_and_inverted() {
         let text = "dead_zone = 0.2\nstop = \"y\"\n[knob]\ninput = \"right_stick_y\"\ninvert = true\n";
         let m = PadMapping::from_toml(text, "pad.toml").unwrap();
-        let mut pad = Pad::new(
-            ScriptedPad::new([plugged(vec![
-                PadInput::Axis(PadAxis::RightStickY, 0.6),
-                PadInput::Axis(PadAxis::RightStickX, 1.0),
-                PadInput::Button(PadButton::Y, true),
-                PadInput::Button(PadButton::B, true),
-            ])]),
-            m,
-        );
+        let mut pad = Pad::new(ScriptedPad::new([plugged(vec![PadInput::Axis(PadAxis::RightStickY, 0.6), PadInput::Axis(PadAxis::RightStickX, 1.0), PadInput::Button(PadButton::Y, true), PadInput::Button(PadButton::B, true)])]), m);
         let ev = pad.update();
         assert_eq!(ev[1..], [PadEvent::Stop, PadEvent::Button(PadButton::B)]);
         assert!((pad.state().knob + 0.5).abs() < 1e-6);

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use super::{LearnError, Result};
-use crate::policy::encoder::{preprocess, Encoder, EncoderSource};
+use crate::policy::encoder::{Encoder, EncoderSource, preprocess};
 use crate::record::dataset::Dataset;
 use crate::record::reader::{EpisodeReader, Item};
 use crate::rig::{Frame, Target};
@@ -322,7 +322,19 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             continue;
         }
         let mut r = EpisodeReader::open(&info.path)?;
-        let mut ep = CachedEpisode { path: info.path.clone(), episode_id: info.meta.episode_id.clone(), scenario: info.meta.scenario, first_frame, frames: 0, states: Vec::new(), frame_of_tick: Vec::new(), labels: None, content: Some(content.clone()), positions: Some(Vec::new()), takeovers: Some(Vec::new()) };
+        let mut ep = CachedEpisode {
+            path: info.path.clone(),
+            episode_id: info.meta.episode_id.clone(),
+            scenario: info.meta.scenario,
+            first_frame,
+            frames: 0,
+            states: Vec::new(),
+            frame_of_tick: Vec::new(),
+            labels: None,
+            content: Some(content.clone()),
+            positions: Some(Vec::new()),
+            takeovers: Some(Vec::new()),
+        };
         let relabelled = info.meta.labels == crate::record::Labels::Stick;
         let mut labels = Vec::new();
         let mut pending: Vec<Frame> = Vec::new();

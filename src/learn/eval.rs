@@ -7,11 +7,11 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 use tch::Tensor;
 
-use super::cache::FeatureCache;
-use super::metrics::{metrics, Metrics};
-use super::model::Model;
-use super::train::{goal_frames, make_batch, windows, Goals, WindowRef};
 use super::Result;
+use super::cache::FeatureCache;
+use super::metrics::{Metrics, metrics};
+use super::model::Model;
+use super::train::{Goals, WindowRef, goal_frames, make_batch, windows};
 use crate::rig::Target;
 
 /// Predictions and truths of one evaluation, in window order.

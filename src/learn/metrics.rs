@@ -37,7 +37,13 @@ pub fn metrics(pred: &[[f32; 3]], truth: &[[f32; 3]]) -> Metrics {
             tot += dt * dt;
         }
         let mse = se / n as f64;
-        let r2 = if tot > 0.0 { 1.0 - se / tot } else if se == 0.0 { 1.0 } else { 0.0 };
+        let r2 = if tot > 0.0 {
+            1.0 - se / tot
+        } else if se == 0.0 {
+            1.0
+        } else {
+            0.0
+        };
         AxisMetrics { mse, rmse: mse.sqrt(), mae: ae / n as f64, r2 }
     })
 }

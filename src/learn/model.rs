@@ -13,12 +13,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use tch::{nn, nn::Module, nn::RNN, Device, Kind, Tensor};
+use tch::{Device, Kind, Tensor, nn, nn::Module, nn::RNN};
 
-use super::{xattn, LearnError, Result};
+use super::{LearnError, Result, xattn};
 use crate::policy::checkpoint::{Policy, PolicyToml, StateInput, StateStats, TOML_NAME, WEIGHTS_NAME};
 use crate::policy::encoder::EncoderSource;
-use crate::policy::head::{self, causal_frames_mask, HeadConfig, HeadParams, HEAD_LN_EPS};
+use crate::policy::head::{self, HEAD_LN_EPS, HeadConfig, HeadParams, causal_frames_mask};
 
 /// Which model: the paper's or the baseline.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -177,7 +177,10 @@ impl Deferred {
                 continue;
             }
             let term = (x * gx.to_kind(x.kind())).sum(Kind::Float);
-            surrogate = Some(match surrogate { Some(s) => s + term, None => term });
+            surrogate = Some(match surrogate {
+                Some(s) => s + term,
+                None => term,
+            });
         }
         if let Some(s) = surrogate {
             s.backward();
@@ -614,7 +617,13 @@ mod tests {
         let q = Model::load(dir.path(), Device::Cpu).unwrap();
         assert_eq!(q.kind(), ModelKind::Lstm);
         let s = Tensor::randn([2, 8, 3], (Kind::Float, Device::Cpu));
-        let b = Batch { frames: Tensor::zeros([0], (Kind::Float, Device::Cpu)), idx: Tensor::zeros([2, 8], (Kind::Int64, Device::Cpu)), states: s, goal: Tensor::zeros([2, 1], (Kind::Float, Device::Cpu)), target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)) };
+        let b = Batch {
+            frames: Tensor::zeros([0], (Kind::Float, Device::Cpu)),
+            idx: Tensor::zeros([2, 8], (Kind::Int64, Device::Cpu)),
+            states: s,
+            goal: Tensor::zeros([2, 1], (Kind::Float, Device::Cpu)),
+            target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)),
+        };
         let _g = tch::no_grad_guard();
         let d = (m.forward(&b, false).unwrap() - q.forward(&b, false).unwrap()).abs().max().double_value(&[]);
         assert_eq!(d, 0.0);

@@ -7,12 +7,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use super::adam::{cosine_lr, Adam};
+use super::adam::{Adam, cosine_lr};
 use super::cache::FeatureCache;
 use super::model::{Batch, Model, ModelKind, Variant};
 use super::{LearnError, Result};
@@ -82,9 +82,7 @@ pub fn preroll_windows(cache: &FeatureCache, episodes: &[usize], n: usize, strid
 pub fn split_episodes(ds: &Dataset, cache: &FeatureCache, kind: SplitKind, name: SplitName) -> Result<Vec<usize>> {
     let eps = ds.split_checked(kind, name)?;
     eps.iter()
-        .map(|e| {
-            cache.index.episodes.iter().position(|c| c.episode_id == e.meta.episode_id && c.path.file_name() == e.path.file_name()).ok_or_else(|| LearnError::file(&e.path, "is not in the feature cache; rebuild it (the dataset changed)"))
-        })
+        .map(|e| cache.index.episodes.iter().position(|c| c.episode_id == e.meta.episode_id && c.path.file_name() == e.path.file_name()).ok_or_else(|| LearnError::file(&e.path, "is not in the feature cache; rebuild it (the dataset changed)")))
         .collect()
 }
 
@@ -206,13 +204,7 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
     } else {
         (Tensor::zeros([0], (Kind::Float, Device::Cpu)), Tensor::zeros([b, 1], (Kind::Float, Device::Cpu)))
     };
-    Batch {
-        frames: frames_t,
-        idx: Tensor::from_slice(&idx).reshape([b, n as i64]),
-        states: Tensor::from_slice(&st).reshape([b, n as i64, width as i64]),
-        goal,
-        target: Tensor::from_slice(&target).reshape([b, 3]),
-    }
+    Batch { frames: frames_t, idx: Tensor::from_slice(&idx).reshape([b, n as i64]), states: Tensor::from_slice(&st).reshape([b, n as i64, width as i64]), goal, target: Tensor::from_slice(&target).reshape([b, 3]) }
 }
 
 /// The training targets of a head that predicts `k` commands per window
@@ -336,14 +328,16 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateI
     }
     // The other way round would drop the checkpoint's goal projection
     // unseen (every other change of head shows as a missing or misshapen tensor).
-    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model) && f.head.config.goal_query && !m.head.config.goal_query {
+    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model)
+        && f.head.config.goal_query
+        && !m.head.config.goal_query
+    {
         return Err(LearnError::file(&file, "has its goal in the state queries; add --goal-query to fine-tune it"));
     }
     // A goal-query head may start from one without it: `goal_proj` stays at
     // its zero start, so the fine-tune begins from the same answers.
     let fresh_goal_proj = |name: &str| name.starts_with("goal_proj.");
-    super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &fresh_goal_proj)
-        .map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset, encoder and head options)")))?;
+    super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &fresh_goal_proj).map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset, encoder and head options)")))?;
     model.toml_mut().stats = from.stats();
     model.toml_mut().position_stats = from.toml().position_stats;
     if let (Model::Dino { policy, .. }, Model::Dino { policy: f, .. }) = (&mut *model, &from) {
@@ -452,7 +446,6 @@ pub struct TrainReport {
 }
 
 const RESUME_DIR: &str = "resume";
-
 
 /// A horizon's per-output loss weights [3K]: the first command's three at
 /// `first`, the rest at 1, scaled to mean 1 (so the loss stays an MSE).
@@ -611,10 +604,13 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         // The frame tokens are normalised per position and feature with the
         // training frames' statistics (every 4th frame): with the camera
         // fixed, the catheter is a small change on a token the phantom fills.
-        let frames: Vec<i64> = train_eps.iter().flat_map(|&e| {
-            let ep = &cache.index.episodes[e];
-            (0..ep.frames).step_by(4).map(move |f| (ep.first_frame + f) as i64)
-        }).collect();
+        let frames: Vec<i64> = train_eps
+            .iter()
+            .flat_map(|&e| {
+                let ep = &cache.index.episodes[e];
+                (0..ep.frames).step_by(4).map(move |f| (ep.first_frame + f) as i64)
+            })
+            .collect();
         let stats = FrameStats::of(frames.chunks(256).map(|c| cache.gather(c)));
         policy.set_frame_stats(stats.as_ref())?;
     }
@@ -629,8 +625,27 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         (Model::Dino { policy, .. }, true) => policy.toml.goal_stats.as_ref().map(|g| Tensor::from_slice(&g.std)),
         _ => None,
     };
-    let fingerprint = format!("goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}{}{}", o.split, o.preset, o.model, o.variant, o.seed, cache.index.key, o.epochs, o.batching, o.stride, o.batch, o.lr, o.preroll, o.history_noise, if o.goal_augment { "|goal-augment" } else { "" }, o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(), if o.positions { "|positions" } else { "" }, if o.goal_norm == GoalNorm::Pooled { "|goal-pooled" } else { "" }, if o.goal_noise > 0.0 { format!("|goal-noise {}", o.goal_noise) } else { String::new() })
-        + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() }
+    let fingerprint = format!(
+        "goal-norm|frame-norm|{:?}|{}|{:?}|{:?}|{}|{}|{}|{:?}|{}|{}|{}|{}|{}{}{}{}{}{}",
+        o.split,
+        o.preset,
+        o.model,
+        o.variant,
+        o.seed,
+        cache.index.key,
+        o.epochs,
+        o.batching,
+        o.stride,
+        o.batch,
+        o.lr,
+        o.preroll,
+        o.history_noise,
+        if o.goal_augment { "|goal-augment" } else { "" },
+        o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(),
+        if o.positions { "|positions" } else { "" },
+        if o.goal_norm == GoalNorm::Pooled { "|goal-pooled" } else { "" },
+        if o.goal_noise > 0.0 { format!("|goal-noise {}", o.goal_noise) } else { String::new() }
+    ) + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() }
         + &if o.first_weight != 1.0 { format!("|first-weight {}", o.first_weight) } else { String::new() }
         + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default()
         + if o.goal_skip { "|goal-skip" } else { "" }
@@ -727,7 +742,11 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
             if !l.is_finite() {
                 // Inputs that are not finite are damaged data, not a step too large.
                 let finite = |t: &Tensor| t.numel() == 0 || t.isfinite().all().int64_value(&[]) == 1;
-                if let Some((what, fix)) = [(&b.frames, "frame tokens"), (&b.goal, "goal tokens")].into_iter().find(|(t, _)| !finite(t)).map(|(_, w)| (w, format!("the feature cache {} is damaged: delete it and run again (it is rebuilt from the recordings)", cache.dir.display()))) {
+                if let Some((what, fix)) = [(&b.frames, "frame tokens"), (&b.goal, "goal tokens")]
+                    .into_iter()
+                    .find(|(t, _)| !finite(t))
+                    .map(|(_, w)| (w, format!("the feature cache {} is damaged: delete it and run again (it is rebuilt from the recordings)", cache.dir.display())))
+                {
                     return Err(LearnError::Input(format!("the training loss became {l} in epoch {}: the batch's {what} hold NaN or infinite values; {fix}", epoch + 1)));
                 }
                 if !finite(&b.states) || !finite(&b.target) {
@@ -761,16 +780,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         } else {
             st.since_best += 1;
         }
-        let line = format!(
-            "epoch {}/{}  train {:.5}  val {:.5}{}  lr {:.2e}  {:.1} windows/s",
-            st.epochs_done,
-            o.epochs,
-            train_loss,
-            val,
-            if better { " (best)" } else { "" },
-            adam.lr,
-            st.train_windows as f64 / st.train_seconds.max(1e-9)
-        );
+        let line = format!("epoch {}/{}  train {:.5}  val {:.5}{}  lr {:.2e}  {:.1} windows/s", st.epochs_done, o.epochs, train_loss, val, if better { " (best)" } else { "" }, adam.lr, st.train_windows as f64 / st.train_seconds.max(1e-9));
         match &bar {
             Some(b) if !b.is_hidden() => b.println(&line),
             _ => eprintln!("{line}"),
@@ -1013,9 +1023,7 @@ mod tests {
         assert_eq!(pool[&p1][0], goals[&p1], "the fixed goal is the pool's first");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let g = augmented_goals(&cache, &ws[..40], &pool, &goals, &mut rng);
-        let picked: std::collections::BTreeSet<i64> = (0..40)
-            .map(|i| *pool[&p1].iter().find(|&&f| g.get(i).equal(&cache.cls(f))).expect("a goal from the pool"))
-            .collect();
+        let picked: std::collections::BTreeSet<i64> = (0..40).map(|i| *pool[&p1].iter().find(|&&f| g.get(i).equal(&cache.cls(f))).expect("a goal from the pool")).collect();
         assert!(picked.len() >= 2, "one goal for every window: {picked:?}");
         let plain = StateInput { stats: s, positions: None, zero: false };
         let b = make_batch(&cache, &ws[..4], 8, &plain, &goals, &Goals::True, true, None);

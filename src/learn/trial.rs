@@ -21,7 +21,7 @@ use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
 use super::model::{Lstm, Model};
-use super::plots::{trajectories, Track};
+use super::plots::{Track, trajectories};
 use super::{LearnError, Result};
 use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, Proposal, Request, SystemClock, Telemetry, TickInputs};
 use crate::policy::checkpoint::{Policy, StateStats, TickState};
@@ -29,7 +29,7 @@ use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
 use crate::record::{EpisodeRecorder, ImageFormat, Labels};
 use crate::rig::{CommandSource, Event, EventKind, Frame, JoystickState, Target, TickRecord};
 use crate::sim::geom::Vec2;
-use crate::sim::{goal_view, sub_seed, CameraConfig, Expert, Phantom, SimConfig, SimRig};
+use crate::sim::{CameraConfig, Expert, Phantom, SimConfig, SimRig, goal_view, sub_seed};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -288,7 +288,28 @@ impl Run {
             }
             None => None,
         };
-        Ok(Run { target, run, seed, rig, phantom: phantom.clone(), lp, frame: Frame::default(), track: Vec::new(), centre_sum: 0.0, handed_back: None, shadow, keep_trace: o.traces, trace: Vec::new(), recorder, taken_over: None, takeover_after_s: o.relabel.as_ref().map_or(0.0, |r| r.takeover_after_s), translation_gain: o.translation_gain, way, wrong_branch: None, deepest_on_way: 0 })
+        Ok(Run {
+            target,
+            run,
+            seed,
+            rig,
+            phantom: phantom.clone(),
+            lp,
+            frame: Frame::default(),
+            track: Vec::new(),
+            centre_sum: 0.0,
+            handed_back: None,
+            shadow,
+            keep_trace: o.traces,
+            trace: Vec::new(),
+            recorder,
+            taken_over: None,
+            takeover_after_s: o.relabel.as_ref().map_or(0.0, |r| r.takeover_after_s),
+            translation_gain: o.translation_gain,
+            way,
+            wrong_branch: None,
+            deepest_on_way: 0,
+        })
     }
     /// Whether the pilot's proposals are still asked for (not once the expert took over).
     fn pilot_drives(&self) -> bool {
@@ -591,7 +612,11 @@ pub fn csv(results: &[RunResult]) -> String {
         let (wb, wb_s) = r.wrong_branch.as_ref().map(|(v, t)| (quote(v), format!("{t:.2}"))).unwrap_or_default();
         let hb = quote(r.handed_back.as_deref().unwrap_or(""));
         let cpu = if r.step_cpu_ms_p50.is_finite() { format!("{:.3}", r.step_cpu_ms_p50) } else { String::new() };
-        let _ = writeln!(s, "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu}", r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50);
+        let _ = writeln!(
+            s,
+            "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu}",
+            r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50
+        );
     }
     s
 }
@@ -706,7 +731,18 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("rollouts");
         let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 5, mode: TrialMode::Lockstep, sim, timeout_s: 60.0, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: 0.0 }), frames_as_recorded: None, translation_gain: 1.0 };
+        let o = TrialOptions {
+            targets: vec![],
+            runs: 1,
+            seed: 5,
+            mode: TrialMode::Lockstep,
+            sim,
+            timeout_s: 60.0,
+            traces: false,
+            relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: 0.0 }),
+            frames_as_recorded: None,
+            translation_gain: 1.0,
+        };
         let ph = Arc::new(Phantom::default());
         let t = Target::new(3).unwrap();
         let r = drive(&mut Straight, &o, &ph, t, 0, 1).unwrap();
@@ -745,7 +781,7 @@ mod tests {
         let first = ticks.iter().position(|k| k.intervention).unwrap();
         assert_eq!(c.takeovers.as_deref(), Some(&[first as u32][..]));
         // --takeover-weight: the windows whose target lies in the lead before it weigh more.
-        use super::super::train::{takeover_weights, WindowRef};
+        use super::super::train::{WindowRef, takeover_weights};
         let n = 8;
         let ws: Vec<WindowRef> = (0..c.ticks() - n).map(|start| WindowRef { episode: 0, start, pre: 0 }).collect();
         let tw = takeover_weights(&cache, &[0], &ws, n, 30, 4.0).unwrap();
@@ -767,7 +803,18 @@ mod tests {
         let dir = tmp.path().join("rollouts");
         let sim = SimConfig::default();
         let after = 1.5;
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 5, mode: TrialMode::Lockstep, sim, timeout_s: 60.0, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: after }), frames_as_recorded: None, translation_gain: 1.0 };
+        let o = TrialOptions {
+            targets: vec![],
+            runs: 1,
+            seed: 5,
+            mode: TrialMode::Lockstep,
+            sim,
+            timeout_s: 60.0,
+            traces: false,
+            relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: after }),
+            frames_as_recorded: None,
+            translation_gain: 1.0,
+        };
         let ph = Arc::new(Phantom::default());
         let r = drive(&mut Straight, &o, &ph, Target::new(3).unwrap(), 0, 1).unwrap();
         let (v, at) = r.wrong_branch.clone().unwrap();
@@ -800,7 +847,25 @@ mod tests {
 
     #[test]
     fn summary_counts_successes_per_target() {
-        let r = |t: u8, reached: bool, time_s: f64| RunResult { target: Target::new(t).unwrap(), run: 0, seed: 0, reached, time_s, wall_contacts: 2, mean_centreline_mm: 1.0, closest_mm: 1.0, ended_near: None, wrong_branch: (!reached).then(|| ("left renal".to_string(), 9.0)), bifurcations: 3, bifurcations_right: if reached { 3 } else { 1 }, handed_back: None, step_ms_p50: 1.0, step_cpu_ms_p50: 1.0, track: vec![], trace: vec![] };
+        let r = |t: u8, reached: bool, time_s: f64| RunResult {
+            target: Target::new(t).unwrap(),
+            run: 0,
+            seed: 0,
+            reached,
+            time_s,
+            wall_contacts: 2,
+            mean_centreline_mm: 1.0,
+            closest_mm: 1.0,
+            ended_near: None,
+            wrong_branch: (!reached).then(|| ("left renal".to_string(), 9.0)),
+            bifurcations: 3,
+            bifurcations_right: if reached { 3 } else { 1 },
+            handed_back: None,
+            step_ms_p50: 1.0,
+            step_cpu_ms_p50: 1.0,
+            track: vec![],
+            trace: vec![],
+        };
         let s = summarise(&[r(1, true, 10.0), r(1, false, 30.0), r(1, true, 12.0), r(2, false, 30.0)]);
         assert_eq!(s.len(), 2);
         assert_eq!((s[0].runs, s[0].reached), (3, 2));

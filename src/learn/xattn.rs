@@ -52,7 +52,9 @@ fn give(v: Vec<f32>) {
     if v.capacity() < 4096 {
         return;
     }
-    if let Ok(mut pool) = POOL.lock() && pool.len() < POOL_KEEP {
+    if let Ok(mut pool) = POOL.lock()
+        && pool.len() < POOL_KEEP
+    {
         pool.push(v);
     }
 }
@@ -161,7 +163,8 @@ impl Inputs<'_> {
 /// could differ in the last bits; matrixmultiply packs into its own
 /// buffers and always adds in the same order. Looked up at run time, so a
 /// libtorch without MKL falls back to matrixmultiply.
-type FortranSgemm = unsafe extern "C" fn(*const libc::c_char, *const libc::c_char, *const libc::c_int, *const libc::c_int, *const libc::c_int, *const f32, *const f32, *const libc::c_int, *const f32, *const libc::c_int, *const f32, *mut f32, *const libc::c_int);
+type FortranSgemm =
+    unsafe extern "C" fn(*const libc::c_char, *const libc::c_char, *const libc::c_int, *const libc::c_int, *const libc::c_int, *const f32, *const f32, *const libc::c_int, *const f32, *const libc::c_int, *const f32, *mut f32, *const libc::c_int);
 // The exported name is the Fortran binding: its argument by reference.
 type SetThreadsLocal = unsafe extern "C" fn(*const libc::c_int) -> libc::c_int;
 
@@ -276,7 +279,11 @@ fn gemm(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f3
     let last = |r: usize, rs: usize, cols: usize, cs: usize| (r - 1) * rs + (cols - 1) * cs;
     assert!(k == 0 || (last(m, rsa, k, csa) < a.len() && last(k, rsb, n, csb) < b.len()), "gemm operand out of bounds");
     assert!(last(m, rsc, n, csc) < c.len(), "gemm output out of bounds");
-    if k > 0 && csc == 1 && let Some(mk) = use_mkl() && mkl_gemm(mk, m, k, n, a, rsa, csa, b, rsb, csb, beta, c, rsc) {
+    if k > 0
+        && csc == 1
+        && let Some(mk) = use_mkl()
+        && mkl_gemm(mk, m, k, n, a, rsa, csa, b, rsb, csb, beta, c, rsc)
+    {
         return;
     }
     // SAFETY: every index touched is within the slices (checked above), and
@@ -683,14 +690,7 @@ fn backward_heads(x: &Inputs, saved: &Saved, dout: &[f32], threads: usize) -> Re
             *a += b;
         }
     }
-    Ok(Grads {
-        q: interleave(per_head.iter().map(|g| &g.q[..]), x.b * x.n, d, hd),
-        ak,
-        av,
-        bk: interleave(per_head.iter().map(|g| &g.bk[..]), x.n, d, hd),
-        bv: interleave(per_head.iter().map(|g| &g.bv[..]), x.n, d, hd),
-        inv,
-    })
+    Ok(Grads { q: interleave(per_head.iter().map(|g| &g.q[..]), x.b * x.n, d, hd), ak, av, bk: interleave(per_head.iter().map(|g| &g.bk[..]), x.n, d, hd), bv: interleave(per_head.iter().map(|g| &g.bv[..]), x.n, d, hd), inv })
 }
 
 #[cfg(test)]

@@ -227,7 +227,19 @@ pub struct PolicyToml {
 impl PolicyToml {
     pub fn new(preset: &str, config: &HeadConfig, encoder: EncoderSource) -> PolicyToml {
         let dims = toml::Value::try_from(config).ok().and_then(|v| v.as_table().cloned()).unwrap_or_default().into_iter().collect();
-        PolicyToml { format: 1, fps: 30.0, frame_stats: false, head: HeadSection { preset: preset.to_string(), dims }, stats: StateStats::default(), goal_stats: None, position_stats: None, encoder, runtime: RuntimeSection::default(), training: toml::Table::new(), metrics: BTreeMap::new() }
+        PolicyToml {
+            format: 1,
+            fps: 30.0,
+            frame_stats: false,
+            head: HeadSection { preset: preset.to_string(), dims },
+            stats: StateStats::default(),
+            goal_stats: None,
+            position_stats: None,
+            encoder,
+            runtime: RuntimeSection::default(),
+            training: toml::Table::new(),
+            metrics: BTreeMap::new(),
+        }
     }
 
     /// The head configuration: the preset's, with the stated dimensions over it.
@@ -372,7 +384,10 @@ impl Policy {
         let mut others = Vec::with_capacity(rest.len());
         for dir in rest {
             let p = Policy::load(dir, device)?;
-            let differs = |what: &str| PolicyError::Config { file: dir.join(TOML_NAME), reason: format!("its {what} differ from {}'s; only checkpoints fine-tuned from one another average into a policy (same preset, head options, encoder, variant and statistics)", first_dir.display()) };
+            let differs = |what: &str| PolicyError::Config {
+                file: dir.join(TOML_NAME),
+                reason: format!("its {what} differ from {}'s; only checkpoints fine-tuned from one another average into a policy (same preset, head options, encoder, variant and statistics)", first_dir.display()),
+            };
             let frames_same = match (first.head.frame_stats(), p.head.frame_stats()) {
                 (None, None) => true,
                 (Some(a), Some(b)) => a.mean.equal(&b.mean) && a.std.equal(&b.std),
@@ -711,7 +726,14 @@ mod tests {
         assert!(e.contains(FRAME_STATS_NAME) && e.contains("zero or negative"), "{e}");
         // Goal and position statistics.
         let mut p = small();
-        p.toml.goal_stats = Some(GoalStats { mean: vec![0.0; 32], std: { let mut v = vec![1.0; 32]; v[5] = -1.0; v } });
+        p.toml.goal_stats = Some(GoalStats {
+            mean: vec![0.0; 32],
+            std: {
+                let mut v = vec![1.0; 32];
+                v[5] = -1.0;
+                v
+            },
+        });
         p.save(dir.path()).unwrap();
         let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
         assert!(e.contains("[goal_stats] std[5] = -1"), "{e}");

@@ -114,9 +114,7 @@ impl EncoderConfig {
     /// 12, 6 heads, MLP 1,536, patch 14, grid 37; ViT-g/14 is 1,536 wide and
     /// 40 deep), input at most 518 pixels as DINOv2 was trained.
     pub fn check(&self) -> Result<()> {
-        let range = |key: &str, v: i64, lo: i64, hi: i64| -> Result<()> {
-            if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("encoder {key} = {v} is out of range: a whole number from {lo} to {hi}"))) }
-        };
+        let range = |key: &str, v: i64, lo: i64, hi: i64| -> Result<()> { if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("encoder {key} = {v} is out of range: a whole number from {lo} to {hi}"))) } };
         range("dim", self.dim, 1, 1536)?;
         range("depth", self.depth, 0, 40)?;
         range("heads", self.heads, 1, 64)?;
@@ -373,16 +371,7 @@ impl Encoder {
         let blocks = (0..config.depth)
             .map(|i| {
                 let b = |s: &str| format!("blocks.{i}.{s}");
-                Block {
-                    norm1: pair(&b("norm1")),
-                    qkv: pair(&b("attn.qkv")),
-                    proj: pair(&b("attn.proj")),
-                    ls1: get(&b("ls1.gamma")),
-                    norm2: pair(&b("norm2")),
-                    fc1: pair(&b("mlp.fc1")),
-                    fc2: pair(&b("mlp.fc2")),
-                    ls2: get(&b("ls2.gamma")),
-                }
+                Block { norm1: pair(&b("norm1")), qkv: pair(&b("attn.qkv")), proj: pair(&b("attn.proj")), ls1: get(&b("ls1.gamma")), norm2: pair(&b("norm2")), fc1: pair(&b("mlp.fc1")), fc2: pair(&b("mlp.fc2")), ls2: get(&b("ls2.gamma")) }
             })
             .collect();
         Ok(Encoder { config, interpolation, cls: get("cls_token"), pos, patch: pair("patch_embed.proj"), blocks, norm: pair("norm"), weights: w, device, kind: Kind::Float })
@@ -399,11 +388,7 @@ impl Encoder {
             cls: c(&self.cls),
             pos: c(&self.pos),
             patch: p(&self.patch),
-            blocks: self
-                .blocks
-                .iter()
-                .map(|b| Block { norm1: p(&b.norm1), qkv: p(&b.qkv), proj: p(&b.proj), ls1: c(&b.ls1), norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&b.fc2), ls2: c(&b.ls2) })
-                .collect(),
+            blocks: self.blocks.iter().map(|b| Block { norm1: p(&b.norm1), qkv: p(&b.qkv), proj: p(&b.proj), ls1: c(&b.ls1), norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&b.fc2), ls2: c(&b.ls2) }).collect(),
             norm: p(&self.norm),
             device,
             kind,

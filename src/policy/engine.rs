@@ -11,10 +11,10 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use super::checkpoint::{Policy, StateInput, TickState, Variant};
-use super::encoder::{preprocess, Encoder};
+use super::encoder::{Encoder, preprocess};
 use super::error::{PolicyError, Result};
 use super::fast::{Decomposed, FrameCache};
-use super::head::{self, causal_frames_mask, HeadConfig, HeadParams};
+use super::head::{self, HeadConfig, HeadParams, causal_frames_mask};
 use crate::rig::{Frame, JoystickState};
 
 /// The arithmetic the engine runs in.
@@ -284,11 +284,7 @@ impl EngineCore {
     fn answer(&self, block: i64) -> Result<Vec<f32>> {
         let _g = tch::no_grad_guard();
         let h = self.fused_with_block(block)?;
-        let y = if self.variant == Variant::NoGoal {
-            head::after_fusion_no_goal(&self.params, &h, false)
-        } else {
-            head::after_fusion(&self.params, &h, &self.goal, false)
-        };
+        let y = if self.variant == Variant::NoGoal { head::after_fusion_no_goal(&self.params, &h, false) } else { head::after_fusion(&self.params, &h, &self.goal, false) };
         Ok(Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?)
     }
 

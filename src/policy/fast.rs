@@ -15,7 +15,7 @@
 
 use tch::{Kind, Tensor};
 
-use super::head::{HeadParams, HEAD_LN_EPS};
+use super::head::{HEAD_LN_EPS, HeadParams};
 
 /// One frame's cached part: its centred tokens and their projections.
 pub struct FrameCache {
@@ -53,17 +53,7 @@ impl Decomposed {
         let wv_g = &w[2] * gamma.unsqueeze(0);
         let ec = &p.pos_f - p.pos_f.mean_dim(-1, true, p.pos_f.kind());
         let ec2 = (&ec * &ec).sum_dim_intlist(-1, false, ec.kind());
-        Decomposed {
-            bk: ec.matmul(&wk_g.tr()),
-            bv: ec.matmul(&wv_g.tr()),
-            ck: w[1].matmul(beta) + &b[1],
-            cv: w[2].matmul(beta) + &b[2],
-            ec,
-            ec2,
-            wk_g,
-            wv_g,
-            d,
-        }
+        Decomposed { bk: ec.matmul(&wk_g.tr()), bv: ec.matmul(&wv_g.tr()), ck: w[1].matmul(beta) + &b[1], cv: w[2].matmul(beta) + &b[2], ec, ec2, wk_g, wv_g, d }
     }
 
     /// The cached part of frames' tokens [..., P, d] (any leading dims).

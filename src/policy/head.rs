@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
-use tch::{nn, Device, Kind, Tensor};
+use tch::{Device, Kind, Tensor, nn};
 
 use super::error::{PolicyError, Result};
 
@@ -101,9 +101,7 @@ impl HeadConfig {
     /// 1,024), so a mistyped or corrupted number is an error, not a
     /// many-gigabyte allocation that aborts the process.
     pub fn check(&self) -> Result<()> {
-        let range = |key: &str, v: i64, lo: i64, hi: i64| -> Result<()> {
-            if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("[head] {key} = {v} is out of range: a whole number from {lo} to {hi}"))) }
-        };
+        let range = |key: &str, v: i64, lo: i64, hi: i64| -> Result<()> { if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("[head] {key} = {v} is out of range: a whole number from {lo} to {hi}"))) } };
         range("dim", self.dim, 1, 1024)?;
         range("seq_len", self.seq_len, 1, 256)?;
         range("tokens", self.tokens, 1, 1370)?;
@@ -272,8 +270,14 @@ impl FrameStats {
             let c = c.to_kind(Kind::Double).to_device(tch::Device::Cpu);
             n += c.size()[0];
             let (s1, s2) = (c.sum_dim_intlist(0, false, Kind::Double), c.square().sum_dim_intlist(0, false, Kind::Double));
-            sum = Some(match sum { Some(a) => a + s1, None => s1 });
-            sq = Some(match sq { Some(a) => a + s2, None => s2 });
+            sum = Some(match sum {
+                Some(a) => a + s1,
+                None => s1,
+            });
+            sq = Some(match sq {
+                Some(a) => a + s2,
+                None => s2,
+            });
         }
         let (sum, sq) = (sum?, sq?);
         if n < 2 {
@@ -539,9 +543,7 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
     let vars = vs.variables();
     let get = |n: &str| vars.get(n).map(|t| t.shallow_clone()).ok_or_else(|| PolicyError::Input(format!("head variable {n} missing")));
     let pair = |p: &str| -> Result<(Tensor, Tensor)> { Ok((get(&format!("{p}.weight"))?, get(&format!("{p}.bias"))?)) };
-    let mha = |p: &str, heads: i64| -> Result<Mha> {
-        Ok(Mha { in_w: get(&format!("{p}.in_proj_weight"))?, in_b: get(&format!("{p}.in_proj_bias"))?, out_w: get(&format!("{p}.out_proj.weight"))?, out_b: get(&format!("{p}.out_proj.bias"))?, heads })
-    };
+    let mha = |p: &str, heads: i64| -> Result<Mha> { Ok(Mha { in_w: get(&format!("{p}.in_proj_weight"))?, in_b: get(&format!("{p}.in_proj_bias"))?, out_w: get(&format!("{p}.out_proj.weight"))?, out_b: get(&format!("{p}.out_proj.bias"))?, heads }) };
     let temporal = (0..c.layers)
         .map(|i| {
             let p = format!("temporal.layers.{i}");

@@ -10,11 +10,11 @@ pub mod fast;
 pub mod head;
 pub mod names;
 
+pub use checkpoint::{Policy, PolicyToml, StateStats};
 pub use encoder::{Encoder, EncoderConfig, EncoderSource};
+pub use engine::{EngineCore, PolicyEngine, Precision, Proposal};
 pub use error::PolicyError;
 pub use head::{Head, HeadConfig};
-pub use checkpoint::{Policy, PolicyToml, StateStats};
-pub use engine::{EngineCore, PolicyEngine, Precision, Proposal};
 
 use serde::Serialize;
 
@@ -32,12 +32,7 @@ pub struct LibtorchInfo {
 pub fn libtorch_info() -> LibtorchInfo {
     let a = tch::Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0]).reshape([2, 2]);
     let check = a.matmul(&a).sum(tch::Kind::Double).double_value(&[]);
-    LibtorchInfo {
-        lib_dir: option_env!("CATHNAV_LIBTORCH_LIB"),
-        cuda: tch::Cuda::is_available(),
-        threads: tch::get_num_threads(),
-        check,
-    }
+    LibtorchInfo { lib_dir: option_env!("CATHNAV_LIBTORCH_LIB"), cuda: tch::Cuda::is_available(), threads: tch::get_num_threads(), check }
 }
 
 #[cfg(test)]

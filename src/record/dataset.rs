@@ -143,10 +143,7 @@ impl Dataset {
             find_recordings(root, &mut paths)?;
         }
         if paths.is_empty() {
-            return Err(RecordError::Dataset {
-                path: root.to_path_buf(),
-                message: "holds no recordings (*.mcap); generate some with `cathnav sim generate --out DIR`".into(),
-            });
+            return Err(RecordError::Dataset { path: root.to_path_buf(), message: "holds no recordings (*.mcap); generate some with `cathnav sim generate --out DIR`".into() });
         }
         let mut episodes = Vec::with_capacity(paths.len());
         for p in paths {
@@ -225,10 +222,7 @@ impl Dataset {
                 (SplitKind::Episode, SplitName::Val) => "at least two episodes of a target",
                 (SplitKind::Episode, SplitName::Test) => "at least three episodes of a target",
             };
-            return Err(RecordError::Dataset {
-                path: self.root.clone(),
-                message: format!("has no episode for the {} {} split (it needs {need}); record more episodes", kind.name(), name.name()),
-            });
+            return Err(RecordError::Dataset { path: self.root.clone(), message: format!("has no episode for the {} {} split (it needs {need}); record more episodes", kind.name(), name.name()) });
         }
         Ok(v)
     }
@@ -335,20 +329,20 @@ pub fn splits_table(ds: &Dataset) -> Result<String, RecordError> {
     let mut s = String::new();
     let _ = writeln!(s, "{:<9} {:>8} {:>4}  {:<11} {:<12} {:>6} {:>6} {:>6} {:>6}", "Type", "Frames", "Eps", "Points", "Var", "Mean", "Std", "Min", "Max");
     for name in SplitName::ALL {
-        let _ = writeln!(s, "--- {} ---", match name {
-            SplitName::Train => "Train",
-            SplitName::Val => "Val",
-            SplitName::Test => "Test",
-        });
+        let _ = writeln!(
+            s,
+            "--- {} ---",
+            match name {
+                SplitName::Train => "Train",
+                SplitName::Val => "Val",
+                SplitName::Test => "Test",
+            }
+        );
         for kind in SplitKind::ALL {
             let st = ds.stats(kind, name)?;
             for (i, axis) in Axis::ALL.iter().enumerate() {
                 let a = st.axes[i];
-                let (ty, fr, ep, pt) = if i == 0 {
-                    (if kind == SplitKind::Scenario { "Scenario" } else { "Episode" }.to_string(), st.frames.to_string(), st.episodes.to_string(), points_label(&st.points))
-                } else {
-                    Default::default()
-                };
+                let (ty, fr, ep, pt) = if i == 0 { (if kind == SplitKind::Scenario { "Scenario" } else { "Episode" }.to_string(), st.frames.to_string(), st.episodes.to_string(), points_label(&st.points)) } else { Default::default() };
                 let r = table_value;
                 let _ = writeln!(s, "{ty:<9} {fr:>8} {ep:>4}  {pt:<11} {:<12} {:>6.2} {:>6.2} {:>6.2} {:>6.2}", axis.name(), r(a.mean), r(a.std), r(a.min), r(a.max));
             }
@@ -421,16 +415,7 @@ impl Windows {
     /// Windows of `len` ticks over `episodes`; `decode_frames: false` skips
     /// decompressing the camera (for state-only work).
     pub fn new(episodes: &[&EpisodeInfo], len: usize, norm: Normalizer, decode_frames: bool) -> Self {
-        Self {
-            files: episodes.iter().map(|e| e.path.clone()).collect(),
-            next_file: 0,
-            reader: None,
-            ring: VecDeque::with_capacity(len + 1),
-            last_frame: None,
-            len: len.max(1),
-            norm,
-            decode: decode_frames,
-        }
+        Self { files: episodes.iter().map(|e| e.path.clone()).collect(), next_file: 0, reader: None, ring: VecDeque::with_capacity(len + 1), last_frame: None, len: len.max(1), norm, decode: decode_frames }
     }
 
     /// Windows an episode of `ticks` ticks gives.
@@ -511,4 +496,3 @@ mod table_value_tests {
         assert_eq!(format!("{:.2}", super::table_value(0.634)), "0.63");
     }
 }
-

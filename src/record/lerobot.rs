@@ -15,9 +15,9 @@ use parquet::file::writer::{SerializedFileWriter, SerializedRowGroupWriter};
 use parquet::schema::parser::parse_message_type;
 use serde_json::{Value, json};
 
+use super::RecordError;
 use super::dataset::Dataset;
 use super::reader::{EncodedFrame, EpisodeReader, Item};
-use super::RecordError;
 use crate::rig::TickRecord;
 
 pub const CODEBASE_VERSION: &str = "v3.0";
@@ -115,10 +115,7 @@ fn writer(path: &Path, schema: &str, kv: Vec<KeyValue>) -> Result<SerializedFile
         std::fs::create_dir_all(d).map_err(ioerr(d))?;
     }
     let schema = Arc::new(parse_message_type(schema).map_err(perr(path))?);
-    let props = WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::default()))
-        .set_key_value_metadata(if kv.is_empty() { None } else { Some(kv) })
-        .build();
+    let props = WriterProperties::builder().set_compression(Compression::ZSTD(ZstdLevel::default())).set_key_value_metadata(if kv.is_empty() { None } else { Some(kv) }).build();
     let f = File::create(path).map_err(ioerr(path))?;
     SerializedFileWriter::new(f, schema, Arc::new(props)).map_err(perr(path))
 }
@@ -161,10 +158,7 @@ pub fn export_dataset(ds: &Dataset, out: &Path, mut progress: impl FnMut(usize, 
         if (e.meta.fps - fps).abs() > 1e-9 || e.meta.camera_width != w || e.meta.camera_height != h {
             return Err(RecordError::Dataset {
                 path: e.path.clone(),
-                message: format!(
-                    "has {} fps and a {}x{} camera, but {} has {fps} fps and {w}x{h}; export episodes of one rate and camera size together",
-                    e.meta.fps, e.meta.camera_width, e.meta.camera_height, first.path.display()
-                ),
+                message: format!("has {} fps and a {}x{} camera, but {} has {fps} fps and {w}x{h}; export episodes of one rate and camera size together", e.meta.fps, e.meta.camera_width, e.meta.camera_height, first.path.display()),
             });
         }
     }

@@ -29,11 +29,7 @@ impl EncodedFrame {
     /// Checks the frame's size from its header alone (cheap: no decoding).
     pub fn check_size(&self, path: &Path, meta: &EpisodeMeta) -> Result<(), RecordError> {
         let bad = |message: String| RecordError::Decode { path: path.to_path_buf(), what: "camera frame".into(), message };
-        let (w, h) = image::ImageReader::new(std::io::Cursor::new(&self.data))
-            .with_guessed_format()
-            .map_err(|e| bad(e.to_string()))?
-            .into_dimensions()
-            .map_err(|e| bad(e.to_string()))?;
+        let (w, h) = image::ImageReader::new(std::io::Cursor::new(&self.data)).with_guessed_format().map_err(|e| bad(e.to_string()))?.into_dimensions().map_err(|e| bad(e.to_string()))?;
         if (w, h) != (meta.camera_width, meta.camera_height) {
             return Err(RecordError::FrameSize { path: path.to_path_buf(), got_w: w, got_h: h, want_w: meta.camera_width, want_h: meta.camera_height });
         }
@@ -42,17 +38,9 @@ impl EncodedFrame {
 
     /// Decompresses the frame, checking it has the episode's camera size.
     pub fn decode(&self, path: &Path, meta: &EpisodeMeta) -> Result<Frame, RecordError> {
-        let img = image::load_from_memory(&self.data)
-            .map_err(|e| RecordError::Decode { path: path.to_path_buf(), what: "camera frame".into(), message: e.to_string() })?
-            .into_rgb8();
+        let img = image::load_from_memory(&self.data).map_err(|e| RecordError::Decode { path: path.to_path_buf(), what: "camera frame".into(), message: e.to_string() })?.into_rgb8();
         if img.width() != meta.camera_width || img.height() != meta.camera_height {
-            return Err(RecordError::FrameSize {
-                path: path.to_path_buf(),
-                got_w: img.width(),
-                got_h: img.height(),
-                want_w: meta.camera_width,
-                want_h: meta.camera_height,
-            });
+            return Err(RecordError::FrameSize { path: path.to_path_buf(), got_w: img.width(), got_h: img.height(), want_w: meta.camera_width, want_h: meta.camera_height });
         }
         Ok(Frame { width: img.width(), height: img.height(), rgb: img.into_raw(), time: self.time })
     }
@@ -187,11 +175,7 @@ impl EpisodeReader {
                     return Err(RecordError::MissingMetadata { path: path.to_path_buf(), missing: format!("no '{METADATA_NAME}' record before the data") });
                 }
                 Err(message) => {
-                    return Err(if seen_header {
-                        RecordError::Damaged { path: path.to_path_buf(), message }
-                    } else {
-                        RecordError::Foreign { path: path.to_path_buf(), message }
-                    });
+                    return Err(if seen_header { RecordError::Damaged { path: path.to_path_buf(), message } } else { RecordError::Foreign { path: path.to_path_buf(), message } });
                 }
             }
         }

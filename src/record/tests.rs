@@ -83,9 +83,8 @@ fn arb_state() -> impl Strategy<Value = [f32; 3]> {
 }
 
 fn arb_tick() -> impl Strategy<Value = TickRecord> {
-    (any::<u64>(), any::<u64>(), any::<u64>(), arb_state(), arb_state(), 0..4u8, 0..5u8, any::<bool>(), any::<(f64, f64, f64)>())
-        .prop_filter("finite positions", |t| t.8.0.is_finite() && t.8.1.is_finite() && t.8.2.is_finite())
-        .prop_map(|(tick, mono, wall, j, c, mode, src, intervention, p)| TickRecord {
+    (any::<u64>(), any::<u64>(), any::<u64>(), arb_state(), arb_state(), 0..4u8, 0..5u8, any::<bool>(), any::<(f64, f64, f64)>()).prop_filter("finite positions", |t| t.8.0.is_finite() && t.8.1.is_finite() && t.8.2.is_finite()).prop_map(
+        |(tick, mono, wall, j, c, mode, src, intervention, p)| TickRecord {
             tick,
             time: Timestamp { monotonic_ns: mono % (1 << 50), wall_ns: wall },
             joystick: JoystickState::from_array(j),
@@ -94,7 +93,8 @@ fn arb_tick() -> impl Strategy<Value = TickRecord> {
             source: [CommandSource::Operator, CommandSource::Expert, CommandSource::Policy, CommandSource::Replay, CommandSource::None][src as usize],
             intervention,
             positions: AxisPositions { translation_mm: p.0, rotation_deg: p.1, knob_deg: p.2 },
-        })
+        },
+    )
 }
 
 proptest! {

@@ -113,13 +113,9 @@ pub fn encode_frame(frame: &Frame, format: ImageFormat, out: &mut Vec<u8>) -> Re
         }
         ImageFormat::Png => {
             use image::ImageEncoder;
-            image::codecs::png::PngEncoder::new_with_quality(
-                &mut *out,
-                image::codecs::png::CompressionType::Fast,
-                image::codecs::png::FilterType::Adaptive,
-            )
-            .write_image(&frame.rgb, frame.width, frame.height, image::ExtendedColorType::Rgb8)
-            .map_err(|e| e.to_string())
+            image::codecs::png::PngEncoder::new_with_quality(&mut *out, image::codecs::png::CompressionType::Fast, image::codecs::png::FilterType::Adaptive)
+                .write_image(&frame.rgb, frame.width, frame.height, image::ExtendedColorType::Rgb8)
+                .map_err(|e| e.to_string())
         }
     }
 }
@@ -245,13 +241,7 @@ impl<W: Sink> EpisodeWriter<W> {
     pub fn write_frame(&mut self, frame: &Frame) -> Result<(), RecordError> {
         self.writer()?;
         if frame.width != self.meta.camera_width || frame.height != self.meta.camera_height || frame.rgb.len() != frame.width as usize * frame.height as usize * 3 {
-            return Err(RecordError::FrameSize {
-                path: self.path.clone(),
-                got_w: frame.width,
-                got_h: frame.height,
-                want_w: self.meta.camera_width,
-                want_h: self.meta.camera_height,
-            });
+            return Err(RecordError::FrameSize { path: self.path.clone(), got_w: frame.width, got_h: frame.height, want_w: self.meta.camera_width, want_h: self.meta.camera_height });
         }
         let mut image = std::mem::take(&mut self.image);
         let r = encode_frame(frame, self.meta.image_format, &mut image);
@@ -268,12 +258,7 @@ impl<W: Sink> EpisodeWriter<W> {
         self.rotate(t)?;
         self.b64.clear();
         base64::engine::general_purpose::STANDARD.encode_string(data, &mut self.b64);
-        let msg = CompressedImageJson {
-            timestamp: FoxgloveTime { sec: t.wall_ns / 1_000_000_000, nsec: (t.wall_ns % 1_000_000_000) as u32 },
-            frame_id: Cow::Borrowed("camera_top"),
-            data: Cow::Borrowed(&self.b64),
-            format: Cow::Borrowed(format),
-        };
+        let msg = CompressedImageJson { timestamp: FoxgloveTime { sec: t.wall_ns / 1_000_000_000, nsec: (t.wall_ns % 1_000_000_000) as u32 }, frame_id: Cow::Borrowed("camera_top"), data: Cow::Borrowed(&self.b64), format: Cow::Borrowed(format) };
         self.json.clear();
         serde_json::to_writer(&mut self.json, &msg).map_err(|e| RecordError::Decode { path: self.path.clone(), what: "camera frame".into(), message: e.to_string() })?;
         self.put(self.camera, t)?;

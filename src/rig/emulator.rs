@@ -7,10 +7,7 @@ use std::collections::VecDeque;
 use std::io::{self, Read, Write};
 use std::time::{Duration, Instant};
 
-use crate::rig::protocol::{
-    AxisConfig, FLAG_POSITIONS_VALID, FULL_SCALE, Fault, FrameReader, Message, Packet, RigState, SeqWindow, Status,
-    encode,
-};
+use crate::rig::protocol::{AxisConfig, FLAG_POSITIONS_VALID, FULL_SCALE, Fault, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode};
 use crate::rig::{Axis, JoystickState};
 
 /// The firmware's timing rules (spec values by default).
@@ -34,15 +31,7 @@ pub struct FirmwareConfig {
 
 impl Default for FirmwareConfig {
     fn default() -> Self {
-        Self {
-            watchdog: Duration::from_millis(100),
-            status_period: Duration::from_millis(10),
-            link_max_drops: 3,
-            link_window: Duration::from_secs(1),
-            homing_fraction: 0.5,
-            start_above_switch: [4000, 4000, 4000],
-            axes: [AxisConfig::default(); 3],
-        }
+        Self { watchdog: Duration::from_millis(100), status_period: Duration::from_millis(10), link_max_drops: 3, link_window: Duration::from_secs(1), homing_fraction: 0.5, start_above_switch: [4000, 4000, 4000], axes: [AxisConfig::default(); 3] }
     }
 }
 
@@ -365,17 +354,9 @@ impl Firmware {
         }
         let vel = |i: usize| {
             let top = self.axes[i].max_speed.max(1) as f64;
-            (self.steppers[i].velocity / top * FULL_SCALE as f64).round().clamp(-(FULL_SCALE as f64), FULL_SCALE as f64)
-                as i16
+            (self.steppers[i].velocity / top * FULL_SCALE as f64).round().clamp(-(FULL_SCALE as f64), FULL_SCALE as f64) as i16
         };
-        Status {
-            echo_seq: self.echo_seq,
-            state: self.state,
-            fault: self.fault,
-            positions: self.positions(),
-            velocities: [vel(0), vel(1), vel(2)],
-            flags,
-        }
+        Status { echo_seq: self.echo_seq, state: self.state, fault: self.fault, positions: self.positions(), velocities: [vel(0), vel(1), vel(2)], flags }
     }
 
     fn send_status(&mut self, now: Duration) {
@@ -416,13 +397,7 @@ impl SimDrive {
 /// Serves the firmware on an open port until `stop` returns true or the
 /// port fails. Reads in 1 ms slices so the watchdog is exact to about 1 ms.
 /// `start` is the firmware's power-up: its clock reads `start.elapsed()`.
-pub fn serve<P: Read + Write>(
-    port: &mut P,
-    fw: &mut Firmware,
-    mut sim: Option<&mut SimDrive>,
-    start: Instant,
-    stop: impl FnMut(&Firmware) -> bool,
-) -> io::Result<()> {
+pub fn serve<P: Read + Write>(port: &mut P, fw: &mut Firmware, mut sim: Option<&mut SimDrive>, start: Instant, stop: impl FnMut(&Firmware) -> bool) -> io::Result<()> {
     let advance = |fw: &Firmware, now: Duration| {
         if let Some(s) = sim.as_deref_mut() {
             s.advance(fw, now);
@@ -433,14 +408,7 @@ pub fn serve<P: Read + Write>(
 
 /// The firmware's main loop, shared by `serve` and `EmulatorThread`: read
 /// what came, run the firmware's clock, move the simulated rig, answer.
-fn serve_loop<P: Read + Write>(
-    port: &mut P,
-    fw: &mut Firmware,
-    start: Instant,
-    mut stop: impl FnMut(&Firmware) -> bool,
-    mut advance: impl FnMut(&Firmware, Duration),
-    flush_each: bool,
-) -> io::Result<()> {
+fn serve_loop<P: Read + Write>(port: &mut P, fw: &mut Firmware, start: Instant, mut stop: impl FnMut(&Firmware) -> bool, mut advance: impl FnMut(&Firmware, Duration), flush_each: bool) -> io::Result<()> {
     let mut buf = [0u8; 512];
     while !stop(fw) {
         let n = match port.read(&mut buf) {
@@ -497,11 +465,7 @@ impl EmulatorThread {
     }
 
     /// As `spawn`, with every accepted MOTION also sent to `tap`.
-    pub fn spawn_tapped(
-        cfg: FirmwareConfig,
-        sim: Option<SimDrive>,
-        tap: Option<std::sync::mpsc::Sender<(Instant, [i16; 3])>>,
-    ) -> io::Result<Self> {
+    pub fn spawn_tapped(cfg: FirmwareConfig, sim: Option<SimDrive>, tap: Option<std::sync::mpsc::Sender<(Instant, [i16; 3])>>) -> io::Result<Self> {
         use std::sync::atomic::{AtomicBool, Ordering};
         use std::sync::{Arc, Mutex};
         let (mut master, slave) = serialport::TTYPort::pair().map_err(io::Error::other)?;

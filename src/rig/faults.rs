@@ -36,14 +36,7 @@ pub enum Injection {
 
 impl Injection {
     pub fn standard() -> Vec<Injection> {
-        vec![
-            Injection::ByteErrors(1e-3),
-            Injection::Bursts { len: 16, every_ms: 250 },
-            Injection::Drop,
-            Injection::Duplicate,
-            Injection::Reorder,
-            Injection::Close,
-        ]
+        vec![Injection::ByteErrors(1e-3), Injection::Bursts { len: 16, every_ms: 250 }, Injection::Drop, Injection::Duplicate, Injection::Reorder, Injection::Close]
     }
 }
 
@@ -204,14 +197,7 @@ pub fn run_one(injection: Injection, settle: Duration, watch: Duration, seed: u6
         })
     };
     let port = serialport::new(&path, 115_200).timeout(Duration::ZERO).open().map_err(io::Error::other)?;
-    let faulty = Faulty {
-        inner: Some(port),
-        mode: None,
-        rng: ChaCha8Rng::seed_from_u64(seed),
-        held: None,
-        burst_at: None,
-        corrupted_bytes: 0,
-    };
+    let faulty = Faulty { inner: Some(port), mode: None, rng: ChaCha8Rng::seed_from_u64(seed), held: None, burst_at: None, corrupted_bytes: 0 };
     let mut link = Link::new(faulty, Instant::now());
     let _ = link.send(Message::Arm, Instant::now());
     let tick = Duration::from_millis(33);
@@ -231,9 +217,7 @@ pub fn run_one(injection: Injection, settle: Duration, watch: Duration, seed: u6
             if console_saw.is_none() {
                 match e {
                     crate::rig::link::LinkEvent::Lost(c) => console_saw = Some(format!("link lost: {c}")),
-                    crate::rig::link::LinkEvent::Fault(f) if f != Fault::Reset => {
-                        console_saw = Some(format!("fault {f}"))
-                    }
+                    crate::rig::link::LinkEvent::Fault(f) if f != Fault::Reset => console_saw = Some(format!("fault {f}")),
                     _ => {}
                 }
             }

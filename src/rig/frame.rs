@@ -23,8 +23,7 @@ impl Frame {
 
     pub fn to_image(&self) -> image::RgbImage {
         // Width, height and buffer length agree by construction.
-        image::RgbImage::from_raw(self.width, self.height, self.rgb.clone())
-            .unwrap_or_else(|| image::RgbImage::new(self.width, self.height))
+        image::RgbImage::from_raw(self.width, self.height, self.rgb.clone()).unwrap_or_else(|| image::RgbImage::new(self.width, self.height))
     }
 
     /// A stable 64-bit FNV-1a hash of the pixels, for determinism checks.

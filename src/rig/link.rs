@@ -9,9 +9,7 @@ use std::time::{Duration, Instant};
 use thiserror::Error;
 
 use crate::rig::lock::{LockError, RigLock};
-use crate::rig::protocol::{
-    AxisConfig, DecodeError, FULL_SCALE, Fault, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode,
-};
+use crate::rig::protocol::{AxisConfig, DecodeError, FULL_SCALE, Fault, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode};
 use crate::rig::{Axis, AxisLimits, AxisPositions, AxisSpeeds, JoystickState};
 
 /// MOTION from a joystick state (clamped; NaN becomes zero).
@@ -88,9 +86,7 @@ impl LinkCounters {
         match e {
             DecodeError::Crc => self.dropped_crc += 1,
             DecodeError::Framing | DecodeError::Short | DecodeError::Overlong => self.dropped_framing += 1,
-            DecodeError::Version(_) | DecodeError::Type(_) | DecodeError::Length(_) | DecodeError::Range => {
-                self.dropped_malformed += 1
-            }
+            DecodeError::Version(_) | DecodeError::Type(_) | DecodeError::Length(_) | DecodeError::Range => self.dropped_malformed += 1,
         }
     }
 }
@@ -118,12 +114,7 @@ impl RigGeometry {
             let k = self.steps_per_unit[a as usize];
             let speed = (speeds.get(a) * k).round().clamp(1.0, u16::MAX as f64);
             let r = limits.get(a);
-            AxisConfig {
-                max_speed: speed as u16,
-                acceleration: (speed * self.accel_per_s).round().clamp(1.0, u16::MAX as f64) as u16,
-                min_position: (r.min * k).round() as i32,
-                max_position: (r.max * k).round() as i32,
-            }
+            AxisConfig { max_speed: speed as u16, acceleration: (speed * self.accel_per_s).round().clamp(1.0, u16::MAX as f64) as u16, min_position: (r.min * k).round() as i32, max_position: (r.max * k).round() as i32 }
         })
     }
 
@@ -437,9 +428,7 @@ pub fn open_serial(port: &str, lock_dir: &std::path::Path, now: Instant) -> Resu
     let p = serialport::new(port, 115_200).timeout(Duration::ZERO).open().map_err(|e| {
         // TIOCEXCL gives EBUSY; serialport's flock failure says "exclusive lock".
         let d = e.description.to_lowercase();
-        let busy = matches!(e.kind, serialport::ErrorKind::Io(io::ErrorKind::WouldBlock | io::ErrorKind::ResourceBusy))
-            || d.contains("busy")
-            || d.contains("exclusive lock");
+        let busy = matches!(e.kind, serialport::ErrorKind::Io(io::ErrorKind::WouldBlock | io::ErrorKind::ResourceBusy)) || d.contains("busy") || d.contains("exclusive lock");
         if busy { LinkError::Busy { port: port.to_string(), holders: port_holders(port) } } else { LinkError::Open { port: port.to_string(), source: e } }
     })?;
     Ok(SerialLink { link: Link::new(p, now), lock })
@@ -578,14 +567,7 @@ mod tests {
     fn corrupt_and_stale_status_are_counted_not_used() {
         let t0 = Instant::now();
         let mut link = Link::new(Cable::default(), t0);
-        let st = Status {
-            echo_seq: 0,
-            state: RigState::Disarmed,
-            fault: Fault::None,
-            positions: [1, 2, 3],
-            velocities: [0; 3],
-            flags: 0,
-        };
+        let st = Status { echo_seq: 0, state: RigState::Disarmed, fault: Fault::None, positions: [1, 2, 3], velocities: [0; 3], flags: 0 };
         let good = encode(&Packet { seq: 10, message: Message::Status(st) });
         let mut bad = good.clone();
         bad[5] = bad[5].wrapping_add(1).max(1);

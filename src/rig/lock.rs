@@ -29,28 +29,13 @@ impl Holder {
             // SAFETY: getuid has no preconditions.
             format!("uid {}", unsafe { libc::getuid() })
         });
-        Self {
-            user,
-            pid: std::process::id(),
-            host: hostname(),
-            terminal: terminal(),
-            since: crate::rig::Timestamp::wall_now_ns() / 1_000_000_000,
-            port: port.to_string(),
-        }
+        Self { user, pid: std::process::id(), host: hostname(), terminal: terminal(), since: crate::rig::Timestamp::wall_now_ns() / 1_000_000_000, port: port.to_string() }
     }
 }
 
 impl std::fmt::Display for Holder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "{} (pid {} on {}, terminal {}) since {}",
-            self.user,
-            self.pid,
-            self.host,
-            self.terminal,
-            utc(self.since)
-        )
+        write!(f, "{} (pid {} on {}, terminal {}) since {}", self.user, self.pid, self.host, self.terminal, utc(self.since))
     }
 }
 
@@ -90,8 +75,7 @@ pub fn default_lock_dir() -> PathBuf {
 
 /// The lock file for a port, e.g. `cathnav-dev-ttyACM0.lock`.
 pub fn lock_path(dir: &Path, port: &str) -> PathBuf {
-    let name: String =
-        port.trim_start_matches('/').chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
+    let name: String = port.trim_start_matches('/').chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
     dir.join(format!("cathnav-{name}.lock"))
 }
 
@@ -155,11 +139,7 @@ impl Drop for RigLock {
 }
 
 fn hostname() -> String {
-    std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .map(|s| s.trim().to_string())
-        .ok()
-        .filter(|s| !s.is_empty())
-        .unwrap_or_else(|| "this machine".into())
+    std::fs::read_to_string("/proc/sys/kernel/hostname").map(|s| s.trim().to_string()).ok().filter(|s| !s.is_empty()).unwrap_or_else(|| "this machine".into())
 }
 
 /// The controlling terminal: the SSH session's tty, else stdin's.
@@ -216,14 +196,7 @@ mod tests {
     fn a_stale_lock_file_is_taken_over() {
         let dir = tempfile::tempdir().unwrap();
         let path = lock_path(dir.path(), "/dev/pts/9");
-        let dead = Holder {
-            user: "ghost".into(),
-            pid: 999_999,
-            host: "h".into(),
-            terminal: "pts/1".into(),
-            since: 0,
-            port: "/dev/pts/9".into(),
-        };
+        let dead = Holder { user: "ghost".into(), pid: 999_999, host: "h".into(), terminal: "pts/1".into(), since: 0, port: "/dev/pts/9".into() };
         std::fs::write(&path, toml::to_string(&dead).unwrap()).unwrap();
         let l = RigLock::acquire(dir.path(), "/dev/pts/9").unwrap();
         assert_eq!(l.took_over.as_ref().map(|h| h.user.as_str()), Some("ghost"));

@@ -108,8 +108,7 @@ impl JoystickState {
 
     /// Two operator inputs (pad and keyboard) as one, clamped.
     pub fn clamped_sum(self, other: JoystickState) -> JoystickState {
-        JoystickState::new(self.translation + other.translation, self.rotation + other.rotation, self.knob + other.knob)
-            .clamped()
+        JoystickState::new(self.translation + other.translation, self.rotation + other.rotation, self.knob + other.knob).clamped()
     }
 
     pub fn is_zero(&self) -> bool {
@@ -176,11 +175,7 @@ pub struct AxisLimits {
 
 impl Default for AxisLimits {
     fn default() -> Self {
-        Self {
-            translation_mm: AxisRange { min: 0.0, max: 550.0 },
-            rotation_deg: AxisRange { min: -90.0, max: 90.0 },
-            knob_deg: AxisRange { min: -180.0, max: 180.0 },
-        }
+        Self { translation_mm: AxisRange { min: 0.0, max: 550.0 }, rotation_deg: AxisRange { min: -90.0, max: 90.0 }, knob_deg: AxisRange { min: -180.0, max: 180.0 } }
     }
 }
 
@@ -343,10 +338,7 @@ impl Timestamp {
 
     /// Wall-clock nanoseconds now (0 if the clock is before 1970).
     pub fn wall_now_ns() -> u64 {
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0)
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
     }
 }
 

@@ -285,12 +285,7 @@ pub fn from_bytes(b: &[u8]) -> Result<Packet, DecodeError> {
         0x03 => Message::Stop,
         0x04 => Message::Home(p[0]),
         0x05 => {
-            let a = |i: usize| AxisConfig {
-                max_speed: u16_at(p, i),
-                acceleration: u16_at(p, i + 2),
-                min_position: i32_at(p, i + 4),
-                max_position: i32_at(p, i + 8),
-            };
+            let a = |i: usize| AxisConfig { max_speed: u16_at(p, i), acceleration: u16_at(p, i + 2), min_position: i32_at(p, i + 4), max_position: i32_at(p, i + 8) };
             Message::Config([a(0), a(12), a(24)])
         }
         0x06 => Message::Ping,
@@ -303,14 +298,7 @@ pub fn from_bytes(b: &[u8]) -> Result<Packet, DecodeError> {
                 _ => return Err(DecodeError::Range),
             };
             let fault = Fault::from_u8(p[3]).ok_or(DecodeError::Range)?;
-            Message::Status(Status {
-                echo_seq: u16_at(p, 0),
-                state,
-                fault,
-                positions: [i32_at(p, 4), i32_at(p, 8), i32_at(p, 12)],
-                velocities: [i16_at(p, 16), i16_at(p, 18), i16_at(p, 20)],
-                flags: p[22],
-            })
+            Message::Status(Status { echo_seq: u16_at(p, 0), state, fault, positions: [i32_at(p, 4), i32_at(p, 8), i32_at(p, 12)], velocities: [i16_at(p, 16), i16_at(p, 18), i16_at(p, 20)], flags: p[22] })
         }
     };
     if !message.in_range() {
@@ -409,12 +397,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn arb_axis() -> impl Strategy<Value = AxisConfig> {
-        (any::<u16>(), any::<u16>(), any::<i32>(), any::<i32>()).prop_map(|(s, a, x, y)| AxisConfig {
-            max_speed: s,
-            acceleration: a,
-            min_position: x.min(y),
-            max_position: x.max(y),
-        })
+        (any::<u16>(), any::<u16>(), any::<i32>(), any::<i32>()).prop_map(|(s, a, x, y)| AxisConfig { max_speed: s, acceleration: a, min_position: x.min(y), max_position: x.max(y) })
     }
 
     fn arb_vel() -> impl Strategy<Value = i16> {
@@ -429,19 +412,11 @@ mod tests {
             [arb_vel(), arb_vel(), arb_vel()].prop_map(Message::Motion),
             (0u8..=7).prop_map(Message::Home),
             [arb_axis(), arb_axis(), arb_axis()].prop_map(Message::Config),
-            (
-                any::<u16>(),
-                0u8..3,
-                0u8..6,
-                any::<[i32; 3]>(),
-                [arb_vel(), arb_vel(), arb_vel()],
-                0u8..16
-            )
-                .prop_map(|(e, st, f, positions, velocities, flags)| {
-                    let state = [RigState::Disarmed, RigState::Armed, RigState::Fault][st as usize];
-                    let fault = Fault::from_u8(f).unwrap_or(Fault::None);
-                    Message::Status(Status { echo_seq: e, state, fault, positions, velocities, flags })
-                }),
+            (any::<u16>(), 0u8..3, 0u8..6, any::<[i32; 3]>(), [arb_vel(), arb_vel(), arb_vel()], 0u8..16).prop_map(|(e, st, f, positions, velocities, flags)| {
+                let state = [RigState::Disarmed, RigState::Armed, RigState::Fault][st as usize];
+                let fault = Fault::from_u8(f).unwrap_or(Fault::None);
+                Message::Status(Status { echo_seq: e, state, fault, positions, velocities, flags })
+            }),
         ]
     }
 
@@ -512,21 +487,8 @@ mod tests {
     #[test]
     fn every_single_byte_corruption_of_each_type_is_rejected() {
         // Exhaustive, not sampled: each position, each of the 255 changes.
-        let s = Status {
-            echo_seq: 0x1234,
-            state: RigState::Armed,
-            fault: Fault::None,
-            positions: [0, -5, 1 << 20],
-            velocities: [0, 300, -32767],
-            flags: 9,
-        };
-        let msgs = [
-            Message::Arm,
-            Message::Motion([0, 32767, -1]),
-            Message::Home(5),
-            Message::Config([AxisConfig::default(); 3]),
-            Message::Status(s),
-        ];
+        let s = Status { echo_seq: 0x1234, state: RigState::Armed, fault: Fault::None, positions: [0, -5, 1 << 20], velocities: [0, 300, -32767], flags: 9 };
+        let msgs = [Message::Arm, Message::Motion([0, 32767, -1]), Message::Home(5), Message::Config([AxisConfig::default(); 3]), Message::Status(s)];
         for m in msgs {
             let p = Packet { seq: 0x00ff, message: m };
             let w = encode(&p);

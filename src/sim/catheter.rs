@@ -56,11 +56,7 @@ impl Catheter {
     /// Tip bend angle from the knob, radians (positive bends left when not rolled).
     pub fn bend(&self, cfg: &SimConfig) -> f64 {
         let k = cfg.limits.knob_deg;
-        let frac = if self.positions.knob_deg >= 0.0 {
-            self.positions.knob_deg / k.max.max(1e-9)
-        } else {
-            -self.positions.knob_deg / k.min.min(-1e-9)
-        };
+        let frac = if self.positions.knob_deg >= 0.0 { self.positions.knob_deg / k.max.max(1e-9) } else { -self.positions.knob_deg / k.min.min(-1e-9) };
         frac * cfg.catheter.max_bend_deg.to_radians()
     }
 
@@ -177,15 +173,7 @@ impl Catheter {
         let tip = c + t.perp() * off;
         let [along, left, _] = self.local_tip_direction(cfg);
         let tip_direction = t.rotated(left.atan2(along));
-        CatheterState {
-            positions: self.positions,
-            vessel,
-            tip,
-            tip_direction,
-            centreline_distance_mm: off.abs(),
-            in_contact: self.in_contact,
-            contacts: self.contacts,
-        }
+        CatheterState { positions: self.positions, vessel, tip, tip_direction, centreline_distance_mm: off.abs(), in_contact: self.in_contact, contacts: self.contacts }
     }
 
     /// The catheter's body in the plane, from outside the entry to the tip,

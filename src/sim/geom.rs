@@ -154,10 +154,7 @@ mod tests {
 
     #[test]
     fn resampled_bezier_has_even_steps() {
-        let c = Centreline::from_bezier(
-            [Vec2::new(0.0, 0.0), Vec2::new(0.0, 30.0), Vec2::new(40.0, 30.0), Vec2::new(40.0, 60.0)],
-            1.0,
-        );
+        let c = Centreline::from_bezier([Vec2::new(0.0, 0.0), Vec2::new(0.0, 30.0), Vec2::new(40.0, 30.0), Vec2::new(40.0, 60.0)], 1.0);
         for w in c.points.windows(2) {
             assert!((w[0].dist(w[1]) - c.step).abs() < 0.02, "{}", w[0].dist(w[1]));
         }

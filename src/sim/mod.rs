@@ -82,17 +82,7 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        Self {
-            width: 224,
-            height: 224,
-            noise: 3.0,
-            lighting: 0.25,
-            jitter_mm: 0.0,
-            jitter_deg: 0.0,
-            jitter_scale: 0.0,
-            colour_jitter: 0.0,
-            random_light: false,
-        }
+        Self { width: 224, height: 224, noise: 3.0, lighting: 0.25, jitter_mm: 0.0, jitter_deg: 0.0, jitter_scale: 0.0, colour_jitter: 0.0, random_light: false }
     }
 }
 
@@ -120,25 +110,15 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self {
-            fps: 30.0,
-            speeds: AxisSpeeds::default(),
-            limits: AxisLimits::default(),
-            catheter: CatheterConfig::default(),
-            camera: CameraConfig::default(),
-            reach_radius_mm: 5.0,
-            episode_timeout_s: 60.0,
-        }
+        Self { fps: 30.0, speeds: AxisSpeeds::default(), limits: AxisLimits::default(), catheter: CatheterConfig::default(), camera: CameraConfig::default(), reach_radius_mm: 5.0, episode_timeout_s: 60.0 }
     }
 }
 
 impl SimConfig {
     /// Reads a TOML file of simulator settings (any left out keep their defaults).
     pub fn load(path: &Path) -> Result<Self, SimError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| SimError::ReadConfig { path: path.display().to_string(), source })?;
-        let cfg: SimConfig = toml::from_str(&text)
-            .map_err(|e| SimError::ParseConfig { path: path.display().to_string(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|source| SimError::ReadConfig { path: path.display().to_string(), source })?;
+        let cfg: SimConfig = toml::from_str(&text).map_err(|e| SimError::ParseConfig { path: path.display().to_string(), message: e.to_string() })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -153,11 +133,7 @@ impl SimConfig {
         check((16..=4096).contains(&c.height), "camera.height", c.height, "use 16 to 4096 pixels")?;
         check((0.0..=64.0).contains(&c.noise), "camera.noise", c.noise, "use 0 to 64 grey levels")?;
         check((0.0..=1.0).contains(&c.lighting), "camera.lighting", c.lighting, "use 0 to 1")?;
-        for (f, v) in [
-            ("speeds.translation_mm_s", self.speeds.translation_mm_s),
-            ("speeds.rotation_deg_s", self.speeds.rotation_deg_s),
-            ("speeds.knob_deg_s", self.speeds.knob_deg_s),
-        ] {
+        for (f, v) in [("speeds.translation_mm_s", self.speeds.translation_mm_s), ("speeds.rotation_deg_s", self.speeds.rotation_deg_s), ("speeds.knob_deg_s", self.speeds.knob_deg_s)] {
             check(v > 0.0 && v.is_finite(), f, v, "use a positive speed")?;
         }
         let l = &self.limits;
@@ -295,16 +271,7 @@ pub struct SimTick {
 impl SimTick {
     /// The tick as the recorder stores it: the expert drives, in manual mode.
     pub fn record(&self) -> crate::rig::TickRecord {
-        crate::rig::TickRecord {
-            tick: self.index,
-            time: self.time,
-            joystick: self.command,
-            commanded: self.command,
-            mode: crate::rig::Mode::Manual,
-            source: crate::rig::CommandSource::Expert,
-            intervention: false,
-            positions: self.state.positions,
-        }
+        crate::rig::TickRecord { tick: self.index, time: self.time, joystick: self.command, commanded: self.command, mode: crate::rig::Mode::Manual, source: crate::rig::CommandSource::Expert, intervention: false, positions: self.state.positions }
     }
 }
 

@@ -79,14 +79,7 @@ struct Spec {
     target: Option<u8>,
 }
 
-const fn v(
-    name: &'static str,
-    parent: Option<&'static str>,
-    ctrl: [(f64, f64); 3],
-    radius: f64,
-    elevation_deg: f64,
-    target: Option<u8>,
-) -> Spec {
+const fn v(name: &'static str, parent: Option<&'static str>, ctrl: [(f64, f64); 3], radius: f64, elevation_deg: f64, target: Option<u8>) -> Spec {
     Spec { name, parent, ctrl, radius, elevation_deg, target }
 }
 
@@ -128,9 +121,7 @@ impl Phantom {
         let mut vessels: Vec<Vessel> = Vec::with_capacity(specs.len());
         for spec in specs {
             // The table is ordered parents first; a wrong order is a programming error in TREE.
-            let parent = spec.parent.map(|p| {
-                vessels.iter().position(|v| v.name == p).expect("phantom TREE lists parents before children")
-            });
+            let parent = spec.parent.map(|p| vessels.iter().position(|v| v.name == p).expect("phantom TREE lists parents before children"));
             let (p0, start_mm, parent_tangent) = match parent {
                 Some(pi) => {
                     let pv = &vessels[pi];
@@ -145,17 +136,7 @@ impl Phantom {
             if let Some(pi) = parent {
                 vessels[pi].children.push(idx);
             }
-            vessels.push(Vessel {
-                name: spec.name,
-                parent,
-                children: Vec::new(),
-                centreline,
-                radius_mm: spec.radius,
-                start_mm,
-                elevation: spec.elevation_deg.to_radians(),
-                deviation,
-                target: spec.target.and_then(|n| Target::new(n).ok()),
-            });
+            vessels.push(Vessel { name: spec.name, parent, children: Vec::new(), centreline, radius_mm: spec.radius, start_mm, elevation: spec.elevation_deg.to_radians(), deviation, target: spec.target.and_then(|n| Target::new(n).ok()) });
         }
         let mut targets: Vec<TargetSite> = vessels
             .iter()
@@ -168,13 +149,7 @@ impl Phantom {
             })
             .collect();
         targets.sort_by_key(|t| t.target);
-        Self {
-            vessels,
-            targets,
-            entry,
-            sheath_start: Vec2::new(ENTRY.0, -5.0),
-            field_mm: Vec2::new(300.0, 300.0),
-        }
+        Self { vessels, targets, entry, sheath_start: Vec2::new(ENTRY.0, -5.0), field_mm: Vec2::new(300.0, 300.0) }
     }
 
     pub fn target(&self, t: Target) -> &TargetSite {

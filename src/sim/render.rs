@@ -31,14 +31,7 @@ impl CameraPose {
         let cx = phantom.field_mm.x / 2.0 + jitter(cfg.jitter_mm);
         let cy = phantom.field_mm.y / 2.0 + jitter(cfg.jitter_mm);
         let (sn, c) = phi.sin_cos();
-        let transform = Transform::from_row(
-            (s * c) as f32,
-            (-s * sn) as f32,
-            (-s * sn) as f32,
-            (-s * c) as f32,
-            (w / 2.0 - s * c * cx + s * sn * cy) as f32,
-            (h / 2.0 + s * sn * cx + s * c * cy) as f32,
-        );
+        let transform = Transform::from_row((s * c) as f32, (-s * sn) as f32, (-s * sn) as f32, (-s * c) as f32, (w / 2.0 - s * c * cx + s * sn * cy) as f32, (h / 2.0 + s * sn * cx + s * c * cy) as f32);
         Self { transform }
     }
 
@@ -70,13 +63,7 @@ impl Palette {
             let k = if jitter > 0.0 { 1.0 + rng.random_range(-jitter..=jitter) } else { 1.0 };
             c.map(|v| (v as f64 * k).round().clamp(0.0, 255.0) as u8)
         };
-        Self {
-            table: j([196, 201, 207]),
-            wall: j([150, 102, 104]),
-            lumen: j([232, 190, 186]),
-            dot: j([214, 30, 34]),
-            catheter: j([36, 40, 50]),
-        }
+        Self { table: j([196, 201, 207]), wall: j([150, 102, 104]), lumen: j([232, 190, 186]), dot: j([214, 30, 34]), catheter: j([36, 40, 50]) }
     }
 }
 
@@ -155,12 +142,7 @@ impl Renderer {
                 (s * amp).round().clamp(-127.0, 127.0) as i8
             })
             .collect();
-        let lit = background
-            .data()
-            .chunks_exact(4)
-            .zip(&gain)
-            .flat_map(|(px, g)| [0, 1, 2].map(|c| ((px[c] as u32 * *g as u32) >> 8).min(255) as u8))
-            .collect();
+        let lit = background.data().chunks_exact(4).zip(&gain).flat_map(|(px, g)| [0, 1, 2].map(|c| ((px[c] as u32 * *g as u32) >> 8).min(255) as u8)).collect();
         // Same size as the background pixmap, which exists.
         let mask = Mask::new(w, h).unwrap_or_else(|| Mask::new(1, 1).expect("1x1 mask"));
         Self { pose, width: w, height: h, palette, catheter_width_mm: catheter_diameter_mm, background, lit, mask, gain, noise, rng }
@@ -236,12 +218,7 @@ fn draw_phantom(pm: &mut Pixmap, phantom: &Phantom, pose: &CameraPose, pal: &Pal
     pm.fill(Color::from_rgba8(pal.table[0], pal.table[1], pal.table[2], 255));
     let t = pose.transform;
     let sheath = [phantom.sheath_start, phantom.entry];
-    let vessel_paths: Vec<(tiny_skia::Path, f64)> = phantom
-        .vessels
-        .iter()
-        .filter_map(|v| polyline(&v.centreline.points).map(|p| (p, v.radius_mm)))
-        .chain(polyline(&sheath).map(|p| (p, phantom.vessels[0].radius_mm)))
-        .collect();
+    let vessel_paths: Vec<(tiny_skia::Path, f64)> = phantom.vessels.iter().filter_map(|v| polyline(&v.centreline.points).map(|p| (p, v.radius_mm))).chain(polyline(&sheath).map(|p| (p, phantom.vessels[0].radius_mm))).collect();
     // Walls first, then every lumen over them, so bifurcations merge cleanly.
     for (path, r) in &vessel_paths {
         pm.stroke_path(path, &paint(pal.wall), &round_stroke(2.0 * r + 1.6), t, None);

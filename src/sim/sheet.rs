@@ -65,19 +65,14 @@ pub fn save_png(img: &RgbImage, path: &Path) -> Result<(), SheetError> {
 
 /// Writes every `every`th frame of one expert run to `dir` as
 /// `frame-NNNNN.png`; returns the run's outcome and the number of files.
-pub fn write_run_frames(
-    cfg: &SimConfig,
-    phantom: &Arc<Phantom>,
-    target: Target,
-    seed: u64,
-    every: u64,
-    dir: &Path,
-) -> Result<(Outcome, usize), SheetError> {
+pub fn write_run_frames(cfg: &SimConfig, phantom: &Arc<Phantom>, target: Target, seed: u64, every: u64, dir: &Path) -> Result<(Outcome, usize), SheetError> {
     std::fs::create_dir_all(dir).map_err(|source| SheetError::Folder { path: dir.to_path_buf(), source })?;
     let mut ep = ExpertEpisode::new(*cfg, phantom.clone(), target, seed, true)?;
     let mut written = 0;
     while let Some(t) = ep.next_tick() {
-        if t.index % every.max(1) == 0 && let Some(f) = &t.frame {
+        if t.index % every.max(1) == 0
+            && let Some(f) = &t.frame
+        {
             save_png(&f.to_image(), &dir.join(format!("frame-{:05}.png", t.index)))?;
             written += 1;
         }
