@@ -367,3 +367,14 @@ fn every_command_family_exits_2_for_bad_input() {
         assert!(text.matches("(os error").count() <= 1, "{args:?}: an OS error said twice: {text}");
     }
 }
+
+/// Exit code 1 is the run itself failing on good input: an autonomous run
+/// whose goal is not reached (it used to exit 0), after its summary.
+#[test]
+fn a_run_that_misses_its_goal_exits_1_after_its_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), "untrained");
+    let (code, text) = run(&["run", "--pad", "none", "--policy", ck.to_str().unwrap(), "--autonomous", "--lockstep", "--target", "P5", "--seconds", "1"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("goal not reached") && text.contains("goal P5 not reached"), "{text}");
+}
