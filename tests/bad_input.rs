@@ -133,6 +133,16 @@ fn init_policy_never_replaces_a_checkpoint_without_force() {
 }
 
 #[test]
+fn train_never_writes_over_a_folder_that_is_not_its_own_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), "ck");
+    let weights = std::fs::read(ck.join("policy.safetensors")).unwrap();
+    // Refused before the dataset is even read.
+    refused(&["train", "--data", "/nonexistent-data", "--split", "episode", "--preset", "small", "--out", ck.to_str().unwrap()], &["already holds", "policy.toml", "--restart"]);
+    assert_eq!(std::fs::read(ck.join("policy.safetensors")).unwrap(), weights);
+}
+
+#[test]
 fn run_with_a_policy_that_cannot_load_ends_at_once_with_its_error() {
     let dir = tempfile::tempdir().unwrap();
     let cut = checkpoint(dir.path(), "cut");

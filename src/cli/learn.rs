@@ -337,6 +337,11 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     crate::learn::keep_freed_memory();
     tch::set_num_threads(a.data.threads.max(1));
     HeadConfig::preset(&a.preset)?;
+    // A folder with a run to resume is train's own; anything else in it
+    // (another checkpoint, recordings) is not written over without --restart.
+    if !a.out.join(train::RESUME_DIR).join("state.json").is_file() {
+        super::refuse_used_folder_unless(&a.out, a.restart, "--restart", "trained checkpoint")?;
+    }
     let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
     let cache = open_cache(&a.data, &ds, &src)?;

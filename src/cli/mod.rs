@@ -158,6 +158,11 @@ pub(crate) fn parse_seconds(s: &str) -> Result<f64, String> {
 /// Refuses an output folder that already holds something (nothing is
 /// overwritten without `--force`); with `force`, says what it replaces.
 pub(crate) fn refuse_used_folder(dir: &std::path::Path, force: bool, what: &str) -> anyhow::Result<()> {
+    refuse_used_folder_unless(dir, force, "--force", what)
+}
+
+/// `refuse_used_folder` where the flag that writes over it is `flag`.
+pub(crate) fn refuse_used_folder_unless(dir: &std::path::Path, force: bool, flag: &str, what: &str) -> anyhow::Result<()> {
     if dir.exists() && !dir.is_dir() {
         exit::bad_input!("--out {}: is a file, not a folder; choose a folder for the {what}", dir.display());
     }
@@ -171,10 +176,10 @@ pub(crate) fn refuse_used_folder(dir: &std::path::Path, force: bool, what: &str)
     names.sort();
     let shown = if names.len() > 4 { format!("{} and {} more", names[..4].join(", "), names.len() - 4) } else { names.join(", ") };
     if force {
-        eprintln!("cathnav: --force: writing the {what} over {} (it held {shown})", dir.display());
+        eprintln!("cathnav: {flag}: writing the {what} over {} (it held {shown})", dir.display());
         return Ok(());
     }
-    exit::bad_input!("--out {}: already holds {shown}; nothing was written. Choose a new or empty folder, or add --force to write the {what} over it", dir.display())
+    exit::bad_input!("--out {}: already holds {shown}; nothing was written. Choose a new or empty folder, or add {flag} to write the {what} over it", dir.display())
 }
 
 /// A count: a whole number of 1 or more (0 runs, batches or threads would

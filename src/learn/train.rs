@@ -445,7 +445,7 @@ pub struct TrainReport {
     pub takeover_windows: Option<usize>,
 }
 
-const RESUME_DIR: &str = "resume";
+pub const RESUME_DIR: &str = "resume";
 
 /// A horizon's per-output loss weights [3K]: the first command's three at
 /// `first`, the rest at 1, scaled to mean 1 (so the loss stays an MSE).

@@ -463,7 +463,18 @@ fn decode(topic: Topic, time: Timestamp, data: &[u8]) -> Result<Step, String> {
             let bytes = base64::engine::general_purpose::STANDARD.decode(m.data.as_bytes()).map_err(|e| bad("camera", e.to_string()))?;
             Step::Item(Item::Frame(EncodedFrame { time, format: m.format.into_owned(), data: bytes }))
         }
-        Topic::Ticks => Step::Item(Item::Tick(serde_json::from_slice(data).map_err(|e| bad("tick", e.to_string()))?)),
+        Topic::Ticks => {
+            let t: TickRecord = serde_json::from_slice(data).map_err(|e| bad("tick", e.to_string()))?;
+            // Bounded when read: a stick or command past 1.5 (the loop's own
+            // limit for a policy) or a position that is not a number is a
+            // damaged tick, not one to train on or replay at full speed.
+            let sticks = t.joystick.to_array().into_iter().chain(t.commanded.to_array());
+            let positions = [t.positions.translation_mm, t.positions.rotation_deg, t.positions.knob_deg];
+            if !sticks.into_iter().all(|v| v.is_finite() && v.abs() <= 1.5) || !positions.iter().all(|v| v.is_finite()) {
+                return Err(bad("tick", format!("tick {} holds a stick or command past full deflection, or a position that is not a number", t.tick)));
+            }
+            Step::Item(Item::Tick(t))
+        }
         Topic::Events => Step::Item(Item::Event(serde_json::from_slice(data).map_err(|e| bad("event", e.to_string()))?)),
         Topic::Other => Step::Nothing,
     })

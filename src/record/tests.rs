@@ -285,6 +285,30 @@ fn a_corrupt_chunk_loses_itself_and_nothing_after_it() {
     assert_eq!(s.ticks_lost, ticks(&items) - ticks(&kept), "counted from the file's statistics");
 }
 
+/// Numbers are bounded when read: a tick commanding far past full
+/// deflection (9999999) is damage, dropped and counted, not a tick to
+/// replay at full speed or to train on.
+#[test]
+fn a_tick_past_full_deflection_is_dropped_as_damage() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("far.mcap");
+    let mut rec = EpisodeRecorder::create(&p, meta(2, "far", 8, 8, ImageFormat::Png)).unwrap();
+    for i in 0..20 {
+        let mut t = tick(i, 33_333_333, [0.5, 0.0, 0.0]);
+        if i == 4 {
+            t.commanded.translation = 9_999_999.0;
+        }
+        if i == 5 {
+            t.positions.knob_deg = f64::INFINITY;
+        }
+        rec.write_tick(&t).unwrap();
+    }
+    let p = rec.close().unwrap();
+    let s = EpisodeReader::open(&p).unwrap().summarize().unwrap();
+    assert_eq!((s.ticks, s.loss.ticks, s.ticks_lost), (18, 2, 2));
+    assert!(s.loss.first.as_deref().unwrap_or("").contains("past full deflection"), "{:?}", s.loss);
+}
+
 /// A tick that does not decode (a NaN is written as JSON null) is dropped
 /// alone; the ticks after it are kept.
 #[test]
