@@ -334,6 +334,7 @@ fn the_console_names_a_bad_config_word_and_a_missing_terminal() {
     std::fs::write(&cfg, "[devices]\nrig = \"usb\"\n").unwrap();
     refused(&["console", "--config", cfg.to_str().unwrap()], &["config.toml", "devices.rig = \"usb\"", "is not a rig"]);
     refused(&["console", "--pad", "none"], &["needs a terminal", "cathnav run"]);
+    refused(&["console", "--policy", "/nonexistent-policy"], &["--policy /nonexistent-policy", "not a checkpoint"]);
     refused(&["console", "--rig", "serial:/dev/cathnav-no-such-port", "--camera", "v4l:0"], &["needs a terminal"]);
     refused(&["run", "--rig", "serial:/dev/cathnav-no-such-port", "--seconds", "1"], &["no such port"]);
 }

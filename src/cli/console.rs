@@ -104,6 +104,13 @@ fn check_device_words(cfg: &Config, a: &ConsoleArgs, file: &std::path::Path) -> 
 
 pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
     let (cfg, config_dir) = load_config(&a)?;
+    // A policy named on the command line is checked at start, not at the
+    // first engage (the config's default may be absent: driving needs none).
+    if let Some(p) = &a.policy
+        && !p.join(crate::policy::checkpoint::TOML_NAME).is_file()
+    {
+        super::exit::bad_input!("--policy {}: not a checkpoint (no {} in it); give a checkpoint folder, e.g. policies/demo", p.display(), crate::policy::checkpoint::TOML_NAME);
+    }
     let sim = a.sim.load()?;
     // Checked before any device opens: without a terminal there is nothing
     // to draw on (it used to panic twice and exit 101).
