@@ -73,7 +73,7 @@ impl Default for Config {
     fn default() -> Self {
         Self {
             theme: "default".into(),
-            recordings: PathBuf::from("recordings"),
+            recordings: default_recordings(),
             policy: PathBuf::from("policies/demo"),
             goals: None,
             operator: None,
@@ -98,6 +98,14 @@ pub enum ConfigError {
 /// `$XDG_CONFIG_HOME/cathnav` (or `~/.config/cathnav`).
 pub fn config_dir() -> PathBuf {
     dirs::config_dir().unwrap_or_else(std::env::temp_dir).join("cathnav")
+}
+
+/// Where episodes go unless the config or `--recordings` says:
+/// `$XDG_DATA_HOME/cathnav/recordings` (usually
+/// `~/.local/share/cathnav/recordings`), not the folder the console
+/// happens to be started in (run from a checkout, it wrote into it).
+pub fn default_recordings() -> PathBuf {
+    dirs::data_dir().unwrap_or_else(std::env::temp_dir).join("cathnav").join("recordings")
 }
 
 pub fn default_path() -> PathBuf {

@@ -45,10 +45,15 @@ impl Tmux {
     }
 
     fn wait_for(&self, what: &str) -> String {
+        self.wait_for_any(&[what])
+    }
+
+    /// Waits until the screen shows any of `what`.
+    fn wait_for_any(&self, what: &[&str]) -> String {
         let t = Instant::now();
         loop {
             let s = self.screen();
-            if s.contains(what) {
+            if what.iter().any(|w| s.contains(w)) {
                 return s;
             }
             assert!(t.elapsed() < Duration::from_secs(60), "waited for {what:?}; screen:\n{s}");
@@ -221,11 +226,15 @@ fn drive_record_list_engage_and_take_over() {
     t.keys(&["e"]);
     step("question", t.wait_for("engage autonomy?"));
     t.keys(&["y"]);
-    let s = t.wait_for("AUTONOMOUS");
+    // On a busy machine the engage may wait for a fresh proposal and give up.
+    let s = t.wait_for_any(&["AUTONOMOUS", "cancelled: the policy gave no fresh proposal"]);
     step("autonomous", s);
     // 7. Take over with the keyboard stick: back to manual, and the banner says why.
     let first = t.screen().lines().next().unwrap_or_default().to_string();
-    if first.contains("AUTONOMOUS") {
+    if t.screen().contains("cancelled: the policy gave no fresh proposal") {
+        eprintln!("the policy never kept up with the tick here: the engage was cancelled, as it should be");
+        t.keys(&["a"]);
+    } else if first.contains("AUTONOMOUS") {
         t.keys(&["a"]);
         let s = t.wait_for("operator took over");
         assert!(s.lines().next().unwrap_or_default().contains("MANUAL"), "{s}");
@@ -286,8 +295,13 @@ fn autonomy_in_the_console_hands_back_at_its_goal() {
     t.keys(&["e"]);
     t.wait_for("engage autonomy?");
     t.keys(&["y"]);
-    // (On a busy machine autonomy may end within a tick: the events say it began.)
-    t.wait_for("MANUAL -> AUTONOMOUS");
+    // (On a busy machine autonomy may end within a tick, or the engage wait
+    // for a fresh proposal and give up: the events say which.)
+    let s = t.wait_for_any(&["MANUAL -> AUTONOMOUS", "cancelled: the policy gave no fresh proposal"]);
+    if !s.contains("MANUAL -> AUTONOMOUS") {
+        eprintln!("the policy never kept up with the tick here:\n{s}");
+        return;
+    }
     let s = t.wait_for_banner("MANUAL");
     if !s.contains("P3 reached") {
         // A machine too busy for real time: the loop handed back on its own

@@ -168,7 +168,7 @@ impl Default for SessionConfig {
             model_input: 224,
             policy: None,
             pilot: None,
-            recordings: PathBuf::from("recordings"),
+            recordings: crate::config::default_recordings(),
             operator: std::env::var("USER").unwrap_or_else(|_| "operator".into()),
             lock_dir: crate::rig::lock::default_lock_dir(),
             goal_library: None,
