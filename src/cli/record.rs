@@ -146,7 +146,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
             super::exit::bad_input!("{}: no tick of it can be read; there is nothing to keep (no copy was written)", a.path.display());
         }
         let r = record::reader::repair(&a.path, out)?;
-        println!("repaired copy {}: kept {} ticks and {} frames ({:.2} s); lost {} ticks and {} frames", out.display(), r.ticks, r.frames, r.duration_s, s.ticks_lost, s.loss.frames);
+        println!("repaired copy {}: kept {} ticks and {} frames ({:.2} s); lost {} ticks and {} frames", out.display(), r.ticks, r.frames, r.duration_s, s.ticks_lost, s.frames_lost);
     }
     Ok(())
 }
@@ -174,7 +174,7 @@ fn print_summary(s: &record::RecordingSummary) {
                 s.loss.chunks,
                 s.loss.messages,
                 s.ticks_lost,
-                s.loss.frames,
+                s.frames_lost,
                 s.loss.first.as_deref().map(|w| format!(" (first: {w})")).unwrap_or_default()
             ));
         }

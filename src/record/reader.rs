@@ -204,9 +204,13 @@ impl EpisodeReader {
     /// The ticks the file says it holds (its statistics), once read to the
     /// end of a file that has them.
     pub fn ticks_counted(&self) -> Option<u64> {
+        self.counted(Topic::Ticks)
+    }
+
+    /// The messages the file's statistics count on one kind of channel.
+    fn counted(&self, topic: Topic) -> Option<u64> {
         let counted = self.raw.counted.as_ref()?;
-        let ids: Vec<u16> = self.raw.channels.iter().filter(|(_, (t, _))| *t == Topic::Ticks).map(|(id, _)| *id).collect();
-        Some(ids.iter().filter_map(|id| counted.get(id)).sum())
+        Some(self.raw.channels.iter().filter(|(_, (t, _))| *t == topic).filter_map(|(id, _)| counted.get(id)).sum())
     }
 
     /// Every metadata record seen so far (name -> map).
@@ -263,11 +267,11 @@ impl EpisodeReader {
         s.recovered = self.recovered();
         s.damage = self.damage.clone();
         s.loss = self.raw.loss.clone();
-        s.ticks_lost = match self.ticks_counted() {
-            Some(n) => n.saturating_sub(s.ticks),
-            // No statistics (a crash): the dropped chunks' spans at the episode's rate.
-            None => s.loss.ticks + (s.loss.chunk_span_ns as f64 * 1e-9 * self.meta.fps).round() as u64 + s.loss.chunks,
-        };
+        // Exact from the file's statistics; without them (a crash), the
+        // dropped chunks' spans at the episode's rate (a frame a tick).
+        let in_chunks = (s.loss.chunk_span_ns as f64 * 1e-9 * self.meta.fps).round() as u64 + s.loss.chunks;
+        s.ticks_lost = self.counted(Topic::Ticks).map_or(s.loss.ticks + in_chunks, |n| n.saturating_sub(s.ticks));
+        s.frames_lost = self.counted(Topic::Camera).map_or(s.loss.frames + in_chunks, |n| n.saturating_sub(s.frames));
         s.partial = self.path.extension().is_some_and(|e| e == "partial");
         s.channels = self.raw.channel_info.clone();
         s.bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
@@ -538,6 +542,7 @@ pub struct RecordingSummary {
     /// has its statistics, else estimated from the dropped chunks' spans).
     pub loss: Loss,
     pub ticks_lost: u64,
+    pub frames_lost: u64,
     pub channels: Vec<ChannelInfo>,
     pub bytes: u64,
 }

@@ -283,6 +283,9 @@ fn a_corrupt_chunk_loses_itself_and_nothing_after_it() {
     let ticks = |v: &[Item]| v.iter().filter(|i| matches!(i, Item::Tick(_))).count() as u64;
     assert_eq!(s.ticks, ticks(&kept));
     assert_eq!(s.ticks_lost, ticks(&items) - ticks(&kept), "counted from the file's statistics");
+    let frames = |v: &[Item]| v.iter().filter(|i| matches!(i, Item::Frame(_))).count() as u64;
+    assert!(frames(&items) > frames(&kept));
+    assert_eq!((s.frames, s.frames_lost), (frames(&kept), frames(&items) - frames(&kept)));
 }
 
 /// Numbers are bounded when read: a tick commanding far past full
