@@ -17,7 +17,6 @@ use crate::policy::PolicyError;
 use crate::record::RecordError;
 use crate::sim::SimError;
 
-pub const SUCCESS: u8 = 0;
 /// The run itself failed (its input was fine).
 pub const FAILED: u8 = 1;
 /// Bad input: a file, a value or a flag.

@@ -187,6 +187,23 @@ impl ControlLoop {
         self.tick
     }
 
+    /// Past full deflection by more than `range_margin` on any axis: a
+    /// fault, whether a policy proposed it or a recording holds it.
+    fn past_full_deflection(&self, s: JoystickState) -> bool {
+        s.to_array().iter().any(|v| v.abs() > 1.0 + self.cfg.range_margin.max(0.0))
+    }
+
+    /// A proposal older than the budget for tick `index` (`StaleProposal`).
+    fn stale(&self, p: &Proposal, index: u64) -> bool {
+        index.saturating_sub(p.for_tick) > self.cfg.proposal_budget_ticks
+    }
+
+    /// Whether the next tick would drive on `p` without handing back for a
+    /// stale or slow proposal: what an engage waits for.
+    pub fn would_take(&self, p: &Proposal) -> bool {
+        !self.stale(p, self.tick) && p.latency <= self.cfg.tick()
+    }
+
     fn set_mode(&mut self, to: Mode, reason: Option<Fault>) {
         if to != self.mode {
             self.pending.push(LoopEvent::ModeChanged { from: self.mode, to, reason });
@@ -310,7 +327,7 @@ impl ControlLoop {
             Mode::Replay => match input.replay {
                 // A recorded command is checked as a policy's proposal is:
                 // read from a file, it may be damaged.
-                Some(s) if !s.is_finite() || s.to_array().iter().any(|v| v.abs() > 1.0 + self.cfg.range_margin.max(0.0)) => {
+                Some(s) if !s.is_finite() || self.past_full_deflection(s) => {
                     faults.push(Fault::ReplayOutOfRange);
                     (JoystickState::ZERO, CommandSource::Replay)
                 }
@@ -326,12 +343,12 @@ impl ControlLoop {
                     (JoystickState::ZERO, CommandSource::Policy)
                 }
                 Some(p) => {
-                    if index.saturating_sub(p.for_tick) > self.cfg.proposal_budget_ticks {
+                    if self.stale(&p, index) {
                         faults.push(Fault::StaleProposal);
                     }
                     if !p.state.is_finite() {
                         faults.push(Fault::PolicyNonFinite);
-                    } else if p.state.to_array().iter().any(|v| v.abs() > 1.0 + self.cfg.range_margin.max(0.0)) {
+                    } else if self.past_full_deflection(p.state) {
                         faults.push(Fault::PolicyOutOfRange);
                     }
                     if p.latency > self.cfg.tick() {

@@ -1056,11 +1056,9 @@ impl Runtime {
         self.update(outcome, record, inputs)
     }
 
-    /// A proposal the loop would drive on next tick: for a tick within the
-    /// staleness budget, computed within a tick.
+    /// A proposal the loop would drive on next tick (the loop's own rule).
     fn proposal_fresh(&self, p: Option<Proposal>) -> bool {
-        let next = self.control.next_index();
-        p.is_some_and(|p| next.saturating_sub(p.for_tick) <= self.loop_cfg.proposal_budget_ticks && p.latency <= self.loop_cfg.tick())
+        p.is_some_and(|p| self.control.would_take(&p))
     }
 
     /// A waiting engage: on now if this tick's proposal is fresh; given up

@@ -424,7 +424,8 @@ impl Model {
                 // Bounded before the LSTM is allocated, as a DINO-CVA head's dimensions are.
                 let get = |k: &str, hi: i64| {
                     let v = toml.head.dims.get(k).and_then(|v| v.as_integer()).ok_or_else(|| LearnError::file(&file, format!("[head] lacks `{k}` (an LSTM checkpoint names hidden, layers and seq_len)")))?;
-                    if (1..=hi).contains(&v) { Ok(v) } else { Err(LearnError::file(&file, format!("[head] {k} = {v} is out of range: a whole number from 1 to {hi}"))) }
+                    crate::policy::error::bounded(&format!("[head] {k}"), v, 1, hi).map_err(|e| LearnError::file(&file, e.to_string()))?;
+                    Ok::<i64, LearnError>(v)
                 };
                 if let Some(k) = toml.head.dims.keys().find(|k| !["hidden", "layers", "seq_len"].contains(&k.as_str())) {
                     return Err(LearnError::file(&file, format!("[head] has an unknown key `{k}` (an LSTM checkpoint names hidden, layers and seq_len)")));

@@ -13,7 +13,7 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use super::error::{PolicyError, Result};
+use super::error::{PolicyError, Result, bounded};
 use super::names::{self, NameSource, Part};
 
 /// ImageNet statistics DINOv2 was trained with.
@@ -114,14 +114,13 @@ impl EncoderConfig {
     /// 12, 6 heads, MLP 1,536, patch 14, grid 37; ViT-g/14 is 1,536 wide and
     /// 40 deep), input at most 518 pixels as DINOv2 was trained.
     pub fn check(&self) -> Result<()> {
-        let range = |key: &str, v: i64, lo: i64, hi: i64| -> Result<()> { if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("encoder {key} = {v} is out of range: a whole number from {lo} to {hi}"))) } };
-        range("dim", self.dim, 1, 1536)?;
-        range("depth", self.depth, 0, 40)?;
-        range("heads", self.heads, 1, 64)?;
-        range("mlp", self.mlp, 1, 8192)?;
-        range("patch", self.patch, 1, 32)?;
-        range("image", self.image, self.patch, 518)?;
-        range("grid", self.grid, 1, 64)?;
+        bounded("encoder dim", self.dim, 1, 1536)?;
+        bounded("encoder depth", self.depth, 0, 40)?;
+        bounded("encoder heads", self.heads, 1, 64)?;
+        bounded("encoder mlp", self.mlp, 1, 8192)?;
+        bounded("encoder patch", self.patch, 1, 32)?;
+        bounded("encoder image", self.image, self.patch, 518)?;
+        bounded("encoder grid", self.grid, 1, 64)?;
         if self.dim % self.heads != 0 {
             return Err(PolicyError::Input(format!("encoder dim = {} does not divide by heads = {}", self.dim, self.heads)));
         }

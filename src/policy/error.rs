@@ -42,4 +42,10 @@ impl PolicyError {
     }
 }
 
+/// `name = v` within `lo..=hi`, or the error that says the range: every
+/// dimension of a checkpoint is checked with it before anything is allocated.
+pub(crate) fn bounded(name: &str, v: i64, lo: i64, hi: i64) -> Result<()> {
+    if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("{name} = {v} is out of range: a whole number from {lo} to {hi}"))) }
+}
+
 pub type Result<T> = std::result::Result<T, PolicyError>;

@@ -9,7 +9,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
 
-use super::error::{PolicyError, Result};
+use super::error::{PolicyError, Result, bounded};
 
 /// PyTorch's LayerNorm default, used by every LayerNorm of the head.
 pub const HEAD_LN_EPS: f64 = 1e-5;
@@ -101,20 +101,19 @@ impl HeadConfig {
     /// 1,024), so a mistyped or corrupted number is an error, not a
     /// many-gigabyte allocation that aborts the process.
     pub fn check(&self) -> Result<()> {
-        let range = |key: &str, v: i64, lo: i64, hi: i64| -> Result<()> { if (lo..=hi).contains(&v) { Ok(()) } else { Err(PolicyError::Input(format!("[head] {key} = {v} is out of range: a whole number from {lo} to {hi}"))) } };
-        range("dim", self.dim, 1, 1024)?;
-        range("seq_len", self.seq_len, 1, 256)?;
-        range("tokens", self.tokens, 1, 1370)?;
-        range("heads", self.heads, 1, 64)?;
-        range("layers", self.layers, 0, 16)?;
-        range("temporal_heads", self.temporal_heads, 1, 64)?;
-        range("ffn", self.ffn, 1, 8192)?;
-        range("horizon", self.horizon, 1, 60)?;
+        bounded("[head] dim", self.dim, 1, 1024)?;
+        bounded("[head] seq_len", self.seq_len, 1, 256)?;
+        bounded("[head] tokens", self.tokens, 1, 1370)?;
+        bounded("[head] heads", self.heads, 1, 64)?;
+        bounded("[head] layers", self.layers, 0, 16)?;
+        bounded("[head] temporal_heads", self.temporal_heads, 1, 64)?;
+        bounded("[head] ffn", self.ffn, 1, 8192)?;
+        bounded("[head] horizon", self.horizon, 1, 60)?;
         if self.mlp.len() > 8 {
             return Err(PolicyError::Input(format!("[head] mlp has {} hidden layers; at most 8", self.mlp.len())));
         }
         for &m in &self.mlp {
-            range("mlp's width", m, 1, 4096)?;
+            bounded("[head] mlp's width", m, 1, 4096)?;
         }
         for (key, h) in [("heads", self.heads), ("temporal_heads", self.temporal_heads)] {
             if self.dim % h != 0 {

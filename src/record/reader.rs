@@ -201,12 +201,6 @@ impl EpisodeReader {
         &self.raw.loss
     }
 
-    /// The ticks the file says it holds (its statistics), once read to the
-    /// end of a file that has them.
-    pub fn ticks_counted(&self) -> Option<u64> {
-        self.counted(Topic::Ticks)
-    }
-
     /// The messages the file's statistics count on one kind of channel.
     fn counted(&self, topic: Topic) -> Option<u64> {
         let counted = self.raw.counted.as_ref()?;
