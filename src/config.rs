@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::console::keys::KeyMap;
 use crate::devices::pad::PadMapping;
 
 /// Which devices a session opens, as strings the session parses:
@@ -141,9 +140,6 @@ impl Config {
         if !(0.0..crate::devices::pad::MAX_DEAD_ZONE).contains(&self.pad.dead_zone) {
             return Err(bad("pad.dead_zone".into(), self.pad.dead_zone.to_string(), "out of range".into(), "a deflection from 0 up to (not including) 0.9 (default 0.1)".into()));
         }
-        if let Err(e) = KeyMap::from_config(&self.keys) {
-            return Err(bad(format!("keys.{}", e.action), e.value, e.problem, e.fix));
-        }
         Ok(())
     }
 
@@ -184,10 +180,6 @@ mod tests {
     fn a_bad_file_names_file_key_and_fix() {
         let e = parse("[camera]\nfps = 0\n").unwrap_err().to_string();
         assert!(e.contains("config.toml") && e.contains("camera.fps") && e.contains("fix:"), "{e}");
-        let e = parse("[keys]\nadvance = [\"Hyper-q\"]\n").unwrap_err().to_string();
-        assert!(e.contains("keys.advance") && e.contains("Hyper-q") && e.contains("fix:"), "{e}");
-        let e = parse("[keys]\nfly = [\"f\"]\n").unwrap_err().to_string();
-        assert!(e.contains("keys.fly") && e.contains("fix:"), "{e}");
         let e = parse("colour = \"red\"\n").unwrap_err().to_string();
         assert!(e.contains("config.toml") && e.contains("colour") && e.contains("fix:"), "{e}");
         let e = parse("[pad]\nstop = \"launch\"\n").unwrap_err().to_string();

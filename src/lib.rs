@@ -15,6 +15,8 @@ pub mod policy;
 pub mod record;
 pub mod rig;
 pub mod sim;
+pub mod stats;
+pub mod worker;
 
 #[cfg(test)]
 mod fuzz;

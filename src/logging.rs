@@ -1,6 +1,6 @@
 //! Logs go to rolling daily files, never to the screen under the TUI.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use tracing_appender::non_blocking::WorkerGuard;
 use tracing_subscriber::EnvFilter;
@@ -25,4 +25,12 @@ pub fn init() -> Option<(WorkerGuard, PathBuf)> {
     let filter = EnvFilter::try_from_env("CATHNAV_LOG").unwrap_or_else(|_| EnvFilter::new("info"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(writer).with_ansi(false).try_init().ok()?;
     Some((guard, dir))
+}
+
+/// Today's log file in `dir` (the daily file is named by its UTC date, as
+/// the appender names it): the file to open, not a pattern.
+pub fn todays_file(dir: &Path) -> PathBuf {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let date: String = crate::rig::lock::utc(secs).chars().take(10).collect();
+    dir.join(format!("cathnav.log.{date}"))
 }

@@ -95,7 +95,8 @@ fn a_closed_pipe_ends_quietly() {
 #[test]
 fn autonomy_hands_back_at_its_goal() {
     let demo = concat!(env!("CARGO_MANIFEST_DIR"), "/policies/demo");
-    let out = cathnav().args(["run", "--pad", "none", "--policy", demo, "--autonomous", "--target", "P3", "--lockstep", "--seconds", "16", "--json"]).output().unwrap();
+    let rec = tempfile::tempdir().unwrap();
+    let out = cathnav().args(["run", "--pad", "none", "--policy", demo, "--autonomous", "--target", "P3", "--lockstep", "--seconds", "16", "--json", "--record"]).arg(rec.path()).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -106,6 +107,11 @@ fn autonomy_hands_back_at_its_goal() {
     assert_eq!(at("autonomy handed back to the operator"), Some(reached), "{events:?}");
     let (auto, manual) = (v["autonomous_ticks"].as_u64().unwrap(), v["manual_ticks"].as_u64().unwrap());
     assert!(manual > 30 && (auto as f64) <= reached * 30.0 + 2.0, "{auto} autonomous, {manual} manual ticks; reached at {reached} s");
+    // The episode is closed at the goal, marked succeeded in the file itself.
+    let file = v["recording"].as_str().expect("a recording");
+    let out = cathnav().args(["inspect", file]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.lines().any(|l| l.starts_with("outcome") && l.ends_with("succeeded")), "{text}");
 }
 
 /// A real-time run's summary adds up: its ticks are the sum of its ticks

@@ -194,7 +194,9 @@ fn drive_record_list_engage_and_take_over() {
     };
     // 1. The console is up on the simulated rig, with the policy loaded.
     step("start", t.wait_for("session up"));
-    step("policy loaded", t.wait_for("latency p50"));
+    // The tip is marked on the camera (the simulated rig knows where it is).
+    step("tip marked", t.wait_for("✚"));
+    step("policy loaded", t.wait_for("idle in manual"));
     // 2. Drive: hold advance (the key repeats) and see translation move.
     for _ in 0..15 {
         t.keys(&["w"]);
@@ -218,10 +220,15 @@ fn drive_record_list_engage_and_take_over() {
     sleep(Duration::from_millis(500));
     t.keys(&["r"]);
     step("stopped", t.wait_for("episodes this session 1"));
-    // 5. It is listed in the replay pane (the recordings folder).
-    let s = t.wait_for("1 recordings in");
+    // 5. It is listed in the replay pane (the recordings folder); marked
+    // afterwards, the mark is in the recording and on screen.
+    let s = t.wait_for("1 recording in");
     assert!(s.contains(".mcap"), "the episode is not listed:\n{s}");
     step("listed", s);
+    t.keys(&["+"]);
+    let s = t.wait_for("✔ succeeded");
+    assert!(s.contains("marked succeeded"), "{s}");
+    step("marked", s);
     // 6. Engage autonomy: a question first, then the banner.
     t.keys(&["e"]);
     step("question", t.wait_for("engage autonomy?"));
@@ -255,6 +262,7 @@ fn drive_record_list_engage_and_take_over() {
     t.keys(&["Enter"]);
     let s = t.wait_for("▶ playing");
     assert!(s.lines().next().unwrap_or_default().contains("REPLAY"), "{s}");
+    assert!(s.contains("motors AS RECORDED") && s.contains("view only"), "the replay shows the recording, not the still rig:\n{s}");
     step("replaying", s);
     t.keys(&["d"]);
     // (The autonomy take-over above already put "operator took over" on screen.)
@@ -291,7 +299,7 @@ fn autonomy_in_the_console_hands_back_at_its_goal() {
     let config = root.join("config.toml");
     std::fs::write(&config, format!("recordings = \"{}\"\npolicy = \"{}\"\n[devices]\npad = \"none\"\n", root.join("rec").display(), demo.display())).unwrap();
     let Some(t) = console_in_tmux("goal", root, &config, "--target P3", "sleep 30") else { return };
-    t.wait_for("latency p50");
+    t.wait_for("idle in manual");
     t.keys(&["e"]);
     t.wait_for("engage autonomy?");
     t.keys(&["y"]);
@@ -311,6 +319,25 @@ fn autonomy_in_the_console_hands_back_at_its_goal() {
     }
     let s = t.wait_for("autonomy handed back");
     eprintln!("{s}");
+    t.keys(&["q"]);
+}
+
+/// At 80x24 with `NO_COLOR`, `c` shows the camera in place of the summary,
+/// in grey shades of characters (half blocks without colour were noise).
+#[test]
+fn the_camera_at_80x24_without_colour_is_grey_shades_on_request() {
+    let logs = tempfile::tempdir().unwrap();
+    let cmd = format!("env -u LD_LIBRARY_PATH NO_COLOR=1 CATHNAV_LOG_DIR={} XDG_DATA_HOME={} {} console --pad none; sleep 30", logs.path().display(), logs.path().display(), env!("CARGO_BIN_EXE_cathnav"));
+    let Some(t) = Tmux::start_named(&format!("cathnav-nocolour-{}", std::process::id()), &cmd, 80, 24) else { return };
+    let s = t.wait_for("session up");
+    assert!(!s.contains(" camera ·"), "no camera at 80x24 until asked:\n{s}");
+    t.keys(&["c"]);
+    let s = t.wait_for("camera shown in place of the summary");
+    let s = if s.contains('▒') || s.contains('░') { s } else { t.wait_for_any(&["▒", "░"]) };
+    assert!(s.contains(" camera ·") && !s.contains('▀') && !s.contains('▄'), "grey shades, no half blocks:\n{s}");
+    t.keys(&["c"]);
+    let s = t.wait_for("camera hidden");
+    assert!(!s.contains(" camera ·"), "{s}");
     t.keys(&["q"]);
 }
 

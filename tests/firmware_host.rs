@@ -9,7 +9,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
-use cathnav::rig::protocol::{AxisConfig, Fault, FrameReader, Message, Packet, RigState, Status, encode};
+use cathnav::rig::protocol::{AxisConfig, FaultCode, FrameReader, Message, Packet, RigState, Status, encode};
 
 /// Built once per test run (tests run in parallel).
 fn firmware() -> Option<PathBuf> {
@@ -109,7 +109,7 @@ fn powers_up_in_reset_then_arms_and_moves() {
     }
     let r = run(&fw, &s);
     let (_, first) = r.statuses[0];
-    assert_eq!((first.state, first.fault), (RigState::Fault, Fault::Reset));
+    assert_eq!((first.state, first.fault), (RigState::Fault, FaultCode::Reset));
     assert!(!first.positions_valid());
     let (_, last) = *r.statuses.last().unwrap();
     assert_eq!(last.state, RigState::Armed, "{last:?}");
@@ -132,7 +132,7 @@ fn the_watchdog_trips_100_ms_after_the_last_motion_and_the_drivers_go_off() {
     }
     s.at(1000);
     let r = run(&fw, &s);
-    let trip = r.statuses.iter().find(|(_, st)| st.fault == Fault::Watchdog).map(|(ms, _)| *ms);
+    let trip = r.statuses.iter().find(|(_, st)| st.fault == FaultCode::Watchdog).map(|(ms, _)| *ms);
     assert_eq!(trip, Some(300), "last MOTION at 200 ms, firmware clock");
     let off = r.enables.iter().rev().find(|(_, on)| !on).map(|(ms, _)| *ms).unwrap();
     assert!(off > 300 && off <= 300 + 260, "decelerates at 8000 steps/s^2, then disables: {off} ms");
@@ -161,7 +161,7 @@ fn stale_duplicate_and_corrupt_frames_are_dropped_and_four_are_a_link_fault() {
     bad[n - 3] = bad[n - 3].wrapping_add(1).max(1);
     s.raw(&bad).raw(&[7, 7, 7, 0]).at(50);
     let r = run(&fw, &s);
-    assert!(r.statuses.iter().any(|(_, st)| st.fault == Fault::Link), "{:?}", r.statuses.last());
+    assert!(r.statuses.iter().any(|(_, st)| st.fault == FaultCode::Link), "{:?}", r.statuses.last());
 }
 
 #[test]
@@ -185,5 +185,5 @@ fn homing_stops_on_the_switches_and_makes_positions_valid() {
     // Then driving onto a closed switch is a LIMIT fault.
     s.send(Message::Motion([-32767, 0, 0])).at(230);
     let r = run(&fw, &s);
-    assert!(r.statuses.iter().any(|(_, st)| st.fault == Fault::Limit));
+    assert!(r.statuses.iter().any(|(_, st)| st.fault == FaultCode::Limit));
 }

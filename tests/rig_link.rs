@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use cathnav::rig::JoystickState;
 use cathnav::rig::link::{LinkError, LinkEvent, LossCause, SerialLink, open_serial};
 use cathnav::rig::lock::LockError;
-use cathnav::rig::protocol::{Fault, Message, Packet, RigState, encode};
+use cathnav::rig::protocol::{FaultCode, Message, Packet, RigState, encode};
 
 struct Emulator {
     child: Child,
@@ -119,7 +119,7 @@ fn arm_move_then_the_watchdog_stops_it() {
         assert!(st.positions[0] > 0 && st.positions[2] > 0, "positions change: {st:?}");
         // Stop sending; keep listening. The watchdog must trip.
         let last = s.link.last_sent.map(|(_, t)| t).expect("sent");
-        let tripped = drive(&mut s, Duration::from_millis(1000), |_| None, |e, _| matches!(e, LinkEvent::Fault(Fault::Watchdog)));
+        let tripped = drive(&mut s, Duration::from_millis(1000), |_| None, |e, _| matches!(e, LinkEvent::Fault(FaultCode::Watchdog)));
         assert!(tripped.is_some(), "the watchdog tripped");
         eprintln!("watchdog seen by the console {} ms after the last MOTION", last.elapsed().as_millis());
         return;
@@ -169,7 +169,7 @@ fn corrupted_frames_lead_to_the_link_fault() {
     for _ in 0..4 {
         s.link.port_mut().write_all(&bad).unwrap();
     }
-    let link = drive(&mut s, Duration::from_millis(500), |_| Some(JoystickState::new(0.5, 0.0, 0.0)), |e, _| matches!(e, LinkEvent::Fault(Fault::Link)));
+    let link = drive(&mut s, Duration::from_millis(500), |_| Some(JoystickState::new(0.5, 0.0, 0.0)), |e, _| matches!(e, LinkEvent::Fault(FaultCode::Link)));
     assert!(link.is_some(), "LINK fault after four bad frames");
 }
 

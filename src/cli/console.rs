@@ -50,6 +50,7 @@ pub fn load_config(a: &ConsoleArgs) -> anyhow::Result<(Config, PathBuf)> {
         None => (config::default_path(), false),
     };
     let mut cfg = Config::load(&path, must)?;
+    check_keys(&cfg, &path)?;
     check_device_words(&cfg, a, &path)?;
     let dir = path.parent().map(PathBuf::from).unwrap_or_else(config::config_dir);
     if let Some(r) = &a.rig {
@@ -75,6 +76,15 @@ pub fn load_config(a: &ConsoleArgs) -> anyhow::Result<(Config, PathBuf)> {
 
 /// Each device word parsed where it was given, so a bad one names its
 /// place: the config file and key, or the flag.
+/// The `[keys]` table, checked by the console's key map (the config file
+/// holds the words; the console knows what they mean).
+fn check_keys(cfg: &Config, file: &std::path::Path) -> Result<(), config::ConfigError> {
+    match crate::console::keys::KeyMap::from_config(&cfg.keys) {
+        Ok(_) => Ok(()),
+        Err(e) => Err(config::ConfigError::Value { file: file.to_path_buf(), key: format!("keys.{}", e.action), value: e.value, problem: e.problem, fix: e.fix }),
+    }
+}
+
 fn check_device_words(cfg: &Config, a: &ConsoleArgs, file: &std::path::Path) -> anyhow::Result<()> {
     use crate::devices::camera::CameraChoice;
     use crate::devices::pad::PadChoice;
@@ -119,7 +129,7 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
         super::exit::bad_input!("the console needs a terminal, and its input or output is not one; run it in a terminal (over SSH: `ssh -t`), or use `cathnav run` for a session without one");
     }
     let log = crate::logging::init();
-    let log_file = log.as_ref().map(|(_, d)| d.join("cathnav.log.*").display().to_string());
+    let log_file = log.as_ref().map(|(_, d)| crate::logging::todays_file(d).display().to_string());
     tracing::info!("console starting: rig {} camera {} pad {}", cfg.devices.rig, cfg.devices.camera, cfg.devices.pad);
     let goal = a.target.unwrap_or(Target::new(1).map_err(anyhow::Error::msg)?);
     let (handle, join) = spawn_session(&cfg, sim, a.seed, goal, log_file.clone())?;
@@ -226,5 +236,21 @@ pub fn bench_from(c: super::policy::BenchCommand) -> anyhow::Result<()> {
     match c {
         super::policy::BenchCommand::Console(a) => bench(a),
         other => super::policy::bench(other),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bad_key_names_the_file_the_key_and_the_fix() {
+        let file = std::path::Path::new("/home/op/.config/cathnav/config.toml");
+        let check = |t: &str| check_keys(&Config::parse(t, file).unwrap(), file).map_err(|e| e.to_string());
+        assert!(check("[keys]\nadvance = [\"i\"]\n").is_ok());
+        let e = check("[keys]\nadvance = [\"Hyper-q\"]\n").unwrap_err();
+        assert!(e.contains("config.toml") && e.contains("keys.advance") && e.contains("Hyper-q") && e.contains("fix:"), "{e}");
+        let e = check("[keys]\nfly = [\"f\"]\n").unwrap_err();
+        assert!(e.contains("keys.fly") && e.contains("fix:"), "{e}");
     }
 }

@@ -518,11 +518,11 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     })?;
     bar.finish_and_clear();
     let s = trial::summarise(&results);
-    let mut steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
-    let mut cpu: Vec<f64> = results.iter().map(|r| r.step_cpu_ms_p50).filter(|v| v.is_finite()).collect();
-    let cpu = if cpu.is_empty() { "CPU not measured (the step runs on the policy worker)".to_string() } else { format!("{:.1} ms CPU", trial::median(&mut cpu)) };
+    let steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
+    let cpu: Vec<f64> = results.iter().map(|r| r.step_cpu_ms_p50).filter(|v| v.is_finite()).collect();
+    let cpu = if cpu.is_empty() { "CPU not measured (the step runs on the policy worker)".to_string() } else { format!("{:.1} ms CPU", trial::median(&cpu)) };
     let gain = if a.translation_gain != 1.0 { format!(", translation x {}", a.translation_gain) } else { String::new() };
-    let title = format!("{} closed-loop trials ({:?}, seed {}{gain}), {}; policy step p50 {:.1} ms wall, {cpu}", model.label(), a.mode, a.seed, a.checkpoint.display(), trial::median(&mut steps));
+    let title = format!("{} closed-loop trials ({:?}, seed {}{gain}), {}; policy step p50 {:.1} ms wall, {cpu}", model.label(), a.mode, a.seed, a.checkpoint.display(), trial::median(&steps));
     let md = trial::markdown(&title, &s);
     println!("{md}");
     if let Some(out) = &a.out {

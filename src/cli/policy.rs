@@ -311,9 +311,8 @@ fn measure_alternately<const N: usize>(what: [&str; N], precision: Precision, st
     }
     Ok(std::array::from_fn(|i| {
         let t = &mut t[i];
-        t.sort_by(|a, b| a.total_cmp(b));
-        let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
-        let r = Row { what: what[i].into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms: q(0.5), p99_ms: q(0.99) };
+        let [p50_ms, p99_ms] = crate::stats::percentiles(t.clone(), [50.0, 99.0]);
+        let r = Row { what: what[i].into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms, p99_ms };
         // Progress on stderr: a paper-size run takes minutes.
         eprintln!("  {} {}: p50 {:.2} ms, p99 {:.2} ms", r.what, r.precision, r.p50_ms, r.p99_ms);
         r

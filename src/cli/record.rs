@@ -199,6 +199,7 @@ fn print_summary(s: &record::RecordingSummary) {
         println!("camera     {}x{} {img}  at {} fps", m.camera_width, m.camera_height, m.fps);
         println!("software   cathnav {}  format {}", m.software_version, m.format_version);
     }
+    println!("outcome    {}", s.outcome);
     println!("duration   {:.2} s", s.duration_s);
     println!("ticks      {}  frames {}  events {}  interventions {}", s.ticks, s.frames, s.events, s.interventions);
     println!("channels");
@@ -291,7 +292,7 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
             }
             let seed = sub_seed(a.seed, &format!("episode/{t}/{e}"));
             let mut ep = ExpertEpisode::new(cfg, phantom.clone(), t, seed, true)?;
-            let mut rec = EpisodeRecorder::create_with(&path, crate::sim::episode_meta(&cfg, t, id.clone(), seed, a.image.format()), a.fsync_chunks)?;
+            let mut rec = EpisodeRecorder::create_with(&path, crate::learn::sim_episode_meta(&cfg, t, id.clone(), seed, a.image.format()), a.fsync_chunks)?;
             let stop = |rec: &EpisodeRecorder, e: RecordError| -> anyhow::Error {
                 if let Some(ev) = rec.stop_event() {
                     tracing::error!("{}", ev.text);
@@ -343,7 +344,7 @@ pub fn bench(a: RecordBenchArgs) -> anyhow::Result<()> {
     cfg.camera.height = a.height;
     cfg.fps = a.fps;
     let target = Target::new(1).map_err(anyhow::Error::msg)?;
-    let mut rec = EpisodeRecorder::create(&path, crate::sim::episode_meta(&cfg, target, "bench".into(), 0, a.image.format()))?;
+    let mut rec = EpisodeRecorder::create(&path, crate::learn::sim_episode_meta(&cfg, target, "bench".into(), 0, a.image.format()))?;
     // Real pictures of the simulated rig at this size, at a few moments of
     // an episode, so JPEG has the work it has when recording.
     let mut frames = Vec::new();

@@ -9,11 +9,12 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Subcommand;
 
-use crate::rig::emulator::{self, Firmware, FirmwareConfig, SimDrive};
+use crate::rig::emulator::{self, Firmware, FirmwareConfig, Mechanism};
 use crate::rig::link::{LinkEvent, RigGeometry, open_serial};
 use crate::rig::lock::default_lock_dir;
 use crate::rig::protocol::Message;
 use crate::rig::{AxisLimits, AxisSpeeds, JoystickState};
+use crate::sim::SimDrive;
 
 #[derive(Subcommand, Debug)]
 pub enum RigCommand {
@@ -103,7 +104,7 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
                     std::io::stdout().flush()?;
                     serialport::SerialPort::set_timeout(&mut master, Duration::from_millis(1))?;
                     // `slave` stays open so the pty lives while no console is attached.
-                    emulator::serve(&mut master, &mut fw, drive.as_mut(), start, stop).context("serving the emulated firmware")?;
+                    emulator::serve(&mut master, &mut fw, drive.as_mut().map(|d| d as &mut dyn Mechanism), start, stop).context("serving the emulated firmware")?;
                     drop(slave);
                 }
                 Some(p) => {
@@ -111,7 +112,7 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
                     let mut port = serialport::new(&path, 115_200).timeout(Duration::from_millis(1)).open().with_context(|| format!("opening {path} to serve the emulator on"))?;
                     println!("{path}");
                     std::io::stdout().flush()?;
-                    emulator::serve(&mut port, &mut fw, drive.as_mut(), start, stop).context("serving the emulated firmware")?;
+                    emulator::serve(&mut port, &mut fw, drive.as_mut().map(|d| d as &mut dyn Mechanism), start, stop).context("serving the emulated firmware")?;
                 }
             }
             if let Some(d) = &drive {

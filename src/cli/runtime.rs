@@ -286,7 +286,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     let engage = SessionCommand::Loop(Request::EngageAutonomy { goal: a.target, confirmed: true });
     let drive = |h: &dyn Fn(SessionCommand)| {
         if let Some(d) = a.drive {
-            use crate::devices::keyboard::StickKey;
+            use crate::rig::StickKey;
             h(SessionCommand::KeyReleases(true));
             for (axis, v) in crate::rig::Axis::ALL.iter().zip(d.to_array()) {
                 if v != 0.0 {

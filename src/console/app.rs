@@ -29,6 +29,8 @@ pub struct RecordingEntry {
     pub name: String,
     pub path: PathBuf,
     pub bytes: u64,
+    /// The operator's mark, read from the recording.
+    pub outcome: EpisodeOutcome,
 }
 
 /// A question the operator must answer before something happens.
@@ -126,6 +128,11 @@ pub struct App {
     pub goal: Target,
     pub goal_images: [Option<Arc<Frame>>; 9],
     pub show_camera: bool,
+    /// On a screen too small for the camera beside the gauges (80x24), the
+    /// operator asked for it in place of the summary.
+    pub camera_small: bool,
+    /// Keys without an action the operator has pressed (each said once).
+    pub unmapped_seen: std::collections::HashSet<String>,
     pub show_help: bool,
     pub dialog: Option<Dialog>,
     pub recordings: Vec<RecordingEntry>,
@@ -160,6 +167,8 @@ impl App {
             goal,
             goal_images: Default::default(),
             show_camera,
+            camera_small: false,
+            unmapped_seen: Default::default(),
             show_help: false,
             dialog: None,
             recordings: Vec::new(),
@@ -194,7 +203,10 @@ impl App {
 
     fn push_event(&mut self, e: Event) {
         tracing::info!(target: "console", kind = ?e.kind, "{}", e.text);
-        self.events.push_back(e);
+        // In time order: the session's start-up events can reach the console
+        // after its own first note, though they happened before it.
+        let at = self.events.iter().rposition(|x| x.time.monotonic_ns <= e.time.monotonic_ns).map_or(0, |i| i + 1);
+        self.events.insert(at, e);
         while self.events.len() > EVENTS_KEPT {
             self.events.pop_front();
         }
@@ -210,13 +222,28 @@ pub fn update(app: &mut App, msg: Msg) -> Vec<Effect> {
     match msg {
         Msg::Key(k) => match app.keys.action(&k) {
             Some((action, release)) => on_action(app, action, release),
-            None => Vec::new(),
+            None => {
+                // A key that does nothing says so, once: not silently ignored.
+                let name = super::keys::KeySpec::from_event(&k).map(|s| s.name()).unwrap_or_default();
+                if k.kind == ratatui::crossterm::event::KeyEventKind::Press && !name.is_empty() && app.unmapped_seen.insert(name.clone()) {
+                    let help = app.keys.first_key("help");
+                    app.note(EventKind::Info, format!("{name} does nothing here ({help} lists the keys)"));
+                }
+                Vec::new()
+            }
         },
         Msg::Tick { now_s } => {
             app.now_s = now_s;
             let area = super::view::camera_area(app);
             match (app.show_camera, area, app.latest.frame.clone()) {
-                (true, Some(area), Some(frame)) => app.camera.refresh(&frame, area, now_s),
+                (true, Some(area), Some(frame)) => {
+                    let n = app.camera.refreshes;
+                    app.camera.refresh(&frame, area, now_s);
+                    if app.camera.refreshes != n {
+                        // The marks go with the picture they were taken with.
+                        app.camera.shown = Some((frame, app.latest.marks));
+                    }
+                }
                 _ => app.camera.clear(),
             }
             Vec::new()
@@ -377,6 +404,7 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
             }
         },
         Action::Reset => vec![send(SessionCommand::ResetEpisode)],
+        Action::Home => vec![send(SessionCommand::Home)],
         Action::Record => {
             if app.recording_open() {
                 vec![send(SessionCommand::StopRecording { outcome: EpisodeOutcome::Unmarked })]
@@ -412,19 +440,37 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
             app.replay_speed = REPLAY_SPEEDS[j];
             vec![send(SessionCommand::ReplaySpeed(app.replay_speed))]
         }
-        Action::Engage => {
-            match mode {
-                Mode::Manual => app.dialog = Some(Dialog::Ask(Question::Engage(app.goal))),
-                Mode::Stopped => app.note(EventKind::Info, "stopped: re-arm first (Enter)"),
-                _ => {}
+        Action::Engage => match mode {
+            Mode::Manual => {
+                app.dialog = Some(Dialog::Ask(Question::Engage(app.goal)));
+                // The policy idles in manual; it warms its window while the operator reads.
+                vec![send(SessionCommand::WarmPolicy)]
             }
-            Vec::new()
-        }
+            Mode::Stopped => {
+                app.note(EventKind::Info, "stopped: re-arm first (Enter)");
+                Vec::new()
+            }
+            _ => Vec::new(),
+        },
         Action::Disengage => vec![send(SessionCommand::Loop(Request::Disengage))],
         Action::Confirm => Vec::new(),
         Action::ToggleCamera => {
-            app.show_camera = !app.show_camera;
+            let small = !super::view::camera_fits_beside(app.size);
+            let shown = if small {
+                app.camera_small = !app.camera_small;
+                app.camera_small
+            } else {
+                app.show_camera = !app.show_camera;
+                app.show_camera
+            };
             app.camera.invalidate();
+            let k = app.keys.first_key("camera");
+            let text = match (shown, small) {
+                (true, true) => format!("camera shown in place of the summary ({k} hides it)"),
+                (true, false) => format!("camera shown ({k} hides it)"),
+                (false, _) => format!("camera hidden ({k} shows it)"),
+            };
+            app.note(EventKind::Info, text);
             Vec::new()
         }
         Action::ToggleHelp => {
@@ -479,7 +525,7 @@ fn answer_yes(app: &mut App, q: Question) -> Vec<Effect> {
 mod tests {
     use super::*;
     use crate::control::session::{PolicyStatus, RecordingStatus, ReplayStatus};
-    use crate::devices::keyboard::StickKey;
+    use crate::rig::StickKey;
     use crate::rig::{JoystickState, TickRecord};
     use ratatui::crossterm::event::{KeyCode, KeyEventKind};
 
@@ -523,9 +569,30 @@ mod tests {
     }
 
     #[test]
+    fn a_key_that_does_nothing_says_so_once() {
+        let mut a = app();
+        assert!(ch(&mut a, 'k').is_empty());
+        assert!(ch(&mut a, 'k').is_empty());
+        let said: Vec<&Event> = a.events.iter().filter(|e| e.text.contains("does nothing")).collect();
+        assert_eq!(said.len(), 1, "{said:?}");
+        assert!(said[0].text.starts_with("k does nothing here (? lists the keys)"), "{}", said[0].text);
+    }
+
+    #[test]
+    fn events_are_kept_in_time_order_whenever_they_arrive() {
+        let mut a = app();
+        let at = |s: u64, text: &str| Event::new(Timestamp { monotonic_ns: s * 1_000_000, wall_ns: 0 }, EventKind::Info, text);
+        update(&mut a, Msg::Event(at(50, "session up")));
+        update(&mut a, Msg::Event(at(10, "session ready")));
+        update(&mut a, Msg::Event(at(60, "later")));
+        let order: Vec<&str> = a.events.iter().map(|e| e.text.as_str()).collect();
+        assert_eq!(order, ["session ready", "session up", "later"]);
+    }
+
+    #[test]
     fn a_stick_key_during_a_question_cancels_it_and_still_goes_on() {
         let mut a = app();
-        assert!(ch(&mut a, 'e').is_empty());
+        assert_eq!(ch(&mut a, 'e'), vec![s(SessionCommand::WarmPolicy)], "the question warms the policy");
         assert_eq!(a.dialog, Some(Dialog::Ask(Question::Engage(Target::new(3).unwrap()))));
         assert_eq!(ch(&mut a, 'd'), vec![s(SessionCommand::StickKey(StickKey::Press(Axis::Rotation, 1.0)))]);
         assert_eq!(a.dialog, None);
@@ -608,14 +675,14 @@ mod tests {
         let mut a = app();
         assert_eq!(ch(&mut a, 'p'), vec![Effect::ScanRecordings]);
         assert_eq!(a.dialog, Some(Dialog::ReplayList));
-        let list: Vec<RecordingEntry> = (1..=3).map(|i| RecordingEntry { name: format!("ep-{i}.mcap"), path: format!("recordings/ep-{i}.mcap").into(), bytes: 1000 }).collect();
+        let list: Vec<RecordingEntry> = (1..=3).map(|i| RecordingEntry { name: format!("ep-{i}.mcap"), path: format!("recordings/ep-{i}.mcap").into(), bytes: 1000, outcome: EpisodeOutcome::Unmarked }).collect();
         update(&mut a, Msg::Recordings(list));
         assert!(key(&mut a, KeyCode::Down).is_empty(), "in the list, arrows move the choice");
         assert_eq!(a.list_index, 1);
         assert_eq!(key(&mut a, KeyCode::Enter), vec![s(SessionCommand::LoadReplay("recordings/ep-2.mcap".into())), s(SessionCommand::ReplaySpeed(1.0)), s(SessionCommand::Loop(Request::StartReplay)),]);
         let mut u = a.latest.clone();
         u.record.mode = Mode::Replay;
-        u.replay = Some(ReplayStatus { path: "recordings/ep-2.mcap".into(), tick: 5, ticks: 90, speed: 1.0, paused: false });
+        u.replay = Some(ReplayStatus { path: "recordings/ep-2.mcap".into(), tick: 5, ticks: 90, speed: 1.0, paused: false, playing: true, to_rig: false, recorded: None });
         update(&mut a, Msg::Update(Box::new(u)));
         assert_eq!(ch(&mut a, 'p'), vec![s(SessionCommand::ReplayPause(true))]);
         assert_eq!(ch(&mut a, ']'), vec![s(SessionCommand::ReplaySpeed(2.0))]);

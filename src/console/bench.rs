@@ -18,7 +18,7 @@ use super::keys::KeyMap;
 use super::theme::ColourDepth;
 use super::view;
 use crate::control::Fault;
-use crate::control::session::{Health, PolicyStatus, RecordingStatus, ReplayStatus, TickUpdate};
+use crate::control::session::{EpisodeOutcome, Health, PolicyStatus, RecordingStatus, ReplayStatus, TickUpdate};
 use crate::rig::{CommandSource, Event, EventKind, JoystickState, Mode, Target, Timestamp};
 use crate::sim::{ExpertEpisode, Phantom, SimConfig};
 
@@ -70,10 +70,20 @@ impl Feed {
             frame: t.frame.map(Arc::new),
             health: Health { rig: "sim".into(), rig_ok: true, camera_fps: 30.0, pad: None, jitter_p50_ms: 0.2, jitter_p99_ms: 0.9, overruns: 0, log_file: Some(PathBuf::from("~/.local/state/cathnav/logs/cathnav.log")) },
             last_reason: (mode == Mode::Stopped).then_some(Fault::OperatorStop),
-            recording: RecordingStatus { open: (mode == Mode::Manual).then(|| PathBuf::from("recordings/ep-0004.mcap")), elapsed_s: s, closed: 3, last: Some(PathBuf::from("recordings/ep-0003.mcap")), free_disk_bytes: Some(123_400_000_000) },
-            replay: (mode == Mode::Replay).then(|| ReplayStatus { path: PathBuf::from("recordings/ep-0002.mcap"), tick: record.tick, ticks: 300, speed: 1.0, paused: false }),
-            policy: (mode == Mode::Autonomous).then(|| PolicyStatus { checkpoint: PathBuf::from("policies/demo"), proposal: Some(t.command), latency_p50_ms: 4.2, latency_p99_ms: 7.9, kept_up_ticks: record.tick }),
+            recording: RecordingStatus {
+                open: (mode == Mode::Manual).then(|| PathBuf::from("recordings/ep-0004.mcap")),
+                elapsed_s: s,
+                closed: 3,
+                last: Some(PathBuf::from("recordings/ep-0003.mcap")),
+                free_disk_bytes: Some(123_400_000_000),
+                last_outcome: Default::default(),
+                folder: PathBuf::from("recordings"),
+            },
+            replay: (mode == Mode::Replay).then(|| ReplayStatus { path: PathBuf::from("recordings/ep-0002.mcap"), tick: record.tick, ticks: 300, speed: 1.0, paused: false, playing: true, to_rig: false, recorded: Some(record) }),
+            policy: (mode == Mode::Autonomous).then(|| PolicyStatus { checkpoint: PathBuf::from("policies/demo"), proposal: Some(t.command), latency_p50_ms: 4.2, latency_p99_ms: 7.9, kept_up_ticks: record.tick, window: 50, warm: 50 }),
             faults: Vec::new(),
+            contact: false,
+            marks: None,
         })
     }
 }
@@ -85,7 +95,15 @@ pub fn fixture(mode: Mode, w: u16, h: u16, ticks: u64) -> App {
     let mut app = App::new(setup, KeyMap::default());
     app.depth = ColourDepth::TrueColour;
     update(&mut app, Msg::Resize { width: w, height: h });
-    update(&mut app, Msg::Recordings((1..=3).rev().map(|i| RecordingEntry { name: format!("ep-000{i}.mcap"), path: format!("recordings/ep-000{i}.mcap").into(), bytes: 4_200_000 * i }).collect()));
+    update(
+        &mut app,
+        Msg::Recordings(
+            (1..=3)
+                .rev()
+                .map(|i| RecordingEntry { name: format!("ep-000{i}.mcap"), path: format!("recordings/ep-000{i}.mcap").into(), bytes: 4_200_000 * i, outcome: if i == 2 { EpisodeOutcome::Succeeded } else { EpisodeOutcome::Unmarked } })
+                .collect(),
+        ),
+    );
     let Some(mut feed) = Feed::new() else { return app };
     let mut last = None;
     for i in 0..ticks {
@@ -123,8 +141,8 @@ pub fn redraw_us(w: u16, h: u16, iterations: usize) -> (f64, f64) {
         let _ = term.draw(|f| view::draw(&app, f));
         times.push(t.elapsed().as_secs_f64() * 1e6);
     }
-    times.sort_by(f64::total_cmp);
-    (times[times.len() / 2], times[times.len() - 1])
+    let [p50, max] = crate::stats::percentiles(times, [50.0, 100.0]);
+    (p50, max)
 }
 
 /// Bytes the terminal receives per second over `seconds` of the expert's

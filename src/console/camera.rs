@@ -28,6 +28,8 @@ pub struct CameraState {
     last_frame_ns: Option<u64>,
     /// How many times the view was re-encoded (the view's own frame count).
     pub refreshes: u64,
+    /// The frame last encoded, with the marks of its tick.
+    pub shown: Option<(std::sync::Arc<Frame>, Option<crate::control::session::CameraMarks>)>,
 }
 
 impl CameraState {
@@ -36,7 +38,7 @@ impl CameraState {
     }
 
     pub fn with_picker(picker: Picker, fps_cap: f64) -> Self {
-        Self { picker, fps_cap, protocol: None, area: Rect::default(), last_refresh_s: f64::NEG_INFINITY, last_frame_ns: None, refreshes: 0 }
+        Self { picker, fps_cap, protocol: None, area: Rect::default(), last_refresh_s: f64::NEG_INFINITY, last_frame_ns: None, refreshes: 0, shown: None }
     }
 
     /// Which protocol the view uses ("halfblocks", "sixel", "kitty", "iterm2").
@@ -52,6 +54,7 @@ impl CameraState {
     pub fn clear(&mut self) {
         self.protocol = None;
         self.last_frame_ns = None;
+        self.shown = None;
     }
 
     /// The next refresh re-encodes whatever the frame (a resize, the view shown again).
@@ -79,12 +82,16 @@ impl CameraState {
         self.refreshes += 1;
     }
 
+    /// The cells the view covers in `area` (centred at the top), once encoded.
+    pub fn drawn(&self, area: Rect) -> Option<Rect> {
+        let size = self.protocol.as_ref()?.size();
+        let x = area.x + area.width.saturating_sub(size.width) / 2;
+        Some(Rect { x, y: area.y, width: size.width.min(area.width), height: size.height.min(area.height) })
+    }
+
     /// Draws the view centred in `area` (which must be the area it was encoded for).
     pub fn render(&self, area: Rect, buf: &mut Buffer, depth: ColourDepth) {
-        let Some(p) = &self.protocol else { return };
-        let size = p.size();
-        let x = area.x + area.width.saturating_sub(size.width) / 2;
-        let r = Rect { x, y: area.y, width: size.width.min(area.width), height: size.height.min(area.height) };
+        let (Some(p), Some(r)) = (&self.protocol, self.drawn(area)) else { return };
         ratatui::widgets::Widget::render(Image::new(p), r, buf);
         if depth == ColourDepth::Ansi256 && matches!(p, Protocol::Halfblocks(_)) {
             to_256(r, buf);
@@ -123,10 +130,76 @@ fn to_256(r: Rect, buf: &mut Buffer) {
     }
 }
 
+/// The cells a `w` x `h` picture takes in `area` at two pixels per cell's
+/// height, centred at the top (as the half-block view draws it).
+pub fn fit(w: u32, h: u32, area: Rect) -> Rect {
+    if w == 0 || h == 0 || area.width == 0 || area.height == 0 {
+        return Rect { x: area.x, y: area.y, width: 0, height: 0 };
+    }
+    let scale = (area.width as f64 / w as f64).min(area.height as f64 * 2.0 / h as f64);
+    let cw = ((w as f64 * scale).floor() as u16).clamp(1, area.width);
+    let ch = (((h as f64 * scale) / 2.0).floor() as u16).clamp(1, area.height);
+    Rect { x: area.x + (area.width - cw) / 2, y: area.y, width: cw, height: ch }
+}
+
+/// Shades from dark to light, for a terminal without colour (`NO_COLOR`).
+pub const SHADES: [char; 5] = [' ', '░', '▒', '▓', '█'];
+
+/// The picture in grey shades made of characters, with no colour at all:
+/// legible where colours are off (`NO_COLOR`), where half blocks in
+/// colour would be noise. Each cell is the mean brightness of its two pixels.
+pub fn shaded(f: &Frame, area: Rect, buf: &mut Buffer) -> Rect {
+    let r = fit(f.width, f.height, area);
+    if r.width == 0 {
+        return r;
+    }
+    let (sx, sy) = (f.width as f64 / r.width as f64, f.height as f64 / (r.height as f64 * 2.0));
+    // Stretch the picture's own range over the shades: a dim phantom still shows its vessels.
+    let luma = |x: u32, y: u32| {
+        let p = f.pixel(x.min(f.width - 1), y.min(f.height - 1));
+        (p[0] as u32 * 299 + p[1] as u32 * 587 + p[2] as u32 * 114) / 1000
+    };
+    let mut cells = Vec::with_capacity(r.width as usize * r.height as usize);
+    for cy in 0..r.height {
+        for cx in 0..r.width {
+            let x = ((cx as f64 + 0.5) * sx) as u32;
+            let (y0, y1) = (((cy as f64 * 2.0 + 0.5) * sy) as u32, ((cy as f64 * 2.0 + 1.5) * sy) as u32);
+            cells.push((luma(x, y0) + luma(x, y1)) / 2);
+        }
+    }
+    let (lo, hi) = (cells.iter().copied().min().unwrap_or(0), cells.iter().copied().max().unwrap_or(255));
+    let span = (hi - lo).max(1);
+    for (i, v) in cells.into_iter().enumerate() {
+        let (cx, cy) = ((i % r.width as usize) as u16, (i / r.width as usize) as u16);
+        let level = ((v - lo) * (SHADES.len() as u32 - 1) + span / 2) / span;
+        if let Some(cell) = buf.cell_mut((r.x + cx, r.y + cy)) {
+            cell.set_char(SHADES[level as usize]);
+        }
+    }
+    r
+}
+
+/// Marks a point given as fractions of the picture drawn in `r` with `symbol`.
+pub fn mark(buf: &mut Buffer, r: Rect, at: (f32, f32), symbol: &str, style: ratatui::style::Style) {
+    if r.width == 0 || r.height == 0 || !(0.0..1.0).contains(&at.0) || !(0.0..1.0).contains(&at.1) {
+        return;
+    }
+    let x = r.x + ((at.0 * r.width as f32) as u16).min(r.width - 1);
+    let y = r.y + ((at.1 * r.height as f32) as u16).min(r.height - 1);
+    if let Some(cell) = buf.cell_mut((x, y)) {
+        cell.set_symbol(symbol).set_style(style);
+    }
+}
+
 /// A goal image as a small thumbnail in half-block cells (the same sampling,
-/// without ratatui-image: nine of them are redrawn every frame).
-pub fn thumbnail(f: &Frame, area: Rect, buf: &mut Buffer, depth: ColourDepth) {
+/// without ratatui-image: nine of them are redrawn every frame); in grey
+/// shades without colour.
+pub fn thumbnail(f: &Frame, area: Rect, buf: &mut Buffer, depth: ColourDepth, monochrome: bool) {
     if f.width == 0 || f.height == 0 || area.width == 0 || area.height == 0 {
+        return;
+    }
+    if monochrome {
+        shaded(f, area, buf);
         return;
     }
     let scale = (area.width as f64 / f.width as f64).min(area.height as f64 * 2.0 / f.height as f64);

@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 
 use ratatui::crossterm::event::{KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
 
-use crate::devices::keyboard::StickKey;
+use crate::rig::StickKey;
 use crate::rig::{Axis, Target};
 
 /// What the operator asked for, from a key.
@@ -25,6 +25,8 @@ pub enum Action {
     CaptureGoal,
     /// A fresh episode (the simulated rig back at its entry).
     Reset,
+    /// Home every axis (a rig with homing, in manual).
+    Home,
     /// Start a recording, or stop the open one.
     Record,
     MarkSucceeded,
@@ -73,6 +75,7 @@ pub fn table() -> Vec<(String, Action, Vec<&'static str>, &'static str)> {
     t.extend([
         ("capture-goal".into(), CaptureGoal, vec!["g", "G"], "goal image := this frame"),
         ("reset".into(), Reset, vec!["n", "N"], "new episode from the entry"),
+        ("home".into(), Home, vec!["Home", "o", "O"], "home every axis (real rig)"),
         ("record".into(), Record, vec!["r"], "start / stop recording"),
         ("mark-succeeded".into(), MarkSucceeded, vec!["+", "="], "mark last episode ok"),
         ("mark-failed".into(), MarkFailed, vec!["-"], "mark last episode failed"),

@@ -69,7 +69,8 @@ pub fn scan_recordings(dir: &Path) -> Vec<RecordingEntry> {
             } else if p.extension().is_some_and(|x| x == "mcap") {
                 let bytes = e.metadata().map(|m| m.len()).unwrap_or(0);
                 let name = p.strip_prefix(root).unwrap_or(&p).display().to_string();
-                out.push(RecordingEntry { name, path: p, bytes });
+                let outcome = crate::control::session::outcome_of(&p);
+                out.push(RecordingEntry { name, path: p, bytes, outcome });
             }
         }
     }
@@ -87,10 +88,8 @@ pub fn scan_recordings(dir: &Path) -> Vec<RecordingEntry> {
 pub fn load_goal_images(dir: &Path) -> Vec<(Target, Arc<Frame>)> {
     let mut out = Vec::new();
     for t in Target::all() {
-        let p = dir.join(format!("{t}.png"));
-        if let Ok(img) = image::open(&p) {
-            let rgb = img.to_rgb8();
-            out.push((t, Arc::new(Frame { width: rgb.width(), height: rgb.height(), rgb: rgb.into_raw(), ..Default::default() })));
+        if let Some(f) = Frame::open_image(&dir.join(format!("{t}.png"))) {
+            out.push((t, Arc::new(f)));
         }
     }
     out

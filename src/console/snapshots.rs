@@ -96,5 +96,99 @@ fn the_camera_shows_at_160x48_and_folds_away_at_80x24_or_when_hidden() {
     update(&mut app, Msg::Key(KeyEvent::from(KeyCode::Char('c'))));
     update(&mut app, Msg::Tick { now_s: 100.0 });
     let s = text(&screen(&app));
-    assert!(!s.contains(" camera "), "{s}");
+    assert!(!s.contains(" camera ·"), "{s}");
+    assert!(s.contains("camera hidden (c shows it)"), "c says what it did: {s}");
+}
+
+/// At 80x24 the camera shows on request, in place of the summary.
+#[test]
+fn the_camera_shows_at_80x24_on_request() {
+    let mut small = fixture(Mode::Manual, 80, 24, 10);
+    update(&mut small, Msg::Key(KeyEvent::from(KeyCode::Char('c'))));
+    update(&mut small, Msg::Tick { now_s: 100.0 });
+    let s = text(&screen(&small));
+    assert!(s.contains(" camera ·") && s.contains('▀'), "{s}");
+    assert!(s.contains("translation") && s.contains("camera shown in place of the summary"), "{s}");
+    insta::assert_snapshot!("camera_on_request_80x24", s);
+    update(&mut small, Msg::Key(KeyEvent::from(KeyCode::Char('c'))));
+    let s = text(&screen(&small));
+    assert!(!s.contains(" camera ·") && s.contains("goal · recording"), "{s}");
+}
+
+/// Without colour the camera is grey shades of characters (half blocks
+/// without their colours are noise), and no cell carries a colour.
+#[test]
+fn without_colour_the_camera_is_legible_grey_shades() {
+    let mut app = fixture(Mode::Manual, 160, 48, 10);
+    app.theme = super::Theme::monochrome();
+    update(&mut app, Msg::Tick { now_s: 200.0 });
+    let t = screen(&app);
+    let buf = t.backend().buffer();
+    let cam = view::camera_area(&app).unwrap();
+    let mut shades = std::collections::HashSet::new();
+    for y in cam.y..cam.y + cam.height {
+        for x in cam.x..cam.x + cam.width {
+            let c = &buf[(x, y)];
+            assert!(!c.symbol().contains('▀') && !c.symbol().contains('▄'), "a half block at {x},{y}");
+            if super::camera::SHADES.iter().any(|s| c.symbol().starts_with(*s)) {
+                shades.insert(c.symbol().to_string());
+            }
+        }
+    }
+    assert!(shades.len() >= 3, "a picture, not a blank: {shades:?}");
+    for c in buf.content() {
+        assert!(matches!(c.fg, ratatui::style::Color::Reset) && matches!(c.bg, ratatui::style::Color::Reset), "a colour under NO_COLOR: {c:?}");
+    }
+}
+
+/// The tip and the selected target are marked on the camera.
+#[test]
+fn the_tip_and_the_target_are_marked_on_the_camera() {
+    let mut app = fixture(Mode::Manual, 160, 48, 10);
+    let mut u = app.latest.clone();
+    u.marks = Some(crate::control::session::CameraMarks { tip: (0.25, 0.5), target: Some((0.75, 0.25)) });
+    u.frame = u.frame.map(|f| {
+        let mut f = (*f).clone();
+        f.time.monotonic_ns += 1;
+        std::sync::Arc::new(f)
+    });
+    update(&mut app, Msg::Update(Box::new(u)));
+    update(&mut app, Msg::Tick { now_s: 300.0 });
+    let s = text(&screen(&app));
+    let cam = view::camera_area(&app).unwrap();
+    let rows: Vec<&str> = s.lines().skip(cam.y as usize).take(cam.height as usize).collect();
+    let row_of = |sym: char| rows.iter().position(|r| r.contains(sym));
+    let (tip, target) = (row_of('✚'), row_of('◎'));
+    assert!(tip.is_some() && target.is_some(), "{s}");
+    assert!(target < tip, "the target (a quarter down) above the tip (half way): {target:?} {tip:?}");
+}
+
+/// Replaying to the view, the motors are the recording's (the live rig is still).
+#[test]
+fn a_replay_to_the_view_shows_the_recorded_motors() {
+    let mut app = fixture(Mode::Replay, 160, 48, 45);
+    let mut u = app.latest.clone();
+    let mut recorded = u.record;
+    recorded.commanded = crate::rig::JoystickState::new(-0.77, 0.0, 0.0);
+    recorded.positions.translation_mm = 61.5;
+    u.record.commanded = crate::rig::JoystickState::ZERO;
+    if let Some(r) = &mut u.replay {
+        r.recorded = Some(recorded);
+        r.to_rig = false;
+        r.paused = true;
+    }
+    update(&mut app, Msg::Update(Box::new(u)));
+    let s = text(&screen(&app));
+    assert!(s.contains("motors AS RECORDED") && s.contains("-0.77") && s.contains("61.5 mm"), "{s}");
+    assert!(s.lines().next().unwrap().contains("PAUSED") && s.contains("view only"), "{s}");
+}
+
+/// Wall contact shows on the gauges.
+#[test]
+fn wall_contact_shows_on_the_gauges() {
+    let mut app = fixture(Mode::Manual, 160, 48, 10);
+    let mut u = app.latest.clone();
+    u.contact = true;
+    update(&mut app, Msg::Update(Box::new(u)));
+    assert!(text(&screen(&app)).contains("WALL CONTACT"));
 }

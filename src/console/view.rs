@@ -10,6 +10,7 @@ use ratatui::widgets::{Block, Borders, Clear, Paragraph, Wrap};
 
 use super::app::{App, Dialog, Question};
 use super::camera;
+use crate::control::session::EpisodeOutcome;
 use crate::rig::{Axis, EventKind, Mode, Target};
 
 /// Where each pane goes at a size.
@@ -35,7 +36,18 @@ pub fn is_wide(size: Rect) -> bool {
     size.width >= 120 && size.height >= 36
 }
 
+/// Large enough for the camera beside the gauges; smaller screens show it
+/// only on request, in place of the summary.
+pub fn camera_fits_beside(size: Rect) -> bool {
+    is_wide(size) || (size.width >= 100 && size.height >= 26)
+}
+
 pub fn layout(size: Rect, show_camera: bool) -> Areas {
+    layout_with(size, show_camera, false)
+}
+
+/// The layout, with the small screen's camera when `camera_small`.
+pub fn layout_with(size: Rect, show_camera: bool, camera_small: bool) -> Areas {
     let [banner, body, status] = Layout::vertical([Constraint::Length(1), Constraint::Min(0), Constraint::Length(1)]).areas(size);
     let mut a = Areas { banner, status, ..Default::default() };
     if is_wide(size) {
@@ -51,7 +63,9 @@ pub fn layout(size: Rect, show_camera: bool) -> Areas {
             top
         };
         a.axis_lines = 3;
-        let [gauges, goals, panes] = Layout::vertical([Constraint::Length(11), Constraint::Length(8), Constraint::Min(0)]).areas(right);
+        // Two bands of goal thumbnails (P1-P5, P6-P9): twice the width of one row of nine.
+        let goals_h = if top.height >= 36 { 15 } else { 11 };
+        let [gauges, goals, panes] = Layout::vertical([Constraint::Length(11), Constraint::Length(goals_h), Constraint::Min(0)]).areas(right);
         a.gauges = gauges;
         a.goals = Some(goals);
         let [r, p, t] = Layout::horizontal([Constraint::Ratio(1, 3), Constraint::Ratio(1, 3), Constraint::Ratio(1, 3)]).areas(panes);
@@ -66,6 +80,16 @@ pub fn layout(size: Rect, show_camera: bool) -> Areas {
             body
         };
         a.axis_lines = if size.height >= 30 { 3 } else { 2 };
+        if camera_small && a.camera.is_none() {
+            // Gauges on top; the camera and the events below, side by side.
+            let [gauges, rest] = Layout::vertical([Constraint::Length(a.axis_lines * 3 + 2), Constraint::Min(0)]).areas(left);
+            let cam_w = (rest.height * 2 + 2).min(rest.width / 2);
+            let [cam, events] = Layout::horizontal([Constraint::Length(cam_w), Constraint::Min(0)]).areas(rest);
+            a.gauges = gauges;
+            a.camera = Some(cam);
+            a.events = events;
+            return a;
+        }
         let [gauges, summary, events] = Layout::vertical([Constraint::Length(a.axis_lines * 3 + 2), Constraint::Length(6), Constraint::Min(0)]).areas(left);
         a.gauges = gauges;
         a.summary = Some(summary);
@@ -80,7 +104,7 @@ fn inner(r: Rect) -> Rect {
 
 /// The rectangle the camera view is encoded for, if it shows.
 pub fn camera_area(app: &App) -> Option<Rect> {
-    layout(app.size, app.show_camera).camera.map(inner)
+    layout_with(app.size, app.show_camera, app.camera_small).camera.map(inner)
 }
 
 fn block<'a>(app: &App, title: &'a str) -> Block<'a> {
@@ -128,7 +152,7 @@ fn sparkline(values: impl Iterator<Item = f32>) -> String {
 
 pub fn draw(app: &App, f: &mut TermFrame) {
     let area = f.area();
-    let a = layout(area, app.show_camera);
+    let a = layout_with(area, app.show_camera, app.camera_small);
     let t = &app.theme;
     if !t.monochrome {
         f.render_widget(Block::default().style(Style::default().fg(t.text).bg(t.background)), area);
@@ -139,10 +163,7 @@ pub fn draw(app: &App, f: &mut TermFrame) {
         let b = block(app, &title);
         let inner = b.inner(cam);
         f.render_widget(b, cam);
-        if app.latest.frame.is_none() {
-            f.render_widget(Paragraph::new("no camera frames").style(t.fg(t.dim)), inner);
-        }
-        app.camera.render(inner, f.buffer_mut(), app.depth);
+        draw_camera(app, f, inner);
     }
     draw_gauges(app, f, a.gauges, a.axis_lines);
     if let Some(g) = a.goals {
@@ -171,6 +192,30 @@ pub fn draw(app: &App, f: &mut TermFrame) {
     }
 }
 
+/// The camera: the picture (in grey shades without colour), the tip and the
+/// selected goal's target marked where the rig knows them.
+fn draw_camera(app: &App, f: &mut TermFrame, inner: Rect) {
+    let t = &app.theme;
+    let Some((frame, marks)) = &app.camera.shown else {
+        let text = if app.latest.frame.is_none() { "no camera frames" } else { "" };
+        f.render_widget(Paragraph::new(text).style(t.fg(t.dim)), inner);
+        return;
+    };
+    let drawn = if t.monochrome {
+        Some(camera::shaded(frame, inner, f.buffer_mut()))
+    } else {
+        app.camera.render(inner, f.buffer_mut(), app.depth);
+        app.camera.drawn(inner)
+    };
+    if let (Some(r), Some(m)) = (drawn, marks) {
+        let strong = |c| if t.monochrome { Style::default().add_modifier(Modifier::BOLD | Modifier::REVERSED) } else { t.fg(c).bg(t.background).add_modifier(Modifier::BOLD) };
+        if let Some(target) = m.target {
+            camera::mark(f.buffer_mut(), r, target, "◎", strong(t.good));
+        }
+        camera::mark(f.buffer_mut(), r, m.tip, "✚", strong(t.warning));
+    }
+}
+
 fn draw_banner(app: &App, f: &mut TermFrame, r: Rect) {
     let u = &app.latest;
     let mode = app.mode();
@@ -189,7 +234,9 @@ fn draw_banner(app: &App, f: &mut TermFrame, r: Rect) {
         }
         Mode::Replay => {
             if let Some(rp) = &u.replay {
-                parts.push(format!("{} {}/{}", file_name(&rp.path), rp.tick, rp.ticks));
+                let state = if rp.paused { "❚❚ PAUSED".to_string() } else { format!("▶ PLAYING ×{}", rp.speed) };
+                let to = if rp.to_rig { "driving the rig" } else { "view only, the rig stays still" };
+                parts.push(format!("{state} {} {}/{} ({to})", file_name(&rp.path), rp.tick.min(rp.ticks), rp.ticks));
             }
             parts.push("any stick key takes over".into());
         }
@@ -198,7 +245,8 @@ fn draw_banner(app: &App, f: &mut TermFrame, r: Rect) {
     if u.recording.open.is_some() {
         parts.push(format!("● REC {}", mmss(u.recording.elapsed_s)));
     }
-    if let Some(reason) = u.last_reason {
+    // Autonomy just began: an older hand-back is history, not news.
+    if let Some(reason) = u.last_reason.filter(|_| mode != Mode::Autonomous) {
         parts.push(format!("last hand-back: {reason}"));
     }
     let text = format!(" {} ", parts.join(" · "));
@@ -208,20 +256,23 @@ fn draw_banner(app: &App, f: &mut TermFrame, r: Rect) {
 fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
     let t = &app.theme;
     let u = &app.latest;
+    // Replaying to the view: the motors as recorded (the live rig stands still).
+    let recorded = u.replay.as_ref().filter(|rp| rp.playing && !rp.to_rig && app.mode() == Mode::Replay).and_then(|rp| rp.recorded);
+    let shown = recorded.unwrap_or(u.record);
     let w = inner(r).width as usize;
     let label = 12;
     let bar_w = (w.saturating_sub(label + 8 + if w > 70 { 12 } else { 0 })).clamp(6, 60) & !1;
     let mut lines = Vec::new();
     for (i, axis) in Axis::ALL.iter().enumerate() {
-        let v = u.record.commanded.get(*axis);
+        let v = shown.commanded.get(*axis);
         let (l, rr) = centred_bar(v, bar_w);
         let mut first = vec![Span::styled(format!("{:<label$}", axis.name()), t.fg(t.title)), Span::styled(l, t.fg(t.bar_negative)), Span::styled("│", t.fg(t.dim)), Span::styled(rr, t.fg(t.bar_positive)), Span::raw(format!(" {v:+.2}"))];
         if w > 70 {
-            first.push(Span::styled(format!("  stick {:+.2}", u.record.joystick.get(*axis)), t.fg(t.dim)));
+            first.push(Span::styled(format!("  stick {:+.2}", shown.joystick.get(*axis)), t.fg(t.dim)));
         }
         lines.push(Line::from(first));
         let range = app.setup.limits.get(*axis);
-        let pos = u.record.positions.get(*axis);
+        let pos = shown.positions.get(*axis);
         let frac = if range.span() > 0.0 { (pos - range.min) / range.span() } else { 0.5 };
         let near = !(range.min + 0.02 * range.span()..=range.max - 0.02 * range.span()).contains(&pos);
         lines.push(Line::from(vec![
@@ -231,11 +282,20 @@ fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
             Span::styled(format!(" (max {:.0})", range.max), t.fg(t.dim)),
         ]));
         if lines_per_axis >= 3 {
-            let trend: Vec<f32> = app.trend[i].iter().rev().take(bar_w + 1).copied().collect();
-            lines.push(Line::from(vec![Span::styled(format!("{:>label$}", format!("{:+.1}/s ", app.velocity[i])), t.fg(t.dim)), Span::styled(sparkline(trend.into_iter().rev()), t.fg(t.dim))]));
+            // The whole window (four seconds) in the bar's width, oldest left.
+            let all: Vec<f32> = app.trend[i].iter().copied().collect();
+            let cells = (bar_w + 1).min(all.len());
+            let trend = (0..cells).map(|c| all[c * all.len() / cells.max(1)]);
+            lines.push(Line::from(vec![Span::styled(format!("{:>label$}", format!("{:+.1}/s ", app.velocity[i])), t.fg(t.dim)), Span::styled(sparkline(trend), t.fg(t.dim))]));
         }
     }
-    f.render_widget(Paragraph::new(lines).block(block(app, " motors: command, position, velocity ")), r);
+    let title = if recorded.is_some() { " motors AS RECORDED (replay to the view): command, position " } else { " motors: command, position, velocity " };
+    let mut b = block(app, title);
+    if u.contact && recorded.is_none() {
+        // The advance crawls at the wall: say why, where the operator looks.
+        b = b.title(Span::styled(" WALL CONTACT: advance slowed ", t.fg(t.warning).add_modifier(Modifier::BOLD | Modifier::REVERSED)));
+    }
+    f.render_widget(Paragraph::new(lines).block(b), r);
 }
 
 fn draw_goals(app: &App, f: &mut TermFrame, r: Rect) {
@@ -243,28 +303,34 @@ fn draw_goals(app: &App, f: &mut TermFrame, r: Rect) {
     let b = block(app, " goals ");
     let inner = b.inner(r);
     f.render_widget(b, r);
-    let session_goal = app.latest.goal.map(|g| g.to_string()).unwrap_or_else(|| "-".into());
+    // The session's goal is named only while it differs (a goal key not yet taken).
+    let session_goal = app.latest.goal.filter(|g| *g != app.goal).map(|g| format!(" (session still {g})")).unwrap_or_default();
     let have = app.goal_images.iter().filter(|g| g.is_some()).count();
     let head = Line::from(vec![
         Span::raw("goal "),
         Span::styled(app.goal.to_string(), t.fg(t.good).add_modifier(Modifier::BOLD)),
-        Span::styled(format!(" (session {session_goal}) · images {have}/9 · "), t.fg(t.dim)),
+        Span::styled(format!("{session_goal} · images {have}/9 · "), t.fg(t.dim)),
         Span::styled(app.keys.first_key("capture-goal"), t.fg(t.key)),
         Span::styled(" sets this goal's image from the current frame", t.fg(t.dim)),
     ]);
     let [hr, body] = Layout::vertical([Constraint::Length(1), Constraint::Min(0)]).areas(inner);
     f.render_widget(Paragraph::new(head), hr);
-    let cell_w = (body.width / 9).max(4);
+    const PER_BAND: u16 = 5;
+    let cell_w = (body.width / PER_BAND).max(4);
+    let band_h = body.height / 2;
     for target in Target::all() {
-        let x = body.x + cell_w * target.index() as u16;
-        if x + cell_w > body.x + body.width {
+        let (band, col) = (target.index() as u16 / PER_BAND, target.index() as u16 % PER_BAND);
+        let x = body.x + cell_w * col;
+        if x + cell_w > body.x + body.width || band_h < 2 {
             break;
         }
-        let cell = Rect { x, y: body.y, width: cell_w - 1, height: body.height };
-        let [img, lab] = Layout::vertical([Constraint::Min(0), Constraint::Length(1)]).areas(cell);
+        let cell = Rect { x, y: body.y + band * band_h, width: cell_w - 1, height: band_h };
+        // The label sits on the thumbnail's corner: every row is picture.
+        let img = Rect { x: cell.x + 3, width: cell.width.saturating_sub(3), ..cell };
+        let lab = Rect { width: 3.min(cell.width), height: 1, ..cell };
         match &app.goal_images[target.index()] {
-            Some(frame) => camera::thumbnail(frame, img, f.buffer_mut(), app.depth),
-            None => f.render_widget(Paragraph::new("·").style(t.fg(t.dim)), img),
+            Some(frame) => camera::thumbnail(frame, img, f.buffer_mut(), app.depth, t.monochrome),
+            None => f.render_widget(Paragraph::new("no image").style(t.fg(t.dim)).wrap(Wrap { trim: true }), img),
         }
         let chosen = target == app.goal;
         let style = if chosen { t.fg(t.good).add_modifier(Modifier::BOLD | Modifier::REVERSED) } else { t.fg(t.text) };
@@ -288,12 +354,38 @@ fn recording_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
         }
     }
     l.push(Line::raw(format!("episodes this session {}", r.closed)));
-    l.push(Line::raw(format!("last {}", r.last.as_deref().map(file_name).unwrap_or_else(|| "-".into()))));
+    match r.last.as_deref() {
+        Some(p) => {
+            l.push(Line::raw(format!("last {}", file_name(p))));
+            l.push(Line::from(vec![Span::raw("     "), outcome_span(app, r.last_outcome)]));
+        }
+        None => l.push(Line::raw("last -")),
+    }
     l.push(Line::raw(format!("free disk {}", r.free_disk_bytes.map(bytes).unwrap_or_else(|| "?".into()))));
-    l.push(Line::raw(""));
+    let folder = if r.folder.as_os_str().is_empty() { &app.setup.recordings } else { &r.folder };
+    l.push(Line::styled(format!("in {}", folder.display()), t.fg(t.dim)));
     l.push(Line::styled(format!("{} start/stop · {} {} mark ok/failed", k("record"), k("mark-succeeded"), k("mark-failed")), t.fg(t.key)));
     l.push(Line::styled(format!("{} discard · {} re-record", k("discard"), k("rerecord")), t.fg(t.key)));
     l
+}
+
+/// An episode's mark in words, coloured as good or bad news.
+fn outcome_span(app: &App, o: EpisodeOutcome) -> Span<'static> {
+    let t = &app.theme;
+    match o {
+        EpisodeOutcome::Succeeded => Span::styled("✔ succeeded", t.fg(t.good)),
+        EpisodeOutcome::Failed => Span::styled("✘ failed", t.fg(t.warning)),
+        EpisodeOutcome::Unmarked => Span::styled("unmarked", t.fg(t.dim)),
+    }
+}
+
+fn recordings_count(n: usize) -> String {
+    if n == 1 { "1 recording".into() } else { format!("{n} recordings") }
+}
+
+/// A latency figure, or "idle" while the policy is not being run.
+fn latency(ms: f32) -> String {
+    if ms.is_finite() { format!("{ms:.1}") } else { "idle".into() }
 }
 
 fn replay_lines(app: &App, rows: usize) -> Vec<Line<'static>> {
@@ -302,19 +394,25 @@ fn replay_lines(app: &App, rows: usize) -> Vec<Line<'static>> {
     let mut l = Vec::new();
     match &app.latest.replay {
         Some(rp) if app.mode() == Mode::Replay => {
-            l.push(Line::styled(if rp.paused { "❚❚ paused" } else { "▶ playing" }, t.fg(t.good).add_modifier(Modifier::BOLD)));
+            l.push(Line::styled(if rp.paused { "❚❚ paused".to_string() } else { format!("▶ playing ×{}", rp.speed) }, t.fg(t.good).add_modifier(Modifier::BOLD)));
             l.push(Line::raw(file_name(&rp.path)));
+            l.push(Line::styled(if rp.to_rig { "drives the rig" } else { "view only (rig still)" }, t.fg(t.dim)));
             l.push(Line::raw(format!("tick {} / {} · speed ×{}", rp.tick, rp.ticks, rp.speed)));
             let frac = if rp.ticks > 0 { rp.tick as f64 / rp.ticks as f64 } else { 0.0 };
             l.push(Line::styled(position_bar(frac, 20), t.fg(t.position)));
-            l.push(Line::raw(""));
-            l.push(Line::styled(format!("{} pause · {} step · {} {} speed", k("replay"), k("replay-step"), k("replay-slower"), k("replay-faster")), t.fg(t.key)));
-            l.push(Line::styled(format!("{} manual · stick keys take over", k("disengage")), t.fg(t.key)));
+            l.push(Line::styled(format!("{} pause · {} one tick", k("replay"), k("replay-step")), t.fg(t.key)));
+            l.push(Line::styled(format!("{} {} slower / faster", k("replay-slower"), k("replay-faster")), t.fg(t.key)));
+            l.push(Line::styled(format!("{} manual · stick takes over", k("disengage")), t.fg(t.key)));
         }
         _ => {
-            l.push(Line::styled(format!("{} recordings in {}", app.recordings.len(), app.setup.recordings.display()), t.fg(t.dim)));
+            l.push(Line::styled(format!("{} in {}", recordings_count(app.recordings.len()), app.setup.recordings.display()), t.fg(t.dim)));
             for r in app.recordings.iter().take(rows.saturating_sub(3)) {
-                l.push(Line::raw(format!("{} ({})", r.name, bytes(r.bytes))));
+                let mark = match r.outcome {
+                    EpisodeOutcome::Succeeded => Span::styled("✔ ", t.fg(t.good)),
+                    EpisodeOutcome::Failed => Span::styled("✘ ", t.fg(t.warning)),
+                    EpisodeOutcome::Unmarked => Span::raw("  "),
+                };
+                l.push(Line::from(vec![mark, Span::raw(format!("{} ({})", r.name, bytes(r.bytes)))]));
             }
             while l.len() < rows.saturating_sub(1) {
                 l.push(Line::raw(""));
@@ -336,11 +434,15 @@ fn autonomy_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
                 Some(s) => l.push(Line::raw(format!("proposal {:+.2} {:+.2} {:+.2}", s.translation, s.rotation, s.knob))),
                 None => l.push(Line::styled("proposal -", t.fg(t.dim))),
             }
-            l.push(Line::raw(format!("latency p50 {:.1} ms p99 {:.1} ms", p.latency_p50_ms, p.latency_p99_ms)));
-            l.push(Line::raw(format!("kept up {} ticks", p.kept_up_ticks)));
+            if p.latency_p50_ms.is_finite() {
+                l.push(Line::raw(format!("latency p50 {} ms p99 {} ms", latency(p.latency_p50_ms), latency(p.latency_p99_ms))));
+            } else {
+                l.push(Line::styled(format!("idle in manual ({} warms it)", k("engage")), t.fg(t.dim)));
+            }
+            l.push(Line::raw(format!("window {}/{} fresh frames · kept up {} ticks", p.warm, p.window, p.kept_up_ticks)));
         }
         None => {
-            l.push(Line::raw(format!("policy {} (not loaded)", app.setup.policy.display())));
+            l.push(Line::raw(format!("{} (not loaded)", app.setup.policy.display())));
             l.push(Line::styled("proposal -", t.fg(t.dim)));
             l.push(Line::raw(""));
             l.push(Line::raw(""));
@@ -350,7 +452,7 @@ fn autonomy_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
     l.push(if app.latest.goal_reached { Line::styled(format!("goal {goal} reached"), t.fg(t.good).add_modifier(Modifier::BOLD)) } else { Line::raw(format!("goal {goal}")) });
     l.push(Line::raw(""));
     l.push(Line::styled(format!("{} engage (asks) · {} manual", k("engage"), k("disengage")), t.fg(t.key)));
-    l.push(Line::styled("stick keys or the pad take over", t.fg(t.key)));
+    l.push(Line::styled("stick keys, pad take over", t.fg(t.key)));
     l
 }
 
@@ -368,18 +470,33 @@ fn summary_lines(app: &App) -> Vec<Line<'static>> {
     let free = r.free_disk_bytes.map(bytes).unwrap_or_else(|| "?".into());
     l.push(Line::from(match &r.open {
         Some(p) => vec![Span::styled("rec    ", t.fg(t.title)), Span::styled(format!("● {} ", mmss(r.elapsed_s)), t.fg(t.recording).add_modifier(Modifier::BOLD)), Span::raw(format!("{} · {} done · {free} free", file_name(p), r.closed))],
-        None => vec![Span::styled("rec    ", t.fg(t.title)), Span::raw(format!("{} start · {} done · last {} · {free} free", k("record"), r.closed, r.last.as_deref().map(file_name).unwrap_or_else(|| "-".into())))],
+        None => vec![
+            Span::styled("rec    ", t.fg(t.title)),
+            Span::raw(format!("{} start · {} done · last {} ", k("record"), r.closed, r.last.as_deref().map(file_name).unwrap_or_else(|| "-".into()))),
+            outcome_span(app, r.last_outcome),
+            Span::raw(format!(" · {free} free")),
+        ],
     }));
     l.push(Line::from(match &u.policy {
         Some(p) => vec![
             Span::styled("auto   ", t.fg(t.title)),
-            Span::raw(format!("p50 {:.1} p99 {:.1} ms · kept up {} · {}", p.latency_p50_ms, p.latency_p99_ms, p.kept_up_ticks, p.proposal.map(|s| format!("{:+.2} {:+.2} {:+.2}", s.translation, s.rotation, s.knob)).unwrap_or_else(|| "-".into()))),
+            Span::raw(format!(
+                "p50 {} p99 {} ms · window {}/{} · kept up {} · {}",
+                latency(p.latency_p50_ms),
+                latency(p.latency_p99_ms),
+                p.warm,
+                p.window,
+                p.kept_up_ticks,
+                p.proposal.map(|s| format!("{:+.2} {:+.2} {:+.2}", s.translation, s.rotation, s.knob)).unwrap_or_else(|| "-".into())
+            )),
         ],
         None => vec![Span::styled("auto   ", t.fg(t.title)), Span::raw(format!("{} engage (asks) · {}", k("engage"), app.setup.policy.display()))],
     }));
     l.push(Line::from(match &u.replay {
-        Some(rp) if app.mode() == Mode::Replay => vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} {}/{} ×{} {}", file_name(&rp.path), rp.tick, rp.ticks, rp.speed, if rp.paused { "paused" } else { "playing" }))],
-        _ => vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} choose · {} recordings", k("replay"), app.recordings.len()))],
+        Some(rp) if app.mode() == Mode::Replay => {
+            vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} {}/{} ×{} {}{}", file_name(&rp.path), rp.tick, rp.ticks, rp.speed, if rp.paused { "paused" } else { "playing" }, if rp.to_rig { " to the rig" } else { " (view only)" }))]
+        }
+        _ => vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} choose · {}", k("replay"), recordings_count(app.recordings.len())))],
     }));
     l
 }
@@ -417,7 +534,7 @@ fn draw_status(app: &App, f: &mut TermFrame, r: Rect) {
         Span::styled(if h.rig.is_empty() { app.setup.rig.clone() } else { h.rig.clone() }, rig_style),
         Span::raw(format!(" · cam {:.1} fps", h.camera_fps)),
         Span::raw(format!(" · pad {}", h.pad.as_deref().unwrap_or("none"))),
-        Span::raw(format!(" · jitter {:.1}/{:.1} ms", h.jitter_p50_ms, h.jitter_p99_ms)),
+        Span::raw(format!(" · jitter p50/p99 {:.2}/{:.2} ms", h.jitter_p50_ms, h.jitter_p99_ms)),
         Span::raw(if h.overruns > 0 { format!(" · {} overruns", h.overruns) } else { String::new() }),
         Span::raw(" · "),
         Span::styled(app.keys.first_key("help"), t.fg(t.key)),
@@ -472,7 +589,12 @@ fn draw_replay_list(app: &App, f: &mut TermFrame) {
         lines.push(Line::raw(format!("no recordings in {}", app.setup.recordings.display())));
     }
     for (i, rec) in app.recordings.iter().enumerate().skip(first).take(rows) {
-        let text = format!("{:<44} {:>9}", rec.name, bytes(rec.bytes));
+        let mark = match rec.outcome {
+            EpisodeOutcome::Succeeded => "✔ ok",
+            EpisodeOutcome::Failed => "✘ failed",
+            EpisodeOutcome::Unmarked => "",
+        };
+        let text = format!("{:<38} {:>9} {mark:<8}", rec.name, bytes(rec.bytes));
         lines.push(if i == app.list_index { Line::styled(format!("▶ {text}"), Style::default().add_modifier(Modifier::REVERSED)) } else { Line::raw(format!("  {text}")) });
     }
     while lines.len() < rows {

@@ -13,10 +13,10 @@ use super::core::Request;
 use super::padio::PadFeed;
 use super::runtime::{Session, SessionConfig, SessionReport};
 use super::session::{SessionCommand, SessionHandle, TickUpdate};
-use super::stats::percentiles;
 use crate::devices::pad::{PadAxis, PadInput};
 use crate::policy::{EncoderConfig, EncoderSource, HeadConfig, Policy, StateStats};
 use crate::rig::{JoystickState, Mode, Target};
+use crate::stats::percentiles;
 
 /// Writes a small, untrained checkpoint (small head, tiny synthetic encoder)
 /// whose outputs stay well inside [-1, 1]: enough to drive autonomy in tests.

@@ -3,10 +3,9 @@
 //! emulator's), or a recording played back. Frames are cropped to the
 //! model's input, stamped on the loop's clock, and checked for freezing.
 
+use crate::worker::{StopFlag, Worker};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use super::clock::Clock;
@@ -133,8 +132,7 @@ pub type CameraOpener = Box<dyn FnOnce() -> Result<Box<dyn CameraSource>, Camera
 
 pub struct CameraThread {
     pub shared: Arc<Mutex<CameraState>>,
-    stop: Arc<AtomicBool>,
-    handle: Option<JoinHandle<()>>,
+    _worker: Worker,
 }
 
 impl CameraThread {
@@ -142,29 +140,26 @@ impl CameraThread {
     /// that opened them); an opening error is returned here.
     pub fn spawn(open: CameraOpener, size: u32, clock: Arc<dyn Clock>) -> Result<Self, CameraError> {
         let shared = Arc::new(Mutex::new(CameraState::default()));
-        let stop = Arc::new(AtomicBool::new(false));
         let (otx, orx) = std::sync::mpsc::channel();
-        let (s2, st2) = (shared.clone(), stop.clone());
-        let handle = std::thread::Builder::new()
-            .name("camera".into())
-            .spawn(move || {
-                let mut src = match open() {
-                    Ok(s) => {
-                        let _ = otx.send(Ok(s.describe()));
-                        s
-                    }
-                    Err(e) => {
-                        let _ = otx.send(Err(e));
-                        return;
-                    }
-                };
-                run(&mut *src, size, &s2, &st2, &*clock)
-            })
-            .map_err(|e| CameraError::Device { device: "(thread)".into(), msg: e.to_string() })?;
+        let s2 = shared.clone();
+        let worker = Worker::spawn("camera", move |stop| {
+            let mut src = match open() {
+                Ok(s) => {
+                    let _ = otx.send(Ok(s.describe()));
+                    s
+                }
+                Err(e) => {
+                    let _ = otx.send(Err(e));
+                    return;
+                }
+            };
+            run(&mut *src, size, &s2, &stop, &*clock)
+        })
+        .map_err(|e| CameraError::Device { device: "(thread)".into(), msg: e.to_string() })?;
         match orx.recv() {
             Ok(Ok(d)) => {
                 shared.lock().unwrap_or_else(|e| e.into_inner()).describe = d;
-                Ok(Self { shared, stop, handle: Some(handle) })
+                Ok(Self { shared, _worker: worker })
             }
             Ok(Err(e)) => Err(e),
             Err(_) => Err(CameraError::Device { device: "(thread)".into(), msg: "the camera thread ended".into() }),
@@ -172,19 +167,10 @@ impl CameraThread {
     }
 }
 
-impl Drop for CameraThread {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
-    }
-}
-
-fn run(src: &mut dyn CameraSource, size: u32, shared: &Mutex<CameraState>, stop: &AtomicBool, clock: &dyn Clock) {
+fn run(src: &mut dyn CameraSource, size: u32, shared: &Mutex<CameraState>, stop: &StopFlag, clock: &dyn Clock) {
     let mut check = FreezeCheck::new(Instant::now());
     let mut window: std::collections::VecDeque<Instant> = Default::default();
-    while !stop.load(Ordering::Relaxed) {
+    while !stop.requested() {
         let got = src.next_frame(Duration::from_millis(50));
         let now = Instant::now();
         let mut st = shared.lock().unwrap_or_else(|e| e.into_inner());

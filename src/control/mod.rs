@@ -3,18 +3,22 @@
 //! mock. The loop owns the decisions; threads own the I/O.
 
 pub mod bench;
+mod bridge;
 pub mod camio;
 pub mod clock;
 pub mod core;
+mod episodes;
 pub mod faults;
 pub mod gate;
+mod open;
 pub mod padio;
 pub mod pilot;
 pub mod recorder;
+mod replay;
 pub mod rigio;
 pub mod runtime;
 pub mod session;
-pub mod stats;
+mod thread;
 
 pub use crate::rig::{CommandSource, Mode};
 pub use clock::{Clock, MockClock, SystemClock};

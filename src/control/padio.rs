@@ -1,11 +1,10 @@
 //! The pad on its own thread: polled every millisecond, its stick (after
 //! the dead zone), whether any button is held, and its button presses.
 
+use crate::worker::Worker;
 use std::collections::HashSet;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::Receiver;
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::Duration;
 
 use super::core::PadSample;
@@ -77,16 +76,14 @@ pub struct PadState {
 
 pub struct PadThread {
     pub shared: Arc<Mutex<PadState>>,
-    stop: Arc<AtomicBool>,
-    handle: Option<JoinHandle<()>>,
+    _worker: Worker,
 }
 
 impl PadThread {
     /// None for `PadFeed::None` (nothing to poll).
     pub fn spawn(feed: PadFeed, mapping: PadMapping) -> Option<Self> {
         let shared = Arc::new(Mutex::new(PadState::default()));
-        let stop = Arc::new(AtomicBool::new(false));
-        let (s2, st2) = (shared.clone(), stop.clone());
+        let s2 = shared.clone();
         let make: Box<dyn FnOnce() -> Box<dyn PadSource> + Send> = match feed {
             PadFeed::None => return None,
             PadFeed::Auto => Box::new(|| match GilrsPad::open() {
@@ -99,35 +96,24 @@ impl PadThread {
             PadFeed::Scripted(s) => Box::new(move || Box::new(s) as Box<dyn PadSource>),
             PadFeed::Channel(rx) => Box::new(move || Box::new(ChannelPad(rx)) as Box<dyn PadSource>),
         };
-        let handle = std::thread::Builder::new()
-            .name("pad".into())
-            .spawn(move || {
-                super::runtime::raise_priority();
-                let held = Arc::new(Mutex::new(HashSet::new()));
-                let mut pad = Pad::new(Held { inner: make(), held: held.clone() }, mapping);
-                while !st2.load(Ordering::Relaxed) {
-                    let events = pad.update();
-                    let button = !held.lock().unwrap_or_else(|e| e.into_inner()).is_empty();
-                    let sample = PadSample { stick: pad.state(), button, connected: pad.connected().is_some() };
-                    {
-                        let mut st = s2.lock().unwrap_or_else(|e| e.into_inner());
-                        st.sample = sample;
-                        st.name = pad.connected().map(str::to_string);
-                        st.events.extend(events);
-                    }
-                    std::thread::sleep(Duration::from_millis(1));
+        let worker = Worker::spawn("pad", move |stop| {
+            super::runtime::raise_priority();
+            let held = Arc::new(Mutex::new(HashSet::new()));
+            let mut pad = Pad::new(Held { inner: make(), held: held.clone() }, mapping);
+            while !stop.requested() {
+                let events = pad.update();
+                let button = !held.lock().unwrap_or_else(|e| e.into_inner()).is_empty();
+                let sample = PadSample { stick: pad.state(), button, connected: pad.connected().is_some() };
+                {
+                    let mut st = s2.lock().unwrap_or_else(|e| e.into_inner());
+                    st.sample = sample;
+                    st.name = pad.connected().map(str::to_string);
+                    st.events.extend(events);
                 }
-            })
-            .ok()?;
-        Some(Self { shared, stop, handle: Some(handle) })
-    }
-}
-
-impl Drop for PadThread {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        })
+        .ok()?;
+        Some(Self { shared, _worker: worker })
     }
 }

@@ -8,16 +8,8 @@ use std::sync::mpsc::{self, Receiver, Sender};
 use std::time::{Duration, Instant};
 
 use crate::policy::checkpoint::TickState;
-use crate::policy::{Policy, PolicyEngine, Precision};
+use crate::policy::{Answer, Policy, PolicyEngine, Precision};
 use crate::rig::{AxisPositions, Frame, JoystickState};
-
-/// An answer of the pilot: the state it proposes for the tick whose frame it saw.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct PilotAnswer {
-    pub tick: u64,
-    pub state: JoystickState,
-    pub latency: Duration,
-}
 
 /// Anything that proposes commands from frames.
 pub trait Pilot: Send {
@@ -25,11 +17,15 @@ pub trait Pilot: Send {
     /// positions from telemetry when the tick began (none without telemetry).
     fn submit(&mut self, tick: u64, frame: &Frame, sent: JoystickState, positions: Option<AxisPositions>) -> Result<(), String>;
     /// The newest answer since the last call.
-    fn latest(&mut self) -> Option<Result<PilotAnswer, String>>;
+    fn latest(&mut self) -> Option<Result<Answer, String>>;
     /// Waits for the next answer (lockstep).
-    fn wait(&mut self, timeout: Duration) -> Option<Result<PilotAnswer, String>>;
+    fn wait(&mut self, timeout: Duration) -> Option<Result<Answer, String>>;
     fn set_goal(&mut self, goal: &Frame) -> Result<(), String>;
     fn describe(&self) -> String;
+    /// Consecutive frames the pilot's answers depend on (its window).
+    fn window(&self) -> usize {
+        1
+    }
 }
 
 /// The DINO-CVA engine as a pilot.
@@ -38,18 +34,18 @@ pub struct EnginePilot {
     pub name: String,
 }
 
-fn answer(r: crate::policy::error::Result<crate::policy::Proposal>) -> Result<PilotAnswer, String> {
-    r.map(|p| PilotAnswer { tick: p.tick, state: p.state, latency: p.latency }).map_err(|e| e.to_string())
+fn answer(r: crate::policy::error::Result<Answer>) -> Result<Answer, String> {
+    r.map_err(|e| e.to_string())
 }
 
 impl Pilot for EnginePilot {
     fn submit(&mut self, tick: u64, frame: &Frame, sent: JoystickState, positions: Option<AxisPositions>) -> Result<(), String> {
         self.engine.submit(tick, frame.clone(), TickState { command: sent, positions }).map_err(|e| e.to_string())
     }
-    fn latest(&mut self) -> Option<Result<PilotAnswer, String>> {
+    fn latest(&mut self) -> Option<Result<Answer, String>> {
         self.engine.latest().map(answer)
     }
-    fn wait(&mut self, timeout: Duration) -> Option<Result<PilotAnswer, String>> {
+    fn wait(&mut self, timeout: Duration) -> Option<Result<Answer, String>> {
         self.engine.recv_timeout(timeout).map(answer)
     }
     fn set_goal(&mut self, goal: &Frame) -> Result<(), String> {
@@ -57,6 +53,9 @@ impl Pilot for EnginePilot {
     }
     fn describe(&self) -> String {
         self.name.clone()
+    }
+    fn window(&self) -> usize {
+        self.engine.window
     }
 }
 
@@ -72,7 +71,7 @@ pub fn load_engine(dir: &Path, goal: &Frame) -> Result<EnginePilot, String> {
 /// on its own thread, as the engine would.
 pub struct ScriptedPilot {
     tx: Sender<(u64, Instant)>,
-    rx: Receiver<PilotAnswer>,
+    rx: Receiver<Answer>,
     name: String,
 }
 
@@ -88,7 +87,7 @@ impl ScriptedPilot {
                 }
                 let (tick, at) = job;
                 std::thread::sleep(delay(tick));
-                let a = PilotAnswer { tick, state: script(tick), latency: at.elapsed() };
+                let a = Answer { tick, state: script(tick), latency: at.elapsed(), frames_encoded: 1 };
                 if out_tx.send(a).is_err() {
                     return;
                 }
@@ -107,10 +106,10 @@ impl Pilot for ScriptedPilot {
     fn submit(&mut self, tick: u64, _frame: &Frame, _sent: JoystickState, _positions: Option<AxisPositions>) -> Result<(), String> {
         self.tx.send((tick, Instant::now())).map_err(|_| "the scripted pilot is gone".to_string())
     }
-    fn latest(&mut self) -> Option<Result<PilotAnswer, String>> {
+    fn latest(&mut self) -> Option<Result<Answer, String>> {
         self.rx.try_iter().last().map(Ok)
     }
-    fn wait(&mut self, timeout: Duration) -> Option<Result<PilotAnswer, String>> {
+    fn wait(&mut self, timeout: Duration) -> Option<Result<Answer, String>> {
         self.rx.recv_timeout(timeout).ok().map(Ok)
     }
     fn set_goal(&mut self, _goal: &Frame) -> Result<(), String> {

@@ -1,23 +1,43 @@
-//! The recorder on its own thread: one episode at a time, frames, tick
-//! records and events as the loop publishes them. A write error (a full
-//! disk) stops the recording with an event; the loop is never held up.
+//! The session's file thread: the recorder (one episode at a time, frames,
+//! tick records and events as the loop publishes them), marking and
+//! discarding closed episodes, saving captured goal images, and the free
+//! space of the recordings' disk. A write error (a full disk) stops the
+//! recording with an event; the loop never waits on a file.
 
 use std::io::{self, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::record::writer::{EpisodeRecorder, EpisodeWriter};
-use crate::record::{EpisodeMeta, RecordError};
+use crate::record::{EpisodeMeta, EpisodeOutcome, RecordError};
 use crate::rig::{Event, EventKind, Frame, TickRecord, Timestamp};
+use crate::worker::Worker;
 
 pub enum RecMsg {
-    Open { path: PathBuf, meta: EpisodeMeta },
+    Open {
+        path: PathBuf,
+        meta: EpisodeMeta,
+    },
     Frame(Arc<Frame>),
     Tick(TickRecord),
     Event(Event),
-    Close { note: Option<String> },
+    /// Closes the open episode with a last event and the operator's mark.
+    Close {
+        note: Option<String>,
+        outcome: EpisodeOutcome,
+    },
+    /// Marks the last closed episode after the fact.
+    MarkLast(EpisodeOutcome),
+    /// Deletes the last closed episode (to record it again).
+    DiscardLast,
+    /// Saves a captured goal image.
+    SaveGoal {
+        path: PathBuf,
+        frame: Arc<Frame>,
+        what: String,
+    },
 }
 
 /// What the loop shows of the recorder.
@@ -26,6 +46,10 @@ pub struct RecorderState {
     pub open: Option<PathBuf>,
     pub closed: u32,
     pub last: Option<PathBuf>,
+    /// The last closed episode's mark.
+    pub last_outcome: EpisodeOutcome,
+    /// Free space on the recordings' disk, checked about once a second.
+    pub free_disk_bytes: Option<u64>,
     /// Events for the loop to pass on (started, closed, stopped on an error).
     pub events: Vec<(EventKind, String)>,
     /// The recording stopped on a write error since the loop last looked.
@@ -93,6 +117,12 @@ impl Open {
             Open::Test(w, _) => w.write_event(e),
         }
     }
+    fn outcome(&mut self, o: EpisodeOutcome) -> Result<(), RecordError> {
+        match self {
+            Open::File(r) => r.writer().write_outcome(o),
+            Open::Test(w, _) => w.write_outcome(o),
+        }
+    }
     fn path(&self) -> PathBuf {
         match self {
             Open::File(r) => r.path().to_path_buf(),
@@ -108,19 +138,21 @@ impl Open {
 }
 
 pub struct RecorderThread {
+    // The channel closes before the thread is joined (fields drop in order).
     tx: Sender<RecMsg>,
+    _worker: Option<Worker>,
     pub shared: Arc<Mutex<RecorderState>>,
-    handle: Option<JoinHandle<()>>,
 }
 
 impl RecorderThread {
+    /// `dir`: the recordings' folder (its disk's free space is reported);
     /// `full_after`: write into a sink that fails after that many bytes (fault runs).
-    pub fn spawn(full_after: Option<u64>) -> Self {
+    pub fn spawn(dir: PathBuf, full_after: Option<u64>) -> Self {
         let (tx, rx) = mpsc::channel();
-        let shared = Arc::new(Mutex::new(RecorderState::default()));
+        let shared = Arc::new(Mutex::new(RecorderState { free_disk_bytes: free_bytes(&dir), ..Default::default() }));
         let s2 = shared.clone();
-        let handle = std::thread::Builder::new().name("recorder".into()).spawn(move || run(rx, &s2, full_after)).ok();
-        Self { tx, shared, handle }
+        let worker = Worker::spawn("recorder", move |_| run(rx, &s2, &dir, full_after)).ok();
+        Self { tx, _worker: worker, shared }
     }
 
     pub fn send(&self, m: RecMsg) {
@@ -130,20 +162,25 @@ impl RecorderThread {
 
 impl Drop for RecorderThread {
     fn drop(&mut self) {
-        let _ = self.tx.send(RecMsg::Close { note: Some("the session ended".into()) });
-        let (tx, _) = mpsc::channel();
-        drop(std::mem::replace(&mut self.tx, tx));
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
+        let _ = self.tx.send(RecMsg::Close { note: Some("the session ended".into()), outcome: EpisodeOutcome::Unmarked });
     }
+}
+
+/// Free bytes on the disk holding `dir` (or the current folder's, before `dir` exists).
+pub fn free_bytes(dir: &Path) -> Option<u64> {
+    let probe = if dir.exists() { dir.to_path_buf() } else { PathBuf::from(".") };
+    let c = std::ffi::CString::new(probe.as_os_str().as_encoded_bytes()).ok()?;
+    let mut s: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: a valid NUL-terminated path and a zeroed out-parameter.
+    let r = unsafe { libc::statvfs(c.as_ptr(), &mut s) };
+    (r == 0).then(|| s.f_bavail as u64 * s.f_frsize as u64)
 }
 
 fn lock(s: &Mutex<RecorderState>) -> std::sync::MutexGuard<'_, RecorderState> {
     s.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-fn run(rx: Receiver<RecMsg>, shared: &Mutex<RecorderState>, full_after: Option<u64>) {
+fn run(rx: Receiver<RecMsg>, shared: &Mutex<RecorderState>, dir: &Path, full_after: Option<u64>) {
     let mut open: Option<Open> = None;
     let mut last_time = Timestamp::default();
     let fail = |open: &mut Option<Open>, e: RecordError| {
@@ -154,7 +191,18 @@ fn run(rx: Receiver<RecMsg>, shared: &Mutex<RecorderState>, full_after: Option<u
         let name = path.map(|p| p.display().to_string()).unwrap_or_default();
         st.events.push((EventKind::Recording, format!("recording {name} stopped: {e}; driving goes on")));
     };
-    while let Ok(m) = rx.recv() {
+    let mut disk_checked = Instant::now();
+    loop {
+        if disk_checked.elapsed() >= Duration::from_secs(1) {
+            disk_checked = Instant::now();
+            let free = free_bytes(dir);
+            lock(shared).free_disk_bytes = free;
+        }
+        let m = match rx.recv_timeout(Duration::from_millis(250)) {
+            Ok(m) => m,
+            Err(mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        };
         match m {
             RecMsg::Open { path, meta } => {
                 if let Some(o) = open.take() {
@@ -196,10 +244,13 @@ fn run(rx: Receiver<RecMsg>, shared: &Mutex<RecorderState>, full_after: Option<u
                     fail(&mut open, err);
                 }
             }
-            RecMsg::Close { note } => {
+            RecMsg::Close { note, outcome } => {
                 let Some(mut o) = open.take() else { continue };
                 if let Some(n) = note {
                     let _ = o.event(&Event::new(last_time, EventKind::Recording, n));
+                }
+                if outcome != EpisodeOutcome::Unmarked {
+                    let _ = o.outcome(outcome);
                 }
                 let r = o.close();
                 let mut st = lock(shared);
@@ -207,14 +258,56 @@ fn run(rx: Receiver<RecMsg>, shared: &Mutex<RecorderState>, full_after: Option<u
                 match r {
                     Ok(p) => {
                         st.closed += 1;
-                        st.events.push((EventKind::Recording, format!("recording closed: {}", p.display())));
+                        let mark = if outcome == EpisodeOutcome::Unmarked { String::new() } else { format!(", marked {outcome}") };
+                        st.events.push((EventKind::Recording, format!("recording closed: {}{mark}", p.display())));
                         st.last = Some(p);
+                        st.last_outcome = outcome;
                     }
                     Err(e) => {
                         st.failed = true;
                         st.events.push((EventKind::Recording, format!("recording could not be closed: {e}")));
                     }
                 }
+            }
+            RecMsg::MarkLast(outcome) => {
+                let last = lock(shared).last.clone();
+                let text = match last {
+                    Some(p) => match crate::record::mark_outcome(&p, outcome) {
+                        Ok(_) => {
+                            lock(shared).last_outcome = outcome;
+                            format!("{} marked {outcome}", p.display())
+                        }
+                        Err(e) => format!("cannot mark {}: {e}", p.display()),
+                    },
+                    None => "no closed recording to mark".to_string(),
+                };
+                lock(shared).events.push((EventKind::Recording, text));
+            }
+            RecMsg::DiscardLast => {
+                let last = lock(shared).last.clone();
+                let text = match last {
+                    Some(p) => match std::fs::remove_file(&p) {
+                        Ok(()) => {
+                            let _ = std::fs::remove_file(crate::record::outcome_sidecar(&p));
+                            let mut st = lock(shared);
+                            st.last = None;
+                            st.last_outcome = EpisodeOutcome::Unmarked;
+                            st.closed = st.closed.saturating_sub(1);
+                            format!("discarded {}", p.display())
+                        }
+                        Err(e) => format!("cannot discard {}: {e}", p.display()),
+                    },
+                    None => "no closed recording to discard".to_string(),
+                };
+                lock(shared).events.push((EventKind::Recording, text));
+            }
+            RecMsg::SaveGoal { path, frame, what } => {
+                let r = path.parent().map_or(Ok(()), std::fs::create_dir_all).map_err(|e| e.to_string()).and_then(|()| frame.to_image().save(&path).map_err(|e| e.to_string()));
+                let text = match r {
+                    Ok(()) => format!("{what} ({})", path.display()),
+                    Err(e) => format!("{what} (not saved to {}: {e})", path.display()),
+                };
+                lock(shared).events.push((EventKind::Info, text));
             }
         }
     }

@@ -1,23 +1,101 @@
-//! The rig behind the session: the simulated rig in the loop's own thread
-//! (applied once per tick), or a serial link (the emulator on a pty, or the
-//! real board) on a thread of its own that sends each MOTION the moment the
-//! loop hands it over and turns STATUS into telemetry.
+//! The rig behind the session, behind one trait (`SessionRig`): the
+//! simulated rig in the loop's own thread (applied once per tick), or a
+//! serial link (the emulator on a pty, or the real board) on a thread of its
+//! own that sends each MOTION the moment the loop hands it over and turns
+//! STATUS into telemetry. `open_rig` is the one place that knows which.
 
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use super::clock::Clock;
 use super::core::Telemetry;
-use crate::rig::emulator::{EmulatorThread, FirmwareConfig, SimDrive};
-use crate::rig::link::{LinkEvent, RigGeometry, RigLink, open_serial};
-use crate::rig::protocol::{Fault as RigFaultCode, RigState};
-use crate::rig::{AxisLimits, AxisSpeeds, EventKind, JoystickState};
+use crate::rig::emulator::{EmulatorThread, FirmwareConfig, SharedMechanism};
+use crate::rig::link::{LinkEvent, RigChoice, RigGeometry, RigLink, open_serial};
+use crate::rig::protocol::{FaultCode as RigFaultCode, RigState};
+use crate::rig::{AxisLimits, AxisSpeeds, EventKind, Frame, JoystickState};
+use crate::sim::{SimDrive, SimRig};
+use crate::worker::Worker;
 
 /// A simulated rig shared by the loop (which moves it) and a camera (which
 /// renders it): the emulator moves it through its firmware.
 pub type SharedSim = Arc<Mutex<SimDrive>>;
+
+/// The rig as the loop sees it. The loop never asks which rig it is; it
+/// asks what the rig can do (a simulated catheter behind it, a picture it
+/// renders in the loop).
+pub trait SessionRig: Send {
+    /// "sim", "emulator /dev/pts/3", "lost: no STATUS for 100 ms".
+    fn describe(&self) -> String;
+    /// The link is up (always, for the simulated rig).
+    fn healthy(&self) -> bool;
+    /// This tick's command: the simulated rig moves one tick, a link sends MOTION.
+    fn command(&mut self, c: JoystickState);
+    fn arm(&mut self);
+    fn stop(&mut self);
+    /// Homes the axes in `mask` (bit 0 translation); false where the rig has no homing.
+    fn home(&mut self, mask: u8) -> bool;
+    /// The newest telemetry, stamped on the session's clock (`now` for the simulated rig).
+    fn telemetry(&self, now: Duration) -> Option<Telemetry>;
+    /// What the rig's thread reported since the last call.
+    fn take_events(&mut self) -> Vec<(EventKind, String)>;
+    /// The simulated catheter behind the rig, if there is one: the camera
+    /// renders it, goals are viewed and checked on it, a reset rebuilds it.
+    fn simulated(&self) -> Option<SharedSim>;
+    /// Draws the rig's picture into `f` on the loop's thread; false where a
+    /// camera thread must supply pictures instead.
+    fn render(&self, _f: &mut Frame) -> bool {
+        false
+    }
+}
+
+fn lock_sim(s: &SharedSim) -> std::sync::MutexGuard<'_, SimDrive> {
+    s.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The simulated rig moved by the loop itself, one simulator tick per loop tick.
+pub struct LoopSim(SharedSim);
+
+impl SessionRig for LoopSim {
+    fn describe(&self) -> String {
+        "sim".into()
+    }
+    fn healthy(&self) -> bool {
+        true
+    }
+    fn command(&mut self, c: JoystickState) {
+        lock_sim(&self.0).rig.apply(c);
+    }
+    fn arm(&mut self) {}
+    fn stop(&mut self) {}
+    fn home(&mut self, _mask: u8) -> bool {
+        false
+    }
+    fn telemetry(&self, now: Duration) -> Option<Telemetry> {
+        Some(Telemetry { positions: lock_sim(&self.0).rig.state().positions, at: now, rig_fault: false })
+    }
+    fn take_events(&mut self) -> Vec<(EventKind, String)> {
+        Vec::new()
+    }
+    fn simulated(&self) -> Option<SharedSim> {
+        Some(self.0.clone())
+    }
+    fn render(&self, f: &mut Frame) -> bool {
+        lock_sim(&self.0).rig.render(f);
+        true
+    }
+}
+
+/// Opens the rig `choice` names: the one match on which rig is in use.
+/// `sim` is the simulated catheter for `sim`, and for `emulator` when the
+/// simulated camera should see the emulator's motors move it.
+pub fn open_rig(choice: &RigChoice, sim: SimRig, emulator_drives_sim: bool, tap: Option<Sender<(Instant, [i16; 3])>>, lock_dir: &std::path::Path, clock: Arc<dyn Clock>) -> Result<Box<dyn SessionRig>, RigOpenError> {
+    Ok(match choice {
+        RigChoice::Sim => Box::new(LoopSim(Arc::new(Mutex::new(SimDrive::new(sim))))),
+        RigChoice::Emulator => Box::new(LinkThread::emulator(emulator_drives_sim.then(|| Arc::new(Mutex::new(SimDrive::new(sim)))), tap, lock_dir, clock)?),
+        RigChoice::Serial(p) => Box::new(LinkThread::serial(p, lock_dir, clock, "serial")?),
+    })
+}
 
 /// What the loop asks of a linked rig.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -41,11 +119,15 @@ pub struct LinkState {
 }
 
 pub struct LinkThread {
+    // Fields drop in order: the channel closes (the thread commands zero
+    // and STOP), the thread is joined, then the emulator stops.
     tx: Sender<RigCmd>,
+    _worker: Worker,
     pub shared: Arc<Mutex<LinkState>>,
-    handle: Option<JoinHandle<()>>,
-    /// The emulator, when the session started one (dropped last).
+    /// The emulator, when the session started one.
     pub emulator: Option<EmulatorThread>,
+    /// The simulated catheter the emulator's motors move, if any.
+    sim: Option<SharedSim>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -60,10 +142,12 @@ pub enum RigOpenError {
 
 impl LinkThread {
     /// Starts the emulator on a fresh pty (driving `sim`, if given) and links to it.
-    pub fn emulator(sim: Option<SimDrive>, tap: Option<Sender<(Instant, [i16; 3])>>, lock_dir: &std::path::Path, clock: Arc<dyn Clock>) -> Result<Self, RigOpenError> {
-        let emu = EmulatorThread::spawn_tapped(FirmwareConfig::default(), sim, tap).map_err(RigOpenError::Emulator)?;
+    pub fn emulator(sim: Option<SharedSim>, tap: Option<Sender<(Instant, [i16; 3])>>, lock_dir: &std::path::Path, clock: Arc<dyn Clock>) -> Result<Self, RigOpenError> {
+        let mechanism = sim.clone().map(|s| s as SharedMechanism);
+        let emu = EmulatorThread::spawn_tapped(FirmwareConfig::default(), mechanism, tap).map_err(RigOpenError::Emulator)?;
         let mut t = Self::serial(&emu.path, lock_dir, clock, "emulator")?;
         t.emulator = Some(emu);
+        t.sim = sim;
         Ok(t)
     }
 
@@ -78,28 +162,44 @@ impl LinkThread {
         let shared = Arc::new(Mutex::new(LinkState { describe: describe.clone(), ok: true, ..Default::default() }));
         let (tx, rx) = mpsc::channel();
         let s2 = shared.clone();
-        let handle = std::thread::Builder::new().name("rig-link".into()).spawn(move || run(Box::new(link), rx, s2, clock, describe)).map_err(RigOpenError::Thread)?;
-        Ok(Self { tx, shared, handle: Some(handle), emulator: None })
+        let worker = Worker::spawn("rig-link", move |_| run(Box::new(link), rx, s2, clock, describe)).map_err(RigOpenError::Thread)?;
+        Ok(Self { tx, _worker: worker, shared, emulator: None, sim: None })
     }
 
     pub fn send(&self, c: RigCmd) {
         let _ = self.tx.send(c);
     }
-
-    /// The simulated rig the emulator drives, for the camera.
-    pub fn sim(&self) -> Option<SharedSim> {
-        self.emulator.as_ref().and_then(|e| e.sim.clone())
-    }
 }
 
-impl Drop for LinkThread {
-    fn drop(&mut self) {
-        // Closing the channel ends the thread; it commands zero and STOP first.
-        let (tx, _) = mpsc::channel();
-        drop(std::mem::replace(&mut self.tx, tx));
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
+impl SessionRig for LinkThread {
+    fn describe(&self) -> String {
+        lock(&self.shared).describe.clone()
+    }
+    fn healthy(&self) -> bool {
+        lock(&self.shared).ok
+    }
+    fn command(&mut self, c: JoystickState) {
+        self.send(RigCmd::Motion(c));
+    }
+    fn arm(&mut self) {
+        self.send(RigCmd::Arm);
+    }
+    fn stop(&mut self) {
+        self.send(RigCmd::Motion(JoystickState::ZERO));
+        self.send(RigCmd::Stop);
+    }
+    fn home(&mut self, mask: u8) -> bool {
+        self.send(RigCmd::Home(mask));
+        true
+    }
+    fn telemetry(&self, _now: Duration) -> Option<Telemetry> {
+        lock(&self.shared).telemetry
+    }
+    fn take_events(&mut self) -> Vec<(EventKind, String)> {
+        std::mem::take(&mut lock(&self.shared).events)
+    }
+    fn simulated(&self) -> Option<SharedSim> {
+        self.sim.clone()
     }
 }
 

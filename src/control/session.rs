@@ -14,18 +14,10 @@ use std::sync::{Arc, Mutex};
 
 use super::core::Request;
 use super::faults::Fault;
-use crate::devices::keyboard::StickKey;
+/// How an operator marks a finished episode (kept in the recording).
+pub use crate::record::{EpisodeOutcome, outcome_of};
+pub use crate::rig::StickKey;
 use crate::rig::{Event, Frame, JoystickState, Target, TickRecord};
-
-/// How an operator marks a finished episode.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum EpisodeOutcome {
-    Succeeded,
-    Failed,
-    #[default]
-    Unmarked,
-}
 
 /// What a client asks of the session.
 #[derive(Clone, Debug, PartialEq)]
@@ -44,6 +36,11 @@ pub enum SessionCommand {
     CaptureGoal(Target),
     /// A fresh episode: the simulated rig back at its entry.
     ResetEpisode,
+    /// Home every axis (a rig with homing, in manual mode).
+    Home,
+    /// The operator is about to engage: feed the policy so its window is
+    /// warm (it is not run while nobody may need it).
+    WarmPolicy,
     StartRecording {
         operator: Option<String>,
     },
@@ -88,6 +85,10 @@ pub struct RecordingStatus {
     /// Episodes closed in this session.
     pub closed: u32,
     pub last: Option<PathBuf>,
+    /// The last closed episode's mark.
+    pub last_outcome: EpisodeOutcome,
+    /// Where episodes are written.
+    pub folder: PathBuf,
     pub free_disk_bytes: Option<u64>,
 }
 
@@ -98,6 +99,12 @@ pub struct ReplayStatus {
     pub ticks: u64,
     pub speed: f32,
     pub paused: bool,
+    /// The loop is in replay (else the recording is loaded, waiting to play).
+    pub playing: bool,
+    /// The recorded commands drive the rig (else only the view plays).
+    pub to_rig: bool,
+    /// The recorded tick at the cursor: what the motors did then.
+    pub recorded: Option<TickRecord>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -105,10 +112,14 @@ pub struct PolicyStatus {
     pub checkpoint: PathBuf,
     /// The newest proposal, before the gate.
     pub proposal: Option<JoystickState>,
+    /// NaN when the policy has not answered lately (it is idle in manual).
     pub latency_p50_ms: f32,
     pub latency_p99_ms: f32,
     /// Consecutive autonomous ticks with a fresh proposal.
     pub kept_up_ticks: u64,
+    /// Frames the policy's window holds, and how many consecutive fresh ones it has now.
+    pub window: u64,
+    pub warm: u64,
 }
 
 /// What the session publishes after every tick (the newest one only).
@@ -127,6 +138,17 @@ pub struct TickUpdate {
     pub recording: RecordingStatus,
     pub replay: Option<ReplayStatus>,
     pub policy: Option<PolicyStatus>,
+    /// The catheter touches the vessel wall (the simulated rig knows; a real one does not say).
+    pub contact: bool,
+    /// Where the tip and the goal's target are in `frame` (the simulated rig knows).
+    pub marks: Option<CameraMarks>,
+}
+
+/// Points to mark on the camera, as fractions of the frame's width and height.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CameraMarks {
+    pub tip: (f32, f32),
+    pub target: Option<(f32, f32)>,
 }
 
 /// A client's side.

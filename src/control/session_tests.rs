@@ -12,8 +12,8 @@ use super::padio::PadFeed;
 use super::pilot::ScriptedPilot;
 use super::runtime::{Injections, ReplayTarget, Runtime, Session, SessionConfig};
 use super::session::{SessionCommand, TickUpdate};
-use crate::devices::keyboard::StickKey;
 use crate::devices::pad::{PadAxis, PadButton, PadInput};
+use crate::rig::StickKey;
 use crate::rig::{Axis, CommandSource, EventKind, JoystickState, Mode, Target};
 
 fn goal() -> Target {
@@ -303,7 +303,7 @@ fn engaging_waits_for_a_fresh_proposal() {
     let u = until(&h, 1.0, |_| true).unwrap();
     assert_eq!((u.record.mode, u.last_reason), (Mode::Manual, None), "engaged on a stale proposal and handed back");
     let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
-    assert!(ev.iter().any(|e| e.contains("as soon as the policy's proposal is fresh")), "{ev:?}");
+    assert!(ev.iter().any(|e| e.contains("as soon as the policy has a fresh proposal")), "{ev:?}");
     warm.store(true, std::sync::atomic::Ordering::Relaxed);
     let u = until(&h, 2.0, |u| u.record.mode == Mode::Autonomous).expect("engaged once the proposal was fresh");
     assert_eq!(u.last_reason, None);
@@ -323,6 +323,58 @@ fn engaging_waits_for_a_fresh_proposal() {
     assert_eq!(until(&h, 1.0, |_| true).unwrap().record.mode, Mode::Manual, "a cancelled engage stays cancelled");
     h.send(SessionCommand::Shutdown).unwrap();
     j.join().unwrap();
+}
+
+/// Wall contact is an event when it begins (the advance crawls), and on
+/// the snapshot while it lasts.
+#[test]
+fn wall_contact_is_an_event_and_on_the_snapshot() {
+    let mut rt = Runtime::new(lockstep(None)).unwrap();
+    rt.handle(SessionCommand::KeyReleases(true));
+    rt.handle(SessionCommand::StickKey(StickKey::Press(crate::rig::Axis::Translation, 1.0)));
+    let mut touched = false;
+    for _ in 0..900 {
+        touched |= rt.step().contact;
+    }
+    let ev = texts(&mut rt);
+    assert!(touched, "straight ahead meets a wall within 30 s: {ev:?}");
+    let n = ev.iter().filter(|e| e.starts_with("wall contact")).count();
+    assert!(n >= 1, "{ev:?}");
+}
+
+/// An idle console in manual mode does not run the policy (it cost 55 to
+/// 100 % of a core); opening the engage question warms it.
+#[test]
+fn the_policy_idles_in_manual_until_the_operator_asks() {
+    let answered = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let a2 = answered.clone();
+    let p = ScriptedPilot::new(
+        "counts",
+        move |_| {
+            a2.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            JoystickState::ZERO
+        },
+        |_| Duration::ZERO,
+    );
+    let mut cfg = lockstep(Some(p));
+    cfg.lockstep = false;
+    let mut rt = Runtime::new(cfg).unwrap();
+    for _ in 0..40 {
+        rt.step();
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(answered.load(std::sync::atomic::Ordering::Relaxed), 0, "the policy ran in manual with nobody about to engage");
+    let u = rt.step();
+    assert!(u.policy.as_ref().is_some_and(|p| p.latency_p50_ms.is_nan()), "an idle policy shows no stale latency: {:?}", u.policy);
+    rt.handle(SessionCommand::WarmPolicy);
+    for _ in 0..40 {
+        rt.step();
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert!(answered.load(std::sync::atomic::Ordering::Relaxed) > 0, "the engage question warms the policy");
+    let u = rt.step();
+    assert!(u.policy.as_ref().is_some_and(|p| p.latency_p50_ms.is_finite() && p.warm >= 1), "{:?}", u.policy);
 }
 
 #[test]

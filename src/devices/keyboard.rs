@@ -4,14 +4,8 @@
 
 use std::time::Duration;
 
+pub use crate::rig::StickKey;
 use crate::rig::{Axis, JoystickState};
-
-/// One press, repeat or release of a stick key.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum StickKey {
-    Press(Axis, f32),
-    Release(Axis, f32),
-}
 
 #[derive(Clone, Debug)]
 pub struct KeyboardStick {

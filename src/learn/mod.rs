@@ -14,6 +14,27 @@ pub mod xattn;
 
 use std::path::PathBuf;
 
+/// The metadata of a simulated episode (the simulator writes no recordings:
+/// `sim generate` and the trials do, with this).
+pub fn sim_episode_meta(cfg: &crate::sim::SimConfig, target: crate::rig::Target, episode_id: String, seed: u64, image_format: crate::record::ImageFormat) -> crate::record::EpisodeMeta {
+    crate::record::EpisodeMeta {
+        format_version: crate::record::FORMAT_VERSION,
+        scenario: target,
+        episode_id,
+        operator: "expert (scripted)".into(),
+        source: "simulator".into(),
+        config_json: serde_json::to_string(cfg).unwrap_or_default(),
+        seed,
+        fps: cfg.fps,
+        software_version: env!("CARGO_PKG_VERSION").into(),
+        goal: crate::record::EpisodeMeta::goal_for(target),
+        camera_width: cfg.camera.width,
+        camera_height: cfg.camera.height,
+        image_format,
+        labels: Default::default(),
+    }
+}
+
 /// The learning room's errors: each names the file or value and the fix.
 #[derive(Debug, thiserror::Error)]
 pub enum LearnError {

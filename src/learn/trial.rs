@@ -38,16 +38,17 @@ pub enum TrialMode {
     Realtime,
 }
 
-/// A policy stepping one tick at a time.
-trait Pilot {
+/// A policy stepped one tick at a time, in the trial's own thread (the
+/// session's `control::pilot::Pilot` runs on a worker and is polled).
+trait StepPolicy {
     /// Adds frame k and tick k's state (its command, the positions it began at).
     fn push(&mut self, frame: &Frame, state: TickState) -> Result<()>;
     /// The proposal for the next tick.
     fn propose(&mut self) -> Result<JoystickState>;
 }
 
-struct DinoPilot(EngineCore);
-impl Pilot for DinoPilot {
+struct DinoStepper(EngineCore);
+impl StepPolicy for DinoStepper {
     fn push(&mut self, frame: &Frame, state: TickState) -> Result<()> {
         Ok(self.0.push_frames(&[(frame, state)])?)
     }
@@ -57,12 +58,12 @@ impl Pilot for DinoPilot {
 }
 
 /// The LSTM over the last N commands (a short start padded with the first, as the engine does).
-struct LstmPilot<'a> {
+struct LstmStepper<'a> {
     lstm: &'a Lstm,
     stats: StateStats,
     states: Vec<[f32; 3]>,
 }
-impl Pilot for LstmPilot<'_> {
+impl StepPolicy for LstmStepper<'_> {
     fn push(&mut self, _frame: &Frame, state: TickState) -> Result<()> {
         self.states.push(self.stats.normalise(state.command));
         Ok(())
@@ -281,7 +282,7 @@ impl Run {
             Some(rl) => {
                 std::fs::create_dir_all(&rl.dir).map_err(|e| LearnError::write(&rl.dir, format!("cannot create the rollouts' folder: {e}")))?;
                 let id = format!("{target}-relabel-s{}-r{run:03}", o.seed);
-                let mut meta = crate::sim::episode_meta(&o.sim, target, id.clone(), seed, ImageFormat::default());
+                let mut meta = crate::learn::sim_episode_meta(&o.sim, target, id.clone(), seed, ImageFormat::default());
                 meta.operator = format!("policy {} (stick: expert, scripted, in shadow)", rl.pilot);
                 meta.labels = Labels::Stick;
                 Some(EpisodeRecorder::create(&rl.dir.join(format!("{id}.mcap")), meta)?)
@@ -442,15 +443,15 @@ impl RunResult {
 }
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
-    let mut pilot: Box<dyn Pilot> = match model {
-        Model::Dino { policy, .. } => Box::new(DinoPilot(EngineCore::new(policy, &goal_cls(policy, goal)?, Device::Cpu, Precision::F32)?)),
-        Model::Lstm { lstm, toml } => Box::new(LstmPilot { lstm, stats: toml.stats, states: Vec::new() }),
+    let mut pilot: Box<dyn StepPolicy> = match model {
+        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_cls(policy, goal)?, Device::Cpu, Precision::F32)?)),
+        Model::Lstm { lstm, toml } => Box::new(LstmStepper { lstm, stats: toml.stats, states: Vec::new() }),
     };
     drive(pilot.as_mut(), o, phantom, t, run, seed)
 }
 
 /// One lockstep run of a pilot to target `t`.
-fn drive(pilot: &mut dyn Pilot, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, run: usize, seed: u64) -> Result<RunResult> {
+fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, run: usize, seed: u64) -> Result<RunResult> {
     let clock = MockClock::new();
     let mut r = Run::new(o, phantom, t, run, seed, Arc::new(clock.clone()))?;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
@@ -536,10 +537,9 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     r.result(reached, k, &mut steps, &mut [])
 }
 
-/// The upper median (element n/2 once sorted; 0 when empty), sorting `v`.
-pub fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v.get(v.len() / 2).copied().unwrap_or(0.0)
+/// The median by the project's one percentile rule (`stats`; 0 when empty).
+pub fn median(v: &[f64]) -> f64 {
+    crate::stats::median(v)
 }
 
 /// Per target: runs, successes, mean time to target of the successful runs,
@@ -683,7 +683,7 @@ mod tests {
         // What the dataset reader decodes from a recording of this frame.
         let mut bytes = Vec::new();
         crate::record::writer::encode_frame(&raw, format, &mut bytes).unwrap();
-        let meta = crate::sim::episode_meta(&cfg, Target::new(4).unwrap(), "t".into(), 3, format);
+        let meta = crate::learn::sim_episode_meta(&cfg, Target::new(4).unwrap(), "t".into(), 3, format);
         let recorded = crate::record::reader::EncodedFrame { time: raw.time, format: "jpeg".into(), data: bytes }.decode(Path::new("t.mcap"), &meta).unwrap();
         assert_eq!(shown, recorded);
         let diff: f64 = raw.rgb.iter().zip(&shown.rgb).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>() / raw.rgb.len() as f64;
@@ -692,7 +692,7 @@ mod tests {
 
     /// A pilot that only advances, the tip straight: it takes whatever branch is straight ahead.
     struct Straight;
-    impl Pilot for Straight {
+    impl StepPolicy for Straight {
         fn push(&mut self, _: &Frame, _: TickState) -> Result<()> {
             Ok(())
         }

@@ -4,7 +4,6 @@
 //! on its own thread, fed one frame and one commanded state per tick.
 
 use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -317,9 +316,10 @@ pub fn plain_mask(n: i64, p: i64) -> Tensor {
     causal_frames_mask(n, p, Device::Cpu)
 }
 
-/// One answer of the worker.
-#[derive(Clone, Copy, Debug)]
-pub struct Proposal {
+/// The worker's answer to a frame (the loop turns it into its `Proposal`
+/// for the next tick).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Answer {
     /// The tick of the newest frame it saw.
     pub tick: u64,
     pub state: JoystickState,
@@ -336,58 +336,60 @@ enum Input {
 
 /// The policy worker thread.
 pub struct PolicyEngine {
+    // The channel closes before the worker is joined (fields drop in order).
     tx: Option<Sender<Input>>,
-    rx: Receiver<Result<Proposal>>,
-    handle: Option<JoinHandle<()>>,
+    rx: Receiver<Result<Answer>>,
+    _worker: crate::worker::Worker,
     pub precision: Precision,
     pub note: Option<String>,
+    /// Frames in the head's window (its `seq_len`).
+    pub window: usize,
 }
 
 impl PolicyEngine {
     /// Starts the worker: `policy` moves to it; `goal` is the goal image.
     pub fn spawn(policy: Policy, goal: &Frame, device: Device, want: Precision) -> Result<PolicyEngine> {
         let (precision, note) = choose_precision(want, device);
+        let window = policy.head.config.seq_len.max(1) as usize;
         let goal_cls = policy.encoder.encode_images(&[goal.to_image()])?.get(0).get(0);
         let mut core = EngineCore::new(&policy, &goal_cls, device, precision)?;
         drop(policy);
         let (tx, in_rx) = mpsc::channel::<Input>();
         let (out_tx, rx) = mpsc::channel();
-        let handle = std::thread::Builder::new()
-            .name("policy".into())
-            .spawn(move || {
-                while let Ok(first) = in_rx.recv() {
-                    // Take everything waiting: every frame is encoded (the ring
-                    // must hold consecutive frames), the head runs once.
-                    let mut batch = vec![first];
-                    loop {
-                        match in_rx.try_recv() {
-                            Ok(i) => batch.push(i),
-                            Err(TryRecvError::Empty) => break,
-                            Err(TryRecvError::Disconnected) => return,
-                        }
-                    }
-                    let mut ticks = Vec::new();
-                    for i in batch {
-                        match i {
-                            Input::Goal(f) => match core.encoder().encode_images(&[f.to_image()]) {
-                                Ok(t) => core.set_goal(&t.get(0).get(0)),
-                                Err(e) => {
-                                    let _ = out_tx.send(Err(e));
-                                }
-                            },
-                            Input::Tick { tick, frame, state, at } => ticks.push((tick, frame, state, at)),
-                        }
-                    }
-                    let Some(&(tick, _, _, at)) = ticks.last() else { continue };
-                    let pairs: Vec<(&Frame, TickState)> = ticks.iter().map(|(_, f, s, _)| (f, *s)).collect();
-                    let r = core.push_frames(&pairs).and_then(|()| core.propose()).map(|state| Proposal { tick, state, latency: at.elapsed(), frames_encoded: pairs.len() });
-                    if out_tx.send(r).is_err() {
-                        return;
+        let worker = crate::worker::Worker::spawn("policy", move |_| {
+            while let Ok(first) = in_rx.recv() {
+                // Take everything waiting: every frame is encoded (the ring
+                // must hold consecutive frames), the head runs once.
+                let mut batch = vec![first];
+                loop {
+                    match in_rx.try_recv() {
+                        Ok(i) => batch.push(i),
+                        Err(TryRecvError::Empty) => break,
+                        Err(TryRecvError::Disconnected) => return,
                     }
                 }
-            })
-            .map_err(|e| PolicyError::Input(format!("cannot start the policy thread: {e}")))?;
-        Ok(PolicyEngine { tx: Some(tx), rx, handle: Some(handle), precision, note })
+                let mut ticks = Vec::new();
+                for i in batch {
+                    match i {
+                        Input::Goal(f) => match core.encoder().encode_images(&[f.to_image()]) {
+                            Ok(t) => core.set_goal(&t.get(0).get(0)),
+                            Err(e) => {
+                                let _ = out_tx.send(Err(e));
+                            }
+                        },
+                        Input::Tick { tick, frame, state, at } => ticks.push((tick, frame, state, at)),
+                    }
+                }
+                let Some(&(tick, _, _, at)) = ticks.last() else { continue };
+                let pairs: Vec<(&Frame, TickState)> = ticks.iter().map(|(_, f, s, _)| (f, *s)).collect();
+                let r = core.push_frames(&pairs).and_then(|()| core.propose()).map(|state| Answer { tick, state, latency: at.elapsed(), frames_encoded: pairs.len() });
+                if out_tx.send(r).is_err() {
+                    return;
+                }
+            }
+        })
+        .map_err(|e| PolicyError::Input(format!("cannot start the policy thread: {e}")))?;
+        Ok(PolicyEngine { tx: Some(tx), rx, _worker: worker, precision, note, window })
     }
 
     /// Feeds one tick (never blocks).
@@ -402,22 +404,13 @@ impl PolicyEngine {
     }
 
     /// The newest answer, if one came since the last call (never blocks).
-    pub fn latest(&self) -> Option<Result<Proposal>> {
+    pub fn latest(&self) -> Option<Result<Answer>> {
         self.rx.try_iter().last()
     }
 
     /// Waits for the next answer.
-    pub fn recv_timeout(&self, d: Duration) -> Option<Result<Proposal>> {
+    pub fn recv_timeout(&self, d: Duration) -> Option<Result<Answer>> {
         self.rx.recv_timeout(d).ok()
-    }
-}
-
-impl Drop for PolicyEngine {
-    fn drop(&mut self) {
-        self.tx.take();
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
     }
 }
 

@@ -28,6 +28,9 @@ pub const TOPIC_TICKS: &str = "/ticks";
 pub const TOPIC_EVENTS: &str = "/events";
 /// The name of the metadata record that describes the episode.
 pub const METADATA_NAME: &str = "cathnav.episode";
+/// The name of the metadata record that holds the operator's mark
+/// (key `outcome`: `succeeded`, `failed` or `unmarked`).
+pub const OUTCOME_METADATA: &str = "cathnav.outcome";
 /// A chunk is closed once it holds this much recording time, so a crash loses
 /// at most about this much.
 pub const CHUNK_NS: u64 = 1_000_000_000;
@@ -222,3 +225,75 @@ impl EpisodeMeta {
 
 #[cfg(test)]
 pub(crate) mod tests;
+
+/// How an operator marked an episode: in the recording, as the
+/// `cathnav.outcome` metadata record (older files: a `NAME.mcap.outcome`
+/// sidecar beside them, still read).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EpisodeOutcome {
+    Succeeded,
+    Failed,
+    #[default]
+    Unmarked,
+}
+
+impl EpisodeOutcome {
+    pub fn word(self) -> &'static str {
+        match self {
+            EpisodeOutcome::Succeeded => "succeeded",
+            EpisodeOutcome::Failed => "failed",
+            EpisodeOutcome::Unmarked => "unmarked",
+        }
+    }
+
+    pub fn from_word(w: &str) -> Option<Self> {
+        match w.trim() {
+            "succeeded" => Some(EpisodeOutcome::Succeeded),
+            "failed" => Some(EpisodeOutcome::Failed),
+            "unmarked" => Some(EpisodeOutcome::Unmarked),
+            _ => None,
+        }
+    }
+
+    /// The outcome in a recording's metadata records, if it has one.
+    pub fn from_metadata(m: &std::collections::BTreeMap<String, std::collections::BTreeMap<String, String>>) -> Option<Self> {
+        m.get(OUTCOME_METADATA).and_then(|r| r.get("outcome")).and_then(|w| Self::from_word(w))
+    }
+}
+
+impl std::fmt::Display for EpisodeOutcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.word())
+    }
+}
+
+/// Where older versions kept a closed episode's later mark: `NAME.mcap.outcome`.
+pub fn outcome_sidecar(p: &Path) -> PathBuf {
+    let mut s = p.as_os_str().to_owned();
+    s.push(".outcome");
+    PathBuf::from(s)
+}
+
+/// A recording's mark: its outcome record (read from the summary's index,
+/// without reading the data), else an old sidecar, else unmarked.
+pub fn outcome_of(path: &Path) -> EpisodeOutcome {
+    reader::indexed_outcome(path).or_else(|| std::fs::read_to_string(outcome_sidecar(path)).ok().and_then(|w| EpisodeOutcome::from_word(&w))).unwrap_or_default()
+}
+
+/// Marks a closed recording: a copy with the outcome record is written
+/// beside it and renamed over it (a crash leaves the old file whole), and
+/// an old sidecar is removed. Returns the bytes rewritten.
+pub fn mark_outcome(path: &Path, outcome: EpisodeOutcome) -> Result<u64, RecordError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".marking");
+    let tmp = PathBuf::from(tmp);
+    let _ = std::fs::remove_file(&tmp);
+    let _ = std::fs::remove_file(writer::partial_path(&tmp));
+    reader::copy_with(path, &tmp, |w| w.writer().write_outcome(outcome))?;
+    let werr = |e: std::io::Error| RecordError::Write { path: path.to_path_buf(), message: e.to_string() };
+    std::fs::rename(&tmp, path).map_err(werr)?;
+    writer::sync_dir(path).map_err(werr)?;
+    let _ = std::fs::remove_file(outcome_sidecar(path));
+    Ok(std::fs::metadata(path).map(|m| m.len()).unwrap_or(0))
+}

@@ -269,6 +269,7 @@ impl EpisodeReader {
         s.partial = self.path.extension().is_some_and(|e| e == "partial");
         s.channels = self.raw.channel_info.clone();
         s.bytes = std::fs::metadata(&self.path).map(|m| m.len()).unwrap_or(0);
+        s.outcome = super::EpisodeOutcome::from_metadata(&self.raw.metadata).unwrap_or_else(|| super::outcome_of(&self.path));
         Ok(s)
     }
 }
@@ -539,6 +540,8 @@ pub struct RecordingSummary {
     pub frames_lost: u64,
     pub channels: Vec<ChannelInfo>,
     pub bytes: u64,
+    /// The operator's mark (the outcome record, or an old sidecar).
+    pub outcome: super::EpisodeOutcome,
 }
 
 /// Reads every message of a recording into memory (fine for one episode).
@@ -554,6 +557,13 @@ pub fn read_all(path: &Path) -> Result<(EpisodeMeta, Vec<Item>, bool), RecordErr
 /// Writes a whole copy of what can be read from `path` to `out`, closing it
 /// properly. Returns the summary of the copy.
 pub fn repair(path: &Path, out: &Path) -> Result<RecordingSummary, RecordError> {
+    let closed = copy_with(path, out, |_| Ok(()))?;
+    EpisodeReader::open(&closed)?.summarize()
+}
+
+/// Copies what can be read from `path` to a new, closed `out`, its outcome
+/// record kept; `last` writes more before the copy is closed.
+pub fn copy_with(path: &Path, out: &Path, last: impl FnOnce(&mut super::EpisodeRecorder) -> Result<(), RecordError>) -> Result<PathBuf, RecordError> {
     let mut r = EpisodeReader::open(path)?;
     let mut rec = super::EpisodeRecorder::create(out, r.meta.clone())?;
     while let Some(i) = r.next_item() {
@@ -563,6 +573,25 @@ pub fn repair(path: &Path, out: &Path) -> Result<RecordingSummary, RecordError> 
             Item::Event(e) => rec.write_event(&e)?,
         }
     }
-    let closed = rec.close()?;
-    EpisodeReader::open(&closed)?.summarize()
+    if let Some(o) = super::EpisodeOutcome::from_metadata(r.metadata()) {
+        rec.writer().write_outcome(o)?;
+    }
+    last(&mut rec)?;
+    rec.close()
+}
+
+/// The outcome record of a closed recording, found through its summary's
+/// metadata index (none for a file without a summary).
+pub fn indexed_outcome(path: &Path) -> Option<super::EpisodeOutcome> {
+    let file = File::open(path).ok()?;
+    if path.extension().is_some_and(|e| e == "partial") {
+        return None;
+    }
+    // SAFETY: as in `EpisodeReader::summary`: a closed recording read as bytes.
+    let map = unsafe { memmap2::Mmap::map(&file) }.ok()?;
+    let summary = mcap::Summary::read(&map).ok().flatten()?;
+    // The last record wins: a file marked twice keeps its newest mark.
+    let index = summary.metadata_indexes.iter().rev().find(|m| m.name == super::OUTCOME_METADATA)?;
+    let m = mcap::read::metadata(&map, index).ok()?;
+    m.metadata.get("outcome").and_then(|w| super::EpisodeOutcome::from_word(w))
 }

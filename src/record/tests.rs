@@ -385,6 +385,42 @@ impl Seek for FullDisk {
     }
 }
 
+/// The operator's mark lives in the recording: written at close, changed
+/// later by a whole copy renamed over the file (nothing else changes), and
+/// an old sidecar is still read.
+#[test]
+fn the_outcome_mark_is_kept_in_the_recording() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("ep.mcap");
+    let m = meta(3, "ep", 16, 16, ImageFormat::Png);
+    let mut rec = EpisodeRecorder::create(&p, m.clone()).unwrap();
+    for i in 0..12 {
+        rec.write_frame(&frame(16, 16, i, tick(i, 100_000_000, [0.1, 0.0, 0.0]).time)).unwrap();
+        rec.write_tick(&tick(i, 100_000_000, [0.1, 0.0, 0.0])).unwrap();
+    }
+    rec.writer().write_outcome(EpisodeOutcome::Succeeded).unwrap();
+    rec.close().unwrap();
+    assert_eq!(outcome_of(&p), EpisodeOutcome::Succeeded, "from the summary's metadata index");
+    let before = EpisodeReader::open(&p).unwrap().summarize().unwrap();
+    assert_eq!(before.outcome, EpisodeOutcome::Succeeded);
+    mark_outcome(&p, EpisodeOutcome::Failed).unwrap();
+    assert_eq!(outcome_of(&p), EpisodeOutcome::Failed, "the newest mark wins");
+    let after = EpisodeReader::open(&p).unwrap().summarize().unwrap();
+    assert_eq!((after.outcome, after.ticks, after.frames, after.recovered), (EpisodeOutcome::Failed, before.ticks, before.frames, false));
+    let (_, items_before, _) = read_all(&p).unwrap();
+    assert_eq!(items_before.len(), 24);
+    assert!(!d.path().join("ep.mcap.marking").exists(), "no copy left behind");
+    // An older file: unmarked in itself, its sidecar read.
+    let old = d.path().join("old.mcap");
+    write_episode(&old, meta(3, "old", 16, 16, ImageFormat::Png), 5, 100_000_000, false);
+    assert_eq!(outcome_of(&old), EpisodeOutcome::Unmarked);
+    std::fs::write(outcome_sidecar(&old), "failed\n").unwrap();
+    assert_eq!(outcome_of(&old), EpisodeOutcome::Failed);
+    mark_outcome(&old, EpisodeOutcome::Succeeded).unwrap();
+    assert_eq!(outcome_of(&old), EpisodeOutcome::Succeeded);
+    assert!(!outcome_sidecar(&old).exists(), "the mark moved into the file");
+}
+
 #[test]
 fn a_full_disk_stops_the_recording_with_an_event() {
     for room in [10usize, 300, 5_000, 40_000] {

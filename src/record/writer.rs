@@ -284,6 +284,17 @@ impl<W: Sink> EpisodeWriter<W> {
         self.put(self.events, event.time)
     }
 
+    /// Writes the operator's mark as the `cathnav.outcome` metadata record.
+    pub fn write_outcome(&mut self, outcome: super::EpisodeOutcome) -> Result<(), RecordError> {
+        self.writer()?;
+        let m = mcap::records::Metadata { name: super::OUTCOME_METADATA.into(), metadata: [("outcome".to_string(), outcome.word().to_string())].into_iter().collect() };
+        let r = match self.mcap.as_mut() {
+            Some(w) => w.write_metadata(&m),
+            None => return Err(RecordError::Stopped { path: self.path.clone(), message: "the recording is closed".into() }),
+        };
+        r.map_err(|e| self.fail(err_text(&e)))
+    }
+
     /// Writes the summary and footer, makes them durable and returns the sink.
     pub fn finish(mut self) -> Result<W, RecordError> {
         self.writer()?;

@@ -7,7 +7,7 @@ use std::collections::VecDeque;
 use std::io::{self, Read, Write};
 use std::time::{Duration, Instant};
 
-use crate::rig::protocol::{AxisConfig, FLAG_POSITIONS_VALID, FULL_SCALE, Fault, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode};
+use crate::rig::protocol::{AxisConfig, FLAG_POSITIONS_VALID, FULL_SCALE, FaultCode, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode};
 use crate::rig::{Axis, JoystickState};
 
 /// The firmware's timing rules (spec values by default).
@@ -67,7 +67,7 @@ pub struct Firmware {
     cfg: FirmwareConfig,
     axes: [AxisConfig; 3],
     state: RigState,
-    fault: Fault,
+    fault: FaultCode,
     window: SeqWindow,
     echo_seq: u16,
     tx_seq: u16,
@@ -100,7 +100,7 @@ impl Firmware {
             axes: cfg.axes,
             cfg,
             state: RigState::Fault,
-            fault: Fault::Reset,
+            fault: FaultCode::Reset,
             window: SeqWindow::new(),
             echo_seq: 0,
             tx_seq: 0,
@@ -121,7 +121,7 @@ impl Firmware {
     pub fn state(&self) -> RigState {
         self.state
     }
-    pub fn fault(&self) -> Fault {
+    pub fn fault(&self) -> FaultCode {
         self.fault
     }
     pub fn enabled(&self) -> bool {
@@ -179,7 +179,7 @@ impl Firmware {
     /// the periodic STATUS.
     pub fn tick(&mut self, now: Duration) {
         if self.state == RigState::Armed && now.saturating_sub(self.fed_at) >= self.cfg.watchdog {
-            self.trip(Fault::Watchdog);
+            self.trip(FaultCode::Watchdog);
         }
         self.advance(now);
         let due = self.last_status.is_none_or(|t| now.saturating_sub(t) >= self.cfg.status_period);
@@ -206,8 +206,8 @@ impl Firmware {
         while self.drops.front().is_some_and(|t| now.saturating_sub(*t) > self.cfg.link_window) {
             self.drops.pop_front();
         }
-        if self.drops.len() > self.cfg.link_max_drops && self.fault != Fault::Link {
-            self.trip(Fault::Link);
+        if self.drops.len() > self.cfg.link_max_drops && self.fault != FaultCode::Link {
+            self.trip(FaultCode::Link);
         }
     }
 
@@ -228,7 +228,7 @@ impl Firmware {
         self.echo_seq = p.seq;
         match p.message {
             Message::Arm => {
-                self.fault = Fault::None;
+                self.fault = FaultCode::None;
                 self.state = RigState::Armed;
                 self.enabled = true;
                 self.setpoint = [0.0; 3];
@@ -245,7 +245,7 @@ impl Firmware {
                 }
                 self.send_status(now);
             }
-            Message::Stop => self.trip(Fault::Stop),
+            Message::Stop => self.trip(FaultCode::Stop),
             Message::Home(mask) => {
                 if self.state == RigState::Armed {
                     for (i, s) in self.steppers.iter_mut().enumerate() {
@@ -269,7 +269,7 @@ impl Firmware {
 
     /// Latches a fault: every axis decelerates to standstill, then the
     /// drivers are disabled; MOTION is answered with STATUS only.
-    fn trip(&mut self, fault: Fault) {
+    fn trip(&mut self, fault: FaultCode) {
         self.state = RigState::Fault;
         self.fault = fault;
         self.setpoint = [0.0; 3];
@@ -278,7 +278,7 @@ impl Firmware {
         for s in &mut self.steppers {
             s.homing = false;
         }
-        if matches!(fault, Fault::Watchdog | Fault::Limit | Fault::Reset) {
+        if matches!(fault, FaultCode::Watchdog | FaultCode::Limit | FaultCode::Reset) {
             for s in &mut self.steppers {
                 s.homed = false;
             }
@@ -331,7 +331,7 @@ impl Firmware {
             }
         }
         if hit_limit {
-            self.trip(Fault::Limit);
+            self.trip(FaultCode::Limit);
         }
         if self.state != RigState::Armed && self.steppers.iter().all(|s| s.velocity == 0.0) {
             self.enabled = false;
@@ -368,39 +368,24 @@ impl Firmware {
     }
 }
 
-/// The simulated rig behind the emulated firmware: each simulator tick takes
-/// the motors' velocities as its joystick state, so console -> serial ->
-/// firmware -> simulated catheter and camera is the whole real path.
-pub struct SimDrive {
-    pub rig: crate::sim::SimRig,
-    next_at: Duration,
+/// What the motors move behind the emulated firmware (the simulated
+/// catheter, `sim::SimDrive`): the emulator only knows it is moved.
+pub trait Mechanism: Send {
+    /// Moves the mechanism up to `now` (the firmware's clock) with the
+    /// motors at `velocity`, in fractions of their full speed.
+    fn advance(&mut self, velocity: JoystickState, now: Duration);
 }
 
-impl SimDrive {
-    pub fn new(rig: crate::sim::SimRig) -> Self {
-        Self { rig, next_at: Duration::ZERO }
-    }
-
-    /// Runs the simulator up to `now`; the number of ticks taken.
-    pub fn advance(&mut self, fw: &Firmware, now: Duration) -> u32 {
-        let dt = Duration::from_secs_f64(self.rig.config().dt());
-        let mut n = 0;
-        while self.next_at <= now {
-            self.rig.apply(fw.velocity_fractions());
-            self.next_at += dt;
-            n += 1;
-        }
-        n
-    }
-}
+/// A mechanism the emulator moves and others watch (a camera renders it).
+pub type SharedMechanism = std::sync::Arc<std::sync::Mutex<dyn Mechanism>>;
 
 /// Serves the firmware on an open port until `stop` returns true or the
 /// port fails. Reads in 1 ms slices so the watchdog is exact to about 1 ms.
 /// `start` is the firmware's power-up: its clock reads `start.elapsed()`.
-pub fn serve<P: Read + Write>(port: &mut P, fw: &mut Firmware, mut sim: Option<&mut SimDrive>, start: Instant, stop: impl FnMut(&Firmware) -> bool) -> io::Result<()> {
+pub fn serve<P: Read + Write>(port: &mut P, fw: &mut Firmware, mut mechanism: Option<&mut dyn Mechanism>, start: Instant, stop: impl FnMut(&Firmware) -> bool) -> io::Result<()> {
     let advance = |fw: &Firmware, now: Duration| {
-        if let Some(s) = sim.as_deref_mut() {
-            s.advance(fw, now);
+        if let Some(m) = mechanism.as_deref_mut() {
+            m.advance(fw.velocity_fractions(), now);
         }
     };
     serve_loop(port, fw, start, stop, advance, true)
@@ -451,32 +436,24 @@ fn write_or_drop<P: Write>(port: &mut P, mut out: &[u8]) -> io::Result<usize> {
 /// An emulator running on its own thread behind a new pty, as `--rig
 /// emulator` needs: the console opens `path` like a real port, so the whole
 /// path (pty, framing, watchdog on its own clock) is the real one. With a
-/// simulated rig attached, `sim` is what the camera should render.
+/// mechanism attached, the firmware's motors move it.
 pub struct EmulatorThread {
     pub path: String,
-    pub sim: Option<std::sync::Arc<std::sync::Mutex<SimDrive>>>,
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    handle: Option<std::thread::JoinHandle<io::Result<()>>>,
+    worker: Option<crate::worker::Worker<io::Result<()>>>,
 }
 
 impl EmulatorThread {
-    pub fn spawn(cfg: FirmwareConfig, sim: Option<SimDrive>) -> io::Result<Self> {
-        Self::spawn_tapped(cfg, sim, None)
+    pub fn spawn(cfg: FirmwareConfig, mechanism: Option<SharedMechanism>) -> io::Result<Self> {
+        Self::spawn_tapped(cfg, mechanism, None)
     }
 
     /// As `spawn`, with every accepted MOTION also sent to `tap`.
-    pub fn spawn_tapped(cfg: FirmwareConfig, sim: Option<SimDrive>, tap: Option<std::sync::mpsc::Sender<(Instant, [i16; 3])>>) -> io::Result<Self> {
-        use std::sync::atomic::{AtomicBool, Ordering};
-        use std::sync::{Arc, Mutex};
+    pub fn spawn_tapped(cfg: FirmwareConfig, mechanism: Option<SharedMechanism>, tap: Option<std::sync::mpsc::Sender<(Instant, [i16; 3])>>) -> io::Result<Self> {
         let (mut master, slave) = serialport::TTYPort::pair().map_err(io::Error::other)?;
         serialport::SerialPort::set_timeout(&mut master, Duration::from_millis(1)).map_err(io::Error::other)?;
         let path = serialport::SerialPort::name(&slave).unwrap_or_default();
-        let stop = Arc::new(AtomicBool::new(false));
-        let sim = sim.map(|s| Arc::new(Mutex::new(s)));
-        let handle = {
-            let stop = stop.clone();
-            let sim = sim.clone();
-            std::thread::Builder::new().name("rig-emulator".into()).spawn(move || {
+        let worker = {
+            crate::worker::Worker::spawn("rig-emulator", move |stop| {
                 let _keep_pty_open = slave;
                 // The emulator stands in for a board of its own: ask to be
                 // scheduled first (refused quietly without the privilege).
@@ -490,35 +467,24 @@ impl EmulatorThread {
                 let mut fw = Firmware::new(cfg);
                 fw.tap = tap;
                 let advance = |fw: &Firmware, now: Duration| {
-                    if let Some(s) = &sim {
+                    if let Some(m) = &mechanism {
                         // A poisoned lock means a renderer panicked: keep
                         // serving the firmware regardless.
-                        let mut d = s.lock().unwrap_or_else(|e| e.into_inner());
-                        d.advance(fw, now);
+                        m.lock().unwrap_or_else(|e| e.into_inner()).advance(fw.velocity_fractions(), now);
                     }
                 };
-                serve_loop(&mut master, &mut fw, Instant::now(), |_| stop.load(Ordering::Relaxed), advance, false)
+                serve_loop(&mut master, &mut fw, Instant::now(), |_| stop.requested(), advance, false)
             })?
         };
-        Ok(Self { path, sim, stop, handle: Some(handle) })
+        Ok(Self { path, worker: Some(worker) })
     }
 
     /// Stops the emulator (as if the board lost power) and reports how it ended.
     pub fn shutdown(mut self) -> io::Result<()> {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        match self.handle.take().map(|h| h.join()) {
-            Some(Ok(r)) => r,
-            Some(Err(_)) => Err(io::Error::other("the emulator thread panicked")),
+        match self.worker.take().map(|w| w.join()) {
+            Some(Some(r)) => r,
+            Some(None) => Err(io::Error::other("the emulator thread panicked")),
             None => Ok(()),
-        }
-    }
-}
-
-impl Drop for EmulatorThread {
-    fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
         }
     }
 }
@@ -617,66 +583,16 @@ mod tests {
     }
 
     #[test]
-    fn an_emulator_thread_serves_a_pty_and_drives_the_simulated_rig() {
-        use crate::rig::link::{LinkEvent, RigLink, open_serial};
-        let cfg = crate::sim::SimConfig::default();
-        let rig = crate::sim::SimRig::new(cfg, std::sync::Arc::new(crate::sim::Phantom::default()), 1).unwrap();
-        let relaxed = FirmwareConfig { watchdog: Duration::from_millis(400), ..Default::default() };
-        let emu = EmulatorThread::spawn(relaxed, Some(SimDrive::new(rig))).unwrap();
-        let sim = emu.sim.clone().unwrap();
-        let before = sim.lock().unwrap().rig.state().positions.translation_mm;
-        let dir = tempfile::tempdir().unwrap();
-        let mut s = open_serial(&emu.path, dir.path(), Instant::now()).unwrap();
-        s.arm(Instant::now()).unwrap();
-        let t0 = Instant::now();
-        while t0.elapsed() < Duration::from_millis(300) {
-            s.command(crate::rig::JoystickState::new(1.0, 0.0, 0.0), Instant::now()).unwrap();
-            s.poll(Instant::now());
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        let after = sim.lock().unwrap().rig.state().positions.translation_mm;
-        assert!(after > before, "console -> pty -> firmware -> simulated catheter: {before} -> {after}");
-        assert!(s.status().is_some_and(|st| st.positions[0] > 0));
-        emu.shutdown().unwrap();
-        let t1 = Instant::now();
-        let mut lost = false;
-        while t1.elapsed() < Duration::from_millis(500) && !lost {
-            let _ = s.command(crate::rig::JoystickState::ZERO, Instant::now());
-            lost = s.poll(Instant::now()).iter().any(|e| matches!(e, LinkEvent::Lost(_)));
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        assert!(lost, "the console notices the emulator is gone");
-    }
-
-    #[test]
-    fn the_motors_drive_the_simulated_rig() {
-        let cfg = crate::sim::SimConfig::default();
-        let rig = crate::sim::SimRig::new(cfg, std::sync::Arc::new(crate::sim::Phantom::default()), 1).unwrap();
-        let mut drive = SimDrive::new(rig);
-        let mut b = Bench::new();
-        let before = drive.rig.state().positions.translation_mm;
-        b.send(Message::Arm);
-        for _ in 0..100 {
-            b.send(Message::Motion([FULL_SCALE, 0, 0]));
-            b.run(10 * MS);
-            drive.advance(&b.fw, b.now);
-        }
-        let after = drive.rig.state().positions.translation_mm;
-        assert!(after > before, "the simulated catheter advanced: {before} -> {after}");
-        assert!(drive.rig.tick_index() >= 29, "about 30 sim ticks a second: {}", drive.rig.tick_index());
-    }
-
-    #[test]
     fn powers_up_in_reset_and_arms() {
         let mut b = Bench::new();
         b.run(MS);
         let s = b.statuses();
-        assert_eq!(s[0].fault, Fault::Reset);
+        assert_eq!(s[0].fault, FaultCode::Reset);
         assert_eq!(s[0].state, RigState::Fault);
         assert!(!s[0].positions_valid());
         b.send(Message::Arm);
         assert_eq!(b.fw.state(), RigState::Armed);
-        assert_eq!(b.fw.fault(), Fault::None);
+        assert_eq!(b.fw.fault(), FaultCode::None);
     }
 
     #[test]
@@ -706,7 +622,7 @@ mod tests {
         let mut tripped = None;
         for _ in 0..200 {
             b.run(MS);
-            if b.fw.fault() == Fault::Watchdog {
+            if b.fw.fault() == FaultCode::Watchdog {
                 tripped = Some(b.now - last);
                 break;
             }
@@ -720,7 +636,7 @@ mod tests {
         let p = b.fw.positions();
         b.drive([FULL_SCALE, 0, 0], 50 * MS);
         assert_eq!(b.fw.positions(), p);
-        assert_eq!(b.fw.fault(), Fault::Watchdog);
+        assert_eq!(b.fw.fault(), FaultCode::Watchdog);
     }
 
     #[test]
@@ -747,7 +663,7 @@ mod tests {
             assert_eq!(b.fw.state(), RigState::Armed, "after {} drops", i + 1);
         }
         b.fw.receive(&[1, 2, 3, 0], b.now);
-        assert_eq!(b.fw.fault(), Fault::Link);
+        assert_eq!(b.fw.fault(), FaultCode::Link);
         // Spread over more than a second, four drops are fine.
         let mut b = Bench::new();
         b.send(Message::Arm);
@@ -777,7 +693,7 @@ mod tests {
         let mut b = Bench::new();
         b.send(Message::Arm);
         b.drive([-FULL_SCALE, 0, 0], 4000 * MS);
-        assert_eq!(b.fw.fault(), Fault::Limit);
+        assert_eq!(b.fw.fault(), FaultCode::Limit);
         assert!(b.fw.status().limit_switch(0));
 
         // After homing, the soft maximum stops the axis on it.
@@ -789,7 +705,7 @@ mod tests {
         b.drive([0, 0, 0], 6000 * MS);
         assert!(b.fw.status().positions_valid());
         b.drive([0, FULL_SCALE, 0], 1000 * MS);
-        assert_eq!(b.fw.fault(), Fault::Limit);
+        assert_eq!(b.fw.fault(), FaultCode::Limit);
         assert_eq!(b.fw.positions()[1], b.fw.axis_config()[1].max_position);
         assert!(!b.fw.status().positions_valid(), "after LIMIT the axes must be homed again");
     }
@@ -800,7 +716,7 @@ mod tests {
         b.send(Message::Arm);
         b.drive([FULL_SCALE, 0, 0], 400 * MS);
         b.send(Message::Stop);
-        assert_eq!(b.fw.fault(), Fault::Stop);
+        assert_eq!(b.fw.fault(), FaultCode::Stop);
         assert!(b.fw.enabled(), "still decelerating");
         b.drive([FULL_SCALE, 0, 0], 400 * MS);
         assert!(!b.fw.enabled());

@@ -15,7 +15,7 @@ use serde::Serialize;
 use crate::rig::JoystickState;
 use crate::rig::emulator::{self, Firmware, FirmwareConfig};
 use crate::rig::link::Link;
-use crate::rig::protocol::{Fault, Message};
+use crate::rig::protocol::{FaultCode, Message};
 
 /// What is done to the console's bytes once injection starts.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -149,7 +149,7 @@ pub struct InjectionResult {
 
 #[derive(Default)]
 struct Timeline {
-    faults: Vec<Fault>,
+    faults: Vec<FaultCode>,
     last_fed_before_fault: Option<Duration>,
     faulted_at: Option<Duration>,
     stopped_at: Option<Duration>,
@@ -178,7 +178,7 @@ pub fn run_one(injection: Injection, settle: Duration, watch: Duration, seed: u6
             let r = emulator::serve(&mut master, &mut fw, None, start, |fw| {
                 if let Ok(mut t) = timeline.lock() {
                     let f = fw.fault();
-                    if f != Fault::None && f != Fault::Reset && t.faults.last() != Some(&f) {
+                    if f != FaultCode::None && f != FaultCode::Reset && t.faults.last() != Some(&f) {
                         t.faults.push(f);
                         if t.last_fed_before_fault.is_none() {
                             t.last_fed_before_fault = Some(fw.last_fed());
@@ -217,7 +217,7 @@ pub fn run_one(injection: Injection, settle: Duration, watch: Duration, seed: u6
             if console_saw.is_none() {
                 match e {
                     crate::rig::link::LinkEvent::Lost(c) => console_saw = Some(format!("link lost: {c}")),
-                    crate::rig::link::LinkEvent::Fault(f) if f != Fault::Reset => console_saw = Some(format!("fault {f}")),
+                    crate::rig::link::LinkEvent::Fault(f) if f != FaultCode::Reset => console_saw = Some(format!("fault {f}")),
                     _ => {}
                 }
             }

@@ -26,6 +26,12 @@ impl Frame {
         image::RgbImage::from_raw(self.width, self.height, self.rgb.clone()).unwrap_or_else(|| image::RgbImage::new(self.width, self.height))
     }
 
+    /// An image file as a frame (none if it is missing or unreadable).
+    pub fn open_image(path: &std::path::Path) -> Option<Frame> {
+        let img = image::open(path).ok()?.to_rgb8();
+        Some(Frame { width: img.width(), height: img.height(), rgb: img.into_raw(), time: Timestamp::default() })
+    }
+
     /// A stable 64-bit FNV-1a hash of the pixels, for determinism checks.
     pub fn content_hash(&self) -> u64 {
         let mut h: u64 = 0xcbf2_9ce4_8422_2325;

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use thiserror::Error;
 
 use crate::rig::lock::{LockError, RigLock};
-use crate::rig::protocol::{AxisConfig, DecodeError, FULL_SCALE, Fault, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode};
+use crate::rig::protocol::{AxisConfig, DecodeError, FULL_SCALE, FaultCode, FrameReader, Message, Packet, RigState, SeqWindow, Status, encode};
 use crate::rig::{Axis, AxisLimits, AxisPositions, AxisSpeeds, JoystickState};
 
 /// MOTION from a joystick state (clamped; NaN becomes zero).
@@ -57,7 +57,7 @@ pub enum LinkEvent {
     /// A fresh STATUS.
     Status(Status),
     /// The firmware latched a fault (reported once per change).
-    Fault(Fault),
+    Fault(FaultCode),
     /// The link is lost: the console commands zero, leaves autonomy, and
     /// does not re-arm by itself.
     Lost(LossCause),
@@ -139,7 +139,7 @@ pub struct Link<P> {
     resumed: bool,
     /// A loss not yet reported by `poll`.
     unannounced: bool,
-    last_fault: Option<Fault>,
+    last_fault: Option<FaultCode>,
     counters: LinkCounters,
     /// The seq of the last MOTION sent, for the echo check.
     pub last_sent: Option<(u16, Instant)>,
@@ -221,7 +221,7 @@ impl<P: Read + Write> Link<P> {
                 Err(e) => self.counters.count(e),
                 Ok(Packet { seq, message: Message::Status(s) }) => {
                     // The firmware restarted: its counter starts again.
-                    if s.fault == Fault::Reset && !self.window.is_fresh(seq) {
+                    if s.fault == FaultCode::Reset && !self.window.is_fresh(seq) {
                         self.window.reset();
                     }
                     if !self.window.accept(seq) {
@@ -527,7 +527,7 @@ mod tests {
         let s = link.status().copied().unwrap();
         assert_eq!(s.state, RigState::Armed);
         assert!(s.positions[0] > 0 && s.positions[2] < 0, "{s:?}");
-        assert_eq!(faults, vec![Fault::Reset], "RESET at power-up, then none");
+        assert_eq!(faults, vec![FaultCode::Reset], "RESET at power-up, then none");
         assert!(link.lost().is_none());
         assert_eq!(link.counters().dropped(), 0);
     }
@@ -567,7 +567,7 @@ mod tests {
     fn corrupt_and_stale_status_are_counted_not_used() {
         let t0 = Instant::now();
         let mut link = Link::new(Cable::default(), t0);
-        let st = Status { echo_seq: 0, state: RigState::Disarmed, fault: Fault::None, positions: [1, 2, 3], velocities: [0; 3], flags: 0 };
+        let st = Status { echo_seq: 0, state: RigState::Disarmed, fault: FaultCode::None, positions: [1, 2, 3], velocities: [0; 3], flags: 0 };
         let good = encode(&Packet { seq: 10, message: Message::Status(st) });
         let mut bad = good.clone();
         bad[5] = bad[5].wrapping_add(1).max(1);

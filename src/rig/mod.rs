@@ -11,6 +11,15 @@ pub mod tick;
 pub use frame::Frame;
 pub use tick::{CommandSource, Event, EventKind, Mode, TickRecord};
 
+/// One press, repeat or release of a keyboard stick key: the axis and the
+/// deflection it asks for. A word of the operator's stick, carried by the
+/// session's messages from the console to the keyboard stick.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum StickKey {
+    Press(Axis, f32),
+    Release(Axis, f32),
+}
+
 use std::fmt;
 use std::str::FromStr;
 

@@ -49,7 +49,7 @@ pub enum RigState {
 
 /// A latched fault (spec table "Faults").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Fault {
+pub enum FaultCode {
     None = 0,
     Watchdog = 1,
     Link = 2,
@@ -58,32 +58,32 @@ pub enum Fault {
     Reset = 5,
 }
 
-impl Fault {
+impl FaultCode {
     pub fn name(self) -> &'static str {
         match self {
-            Fault::None => "NONE",
-            Fault::Watchdog => "WATCHDOG",
-            Fault::Link => "LINK",
-            Fault::Limit => "LIMIT",
-            Fault::Stop => "STOP",
-            Fault::Reset => "RESET",
+            FaultCode::None => "NONE",
+            FaultCode::Watchdog => "WATCHDOG",
+            FaultCode::Link => "LINK",
+            FaultCode::Limit => "LIMIT",
+            FaultCode::Stop => "STOP",
+            FaultCode::Reset => "RESET",
         }
     }
 
-    fn from_u8(v: u8) -> Option<Fault> {
+    fn from_u8(v: u8) -> Option<FaultCode> {
         Some(match v {
-            0 => Fault::None,
-            1 => Fault::Watchdog,
-            2 => Fault::Link,
-            3 => Fault::Limit,
-            4 => Fault::Stop,
-            5 => Fault::Reset,
+            0 => FaultCode::None,
+            1 => FaultCode::Watchdog,
+            2 => FaultCode::Link,
+            3 => FaultCode::Limit,
+            4 => FaultCode::Stop,
+            5 => FaultCode::Reset,
             _ => return None,
         })
     }
 }
 
-impl std::fmt::Display for Fault {
+impl std::fmt::Display for FaultCode {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
     }
@@ -99,7 +99,7 @@ pub struct Status {
     /// seq of the last console frame the firmware accepted.
     pub echo_seq: u16,
     pub state: RigState,
-    pub fault: Fault,
+    pub fault: FaultCode,
     /// Steps: translation, rotation, knob.
     pub positions: [i32; 3],
     /// Same scale as MOTION.
@@ -297,7 +297,7 @@ pub fn from_bytes(b: &[u8]) -> Result<Packet, DecodeError> {
                 2 => RigState::Fault,
                 _ => return Err(DecodeError::Range),
             };
-            let fault = Fault::from_u8(p[3]).ok_or(DecodeError::Range)?;
+            let fault = FaultCode::from_u8(p[3]).ok_or(DecodeError::Range)?;
             Message::Status(Status { echo_seq: u16_at(p, 0), state, fault, positions: [i32_at(p, 4), i32_at(p, 8), i32_at(p, 12)], velocities: [i16_at(p, 16), i16_at(p, 18), i16_at(p, 20)], flags: p[22] })
         }
     };
@@ -414,7 +414,7 @@ mod tests {
             [arb_axis(), arb_axis(), arb_axis()].prop_map(Message::Config),
             (any::<u16>(), 0u8..3, 0u8..6, any::<[i32; 3]>(), [arb_vel(), arb_vel(), arb_vel()], 0u8..16).prop_map(|(e, st, f, positions, velocities, flags)| {
                 let state = [RigState::Disarmed, RigState::Armed, RigState::Fault][st as usize];
-                let fault = Fault::from_u8(f).unwrap_or(Fault::None);
+                let fault = FaultCode::from_u8(f).unwrap_or(FaultCode::None);
                 Message::Status(Status { echo_seq: e, state, fault, positions, velocities, flags })
             }),
         ]
@@ -487,7 +487,7 @@ mod tests {
     #[test]
     fn every_single_byte_corruption_of_each_type_is_rejected() {
         // Exhaustive, not sampled: each position, each of the 255 changes.
-        let s = Status { echo_seq: 0x1234, state: RigState::Armed, fault: Fault::None, positions: [0, -5, 1 << 20], velocities: [0, 300, -32767], flags: 9 };
+        let s = Status { echo_seq: 0x1234, state: RigState::Armed, fault: FaultCode::None, positions: [0, -5, 1 << 20], velocities: [0, 300, -32767], flags: 9 };
         let msgs = [Message::Arm, Message::Motion([0, 32767, -1]), Message::Home(5), Message::Config([AxisConfig::default(); 3]), Message::Status(s)];
         for m in msgs {
             let p = Packet { seq: 0x00ff, message: m };

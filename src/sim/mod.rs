@@ -21,6 +21,30 @@ pub use expert::Expert;
 pub use phantom::Phantom;
 pub use render::Renderer;
 
+/// The simulated rig behind the emulated firmware: each simulator tick
+/// takes the motors' velocities as its joystick state, so console -> serial
+/// -> firmware -> simulated catheter and camera is the whole real path.
+pub struct SimDrive {
+    pub rig: SimRig,
+    next_at: std::time::Duration,
+}
+
+impl SimDrive {
+    pub fn new(rig: SimRig) -> Self {
+        Self { rig, next_at: std::time::Duration::ZERO }
+    }
+}
+
+impl crate::rig::emulator::Mechanism for SimDrive {
+    fn advance(&mut self, velocity: JoystickState, now: std::time::Duration) {
+        let dt = std::time::Duration::from_secs_f64(self.rig.config().dt());
+        while self.next_at <= now {
+            self.rig.apply(velocity);
+            self.next_at += dt;
+        }
+    }
+}
+
 #[derive(Debug, Error)]
 pub enum SimError {
     #[error("simulator setting {field} = {value} is out of range: {fix}")]
@@ -226,6 +250,17 @@ impl SimRig {
         self.tick += 1;
     }
 
+    /// Where the tip and `target`'s dot appear in the picture, as fractions
+    /// of its width and height (the console marks them on the camera).
+    pub fn marks(&self, target: Option<Target>) -> ((f32, f32), Option<(f32, f32)>) {
+        let (w, h) = (self.renderer.width().max(1) as f64, self.renderer.height().max(1) as f64);
+        let frac = |p: geom::Vec2| {
+            let (x, y) = self.renderer.project(p);
+            ((x / w) as f32, (y / h) as f32)
+        };
+        (frac(self.state().tip), target.map(|t| frac(self.phantom.target(t).point)))
+    }
+
     pub fn reached(&self, target: Target) -> bool {
         self.tip_on(&self.state(), target)
     }
@@ -233,26 +268,6 @@ impl SimRig {
     /// Whether the tip of `state` is within the reach radius of `target`.
     pub fn tip_on(&self, state: &CatheterState, target: Target) -> bool {
         state.tip.dist(self.phantom.target(target).point) <= self.cfg.reach_radius_mm
-    }
-}
-
-/// The metadata of a simulated episode.
-pub fn episode_meta(cfg: &SimConfig, target: Target, episode_id: String, seed: u64, image_format: crate::record::ImageFormat) -> crate::record::EpisodeMeta {
-    crate::record::EpisodeMeta {
-        format_version: crate::record::FORMAT_VERSION,
-        scenario: target,
-        episode_id,
-        operator: "expert (scripted)".into(),
-        source: "simulator".into(),
-        config_json: serde_json::to_string(cfg).unwrap_or_default(),
-        seed,
-        fps: cfg.fps,
-        software_version: env!("CARGO_PKG_VERSION").into(),
-        goal: crate::record::EpisodeMeta::goal_for(target),
-        camera_width: cfg.camera.width,
-        camera_height: cfg.camera.height,
-        image_format,
-        labels: Default::default(),
     }
 }
 

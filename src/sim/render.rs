@@ -151,6 +151,10 @@ impl Renderer {
     pub fn width(&self) -> u32 {
         self.width
     }
+    /// Where a world point (mm) appears in the picture, in pixels.
+    pub fn project(&self, p: Vec2) -> (f64, f64) {
+        self.pose.project(p)
+    }
     pub fn height(&self) -> u32 {
         self.height
     }

@@ -165,3 +165,68 @@ fn bad_settings_name_the_field_and_the_fix() {
     let c = SimConfig::load(&p).unwrap();
     assert_eq!((c.fps, c.camera.width, c.camera.height), (60.0, 128, 224));
 }
+
+#[test]
+fn an_emulator_thread_serves_a_pty_and_drives_the_simulated_rig() {
+    use crate::rig::emulator::{EmulatorThread, FirmwareConfig};
+    use crate::rig::link::{LinkEvent, RigLink, open_serial};
+    use std::time::{Duration, Instant};
+    let cfg = crate::sim::SimConfig::default();
+    let rig = crate::sim::SimRig::new(cfg, std::sync::Arc::new(crate::sim::Phantom::default()), 1).unwrap();
+    let relaxed = FirmwareConfig { watchdog: Duration::from_millis(400), ..Default::default() };
+    let sim = Arc::new(std::sync::Mutex::new(SimDrive::new(rig)));
+    let emu = EmulatorThread::spawn(relaxed, Some(sim.clone())).unwrap();
+    let before = sim.lock().unwrap().rig.state().positions.translation_mm;
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = open_serial(&emu.path, dir.path(), Instant::now()).unwrap();
+    s.arm(Instant::now()).unwrap();
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(300) {
+        s.command(crate::rig::JoystickState::new(1.0, 0.0, 0.0), Instant::now()).unwrap();
+        s.poll(Instant::now());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let after = sim.lock().unwrap().rig.state().positions.translation_mm;
+    assert!(after > before, "console -> pty -> firmware -> simulated catheter: {before} -> {after}");
+    assert!(s.status().is_some_and(|st| st.positions[0] > 0));
+    emu.shutdown().unwrap();
+    let t1 = Instant::now();
+    let mut lost = false;
+    while t1.elapsed() < Duration::from_millis(500) && !lost {
+        let _ = s.command(crate::rig::JoystickState::ZERO, Instant::now());
+        lost = s.poll(Instant::now()).iter().any(|e| matches!(e, LinkEvent::Lost(_)));
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(lost, "the console notices the emulator is gone");
+}
+
+#[test]
+fn the_motors_drive_the_simulated_rig() {
+    use crate::rig::emulator::{Firmware, FirmwareConfig, Mechanism};
+    use crate::rig::protocol::{FULL_SCALE, Message, Packet, encode};
+    use std::time::Duration;
+    const MS: Duration = Duration::from_millis(1);
+    let mut fw = Firmware::new(FirmwareConfig::default());
+    let mut now = Duration::ZERO;
+    let mut seq = 100u16;
+    let mut send = |fw: &mut Firmware, m: Message, now: Duration| {
+        seq = seq.wrapping_add(1);
+        fw.receive(&encode(&Packet { seq, message: m }), now);
+    };
+    let cfg = crate::sim::SimConfig::default();
+    let rig = crate::sim::SimRig::new(cfg, std::sync::Arc::new(crate::sim::Phantom::default()), 1).unwrap();
+    let mut drive = SimDrive::new(rig);
+    let before = drive.rig.state().positions.translation_mm;
+    send(&mut fw, Message::Arm, now);
+    for _ in 0..100 {
+        send(&mut fw, Message::Motion([FULL_SCALE, 0, 0]), now);
+        for _ in 0..10 {
+            now += MS;
+            fw.tick(now);
+        }
+        drive.advance(fw.velocity_fractions(), now);
+    }
+    let after = drive.rig.state().positions.translation_mm;
+    assert!(after > before, "the simulated catheter advanced: {before} -> {after}");
+    assert!(drive.rig.tick_index() >= 29, "about 30 sim ticks a second: {}", drive.rig.tick_index());
+}

@@ -1,4 +1,6 @@
-//! Rolling percentiles for the loop's health (jitter, inference latency).
+//! Percentiles, one rule for the whole project (nearest rank: the smallest
+//! sample with at least p % of the samples at or below it), and rolling
+//! windows of them for the loop's health (jitter, inference latency).
 
 use std::collections::VecDeque;
 
@@ -33,6 +35,12 @@ impl Rolling {
     pub fn percentiles<const N: usize>(&self, ps: [f64; N]) -> [f64; N] {
         percentiles(self.samples.iter().copied().collect(), ps)
     }
+}
+
+/// The median by the same rule (the lower middle of an even count).
+pub fn median(v: &[f64]) -> f64 {
+    let [m] = percentiles(v.to_vec(), [50.0]);
+    m
 }
 
 /// Nearest-rank percentiles of `v` (0 when empty).
