@@ -15,16 +15,23 @@ use crate::record::EpisodeMeta;
 use crate::record::reader::{EncodedFrame, EpisodeReader, Item};
 use crate::rig::{EventKind, Frame};
 
-/// The simulated camera of a rig moved by someone else (the emulator).
+/// How long after the loop's tick the simulated camera renders.
+const LOOP_OFFSET: Duration = Duration::from_millis(1);
+
+/// The simulated camera on a thread of its own, of a rig moved by the
+/// loop or by the emulator: it copies the catheter under the lock and
+/// renders outside it, so the loop never waits for a render.
 pub struct SimViewCamera {
     pub sim: SharedSim,
     pub period: Duration,
     next: Instant,
+    view: Option<crate::sim::SimView>,
+    what: &'static str,
 }
 
 impl SimViewCamera {
-    pub fn new(sim: SharedSim, fps: f64) -> Self {
-        Self { sim, period: Duration::from_secs_f64(1.0 / fps.max(1.0)), next: Instant::now() }
+    pub fn new(sim: SharedSim, fps: f64, what: &'static str) -> Self {
+        Self { sim, period: Duration::from_secs_f64(1.0 / fps.max(1.0)), next: Instant::now(), view: None, what }
     }
 }
 
@@ -32,12 +39,35 @@ impl CameraSource for SimViewCamera {
     fn next_frame(&mut self, _timeout: Duration) -> Result<Option<Frame>, CameraError> {
         std::thread::sleep(self.next.saturating_duration_since(Instant::now()));
         self.next = (self.next + self.period).max(Instant::now());
+        let (catheter, time, fresh_view, moved_at) = {
+            let s = self.sim.lock().unwrap_or_else(|e| e.into_inner());
+            // A reset made a new rig: a new view of it (made under the lock, once).
+            let fresh = self.view.as_ref().is_none_or(|v| v.seed != s.rig.seed()).then(|| s.rig.view());
+            (s.rig.catheter().clone(), s.rig.time(), fresh, s.moved_at)
+        };
+        // Moved by the loop: render just after its next tick, so that the
+        // render is done long before the tick after (the loop wakes on a
+        // quiet machine; a busy neighbour delays an RT wake-up by
+        // milliseconds on a virtual machine).
+        if let Some(t) = moved_at {
+            let now = Instant::now();
+            let mut next = t + self.period + LOOP_OFFSET;
+            while next <= now {
+                next += self.period;
+            }
+            self.next = next;
+        }
+        if let Some(v) = fresh_view {
+            self.view = Some(v);
+        }
         let mut f = Frame::default();
-        self.sim.lock().unwrap_or_else(|e| e.into_inner()).rig.render(&mut f);
+        if let Some(v) = &mut self.view {
+            v.render(&catheter, time, &mut f);
+        }
         Ok(Some(f))
     }
     fn describe(&self) -> String {
-        "simulated camera (emulated rig)".into()
+        format!("simulated camera ({})", self.what)
     }
 }
 

@@ -194,15 +194,18 @@ impl Runtime {
                 None => s,
             }
         };
-        // The simulated rig in the loop draws its own picture (no thread);
-        // any other simulated view, or an injected freeze, needs a camera thread.
-        let in_loop = rig.render(&mut crate::rig::Frame::default());
+        // In lockstep the simulated rig draws its picture in the tick (the
+        // frame is the tick's, every time). In real time the picture is
+        // rendered on the camera's thread, off the loop's (it took
+        // milliseconds of the tick: jitter p99 1.5 ms).
+        let in_loop = cfg.lockstep && rig.render(&mut crate::rig::Frame::default());
         let opener: Option<CameraOpener> = match &cfg.devices.camera {
             CameraChoice::Sim if in_loop && freeze.is_none() => None,
             CameraChoice::Sim => {
                 let s = rig.simulated().ok_or_else(|| SessionError::Choice("the simulated camera needs the simulated or emulated rig".into()))?;
                 let fps = cfg.sim.fps;
-                Some(Box::new(move || Ok(wrap(Box::new(SimViewCamera::new(s, fps))))))
+                let what = if cfg.devices.rig == RigChoice::Sim { "simulated rig" } else { "emulated rig" };
+                Some(Box::new(move || Ok(wrap(Box::new(SimViewCamera::new(s, fps, what))))))
             }
             CameraChoice::V4l(d) => {
                 let spec = CameraSpec { device: d.clone(), ..cfg.camera_spec.clone() };

@@ -64,7 +64,9 @@ impl SessionRig for LoopSim {
         true
     }
     fn command(&mut self, c: JoystickState) {
-        lock_sim(&self.0).rig.apply(c);
+        let mut s = lock_sim(&self.0);
+        s.rig.apply(c);
+        s.moved_at = Some(Instant::now());
     }
     fn arm(&mut self) {}
     fn stop(&mut self) {}

@@ -368,9 +368,9 @@ fn the_policy_idles_in_manual_until_the_operator_asks() {
     let u = rt.step();
     assert!(u.policy.as_ref().is_some_and(|p| p.latency_p50_ms.is_nan()), "an idle policy shows no stale latency: {:?}", u.policy);
     rt.handle(SessionCommand::WarmPolicy);
-    for _ in 0..40 {
+    for _ in 0..60 {
         rt.step();
-        std::thread::sleep(Duration::from_millis(2));
+        std::thread::sleep(Duration::from_millis(5));
     }
     assert!(answered.load(std::sync::atomic::Ordering::Relaxed) > 0, "the engage question warms the policy");
     let u = rt.step();

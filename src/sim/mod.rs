@@ -27,11 +27,15 @@ pub use render::Renderer;
 pub struct SimDrive {
     pub rig: SimRig,
     next_at: std::time::Duration,
+    /// When a control loop last moved the rig one tick (none when the
+    /// emulator moves it): a camera on another thread renders just after
+    /// the loop's tick, not at a moment of its own.
+    pub moved_at: Option<std::time::Instant>,
 }
 
 impl SimDrive {
     pub fn new(rig: SimRig) -> Self {
-        Self { rig, next_at: std::time::Duration::ZERO }
+        Self { rig, next_at: std::time::Duration::ZERO, moved_at: None }
     }
 }
 
@@ -199,13 +203,45 @@ pub struct SimRig {
     body: Vec<geom::Vec2>,
     tick: u64,
     wall_start_ns: u64,
+    seed: u64,
+}
+
+/// The rig's camera on another thread: its own renderer (the same pose,
+/// lighting and palette), fed a copy of the catheter, so that a render
+/// (milliseconds) never holds the rig the loop moves.
+pub struct SimView {
+    cfg: SimConfig,
+    phantom: Arc<Phantom>,
+    renderer: Renderer,
+    body: Vec<geom::Vec2>,
+    /// The rig it was made for (a reset makes a new rig, with a new seed).
+    pub seed: u64,
+}
+
+impl SimView {
+    /// Draws `catheter` as the camera sees it, stamped `time`.
+    pub fn render(&mut self, catheter: &Catheter, time: Timestamp, frame: &mut Frame) {
+        catheter.body(&self.cfg, &self.phantom, 2.0, &mut self.body);
+        self.renderer.render(&self.body, frame);
+        frame.time = time;
+    }
 }
 
 impl SimRig {
     pub fn new(cfg: SimConfig, phantom: Arc<Phantom>, seed: u64) -> Result<Self, SimError> {
         cfg.validate()?;
         let renderer = Renderer::new(&cfg.camera, cfg.catheter.diameter_mm, &phantom, sub_seed(seed, "camera"));
-        Ok(Self { cfg, phantom, catheter: Catheter::new(), renderer, body: Vec::new(), tick: 0, wall_start_ns: 0 })
+        Ok(Self { cfg, phantom, catheter: Catheter::new(), renderer, body: Vec::new(), tick: 0, wall_start_ns: 0, seed })
+    }
+
+    /// A renderer of this rig's camera for another thread (`SimView`).
+    pub fn view(&self) -> SimView {
+        let renderer = Renderer::new(&self.cfg.camera, self.cfg.catheter.diameter_mm, &self.phantom, sub_seed(self.seed, "camera"));
+        SimView { cfg: self.cfg, phantom: self.phantom.clone(), renderer, body: Vec::new(), seed: self.seed }
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
     }
 
     /// Stamps ticks with wall-clock time from `wall_start_ns` on (default 0,
