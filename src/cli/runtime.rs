@@ -165,7 +165,7 @@ fn hangup_flag() -> anyhow::Result<Arc<AtomicBool>> {
 fn describe(u: &TickUpdate) -> String {
     let c = u.record.commanded;
     let p = u.record.positions;
-    let policy = u.policy.as_ref().map(|p| format!("  policy p50 {:.1} ms p99 {:.1} ms", p.latency_p50_ms, p.latency_p99_ms)).unwrap_or_default();
+    let policy = u.policy.as_ref().map(|p| if p.latency_p50_ms.is_finite() { format!("  policy p50 {:.1} ms p99 {:.1} ms", p.latency_p50_ms, p.latency_p99_ms) } else { "  policy idle".to_string() }).unwrap_or_default();
     format!(
         "tick {:6}  {:10}  cmd {:+.2} {:+.2} {:+.2}  at {:7.1} mm {:+6.1} deg {:+6.1} deg  jitter p99 {:.2} ms{policy}",
         u.record.tick,

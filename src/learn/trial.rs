@@ -701,10 +701,15 @@ mod tests {
         }
     }
 
+    /// One lockstep run on the default simulator; tests change what they test.
+    fn one_run(timeout_s: f64) -> TrialOptions {
+        TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim: SimConfig::default(), timeout_s, traces: true, relabel: None, frames_as_recorded: None, translation_gain: 1.0 }
+    }
+
     #[test]
     fn a_trace_rides_the_expert_in_shadow_and_names_a_wrong_branch() {
-        let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 20.0, traces: true, relabel: None, frames_as_recorded: None, translation_gain: 1.0 };
+        let o = one_run(20.0);
+        let sim = o.sim;
         let ph = Arc::new(Phantom::default());
         // P3 (right internal iliac) is off to the side of the first bifurcation.
         let t = Target::new(3).unwrap();
@@ -731,18 +736,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("rollouts");
         let sim = SimConfig::default();
-        let o = TrialOptions {
-            targets: vec![],
-            runs: 1,
-            seed: 5,
-            mode: TrialMode::Lockstep,
-            sim,
-            timeout_s: 60.0,
-            traces: false,
-            relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: 0.0 }),
-            frames_as_recorded: None,
-            translation_gain: 1.0,
-        };
+        let o = TrialOptions { seed: 5, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: 0.0 }), ..one_run(60.0) };
         let ph = Arc::new(Phantom::default());
         let t = Target::new(3).unwrap();
         let r = drive(&mut Straight, &o, &ph, t, 0, 1).unwrap();
@@ -803,18 +797,7 @@ mod tests {
         let dir = tmp.path().join("rollouts");
         let sim = SimConfig::default();
         let after = 1.5;
-        let o = TrialOptions {
-            targets: vec![],
-            runs: 1,
-            seed: 5,
-            mode: TrialMode::Lockstep,
-            sim,
-            timeout_s: 60.0,
-            traces: false,
-            relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: after }),
-            frames_as_recorded: None,
-            translation_gain: 1.0,
-        };
+        let o = TrialOptions { seed: 5, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: after }), ..one_run(60.0) };
         let ph = Arc::new(Phantom::default());
         let r = drive(&mut Straight, &o, &ph, Target::new(3).unwrap(), 0, 1).unwrap();
         let (v, at) = r.wrong_branch.clone().unwrap();
@@ -834,8 +817,7 @@ mod tests {
 
     #[test]
     fn the_translation_gain_scales_the_pilots_proposals() {
-        let sim = SimConfig::default();
-        let o = TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim, timeout_s: 3.0, traces: true, relabel: None, frames_as_recorded: None, translation_gain: 0.5 };
+        let o = TrialOptions { translation_gain: 0.5, ..one_run(3.0) };
         let r = drive(&mut Straight, &o, &Arc::new(Phantom::default()), Target::new(3).unwrap(), 0, 1).unwrap();
         let sent: Vec<f32> = r.trace.iter().map(|row| row.sent.translation).collect();
         assert!(sent[10..].iter().all(|&t| (t - 0.5).abs() < 1e-6), "{sent:?}");
