@@ -127,3 +127,18 @@ fn a_real_time_run_s_summary_adds_up() {
     assert!(n("ticks") >= 30, "{text}");
     assert_eq!(n("ticks"), n("autonomous_ticks") + n("manual_ticks") + n("stopped_ticks") + n("replay_ticks"), "{text}");
 }
+
+/// The anatomy generator from the command line: a contact sheet of
+/// anatomies, and the expert driving in one of them.
+#[test]
+fn sim_anatomies_draws_a_sheet_and_the_expert_drives_in_one() {
+    let out = tempfile::tempdir().unwrap();
+    let o = cathnav().args(["sim", "anatomies", "--from", "1", "--count", "2", "--out"]).arg(out.path()).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{text}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(text.contains("anatomy 1: arch type") && text.contains("anatomy 2: arch type"), "{text}");
+    assert!(out.path().join("anatomies.png").is_file());
+    let o = cathnav().args(["sim", "run", "--target", "P8", "--anatomy", "3", "--json"]).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["reached"], true, "{v}");
+}

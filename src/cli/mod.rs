@@ -93,6 +93,9 @@ pub enum SimCommand {
     Run {
         #[arg(long, value_parser = parse_target)]
         target: Target,
+        /// The phantom: 0 is the default one; others are drawn from the seeded anatomy generator.
+        #[arg(long, default_value_t = 0)]
+        anatomy: u64,
         #[arg(long, default_value_t = 1, value_parser = seed, allow_negative_numbers = true)]
         seed: u64,
         /// Render the camera too (slower; the outcome is the same).
@@ -117,6 +120,23 @@ pub enum SimCommand {
         /// With --frames: every how many ticks a frame is written (1 or more).
         #[arg(long, default_value_t = 10, value_parser = count::<u64>)]
         every: u64,
+        /// The phantom: 0 is the default one; others are drawn from the seeded anatomy generator.
+        #[arg(long, default_value_t = 0)]
+        anatomy: u64,
+        #[command(flatten)]
+        sim: SimArgs,
+    },
+    /// A contact sheet of generated anatomies (`anatomies.png`), each with its nine targets, and what was drawn.
+    Anatomies {
+        /// Folder for the picture.
+        #[arg(long, default_value = "out/sim")]
+        out: PathBuf,
+        /// The first anatomy (0 is the default phantom).
+        #[arg(long, default_value_t = 0)]
+        from: u64,
+        /// How many (1 to 64).
+        #[arg(long, default_value_t = 12, value_parser = clap::value_parser!(u64).range(1..=64))]
+        count: u64,
         #[command(flatten)]
         sim: SimArgs,
     },
@@ -285,9 +305,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 
 fn run_sim(c: SimCommand) -> anyhow::Result<()> {
     let phantom = Arc::new(Phantom::default());
+    let of = |n: u64| -> anyhow::Result<Arc<Phantom>> { Ok(Arc::new(sim::anatomy::anatomy(n).map_err(sim::SimError::from)?.0)) };
     match c {
-        SimCommand::Run { target, seed, render, json, sim } => {
+        SimCommand::Run { target, anatomy, seed, render, json, sim } => {
             let cfg = sim.load()?;
+            let phantom = of(anatomy)?;
             let o = ExpertEpisode::new(cfg, phantom, target, seed, render)?.run(|_| {});
             if json {
                 println!("{}", serde_json::to_string_pretty(&o)?);
@@ -302,8 +324,9 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        SimCommand::Show { out, seed, frames, every, sim } => {
+        SimCommand::Show { out, seed, frames, every, anatomy, sim } => {
             let cfg = sim.load()?;
+            let phantom = of(anatomy)?;
             let (img, outcomes) = sim::sheet::contact_sheet(&cfg, &phantom, seed)?;
             let path = out.join("targets.png");
             sim::sheet::save_png(&img, &path)?;
@@ -314,6 +337,17 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
                 let (o, n) = sim::sheet::write_run_frames(&cfg, &phantom, t, seed, every, &dir).with_context(|| format!("writing the frames of the run to {t}"))?;
                 println!("wrote {n} frames of the run to {t} to {} (reached {}, {:.1} s)", dir.display(), if o.reached { "yes" } else { "no" }, o.time_s);
             }
+            Ok(())
+        }
+        SimCommand::Anatomies { out, from, count, sim } => {
+            let cfg = sim.load()?;
+            let (img, draws) = sim::sheet::anatomy_sheet(&cfg, from, count)?;
+            let path = out.join("anatomies.png");
+            sim::sheet::save_png(&img, &path)?;
+            for d in &draws {
+                println!("{d}");
+            }
+            println!("wrote {} ({} anatomies from {from}, four across; every one drivable: the expert reaches all nine targets)", path.display(), draws.len());
             Ok(())
         }
         SimCommand::Generate { args, sim } => record::generate(args, sim.load()?),

@@ -2,6 +2,7 @@
 //! scripted expert. Seeded and deterministic: the same seed gives the same
 //! frames and states, bit for bit.
 
+pub mod anatomy;
 pub mod catheter;
 pub mod expert;
 pub mod geom;
@@ -57,12 +58,14 @@ pub enum SimError {
     ReadConfig { path: String, source: std::io::Error },
     #[error("simulator config {path} is not valid: {message}")]
     ParseConfig { path: String, message: String },
+    #[error(transparent)]
+    Anatomy(#[from] anatomy::AnatomyError),
 }
 
 impl SimError {
     /// A setting or file the user gave (all of them, today): exit code 2.
     pub fn is_bad_input(&self) -> bool {
-        matches!(self, SimError::BadConfig { .. } | SimError::ReadConfig { .. } | SimError::ParseConfig { .. })
+        matches!(self, SimError::BadConfig { .. } | SimError::ReadConfig { .. } | SimError::ParseConfig { .. } | SimError::Anatomy(_))
     }
 }
 

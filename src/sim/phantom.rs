@@ -69,24 +69,26 @@ pub struct Phantom {
 /// How far before a leaf's end its target dot sits, mm.
 const TARGET_BEFORE_END_MM: f64 = 7.0;
 
-struct Spec {
-    name: &'static str,
-    parent: Option<&'static str>,
+pub(super) struct Spec {
+    pub name: &'static str,
+    pub parent: Option<&'static str>,
     /// Bezier control points 1..3 (point 0 is the parent's end, or the entry).
-    ctrl: [(f64, f64); 3],
-    radius: f64,
-    elevation_deg: f64,
-    target: Option<u8>,
+    pub ctrl: [(f64, f64); 3],
+    pub radius: f64,
+    pub elevation_deg: f64,
+    pub target: Option<u8>,
+    /// How far before the vessel's end its target dot sits, mm.
+    pub target_before_end_mm: f64,
 }
 
 const fn v(name: &'static str, parent: Option<&'static str>, ctrl: [(f64, f64); 3], radius: f64, elevation_deg: f64, target: Option<u8>) -> Spec {
-    Spec { name, parent, ctrl, radius, elevation_deg, target }
+    Spec { name, parent, ctrl, radius, elevation_deg, target, target_before_end_mm: TARGET_BEFORE_END_MM }
 }
 
-const ENTRY: (f64, f64) = (205.0, 14.0);
+pub(super) const ENTRY: (f64, f64) = (205.0, 14.0);
 
 /// The default phantom. Widths are several times the 2.5 mm catheter.
-const TREE: &[Spec] = &[
+pub(super) const TREE: &[Spec] = &[
     v("right femoral", None, [(205.0, 40.0), (200.0, 60.0), (196.0, 78.0)], 5.0, 0.0, None),
     v("right internal iliac", Some("right femoral"), [(204.0, 92.0), (232.0, 104.0), (246.0, 128.0)], 3.5, -15.0, Some(3)),
     v("right common iliac", Some("right femoral"), [(192.0, 95.0), (170.0, 108.0), (160.0, 124.0)], 6.0, 0.0, None),
@@ -117,7 +119,12 @@ impl Default for Phantom {
 
 impl Phantom {
     fn build(specs: &[Spec]) -> Self {
-        let entry = Vec2::new(ENTRY.0, ENTRY.1);
+        Self::build_at(specs, ENTRY)
+    }
+
+    /// The tree of `specs` (parents first) from the entry at `entry`.
+    pub(super) fn build_at(specs: &[Spec], entry: (f64, f64)) -> Self {
+        let entry = Vec2::new(entry.0, entry.1);
         let mut vessels: Vec<Vessel> = Vec::with_capacity(specs.len());
         for spec in specs {
             // The table is ordered parents first; a wrong order is a programming error in TREE.
@@ -138,22 +145,23 @@ impl Phantom {
             }
             vessels.push(Vessel { name: spec.name, parent, children: Vec::new(), centreline, radius_mm: spec.radius, start_mm, elevation: spec.elevation_deg.to_radians(), deviation, target: spec.target.and_then(|n| Target::new(n).ok()) });
         }
+        let before_end: Vec<f64> = specs.iter().map(|s| s.target_before_end_mm).collect();
         let mut targets: Vec<TargetSite> = vessels
             .iter()
             .enumerate()
             .filter_map(|(i, v)| {
                 v.target.map(|t| {
-                    let s = v.centreline.length - TARGET_BEFORE_END_MM;
+                    let s = (v.centreline.length - before_end[i]).max(0.0);
                     TargetSite { target: t, vessel: i, depth_mm: v.start_mm + s, point: v.centreline.at(s) }
                 })
             })
             .collect();
         targets.sort_by_key(|t| t.target);
-        Self { vessels, targets, entry, sheath_start: Vec2::new(ENTRY.0, -5.0), field_mm: Vec2::new(300.0, 300.0) }
+        Self { vessels, targets, entry, sheath_start: Vec2::new(entry.x, -5.0), field_mm: Vec2::new(300.0, 300.0) }
     }
 
     pub fn target(&self, t: Target) -> &TargetSite {
-        // The default tree has all nine; `targets` is sorted P1..P9.
+        // Every phantom has all nine (the anatomy generator checks it); `targets` is sorted P1..P9.
         &self.targets[t.index()]
     }
 

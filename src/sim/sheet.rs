@@ -56,6 +56,33 @@ fn ring(img: &mut RgbImage, cx: f64, cy: f64, r: f64, c: Rgb<u8>) {
     }
 }
 
+/// A contact sheet of anatomies `from` .. `from + count - 1`, four across:
+/// each the camera's view with the nine targets ringed, and what was drawn.
+pub fn anatomy_sheet(cfg: &SimConfig, from: u64, count: u64) -> Result<(RgbImage, Vec<super::anatomy::AnatomyDraw>), SimError> {
+    let (w, h) = (cfg.camera.width, cfg.camera.height);
+    let gap = 4;
+    let cols = count.clamp(1, 4) as u32;
+    let rows = count.div_ceil(4).max(1) as u32;
+    let mut sheet = RgbImage::from_pixel(cols * w + (cols + 1) * gap, rows * h + (rows + 1) * gap, Rgb([24, 24, 28]));
+    let mut draws = Vec::new();
+    for (i, n) in (from..from + count).enumerate() {
+        let (phantom, d) = super::anatomy::anatomy(n)?;
+        let phantom = Arc::new(phantom);
+        let mut rig = super::SimRig::new(*cfg, phantom.clone(), 1)?;
+        let mut frame = Frame::default();
+        rig.render(&mut frame);
+        let mut img = frame.to_image();
+        for t in Target::all() {
+            let (cx, cy) = rig.renderer().pose.project(phantom.target(t).point);
+            ring(&mut img, cx, cy, rig.renderer().pose.scale() * cfg.reach_radius_mm * 1.6, Rgb([255, 214, 0]));
+        }
+        let (col, row) = (i as u32 % 4, i as u32 / 4);
+        image::imageops::replace(&mut sheet, &img, (gap + col * (w + gap)) as i64, (gap + row * (h + gap)) as i64);
+        draws.push(d);
+    }
+    Ok((sheet, draws))
+}
+
 pub fn save_png(img: &RgbImage, path: &Path) -> Result<(), SheetError> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|source| SheetError::Folder { path: dir.to_path_buf(), source })?;
