@@ -142,3 +142,40 @@ fn sim_anatomies_draws_a_sheet_and_the_expert_drives_in_one() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["reached"], true, "{v}");
 }
+
+/// `sim generate --anatomies A..B`, and the same run split into shards
+/// (`--shard I/N`): the shards together are the same files, byte for byte;
+/// a recording names its anatomy.
+#[test]
+fn generated_anatomies_shard_into_the_same_dataset() {
+    let d = tempfile::tempdir().unwrap();
+    let small = d.path().join("small.toml");
+    std::fs::write(&small, "[camera]\nwidth = 48\nheight = 48\n").unwrap();
+    let generate = |out: &std::path::Path, shard: Option<&str>| {
+        let mut c = cathnav();
+        c.args(["sim", "generate", "--anatomies", "0..2", "--targets", "P3,P8", "--episodes", "1", "--sim-config"]).arg(&small).arg("--out").arg(out);
+        if let Some(s) = shard {
+            c.args(["--shard", s]);
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let (one, many) = (d.path().join("one"), d.path().join("many"));
+    generate(&one, None);
+    for s in ["1/3", "2/3", "3/3"] {
+        generate(&many, Some(s));
+    }
+    let files = |dir: &std::path::Path| {
+        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir).unwrap().flatten().map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())).collect();
+        v.sort();
+        v
+    };
+    let (a, b) = (files(&one), files(&many));
+    let names: Vec<&str> = a.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, ["P3-ep000.mcap", "P8-ep000.mcap", "a0001-P3-ep000.mcap", "a0001-P8-ep000.mcap", "a0002-P3-ep000.mcap", "a0002-P8-ep000.mcap"]);
+    assert!(a == b, "the shards differ from one run");
+    let o = cathnav().arg("inspect").arg(one.join("a0002-P8-ep000.mcap")).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).lines().any(|l| l == "anatomy    2"), "{}", String::from_utf8_lossy(&o.stdout));
+    let o = cathnav().args(["sim", "generate", "--shard", "4/3", "--out"]).arg(d.path().join("x")).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "a shard past its count is bad input");
+}

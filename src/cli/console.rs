@@ -134,7 +134,7 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
     let goal = a.target.unwrap_or(Target::new(1).map_err(anyhow::Error::msg)?);
     let (handle, join) = spawn_session(&cfg, sim, a.seed, goal, log_file.clone())?;
     let setup = AppSetup {
-        rig: cfg.devices.rig.clone(),
+        rig: rig_label(&cfg, &sim),
         limits: sim.limits,
         goal,
         policy: cfg.policy.clone(),
@@ -154,6 +154,13 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
     result.context("the console's terminal")
 }
 
+/// The rig in words for the banner, and the name of its goal library: on
+/// the simulated rig, with its anatomy (the targets sit elsewhere in another
+/// phantom, so its goal images are its own).
+fn rig_label(cfg: &Config, sim: &crate::sim::SimConfig) -> String {
+    if sim.anatomy != 0 && cfg.devices.rig == "sim" { format!("sim, anatomy {}", sim.anatomy) } else { cfg.devices.rig.clone() }
+}
+
 /// The session on the configured devices (errors name the device and the fix).
 fn spawn_session(cfg: &Config, sim: crate::sim::SimConfig, seed: u64, goal: Target, log_file: Option<String>) -> anyhow::Result<(SessionHandle, Option<std::thread::JoinHandle<SessionReport>>)> {
     let mut sc = SessionConfig::from_choices(&cfg.devices.rig, &cfg.devices.camera, &cfg.devices.pad)?;
@@ -167,7 +174,9 @@ fn spawn_session(cfg: &Config, sim: crate::sim::SimConfig, seed: u64, goal: Targ
         sc.operator = op.clone();
     }
     sc.pad_mapping = cfg.pad.clone();
-    let goals = cfg.goal_dir(&cfg.devices.rig);
+    // Goal images are per rig, and on the simulated rig per anatomy (the
+    // targets sit elsewhere in another phantom).
+    let goals = cfg.goal_dir(&rig_label(cfg, &sim));
     let _ = std::fs::create_dir_all(&goals);
     sc.goal_library = Some(goals);
     sc.log_file = log_file.map(PathBuf::from);
@@ -242,6 +251,16 @@ pub fn bench_from(c: super::policy::BenchCommand) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_simulated_rig_is_named_with_its_anatomy_and_keeps_its_own_goals() {
+        let cfg = Config::default();
+        let mut sim = crate::sim::SimConfig::default();
+        assert_eq!(rig_label(&cfg, &sim), "sim");
+        sim.anatomy = 3;
+        assert_eq!(rig_label(&cfg, &sim), "sim, anatomy 3");
+        assert_ne!(cfg.goal_dir(&rig_label(&cfg, &sim)), cfg.goal_dir("sim"), "anatomy 3's goal images are its own");
+    }
 
     #[test]
     fn a_bad_key_names_the_file_the_key_and_the_fix() {

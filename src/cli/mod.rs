@@ -11,13 +11,12 @@ mod runtime;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use crate::rig::Target;
-use crate::sim::{self, ExpertEpisode, Phantom, SimConfig};
+use crate::sim::{self, ExpertEpisode, SimConfig};
 
 #[derive(Parser, Debug)]
 #[command(name = "cathnav", version, about = "Operator console for the robotic catheter rig and its DINO-CVA pilot")]
@@ -74,14 +73,24 @@ pub struct SimArgs {
     /// Simulator settings (TOML); keys left out keep their defaults.
     #[arg(long, value_name = "FILE")]
     pub sim_config: Option<PathBuf>,
+    /// The simulated phantom: 0 is the default one, others are drawn by the
+    /// seeded anatomy generator (`cathnav sim anatomies` shows them) [over the config's `anatomy`].
+    #[arg(long, value_name = "N")]
+    pub anatomy: Option<u64>,
 }
 
 impl SimArgs {
     fn load(&self) -> anyhow::Result<SimConfig> {
-        match &self.sim_config {
-            Some(p) => Ok(SimConfig::load(p)?),
-            None => Ok(SimConfig::default()),
+        let mut cfg = match &self.sim_config {
+            Some(p) => SimConfig::load(p)?,
+            None => SimConfig::default(),
+        };
+        if let Some(n) = self.anatomy {
+            cfg.anatomy = n;
         }
+        // Drawn (and checked) now: a number with no drivable anatomy is named at once.
+        cfg.phantom()?;
+        Ok(cfg)
     }
 }
 
@@ -93,9 +102,6 @@ pub enum SimCommand {
     Run {
         #[arg(long, value_parser = parse_target)]
         target: Target,
-        /// The phantom: 0 is the default one; others are drawn from the seeded anatomy generator.
-        #[arg(long, default_value_t = 0)]
-        anatomy: u64,
         #[arg(long, default_value_t = 1, value_parser = seed, allow_negative_numbers = true)]
         seed: u64,
         /// Render the camera too (slower; the outcome is the same).
@@ -120,9 +126,6 @@ pub enum SimCommand {
         /// With --frames: every how many ticks a frame is written (1 or more).
         #[arg(long, default_value_t = 10, value_parser = count::<u64>)]
         every: u64,
-        /// The phantom: 0 is the default one; others are drawn from the seeded anatomy generator.
-        #[arg(long, default_value_t = 0)]
-        anatomy: u64,
         #[command(flatten)]
         sim: SimArgs,
     },
@@ -304,12 +307,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn run_sim(c: SimCommand) -> anyhow::Result<()> {
-    let phantom = Arc::new(Phantom::default());
-    let of = |n: u64| -> anyhow::Result<Arc<Phantom>> { Ok(Arc::new(sim::anatomy::anatomy(n).map_err(sim::SimError::from)?.0)) };
     match c {
-        SimCommand::Run { target, anatomy, seed, render, json, sim } => {
+        SimCommand::Run { target, seed, render, json, sim } => {
             let cfg = sim.load()?;
-            let phantom = of(anatomy)?;
+            let phantom = cfg.phantom()?;
             let o = ExpertEpisode::new(cfg, phantom, target, seed, render)?.run(|_| {});
             if json {
                 println!("{}", serde_json::to_string_pretty(&o)?);
@@ -324,9 +325,9 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        SimCommand::Show { out, seed, frames, every, anatomy, sim } => {
+        SimCommand::Show { out, seed, frames, every, sim } => {
             let cfg = sim.load()?;
-            let phantom = of(anatomy)?;
+            let phantom = cfg.phantom()?;
             let (img, outcomes) = sim::sheet::contact_sheet(&cfg, &phantom, seed)?;
             let path = out.join("targets.png");
             sim::sheet::save_png(&img, &path)?;
@@ -351,7 +352,10 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             Ok(())
         }
         SimCommand::Generate { args, sim } => record::generate(args, sim.load()?),
-        SimCommand::Bench { frames, seed, json, sim } => bench::run(sim.load()?, phantom, frames, seed, json),
+        SimCommand::Bench { frames, seed, json, sim } => {
+            let cfg = sim.load()?;
+            bench::run(cfg, cfg.phantom()?, frames, seed, json)
+        }
     }
 }
 

@@ -88,6 +88,15 @@ pub struct GenerateArgs {
     /// Targets to record, e.g. P1..P9, P1,P3 or all.
     #[arg(long, default_value = "all", value_parser = super::targets)]
     pub targets: String,
+    /// Anatomies to record in, e.g. 1..50 or 7 (default: the one --anatomy names, 0 without it).
+    /// Episodes of anatomy N are named aNNNN-P3-ep000.mcap; anatomy 0's keep P3-ep000.mcap.
+    #[arg(long, value_name = "A..B", value_parser = anatomy_range)]
+    pub anatomies: Option<(u64, u64)>,
+    /// Record only this shard's share, e.g. 2/8 (every 8th episode from the 2nd):
+    /// shards run on separate machines into separate folders merge into the
+    /// same dataset one run makes (the same names, seeds and bytes).
+    #[arg(long, value_name = "I/N", value_parser = shard)]
+    pub shard: Option<(u64, u64)>,
     #[command(flatten)]
     pub image: ImageArgs,
     /// Fsync every closed chunk (survives a power cut, not only a crash; slow on slow disks).
@@ -192,6 +201,9 @@ fn print_summary(s: &record::RecordingSummary) {
         println!("episode    {}  scenario {}", m.episode_id, m.scenario);
         println!("goal       {}", m.goal);
         println!("operator   {}  ({}, seed {})", m.operator, m.source, m.seed);
+        if let Some(n) = m.anatomy() {
+            println!("anatomy    {n}{}", if n == 0 { " (the default phantom)" } else { "" });
+        }
         let img = match m.image_format {
             ImageFormat::Jpeg { quality } => format!("jpeg q{quality}"),
             ImageFormat::Png => "png".into(),
@@ -255,18 +267,64 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     b
 }
 
+/// `A..B` (inclusive) or one number: the anatomies `sim generate` records in.
+fn anatomy_range(s: &str) -> Result<(u64, u64), String> {
+    let bad = || format!("'{s}' is not a range of anatomies: write A..B (inclusive, A <= B), e.g. 1..50, or one number");
+    let (a, b) = match s.split_once("..") {
+        Some((a, b)) => (a.trim().parse::<u64>().map_err(|_| bad())?, b.trim().parse::<u64>().map_err(|_| bad())?),
+        None => {
+            let n = s.trim().parse::<u64>().map_err(|_| bad())?;
+            (n, n)
+        }
+    };
+    if a > b || b - a >= 10_000 {
+        return Err(bad());
+    }
+    Ok((a, b))
+}
+
+/// `I/N`: shard I of N, 1 <= I <= N.
+fn shard(s: &str) -> Result<(u64, u64), String> {
+    let bad = || format!("'{s}' is not a shard: write I/N with 1 <= I <= N, e.g. 2/8");
+    let (i, n) = s.split_once('/').ok_or_else(bad)?;
+    let (i, n) = (i.trim().parse::<u64>().map_err(|_| bad())?, n.trim().parse::<u64>().map_err(|_| bad())?);
+    if i == 0 || n == 0 || i > n {
+        return Err(bad());
+    }
+    Ok((i, n))
+}
+
+/// One episode of a generated dataset: its name and seed depend only on
+/// the anatomy, the target and its number (so shards agree with one run).
+fn episode_name(anatomy: u64, t: Target, e: u32, seed: u64) -> (String, u64) {
+    if anatomy == 0 { (format!("{t}-ep{e:03}"), sub_seed(seed, &format!("episode/{t}/{e}"))) } else { (format!("a{anatomy:04}-{t}-ep{e:03}"), sub_seed(seed, &format!("episode/a{anatomy}/{t}/{e}"))) }
+}
+
 pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
     let targets = parse_targets(&a.targets)?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating the dataset folder {}", a.out.display()))?;
-    let phantom = Arc::new(Phantom::default());
-    let total = targets.len() as u64 * a.episodes as u64;
-    let bar = bar(total, "recording");
+    let (first, last) = a.anatomies.unwrap_or((cfg.anatomy, cfg.anatomy));
+    // Every episode of the run, in one order; a shard takes every Nth.
+    let mut jobs = Vec::new();
+    for anatomy in first..=last {
+        for &t in &targets {
+            for e in 0..a.episodes {
+                jobs.push((anatomy, t, e));
+            }
+        }
+    }
+    if let Some((i, n)) = a.shard {
+        jobs = jobs.into_iter().enumerate().filter(|(k, _)| *k as u64 % n == i - 1).map(|(_, j)| j).collect();
+    }
+    let bar = bar(jobs.len() as u64, "recording");
     let started = Instant::now();
     let (mut written, mut kept, mut redone, mut reached, mut ticks) = (0u32, 0u32, 0u32, 0u32, 0u64);
     let mut stdout = std::io::stdout().lock();
-    for &t in &targets {
-        for e in 0..a.episodes {
-            let id = format!("{t}-ep{e:03}");
+    for (anatomy, t, e) in jobs {
+        let cfg = SimConfig { anatomy, ..cfg };
+        let phantom = cfg.phantom()?;
+        {
+            let (id, seed) = episode_name(anatomy, t, e, a.seed);
             let path = a.out.join(format!("{id}.mcap"));
             bar.set_message(format!("recording {id}"));
             if path.exists() {
@@ -290,7 +348,6 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
                     }
                 }
             }
-            let seed = sub_seed(a.seed, &format!("episode/{t}/{e}"));
             let mut ep = ExpertEpisode::new(cfg, phantom.clone(), t, seed, true)?;
             let mut rec = EpisodeRecorder::create_with(&path, crate::learn::sim_episode_meta(&cfg, t, id.clone(), seed, a.image.format()), a.fsync_chunks)?;
             let stop = |rec: &EpisodeRecorder, e: RecordError| -> anyhow::Error {

@@ -32,12 +32,17 @@ pub struct DeviceArgs {
     /// Seed of the simulated rig.
     #[arg(long, default_value_t = 1, value_parser = super::seed, allow_negative_numbers = true)]
     pub seed: u64,
+    /// The simulated rig's phantom: 0 is the default one, others are drawn by the seeded anatomy generator.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub anatomy: u64,
 }
 
 impl DeviceArgs {
     fn config(&self) -> anyhow::Result<SessionConfig> {
         let mut c = SessionConfig::from_choices(&self.rig, &self.camera, &self.pad)?;
         c.seed = self.seed;
+        c.sim.anatomy = self.anatomy;
+        c.sim.phantom()?;
         if let Some(d) = &self.lock_dir {
             c.lock_dir = d.clone();
         }

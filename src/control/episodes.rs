@@ -13,7 +13,7 @@ use super::runtime::Runtime;
 use super::session::RecordingStatus;
 use crate::record::{EpisodeMeta, EpisodeOutcome, ImageFormat};
 use crate::rig::{EventKind, Frame, Target, TickRecord, Timestamp};
-use crate::sim::{Phantom, goal_view};
+use crate::sim::goal_view;
 
 pub(super) struct Episodes {
     pub recorder: RecorderThread,
@@ -167,7 +167,7 @@ impl Runtime {
             return f.clone();
         }
         if self.rig.simulated().is_some()
-            && let Ok(f) = goal_view(&self.sim_cfg, Arc::new(Phantom::default()), t, self.seed)
+            && let Ok(f) = self.sim_cfg.phantom().and_then(|p| goal_view(&self.sim_cfg, p, t, self.seed))
         {
             self.episodes.goals.insert(t, f.clone());
             return f;

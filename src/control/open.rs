@@ -23,7 +23,7 @@ use crate::devices::keyboard::KeyboardStick;
 use crate::devices::pad::{PadChoice, PadMapping};
 use crate::rig::link::RigChoice;
 use crate::rig::{EventKind, JoystickState, Target, Timestamp};
-use crate::sim::{Phantom, SimConfig, SimRig};
+use crate::sim::{SimConfig, SimRig};
 use crate::stats::Rolling;
 
 /// `--rig`, `--camera`, `--pad` as parsed.
@@ -164,7 +164,7 @@ impl SessionConfig {
 }
 
 pub(super) fn new_sim(cfg: &SimConfig, seed: u64) -> Result<SimRig, crate::sim::SimError> {
-    SimRig::new(*cfg, Arc::new(Phantom::default()), seed)
+    SimRig::new(*cfg, cfg.phantom()?, seed)
 }
 
 impl Runtime {

@@ -58,7 +58,10 @@ pub struct LoopSim(SharedSim);
 
 impl SessionRig for LoopSim {
     fn describe(&self) -> String {
-        "sim".into()
+        match lock_sim(&self.0).rig.config().anatomy {
+            0 => "sim".into(),
+            n => format!("sim, anatomy {n}"),
+        }
     }
     fn healthy(&self) -> bool {
         true

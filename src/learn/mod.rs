@@ -89,7 +89,7 @@ pub(crate) fn write_file(path: &std::path::Path, bytes: impl AsRef<[u8]>) -> Res
 pub(crate) fn test_dataset(dir: &std::path::Path, episodes: u32, targets: &str) -> crate::record::dataset::Dataset {
     use crate::cli::record::{GenerateArgs, ImageArgs, ImageKind, generate};
     let image = ImageArgs { image_format: ImageKind::Jpeg, jpeg_quality: 90 };
-    let args = GenerateArgs { episodes, seed: 1, out: dir.to_path_buf(), targets: targets.into(), image, fsync_chunks: false, log_ticks: false };
+    let args = GenerateArgs { episodes, seed: 1, out: dir.to_path_buf(), targets: targets.into(), image, fsync_chunks: false, log_ticks: false, anatomies: None, shard: None };
     generate(args, crate::sim::SimConfig::default()).unwrap();
     crate::record::dataset::Dataset::open(dir).unwrap()
 }

@@ -214,7 +214,7 @@ pub struct Relabel {
 
 /// Runs every trial of every target.
 pub fn run_trials(model: &Model, o: &TrialOptions, mut on_run: impl FnMut(&RunResult)) -> Result<Vec<RunResult>> {
-    let phantom = Arc::new(Phantom::default());
+    let phantom = o.sim.phantom()?;
     let mut out = Vec::new();
     for &t in &o.targets {
         for r in 0..o.runs {
@@ -624,7 +624,7 @@ pub fn csv(results: &[RunResult]) -> String {
 /// Every trial's tip path over an ideal picture of the phantom.
 pub fn plot(results: &[RunResult], sim: &SimConfig, title: &str, path: &Path) -> Result<()> {
     let cam = CameraConfig { width: 600, height: 600, ..CameraConfig::ideal() };
-    let phantom = Phantom::default();
+    let phantom = sim.phantom()?;
     let renderer = crate::sim::render::Renderer::new(&cam, sim.catheter.diameter_mm, &phantom, 0);
     let bg = renderer.background_rgb();
     let tracks: Vec<Track> = results.iter().map(|r| Track { points: r.track.iter().map(|p| renderer.pose.project(*p)).collect(), reached: r.reached }).collect();

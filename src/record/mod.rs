@@ -140,6 +140,16 @@ pub struct EpisodeMeta {
 }
 
 impl EpisodeMeta {
+    /// The simulated phantom an episode was recorded in (its `config`'s
+    /// `anatomy`, 0 when left out); none for a real rig's episode.
+    pub fn anatomy(&self) -> Option<u64> {
+        if self.source != "simulator" {
+            return None;
+        }
+        let v: serde_json::Value = serde_json::from_str(&self.config_json).ok()?;
+        Some(v.get("anatomy").and_then(|a| a.as_u64()).unwrap_or(0))
+    }
+
     /// The goal phrase used for a target.
     pub fn goal_for(target: Target) -> String {
         format!("navigate the catheter tip to target {target}")

@@ -137,15 +137,39 @@ pub struct SimConfig {
     pub reach_radius_mm: f64,
     /// An expert episode gives up after this long, s.
     pub episode_timeout_s: f64,
+    /// The phantom: 0 is the default one, others are drawn by the seeded
+    /// anatomy generator (`anatomy::anatomy`). Left out of the written
+    /// config when 0, so recordings of the default phantom are unchanged.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub anatomy: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { fps: 30.0, speeds: AxisSpeeds::default(), limits: AxisLimits::default(), catheter: CatheterConfig::default(), camera: CameraConfig::default(), reach_radius_mm: 5.0, episode_timeout_s: 60.0 }
+        Self { fps: 30.0, speeds: AxisSpeeds::default(), limits: AxisLimits::default(), catheter: CatheterConfig::default(), camera: CameraConfig::default(), reach_radius_mm: 5.0, episode_timeout_s: 60.0, anatomy: 0 }
     }
 }
 
 impl SimConfig {
+    /// This config's phantom (anatomy 0 is the default; others are drawn
+    /// once per process and kept, since drawing checks them with the expert).
+    pub fn phantom(&self) -> Result<Arc<Phantom>, SimError> {
+        static MADE: std::sync::Mutex<Vec<(u64, Arc<Phantom>)>> = std::sync::Mutex::new(Vec::new());
+        if self.anatomy == 0 {
+            return Ok(Arc::new(Phantom::default()));
+        }
+        if let Some((_, p)) = MADE.lock().unwrap_or_else(|e| e.into_inner()).iter().find(|(n, _)| *n == self.anatomy) {
+            return Ok(p.clone());
+        }
+        let p = Arc::new(anatomy::anatomy(self.anatomy)?.0);
+        MADE.lock().unwrap_or_else(|e| e.into_inner()).push((self.anatomy, p.clone()));
+        Ok(p)
+    }
+
     /// Reads a TOML file of simulator settings (any left out keep their defaults).
     pub fn load(path: &Path) -> Result<Self, SimError> {
         let text = std::fs::read_to_string(path).map_err(|source| SimError::ReadConfig { path: path.display().to_string(), source })?;
