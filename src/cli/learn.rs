@@ -410,6 +410,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let title = match a.split {
         SplitKind::Episode => "Episode-based",
         SplitKind::Scenario => "Scenario-based",
+        SplitKind::Anatomy => "Anatomy-based",
     };
     let targets = targets_of(&cache, &test).iter().map(|t| t.to_string()).collect::<Vec<_>>().join(", ");
     let mut tf_rows = Vec::new();

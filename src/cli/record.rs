@@ -139,6 +139,11 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
         }
         println!("dataset {} ({} episodes)", a.path.display(), ds.episodes.len());
         print!("{}", record::dataset::splits_table(&ds)?);
+        let anatomies = ds.anatomies();
+        if anatomies.len() >= 3 {
+            let list = |n: record::SplitName| ds.anatomies_in(n).iter().map(|a| a.to_string()).collect::<Vec<_>>().join(", ");
+            println!("anatomy split: train {} · val {} · test {}", list(record::SplitName::Train), list(record::SplitName::Val), list(record::SplitName::Test));
+        }
         return Ok(());
     }
     // clap gives --repair and --out together or not at all.

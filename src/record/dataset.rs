@@ -26,6 +26,10 @@ pub enum SplitKind {
     /// Every target in every split: of each target's episodes, the first
     /// three fifths train, the next fifth validates, the last fifth tests.
     Episode,
+    /// Unseen anatomies: of the simulated anatomies in the dataset (by
+    /// number), the first three fifths train, the next fifth validates, the
+    /// last fifth tests; every target in each. Real-rig episodes train.
+    Anatomy,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
@@ -36,11 +40,13 @@ pub enum SplitName {
 }
 
 impl SplitKind {
+    /// The paper's two protocols (its Table I).
     pub const ALL: [SplitKind; 2] = [SplitKind::Scenario, SplitKind::Episode];
     pub fn name(self) -> &'static str {
         match self {
             SplitKind::Scenario => "scenario",
             SplitKind::Episode => "episode",
+            SplitKind::Anatomy => "anatomy",
         }
     }
 }
@@ -187,6 +193,10 @@ impl Dataset {
         let relabelled = |e: &EpisodeInfo| e.meta.labels == Labels::Stick;
         match kind {
             SplitKind::Scenario => self.episodes.iter().filter(|e| scenario_split(e.meta.scenario) == name && (name == SplitName::Train || !relabelled(e))).collect(),
+            SplitKind::Anatomy => {
+                let held = self.anatomies_in(name);
+                self.episodes.iter().filter(|e| held.contains(&e.meta.anatomy().unwrap_or(0)) && (name == SplitName::Train || !relabelled(e)) || (name == SplitName::Train && e.meta.anatomy().is_none())).collect()
+            }
             SplitKind::Episode => {
                 let mut out = Vec::new();
                 for t in Target::all() {
@@ -210,6 +220,21 @@ impl Dataset {
         }
     }
 
+    /// The simulated anatomies of the dataset, by number.
+    pub fn anatomies(&self) -> Vec<u64> {
+        let mut v: Vec<u64> = self.episodes.iter().filter_map(|e| e.meta.anatomy()).collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// The anatomies of one split of the anatomy protocol (the episode
+    /// split's fifths, over anatomies instead of episodes).
+    pub fn anatomies_in(&self, name: SplitName) -> Vec<u64> {
+        let all = self.anatomies();
+        all.iter().enumerate().filter(|(i, _)| episode_split(*i, all.len()) == name).map(|(_, a)| *a).collect()
+    }
+
     /// Like `split`, but an empty split is an error that says what is missing.
     pub fn split_checked(&self, kind: SplitKind, name: SplitName) -> Result<Vec<&EpisodeInfo>, RecordError> {
         let v = self.split(kind, name);
@@ -221,6 +246,9 @@ impl Dataset {
                 (SplitKind::Episode, SplitName::Train) => "at least one episode of a target",
                 (SplitKind::Episode, SplitName::Val) => "at least two episodes of a target",
                 (SplitKind::Episode, SplitName::Test) => "at least three episodes of a target",
+                (SplitKind::Anatomy, SplitName::Train) => "episodes of at least one simulated anatomy",
+                (SplitKind::Anatomy, SplitName::Val) => "episodes of at least two anatomies (sim generate --anatomies A..B)",
+                (SplitKind::Anatomy, SplitName::Test) => "episodes of at least three anatomies (sim generate --anatomies A..B)",
             };
             return Err(RecordError::Dataset { path: self.root.clone(), message: format!("has no episode for the {} {} split (it needs {need}); record more episodes", kind.name(), name.name()) });
         }
@@ -338,11 +366,18 @@ pub fn splits_table(ds: &Dataset) -> Result<String, RecordError> {
                 SplitName::Test => "Test",
             }
         );
-        for kind in SplitKind::ALL {
+        // The anatomy protocol too, where the dataset has three anatomies or more.
+        let kinds: Vec<SplitKind> = if ds.anatomies().len() >= 3 { vec![SplitKind::Scenario, SplitKind::Episode, SplitKind::Anatomy] } else { SplitKind::ALL.to_vec() };
+        for kind in kinds {
             let st = ds.stats(kind, name)?;
             for (i, axis) in Axis::ALL.iter().enumerate() {
                 let a = st.axes[i];
-                let (ty, fr, ep, pt) = if i == 0 { (if kind == SplitKind::Scenario { "Scenario" } else { "Episode" }.to_string(), st.frames.to_string(), st.episodes.to_string(), points_label(&st.points)) } else { Default::default() };
+                let label = match kind {
+                    SplitKind::Scenario => "Scenario",
+                    SplitKind::Episode => "Episode",
+                    SplitKind::Anatomy => "Anatomy",
+                };
+                let (ty, fr, ep, pt) = if i == 0 { (label.to_string(), st.frames.to_string(), st.episodes.to_string(), points_label(&st.points)) } else { Default::default() };
                 let r = table_value;
                 let _ = writeln!(s, "{ty:<9} {fr:>8} {ep:>4}  {pt:<11} {:<12} {:>6.2} {:>6.2} {:>6.2} {:>6.2}", axis.name(), r(a.mean), r(a.std), r(a.min), r(a.max));
             }

@@ -544,6 +544,41 @@ fn splits_follow_table_one() {
     assert!(st.axes[0].min >= -1.0 && st.axes[0].max <= 1.0);
 }
 
+/// The anatomy protocol: whole anatomies held out, every target in each;
+/// a relabelled rollout trains only if its anatomy does; a real rig's
+/// episode trains.
+#[test]
+fn the_anatomy_split_holds_out_whole_anatomies() {
+    let dir = tempfile::tempdir().unwrap();
+    let ep = |name: &str, target: u8, anatomy: u64, source: &str, labels: Labels| {
+        let mut m = meta(target, name, 8, 8, ImageFormat::Png);
+        m.config_json = format!("{{\"anatomy\":{anatomy}}}");
+        m.source = source.into();
+        m.labels = labels;
+        write_episode(&dir.path().join(format!("{name}.mcap")), m, 3, 100_000_000, false);
+    };
+    for a in 0..5 {
+        for t in [2, 8] {
+            ep(&format!("a{a}-P{t}"), t, a, "simulator", Labels::Commanded);
+        }
+    }
+    ep("a4-rollout", 8, 4, "simulator", Labels::Stick);
+    ep("rig-P3", 3, 0, "rig", Labels::Commanded);
+    let ds = Dataset::open(dir.path()).unwrap();
+    assert_eq!(ds.anatomies(), [0, 1, 2, 3, 4]);
+    assert_eq!((ds.anatomies_in(SplitName::Train), ds.anatomies_in(SplitName::Val), ds.anatomies_in(SplitName::Test)), (vec![0, 1, 2], vec![3], vec![4]));
+    let ids = |n: SplitName| {
+        let mut v: Vec<String> = ds.split(SplitKind::Anatomy, n).iter().map(|e| e.meta.episode_id.clone()).collect();
+        v.sort();
+        v
+    };
+    assert_eq!(ids(SplitName::Train), ["a0-P2", "a0-P8", "a1-P2", "a1-P8", "a2-P2", "a2-P8", "rig-P3"]);
+    assert_eq!(ids(SplitName::Val), ["a3-P2", "a3-P8"]);
+    assert_eq!(ids(SplitName::Test), ["a4-P2", "a4-P8"], "the rollout of a held-out anatomy is in no split");
+    let table = dataset::splits_table(&ds).unwrap();
+    assert!(table.contains("Anatomy"), "{table}");
+}
+
 #[test]
 fn episode_split_is_three_one_one_of_five() {
     use dataset::episode_split as s;
@@ -652,6 +687,7 @@ fn lerobot_export_reads_back() {
     assert_eq!(erows.len(), 4);
     assert_eq!(get(&erows[1], "dataset_from_index"), Field::Long(9));
     assert_eq!(get(&erows[1], "length"), Field::Long(10));
+    assert_eq!(get(&erows[1], "anatomy"), Field::Long(0), "the episode's simulated anatomy");
     // Frames of the wrong size (metadata says 8x8, frames are 8x6) are refused.
     let odd = dir.path().join("odd");
     std::fs::create_dir_all(&odd).unwrap();
