@@ -69,6 +69,9 @@ fn train_eval_and_trial_on_a_small_dataset() {
     let out = ok(&["trial", "--checkpoint", c, "--targets", "P1", "--runs", "1", "--timeout-s", "3", "--out", trials.to_str().unwrap(), "--traces"]);
     assert!(out.contains("| P1 | 1 |"), "{out}");
     assert!(trials.join("trajectories.png").is_file() && trials.join("trials.csv").is_file());
+    // Trials over a range of anatomies: the table pools them, a line per anatomy follows.
+    let out = ok(&["trial", "--checkpoint", c, "--targets", "P1", "--runs", "1", "--timeout-s", "1", "--anatomies", "1..2"]);
+    assert!(out.contains("anatomies 1..2") && out.contains("anatomy    1: ") && out.contains("anatomy    2: ") && out.contains("over 2 anatomies"), "{out}");
     // The trace: a header and one row per tick of the 3 s run (30 Hz), the expert beside the policy.
     let trace = std::fs::read_to_string(trials.join("traces/P1-run0.csv")).unwrap();
     assert!(trace.starts_with("tick,translation_mm,") && trace.contains("expert_translation"), "{trace}");

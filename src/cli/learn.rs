@@ -267,6 +267,10 @@ pub struct TrialArgs {
     /// libtorch threads (1 to 256).
     #[arg(long, default_value_t = 1, value_parser = super::threads)]
     pub threads: i32,
+    /// Run every trial in each of these anatomies, e.g. 11..20 (over --anatomy);
+    /// the table pools them, and a line per anatomy follows.
+    #[arg(long, value_name = "A..B", value_parser = super::anatomy_range)]
+    pub anatomies: Option<(u64, u64)>,
     #[command(flatten)]
     pub sim: super::SimArgs,
 }
@@ -494,29 +498,40 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
     let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot, takeover_after_s: a.takeover_after.unwrap_or(0.0) }), ..o };
-    let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs) as u64);
+    let anatomies: Vec<u64> = match a.anatomies {
+        Some((first, last)) => (first..=last).collect(),
+        None => vec![sim.anatomy],
+    };
+    let bar = indicatif::ProgressBar::new((o.targets.len() * o.runs * anatomies.len()) as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("trials {bar:30} {pos}/{len} {msg} ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
-    let results = trial::run_trials(&model, &o, |r| {
-        bar.inc(1);
-        let mut msg = format!("{} run {}: {} in {:.1} s", r.target, r.run, if r.reached { "reached" } else { "missed" }, r.time_s);
-        if !r.reached {
-            msg.push_str(&format!(" (closest {:.1} mm", r.closest_mm));
-            if let Some(t) = r.ended_near.filter(|t| *t != r.target) {
-                msg.push_str(&format!("; ended near {t}"));
+    let mut results = Vec::new();
+    for &anatomy in &anatomies {
+        let sim = crate::sim::SimConfig { anatomy, ..o.sim };
+        // Drawn (and checked) before its trials: a bad number is named at once.
+        sim.phantom()?;
+        let o = TrialOptions { sim, ..o.clone() };
+        results.extend(trial::run_trials(&model, &o, |r| {
+            bar.inc(1);
+            let mut msg = format!("{}{} run {}: {} in {:.1} s", if anatomies.len() > 1 { format!("anatomy {anatomy} ") } else { String::new() }, r.target, r.run, if r.reached { "reached" } else { "missed" }, r.time_s);
+            if !r.reached {
+                msg.push_str(&format!(" (closest {:.1} mm", r.closest_mm));
+                if let Some(t) = r.ended_near.filter(|t| *t != r.target) {
+                    msg.push_str(&format!("; ended near {t}"));
+                }
+                if let Some((v, at)) = &r.wrong_branch {
+                    msg.push_str(&format!("; into the {v} at {at:.1} s"));
+                }
+                if let Some(h) = &r.handed_back {
+                    msg.push_str(&format!("; handed back: {h}"));
+                }
+                msg.push(')');
             }
-            if let Some((v, at)) = &r.wrong_branch {
-                msg.push_str(&format!("; into the {v} at {at:.1} s"));
+            if bar.is_hidden() {
+                eprintln!("{msg}");
             }
-            if let Some(h) = &r.handed_back {
-                msg.push_str(&format!("; handed back: {h}"));
-            }
-            msg.push(')');
-        }
-        if bar.is_hidden() {
-            eprintln!("{msg}");
-        }
-        bar.set_message(msg);
-    })?;
+            bar.set_message(msg);
+        })?);
+    }
     bar.finish_and_clear();
     let s = trial::summarise(&results);
     let steps: Vec<f64> = results.iter().map(|r| r.step_ms_p50).collect();
@@ -524,14 +539,28 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     let cpu = if cpu.is_empty() { "CPU not measured (the step runs on the policy worker)".to_string() } else { format!("{:.1} ms CPU", trial::median(&cpu)) };
     let gain = if a.translation_gain != 1.0 { format!(", translation x {}", a.translation_gain) } else { String::new() };
     let title = format!("{} closed-loop trials ({:?}, seed {}{gain}), {}; policy step p50 {:.1} ms wall, {cpu}", model.label(), a.mode, a.seed, a.checkpoint.display(), trial::median(&steps));
-    let md = trial::markdown(&title, &s);
+    let title = if anatomies.len() > 1 {
+        format!("{title}; anatomies {}..{}", anatomies[0], anatomies[anatomies.len() - 1])
+    } else if sim.anatomy != 0 {
+        format!("{title}; anatomy {}", sim.anatomy)
+    } else {
+        title
+    };
+    let mut md = trial::markdown(&title, &s);
+    if anatomies.len() > 1 {
+        md.push_str(&format!("\n```\n{}```\n", trial::anatomy_lines(&results)));
+    }
     println!("{md}");
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         std::fs::write(out.join("trials.md"), &md)?;
         std::fs::write(out.join("trials.csv"), trial::csv(&results))?;
         std::fs::write(out.join("trials.json"), serde_json::to_string_pretty(&s)?)?;
-        trial::plot(&results, &sim, &title, &out.join("trajectories.png"))?;
+        // Tracks are drawn over one phantom: one anatomy's.
+        if anatomies.len() == 1 {
+            let sim = crate::sim::SimConfig { anatomy: anatomies[0], ..sim };
+            trial::plot(&results, &sim, &title, &out.join("trajectories.png"))?;
+        }
         if a.traces {
             let dir = out.join("traces");
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;

@@ -90,7 +90,7 @@ pub struct GenerateArgs {
     pub targets: String,
     /// Anatomies to record in, e.g. 1..50 or 7 (default: the one --anatomy names, 0 without it).
     /// Episodes of anatomy N are named aNNNN-P3-ep000.mcap; anatomy 0's keep P3-ep000.mcap.
-    #[arg(long, value_name = "A..B", value_parser = anatomy_range)]
+    #[arg(long, value_name = "A..B", value_parser = super::anatomy_range)]
     pub anatomies: Option<(u64, u64)>,
     /// Record only this shard's share, e.g. 2/8 (every 8th episode from the 2nd):
     /// shards run on separate machines into separate folders merge into the
@@ -270,22 +270,6 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     b.set_style(style);
     b.set_message(what.to_string());
     b
-}
-
-/// `A..B` (inclusive) or one number: the anatomies `sim generate` records in.
-fn anatomy_range(s: &str) -> Result<(u64, u64), String> {
-    let bad = || format!("'{s}' is not a range of anatomies: write A..B (inclusive, A <= B), e.g. 1..50, or one number");
-    let (a, b) = match s.split_once("..") {
-        Some((a, b)) => (a.trim().parse::<u64>().map_err(|_| bad())?, b.trim().parse::<u64>().map_err(|_| bad())?),
-        None => {
-            let n = s.trim().parse::<u64>().map_err(|_| bad())?;
-            (n, n)
-        }
-    };
-    if a > b || b - a >= 10_000 {
-        return Err(bad());
-    }
-    Ok((a, b))
 }
 
 /// `I/N`: shard I of N, 1 <= I <= N.

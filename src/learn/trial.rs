@@ -96,6 +96,8 @@ pub struct RunResult {
     pub target: Target,
     pub run: usize,
     pub seed: u64,
+    /// The simulated phantom of the run (0: the default one).
+    pub anatomy: u64,
     pub reached: bool,
     /// Seconds from the entry to the target (or to the end of the run).
     pub time_s: f64,
@@ -417,6 +419,7 @@ impl Run {
             target: t,
             run: self.run,
             seed: self.seed,
+            anatomy: self.rig.config().anatomy,
             reached,
             time_s: ticks as f64 / self.rig.config().fps,
             wall_contacts: self.rig.state().contacts,
@@ -603,10 +606,31 @@ pub fn markdown(title: &str, s: &[TargetSummary]) -> String {
     out
 }
 
+/// Success per anatomy, a line each, and the spread over anatomies (for
+/// trials over a range of them).
+pub fn anatomy_lines(results: &[RunResult]) -> String {
+    let mut anatomies: Vec<u64> = results.iter().map(|r| r.anatomy).collect();
+    anatomies.sort_unstable();
+    anatomies.dedup();
+    let mut s = String::new();
+    let mut rates = Vec::new();
+    for a in &anatomies {
+        let of: Vec<&RunResult> = results.iter().filter(|r| r.anatomy == *a).collect();
+        let ok = of.iter().filter(|r| r.reached).count();
+        let missed: Vec<String> = of.iter().filter(|r| !r.reached).map(|r| r.target.to_string()).collect();
+        rates.push(ok as f64 / of.len().max(1) as f64 * 100.0);
+        let _ = writeln!(s, "anatomy {a:>4}: {ok}/{} reached{}", of.len(), if missed.is_empty() { String::new() } else { format!(" (missed {})", missed.join(", ")) });
+    }
+    let [lo, mid] = crate::stats::percentiles(rates.clone(), [0.0, 50.0]);
+    let all = results.iter().filter(|r| r.reached).count();
+    let _ = writeln!(s, "over {} anatomies: {all}/{} reached ({:.1} %); per anatomy median {mid:.0} %, worst {lo:.0} %", anatomies.len(), results.len(), all as f64 / results.len().max(1) as f64 * 100.0);
+    s
+}
+
 pub fn csv(results: &[RunResult]) -> String {
     // Text fields are quoted: a hand-back's reason holds commas.
     let quote = |t: &str| if t.is_empty() { String::new() } else { format!("\"{}\"", t.replace('"', "\"\"")) };
-    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,bifurcations,bifurcations_right,handed_back,step_ms_p50,step_cpu_ms_p50\n");
+    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,bifurcations,bifurcations_right,handed_back,step_ms_p50,step_cpu_ms_p50,anatomy\n");
     for r in results {
         let near = r.ended_near.map(|t| t.to_string()).unwrap_or_default();
         let (wb, wb_s) = r.wrong_branch.as_ref().map(|(v, t)| (quote(v), format!("{t:.2}"))).unwrap_or_default();
@@ -614,8 +638,8 @@ pub fn csv(results: &[RunResult]) -> String {
         let cpu = if r.step_cpu_ms_p50.is_finite() { format!("{:.3}", r.step_cpu_ms_p50) } else { String::new() };
         let _ = writeln!(
             s,
-            "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu}",
-            r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50
+            "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu},{}",
+            r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50, r.anatomy
         );
     }
     s
@@ -833,6 +857,7 @@ mod tests {
             target: Target::new(t).unwrap(),
             run: 0,
             seed: 0,
+            anatomy: 0,
             reached,
             time_s,
             wall_contacts: 2,
