@@ -97,6 +97,14 @@ impl<T: Send + 'static> Pending<T> {
             Err(RecvTimeoutError::Disconnected) => Poll::Gone,
         }
     }
+
+    /// `wait` for up to `timeout`, or `poll` without one.
+    pub fn check(&self, timeout: Option<Duration>) -> Poll<T> {
+        match timeout {
+            Some(t) => self.wait(t),
+            None => self.poll(),
+        }
+    }
 }
 
 #[cfg(test)]

@@ -507,8 +507,6 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     let mut results = Vec::new();
     for &anatomy in &anatomies {
         let sim = crate::sim::SimConfig { anatomy, ..o.sim };
-        // Drawn (and checked) before its trials: a bad number is named at once.
-        sim.phantom()?;
         let o = TrialOptions { sim, ..o.clone() };
         results.extend(trial::run_trials(&model, &o, |r| {
             bar.inc(1);

@@ -101,10 +101,8 @@ impl CameraState {
 
 /// The frame in half-block cells that keep its aspect (a cell is about twice as tall as wide).
 fn halfblocks(img: &RgbImage, area: Rect) -> Option<Protocol> {
-    let (fw, fh) = (img.width() as f64, img.height() as f64);
-    let scale = (area.width as f64 / fw).min(area.height as f64 * 2.0 / fh);
-    let w = ((fw * scale).floor() as u32).clamp(1, area.width as u32);
-    let rows = (((fh * scale) / 2.0).floor() as u32).clamp(1, area.height as u32);
+    let cells = fit(img.width(), img.height(), area);
+    let (w, rows) = (cells.width as u32, cells.height as u32);
     let mut small = image::imageops::resize(img, w, rows * 2, FilterType::Triangle);
     for p in small.pixels_mut() {
         for c in p.0.iter_mut() {

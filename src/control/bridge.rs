@@ -114,20 +114,15 @@ impl Runtime {
 
     /// Waits until a policy that is loading has loaded (or failed).
     pub fn wait_policy(&mut self, timeout: Duration) -> bool {
-        if let Some((dir, job)) = self.bridge.loading.take() {
-            match job.wait(timeout) {
-                Poll::Ready(r) => self.policy_loaded(dir, r),
-                Poll::Waiting => self.bridge.loading = Some((dir, job)),
-                Poll::Gone => self.policy_loaded(dir, Err("the loader ended".into())),
-            }
-        }
+        self.poll_policy_loading(Some(timeout));
         self.bridge.pilot.is_some()
     }
 
-    /// A loading policy's answer, if it came (each tick).
-    pub(super) fn poll_policy_loading(&mut self) {
+    /// A loading policy's answer, if it came (each tick, without waiting),
+    /// or within `wait`.
+    pub(super) fn poll_policy_loading(&mut self, wait: Option<Duration>) {
         if let Some((dir, job)) = self.bridge.loading.take() {
-            match job.poll() {
+            match job.check(wait) {
                 Poll::Ready(r) => self.policy_loaded(dir, r),
                 Poll::Waiting => self.bridge.loading = Some((dir, job)),
                 Poll::Gone => self.policy_loaded(dir, Err("the loader ended".into())),

@@ -149,7 +149,7 @@ impl Runtime {
     pub(super) fn start_replay(&mut self, r: Request) {
         if self.mock.is_some() {
             // Headless on the mocked clock: the recording is there before the next tick.
-            self.poll_replay_loading(true);
+            self.poll_replay_loading(Some(std::time::Duration::from_secs(60)));
         }
         if self.replay.loading.is_some() {
             self.replay.start_when_loaded = true;
@@ -161,10 +161,9 @@ impl Runtime {
     }
 
     /// A loading recording's answer, if it came (each tick; headless runs wait for it).
-    pub(super) fn poll_replay_loading(&mut self, wait: bool) {
+    pub(super) fn poll_replay_loading(&mut self, wait: Option<std::time::Duration>) {
         let Some((p, job)) = self.replay.loading.take() else { return };
-        let got = if wait { job.wait(std::time::Duration::from_secs(60)) } else { job.poll() };
-        let r = match got {
+        let r = match job.check(wait) {
             Poll::Waiting => {
                 self.replay.loading = Some((p, job));
                 return;

@@ -368,8 +368,8 @@ impl Runtime {
             m.advance(self.loop_cfg.tick());
         }
         let now = self.clock.now();
-        self.poll_policy_loading();
-        self.poll_replay_loading(false);
+        self.poll_policy_loading(None);
+        self.poll_replay_loading(None);
         let (recording_failed, pad_events) = self.collect_device_events();
         if recording_failed {
             self.episodes.since = None;
@@ -430,9 +430,11 @@ impl Runtime {
         let Some(sim) = self.rig.simulated() else { return };
         let (contact, reached) = {
             let s = sim.lock().unwrap_or_else(|e| e.into_inner());
-            let (tip, target) = s.rig.marks(self.goal);
+            // One catheter state for the marks, the contact and the goal.
+            let state = s.rig.state();
+            let (tip, target) = s.rig.marks(&state, self.goal);
             self.marks = Some(super::session::CameraMarks { tip, target });
-            (s.rig.state().in_contact, self.goal.is_some_and(|g| s.rig.reached(g)))
+            (state.in_contact, self.goal.is_some_and(|g| s.rig.tip_on(&state, g)))
         };
         if contact && !self.contact {
             let slow = self.sim_cfg.catheter.contact_slowdown * 100.0;

@@ -226,8 +226,8 @@ pub struct SimRig {
     cfg: SimConfig,
     phantom: Arc<Phantom>,
     catheter: Catheter,
-    renderer: Renderer,
-    body: Vec<geom::Vec2>,
+    /// The rig's own camera (`SimRig::view` makes another for another thread).
+    camera: SimView,
     tick: u64,
     wall_start_ns: u64,
     seed: u64,
@@ -246,6 +246,11 @@ pub struct SimView {
 }
 
 impl SimView {
+    fn new(cfg: SimConfig, phantom: Arc<Phantom>, seed: u64) -> Self {
+        let renderer = Renderer::new(&cfg.camera, cfg.catheter.diameter_mm, &phantom, sub_seed(seed, "camera"));
+        Self { cfg, phantom, renderer, body: Vec::new(), seed }
+    }
+
     /// Draws `catheter` as the camera sees it, stamped `time`.
     pub fn render(&mut self, catheter: &Catheter, time: Timestamp, frame: &mut Frame) {
         catheter.body(&self.cfg, &self.phantom, 2.0, &mut self.body);
@@ -257,14 +262,13 @@ impl SimView {
 impl SimRig {
     pub fn new(cfg: SimConfig, phantom: Arc<Phantom>, seed: u64) -> Result<Self, SimError> {
         cfg.validate()?;
-        let renderer = Renderer::new(&cfg.camera, cfg.catheter.diameter_mm, &phantom, sub_seed(seed, "camera"));
-        Ok(Self { cfg, phantom, catheter: Catheter::new(), renderer, body: Vec::new(), tick: 0, wall_start_ns: 0, seed })
+        let camera = SimView::new(cfg, phantom.clone(), seed);
+        Ok(Self { cfg, phantom, catheter: Catheter::new(), camera, tick: 0, wall_start_ns: 0, seed })
     }
 
     /// A renderer of this rig's camera for another thread (`SimView`).
     pub fn view(&self) -> SimView {
-        let renderer = Renderer::new(&self.cfg.camera, self.cfg.catheter.diameter_mm, &self.phantom, sub_seed(self.seed, "camera"));
-        SimView { cfg: self.cfg, phantom: self.phantom.clone(), renderer, body: Vec::new(), seed: self.seed }
+        SimView::new(self.cfg, self.phantom.clone(), self.seed)
     }
 
     pub fn seed(&self) -> u64 {
@@ -284,7 +288,7 @@ impl SimRig {
         &self.phantom
     }
     pub fn renderer(&self) -> &Renderer {
-        &self.renderer
+        &self.camera.renderer
     }
     pub fn tick_index(&self) -> u64 {
         self.tick
@@ -302,9 +306,8 @@ impl SimRig {
 
     /// The camera's frame of the rig as it is now.
     pub fn render(&mut self, frame: &mut Frame) {
-        self.catheter.body(&self.cfg, &self.phantom, 2.0, &mut self.body);
-        self.renderer.render(&self.body, frame);
-        frame.time = self.time();
+        let time = self.time();
+        self.camera.render(&self.catheter, time, frame);
     }
 
     /// Applies a joystick state for one tick.
@@ -315,13 +318,15 @@ impl SimRig {
 
     /// Where the tip and `target`'s dot appear in the picture, as fractions
     /// of its width and height (the console marks them on the camera).
-    pub fn marks(&self, target: Option<Target>) -> ((f32, f32), Option<(f32, f32)>) {
-        let (w, h) = (self.renderer.width().max(1) as f64, self.renderer.height().max(1) as f64);
+    /// `state` is the rig's `state()`, taken once by the caller.
+    pub fn marks(&self, state: &CatheterState, target: Option<Target>) -> ((f32, f32), Option<(f32, f32)>) {
+        let r = self.renderer();
+        let (w, h) = (r.width().max(1) as f64, r.height().max(1) as f64);
         let frac = |p: geom::Vec2| {
-            let (x, y) = self.renderer.project(p);
+            let (x, y) = r.project(p);
             ((x / w) as f32, (y / h) as f32)
         };
-        (frac(self.state().tip), target.map(|t| frac(self.phantom.target(t).point)))
+        (frac(state.tip), target.map(|t| frac(self.phantom.target(t).point)))
     }
 
     pub fn reached(&self, target: Target) -> bool {
