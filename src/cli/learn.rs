@@ -32,6 +32,9 @@ pub enum LearnCommand {
     Trial(TrialArgs),
     /// Training throughput (windows/s) on synthetic cached tokens.
     TrainBench(TrainBenchArgs),
+    /// Success against the number of training anatomies (or any count), a
+    /// plot from the trials.csv of `trial --out` runs.
+    Curve(CurveArgs),
 }
 
 pub fn run(c: LearnCommand) -> anyhow::Result<()> {
@@ -41,7 +44,61 @@ pub fn run(c: LearnCommand) -> anyhow::Result<()> {
         LearnCommand::Eval(a) => eval(a),
         LearnCommand::Trial(a) => trial(a),
         LearnCommand::TrainBench(a) => train_bench(a),
+        LearnCommand::Curve(a) => curve(a),
     }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct CurveArgs {
+    /// A point of the held-out line: the count (training anatomies) and a
+    /// `trial --out` folder (its trials.csv), e.g. 30=trials/k30-heldout
+    #[arg(long = "point", value_name = "N=DIR", required = true, value_parser = curve_point)]
+    pub points: Vec<(f64, PathBuf)>,
+    /// A point of a second line (trials on the training anatomies)
+    #[arg(long = "seen", value_name = "N=DIR", value_parser = curve_point)]
+    pub seen: Vec<(f64, PathBuf)>,
+    /// The first line's name
+    #[arg(long, default_value = "held-out anatomies")]
+    pub label: String,
+    #[arg(long, default_value = "Closed-loop success against the number of training anatomies")]
+    pub title: String,
+    #[arg(long, default_value = "training anatomies")]
+    pub x_label: String,
+    /// The PNG to write
+    #[arg(long, value_name = "PNG")]
+    pub out: PathBuf,
+}
+
+fn curve_point(s: &str) -> Result<(f64, PathBuf), String> {
+    let (n, dir) = s.split_once('=').ok_or_else(|| format!("`{s}` is not N=DIR (e.g. 30=trials/k30)"))?;
+    let n: f64 = n.trim().parse().map_err(|_| format!("`{n}` in `{s}` is not a number (N=DIR, e.g. 30=trials/k30)"))?;
+    if !(n.is_finite() && n > 0.0) {
+        return Err(format!("`{s}`: N must be above 0 (the axis is logarithmic)"));
+    }
+    Ok((n, PathBuf::from(dir)))
+}
+
+/// Each point's success with its 95 % interval, printed and plotted.
+pub fn curve(a: CurveArgs) -> anyhow::Result<()> {
+    use crate::learn::plots::{CurvePoint, wilson};
+    let read = |(x, dir): &(f64, PathBuf)| -> anyhow::Result<CurvePoint> {
+        let file = dir.join("trials.csv");
+        let text = std::fs::read_to_string(&file).with_context(|| format!("cannot read {} (a folder `cathnav trial --out` wrote)", file.display()))?;
+        let (k, n) = trial::reached_in_csv(&text).map_err(|e| anyhow::anyhow!("{} {e}", file.display()))?;
+        if n == 0 {
+            bail!("{} holds no run", file.display());
+        }
+        let (lo, hi) = wilson(k, n);
+        println!("{x:>6}  {k:>4}/{n:<4} {:5.1} %  (95 % interval {:.1}-{:.1} %)  {}", 100.0 * k as f64 / n as f64, 100.0 * lo, 100.0 * hi, dir.display());
+        Ok(CurvePoint { x: *x, rate: k as f64 / n as f64, lo, hi })
+    };
+    let mut series = vec![(a.label.clone(), a.points.iter().map(read).collect::<anyhow::Result<Vec<_>>>()?)];
+    if !a.seen.is_empty() {
+        series.push(("training anatomies".to_string(), a.seen.iter().map(read).collect::<anyhow::Result<Vec<_>>>()?));
+    }
+    crate::learn::plots::curve(&series, &a.title, &a.x_label, &a.out)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -150,6 +207,17 @@ pub struct TrainArgs {
     /// a grown dataset, e.g. another DAgger round.
     #[arg(long, value_name = "CHECKPOINT")]
     pub init: Option<PathBuf>,
+    /// With --init: z-score the goal and frame tokens with this dataset's
+    /// training statistics instead of the checkpoint's (for a dataset of
+    /// many anatomies, whose tokens spread far wider than one phantom's)
+    #[arg(long, requires = "init")]
+    pub restat: bool,
+    /// The head reads the goal image less the window's newest frame (their
+    /// CLS tokens), not the goal alone: in a new anatomy the phantom moves
+    /// every token of the goal far more than the tip does. Beyond the paper;
+    /// see training.md, *Relative goal*. With --init, needs --restat
+    #[arg(long)]
+    pub goal_relative: bool,
     /// The policy also reads the rig's axis positions (telemetry: depth,
     /// rotation, knob angle) beside its commands. Beyond the paper, whose
     /// state is the command alone; such a policy needs telemetry to drive.
@@ -375,6 +443,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         goal_norm: a.goal_norm,
         goal_noise: a.goal_noise,
         init: a.init.clone(),
+        restat: a.restat,
+        goal_relative: a.goal_relative,
         positions: a.positions,
         horizon: a.horizon as usize,
         first_weight: a.first_weight,

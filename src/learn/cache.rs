@@ -64,6 +64,10 @@ pub struct CachedEpisode {
     /// demonstration; None in a cache from before they were kept.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub takeovers: Option<Vec<u32>>,
+    /// The simulated phantom it was recorded in (None on the real rig):
+    /// its goal image is the same target's in the same anatomy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anatomy: Option<u64>,
 }
 
 impl CachedEpisode {
@@ -114,9 +118,9 @@ pub fn cache_key(ds: &Dataset, encoder: &EncoderSource) -> Result<String> {
 /// The cache key, and each recording's content (`CachedEpisode::content`).
 fn cache_key_and_contents(ds: &Dataset, encoder: &EncoderSource) -> Result<(String, Vec<String>)> {
     // The layout's version: a cache that lacks what this one keeps (the axis
-    // positions since v2, the expert takeovers since v3) is built afresh,
-    // copying its tokens.
-    let mut crc = crc32c::crc32c(format!("v3{}", serde_json::to_string(encoder).unwrap_or_default()).as_bytes());
+    // positions since v2, the expert takeovers since v3, the anatomy since
+    // v4) is built afresh, copying its tokens.
+    let mut crc = crc32c::crc32c(format!("v4{}", serde_json::to_string(encoder).unwrap_or_default()).as_bytes());
     let mut total = 0u64;
     let mut contents = Vec::with_capacity(ds.episodes.len());
     let mut buf = vec![0u8; 1 << 20];
@@ -308,7 +312,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 return Err(LearnError::file(&src_path, "is shorter than its index says; delete that cache folder"));
             }
             out.sync_data().map_err(|err| LearnError::write(&tokens_path, format!("cannot sync: {err}")))?;
-            let mut ep = CachedEpisode { path: info.path.clone(), first_frame, ..e.clone() };
+            let mut ep = CachedEpisode { path: info.path.clone(), first_frame, anatomy: info.meta.anatomy(), ..e.clone() };
             if ep.positions.is_none() || ep.takeovers.is_none() {
                 // A donor from before positions (or takeovers) were kept: read them (no frame is decoded).
                 let (positions, takeovers) = tick_extras(&info.path)?;
@@ -334,6 +338,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             content: Some(content.clone()),
             positions: Some(Vec::new()),
             takeovers: Some(Vec::new()),
+            anatomy: info.meta.anatomy(),
         };
         let relabelled = info.meta.labels == crate::record::Labels::Stick;
         let mut labels = Vec::new();

@@ -383,9 +383,14 @@ impl Model {
                 let c = &policy.head.config;
                 let frames = if *variant == Variant::NoVision { b.frames.zeros_like() } else { head::frame_tokens(p, &b.frames) };
                 let states = if *variant == Variant::NoStates { b.states.zeros_like() } else { b.states.shallow_clone() };
-                let goal = (*variant != Variant::NoGoal).then_some(&b.goal);
+                // A goal-relative head reads the goal less each window's newest frame (raw CLS tokens).
+                let goal_in = match c.goal_relative {
+                    true => head::relative_goal(&b.goal, &b.frames.select(1, 0).index_select(0, &b.idx.select(1, -1))),
+                    false => b.goal.shallow_clone(),
+                };
+                let goal = (*variant != Variant::NoGoal).then_some(&goal_in);
                 let (h, deferred) = fused_factored(p, c, &frames, &b.idx, &states, goal, defer)?;
-                let y = if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &b.goal, train) };
+                let y = if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &goal_in, train) };
                 Ok((y, deferred))
             }
         }
@@ -503,6 +508,39 @@ pub fn load_vars_except(vs: &nn::VarStore, path: &PathBuf, may_lack: &dyn Fn(&st
 mod tests {
     use super::*;
     use crate::policy::EncoderConfig;
+
+    #[test]
+    fn a_relative_goal_model_reads_each_windows_newest_frame_as_the_policy_does() {
+        tch::manual_seed(4);
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", HeadConfig { goal_query: true, goal_relative: true, ..HeadConfig::small() }, src, Device::Cpu).unwrap();
+        let Model::Dino { policy, .. } = &model else { unreachable!() };
+        {
+            let _g = tch::no_grad_guard();
+            for (n, mut v) in policy.head.vs.variables() {
+                if n.starts_with("goal_proj") {
+                    v.copy_(&(v.randn_like() * 0.5));
+                }
+            }
+        }
+        let c = policy.head.config.clone();
+        let frames = Tensor::randn([12, c.tokens, c.dim], (Kind::Float, Device::Cpu));
+        let idx: Vec<i64> = [0i64, 3].iter().flat_map(|&s| (0..c.seq_len).map(move |p| s + p)).collect();
+        let idx = Tensor::from_slice(&idx).reshape([2, c.seq_len]);
+        let b = Batch {
+            frames: frames.shallow_clone(),
+            idx: idx.shallow_clone(),
+            states: Tensor::randn([2, c.seq_len, 3], (Kind::Float, Device::Cpu)),
+            goal: Tensor::randn([2, c.dim], (Kind::Float, Device::Cpu)),
+            target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)),
+        };
+        let _g = tch::no_grad_guard();
+        let y = model.forward(&b, false).unwrap();
+        let gathered = frames.index_select(0, &idx.reshape([-1])).reshape([2, c.seq_len, c.tokens, c.dim]);
+        let plain = policy.head.forward(&gathered, &b.states, &b.goal, false).unwrap();
+        let diff = (&y - &plain).abs().max().double_value(&[]);
+        assert!(diff < 1e-4, "training and policy forms differ by {diff}");
+    }
 
     #[test]
     fn shared_frames_equal_the_plain_form_with_gradients() {

@@ -126,6 +126,67 @@ pub fn trajectories(background: &[u8], w: u32, h: u32, tracks: &[Track], title: 
     img.save(path).map_err(|e| err(path, e))
 }
 
+/// One point of a success curve: x, the success rate and its 95 % interval.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CurvePoint {
+    pub x: f64,
+    pub rate: f64,
+    pub lo: f64,
+    pub hi: f64,
+}
+
+/// The Wilson score interval (95 %) of `k` successes in `n` runs: honest at
+/// 0 and n, where the normal approximation gives a zero-width interval.
+pub fn wilson(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (k, n, z) = (k as f64, n as f64, 1.96f64);
+    let p = k / n;
+    let d = 1.0 + z * z / n;
+    let c = (p + z * z / (2.0 * n)) / d;
+    let h = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / d;
+    ((c - h).max(0.0), (c + h).min(1.0))
+}
+
+/// Success rate against x (log scale: the number of training anatomies),
+/// one line per series, each point with its 95 % interval.
+pub fn curve(series: &[(String, Vec<CurvePoint>)], title: &str, x_desc: &str, path: &Path) -> Result<()> {
+    let text = font_ready();
+    let (w, h) = (900u32, 560u32);
+    let xs: Vec<f64> = series.iter().flat_map(|(_, p)| p.iter().map(|q| q.x)).collect();
+    let (x0, x1) = (xs.iter().copied().fold(f64::INFINITY, f64::min).max(0.5), xs.iter().copied().fold(0.0f64, f64::max).max(1.0));
+    {
+        let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(path, e))?;
+        let mut b = ChartBuilder::on(&root);
+        b.margin(16).x_label_area_size(if text { 40 } else { 0 }).y_label_area_size(if text { 50 } else { 0 });
+        if text {
+            b.caption(title, ("sans-serif", 18));
+        }
+        let mut c = b.build_cartesian_2d((x0 / 1.3..x1 * 1.3).log_scale(), 0.0..100.0f64).map_err(|e| err(path, e))?;
+        if text {
+            c.configure_mesh().x_desc(x_desc).y_desc("runs reaching the target (%)").draw().map_err(|e| err(path, e))?;
+        }
+        let colours = [RGBColor(200, 40, 40), RGBColor(30, 90, 200), RGBColor(20, 140, 60), RGBColor(120, 60, 160)];
+        for (i, (label, pts)) in series.iter().enumerate() {
+            let colour = colours[i % colours.len()];
+            let mut pts = pts.clone();
+            pts.sort_by(|a, b| a.x.total_cmp(&b.x));
+            c.draw_series(LineSeries::new(pts.iter().map(|p| (p.x, 100.0 * p.rate)), colour.stroke_width(2))).map_err(|e| err(path, e))?.label(label.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], colour.stroke_width(2)));
+            c.draw_series(pts.iter().map(|p| Circle::new((p.x, 100.0 * p.rate), 4, colour.filled()))).map_err(|e| err(path, e))?;
+            for p in &pts {
+                c.draw_series(std::iter::once(PathElement::new(vec![(p.x, 100.0 * p.lo), (p.x, 100.0 * p.hi)], colour.stroke_width(1)))).map_err(|e| err(path, e))?;
+            }
+        }
+        if text {
+            c.configure_series_labels().position(SeriesLabelPosition::LowerRight).border_style(BLACK).background_style(WHITE.mix(0.8)).draw().map_err(|e| err(path, e))?;
+        }
+        root.present().map_err(|e| err(path, e))?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -143,5 +204,18 @@ mod tests {
         trajectories(&bg, 100, 80, &[Track { points: vec![(1.0, 1.0), (50.0, 40.0)], reached: true }], "t", &t).unwrap();
         let img = image::open(&t).unwrap().into_rgb8();
         assert_eq!(img.get_pixel(25, 20).0, [20, 160, 40], "the path is drawn");
+        let c = dir.path().join("curve.png");
+        let pts = vec![CurvePoint { x: 1.0, rate: 0.05, lo: 0.01, hi: 0.2 }, CurvePoint { x: 30.0, rate: 0.9, lo: 0.8, hi: 0.95 }];
+        curve(&[("held out".into(), pts)], "t", "anatomies", &c).unwrap();
+        assert_eq!(image::open(&c).unwrap().width(), 900);
+    }
+
+    #[test]
+    fn the_wilson_interval_holds_the_rate_and_is_not_empty_at_the_ends() {
+        let (lo, hi) = wilson(0, 30);
+        assert_eq!(lo, 0.0);
+        assert!(hi > 0.1 && hi < 0.13, "{hi}");
+        let (lo, hi) = wilson(27, 30);
+        assert!(lo < 0.9 && hi > 0.9 && lo > 0.7 && hi < 0.98, "{lo} {hi}");
     }
 }

@@ -128,13 +128,23 @@ fn stats_of<'a>(rows: impl Iterator<Item = &'a [f32; 3]>) -> StateStats {
     StateStats { mean: mean.map(|v| v as f32), std: std.map(|v| if v > 1e-6 { v as f32 } else { 1.0 }) }
 }
 
-/// Each target's goal image: the last frame of its first demonstration in
-/// the dataset (the tip on the target), as a frame of the cache. A
+/// Whose goal image a window is shown: its target in its anatomy (None on
+/// the real rig). Every anatomy draws P3 somewhere else, so a goal image of
+/// P3 from another anatomy would point the policy to the wrong place.
+pub type GoalKey = (Option<u64>, Target);
+
+/// The goal key of a cached episode.
+pub fn goal_key(e: &super::cache::CachedEpisode) -> GoalKey {
+    (e.anatomy, e.scenario)
+}
+
+/// Each target's goal image in each anatomy: the last frame of its first
+/// demonstration there (the tip on the target), as a frame of the cache. A
 /// relabelled rollout may end anywhere, so it gives none.
-pub fn goal_frames(cache: &FeatureCache) -> BTreeMap<Target, i64> {
+pub fn goal_frames(cache: &FeatureCache) -> BTreeMap<GoalKey, i64> {
     let mut g = BTreeMap::new();
     for e in cache.index.episodes.iter().filter(|e| e.labels.is_none()) {
-        g.entry(e.scenario).or_insert_with(|| e.last_frame());
+        g.entry(goal_key(e)).or_insert_with(|| e.last_frame());
     }
     g
 }
@@ -143,17 +153,25 @@ pub fn goal_frames(cache: &FeatureCache) -> BTreeMap<Target, i64> {
 #[derive(Clone, Debug)]
 pub enum Goals {
     True,
-    /// Another scenario's goal (the false-goal ablation): the next target that has one.
+    /// Another scenario's goal (the false-goal ablation): the next target of
+    /// the same anatomy that has one.
     False,
 }
 
-pub fn goal_for(goals: &BTreeMap<Target, i64>, t: Target, which: &Goals) -> i64 {
+/// The goal frame of `key`: its own (or, where its anatomy has no
+/// demonstration of the target, the target's first in another anatomy);
+/// for the false-goal ablation the next target's in the same anatomy.
+pub fn goal_for(goals: &BTreeMap<GoalKey, i64>, key: GoalKey, which: &Goals) -> i64 {
+    let any_of = |t: Target| goals.iter().find(|(k, _)| k.1 == t).map(|(_, f)| *f);
     match which {
-        Goals::True => goals.get(&t).copied().unwrap_or(0),
+        Goals::True => goals.get(&key).copied().or_else(|| any_of(key.1)).unwrap_or(0),
         Goals::False => {
-            let keys: Vec<Target> = goals.keys().copied().collect();
-            let i = keys.iter().position(|k| *k == t).unwrap_or(0);
-            goals[&keys[(i + 1) % keys.len()]]
+            let same: Vec<(GoalKey, i64)> = goals.iter().filter(|(k, _)| k.0 == key.0).map(|(k, f)| (*k, *f)).collect();
+            if same.is_empty() {
+                return goal_for(goals, key, &Goals::True);
+            }
+            let i = same.iter().position(|(k, _)| *k == key).unwrap_or(0);
+            same[(i + 1) % same.len()].1
         }
     }
 }
@@ -163,7 +181,7 @@ pub fn goal_for(goals: &BTreeMap<Target, i64>, t: Target, which: &Goals) -> i64 
 /// where given) and, for a head that reads them, the recorded positions.
 // Each argument is its own choice of the callers (training, validation, eval, free running).
 #[allow(clippy::too_many_arguments)]
-pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &StateInput, goals: &BTreeMap<Target, i64>, which: &Goals, frames: bool, states_override: Option<&[Vec<[f32; 3]>]>) -> Batch {
+pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &StateInput, goals: &BTreeMap<GoalKey, i64>, which: &Goals, frames: bool, states_override: Option<&[Vec<[f32; 3]>]>) -> Batch {
     let mut unique: BTreeMap<i64, i64> = BTreeMap::new();
     let mut idx = Vec::with_capacity(ws.len() * n);
     let width = input.width();
@@ -192,7 +210,7 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
             st.extend(input.row_of(s, Some(at)).unwrap_or_else(|_| vec![0.0; width]));
         }
         target.extend(ep.target(w.start + n - w.pre).unwrap_or([0.0; 3]));
-        goal_frames.push(goal_for(goals, ep.scenario, which));
+        goal_frames.push(goal_for(goals, goal_key(ep), which));
     }
     let b = ws.len() as i64;
     let (frames_t, goal) = if frames {
@@ -311,6 +329,12 @@ pub struct TrainOptions {
     /// goal and frame statistics) instead of fresh ones: another DAgger
     /// round fine-tunes the last policy on the grown dataset.
     pub init: Option<PathBuf>,
+    /// With `init`: z-score the goal and frame tokens with this dataset's
+    /// training statistics, not the checkpoint's (a dataset of many
+    /// anatomies spreads them far wider than one phantom did).
+    pub restat: bool,
+    /// The head reads the goal less the newest frame (`HeadConfig::goal_relative`).
+    pub goal_relative: bool,
 }
 
 /// Loads `init`'s weights and normalisation into the fresh `model` (the
@@ -347,28 +371,29 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateI
     Ok(model.state_input())
 }
 
-/// Every training demonstration's goal image (its last frame), by target.
-pub fn goal_pool(cache: &FeatureCache, episodes: &[usize]) -> BTreeMap<Target, Vec<i64>> {
-    let mut pool: BTreeMap<Target, Vec<i64>> = BTreeMap::new();
+/// Every training demonstration's goal image (its last frame), by target
+/// and anatomy.
+pub fn goal_pool(cache: &FeatureCache, episodes: &[usize]) -> BTreeMap<GoalKey, Vec<i64>> {
+    let mut pool: BTreeMap<GoalKey, Vec<i64>> = BTreeMap::new();
     for &e in episodes {
         let ep = &cache.index.episodes[e];
         if ep.labels.is_none() {
-            pool.entry(ep.scenario).or_default().push(ep.last_frame());
+            pool.entry(goal_key(ep)).or_default().push(ep.last_frame());
         }
     }
     pool
 }
 
-/// One goal frame per window, drawn from its target's pool (the fixed goal
-/// where the pool has none), as the batch's goal CLS tokens [B, dim].
-pub fn augmented_goals(cache: &FeatureCache, ws: &[WindowRef], pool: &BTreeMap<Target, Vec<i64>>, goals: &BTreeMap<Target, i64>, rng: &mut impl rand::Rng) -> Tensor {
+/// One goal frame per window, drawn from its target's pool in its anatomy
+/// (the fixed goal where the pool has none), as the batch's goal CLS tokens [B, dim].
+pub fn augmented_goals(cache: &FeatureCache, ws: &[WindowRef], pool: &BTreeMap<GoalKey, Vec<i64>>, goals: &BTreeMap<GoalKey, i64>, rng: &mut impl rand::Rng) -> Tensor {
     let frames: Vec<i64> = ws
         .iter()
         .map(|w| {
-            let t = cache.index.episodes[w.episode].scenario;
-            match pool.get(&t) {
+            let key = goal_key(&cache.index.episodes[w.episode]);
+            match pool.get(&key) {
                 Some(p) if !p.is_empty() => p[rng.random_range(0..p.len())],
-                _ => goal_for(goals, t, &Goals::True),
+                _ => goal_for(goals, key, &Goals::True),
             }
         })
         .collect();
@@ -509,7 +534,7 @@ fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> Tensor {
 }
 
 /// Mean squared error over windows (no gradients), in batches of 64.
-pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &StateInput, goals: &BTreeMap<Target, i64>) -> f64 {
+pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &StateInput, goals: &BTreeMap<GoalKey, i64>) -> f64 {
     let _g = tch::no_grad_guard();
     let n = model.seq_len() as usize;
     let (mut sum, mut count) = (0.0, 0usize);
@@ -527,7 +552,7 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
 pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
     let head = HeadConfig::preset(&o.preset)?;
     let mlp = o.mlp.clone().unwrap_or_else(|| head.mlp.clone());
-    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, mlp, goal_skip: o.goal_skip, goal_query: o.goal_query, ..head };
+    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, mlp, goal_skip: o.goal_skip, goal_query: o.goal_query, goal_relative: o.goal_relative, ..head };
     head.check().map_err(|e| LearnError::Input(format!("--mlp: {e}")))?;
     if !(o.first_weight.is_finite() && o.first_weight > 0.0) {
         return Err(LearnError::Input(format!("--first-weight {} should be a number above 0", o.first_weight)));
@@ -546,6 +571,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     // --init keeps the init checkpoint's goal statistics (`start_from`), so
     // a pooled spread would be recorded but never used.
+    if o.goal_relative && o.init.is_some() && !o.restat {
+        return Err(LearnError::Input("--goal-relative z-scores the goal less the newest frame, but --init keeps the init checkpoint's statistics of the goal alone: add --restat".into()));
+    }
     if o.goal_norm == GoalNorm::Pooled && o.init.is_some() {
         return Err(LearnError::Input("--goal-norm pooled sets how a new head z-scores the goal, but --init keeps the init checkpoint's goal statistics: drop one of the two".into()));
     }
@@ -594,10 +622,26 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     // (the phantom dominates them), too little for the gate to learn from.
     // --init brings its checkpoint's goal and frame statistics instead
     // (`start_from`), so they are not computed for it.
-    if let (Model::Dino { policy, .. }, None) = (&mut model, &o.init) {
-        let seen: std::collections::BTreeSet<Target> = train_eps.iter().map(|&e| cache.index.episodes[e].scenario).collect();
-        let list: Vec<i64> = goals.iter().filter(|(t, _)| seen.contains(t)).map(|(_, &f)| f).collect();
-        if !list.is_empty() {
+    if let (Model::Dino { policy, .. }, true) = (&mut model, o.init.is_none() || o.restat) {
+        let seen: std::collections::BTreeSet<GoalKey> = train_eps.iter().map(|&e| goal_key(&cache.index.episodes[e])).collect();
+        let list: Vec<i64> = goals.iter().filter(|(k, _)| seen.contains(k)).map(|(_, &f)| f).collect();
+        if o.goal_relative {
+            // What the head reads: each goal less the frames of its episodes
+            // (every 16th), the spread a goal has along the way to it.
+            let (mut g, mut f) = (Vec::new(), Vec::new());
+            for &e in &train_eps {
+                let ep = &cache.index.episodes[e];
+                let goal = goal_for(&goals, goal_key(ep), &Goals::True);
+                for k in (0..ep.frames).step_by(16) {
+                    g.push(goal);
+                    f.push((ep.first_frame + k) as i64);
+                }
+            }
+            if !g.is_empty() {
+                let diff = crate::policy::head::relative_goal(&cache.gather(&g).select(1, 0), &cache.gather(&f).select(1, 0));
+                policy.set_goal_stats(Some(o.goal_norm.stats(&diff)))?;
+            }
+        } else if !list.is_empty() {
             let tokens = cache.gather(&list).select(1, 0);
             policy.set_goal_stats(Some(o.goal_norm.stats(&tokens)))?;
         }
@@ -616,7 +660,15 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     let mut input = model.state_input();
     if let Some(init) = &o.init {
+        let fresh = match (&model, o.restat) {
+            (Model::Dino { policy, .. }, true) => Some((policy.toml.goal_stats.clone(), policy.head.frame_stats())),
+            _ => None,
+        };
         input = start_from(&mut model, init, o.variant)?;
+        if let (Model::Dino { policy, .. }, Some((goal, frame))) = (&mut model, fresh) {
+            policy.set_goal_stats(goal)?;
+            policy.set_frame_stats(frame.as_ref())?;
+        }
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
@@ -641,7 +693,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         o.preroll,
         o.history_noise,
         if o.goal_augment { "|goal-augment" } else { "" },
-        o.init.as_ref().map(|p| format!("|init {}", p.display())).unwrap_or_default(),
+        o.init.as_ref().map(|p| format!("|init {}{}", p.display(), if o.restat { "|restat" } else { "" })).unwrap_or_default(),
         if o.positions { "|positions" } else { "" },
         if o.goal_norm == GoalNorm::Pooled { "|goal-pooled" } else { "" },
         if o.goal_noise > 0.0 { format!("|goal-noise {}", o.goal_noise) } else { String::new() }
@@ -650,6 +702,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default()
         + if o.goal_skip { "|goal-skip" } else { "" }
         + if o.goal_query { "|goal-query" } else { "" }
+        + if o.goal_relative { "|goal-relative" } else { "" }
         + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() };
     let weights = match o.takeover_weight != 1.0 {
         false => None,
@@ -839,6 +892,9 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     }
     if let Some(init) = &o.init {
         set("init", init.display().to_string().into());
+        if o.restat {
+            set("restat", true.into());
+        }
     }
     if o.takeover_weight != 1.0 {
         set("takeover_weight", o.takeover_weight.into());
@@ -864,6 +920,21 @@ mod tests {
     use super::*;
     use crate::policy::EncoderConfig;
     use crate::record::dataset::Normalizer;
+
+    #[test]
+    fn a_goal_is_its_targets_in_its_own_anatomy() {
+        let t = |n| Target::new(n).unwrap();
+        // Anatomy 3 has P1 and P2, anatomy 7 P1 only, the real rig (None) P2.
+        let goals: BTreeMap<GoalKey, i64> = [((Some(3), t(1)), 10), ((Some(3), t(2)), 11), ((Some(7), t(1)), 20), ((None, t(2)), 30)].into_iter().collect();
+        assert_eq!(goal_for(&goals, (Some(7), t(1)), &Goals::True), 20, "anatomy 7's P1, not anatomy 3's");
+        assert_eq!(goal_for(&goals, (Some(3), t(1)), &Goals::True), 10);
+        assert_eq!(goal_for(&goals, (None, t(2)), &Goals::True), 30);
+        // No demonstration of P1 in anatomy 9: another anatomy's P1 stands in.
+        assert_eq!(goal_for(&goals, (Some(9), t(1)), &Goals::True), 10);
+        // The false goal stays in the anatomy: P1 of anatomy 3 is shown its P2.
+        assert_eq!(goal_for(&goals, (Some(3), t(1)), &Goals::False), 11);
+        assert_eq!(goal_for(&goals, (Some(3), t(2)), &Goals::False), 10);
+    }
 
     #[test]
     fn horizon_weights_put_the_first_command_at_its_weight_and_keep_the_mean() {
@@ -956,6 +1027,8 @@ mod tests {
             goal_norm: GoalNorm::Feature,
             goal_noise: 0.0,
             init: None,
+            restat: false,
+            goal_relative: false,
             positions: false,
             horizon: 1,
             first_weight: 1.0,
@@ -1018,7 +1091,7 @@ mod tests {
         // Goal augmentation: each window one of its target's demonstrations' last frames, not always the first's.
         let all: Vec<usize> = (0..cache.index.episodes.len()).collect();
         let pool = goal_pool(&cache, &all);
-        let p1 = cache.index.episodes[tr[0]].scenario;
+        let p1 = goal_key(&cache.index.episodes[tr[0]]);
         assert_eq!(pool[&p1].len(), 3);
         assert_eq!(pool[&p1][0], goals[&p1], "the fixed goal is the pool's first");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);

@@ -649,6 +649,26 @@ pub fn csv(results: &[RunResult]) -> String {
     s
 }
 
+/// How many runs of a `trials.csv` (as `csv` writes it) reached their
+/// target, of how many; an error names the line that is not one.
+pub fn reached_in_csv(text: &str) -> std::result::Result<(usize, usize), String> {
+    let mut lines = text.lines();
+    if !lines.next().is_some_and(|h| h.starts_with("target,run,seed,reached,")) {
+        return Err("does not start with trials.csv's header (target,run,seed,reached,...)".into());
+    }
+    let (mut k, mut n) = (0, 0);
+    for (i, l) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        // The first four fields are never quoted.
+        match l.split(',').nth(3) {
+            Some("true") => k += 1,
+            Some("false") => {}
+            _ => return Err(format!("line {} has no reached field (true or false)", i + 2)),
+        }
+        n += 1;
+    }
+    Ok((k, n))
+}
+
 /// Every trial's tip path over an ideal picture of the phantom.
 pub fn plot(results: &[RunResult], sim: &SimConfig, title: &str, path: &Path) -> Result<()> {
     let cam = CameraConfig { width: 600, height: 600, ..CameraConfig::ideal() };
@@ -887,5 +907,15 @@ mod tests {
         assert!(md.contains("| P1 | 3 | 2 | 67 % | 11.0 |") && md.contains("| all | 4 | 2 | 50.0 % |"), "{md}");
         // Bifurcations: a miss chose rightly at 1 and wrongly at the next.
         assert!(md.contains("| 7 of 8 |") && md.contains("| 1 of 2 |") && md.contains("| 8 of 10 (80 %) |"), "{md}");
+    }
+
+    #[test]
+    fn a_trials_csv_counts_its_reached_runs_and_names_a_bad_line() {
+        let head = csv(&[]);
+        assert_eq!(reached_in_csv(&head), Ok((0, 0)));
+        let two = format!("{head}P1,0,5,true,3.0,0,1.0,0.5,P1,,,2,2,,5.0,4.0,3\nP2,0,6,false,30.0,1,2.0,9.0,P3,\"left, renal\",4.0,2,1,\"stale, 3 ticks\",5.0,,3\n");
+        assert_eq!(reached_in_csv(&two), Ok((1, 2)));
+        assert!(reached_in_csv(&format!("{head}P1,0,5\n")).unwrap_err().contains("line 2"));
+        assert!(reached_in_csv("a,b\n").is_err());
     }
 }

@@ -73,7 +73,13 @@ pub struct EngineCore {
     /// Window start (the oldest frame's slot); frames pushed so far.
     start: usize,
     pushed: u64,
+    /// The goal image's CLS tokens [1, d].
+    goal_cls: Tensor,
+    /// What the head reads as the goal: `goal_cls`, or for a
+    /// `goal_relative` head that less the newest frame's CLS tokens.
     goal: Tensor,
+    /// The newest frame's raw CLS tokens [1, d] (a `goal_relative` head's).
+    newest_cls: Option<Tensor>,
     /// A goal-query head's goal term of the queries (`head::goal_query_term`),
     /// kept with the goal it was computed from.
     goal_term: Option<Tensor>,
@@ -120,7 +126,9 @@ impl EngineCore {
             ring,
             start: 0,
             pushed: 0,
+            goal_cls: Tensor::new(),
             goal: Tensor::new(),
+            newest_cls: None,
             goal_term: None,
             kind,
             device,
@@ -148,11 +156,21 @@ impl EngineCore {
     }
 
     pub fn set_goal(&mut self, goal_cls: &Tensor) {
-        self.goal = goal_cls.reshape([1, -1]).to_device(self.device).to_kind(self.kind);
-        let _g = tch::no_grad_guard();
-        self.goal_term = if self.variant == Variant::NoGoal { None } else { head::goal_query_term(&self.params, Some(&self.goal)) };
+        self.goal_cls = goal_cls.reshape([1, -1]).to_device(self.device).to_kind(self.kind);
+        self.refresh_goal();
         // Earlier answers steered for the old goal.
         self.answers.clear();
+    }
+
+    /// The goal the head reads, and its query term, from the goal image
+    /// (and, for a `goal_relative` head, the newest frame).
+    fn refresh_goal(&mut self) {
+        let _g = tch::no_grad_guard();
+        self.goal = match (&self.newest_cls, self.config.goal_relative) {
+            (Some(now), true) => head::relative_goal(&self.goal_cls, now),
+            _ => self.goal_cls.shallow_clone(),
+        };
+        self.goal_term = if self.variant == Variant::NoGoal { None } else { head::goal_query_term(&self.params, Some(&self.goal)) };
     }
 
     /// Adds one frame's tokens [P, d] and its tick's state. A positions
@@ -161,6 +179,9 @@ impl EngineCore {
         let z = self.input.row(&state).map_err(|e| PolicyError::Input(e.into()))?;
         let _g = tch::no_grad_guard();
         let tokens = tokens.to_device(self.device).to_kind(self.kind);
+        if self.config.goal_relative {
+            self.newest_cls = Some(tokens.get(0).reshape([1, -1]));
+        }
         let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { head::frame_tokens(&self.params, &tokens) };
         let c = self.dec.frame(&tokens);
         let n = self.config.seq_len as usize;
@@ -185,6 +206,9 @@ impl EngineCore {
             self.start = (self.start + 1) % n;
         }
         self.pushed += 1;
+        if self.config.goal_relative {
+            self.refresh_goal();
+        }
         Ok(())
     }
 
@@ -540,6 +564,29 @@ mod tests {
         engine_equals_the_plain_forward_with(HeadConfig { positions, ..HeadConfig::small() });
     }
 
+    #[test]
+    fn a_relative_goal_engine_equals_the_plain_forward_and_reads_the_newest_frame() {
+        let config = HeadConfig { goal_query: true, goal_relative: true, ..HeadConfig::small() };
+        engine_equals_the_plain_forward_with(config.clone());
+        // The same goal and history, a different newest frame: a relative
+        // head's goal moved with it, so its answer does too.
+        let p = small_with(config);
+        let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
+        let s = TickState::new(JoystickState::new(0.2, 0.0, 0.1), crate::rig::AxisPositions::default());
+        let history = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+        let answer = |newest: &Tensor| {
+            let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+            core.push_tokens(&history, s).unwrap();
+            core.push_tokens(newest, s).unwrap();
+            (core.goal.shallow_clone(), core.predict().unwrap())
+        };
+        let newest = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+        let (g, a) = answer(&newest);
+        assert!(g.allclose(&(goal.reshape([1, -1]) - newest.get(0).reshape([1, -1])), 1e-6, 1e-6, false), "the goal less the newest frame's CLS");
+        let (_, b) = answer(&(&newest + 1.0));
+        assert_ne!(a, b);
+    }
+
     fn engine_equals_the_plain_forward_with(config: HeadConfig) {
         let positions = config.positions;
         let mut p = small_with(config);
@@ -577,7 +624,11 @@ mod tests {
         let z: Vec<f32> = all_s[lo..].iter().flat_map(|s| input.row(s).unwrap()).collect();
         let st = Tensor::from_slice(&z).reshape([1, n as i64, input.width() as i64]);
         let _g = tch::no_grad_guard();
-        let plain = p.head.fused(&win, &st, Some(&goal.reshape([1, -1])), false).unwrap();
+        let goal_in = match p.head.config.goal_relative {
+            true => head::relative_goal(&goal.reshape([1, -1]), &all_t[all_t.len() - 1].get(0).reshape([1, -1])),
+            false => goal.reshape([1, -1]),
+        };
+        let plain = p.head.fused(&win, &st, Some(&goal_in), false).unwrap();
         let diff = (&plain - core.fused().unwrap()).abs().max().double_value(&[]);
         assert!(diff <= 1e-4, "fused states differ by {diff}");
         // Any causal block size gives the same states (uneven last blocks too).

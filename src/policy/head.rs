@@ -56,6 +56,13 @@ pub struct HeadConfig {
     /// at zero, so a head fine-tuned from one without it starts as it.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub goal_query: bool,
+    /// The goal the head reads is the goal image's CLS tokens less the
+    /// window's newest frame's (`relative_goal`), not the goal's alone.
+    /// Beyond the paper: in a new anatomy the phantom moves every token of
+    /// the goal image, far more than the catheter's tip does, and what is
+    /// left of the difference is where the tip still has to go.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub goal_relative: bool,
 }
 
 fn one() -> i64 {
@@ -68,16 +75,16 @@ fn is_one(v: &i64) -> bool {
 impl HeadConfig {
     /// The paper's configuration: 6,814,339 trainable parameters.
     pub fn paper() -> Self {
-        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1, goal_skip: false, goal_query: false }
+        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false }
     }
     /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
     pub fn small() -> Self {
-        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false }
+        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false }
     }
     /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
     /// window of 50, narrower and shallower so a CPU steps it at 30 Hz.
     pub fn demo() -> Self {
-        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1, goal_skip: false, goal_query: false }
+        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false }
     }
     pub fn preset(name: &str) -> Result<Self> {
         match name {
@@ -503,10 +510,15 @@ impl Head {
         fused(&self.p, &self.config, frames, states, goal, train)
     }
 
-    /// The prediction of the next raw state [B,3].
+    /// The prediction of the next raw state [B,3] from raw frame tokens
+    /// [B,N,P,d] and the goal image's CLS tokens [B,d].
     pub fn forward(&self, frames: &Tensor, states: &Tensor, goal: &Tensor, train: bool) -> Result<Tensor> {
-        let h = self.fused(frames, states, Some(goal), train)?;
-        Ok(after_fusion(&self.p, &h, goal, train))
+        let goal = match self.config.goal_relative {
+            true => relative_goal(goal, &frames.select(1, -1).select(1, 0)),
+            false => goal.shallow_clone(),
+        };
+        let h = self.fused(frames, states, Some(&goal), train)?;
+        Ok(after_fusion(&self.p, &h, &goal, train))
     }
 }
 
@@ -663,6 +675,12 @@ pub fn mlp(p: &HeadParams, y: Tensor) -> Tensor {
     y
 }
 
+/// A `goal_relative` head's goal input [B, d]: the goal image's CLS tokens
+/// less the newest frame's (both raw, as the encoder gives them).
+pub fn relative_goal(goal: &Tensor, newest_cls: &Tensor) -> Tensor {
+    goal.to_kind(newest_cls.kind()) - newest_cls
+}
+
 /// The goal's CLS tokens [B, d] as the gate sees them: z-scored with the
 /// training goals' statistics where the checkpoint has them.
 pub fn goal_embedding(p: &HeadParams, goal: &Tensor) -> Tensor {
@@ -699,7 +717,7 @@ mod tests {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
     }
     fn fixture_config() -> HeadConfig {
-        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false }
+        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false }
     }
     fn io() -> BTreeMap<String, Tensor> {
         Tensor::read_safetensors(fixture("head_io.safetensors")).unwrap().into_iter().collect()

@@ -1,0 +1,74 @@
+#!/usr/bin/env bash
+# Reproduces release 14's anatomy experiment (manual/training.md, "Anatomies
+# it has never seen"; manual/results.md, release 14): demonstrations in 50
+# simulated anatomies, the demo policy fine-tuned on 6, 15 and 30 of them,
+# closed-loop trials on 10 held-out anatomies, and the curve of held-out
+# success against the number of training anatomies.
+#
+#   scripts/anatomies.sh WORK      # WORK: a folder with about 12 GB free
+#
+# On 2 cores (AMD EPYC, AVX-512) it takes about three hours: generation 8
+# minutes, the feature cache 12, each training 4 to 12, each trial of 90
+# runs 5 to 8. Every step skips what is already there, so a stopped run
+# goes on where it was.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+work="${1:?usage: scripts/anatomies.sh WORK (a folder for the datasets, caches and checkpoints)}"
+export VIRTUAL_ENV="$root/.venv" PATH="$root/.venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
+bin="${CATHNAV:-$root/target/release/cathnav}"
+[ -x "$bin" ] || { echo "anatomies.sh: $bin is not built: run 'make console' (or set CATHNAV)" >&2; exit 1; }
+mkdir -p "$work"
+demos="$work/demos" cache="$work/cache" trials="$work/trials"
+
+# Demonstrations: two per target in anatomies 0..29 (training), one in
+# 30..49 (validation and test of the anatomy split).
+if [ ! -e "$work/.generated" ]; then
+  "$bin" sim generate --episodes 2 --anatomies 0..29 --seed 1 --out "$demos"
+  "$bin" sim generate --episodes 1 --anatomies 30..49 --seed 2 --out "$demos"
+  touch "$work/.generated"
+fi
+
+# Subsets whose anatomy split trains on the first K anatomies: K of them,
+# then K/3 validation (30..) and K/3 test (40..) anatomies.
+subset() {
+  local k=$1 d="$work/k$1" v
+  v=$(((k * 5 / 3 - k) / 2))
+  mkdir -p "$d"
+  for f in "$demos"/P*.mcap; do ln -sf "$f" "$d/"; done
+  for a in $(seq 1 $((k - 1))) $(seq 30 $((29 + v))) $(seq 40 $((39 + v))); do
+    for f in "$demos"/$(printf 'a%04d' "$a")-*.mcap; do ln -sf "$f" "$d/"; done
+  done
+}
+subset 6
+subset 15
+
+# The recipe: the demo fine-tuned, its goal and frame statistics taken
+# afresh from the training anatomies (--restat), each window's goal one of
+# its own anatomy's demonstrations of the target (--goal-augment).
+train() {
+  local data=$1 out=$2 epochs=$3
+  [ -e "$out/policy.safetensors" ] && grep -q '^finished = true' "$out/policy.toml" && return
+  "$bin" train --data "$data" --cache "$cache" --preset demo --split anatomy --threads 2 \
+    --window-stride 8 --val-stride 24 --epochs "$epochs" --patience "$epochs" --lr 3e-4 --seed 21 \
+    --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment \
+    --init "$root/policies/demo" --restat --out "$out"
+}
+train "$work/k6" "$work/m6" 3
+train "$work/k15" "$work/m15" 3
+train "$demos" "$work/m30" 3
+
+# Held-out anatomies 40..49 (the anatomy split's test fifth): one run per
+# target in each, seed 7.
+trial() {
+  local ckpt=$1 out=$2
+  shift 2
+  [ -e "$out/trials.csv" ] && return
+  "$bin" trial --checkpoint "$ckpt" --targets all --runs 1 --seed 7 --anatomies 40..49 --timeout-s 30 --out "$out" "$@"
+}
+trial "$root/policies/demo" "$trials/k1-heldout"
+trial "$work/m6" "$trials/k6-heldout"
+trial "$work/m15" "$trials/k15-heldout"
+trial "$work/m30" "$trials/k30-heldout"
+
+"$bin" curve --point 1="$trials/k1-heldout" --point 6="$trials/k6-heldout" --point 15="$trials/k15-heldout" \
+  --point 30="$trials/k30-heldout" --out "$work/anatomies-curve.png"
