@@ -72,11 +72,34 @@ fn train_eval_and_trial_on_a_small_dataset() {
     // Trials over a range of anatomies: the table pools them, a line per anatomy follows.
     let out = ok(&["trial", "--checkpoint", c, "--targets", "P1", "--runs", "1", "--timeout-s", "1", "--anatomies", "1..2"]);
     assert!(out.contains("anatomies 1..2") && out.contains("anatomy    1: ") && out.contains("anatomy    2: ") && out.contains("over 2 anatomies"), "{out}");
+    // The curve of success against a count, from trials.csv folders; bad points say what is wrong.
+    let curve = tmp.path().join("curve.png");
+    let out = ok(&["curve", "--point", &format!("1={}", trials.display()), "--point", &format!("30={}", trials.display()), "--out", curve.to_str().unwrap()]);
+    assert!(out.contains("/1 ") && out.contains("95 % interval") && curve.is_file(), "{out}");
+    let (good, _, err) = cathnav(&["curve", "--point", "many=x", "--out", curve.to_str().unwrap()]);
+    assert!(!good && err.contains("`many`") && err.contains("N=DIR"), "{err}");
+    let (good, _, err) = cathnav(&["curve", "--point", "3=/nonexistent/trials", "--out", curve.to_str().unwrap()]);
+    assert!(!good && err.contains("/nonexistent/trials/trials.csv"), "{err}");
     // The trace: a header and one row per tick of the 3 s run (30 Hz), the expert beside the policy.
     let trace = std::fs::read_to_string(trials.join("traces/P1-run0.csv")).unwrap();
     assert!(trace.starts_with("tick,translation_mm,") && trace.contains("expert_translation"), "{trace}");
     assert!((85..=92).contains(&trace.lines().count()), "{} lines", trace.lines().count());
     assert!(trace.lines().nth(1).is_some_and(|l| l.contains("right femoral")), "{trace}");
+
+    // A relative-goal head fine-tuned from the first: needs --restat, says so, drives.
+    let rel = tmp.path().join("relative");
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--goal-relative", "--init", c, "--out", rel.to_str().unwrap(), "--epochs", "1"]);
+    let (good, _, err) = cathnav(&args);
+    assert!(!good && err.contains("--restat"), "{err}");
+    args.push("--restat");
+    ok(&args);
+    let toml = std::fs::read_to_string(rel.join("policy.toml")).unwrap();
+    assert!(toml.contains("goal_relative = true") && toml.contains("restat = true"), "{toml}");
+    assert!(ok(&["inspect", rel.to_str().unwrap()]).contains("relative goal"));
+    let out = ok(&["trial", "--checkpoint", rel.to_str().unwrap(), "--targets", "P1", "--runs", "1", "--timeout-s", "1"]);
+    assert!(out.contains("| P1 | 1 |"), "{out}");
 
     // The variant that also reads the rig's axis positions: trains, says so, evaluates and drives.
     let pos = tmp.path().join("positions");

@@ -239,6 +239,9 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     if c.goal_query {
         println!("goal query: every state query also reads the goal embedding (before the cross-attention)");
     }
+    if c.goal_relative {
+        println!("relative goal: the goal image's CLS tokens less the newest frame's");
+    }
     if c.horizon > 1 {
         println!("horizon: predicts the next {} commands per window (trained on all; the first is the proposal)", c.horizon);
     }
