@@ -7,10 +7,10 @@
 #
 #   scripts/anatomies.sh WORK      # WORK: a folder with about 12 GB free
 #
-# On 2 cores (AMD EPYC, AVX-512) it takes about three hours: generation 8
-# minutes, the feature cache 12, each training 4 to 12, each trial of 90
-# runs 5 to 8. Every step skips what is already there, so a stopped run
-# goes on where it was.
+# On 2 cores (AMD EPYC, AVX-512) it takes about two hours: generation 8
+# minutes, the feature cache 12, the trainings 4, 9 and 18, each trial of
+# 90 runs about 7. Every step skips what is already there, so a stopped
+# run goes on where it was.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:?usage: scripts/anatomies.sh WORK (a folder for the datasets, caches and checkpoints)}"
@@ -69,6 +69,16 @@ trial "$root/policies/demo" "$trials/k1-heldout"
 trial "$work/m6" "$trials/k6-heldout"
 trial "$work/m15" "$trials/k15-heldout"
 trial "$work/m30" "$trials/k30-heldout"
+# The same policy on its own training anatomies, and on fresh ones with another seed.
+[ -e "$trials/k30-seen/trials.csv" ] || "$bin" trial --checkpoint "$work/m30" --targets all --runs 1 --seed 7 --anatomies 0..9 --timeout-s 30 --out "$trials/k30-seen"
+[ -e "$trials/k30-fresh/trials.csv" ] || "$bin" trial --checkpoint "$work/m30" --targets all --runs 1 --seed 11 --anatomies 50..59 --timeout-s 30 --out "$trials/k30-fresh"
+
+# The kinematics-only LSTM baseline on the same data and held-out anatomies.
+if [ ! -e "$work/lstm30/policy.safetensors" ]; then
+  "$bin" train --data "$demos" --cache "$cache" --model lstm --preset demo --split anatomy --threads 2 \
+    --window-stride 8 --val-stride 24 --epochs 3 --patience 3 --lr 3e-4 --seed 21 --out "$work/lstm30"
+fi
+trial "$work/lstm30" "$trials/lstm-heldout"
 
 "$bin" curve --point 1="$trials/k1-heldout" --point 6="$trials/k6-heldout" --point 15="$trials/k15-heldout" \
-  --point 30="$trials/k30-heldout" --out "$work/anatomies-curve.png"
+  --point 30="$trials/k30-heldout" --seen 30="$trials/k30-seen" --out "$work/anatomies-curve.png"

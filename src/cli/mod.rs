@@ -63,7 +63,7 @@ pub enum Command {
     /// The control loop's benchmarks: the override latency, the tick jitter.
     #[command(subcommand)]
     BenchLoop(runtime::BenchLoopCommand),
-    /// Learning: cache, train, eval, trial, train-bench (manual/training.md).
+    /// Learning: cache, train, eval, trial, train-bench, curve (manual/training.md).
     #[command(flatten)]
     Learn(learn::LearnCommand),
 }

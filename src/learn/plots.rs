@@ -166,7 +166,7 @@ pub fn curve(series: &[(String, Vec<CurvePoint>)], title: &str, x_desc: &str, pa
         }
         let mut c = b.build_cartesian_2d((x0 / 1.3..x1 * 1.3).log_scale(), 0.0..100.0f64).map_err(|e| err(path, e))?;
         if text {
-            c.configure_mesh().x_desc(x_desc).y_desc("runs reaching the target (%)").draw().map_err(|e| err(path, e))?;
+            c.configure_mesh().x_desc(x_desc).y_desc("runs reaching the target (%)").light_line_style(WHITE).x_labels(8).x_label_formatter(&|x| format!("{x:.0}")).y_label_formatter(&|y| format!("{y:.0}")).draw().map_err(|e| err(path, e))?;
         }
         let colours = [RGBColor(200, 40, 40), RGBColor(30, 90, 200), RGBColor(20, 140, 60), RGBColor(120, 60, 160)];
         for (i, (label, pts)) in series.iter().enumerate() {
@@ -175,12 +175,16 @@ pub fn curve(series: &[(String, Vec<CurvePoint>)], title: &str, x_desc: &str, pa
             pts.sort_by(|a, b| a.x.total_cmp(&b.x));
             c.draw_series(LineSeries::new(pts.iter().map(|p| (p.x, 100.0 * p.rate)), colour.stroke_width(2))).map_err(|e| err(path, e))?.label(label.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 15, y)], colour.stroke_width(2)));
             c.draw_series(pts.iter().map(|p| Circle::new((p.x, 100.0 * p.rate), 4, colour.filled()))).map_err(|e| err(path, e))?;
+            if text {
+                // Each point's count and rate beside it: a log axis labels few counts.
+                c.draw_series(pts.iter().map(|p| Text::new(format!("{:.0}: {:.0} %", p.x, 100.0 * p.rate), (p.x, 100.0 * p.hi + 2.0), ("sans-serif", 14).into_font().color(&colour)))).map_err(|e| err(path, e))?;
+            }
             for p in &pts {
                 c.draw_series(std::iter::once(PathElement::new(vec![(p.x, 100.0 * p.lo), (p.x, 100.0 * p.hi)], colour.stroke_width(1)))).map_err(|e| err(path, e))?;
             }
         }
         if text {
-            c.configure_series_labels().position(SeriesLabelPosition::LowerRight).border_style(BLACK).background_style(WHITE.mix(0.8)).draw().map_err(|e| err(path, e))?;
+            c.configure_series_labels().position(SeriesLabelPosition::UpperLeft).border_style(BLACK).background_style(WHITE.mix(0.8)).draw().map_err(|e| err(path, e))?;
         }
         root.present().map_err(|e| err(path, e))?;
     }
