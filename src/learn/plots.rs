@@ -164,7 +164,7 @@ pub fn curve(series: &[(String, Vec<CurvePoint>)], title: &str, x_desc: &str, pa
         if text {
             b.caption(title, ("sans-serif", 18));
         }
-        let mut c = b.build_cartesian_2d((x0 / 1.3..x1 * 1.3).log_scale(), 0.0..100.0f64).map_err(|e| err(path, e))?;
+        let mut c = b.build_cartesian_2d((x0 / 1.3..x1 * 1.3).log_scale(), 0.0..108.0f64).map_err(|e| err(path, e))?;
         if text {
             c.configure_mesh().x_desc(x_desc).y_desc("runs reaching the target (%)").light_line_style(WHITE).x_labels(8).x_label_formatter(&|x| format!("{x:.0}")).y_label_formatter(&|y| format!("{y:.0}")).draw().map_err(|e| err(path, e))?;
         }
@@ -184,7 +184,7 @@ pub fn curve(series: &[(String, Vec<CurvePoint>)], title: &str, x_desc: &str, pa
             }
         }
         if text {
-            c.configure_series_labels().position(SeriesLabelPosition::UpperLeft).border_style(BLACK).background_style(WHITE.mix(0.8)).draw().map_err(|e| err(path, e))?;
+            c.configure_series_labels().position(SeriesLabelPosition::UpperRight).border_style(BLACK).background_style(WHITE.mix(0.8)).draw().map_err(|e| err(path, e))?;
         }
         root.present().map_err(|e| err(path, e))?;
     }
