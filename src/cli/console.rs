@@ -158,7 +158,7 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
 /// the simulated rig, with its anatomy (the targets sit elsewhere in another
 /// phantom, so its goal images are its own).
 fn rig_label(cfg: &Config, sim: &crate::sim::SimConfig) -> String {
-    if sim.anatomy != 0 && cfg.devices.rig == "sim" { format!("sim, anatomy {}", sim.anatomy) } else { cfg.devices.rig.clone() }
+    if cfg.devices.rig == "sim" { sim.rig_label() } else { cfg.devices.rig.clone() }
 }
 
 /// The session on the configured devices (errors name the device and the fix).

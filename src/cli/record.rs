@@ -285,8 +285,12 @@ fn shard(s: &str) -> Result<(u64, u64), String> {
 
 /// One episode of a generated dataset: its name and seed depend only on
 /// the anatomy, the target and its number (so shards agree with one run).
-fn episode_name(anatomy: u64, t: Target, e: u32, seed: u64) -> (String, u64) {
-    if anatomy == 0 { (format!("{t}-ep{e:03}"), sub_seed(seed, &format!("episode/{t}/{e}"))) } else { (format!("a{anatomy:04}-{t}-ep{e:03}"), sub_seed(seed, &format!("episode/a{anatomy}/{t}/{e}"))) }
+fn episode_name(cfg: &SimConfig, t: Target, e: u32, seed: u64) -> (String, u64) {
+    let key = match cfg.anatomy {
+        0 => format!("episode/{t}/{e}"),
+        n => format!("episode/a{n}/{t}/{e}"),
+    };
+    (format!("{}{t}-ep{e:03}", cfg.episode_prefix()), sub_seed(seed, &key))
 }
 
 pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
@@ -311,68 +315,66 @@ pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
     let mut stdout = std::io::stdout().lock();
     for (anatomy, t, e) in jobs {
         let cfg = SimConfig { anatomy, ..cfg };
-        let phantom = cfg.phantom()?;
-        {
-            let (id, seed) = episode_name(anatomy, t, e, a.seed);
-            let path = a.out.join(format!("{id}.mcap"));
-            bar.set_message(format!("recording {id}"));
-            if path.exists() {
-                // Kept only if it reads whole: a damaged one is moved aside
-                // (nothing is deleted) and recorded again.
-                match EpisodeReader::open(&path).and_then(|r| r.summarize()) {
-                    Ok(s) if !s.recovered => {
-                        kept += 1;
-                        bar.inc(1);
-                        continue;
-                    }
-                    found => {
-                        let why = match found {
-                            Ok(s) => s.damage.or(s.loss.first).unwrap_or_else(|| "cut short".into()),
-                            Err(e) => e.to_string(),
-                        };
-                        let aside = path.with_extension("mcap.damaged");
-                        std::fs::rename(&path, &aside).with_context(|| format!("moving the damaged {} aside", path.display()))?;
-                        bar.suspend(|| eprintln!("{}: damaged ({why}); moved to {} and recorded again", path.display(), aside.display()));
-                        redone += 1;
-                    }
+        let (id, seed) = episode_name(&cfg, t, e, a.seed);
+        let path = a.out.join(format!("{id}.mcap"));
+        bar.set_message(format!("recording {id}"));
+        if path.exists() {
+            // Kept only if it reads whole: a damaged one is moved aside
+            // (nothing is deleted) and recorded again.
+            match EpisodeReader::open(&path).and_then(|r| r.summarize()) {
+                Ok(s) if !s.recovered => {
+                    kept += 1;
+                    bar.inc(1);
+                    continue;
+                }
+                found => {
+                    let why = match found {
+                        Ok(s) => s.damage.or(s.loss.first).unwrap_or_else(|| "cut short".into()),
+                        Err(e) => e.to_string(),
+                    };
+                    let aside = path.with_extension("mcap.damaged");
+                    std::fs::rename(&path, &aside).with_context(|| format!("moving the damaged {} aside", path.display()))?;
+                    bar.suspend(|| eprintln!("{}: damaged ({why}); moved to {} and recorded again", path.display(), aside.display()));
+                    redone += 1;
                 }
             }
-            let mut ep = ExpertEpisode::new(cfg, phantom.clone(), t, seed, true)?;
-            let mut rec = EpisodeRecorder::create_with(&path, crate::learn::sim_episode_meta(&cfg, t, id.clone(), seed, a.image.format()), a.fsync_chunks)?;
-            let stop = |rec: &EpisodeRecorder, e: RecordError| -> anyhow::Error {
-                if let Some(ev) = rec.stop_event() {
-                    tracing::error!("{}", ev.text);
-                }
-                anyhow::Error::new(e)
-            };
-            rec.write_event(&Event::new(Timestamp::default(), EventKind::Recording, format!("recording {id} started"))).map_err(|e| stop(&rec, e))?;
-            let mut last_time = Timestamp::default();
-            while let Some(tick) = ep.next_tick() {
-                if let Some(f) = &tick.frame {
-                    rec.write_frame(f).map_err(|e| stop(&rec, e))?;
-                }
-                rec.write_tick(&tick.record()).map_err(|e| stop(&rec, e))?;
-                last_time = tick.time;
-                ticks += 1;
-                if a.log_ticks {
-                    let _ = writeln!(stdout, "tick {id} {}", tick.index);
-                    let _ = stdout.flush();
-                }
+        }
+        // Drawn here, not for an episode kept: a new anatomy is checked with the expert first.
+        let mut ep = ExpertEpisode::new(cfg, cfg.phantom()?, t, seed, true)?;
+        let mut rec = EpisodeRecorder::create_with(&path, crate::learn::sim_episode_meta(&cfg, t, id.clone(), seed, a.image.format()), a.fsync_chunks)?;
+        let stop = |rec: &EpisodeRecorder, e: RecordError| -> anyhow::Error {
+            if let Some(ev) = rec.stop_event() {
+                tracing::error!("{}", ev.text);
             }
-            let o = ep.outcome();
-            if o.reached {
-                reached += 1;
-                rec.write_event(&Event::new(last_time, EventKind::GoalReached, format!("{t} reached after {:.2} s", o.time_s))).map_err(|e| stop(&rec, e))?;
+            anyhow::Error::new(e)
+        };
+        rec.write_event(&Event::new(Timestamp::default(), EventKind::Recording, format!("recording {id} started"))).map_err(|e| stop(&rec, e))?;
+        let mut last_time = Timestamp::default();
+        while let Some(tick) = ep.next_tick() {
+            if let Some(f) = &tick.frame {
+                rec.write_frame(f).map_err(|e| stop(&rec, e))?;
             }
-            rec.write_event(&Event::new(last_time, EventKind::Recording, format!("recording {id} stopped: episode over"))).map_err(|e| stop(&rec, e))?;
-            rec.close()?;
-            written += 1;
+            rec.write_tick(&tick.record()).map_err(|e| stop(&rec, e))?;
+            last_time = tick.time;
+            ticks += 1;
             if a.log_ticks {
-                let _ = writeln!(stdout, "closed {id}");
+                let _ = writeln!(stdout, "tick {id} {}", tick.index);
                 let _ = stdout.flush();
             }
-            bar.inc(1);
         }
+        let o = ep.outcome();
+        if o.reached {
+            reached += 1;
+            rec.write_event(&Event::new(last_time, EventKind::GoalReached, format!("{t} reached after {:.2} s", o.time_s))).map_err(|e| stop(&rec, e))?;
+        }
+        rec.write_event(&Event::new(last_time, EventKind::Recording, format!("recording {id} stopped: episode over"))).map_err(|e| stop(&rec, e))?;
+        rec.close()?;
+        written += 1;
+        if a.log_ticks {
+            let _ = writeln!(stdout, "closed {id}");
+            let _ = stdout.flush();
+        }
+        bar.inc(1);
     }
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64();

@@ -58,10 +58,7 @@ pub struct LoopSim(SharedSim);
 
 impl SessionRig for LoopSim {
     fn describe(&self) -> String {
-        match lock_sim(&self.0).rig.config().anatomy {
-            0 => "sim".into(),
-            n => format!("sim, anatomy {n}"),
-        }
+        lock_sim(&self.0).rig.config().rig_label()
     }
     fn healthy(&self) -> bool {
         true

@@ -339,7 +339,9 @@ pub struct TrainOptions {
 
 /// Loads `init`'s weights and normalisation into the fresh `model` (the
 /// same kind, variant and head); returns the state input to train with.
-fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateInput> {
+/// `token_stats`: bring its goal and frame statistics too (not with
+/// `--restat`, which keeps those the model was given from the dataset).
+fn start_from(model: &mut Model, init: &Path, variant: Variant, token_stats: bool) -> Result<StateInput> {
     let from = Model::load(init, Device::Cpu)?;
     let file = init.join(crate::policy::checkpoint::TOML_NAME);
     let from_variant = match &from {
@@ -364,7 +366,7 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant) -> Result<StateI
     super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &fresh_goal_proj).map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset, encoder and head options)")))?;
     model.toml_mut().stats = from.stats();
     model.toml_mut().position_stats = from.toml().position_stats;
-    if let (Model::Dino { policy, .. }, Model::Dino { policy: f, .. }) = (&mut *model, &from) {
+    if let (Model::Dino { policy, .. }, Model::Dino { policy: f, .. }, true) = (&mut *model, &from, token_stats) {
         policy.set_goal_stats(f.toml.goal_stats.clone())?;
         policy.set_frame_stats(f.head.frame_stats().as_ref())?;
     }
@@ -569,11 +571,11 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     if !(o.goal_noise.is_finite() && o.goal_noise >= 0.0) {
         return Err(LearnError::Input(format!("--goal-noise {} should be 0 or more (z-units of the goal)", o.goal_noise)));
     }
-    // --init keeps the init checkpoint's goal statistics (`start_from`), so
-    // a pooled spread would be recorded but never used.
     if o.goal_relative && o.init.is_some() && !o.restat {
         return Err(LearnError::Input("--goal-relative z-scores the goal less the newest frame, but --init keeps the init checkpoint's statistics of the goal alone: add --restat".into()));
     }
+    // --init keeps the init checkpoint's goal statistics (`start_from`), so
+    // a pooled spread would be recorded but never used.
     if o.goal_norm == GoalNorm::Pooled && o.init.is_some() {
         return Err(LearnError::Input("--goal-norm pooled sets how a new head z-scores the goal, but --init keeps the init checkpoint's goal statistics: drop one of the two".into()));
     }
@@ -621,10 +623,8 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     // CLS tokens of two goal images differ by a few hundredths per feature
     // (the phantom dominates them), too little for the gate to learn from.
     // --init brings its checkpoint's goal and frame statistics instead
-    // (`start_from`), so they are not computed for it.
+    // (`start_from`), so they are not computed for it, unless --restat.
     if let (Model::Dino { policy, .. }, true) = (&mut model, o.init.is_none() || o.restat) {
-        let seen: std::collections::BTreeSet<GoalKey> = train_eps.iter().map(|&e| goal_key(&cache.index.episodes[e])).collect();
-        let list: Vec<i64> = goals.iter().filter(|(k, _)| seen.contains(k)).map(|(_, &f)| f).collect();
         if o.goal_relative {
             // What the head reads: each goal less the frames of its episodes
             // (every 16th), the spread a goal has along the way to it.
@@ -641,9 +641,13 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
                 let diff = crate::policy::head::relative_goal(&cache.gather(&g).select(1, 0), &cache.gather(&f).select(1, 0));
                 policy.set_goal_stats(Some(o.goal_norm.stats(&diff)))?;
             }
-        } else if !list.is_empty() {
-            let tokens = cache.gather(&list).select(1, 0);
-            policy.set_goal_stats(Some(o.goal_norm.stats(&tokens)))?;
+        } else {
+            let seen: std::collections::BTreeSet<GoalKey> = train_eps.iter().map(|&e| goal_key(&cache.index.episodes[e])).collect();
+            let list: Vec<i64> = goals.iter().filter(|(k, _)| seen.contains(k)).map(|(_, &f)| f).collect();
+            if !list.is_empty() {
+                let tokens = cache.gather(&list).select(1, 0);
+                policy.set_goal_stats(Some(o.goal_norm.stats(&tokens)))?;
+            }
         }
         // The frame tokens are normalised per position and feature with the
         // training frames' statistics (every 4th frame): with the camera
@@ -660,15 +664,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     let mut input = model.state_input();
     if let Some(init) = &o.init {
-        let fresh = match (&model, o.restat) {
-            (Model::Dino { policy, .. }, true) => Some((policy.toml.goal_stats.clone(), policy.head.frame_stats())),
-            _ => None,
-        };
-        input = start_from(&mut model, init, o.variant)?;
-        if let (Model::Dino { policy, .. }, Some((goal, frame))) = (&mut model, fresh) {
-            policy.set_goal_stats(goal)?;
-            policy.set_frame_stats(frame.as_ref())?;
-        }
+        input = start_from(&mut model, init, o.variant, !o.restat)?;
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);

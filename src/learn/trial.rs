@@ -284,10 +284,7 @@ impl Run {
             Some(rl) => {
                 std::fs::create_dir_all(&rl.dir).map_err(|e| LearnError::write(&rl.dir, format!("cannot create the rollouts' folder: {e}")))?;
                 // Anatomy N's rollouts carry it in their names, as generated episodes do.
-                let id = match o.sim.anatomy {
-                    0 => format!("{target}-relabel-s{}-r{run:03}", o.seed),
-                    n => format!("a{n:04}-{target}-relabel-s{}-r{run:03}", o.seed),
-                };
+                let id = format!("{}{target}-relabel-s{}-r{run:03}", o.sim.episode_prefix(), o.seed);
                 let mut meta = crate::learn::sim_episode_meta(&o.sim, target, id.clone(), seed, ImageFormat::default());
                 meta.operator = format!("policy {} (stick: expert, scripted, in shadow)", rl.pilot);
                 meta.labels = Labels::Stick;

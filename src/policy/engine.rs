@@ -179,9 +179,8 @@ impl EngineCore {
         let z = self.input.row(&state).map_err(|e| PolicyError::Input(e.into()))?;
         let _g = tch::no_grad_guard();
         let tokens = tokens.to_device(self.device).to_kind(self.kind);
-        if self.config.goal_relative {
-            self.newest_cls = Some(tokens.get(0).reshape([1, -1]));
-        }
+        // A relative-goal head's goal moves with the newest frame's raw CLS tokens.
+        let newest_cls = self.config.goal_relative.then(|| tokens.get(0).reshape([1, -1]));
         let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { head::frame_tokens(&self.params, &tokens) };
         let c = self.dec.frame(&tokens);
         let n = self.config.seq_len as usize;
@@ -206,7 +205,8 @@ impl EngineCore {
             self.start = (self.start + 1) % n;
         }
         self.pushed += 1;
-        if self.config.goal_relative {
+        if newest_cls.is_some() {
+            self.newest_cls = newest_cls;
             self.refresh_goal();
         }
         Ok(())

@@ -195,7 +195,14 @@ impl Dataset {
             SplitKind::Scenario => self.episodes.iter().filter(|e| scenario_split(e.meta.scenario) == name && (name == SplitName::Train || !relabelled(e))).collect(),
             SplitKind::Anatomy => {
                 let held = self.anatomies_in(name);
-                self.episodes.iter().filter(|e| held.contains(&e.meta.anatomy().unwrap_or(0)) && (name == SplitName::Train || !relabelled(e)) || (name == SplitName::Train && e.meta.anatomy().is_none())).collect()
+                self.episodes
+                    .iter()
+                    .filter(|e| match e.meta.anatomy() {
+                        Some(a) => held.contains(&a) && (name == SplitName::Train || !relabelled(e)),
+                        // A real rig's episode trains.
+                        None => name == SplitName::Train,
+                    })
+                    .collect()
             }
             SplitKind::Episode => {
                 let mut out = Vec::new();

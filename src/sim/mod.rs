@@ -155,6 +155,23 @@ impl Default for SimConfig {
 }
 
 impl SimConfig {
+    /// The simulated rig in words ("sim", or "sim, anatomy N"): the status
+    /// line's rig and, in the console, the name of its goal library.
+    pub fn rig_label(&self) -> String {
+        match self.anatomy {
+            0 => "sim".into(),
+            n => format!("sim, anatomy {n}"),
+        }
+    }
+
+    /// How the names of this anatomy's episodes begin: "a0007-" for anatomy
+    /// 7, nothing for the default phantom (so its names stay as they were).
+    pub fn episode_prefix(&self) -> String {
+        match self.anatomy {
+            0 => String::new(),
+            n => format!("a{n:04}-"),
+        }
+    }
     /// This config's phantom (anatomy 0 is the default; others are drawn
     /// once per process and kept, since drawing checks them with the expert).
     pub fn phantom(&self) -> Result<Arc<Phantom>, SimError> {
