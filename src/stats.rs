@@ -56,6 +56,18 @@ pub fn percentiles<const N: usize>(mut v: Vec<f64>, ps: [f64; N]) -> [f64; N] {
     })
 }
 
+/// The CPU's model name and the vector extensions that decide its speed
+/// (from /proc/cpuinfo; "unknown CPU" elsewhere), for benchmark reports.
+pub fn cpu_description() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| info.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string());
+    let model = field("model name").unwrap_or_else(|| "unknown CPU".into());
+    let flags = field("flags").unwrap_or_default();
+    let have: Vec<&str> = ["avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8"].into_iter().filter(|f| flags.split_whitespace().any(|g| g == *f)).collect();
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{model}, {cores} cores, {}", if have.is_empty() { "no AVX2".to_string() } else { have.join(" ") })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

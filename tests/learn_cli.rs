@@ -124,6 +124,32 @@ fn train_eval_and_trial_on_a_small_dataset() {
     assert!(out.contains("| DINO-CVA | Translation |"), "{out}");
     let out = ok(&["trial", "--checkpoint", pc, "--targets", "P1", "--runs", "1", "--timeout-s", "2", "--out", tmp.path().join("pos-trials").to_str().unwrap()]);
     assert!(out.contains("| P1 | 1 |"), "{out}");
+    // A window at 10 fps of the 30 fps recordings: frames three ticks
+    // apart, the policy planning 6 ticks; it evaluates and drives.
+    let slow = tmp.path().join("ten-fps");
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--window-fps", "10", "--horizon", "6", "--out", slow.to_str().unwrap(), "--epochs", "1", "--lr", "2e-3"]);
+    ok(&args);
+    assert!(ok(&["inspect", slow.to_str().unwrap()]).contains("at 10 fps"));
+    let out = ok(&["trial", "--checkpoint", slow.to_str().unwrap(), "--targets", "P1", "--runs", "1", "--timeout-s", "2"]);
+    assert!(out.contains("| P1 | 1 |") && out.contains("plans 10.0 per second"), "{out}");
+    let out = ok(&["eval", "--checkpoint", slow.to_str().unwrap(), "--data", d, "--split", "episode", "--stride", "4"]);
+    assert!(out.contains("| DINO-CVA | Translation |"), "{out}");
+    let (good, _, err) = cathnav(&["eval", "--checkpoint", slow.to_str().unwrap(), "--data", d, "--split", "episode", "--free-running"]);
+    assert!(!good && err.contains("free-running") && err.contains("10 fps"), "{err}");
+    let seven = tmp.path().join("seven");
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--window-fps", "7", "--out", seven.to_str().unwrap(), "--epochs", "1"]);
+    let (good, _, err) = cathnav(&args);
+    assert!(!good && err.contains("--window-fps 7") && err.contains("whole multiple"), "{err}");
+    // A plan of 6 replanned every 3 ticks in lockstep; R not a multiple of the window's step is refused.
+    let out = ok(&["trial", "--checkpoint", pc, "--targets", "P1", "--runs", "1", "--timeout-s", "2", "--replan-every", "3"]);
+    assert!(out.contains("plans 10.0 per second"), "{out}");
+    let (good, _, err) = cathnav(&["trial", "--checkpoint", slow.to_str().unwrap(), "--targets", "P1", "--runs", "1", "--replan-every", "4"]);
+    assert!(!good && err.contains("multiple"), "{err}");
+
     let refused = tmp.path().join("y");
     let mut args = vec!["train"];
     args.extend(common);

@@ -129,6 +129,14 @@ pub struct CacheArgs {
     /// Encoder: `synthetic:SEED` (the preset's shape) or a DINOv2 weights file.
     #[arg(long)]
     pub encoder: Option<String>,
+    /// Encode a frame every N ticks (and each episode's last), for windows
+    /// at the recordings' fps / N (`train --window-fps` builds its own).
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=60))]
+    pub frame_step: u64,
+}
+
+fn gcd(a: u64, b: u64) -> u64 {
+    if b == 0 { a } else { gcd(b, a % b) }
 }
 
 #[derive(clap::Args, Debug)]
@@ -228,6 +236,14 @@ pub struct TrainArgs {
     /// paper (1): a turn's first ticks then show where it is going.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=60))]
     pub horizon: u16,
+    /// The window's own frame rate: its frames are the recordings' fps / F
+    /// ticks apart (10 of 30 fps recordings: every third), the horizon still
+    /// one command per tick, so a policy that answers at F Hz reads a window
+    /// as long in seconds and its chunk covers the ticks between answers.
+    /// A whole divisor of the recordings' rate. Default: the --init
+    /// checkpoint's, else the recordings' (every frame).
+    #[arg(long, value_name = "F")]
+    pub window_fps: Option<f64>,
     /// With --horizon: the first command's weight in the loss against each
     /// later command's 1, so the proposal stays accurate while the rest
     /// teaches the plan.
@@ -327,6 +343,14 @@ pub struct TrialArgs {
     /// mean of the last K answers about that tick, weight exp(-M * age).
     #[arg(long, value_name = "M", allow_negative_numbers = true)]
     pub ensemble: Option<f64>,
+    /// Lockstep: a new plan every R ticks, the policy's chunk driving the
+    /// ticks between (a policy answering at 30 / R Hz, as a slow one does in
+    /// real time). Default: every frame its window sees (every tick at 30 fps).
+    #[arg(long, value_name = "R", default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    pub replan_every: u64,
+    /// Where the policy runs: cpu, or cuda (a GPU; `cathnav doctor` says whether libtorch sees one).
+    #[arg(long, default_value = "cpu", value_parser = super::policy::parse_device)]
+    pub device: tch::Device,
     /// Show the policy each frame and the goal image as a recording holds
     /// them (JPEG q90, the recorder's default: what `train` read) instead of
     /// the raw render (what the console's policy sees on the simulated rig).
@@ -381,10 +405,14 @@ fn encoder_of(preset: &str, spec: Option<&str>) -> anyhow::Result<EncoderSource>
     }
 }
 
-fn open_cache(d: &DataArgs, ds: &Dataset, src: &EncoderSource) -> anyhow::Result<FeatureCache> {
+/// The dataset's cache, encoding a frame every `frame_step` ticks (1: every frame).
+fn open_cache(d: &DataArgs, ds: &Dataset, src: &EncoderSource, frame_step: u64) -> anyhow::Result<FeatureCache> {
     let root = d.cache.clone().unwrap_or_else(|| default_cache_root(&d.data));
     let started = Instant::now();
-    let c = FeatureCache::open_or_build(ds, &root, src, &mut Bar(None))?;
+    let c = FeatureCache::open_or_build_every(ds, &root, src, frame_step, &mut Bar(None))?;
+    if frame_step > 1 {
+        eprintln!("the cache encodes every {frame_step}th frame (and each episode's last), for a window at 1/{frame_step} of the recordings' rate");
+    }
     eprintln!("feature cache {} ({} frames, {} tokens of {}; ready in {:.1} s)", c.dir.display(), c.frames(), c.index.tokens, c.index.dim, started.elapsed().as_secs_f64());
     Ok(c)
 }
@@ -400,7 +428,7 @@ pub fn cache(a: CacheArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.data.threads.max(1));
     let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
-    let c = open_cache(&a.data, &ds, &src)?;
+    let c = open_cache(&a.data, &ds, &src, a.frame_step)?;
     println!("{}", c.dir.display());
     Ok(())
 }
@@ -416,7 +444,11 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     }
     let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
-    let cache = open_cache(&a.data, &ds, &src)?;
+    // A window at a divisor of the recordings' rate needs only its frames encoded.
+    let rec_fps = train::recordings_fps(&ds)?;
+    let window_fps = a.window_fps.or(train::init_fps(a.init.as_deref(), a.model)?).unwrap_or(rec_fps);
+    let cache_step = if a.model == crate::learn::model::ModelKind::Lstm { 1 } else { crate::policy::engine::frame_step(window_fps, rec_fps).unwrap_or(1) };
+    let cache = open_cache(&a.data, &ds, &src, cache_step)?;
     let o = TrainOptions {
         data: a.data.data.clone(),
         cache_root: a.data.cache.clone().unwrap_or_else(|| default_cache_root(&a.data.data)),
@@ -447,6 +479,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         goal_relative: a.goal_relative,
         positions: a.positions,
         horizon: a.horizon as usize,
+        window_fps: a.window_fps,
         first_weight: a.first_weight,
         mlp: a.mlp.clone(),
         goal_skip: a.goal_skip,
@@ -479,7 +512,11 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             super::exit::bad_input!("{}: its encoder differs from the other checkpoints'; evaluate it on its own", c.display());
         }
     }
-    let cache = open_cache(&a.data, &ds, &src)?;
+    // The frames every model's window reads: a sparse cache where all read a multiple of one step.
+    let rec_fps = train::recordings_fps(&ds)?;
+    let steps: Vec<u64> = models.iter().map(|(_, m)| crate::learn::eval::window_step(m, rec_fps).map(|s| s as u64)).collect::<Result<_, _>>()?;
+    let cache_step = steps.iter().fold(0u64, |g, &s| gcd(g, s)).max(1);
+    let cache = open_cache(&a.data, &ds, &src, cache_step)?;
     let test = split_episodes(&ds, &cache, a.split, SplitName::Test)?;
     let title = match a.split {
         SplitKind::Episode => "Episode-based",
@@ -500,11 +537,11 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         })
         .collect();
     for ((c, m), label) in models.iter().zip(&labels) {
-        let p = teacher_forced(m, &cache, &test, a.stride, &Goals::True)?;
+        let p = teacher_forced(m, &cache, &test, a.stride, trial_step(m, &ds)?, &Goals::True)?;
         tf_rows.push(Row { label: label.clone(), metrics: p.metrics() });
         figs.push((label.clone(), p));
         if a.ablations && matches!(m, Model::Dino { variant: Variant::Full, .. }) {
-            let p = teacher_forced(m, &cache, &test, a.stride, &Goals::False)?;
+            let p = teacher_forced(m, &cache, &test, a.stride, trial_step(m, &ds)?, &Goals::False)?;
             let suffix = label.strip_prefix(&m.label()).unwrap_or("");
             tf_rows.push(Row { label: format!("False goal{suffix}"), metrics: p.metrics() });
         }
@@ -538,6 +575,11 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The window step of a model on this dataset's recordings.
+fn trial_step(m: &Model, ds: &crate::record::Dataset) -> anyhow::Result<usize> {
+    Ok(crate::learn::eval::window_step(m, crate::learn::train::recordings_fps(ds)?)?)
+}
+
 pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
     if !(a.translation_gain.is_finite() && a.translation_gain > 0.0) {
@@ -546,7 +588,7 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     let mut model = Model::load(&a.checkpoint, Device::Cpu)?;
     if let Some(m) = a.ensemble {
         let Model::Dino { policy, .. } = &mut model else { super::exit::bad_input!("--ensemble is for a DINO-CVA policy with a horizon; {} is an LSTM", a.checkpoint.display()) };
-        let r = crate::policy::checkpoint::RuntimeSection { ensemble: Some(m) };
+        let r = crate::policy::checkpoint::RuntimeSection { ensemble: Some(m), ..policy.toml.runtime.clone() };
         if let Some(reason) = r.problem(policy.head.config.horizon) {
             super::exit::bad_input!("--ensemble {m}: {} ({})", reason.replace("[runtime] ensemble", "the ensembling"), a.checkpoint.display());
         }
@@ -565,6 +607,8 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         relabel: None,
         frames_as_recorded: a.frames_as_recorded.then(crate::record::ImageFormat::default),
         translation_gain: a.translation_gain,
+        replan_every: a.replan_every,
+        device: a.device,
     };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
     let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot, takeover_after_s: a.takeover_after.unwrap_or(0.0) }), ..o };
@@ -615,6 +659,7 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         title
     };
     let mut md = trial::markdown(&title, &s);
+    md.push_str(&format!("\n{}\n", trial::plan_line(&results)));
     if anatomies.len() > 1 {
         md.push_str(&format!("\n```\n{}```\n", trial::anatomy_lines(&results)));
     }

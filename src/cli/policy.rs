@@ -114,7 +114,7 @@ pub struct BenchPolicyArgs {
     pub json: bool,
 }
 
-fn parse_device(s: &str) -> Result<Device, String> {
+pub(super) fn parse_device(s: &str) -> Result<Device, String> {
     match s {
         "auto" => Ok(Device::cuda_if_available()),
         "cpu" => Ok(Device::Cpu),
@@ -338,7 +338,10 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
     let policy = Policy::new(&a.preset, config.clone(), EncoderSource::Synthetic { seed: 1, config: enc_cfg }, Device::Cpu)?;
     let dev = a.device;
     eprintln!("bench policy: preset {}, device {dev:?}, {} libtorch threads, bf16 on this CPU: {}", a.preset, tch::get_num_threads(), crate::policy::engine::cpu_has_bf16());
+    let cpu = crate::stats::cpu_description();
+    eprintln!("cpu: {cpu}");
     let mut rows = Vec::new();
+    let mut ratios = Vec::new();
     let mut frame = crate::rig::Frame::new(640, 480);
     for (i, b) in frame.rgb.iter_mut().enumerate() {
         *b = (i * 7 % 251) as u8;
@@ -382,6 +385,20 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         eprintln!("  {prec:?}: {:.0} GFLOP/s at that shape; the encoder's {:.2} GFLOP take at least {floor_ms:.1} ms at that rate", rate / 1e9, enc_cfg.flops() / 1e9);
         rows.push(gemm);
         rows.push(Row { what: "encoder floor at that rate (its FLOPs / the product's rate)".into(), precision: format!("{prec:?}").to_lowercase(), steps: 0, p50_ms: floor_ms, p99_ms: floor_ms });
+        // And at a large square product's rate (2048 cubed): the machine's
+        // best, not only the encoder's shape.
+        let big = 2048i64;
+        let (ga, gb) = (Tensor::randn([big, big], (kind, dev)), Tensor::randn([big, big], (kind, dev)));
+        let large = measure("matrix product 2048 x 2048 x 2048", prec, a.steps.clamp(3, 10), || {
+            let _ = ga.matmul(&gb);
+            sync();
+            Ok(())
+        })?;
+        let large_rate = 2.0 * (big * big * big) as f64 / (large.p50_ms * 1e-3);
+        let large_floor_ms = enc_cfg.flops() / large_rate * 1e3;
+        eprintln!("  {prec:?}: {:.0} GFLOP/s at 2048 cubed; the encoder takes at least {large_floor_ms:.1} ms at that rate", large_rate / 1e9);
+        rows.push(large);
+        rows.push(Row { what: "encoder floor at the 2048-cubed rate".into(), precision: format!("{prec:?}").to_lowercase(), steps: 0, p50_ms: large_floor_ms, p99_ms: large_floor_ms });
         for _ in 0..n {
             core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, 0.1), Default::default()))])?;
         }
@@ -404,6 +421,13 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         })?;
         let [encoder, blocks, whole, step] = measured;
+        let last_floor = rows.iter().rev().find(|r| r.what.starts_with("encoder floor at the 2048")).map_or(f64::NAN, |r| r.p50_ms);
+        ratios.push(format!(
+            "{prec:?}: the encoder takes {:.2}x its floor at the encoder's own product shape ({floor_ms:.1} ms) and {:.2}x its floor at the 2048-cubed rate ({last_floor:.1} ms); the cached head is {:.2} of the encoder's time",
+            encoder.p50_ms / floor_ms,
+            encoder.p50_ms / last_floor,
+            blocks.p50_ms / encoder.p50_ms
+        ));
         rows.extend([encoder, blocks, whole]);
         let params = policy.head.params_as(kind)?.map(&|t| t.to_device(dev));
         let tokens = Tensor::randn([1, n, p, d], (Kind::Float, dev));
@@ -429,11 +453,15 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         })?);
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "cpu": cpu, "device": format!("{dev:?}"), "threads": tch::get_num_threads(), "rows": rows, "ratios": ratios }))?);
     } else {
+        println!("cpu: {cpu}");
         println!("{:<54} {:>6} {:>6} {:>10} {:>10}", "measurement", "prec", "steps", "p50 ms", "p99 ms");
         for r in &rows {
             println!("{:<54} {:>6} {:>6} {:>10.2} {:>10.2}", r.what, r.precision, r.steps, r.p50_ms, r.p99_ms);
+        }
+        for r in &ratios {
+            println!("{r}");
         }
     }
     Ok(())

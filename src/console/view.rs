@@ -423,6 +423,17 @@ fn replay_lines(app: &App, rows: usize) -> Vec<Line<'static>> {
     l
 }
 
+/// The policy's rate (Hz), the ticks its newest plan covers past this one,
+/// and that plan's age (ms).
+fn plan_text(p: &crate::control::session::PolicyStatus) -> String {
+    if !p.rate_hz.is_finite() && !p.age_ms.is_finite() {
+        return "- Hz · ahead - · - ms".into();
+    }
+    let rate = if p.rate_hz.is_finite() { format!("{:.1}", p.rate_hz) } else { "-".into() };
+    let age = if p.age_ms.is_finite() { format!("{:.0}", p.age_ms) } else { "-".into() };
+    format!("{rate} Hz · ahead {} · {age} ms", p.planned_ahead)
+}
+
 fn autonomy_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
     let t = &app.theme;
     let k = |n: &str| app.keys.first_key(n);
@@ -435,15 +446,21 @@ fn autonomy_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
                 None => l.push(Line::styled("proposal -", t.fg(t.dim))),
             }
             if p.latency_p50_ms.is_finite() {
-                l.push(Line::raw(format!("latency p50 {} ms p99 {} ms", latency(p.latency_p50_ms), latency(p.latency_p99_ms))));
+                l.push(Line::raw(format!("p50 {} p99 {} ms", latency(p.latency_p50_ms), latency(p.latency_p99_ms))));
+                // The rate, the ticks its newest plan covers past this one,
+                // and that plan's age: a slow policy shows here before it hands back.
+                let thin = p.planned_ahead < 2 && p.rate_hz.is_finite() && (p.rate_hz as f64) < 25.0;
+                l.push(Line::styled(plan_text(p), if thin { t.fg(t.warning) } else { t.fg(t.text) }));
             } else {
                 l.push(Line::styled(format!("idle in manual ({} warms it)", k("engage")), t.fg(t.dim)));
+                l.push(Line::raw(""));
             }
-            l.push(Line::raw(format!("window {}/{} fresh frames · kept up {} ticks", p.warm, p.window, p.kept_up_ticks)));
+            l.push(Line::raw(format!("window {}/{} · kept up {}", p.warm, p.window, p.kept_up_ticks)));
         }
         None => {
             l.push(Line::raw(format!("{} (not loaded)", app.setup.policy.display())));
             l.push(Line::styled("proposal -", t.fg(t.dim)));
+            l.push(Line::raw(""));
             l.push(Line::raw(""));
             l.push(Line::raw(""));
         }
@@ -478,18 +495,7 @@ fn summary_lines(app: &App) -> Vec<Line<'static>> {
         ],
     }));
     l.push(Line::from(match &u.policy {
-        Some(p) => vec![
-            Span::styled("auto   ", t.fg(t.title)),
-            Span::raw(format!(
-                "p50 {} p99 {} ms · window {}/{} · kept up {} · {}",
-                latency(p.latency_p50_ms),
-                latency(p.latency_p99_ms),
-                p.warm,
-                p.window,
-                p.kept_up_ticks,
-                p.proposal.map(|s| format!("{:+.2} {:+.2} {:+.2}", s.translation, s.rotation, s.knob)).unwrap_or_else(|| "-".into())
-            )),
-        ],
+        Some(p) => vec![Span::styled("auto   ", t.fg(t.title)), Span::raw(format!("p50 {} ms · {} · window {}/{} · kept up {}", latency(p.latency_p50_ms), plan_text(p), p.warm, p.window, p.kept_up_ticks,))],
         None => vec![Span::styled("auto   ", t.fg(t.title)), Span::raw(format!("{} engage (asks) · {}", k("engage"), app.setup.policy.display()))],
     }));
     l.push(Line::from(match &u.replay {

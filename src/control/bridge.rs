@@ -32,6 +32,9 @@ pub const WARM_FOR_S: f64 = 30.0;
 /// A latency figure older than this is shown as idle, not as a number.
 const LATENCY_FRESH_S: f64 = 2.0;
 
+/// The policy's rate is counted over this many recent seconds.
+const RATE_SPAN_S: f64 = 2.0;
+
 type Loading = Pending<Result<Box<dyn Pilot>, String>>;
 
 pub(super) struct PilotBridge {
@@ -47,17 +50,36 @@ pub(super) struct PilotBridge {
     engage_when_fresh: Option<(Target, f64)>,
     latency: Rolling,
     last_answer_s: Option<f64>,
+    /// When the recent answers came (s), for the policy's rate.
+    answer_times: std::collections::VecDeque<f64>,
     kept_up: u64,
     /// Feed the pilot until then (the engage question is open).
     warm_until_s: f64,
     /// Consecutive new frames fed: the window is warm once it holds `window()` of them.
     fed_in_a_row: u64,
     lockstep: bool,
+    /// The pilot's window sees every `frame_step`-th tick's frame (its fps over the loop's).
+    frame_step: u64,
 }
 
 impl PilotBridge {
     pub fn new(lockstep: bool) -> Self {
-        Self { pilot: None, path: PathBuf::new(), loading: None, awaiting: None, proposal: None, engage_when_fresh: None, latency: Rolling::new(300), last_answer_s: None, kept_up: 0, warm_until_s: f64::NEG_INFINITY, fed_in_a_row: 0, lockstep }
+        Self {
+            pilot: None,
+            path: PathBuf::new(),
+            loading: None,
+            awaiting: None,
+            proposal: None,
+            engage_when_fresh: None,
+            latency: Rolling::new(300),
+            last_answer_s: None,
+            answer_times: std::collections::VecDeque::new(),
+            kept_up: 0,
+            warm_until_s: f64::NEG_INFINITY,
+            fed_in_a_row: 0,
+            lockstep,
+            frame_step: 1,
+        }
     }
 
     pub fn loading(&self) -> bool {
@@ -73,28 +95,69 @@ impl PilotBridge {
         self.lockstep || self.pilot.as_ref().is_some_and(|p| self.fed_in_a_row >= p.window() as u64)
     }
 
-    pub fn status(&self, proposal: Option<Proposal>, now_s: f64) -> Option<PolicyStatus> {
+    /// Answers per second over the last `RATE_SPAN_S` (NaN with fewer than two).
+    fn rate_hz(&self, now_s: f64) -> f32 {
+        let recent: Vec<f64> = self.answer_times.iter().copied().filter(|t| now_s - t <= RATE_SPAN_S).collect();
+        match (recent.first(), recent.last()) {
+            (Some(a), Some(b)) if recent.len() >= 2 && b > a => ((recent.len() - 1) as f64 / (b - a)) as f32,
+            _ => f32::NAN,
+        }
+    }
+
+    /// `tick` is the tick just run; `ahead` the ticks its newest chunk plans past it.
+    pub fn status(&self, proposal: Option<Proposal>, now_s: f64, tick: u64, tick_s: f64, ahead: u64) -> Option<PolicyStatus> {
         let p = self.pilot.as_ref()?;
         let fresh = self.last_answer_s.is_some_and(|t| now_s - t <= LATENCY_FRESH_S);
         let [l50, l99] = if fresh { self.latency.percentiles([50.0, 99.0]).map(|v| v as f32) } else { [f32::NAN; 2] };
-        Some(PolicyStatus { checkpoint: self.path.clone(), proposal: proposal.map(|p| p.state), latency_p50_ms: l50, latency_p99_ms: l99, kept_up_ticks: self.kept_up, window: p.window() as u64, warm: self.fed_in_a_row.min(p.window() as u64) })
+        let age_ms = match proposal {
+            Some(q) if fresh => (tick.saturating_sub(q.frame_tick()) as f64 * tick_s * 1e3) as f32,
+            _ => f32::NAN,
+        };
+        Some(PolicyStatus {
+            checkpoint: self.path.clone(),
+            proposal: proposal.map(|p| p.first()),
+            latency_p50_ms: l50,
+            latency_p99_ms: l99,
+            kept_up_ticks: self.kept_up,
+            window: p.window() as u64,
+            warm: self.fed_in_a_row.min(p.window() as u64),
+            rate_hz: if fresh { self.rate_hz(now_s) } else { f32::NAN },
+            planned_ahead: if fresh { ahead } else { 0 },
+            age_ms,
+        })
     }
 }
 
 impl Runtime {
-    pub(super) fn install_pilot(&mut self, mut p: Box<dyn Pilot>) {
+    /// Installs a pilot; false (and a fault event) where its window cannot run in this loop.
+    pub(super) fn install_pilot(&mut self, mut p: Box<dyn Pilot>) -> bool {
+        let step = match p.window_fps().map(|fps| crate::policy::engine::frame_step(fps, self.loop_cfg.fps)) {
+            None => 1,
+            Some(Ok(s)) => s,
+            Some(Err(e)) => {
+                self.bridge.pilot = None;
+                let _ = self.control.request(Request::PolicyLoaded(false));
+                self.loop_events();
+                self.note(EventKind::Fault, format!("{POLICY_LOAD_FAILED} {}: {e}; autonomy stays off", p.describe()));
+                return false;
+            }
+        };
+        self.bridge.frame_step = step;
         if let Some(g) = self.goal {
             let img = self.goal_image(g);
             if let Err(e) = p.set_goal(&img) {
                 self.note(EventKind::Fault, format!("policy: cannot set the goal: {e}"));
             }
         }
+        self.control.set_plan_rules(p.plan_rules());
+        self.control.forget_plans();
         self.bridge.pilot = Some(p);
         self.bridge.awaiting = None;
         self.bridge.proposal = None;
         self.bridge.fed_in_a_row = 0;
         let _ = self.control.request(Request::PolicyLoaded(true));
         self.loop_events();
+        true
     }
 
     pub(super) fn load_policy(&mut self, dir: PathBuf) {
@@ -134,8 +197,9 @@ impl Runtime {
         match r {
             Ok(p) => {
                 self.bridge.path = dir.clone();
-                self.install_pilot(p);
-                self.note(EventKind::Info, format!("policy loaded: {}", dir.display()));
+                if self.install_pilot(p) {
+                    self.note(EventKind::Info, format!("policy loaded: {}", dir.display()));
+                }
             }
             Err(e) => {
                 self.bridge.pilot = None;
@@ -164,8 +228,13 @@ impl Runtime {
                 b.awaiting = None;
                 b.latency.push(a.latency.as_secs_f64() * 1e3);
                 b.last_answer_s = Some(now_s);
+                b.answer_times.push_back(now_s);
+                while b.answer_times.front().is_some_and(|t| now_s - t > RATE_SPAN_S) {
+                    b.answer_times.pop_front();
+                }
                 let latency = if lockstep { Duration::ZERO } else { a.latency };
-                b.proposal = Some(Proposal { state: a.state, for_tick: a.tick + 1, latency });
+                // Entry j of the plan is for the (j + 1)-th tick after the frame's.
+                b.proposal = Some(Proposal::new(a.tick + 1, &a.plan, latency));
             }
             Some(Err(e)) => {
                 self.bridge.awaiting = None;
@@ -186,6 +255,10 @@ impl Runtime {
             return;
         }
         let Some(f) = frame.filter(|_| frame_is_new || lockstep) else { return };
+        // A window slower than the loop sees every frame_step-th tick's frame.
+        if !tick.is_multiple_of(self.bridge.frame_step) {
+            return;
+        }
         match p.submit(tick, f, sent, positions) {
             Ok(()) => {
                 self.bridge.awaiting = Some(tick);

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::clock::Clock;
 use super::faults::{Fault, FaultAction};
 use super::gate::{Gate, GateConfig};
-use crate::rig::{AxisPositions, CommandSource, JoystickState, Mode, Target};
+use crate::rig::{AxisPositions, CommandSource, JoystickState, Mode, PlanStep, Target};
 
 /// The pad as read this tick (after its dead zone, applied once to the raw
 /// deflection: any nonzero axis is the operator's input).
@@ -31,15 +31,8 @@ pub struct Telemetry {
     pub rig_fault: bool,
 }
 
-/// The policy's newest answer.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Proposal {
-    pub state: JoystickState,
-    /// The tick whose inputs it answers.
-    pub for_tick: u64,
-    /// How long inference took.
-    pub latency: Duration,
-}
+use super::plan::Plans;
+pub use super::plan::{PlanRules, Proposal};
 
 /// Everything the loop looks at in one tick: the newest of each input.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -92,8 +85,13 @@ pub struct LoopConfig {
     pub fps: f64,
     pub frame_budget_ms: u64,
     pub telemetry_budget_ms: u64,
-    /// A proposal for a tick older than this many ticks is stale.
+    /// A chunk covers its own ticks and, holding its last command, this
+    /// many more; a tick nothing covers is stale.
     pub proposal_budget_ticks: u64,
+    /// A proposal whose frame is older than this is stale however far it
+    /// plans (a policy's `[runtime] max_age_ms` may set a smaller one).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub proposal_max_age_ms: Option<u64>,
     /// A proposal up to this far past full deflection is clamped by the gate
     /// (a regression head overshoots where the expert held the stick at full
     /// deflection: the horizon-1 demo proposed 1.06 to 1.10, the DAgger
@@ -106,7 +104,7 @@ pub struct LoopConfig {
 
 impl Default for LoopConfig {
     fn default() -> Self {
-        Self { fps: 30.0, frame_budget_ms: 100, telemetry_budget_ms: 100, proposal_budget_ticks: 2, range_margin: 0.5, gate: GateConfig::default() }
+        Self { fps: 30.0, frame_budget_ms: 100, telemetry_budget_ms: 100, proposal_budget_ticks: 2, proposal_max_age_ms: None, range_margin: 0.5, gate: GateConfig::default() }
     }
 }
 
@@ -142,6 +140,8 @@ pub struct TickOutcome {
     pub command: JoystickState,
     /// The operator took over in this tick.
     pub intervention: bool,
+    /// Which proposal and entry of its chunk the policy's command came from.
+    pub plan: Option<PlanStep>,
     /// Faults active this tick.
     pub faults: Vec<Fault>,
     pub events: Vec<LoopEvent>,
@@ -162,12 +162,31 @@ pub struct ControlLoop {
     frames_seen: bool,
     last_telemetry: Duration,
     pending: Vec<LoopEvent>,
+    /// The policy's chunks that still cover a tick, and how they are used.
+    plans: Plans,
+    rules: PlanRules,
 }
 
 impl ControlLoop {
     pub fn new(cfg: LoopConfig, clock: Arc<dyn Clock>) -> Self {
         let start = clock.now();
-        Self { gate: Gate::new(cfg.gate), cfg, clock, mode: Mode::Manual, goal: None, policy_loaded: false, tick: 0, last_reason: None, active: Vec::new(), pad_seen: false, frames_seen: false, last_telemetry: start, pending: Vec::new() }
+        Self {
+            gate: Gate::new(cfg.gate),
+            cfg,
+            clock,
+            mode: Mode::Manual,
+            goal: None,
+            policy_loaded: false,
+            tick: 0,
+            last_reason: None,
+            active: Vec::new(),
+            pad_seen: false,
+            frames_seen: false,
+            last_telemetry: start,
+            pending: Vec::new(),
+            plans: Plans::default(),
+            rules: PlanRules::default(),
+        }
     }
 
     pub fn mode(&self) -> Mode {
@@ -193,15 +212,42 @@ impl ControlLoop {
         s.to_array().iter().any(|v| v.abs() > 1.0 + self.cfg.range_margin.max(0.0))
     }
 
-    /// A proposal older than the budget for tick `index` (`StaleProposal`).
-    fn stale(&self, p: &Proposal, index: u64) -> bool {
-        index.saturating_sub(p.for_tick) > self.cfg.proposal_budget_ticks
+    /// How the policy's chunks are used (its `[runtime]`): set when a policy is installed.
+    pub fn set_plan_rules(&mut self, r: PlanRules) {
+        self.rules = r;
+    }
+
+    /// The rules in force: the policy's, with the config's age budget where smaller.
+    pub fn plan_rules(&self) -> PlanRules {
+        let max_age_ms = match (self.rules.max_age_ms, self.cfg.proposal_max_age_ms) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        PlanRules { max_age_ms, ..self.rules }
+    }
+
+    /// Forgets the chunks held (a new goal: they steered for the old one).
+    pub fn forget_plans(&mut self) {
+        self.plans.clear();
+    }
+
+    /// Ticks the newest chunk plans past the last tick (for the console).
+    pub fn planned_ahead(&self) -> u64 {
+        self.plans.ahead(self.tick.saturating_sub(1))
     }
 
     /// Whether the next tick would drive on `p` without handing back for a
     /// stale or slow proposal: what an engage waits for.
     pub fn would_take(&self, p: &Proposal) -> bool {
-        !self.stale(p, self.tick) && p.latency <= self.cfg.tick()
+        let mut one = Plans::default();
+        one.take(*p);
+        let fresh = one.pick(self.tick, self.cfg.proposal_budget_ticks, self.cfg.tick(), self.plan_rules()).is_some_and(|k| !k.stale);
+        fresh && !self.too_slow(p)
+    }
+
+    /// Slower than its chunk lasts: each answer comes after its plan ran out.
+    fn too_slow(&self, p: &Proposal) -> bool {
+        p.latency > self.cfg.tick().mul_f64(p.commands().len().max(1) as f64)
     }
 
     fn set_mode(&mut self, to: Mode, reason: Option<Fault>) {
@@ -234,6 +280,8 @@ impl ControlLoop {
                 } else {
                     self.goal = Some(goal);
                     self.set_mode(Mode::Autonomous, None);
+                    // Chunks from before the engage may be for another goal.
+                    self.plans.clear();
                     Ok(())
                 }
             }
@@ -319,6 +367,12 @@ impl ControlLoop {
             faults.push(Fault::StaleFrame);
         }
 
+        // The policy's newest chunk joins those held (in every mode, so an
+        // engage starts on the chunks of the last ticks).
+        if let Some(p) = input.proposal {
+            self.plans.take(p);
+        }
+        let mut plan = None;
         // What the mode's source wants.
         let operator = (input.pad.stick.clamped_sum(input.keyboard), CommandSource::Operator);
         let (wanted, source) = match self.mode {
@@ -337,24 +391,25 @@ impl ControlLoop {
                     (JoystickState::ZERO, CommandSource::None)
                 }
             },
-            Mode::Autonomous => match input.proposal {
+            Mode::Autonomous => match self.plans.pick(index, self.cfg.proposal_budget_ticks, self.cfg.tick(), self.plan_rules()) {
                 None => {
                     faults.push(Fault::StaleProposal);
                     (JoystickState::ZERO, CommandSource::Policy)
                 }
-                Some(p) => {
-                    if self.stale(&p, index) {
+                Some(k) => {
+                    if k.stale {
                         faults.push(Fault::StaleProposal);
                     }
-                    if !p.state.is_finite() {
+                    if !k.state.is_finite() {
                         faults.push(Fault::PolicyNonFinite);
-                    } else if self.past_full_deflection(p.state) {
+                    } else if self.past_full_deflection(k.state) {
                         faults.push(Fault::PolicyOutOfRange);
                     }
-                    if p.latency > self.cfg.tick() {
+                    if self.too_slow(&k.proposal) {
                         faults.push(Fault::PolicyTooSlow);
                     }
-                    (p.state, CommandSource::Policy)
+                    plan = Some(k.step);
+                    (k.state, CommandSource::Policy)
                 }
             },
         };
@@ -397,7 +452,7 @@ impl ControlLoop {
             }
         }
         self.active = faults.clone();
-        TickOutcome { index, at: now, mode: self.mode, source, wanted, command, intervention, faults, events: std::mem::take(&mut self.pending) }
+        TickOutcome { index, at: now, mode: self.mode, source, wanted, command, intervention, plan: plan.filter(|_| source == CommandSource::Policy), faults, events: std::mem::take(&mut self.pending) }
     }
 
     /// Events from requests made since the last tick (they also ride on the next tick).

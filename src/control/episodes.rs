@@ -150,6 +150,8 @@ impl Runtime {
         }
         self.goal = Some(t);
         self.goal_reached = false;
+        // The chunks held steered for the old goal.
+        self.control.forget_plans();
         let img = self.goal_image(t);
         if let Some(p) = &mut self.bridge.pilot
             && let Err(e) = p.set_goal(&img)

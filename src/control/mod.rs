@@ -13,6 +13,7 @@ pub mod gate;
 mod open;
 pub mod padio;
 pub mod pilot;
+pub mod plan;
 pub mod recorder;
 mod replay;
 pub mod rigio;
@@ -22,7 +23,7 @@ mod thread;
 
 pub use crate::rig::{CommandSource, Mode};
 pub use clock::{Clock, MockClock, SystemClock};
-pub use core::{ControlLoop, LoopConfig, LoopEvent, PadSample, Proposal, Refusal, Request, Telemetry, TickInputs, TickOutcome};
+pub use core::{ControlLoop, LoopConfig, LoopEvent, PadSample, PlanRules, Proposal, Refusal, Request, Telemetry, TickInputs, TickOutcome};
 pub use faults::{Fault, FaultAction};
 pub use gate::{Gate, GateConfig};
 pub use runtime::{DeviceChoices, Injections, ModeTicks, ReplayTarget, Runtime, Session, SessionConfig, SessionError, SessionReport};

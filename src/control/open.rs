@@ -264,7 +264,7 @@ impl Runtime {
         rt.note(EventKind::Info, text);
         if let Some(p) = cfg.pilot.take() {
             rt.bridge.path = PathBuf::from(p.describe());
-            rt.install_pilot(p);
+            let _ = rt.install_pilot(p);
         }
         if let Some(p) = cfg.policy {
             rt.handle(SessionCommand::LoadPolicy(p));

@@ -7,6 +7,7 @@ use std::path::Path;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::time::{Duration, Instant};
 
+use super::plan::PlanRules;
 use crate::policy::checkpoint::TickState;
 use crate::policy::{Answer, Policy, PolicyEngine, Precision};
 use crate::rig::{AxisPositions, Frame, JoystickState};
@@ -26,12 +27,21 @@ pub trait Pilot: Send {
     fn window(&self) -> usize {
         1
     }
+    /// How the loop uses its chunks (the policy's `[runtime]`).
+    fn plan_rules(&self) -> PlanRules {
+        PlanRules::default()
+    }
+    /// The frame rate its window runs at (None: every frame the loop has).
+    fn window_fps(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// The DINO-CVA engine as a pilot.
 pub struct EnginePilot {
     pub engine: PolicyEngine,
     pub name: String,
+    pub rules: PlanRules,
 }
 
 fn answer(r: crate::policy::error::Result<Answer>) -> Result<Answer, String> {
@@ -57,14 +67,21 @@ impl Pilot for EnginePilot {
     fn window(&self) -> usize {
         self.engine.window
     }
+    fn plan_rules(&self) -> PlanRules {
+        self.rules
+    }
+    fn window_fps(&self) -> Option<f64> {
+        Some(self.engine.fps)
+    }
 }
 
 /// Loads a checkpoint and starts its engine with `goal` as the goal image.
 pub fn load_engine(dir: &Path, goal: &Frame) -> Result<EnginePilot, String> {
     let device = tch::Device::Cpu;
     let policy = Policy::load(dir, device).map_err(|e| e.to_string())?;
+    let rules = PlanRules { ensemble: policy.toml.runtime.ensemble, max_age_ms: policy.toml.runtime.max_age_ms };
     let engine = PolicyEngine::spawn(policy, goal, device, Precision::F32).map_err(|e| e.to_string())?;
-    Ok(EnginePilot { engine, name: dir.display().to_string() })
+    Ok(EnginePilot { engine, name: dir.display().to_string(), rules })
 }
 
 /// A pilot whose answer for each tick is `script(tick)`, given after `delay(tick)`
@@ -73,10 +90,17 @@ pub struct ScriptedPilot {
     tx: Sender<(u64, Instant)>,
     rx: Receiver<Answer>,
     name: String,
+    rules: PlanRules,
+    fps: Option<f64>,
 }
 
 impl ScriptedPilot {
     pub fn new(name: &str, script: impl Fn(u64) -> JoystickState + Send + 'static, delay: impl Fn(u64) -> Duration + Send + 'static) -> Self {
+        Self::planning(name, move |t| vec![script(t)], delay)
+    }
+
+    /// A pilot that plans a chunk for the ticks after each frame (`plan(tick)`).
+    pub fn planning(name: &str, plan: impl Fn(u64) -> Vec<JoystickState> + Send + 'static, delay: impl Fn(u64) -> Duration + Send + 'static) -> Self {
         let (tx, in_rx) = mpsc::channel::<(u64, Instant)>();
         let (out_tx, rx) = mpsc::channel();
         std::thread::spawn(move || {
@@ -87,13 +111,23 @@ impl ScriptedPilot {
                 }
                 let (tick, at) = job;
                 std::thread::sleep(delay(tick));
-                let a = Answer { tick, state: script(tick), latency: at.elapsed(), frames_encoded: 1 };
+                let a = Answer { tick, plan: plan(tick), latency: at.elapsed(), frames_encoded: 1 };
                 if out_tx.send(a).is_err() {
                     return;
                 }
             }
         });
-        Self { tx, rx, name: name.into() }
+        Self { tx, rx, name: name.into(), rules: PlanRules::default(), fps: None }
+    }
+
+    /// The same pilot, its chunks used by these rules.
+    pub fn with_rules(self, rules: PlanRules) -> Self {
+        Self { rules, ..self }
+    }
+
+    /// The same pilot, its window at `fps` (a policy.toml's `fps`).
+    pub fn with_window_fps(self, fps: f64) -> Self {
+        Self { fps: Some(fps), ..self }
     }
 
     /// A pilot that always proposes `s` at once.
@@ -117,5 +151,11 @@ impl Pilot for ScriptedPilot {
     }
     fn describe(&self) -> String {
         format!("scripted pilot ({})", self.name)
+    }
+    fn plan_rules(&self) -> PlanRules {
+        self.rules
+    }
+    fn window_fps(&self) -> Option<f64> {
+        self.fps
     }
 }

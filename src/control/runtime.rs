@@ -417,6 +417,7 @@ impl Runtime {
             source: outcome.source,
             intervention: outcome.intervention,
             positions: telemetry.map(|t| t.positions).unwrap_or_default(),
+            plan: outcome.plan,
         };
         self.episodes.record(frame.as_ref(), record);
         self.watch_catheter();
@@ -482,7 +483,7 @@ impl Runtime {
             health: Health { rig: self.rig.describe(), rig_ok: self.rig.healthy(), camera_fps, pad: pad_name, jitter_p50_ms: p50 as f32, jitter_p99_ms: p99 as f32, overruns: self.overruns, log_file: self.log_file.clone() },
             recording: self.episodes.status(now),
             replay: self.replay.status(o.mode),
-            policy: self.bridge.status(inputs.proposal, now.as_secs_f64()),
+            policy: self.bridge.status(inputs.proposal, now.as_secs_f64(), o.index, self.loop_cfg.tick().as_secs_f64(), self.control.planned_ahead()),
             contact: self.contact,
             // Marks belong to the live picture, not a recorded one.
             marks: self.marks.filter(|_| !(replaying && self.replay.to == ReplayTarget::View)),

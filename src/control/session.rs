@@ -120,6 +120,12 @@ pub struct PolicyStatus {
     /// Frames the policy's window holds, and how many consecutive fresh ones it has now.
     pub window: u64,
     pub warm: u64,
+    /// Answers per second lately (NaN when idle).
+    pub rate_hz: f32,
+    /// Ticks the newest chunk plans past this one (0 when idle or a plan of one).
+    pub planned_ahead: u64,
+    /// Age of the newest proposal's frame, ms (NaN when idle).
+    pub age_ms: f32,
 }
 
 /// What the session publishes after every tick (the newest one only).

@@ -471,3 +471,125 @@ fn device_words_parse_into_a_session_config_and_bad_ones_name_the_choices() {
     let e = Runtime::new(SessionConfig { lockstep: true, ..SessionConfig::from_choices("emulator", "sim", "none").unwrap() }).err().map(|e| e.to_string());
     assert!(e.is_some_and(|e| e.contains("lockstep needs --rig sim")));
 }
+
+/// A pilot whose every step takes 150 ms (the paper's model on a CPU
+/// takes about 200) at 30 Hz, stepped as the session thread steps: planning
+/// 15 ticks per answer it keeps driving and is never stale; planning one it
+/// hands back as stale. The override zeroes the command in its own tick in both.
+#[test]
+fn a_slow_pilot_drives_on_its_chunks_and_hands_back_on_single_commands() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    for horizon in [15usize, 1] {
+        let slow = Arc::new(AtomicBool::new(false));
+        let s2 = slow.clone();
+        let plan = move |_| (0..horizon).map(|j| JoystickState::new(0.3, 0.01 * j as f32, 0.0)).collect();
+        let p = ScriptedPilot::planning("slow", plan, move |_| if s2.load(Ordering::Relaxed) { Duration::from_millis(150) } else { Duration::ZERO });
+        let (tx, rx) = mpsc::channel();
+        let mut cfg = lockstep(Some(p));
+        cfg.lockstep = false;
+        cfg.pad_feed = Some(PadFeed::Channel(rx));
+        let mut rt = Runtime::new(cfg).unwrap();
+        tx.send(PadInput::Connected { name: "scripted".into() }).unwrap();
+        let tick = rt.loop_config().tick();
+        let start = Instant::now();
+        let mut k = 0u32;
+        // One tick at its deadline, as the session thread runs them.
+        let mut step = |rt: &mut Runtime| {
+            k += 1;
+            if let Some(w) = (start + tick * k).checked_duration_since(Instant::now()) {
+                std::thread::sleep(w);
+            }
+            rt.step()
+        };
+        let engage = |rt: &mut Runtime, step: &mut dyn FnMut(&mut Runtime) -> TickUpdate| {
+            rt.handle(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true }));
+            (0..90).map(|_| step(rt)).find(|u| u.record.mode == Mode::Autonomous).expect("engaged")
+        };
+        // The operator's stick takes over in its own tick: that tick's command is zero.
+        let takes_over = |rt: &mut Runtime, step: &mut dyn FnMut(&mut Runtime) -> TickUpdate| {
+            tx.send(PadInput::Axis(PadAxis::RightStickX, 0.5)).unwrap();
+            let u = (0..30).map(|_| step(rt)).find(|u| u.record.intervention).expect("the override");
+            assert_eq!((u.record.mode, u.record.commanded), (Mode::Manual, JoystickState::ZERO), "horizon {horizon}");
+            assert_eq!(u.last_reason, Some(Fault::Override));
+            tx.send(PadInput::Axis(PadAxis::RightStickX, 0.0)).unwrap();
+            for _ in 0..5 {
+                step(rt);
+            }
+        };
+        for _ in 0..10 {
+            step(&mut rt);
+        }
+        engage(&mut rt, &mut step);
+        takes_over(&mut rt, &mut step);
+        engage(&mut rt, &mut step);
+        slow.store(true, Ordering::Relaxed);
+        let mut last = None;
+        let mut deepest = 0;
+        for _ in 0..60 {
+            let u = step(&mut rt);
+            if u.record.mode != Mode::Autonomous {
+                last = Some(u);
+                break;
+            }
+            assert!(!u.faults.iter().any(|f| matches!(f, Fault::StaleProposal | Fault::PolicyTooSlow)), "horizon {horizon}: {:?}", u.faults);
+            deepest = deepest.max(u.record.plan.expect("a policy tick names its plan").entry);
+            last = Some(u);
+        }
+        let u = last.unwrap();
+        if horizon == 15 {
+            assert_eq!(u.record.mode, Mode::Autonomous, "with chunks it keeps driving: {:?}", u.last_reason);
+            assert!(deepest >= 4, "later entries of the chunks drove (deepest {deepest})");
+            let p = u.policy.clone().unwrap();
+            assert!(p.rate_hz < 10.0 && p.planned_ahead > 0 && p.age_ms > 100.0, "{p:?}");
+            takes_over(&mut rt, &mut step);
+        } else {
+            assert_eq!((u.record.mode, u.last_reason, u.record.commanded), (Mode::Manual, Some(Fault::StaleProposal), JoystickState::ZERO), "one command at a time is stale");
+        }
+    }
+}
+
+/// A policy whose window runs at 10 fps sees every third frame of the 30 Hz
+/// loop (and plans there, its chunk driving the ticks between); one at a
+/// rate the loop's is no whole multiple of is refused with the reason.
+#[test]
+fn a_window_slower_than_the_loop_sees_every_nth_frame_and_an_odd_rate_is_refused() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let s2 = seen.clone();
+    let plan = move |t| {
+        s2.lock().unwrap().push(t);
+        vec![JoystickState::new(0.4, 0.0, 0.0); 15]
+    };
+    let p = ScriptedPilot::planning("ten", plan, |_| Duration::ZERO).with_window_fps(10.0);
+    let mut rt = Runtime::new(lockstep(Some(p))).unwrap();
+    for _ in 0..3 {
+        rt.step();
+    }
+    engage(&mut rt);
+    let mut entries = Vec::new();
+    for _ in 0..30 {
+        let u = rt.step();
+        assert_eq!(u.record.mode, Mode::Autonomous, "{:?}", u.last_reason);
+        entries.push(u.record.plan.unwrap().entry);
+    }
+    let ticks = seen.lock().unwrap().clone();
+    assert!(ticks.len() >= 10 && ticks.iter().all(|t| t % 3 == 0), "{ticks:?}");
+    assert!(entries.contains(&2) && !entries.iter().any(|&e| e > 2), "each plan drives three ticks: {entries:?}");
+    let count = Arc::new(AtomicU64::new(0));
+    let c2 = count.clone();
+    let odd = ScriptedPilot::new(
+        "seven",
+        move |_| {
+            c2.fetch_add(1, Ordering::Relaxed);
+            JoystickState::ZERO
+        },
+        |_| Duration::ZERO,
+    )
+    .with_window_fps(7.0);
+    let mut rt = Runtime::new(lockstep(Some(odd))).unwrap();
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|e| e.contains("cannot load the policy") && e.contains("7 fps")), "{ev:?}");
+    assert!(!rt.policy_state().0, "no policy installed");
+}

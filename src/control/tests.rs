@@ -38,7 +38,7 @@ impl Bench {
             keyboard: JoystickState::ZERO,
             frame_at: Some(now),
             telemetry: Some(Telemetry { positions: self.positions, at: now, rig_fault: false }),
-            proposal: Some(Proposal { state: JoystickState::new(0.2, 0.1, -0.2), for_tick: self.lp.next_index(), latency: Duration::from_millis(10) }),
+            proposal: Some(Proposal::one(JoystickState::new(0.2, 0.1, -0.2), self.lp.next_index(), Duration::from_millis(10))),
             replay: Some(JoystickState::new(0.2, 0.0, 0.1)),
         }
     }
@@ -90,7 +90,7 @@ fn proposals_a_hair_past_full_deflection_are_clamped_only() {
     // Ramp up under the rate limit first, so the clamp alone is seen.
     let mut o = b.step(|_| {});
     for _ in 0..8 {
-        o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(1.03, -1.04, 0.5));
+        o = b.step(|i| i.proposal = i.proposal.map(|p| p.map(|_| JoystickState::new(1.03, -1.04, 0.5))));
     }
     assert_eq!(o.mode, Mode::Autonomous, "{:?}", o.faults);
     assert!(!o.faults.contains(&Fault::PolicyOutOfRange));
@@ -98,15 +98,15 @@ fn proposals_a_hair_past_full_deflection_are_clamped_only() {
     // What the DAgger policies propose at full stick is clamped too.
     let mut o = b.step(|_| {});
     for _ in 0..4 {
-        o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(1.0, -1.0, 1.3));
+        o = b.step(|i| i.proposal = i.proposal.map(|p| p.map(|_| JoystickState::new(1.0, -1.0, 1.3))));
     }
     assert_eq!((o.mode, o.command), (Mode::Autonomous, JoystickState::new(1.0, -1.0, 1.0)), "{:?}", o.faults);
-    let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(1.6, 0.0, 0.0));
+    let o = b.step(|i| i.proposal = i.proposal.map(|p| p.map(|_| JoystickState::new(1.6, 0.0, 0.0))));
     assert_eq!((o.mode, o.command), (Mode::Manual, JoystickState::ZERO));
     assert!(o.faults.contains(&Fault::PolicyOutOfRange));
     let mut b = Bench::new();
     b.engage();
-    let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(0.0, f32::NAN, 0.0));
+    let o = b.step(|i| i.proposal = i.proposal.map(|p| p.map(|_| JoystickState::new(0.0, f32::NAN, 0.0))));
     assert_eq!((o.mode, o.command), (Mode::Manual, JoystickState::ZERO));
 }
 
@@ -151,7 +151,7 @@ proptest! {
     ) {
         let mut b = Bench::new();
         b.engage();
-        let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(t, r, k));
+        let o = b.step(|i| i.proposal = i.proposal.map(|p| p.map(|_| JoystickState::new(t, r, k))));
         prop_assert!(o.command.is_finite());
         prop_assert!(o.command.to_array().iter().all(|v| v.abs() <= 1.0));
         let m = 1.0 + LoopConfig::default().range_margin;
@@ -167,17 +167,24 @@ proptest! {
 #[test]
 fn each_stale_input_gives_zero_and_a_hand_back() {
     type MakeStale = Box<dyn Fn(&mut TickInputs, Duration)>;
-    let cases: Vec<(&str, Fault, MakeStale)> = vec![
-        ("frame", Fault::StaleFrame, Box::new(|i, now| i.frame_at = Some(now - Duration::from_millis(150)))),
-        ("proposal", Fault::StaleProposal, Box::new(|i, _| i.proposal.as_mut().unwrap().for_tick -= 3)),
-        ("no proposal", Fault::StaleProposal, Box::new(|i, _| i.proposal = None)),
-        ("slow policy", Fault::PolicyTooSlow, Box::new(|i, _| i.proposal.as_mut().unwrap().latency = Duration::from_millis(500))),
-        ("rig fault", Fault::RigFault, Box::new(|i, _| i.telemetry.as_mut().unwrap().rig_fault = true)),
-        ("pad gone", Fault::PadDisconnected, Box::new(|i, _| i.pad.connected = false)),
+    // Each case: the edit, and the ticks it lasts before the fault (the
+    // last chunk covers its tick and two more, holding its command).
+    let cases: Vec<(&str, Fault, u32, MakeStale)> = vec![
+        ("frame", Fault::StaleFrame, 1, Box::new(|i, now| i.frame_at = Some(now - Duration::from_millis(150)))),
+        ("proposal", Fault::StaleProposal, 3, Box::new(|i, _| i.proposal.as_mut().unwrap().first_tick -= 3)),
+        ("no proposal", Fault::StaleProposal, 3, Box::new(|i, _| i.proposal = None)),
+        ("slow policy", Fault::PolicyTooSlow, 1, Box::new(|i, _| i.proposal.as_mut().unwrap().latency = Duration::from_millis(500))),
+        ("rig fault", Fault::RigFault, 1, Box::new(|i, _| i.telemetry.as_mut().unwrap().rig_fault = true)),
+        ("pad gone", Fault::PadDisconnected, 1, Box::new(|i, _| i.pad.connected = false)),
     ];
-    for (name, fault, edit) in cases {
+    for (name, fault, ticks, edit) in cases {
         let mut b = Bench::new();
         b.engage();
+        for k in 1..ticks {
+            let now = b.clock.now() + TICK;
+            let o = b.step(|i| edit(i, now));
+            assert_eq!((o.mode, o.command), (Mode::Autonomous, JoystickState::new(0.2, 0.1, -0.2)), "{name}: tick {k} still holds the last chunk's command");
+        }
         let now = b.clock.now() + TICK;
         let o = b.step(|i| edit(i, now));
         assert_eq!(o.command, JoystickState::ZERO, "{name}");
@@ -248,7 +255,7 @@ fn soft_limits_hold_in_every_mode() {
     b.lp.request(Request::EngageAutonomy { goal: Target::new(2).unwrap(), confirmed: true }).unwrap();
     let o = b.step(|_| {});
     assert_eq!((o.mode, o.command.translation), (Mode::Autonomous, 0.0));
-    let o = b.step(|i| i.proposal.as_mut().unwrap().state = JoystickState::new(-0.2, 0.0, 0.0));
+    let o = b.step(|i| i.proposal = i.proposal.map(|p| p.map(|_| JoystickState::new(-0.2, 0.0, 0.0))));
     assert_eq!(o.command.translation, -0.2, "away from the limit is allowed");
 }
 

@@ -99,6 +99,20 @@ pub struct CacheIndex {
     pub tokens: i64,
     pub dim: i64,
     pub episodes: Vec<CachedEpisode>,
+    /// Every how many ticks a frame is encoded (1: every frame). A sparse
+    /// cache serves windows whose frames are a multiple of it apart, at
+    /// ticks that are multiples of it; each episode's last frame (its goal
+    /// image) is encoded too.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub frame_step: u64,
+}
+
+fn one() -> u64 {
+    1
+}
+
+fn is_one(v: &u64) -> bool {
+    *v == 1
 }
 
 /// A built cache, its tokens memory-mapped.
@@ -110,17 +124,23 @@ pub struct FeatureCache {
     _map: Option<memmap2::Mmap>,
 }
 
+/// How frames become encoder input (`encoder::preprocess`): a cached
+/// episode's tokens are reused by another cache only under the same one.
+const PREPROCESS: &str = "u8aa";
+
 /// The cache key: encoder source and every recording's name, size and content.
-pub fn cache_key(ds: &Dataset, encoder: &EncoderSource) -> Result<String> {
-    Ok(cache_key_and_contents(ds, encoder)?.0)
+pub fn cache_key(ds: &Dataset, encoder: &EncoderSource, frame_step: u64) -> Result<String> {
+    Ok(cache_key_and_contents(ds, encoder, frame_step)?.0)
 }
 
 /// The cache key, and each recording's content (`CachedEpisode::content`).
-fn cache_key_and_contents(ds: &Dataset, encoder: &EncoderSource) -> Result<(String, Vec<String>)> {
+fn cache_key_and_contents(ds: &Dataset, encoder: &EncoderSource, frame_step: u64) -> Result<(String, Vec<String>)> {
     // The layout's version: a cache that lacks what this one keeps (the axis
     // positions since v2, the expert takeovers since v3, the anatomy since
-    // v4) is built afresh, copying its tokens.
-    let mut crc = crc32c::crc32c(format!("v4{}", serde_json::to_string(encoder).unwrap_or_default()).as_bytes());
+    // v4) is built afresh, copying its tokens; v5 preprocesses frames in 8
+    // bits (`encoder::preprocess`), so its tokens are encoded again.
+    let sparse = if frame_step > 1 { format!("|every {frame_step}") } else { String::new() };
+    let mut crc = crc32c::crc32c(format!("v5{}{sparse}", serde_json::to_string(encoder).unwrap_or_default()).as_bytes());
     let mut total = 0u64;
     let mut contents = Vec::with_capacity(ds.episodes.len());
     let mut buf = vec![0u8; 1 << 20];
@@ -140,19 +160,20 @@ fn cache_key_and_contents(ds: &Dataset, encoder: &EncoderSource) -> Result<(Stri
             own = crc32c::crc32c_append(own, &buf[..n]);
         }
         crc = crc32c::crc32c_append(crc, &total.to_le_bytes());
-        contents.push(format!("{own:08x}-{len:x}"));
+        // With the preprocessing's version: tokens of another one are not reused.
+        contents.push(format!("{PREPROCESS}-{own:08x}-{len:x}"));
     }
     Ok((format!("{crc:08x}-{:x}-{}", total, ds.episodes.len()), contents))
 }
 
 /// Episodes already encoded in the other complete caches under `root` for
 /// the same encoder, by content: (their cache folder, the episode).
-fn donors(root: &Path, own: &Path, source: &EncoderSource, tokens: i64, dim: i64) -> std::collections::HashMap<String, (PathBuf, CachedEpisode)> {
+fn donors(root: &Path, own: &Path, source: &EncoderSource, tokens: i64, dim: i64, frame_step: u64) -> std::collections::HashMap<String, (PathBuf, CachedEpisode)> {
     let mut out = std::collections::HashMap::new();
     let Ok(rd) = std::fs::read_dir(root) else { return out };
     for d in rd.flatten().map(|e| e.path()).filter(|d| d != own && d.join(COMPLETE_NAME).is_file()) {
         let Ok(index) = read_index(&d.join(INDEX_NAME)) else { continue };
-        if &index.encoder != source || index.tokens != tokens || index.dim != dim {
+        if &index.encoder != source || index.tokens != tokens || index.dim != dim || index.frame_step != frame_step {
             continue;
         }
         for e in index.episodes {
@@ -209,10 +230,17 @@ impl FeatureCache {
     /// Opens the cache of `ds` under `root` for `encoder`, building (or
     /// finishing) it first if needed.
     pub fn open_or_build(ds: &Dataset, root: &Path, source: &EncoderSource, progress: &mut dyn Progress) -> Result<FeatureCache> {
-        let (key, contents) = cache_key_and_contents(ds, source)?;
+        Self::open_or_build_every(ds, root, source, 1, progress)
+    }
+
+    /// The same, encoding a frame every `frame_step` ticks (and each
+    /// episode's last): for windows at a divisor of the recordings' rate.
+    pub fn open_or_build_every(ds: &Dataset, root: &Path, source: &EncoderSource, frame_step: u64, progress: &mut dyn Progress) -> Result<FeatureCache> {
+        let frame_step = frame_step.max(1);
+        let (key, contents) = cache_key_and_contents(ds, source, frame_step)?;
         let dir = root.join(&key);
         if !dir.join(COMPLETE_NAME).is_file() {
-            build(ds, &contents, &dir, &key, source, progress)?;
+            build(ds, &contents, &dir, &key, source, frame_step, progress)?;
         }
         Self::open(&dir)
     }
@@ -276,14 +304,14 @@ fn write_index(path: &Path, index: &CacheIndex) -> Result<()> {
 /// Encodes every episode not yet in the cache at `dir`, one whole episode at
 /// a time: the index is rewritten after each, so an interruption loses at
 /// most the episode being encoded.
-fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &EncoderSource, progress: &mut dyn Progress) -> Result<()> {
+fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &EncoderSource, frame_step: u64, progress: &mut dyn Progress) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| LearnError::write(dir, format!("cannot create the cache folder: {e}")))?;
     let encoder = Encoder::from_source(source, Path::new("."), Device::Cpu)?;
     let (p, d) = (encoder.config.tokens(), encoder.config.dim);
     let index_path = dir.join(INDEX_NAME);
     let mut index = match read_index(&index_path) {
-        Ok(i) if i.key == key && i.tokens == p && i.dim == d => i,
-        _ => CacheIndex { key: key.to_string(), encoder: source.clone(), tokens: p, dim: d, episodes: Vec::new() },
+        Ok(i) if i.key == key && i.tokens == p && i.dim == d && i.frame_step == frame_step => i,
+        _ => CacheIndex { key: key.to_string(), encoder: source.clone(), tokens: p, dim: d, episodes: Vec::new(), frame_step },
     };
     // Resume: keep the episodes the index names, in dataset order, drop the rest.
     let keep = index.episodes.iter().zip(&ds.episodes).take_while(|(c, e)| c.episode_id == e.meta.episode_id && c.path.file_name() == e.path.file_name()).count();
@@ -296,10 +324,10 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
     use std::io::Seek;
     out.seek(std::io::SeekFrom::End(0)).map_err(|e| LearnError::file(&tokens_path, format!("cannot seek: {e}")))?;
     // Ticks are a good estimate of frames (one each) and need no decoding.
-    let total: u64 = done_frames + ds.episodes[keep..].len() as u64 * 500;
+    let total: u64 = done_frames + ds.episodes[keep..].len() as u64 * 500 / frame_step;
     progress.start(total.max(done_frames), done_frames);
     let mut first_frame = done_frames;
-    let donors = dir.parent().map(|root| donors(root, dir, source, p, d)).unwrap_or_default();
+    let donors = dir.parent().map(|root| donors(root, dir, source, p, d, frame_step)).unwrap_or_default();
     for (info, content) in ds.episodes[keep..].iter().zip(&contents[keep..]) {
         if let Some((from, e)) = donors.get(content).filter(|(_, e)| e.episode_id == info.meta.episode_id) {
             // Encoded before: copy its tokens.
@@ -358,12 +386,21 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             Ok(k)
         };
         let (mut have_frame, mut takeover) = (false, TakeoverStart::default());
+        // A sparse cache: the frames read so far, and the last one not encoded.
+        let (mut read, mut skipped): (u64, Option<crate::record::reader::EncodedFrame>) = (0, None);
         while let Some(item) = r.next_item() {
             match item? {
                 Item::Frame(f) => {
+                    read += 1;
+                    have_frame = true;
+                    if !(read - 1).is_multiple_of(frame_step) {
+                        // Decoded only if it turns out to be the last (the goal image).
+                        skipped = Some(f);
+                        continue;
+                    }
+                    skipped = None;
                     pending.push(f.decode(r.path(), r.meta())?);
                     ep.frames += 1;
-                    have_frame = true;
                     if pending.len() >= ENCODE_BATCH {
                         let k = encode(&mut pending, &mut out)?;
                         progress.advance(k);
@@ -383,6 +420,14 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                     ep.frame_of_tick.push((ep.frames - 1) as u32);
                 }
                 _ => {}
+            }
+        }
+        if let Some(f) = skipped {
+            // The episode's last frame, its goal image: encoded, and its tick's frame.
+            pending.push(f.decode(r.path(), r.meta())?);
+            ep.frames += 1;
+            if let Some(last) = ep.frame_of_tick.last_mut() {
+                *last = (ep.frames - 1) as u32;
             }
         }
         let k = encode(&mut pending, &mut out)?;
@@ -444,6 +489,33 @@ mod tests {
         super::super::test_dataset(dir, 1, targets)
     }
 
+    /// Every third frame (and each episode's last) for a window at 10 fps
+    /// of 30 fps recordings: the same tokens as the full cache's at those ticks.
+    #[test]
+    fn a_sparse_cache_holds_every_nth_frame_and_the_last() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = dataset(&tmp.path().join("data"), "P1");
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let root = tmp.path().join("cache");
+        let full = FeatureCache::open_or_build(&ds, &root, &src, &mut Quiet).unwrap();
+        let third = FeatureCache::open_or_build_every(&ds, &root, &src, 3, &mut Quiet).unwrap();
+        assert_ne!(full.dir, third.dir, "a cache of its own");
+        assert_eq!(third.index.frame_step, 3);
+        let (f, t) = (&full.index.episodes[0], &third.index.episodes[0]);
+        assert_eq!(t.ticks(), f.ticks());
+        let aligned = f.frames.div_ceil(3);
+        assert_eq!(t.frames, aligned + u64::from(!(f.frames - 1).is_multiple_of(3)), "every third frame and the last");
+        for tick in (0..f.ticks()).step_by(3).chain([f.ticks() - 1]) {
+            let d = (full.gather(&[f.frame(tick)]) - third.gather(&[t.frame(tick)])).abs().max().double_value(&[]);
+            assert_eq!(d, 0.0, "tick {tick}");
+        }
+        assert!(full.gather(&[f.last_frame()]).equal(&third.gather(&[t.last_frame()])), "the goal image is the last frame");
+        // Windows on it start at its frames' ticks.
+        let ws = crate::learn::train::windows(&third, &[0], 8, 4, 3);
+        assert!(ws.iter().all(|w| w.start % 3 == 0) && ws.len() > 10);
+        assert_eq!(ws[1].start - ws[0].start, 6, "a stride of 4 rounds up to the next multiple of 3");
+    }
+
     #[test]
     fn cache_is_reused_rebuilt_on_change_and_resumes() {
         let tmp = tempfile::tempdir().unwrap();
@@ -477,7 +549,7 @@ mod tests {
         drop(c);
         // Another encoder seed: another key.
         let src2 = EncoderSource::Synthetic { seed: 2, config: EncoderConfig::TINY };
-        assert_ne!(cache_key(&ds, &src2).unwrap(), key);
+        assert_ne!(cache_key(&ds, &src2, 1).unwrap(), key);
         // A changed recording: another key.
         let mut bytes = std::fs::read(&ds.episodes[0].path).unwrap();
         let copy = tmp.path().join("data2");
@@ -486,11 +558,11 @@ mod tests {
             std::fs::copy(&e.path, copy.join(e.path.file_name().unwrap())).unwrap();
         }
         let ds2 = Dataset::open(&copy).unwrap();
-        assert_eq!(cache_key(&ds2, &src).unwrap(), key, "a copy of the same recordings keeps the key");
+        assert_eq!(cache_key(&ds2, &src, 1).unwrap(), key, "a copy of the same recordings keeps the key");
         let n = bytes.len();
         bytes[n / 2] ^= 1;
         std::fs::write(&ds2.episodes[0].path, &bytes).unwrap();
-        assert_ne!(cache_key(&ds2, &src).unwrap(), key);
+        assert_ne!(cache_key(&ds2, &src, 1).unwrap(), key);
         // Resume: drop the second episode and the completion mark, as if cut short.
         let dir = root.join(&key);
         let mut idx = read_index(&dir.join(INDEX_NAME)).unwrap();

@@ -7,11 +7,11 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 use tch::Tensor;
 
-use super::Result;
 use super::cache::FeatureCache;
 use super::metrics::{Metrics, metrics};
 use super::model::Model;
 use super::train::{Goals, WindowRef, goal_frames, make_batch, windows};
+use super::{LearnError, Result};
 use crate::rig::Target;
 
 /// Predictions and truths of one evaluation, in window order.
@@ -34,13 +34,18 @@ fn rows(t: &Tensor) -> Vec<[f32; 3]> {
     v.chunks(3).map(|c| [c[0], c[1], c[2]]).collect()
 }
 
-/// Teacher-forced: every window of the episodes (every `stride` ticks).
-pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], stride: usize, goals: &Goals) -> Result<Predictions> {
+/// Teacher-forced: every window of the episodes (every `stride` ticks), its
+/// frames `step` ticks apart (`window_step`).
+pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], stride: usize, step: usize, goals: &Goals) -> Result<Predictions> {
     let _g = tch::no_grad_guard();
     let n = model.seq_len() as usize;
     let input = model.state_input();
     let g = goal_frames(cache);
-    let ws = windows(cache, episodes, n, stride);
+    let align = cache.index.frame_step.max(1) as usize;
+    if !step.is_multiple_of(align) {
+        return Err(LearnError::file(&cache.dir, format!("holds every {align}th frame; {} reads every {step}th", model.label())));
+    }
+    let ws = windows(cache, episodes, n, stride, step);
     let mut out = Predictions::default();
     for chunk in ws.chunks(64) {
         let b = make_batch(cache, chunk, n, &input, &g, goals, model.uses_frames(), None);
@@ -57,8 +62,22 @@ type TruePredicted = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 
 /// Free-running: the first window holds recorded states; from then on each
 /// prediction becomes the state of its tick (frames stay the recorded ones).
-/// All episodes step together, one batch per tick.
+/// Every how many ticks of recordings at `rec_fps` a model's window reads a frame.
+pub fn window_step(model: &Model, rec_fps: f64) -> Result<usize> {
+    match model {
+        Model::Dino { policy, .. } => Ok(crate::policy::engine::frame_step(policy.toml.fps, rec_fps).map_err(|e| LearnError::Input(format!("{}: {e}", model.label())))? as usize),
+        Model::Lstm { .. } => Ok(1),
+    }
+}
+
+/// All episodes step together, one batch per tick (windows of every tick:
+/// a model whose window is slower than the recordings is refused).
 pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goals: &Goals) -> Result<Predictions> {
+    if let Model::Dino { policy, .. } = model
+        && (policy.toml.fps - 30.0).abs() > 1e-6
+    {
+        return Err(LearnError::Input(format!("the free-running evaluation feeds a window of every tick; {} reads one at {} fps (its teacher-forced figures stand; run `cathnav trial` for the closed loop)", model.label(), policy.toml.fps)));
+    }
     let _g = tch::no_grad_guard();
     let n = model.seq_len() as usize;
     let input = model.state_input();
@@ -73,7 +92,7 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goa
         if live.is_empty() {
             break;
         }
-        let ws: Vec<WindowRef> = live.iter().map(|&i| WindowRef { episode: eps[i], start, pre: 0 }).collect();
+        let ws: Vec<WindowRef> = live.iter().map(|&i| WindowRef::at(eps[i], start, 0)).collect();
         let over: Vec<Vec<[f32; 3]>> = live.iter().map(|&i| hist[i][start..start + n].to_vec()).collect();
         let b = make_batch(cache, &ws, n, &input, &g, goals, model.uses_frames(), Some(&over));
         let y = rows(&model.forward_next(&b, false)?);

@@ -52,14 +52,34 @@ pub enum Batching {
 }
 
 /// One window: an episode of the cache and the tick it starts at. A
-/// pre-roll window begins `pre` ticks before the episode: those positions
+/// pre-roll window begins `pre` frames before the episode: those positions
 /// show the rig at rest at the entry (the first frame, a zero state), as
-/// when autonomy is engaged; its target is tick `start + N - pre`.
+/// when autonomy is engaged. Its frames are `step` ticks apart (1: every
+/// tick; a window at 10 fps of 30 fps recordings: 3); its first target is
+/// the tick after its newest frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct WindowRef {
     pub episode: usize,
     pub start: usize,
     pub pre: usize,
+    pub step: usize,
+}
+
+impl WindowRef {
+    /// A window of every tick (`step` 1).
+    pub fn at(episode: usize, start: usize, pre: usize) -> WindowRef {
+        WindowRef { episode, start, pre, step: 1 }
+    }
+
+    /// The tick of position `p` (None: before the episode, the rig at rest).
+    pub fn tick(&self, p: usize) -> Option<usize> {
+        (self.start + p * self.step).checked_sub(self.pre * self.step)
+    }
+
+    /// The tick of its first target: the one after its newest frame (of an `n`-frame window).
+    pub fn next(&self, n: usize) -> usize {
+        (self.start + n.saturating_sub(1) * self.step + 1).saturating_sub(self.pre * self.step)
+    }
 }
 
 /// The pre-roll windows of the episodes (`pre` = N down to 1, every
@@ -68,11 +88,12 @@ pub struct WindowRef {
 /// occur only at the end of a demonstration, on the target). `pre` = N is
 /// the window a policy sees when autonomy is engaged at the entry (every
 /// position at rest) and its target is the demonstration's first command.
-pub fn preroll_windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize) -> Vec<WindowRef> {
+pub fn preroll_windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize, step: usize) -> Vec<WindowRef> {
     let mut out = Vec::new();
+    let step = step.max(1);
     for &e in episodes {
-        if cache.index.episodes[e].ticks() > n {
-            out.extend((1..=n).rev().step_by(stride.max(1)).map(|pre| WindowRef { episode: e, start: 0, pre }));
+        if cache.index.episodes[e].ticks() > n.saturating_sub(1) * step + 1 {
+            out.extend((1..=n).rev().step_by(stride.max(1)).map(|pre| WindowRef { episode: e, start: 0, pre, step }));
         }
     }
     out
@@ -86,14 +107,19 @@ pub fn split_episodes(ds: &Dataset, cache: &FeatureCache, kind: SplitKind, name:
         .collect()
 }
 
-/// Every window of length `n` of the episodes, every `stride` ticks.
-pub fn windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize) -> Vec<WindowRef> {
+/// Every window of length `n` of the episodes, every `stride` ticks, its
+/// frames `step` ticks apart.
+pub fn windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize, step: usize) -> Vec<WindowRef> {
     let mut out = Vec::new();
+    let step = step.max(1);
+    // A sparse cache holds the frames of every `align`-th tick: windows start there.
+    let align = cache.index.frame_step.max(1) as usize;
     for &e in episodes {
         let ticks = cache.index.episodes[e].ticks();
-        // As record::Windows: an episode of T ticks gives T - N windows.
-        let count = ticks.saturating_sub(n);
-        out.extend((0..count).step_by(stride.max(1)).map(|start| WindowRef { episode: e, start, pre: 0 }));
+        // As record::Windows: an episode of T ticks gives T - N windows
+        // (step 1); each window's newest frame has a tick after it.
+        let count = ticks.saturating_sub(n.saturating_sub(1) * step + 1);
+        out.extend((0..count).step_by(align).step_by(stride.max(1).div_ceil(align)).map(|start| WindowRef { episode: e, start, pre: 0, step }));
     }
     out
 }
@@ -192,7 +218,7 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
         let ep = &cache.index.episodes[w.episode];
         for p in 0..n {
             // Positions before the episode: the rig at rest on the first frame.
-            let tick = (w.start + p).checked_sub(w.pre);
+            let tick = w.tick(p);
             if frames {
                 let f = ep.frame(tick.unwrap_or(0));
                 let next = unique.len() as i64;
@@ -209,7 +235,7 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
             let at = ep.positions.as_ref().and_then(|p| p.get(tick.unwrap_or(0))).copied().unwrap_or([0.0; 3]);
             st.extend(input.row_of(s, Some(at)).unwrap_or_else(|_| vec![0.0; width]));
         }
-        target.extend(ep.target(w.start + n - w.pre).unwrap_or([0.0; 3]));
+        target.extend(ep.target(w.next(n)).unwrap_or([0.0; 3]));
         goal_frames.push(goal_for(goals, goal_key(ep), which));
     }
     let b = ws.len() as i64;
@@ -232,7 +258,7 @@ pub fn ahead_targets(cache: &FeatureCache, ws: &[WindowRef], n: usize, k: usize)
     let mut v = Vec::with_capacity(ws.len() * 3 * k);
     for w in ws {
         let ep = &cache.index.episodes[w.episode];
-        let next = w.start + n - w.pre;
+        let next = w.next(n);
         let last = ep.ticks().saturating_sub(1);
         for j in 0..k {
             v.extend(ep.target((next + j).min(last)).unwrap_or([0.0; 3]));
@@ -312,6 +338,10 @@ pub struct TrainOptions {
     pub positions: bool,
     /// Commands predicted per window, all trained (1: the paper's).
     pub horizon: usize,
+    /// The window's frame rate (policy.toml's `fps`): its frames are the
+    /// recordings' fps / this ticks apart, its horizon still every tick.
+    /// None: the --init checkpoint's, else the recordings'.
+    pub window_fps: Option<f64>,
     /// With a horizon: the first command's weight in the loss against each
     /// later one's 1 (1: all alike).
     pub first_weight: f64,
@@ -501,7 +531,7 @@ pub struct TakeoverWeights {
 
 impl TakeoverWeights {
     pub fn of(&self, w: &WindowRef) -> f32 {
-        let target = (w.start + self.n).saturating_sub(w.pre);
+        let target = w.next(self.n);
         match self.spans.get(&w.episode) {
             Some(s) if s.iter().any(|&(a, b)| target >= a && target < b) => self.weight,
             _ => 1.0,
@@ -548,6 +578,24 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
         }
     }
     if count == 0 { f64::NAN } else { sum / count as f64 }
+}
+
+/// The window rate of the --init checkpoint (None without one, or for the LSTM).
+pub fn init_fps(init: Option<&Path>, model: super::model::ModelKind) -> Result<Option<f64>> {
+    match init {
+        Some(dir) if model != super::model::ModelKind::Lstm => Ok(Some(crate::policy::checkpoint::PolicyToml::read(&dir.join(crate::policy::checkpoint::TOML_NAME))?.fps)),
+        _ => Ok(None),
+    }
+}
+
+/// The recordings' frame rate: every episode's, which must agree.
+pub fn recordings_fps(ds: &Dataset) -> Result<f64> {
+    let mut fps = ds.episodes.iter().map(|e| (e.meta.fps, &e.path));
+    let Some((first, _)) = fps.next() else { return Ok(30.0) };
+    if let Some((other, path)) = fps.find(|(f, _)| (f - first).abs() > 1e-6) {
+        return Err(LearnError::file(path, format!("is recorded at {other} fps and others at {first} fps; train on recordings of one rate")));
+    }
+    Ok(first)
 }
 
 /// Trains a model on an opened cache; writes the best checkpoint to `o.out`.
@@ -600,6 +648,23 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     let n = head.seq_len as usize;
     let train_eps = split_episodes(ds, cache, o.split, SplitName::Train)?;
     let val_eps = split_episodes(ds, cache, o.split, SplitName::Val)?;
+    // The window's own rate: frames `step` ticks apart in the recordings.
+    let rec_fps = recordings_fps(ds)?;
+    let init_fps = init_fps(o.init.as_deref(), o.model)?;
+    let window_fps = o.window_fps.or(init_fps).unwrap_or(rec_fps);
+    if let (Some(f), Some(i)) = (o.window_fps, init_fps)
+        && (f - i).abs() > 1e-9
+    {
+        return Err(LearnError::Input(format!("--window-fps {f}: the --init checkpoint's window runs at {i} fps, and its weights learned that spacing; give --window-fps {i} or train without --init")));
+    }
+    if o.window_fps.is_some() && o.model == super::model::ModelKind::Lstm {
+        return Err(LearnError::Input("--window-fps sets a DINO-CVA window's frame rate; the LSTM baseline reads the commands of every tick".into()));
+    }
+    let step = crate::policy::engine::frame_step(window_fps, rec_fps).map_err(|e| LearnError::Input(format!("--window-fps {window_fps}: {e}")))? as usize;
+    let cache_step = cache.index.frame_step.max(1) as usize;
+    if !step.is_multiple_of(cache_step) {
+        return Err(LearnError::file(&cache.dir, format!("holds every {cache_step}th frame; a window at {window_fps} fps reads every {step}th: build the cache for it (`cathnav train` does, by --window-fps)")));
+    }
     let stats = state_stats(cache, &train_eps);
     let positions = match o.positions {
         false => None,
@@ -607,11 +672,11 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     };
     let goals = goal_frames(cache);
     let pool = goal_pool(cache, &train_eps);
-    let mut train_ws = windows(cache, &train_eps, n, o.stride);
+    let mut train_ws = windows(cache, &train_eps, n, o.stride, step);
     if o.preroll {
-        train_ws.extend(preroll_windows(cache, &train_eps, n, o.stride));
+        train_ws.extend(preroll_windows(cache, &train_eps, n, o.stride, step));
     }
-    let val_ws = windows(cache, &val_eps, n, o.val_stride);
+    let val_ws = windows(cache, &val_eps, n, o.val_stride, step);
     if train_ws.is_empty() || val_ws.is_empty() {
         return Err(LearnError::file(&o.data, format!("gives {} training and {} validation windows of {n} ticks; record longer or more episodes", train_ws.len(), val_ws.len())));
     }
@@ -619,6 +684,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     let mut model = Model::new(o.model, o.variant, &o.preset, head.clone(), o.encoder.clone(), Device::Cpu)?;
     model.toml_mut().stats = stats;
     model.toml_mut().position_stats = positions;
+    model.toml_mut().fps = window_fps;
     // The goal embedding is z-scored with the training targets' goals: the
     // CLS tokens of two goal images differ by a few hundredths per feature
     // (the phantom dominates them), too little for the gate to learn from.
@@ -699,11 +765,12 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         + if o.goal_skip { "|goal-skip" } else { "" }
         + if o.goal_query { "|goal-query" } else { "" }
         + if o.goal_relative { "|goal-relative" } else { "" }
+        + &if step > 1 { format!("|window-step {step}") } else { String::new() }
         + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() };
     let weights = match o.takeover_weight != 1.0 {
         false => None,
         true => {
-            let lead = (o.takeover_lead_s * model.toml().fps).round().max(1.0) as usize;
+            let lead = (o.takeover_lead_s * rec_fps).round().max(1.0) as usize;
             Some(takeover_weights(cache, &train_eps, &train_ws, n, lead, o.takeover_weight)?)
         }
     };
@@ -874,6 +941,9 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     set("batch", (o.batch as i64).into());
     set("batching", format!("{:?}", o.batching).to_lowercase().into());
     set("window_stride", (o.stride as i64).into());
+    if let Some(f) = o.window_fps {
+        set("window_fps", f.into());
+    }
     set("preroll", o.preroll.into());
     set("history_noise", o.history_noise.into());
     set("goal_augment", o.goal_augment.into());
@@ -1027,6 +1097,7 @@ mod tests {
             goal_relative: false,
             positions: false,
             horizon: 1,
+            window_fps: None,
             first_weight: 1.0,
             mlp: None,
             goal_skip: false,
@@ -1081,7 +1152,7 @@ mod tests {
         let e = split_episodes(&ds, &cache, SplitKind::Scenario, SplitName::Val).err().unwrap().to_string();
         assert!(e.contains("P5"), "{e}");
         // Windows: T - N per episode, the target the next tick's state.
-        let ws = windows(&cache, &tr[..1], 8, 1);
+        let ws = windows(&cache, &tr[..1], 8, 1, 1);
         assert_eq!(ws.len(), cache.index.episodes[tr[0]].ticks() - 8);
         let goals = goal_frames(&cache);
         // Goal augmentation: each window one of its target's demonstrations' last frames, not always the first's.
@@ -1101,7 +1172,7 @@ mod tests {
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
         assert_eq!(got, want.to_vec());
         // A pre-roll window: the rig at rest on the first frame, then the episode's first ticks.
-        let pre = preroll_windows(&cache, &tr[..1], 8, 1);
+        let pre = preroll_windows(&cache, &tr[..1], 8, 1, 1);
         assert_eq!(pre.len(), 8);
         // The window seen when autonomy is engaged at rest: all positions at rest, target the first command.
         let b = make_batch(&cache, &[pre[0]], 8, &plain, &goals, &Goals::True, true, None);
@@ -1112,7 +1183,7 @@ mod tests {
         assert!(st.chunks(3).all(|c| c == &zero[..]));
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
         assert_eq!(got, cache.index.episodes[tr[0]].states[0].to_vec());
-        let w = WindowRef { episode: tr[0], start: 0, pre: 3 };
+        let w = WindowRef::at(tr[0], 0, 3);
         let b = make_batch(&cache, &[w], 8, &plain, &goals, &Goals::True, true, None);
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
         let zero = s.normalise(crate::rig::JoystickState::ZERO);
@@ -1126,10 +1197,27 @@ mod tests {
         let ep0 = &cache.index.episodes[tr[0]];
         let ahead: Vec<f32> = Vec::try_from(ahead_targets(&cache, &[w], 8, 3).reshape([-1])).unwrap();
         assert_eq!(ahead, [ep0.states[5], ep0.states[6], ep0.states[7]].concat());
-        let end = WindowRef { episode: tr[0], start: ep0.ticks() - 9, pre: 0 };
+        let end = WindowRef::at(tr[0], ep0.ticks() - 9, 0);
         let ahead: Vec<f32> = Vec::try_from(ahead_targets(&cache, &[end], 8, 3).reshape([-1])).unwrap();
         let last = ep0.states[ep0.ticks() - 1];
         assert_eq!(ahead, [last, last, last].concat());
+        // A window at a third of the recordings' rate: frames three ticks
+        // apart, its targets still every tick after its newest frame.
+        let slow = windows(&cache, &tr[..1], 8, 1, 3);
+        assert_eq!(slow.len(), ep0.ticks() - (7 * 3 + 1), "each window's newest frame has a tick after it");
+        let w3 = slow[2];
+        assert_eq!((0..8).map(|p| w3.tick(p).unwrap()).collect::<Vec<_>>(), vec![2, 5, 8, 11, 14, 17, 20, 23]);
+        let b = make_batch(&cache, &[w3], 8, &plain, &goals, &Goals::True, true, None);
+        assert_eq!(b.frames.size()[0], 8, "eight frames, none shared");
+        assert!(b.frames.get(1).equal(&cache.gather(&[ep0.frame(5)]).get(0)), "position 1 is tick 5's frame");
+        let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
+        assert_eq!(&st[3..6], &s.normalise(crate::rig::JoystickState::from_array(ep0.states[5]))[..]);
+        let ahead: Vec<f32> = Vec::try_from(ahead_targets(&cache, &[w3], 8, 3).reshape([-1])).unwrap();
+        assert_eq!(ahead, [ep0.states[24], ep0.states[25], ep0.states[26]].concat());
+        // Its pre-roll: at rest before the episode, three ticks a frame.
+        let pre3 = preroll_windows(&cache, &tr[..1], 8, 1, 3);
+        assert_eq!((pre3[0].next(8), pre3[1].next(8), pre3[2].next(8)), (0, 1, 4));
+        assert_eq!((pre3[2].tick(5), pre3[2].tick(6), pre3[2].tick(7)), (None, Some(0), Some(3)));
         // With the axis positions: six numbers a tick, the last three the
         // recorded positions z-scored (the pre-roll at the first tick's).
         let ep = &cache.index.episodes[tr[0]];
@@ -1147,7 +1235,7 @@ mod tests {
         assert_eq!(&st[3..6], &z(recorded[0])[..], "pre-roll: where the first tick began");
         assert_eq!(&st[6 * 7 + 3..6 * 8], &z(recorded[4])[..], "the window's last position is tick 4");
         // Neighbour batches stay within an episode; random ones cover every window once.
-        let all = windows(&cache, &tr, 8, 1);
+        let all = windows(&cache, &tr, 8, 1, 1);
         for bt in batches(&all, 16, Batching::Neighbours, 1) {
             assert!(bt.iter().all(|w| w.episode == bt[0].episode));
         }

@@ -23,7 +23,7 @@ use tch::{Device, Kind, Tensor};
 use super::model::{Lstm, Model};
 use super::plots::{Track, trajectories};
 use super::{LearnError, Result};
-use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, Proposal, Request, SystemClock, Telemetry, TickInputs};
+use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, PlanRules, Proposal, Request, SystemClock, Telemetry, TickInputs};
 use crate::policy::checkpoint::{Policy, StateStats, TickState};
 use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
 use crate::record::{EpisodeRecorder, ImageFormat, Labels};
@@ -43,8 +43,8 @@ pub enum TrialMode {
 trait StepPolicy {
     /// Adds frame k and tick k's state (its command, the positions it began at).
     fn push(&mut self, frame: &Frame, state: TickState) -> Result<()>;
-    /// The proposal for the next tick.
-    fn propose(&mut self) -> Result<JoystickState>;
+    /// The plan for the ticks after the newest frame (one command, or a horizon head's K).
+    fn plan(&mut self) -> Result<Vec<JoystickState>>;
 }
 
 struct DinoStepper(EngineCore);
@@ -52,8 +52,8 @@ impl StepPolicy for DinoStepper {
     fn push(&mut self, frame: &Frame, state: TickState) -> Result<()> {
         Ok(self.0.push_frames(&[(frame, state)])?)
     }
-    fn propose(&mut self) -> Result<JoystickState> {
-        Ok(self.0.propose()?)
+    fn plan(&mut self) -> Result<Vec<JoystickState>> {
+        Ok(self.0.plan()?)
     }
 }
 
@@ -68,14 +68,14 @@ impl StepPolicy for LstmStepper<'_> {
         self.states.push(self.stats.normalise(state.command));
         Ok(())
     }
-    fn propose(&mut self) -> Result<JoystickState> {
+    fn plan(&mut self) -> Result<Vec<JoystickState>> {
         let _g = tch::no_grad_guard();
         let n = self.lstm.config.seq_len as usize;
         let len = self.states.len();
         let w: Vec<f32> = (0..n).flat_map(|i| self.states[(len + i).saturating_sub(n).min(len - 1)]).collect();
         let y = self.lstm.forward(&Tensor::from_slice(&w).reshape([1, n as i64, 3]));
         let v: Vec<f32> = Vec::try_from(y.reshape([-1]).to_kind(Kind::Float))?;
-        Ok(JoystickState::new(v[0], v[1], v[2]))
+        Ok(vec![JoystickState::new(v[0], v[1], v[2])])
     }
 }
 
@@ -123,6 +123,11 @@ pub struct RunResult {
     pub step_ms_p50: f64,
     /// The same in CPU time of the stepping thread (lockstep only).
     pub step_cpu_ms_p50: f64,
+    /// Plans the policy made per second of the run (lockstep: of simulated
+    /// time; real time: of the wall clock), and the mean entry of their
+    /// chunks that drove a tick (0: every tick its newest plan's first command).
+    pub plans_per_s: f64,
+    pub mean_plan_entry: f64,
     #[serde(skip)]
     pub track: Vec<Vec2>,
     /// Tick by tick: where the catheter was, what the loop sent and what the
@@ -185,6 +190,33 @@ pub struct TrialOptions {
     /// clamped to full stick): 1 for trials of the policy as it is; above 1,
     /// rollouts that miss more turns, for DAgger data of the way back.
     pub translation_gain: f64,
+    /// Lockstep: ask the policy for a new plan every R ticks (1: every
+    /// tick), its chunk driving the ticks between: a policy that answers at
+    /// fps / R, as a slow one does in real time. A multiple of the window's
+    /// frame step.
+    pub replan_every: u64,
+    /// Where a DINO-CVA policy runs (the LSTM stays on the CPU).
+    pub device: Device,
+}
+
+/// When the lockstep pilot sees a frame and when it plans.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Cadence {
+    /// Every how many ticks a frame joins the window (the loop's fps over the policy's).
+    pub frame_step: u64,
+    pub replan_every: u64,
+}
+
+impl Cadence {
+    /// For a policy whose window runs at `policy_fps` in a loop at `loop_fps`.
+    pub fn of(policy_fps: f64, loop_fps: f64, replan_every: u64) -> Result<Cadence> {
+        let frame_step = crate::policy::engine::frame_step(policy_fps, loop_fps).map_err(LearnError::Input)?;
+        let replan_every = replan_every.max(frame_step);
+        if !replan_every.is_multiple_of(frame_step) {
+            return Err(LearnError::Input(format!("--replan-every {replan_every} should be a multiple of the policy's frame step {frame_step} (its window sees every {frame_step}th frame)")));
+        }
+        Ok(Cadence { frame_step, replan_every })
+    }
 }
 
 /// The frame as the policy sees it: the render, or the render as a
@@ -271,13 +303,16 @@ struct Run {
     wrong_branch: Option<(String, f64)>,
     /// The deepest vessel of the way the tip reached before any wrong branch (its index in `way`).
     deepest_on_way: usize,
+    /// The chunk entries that drove the policy's ticks: their sum and count.
+    entries: (u64, u64),
 }
 
 impl Run {
-    fn new(o: &TrialOptions, phantom: &Arc<Phantom>, target: Target, run: usize, seed: u64, clock: Arc<dyn Clock>) -> Result<Run> {
+    fn new(o: &TrialOptions, phantom: &Arc<Phantom>, target: Target, run: usize, seed: u64, clock: Arc<dyn Clock>, rules: PlanRules) -> Result<Run> {
         let rig = SimRig::new(o.sim, phantom.clone(), seed)?;
         let mut lp = ControlLoop::new(LoopConfig { fps: o.sim.fps, ..LoopConfig::default() }, clock);
         let _ = lp.request(Request::PolicyLoaded(true));
+        lp.set_plan_rules(rules);
         let shadow = (o.traces || o.relabel.is_some()).then(|| Expert::new(&o.sim, phantom, target, sub_seed(seed, "expert")));
         let way = phantom.path_to(phantom.target(target).vessel);
         let recorder = match &o.relabel {
@@ -313,6 +348,7 @@ impl Run {
             way,
             wrong_branch: None,
             deepest_on_way: 0,
+            entries: (0, 0),
         })
     }
     /// Whether the pilot's proposals are still asked for (not once the expert took over).
@@ -325,23 +361,28 @@ impl Run {
         // The expert looks at the rig as the policy does, before this tick's command.
         let expert = self.shadow.as_mut().map(|sh| sh.act(self.rig.config(), &before));
         let proposal = match (self.taken_over, expert, proposal) {
-            (Some(_), Some(e), Some(p)) => Some(Proposal { state: e, ..p }),
+            // The expert drives: its command for this tick, as a plan of one.
+            (Some(_), Some(e), Some(p)) => Some(Proposal::one(e, self.lp.next_index(), p.latency)),
             (None, _, Some(p)) if self.translation_gain != 1.0 => {
-                let translation = (p.state.translation as f64 * self.translation_gain).clamp(-1.0, 1.0) as f32;
-                Some(Proposal { state: JoystickState { translation, ..p.state }, ..p })
+                let gain = self.translation_gain;
+                Some(p.map(|s| JoystickState { translation: (s.translation as f64 * gain).clamp(-1.0, 1.0) as f32, ..s }))
             }
             (_, _, p) => p,
         };
         let inputs = TickInputs { frame_at: Some(now), telemetry: Some(Telemetry { positions: before.positions, at: now, rig_fault: false }), proposal, ..Default::default() };
         let was = self.lp.mode();
         let out = self.lp.tick(&inputs);
+        if let (Some(p), None) = (out.plan, self.taken_over) {
+            self.entries = (self.entries.0 + p.entry as u64, self.entries.1 + 1);
+        }
         if let Some(sh) = &mut self.shadow {
             sh.hold(out.command);
         }
         if was == Mode::Autonomous && out.mode != Mode::Autonomous && self.handed_back.is_none() {
             let mut why = self.lp.last_reason().map(|f| format!("{f:?}")).unwrap_or_else(|| "left autonomy".into());
-            if let Some(p) = &inputs.proposal {
-                let s = p.state;
+            if inputs.proposal.is_some() {
+                // What the policy wanted for this tick, before the gate.
+                let s = out.wanted;
                 why.push_str(&format!(" after proposing translation {:.3}, rotation {:.3}, knob {:.3}", s.translation, s.rotation, s.knob));
             }
             self.handed_back = Some(why);
@@ -358,6 +399,7 @@ impl Run {
                 source: if taken { CommandSource::Expert } else { out.source },
                 intervention: taken,
                 positions: before.positions,
+                plan: out.plan,
             })?;
         }
         if let (Some(expert), true) = (expert, self.keep_trace) {
@@ -396,7 +438,7 @@ impl Run {
         self.centre_sum += s.centreline_distance_mm;
         Ok(TickState::new(out.command, before.positions))
     }
-    fn result(mut self, reached: bool, ticks: u64, steps: &mut [f64], cpu: &mut [f64]) -> Result<RunResult> {
+    fn result(mut self, reached: bool, ticks: u64, steps: &mut [f64], cpu: &mut [f64], plans_per_s: f64) -> Result<RunResult> {
         let t = self.target;
         if let Some(mut rec) = self.recorder.take() {
             let at = self.rig.time();
@@ -428,6 +470,8 @@ impl Run {
             handed_back: self.handed_back,
             step_ms_p50: p50,
             step_cpu_ms_p50: cpu50,
+            plans_per_s,
+            mean_plan_entry: self.entries.0 as f64 / self.entries.1.max(1) as f64,
             track: self.track,
             trace: self.trace,
             wrong_branch: self.wrong_branch,
@@ -448,16 +492,34 @@ impl RunResult {
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
     let mut pilot: Box<dyn StepPolicy> = match model {
-        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_cls(policy, goal)?, Device::Cpu, Precision::F32)?)),
+        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_cls(policy, goal)?, o.device, Precision::F32)?)),
         Model::Lstm { lstm, toml } => Box::new(LstmStepper { lstm, stats: toml.stats, states: Vec::new() }),
     };
-    drive(pilot.as_mut(), o, phantom, t, run, seed)
+    drive(pilot.as_mut(), o, phantom, t, run, seed, plan_rules(model), cadence(model, o)?)
+}
+
+/// How often a frame joins the window and how often the pilot plans.
+fn cadence(model: &Model, o: &TrialOptions) -> Result<Cadence> {
+    match model {
+        Model::Dino { policy, .. } => Cadence::of(policy.toml.fps, o.sim.fps, o.replan_every),
+        Model::Lstm { .. } => Cadence::of(o.sim.fps, o.sim.fps, o.replan_every),
+    }
+}
+
+/// How the trials' loop uses the policy's chunks: its `[runtime]`, as the console's does.
+fn plan_rules(model: &Model) -> PlanRules {
+    match model {
+        Model::Dino { policy, .. } => PlanRules { ensemble: policy.toml.runtime.ensemble, max_age_ms: policy.toml.runtime.max_age_ms },
+        Model::Lstm { .. } => PlanRules::default(),
+    }
 }
 
 /// One lockstep run of a pilot to target `t`.
-fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, run: usize, seed: u64) -> Result<RunResult> {
+// The run's pilot, target and seeds, and how the loop and the pilot meet.
+#[allow(clippy::too_many_arguments)]
+fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, run: usize, seed: u64, rules: PlanRules, cadence: Cadence) -> Result<RunResult> {
     let clock = MockClock::new();
-    let mut r = Run::new(o, phantom, t, run, seed, Arc::new(clock.clone()))?;
+    let mut r = Run::new(o, phantom, t, run, seed, Arc::new(clock.clone()), rules)?;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
@@ -466,7 +528,8 @@ fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t
     r.rig.render(&mut r.frame);
     let c0 = r.tick(clock.now(), None)?;
     pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c0)?;
-    let mut next = pilot.propose()?;
+    let mut next = Proposal::new(1, &pilot.plan()?, Duration::ZERO);
+    let mut plans = 1u64;
     r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
     let mut reached = r.rig.reached(t);
     let mut k = 1u64;
@@ -474,19 +537,31 @@ fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t
         clock.advance(dt);
         r.rig.render(&mut r.frame);
         // The simulator waited for the policy: its answer is on time.
-        let c = r.tick(clock.now(), Some(Proposal { state: next, for_tick: k, latency: Duration::ZERO }))?;
+        let c = r.tick(clock.now(), Some(next))?;
         reached = r.rig.reached(t);
+        let at = k;
         k += 1;
         if reached || !r.pilot_drives() {
             continue;
         }
+        let (push, replan) = (at.is_multiple_of(cadence.frame_step), at.is_multiple_of(cadence.replan_every));
+        if !push && !replan {
+            continue;
+        }
         let (s, c0) = (Instant::now(), thread_cpu_ms());
-        pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c)?;
-        next = pilot.propose()?;
+        if push {
+            pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c)?;
+        }
+        if replan {
+            // Planned from tick `at`'s frame: its first command is for the next tick.
+            next = Proposal::new(at + 1, &pilot.plan()?, Duration::ZERO);
+        }
         steps.push(s.elapsed().as_secs_f64() * 1e3);
         cpu.push(thread_cpu_ms() - c0);
+        plans += u64::from(replan);
     }
-    r.result(reached, k, &mut steps, &mut cpu)
+    let rate = plans as f64 / (k as f64 / o.sim.fps);
+    r.result(reached, k, &mut steps, &mut cpu, rate)
 }
 
 /// The worker thread's own copy of the trials' policy, as in the console:
@@ -503,9 +578,11 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let Model::Dino { policy, .. } = model else {
         return Err(LearnError::Input("real-time trials run DINO-CVA checkpoints (the LSTM has no worker thread); use --mode lockstep".into()));
     };
-    let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, Device::Cpu, Precision::F32)?;
+    let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, o.device, Precision::F32)?;
     let clock = Arc::new(SystemClock::new());
-    let mut r = Run::new(o, phantom, t, run, seed, clock.clone())?;
+    let mut r = Run::new(o, phantom, t, run, seed, clock.clone(), plan_rules(model))?;
+    // Real time: the pilot answers at the rate it reaches; its window sees every frame_step-th frame.
+    let step = cadence(model, o)?.frame_step;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
@@ -516,7 +593,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     // Wait for the first answer (the window's first frame) before engaging.
     if let Some(p) = engine.recv_timeout(Duration::from_secs(10)) {
         let p = p?;
-        latest = Some(Proposal { state: p.state, for_tick: p.tick, latency: p.latency });
+        latest = Some(Proposal::new(p.tick, &p.plan, p.latency));
     }
     r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
     let mut reached = r.rig.reached(t);
@@ -530,15 +607,19 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
         if let Some(p) = engine.latest() {
             let p = p?;
             steps.push(p.latency.as_secs_f64() * 1e3);
-            latest = Some(Proposal { state: p.state, for_tick: p.tick, latency: p.latency });
+            // Submitted as tick k for the frame of tick k - 1: its plan starts at tick k.
+            latest = Some(Proposal::new(p.tick, &p.plan, p.latency));
         }
         r.rig.render(&mut r.frame);
         let c = r.tick(clock.now(), latest)?;
         reached = r.rig.reached(t);
         k += 1;
-        engine.submit(k, seen(&r.frame, o.frames_as_recorded)?.into_owned(), c)?;
+        if (k - 1).is_multiple_of(step) {
+            engine.submit(k, seen(&r.frame, o.frames_as_recorded)?.into_owned(), c)?;
+        }
     }
-    r.result(reached, k, &mut steps, &mut [])
+    let rate = steps.len() as f64 / start.elapsed().as_secs_f64().max(1e-9);
+    r.result(reached, k, &mut steps, &mut [], rate)
 }
 
 /// The median by the project's one percentile rule (`stats`; 0 when empty).
@@ -607,6 +688,15 @@ pub fn markdown(title: &str, s: &[TargetSummary]) -> String {
     out
 }
 
+/// The policy's plans over all runs: how many it made per second and
+/// which entry of their chunks drove a tick, on average.
+pub fn plan_line(results: &[RunResult]) -> String {
+    let n = results.len().max(1) as f64;
+    let rate = results.iter().map(|r| r.plans_per_s).sum::<f64>() / n;
+    let entry = results.iter().map(|r| r.mean_plan_entry).sum::<f64>() / n;
+    format!("plans {rate:.1} per second on average; chunk entry driving a tick {entry:.2} on average (0: each tick its newest plan's first command)")
+}
+
 /// Success per anatomy, a line each, and the spread over anatomies (for
 /// trials over a range of them).
 pub fn anatomy_lines(results: &[RunResult]) -> String {
@@ -631,7 +721,8 @@ pub fn anatomy_lines(results: &[RunResult]) -> String {
 pub fn csv(results: &[RunResult]) -> String {
     // Text fields are quoted: a hand-back's reason holds commas.
     let quote = |t: &str| if t.is_empty() { String::new() } else { format!("\"{}\"", t.replace('"', "\"\"")) };
-    let mut s = String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,bifurcations,bifurcations_right,handed_back,step_ms_p50,step_cpu_ms_p50,anatomy\n");
+    let mut s =
+        String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,bifurcations,bifurcations_right,handed_back,step_ms_p50,step_cpu_ms_p50,anatomy,plans_per_s,mean_plan_entry\n");
     for r in results {
         let near = r.ended_near.map(|t| t.to_string()).unwrap_or_default();
         let (wb, wb_s) = r.wrong_branch.as_ref().map(|(v, t)| (quote(v), format!("{t:.2}"))).unwrap_or_default();
@@ -639,8 +730,8 @@ pub fn csv(results: &[RunResult]) -> String {
         let cpu = if r.step_cpu_ms_p50.is_finite() { format!("{:.3}", r.step_cpu_ms_p50) } else { String::new() };
         let _ = writeln!(
             s,
-            "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu},{}",
-            r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50, r.anatomy
+            "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu},{},{:.2},{:.2}",
+            r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50, r.anatomy, r.plans_per_s, r.mean_plan_entry
         );
     }
     s
@@ -696,26 +787,17 @@ mod tests {
     }
 
     #[test]
-    fn the_real_time_worker_runs_the_trials_ensembling_not_only_the_files() {
+    fn the_trials_loop_and_worker_run_the_trials_ensembling_not_only_the_files() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/demo");
-        let Model::Dino { mut policy, .. } = Model::load(&dir, Device::Cpu).unwrap() else { panic!("DINO-CVA") };
+        let mut model = Model::load(&dir, Device::Cpu).unwrap();
+        let Model::Dino { policy, .. } = &mut model else { panic!("DINO-CVA") };
         assert_eq!(policy.toml.runtime.ensemble, None, "the file sets none");
         policy.toml.runtime.ensemble = Some(0.3); // what `trial --ensemble 0.3` does
-        let own = worker_policy(&policy).unwrap();
+        let own = worker_policy(policy).unwrap();
         assert_eq!(own.toml.runtime.ensemble, Some(0.3));
         assert_eq!(own.head.config.horizon, 15);
-        // And an engine made from it (as PolicyEngine::spawn makes one) ensembles: its proposal is not the newest answer alone.
-        let mut f = Frame::new(224, 224);
-        let goal = goal_cls(&own, &f).unwrap();
-        let mut core = EngineCore::new(&own, &goal, Device::Cpu, Precision::F32).unwrap();
-        let mut differs = false;
-        for k in 0..4u8 {
-            f.rgb.iter_mut().enumerate().for_each(|(i, b)| *b = ((i + 37 * k as usize) % 251) as u8);
-            core.push_frames(&[(&f, TickState::new(JoystickState::new(0.5, 0.1 * k as f32, 0.0), Default::default()))]).unwrap();
-            let (newest, proposed) = (core.predict().unwrap(), core.propose().unwrap());
-            differs |= (newest.translation - proposed.translation).abs() + (newest.knob - proposed.knob).abs() > 1e-6;
-        }
-        assert!(differs, "the ensembled proposal never differed from the newest answer");
+        // The loop ensembles the chunks (control::plan); it takes the trials' rules.
+        assert_eq!(plan_rules(&model), PlanRules { ensemble: Some(0.3), max_age_ms: None });
     }
 
     #[test]
@@ -741,14 +823,54 @@ mod tests {
         fn push(&mut self, _: &Frame, _: TickState) -> Result<()> {
             Ok(())
         }
-        fn propose(&mut self) -> Result<JoystickState> {
-            Ok(JoystickState::new(1.0, 0.0, 0.0))
+        fn plan(&mut self) -> Result<Vec<JoystickState>> {
+            Ok(vec![JoystickState::new(1.0, 0.0, 0.0)])
         }
+    }
+
+    /// Counts what the trial asks of it; plans 15 ticks straight ahead.
+    #[derive(Default)]
+    struct Counting {
+        pushes: u64,
+        plans: u64,
+    }
+    impl StepPolicy for Counting {
+        fn push(&mut self, _: &Frame, _: TickState) -> Result<()> {
+            self.pushes += 1;
+            Ok(())
+        }
+        fn plan(&mut self) -> Result<Vec<JoystickState>> {
+            self.plans += 1;
+            Ok(vec![JoystickState::new(1.0, 0.0, 0.0); 15])
+        }
+    }
+
+    #[test]
+    fn lockstep_replans_every_r_ticks_and_the_chunk_drives_the_ticks_between() {
+        let o = TrialOptions { traces: false, ..one_run(2.0) };
+        let ph = Arc::new(Phantom::default());
+        let t = Target::new(3).unwrap();
+        let mut every = Counting::default();
+        let a = drive(&mut every, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(30.0, 30.0, 1).unwrap()).unwrap();
+        assert_eq!((a.mean_plan_entry, a.plans_per_s.round()), (0.0, 30.0), "every tick its own plan's first command");
+        let mut slow = Counting::default();
+        let b = drive(&mut slow, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(30.0, 30.0, 5).unwrap()).unwrap();
+        assert!((b.mean_plan_entry - 2.0).abs() < 0.2, "entries 0..4 of each chunk: {}", b.mean_plan_entry);
+        assert!((b.plans_per_s - 6.0).abs() < 0.5, "{}", b.plans_per_s);
+        assert_eq!(slow.pushes, every.pushes, "the window still sees every frame");
+        assert!(slow.plans * 4 < every.plans, "{} plans against {}", slow.plans, every.plans);
+        // A window at 10 fps sees every third frame and plans there.
+        let mut third = Counting::default();
+        let c = drive(&mut third, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(10.0, 30.0, 1).unwrap()).unwrap();
+        assert!((c.plans_per_s - 10.0).abs() < 0.6 && third.pushes == third.plans, "{} plans/s, {} pushes, {} plans", c.plans_per_s, third.pushes, third.plans);
+        let e = Cadence::of(10.0, 30.0, 4).unwrap_err().to_string();
+        assert!(e.contains("multiple of") && e.contains('3'), "{e}");
+        assert!(Cadence::of(7.0, 30.0, 1).is_err());
     }
 
     /// One lockstep run on the default simulator; tests change what they test.
     fn one_run(timeout_s: f64) -> TrialOptions {
-        TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim: SimConfig::default(), timeout_s, traces: true, relabel: None, frames_as_recorded: None, translation_gain: 1.0 }
+        TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim: SimConfig::default(), timeout_s, traces: true, relabel: None, frames_as_recorded: None, translation_gain: 1.0, replan_every: 1, device: Device::Cpu }
     }
 
     #[test]
@@ -758,7 +880,7 @@ mod tests {
         let ph = Arc::new(Phantom::default());
         // P3 (right internal iliac) is off to the side of the first bifurcation.
         let t = Target::new(3).unwrap();
-        let r = drive(&mut Straight, &o, &ph, t, 0, 1).unwrap();
+        let r = drive(&mut Straight, &o, &ph, t, 0, 1, PlanRules::default(), Cadence { frame_step: 1, replan_every: 1 }).unwrap();
         assert!(!r.reached);
         assert_eq!(r.trace.len() as f64, (r.time_s * sim.fps).round(), "one row a tick");
         let (v, at) = r.wrong_branch.clone().expect("went straight past the turn");
@@ -784,7 +906,7 @@ mod tests {
         let o = TrialOptions { seed: 5, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: 0.0 }), ..one_run(60.0) };
         let ph = Arc::new(Phantom::default());
         let t = Target::new(3).unwrap();
-        let r = drive(&mut Straight, &o, &ph, t, 0, 1).unwrap();
+        let r = drive(&mut Straight, &o, &ph, t, 0, 1, PlanRules::default(), Cadence { frame_step: 1, replan_every: 1 }).unwrap();
         // The pilot went straight into the right common iliac; the expert took over there and drove to P3.
         let (v, at) = r.wrong_branch.clone().unwrap();
         assert_eq!(v, "right common iliac");
@@ -822,7 +944,7 @@ mod tests {
         // --takeover-weight: the windows whose target lies in the lead before it weigh more.
         use super::super::train::{WindowRef, takeover_weights};
         let n = 8;
-        let ws: Vec<WindowRef> = (0..c.ticks() - n).map(|start| WindowRef { episode: 0, start, pre: 0 }).collect();
+        let ws: Vec<WindowRef> = (0..c.ticks() - n).map(|start| WindowRef::at(0, start, 0)).collect();
         let tw = takeover_weights(&cache, &[0], &ws, n, 30, 4.0).unwrap();
         for w in &ws {
             let target = w.start + n;
@@ -844,7 +966,7 @@ mod tests {
         let after = 1.5;
         let o = TrialOptions { seed: 5, traces: false, relabel: Some(Relabel { dir: dir.clone(), pilot: "straight".into(), takeover_after_s: after }), ..one_run(60.0) };
         let ph = Arc::new(Phantom::default());
-        let r = drive(&mut Straight, &o, &ph, Target::new(3).unwrap(), 0, 1).unwrap();
+        let r = drive(&mut Straight, &o, &ph, Target::new(3).unwrap(), 0, 1, PlanRules::default(), Cadence { frame_step: 1, replan_every: 1 }).unwrap();
         let (v, at) = r.wrong_branch.clone().unwrap();
         assert_eq!(v, "right common iliac");
         assert!(r.handed_back.as_deref().unwrap_or("").contains("took over 1.5 s after entering"), "{:?}", r.handed_back);
@@ -863,12 +985,12 @@ mod tests {
     #[test]
     fn the_translation_gain_scales_the_pilots_proposals() {
         let o = TrialOptions { translation_gain: 0.5, ..one_run(3.0) };
-        let r = drive(&mut Straight, &o, &Arc::new(Phantom::default()), Target::new(3).unwrap(), 0, 1).unwrap();
+        let r = drive(&mut Straight, &o, &Arc::new(Phantom::default()), Target::new(3).unwrap(), 0, 1, PlanRules::default(), Cadence { frame_step: 1, replan_every: 1 }).unwrap();
         let sent: Vec<f32> = r.trace.iter().map(|row| row.sent.translation).collect();
         assert!(sent[10..].iter().all(|&t| (t - 0.5).abs() < 1e-6), "{sent:?}");
         // Above 1 it is clamped to full stick, as the gate would.
         let o = TrialOptions { translation_gain: 1.5, ..o };
-        let r = drive(&mut Straight, &o, &Arc::new(Phantom::default()), Target::new(3).unwrap(), 0, 1).unwrap();
+        let r = drive(&mut Straight, &o, &Arc::new(Phantom::default()), Target::new(3).unwrap(), 0, 1, PlanRules::default(), Cadence { frame_step: 1, replan_every: 1 }).unwrap();
         assert!(r.handed_back.is_none() && r.trace[10..].iter().all(|row| row.sent.translation == 1.0));
     }
 
@@ -891,6 +1013,8 @@ mod tests {
             handed_back: None,
             step_ms_p50: 1.0,
             step_cpu_ms_p50: 1.0,
+            plans_per_s: 30.0,
+            mean_plan_entry: 0.0,
             track: vec![],
             trace: vec![],
         };

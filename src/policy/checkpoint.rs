@@ -169,12 +169,16 @@ pub struct HeadSection {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RuntimeSection {
-    /// A horizon head's temporal ensembling (ACT's): each proposal is the
-    /// weighted mean of what the last K answers said about that tick, an
-    /// answer made `a` ticks ago weighing exp(-ensemble * a). Absent: the
-    /// newest answer's first command alone.
+    /// A horizon head's temporal ensembling (ACT's): each tick's command is
+    /// the weighted mean of what every chunk covering it said about it, a
+    /// chunk made `a` ticks before weighing exp(-ensemble * a). Absent: the
+    /// newest chunk's entry alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ensemble: Option<f64>,
+    /// A proposal whose frame is older than this (ms) is stale, however far
+    /// its chunk plans (the loop config's budget applies too; the smaller wins).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_age_ms: Option<u64>,
 }
 
 impl RuntimeSection {
@@ -187,7 +191,10 @@ impl RuntimeSection {
         match self.ensemble {
             Some(m) if !m.is_finite() || m.abs() > 10.0 => Some(format!("[runtime] ensemble = {m} should be a number between -10 and 10 (0.1 is a usual choice)")),
             Some(_) if horizon < 2 => Some("[runtime] ensemble needs a head with a horizon of 2 or more (its [head] horizon is 1); remove the key".into()),
-            _ => None,
+            _ => match self.max_age_ms {
+                Some(0) => Some("[runtime] max_age_ms = 0 would make every proposal stale; give the age in milliseconds (for example 300) or remove the key".into()),
+                _ => None,
+            },
         }
     }
 }

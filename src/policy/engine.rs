@@ -88,12 +88,6 @@ pub struct EngineCore {
     /// An ablation checkpoint's missing input (`[training] variant`): it
     /// was trained without it, so the engine leaves it out the same way.
     variant: Variant,
-    /// Temporal ensembling of a horizon head's answers (`[runtime]
-    /// ensemble`): the decay per tick of an answer's age.
-    ensemble: Option<f64>,
-    /// The answers still covering the next tick: the frame count when each
-    /// was made, and its K commands (raw units, 3 numbers each).
-    answers: std::collections::VecDeque<(u64, Vec<f32>)>,
 }
 
 /// Queries per causal block: block c attends only to the frames up to its
@@ -133,22 +127,9 @@ impl EngineCore {
             kind,
             device,
             variant: Variant::of(&policy.toml).map_err(|reason| PolicyError::Input(format!("policy.toml {reason}")))?,
-            ensemble: policy.toml.runtime.ensemble,
-            answers: std::collections::VecDeque::new(),
         };
         core.set_goal(goal_cls);
         Ok(core)
-    }
-
-    /// Sets (or turns off) the temporal ensembling, as `[runtime] ensemble`.
-    pub fn set_ensemble(&mut self, decay: Option<f64>) -> Result<()> {
-        let r = super::checkpoint::RuntimeSection { ensemble: decay };
-        if let Some(reason) = r.problem(self.config.horizon) {
-            return Err(PolicyError::Input(reason.replace("[runtime] ensemble", "the ensemble decay")));
-        }
-        self.ensemble = decay;
-        self.answers.clear();
-        Ok(())
     }
 
     pub fn encoder(&self) -> &Encoder {
@@ -158,8 +139,6 @@ impl EngineCore {
     pub fn set_goal(&mut self, goal_cls: &Tensor) {
         self.goal_cls = goal_cls.reshape([1, -1]).to_device(self.device).to_kind(self.kind);
         self.refresh_goal();
-        // Earlier answers steered for the old goal.
-        self.answers.clear();
     }
 
     /// The goal the head reads, and its query term, from the goal image
@@ -311,28 +290,24 @@ impl EngineCore {
         Ok(Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?)
     }
 
-    /// The proposal for the next tick: `predict`, or with ensembling the
-    /// weighted mean of what this and the earlier answers (those made less
-    /// than K frames ago) said about that tick.
-    pub fn propose(&mut self) -> Result<JoystickState> {
-        let Some(decay) = self.ensemble else { return self.predict() };
+    /// The head's plan on the window: its K commands for the K ticks after
+    /// the newest frame (raw units), the first the next tick's. The loop
+    /// takes the entry for each tick (`control::plan`).
+    pub fn plan(&self) -> Result<Vec<JoystickState>> {
         let v = self.answer(QUERY_BLOCK)?;
-        let k = (v.len() / 3) as u64;
-        let now = self.pushed;
-        self.answers.retain(|(at, _)| *at <= now && now - *at < k);
-        self.answers.push_back((now, v));
-        let (mut sum, mut weight) = ([0.0f64; 3], 0.0f64);
-        for (at, a) in &self.answers {
-            let age = now - at;
-            let w = (-decay * age as f64).exp();
-            for (i, s) in sum.iter_mut().enumerate() {
-                *s += w * a[3 * age as usize + i] as f64;
-            }
-            weight += w;
-        }
-        let m = |i: usize| (sum[i] / weight) as f32;
-        Ok(JoystickState { translation: m(0), rotation: m(1), knob: m(2) })
+        Ok(v.chunks_exact(3).map(|c| JoystickState { translation: c[0], rotation: c[1], knob: c[2] }).collect())
     }
+}
+
+/// Every how many loop ticks a policy whose window runs at `policy_fps`
+/// sees a frame (its `fps`: 30 sees every frame of a 30 Hz loop, 10 every third).
+pub fn frame_step(policy_fps: f64, loop_fps: f64) -> std::result::Result<u64, String> {
+    let ratio = loop_fps / policy_fps;
+    let step = ratio.round();
+    if !(ratio.is_finite() && step >= 1.0 && (ratio - step).abs() < 1e-6) {
+        return Err(format!("the policy's window runs at {policy_fps} fps and the loop at {loop_fps} fps: the loop's rate must be a whole multiple of the window's (train with --window-fps of {loop_fps} divided by a whole number)"));
+    }
+    Ok(step as u64)
 }
 
 /// The plain form's mask, re-exported for the benchmark.
@@ -341,16 +316,24 @@ pub fn plain_mask(n: i64, p: i64) -> Tensor {
 }
 
 /// The worker's answer to a frame (the loop turns it into its `Proposal`
-/// for the next tick).
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// for the ticks after it).
+#[derive(Clone, Debug, PartialEq)]
 pub struct Answer {
     /// The tick of the newest frame it saw.
     pub tick: u64,
-    pub state: JoystickState,
+    /// The commands for the ticks after that frame (one for a horizon-1 head).
+    pub plan: Vec<JoystickState>,
     /// From receiving that frame to the answer.
     pub latency: Duration,
     /// Frames encoded for this answer (more than 1 when the worker fell behind).
     pub frames_encoded: usize,
+}
+
+impl Answer {
+    /// The command for the tick after the frame.
+    pub fn first(&self) -> JoystickState {
+        self.plan.first().copied().unwrap_or(JoystickState::ZERO)
+    }
 }
 
 enum Input {
@@ -368,6 +351,8 @@ pub struct PolicyEngine {
     pub note: Option<String>,
     /// Frames in the head's window (its `seq_len`).
     pub window: usize,
+    /// The window's frame rate (policy.toml's `fps`).
+    pub fps: f64,
 }
 
 impl PolicyEngine {
@@ -375,6 +360,7 @@ impl PolicyEngine {
     pub fn spawn(policy: Policy, goal: &Frame, device: Device, want: Precision) -> Result<PolicyEngine> {
         let (precision, note) = choose_precision(want, device);
         let window = policy.head.config.seq_len.max(1) as usize;
+        let fps = policy.toml.fps;
         let goal_cls = policy.encoder.encode_images(&[goal.to_image()])?.get(0).get(0);
         let mut core = EngineCore::new(&policy, &goal_cls, device, precision)?;
         drop(policy);
@@ -406,14 +392,14 @@ impl PolicyEngine {
                 }
                 let Some(&(tick, _, _, at)) = ticks.last() else { continue };
                 let pairs: Vec<(&Frame, TickState)> = ticks.iter().map(|(_, f, s, _)| (f, *s)).collect();
-                let r = core.push_frames(&pairs).and_then(|()| core.propose()).map(|state| Answer { tick, state, latency: at.elapsed(), frames_encoded: pairs.len() });
+                let r = core.push_frames(&pairs).and_then(|()| core.plan()).map(|plan| Answer { tick, plan, latency: at.elapsed(), frames_encoded: pairs.len() });
                 if out_tx.send(r).is_err() {
                     return;
                 }
             }
         })
         .map_err(|e| PolicyError::Input(format!("cannot start the policy thread: {e}")))?;
-        Ok(PolicyEngine { tx: Some(tx), rx, _worker: worker, precision, note, window })
+        Ok(PolicyEngine { tx: Some(tx), rx, _worker: worker, precision, note, window, fps })
     }
 
     /// Feeds one tick (never blocks).
@@ -463,41 +449,15 @@ mod tests {
     }
 
     #[test]
-    fn ensembling_averages_what_the_answers_said_about_the_next_tick() {
+    fn the_plan_is_the_heads_k_commands_the_first_the_prediction() {
         let p = small_with(HeadConfig { horizon: 3, ..HeadConfig::small() });
         let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
         let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
-        core.set_ensemble(Some(0.5)).unwrap();
-        let mut answers = Vec::new();
-        for i in 0..5usize {
-            core.push_tokens(&Tensor::randn([17, 32], (Kind::Float, Device::Cpu)), JoystickState::new(0.1 * i as f32, 0.0, 0.0).into()).unwrap();
-            answers.push(core.answer(QUERY_BLOCK).unwrap());
-            let got = core.propose().unwrap();
-            // Answers 0, 1 and 2 ticks old (K = 3), the newest weighing most.
-            let (mut sum, mut weight) = ([0.0f64; 3], 0.0);
-            for age in 0..=i.min(2) {
-                let w = (-0.5 * age as f64).exp();
-                for (j, s) in sum.iter_mut().enumerate() {
-                    *s += w * answers[i - age][3 * age + j] as f64;
-                }
-                weight += w;
-            }
-            let want = [sum[0] / weight, sum[1] / weight, sum[2] / weight];
-            let got = [got.translation as f64, got.rotation as f64, got.knob as f64];
-            for j in 0..3 {
-                assert!((got[j] - want[j]).abs() < 1e-6, "tick {i} axis {j}: {} vs {}", got[j], want[j]);
-            }
-            if i > 0 {
-                assert!((got[1] - core.predict().unwrap().rotation as f64).abs() > 1e-6, "tick {i}: the older answers count");
-            }
-        }
-        core.set_goal(&Tensor::randn([32], (Kind::Float, Device::Cpu)));
-        assert_eq!(core.propose().unwrap(), core.predict().unwrap(), "a new goal: the answers for the old one are gone");
-        core.set_ensemble(None).unwrap();
-        assert_eq!(core.propose().unwrap(), core.predict().unwrap(), "off: the newest answer's first command");
-        assert!(core.set_ensemble(Some(f64::NAN)).is_err());
-        let e = EngineCore::new(&small(), &goal, Device::Cpu, Precision::F32).unwrap().set_ensemble(Some(0.1)).err().unwrap().to_string();
-        assert!(e.contains("horizon"), "a head of horizon 1 has nothing to ensemble: {e}");
+        core.push_tokens(&Tensor::randn([17, 32], (Kind::Float, Device::Cpu)), JoystickState::new(0.1, 0.0, 0.0).into()).unwrap();
+        let plan = core.plan().unwrap();
+        assert_eq!(plan.len(), 3);
+        assert_eq!(plan[0], core.predict().unwrap());
+        assert_ne!(plan[0], plan[2], "later ticks are planned, not copied");
     }
 
     #[test]
@@ -648,7 +608,7 @@ mod tests {
             eng.submit(tick, Frame::new(80, 60), JoystickState::new(0.5, 0.0, 0.0).into()).unwrap();
             let r = eng.recv_timeout(Duration::from_secs(60)).unwrap().unwrap();
             assert_eq!(r.tick, tick);
-            assert!(r.state.translation.is_finite());
+            assert!(r.first().translation.is_finite() && r.plan.len() == 1);
             answered += 1;
         }
         assert_eq!(answered, 3);
@@ -710,6 +670,48 @@ mod tests {
         }
         // bf16 keeps 8 bits of mantissa: a few parts in a hundred of the output's size.
         assert!(worst <= 0.05 * scale.max(0.1), "bf16 differs from fp32 by {worst} (outputs up to {scale})");
+    }
+
+    #[test]
+    fn a_window_at_a_divisor_of_the_loops_rate_steps_over_frames_and_another_is_refused() {
+        assert_eq!(frame_step(30.0, 30.0), Ok(1));
+        assert_eq!(frame_step(10.0, 30.0), Ok(3));
+        assert_eq!(frame_step(5.0, 30.0), Ok(6));
+        let e = frame_step(7.0, 30.0).unwrap_err();
+        assert!(e.contains("7 fps") && e.contains("--window-fps"), "{e}");
+        assert!(frame_step(60.0, 30.0).is_err(), "a window faster than the loop");
+    }
+
+    /// On a GPU (scripts/cuda-check.sh runs it there): the engine on CUDA
+    /// gives the CPU engine's plans, f32 and bf16. Without one it says so and passes.
+    #[test]
+    fn the_engine_on_cuda_plans_as_on_the_cpu() {
+        if !tch::Cuda::is_available() {
+            eprintln!("skipped: no CUDA device (scripts/cuda-check.sh runs this on a GPU)");
+            return;
+        }
+        let p = small_with(HeadConfig { horizon: 4, ..HeadConfig::small() });
+        let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
+        let mut cpu = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut gpu = EngineCore::new(&p, &goal, Device::Cuda(0), Precision::F32).unwrap();
+        let mut half = EngineCore::new(&p, &goal, Device::Cuda(0), Precision::Bf16).unwrap();
+        let mut frame = Frame::new(96, 80);
+        for step in 0..(p.head.config.seq_len as usize + 3) {
+            for (i, b) in frame.rgb.iter_mut().enumerate() {
+                *b = ((i * 31 + step * 57) % 253) as u8;
+            }
+            let s: TickState = JoystickState::new((0.07 * step as f32).sin(), 0.1, 0.2).into();
+            for core in [&mut cpu, &mut gpu, &mut half] {
+                core.push_frames(&[(&frame, s)]).unwrap();
+            }
+            let (a, b, c) = (cpu.plan().unwrap(), gpu.plan().unwrap(), half.plan().unwrap());
+            for ((x, y), z) in a.iter().zip(&b).zip(&c) {
+                for ((u, v), w) in x.to_array().iter().zip(y.to_array()).zip(z.to_array()) {
+                    assert!((u - v).abs() <= 1e-3, "step {step}: cpu {u} cuda {v}");
+                    assert!((u - w).abs() <= 0.05 * u.abs().max(0.1), "step {step}: cpu {u} cuda bf16 {w}");
+                }
+            }
+        }
     }
 
     #[test]

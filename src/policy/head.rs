@@ -330,6 +330,11 @@ impl GoalStats {
         let g = goals.to_kind(Kind::Float).to_device(tch::Device::Cpu);
         let mean = g.mean_dim(0, false, Kind::Float);
         let std = if g.size()[0] > 1 { g.std_dim(0, false, false) } else { mean.ones_like() };
+        // A feature the training goals do not move at all (equal in every
+        // goal image, as 8-bit preprocessing can make a dead feature) would
+        // divide by zero: floored at a hundredth of the mean spread.
+        let floor = (std.mean(Kind::Double).double_value(&[]) * 0.01).max(1e-6);
+        let std = std.clamp_min(floor);
         GoalStats { mean: Vec::<f32>::try_from(&mean).unwrap_or_default(), std: Vec::<f32>::try_from(&std).unwrap_or_default() }
     }
 

@@ -37,6 +37,7 @@ fn tick(i: u64, dt_ns: u64, s: [f32; 3]) -> TickRecord {
         source: CommandSource::Expert,
         intervention: i % 7 == 3,
         positions: AxisPositions { translation_mm: i as f64 * 0.5, rotation_deg: -1.25, knob_deg: 3.0 },
+        plan: None,
     }
 }
 
@@ -93,6 +94,8 @@ fn arb_tick() -> impl Strategy<Value = TickRecord> {
             source: [CommandSource::Operator, CommandSource::Expert, CommandSource::Policy, CommandSource::Replay, CommandSource::None][src as usize],
             intervention,
             positions: AxisPositions { translation_mm: p.0, rotation_deg: p.1, knob_deg: p.2 },
+            // A policy's tick says which proposal and chunk entry drove it.
+            plan: (tick % 3 == 0).then(|| crate::rig::PlanStep { proposal_tick: tick / 2, entry: (mono % 64) as u16, ensembled: 1 + (wall % 3) as u16 }),
         },
     )
 }

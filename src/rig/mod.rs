@@ -9,7 +9,7 @@ pub mod lock;
 pub mod protocol;
 pub mod tick;
 pub use frame::Frame;
-pub use tick::{CommandSource, Event, EventKind, Mode, TickRecord};
+pub use tick::{CommandSource, Event, EventKind, Mode, PlanStep, TickRecord};
 
 /// One press, repeat or release of a keyboard stick key: the axis and the
 /// deflection it asks for. A word of the operator's stick, carried by the

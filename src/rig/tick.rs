@@ -66,6 +66,21 @@ pub struct TickRecord {
     pub intervention: bool,
     /// Telemetry: the axes' positions when the tick began.
     pub positions: AxisPositions,
+    /// Which proposal and which entry of its chunk drove the tick (the
+    /// policy's ticks only; absent in recordings from before chunks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plan: Option<PlanStep>,
+}
+
+/// Which proposal, and which of its planned commands, drove a tick.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PlanStep {
+    /// The tick of the frame the proposal was computed from.
+    pub proposal_tick: u64,
+    /// The entry of its chunk (0: the tick after that frame).
+    pub entry: u16,
+    /// Chunks averaged into the tick's command (temporal ensembling; 1 without).
+    pub ensembled: u16,
 }
 
 /// What an event is about.

@@ -371,7 +371,17 @@ pub struct SimTick {
 impl SimTick {
     /// The tick as the recorder stores it: the expert drives, in manual mode.
     pub fn record(&self) -> crate::rig::TickRecord {
-        crate::rig::TickRecord { tick: self.index, time: self.time, joystick: self.command, commanded: self.command, mode: crate::rig::Mode::Manual, source: crate::rig::CommandSource::Expert, intervention: false, positions: self.state.positions }
+        crate::rig::TickRecord {
+            tick: self.index,
+            time: self.time,
+            joystick: self.command,
+            commanded: self.command,
+            mode: crate::rig::Mode::Manual,
+            source: crate::rig::CommandSource::Expert,
+            intervention: false,
+            positions: self.state.positions,
+            plan: None,
+        }
     }
 }
 
