@@ -351,6 +351,11 @@ pub struct TrialArgs {
     /// Where the policy runs: cpu, or cuda (a GPU; `cathnav doctor` says whether libtorch sees one).
     #[arg(long, default_value = "cpu", value_parser = super::policy::parse_device)]
     pub device: tch::Device,
+    /// The engine's arithmetic: f32, or bf16 (the encoder in bf16 where the
+    /// CPU computes it natively, about twice as fast; f32 where it does not, said once).
+    /// Default: the policy's `[runtime] precision`, else f32.
+    #[arg(long, value_enum)]
+    pub precision: Option<crate::policy::Precision>,
     /// Show the policy each frame and the goal image as a recording holds
     /// them (JPEG q90, the recorder's default: what `train` read) instead of
     /// the raw render (what the console's policy sees on the simulated rig).
@@ -609,6 +614,13 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         translation_gain: a.translation_gain,
         replan_every: a.replan_every,
         device: a.device,
+        precision: a
+            .precision
+            .or(match &model {
+                Model::Dino { policy, .. } => policy.toml.runtime.precision,
+                Model::Lstm { .. } => None,
+            })
+            .unwrap_or(crate::policy::Precision::F32),
     };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
     let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot, takeover_after_s: a.takeover_after.unwrap_or(0.0) }), ..o };

@@ -80,7 +80,8 @@ pub fn load_engine(dir: &Path, goal: &Frame) -> Result<EnginePilot, String> {
     let device = tch::Device::Cpu;
     let policy = Policy::load(dir, device).map_err(|e| e.to_string())?;
     let rules = PlanRules { ensemble: policy.toml.runtime.ensemble, max_age_ms: policy.toml.runtime.max_age_ms };
-    let engine = PolicyEngine::spawn(policy, goal, device, Precision::F32).map_err(|e| e.to_string())?;
+    let precision = policy.toml.runtime.precision.unwrap_or(Precision::F32);
+    let engine = PolicyEngine::spawn(policy, goal, device, precision).map_err(|e| e.to_string())?;
     Ok(EnginePilot { engine, name: dir.display().to_string(), rules })
 }
 

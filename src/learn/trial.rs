@@ -197,6 +197,8 @@ pub struct TrialOptions {
     pub replan_every: u64,
     /// Where a DINO-CVA policy runs (the LSTM stays on the CPU).
     pub device: Device,
+    /// The engine's arithmetic (bf16: the encoder in bf16 where the CPU has it natively).
+    pub precision: Precision,
 }
 
 /// When the lockstep pilot sees a frame and when it plans.
@@ -492,7 +494,7 @@ impl RunResult {
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
     let mut pilot: Box<dyn StepPolicy> = match model {
-        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_cls(policy, goal)?, o.device, Precision::F32)?)),
+        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_cls(policy, goal)?, o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?)),
         Model::Lstm { lstm, toml } => Box::new(LstmStepper { lstm, stats: toml.stats, states: Vec::new() }),
     };
     drive(pilot.as_mut(), o, phantom, t, run, seed, plan_rules(model), cadence(model, o)?)
@@ -578,7 +580,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let Model::Dino { policy, .. } = model else {
         return Err(LearnError::Input("real-time trials run DINO-CVA checkpoints (the LSTM has no worker thread); use --mode lockstep".into()));
     };
-    let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, o.device, Precision::F32)?;
+    let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, o.device, o.precision)?;
     let clock = Arc::new(SystemClock::new());
     let mut r = Run::new(o, phantom, t, run, seed, clock.clone(), plan_rules(model))?;
     // Real time: the pilot answers at the rate it reaches; its window sees every frame_step-th frame.
@@ -870,7 +872,21 @@ mod tests {
 
     /// One lockstep run on the default simulator; tests change what they test.
     fn one_run(timeout_s: f64) -> TrialOptions {
-        TrialOptions { targets: vec![], runs: 1, seed: 1, mode: TrialMode::Lockstep, sim: SimConfig::default(), timeout_s, traces: true, relabel: None, frames_as_recorded: None, translation_gain: 1.0, replan_every: 1, device: Device::Cpu }
+        TrialOptions {
+            targets: vec![],
+            runs: 1,
+            seed: 1,
+            mode: TrialMode::Lockstep,
+            sim: SimConfig::default(),
+            timeout_s,
+            traces: true,
+            relabel: None,
+            frames_as_recorded: None,
+            translation_gain: 1.0,
+            replan_every: 1,
+            device: Device::Cpu,
+            precision: Precision::F32,
+        }
     }
 
     #[test]

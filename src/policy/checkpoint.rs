@@ -179,6 +179,12 @@ pub struct RuntimeSection {
     /// its chunk plans (the loop config's budget applies too; the smaller wins).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_age_ms: Option<u64>,
+    /// The engine's arithmetic in the console and trials: `bf16` runs the
+    /// encoder in bf16 where the CPU computes it natively (about twice as
+    /// fast: the paper preset keeps up at 5 fps on 2 cores) and f32 elsewhere.
+    /// Absent: f32.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<super::engine::Precision>,
 }
 
 impl RuntimeSection {
@@ -580,11 +586,14 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut p = Policy::new("small", HeadConfig { horizon: 4, mlp: vec![40, 20], ..HeadConfig::small() }, EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
         p.toml.runtime.ensemble = Some(0.1);
+        p.toml.runtime.max_age_ms = Some(300);
+        p.toml.runtime.precision = Some(crate::policy::Precision::Bf16);
         p.save(dir.path()).unwrap();
         let text = std::fs::read_to_string(dir.path().join(TOML_NAME)).unwrap();
-        assert!(text.contains("[runtime]") && text.contains("ensemble = 0.1"), "{text}");
+        assert!(text.contains("[runtime]") && text.contains("ensemble = 0.1") && text.contains("max_age_ms = 300") && text.contains("precision = \"bf16\""), "{text}");
         let q = Policy::load(dir.path(), Device::Cpu).unwrap();
         assert_eq!(q.toml.runtime.ensemble, Some(0.1));
+        assert_eq!((q.toml.runtime.max_age_ms, q.toml.runtime.precision), (Some(300), Some(crate::policy::Precision::Bf16)));
         assert_eq!(q.head.config.mlp, vec![40, 20], "a head's own MLP widths load");
         std::fs::write(dir.path().join(TOML_NAME), text.replace("ensemble = 0.1", "ensemble = 1e9")).unwrap();
         let e = Policy::load(dir.path(), Device::Cpu).err().unwrap().to_string();
