@@ -450,10 +450,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
     // A window at a divisor of the recordings' rate needs only its frames encoded.
-    let rec_fps = train::recordings_fps(&ds)?;
-    let window_fps = a.window_fps.or(train::init_fps(a.init.as_deref(), a.model)?).unwrap_or(rec_fps);
-    let cache_step = if a.model == crate::learn::model::ModelKind::Lstm { 1 } else { crate::policy::engine::frame_step(window_fps, rec_fps).unwrap_or(1) };
-    let cache = open_cache(&a.data, &ds, &src, cache_step)?;
+    let window = train::window_of(&ds, a.window_fps, a.init.as_deref(), a.model)?;
+    let cache = open_cache(&a.data, &ds, &src, window.step as u64)?;
     let o = TrainOptions {
         data: a.data.data.clone(),
         cache_root: a.data.cache.clone().unwrap_or_else(|| default_cache_root(&a.data.data)),
@@ -541,17 +539,18 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             if twins > 1 { format!("{} ({name})", m.label()) } else { m.label() }
         })
         .collect();
-    for ((c, m), label) in models.iter().zip(&labels) {
-        let p = teacher_forced(m, &cache, &test, a.stride, trial_step(m, &ds)?, &Goals::True)?;
+    for (((c, m), label), &step) in models.iter().zip(&labels).zip(&steps) {
+        let step = step as usize;
+        let p = teacher_forced(m, &cache, &test, a.stride, step, &Goals::True)?;
         tf_rows.push(Row { label: label.clone(), metrics: p.metrics() });
         figs.push((label.clone(), p));
         if a.ablations && matches!(m, Model::Dino { variant: Variant::Full, .. }) {
-            let p = teacher_forced(m, &cache, &test, a.stride, trial_step(m, &ds)?, &Goals::False)?;
+            let p = teacher_forced(m, &cache, &test, a.stride, step, &Goals::False)?;
             let suffix = label.strip_prefix(&m.label()).unwrap_or("");
             tf_rows.push(Row { label: format!("False goal{suffix}"), metrics: p.metrics() });
         }
         if a.free_running {
-            let p = free_running(m, &cache, &test, &Goals::True)?;
+            let p = free_running(m, &cache, &test, step, &Goals::True)?;
             fr_rows.push(Row { label: label.clone(), metrics: p.metrics() });
         }
         eprintln!("evaluated {}", c.display());
@@ -578,11 +577,6 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         println!("wrote {}", out.display());
     }
     Ok(())
-}
-
-/// The window step of a model on this dataset's recordings.
-fn trial_step(m: &Model, ds: &crate::record::Dataset) -> anyhow::Result<usize> {
-    Ok(crate::learn::eval::window_step(m, crate::learn::train::recordings_fps(ds)?)?)
 }
 
 pub fn trial(a: TrialArgs) -> anyhow::Result<()> {

@@ -421,11 +421,10 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         })?;
         let [encoder, blocks, whole, step] = measured;
-        let last_floor = rows.iter().rev().find(|r| r.what.starts_with("encoder floor at the 2048")).map_or(f64::NAN, |r| r.p50_ms);
         ratios.push(format!(
-            "{prec:?}: the encoder takes {:.2}x its floor at the encoder's own product shape ({floor_ms:.1} ms) and {:.2}x its floor at the 2048-cubed rate ({last_floor:.1} ms); the cached head is {:.2} of the encoder's time",
+            "{prec:?}: the encoder takes {:.2}x its floor at the encoder's own product shape ({floor_ms:.1} ms) and {:.2}x its floor at the 2048-cubed rate ({large_floor_ms:.1} ms); the cached head is {:.2} of the encoder's time",
             encoder.p50_ms / floor_ms,
-            encoder.p50_ms / last_floor,
+            encoder.p50_ms / large_floor_ms,
             blocks.p50_ms / encoder.p50_ms
         ));
         rows.extend([encoder, blocks, whole]);

@@ -135,10 +135,7 @@ impl Runtime {
             None => 1,
             Some(Ok(s)) => s,
             Some(Err(e)) => {
-                self.bridge.pilot = None;
-                let _ = self.control.request(Request::PolicyLoaded(false));
-                self.loop_events();
-                self.note(EventKind::Fault, format!("{POLICY_LOAD_FAILED} {}: {e}; autonomy stays off", p.describe()));
+                self.policy_refused(&p.describe(), &e);
                 return false;
             }
         };
@@ -201,13 +198,16 @@ impl Runtime {
                     self.note(EventKind::Info, format!("policy loaded: {}", dir.display()));
                 }
             }
-            Err(e) => {
-                self.bridge.pilot = None;
-                let _ = self.control.request(Request::PolicyLoaded(false));
-                self.loop_events();
-                self.note(EventKind::Fault, format!("{POLICY_LOAD_FAILED} {}: {e}; autonomy stays off", dir.display()));
-            }
+            Err(e) => self.policy_refused(&dir.display().to_string(), &e),
         }
+    }
+
+    /// No policy: `what` could not load or cannot run here, for this reason.
+    fn policy_refused(&mut self, what: &str, why: &str) {
+        self.bridge.pilot = None;
+        let _ = self.control.request(Request::PolicyLoaded(false));
+        self.loop_events();
+        self.note(EventKind::Fault, format!("{POLICY_LOAD_FAILED} {what}: {why}; autonomy stays off"));
     }
 
     /// The engage question is open: feed the pilot so that engaging starts on a warm window.

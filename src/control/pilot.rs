@@ -79,7 +79,7 @@ impl Pilot for EnginePilot {
 pub fn load_engine(dir: &Path, goal: &Frame) -> Result<EnginePilot, String> {
     let device = tch::Device::Cpu;
     let policy = Policy::load(dir, device).map_err(|e| e.to_string())?;
-    let rules = PlanRules { ensemble: policy.toml.runtime.ensemble, max_age_ms: policy.toml.runtime.max_age_ms };
+    let rules = PlanRules::of(&policy.toml.runtime);
     let precision = policy.toml.runtime.precision.unwrap_or(Precision::F32);
     let engine = PolicyEngine::spawn(policy, goal, device, precision).map_err(|e| e.to_string())?;
     Ok(EnginePilot { engine, name: dir.display().to_string(), rules })
@@ -91,7 +91,6 @@ pub struct ScriptedPilot {
     tx: Sender<(u64, Instant)>,
     rx: Receiver<Answer>,
     name: String,
-    rules: PlanRules,
     fps: Option<f64>,
 }
 
@@ -118,12 +117,7 @@ impl ScriptedPilot {
                 }
             }
         });
-        Self { tx, rx, name: name.into(), rules: PlanRules::default(), fps: None }
-    }
-
-    /// The same pilot, its chunks used by these rules.
-    pub fn with_rules(self, rules: PlanRules) -> Self {
-        Self { rules, ..self }
+        Self { tx, rx, name: name.into(), fps: None }
     }
 
     /// The same pilot, its window at `fps` (a policy.toml's `fps`).
@@ -152,9 +146,6 @@ impl Pilot for ScriptedPilot {
     }
     fn describe(&self) -> String {
         format!("scripted pilot ({})", self.name)
-    }
-    fn plan_rules(&self) -> PlanRules {
-        self.rules
     }
     fn window_fps(&self) -> Option<f64> {
         self.fps

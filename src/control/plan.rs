@@ -84,6 +84,13 @@ pub struct PlanRules {
     pub max_age_ms: Option<u64>,
 }
 
+impl PlanRules {
+    /// A checkpoint's `[runtime]` rules (the console's and the trials' loops read them alike).
+    pub fn of(r: &crate::policy::checkpoint::RuntimeSection) -> PlanRules {
+        PlanRules { ensemble: r.ensemble, max_age_ms: r.max_age_ms }
+    }
+}
+
 /// The command for one tick, and where it came from.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Pick {

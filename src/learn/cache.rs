@@ -278,6 +278,16 @@ impl FeatureCache {
         self.tokens.size()[0]
     }
 
+    /// Refuses windows whose frames are `step` ticks apart where this cache
+    /// does not hold them (a sparse cache of another step); `who` reads them.
+    pub fn check_step(&self, step: usize, who: &str) -> Result<()> {
+        let align = self.index.frame_step.max(1) as usize;
+        if step.is_multiple_of(align) {
+            return Ok(());
+        }
+        Err(LearnError::file(&self.dir, format!("holds every {align}th frame; {who} reads every {step}th: build the cache for it (`cathnav train` does, by --window-fps)")))
+    }
+
     /// Tokens of the given global frames, float32 [n, tokens, dim].
     pub fn gather(&self, frames: &[i64]) -> Tensor {
         let idx = Tensor::from_slice(frames);

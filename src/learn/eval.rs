@@ -41,10 +41,7 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
     let n = model.seq_len() as usize;
     let input = model.state_input();
     let g = goal_frames(cache);
-    let align = cache.index.frame_step.max(1) as usize;
-    if !step.is_multiple_of(align) {
-        return Err(LearnError::file(&cache.dir, format!("holds every {align}th frame; {} reads every {step}th", model.label())));
-    }
+    cache.check_step(step, &model.label())?;
     let ws = windows(cache, episodes, n, stride, step);
     let mut out = Predictions::default();
     for chunk in ws.chunks(64) {
@@ -60,8 +57,6 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
 /// One episode's true states and predictions, tick by tick.
 type TruePredicted = (Vec<[f32; 3]>, Vec<[f32; 3]>);
 
-/// Free-running: the first window holds recorded states; from then on each
-/// prediction becomes the state of its tick (frames stay the recorded ones).
 /// Every how many ticks of recordings at `rec_fps` a model's window reads a frame.
 pub fn window_step(model: &Model, rec_fps: f64) -> Result<usize> {
     match model {
@@ -70,13 +65,13 @@ pub fn window_step(model: &Model, rec_fps: f64) -> Result<usize> {
     }
 }
 
-/// All episodes step together, one batch per tick (windows of every tick:
-/// a model whose window is slower than the recordings is refused).
-pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], goals: &Goals) -> Result<Predictions> {
-    if let Model::Dino { policy, .. } = model
-        && (policy.toml.fps - 30.0).abs() > 1e-6
-    {
-        return Err(LearnError::Input(format!("the free-running evaluation feeds a window of every tick; {} reads one at {} fps (its teacher-forced figures stand; run `cathnav trial` for the closed loop)", model.label(), policy.toml.fps)));
+/// Free-running: the first window holds recorded states; from then on each
+/// prediction becomes the state of its tick (frames stay the recorded ones).
+/// All episodes step together, one batch per tick: windows of every tick, so
+/// a model whose window reads every `step`-th frame (`window_step`) is refused.
+pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], step: usize, goals: &Goals) -> Result<Predictions> {
+    if step != 1 {
+        return Err(LearnError::Input(format!("the free-running evaluation feeds a window of every tick; {} reads one at {} fps (its teacher-forced figures stand; run `cathnav trial` for the closed loop)", model.label(), model.toml().fps)));
     }
     let _g = tch::no_grad_guard();
     let n = model.seq_len() as usize;

@@ -580,12 +580,34 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
     if count == 0 { f64::NAN } else { sum / count as f64 }
 }
 
-/// The window rate of the --init checkpoint (None without one, or for the LSTM).
-pub fn init_fps(init: Option<&Path>, model: super::model::ModelKind) -> Result<Option<f64>> {
-    match init {
-        Some(dir) if model != super::model::ModelKind::Lstm => Ok(Some(crate::policy::checkpoint::PolicyToml::read(&dir.join(crate::policy::checkpoint::TOML_NAME))?.fps)),
-        _ => Ok(None),
+/// A training run's window rate, its recordings' and the ticks between its frames.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Window {
+    pub fps: f64,
+    pub rec_fps: f64,
+    pub step: usize,
+}
+
+/// The window of a run: `--window-fps`, else the --init checkpoint's, else
+/// the recordings' rate (the LSTM: always the recordings'), checked.
+pub fn window_of(ds: &Dataset, window_fps: Option<f64>, init: Option<&Path>, model: super::model::ModelKind) -> Result<Window> {
+    let rec_fps = recordings_fps(ds)?;
+    let lstm = model == super::model::ModelKind::Lstm;
+    if window_fps.is_some() && lstm {
+        return Err(LearnError::Input("--window-fps sets a DINO-CVA window's frame rate; the LSTM baseline reads the commands of every tick".into()));
     }
+    let init_fps = match init {
+        Some(dir) if !lstm => Some(crate::policy::checkpoint::PolicyToml::read(&dir.join(crate::policy::checkpoint::TOML_NAME))?.fps),
+        _ => None,
+    };
+    if let (Some(f), Some(i)) = (window_fps, init_fps)
+        && (f - i).abs() > 1e-9
+    {
+        return Err(LearnError::Input(format!("--window-fps {f}: the --init checkpoint's window runs at {i} fps, and its weights learned that spacing; give --window-fps {i} or train without --init")));
+    }
+    let fps = window_fps.or(init_fps).unwrap_or(rec_fps);
+    let step = crate::policy::engine::frame_step(fps, rec_fps).map_err(|e| LearnError::Input(format!("--window-fps {fps}: {e}")))? as usize;
+    Ok(Window { fps, rec_fps, step })
 }
 
 /// The recordings' frame rate: every episode's, which must agree.
@@ -649,22 +671,8 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     let train_eps = split_episodes(ds, cache, o.split, SplitName::Train)?;
     let val_eps = split_episodes(ds, cache, o.split, SplitName::Val)?;
     // The window's own rate: frames `step` ticks apart in the recordings.
-    let rec_fps = recordings_fps(ds)?;
-    let init_fps = init_fps(o.init.as_deref(), o.model)?;
-    let window_fps = o.window_fps.or(init_fps).unwrap_or(rec_fps);
-    if let (Some(f), Some(i)) = (o.window_fps, init_fps)
-        && (f - i).abs() > 1e-9
-    {
-        return Err(LearnError::Input(format!("--window-fps {f}: the --init checkpoint's window runs at {i} fps, and its weights learned that spacing; give --window-fps {i} or train without --init")));
-    }
-    if o.window_fps.is_some() && o.model == super::model::ModelKind::Lstm {
-        return Err(LearnError::Input("--window-fps sets a DINO-CVA window's frame rate; the LSTM baseline reads the commands of every tick".into()));
-    }
-    let step = crate::policy::engine::frame_step(window_fps, rec_fps).map_err(|e| LearnError::Input(format!("--window-fps {window_fps}: {e}")))? as usize;
-    let cache_step = cache.index.frame_step.max(1) as usize;
-    if !step.is_multiple_of(cache_step) {
-        return Err(LearnError::file(&cache.dir, format!("holds every {cache_step}th frame; a window at {window_fps} fps reads every {step}th: build the cache for it (`cathnav train` does, by --window-fps)")));
-    }
+    let Window { fps: window_fps, rec_fps, step } = window_of(ds, o.window_fps, o.init.as_deref(), o.model)?;
+    cache.check_step(step, &format!("a window at {window_fps} fps"))?;
     let stats = state_stats(cache, &train_eps);
     let positions = match o.positions {
         false => None,

@@ -511,7 +511,7 @@ fn cadence(model: &Model, o: &TrialOptions) -> Result<Cadence> {
 /// How the trials' loop uses the policy's chunks: its `[runtime]`, as the console's does.
 fn plan_rules(model: &Model) -> PlanRules {
     match model {
-        Model::Dino { policy, .. } => PlanRules { ensemble: policy.toml.runtime.ensemble, max_age_ms: policy.toml.runtime.max_age_ms },
+        Model::Dino { policy, .. } => PlanRules::of(&policy.toml.runtime),
         Model::Lstm { .. } => PlanRules::default(),
     }
 }
@@ -567,8 +567,9 @@ fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t
 }
 
 /// The worker thread's own copy of the trials' policy, as in the console:
-/// loaded again from its folder, and run as the trials say (`--ensemble`
-/// overrides the file's `[runtime]`), not only as the file says.
+/// loaded again from its folder, with the trials' `[runtime]` (`--ensemble`
+/// overrides the file's). The loop, not the engine, applies those rules
+/// (`plan_rules`); the copy keeps the worker's policy the trials' own.
 fn worker_policy(policy: &Policy) -> Result<Policy> {
     let dir = policy.dir.clone().ok_or_else(|| LearnError::Input("the policy has no checkpoint folder".into()))?;
     let mut own = Policy::load(&dir, Device::Cpu)?;
