@@ -129,10 +129,6 @@ impl Plans {
         self.held.clear();
     }
 
-    pub fn newest(&self) -> Option<&Proposal> {
-        self.held.back()
-    }
-
     /// The command for tick `t`. A chunk covers its own ticks and, holding
     /// its last command, `grace_ticks` more (a horizon-1 policy answering a
     /// tick or two late still drives). Chunks that no longer cover `t` or
