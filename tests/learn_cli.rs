@@ -101,6 +101,28 @@ fn train_eval_and_trial_on_a_small_dataset() {
     let out = ok(&["trial", "--checkpoint", rel.to_str().unwrap(), "--targets", "P1", "--runs", "1", "--timeout-s", "1"]);
     assert!(out.contains("| P1 | 1 |"), "{out}");
 
+    // A goal-patches head fine-tuned from the first (its projection starts
+    // at zero), its goal drawn per episode: trains, says so, drives; a
+    // fine-tune of it that leaves the patches out is refused.
+    let patches = tmp.path().join("patches");
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--goal-patches", "--goal-augment", "--init", c, "--out", patches.to_str().unwrap(), "--epochs", "1"]);
+    ok(&args);
+    let toml = std::fs::read_to_string(patches.join("policy.toml")).unwrap();
+    assert!(toml.contains("goal_patches = true"), "{toml}");
+    assert!(ok(&["inspect", patches.to_str().unwrap()]).contains("goal patches"));
+    let out = ok(&["trial", "--checkpoint", patches.to_str().unwrap(), "--targets", "P1", "--runs", "1", "--timeout-s", "1"]);
+    assert!(out.contains("| P1 | 1 |"), "{out}");
+    let out = ok(&["eval", "--checkpoint", patches.to_str().unwrap(), "--data", d, "--split", "episode", "--stride", "4"]);
+    assert!(out.contains("| DINO-CVA | Translation |"), "{out}");
+    let mut args = vec!["train"];
+    args.extend(common);
+    let back = tmp.path().join("no-patches");
+    args.extend(["--init", patches.to_str().unwrap(), "--out", back.to_str().unwrap(), "--epochs", "1"]);
+    let (good, _, err) = cathnav(&args);
+    assert!(!good && err.contains("--goal-patches"), "{err}");
+
     // The variant that also reads the rig's axis positions: trains, says so, evaluates and drives.
     let pos = tmp.path().join("positions");
     let pc = pos.to_str().unwrap();

@@ -226,6 +226,12 @@ pub struct TrainArgs {
     /// see training.md, *Relative goal*. With --init, needs --restat
     #[arg(long)]
     pub goal_relative: bool,
+    /// Every frame token also reads the goal image's token at the same
+    /// patch (a projection that starts at zero, so a fine-tune starts as its
+    /// --init): the goal named patch by patch, not by its CLS alone. Beyond
+    /// the paper; see training.md, *Goal patches*
+    #[arg(long)]
+    pub goal_patches: bool,
     /// The policy also reads the rig's axis positions (telemetry: depth,
     /// rotation, knob angle) beside its commands. Beyond the paper, whose
     /// state is the command alone; such a policy needs telemetry to drive.
@@ -480,6 +486,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         init: a.init.clone(),
         restat: a.restat,
         goal_relative: a.goal_relative,
+        goal_patches: a.goal_patches,
         positions: a.positions,
         horizon: a.horizon as usize,
         window_fps: a.window_fps,
@@ -725,7 +732,7 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
         let goal = Tensor::randn([b, c.dim], (Kind::Float, Device::Cpu));
         let target = Tensor::randn([b, 3], (Kind::Float, Device::Cpu));
         let mut run = || -> anyhow::Result<()> {
-            let batch = Batch { frames: frames.shallow_clone(), idx: idx.shallow_clone(), states: states.shallow_clone(), goal: goal.shallow_clone(), target: target.shallow_clone() };
+            let batch = Batch { frames: frames.shallow_clone(), idx: idx.shallow_clone(), states: states.shallow_clone(), goal: goal.shallow_clone(), goal_patches: None, frame_window: Vec::new(), target: target.shallow_clone() };
             let (y, pass) = match how {
                 Form::Plain => {
                     let g = frames.index_select(0, &idx.reshape([-1])).reshape([b, n, c.tokens, c.dim]);

@@ -201,7 +201,7 @@ pub fn predict(a: PredictArgs) -> anyhow::Result<()> {
     }
     let imgs = a.frames.iter().map(|p| read_image(p)).collect::<anyhow::Result<Vec<_>>>()?;
     let tokens = policy.encoder.encode_images(&imgs)?;
-    let goal = policy.encoder.encode_images(&[read_image(&a.goal)?])?.get(0).get(0);
+    let goal = policy.encoder.encode_images(&[read_image(&a.goal)?])?.get(0);
     if policy.head.config.positions {
         super::exit::bad_input!("{}: this policy reads the rig's axis positions, which `policy predict` does not take; use `cathnav eval` or `cathnav trial`", a.checkpoint.display());
     }
@@ -241,6 +241,9 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     }
     if c.goal_relative {
         println!("relative goal: the goal image's CLS tokens less the newest frame's");
+    }
+    if c.goal_patches {
+        println!("goal patches: every frame token also reads the goal image's token at its patch");
     }
     if c.horizon > 1 {
         println!("horizon: predicts the next {} commands per window (trained on all; the first is the proposal)", c.horizon);
@@ -355,8 +358,9 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         }
         let kind = kind_of(prec);
         let _g = tch::no_grad_guard();
-        let goal = Tensor::randn([d], (Kind::Float, dev));
-        let mut core = EngineCore::new(&policy, &goal, dev, prec)?;
+        let goal_tokens = Tensor::randn([p, d], (Kind::Float, dev));
+        let goal = goal_tokens.get(0);
+        let mut core = EngineCore::new(&policy, &goal_tokens, dev, prec)?;
         let enc = policy.encoder.to(dev, kind);
         let x = crate::policy::encoder::preprocess(&frame.to_image(), enc_cfg.image).unsqueeze(0);
         let sync = || {

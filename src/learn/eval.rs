@@ -45,7 +45,7 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
     let ws = windows(cache, episodes, n, stride, step);
     let mut out = Predictions::default();
     for chunk in ws.chunks(64) {
-        let b = make_batch(cache, chunk, n, &input, &g, goals, model.uses_frames(), None);
+        let b = make_batch(cache, chunk, n, &input, &g, goals, model.frame_input(), None);
         let y = model.forward_next(&b, false)?;
         out.pred.extend(rows(&y));
         out.truth.extend(rows(&b.target));
@@ -89,7 +89,7 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], ste
         }
         let ws: Vec<WindowRef> = live.iter().map(|&i| WindowRef::at(eps[i], start, 0)).collect();
         let over: Vec<Vec<[f32; 3]>> = live.iter().map(|&i| hist[i][start..start + n].to_vec()).collect();
-        let b = make_batch(cache, &ws, n, &input, &g, goals, model.uses_frames(), Some(&over));
+        let b = make_batch(cache, &ws, n, &input, &g, goals, model.frame_input(), Some(&over));
         let y = rows(&model.forward_next(&b, false)?);
         for (k, &i) in live.iter().enumerate() {
             // Predictions stay within the stick's range, as the gate keeps them.

@@ -42,6 +42,11 @@ pub struct Batch {
     pub states: Tensor,
     /// Goal CLS tokens [B, d].
     pub goal: Tensor,
+    /// A `goal_patches` head's goal: for each distinct frame, the tokens of
+    /// its window's goal image [F, P, d] (`train::goal_patches_of`).
+    pub goal_patches: Option<Tensor>,
+    /// The window that first showed each distinct frame [F].
+    pub frame_window: Vec<usize>,
     /// The next raw state [B, 3].
     pub target: Tensor,
 }
@@ -111,7 +116,9 @@ pub struct Deferred {
     inv: Tensor,
     /// The key and value weights with LayerNorm's gain folded in, and the
     /// centred frame tokens [F*P, d]: a frame projection's gradient becomes
-    /// theirs at once, so the [F, P, d] projections need no graph.
+    /// theirs at once, so the [F, P, d] projections need no graph. The
+    /// surrogate sum(W * G^T fc) is bilinear, so where fc has a graph (a
+    /// goal-patches head's) it passes G W to the frames as well.
     wk: Tensor,
     wv: Tensor,
     fc: Tensor,
@@ -206,10 +213,11 @@ pub fn fused_factored(p: &HeadParams, c: &HeadConfig, frames: &Tensor, idx: &Ten
     let wk = (&w[1] * gamma.unsqueeze(0)).to_kind(Kind::Float);
     let wv = (&w[2] * gamma.unsqueeze(0)).to_kind(Kind::Float);
     let needs_grad = wk.requires_grad();
-    let frames = frames.to_kind(Kind::Float).detach();
-    // The kernel runs on the CPU; elsewhere (and for gradients into the
-    // frames themselves) autograd does it all.
-    if (needs_grad && !defer) || frames.requires_grad() || p.pos_f.device() != Device::Cpu {
+    // Frames that carry a graph (a goal-patches head's goal term) keep it:
+    // the kernel's gradients reach them through the centred tokens.
+    let frames = frames.to_kind(Kind::Float);
+    // The kernel runs on the CPU; elsewhere autograd does it all.
+    if (needs_grad && !defer) || p.pos_f.device() != Device::Cpu {
         return Ok((fused_shared(p, c, &frames, idx, states, goal)?, None));
     }
     let (fc, ec, inv) = layer_norm_parts(p, &frames, idx, d);
@@ -355,6 +363,16 @@ impl Model {
         matches!(self, Model::Dino { .. })
     }
 
+    /// What of the cache its batches carry.
+    pub fn frame_input(&self) -> super::train::FrameInput {
+        use super::train::FrameInput;
+        match self {
+            Model::Dino { policy, .. } if policy.head.config.goal_patches => FrameInput::WithGoalPatches,
+            Model::Dino { .. } => FrameInput::Frames,
+            Model::Lstm { .. } => FrameInput::None,
+        }
+    }
+
     /// The prediction of the next raw state [B, 3] for a batch ([B, 3K]
     /// for a head with horizon K: the next K commands).
     /// With gradients wanted, this takes the autograd path (slower); a
@@ -382,6 +400,15 @@ impl Model {
                 let p = &policy.head.p;
                 let c = &policy.head.config;
                 let frames = if *variant == Variant::NoVision { b.frames.zeros_like() } else { head::frame_tokens(p, &b.frames) };
+                // A goal-patches head's frames read their goal image's tokens patch by patch.
+                let frames = match (c.goal_patches, &b.goal_patches) {
+                    (false, _) => frames,
+                    (true, Some(g)) => match head::goal_patch_term(p, g) {
+                        Some(term) => frames + term,
+                        None => frames,
+                    },
+                    (true, None) => return Err(LearnError::Input("a goal-patches head needs each frame's goal image in the batch (train::goal_patches_of)".into())),
+                };
                 let states = if *variant == Variant::NoStates { b.states.zeros_like() } else { b.states.shallow_clone() };
                 // A goal-relative head reads the goal less each window's newest frame (raw CLS tokens).
                 let goal_in = match c.goal_relative {
@@ -532,6 +559,8 @@ mod tests {
             idx: idx.shallow_clone(),
             states: Tensor::randn([2, c.seq_len, 3], (Kind::Float, Device::Cpu)),
             goal: Tensor::randn([2, c.dim], (Kind::Float, Device::Cpu)),
+            goal_patches: None,
+            frame_window: Vec::new(),
             target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)),
         };
         let _g = tch::no_grad_guard();
@@ -644,6 +673,82 @@ mod tests {
     }
 
     #[test]
+    fn a_goal_patches_model_equals_the_plain_head_and_its_kernel_gradients_reach_the_goal_projection() {
+        tch::manual_seed(6);
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let config = HeadConfig { goal_patches: true, positions: true, ..HeadConfig::small() };
+        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", config, src, Device::Cpu).unwrap();
+        let Model::Dino { policy, .. } = &model else { unreachable!() };
+        {
+            let _g = tch::no_grad_guard();
+            for (n, mut v) in policy.head.vs.variables() {
+                if n.starts_with("ln_f") || n.starts_with("pos_") || n.starts_with("goal_patch_proj") {
+                    v.copy_(&(v.randn_like() * 0.5));
+                }
+            }
+        }
+        let c = policy.head.config.clone();
+        let (n, opts) = (c.seq_len, (Kind::Float, Device::Cpu));
+        // Two episodes: frames 0..9 (two neighbouring windows, goal 0) and 9..17 (goal 1).
+        let frames = Tensor::randn([17, c.tokens, c.dim], opts);
+        let idx: Vec<i64> = [0i64, 1, 9].iter().flat_map(|&s| (0..n).map(move |p| s + p)).collect();
+        let idx = Tensor::from_slice(&idx).reshape([3, n]);
+        let goals = Tensor::randn([2, c.tokens, c.dim], opts);
+        let window_goal = Tensor::from_slice(&[0i64, 0, 1]);
+        let frame_goal: Vec<i64> = (0..17).map(|f| if f < 9 { 0 } else { 1 }).collect();
+        let per_window = goals.index_select(0, &window_goal);
+        let b = Batch {
+            frames: frames.shallow_clone(),
+            idx: idx.shallow_clone(),
+            states: Tensor::randn([3, n, 6], opts),
+            goal: per_window.select(1, 0),
+            goal_patches: Some(goals.index_select(0, &Tensor::from_slice(&frame_goal))),
+            frame_window: Vec::new(),
+            target: Tensor::zeros([3, 3], opts),
+        };
+        {
+            let _g = tch::no_grad_guard();
+            let gathered = frames.index_select(0, &idx.reshape([-1])).reshape([3, n, c.tokens, c.dim]);
+            let plain = policy.head.forward(&gathered, &b.states, &per_window, false).unwrap();
+            let d = (model.forward(&b, false).unwrap() - &plain).abs().max().double_value(&[]);
+            assert!(d < 1e-4, "the batch's answers and the plain head's differ by {d}");
+            // Without its goal images the batch is refused, not read goal-blind.
+            let blind = Batch { goal_patches: None, frames: b.frames.shallow_clone(), idx: b.idx.shallow_clone(), states: b.states.shallow_clone(), goal: b.goal.shallow_clone(), frame_window: Vec::new(), target: b.target.shallow_clone() };
+            assert!(model.forward(&blind, false).is_err());
+        }
+        // The cross-attention's gradients, through the kernel and through
+        // autograd, on frames that carry the goal term's graph (the fused
+        // states, before the temporal encoder's dropout).
+        let weights = Tensor::randn([3, n, c.dim], opts);
+        let p = &policy.head.p;
+        let grads = |kernel: bool| -> BTreeMap<String, Tensor> {
+            for (_, v) in policy.head.vs.variables() {
+                let mut g = v.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            }
+            let gp = b.goal_patches.as_ref().unwrap();
+            let with_goal = head::frame_tokens(p, &b.frames) + head::goal_patch_term(p, gp).unwrap();
+            if kernel {
+                let (h, deferred) = fused_factored(p, &c, &with_goal, &b.idx, &b.states, None, true).unwrap();
+                Pass(deferred).backward(&(&h * &weights).sum(Kind::Float)).unwrap();
+            } else {
+                (fused_shared(p, &c, &with_goal, &b.idx, &b.states, None).unwrap() * &weights).sum(Kind::Float).backward();
+            }
+            policy.head.vs.variables().into_iter().filter(|(_, v)| v.grad().defined()).map(|(n, v)| (n, v.grad().copy())).collect()
+        };
+        let (want, got) = (grads(false), grads(true));
+        for name in ["goal_patch_proj.weight", "goal_patch_proj.bias", "xattn.in_proj_weight", "ln_f.weight", "pos_f"] {
+            let (w, g) = (&want[name], got.get(name).unwrap_or_else(|| panic!("no gradient for {name}")));
+            let scale = w.abs().max().double_value(&[]);
+            assert!(scale > 1e-6, "{name}: no gradient through autograd");
+            let d = (w - g).abs().max().double_value(&[]) / scale;
+            assert!(d < 1e-3, "{name}: the kernel's gradients differ from autograd's by {d} of their largest");
+        }
+    }
+
+    #[test]
     fn lstm_checkpoint_round_trips_with_pytorch_names() {
         let dir = tempfile::tempdir().unwrap();
         let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
@@ -661,6 +766,8 @@ mod tests {
             idx: Tensor::zeros([2, 8], (Kind::Int64, Device::Cpu)),
             states: s,
             goal: Tensor::zeros([2, 1], (Kind::Float, Device::Cpu)),
+            goal_patches: None,
+            frame_window: Vec::new(),
             target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)),
         };
         let _g = tch::no_grad_guard();

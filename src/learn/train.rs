@@ -207,8 +207,10 @@ pub fn goal_for(goals: &BTreeMap<GoalKey, i64>, key: GoalKey, which: &Goals) -> 
 /// where given) and, for a head that reads them, the recorded positions.
 // Each argument is its own choice of the callers (training, validation, eval, free running).
 #[allow(clippy::too_many_arguments)]
-pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &StateInput, goals: &BTreeMap<GoalKey, i64>, which: &Goals, frames: bool, states_override: Option<&[Vec<[f32; 3]>]>) -> Batch {
+pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &StateInput, goals: &BTreeMap<GoalKey, i64>, which: &Goals, inputs: FrameInput, states_override: Option<&[Vec<[f32; 3]>]>) -> Batch {
+    let frames = inputs != FrameInput::None;
     let mut unique: BTreeMap<i64, i64> = BTreeMap::new();
+    let mut frame_window: Vec<usize> = Vec::new();
     let mut idx = Vec::with_capacity(ws.len() * n);
     let width = input.width();
     let mut st = Vec::with_capacity(ws.len() * n * width);
@@ -222,7 +224,10 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
             if frames {
                 let f = ep.frame(tick.unwrap_or(0));
                 let next = unique.len() as i64;
-                idx.push(*unique.entry(f).or_insert(next));
+                idx.push(*unique.entry(f).or_insert_with(|| {
+                    frame_window.push(wi);
+                    next
+                }));
             } else {
                 idx.push(0);
             }
@@ -248,7 +253,27 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
     } else {
         (Tensor::zeros([0], (Kind::Float, Device::Cpu)), Tensor::zeros([b, 1], (Kind::Float, Device::Cpu)))
     };
-    Batch { frames: frames_t, idx: Tensor::from_slice(&idx).reshape([b, n as i64]), states: Tensor::from_slice(&st).reshape([b, n as i64, width as i64]), goal, target: Tensor::from_slice(&target).reshape([b, 3]) }
+    let goal_patches = (inputs == FrameInput::WithGoalPatches).then(|| goal_patches_of(cache, &frame_window, &goal_frames));
+    Batch { frames: frames_t, idx: Tensor::from_slice(&idx).reshape([b, n as i64]), states: Tensor::from_slice(&st).reshape([b, n as i64, width as i64]), goal, goal_patches, frame_window, target: Tensor::from_slice(&target).reshape([b, 3]) }
+}
+
+/// What of the cache a batch carries for its model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FrameInput {
+    /// States alone (the LSTM).
+    None,
+    /// Frames' tokens, and the goals' CLS tokens.
+    Frames,
+    /// Frames, and each frame's goal image whole (a goal-patches head).
+    WithGoalPatches,
+}
+
+/// Each distinct frame's goal image's tokens [F, P, d]: the goal of the
+/// window that first showed it (`frame_window`; every window over a frame
+/// is of its episode, and a batch gives an episode's windows one goal).
+pub fn goal_patches_of(cache: &FeatureCache, frame_window: &[usize], window_goals: &[i64]) -> Tensor {
+    let list: Vec<i64> = frame_window.iter().map(|&w| window_goals.get(w).copied().unwrap_or(0)).collect();
+    cache.gather(&list)
 }
 
 /// The training targets of a head that predicts `k` commands per window
@@ -365,6 +390,8 @@ pub struct TrainOptions {
     pub restat: bool,
     /// The head reads the goal less the newest frame (`HeadConfig::goal_relative`).
     pub goal_relative: bool,
+    /// The frame tokens read the goal's patch by patch (`HeadConfig::goal_patches`).
+    pub goal_patches: bool,
 }
 
 /// Loads `init`'s weights and normalisation into the fresh `model` (the
@@ -390,9 +417,16 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant, token_stats: boo
     {
         return Err(LearnError::file(&file, "has its goal in the state queries; add --goal-query to fine-tune it"));
     }
-    // A goal-query head may start from one without it: `goal_proj` stays at
-    // its zero start, so the fine-tune begins from the same answers.
-    let fresh_goal_proj = |name: &str| name.starts_with("goal_proj.");
+    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model)
+        && f.head.config.goal_patches
+        && !m.head.config.goal_patches
+    {
+        return Err(LearnError::file(&file, "reads the goal image patch by patch; add --goal-patches to fine-tune it"));
+    }
+    // A goal-query (or goal-patches) head may start from one without it:
+    // its projection stays at its zero start, so the fine-tune begins from
+    // the same answers.
+    let fresh_goal_proj = |name: &str| name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.");
     super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &fresh_goal_proj).map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset, encoder and head options)")))?;
     model.toml_mut().stats = from.stats();
     model.toml_mut().position_stats = from.toml().position_stats;
@@ -417,19 +451,28 @@ pub fn goal_pool(cache: &FeatureCache, episodes: &[usize]) -> BTreeMap<GoalKey, 
 }
 
 /// One goal frame per window, drawn from its target's pool in its anatomy
-/// (the fixed goal where the pool has none), as the batch's goal CLS tokens [B, dim].
-pub fn augmented_goals(cache: &FeatureCache, ws: &[WindowRef], pool: &BTreeMap<GoalKey, Vec<i64>>, goals: &BTreeMap<GoalKey, i64>, rng: &mut impl rand::Rng) -> Tensor {
+/// (the fixed goal where the pool has none), as the batch's goal CLS tokens
+/// [B, dim], and the frames drawn. `per_episode`: one draw for all of an
+/// episode's windows in the batch, so each frame has one goal (a
+/// goal-patches head adds its goal to the frame itself).
+pub fn augmented_goals(cache: &FeatureCache, ws: &[WindowRef], pool: &BTreeMap<GoalKey, Vec<i64>>, goals: &BTreeMap<GoalKey, i64>, per_episode: bool, rng: &mut impl rand::Rng) -> (Tensor, Vec<i64>) {
+    let mut drawn: BTreeMap<usize, i64> = BTreeMap::new();
     let frames: Vec<i64> = ws
         .iter()
         .map(|w| {
+            if let Some(&f) = drawn.get(&w.episode).filter(|_| per_episode) {
+                return f;
+            }
             let key = goal_key(&cache.index.episodes[w.episode]);
-            match pool.get(&key) {
+            let f = match pool.get(&key) {
                 Some(p) if !p.is_empty() => p[rng.random_range(0..p.len())],
                 _ => goal_for(goals, key, &Goals::True),
-            }
+            };
+            drawn.insert(w.episode, f);
+            f
         })
         .collect();
-    cache.gather(&frames).select(1, 0)
+    (cache.gather(&frames).select(1, 0), frames)
 }
 
 /// The perturbed state history of a training batch [B, N, 3] (z-units): in
@@ -571,7 +614,7 @@ pub fn loss_over(model: &Model, cache: &FeatureCache, ws: &[WindowRef], input: &
     let n = model.seq_len() as usize;
     let (mut sum, mut count) = (0.0, 0usize);
     for chunk in ws.chunks(64) {
-        let b = make_batch(cache, chunk, n, input, goals, &Goals::True, model.uses_frames(), None);
+        let b = make_batch(cache, chunk, n, input, goals, &Goals::True, model.frame_input(), None);
         if let Ok(y) = model.forward_next(&b, false) {
             sum += (y - &b.target).square().sum(Kind::Double).double_value(&[]);
             count += chunk.len() * 3;
@@ -624,7 +667,18 @@ pub fn recordings_fps(ds: &Dataset) -> Result<f64> {
 pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
     let head = HeadConfig::preset(&o.preset)?;
     let mlp = o.mlp.clone().unwrap_or_else(|| head.mlp.clone());
-    let head = HeadConfig { tokens: cache.index.tokens, dim: cache.index.dim, positions: o.positions, horizon: o.horizon.max(1) as i64, mlp, goal_skip: o.goal_skip, goal_query: o.goal_query, goal_relative: o.goal_relative, ..head };
+    let head = HeadConfig {
+        tokens: cache.index.tokens,
+        dim: cache.index.dim,
+        positions: o.positions,
+        horizon: o.horizon.max(1) as i64,
+        mlp,
+        goal_skip: o.goal_skip,
+        goal_query: o.goal_query,
+        goal_relative: o.goal_relative,
+        goal_patches: o.goal_patches,
+        ..head
+    };
     head.check().map_err(|e| LearnError::Input(format!("--mlp: {e}")))?;
     if !(o.first_weight.is_finite() && o.first_weight > 0.0) {
         return Err(LearnError::Input(format!("--first-weight {} should be a number above 0", o.first_weight)));
@@ -640,6 +694,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     if !(o.goal_noise.is_finite() && o.goal_noise >= 0.0) {
         return Err(LearnError::Input(format!("--goal-noise {} should be 0 or more (z-units of the goal)", o.goal_noise)));
+    }
+    if o.goal_patches && (o.model == super::model::ModelKind::Lstm || o.variant == Variant::NoGoal) {
+        return Err(LearnError::Input("--goal-patches feeds the goal image to a DINO-CVA head's frame tokens; the LSTM and the no-goal variant read no goal".into()));
     }
     if o.goal_relative && o.init.is_some() && !o.restat {
         return Err(LearnError::Input("--goal-relative z-scores the goal less the newest frame, but --init keeps the init checkpoint's statistics of the goal alone: add --restat".into()));
@@ -773,6 +830,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         + if o.goal_skip { "|goal-skip" } else { "" }
         + if o.goal_query { "|goal-query" } else { "" }
         + if o.goal_relative { "|goal-relative" } else { "" }
+        + if o.goal_patches { "|goal-patches" } else { "" }
         + &if step > 1 { format!("|window-step {step}") } else { String::new() }
         + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() };
     let weights = match o.takeover_weight != 1.0 {
@@ -830,12 +888,17 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let started = Instant::now();
         let (mut sum, mut count) = (0.0, 0usize);
         for (bi, bw) in bs.iter().enumerate() {
-            let mut b = make_batch(cache, bw, n, &input, &goals, &Goals::True, model.uses_frames(), None);
+            let mut b = make_batch(cache, bw, n, &input, &goals, &Goals::True, model.frame_input(), None);
             if o.history_noise > 0.0 {
                 b.states = perturb_history(&b.states, o.history_noise);
             }
             if o.goal_augment && model.uses_frames() {
-                b.goal = augmented_goals(cache, bw, &pool, &goals, &mut goal_rng);
+                let patches = b.goal_patches.is_some();
+                let (goal, drawn) = augmented_goals(cache, bw, &pool, &goals, patches, &mut goal_rng);
+                b.goal = goal;
+                if patches {
+                    b.goal_patches = Some(goal_patches_of(cache, &b.frame_window, &drawn));
+                }
             }
             if let Some(std) = &goal_std {
                 b.goal = noisy_goals(&b.goal, std, o.goal_noise);
@@ -1103,6 +1166,7 @@ mod tests {
             init: None,
             restat: false,
             goal_relative: false,
+            goal_patches: false,
             positions: false,
             horizon: 1,
             window_fps: None,
@@ -1170,11 +1234,20 @@ mod tests {
         assert_eq!(pool[&p1].len(), 3);
         assert_eq!(pool[&p1][0], goals[&p1], "the fixed goal is the pool's first");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let g = augmented_goals(&cache, &ws[..40], &pool, &goals, &mut rng);
+        let (g, drawn) = augmented_goals(&cache, &ws[..40], &pool, &goals, false, &mut rng);
         let picked: std::collections::BTreeSet<i64> = (0..40).map(|i| *pool[&p1].iter().find(|&&f| g.get(i).equal(&cache.cls(f))).expect("a goal from the pool")).collect();
         assert!(picked.len() >= 2, "one goal for every window: {picked:?}");
+        assert_eq!(drawn.iter().copied().collect::<std::collections::BTreeSet<i64>>(), picked, "the frames drawn are the goals given");
+        // Per episode (a goal-patches head's): one draw for all of an episode's windows.
+        let (_, drawn) = augmented_goals(&cache, &ws[..40], &pool, &goals, true, &mut rng);
+        assert!(drawn.iter().all(|&f| f == drawn[0]) && pool[&p1].contains(&drawn[0]), "{drawn:?}");
+        // Such a batch carries each distinct frame's goal image whole.
+        let b = make_batch(&cache, &ws[..4], 8, &StateInput { stats: s, positions: None, zero: false }, &goals, &Goals::True, FrameInput::WithGoalPatches, None);
+        let gp = b.goal_patches.as_ref().expect("goal patches");
+        assert_eq!(gp.size(), b.frames.size());
+        assert!(gp.get(3).equal(&cache.gather(&[goals[&p1]]).get(0)), "each frame's goal is its window's");
         let plain = StateInput { stats: s, positions: None, zero: false };
-        let b = make_batch(&cache, &ws[..4], 8, &plain, &goals, &Goals::True, true, None);
+        let b = make_batch(&cache, &ws[..4], 8, &plain, &goals, &Goals::True, FrameInput::Frames, None);
         assert_eq!(b.frames.size()[0], 11, "four neighbouring windows of 8 share frames: 11 distinct");
         let want = cache.index.episodes[tr[0]].states[8];
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
@@ -1183,7 +1256,7 @@ mod tests {
         let pre = preroll_windows(&cache, &tr[..1], 8, 1, 1);
         assert_eq!(pre.len(), 8);
         // The window seen when autonomy is engaged at rest: all positions at rest, target the first command.
-        let b = make_batch(&cache, &[pre[0]], 8, &plain, &goals, &Goals::True, true, None);
+        let b = make_batch(&cache, &[pre[0]], 8, &plain, &goals, &Goals::True, FrameInput::Frames, None);
         assert_eq!(pre[0].pre, 8);
         assert_eq!(b.frames.size()[0], 1, "only the first frame");
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
@@ -1192,7 +1265,7 @@ mod tests {
         let got: Vec<f32> = Vec::try_from(b.target.get(0)).unwrap();
         assert_eq!(got, cache.index.episodes[tr[0]].states[0].to_vec());
         let w = WindowRef::at(tr[0], 0, 3);
-        let b = make_batch(&cache, &[w], 8, &plain, &goals, &Goals::True, true, None);
+        let b = make_batch(&cache, &[w], 8, &plain, &goals, &Goals::True, FrameInput::Frames, None);
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
         let zero = s.normalise(crate::rig::JoystickState::ZERO);
         assert_eq!(&st[..3], &zero[..]);
@@ -1215,7 +1288,7 @@ mod tests {
         assert_eq!(slow.len(), ep0.ticks() - (7 * 3 + 1), "each window's newest frame has a tick after it");
         let w3 = slow[2];
         assert_eq!((0..8).map(|p| w3.tick(p).unwrap()).collect::<Vec<_>>(), vec![2, 5, 8, 11, 14, 17, 20, 23]);
-        let b = make_batch(&cache, &[w3], 8, &plain, &goals, &Goals::True, true, None);
+        let b = make_batch(&cache, &[w3], 8, &plain, &goals, &Goals::True, FrameInput::Frames, None);
         assert_eq!(b.frames.size()[0], 8, "eight frames, none shared");
         assert!(b.frames.get(1).equal(&cache.gather(&[ep0.frame(5)]).get(0)), "position 1 is tick 5's frame");
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
@@ -1235,7 +1308,7 @@ mod tests {
         let ps = position_stats(&cache, &tr).unwrap();
         assert!(ps.std[0] > 1.0, "{ps:?}");
         let with = StateInput { stats: s, positions: Some(ps), zero: false };
-        let b = make_batch(&cache, &[w], 8, &with, &goals, &Goals::True, true, None);
+        let b = make_batch(&cache, &[w], 8, &with, &goals, &Goals::True, FrameInput::Frames, None);
         assert_eq!(b.states.size(), vec![1, 8, 6]);
         let st: Vec<f32> = Vec::try_from(b.states.reshape([-1])).unwrap();
         let z = |p: [f32; 3]| ps.z(p);

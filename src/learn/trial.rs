@@ -272,8 +272,9 @@ pub fn run_trials(model: &Model, o: &TrialOptions, mut on_run: impl FnMut(&RunRe
     Ok(out)
 }
 
-fn goal_cls(policy: &Policy, goal: &Frame) -> Result<Tensor> {
-    Ok(policy.encoder.encode_images(&[goal.to_image()])?.get(0).get(0))
+/// The goal image's tokens [P, d], as the engine takes them.
+fn goal_tokens(policy: &Policy, goal: &Frame) -> Result<Tensor> {
+    Ok(policy.encoder.encode_images(&[goal.to_image()])?.get(0))
 }
 
 struct Run {
@@ -494,7 +495,7 @@ impl RunResult {
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
     let mut pilot: Box<dyn StepPolicy> = match model {
-        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_cls(policy, goal)?, o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?)),
+        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_tokens(policy, goal)?, o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?)),
         Model::Lstm { lstm, toml } => Box::new(LstmStepper { lstm, stats: toml.stats, states: Vec::new() }),
     };
     drive(pilot.as_mut(), o, phantom, t, run, seed, plan_rules(model), cadence(model, o)?)
@@ -783,7 +784,7 @@ mod tests {
         let Model::Dino { policy, .. } = &model else { panic!("the demo is DINO-CVA") };
         let mut f = Frame::new(224, 224);
         f.rgb.iter_mut().enumerate().for_each(|(i, b)| *b = (i % 251) as u8);
-        let mut core = EngineCore::new(policy, &goal_cls(policy, &f).unwrap(), Device::Cpu, Precision::F32).unwrap();
+        let mut core = EngineCore::new(policy, &goal_tokens(policy, &f).unwrap(), Device::Cpu, Precision::F32).unwrap();
         core.push_frames(&[(&f, TickState::new(JoystickState::ZERO, Default::default()))]).unwrap();
         let s = core.predict().unwrap();
         assert!(s.is_finite(), "{s:?}");

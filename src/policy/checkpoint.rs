@@ -452,8 +452,10 @@ impl Policy {
         self.head.set_frame_norm(stats)
     }
 
-    /// One prediction from a window of frames' tokens [n, P, d], raw states and the goal's CLS [d].
-    pub fn predict_tokens(&self, tokens: &Tensor, states: &[TickState], goal_cls: &Tensor) -> Result<JoystickState> {
+    /// One prediction from a window of frames' tokens [n, P, d], raw states
+    /// and the goal image's tokens [P, d] (or its CLS [d] alone, for a head
+    /// that reads no goal patches).
+    pub fn predict_tokens(&self, tokens: &Tensor, states: &[TickState], goal: &Tensor) -> Result<JoystickState> {
         let n = tokens.size()[0] as usize;
         if n != states.len() || n == 0 {
             return Err(PolicyError::Input(format!("{n} frames but {} states; give one state per frame", states.len())));
@@ -474,7 +476,8 @@ impl Policy {
         }
         let st = Tensor::from_slice(&z).reshape([1, n_max as i64, input.width() as i64]).to_device(tokens.device());
         let _g = tch::no_grad_guard();
-        let y = self.head.forward(&frames, &st, &goal_cls.reshape([1, -1]), false)?;
+        let goal = if goal.dim() == 2 { goal.unsqueeze(0) } else { goal.reshape([1, -1]) };
+        let y = self.head.forward(&frames, &st, &goal, false)?;
         let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
         Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
     }

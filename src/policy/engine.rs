@@ -75,6 +75,12 @@ pub struct EngineCore {
     pushed: u64,
     /// The goal image's CLS tokens [1, d].
     goal_cls: Tensor,
+    /// A `goal_patches` head's goal term of the frame tokens [P, d]
+    /// (`head::goal_patch_term`), and the window's normalised frame tokens
+    /// before it, doubled as the ring [2N, P, d], to rebuild the ring when
+    /// the goal changes.
+    patch_term: Option<Tensor>,
+    normed: Option<Tensor>,
     /// What the head reads as the goal: `goal_cls`, or for a
     /// `goal_relative` head that less the newest frame's CLS tokens.
     goal: Tensor,
@@ -95,7 +101,9 @@ pub struct EngineCore {
 pub const QUERY_BLOCK: i64 = 10;
 
 impl EngineCore {
-    pub fn new(policy: &Policy, goal_cls: &Tensor, device: Device, precision: Precision) -> Result<EngineCore> {
+    /// `goal`: the goal image's tokens [P, d] (`Encoder::forward` of it), or
+    /// its CLS tokens alone [d] for a head that reads no goal patches.
+    pub fn new(policy: &Policy, goal: &Tensor, device: Device, precision: Precision) -> Result<EngineCore> {
         let enc_kind = kind_of(precision);
         // On a CPU the head stays f32 whatever the encoder runs in: its
         // small, skinny products and softmax are no faster in bf16 there
@@ -110,6 +118,7 @@ impl EngineCore {
         let hm = || Tensor::zeros([c.heads, slots, c.tokens, c.dim / c.heads], (kind, device));
         let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
         let input = policy.state_input();
+        let normed = c.goal_patches.then(|| z(c.dim));
         let mut core = EngineCore {
             states: vec![0.0; slots as usize * input.width()],
             config: c,
@@ -121,6 +130,8 @@ impl EngineCore {
             start: 0,
             pushed: 0,
             goal_cls: Tensor::new(),
+            patch_term: None,
+            normed,
             goal: Tensor::new(),
             newest_cls: None,
             goal_term: None,
@@ -128,7 +139,7 @@ impl EngineCore {
             device,
             variant: Variant::of(&policy.toml).map_err(|reason| PolicyError::Input(format!("policy.toml {reason}")))?,
         };
-        core.set_goal(goal_cls);
+        core.set_goal(goal)?;
         Ok(core)
     }
 
@@ -136,9 +147,39 @@ impl EngineCore {
         &self.encoder
     }
 
-    pub fn set_goal(&mut self, goal_cls: &Tensor) {
-        self.goal_cls = goal_cls.reshape([1, -1]).to_device(self.device).to_kind(self.kind);
+    /// A new goal: the goal image's tokens [P, d], or its CLS tokens [d]
+    /// alone (refused by a `goal_patches` head). A goal-patches head's window
+    /// is rebuilt with the new goal's term: its frames stay.
+    pub fn set_goal(&mut self, goal: &Tensor) -> Result<()> {
+        let _g = tch::no_grad_guard();
+        let c = &self.config;
+        let all = goal.dim() == 2 && goal.size() == [c.tokens, c.dim];
+        if c.goal_patches && !all {
+            return Err(PolicyError::Input(format!("a goal-patches policy reads the goal image's every token [{}, {}]; given {:?}", c.tokens, c.dim, goal.size())));
+        }
+        let goal = goal.to_device(self.device).to_kind(self.kind);
+        self.goal_cls = if all { goal.get(0).reshape([1, -1]) } else { goal.reshape([1, -1]) };
+        if c.goal_patches {
+            self.patch_term = head::goal_patch_term(&self.params, &goal);
+            if self.pushed > 0 {
+                self.rebuild_ring();
+            }
+        }
         self.refresh_goal();
+        Ok(())
+    }
+
+    /// Every slot of the ring again from its normalised frame tokens and
+    /// the goal's term (a goal-patches head's new goal).
+    fn rebuild_ring(&mut self) {
+        let (Some(normed), Some(term)) = (&self.normed, &self.patch_term) else { return };
+        let c = self.dec.frame(&(normed + term.unsqueeze(0)));
+        let (p, h) = (self.config.tokens, self.config.heads);
+        let (slots, hd) = (2 * self.config.seq_len, self.config.dim / h);
+        self.ring.fc.copy_(&c.fc);
+        self.ring.fc2.copy_(&c.fc2);
+        self.ring.ak.copy_(&c.ak.reshape([slots, p, h, hd]).permute([2, 0, 1, 3]));
+        self.ring.av.copy_(&c.av.reshape([slots, p, h, hd]).permute([2, 0, 1, 3]));
     }
 
     /// The goal the head reads, and its query term, from the goal image
@@ -161,7 +202,11 @@ impl EngineCore {
         // A relative-goal head's goal moves with the newest frame's raw CLS tokens.
         let newest_cls = self.config.goal_relative.then(|| tokens.get(0).reshape([1, -1]));
         let tokens = if self.variant == Variant::NoVision { tokens.zeros_like() } else { head::frame_tokens(&self.params, &tokens) };
-        let c = self.dec.frame(&tokens);
+        let with_goal = match &self.patch_term {
+            Some(term) => &tokens + term,
+            None => tokens.shallow_clone(),
+        };
+        let c = self.dec.frame(&with_goal);
         let n = self.config.seq_len as usize;
         // The first frame fills the whole window (a short window is padded
         // at the front with its first frame and state). Later frames go to
@@ -176,6 +221,9 @@ impl EngineCore {
             self.ring.fc2.get(s64).copy_(&c.fc2);
             self.ring.ak.select(1, s64).copy_(&ak);
             self.ring.av.select(1, s64).copy_(&av);
+            if let Some(normed) = &self.normed {
+                normed.get(s64).copy_(&tokens);
+            }
             self.states[s * z.len()..(s + 1) * z.len()].copy_from_slice(&z);
         }
         if self.pushed > 0 {
@@ -361,8 +409,8 @@ impl PolicyEngine {
         let (precision, note) = choose_precision(want, device);
         let window = policy.head.config.seq_len.max(1) as usize;
         let fps = policy.toml.fps;
-        let goal_cls = policy.encoder.encode_images(&[goal.to_image()])?.get(0).get(0);
-        let mut core = EngineCore::new(&policy, &goal_cls, device, precision)?;
+        let goal_tokens = policy.encoder.encode_images(&[goal.to_image()])?.get(0);
+        let mut core = EngineCore::new(&policy, &goal_tokens, device, precision)?;
         drop(policy);
         let (tx, in_rx) = mpsc::channel::<Input>();
         let (out_tx, rx) = mpsc::channel();
@@ -381,12 +429,11 @@ impl PolicyEngine {
                 let mut ticks = Vec::new();
                 for i in batch {
                     match i {
-                        Input::Goal(f) => match core.encoder().encode_images(&[f.to_image()]) {
-                            Ok(t) => core.set_goal(&t.get(0).get(0)),
-                            Err(e) => {
+                        Input::Goal(f) => {
+                            if let Err(e) = core.encoder().encode_images(&[f.to_image()]).and_then(|t| core.set_goal(&t.get(0))) {
                                 let _ = out_tx.send(Err(e));
                             }
-                        },
+                        }
                         Input::Tick { tick, frame, state, at } => ticks.push((tick, frame, state, at)),
                     }
                 }
@@ -545,6 +592,52 @@ mod tests {
         assert!(g.allclose(&(goal.reshape([1, -1]) - newest.get(0).reshape([1, -1])), 1e-6, 1e-6, false), "the goal less the newest frame's CLS");
         let (_, b) = answer(&(&newest + 1.0));
         assert_ne!(a, b);
+    }
+
+    #[test]
+    fn a_goal_patches_engine_equals_the_plain_forward_and_rebuilds_its_window_for_a_new_goal() {
+        let mut p = small_with(HeadConfig { goal_patches: true, goal_query: true, positions: true, ..HeadConfig::small() });
+        {
+            // A trained projection, not its zero start.
+            let _g = tch::no_grad_guard();
+            for (n, mut v) in p.head.vs.variables() {
+                if n.starts_with("goal_patch_proj") {
+                    v.copy_(&(v.randn_like() * 0.3));
+                }
+            }
+        }
+        let fs = head::FrameStats { mean: Tensor::randn([17, 32], (Kind::Float, Device::Cpu)) * 0.5, std: Tensor::rand([17, 32], (Kind::Float, Device::Cpu)) + 0.5 };
+        p.set_frame_stats(Some(&fs)).unwrap();
+        let (goal_a, goal_b) = (Tensor::randn([17, 32], (Kind::Float, Device::Cpu)), Tensor::randn([17, 32], (Kind::Float, Device::Cpu)));
+        let mut core = EngineCore::new(&p, &goal_a, Device::Cpu, Precision::F32).unwrap();
+        let n = p.head.config.seq_len as usize;
+        let (mut all_t, mut all_s) = (Vec::new(), Vec::new());
+        let close = |a: JoystickState, b: JoystickState| [(a.translation - b.translation).abs(), (a.rotation - b.rotation).abs(), (a.knob - b.knob).abs()].iter().all(|&x| x <= 1e-4);
+        for step in 0..(n + 3) {
+            let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+            let s = TickState::new(JoystickState::new(0.1, -0.02 * step as f32, 0.3), crate::rig::AxisPositions { translation_mm: 4.0 * step as f64, rotation_deg: 0.0, knob_deg: 10.0 });
+            core.push_tokens(&t, s).unwrap();
+            all_t.push(t);
+            all_s.push(s);
+            let lo = all_t.len().saturating_sub(n);
+            let plain = p.predict_tokens(&Tensor::stack(&all_t[lo..], 0), &all_s[lo..], &goal_a).unwrap();
+            assert!(close(plain, core.predict().unwrap()), "step {step}: plain {plain:?} engine {:?}", core.predict().unwrap());
+        }
+        // A new goal mid-window: the frames stay, each now read with the new goal's patches.
+        let before = core.predict().unwrap();
+        core.set_goal(&goal_b).unwrap();
+        let lo = all_t.len() - n;
+        let plain = p.predict_tokens(&Tensor::stack(&all_t[lo..], 0), &all_s[lo..], &goal_b).unwrap();
+        let after = core.predict().unwrap();
+        assert!(close(plain, after), "after the new goal: plain {plain:?} engine {after:?}");
+        assert_ne!(before, after);
+        // Its goal's CLS alone is not enough for it, and it says so.
+        let e = EngineCore::new(&p, &goal_a.get(0), Device::Cpu, Precision::F32).err().unwrap().to_string();
+        assert!(e.contains("every token"), "{e}");
+        assert!(core.set_goal(&goal_b.get(0)).is_err());
+        // A fresh one starts at zero: the answers of the head without it.
+        let fresh = small_with(HeadConfig { goal_patches: true, ..HeadConfig::small() });
+        assert_eq!(fresh.head.vs.variables()["goal_patch_proj.weight"].abs().sum(Kind::Float).double_value(&[]), 0.0);
     }
 
     fn engine_equals_the_plain_forward_with(config: HeadConfig) {

@@ -63,6 +63,16 @@ pub struct HeadConfig {
     /// left of the difference is where the tip still has to go.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub goal_relative: bool,
+    /// Every frame token also reads the goal image's token at the same
+    /// patch, through its own projection `goal_patch_proj` added before
+    /// `ln_f` (so into the keys and values). Beyond the paper, whose goal is
+    /// the CLS token alone: in a new anatomy the CLS names the phantom more
+    /// than the target, but the goal and the frame are the same phantom
+    /// through the same camera, so their patches line up and the goal's
+    /// catheter lies, patch by patch, along the route still to take.
+    /// `goal_patch_proj` starts at zero, so a fine-tune starts as its init.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub goal_patches: bool,
 }
 
 fn one() -> i64 {
@@ -75,16 +85,16 @@ fn is_one(v: &i64) -> bool {
 impl HeadConfig {
     /// The paper's configuration: 6,814,339 trainable parameters.
     pub fn paper() -> Self {
-        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false }
+        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false }
     }
     /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
     pub fn small() -> Self {
-        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false }
+        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false }
     }
     /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
     /// window of 50, narrower and shallower so a CPU steps it at 30 Hz.
     pub fn demo() -> Self {
-        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false }
+        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false }
     }
     pub fn preset(name: &str) -> Result<Self> {
         match name {
@@ -146,6 +156,10 @@ impl HeadConfig {
         if self.goal_query {
             add("goal_proj.weight", vec![d, d]);
             add("goal_proj.bias", vec![d]);
+        }
+        if self.goal_patches {
+            add("goal_patch_proj.weight", vec![d, d]);
+            add("goal_patch_proj.bias", vec![d]);
         }
         for ln in ["ln_f", "ln_s"] {
             add(&format!("{ln}.weight"), vec![d]);
@@ -241,6 +255,8 @@ pub struct HeadParams {
     pub axis_proj: Option<(Tensor, Tensor)>,
     /// The goal embedding's projection into the queries (`HeadConfig::goal_query`).
     pub goal_proj: Option<(Tensor, Tensor)>,
+    /// The goal's patch tokens' projection into the frame tokens (`HeadConfig::goal_patches`).
+    pub goal_patch_proj: Option<(Tensor, Tensor)>,
     pub ln_f: (Tensor, Tensor),
     pub ln_s: (Tensor, Tensor),
     pub xattn: Mha,
@@ -380,7 +396,7 @@ impl Head {
                     p = p / seg;
                 }
                 let fan_in = *shape.last().unwrap_or(&1) as f64;
-                let init = if name.starts_with("goal_proj.") {
+                let init = if name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.") {
                     // Zero: the queries start as the paper's (see `goal_query`).
                     nn::Init::Const(0.0)
                 } else if name.contains("ln_") || name.contains("norm") {
@@ -517,12 +533,20 @@ impl Head {
 
     /// The prediction of the next raw state [B,3] from raw frame tokens
     /// [B,N,P,d] and the goal image's CLS tokens [B,d].
+    /// `goal`: the goal image's tokens, [B, P, d], or its CLS tokens alone
+    /// [B, d] (enough for every head but a `goal_patches` one).
     pub fn forward(&self, frames: &Tensor, states: &Tensor, goal: &Tensor, train: bool) -> Result<Tensor> {
+        let patches = match (self.config.goal_patches, goal.dim()) {
+            (true, 3) => goal_patch_term(&self.p, goal).map(|t| t.unsqueeze(1)),
+            (true, _) => return Err(PolicyError::Input(format!("a goal-patches head reads the goal image's every token [B, {}, {}]; given {:?}", self.config.tokens, self.config.dim, goal.size()))),
+            (false, _) => None,
+        };
+        let goal = if goal.dim() == 3 { goal.select(1, 0) } else { goal.shallow_clone() };
         let goal = match self.config.goal_relative {
-            true => relative_goal(goal, &frames.select(1, -1).select(1, 0)),
+            true => relative_goal(&goal, &frames.select(1, -1).select(1, 0)),
             false => goal.shallow_clone(),
         };
-        let h = self.fused(frames, states, Some(&goal), train)?;
+        let h = fused_with_patches(&self.p, &self.config, frames, states, Some(&goal), patches.as_ref())?;
         Ok(after_fusion(&self.p, &h, &goal, train))
     }
 }
@@ -541,6 +565,7 @@ impl HeadParams {
             state_proj: p2(&self.state_proj),
             axis_proj: self.axis_proj.as_ref().map(p2),
             goal_proj: self.goal_proj.as_ref().map(p2),
+            goal_patch_proj: self.goal_patch_proj.as_ref().map(p2),
             ln_f: p2(&self.ln_f),
             ln_s: p2(&self.ln_s),
             xattn: m(&self.xattn),
@@ -573,6 +598,7 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         state_proj: pair("state_proj")?,
         axis_proj: if c.positions { Some(pair("axis_proj")?) } else { None },
         goal_proj: if c.goal_query { Some(pair("goal_proj")?) } else { None },
+        goal_patch_proj: if c.goal_patches { Some(pair("goal_patch_proj")?) } else { None },
         ln_f: pair("ln_f")?,
         ln_s: pair("ln_s")?,
         xattn: mha("xattn", c.heads)?,
@@ -624,6 +650,22 @@ pub fn queries_with(p: &HeadParams, states: &Tensor, goal_term: Option<&Tensor>)
 /// The plain form: every token of every frame normalised and projected.
 /// `goal`: the goal's CLS tokens [B, d], read by a `goal_query` head's queries.
 pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, goal: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    let _ = train; // nn.MultiheadAttention's dropout is 0 in DINO-CVA
+    fused_with_patches(p, c, frames, states, goal, None)
+}
+
+/// A `goal_patches` head's goal term of the frame tokens [.., P, d]:
+/// `goal_patch_proj` of the goal image's tokens [.., P, d] (raw, normalised
+/// here as frames are), added to every frame's normalised tokens. None for
+/// other heads. It changes only with the goal, so the engine computes it once.
+pub fn goal_patch_term(p: &HeadParams, goal_tokens: &Tensor) -> Option<Tensor> {
+    let (w, b) = p.goal_patch_proj.as_ref()?;
+    Some(frame_tokens(p, &goal_tokens.to_kind(w.kind())).linear(w, Some(b)))
+}
+
+/// `fused` with a `goal_patches` head's goal term (`goal_patch_term`,
+/// [B, 1, P, d]) added to the normalised frame tokens.
+pub fn fused_with_patches(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, goal: Option<&Tensor>, patches: Option<&Tensor>) -> Result<Tensor> {
     let (fs, ss) = (frames.size(), states.size());
     if fs.len() != 4 || ss.len() != 3 || fs[0] != ss[0] || fs[1] != ss[1] || fs[1] > c.seq_len || fs[2] != c.tokens || fs[3] != c.dim || ss[2] != c.state_width() {
         return Err(PolicyError::Input(format!("head inputs: frames {fs:?} and states {ss:?}; expected [B, N<={}, {}, {}] and [B, N, {}]", c.seq_len, c.tokens, c.dim, c.state_width())));
@@ -631,11 +673,14 @@ pub fn fused(p: &HeadParams, c: &HeadConfig, frames: &Tensor, states: &Tensor, g
     let (b, n) = (fs[0], fs[1]);
     let kind = p.pos_f.kind();
     let (frames, states) = (frame_tokens(p, &frames.to_kind(kind)), states.to_kind(kind));
+    let frames = match patches {
+        Some(t) => frames + t.to_kind(kind),
+        None => frames,
+    };
     let q = queries(p, &states, goal);
     let kv = ln(&(frames + p.pos_f.narrow(0, 0, n).unsqueeze(1)), &p.ln_f).reshape([b, n * c.tokens, c.dim]);
     let allowed = causal_frames_mask(n, c.tokens, frames_device(p));
     let a = p.xattn.forward(&q, &kv, &kv, Some(&allowed), 0.0);
-    let _ = train; // nn.MultiheadAttention's dropout is 0 in DINO-CVA
     Ok(ln(&a, &p.ln_x))
 }
 
@@ -722,7 +767,7 @@ mod tests {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
     }
     fn fixture_config() -> HeadConfig {
-        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false }
+        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false }
     }
     fn io() -> BTreeMap<String, Tensor> {
         Tensor::read_safetensors(fixture("head_io.safetensors")).unwrap().into_iter().collect()
