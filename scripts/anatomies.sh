@@ -7,10 +7,11 @@
 #
 #   scripts/anatomies.sh WORK      # WORK: a folder with about 12 GB free
 #
-# On 2 cores (AMD EPYC, AVX-512) it takes about two hours: generation 8
-# minutes, the feature cache 12, the trainings 4, 9 and 18, each trial of
-# 90 runs about 7. Every step skips what is already there, so a stopped
-# run goes on where it was.
+# On 2 cores (AMD EPYC, AVX-512) it takes about three and a half hours:
+# generation 8 minutes, the feature cache 12 to 25, the trainings 4, 9 and
+# 18, each trial of 90 runs 7 to 12, the goal-patches policy 35, its DAgger
+# round 9 and its fine-tune 20. Every step skips what is already there, so
+# a stopped run goes on where it was.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:?usage: scripts/anatomies.sh WORK (a folder for the datasets, caches and checkpoints)}"
@@ -82,3 +83,26 @@ trial "$work/lstm30" "$trials/lstm-heldout"
 
 "$bin" curve --point 1="$trials/k1-heldout" --point 6="$trials/k6-heldout" --point 15="$trials/k15-heldout" \
   --point 30="$trials/k30-heldout" --seen 30="$trials/k30-seen" --out "$work/anatomies-curve.png"
+
+# Goal patches (training.md, *Goal patches*): m30 again with every frame
+# token reading the goal image's token at its patch (about 35 minutes),
+# then one DAgger round in training anatomies 0..9 (90 relabelled rollouts,
+# the expert taking over 2 s after a wrong branch) and a one-epoch fine-tune.
+train_patches() {
+  local out=$1 init=$2 epochs=$3 stride=$4 lr=$5 seed=$6
+  shift 6
+  [ -e "$out/policy.safetensors" ] && grep -q '^finished = true' "$out/policy.toml" && return
+  "$bin" train --data "$demos" --cache "$cache" --preset demo --split anatomy --threads 2 \
+    --window-stride "$stride" --val-stride 24 --epochs "$epochs" --patience "$epochs" --lr "$lr" --seed "$seed" \
+    --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches \
+    --init "$init" "$@" --out "$out"
+}
+train_patches "$work/m30p" "$root/policies/demo" 3 8 3e-4 21 --restat
+trial "$work/m30p" "$trials/k30p-heldout"
+if [ ! -e "$demos/rollouts-p1/.done" ]; then
+  "$bin" trial --checkpoint "$work/m30p" --targets all --runs 1 --seed 100 --anatomies 0..9 --timeout-s 30 \
+    --takeover-after 2 --relabel "$demos/rollouts-p1" --out "$trials/p1-relabel"
+  touch "$demos/rollouts-p1/.done"
+fi
+train_patches "$work/m30p-d1" "$work/m30p" 1 12 2e-4 23
+trial "$work/m30p-d1" "$trials/k30p-d1-heldout"
