@@ -536,20 +536,42 @@ mod tests {
     use super::*;
     use crate::policy::EncoderConfig;
 
-    #[test]
-    fn a_relative_goal_model_reads_each_windows_newest_frame_as_the_policy_does() {
-        tch::manual_seed(4);
+    /// A small DINO-CVA model, libtorch seeded with `seed` first, whose
+    /// variables named by a prefix in `moved` are set to noise * 0.5 +
+    /// `offset`, so LayerNorm, embeddings and zero-started projections matter.
+    fn small_dino(seed: i64, config: HeadConfig, moved: &[&str], offset: f64) -> Model {
+        tch::manual_seed(seed);
         let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
-        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", HeadConfig { goal_query: true, goal_relative: true, ..HeadConfig::small() }, src, Device::Cpu).unwrap();
-        let Model::Dino { policy, .. } = &model else { unreachable!() };
+        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", config, src, Device::Cpu).unwrap();
         {
             let _g = tch::no_grad_guard();
-            for (n, mut v) in policy.head.vs.variables() {
-                if n.starts_with("goal_proj") {
-                    v.copy_(&(v.randn_like() * 0.5));
+            for (n, mut v) in model.vs().variables() {
+                if moved.iter().any(|m| n.starts_with(m)) {
+                    v.copy_(&(v.randn_like() * 0.5 + offset));
                 }
             }
         }
+        model
+    }
+
+    fn zero_grads(vs: &nn::VarStore) {
+        for (_, v) in vs.variables() {
+            let mut g = v.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+    }
+
+    /// Every variable's gradient, by name (those that have one).
+    fn grads(vs: &nn::VarStore) -> BTreeMap<String, Tensor> {
+        vs.variables().into_iter().filter(|(_, v)| v.grad().defined()).map(|(n, v)| (n, v.grad().copy())).collect()
+    }
+
+    #[test]
+    fn a_relative_goal_model_reads_each_windows_newest_frame_as_the_policy_does() {
+        let model = small_dino(4, HeadConfig { goal_query: true, goal_relative: true, ..HeadConfig::small() }, &["goal_proj"], 0.0);
+        let Model::Dino { policy, .. } = &model else { unreachable!() };
         let c = policy.head.config.clone();
         let frames = Tensor::randn([12, c.tokens, c.dim], (Kind::Float, Device::Cpu));
         let idx: Vec<i64> = [0i64, 3].iter().flat_map(|&s| (0..c.seq_len).map(move |p| s + p)).collect();
@@ -573,20 +595,9 @@ mod tests {
 
     #[test]
     fn shared_frames_equal_the_plain_form_with_gradients() {
-        tch::manual_seed(3);
-        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
         // With the goal in the queries too, so that term is checked as well.
-        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", HeadConfig { goal_query: true, ..HeadConfig::small() }, src, Device::Cpu).unwrap();
+        let model = small_dino(3, HeadConfig { goal_query: true, ..HeadConfig::small() }, &["ln_f", "pos_", "goal_proj"], 0.5);
         let Model::Dino { policy, .. } = &model else { unreachable!() };
-        {
-            // Away from the initial LayerNorm so gamma and beta matter.
-            let _g = tch::no_grad_guard();
-            for (n, mut v) in policy.head.vs.variables() {
-                if n.starts_with("ln_f") || n.starts_with("pos_") || n.starts_with("goal_proj") {
-                    v.copy_(&(v.randn_like() * 0.5 + 0.5));
-                }
-            }
-        }
         let c = policy.head.config.clone();
         let frames = Tensor::randn([12, c.tokens, c.dim], (Kind::Float, Device::Cpu)) * 2.0 + 0.3;
         // Three windows: two neighbours and one elsewhere.
@@ -601,12 +612,7 @@ mod tests {
         assert!(diff < 1e-4, "shared vs plain differ by {diff}");
         // Gradients agree too.
         let grad = |y: &Tensor| {
-            for (_, v) in policy.head.vs.variables() {
-                let mut g = v.grad();
-                if g.defined() {
-                    let _ = g.zero_();
-                }
-            }
+            zero_grads(&policy.head.vs);
             y.sum(Kind::Float).backward();
             policy.head.p.pos_f.grad().copy()
         };
@@ -618,19 +624,9 @@ mod tests {
 
     #[test]
     fn the_factored_kernel_equals_the_plain_form_with_every_gradient() {
-        tch::manual_seed(5);
-        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
         let config = HeadConfig { goal_query: true, positions: true, ..HeadConfig::small() };
-        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", config, src, Device::Cpu).unwrap();
+        let model = small_dino(5, config, &["ln_f", "pos_", "goal_proj", "xattn.in_proj_bias"], 0.5);
         let Model::Dino { policy, .. } = &model else { unreachable!() };
-        {
-            let _g = tch::no_grad_guard();
-            for (n, mut v) in policy.head.vs.variables() {
-                if n.starts_with("ln_f") || n.starts_with("pos_") || n.starts_with("goal_proj") || n.starts_with("xattn.in_proj_bias") {
-                    v.copy_(&(v.randn_like() * 0.5 + 0.5));
-                }
-            }
-        }
         let c = policy.head.config.clone();
         let frames = Tensor::randn([14, c.tokens, c.dim], (Kind::Float, Device::Cpu)) * 2.0 + 0.3;
         // Four windows: neighbours, one elsewhere, one repeating its first frame (pre-roll).
@@ -640,25 +636,16 @@ mod tests {
         let states = Tensor::randn([4, c.seq_len, 6], (Kind::Float, Device::Cpu));
         let goal = Tensor::randn([4, c.dim], (Kind::Float, Device::Cpu));
         let weights = Tensor::randn([4, c.seq_len, c.dim], (Kind::Float, Device::Cpu));
-        let zero = || {
-            for (_, v) in policy.head.vs.variables() {
-                let mut g = v.grad();
-                if g.defined() {
-                    let _ = g.zero_();
-                }
-            }
-        };
-        let grads = || -> BTreeMap<String, Tensor> { policy.head.vs.variables().into_iter().filter(|(_, v)| v.grad().defined()).map(|(n, v)| (n, v.grad().copy())).collect() };
-        zero();
+        zero_grads(&policy.head.vs);
         let reference = fused_shared(&policy.head.p, &c, &frames, &idx, &states, Some(&goal)).unwrap();
         (&reference * &weights).sum(Kind::Float).backward();
-        let want = grads();
-        zero();
+        let want = grads(&policy.head.vs);
+        zero_grads(&policy.head.vs);
         let (h, deferred) = fused_factored(&policy.head.p, &c, &frames, &idx, &states, Some(&goal), true).unwrap();
         let diff = (&h - &reference).abs().max().double_value(&[]);
         assert!(diff < 1e-4, "outputs differ by {diff}");
         Pass(deferred).backward(&(&h * &weights).sum(Kind::Float)).unwrap();
-        let got = grads();
+        let got = grads(&policy.head.vs);
         for name in ["pos_f", "pos_s", "xattn.in_proj_weight", "xattn.in_proj_bias", "xattn.out_proj.weight", "ln_f.weight", "ln_f.bias", "ln_s.weight", "state_proj.weight", "axis_proj.weight", "goal_proj.weight", "ln_x.weight"] {
             let (w, g) = (&want[name], got.get(name).unwrap_or_else(|| panic!("no gradient for {name}")));
             let scale = w.abs().max().double_value(&[]).max(1e-3);
@@ -674,19 +661,9 @@ mod tests {
 
     #[test]
     fn a_goal_patches_model_equals_the_plain_head_and_its_kernel_gradients_reach_the_goal_projection() {
-        tch::manual_seed(6);
-        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
         let config = HeadConfig { goal_patches: true, positions: true, ..HeadConfig::small() };
-        let model = Model::new(ModelKind::DinoCva, Variant::Full, "small", config, src, Device::Cpu).unwrap();
+        let model = small_dino(6, config, &["ln_f", "pos_", "goal_patch_proj"], 0.0);
         let Model::Dino { policy, .. } = &model else { unreachable!() };
-        {
-            let _g = tch::no_grad_guard();
-            for (n, mut v) in policy.head.vs.variables() {
-                if n.starts_with("ln_f") || n.starts_with("pos_") || n.starts_with("goal_patch_proj") {
-                    v.copy_(&(v.randn_like() * 0.5));
-                }
-            }
-        }
         let c = policy.head.config.clone();
         let (n, opts) = (c.seq_len, (Kind::Float, Device::Cpu));
         // Two episodes: frames 0..9 (two neighbouring windows, goal 0) and 9..17 (goal 1).
@@ -721,13 +698,8 @@ mod tests {
         // states, before the temporal encoder's dropout).
         let weights = Tensor::randn([3, n, c.dim], opts);
         let p = &policy.head.p;
-        let grads = |kernel: bool| -> BTreeMap<String, Tensor> {
-            for (_, v) in policy.head.vs.variables() {
-                let mut g = v.grad();
-                if g.defined() {
-                    let _ = g.zero_();
-                }
-            }
+        let grads_through = |kernel: bool| -> BTreeMap<String, Tensor> {
+            zero_grads(&policy.head.vs);
             let gp = b.goal_patches.as_ref().unwrap();
             let with_goal = head::frame_tokens(p, &b.frames) + head::goal_patch_term(p, gp).unwrap();
             if kernel {
@@ -736,9 +708,9 @@ mod tests {
             } else {
                 (fused_shared(p, &c, &with_goal, &b.idx, &b.states, None).unwrap() * &weights).sum(Kind::Float).backward();
             }
-            policy.head.vs.variables().into_iter().filter(|(_, v)| v.grad().defined()).map(|(n, v)| (n, v.grad().copy())).collect()
+            grads(&policy.head.vs)
         };
-        let (want, got) = (grads(false), grads(true));
+        let (want, got) = (grads_through(false), grads_through(true));
         for name in ["goal_patch_proj.weight", "goal_patch_proj.bias", "xattn.in_proj_weight", "ln_f.weight", "pos_f"] {
             let (w, g) = (&want[name], got.get(name).unwrap_or_else(|| panic!("no gradient for {name}")));
             let scale = w.abs().max().double_value(&[]);

@@ -411,23 +411,19 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant, token_stats: boo
     }
     // The other way round would drop the checkpoint's goal projection
     // unseen (every other change of head shows as a missing or misshapen tensor).
-    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model)
-        && f.head.config.goal_query
-        && !m.head.config.goal_query
-    {
-        return Err(LearnError::file(&file, "has its goal in the state queries; add --goal-query to fine-tune it"));
-    }
-    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model)
-        && f.head.config.goal_patches
-        && !m.head.config.goal_patches
-    {
-        return Err(LearnError::file(&file, "reads the goal image patch by patch; add --goal-patches to fine-tune it"));
+    if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model) {
+        let (f, m) = (&f.head.config, &m.head.config);
+        for (had, has, what) in [(f.goal_query, m.goal_query, "has its goal in the state queries; add --goal-query"), (f.goal_patches, m.goal_patches, "reads the goal image patch by patch; add --goal-patches")] {
+            if had && !has {
+                return Err(LearnError::file(&file, format!("{what} to fine-tune it")));
+            }
+        }
     }
     // A goal-query (or goal-patches) head may start from one without it:
     // its projection stays at its zero start, so the fine-tune begins from
     // the same answers.
-    let fresh_goal_proj = |name: &str| name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.");
-    super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &fresh_goal_proj).map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset, encoder and head options)")))?;
+    super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &crate::policy::head::starts_at_zero)
+        .map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset, encoder and head options)")))?;
     model.toml_mut().stats = from.stats();
     model.toml_mut().position_stats = from.toml().position_stats;
     if let (Model::Dino { policy, .. }, Model::Dino { policy: f, .. }, true) = (&mut *model, &from, token_stats) {
@@ -888,12 +884,15 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let started = Instant::now();
         let (mut sum, mut count) = (0.0, 0usize);
         for (bi, bw) in bs.iter().enumerate() {
-            let mut b = make_batch(cache, bw, n, &input, &goals, &Goals::True, model.frame_input(), None);
+            let augment = o.goal_augment && model.uses_frames();
+            let patches = model.frame_input() == FrameInput::WithGoalPatches;
+            // Augmented goals are drawn below, and their images gathered then, once.
+            let inputs = if augment && patches { FrameInput::Frames } else { model.frame_input() };
+            let mut b = make_batch(cache, bw, n, &input, &goals, &Goals::True, inputs, None);
             if o.history_noise > 0.0 {
                 b.states = perturb_history(&b.states, o.history_noise);
             }
-            if o.goal_augment && model.uses_frames() {
-                let patches = b.goal_patches.is_some();
+            if augment {
                 let (goal, drawn) = augmented_goals(cache, bw, &pool, &goals, patches, &mut goal_rng);
                 b.goal = goal;
                 if patches {

@@ -396,8 +396,7 @@ impl Head {
                     p = p / seg;
                 }
                 let fan_in = *shape.last().unwrap_or(&1) as f64;
-                let init = if name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.") {
-                    // Zero: the queries start as the paper's (see `goal_query`).
+                let init = if starts_at_zero(&name) {
                     nn::Init::Const(0.0)
                 } else if name.contains("ln_") || name.contains("norm") {
                     if leaf == "weight" { nn::Init::Const(1.0) } else { nn::Init::Const(0.0) }
@@ -532,9 +531,8 @@ impl Head {
     }
 
     /// The prediction of the next raw state [B,3] from raw frame tokens
-    /// [B,N,P,d] and the goal image's CLS tokens [B,d].
-    /// `goal`: the goal image's tokens, [B, P, d], or its CLS tokens alone
-    /// [B, d] (enough for every head but a `goal_patches` one).
+    /// [B,N,P,d] and the goal image's tokens [B,P,d], or its CLS tokens
+    /// alone [B,d] (enough for every head but a `goal_patches` one).
     pub fn forward(&self, frames: &Tensor, states: &Tensor, goal: &Tensor, train: bool) -> Result<Tensor> {
         let patches = match (self.config.goal_patches, goal.dim()) {
             (true, 3) => goal_patch_term(&self.p, goal).map(|t| t.unsqueeze(1)),
@@ -544,11 +542,18 @@ impl Head {
         let goal = if goal.dim() == 3 { goal.select(1, 0) } else { goal.shallow_clone() };
         let goal = match self.config.goal_relative {
             true => relative_goal(&goal, &frames.select(1, -1).select(1, 0)),
-            false => goal.shallow_clone(),
+            false => goal,
         };
         let h = fused_with_patches(&self.p, &self.config, frames, states, Some(&goal), patches.as_ref())?;
         Ok(after_fusion(&self.p, &h, &goal, train))
     }
+}
+
+/// The projections beyond the paper that start at zero (`goal_proj`,
+/// `goal_patch_proj`), so a head with them starts as the paper's and a
+/// fine-tune from a head without them starts from that head's answers.
+pub fn starts_at_zero(name: &str) -> bool {
+    name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.")
 }
 
 fn config_fan_in(c: &HeadConfig, name: &str) -> f64 {
