@@ -237,6 +237,16 @@ fn a_port_held_by_a_cathnav_without_the_lock_names_that_cathnav() {
     // One cathnav drives the rig with its lock in one folder...
     let mut first =
         cathnav().args(["run", "--pad", "none", "--rig", &format!("serial:{pty}"), "--camera", &camera, "--seconds", "30"]).env("CATHNAV_LOCK_DIR", a.path()).stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    // It holds the port before anyone looks: a `rig status` that opened it
+    // first would have the first one refused instead.
+    let want = std::fs::canonicalize(&pty).unwrap();
+    let fds = format!("/proc/{}/fd", first.id());
+    for _ in 0..100 {
+        if std::fs::read_dir(&fds).into_iter().flatten().flatten().any(|fd| std::fs::read_link(fd.path()).is_ok_and(|t| t == want)) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
     // ...and `rig status` looks with another lock folder: the port refuses,
     // and the message says who holds it.
     let mut text = String::new();

@@ -265,6 +265,9 @@ pub fn main() -> ExitCode {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
     let cli = Cli::parse();
+    if runs_a_policy(cli.command.as_ref()) {
+        short_openmp_spin();
+    }
     let console = matches!(cli.command, None | Some(Command::Console(_)));
     let code: u8 = match run(cli) {
         Ok(()) => 0,
@@ -285,6 +288,47 @@ pub fn main() -> ExitCode {
         unsafe { libc::_exit(i32::from(code)) }
     }
     ExitCode::from(code)
+}
+
+/// Commands whose policy's attention runs on cathnav's own threads beside
+/// libtorch's (the engine's window kernel, training's cross-attention).
+/// Running again costs a second start (about 0.3 s, libtorch's loading), so
+/// only these do.
+fn runs_a_policy(c: Option<&Command>) -> bool {
+    use learn::LearnCommand as L;
+    match c {
+        None | Some(Command::Console(_) | Command::Bench(policy::BenchCommand::Policy(_))) => true,
+        Some(Command::Run(a)) => a.policy.is_some(),
+        Some(Command::Learn(l)) => matches!(l, L::Train(_) | L::Eval(_) | L::Trial(_) | L::TrainBench(_)),
+        Some(_) => false,
+    }
+}
+
+/// How long libtorch's OpenMP threads spin, waiting for work, once a
+/// parallel product ends (libgomp's `GOMP_SPINCOUNT`; its default, 300,000,
+/// spins for milliseconds). The engine's attention runs on threads of its
+/// own right after libtorch's products, and on two cores a spinning OpenMP
+/// thread took one of them from it: the paper preset's cached head took
+/// 0.64 of its time with a short spin (`bench policy`, release 16). libgomp
+/// reads the setting once, as the library loads, so the process runs
+/// itself again with it; one set by the user is kept.
+pub const OPENMP_SPIN: &str = "2000";
+
+fn short_openmp_spin() {
+    if std::env::var_os("GOMP_SPINCOUNT").is_some() || std::env::var_os("OMP_WAIT_POLICY").is_some() {
+        return;
+    }
+    let Ok(exe) = std::env::current_exe() else { return };
+    use std::os::unix::process::CommandExt as _;
+    // exec returns only if it failed: then go on as we are, a little slower.
+    let mut args = std::env::args_os();
+    let mut again = std::process::Command::new(exe);
+    if let Some(name) = args.next() {
+        // The name it was run by, for clap's usage lines.
+        again.arg0(name);
+    }
+    let err = again.args(args).env("GOMP_SPINCOUNT", OPENMP_SPIN).exec();
+    tracing::debug!("could not run again with GOMP_SPINCOUNT={OPENMP_SPIN}: {err}");
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {

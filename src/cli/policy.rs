@@ -406,15 +406,19 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         for _ in 0..n {
             core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, 0.1), Default::default()))])?;
         }
-        // The encoder, the cached head in causal blocks and in one block over
-        // the whole window, and the engine's whole step, taken in turn.
+        // The encoder, the engine's cached head (on a CPU in f32, the
+        // window kernel), the same head through libtorch in causal blocks
+        // (CUDA's path) and in one block over the whole window, and the
+        // engine's whole step, taken in turn.
         let block = crate::policy::engine::QUERY_BLOCK;
         let mut tick = 0u32;
-        let measured = measure_alternately(["encoder, one frame", "head, cached keys (engine)", "head, cached keys, one block (no causal skipping)", "engine step (encode new frame + cached head)"], prec, a.steps, |i| {
+        let names = ["encoder, one frame", "head, cached keys (engine)", "head, cached keys, libtorch causal blocks", "head, cached keys, libtorch one block", "engine step (encode new frame + cached head)"];
+        let measured = measure_alternately(names, prec, a.steps, |i| {
             match i {
                 0 => drop(enc.forward(&x)?),
-                1 => drop(core.predict_with_block(block)?),
-                2 => drop(core.predict_with_block(n)?),
+                1 => drop(core.predict()?),
+                2 => drop(core.predict_with_block(block)?),
+                3 => drop(core.predict_with_block(n)?),
                 _ => {
                     tick += 1;
                     core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, (tick % 10) as f32 / 10.0), Default::default()))])?;
@@ -424,14 +428,14 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
             sync();
             Ok(())
         })?;
-        let [encoder, blocks, whole, step] = measured;
+        let [encoder, engine_head, blocks, whole, step] = measured;
         ratios.push(format!(
             "{prec:?}: the encoder takes {:.2}x its floor at the encoder's own product shape ({floor_ms:.1} ms) and {:.2}x its floor at the 2048-cubed rate ({large_floor_ms:.1} ms); the cached head is {:.2} of the encoder's time",
             encoder.p50_ms / floor_ms,
             encoder.p50_ms / large_floor_ms,
-            blocks.p50_ms / encoder.p50_ms
+            engine_head.p50_ms / encoder.p50_ms
         ));
-        rows.extend([encoder, blocks, whole]);
+        rows.extend([encoder, engine_head, blocks, whole]);
         let params = policy.head.params_as(kind)?.map(&|t| t.to_device(dev));
         let tokens = Tensor::randn([1, n, p, d], (Kind::Float, dev));
         let states = Tensor::randn([1, n, 3], (Kind::Float, dev));
@@ -442,6 +446,22 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         })?);
         rows.push(step);
+        // Memory the step touches for the first time: a step that reuses
+        // its buffers faults in no new pages once warm.
+        let faults = || {
+            // SAFETY: getrusage writes the struct it is given; zeroed is a valid rusage.
+            let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+            unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+            u.ru_minflt as f64
+        };
+        let (before, k) = (faults(), 20);
+        for i in 0..k {
+            core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, (i % 10) as f32 / 10.0), Default::default()))])?;
+            core.predict()?;
+        }
+        let per_step = (faults() - before) / k as f64;
+        eprintln!("  {prec:?}: {per_step:.0} page faults per engine step (new memory touched), over {k} steps");
+        rows.push(Row { what: "page faults per engine step (new memory touched)".into(), precision: format!("{prec:?}").to_lowercase(), steps: k, p50_ms: per_step, p99_ms: per_step });
         let window = x.repeat([n, 1, 1, 1]);
         rows.push(measure("plain step (encode whole window + plain head)", prec, a.plain_steps, || {
             let mut ts = Vec::new();

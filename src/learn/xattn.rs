@@ -24,6 +24,8 @@
 use std::ops::Range;
 use std::sync::Mutex;
 
+use crate::policy::kernel::{self, WORKER_FAILED, dot, gemm, head_groups, max, on_threads};
+
 /// Buffers kept between batches. A fresh allocation of hundreds of MB is
 /// paged in on first write, and two threads faulting pages at once contend
 /// for the process's memory map: that doubled a backward pass. Reused ones
@@ -154,190 +156,6 @@ impl Inputs<'_> {
     }
 }
 
-/// MKL's sgemm, from the libtorch the binary already loads (PyTorch's
-/// x86 wheels carry it): on these small operands its no-copy kernels beat
-/// matrixmultiply's pack-then-multiply, by about a tenth of a paper step.
-/// Used only with `CATHNAV_GEMM=mkl`: MKL may pick its kernels by the
-/// operands' memory alignment (short of its process-wide reproducibility
-/// mode), which the pooled buffers do not fix, so two runs of one seed
-/// could differ in the last bits; matrixmultiply packs into its own
-/// buffers and always adds in the same order. Looked up at run time, so a
-/// libtorch without MKL falls back to matrixmultiply.
-type FortranSgemm =
-    unsafe extern "C" fn(*const libc::c_char, *const libc::c_char, *const libc::c_int, *const libc::c_int, *const libc::c_int, *const f32, *const f32, *const libc::c_int, *const f32, *const libc::c_int, *const f32, *mut f32, *const libc::c_int);
-// The exported name is the Fortran binding: its argument by reference.
-type SetThreadsLocal = unsafe extern "C" fn(*const libc::c_int) -> libc::c_int;
-
-struct Mkl {
-    sgemm: FortranSgemm,
-    threads_local: SetThreadsLocal,
-}
-
-fn mkl() -> Option<&'static Mkl> {
-    static MKL: std::sync::OnceLock<Option<Mkl>> = std::sync::OnceLock::new();
-    MKL.get_or_init(|| {
-        // SAFETY: dlsym with RTLD_DEFAULT only looks a name up; the two
-        // symbols are MKL's LP64 Fortran sgemm and its per-thread setting,
-        // whose C signatures are the types above. A 2x2 product checks it.
-        let mkl = unsafe {
-            let g = libc::dlsym(libc::RTLD_DEFAULT, c"sgemm_".as_ptr());
-            let t = libc::dlsym(libc::RTLD_DEFAULT, c"mkl_set_num_threads_local".as_ptr());
-            if g.is_null() || t.is_null() {
-                return None;
-            }
-            Mkl { sgemm: std::mem::transmute::<*mut libc::c_void, FortranSgemm>(g), threads_local: std::mem::transmute::<*mut libc::c_void, SetThreadsLocal>(t) }
-        };
-        let (a, b) = ([1f32, 2.0, 3.0, 4.0], [5f32, 6.0, 7.0, 8.0]);
-        let mut c = [0f32; 4];
-        mkl_gemm(&mkl, 2, 2, 2, &a, 2, 1, &b, 1, 2, 0.0, &mut c, 2);
-        (c == [17.0, 23.0, 39.0, 53.0]).then_some(mkl)
-    })
-    .as_ref()
-}
-
-/// MKL when asked for (`CATHNAV_GEMM=mkl`) and found.
-fn use_mkl() -> Option<&'static Mkl> {
-    static WANTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    if *WANTED.get_or_init(|| std::env::var_os("CATHNAV_GEMM").is_some_and(|v| v == "mkl")) { mkl() } else { None }
-}
-
-/// Each kernel thread multiplies on its own: MKL must not open a team of
-/// its own inside it.
-fn single_threaded_gemm() {
-    if let Some(m) = use_mkl() {
-        // SAFETY: sets a thread-local MKL setting; no memory is touched.
-        unsafe {
-            (m.threads_local)(&1);
-        }
-    }
-}
-
-const WORKER_FAILED: &str = "cross-attention kernel: a worker thread failed";
-
-/// Runs `work` on every item (a group of heads, with what it owns), each
-/// on its own thread; the results in item order, None if any panicked.
-/// (Running the last on the calling thread instead measured no faster.)
-fn on_threads<I: Send, T: Send>(items: Vec<I>, work: impl Fn(I) -> Vec<T> + Sync) -> Option<Vec<T>> {
-    let work = &work;
-    std::thread::scope(|s| {
-        let handles: Vec<_> = items
-            .into_iter()
-            .map(|item| {
-                s.spawn(move || {
-                    single_threaded_gemm();
-                    work(item)
-                })
-            })
-            .collect();
-        let mut all = Vec::new();
-        for h in handles {
-            all.extend(h.join().ok()?);
-        }
-        Some(all)
-    })
-}
-
-/// Row-major C [m, n] (unit column stride) = A B + beta C through MKL's
-/// column-major sgemm: C^T = B^T A^T. Each operand has one unit stride.
-#[allow(clippy::too_many_arguments)]
-fn mkl_gemm(m_: &Mkl, m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f32], rsb: usize, csb: usize, beta: f32, c: &mut [f32], rsc: usize) -> bool {
-    let (ta, lda) = match (csb, rsb) {
-        (1, r) => (b'N', r),
-        (cs, 1) => (b'T', cs),
-        _ => return false,
-    };
-    let (tb, ldb) = match (csa, rsa) {
-        (1, r) => (b'N', r),
-        (cs, 1) => (b'T', cs),
-        _ => return false,
-    };
-    // MKL refuses (with a message, leaving C) a leading dimension shorter
-    // than the stored matrix's rows: leave those to matrixmultiply.
-    let first_rows = if ta == b'N' { n } else { k };
-    let second_rows = if tb == b'N' { k } else { m };
-    if lda < first_rows || ldb < second_rows || rsc < n {
-        return false;
-    }
-    let int = |v: usize| libc::c_int::try_from(v.max(1)).ok();
-    let (Some(mi), Some(ni), Some(ki), Some(lda), Some(ldb), Some(ldc)) = (int(n), int(m), int(k), int(lda), int(ldb), int(rsc)) else { return false };
-    let (ta, tb) = (ta as libc::c_char, tb as libc::c_char);
-    let alpha = 1f32;
-    // SAFETY: the caller has checked every index against the slices; the
-    // leading dimensions are the strides, so MKL reads and writes only those.
-    unsafe {
-        (m_.sgemm)(&ta, &tb, &mi, &ni, &ki, &alpha, b.as_ptr(), &lda, a.as_ptr(), &ldb, &beta, c.as_mut_ptr(), &ldc);
-    }
-    true
-}
-
-/// C = A B + beta C over strided matrices; the slices bound every access.
-#[allow(clippy::too_many_arguments)]
-fn gemm(m: usize, k: usize, n: usize, a: &[f32], rsa: usize, csa: usize, b: &[f32], rsb: usize, csb: usize, beta: f32, c: &mut [f32], rsc: usize, csc: usize) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    let last = |r: usize, rs: usize, cols: usize, cs: usize| (r - 1) * rs + (cols - 1) * cs;
-    assert!(k == 0 || (last(m, rsa, k, csa) < a.len() && last(k, rsb, n, csb) < b.len()), "gemm operand out of bounds");
-    assert!(last(m, rsc, n, csc) < c.len(), "gemm output out of bounds");
-    if k > 0
-        && csc == 1
-        && let Some(mk) = use_mkl()
-        && mkl_gemm(mk, m, k, n, a, rsa, csa, b, rsb, csb, beta, c, rsc)
-    {
-        return;
-    }
-    // SAFETY: every index touched is within the slices (checked above), and
-    // C's strides are non-zero and C does not alias A or B (&mut borrow).
-    unsafe {
-        matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), rsa as isize, csa as isize, b.as_ptr(), rsb as isize, csb as isize, beta, c.as_mut_ptr(), rsc as isize, csc as isize);
-    }
-}
-
-// Sums and maxima in eight lanes: a float reduction in one accumulator is
-// a chain the compiler must keep in order, so it stays scalar.
-const LANES: usize = 8;
-
-#[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
-    for (x, y) in ca.zip(cb) {
-        for l in 0..LANES {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-#[inline(always)]
-fn sum(v: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let c = v.chunks_exact(LANES);
-    let tail: f32 = c.remainder().iter().sum();
-    for x in c {
-        for l in 0..LANES {
-            acc[l] += x[l];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-#[inline(always)]
-fn max(v: &[f32]) -> f32 {
-    let mut acc = [f32::NEG_INFINITY; LANES];
-    let c = v.chunks_exact(LANES);
-    let tail = c.remainder().iter().fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
-    for x in c {
-        for l in 0..LANES {
-            acc[l] = if x[l] > acc[l] { x[l] } else { acc[l] };
-        }
-    }
-    acc.iter().fold(tail, |m, &x| if x > m { x } else { m })
-}
-
 /// Per-head column blocks [rows, hd], in head order, as one [rows, d].
 fn interleave<'a>(parts: impl Iterator<Item = &'a [f32]>, rows: usize, d: usize, hd: usize) -> Vec<f32> {
     let mut full = vec![0f32; rows * d];
@@ -347,12 +165,6 @@ fn interleave<'a>(parts: impl Iterator<Item = &'a [f32]>, rows: usize, d: usize,
         }
     }
     full
-}
-
-/// Heads split among threads, as even as they go.
-fn head_groups(heads: usize, threads: usize) -> Vec<Range<usize>> {
-    let t = threads.clamp(1, heads);
-    (0..t).map(|i| (i * heads / t)..((i + 1) * heads / t)).collect()
 }
 
 /// One block: window w's queries t = p..N against the frame at its position p.
@@ -474,10 +286,7 @@ fn forward_head(x: &Inputs, plan: &Plan, h: usize) -> HeadForward {
                 let (row, local) = (blk.row + t - p, blk.row - g.row + t - p);
                 let c = dot(&qs[local * hd..(local + 1) * hd], bk);
                 let (yr, sr) = (&mut scores[row * pt..(row + 1) * pt], &mut weights[row * pt..(row + 1) * pt]);
-                for ((yj, sj), ij) in yr.iter_mut().zip(sr.iter_mut()).zip(inv) {
-                    *yj += c;
-                    *sj = *yj * ij;
-                }
+                kernel::add_then_scale(yr, c, inv, sr);
                 rowmax[w * n + t] = rowmax[w * n + t].max(max(sr));
             }
         }
@@ -487,10 +296,7 @@ fn forward_head(x: &Inputs, plan: &Plan, h: usize) -> HeadForward {
             let row = blk.row + t - blk.p;
             let m = rowmax[blk.w * n + t];
             let sr = &mut weights[row * pt..(row + 1) * pt];
-            for v in sr.iter_mut() {
-                *v = exp_nonpositive(*v - m);
-            }
-            rowsum[blk.w * n + t] += sum(sr);
+            rowsum[blk.w * n + t] += kernel::exp_shifted(sr, m);
         }
     }
     // Weights, then O = sum over blocks of (P inv) A_v + r B_v.
@@ -504,40 +310,14 @@ fn forward_head(x: &Inputs, plan: &Plan, h: usize) -> HeadForward {
                 let l = 1.0 / rowsum[w * n + t];
                 let pr = &mut weights[row * pt..(row + 1) * pt];
                 let sc = &mut scratch[local * pt..(local + 1) * pt];
-                for ((pj, sj), ij) in pr.iter_mut().zip(sc.iter_mut()).zip(inv) {
-                    *pj *= l;
-                    *sj = *pj * ij;
-                }
-                let rs = sum(sc);
-                let o = &mut out[(w * n + t) * hd..(w * n + t + 1) * hd];
-                for (ok, bk) in o.iter_mut().zip(bv) {
-                    *ok += rs * bk;
-                }
+                let rs = kernel::scale_weigh(pr, l, inv, sc);
+                kernel::axpy(&mut out[(w * n + t) * hd..(w * n + t + 1) * hd], rs, bv);
             }
         }
         gemm(g.rows, pt, hd, &scratch, pt, 1, &x.av[x.frame(h, g.f)..], hd, 1, 0.0, &mut os, hd, 1);
         scatter_add(&os, plan, g, n, hd, &mut out);
     }
     HeadForward { out, weights, scores }
-}
-
-/// exp(x) for x <= 0, to about 2 ulp; a polynomial the compiler vectorises
-/// (libm's expf is a call per element, and this loop runs 40 million times
-/// per batch of the paper preset).
-#[inline(always)]
-fn exp_nonpositive(x: f32) -> f32 {
-    let x = x.max(-87.0);
-    // x = k ln2 + r, |r| <= ln2 / 2
-    // Adding 1.5 * 2^23 rounds to an integer, which then sits in the low
-    // bits of the sum: k comes out as a float and as an integer with no
-    // float-to-int conversion (a scalar instruction and a branch per element).
-    const ROUND: f32 = 12_582_912.0;
-    let t = x * std::f32::consts::LOG2_E + ROUND;
-    let k = t - ROUND;
-    let ki = t.to_bits().wrapping_sub(ROUND.to_bits());
-    let r = x - k * 0.693_145_75 - k * 1.428_606_8e-6;
-    let p = 1.0 + r * (1.0 + r * (0.5 + r * (0.166_666_67 + r * (0.041_666_41 + r * (0.008_333_452 + r * (0.001_394_796_2 + r * 0.000_198_527_6))))));
-    p * f32::from_bits(ki.wrapping_add(127) << 23)
 }
 
 /// Microseconds spent in `forward` and `backward` since the last `take_timings`.
@@ -609,24 +389,11 @@ fn backward_head(x: &Inputs, plan: &Plan, saved: &Saved, dout: &[f32], h: usize,
                 let dot_o = &dos[local * hd..(local + 1) * hd];
                 let e = dot(dot_o, bv);
                 let pr = &weights[row * pt..(row + 1) * pt];
-                let pir = &mut pinv[local * pt..(local + 1) * pt];
-                for ((a, pj), ij) in pir.iter_mut().zip(pr).zip(inv) {
-                    *a = pj * ij;
-                }
-                let rs = sum(pir);
-                for (gb, o) in g.bv[p * hd..(p + 1) * hd].iter_mut().zip(dot_o) {
-                    *gb += rs * o;
-                }
+                let rs = kernel::product(&mut pinv[local * pt..(local + 1) * pt], pr, inv);
+                kernel::axpy(&mut g.bv[p * hd..(p + 1) * hd], rs, dot_o);
                 let dpr = &mut dp[local * pt..(local + 1) * pt];
                 let (yr, dinv) = (&scores[row * pt..(row + 1) * pt], &mut g.inv[(w * n + p) * pt..(w * n + p + 1) * pt]);
-                let dt = drow[w * n + t];
-                for j in 0..pt {
-                    let dpp = dpr[j] + e;
-                    let ds = pr[j] * (dpp * inv[j] - dt);
-                    dinv[j] += dpp * pr[j] + ds * yr[j];
-                    dpr[j] = ds * inv[j];
-                }
-                dsum[local] = sum(dpr);
+                dsum[local] = kernel::softmax_back(dpr, pr, inv, yr, dinv, e, drow[w * n + t]);
             }
         }
         // dA_v[f] += (P inv)^T dO
@@ -641,10 +408,8 @@ fn backward_head(x: &Inputs, plan: &Plan, saved: &Saved, dout: &[f32], h: usize,
             for t in p..n {
                 let local = blk.row - grp.row + t - p;
                 let qt = &qs[local * hd..(local + 1) * hd];
-                for ((gq, gbk), (b, q)) in g.q[(w * n + t) * hd..(w * n + t + 1) * hd].iter_mut().zip(g.bk[p * hd..(p + 1) * hd].iter_mut()).zip(bk.iter().zip(qt)) {
-                    *gq += dsum[local] * b;
-                    *gbk += dsum[local] * q;
-                }
+                kernel::axpy(&mut g.q[(w * n + t) * hd..(w * n + t + 1) * hd], dsum[local], bk);
+                kernel::axpy(&mut g.bk[p * hd..(p + 1) * hd], dsum[local], qt);
             }
         }
     }
@@ -698,50 +463,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn mkl_is_found_and_agrees_with_matrixmultiply_on_every_layout_the_kernel_uses() {
-        // PyTorch's x86 wheels carry MKL (`CATHNAV_GEMM=mkl` uses it).
-        let Some(mk) = mkl() else { panic!("MKL's sgemm_ was not found in the loaded libtorch") };
-        let (m, k, n) = (7, 5, 9);
-        let a: Vec<f32> = (0..m * k * 3).map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0).collect();
-        let b: Vec<f32> = (0..k * n * 3).map(|i| ((i * 19 % 29) as f32 - 14.0) / 9.0).collect();
-        // (rsa, csa) and (rsb, csb): row-major, transposed, and with a row stride past the width.
-        let a_layouts = [(k, 1), (1, m), (2 * k, 1), (1, 2 * m)];
-        let b_layouts = [(n, 1), (1, k), (3 * n, 1), (1, 2 * k)];
-        // A row stride below the width (rows overlapping) is MKL's to refuse: matrixmultiply takes it.
-        let mut c = vec![0f32; m * n];
-        assert!(!mkl_gemm(mk, m, k, n, &a, k, 1, &b, n - 1, 1, 0.0, &mut c, n), "a short leading dimension reached MKL");
-        for &(rsa, csa) in &a_layouts {
-            for &(rsb, csb) in &b_layouts {
-                for beta in [0.0, 1.0] {
-                    let rsc = n + 2;
-                    let c0: Vec<f32> = (0..m * rsc).map(|i| (i % 5) as f32).collect();
-                    let (mut c1, mut c2) = (c0.clone(), c0.clone());
-                    assert!(mkl_gemm(mk, m, k, n, &a, rsa, csa, &b, rsb, csb, beta, &mut c1, rsc));
-                    unsafe {
-                        matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), rsa as isize, csa as isize, b.as_ptr(), rsb as isize, csb as isize, beta, c2.as_mut_ptr(), rsc as isize, 1);
-                    }
-                    for (i, (x, y)) in c1.iter().zip(&c2).enumerate() {
-                        assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "layout a ({rsa},{csa}) b ({rsb},{csb}) beta {beta}: element {i} {x} against {y}");
-                    }
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn exp_matches_libm_where_softmax_reads_it() {
-        for i in 0..=86_900 {
-            let x = -(i as f32) * 0.001;
-            let (a, b) = (exp_nonpositive(x), x.exp());
-            assert!((a - b).abs() <= 4.0 * f32::EPSILON * b, "exp({x}): {a} against {b}");
-        }
-        // Below, a weight of 1e-38 against a row maximum's 1: nothing.
-        for x in [-87.5f32, -100.0, -1e30, f32::NEG_INFINITY] {
-            assert!(exp_nonpositive(x) <= 1.7e-38, "exp({x})");
-        }
-    }
-
-    #[test]
     fn the_plan_stacks_every_block_of_a_frame_once_in_consecutive_rows() {
         // Two windows of four over five frames, the second repeating a frame (a pre-roll).
         let idx = [0, 1, 2, 3, 1, 1, 3, 4];
@@ -765,14 +486,6 @@ mod tests {
         // Frame 1: window 0 at 1 (3 rows), window 1 at 0 and 1 (4 + 3).
         assert_eq!(plan.groups[1].rows, 10);
         assert_eq!(plan.max_rows, 10);
-    }
-
-    #[test]
-    fn head_groups_cover_every_head_once() {
-        for (heads, threads) in [(8, 2), (4, 3), (1, 4), (5, 1)] {
-            let all: Vec<usize> = head_groups(heads, threads).into_iter().flatten().collect();
-            assert_eq!(all, (0..heads).collect::<Vec<_>>());
-        }
     }
 
     #[test]

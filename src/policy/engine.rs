@@ -12,7 +12,7 @@ use tch::{Device, Kind, Tensor};
 use super::checkpoint::{Policy, StateInput, TickState, Variant};
 use super::encoder::{Encoder, preprocess};
 use super::error::{PolicyError, Result};
-use super::fast::{Decomposed, FrameCache};
+use super::fast::{AttendScratch, Decomposed, WindowInputs};
 use super::head::{self, HeadConfig, HeadParams, causal_frames_mask};
 use crate::rig::{Frame, JoystickState};
 
@@ -66,7 +66,9 @@ pub struct EngineCore {
     /// Cached frames, each written twice (slots s and s + N) so that the
     /// window, oldest first, is always the contiguous slots
     /// `start..start + N`: no copy to rotate, and causal blocks are slices.
-    ring: FrameCache,
+    ring: Ring,
+    /// The CPU attention's buffers, kept between steps.
+    scratch: std::sync::Mutex<AttendScratch>,
     /// z-scored state rows (`StateInput::width` numbers each, slot after
     /// slot), doubled the same way, so the window's rows are one slice.
     states: Vec<f32>,
@@ -96,6 +98,22 @@ pub struct EngineCore {
     variant: Variant,
 }
 
+/// The window's cached frames (`policy::fast`'s parts), slot-major.
+struct Ring {
+    /// Each frame's centred tokens dotted with every window position's
+    /// centred embedding, fc.ec_j [2N, N, P]: with |fc|^2, the LayerNorm's
+    /// 1/sigma of a frame at any position, without reading its tokens again
+    /// each step (the [N, P, d] pass this replaces read 20 MB a step for
+    /// the paper preset).
+    fe: Tensor,
+    /// |fc|^2 per token [2N, P].
+    fc2: Tensor,
+    /// A_f for keys and values, head-major [h, 2N, P, hd], so attention
+    /// reads each head's frames without a copy.
+    ak: Tensor,
+    av: Tensor,
+}
+
 /// Queries per causal block: block c attends only to the frames up to its
 /// last query, so about 60 % of the full score matrix is computed.
 pub const QUERY_BLOCK: i64 = 10;
@@ -114,9 +132,8 @@ impl EngineCore {
         let c = policy.head.config.clone();
         let slots = 2 * c.seq_len;
         let z = |w: i64| Tensor::zeros([slots, c.tokens, w], (kind, device));
-        // Keys' and values' parts head-major [h, 2N, P, hd], so attention reads them without a copy.
         let hm = || Tensor::zeros([c.heads, slots, c.tokens, c.dim / c.heads], (kind, device));
-        let ring = FrameCache { fc: z(c.dim), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
+        let ring = Ring { fe: Tensor::zeros([slots, c.seq_len, c.tokens], (kind, device)), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
         let input = policy.state_input();
         let normed = c.goal_patches.then(|| z(c.dim));
         let mut core = EngineCore {
@@ -127,6 +144,7 @@ impl EngineCore {
             params,
             dec,
             ring,
+            scratch: Default::default(),
             start: 0,
             pushed: 0,
             goal_cls: Tensor::new(),
@@ -176,7 +194,7 @@ impl EngineCore {
         let c = self.dec.frame(&(normed + term.unsqueeze(0)));
         let (p, h) = (self.config.tokens, self.config.heads);
         let (slots, hd) = (2 * self.config.seq_len, self.config.dim / h);
-        self.ring.fc.copy_(&c.fc);
+        self.ring.fe.copy_(&self.dec.ec.matmul(&c.fc.transpose(-1, -2)));
         self.ring.fc2.copy_(&c.fc2);
         self.ring.ak.copy_(&c.ak.reshape([slots, p, h, hd]).permute([2, 0, 1, 3]));
         self.ring.av.copy_(&c.av.reshape([slots, p, h, hd]).permute([2, 0, 1, 3]));
@@ -215,9 +233,10 @@ impl EngineCore {
         let (p, h) = (self.config.tokens, self.config.heads);
         let hd = self.config.dim / h;
         let (ak, av) = (c.ak.reshape([p, h, hd]).transpose(0, 1), c.av.reshape([p, h, hd]).transpose(0, 1));
+        let fe = self.dec.ec.matmul(&c.fc.tr()); // [N, P]
         for &s in &slots {
             let s64 = s as i64;
-            self.ring.fc.get(s64).copy_(&c.fc);
+            self.ring.fe.get(s64).copy_(&fe);
             self.ring.fc2.get(s64).copy_(&c.fc2);
             self.ring.ak.select(1, s64).copy_(&ak);
             self.ring.av.select(1, s64).copy_(&av);
@@ -260,8 +279,68 @@ impl EngineCore {
     /// sum_j a_j V_j = (a*s) A^v + (per-frame sums of a*s) B^v + c^v. The
     /// term q.c is the same for every key of a query, so softmax drops it.
     /// Queries go in causal blocks: block [t0, t1) reads frames 0..t1 only.
+    ///
+    /// On the CPU in f32 the attention is `fast::attend`'s kernel, which
+    /// reads each frame once for all the queries that see it; elsewhere
+    /// (CUDA, or the head in another precision), libtorch's causal blocks.
     pub fn fused(&self) -> Result<Tensor> {
-        self.fused_with_block(QUERY_BLOCK)
+        if self.device == Device::Cpu && self.kind == Kind::Float { self.fused_on_kernel() } else { self.fused_with_block(QUERY_BLOCK) }
+    }
+
+    /// The window's per-token LayerNorm factor 1/sigma [n, P], from the
+    /// cached dots: the frame at position j against position j's embedding.
+    fn window_inv(&self) -> Tensor {
+        let c = &self.config;
+        let (n, w0) = (c.seq_len, self.start as i64);
+        let fc2 = self.ring.fc2.narrow(0, w0, n);
+        let dot = self.ring.fe.narrow(0, w0, n).diagonal(0, 0, 1).tr(); // [n, P]
+        ((fc2 + dot * 2.0 + self.dec.ec2.unsqueeze(-1)) / c.dim as f64 + head::HEAD_LN_EPS).rsqrt()
+    }
+
+    /// The window's z-scored states [1, n, width] and its scaled queries [1, n, d].
+    fn window_queries(&self) -> Tensor {
+        let c = &self.config;
+        let n = c.seq_len;
+        let width = self.input.width();
+        let window = &self.states[self.start * width..(self.start + n as usize) * width];
+        let st = Tensor::from_slice(window).reshape([1, n, width as i64]).to_device(self.device).to_kind(self.kind);
+        let w = self.params.xattn.in_w.chunk(3, 0);
+        let b = self.params.xattn.in_b.chunk(3, 0);
+        head::queries_with(&self.params, &st, self.goal_term.as_ref()).linear(&w[0], Some(&b[0])) * (1.0 / ((c.dim / c.heads) as f64).sqrt())
+    }
+
+    /// `fused` through the CPU kernel.
+    fn fused_on_kernel(&self) -> Result<Tensor> {
+        if self.pushed == 0 {
+            return Err(PolicyError::Input("no frame yet".into()));
+        }
+        let _g = tch::no_grad_guard();
+        let c = &self.config;
+        let (n, d) = (c.seq_len, c.dim);
+        let (inv, q) = (self.window_inv().contiguous(), self.window_queries().contiguous());
+        fn slice(t: &Tensor) -> Result<&[f32]> {
+            super::kernel::f32_slice(t).ok_or_else(|| PolicyError::Input("the engine's cache is not contiguous f32 on the CPU".into()))
+        }
+        let x = WindowInputs {
+            n: n as usize,
+            p: c.tokens as usize,
+            d: d as usize,
+            heads: c.heads as usize,
+            q: slice(&q)?,
+            ak: slice(&self.ring.ak)?,
+            av: slice(&self.ring.av)?,
+            slots: 2 * n as usize,
+            start: self.start,
+            bk: slice(&self.dec.bk)?,
+            bv: slice(&self.dec.bv)?,
+            inv: slice(&inv)?,
+        };
+        let threads = tch::get_num_threads().max(1) as usize;
+        let mut scratch = self.scratch.lock().map_err(|_| PolicyError::Input("the engine's attention buffers were poisoned by a failed step".into()))?;
+        let out = super::fast::attend(&x, threads, &mut scratch).map_err(PolicyError::Input)?;
+        let o = Tensor::from_slice(out).reshape([1, n, d]) + &self.dec.cv;
+        let o = o.linear(&self.params.xattn.out_w, Some(&self.params.xattn.out_b));
+        Ok(head::ln(&o, &self.params.ln_x))
     }
 
     /// `fused` with queries in blocks of `block` (the window's length: one
@@ -278,20 +357,12 @@ impl EngineCore {
         let w0 = self.start as i64;
         let dec = &self.dec;
         // The window, oldest first: contiguous views of the doubled ring.
-        let fc = self.ring.fc.narrow(0, w0, n); // [n, P, d]
-        let fc2 = self.ring.fc2.narrow(0, w0, n); // [n, P]
         let ak = self.ring.ak.narrow(1, w0, n).reshape([h, n * p, hd]);
         let av = self.ring.av.narrow(1, w0, n).reshape([h, n * p, hd]);
         // The per-token factor 1/sigma for every token at its position.
-        let dot = fc.matmul(&dec.ec.unsqueeze(-1)).squeeze_dim(-1); // [n, P]
-        let inv = ((fc2 + dot * 2.0 + dec.ec2.unsqueeze(-1)) / d as f64 + head::HEAD_LN_EPS).rsqrt(); // [n, P]
-        let width = self.input.width();
-        let window = &self.states[self.start * width..(self.start + n as usize) * width];
-        let st = Tensor::from_slice(window).reshape([1, n, width as i64]).to_device(self.device).to_kind(self.kind);
-        let w = self.params.xattn.in_w.chunk(3, 0);
-        let b = self.params.xattn.in_b.chunk(3, 0);
+        let inv = self.window_inv(); // [n, P]
         // Scaled queries, per head [h, n, hd].
-        let q = (head::queries_with(&self.params, &st, self.goal_term.as_ref()).linear(&w[0], Some(&b[0])) * (1.0 / (hd as f64).sqrt())).reshape([n, h, hd]).transpose(0, 1);
+        let q = self.window_queries().reshape([n, h, hd]).transpose(0, 1);
         let per_head = |t: &Tensor| t.reshape([n, h, hd]).transpose(0, 1); // [h, n, hd]
         let (bk, bv) = (per_head(&dec.bk), per_head(&dec.bv));
         let s2 = q.matmul(&bk.transpose(1, 2)); // [h, n(queries), n(frames)]
@@ -322,18 +393,30 @@ impl EngineCore {
 
     /// The head's answer on the window: the next state (raw units), first.
     pub fn predict(&self) -> Result<JoystickState> {
-        self.predict_with_block(QUERY_BLOCK)
+        Self::first_of(self.answer(None)?)
     }
 
+    /// `predict` with libtorch's causal blocks of `block` queries,
+    /// whatever the device (`bench policy` sets them beside the kernel).
     pub fn predict_with_block(&self, block: i64) -> Result<JoystickState> {
-        let v = self.answer(block)?;
-        Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
+        Self::first_of(self.answer(Some(block))?)
     }
 
-    /// The head's K commands (3 numbers each) on the window.
-    fn answer(&self, block: i64) -> Result<Vec<f32>> {
+    fn first_of(v: Vec<f32>) -> Result<JoystickState> {
+        match v[..] {
+            [translation, rotation, knob, ..] => Ok(JoystickState { translation, rotation, knob }),
+            _ => Err(PolicyError::Input(format!("the head answered {} numbers, not a command", v.len()))),
+        }
+    }
+
+    /// The head's K commands (3 numbers each) on the window: through
+    /// `fused`, or libtorch's blocks of `block` queries.
+    fn answer(&self, block: Option<i64>) -> Result<Vec<f32>> {
         let _g = tch::no_grad_guard();
-        let h = self.fused_with_block(block)?;
+        let h = match block {
+            None => self.fused()?,
+            Some(b) => self.fused_with_block(b)?,
+        };
         let y = if self.variant == Variant::NoGoal { head::after_fusion_no_goal(&self.params, &h, false) } else { head::after_fusion(&self.params, &h, &self.goal, false) };
         Ok(Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?)
     }
@@ -342,7 +425,7 @@ impl EngineCore {
     /// the newest frame (raw units), the first the next tick's. The loop
     /// takes the entry for each tick (`control::plan`).
     pub fn plan(&self) -> Result<Vec<JoystickState>> {
-        let v = self.answer(QUERY_BLOCK)?;
+        let v = self.answer(None)?;
         Ok(v.chunks_exact(3).map(|c| JoystickState { translation: c[0], rotation: c[1], knob: c[2] }).collect())
     }
 }
@@ -812,5 +895,55 @@ mod tests {
         let (p, note) = choose_precision(Precision::Bf16, Device::Cpu);
         assert_eq!(p == Precision::F32, note.is_some());
         assert_eq!(choose_precision(Precision::F32, Device::Cpu), (Precision::F32, None));
+    }
+
+    /// Times the paper head's paths on a full window (a benchmark to read,
+    /// not a test: `cargo test --lib -- --ignored --nocapture paper_head_paths`).
+    #[test]
+    #[ignore = "a benchmark: prints timings, asserts none"]
+    fn paper_head_paths() {
+        let config = HeadConfig::paper();
+        let policy = Policy::new("paper", config.clone(), EncoderSource::Synthetic { seed: 1, config: EncoderConfig::VITS14 }, Device::Cpu).unwrap();
+        let goal = Tensor::randn([config.tokens, config.dim], (Kind::Float, Device::Cpu));
+        let mut core = EngineCore::new(&policy, &goal, Device::Cpu, Precision::F32).unwrap();
+        for i in 0..config.seq_len {
+            let t = Tensor::randn([config.tokens, config.dim], (Kind::Float, Device::Cpu));
+            core.push_tokens(&t, TickState::new(JoystickState::new(0.1 * i as f32 % 1.0, 0.0, 0.2), Default::default())).unwrap();
+        }
+        let steps = std::env::var("STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(30);
+        // Taken in turn, step by step, so a slower minute of a shared
+        // machine falls on every path alike.
+        let paths: [(&str, &dyn Fn()); 5] = [
+            ("head, kernel", &|| drop(core.answer(None).unwrap())),
+            ("head, libtorch blocks", &|| drop(core.answer(Some(QUERY_BLOCK)).unwrap())),
+            ("fused, kernel", &|| drop(core.fused().unwrap())),
+            ("fused, libtorch blocks", &|| drop(core.fused_with_block(QUERY_BLOCK).unwrap())),
+            ("inv and queries", &|| drop((core.window_inv().contiguous(), core.window_queries().contiguous()))),
+        ];
+        let mut ms = vec![Vec::new(); paths.len()];
+        for _ in 0..steps {
+            for (i, (_, f)) in paths.iter().enumerate() {
+                let t = std::time::Instant::now();
+                f();
+                ms[i].push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        for ((name, _), mut m) in paths.iter().zip(ms) {
+            m.sort_by(f64::total_cmp);
+            println!("{name}: p50 {:.2} ms, p10 {:.2} ms", m[m.len() / 2], m[m.len() / 10]);
+        }
+        let faults = || {
+            // SAFETY: getrusage writes the struct it is given; zeroed is a valid rusage.
+            let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+            unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+            u.ru_minflt
+        };
+        for (name, f) in paths {
+            let before = faults();
+            for _ in 0..10 {
+                f();
+            }
+            println!("{name}: {:.1} page faults a call", (faults() - before) as f64 / 10.0);
+        }
     }
 }

@@ -16,6 +16,7 @@
 use tch::{Kind, Tensor};
 
 use super::head::{HEAD_LN_EPS, HeadParams};
+use super::kernel::{self, Gemm};
 
 /// One frame's cached part: its centred tokens and their projections.
 pub struct FrameCache {
@@ -77,6 +78,168 @@ impl Decomposed {
     }
 }
 
+/// One window's causal cross-attention over the decomposed keys and values
+/// (the engine's, on the CPU, in f32): query t reads the frames at window
+/// positions 0..=t. The parts are those the engine caches, read in place.
+pub struct WindowInputs<'a> {
+    /// Window length, tokens per frame, width, heads.
+    pub n: usize,
+    pub p: usize,
+    pub d: usize,
+    pub heads: usize,
+    /// Scaled queries [n, d] (already times 1/sqrt(d / heads)).
+    pub q: &'a [f32],
+    /// The ring's frame projections, head-major [heads, slots, P, d/heads].
+    pub ak: &'a [f32],
+    pub av: &'a [f32],
+    pub slots: usize,
+    /// Window position j reads slot `start + j`.
+    pub start: usize,
+    /// Position projections [N, d] (N >= n; the window's are the first n).
+    pub bk: &'a [f32],
+    pub bv: &'a [f32],
+    /// LayerNorm 1/sigma of every window token [n, P].
+    pub inv: &'a [f32],
+}
+
+impl WindowInputs<'_> {
+    fn check(&self) -> Result<(), String> {
+        let (n, p, d, h) = (self.n, self.p, self.d, self.heads);
+        let ok = h > 0
+            && n > 0
+            && p > 0
+            && d % h == 0
+            && self.start + n <= self.slots
+            && self.q.len() == n * d
+            && self.ak.len() == self.slots * p * d
+            && self.av.len() == self.ak.len()
+            && self.bk.len() >= n * d
+            && self.bv.len() >= n * d
+            && self.inv.len() == n * p;
+        if ok { Ok(()) } else { Err(format!("window attention: inconsistent shapes (n {n}, P {p}, d {d}, heads {h}, slots {}, start {})", self.slots, self.start)) }
+    }
+}
+
+/// Buffers `attend` keeps between steps, so a step allocates none of its
+/// scores: one set per thread, and the output.
+#[derive(Default)]
+pub struct AttendScratch {
+    threads: Vec<ThreadScratch>,
+    out: Vec<f32>,
+}
+
+#[derive(Default)]
+struct ThreadScratch {
+    /// Every position's rows of scores, then weights: sum over j of (n - j) rows of P.
+    scores: Vec<f32>,
+    rowmax: Vec<f32>,
+    rowsum: Vec<f32>,
+    /// This thread's heads' outputs [heads, n, hd].
+    out: Vec<f32>,
+}
+
+/// The attention's output without the values' constant `c_v` [n, d]
+/// (every row of weights sums to one, so the caller adds it), on
+/// `threads` threads, each taking whole heads.
+///
+/// Per head, each window position's frame is read once, for every query
+/// that sees it (rows t = j..n): two GEMMs, scores then values. Between
+/// them, two passes over its scores: shift by q.B_j and scale by 1/sigma
+/// (keeping each row's maximum), then exponentiate and weigh by 1/sigma.
+/// Rows are normalised at the end, on the [n, hd] output, not the weights.
+pub fn attend<'s>(x: &WindowInputs, threads: usize, scratch: &'s mut AttendScratch) -> Result<&'s [f32], String> {
+    x.check()?;
+    let (n, d, heads) = (x.n, x.d, x.heads);
+    let hd = d / heads;
+    let groups = kernel::head_groups(heads, threads);
+    scratch.threads.resize_with(groups.len(), ThreadScratch::default);
+    let rows = n * (n + 1) / 2;
+    for (ts, g) in scratch.threads.iter_mut().zip(&groups) {
+        ts.scores.resize(rows * x.p, 0.0);
+        ts.rowmax.resize(n, 0.0);
+        ts.rowsum.resize(n, 0.0);
+        ts.out.resize(g.len() * n * hd, 0.0);
+    }
+    // Every group on a thread of its own (MKL's one-thread setting stays
+    // with a thread: on the caller's it would slow libtorch's products after).
+    let ok = std::thread::scope(|s| {
+        let handles: Vec<_> = scratch
+            .threads
+            .iter_mut()
+            .zip(&groups)
+            .map(|(ts, g)| {
+                s.spawn(move || {
+                    kernel::single_threaded_gemm();
+                    for (k, h) in g.clone().enumerate() {
+                        attend_head(x, h, ts, k);
+                    }
+                })
+            })
+            .collect();
+        handles.into_iter().all(|h| h.join().is_ok())
+    });
+    if !ok {
+        return Err(kernel::WORKER_FAILED.into());
+    }
+    scratch.out.resize(n * d, 0.0);
+    for (ts, g) in scratch.threads.iter().zip(&groups) {
+        for (k, h) in g.clone().enumerate() {
+            for t in 0..n {
+                let src = &ts.out[(k * n + t) * hd..(k * n + t + 1) * hd];
+                scratch.out[t * d + h * hd..t * d + (h + 1) * hd].copy_from_slice(src);
+            }
+        }
+    }
+    Ok(&scratch.out)
+}
+
+/// Head h's output rows [n, hd] into the k-th block of `ts.out`.
+fn attend_head(x: &WindowInputs, h: usize, ts: &mut ThreadScratch, k: usize) {
+    let (n, pt, d) = (x.n, x.p, x.d);
+    let hd = d / x.heads;
+    let col = h * hd;
+    let out = &mut ts.out[k * n * hd..(k + 1) * n * hd];
+    out.fill(0.0);
+    ts.rowmax.fill(f32::NEG_INFINITY);
+    ts.rowsum.fill(0.0);
+    let frame = |j: usize| (h * x.slots + x.start + j) * pt * hd;
+    // Scores: Y = Q A_f^T (rows t = j..n of the queries, in place with stride d).
+    let mut row = 0;
+    for j in 0..n {
+        let m = n - j;
+        let y = &mut ts.scores[row * pt..(row + m) * pt];
+        kernel::gemm_with(Gemm::Fast, m, hd, pt, &x.q[j * d + col..], d, 1, &x.ak[frame(j)..], 1, hd, 0.0, y, pt, 1);
+        let (bk, inv) = (&x.bk[j * d + col..j * d + col + hd], &x.inv[j * pt..(j + 1) * pt]);
+        for t in j..n {
+            let c = kernel::dot(&x.q[t * d + col..t * d + col + hd], bk);
+            let yr = &mut y[(t - j) * pt..(t - j + 1) * pt];
+            let mx = kernel::shift_scale_max(yr, c, inv);
+            ts.rowmax[t] = ts.rowmax[t].max(mx);
+        }
+        row += m;
+    }
+    // Weights e * inv, and O = sum over positions of W A_v + (row sums of W) B_v.
+    let mut row = 0;
+    for j in 0..n {
+        let m = n - j;
+        let w = &mut ts.scores[row * pt..(row + m) * pt];
+        let (bv, inv) = (&x.bv[j * d + col..j * d + col + hd], &x.inv[j * pt..(j + 1) * pt]);
+        for t in j..n {
+            let (se, sw) = kernel::exp_weigh(&mut w[(t - j) * pt..(t - j + 1) * pt], ts.rowmax[t], inv);
+            ts.rowsum[t] += se;
+            kernel::axpy(&mut out[t * hd..(t + 1) * hd], sw, bv);
+        }
+        kernel::gemm_with(Gemm::Fast, m, pt, hd, w, pt, 1, &x.av[frame(j)..], hd, 1, 1.0, &mut out[j * hd..], hd, 1);
+        row += m;
+    }
+    for t in 0..n {
+        let l = 1.0 / ts.rowsum[t];
+        for v in &mut out[t * hd..(t + 1) * hd] {
+            *v *= l;
+        }
+    }
+}
+
 /// The plain keys and values of the same frames, for the proof.
 pub fn plain_keys_values(p: &HeadParams, tokens: &Tensor, pos: &Tensor) -> (Tensor, Tensor) {
     let w = p.xattn.in_w.chunk(3, 0);
@@ -117,5 +280,54 @@ mod tests {
         let dv = (&v - &v0).abs().max().double_value(&[]);
         assert!(dk < 1e-4 && dv < 1e-4, "keys {dk}, values {dv}");
         assert!(k0.abs().max().double_value(&[]) > 0.1);
+    }
+
+    #[test]
+    fn the_window_kernel_equals_softmax_written_out_on_any_thread_count() {
+        let (n, p, d, heads, slots, start) = (5usize, 11usize, 12usize, 3usize, 10usize, 3usize);
+        let hd = d / heads;
+        let val = |i: usize, a: usize, b: usize| ((i * a % b) as f32 - (b / 2) as f32) / b as f32;
+        let q: Vec<f32> = (0..n * d).map(|i| val(i, 37, 23)).collect();
+        let ak: Vec<f32> = (0..slots * p * d).map(|i| val(i, 19, 29)).collect();
+        let av: Vec<f32> = (0..slots * p * d).map(|i| val(i, 23, 31)).collect();
+        let bk: Vec<f32> = (0..n * d).map(|i| val(i, 7, 13)).collect();
+        let bv: Vec<f32> = (0..n * d).map(|i| val(i, 11, 17)).collect();
+        let inv: Vec<f32> = (0..n * p).map(|i| 0.5 + val(i, 5, 19).abs()).collect();
+        let x = WindowInputs { n, p, d, heads, q: &q, ak: &ak, av: &av, slots, start, bk: &bk, bv: &bv, inv: &inv };
+        // Query t, head h: softmax over frames j <= t and tokens k of
+        // inv[j,k] (q.(A[slot j, k] + B_j)), weighing inv[j,k] (A_v + B_v_j).
+        let mut want = vec![0f32; n * d];
+        for h in 0..heads {
+            let a = |m: &[f32], j: usize, k: usize, e: usize| m[((h * slots + start + j) * p + k) * hd + e];
+            for t in 0..n {
+                let mut sc = Vec::new();
+                for j in 0..=t {
+                    for k in 0..p {
+                        let s: f32 = (0..hd).map(|e| q[t * d + h * hd + e] * (a(&ak, j, k, e) + bk[j * d + h * hd + e])).sum();
+                        sc.push((j, k, s * inv[j * p + k]));
+                    }
+                }
+                let m = sc.iter().fold(f32::NEG_INFINITY, |m, x| m.max(x.2));
+                let z: f32 = sc.iter().map(|x| (x.2 - m).exp()).sum();
+                for &(j, k, s) in &sc {
+                    let w = (s - m).exp() / z * inv[j * p + k];
+                    for e in 0..hd {
+                        want[t * d + h * hd + e] += w * (a(&av, j, k, e) + bv[j * d + h * hd + e]);
+                    }
+                }
+            }
+        }
+        let mut scratch = AttendScratch::default();
+        let one = attend(&x, 1, &mut scratch).unwrap().to_vec();
+        for (i, (a, b)) in one.iter().zip(&want).enumerate() {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "element {i}: {a} against {b}");
+        }
+        // Heads are independent: any split of them gives the same bits, and
+        // buffers kept from a step of another split change nothing.
+        for threads in [3, 2, 1] {
+            assert_eq!(attend(&x, threads, &mut scratch).unwrap(), &one[..], "{threads} threads");
+        }
+        let short = WindowInputs { start: 6, ..x };
+        assert!(attend(&short, 1, &mut scratch).is_err(), "a window past the ring's slots is refused");
     }
 }

@@ -8,6 +8,7 @@ pub mod engine;
 pub mod error;
 pub mod fast;
 pub mod head;
+pub mod kernel;
 pub mod names;
 
 pub use checkpoint::{Policy, PolicyToml, StateStats};
