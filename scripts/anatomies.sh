@@ -10,8 +10,9 @@
 # On 2 cores (AMD EPYC, AVX-512) it takes about three and a half hours:
 # generation 8 minutes, the feature cache 12 to 25, the trainings 4, 9 and
 # 18, each trial of 90 runs 7 to 12, the goal-patches policy 35, its DAgger
-# round 9 and its fine-tune 20. Every step skips what is already there, so
-# a stopped run goes on where it was.
+# round 9 and its fine-tune 20 (on an idle machine with release 15's
+# vectorised kernel the goal-patches policy takes about 12). Every step
+# skips what is already there, so a stopped run goes on where it was.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:?usage: scripts/anatomies.sh WORK (a folder for the datasets, caches and checkpoints)}"

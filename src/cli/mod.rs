@@ -267,6 +267,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     if runs_a_policy(cli.command.as_ref()) {
         short_openmp_spin();
+        keep_freed_memory();
     }
     let console = matches!(cli.command, None | Some(Command::Console(_)));
     let code: u8 = match run(cli) {
@@ -309,7 +310,7 @@ fn runs_a_policy(c: Option<&Command>) -> bool {
 /// spins for milliseconds). The engine's attention runs on threads of its
 /// own right after libtorch's products, and on two cores a spinning OpenMP
 /// thread took one of them from it: the paper preset's cached head took
-/// 0.64 of its time with a short spin (`bench policy`, release 16). libgomp
+/// 18 ms with a short spin, 26 to 27 without (`bench policy`). libgomp
 /// reads the setting once, as the library loads, so the process runs
 /// itself again with it; one set by the user is kept.
 pub const OPENMP_SPIN: &str = "2000";
@@ -329,6 +330,20 @@ fn short_openmp_spin() {
     }
     let err = again.args(args).env("GOMP_SPINCOUNT", OPENMP_SPIN).exec();
     tracing::debug!("could not run again with GOMP_SPINCOUNT={OPENMP_SPIN}: {err}");
+}
+
+/// glibc hands a large freed block back to the kernel (and maps a fresh one
+/// for the next allocation: the encoder's temporaries faulted in 18 to 85
+/// pages every engine step). Kept in the heap instead, a warm step touches
+/// no new memory (0 pages, `bench policy`). The heap grows to the largest
+/// step's working set and stays there.
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets the allocator's parameters; called before
+    // any thread exists. 32 MiB is glibc's largest mmap threshold.
+    let ok = unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20) == 1 && libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20) == 1 };
+    if !ok {
+        tracing::debug!("mallopt refused the engine's allocator settings");
+    }
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {

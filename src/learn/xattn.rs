@@ -24,6 +24,7 @@
 use std::ops::Range;
 use std::sync::Mutex;
 
+pub use crate::policy::kernel::Inputs;
 use crate::policy::kernel::{self, WORKER_FAILED, dot, gemm, head_groups, max, on_threads};
 
 /// Buffers kept between batches. A fresh allocation of hundreds of MB is
@@ -61,31 +62,6 @@ fn give(v: Vec<f32>) {
     }
 }
 
-/// The factored inputs, f32, row-major.
-pub struct Inputs<'a> {
-    /// Windows, positions per window, tokens per frame, width, heads.
-    pub b: usize,
-    pub n: usize,
-    pub p: usize,
-    pub d: usize,
-    pub heads: usize,
-    /// Distinct frames.
-    pub f: usize,
-    /// Queries [B, N, d], already multiplied by 1/sqrt(d / heads).
-    pub q: &'a [f32],
-    /// Frame projections for keys and values, head-major [heads, F, P, d/heads]
-    /// (so each head's rows are contiguous, and so are their gradients).
-    pub ak: &'a [f32],
-    pub av: &'a [f32],
-    /// Position projections [N, d].
-    pub bk: &'a [f32],
-    pub bv: &'a [f32],
-    /// LayerNorm 1/sigma [B, N, P].
-    pub inv: &'a [f32],
-    /// Frame of each window position [B, N], each < F.
-    pub idx: &'a [usize],
-}
-
 /// What the backward pass needs from the forward: per head, every block's
 /// attention weights and unscaled scores.
 pub struct Saved {
@@ -121,38 +97,6 @@ impl Drop for Grads {
     fn drop(&mut self) {
         give(std::mem::take(&mut self.ak));
         give(std::mem::take(&mut self.av));
-    }
-}
-
-impl Inputs<'_> {
-    /// Refuses inconsistent shapes or an index past the frames (a bug in
-    /// the caller, but the kernel must not read out of bounds).
-    pub fn check(&self) -> Result<(), String> {
-        let (b, n, p, d, f) = (self.b, self.n, self.p, self.d, self.f);
-        let ok = self.heads > 0
-            && d % self.heads == 0
-            && self.q.len() == b * n * d
-            && self.ak.len() == f * p * d
-            && self.av.len() == f * p * d
-            && p > 0
-            && self.bk.len() == n * d
-            && self.bv.len() == n * d
-            && self.inv.len() == b * n * p
-            && self.idx.len() == b * n;
-        if !ok {
-            return Err(format!("cross-attention kernel: inconsistent shapes (B {b}, N {n}, P {p}, d {d}, F {f}, heads {})", self.heads));
-        }
-        match self.idx.iter().find(|&&i| i >= f) {
-            Some(i) => Err(format!("cross-attention kernel: frame index {i} is past the batch's {f} frames")),
-            None => Ok(()),
-        }
-    }
-    fn hd(&self) -> usize {
-        self.d / self.heads
-    }
-    /// Where frame f's rows for head h start in `ak` and `av`.
-    fn frame(&self, h: usize, f: usize) -> usize {
-        (h * self.f + f) * self.p * self.hd()
     }
 }
 

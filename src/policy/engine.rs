@@ -12,7 +12,7 @@ use tch::{Device, Kind, Tensor};
 use super::checkpoint::{Policy, StateInput, TickState, Variant};
 use super::encoder::{Encoder, preprocess};
 use super::error::{PolicyError, Result};
-use super::fast::{AttendScratch, Decomposed, WindowInputs};
+use super::fast::{AttendScratch, Decomposed};
 use super::head::{self, HeadConfig, HeadParams, causal_frames_mask};
 use crate::rig::{Frame, JoystickState};
 
@@ -67,8 +67,9 @@ pub struct EngineCore {
     /// window, oldest first, is always the contiguous slots
     /// `start..start + N`: no copy to rotate, and causal blocks are slices.
     ring: Ring,
-    /// The CPU attention's buffers, kept between steps.
-    scratch: std::sync::Mutex<AttendScratch>,
+    /// The CPU attention's buffers and the window's slot index, kept
+    /// between steps.
+    scratch: std::sync::Mutex<(AttendScratch, Vec<usize>)>,
     /// z-scored state rows (`StateInput::width` numbers each, slot after
     /// slot), doubled the same way, so the window's rows are one slice.
     states: Vec<f32>,
@@ -321,23 +322,27 @@ impl EngineCore {
         fn slice(t: &Tensor) -> Result<&[f32]> {
             super::kernel::f32_slice(t).ok_or_else(|| PolicyError::Input("the engine's cache is not contiguous f32 on the CPU".into()))
         }
-        let x = WindowInputs {
+        let threads = tch::get_num_threads().max(1) as usize;
+        let mut guard = self.scratch.lock().map_err(|_| PolicyError::Input("the engine's attention buffers were poisoned by a failed step".into()))?;
+        let (scratch, idx) = &mut *guard;
+        idx.clear();
+        idx.extend(self.start..self.start + n as usize);
+        let x = super::kernel::Inputs {
+            b: 1,
             n: n as usize,
             p: c.tokens as usize,
             d: d as usize,
             heads: c.heads as usize,
+            f: 2 * n as usize,
             q: slice(&q)?,
             ak: slice(&self.ring.ak)?,
             av: slice(&self.ring.av)?,
-            slots: 2 * n as usize,
-            start: self.start,
             bk: slice(&self.dec.bk)?,
             bv: slice(&self.dec.bv)?,
             inv: slice(&inv)?,
+            idx,
         };
-        let threads = tch::get_num_threads().max(1) as usize;
-        let mut scratch = self.scratch.lock().map_err(|_| PolicyError::Input("the engine's attention buffers were poisoned by a failed step".into()))?;
-        let out = super::fast::attend(&x, threads, &mut scratch).map_err(PolicyError::Input)?;
+        let out = super::fast::attend(&x, threads, scratch).map_err(PolicyError::Input)?;
         let o = Tensor::from_slice(out).reshape([1, n, d]) + &self.dec.cv;
         let o = o.linear(&self.params.xattn.out_w, Some(&self.params.xattn.out_b));
         Ok(head::ln(&o, &self.params.ln_x))

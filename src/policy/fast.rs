@@ -16,7 +16,7 @@
 use tch::{Kind, Tensor};
 
 use super::head::{HEAD_LN_EPS, HeadParams};
-use super::kernel::{self, Gemm};
+use super::kernel::{self, Gemm, Inputs};
 
 /// One frame's cached part: its centred tokens and their projections.
 pub struct FrameCache {
@@ -78,48 +78,6 @@ impl Decomposed {
     }
 }
 
-/// One window's causal cross-attention over the decomposed keys and values
-/// (the engine's, on the CPU, in f32): query t reads the frames at window
-/// positions 0..=t. The parts are those the engine caches, read in place.
-pub struct WindowInputs<'a> {
-    /// Window length, tokens per frame, width, heads.
-    pub n: usize,
-    pub p: usize,
-    pub d: usize,
-    pub heads: usize,
-    /// Scaled queries [n, d] (already times 1/sqrt(d / heads)).
-    pub q: &'a [f32],
-    /// The ring's frame projections, head-major [heads, slots, P, d/heads].
-    pub ak: &'a [f32],
-    pub av: &'a [f32],
-    pub slots: usize,
-    /// Window position j reads slot `start + j`.
-    pub start: usize,
-    /// Position projections [N, d] (N >= n; the window's are the first n).
-    pub bk: &'a [f32],
-    pub bv: &'a [f32],
-    /// LayerNorm 1/sigma of every window token [n, P].
-    pub inv: &'a [f32],
-}
-
-impl WindowInputs<'_> {
-    fn check(&self) -> Result<(), String> {
-        let (n, p, d, h) = (self.n, self.p, self.d, self.heads);
-        let ok = h > 0
-            && n > 0
-            && p > 0
-            && d % h == 0
-            && self.start + n <= self.slots
-            && self.q.len() == n * d
-            && self.ak.len() == self.slots * p * d
-            && self.av.len() == self.ak.len()
-            && self.bk.len() >= n * d
-            && self.bv.len() >= n * d
-            && self.inv.len() == n * p;
-        if ok { Ok(()) } else { Err(format!("window attention: inconsistent shapes (n {n}, P {p}, d {d}, heads {h}, slots {}, start {})", self.slots, self.start)) }
-    }
-}
-
 /// Buffers `attend` keeps between steps, so a step allocates none of its
 /// scores: one set per thread, and the output.
 #[derive(Default)]
@@ -138,6 +96,10 @@ struct ThreadScratch {
     out: Vec<f32>,
 }
 
+/// One window's causal cross-attention over the decomposed keys and values
+/// (the engine's, on the CPU, in f32): query t reads the frames at window
+/// positions 0..=t, read in place from the engine's cache.
+///
 /// The attention's output without the values' constant `c_v` [n, d]
 /// (every row of weights sums to one, so the caller adds it), on
 /// `threads` threads, each taking whole heads.
@@ -147,8 +109,14 @@ struct ThreadScratch {
 /// them, two passes over its scores: shift by q.B_j and scale by 1/sigma
 /// (keeping each row's maximum), then exponentiate and weigh by 1/sigma.
 /// Rows are normalised at the end, on the [n, hd] output, not the weights.
-pub fn attend<'s>(x: &WindowInputs, threads: usize, scratch: &'s mut AttendScratch) -> Result<&'s [f32], String> {
+///
+/// `x` is one window (B = 1): its frames are the engine's ring slots, and
+/// `x.idx` names the slot at each window position.
+pub fn attend<'s>(x: &Inputs, threads: usize, scratch: &'s mut AttendScratch) -> Result<&'s [f32], String> {
     x.check()?;
+    if x.b != 1 || x.n == 0 {
+        return Err(format!("window attention: one window of frames, not {} of {}", x.b, x.n));
+    }
     let (n, d, heads) = (x.n, x.d, x.heads);
     let hd = d / heads;
     let groups = kernel::head_groups(heads, threads);
@@ -194,7 +162,7 @@ pub fn attend<'s>(x: &WindowInputs, threads: usize, scratch: &'s mut AttendScrat
 }
 
 /// Head h's output rows [n, hd] into the k-th block of `ts.out`.
-fn attend_head(x: &WindowInputs, h: usize, ts: &mut ThreadScratch, k: usize) {
+fn attend_head(x: &Inputs, h: usize, ts: &mut ThreadScratch, k: usize) {
     let (n, pt, d) = (x.n, x.p, x.d);
     let hd = d / x.heads;
     let col = h * hd;
@@ -202,7 +170,7 @@ fn attend_head(x: &WindowInputs, h: usize, ts: &mut ThreadScratch, k: usize) {
     out.fill(0.0);
     ts.rowmax.fill(f32::NEG_INFINITY);
     ts.rowsum.fill(0.0);
-    let frame = |j: usize| (h * x.slots + x.start + j) * pt * hd;
+    let frame = |j: usize| x.frame(h, x.idx[j]);
     // Scores: Y = Q A_f^T (rows t = j..n of the queries, in place with stride d).
     let mut row = 0;
     for j in 0..n {
@@ -293,7 +261,8 @@ mod tests {
         let bk: Vec<f32> = (0..n * d).map(|i| val(i, 7, 13)).collect();
         let bv: Vec<f32> = (0..n * d).map(|i| val(i, 11, 17)).collect();
         let inv: Vec<f32> = (0..n * p).map(|i| 0.5 + val(i, 5, 19).abs()).collect();
-        let x = WindowInputs { n, p, d, heads, q: &q, ak: &ak, av: &av, slots, start, bk: &bk, bv: &bv, inv: &inv };
+        let idx: Vec<usize> = (start..start + n).collect();
+        let x = Inputs { b: 1, n, p, d, heads, f: slots, q: &q, ak: &ak, av: &av, bk: &bk, bv: &bv, inv: &inv, idx: &idx };
         // Query t, head h: softmax over frames j <= t and tokens k of
         // inv[j,k] (q.(A[slot j, k] + B_j)), weighing inv[j,k] (A_v + B_v_j).
         let mut want = vec![0f32; n * d];
@@ -327,7 +296,8 @@ mod tests {
         for threads in [3, 2, 1] {
             assert_eq!(attend(&x, threads, &mut scratch).unwrap(), &one[..], "{threads} threads");
         }
-        let short = WindowInputs { start: 6, ..x };
+        let past: Vec<usize> = (6..6 + n).collect();
+        let short = Inputs { idx: &past, ..x };
         assert!(attend(&short, 1, &mut scratch).is_err(), "a window past the ring's slots is refused");
     }
 }

@@ -30,8 +30,18 @@ pub fn f32_slice(t: &tch::Tensor) -> Option<&[f32]> {
     Some(unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) })
 }
 
+#[cfg(test)]
+thread_local! {
+    /// Tests run the scalar forms on a CPU with AVX2 too.
+    static SCALAR_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
 #[inline(always)]
 fn avx2() -> bool {
+    #[cfg(test)]
+    if SCALAR_ONLY.with(|s| s.get()) {
+        return false;
+    }
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx2")
@@ -264,20 +274,26 @@ mod avx {
     }
 }
 
+/// The AVX2 form where the CPU has it, else the scalar one (which may
+/// `return` the whole function's answer itself).
+macro_rules! vector_or {
+    ($vector:expr, $scalar:block) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: the CPU has AVX2 (checked), all the vector forms need.
+            if avx2() { unsafe { $vector } } else { $scalar }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        $scalar
+    }};
+}
+
 /// The dot product of two rows (of the shorter's length).
 #[inline(always)]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
-    let (acc, end) = if avx2() {
-        // SAFETY: the CPU has AVX2 (checked).
-        #[cfg(target_arch = "x86_64")]
-        unsafe {
-            avx::dot(a, b)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
+    let (acc, end) = vector_or!(avx::dot(a, b), {
         let mut acc = [0f32; LANES];
         let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
         for (x, y) in ca.zip(cb) {
@@ -286,21 +302,13 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
             }
         }
         (acc, n - n % LANES)
-    };
+    });
     finish(&acc, a[end..].iter().zip(&b[end..]).map(|(x, y)| x * y).sum())
 }
 
 #[inline(always)]
 pub fn sum(v: &[f32]) -> f32 {
-    let (acc, end) = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::sum(v)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
+    let (acc, end) = vector_or!(avx::sum(v), {
         let mut acc = [0f32; LANES];
         for x in v.chunks_exact(LANES) {
             for l in 0..LANES {
@@ -308,21 +316,13 @@ pub fn sum(v: &[f32]) -> f32 {
             }
         }
         (acc, v.len() - v.len() % LANES)
-    };
+    });
     finish(&acc, v[end..].iter().sum())
 }
 
 #[inline(always)]
 pub fn max(v: &[f32]) -> f32 {
-    let (acc, end) = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::max(v)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
+    let (acc, end) = vector_or!(avx::max(v), {
         let mut acc = [f32::NEG_INFINITY; LANES];
         for x in v.chunks_exact(LANES) {
             for l in 0..LANES {
@@ -330,7 +330,7 @@ pub fn max(v: &[f32]) -> f32 {
             }
         }
         (acc, v.len() - v.len() % LANES)
-    };
+    });
     fold_max(&acc, v[end..].iter().fold(f32::NEG_INFINITY, |m, &x| scalar_max(m, x)))
 }
 
@@ -338,17 +338,7 @@ pub fn max(v: &[f32]) -> f32 {
 #[inline(always)]
 pub fn add_then_scale(y: &mut [f32], c: f32, inv: &[f32], s: &mut [f32]) {
     let n = y.len().min(inv.len()).min(s.len());
-    let end = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::add_then_scale(y, c, inv, s)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
-        0
-    };
+    let end = vector_or!(avx::add_then_scale(y, c, inv, s), { 0 });
     for j in end..n {
         y[j] += c;
         s[j] = y[j] * inv[j];
@@ -359,17 +349,7 @@ pub fn add_then_scale(y: &mut [f32], c: f32, inv: &[f32], s: &mut [f32]) {
 #[inline(always)]
 pub fn shift_scale_max(y: &mut [f32], c: f32, inv: &[f32]) -> f32 {
     let n = y.len().min(inv.len());
-    let (acc, end) = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::shift_scale_max(y, c, inv)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
-        ([f32::NEG_INFINITY; LANES], 0)
-    };
+    let (acc, end) = vector_or!(avx::shift_scale_max(y, c, inv), { ([f32::NEG_INFINITY; LANES], 0) });
     let mut tail = f32::NEG_INFINITY;
     for j in end..n {
         y[j] = (y[j] + c) * inv[j];
@@ -381,20 +361,12 @@ pub fn shift_scale_max(y: &mut [f32], c: f32, inv: &[f32]) -> f32 {
 /// v = exp(v - m) (every v <= m); their sum, as `sum` of the result.
 #[inline(always)]
 pub fn exp_shifted(v: &mut [f32], m: f32) -> f32 {
-    let (acc, end) = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::exp_shifted(v, m)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
+    let (acc, end) = vector_or!(avx::exp_shifted(v, m), {
         for x in v.iter_mut() {
             *x = exp_nonpositive(*x - m);
         }
         return sum(v);
-    };
+    });
     for x in v[end..].iter_mut() {
         *x = exp_nonpositive(*x - m);
     }
@@ -405,15 +377,7 @@ pub fn exp_shifted(v: &mut [f32], m: f32) -> f32 {
 #[inline(always)]
 pub fn exp_weigh(v: &mut [f32], m: f32, inv: &[f32]) -> (f32, f32) {
     let n = v.len().min(inv.len());
-    let (se, sw, end) = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::exp_weigh(v, m, inv)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
+    let (se, sw, end) = vector_or!(avx::exp_weigh(v, m, inv), {
         for x in &mut v[..n] {
             *x = exp_nonpositive(*x - m);
         }
@@ -422,7 +386,7 @@ pub fn exp_weigh(v: &mut [f32], m: f32, inv: &[f32]) -> (f32, f32) {
             *x *= i;
         }
         return (se, sum(&v[..n]));
-    };
+    });
     let (mut te, mut tw) = (0f32, 0f32);
     for j in end..n {
         let e = exp_nonpositive(v[j] - m);
@@ -437,21 +401,13 @@ pub fn exp_weigh(v: &mut [f32], m: f32, inv: &[f32]) -> (f32, f32) {
 #[inline(always)]
 pub fn scale_weigh(p: &mut [f32], l: f32, inv: &[f32], s: &mut [f32]) -> f32 {
     let n = p.len().min(inv.len()).min(s.len());
-    let (acc, end) = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::scale_weigh(p, l, inv, s)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
+    let (acc, end) = vector_or!(avx::scale_weigh(p, l, inv, s), {
         for j in 0..n {
             p[j] *= l;
             s[j] = p[j] * inv[j];
         }
         return sum(&s[..n]);
-    };
+    });
     for j in end..n {
         p[j] *= l;
         s[j] = p[j] * inv[j];
@@ -463,20 +419,12 @@ pub fn scale_weigh(p: &mut [f32], l: f32, inv: &[f32], s: &mut [f32]) -> f32 {
 #[inline(always)]
 pub fn product(a: &mut [f32], p: &[f32], inv: &[f32]) -> f32 {
     let n = a.len().min(p.len()).min(inv.len());
-    let (acc, end) = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::product(a, p, inv)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
+    let (acc, end) = vector_or!(avx::product(a, p, inv), {
         for j in 0..n {
             a[j] = p[j] * inv[j];
         }
         return sum(&a[..n]);
-    };
+    });
     for j in end..n {
         a[j] = p[j] * inv[j];
     }
@@ -487,17 +435,7 @@ pub fn product(a: &mut [f32], p: &[f32], inv: &[f32]) -> f32 {
 #[inline(always)]
 pub fn axpy(o: &mut [f32], a: f32, x: &[f32]) {
     let n = o.len().min(x.len());
-    let end = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::axpy(o, a, x)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
-        0
-    };
+    let end = vector_or!(avx::axpy(o, a, x), { 0 });
     for j in end..n {
         o[j] += a * x[j];
     }
@@ -510,15 +448,7 @@ pub fn axpy(o: &mut [f32], a: f32, x: &[f32]) {
 #[allow(clippy::too_many_arguments)]
 pub fn softmax_back(dp: &mut [f32], pr: &[f32], inv: &[f32], y: &[f32], dinv: &mut [f32], e: f32, dt: f32) -> f32 {
     let n = dp.len().min(pr.len()).min(inv.len()).min(y.len()).min(dinv.len());
-    let (acc, end) = if avx2() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the CPU has AVX2 (checked).
-        unsafe {
-            avx::softmax_back(dp, pr, inv, y, dinv, e, dt)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        unreachable!()
-    } else {
+    let (acc, end) = vector_or!(avx::softmax_back(dp, pr, inv, y, dinv, e, dt), {
         for j in 0..n {
             let dpp = dp[j] + e;
             let ds = pr[j] * (dpp * inv[j] - dt);
@@ -526,7 +456,7 @@ pub fn softmax_back(dp: &mut [f32], pr: &[f32], inv: &[f32], y: &[f32], dinv: &m
             dp[j] = ds * inv[j];
         }
         return sum(&dp[..n]);
-    };
+    });
     for j in end..n {
         let dpp = dp[j] + e;
         let ds = pr[j] * (dpp * inv[j] - dt);
@@ -534,6 +464,65 @@ pub fn softmax_back(dp: &mut [f32], pr: &[f32], inv: &[f32], y: &[f32], dinv: &m
         dp[j] = ds * inv[j];
     }
     finish(&acc, dp[end..n].iter().sum())
+}
+
+/// The factored inputs of a cross-attention kernel, f32, row-major:
+/// training's batches (`learn::xattn`) and the engine's one window
+/// (`fast::attend`, B = 1, its frames the ring's slots).
+pub struct Inputs<'a> {
+    /// Windows, positions per window, tokens per frame, width, heads.
+    pub b: usize,
+    pub n: usize,
+    pub p: usize,
+    pub d: usize,
+    pub heads: usize,
+    /// Distinct frames.
+    pub f: usize,
+    /// Queries [B, N, d], already multiplied by 1/sqrt(d / heads).
+    pub q: &'a [f32],
+    /// Frame projections for keys and values, head-major [heads, F, P, d/heads]
+    /// (so each head's rows are contiguous, and so are their gradients).
+    pub ak: &'a [f32],
+    pub av: &'a [f32],
+    /// Position projections [N, d].
+    pub bk: &'a [f32],
+    pub bv: &'a [f32],
+    /// LayerNorm 1/sigma [B, N, P].
+    pub inv: &'a [f32],
+    /// Frame of each window position [B, N], each < F.
+    pub idx: &'a [usize],
+}
+
+impl Inputs<'_> {
+    /// Refuses inconsistent shapes or an index past the frames (a bug in
+    /// the caller, but the kernel must not read out of bounds).
+    pub fn check(&self) -> Result<(), String> {
+        let (b, n, p, d, f) = (self.b, self.n, self.p, self.d, self.f);
+        let ok = self.heads > 0
+            && d % self.heads == 0
+            && self.q.len() == b * n * d
+            && self.ak.len() == f * p * d
+            && self.av.len() == f * p * d
+            && p > 0
+            && self.bk.len() == n * d
+            && self.bv.len() == n * d
+            && self.inv.len() == b * n * p
+            && self.idx.len() == b * n;
+        if !ok {
+            return Err(format!("cross-attention kernel: inconsistent shapes (B {b}, N {n}, P {p}, d {d}, F {f}, heads {})", self.heads));
+        }
+        match self.idx.iter().find(|&&i| i >= f) {
+            Some(i) => Err(format!("cross-attention kernel: frame index {i} is past the batch's {f} frames")),
+            None => Ok(()),
+        }
+    }
+    pub fn hd(&self) -> usize {
+        self.d / self.heads
+    }
+    /// Where frame f's rows for head h start in `ak` and `av`.
+    pub fn frame(&self, h: usize, f: usize) -> usize {
+        (h * self.f + f) * self.p * self.hd()
+    }
 }
 
 /// MKL's sgemm, from the libtorch the binary already loads (PyTorch's
@@ -718,6 +707,14 @@ mod tests {
 
     #[test]
     fn the_vector_loops_give_the_scalar_forms_bits() {
+        for scalar in [false, true] {
+            SCALAR_ONLY.with(|s| s.set(scalar));
+            the_loops_give_the_scalar_forms_bits();
+        }
+        SCALAR_ONLY.with(|s| s.set(false));
+    }
+
+    fn the_loops_give_the_scalar_forms_bits() {
         for v in rows() {
             let n = v.len();
             let inv: Vec<f32> = (0..n).map(|i| 0.5 + (i % 7) as f32 / 9.0).collect();
