@@ -56,6 +56,15 @@ pub fn percentiles<const N: usize>(mut v: Vec<f64>, ps: [f64; N]) -> [f64; N] {
     })
 }
 
+/// Pages this process has faulted in without I/O so far (fresh memory
+/// touched for the first time): a hot path that reuses its buffers adds none.
+pub fn minor_page_faults() -> u64 {
+    // SAFETY: getrusage writes the struct it is given; zeroed is a valid rusage.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    u.ru_minflt.max(0) as u64
+}
+
 /// The CPU's model name and the vector extensions that decide its speed
 /// (from /proc/cpuinfo; "unknown CPU" elsewhere), for benchmark reports.
 pub fn cpu_description() -> String {

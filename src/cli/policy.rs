@@ -448,18 +448,12 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         rows.push(step);
         // Memory the step touches for the first time: a step that reuses
         // its buffers faults in no new pages once warm.
-        let faults = || {
-            // SAFETY: getrusage writes the struct it is given; zeroed is a valid rusage.
-            let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-            unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
-            u.ru_minflt as f64
-        };
-        let (before, k) = (faults(), 20);
+        let (before, k) = (crate::stats::minor_page_faults(), 20);
         for i in 0..k {
             core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, (i % 10) as f32 / 10.0), Default::default()))])?;
             core.predict()?;
         }
-        let per_step = (faults() - before) / k as f64;
+        let per_step = (crate::stats::minor_page_faults() - before) as f64 / k as f64;
         eprintln!("  {prec:?}: {per_step:.0} page faults per engine step (new memory touched), over {k} steps");
         rows.push(Row { what: "page faults per engine step (new memory touched)".into(), precision: format!("{prec:?}").to_lowercase(), steps: k, p50_ms: per_step, p99_ms: per_step });
         let window = x.repeat([n, 1, 1, 1]);

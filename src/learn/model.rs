@@ -139,15 +139,7 @@ fn contiguous_f32(t: &Tensor) -> Tensor {
 
 /// The f32 values of a tensor made by `contiguous_f32`.
 fn as_slice(t: &Tensor) -> &[f32] {
-    assert!(t.kind() == Kind::Float && t.device() == Device::Cpu && t.is_contiguous(), "as_slice needs a contiguous f32 CPU tensor");
-    let n = t.numel();
-    if n == 0 {
-        return &[];
-    }
-    // SAFETY: the tensor is contiguous f32 on the CPU (checked), so its data
-    // are n f32s; the slice borrows the tensor, which keeps them alive, and
-    // nothing writes to these tensors while the kernel reads them.
-    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) }
+    crate::policy::kernel::f32_slice(t).unwrap_or_else(|| panic!("as_slice needs a contiguous f32 CPU tensor"))
 }
 
 /// The kernel's view of its inputs: queries, head-major frame projections,

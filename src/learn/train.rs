@@ -866,6 +866,10 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     } else {
         None
     };
+    let augment = o.goal_augment && model.uses_frames();
+    let patches = model.frame_input() == FrameInput::WithGoalPatches;
+    // Augmented goals are drawn per batch, and their images gathered then, once.
+    let inputs = if augment && patches { FrameInput::Frames } else { model.frame_input() };
     let mut stopped_early = false;
     while st.epochs_done < o.epochs {
         let epoch = st.epochs_done;
@@ -884,10 +888,6 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let started = Instant::now();
         let (mut sum, mut count) = (0.0, 0usize);
         for (bi, bw) in bs.iter().enumerate() {
-            let augment = o.goal_augment && model.uses_frames();
-            let patches = model.frame_input() == FrameInput::WithGoalPatches;
-            // Augmented goals are drawn below, and their images gathered then, once.
-            let inputs = if augment && patches { FrameInput::Frames } else { model.frame_input() };
             let mut b = make_batch(cache, bw, n, &input, &goals, &Goals::True, inputs, None);
             if o.history_noise > 0.0 {
                 b.states = perturb_history(&b.states, o.history_noise);

@@ -103,11 +103,7 @@ impl Drop for Grads {
 /// Per-head column blocks [rows, hd], in head order, as one [rows, d].
 fn interleave<'a>(parts: impl Iterator<Item = &'a [f32]>, rows: usize, d: usize, hd: usize) -> Vec<f32> {
     let mut full = vec![0f32; rows * d];
-    for (h, part) in parts.enumerate() {
-        for (row, src) in part.chunks(hd).enumerate() {
-            full[row * d + h * hd..row * d + (h + 1) * hd].copy_from_slice(src);
-        }
-    }
+    kernel::interleave_into(parts, d, hd, &mut full);
     full
 }
 

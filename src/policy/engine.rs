@@ -398,20 +398,17 @@ impl EngineCore {
 
     /// The head's answer on the window: the next state (raw units), first.
     pub fn predict(&self) -> Result<JoystickState> {
-        Self::first_of(self.answer(None)?)
+        Self::first_of(self.plan_with(None)?)
     }
 
     /// `predict` with libtorch's causal blocks of `block` queries,
     /// whatever the device (`bench policy` sets them beside the kernel).
     pub fn predict_with_block(&self, block: i64) -> Result<JoystickState> {
-        Self::first_of(self.answer(Some(block))?)
+        Self::first_of(self.plan_with(Some(block))?)
     }
 
-    fn first_of(v: Vec<f32>) -> Result<JoystickState> {
-        match v[..] {
-            [translation, rotation, knob, ..] => Ok(JoystickState { translation, rotation, knob }),
-            _ => Err(PolicyError::Input(format!("the head answered {} numbers, not a command", v.len()))),
-        }
+    fn first_of(plan: Vec<JoystickState>) -> Result<JoystickState> {
+        plan.first().copied().ok_or_else(|| PolicyError::Input("the head answered no command".into()))
     }
 
     /// The head's K commands (3 numbers each) on the window: through
@@ -430,7 +427,11 @@ impl EngineCore {
     /// the newest frame (raw units), the first the next tick's. The loop
     /// takes the entry for each tick (`control::plan`).
     pub fn plan(&self) -> Result<Vec<JoystickState>> {
-        let v = self.answer(None)?;
+        self.plan_with(None)
+    }
+
+    fn plan_with(&self, block: Option<i64>) -> Result<Vec<JoystickState>> {
+        let v = self.answer(block)?;
         Ok(v.chunks_exact(3).map(|c| JoystickState { translation: c[0], rotation: c[1], knob: c[2] }).collect())
     }
 }
@@ -937,18 +938,12 @@ mod tests {
             m.sort_by(f64::total_cmp);
             println!("{name}: p50 {:.2} ms, p10 {:.2} ms", m[m.len() / 2], m[m.len() / 10]);
         }
-        let faults = || {
-            // SAFETY: getrusage writes the struct it is given; zeroed is a valid rusage.
-            let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-            unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
-            u.ru_minflt
-        };
         for (name, f) in paths {
-            let before = faults();
+            let before = crate::stats::minor_page_faults();
             for _ in 0..10 {
                 f();
             }
-            println!("{name}: {:.1} page faults a call", (faults() - before) as f64 / 10.0);
+            println!("{name}: {:.1} page faults a call", (crate::stats::minor_page_faults() - before) as f64 / 10.0);
         }
     }
 }

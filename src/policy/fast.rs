@@ -130,34 +130,17 @@ pub fn attend<'s>(x: &Inputs, threads: usize, scratch: &'s mut AttendScratch) ->
     }
     // Every group on a thread of its own (MKL's one-thread setting stays
     // with a thread: on the caller's it would slow libtorch's products after).
-    let ok = std::thread::scope(|s| {
-        let handles: Vec<_> = scratch
-            .threads
-            .iter_mut()
-            .zip(&groups)
-            .map(|(ts, g)| {
-                s.spawn(move || {
-                    kernel::single_threaded_gemm();
-                    for (k, h) in g.clone().enumerate() {
-                        attend_head(x, h, ts, k);
-                    }
-                })
-            })
-            .collect();
-        handles.into_iter().all(|h| h.join().is_ok())
-    });
-    if !ok {
-        return Err(kernel::WORKER_FAILED.into());
-    }
-    scratch.out.resize(n * d, 0.0);
-    for (ts, g) in scratch.threads.iter().zip(&groups) {
+    let items: Vec<_> = scratch.threads.iter_mut().zip(&groups).collect();
+    kernel::on_threads(items, |(ts, g)| {
         for (k, h) in g.clone().enumerate() {
-            for t in 0..n {
-                let src = &ts.out[(k * n + t) * hd..(k * n + t + 1) * hd];
-                scratch.out[t * d + h * hd..t * d + (h + 1) * hd].copy_from_slice(src);
-            }
+            attend_head(x, h, ts, k);
         }
-    }
+        Vec::<()>::new()
+    })
+    .ok_or(kernel::WORKER_FAILED)?;
+    scratch.out.resize(n * d, 0.0);
+    // Each thread's heads in order, each head's rows [n, hd].
+    kernel::interleave_into(scratch.threads.iter().flat_map(|ts| ts.out.chunks(n * hd)), d, hd, &mut scratch.out);
     Ok(&scratch.out)
 }
 

@@ -528,7 +528,8 @@ impl Inputs<'_> {
 /// MKL's sgemm, from the libtorch the binary already loads (PyTorch's
 /// x86 wheels carry it): on these small operands its no-copy kernels beat
 /// matrixmultiply's pack-then-multiply, by about a tenth of a paper step.
-/// Used only with `CATHNAV_GEMM=mkl`: MKL may pick its kernels by the
+/// The engine's kernel uses it (`Gemm::Fast`); training only with
+/// `CATHNAV_GEMM=mkl` (`Gemm::Reproducible`): MKL may pick its kernels by the
 /// operands' memory alignment (short of its process-wide reproducibility
 /// mode), which the pooled buffers do not fix, so two runs of one seed
 /// could differ in the last bits; matrixmultiply packs into its own
@@ -626,6 +627,15 @@ pub fn on_threads<I: Send, T: Send>(items: Vec<I>, work: impl Fn(I) -> Vec<T> + 
         }
         Some(all)
     })
+}
+
+/// Per-head column blocks [rows, hd], in head order, into one [rows, d].
+pub fn interleave_into<'a>(parts: impl Iterator<Item = &'a [f32]>, d: usize, hd: usize, dst: &mut [f32]) {
+    for (h, part) in parts.enumerate() {
+        for (row, src) in part.chunks(hd).enumerate() {
+            dst[row * d + h * hd..row * d + (h + 1) * hd].copy_from_slice(src);
+        }
+    }
 }
 
 /// Heads split among threads, as even as they go.
