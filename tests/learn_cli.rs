@@ -123,6 +123,26 @@ fn train_eval_and_trial_on_a_small_dataset() {
     let (good, _, err) = cathnav(&args);
     assert!(!good && err.contains("--goal-patches"), "{err}");
 
+    // A goal-target head fine-tuned from the first (its target vectors start
+    // at zero): trains, says so, drives (the trials name each run's target
+    // to it); a fine-tune of it that leaves the name out is refused.
+    let named = tmp.path().join("named");
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--goal-target", "--init", c, "--out", named.to_str().unwrap(), "--epochs", "1"]);
+    ok(&args);
+    let toml = std::fs::read_to_string(named.join("policy.toml")).unwrap();
+    assert!(toml.contains("goal_target = true"), "{toml}");
+    assert!(ok(&["inspect", named.to_str().unwrap()]).contains("goal target"));
+    let out = ok(&["trial", "--checkpoint", named.to_str().unwrap(), "--targets", "P2", "--runs", "1", "--timeout-s", "1"]);
+    assert!(out.contains("| P2 | 1 |"), "{out}");
+    let mut args = vec!["train"];
+    args.extend(common);
+    let back = tmp.path().join("unnamed");
+    args.extend(["--init", named.to_str().unwrap(), "--out", back.to_str().unwrap(), "--epochs", "1"]);
+    let (good, _, err) = cathnav(&args);
+    assert!(!good && err.contains("--goal-target"), "{err}");
+
     // The variant that also reads the rig's axis positions: trains, says so, evaluates and drives.
     let pos = tmp.path().join("positions");
     let pc = pos.to_str().unwrap();

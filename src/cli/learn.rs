@@ -232,6 +232,13 @@ pub struct TrainArgs {
     /// the paper; see training.md, *Goal patches*
     #[arg(long)]
     pub goal_patches: bool,
+    /// The goal also names its target (P1..P9): a learned vector per
+    /// target added to the goal embedding (it starts at zero, so a
+    /// fine-tune starts as its --init). Every anatomy keeps the nine targets
+    /// at the same sites, so the name says which branch to take and the
+    /// frames where the tip is. Beyond the paper; see training.md, *Goal target*
+    #[arg(long)]
+    pub goal_target: bool,
     /// The policy also reads the rig's axis positions (telemetry: depth,
     /// rotation, knob angle) beside its commands. Beyond the paper, whose
     /// state is the command alone; such a policy needs telemetry to drive.
@@ -487,6 +494,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         restat: a.restat,
         goal_relative: a.goal_relative,
         goal_patches: a.goal_patches,
+        goal_target: a.goal_target,
         positions: a.positions,
         horizon: a.horizon as usize,
         window_fps: a.window_fps,
@@ -732,7 +740,16 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
         let goal = Tensor::randn([b, c.dim], (Kind::Float, Device::Cpu));
         let target = Tensor::randn([b, 3], (Kind::Float, Device::Cpu));
         let mut run = || -> anyhow::Result<()> {
-            let batch = Batch { frames: frames.shallow_clone(), idx: idx.shallow_clone(), states: states.shallow_clone(), goal: goal.shallow_clone(), goal_patches: None, frame_window: Vec::new(), target: target.shallow_clone() };
+            let batch = Batch {
+                frames: frames.shallow_clone(),
+                idx: idx.shallow_clone(),
+                states: states.shallow_clone(),
+                goal: goal.shallow_clone(),
+                goal_target: Tensor::zeros([b], (Kind::Int64, Device::Cpu)),
+                goal_patches: None,
+                frame_window: Vec::new(),
+                target: target.shallow_clone(),
+            };
             let (y, pass) = match how {
                 Form::Plain => {
                     let g = frames.index_select(0, &idx.reshape([-1])).reshape([b, n, c.tokens, c.dim]);

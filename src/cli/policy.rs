@@ -245,6 +245,9 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     if c.goal_patches {
         println!("goal patches: every frame token also reads the goal image's token at its patch");
     }
+    if c.goal_target {
+        println!("goal target: the goal also names its target (P1..P9), a learned vector per target");
+    }
     if c.horizon > 1 {
         println!("horizon: predicts the next {} commands per window (trained on all; the first is the proposal)", c.horizon);
     }
@@ -360,7 +363,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         let _g = tch::no_grad_guard();
         let goal_tokens = Tensor::randn([p, d], (Kind::Float, dev));
         let goal = goal_tokens.get(0);
-        let mut core = EngineCore::new(&policy, &goal_tokens, dev, prec)?;
+        let mut core = EngineCore::new(&policy, &goal_tokens, None, dev, prec)?;
         let enc = policy.encoder.to(dev, kind);
         let x = crate::policy::encoder::preprocess(&frame.to_image(), enc_cfg.image).unsqueeze(0);
         let sync = || {

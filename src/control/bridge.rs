@@ -142,7 +142,7 @@ impl Runtime {
         self.bridge.frame_step = step;
         if let Some(g) = self.goal {
             let img = self.goal_image(g);
-            if let Err(e) = p.set_goal(&img) {
+            if let Err(e) = p.set_goal(g, &img) {
                 self.note(EventKind::Fault, format!("policy: cannot set the goal: {e}"));
             }
         }
@@ -162,8 +162,8 @@ impl Runtime {
             self.request(Request::Disengage);
         }
         let goal = self.goal.map(|g| self.goal_image(g)).unwrap_or_else(|| Frame::new(224, 224));
-        let d = dir.clone();
-        match Pending::spawn("policy-load", move || load_engine(&d, &goal).map(|p| Box::new(p) as Box<dyn Pilot>)) {
+        let (d, target) = (dir.clone(), self.goal);
+        match Pending::spawn("policy-load", move || load_engine(&d, target, &goal).map(|p| Box::new(p) as Box<dyn Pilot>)) {
             Ok(job) => {
                 self.note(EventKind::Info, format!("loading policy {}", dir.display()));
                 self.bridge.loading = Some((dir, job));

@@ -137,7 +137,7 @@ impl Runtime {
         if self.goal == Some(t)
             && let Some(p) = &mut self.bridge.pilot
         {
-            let _ = p.set_goal(&f);
+            let _ = p.set_goal(t, &f);
         }
     }
 
@@ -154,7 +154,7 @@ impl Runtime {
         self.control.forget_plans();
         let img = self.goal_image(t);
         if let Some(p) = &mut self.bridge.pilot
-            && let Err(e) = p.set_goal(&img)
+            && let Err(e) = p.set_goal(t, &img)
         {
             let text = format!("policy: cannot set the goal: {e}");
             self.note(EventKind::Fault, text);

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use super::plan::PlanRules;
 use crate::policy::checkpoint::TickState;
 use crate::policy::{Answer, Policy, PolicyEngine, Precision};
-use crate::rig::{AxisPositions, Frame, JoystickState};
+use crate::rig::{AxisPositions, Frame, JoystickState, Target};
 
 /// Anything that proposes commands from frames.
 pub trait Pilot: Send {
@@ -21,7 +21,8 @@ pub trait Pilot: Send {
     fn latest(&mut self) -> Option<Result<Answer, String>>;
     /// Waits for the next answer (lockstep).
     fn wait(&mut self, timeout: Duration) -> Option<Result<Answer, String>>;
-    fn set_goal(&mut self, goal: &Frame) -> Result<(), String>;
+    /// A new goal image, and the target it shows (a policy may read its name).
+    fn set_goal(&mut self, target: Target, goal: &Frame) -> Result<(), String>;
     fn describe(&self) -> String;
     /// Consecutive frames the pilot's answers depend on (its window).
     fn window(&self) -> usize {
@@ -58,8 +59,8 @@ impl Pilot for EnginePilot {
     fn wait(&mut self, timeout: Duration) -> Option<Result<Answer, String>> {
         self.engine.recv_timeout(timeout).map(answer)
     }
-    fn set_goal(&mut self, goal: &Frame) -> Result<(), String> {
-        self.engine.set_goal(goal.clone()).map_err(|e| e.to_string())
+    fn set_goal(&mut self, target: Target, goal: &Frame) -> Result<(), String> {
+        self.engine.set_goal(goal.clone(), Some(target)).map_err(|e| e.to_string())
     }
     fn describe(&self) -> String {
         self.name.clone()
@@ -75,13 +76,14 @@ impl Pilot for EnginePilot {
     }
 }
 
-/// Loads a checkpoint and starts its engine with `goal` as the goal image.
-pub fn load_engine(dir: &Path, goal: &Frame) -> Result<EnginePilot, String> {
+/// Loads a checkpoint and starts its engine with `goal` as the goal image
+/// (of `target`, where one is chosen).
+pub fn load_engine(dir: &Path, target: Option<Target>, goal: &Frame) -> Result<EnginePilot, String> {
     let device = tch::Device::Cpu;
     let policy = Policy::load(dir, device).map_err(|e| e.to_string())?;
     let rules = PlanRules::of(&policy.toml.runtime);
     let precision = policy.toml.runtime.precision.unwrap_or(Precision::F32);
-    let engine = PolicyEngine::spawn(policy, goal, device, precision).map_err(|e| e.to_string())?;
+    let engine = PolicyEngine::spawn(policy, goal, target, device, precision).map_err(|e| e.to_string())?;
     Ok(EnginePilot { engine, name: dir.display().to_string(), rules })
 }
 
@@ -141,7 +143,7 @@ impl Pilot for ScriptedPilot {
     fn wait(&mut self, timeout: Duration) -> Option<Result<Answer, String>> {
         self.rx.recv_timeout(timeout).ok().map(Ok)
     }
-    fn set_goal(&mut self, _goal: &Frame) -> Result<(), String> {
+    fn set_goal(&mut self, _target: Target, _goal: &Frame) -> Result<(), String> {
         Ok(())
     }
     fn describe(&self) -> String {

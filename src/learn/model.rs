@@ -42,6 +42,9 @@ pub struct Batch {
     pub states: Tensor,
     /// Goal CLS tokens [B, d].
     pub goal: Tensor,
+    /// The target each goal shows [B] (int64 `Target::index`), which a
+    /// `goal_target` head reads by name.
+    pub goal_target: Tensor,
     /// A `goal_patches` head's goal: for each distinct frame, the tokens of
     /// its window's goal image [F, P, d] (`train::goal_patches_of`).
     pub goal_patches: Option<Tensor>,
@@ -403,9 +406,10 @@ impl Model {
                 };
                 let states = if *variant == Variant::NoStates { b.states.zeros_like() } else { b.states.shallow_clone() };
                 // A goal-relative head reads the goal less each window's newest frame (raw CLS tokens).
+                let named = head::with_target(p, &b.goal, &b.goal_target);
                 let goal_in = match c.goal_relative {
-                    true => head::relative_goal(&b.goal, &b.frames.select(1, 0).index_select(0, &b.idx.select(1, -1))),
-                    false => b.goal.shallow_clone(),
+                    true => head::relative_goal(&named, &b.frames.select(1, 0).index_select(0, &b.idx.select(1, -1))),
+                    false => named,
                 };
                 let goal = (*variant != Variant::NoGoal).then_some(&goal_in);
                 let (h, deferred) = fused_factored(p, c, &frames, &b.idx, &states, goal, defer)?;
@@ -573,6 +577,7 @@ mod tests {
             idx: idx.shallow_clone(),
             states: Tensor::randn([2, c.seq_len, 3], (Kind::Float, Device::Cpu)),
             goal: Tensor::randn([2, c.dim], (Kind::Float, Device::Cpu)),
+            goal_target: Tensor::zeros([2], (Kind::Int64, Device::Cpu)),
             goal_patches: None,
             frame_window: Vec::new(),
             target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)),
@@ -583,6 +588,47 @@ mod tests {
         let plain = policy.head.forward(&gathered, &b.states, &b.goal, false).unwrap();
         let diff = (&y - &plain).abs().max().double_value(&[]);
         assert!(diff < 1e-4, "training and policy forms differ by {diff}");
+    }
+
+    #[test]
+    fn a_goal_target_model_reads_each_windows_target_as_the_policy_does_and_learns_its_vector() {
+        let model = small_dino(7, HeadConfig { goal_query: true, goal_target: true, ..HeadConfig::small() }, &["goal_proj", "goal_target"], 0.0);
+        let Model::Dino { policy, .. } = &model else { unreachable!() };
+        let c = policy.head.config.clone();
+        let frames = Tensor::randn([12, c.tokens, c.dim], (Kind::Float, Device::Cpu));
+        let idx: Vec<i64> = [0i64, 3].iter().flat_map(|&s| (0..c.seq_len).map(move |p| s + p)).collect();
+        let idx = Tensor::from_slice(&idx).reshape([2, c.seq_len]);
+        let goal = Tensor::randn([2, c.dim], (Kind::Float, Device::Cpu));
+        let batch = |targets: &[i64]| Batch {
+            frames: frames.shallow_clone(),
+            idx: idx.shallow_clone(),
+            states: Tensor::randn([2, c.seq_len, 3], (Kind::Float, Device::Cpu)),
+            goal: goal.shallow_clone(),
+            goal_target: Tensor::from_slice(targets),
+            goal_patches: None,
+            frame_window: Vec::new(),
+            target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)),
+        };
+        let b = batch(&[2, 6]);
+        let gathered = frames.index_select(0, &idx.reshape([-1])).reshape([2, c.seq_len, c.tokens, c.dim]);
+        {
+            let _g = tch::no_grad_guard();
+            let y = model.forward(&b, false).unwrap();
+            let plain = policy.head.forward_for(&gathered, &b.states, &b.goal, Some(&b.goal_target), false).unwrap();
+            let diff = (&y - &plain).abs().max().double_value(&[]);
+            assert!(diff < 1e-4, "training and policy forms differ by {diff}");
+            // The same images under other names: other answers.
+            let other = Batch { states: b.states.shallow_clone(), ..batch(&[0, 6]) };
+            let y2 = model.forward(&other, false).unwrap();
+            assert!((y.get(0) - y2.get(0)).abs().max().double_value(&[]) > 1e-6 && (y.get(1) - y2.get(1)).abs().max().double_value(&[]) == 0.0);
+        }
+        // The loss reaches the named targets' vectors only.
+        zero_grads(&policy.head.vs);
+        model.forward(&b, true).unwrap().square().sum(Kind::Float).backward();
+        let g = grads(&policy.head.vs).remove("goal_target.weight").expect("a gradient for the target vectors");
+        let per_target: Vec<f64> = (0..9).map(|t| g.get(t).abs().sum(Kind::Float).double_value(&[])).collect();
+        assert!(per_target[2] > 0.0 && per_target[6] > 0.0, "{per_target:?}");
+        assert!(per_target.iter().enumerate().all(|(t, &v)| t == 2 || t == 6 || v == 0.0), "{per_target:?}");
     }
 
     #[test]
@@ -671,6 +717,7 @@ mod tests {
             idx: idx.shallow_clone(),
             states: Tensor::randn([3, n, 6], opts),
             goal: per_window.select(1, 0),
+            goal_target: Tensor::zeros([3], (Kind::Int64, Device::Cpu)),
             goal_patches: Some(goals.index_select(0, &Tensor::from_slice(&frame_goal))),
             frame_window: Vec::new(),
             target: Tensor::zeros([3, 3], opts),
@@ -682,7 +729,16 @@ mod tests {
             let d = (model.forward(&b, false).unwrap() - &plain).abs().max().double_value(&[]);
             assert!(d < 1e-4, "the batch's answers and the plain head's differ by {d}");
             // Without its goal images the batch is refused, not read goal-blind.
-            let blind = Batch { goal_patches: None, frames: b.frames.shallow_clone(), idx: b.idx.shallow_clone(), states: b.states.shallow_clone(), goal: b.goal.shallow_clone(), frame_window: Vec::new(), target: b.target.shallow_clone() };
+            let blind = Batch {
+                goal_patches: None,
+                frames: b.frames.shallow_clone(),
+                idx: b.idx.shallow_clone(),
+                states: b.states.shallow_clone(),
+                goal: b.goal.shallow_clone(),
+                goal_target: b.goal_target.shallow_clone(),
+                frame_window: Vec::new(),
+                target: b.target.shallow_clone(),
+            };
             assert!(model.forward(&blind, false).is_err());
         }
         // The cross-attention's gradients, through the kernel and through
@@ -730,6 +786,7 @@ mod tests {
             idx: Tensor::zeros([2, 8], (Kind::Int64, Device::Cpu)),
             states: s,
             goal: Tensor::zeros([2, 1], (Kind::Float, Device::Cpu)),
+            goal_target: Tensor::zeros([2], (Kind::Int64, Device::Cpu)),
             goal_patches: None,
             frame_window: Vec::new(),
             target: Tensor::zeros([2, 3], (Kind::Float, Device::Cpu)),

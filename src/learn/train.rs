@@ -188,16 +188,24 @@ pub enum Goals {
 /// demonstration of the target, the target's first in another anatomy);
 /// for the false-goal ablation the next target's in the same anatomy.
 pub fn goal_for(goals: &BTreeMap<GoalKey, i64>, key: GoalKey, which: &Goals) -> i64 {
+    goal_choice(goals, key, which).0
+}
+
+/// `goal_for`'s frame and the target it shows (the window's own, or for the
+/// false-goal ablation the other target's, whose name a `goal_target` head
+/// is then given too).
+pub fn goal_choice(goals: &BTreeMap<GoalKey, i64>, key: GoalKey, which: &Goals) -> (i64, Target) {
     let any_of = |t: Target| goals.iter().find(|(k, _)| k.1 == t).map(|(_, f)| *f);
     match which {
-        Goals::True => goals.get(&key).copied().or_else(|| any_of(key.1)).unwrap_or(0),
+        Goals::True => (goals.get(&key).copied().or_else(|| any_of(key.1)).unwrap_or(0), key.1),
         Goals::False => {
             let same: Vec<(GoalKey, i64)> = goals.iter().filter(|(k, _)| k.0 == key.0).map(|(k, f)| (*k, *f)).collect();
             if same.is_empty() {
-                return goal_for(goals, key, &Goals::True);
+                return goal_choice(goals, key, &Goals::True);
             }
             let i = same.iter().position(|(k, _)| *k == key).unwrap_or(0);
-            same[(i + 1) % same.len()].1
+            let (k, f) = same[(i + 1) % same.len()];
+            (f, k.1)
         }
     }
 }
@@ -216,6 +224,7 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
     let mut st = Vec::with_capacity(ws.len() * n * width);
     let mut target = Vec::with_capacity(ws.len() * 3);
     let mut goal_frames = Vec::with_capacity(ws.len());
+    let mut goal_targets = Vec::with_capacity(ws.len());
     for (wi, w) in ws.iter().enumerate() {
         let ep = &cache.index.episodes[w.episode];
         for p in 0..n {
@@ -241,7 +250,9 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
             st.extend(input.row_of(s, Some(at)).unwrap_or_else(|_| vec![0.0; width]));
         }
         target.extend(ep.target(w.next(n)).unwrap_or([0.0; 3]));
-        goal_frames.push(goal_for(goals, goal_key(ep), which));
+        let (goal_frame, goal_target) = goal_choice(goals, goal_key(ep), which);
+        goal_frames.push(goal_frame);
+        goal_targets.push(goal_target.index() as i64);
     }
     let b = ws.len() as i64;
     let (frames_t, goal) = if frames {
@@ -254,7 +265,16 @@ pub fn make_batch(cache: &FeatureCache, ws: &[WindowRef], n: usize, input: &Stat
         (Tensor::zeros([0], (Kind::Float, Device::Cpu)), Tensor::zeros([b, 1], (Kind::Float, Device::Cpu)))
     };
     let goal_patches = (inputs == FrameInput::WithGoalPatches).then(|| goal_patches_of(cache, &frame_window, &goal_frames));
-    Batch { frames: frames_t, idx: Tensor::from_slice(&idx).reshape([b, n as i64]), states: Tensor::from_slice(&st).reshape([b, n as i64, width as i64]), goal, goal_patches, frame_window, target: Tensor::from_slice(&target).reshape([b, 3]) }
+    Batch {
+        frames: frames_t,
+        idx: Tensor::from_slice(&idx).reshape([b, n as i64]),
+        states: Tensor::from_slice(&st).reshape([b, n as i64, width as i64]),
+        goal,
+        goal_target: Tensor::from_slice(&goal_targets),
+        goal_patches,
+        frame_window,
+        target: Tensor::from_slice(&target).reshape([b, 3]),
+    }
 }
 
 /// What of the cache a batch carries for its model.
@@ -392,6 +412,8 @@ pub struct TrainOptions {
     pub goal_relative: bool,
     /// The frame tokens read the goal's patch by patch (`HeadConfig::goal_patches`).
     pub goal_patches: bool,
+    /// The goal names its target too (`HeadConfig::goal_target`).
+    pub goal_target: bool,
 }
 
 /// Loads `init`'s weights and normalisation into the fresh `model` (the
@@ -413,7 +435,11 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant, token_stats: boo
     // unseen (every other change of head shows as a missing or misshapen tensor).
     if let (Model::Dino { policy: f, .. }, Model::Dino { policy: m, .. }) = (&from, &*model) {
         let (f, m) = (&f.head.config, &m.head.config);
-        for (had, has, what) in [(f.goal_query, m.goal_query, "has its goal in the state queries; add --goal-query"), (f.goal_patches, m.goal_patches, "reads the goal image patch by patch; add --goal-patches")] {
+        for (had, has, what) in [
+            (f.goal_query, m.goal_query, "has its goal in the state queries; add --goal-query"),
+            (f.goal_patches, m.goal_patches, "reads the goal image patch by patch; add --goal-patches"),
+            (f.goal_target, m.goal_target, "reads its goal's target by name; add --goal-target"),
+        ] {
             if had && !has {
                 return Err(LearnError::file(&file, format!("{what} to fine-tune it")));
             }
@@ -673,6 +699,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         goal_query: o.goal_query,
         goal_relative: o.goal_relative,
         goal_patches: o.goal_patches,
+        goal_target: o.goal_target,
         ..head
     };
     head.check().map_err(|e| LearnError::Input(format!("--mlp: {e}")))?;
@@ -693,6 +720,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     if o.goal_patches && (o.model == super::model::ModelKind::Lstm || o.variant == Variant::NoGoal) {
         return Err(LearnError::Input("--goal-patches feeds the goal image to a DINO-CVA head's frame tokens; the LSTM and the no-goal variant read no goal".into()));
+    }
+    if o.goal_target && (o.model == super::model::ModelKind::Lstm || o.variant == Variant::NoGoal) {
+        return Err(LearnError::Input("--goal-target names the goal's target to a DINO-CVA head's goal embedding; the LSTM and the no-goal variant read no goal".into()));
     }
     if o.goal_relative && o.init.is_some() && !o.restat {
         return Err(LearnError::Input("--goal-relative z-scores the goal less the newest frame, but --init keeps the init checkpoint's statistics of the goal alone: add --restat".into()));
@@ -827,6 +857,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         + if o.goal_query { "|goal-query" } else { "" }
         + if o.goal_relative { "|goal-relative" } else { "" }
         + if o.goal_patches { "|goal-patches" } else { "" }
+        + if o.goal_target { "|goal-target" } else { "" }
         + &if step > 1 { format!("|window-step {step}") } else { String::new() }
         + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() };
     let weights = match o.takeover_weight != 1.0 {
@@ -1070,6 +1101,9 @@ mod tests {
         // The false goal stays in the anatomy: P1 of anatomy 3 is shown its P2.
         assert_eq!(goal_for(&goals, (Some(3), t(1)), &Goals::False), 11);
         assert_eq!(goal_for(&goals, (Some(3), t(2)), &Goals::False), 10);
+        // And it is named as the target it shows (what a goal-target head reads).
+        assert_eq!(goal_choice(&goals, (Some(3), t(1)), &Goals::False), (11, t(2)));
+        assert_eq!(goal_choice(&goals, (Some(9), t(1)), &Goals::True), (10, t(1)));
     }
 
     #[test]
@@ -1166,6 +1200,7 @@ mod tests {
             restat: false,
             goal_relative: false,
             goal_patches: false,
+            goal_target: false,
             positions: false,
             horizon: 1,
             window_fps: None,

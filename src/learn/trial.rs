@@ -495,7 +495,7 @@ impl RunResult {
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
     let mut pilot: Box<dyn StepPolicy> = match model {
-        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_tokens(policy, goal)?, o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?)),
+        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_tokens(policy, goal)?, Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?)),
         Model::Lstm { lstm, toml } => Box::new(LstmStepper { lstm, stats: toml.stats, states: Vec::new() }),
     };
     drive(pilot.as_mut(), o, phantom, t, run, seed, plan_rules(model), cadence(model, o)?)
@@ -582,7 +582,7 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let Model::Dino { policy, .. } = model else {
         return Err(LearnError::Input("real-time trials run DINO-CVA checkpoints (the LSTM has no worker thread); use --mode lockstep".into()));
     };
-    let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, o.device, o.precision)?;
+    let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, Some(t), o.device, o.precision)?;
     let clock = Arc::new(SystemClock::new());
     let mut r = Run::new(o, phantom, t, run, seed, clock.clone(), plan_rules(model))?;
     // Real time: the pilot answers at the rate it reaches; its window sees every frame_step-th frame.
@@ -784,7 +784,7 @@ mod tests {
         let Model::Dino { policy, .. } = &model else { panic!("the demo is DINO-CVA") };
         let mut f = Frame::new(224, 224);
         f.rgb.iter_mut().enumerate().for_each(|(i, b)| *b = (i % 251) as u8);
-        let mut core = EngineCore::new(policy, &goal_tokens(policy, &f).unwrap(), Device::Cpu, Precision::F32).unwrap();
+        let mut core = EngineCore::new(policy, &goal_tokens(policy, &f).unwrap(), None, Device::Cpu, Precision::F32).unwrap();
         core.push_frames(&[(&f, TickState::new(JoystickState::ZERO, Default::default()))]).unwrap();
         let s = core.predict().unwrap();
         assert!(s.is_finite(), "{s:?}");

@@ -456,6 +456,11 @@ impl Policy {
     /// and the goal image's tokens [P, d] (or its CLS [d] alone, for a head
     /// that reads no goal patches).
     pub fn predict_tokens(&self, tokens: &Tensor, states: &[TickState], goal: &Tensor) -> Result<JoystickState> {
+        self.predict_tokens_for(tokens, states, goal, None)
+    }
+
+    /// `predict_tokens` for a goal of a named target (a `goal_target` head reads it).
+    pub fn predict_tokens_for(&self, tokens: &Tensor, states: &[TickState], goal: &Tensor, target: Option<crate::rig::Target>) -> Result<JoystickState> {
         let n = tokens.size()[0] as usize;
         if n != states.len() || n == 0 {
             return Err(PolicyError::Input(format!("{n} frames but {} states; give one state per frame", states.len())));
@@ -477,7 +482,8 @@ impl Policy {
         let st = Tensor::from_slice(&z).reshape([1, n_max as i64, input.width() as i64]).to_device(tokens.device());
         let _g = tch::no_grad_guard();
         let goal = if goal.dim() == 2 { goal.unsqueeze(0) } else { goal.reshape([1, -1]) };
-        let y = self.head.forward(&frames, &st, &goal, false)?;
+        let targets = target.map(|t| Tensor::from_slice(&[t.index() as i64]));
+        let y = self.head.forward_for(&frames, &st, &goal, targets.as_ref(), false)?;
         let v: Vec<f32> = Vec::<f32>::try_from(y.reshape([-1]).to_device(Device::Cpu))?;
         Ok(JoystickState { translation: v[0], rotation: v[1], knob: v[2] })
     }

@@ -14,7 +14,7 @@ use super::encoder::{Encoder, preprocess};
 use super::error::{PolicyError, Result};
 use super::fast::{AttendScratch, Decomposed};
 use super::head::{self, HeadConfig, HeadParams, causal_frames_mask};
-use crate::rig::{Frame, JoystickState};
+use crate::rig::{Frame, JoystickState, Target};
 
 /// The arithmetic the engine runs in.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -76,7 +76,8 @@ pub struct EngineCore {
     /// Window start (the oldest frame's slot); frames pushed so far.
     start: usize,
     pushed: u64,
-    /// The goal image's CLS tokens [1, d].
+    /// The goal image's CLS tokens [1, d] (with its target's vector, for a
+    /// `goal_target` head given the target).
     goal_cls: Tensor,
     /// A `goal_patches` head's goal term of the frame tokens [P, d]
     /// (`head::goal_patch_term`), and the window's normalised frame tokens
@@ -122,7 +123,9 @@ pub const QUERY_BLOCK: i64 = 10;
 impl EngineCore {
     /// `goal`: the goal image's tokens [P, d] (`Encoder::forward` of it), or
     /// its CLS tokens alone [d] for a head that reads no goal patches.
-    pub fn new(policy: &Policy, goal: &Tensor, device: Device, precision: Precision) -> Result<EngineCore> {
+    /// `target`: the target the goal image shows, which a `goal_target`
+    /// head reads by name (None: the image alone).
+    pub fn new(policy: &Policy, goal: &Tensor, target: Option<Target>, device: Device, precision: Precision) -> Result<EngineCore> {
         let enc_kind = kind_of(precision);
         // On a CPU the head stays f32 whatever the encoder runs in: its
         // small, skinny products and softmax are no faster in bf16 there
@@ -158,7 +161,7 @@ impl EngineCore {
             device,
             variant: Variant::of(&policy.toml).map_err(|reason| PolicyError::Input(format!("policy.toml {reason}")))?,
         };
-        core.set_goal(goal)?;
+        core.set_goal(goal, target)?;
         Ok(core)
     }
 
@@ -168,8 +171,9 @@ impl EngineCore {
 
     /// A new goal: the goal image's tokens [P, d], or its CLS tokens [d]
     /// alone (refused by a `goal_patches` head). A goal-patches head's window
-    /// is rebuilt with the new goal's term: its frames stay.
-    pub fn set_goal(&mut self, goal: &Tensor) -> Result<()> {
+    /// is rebuilt with the new goal's term: its frames stay. `target`: the
+    /// target it shows, for a `goal_target` head (None: the image alone).
+    pub fn set_goal(&mut self, goal: &Tensor, target: Option<Target>) -> Result<()> {
         let _g = tch::no_grad_guard();
         let c = &self.config;
         let all = goal.dim() == 2 && goal.size() == [c.tokens, c.dim];
@@ -177,7 +181,11 @@ impl EngineCore {
             return Err(PolicyError::Input(format!("a goal-patches policy reads the goal image's every token [{}, {}]; given {:?}", c.tokens, c.dim, goal.size())));
         }
         let goal = goal.to_device(self.device).to_kind(self.kind);
-        self.goal_cls = if all { goal.get(0).reshape([1, -1]) } else { goal.reshape([1, -1]) };
+        let cls = if all { goal.get(0).reshape([1, -1]) } else { goal.reshape([1, -1]) };
+        self.goal_cls = match target {
+            Some(t) => head::with_target(&self.params, &cls, &Tensor::from_slice(&[t.index() as i64])),
+            None => cls,
+        };
         if c.goal_patches {
             self.patch_term = head::goal_patch_term(&self.params, &goal);
             if self.pushed > 0 {
@@ -475,7 +483,7 @@ impl Answer {
 
 enum Input {
     Tick { tick: u64, frame: Frame, state: TickState, at: Instant },
-    Goal(Frame),
+    Goal(Frame, Option<Target>),
 }
 
 /// The policy worker thread.
@@ -493,13 +501,14 @@ pub struct PolicyEngine {
 }
 
 impl PolicyEngine {
-    /// Starts the worker: `policy` moves to it; `goal` is the goal image.
-    pub fn spawn(policy: Policy, goal: &Frame, device: Device, want: Precision) -> Result<PolicyEngine> {
+    /// Starts the worker: `policy` moves to it; `goal` is the goal image,
+    /// of `target` where that is known (a `goal_target` head reads it).
+    pub fn spawn(policy: Policy, goal: &Frame, target: Option<Target>, device: Device, want: Precision) -> Result<PolicyEngine> {
         let (precision, note) = choose_precision(want, device);
         let window = policy.head.config.seq_len.max(1) as usize;
         let fps = policy.toml.fps;
         let goal_tokens = policy.encoder.encode_images(&[goal.to_image()])?.get(0);
-        let mut core = EngineCore::new(&policy, &goal_tokens, device, precision)?;
+        let mut core = EngineCore::new(&policy, &goal_tokens, target, device, precision)?;
         drop(policy);
         let (tx, in_rx) = mpsc::channel::<Input>();
         let (out_tx, rx) = mpsc::channel();
@@ -518,8 +527,8 @@ impl PolicyEngine {
                 let mut ticks = Vec::new();
                 for i in batch {
                     match i {
-                        Input::Goal(f) => {
-                            if let Err(e) = core.encoder().encode_images(&[f.to_image()]).and_then(|t| core.set_goal(&t.get(0))) {
+                        Input::Goal(f, target) => {
+                            if let Err(e) = core.encoder().encode_images(&[f.to_image()]).and_then(|t| core.set_goal(&t.get(0), target)) {
                                 let _ = out_tx.send(Err(e));
                             }
                         }
@@ -544,9 +553,10 @@ impl PolicyEngine {
         tx.send(Input::Tick { tick, frame, state, at: Instant::now() }).map_err(|_| PolicyError::WorkerGone)
     }
 
-    pub fn set_goal(&self, goal: Frame) -> Result<()> {
+    /// A new goal image, of `target` where that is known.
+    pub fn set_goal(&self, goal: Frame, target: Option<Target>) -> Result<()> {
         let tx = self.tx.as_ref().ok_or(PolicyError::WorkerGone)?;
-        tx.send(Input::Goal(goal)).map_err(|_| PolicyError::WorkerGone)
+        tx.send(Input::Goal(goal, target)).map_err(|_| PolicyError::WorkerGone)
     }
 
     /// The newest answer, if one came since the last call (never blocks).
@@ -588,7 +598,7 @@ mod tests {
     fn the_plan_is_the_heads_k_commands_the_first_the_prediction() {
         let p = small_with(HeadConfig { horizon: 3, ..HeadConfig::small() });
         let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
-        let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut core = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
         core.push_tokens(&Tensor::randn([17, 32], (Kind::Float, Device::Cpu)), JoystickState::new(0.1, 0.0, 0.0).into()).unwrap();
         let plan = core.plan().unwrap();
         assert_eq!(plan.len(), 3);
@@ -607,7 +617,7 @@ mod tests {
         let mut p = small_with(HeadConfig { positions: true, ..HeadConfig::small() });
         p.toml.position_stats = Some(StateStats { mean: [100.0, 0.0, 0.0], std: [50.0, 30.0, 40.0] });
         let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
-        let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut core = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
         let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
         let e = core.push_tokens(&t, JoystickState::new(0.5, 0.0, 0.0).into()).err().unwrap().to_string();
         assert!(e.contains("axis positions"), "{e}");
@@ -616,7 +626,7 @@ mod tests {
         let at = |mm: f64| TickState::new(JoystickState::new(0.5, 0.0, 0.0), crate::rig::AxisPositions { translation_mm: mm, rotation_deg: 10.0, knob_deg: -5.0 });
         core.push_tokens(&t, at(50.0)).unwrap();
         let near = core.predict().unwrap();
-        let mut far = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut far = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
         far.push_tokens(&t, at(250.0)).unwrap();
         assert_ne!(near, far.predict().unwrap());
     }
@@ -628,7 +638,7 @@ mod tests {
         assert_eq!(p.head.vs.variables()["head.0.weight"].size(), vec![64, 64], "the first layer reads fusion and goal");
         let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
         let answer = |goal: &Tensor| {
-            let mut core = EngineCore::new(&p, goal, Device::Cpu, Precision::F32).unwrap();
+            let mut core = EngineCore::new(&p, goal, None, Device::Cpu, Precision::F32).unwrap();
             core.push_tokens(&t, JoystickState::new(0.2, 0.0, 0.1).into()).unwrap();
             core.predict().unwrap()
         };
@@ -644,7 +654,7 @@ mod tests {
         // The fused states (before the gate) depend on the goal.
         let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
         let fused = |goal: &Tensor| {
-            let mut core = EngineCore::new(&p, goal, Device::Cpu, Precision::F32).unwrap();
+            let mut core = EngineCore::new(&p, goal, None, Device::Cpu, Precision::F32).unwrap();
             let s = TickState::new(JoystickState::new(0.2, 0.0, 0.1), crate::rig::AxisPositions { translation_mm: 5.0, rotation_deg: 0.0, knob_deg: 0.0 });
             core.push_tokens(&t, s).unwrap();
             core.fused().unwrap()
@@ -671,7 +681,7 @@ mod tests {
         let s = TickState::new(JoystickState::new(0.2, 0.0, 0.1), crate::rig::AxisPositions::default());
         let history = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
         let answer = |newest: &Tensor| {
-            let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+            let mut core = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
             core.push_tokens(&history, s).unwrap();
             core.push_tokens(newest, s).unwrap();
             (core.goal.shallow_clone(), core.predict().unwrap())
@@ -698,7 +708,7 @@ mod tests {
         let fs = head::FrameStats { mean: Tensor::randn([17, 32], (Kind::Float, Device::Cpu)) * 0.5, std: Tensor::rand([17, 32], (Kind::Float, Device::Cpu)) + 0.5 };
         p.set_frame_stats(Some(&fs)).unwrap();
         let (goal_a, goal_b) = (Tensor::randn([17, 32], (Kind::Float, Device::Cpu)), Tensor::randn([17, 32], (Kind::Float, Device::Cpu)));
-        let mut core = EngineCore::new(&p, &goal_a, Device::Cpu, Precision::F32).unwrap();
+        let mut core = EngineCore::new(&p, &goal_a, None, Device::Cpu, Precision::F32).unwrap();
         let n = p.head.config.seq_len as usize;
         let (mut all_t, mut all_s) = (Vec::new(), Vec::new());
         let close = |a: JoystickState, b: JoystickState| [(a.translation - b.translation).abs(), (a.rotation - b.rotation).abs(), (a.knob - b.knob).abs()].iter().all(|&x| x <= 1e-4);
@@ -714,19 +724,69 @@ mod tests {
         }
         // A new goal mid-window: the frames stay, each now read with the new goal's patches.
         let before = core.predict().unwrap();
-        core.set_goal(&goal_b).unwrap();
+        core.set_goal(&goal_b, None).unwrap();
         let lo = all_t.len() - n;
         let plain = p.predict_tokens(&Tensor::stack(&all_t[lo..], 0), &all_s[lo..], &goal_b).unwrap();
         let after = core.predict().unwrap();
         assert!(close(plain, after), "after the new goal: plain {plain:?} engine {after:?}");
         assert_ne!(before, after);
         // Its goal's CLS alone is not enough for it, and it says so.
-        let e = EngineCore::new(&p, &goal_a.get(0), Device::Cpu, Precision::F32).err().unwrap().to_string();
+        let e = EngineCore::new(&p, &goal_a.get(0), None, Device::Cpu, Precision::F32).err().unwrap().to_string();
         assert!(e.contains("every token"), "{e}");
-        assert!(core.set_goal(&goal_b.get(0)).is_err());
+        assert!(core.set_goal(&goal_b.get(0), None).is_err());
         // A fresh one starts at zero: the answers of the head without it.
         let fresh = small_with(HeadConfig { goal_patches: true, ..HeadConfig::small() });
         assert_eq!(fresh.head.vs.variables()["goal_patch_proj.weight"].abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn a_goal_target_engine_reads_its_goals_target_by_name_as_the_plain_forward_does() {
+        let config = HeadConfig { goal_target: true, goal_query: true, positions: true, ..HeadConfig::small() };
+        // A fresh head's target vectors start at zero: it answers as the image alone.
+        let fresh = small_with(config.clone());
+        assert_eq!(fresh.head.vs.variables()["goal_target.weight"].size(), vec![9, 32]);
+        assert_eq!(fresh.head.vs.variables()["goal_target.weight"].abs().sum(Kind::Float).double_value(&[]), 0.0);
+        let mut p = small_with(config);
+        {
+            let _g = tch::no_grad_guard();
+            for (n, mut v) in p.head.vs.variables() {
+                if n.starts_with("goal_target") || n.starts_with("goal_proj") {
+                    v.copy_(&(v.randn_like() * 0.5));
+                }
+            }
+        }
+        // Goal statistics, so the vectors are added in their z-units.
+        let stats = head::GoalStats { mean: (0..32).map(|i| i as f32 * 0.01).collect(), std: (0..32).map(|i| 0.5 + i as f32 * 0.02).collect() };
+        p.set_goal_stats(Some(stats)).unwrap();
+        let goal = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+        let (p3, p7) = (Target::new(3).unwrap(), Target::new(7).unwrap());
+        let mut named = EngineCore::new(&p, &goal, Some(p3), Device::Cpu, Precision::F32).unwrap();
+        let mut blind = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
+        let n = p.head.config.seq_len as usize;
+        let (mut all_t, mut all_s) = (Vec::new(), Vec::new());
+        let close = |a: JoystickState, b: JoystickState| [(a.translation - b.translation).abs(), (a.rotation - b.rotation).abs(), (a.knob - b.knob).abs()].iter().all(|&x| x <= 1e-4);
+        for step in 0..(n + 2) {
+            let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+            let s = TickState::new(JoystickState::new(0.2, 0.01 * step as f32, -0.1), crate::rig::AxisPositions { translation_mm: 3.0 * step as f64, rotation_deg: 5.0, knob_deg: 0.0 });
+            named.push_tokens(&t, s).unwrap();
+            blind.push_tokens(&t, s).unwrap();
+            all_t.push(t);
+            all_s.push(s);
+            let lo = all_t.len().saturating_sub(n);
+            let window = Tensor::stack(&all_t[lo..], 0);
+            let plain = p.predict_tokens_for(&window, &all_s[lo..], &goal, Some(p3)).unwrap();
+            assert!(close(plain, named.predict().unwrap()), "step {step}: plain {plain:?} engine {:?}", named.predict().unwrap());
+            let image_only = p.predict_tokens(&window, &all_s[lo..], &goal).unwrap();
+            assert!(close(image_only, blind.predict().unwrap()), "step {step}: without a target, the image alone");
+        }
+        // Another target's name, the same image: another answer, as the plain forward gives.
+        let before = named.predict().unwrap();
+        named.set_goal(&goal, Some(p7)).unwrap();
+        let lo = all_t.len() - n;
+        let plain = p.predict_tokens_for(&Tensor::stack(&all_t[lo..], 0), &all_s[lo..], &goal, Some(p7)).unwrap();
+        let after = named.predict().unwrap();
+        assert!(close(plain, after), "P7: plain {plain:?} engine {after:?}");
+        assert_ne!(before, after, "the target's name changes the answer");
     }
 
     fn engine_equals_the_plain_forward_with(config: HeadConfig) {
@@ -740,7 +800,7 @@ mod tests {
         let fs = head::FrameStats { mean: Tensor::randn([17, 32], (Kind::Float, Device::Cpu)) * 0.5, std: Tensor::rand([17, 32], (Kind::Float, Device::Cpu)) + 0.5 };
         p.set_frame_stats(Some(&fs)).unwrap();
         let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
-        let mut core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut core = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
         let n = p.head.config.seq_len as usize;
         let mut all_t = Vec::new();
         let mut all_s = Vec::new();
@@ -784,7 +844,7 @@ mod tests {
     fn engine_thread_answers_every_tick_with_its_latency() {
         let p = small();
         let goal = Frame::new(64, 64);
-        let eng = PolicyEngine::spawn(p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let eng = PolicyEngine::spawn(p, &goal, None, Device::Cpu, Precision::F32).unwrap();
         let mut answered = 0;
         for tick in 0..3 {
             eng.submit(tick, Frame::new(80, 60), JoystickState::new(0.5, 0.0, 0.0).into()).unwrap();
@@ -801,10 +861,10 @@ mod tests {
         // One set of weights, read as the full model and as a no-states checkpoint.
         let mut p = small();
         let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
-        let mut b = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
-        let mut c = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut b = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
+        let mut c = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
         p.toml.training.insert("variant".into(), "no-states".into());
-        let mut a = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut a = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
         for step in 0..5 {
             let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
             let s = JoystickState::new(0.9, -0.5 + 0.2 * step as f32, 0.7);
@@ -816,7 +876,7 @@ mod tests {
         assert_eq!(pa, pb);
         assert_ne!(pa, pc);
         p.toml.training.insert("variant".into(), "no-eyes".into());
-        let e = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).err().unwrap().to_string();
+        let e = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).err().unwrap().to_string();
         assert!(e.contains("no-eyes"), "{e}");
     }
 
@@ -830,8 +890,8 @@ mod tests {
         let mut p = small();
         p.toml.stats = StateStats { mean: [0.3, 0.0, 0.1], std: [0.5, 0.2, 0.4] };
         let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
-        let mut f32_core = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
-        let mut bf16_core = EngineCore::new(&p, &goal, Device::Cpu, Precision::Bf16).unwrap();
+        let mut f32_core = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
+        let mut bf16_core = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::Bf16).unwrap();
         let mut worst: f32 = 0.0;
         let mut scale: f32 = 0.0;
         // Whole frames: the bf16 engine encodes in bf16 (its head stays f32 on a CPU).
@@ -874,9 +934,9 @@ mod tests {
         }
         let p = small_with(HeadConfig { horizon: 4, ..HeadConfig::small() });
         let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
-        let mut cpu = EngineCore::new(&p, &goal, Device::Cpu, Precision::F32).unwrap();
-        let mut gpu = EngineCore::new(&p, &goal, Device::Cuda(0), Precision::F32).unwrap();
-        let mut half = EngineCore::new(&p, &goal, Device::Cuda(0), Precision::Bf16).unwrap();
+        let mut cpu = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
+        let mut gpu = EngineCore::new(&p, &goal, None, Device::Cuda(0), Precision::F32).unwrap();
+        let mut half = EngineCore::new(&p, &goal, None, Device::Cuda(0), Precision::Bf16).unwrap();
         let mut frame = Frame::new(96, 80);
         for step in 0..(p.head.config.seq_len as usize + 3) {
             for (i, b) in frame.rgb.iter_mut().enumerate() {
@@ -911,7 +971,7 @@ mod tests {
         let config = HeadConfig::paper();
         let policy = Policy::new("paper", config.clone(), EncoderSource::Synthetic { seed: 1, config: EncoderConfig::VITS14 }, Device::Cpu).unwrap();
         let goal = Tensor::randn([config.tokens, config.dim], (Kind::Float, Device::Cpu));
-        let mut core = EngineCore::new(&policy, &goal, Device::Cpu, Precision::F32).unwrap();
+        let mut core = EngineCore::new(&policy, &goal, None, Device::Cpu, Precision::F32).unwrap();
         for i in 0..config.seq_len {
             let t = Tensor::randn([config.tokens, config.dim], (Kind::Float, Device::Cpu));
             core.push_tokens(&t, TickState::new(JoystickState::new(0.1 * i as f32 % 1.0, 0.0, 0.2), Default::default())).unwrap();

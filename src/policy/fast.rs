@@ -212,7 +212,23 @@ mod tests {
     #[test]
     fn decomposed_keys_and_values_equal_the_plain_form() {
         tch::manual_seed(11);
-        let cfg = HeadConfig { dim: 48, seq_len: 7, tokens: 9, heads: 4, layers: 1, temporal_heads: 4, ffn: 32, mlp: vec![16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false };
+        let cfg = HeadConfig {
+            dim: 48,
+            seq_len: 7,
+            tokens: 9,
+            heads: 4,
+            layers: 1,
+            temporal_heads: 4,
+            ffn: 32,
+            mlp: vec![16],
+            positions: false,
+            horizon: 1,
+            goal_skip: false,
+            goal_query: false,
+            goal_relative: false,
+            goal_patches: false,
+            goal_target: false,
+        };
         let h = Head::new(cfg, Device::Cpu).unwrap();
         let _g = tch::no_grad_guard();
         // Non-trivial LayerNorm and embeddings, tokens with an offset and spread.

@@ -73,6 +73,16 @@ pub struct HeadConfig {
     /// `goal_patch_proj` starts at zero, so a fine-tune starts as its init.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub goal_patches: bool,
+    /// The goal also names its target (P1..P9): a learned vector per
+    /// target, `goal_target.weight` [9, d], added to the goal embedding
+    /// (in its z-units), so wherever the goal goes (the gate, the queries)
+    /// the target's name goes too. Beyond the paper, whose goal is the image
+    /// alone: in a new anatomy the image's CLS names the phantom more than
+    /// the target, while every anatomy keeps the nine targets at the same
+    /// anatomical sites, so the name says which branch to take at every
+    /// bifurcation and the frames only where it is. Starts at zero.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub goal_target: bool,
 }
 
 fn one() -> i64 {
@@ -85,16 +95,64 @@ fn is_one(v: &i64) -> bool {
 impl HeadConfig {
     /// The paper's configuration: 6,814,339 trainable parameters.
     pub fn paper() -> Self {
-        HeadConfig { dim: 384, seq_len: 50, tokens: 257, heads: 8, layers: 4, temporal_heads: 8, ffn: 1024, mlp: vec![512, 256, 128], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false }
+        HeadConfig {
+            dim: 384,
+            seq_len: 50,
+            tokens: 257,
+            heads: 8,
+            layers: 4,
+            temporal_heads: 8,
+            ffn: 1024,
+            mlp: vec![512, 256, 128],
+            positions: false,
+            horizon: 1,
+            goal_skip: false,
+            goal_query: false,
+            goal_relative: false,
+            goal_patches: false,
+            goal_target: false,
+        }
     }
     /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
     pub fn small() -> Self {
-        HeadConfig { dim: 32, seq_len: 8, tokens: 17, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![64, 32, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false }
+        HeadConfig {
+            dim: 32,
+            seq_len: 8,
+            tokens: 17,
+            heads: 4,
+            layers: 2,
+            temporal_heads: 4,
+            ffn: 64,
+            mlp: vec![64, 32, 16],
+            positions: false,
+            horizon: 1,
+            goal_skip: false,
+            goal_query: false,
+            goal_relative: false,
+            goal_patches: false,
+            goal_target: false,
+        }
     }
     /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
     /// window of 50, narrower and shallower so a CPU steps it at 30 Hz.
     pub fn demo() -> Self {
-        HeadConfig { dim: 64, seq_len: 50, tokens: 65, heads: 4, layers: 2, temporal_heads: 4, ffn: 128, mlp: vec![128, 64, 32], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false }
+        HeadConfig {
+            dim: 64,
+            seq_len: 50,
+            tokens: 65,
+            heads: 4,
+            layers: 2,
+            temporal_heads: 4,
+            ffn: 128,
+            mlp: vec![128, 64, 32],
+            positions: false,
+            horizon: 1,
+            goal_skip: false,
+            goal_query: false,
+            goal_relative: false,
+            goal_patches: false,
+            goal_target: false,
+        }
     }
     pub fn preset(name: &str) -> Result<Self> {
         match name {
@@ -160,6 +218,9 @@ impl HeadConfig {
         if self.goal_patches {
             add("goal_patch_proj.weight", vec![d, d]);
             add("goal_patch_proj.bias", vec![d]);
+        }
+        if self.goal_target {
+            add("goal_target.weight", vec![crate::rig::Target::COUNT as i64, d]);
         }
         for ln in ["ln_f", "ln_s"] {
             add(&format!("{ln}.weight"), vec![d]);
@@ -257,6 +318,8 @@ pub struct HeadParams {
     pub goal_proj: Option<(Tensor, Tensor)>,
     /// The goal's patch tokens' projection into the frame tokens (`HeadConfig::goal_patches`).
     pub goal_patch_proj: Option<(Tensor, Tensor)>,
+    /// Each target's vector [9, d] added to the goal embedding (`HeadConfig::goal_target`).
+    pub goal_target: Option<Tensor>,
     pub ln_f: (Tensor, Tensor),
     pub ln_s: (Tensor, Tensor),
     pub xattn: Mha,
@@ -534,12 +597,22 @@ impl Head {
     /// [B,N,P,d] and the goal image's tokens [B,P,d], or its CLS tokens
     /// alone [B,d] (enough for every head but a `goal_patches` one).
     pub fn forward(&self, frames: &Tensor, states: &Tensor, goal: &Tensor, train: bool) -> Result<Tensor> {
+        self.forward_for(frames, states, goal, None, train)
+    }
+
+    /// `forward` for goals of named targets (`targets` [B], int64
+    /// `Target::index`), which a `goal_target` head reads beside the image.
+    pub fn forward_for(&self, frames: &Tensor, states: &Tensor, goal: &Tensor, targets: Option<&Tensor>, train: bool) -> Result<Tensor> {
         let patches = match (self.config.goal_patches, goal.dim()) {
             (true, 3) => goal_patch_term(&self.p, goal).map(|t| t.unsqueeze(1)),
             (true, _) => return Err(PolicyError::Input(format!("a goal-patches head reads the goal image's every token [B, {}, {}]; given {:?}", self.config.tokens, self.config.dim, goal.size()))),
             (false, _) => None,
         };
         let goal = if goal.dim() == 3 { goal.select(1, 0) } else { goal.shallow_clone() };
+        let goal = match targets {
+            Some(t) => with_target(&self.p, &goal, t),
+            None => goal,
+        };
         let goal = match self.config.goal_relative {
             true => relative_goal(&goal, &frames.select(1, -1).select(1, 0)),
             false => goal,
@@ -550,10 +623,11 @@ impl Head {
 }
 
 /// The projections beyond the paper that start at zero (`goal_proj`,
-/// `goal_patch_proj`), so a head with them starts as the paper's and a
-/// fine-tune from a head without them starts from that head's answers.
+/// `goal_patch_proj`, `goal_target`), so a head with them starts as the
+/// paper's and a fine-tune from a head without them starts from that head's
+/// answers.
 pub fn starts_at_zero(name: &str) -> bool {
-    name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.")
+    name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.") || name.starts_with("goal_target.")
 }
 
 fn config_fan_in(c: &HeadConfig, name: &str) -> f64 {
@@ -571,6 +645,7 @@ impl HeadParams {
             axis_proj: self.axis_proj.as_ref().map(p2),
             goal_proj: self.goal_proj.as_ref().map(p2),
             goal_patch_proj: self.goal_patch_proj.as_ref().map(p2),
+            goal_target: self.goal_target.as_ref().map(f),
             ln_f: p2(&self.ln_f),
             ln_s: p2(&self.ln_s),
             xattn: m(&self.xattn),
@@ -604,6 +679,7 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         axis_proj: if c.positions { Some(pair("axis_proj")?) } else { None },
         goal_proj: if c.goal_query { Some(pair("goal_proj")?) } else { None },
         goal_patch_proj: if c.goal_patches { Some(pair("goal_patch_proj")?) } else { None },
+        goal_target: if c.goal_target { Some(get("goal_target.weight")?) } else { None },
         ln_f: pair("ln_f")?,
         ln_s: pair("ln_s")?,
         xattn: mha("xattn", c.heads)?,
@@ -745,6 +821,21 @@ pub fn goal_embedding(p: &HeadParams, goal: &Tensor) -> Tensor {
     }
 }
 
+/// A `goal_target` head's goal CLS tokens [B, d] with each window's
+/// target's vector added (`targets` [B], int64 `Target::index`), scaled by
+/// the goal statistics' spreads so that `goal_embedding` of the sum is the
+/// image's embedding plus the target's vector: everything that reads the
+/// goal reads its target's name too. Other heads' goals pass unchanged.
+pub fn with_target(p: &HeadParams, goal: &Tensor, targets: &Tensor) -> Tensor {
+    let Some(e) = &p.goal_target else { return goal.shallow_clone() };
+    let t = e.index_select(0, &targets.to_device(e.device()));
+    let t = match &p.goal_norm {
+        Some((_, inv)) => t / inv.to_kind(e.kind()),
+        None => t,
+    };
+    goal.to_kind(e.kind()) + t
+}
+
 /// The temporal encoder and MLP without the goal fusion (the no-goal variant).
 pub fn after_fusion_no_goal(p: &HeadParams, h: &Tensor, train: bool) -> Tensor {
     mlp(p, temporal(p, h, train)).to_kind(Kind::Float)
@@ -772,7 +863,23 @@ mod tests {
         PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
     }
     fn fixture_config() -> HeadConfig {
-        HeadConfig { dim: 32, seq_len: 6, tokens: 5, heads: 4, layers: 2, temporal_heads: 4, ffn: 64, mlp: vec![48, 24, 16], positions: false, horizon: 1, goal_skip: false, goal_query: false, goal_relative: false, goal_patches: false }
+        HeadConfig {
+            dim: 32,
+            seq_len: 6,
+            tokens: 5,
+            heads: 4,
+            layers: 2,
+            temporal_heads: 4,
+            ffn: 64,
+            mlp: vec![48, 24, 16],
+            positions: false,
+            horizon: 1,
+            goal_skip: false,
+            goal_query: false,
+            goal_relative: false,
+            goal_patches: false,
+            goal_target: false,
+        }
     }
     fn io() -> BTreeMap<String, Tensor> {
         Tensor::read_safetensors(fixture("head_io.safetensors")).unwrap().into_iter().collect()
