@@ -406,12 +406,19 @@ impl Model {
                 };
                 let states = if *variant == Variant::NoStates { b.states.zeros_like() } else { b.states.shallow_clone() };
                 // A goal-relative head reads the goal less each window's newest frame (raw CLS tokens).
-                let named = head::with_target(p, &b.goal, &b.goal_target);
-                let goal_in = match c.goal_relative {
-                    true => head::relative_goal(&named, &b.frames.select(1, 0).index_select(0, &b.idx.select(1, -1))),
-                    false => named,
+                let goal_of = || {
+                    let named = head::with_target(p, &b.goal, &b.goal_target);
+                    match c.goal_relative {
+                        true => head::relative_goal(&named, &b.frames.select(1, 0).index_select(0, &b.idx.select(1, -1))),
+                        false => named,
+                    }
                 };
-                let goal = (*variant != Variant::NoGoal).then_some(&goal_in);
+                // The queries' goal is its own graph: the factored kernel's
+                // deferred backward runs after the loss's has freed the
+                // loss's graph, so the two may not share a node (a goal-target
+                // head's vectors reach both).
+                let (goal_in, goal_q) = (goal_of(), goal_of());
+                let goal = (*variant != Variant::NoGoal).then_some(&goal_q);
                 let (h, deferred) = fused_factored(p, c, &frames, &b.idx, &states, goal, defer)?;
                 let y = if *variant == Variant::NoGoal { after_fusion_no_goal(p, &h, train) } else { head::after_fusion(p, &h, &goal_in, train) };
                 Ok((y, deferred))
@@ -622,9 +629,11 @@ mod tests {
             let y2 = model.forward(&other, false).unwrap();
             assert!((y.get(0) - y2.get(0)).abs().max().double_value(&[]) > 1e-6 && (y.get(1) - y2.get(1)).abs().max().double_value(&[]) == 0.0);
         }
-        // The loss reaches the named targets' vectors only.
+        // The loss reaches the named targets' vectors only, through the
+        // training kernel's deferred backward as through autograd's.
         zero_grads(&policy.head.vs);
-        model.forward(&b, true).unwrap().square().sum(Kind::Float).backward();
+        let (y, pass) = model.forward_train(&b).unwrap();
+        pass.backward(&y.square().sum(Kind::Float)).unwrap();
         let g = grads(&policy.head.vs).remove("goal_target.weight").expect("a gradient for the target vectors");
         let per_target: Vec<f64> = (0..9).map(|t| g.get(t).abs().sum(Kind::Float).double_value(&[])).collect();
         assert!(per_target[2] > 0.0 && per_target[6] > 0.0, "{per_target:?}");
