@@ -11,7 +11,8 @@
 # generation 8 minutes, the feature cache 12 to 25, the trainings 4, 9 and
 # 18, each trial of 90 runs 7 to 12, the goal-patches policy 35, its DAgger
 # round 9 and its fine-tune 20 (on an idle machine with release 15's
-# vectorised kernel the goal-patches policy takes about 12). Every step
+# vectorised kernel the goal-patches policy takes about 12; the round across
+# all 30 anatomies at the end about 75 minutes more). Every step
 # skips what is already there, so a stopped run goes on where it was.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -107,3 +108,45 @@ if [ ! -e "$demos/rollouts-p1/.done" ]; then
 fi
 train_patches "$work/m30p-d1" "$work/m30p" 1 12 2e-4 23
 trial "$work/m30p-d1" "$trials/k30p-d1-heldout"
+
+# One DAgger round across all 30 training anatomies (results.md, release 14,
+# "A DAgger round across all 30 anatomies"): m30p's rollouts in two
+# processes side by side (one core each), into a dataset of the 720
+# demonstrations and those rollouts alone; the fine-tune (r1), the same with
+# the goal named by its target (r1s: --goal-target, one epoch); the held-out
+# trials of each in two halves, and r1s on its training anatomies. About 75
+# minutes.
+r1data="$work/r1data"
+mkdir -p "$r1data"
+for f in "$demos"/*.mcap; do ln -sf "$f" "$r1data/"; done
+if [ ! -e "$r1data/.rolled-out" ]; then
+  "$bin" trial --checkpoint "$work/m30p" --targets all --runs 1 --seed 200 --anatomies 0..14 --timeout-s 30 \
+    --takeover-after 2 --relabel "$r1data/ro-r1-a" --out "$trials/r1-relabel-a" &
+  "$bin" trial --checkpoint "$work/m30p" --targets all --runs 1 --seed 201 --anatomies 15..29 --timeout-s 30 \
+    --takeover-after 2 --translation-gain 1.25 --relabel "$r1data/ro-r1-b" --out "$trials/r1-relabel-b" &
+  wait
+  touch "$r1data/.rolled-out"
+fi
+round() {
+  local out=$1 epochs=$2
+  shift 2
+  [ -e "$out/policy.safetensors" ] && grep -q '^finished = true' "$out/policy.toml" && return
+  "$bin" train --data "$r1data" --cache "$cache" --preset demo --split anatomy --threads 2 \
+    --window-stride 12 --val-stride 24 --epochs "$epochs" --patience 2 --lr 2e-4 --seed 200 \
+    --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches \
+    --takeover-weight 4 --takeover-lead 2 --init "$work/m30p" "$@" --out "$out"
+}
+halves() {
+  local ckpt=$1 out=$2 seed=$3 a=$4 b=$5
+  [ -e "$out-b/trials.csv" ] && return
+  "$bin" trial --checkpoint "$ckpt" --targets all --runs 1 --seed "$seed" --anatomies "$a" --timeout-s 30 --out "$out-a" &
+  "$bin" trial --checkpoint "$ckpt" --targets all --runs 1 --seed "$seed" --anatomies "$b" --timeout-s 30 --out "$out-b" &
+  wait
+}
+round "$work/r1" 2
+round "$work/r1s" 1 --goal-target
+halves "$work/r1" "$trials/r1-heldout" 7 40..44 45..49
+halves "$work/r1s" "$trials/r1s-heldout" 7 40..44 45..49
+halves "$work/r1s" "$trials/r1s-seen" 100 0..4 5..9
+python3 "$root/scripts/junction-choices.py" "m30p-rollouts=$trials/r1-relabel-a,$trials/r1-relabel-b" \
+  "r1=$trials/r1-heldout-a,$trials/r1-heldout-b" "r1s=$trials/r1s-heldout-a,$trials/r1s-heldout-b" "r1s-seen=$trials/r1s-seen-a,$trials/r1s-seen-b"

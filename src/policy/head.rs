@@ -821,6 +821,14 @@ pub fn goal_embedding(p: &HeadParams, goal: &Tensor) -> Tensor {
     }
 }
 
+/// How much a `goal_target` vector moves the goal embedding per unit of its
+/// weight. Adam moves every weight by about the learning rate a step, and at
+/// the head's rate the vectors grew by 0.01 to 0.04 z-units in an epoch of
+/// 30 anatomies, too little to name a target beside a goal embedding of
+/// about one unit a feature; stored at 1/16 of their effect, they move 16
+/// times as fast.
+pub const TARGET_SCALE: f64 = 16.0;
+
 /// A `goal_target` head's goal CLS tokens [B, d] with each window's
 /// target's vector added (`targets` [B], int64 `Target::index`), scaled by
 /// the goal statistics' spreads so that `goal_embedding` of the sum is the
@@ -828,7 +836,7 @@ pub fn goal_embedding(p: &HeadParams, goal: &Tensor) -> Tensor {
 /// goal reads its target's name too. Other heads' goals pass unchanged.
 pub fn with_target(p: &HeadParams, goal: &Tensor, targets: &Tensor) -> Tensor {
     let Some(e) = &p.goal_target else { return goal.shallow_clone() };
-    let t = e.index_select(0, &targets.to_device(e.device()));
+    let t = e.index_select(0, &targets.to_device(e.device())) * TARGET_SCALE;
     let t = match &p.goal_norm {
         Some((_, inv)) => t / inv.to_kind(e.kind()),
         None => t,
