@@ -282,6 +282,13 @@ pub struct TrainArgs {
     /// Seconds before each expert takeover that `--takeover-weight` covers.
     #[arg(long, default_value_t = 2.0)]
     pub takeover_lead: f64,
+    /// The loss weight of a simulated episode's windows whose target lies
+    /// where the expert begins to set the tip for a bifurcation of its
+    /// route (40 to 16 mm before it): where the goal alone says which way
+    /// to turn. 1: every window alike. Beyond the paper; see training.md,
+    /// *Bifurcation weighting*
+    #[arg(long, default_value_t = 1.0)]
+    pub bifurcation_weight: f64,
 }
 
 #[derive(clap::Args, Debug)]
@@ -503,6 +510,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         goal_skip: a.goal_skip,
         goal_query: a.goal_query,
         takeover_weight: a.takeover_weight,
+        bifurcation_weight: a.bifurcation_weight,
         takeover_lead_s: a.takeover_lead,
     };
     let r = train::train(&o, &ds, &cache)?;
@@ -512,6 +520,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     println!("trained {} epochs{}; best validation MSE {:.5} at epoch {}; {:.1} windows/s", r.epochs_run, if r.stopped_early { " (early stop)" } else { "" }, r.best_val, r.best_epoch, r.windows_per_s);
     if let Some(k) = r.takeover_windows {
         println!("{k} training windows lie within {} s before an expert takeover and weigh {}", a.takeover_lead, a.takeover_weight);
+    }
+    if let Some(k) = r.bifurcation_windows {
+        println!("{k} training windows lie where the expert begins to set the tip for a bifurcation and weigh {}", a.bifurcation_weight);
     }
     println!("train loss by epoch: {}", r.train_loss.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(" "));
     println!("val loss by epoch:   {}", r.val_loss.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(" "));

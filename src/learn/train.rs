@@ -400,6 +400,9 @@ pub struct TrainOptions {
     /// `takeover_lead_s` seconds before an expert takeover (1: all alike).
     pub takeover_weight: f64,
     pub takeover_lead_s: f64,
+    /// The loss weight of a simulated episode's windows whose target lies
+    /// where the expert begins to set the tip for a bifurcation (1: none).
+    pub bifurcation_weight: f64,
     /// Start from this checkpoint's weights and normalisation (its state,
     /// goal and frame statistics) instead of fresh ones: another DAgger
     /// round fine-tunes the last policy on the grown dataset.
@@ -565,6 +568,8 @@ pub struct TrainReport {
     pub resumed_from: usize,
     /// With `--takeover-weight`: the training windows that weigh more.
     pub takeover_windows: Option<usize>,
+    /// With `--bifurcation-weight`: the training windows where the expert begins to set the tip.
+    pub bifurcation_windows: Option<usize>,
 }
 
 pub const RESUME_DIR: &str = "resume";
@@ -578,33 +583,48 @@ pub fn horizon_weights(k: usize, first: f64) -> Tensor {
     Tensor::from_slice(&w)
 }
 
-/// Which training windows weigh more: those of a relabelled rollout whose
-/// target tick lies in the `lead` ticks before one of its expert takeovers.
-/// There the policy was heading into the wrong branch and the expert's
-/// answers say how to turn: the few ticks where the goal decides.
-pub struct TakeoverWeights {
-    /// Per episode, the ticks [from, to) of each window before a takeover.
-    spans: BTreeMap<usize, Vec<(usize, usize)>>,
-    weight: f32,
+/// Per episode, the target ticks [from, to) of the windows a weight covers.
+pub type Spans = BTreeMap<usize, Vec<(usize, usize)>>;
+
+/// Which training windows weigh more, and how much: those whose target tick
+/// lies in one of the spans of a set (a window in several takes the largest
+/// weight). The sets: a relabelled rollout's ticks before each expert
+/// takeover (`takeover_spans`), and each episode's ticks where the expert
+/// begins to set the tip for a bifurcation (`bifurcation_spans`): the few
+/// ticks where the goal decides.
+pub struct WindowWeights {
+    sets: Vec<(f32, Spans)>,
     /// The mean weight over the training windows.
     pub mean: f64,
-    /// Training windows in a span.
-    pub weighted: usize,
+    /// Training windows in each set's spans, in the order the sets were given.
+    pub weighted: Vec<usize>,
     /// The window length (a window's target is the tick after it).
     n: usize,
 }
 
-impl TakeoverWeights {
-    pub fn of(&self, w: &WindowRef) -> f32 {
+impl WindowWeights {
+    /// The weights of `sets` (weight, spans) over the training windows `ws`.
+    pub fn new(sets: Vec<(f64, Spans)>, ws: &[WindowRef], n: usize) -> WindowWeights {
+        let mut ww = WindowWeights { sets: sets.into_iter().map(|(w, s)| (w as f32, s)).collect(), mean: 1.0, weighted: Vec::new(), n };
+        ww.weighted = (0..ww.sets.len()).map(|i| ws.iter().filter(|w| ww.in_set(i, w)).count()).collect();
+        ww.mean = ws.iter().map(|w| ww.of(w) as f64).sum::<f64>() / ws.len().max(1) as f64;
+        ww
+    }
+
+    fn in_set(&self, i: usize, w: &WindowRef) -> bool {
         let target = w.next(self.n);
-        match self.spans.get(&w.episode) {
-            Some(s) if s.iter().any(|&(a, b)| target >= a && target < b) => self.weight,
-            _ => 1.0,
-        }
+        self.sets[i].1.get(&w.episode).is_some_and(|s| s.iter().any(|&(a, b)| target >= a && target < b))
+    }
+
+    pub fn of(&self, w: &WindowRef) -> f32 {
+        (0..self.sets.len()).filter(|&i| self.in_set(i, w)).map(|i| self.sets[i].0).fold(1.0, f32::max)
     }
 }
 
-pub fn takeover_weights(cache: &FeatureCache, episodes: &[usize], ws: &[WindowRef], n: usize, lead: usize, weight: f64) -> Result<TakeoverWeights> {
+/// Each relabelled rollout's `lead` ticks before each of its expert takeovers.
+/// There the policy was heading into the wrong branch and the expert's
+/// answers say how to turn.
+pub fn takeover_spans(cache: &FeatureCache, episodes: &[usize], lead: usize) -> Result<Spans> {
     let mut spans = BTreeMap::new();
     let mut known = false;
     for &e in episodes {
@@ -619,11 +639,59 @@ pub fn takeover_weights(cache: &FeatureCache, episodes: &[usize], ws: &[WindowRe
     if !known {
         return Err(LearnError::file(&cache.dir, "keeps no expert takeovers for --takeover-weight (no relabelled rollout in the training split, or the cache is older than them: delete that cache folder and it is rebuilt)"));
     }
-    let mut tw = TakeoverWeights { spans, weight: weight as f32, mean: 1.0, weighted: 0, n };
-    let all: Vec<f32> = ws.iter().map(|w| tw.of(w)).collect();
-    tw.weighted = all.iter().filter(|&&v| v != 1.0).count();
-    tw.mean = all.iter().map(|&v| v as f64).sum::<f64>() / all.len().max(1) as f64;
-    Ok(tw)
+    Ok(spans)
+}
+
+/// Where the expert begins to set the tip for a bifurcation: from this far
+/// before it (mm of insertion depth; the expert starts 22 to 34 mm before)...
+pub const BIFURCATION_FROM_MM: f64 = 40.0;
+/// ...to this far before it, where the window's own history and the axis
+/// positions already show which way the tip is set.
+pub const BIFURCATION_TO_MM: f64 = 16.0;
+
+/// Each simulated episode's ticks where its depth lies between
+/// `BIFURCATION_FROM_MM` and `BIFURCATION_TO_MM` before a bifurcation of
+/// its target's route in its anatomy: there the goal alone says which way
+/// to set the tip (before, the way is straight; after, the history says
+/// it). A real rig's episodes (no anatomy) and episodes without axis
+/// positions have none.
+pub fn bifurcation_spans(cache: &FeatureCache, episodes: &[usize]) -> Result<Spans> {
+    let mut phantoms: BTreeMap<u64, crate::sim::Phantom> = BTreeMap::new();
+    let mut spans = BTreeMap::new();
+    for &e in episodes {
+        let ep = &cache.index.episodes[e];
+        let (Some(anatomy), Some(positions)) = (ep.anatomy, &ep.positions) else { continue };
+        if let std::collections::btree_map::Entry::Vacant(slot) = phantoms.entry(anatomy) {
+            let p = match anatomy {
+                0 => crate::sim::Phantom::default(),
+                n => crate::sim::anatomy::anatomy(n).map_err(|err| LearnError::file(&cache.dir, format!("names simulated anatomy {n}, which cannot be drawn ({err})")))?.0,
+            };
+            slot.insert(p);
+        }
+        let Some(p) = phantoms.get(&anatomy) else { continue };
+        let path = p.path_to(p.target(ep.scenario).vessel);
+        let junctions: Vec<f64> = path.windows(2).map(|w| p.vessels[w[0]].end_mm()).collect();
+        let near = |depth: f64| junctions.iter().any(|&j| depth > j - BIFURCATION_FROM_MM && depth < j - BIFURCATION_TO_MM);
+        let mut list = Vec::new();
+        let mut open: Option<usize> = None;
+        for (t, at) in positions.iter().enumerate() {
+            match (near(at[0] as f64), open) {
+                (true, None) => open = Some(t),
+                (false, Some(a)) => {
+                    list.push((a, t));
+                    open = None;
+                }
+                _ => {}
+            }
+        }
+        if let Some(a) = open {
+            list.push((a, positions.len()));
+        }
+        if !list.is_empty() {
+            spans.insert(e, list);
+        }
+    }
+    Ok(spans)
 }
 
 fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> Tensor {
@@ -711,6 +779,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     }
     if o.goal_skip && (o.model == super::model::ModelKind::Lstm || o.variant == Variant::NoGoal) {
         return Err(LearnError::Input("--goal-skip feeds the goal to a DINO-CVA head's MLP; the LSTM and the no-goal variant read no goal".into()));
+    }
+    if !(o.bifurcation_weight.is_finite() && o.bifurcation_weight > 0.0) {
+        return Err(LearnError::Input(format!("--bifurcation-weight {} should be a number above 0 (1: every window alike)", o.bifurcation_weight)));
     }
     if !(o.takeover_weight.is_finite() && o.takeover_weight > 0.0) {
         return Err(LearnError::Input(format!("--takeover-weight {} should be a number above 0 (1: every window alike)", o.takeover_weight)));
@@ -859,14 +930,20 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         + if o.goal_patches { "|goal-patches" } else { "" }
         + if o.goal_target { "|goal-target" } else { "" }
         + &if step > 1 { format!("|window-step {step}") } else { String::new() }
-        + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() };
-    let weights = match o.takeover_weight != 1.0 {
-        false => None,
-        true => {
-            let lead = (o.takeover_lead_s * rec_fps).round().max(1.0) as usize;
-            Some(takeover_weights(cache, &train_eps, &train_ws, n, lead, o.takeover_weight)?)
-        }
-    };
+        + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() }
+        + &if o.bifurcation_weight != 1.0 { format!("|bifurcation {}", o.bifurcation_weight) } else { String::new() };
+    let mut sets = Vec::new();
+    if o.takeover_weight != 1.0 {
+        let lead = (o.takeover_lead_s * rec_fps).round().max(1.0) as usize;
+        sets.push((o.takeover_weight, takeover_spans(cache, &train_eps, lead)?));
+    }
+    if o.bifurcation_weight != 1.0 {
+        sets.push((o.bifurcation_weight, bifurcation_spans(cache, &train_eps)?));
+    }
+    let weights = (!sets.is_empty()).then(|| WindowWeights::new(sets, &train_ws, n));
+    // Which set each count of `weights.weighted` is.
+    let takeover_set = (o.takeover_weight != 1.0).then_some(0);
+    let bifurcation_set = (o.bifurcation_weight != 1.0).then_some(usize::from(o.takeover_weight != 1.0));
     let ahead_weights = (head.horizon > 1).then(|| horizon_weights(head.horizon as usize, o.first_weight));
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
@@ -1025,7 +1102,8 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         windows_per_s: st.train_windows as f64 / st.train_seconds.max(1e-9),
         stopped_early,
         resumed_from,
-        takeover_windows: weights.as_ref().map(|w| w.weighted),
+        takeover_windows: weights.as_ref().zip(takeover_set).map(|(w, i)| w.weighted[i]),
+        bifurcation_windows: weights.as_ref().zip(bifurcation_set).map(|(w, i)| w.weighted[i]),
     })
 }
 
@@ -1066,6 +1144,9 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     if o.takeover_weight != 1.0 {
         set("takeover_weight", o.takeover_weight.into());
         set("takeover_lead_s", o.takeover_lead_s.into());
+    }
+    if o.bifurcation_weight != 1.0 {
+        set("bifurcation_weight", o.bifurcation_weight.into());
     }
     set("epochs_max", (o.epochs as i64).into());
     set("patience", (o.patience as i64).into());
@@ -1209,6 +1290,7 @@ mod tests {
             goal_skip: false,
             goal_query: false,
             takeover_weight: 1.0,
+            bifurcation_weight: 1.0,
             takeover_lead_s: 2.0,
         }
     }

@@ -960,20 +960,41 @@ mod tests {
         let first = ticks.iter().position(|k| k.intervention).unwrap();
         assert_eq!(c.takeovers.as_deref(), Some(&[first as u32][..]));
         // --takeover-weight: the windows whose target lies in the lead before it weigh more.
-        use super::super::train::{WindowRef, takeover_weights};
+        use super::super::train::{BIFURCATION_FROM_MM, BIFURCATION_TO_MM, WindowRef, WindowWeights, bifurcation_spans, takeover_spans};
         let n = 8;
         let ws: Vec<WindowRef> = (0..c.ticks() - n).map(|start| WindowRef::at(0, start, 0)).collect();
-        let tw = takeover_weights(&cache, &[0], &ws, n, 30, 4.0).unwrap();
+        let tw = WindowWeights::new(vec![(4.0, takeover_spans(&cache, &[0], 30).unwrap())], &ws, n);
         for w in &ws {
             let target = w.start + n;
             let want = if target + 30 >= first && target < first { 4.0 } else { 1.0 };
             assert_eq!(tw.of(w), want, "window at {}", w.start);
         }
-        assert_eq!(tw.weighted, 30.min(first - n));
+        assert_eq!(tw.weighted, vec![30.min(first - n)]);
         assert!(tw.mean > 1.0);
         // Demonstrations alone have no takeover to weigh: one clear error.
-        let e = takeover_weights(&cache, &[], &ws, n, 30, 4.0).err().unwrap().to_string();
+        let e = takeover_spans(&cache, &[], 30).err().unwrap().to_string();
         assert!(e.contains("--takeover-weight") && e.contains("takeovers"), "{e}");
+        // --bifurcation-weight: the ticks where the depth lies 40 to 16 mm
+        // before a bifurcation of the target's route in its anatomy,
+        // and no others; a window in both sets takes the larger weight.
+        let spans = bifurcation_spans(&cache, &[0]).unwrap();
+        let phantom = crate::sim::Phantom::default();
+        let route = phantom.path_to(phantom.target(c.scenario).vessel);
+        let junctions: Vec<f64> = route.windows(2).map(|w| phantom.vessels[w[0]].end_mm()).collect();
+        let depths = c.positions.as_ref().expect("positions cached");
+        let covered = |t: usize| spans.get(&0).is_some_and(|s| s.iter().any(|&(a, b)| t >= a && t < b));
+        let mut inside = 0;
+        for (t, at) in depths.iter().enumerate() {
+            let near = junctions.iter().any(|&j| (at[0] as f64) > j - BIFURCATION_FROM_MM && (at[0] as f64) < j - BIFURCATION_TO_MM);
+            assert_eq!(covered(t), near, "tick {t} at {} mm (bifurcations at {junctions:?})", at[0]);
+            inside += usize::from(near);
+        }
+        assert!(inside > 0, "the run came near a bifurcation");
+        let both = WindowWeights::new(vec![(4.0, takeover_spans(&cache, &[0], 30).unwrap()), (2.0, spans.clone())], &ws, n);
+        for w in &ws {
+            let want = [(tw.of(w) == 4.0, 4.0), (covered(w.start + n), 2.0)].iter().filter(|x| x.0).map(|x| x.1).fold(1.0, f32::max);
+            assert_eq!(both.of(w), want, "window at {}", w.start);
+        }
     }
 
     #[test]
