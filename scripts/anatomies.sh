@@ -150,3 +150,16 @@ halves "$work/r1s" "$trials/r1s-heldout" 7 40..44 45..49
 halves "$work/r1s" "$trials/r1s-seen" 100 0..4 5..9
 python3 "$root/scripts/junction-choices.py" "m30p-rollouts=$trials/r1-relabel-a,$trials/r1-relabel-b" \
   "r1=$trials/r1-heldout-a,$trials/r1-heldout-b" "r1s=$trials/r1s-heldout-a,$trials/r1s-heldout-b" "r1s-seen=$trials/r1s-seen-a,$trials/r1s-seen-b"
+
+# Bifurcation weighting (results.md, release 14, "Bifurcation weighting"):
+# m30p's recipe with the windows before each bifurcation of the route
+# weighed 4 (about 14 minutes), its trials held out and on training
+# anatomies, where its runs leave the way, and the knob where the goal
+# decides (eval's last table; 9 minutes with --free-running).
+train_patches "$work/m30pb" "$root/policies/demo" 3 8 3e-4 21 --restat --bifurcation-weight 4
+halves "$work/m30pb" "$trials/m30pb-heldout" 7 40..44 45..49
+halves "$work/m30pb" "$trials/m30pb-seen" 100 0..4 5..9
+python3 "$root/scripts/junction-choices.py" "m30pb=$trials/m30pb-heldout-a,$trials/m30pb-heldout-b" \
+  "m30pb-seen=$trials/m30pb-seen-a,$trials/m30pb-seen-b"
+[ -e "$work/eval-m30pb/table.csv" ] || "$bin" eval --checkpoint "$work/m30pb" --data "$demos" --cache "$cache" \
+  --split anatomy --stride 8 --ablations --free-running --out "$work/eval-m30pb"

@@ -64,6 +64,10 @@ fn train_eval_and_trial_on_a_small_dataset() {
         assert!(out.contains(want), "eval output lacks `{want}`:\n{out}");
     }
     assert!(figs.join("table.csv").is_file() && figs.join("fig6-episode-dino-cva.png").is_file());
+    // P1 crosses the aortic bifurcation: the knob's answers there, with the true goal and the false, both ways of predicting.
+    for want in ["| Condition | Prediction | Windows | Same way | Knob MSE |", "| DINO-CVA | teacher-forced |", "| False goal | free-running |"] {
+        assert!(out.contains(want), "eval output lacks `{want}`:\n{out}");
+    }
 
     let trials = tmp.path().join("trials");
     let out = ok(&["trial", "--checkpoint", c, "--targets", "P1", "--runs", "1", "--timeout-s", "3", "--out", trials.to_str().unwrap(), "--traces"]);

@@ -556,6 +556,14 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let mut tf_rows = Vec::new();
     let mut fr_rows = Vec::new();
     let mut figs = Vec::new();
+    // Where the goal decides (simulated episodes only): the knob's answers before each bifurcation.
+    let spans = train::bifurcation_spans(&cache, &test)?;
+    let mut junction_lines = Vec::new();
+    let mut at_junctions = |label: &str, how: &str, p: &crate::learn::eval::Predictions| {
+        if let Some(b) = crate::learn::eval::at_bifurcations(p, &spans) {
+            junction_lines.push(format!("| {label} | {how} | {} | {:.1} % | {:.4} |", b.windows, 100.0 * b.same_way, b.knob_mse));
+        }
+    };
     // Two checkpoints of one kind are told apart by their folder names (and their figures do not overwrite each other).
     let labels: Vec<String> = models
         .iter()
@@ -569,15 +577,23 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         let step = step as usize;
         let p = teacher_forced(m, &cache, &test, a.stride, step, &Goals::True)?;
         tf_rows.push(Row { label: label.clone(), metrics: p.metrics() });
+        at_junctions(label, "teacher-forced", &p);
         figs.push((label.clone(), p));
-        if a.ablations && matches!(m, Model::Dino { variant: Variant::Full, .. }) {
+        let ablated = a.ablations && matches!(m, Model::Dino { variant: Variant::Full, .. });
+        let suffix = label.strip_prefix(&m.label()).unwrap_or("");
+        if ablated {
             let p = teacher_forced(m, &cache, &test, a.stride, step, &Goals::False)?;
-            let suffix = label.strip_prefix(&m.label()).unwrap_or("");
             tf_rows.push(Row { label: format!("False goal{suffix}"), metrics: p.metrics() });
+            at_junctions(&format!("False goal{suffix}"), "teacher-forced", &p);
         }
         if a.free_running {
             let p = free_running(m, &cache, &test, step, &Goals::True)?;
             fr_rows.push(Row { label: label.clone(), metrics: p.metrics() });
+            at_junctions(label, "free-running", &p);
+            if ablated {
+                let p = free_running(m, &cache, &test, step, &Goals::False)?;
+                at_junctions(&format!("False goal{suffix}"), "free-running", &p);
+            }
         }
         eprintln!("evaluated {}", c.display());
     }
@@ -589,6 +605,17 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         md += "\n";
         md += &metrics::markdown(&format!("{title} test set, free-running (outputs fed back as states)"), first, &fr_rows);
         csv += &metrics::csv(&format!("{}-free-running", a.split.name()), &fr_rows);
+    }
+    if !junction_lines.is_empty() {
+        md += &format!(
+            "\nAt the bifurcations: windows whose tick lies {:.0} to {:.0} mm before a bifurcation of the route, where the expert turns the knob (|knob| at least {}); how often the knob turns the expert's way\n\n| Condition | Prediction | Windows | Same way | Knob MSE |\n",
+            train::BIFURCATION_FROM_MM,
+            train::BIFURCATION_TO_MM,
+            crate::learn::eval::SET_KNOB
+        );
+        md += "|---|---|---:|---:|---:|\n";
+        md += &junction_lines.join("\n");
+        md += "\n";
     }
     println!("{md}");
     if let Some(out) = &a.out {

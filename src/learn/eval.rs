@@ -21,6 +21,8 @@ pub struct Predictions {
     pub truth: Vec<[f32; 3]>,
     /// Episode (cache index) of each prediction.
     pub episode: Vec<usize>,
+    /// The tick each prediction is of (its window's first target).
+    pub tick: Vec<usize>,
 }
 
 impl Predictions {
@@ -50,8 +52,43 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
         out.pred.extend(rows(&y));
         out.truth.extend(rows(&b.target));
         out.episode.extend(chunk.iter().map(|w| w.episode));
+        out.tick.extend(chunk.iter().map(|w| w.next(n)));
     }
     Ok(out)
+}
+
+/// Where the goal decides, the knob's answers: over the predictions of ticks
+/// in the spans (`train::bifurcation_spans`: 40 to 16 mm before a bifurcation
+/// of the route) where the expert's knob is set (|knob| at least
+/// `SET_KNOB`), how often the predicted knob bends the tip the same way.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AtBifurcations {
+    /// Predictions whose tick lies in a span and whose expert knob is set.
+    pub windows: usize,
+    /// Of them, the share whose predicted knob has the expert's sign.
+    pub same_way: f64,
+    /// The knob's MSE over them.
+    pub knob_mse: f64,
+}
+
+/// A knob command (a rate, of the stick's ±1) this far from zero is the
+/// expert turning the knob toward its aim for the branch, not holding it.
+pub const SET_KNOB: f32 = 0.2;
+
+pub fn at_bifurcations(p: &Predictions, spans: &super::train::Spans) -> Option<AtBifurcations> {
+    let (mut n, mut same, mut se) = (0usize, 0usize, 0f64);
+    for i in 0..p.pred.len() {
+        let (Some(&e), Some(&t)) = (p.episode.get(i), p.tick.get(i)) else { continue };
+        let inside = spans.get(&e).is_some_and(|s| s.iter().any(|&(a, b)| t >= a && t < b));
+        let (want, got) = (p.truth[i][2], p.pred[i][2]);
+        if !inside || want.abs() < SET_KNOB {
+            continue;
+        }
+        n += 1;
+        same += usize::from(want.signum() == got.signum());
+        se += ((got - want) as f64).powi(2);
+    }
+    (n > 0).then(|| AtBifurcations { windows: n, same_way: same as f64 / n as f64, knob_mse: se / n as f64 })
 }
 
 /// One episode's true states and predictions, tick by tick.
@@ -103,6 +140,8 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], ste
     let mut out = Predictions::default();
     for (e, (p, t)) in per_ep {
         out.episode.extend(std::iter::repeat_n(e, p.len()));
+        // The first prediction is of the tick after the first window.
+        out.tick.extend(n..n + p.len());
         out.pred.extend(p);
         out.truth.extend(t);
     }
@@ -115,4 +154,30 @@ pub fn targets_of(cache: &FeatureCache, episodes: &[usize]) -> Vec<Target> {
     t.sort();
     t.dedup();
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn at_bifurcations_counts_set_knobs_inside_spans() {
+        // Episode 0 spans ticks 10..20; episode 1 has none.
+        let spans: super::super::train::Spans = [(0, vec![(10, 20)])].into_iter().collect();
+        let row = |k: f32| [0.0, 0.0, k];
+        let p = Predictions {
+            //          inside, same   inside, other  inside, held   outside       other episode
+            pred: vec![row(0.5), row(-0.1), row(0.9), row(0.8), row(0.7)],
+            truth: vec![row(0.4), row(0.3), row(0.1), row(0.8), row(0.7)],
+            episode: vec![0, 0, 0, 0, 1],
+            tick: vec![10, 19, 15, 20, 12],
+        };
+        let b = at_bifurcations(&p, &spans).expect("two windows count");
+        assert_eq!(b.windows, 2, "a held knob, a tick past the span and another episode do not count");
+        assert!((b.same_way - 0.5).abs() < 1e-12);
+        let mse = ((0.1f64).powi(2) + (0.4f64).powi(2)) / 2.0;
+        assert!((b.knob_mse - mse).abs() < 1e-6, "{} against {mse}", b.knob_mse);
+        // No span, no figure (rather than a share of nothing).
+        assert_eq!(at_bifurcations(&p, &Default::default()), None);
+    }
 }

@@ -198,7 +198,7 @@ mod tests {
     #[test]
     fn figures_are_written_as_png() {
         let dir = tempfile::tempdir().unwrap();
-        let p = Predictions { pred: (0..100).map(|i| [i as f32 / 100.0, 0.1, -0.2]).collect(), truth: (0..100).map(|i| [i as f32 / 90.0, 0.0, -0.1]).collect(), episode: vec![0; 100] };
+        let p = Predictions { pred: (0..100).map(|i| [i as f32 / 100.0, 0.1, -0.2]).collect(), truth: (0..100).map(|i| [i as f32 / 90.0, 0.0, -0.1]).collect(), episode: vec![0; 100], tick: (0..100).collect() };
         let f = dir.path().join("fig6.png");
         fig6(&p, "test", &f, 80).unwrap();
         let img = image::open(&f).unwrap();
