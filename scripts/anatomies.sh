@@ -12,7 +12,8 @@
 # 18, each trial of 90 runs 7 to 12, the goal-patches policy 35, its DAgger
 # round 9 and its fine-tune 20 (on an idle machine with release 15's
 # vectorised kernel the goal-patches policy takes about 12; the round across
-# all 30 anatomies at the end about 75 minutes more). Every step
+# all 30 anatomies about 75 minutes more, the bifurcation-weighted policy
+# and its trials and evaluation 40, the no-states policy and the probes 25). Every step
 # skips what is already there, so a stopped run goes on where it was.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -163,3 +164,26 @@ python3 "$root/scripts/junction-choices.py" "m30pb=$trials/m30pb-heldout-a,$tria
   "m30pb-seen=$trials/m30pb-seen-a,$trials/m30pb-seen-b"
 [ -e "$work/eval-m30pb/table.csv" ] || "$bin" eval --checkpoint "$work/m30pb" --data "$demos" --cache "$cache" \
   --split anatomy --stride 8 --ablations --free-running --out "$work/eval-m30pb"
+
+# Without its history, and what the frames show of the way ahead
+# (results.md, release 14, the same subsection): the recipe from scratch
+# with no states (10 minutes); every route's bifurcations (junctions.csv);
+# a probe of the distance to the next one, from both synthetic encoders'
+# tokens on one demonstration per target (a frame every 60 ticks: the
+# paper preset's cache 6 minutes) and from the demo encoder's on all 720.
+if [ ! -e "$work/ns/policy.safetensors" ]; then
+  "$bin" train --data "$demos" --cache "$cache" --preset demo --split anatomy --threads 2 \
+    --window-stride 8 --val-stride 24 --epochs 5 --patience 5 --lr 5e-4 --seed 31 \
+    --horizon 15 --goal-query --goal-augment --goal-patches --goal-target --variant no-states --out "$work/ns"
+fi
+[ -e "$work/eval-ns/table.csv" ] || "$bin" eval --checkpoint "$work/ns" --data "$demos" --cache "$cache" \
+  --split anatomy --stride 8 --ablations --out "$work/eval-ns"
+"$bin" sim anatomies --from 0 --count 50 --out "$work/junctions" > /dev/null
+sub="$work/probe-subset"
+mkdir -p "$sub"
+for f in "$demos"/P?-ep000.mcap "$demos"/a00[0-2]?-P?-ep000.mcap "$demos"/a004?-P?-ep000.mcap; do ln -sf "$f" "$sub/"; done
+for preset in demo paper; do
+  c=$("$bin" cache --data "$sub" --cache "$work/probe-cache" --preset "$preset" --frame-step 60 --threads 2 | tail -1)
+  "$root/.venv/bin/python" "$root/scripts/token-probe.py" "$c" "$work/junctions/junctions.csv"
+done
+for c in "$cache"/*-720; do "$root/.venv/bin/python" "$root/scripts/token-probe.py" "$c" "$work/junctions/junctions.csv"; done

@@ -138,6 +138,20 @@ fn sim_anatomies_draws_a_sheet_and_the_expert_drives_in_one() {
     assert!(o.status.success(), "{text}{}", String::from_utf8_lossy(&o.stderr));
     assert!(text.contains("anatomy 1: arch type") && text.contains("anatomy 2: arch type"), "{text}");
     assert!(out.path().join("anatomies.png").is_file());
+    // Beside it, every route's bifurcations: P3 turns off at the first, into its own branch, with the knob the other way from P1's.
+    let csv = std::fs::read_to_string(out.path().join("junctions.csv")).unwrap();
+    let row = |a: &str, t: &str, j: &str| -> Vec<String> {
+        let line = csv.lines().find(|l| l.starts_with(&format!("{a},{t},{j},"))).unwrap_or_else(|| panic!("no {a},{t},{j} in\n{csv}"));
+        line.split(',').map(String::from).collect()
+    };
+    assert!(csv.starts_with("anatomy,target,bifurcation,from,into,depth_mm,knob_deg,rotation_deg\n"), "{csv}");
+    for a in ["1", "2"] {
+        let (p3, p1) = (row(a, "P3", "1"), row(a, "P1", "1"));
+        assert_eq!(p3[3], p1[3], "both routes start in the same vessel");
+        assert_ne!(p3[4], p1[4], "anatomy {a}: P3 leaves P1's route at the first bifurcation");
+        let knob = |r: &[String]| r[6].parse::<f64>().unwrap();
+        assert!(knob(&p3) < knob(&p1), "anatomy {a}: P3's aim {} against P1's {}", knob(&p3), knob(&p1));
+    }
     let o = cathnav().args(["sim", "run", "--target", "P8", "--anatomy", "3", "--json"]).output().unwrap();
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["reached"], true, "{v}");

@@ -83,6 +83,28 @@ pub fn anatomy_sheet(cfg: &SimConfig, from: u64, count: u64) -> Result<(RgbImage
     Ok((sheet, draws))
 }
 
+/// The bifurcations of every target's route in anatomies `from` ..
+/// `from + count - 1`, as CSV: the depth of insertion where each lies (the
+/// parent vessel's end) and the knob and rotation the expert aims the tip
+/// with into the branch (`expert::aim`). What a probe of the frames or an
+/// analysis of runs needs to know where the way divides and which way the
+/// goal asks for.
+pub fn junction_table(cfg: &SimConfig, from: u64, count: u64) -> Result<String, SimError> {
+    let mut csv = String::from("anatomy,target,bifurcation,from,into,depth_mm,knob_deg,rotation_deg\n");
+    for n in from..from + count {
+        let (phantom, _) = super::anatomy::anatomy(n)?;
+        for t in Target::all() {
+            let path = phantom.path_to(phantom.target(t).vessel);
+            for (j, w) in path.windows(2).enumerate() {
+                let (parent, child) = (&phantom.vessels[w[0]], &phantom.vessels[w[1]]);
+                let (knob, rotation) = super::expert::aim(cfg, child.deviation, child.elevation);
+                csv += &format!("{n},{t},{},{},{},{:.1},{:.1},{:.1}\n", j + 1, parent.name, child.name, parent.end_mm(), knob, rotation);
+            }
+        }
+    }
+    Ok(csv)
+}
+
 pub fn save_png(img: &RgbImage, path: &Path) -> Result<(), SheetError> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|source| SheetError::Folder { path: dir.to_path_buf(), source })?;
