@@ -19,7 +19,9 @@ writes (junctions.csv) as a second argument, it also probes what a policy
 must see to start a turn in an anatomy it has not seen: how far ahead the
 next bifurcation of the episode's route lies (mm of insertion, clipped to
 60), from the tokens, from the insertion depth alone (what the axis
-positions tell) and from both, 30 training anatomies to the held-out ten.
+positions tell) and from both, 30 training anatomies to the held-out ten,
+with the ridge and with a small MLP; and, as the cases where it can be
+read, within the training anatomies and within anatomy 0.
 
     .venv/bin/python scripts/token-probe.py CACHE_DIR junctions.csv
 """
@@ -166,3 +168,9 @@ if len(sys.argv) > 2:
     half = train[::2], train[1::2]
     (xa, da, ya), (xb, db, yb) = junction_sample(half[0], 24), junction_sample(half[1], 24)
     print(f"MLP probe, frame tokens, training anatomies to their other demonstrations: {mlp_r2((xa, ya), (xb, yb))}")
+    # Where the way ahead is known to be in the frames: within anatomy 0,
+    # where each target's bifurcations lie at the same depths in every
+    # episode, from each target's first demonstration to its second.
+    if fit0 and test0:
+        (x0, d0, y0), (x1, d1, y1) = junction_sample(fit0, 2), junction_sample(test0, 2)
+        print(f"within anatomy 0: ridge 10 {r2((x0, y0), (x1, y1), 10.0)}, MLP {mlp_r2((x0, y0), (x1, y1))}")
