@@ -12,17 +12,15 @@ and how often the nearest goal of another anatomy shows the same target
 (chance: 1 in 9); for the CLS tokens alone and for the CLS tokens less
 the episode's first frame (what --goal-relative reads, at the entry).
 """
-import json
 import sys
 
 import torch
 
+from feature_cache import open_cache
+
 cache = sys.argv[1] if len(sys.argv) > 1 else sys.exit(__doc__)
-ix = json.load(open(f"{cache}/index.json"))
+ix, tok = open_cache(cache)
 p, d = ix["tokens"], ix["dim"]
-last = ix["episodes"][-1]
-frames = last["first_frame"] + last["frames"]
-tok = torch.from_file(f"{cache}/tokens.f16", shared=False, size=frames * p * d, dtype=torch.float16).view(frames, p, d)
 goals, firsts = {}, {}
 for e in ix["episodes"]:
     key = (e.get("anatomy"), e["scenario"])

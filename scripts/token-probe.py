@@ -25,17 +25,15 @@ read, within the training anatomies and within anatomy 0.
 
     .venv/bin/python scripts/token-probe.py CACHE_DIR junctions.csv
 """
-import json
 import sys
 
 import torch
 
+from feature_cache import open_cache
+
 cache = sys.argv[1] if len(sys.argv) > 1 else sys.exit(__doc__)
-ix = json.load(open(f"{cache}/index.json"))
+ix, tok = open_cache(cache)
 p, d = ix["tokens"], ix["dim"]
-last = ix["episodes"][-1]
-frames = last["first_frame"] + last["frames"]
-tok = torch.from_file(f"{cache}/tokens.f16", shared=False, size=frames * p * d, dtype=torch.float16).view(frames, p, d)
 demos = [e for e in ix["episodes"] if e.get("labels") is None]
 
 
@@ -65,28 +63,39 @@ def features(i):
     return x.reshape(-1)
 
 
+def sampled(episodes, step):
+    """(episode, tick, that tick's frame features) for each sampled tick."""
+    for e in episodes:
+        for t in ticks(e, step):
+            yield e, t, features(e["first_frame"] + e["frame_of_tick"][t])
+
+
 def sample(episodes, step, less_first):
     xs, ys = [], []
-    for e in episodes:
-        f0 = e["first_frame"]
-        for t in ticks(e, step):
-            x = features(f0 + e["frame_of_tick"][t])
-            if less_first:
-                x = x - features(f0)
-            xs.append(x)
-            ys.append(torch.tensor(e["positions"][t]))
+    for e, t, x in sampled(episodes, step):
+        xs.append(x - features(e["first_frame"]) if less_first else x)
+        ys.append(torch.tensor(e["positions"][t]))
     return torch.stack(xs), torch.stack(ys)
+
+
+def zscored(x, xt):
+    """Both by the fitted frames' statistics, each spread floored at a
+    quarter of the mean (as the head's frame statistics are)."""
+    std = x.std(0)
+    m, s = x.mean(0), std.clamp_min(std.mean() * 0.25)
+    return (x - m) / s, (xt - m) / s
+
+
+def r2_of(pred, yt):
+    return [round(v, 3) for v in (1 - ((pred - yt) ** 2).sum(0) / ((yt - yt.mean(0)) ** 2).sum(0)).tolist()]
 
 
 def r2(fit, test, strength):
     (x, y), (xt, yt) = fit, test
-    std = x.std(0)
-    m, s = x.mean(0), std.clamp_min(std.mean() * 0.25)
-    x, xt = (x - m) / s, (xt - m) / s
+    x, xt = zscored(x, xt)
     ym = y.mean(0)
     w = torch.linalg.solve(x.T @ x + strength * x.shape[0] * torch.eye(x.shape[1]) / 100, x.T @ (y - ym))
-    pred = xt @ w + ym
-    return [round(v, 3) for v in (1 - ((pred - yt) ** 2).sum(0) / ((yt - yt.mean(0)) ** 2).sum(0)).tolist()]
+    return r2_of(xt @ w + ym, yt)
 
 
 a0 = [e for e in demos if e.get("anatomy") == 0]
@@ -118,13 +127,11 @@ if len(sys.argv) > 2:
 
     def junction_sample(episodes, step):
         xs, ds, ys = [], [], []
-        for e in episodes:
-            f0 = e["first_frame"]
-            for t in ticks(e, step):
-                depth = e["positions"][t][0]
-                xs.append(features(f0 + e["frame_of_tick"][t]))
-                ds.append(torch.tensor([depth, depth * depth / 100.0]))
-                ys.append(torch.tensor([ahead(e, depth)]))
+        for e, t, x in sampled(episodes, step):
+            depth = e["positions"][t][0]
+            xs.append(x)
+            ds.append(torch.tensor([depth, depth * depth / 100.0]))
+            ys.append(torch.tensor([ahead(e, depth)]))
         return torch.stack(xs), torch.stack(ds), torch.stack(ys)
 
     missing = {(e.get("anatomy") or 0) for e in train + held_out} - {a for a, _ in ahead_of}
@@ -143,8 +150,7 @@ if len(sys.argv) > 2:
         """A small MLP probe (one hidden layer of 256, Adam, weight decay),
         for what a linear read misses: the same fit and test frames."""
         (x, y), (xt, yt) = fit, test
-        m, s = x.mean(0), x.std(0).clamp_min(x.std(0).mean() * 0.25)
-        x, xt = (x - m) / s, (xt - m) / s
+        x, xt = zscored(x, xt)
         ym, ys = y.mean(0), y.std(0)
         torch.manual_seed(seed)
         net = torch.nn.Sequential(torch.nn.Dropout(0.2), torch.nn.Linear(x.shape[1], 256), torch.nn.GELU(), torch.nn.Linear(256, y.shape[1]))
@@ -158,8 +164,7 @@ if len(sys.argv) > 2:
             opt.step()
         net.eval()
         with torch.no_grad():
-            pred = net(xt) * ys + ym
-        return [round(v, 3) for v in (1 - ((pred - yt) ** 2).sum(0) / ((yt - yt.mean(0)) ** 2).sum(0)).tolist()]
+            return r2_of(net(xt) * ys + ym, yt)
 
     print(f"MLP probe, frame tokens: {mlp_r2((xf, yf), (xt, yt))}")
     print(f"MLP probe, frame tokens and depth: {mlp_r2((torch.cat([xf, df], 1), yf), (torch.cat([xt, dt], 1), yt))}")

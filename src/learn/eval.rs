@@ -79,7 +79,7 @@ pub fn at_bifurcations(p: &Predictions, spans: &super::train::Spans) -> Option<A
     let (mut n, mut same, mut se) = (0usize, 0usize, 0f64);
     for i in 0..p.pred.len() {
         let (Some(&e), Some(&t)) = (p.episode.get(i), p.tick.get(i)) else { continue };
-        let inside = spans.get(&e).is_some_and(|s| s.iter().any(|&(a, b)| t >= a && t < b));
+        let inside = super::train::covers(spans, e, t);
         let (want, got) = (p.truth[i][2], p.pred[i][2]);
         if !inside || want.abs() < SET_KNOB {
             continue;

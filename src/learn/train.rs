@@ -586,6 +586,11 @@ pub fn horizon_weights(k: usize, first: f64) -> Tensor {
 /// Per episode, the target ticks [from, to) of the windows a weight covers.
 pub type Spans = BTreeMap<usize, Vec<(usize, usize)>>;
 
+/// Whether `spans` cover `tick` of `episode`.
+pub fn covers(spans: &Spans, episode: usize, tick: usize) -> bool {
+    spans.get(&episode).is_some_and(|s| s.iter().any(|&(a, b)| tick >= a && tick < b))
+}
+
 /// Which training windows weigh more, and how much: those whose target tick
 /// lies in one of the spans of a set (a window in several takes the largest
 /// weight). The sets: a relabelled rollout's ticks before each expert
@@ -612,8 +617,7 @@ impl WindowWeights {
     }
 
     fn in_set(&self, i: usize, w: &WindowRef) -> bool {
-        let target = w.next(self.n);
-        self.sets[i].1.get(&w.episode).is_some_and(|s| s.iter().any(|&(a, b)| target >= a && target < b))
+        covers(&self.sets[i].1, w.episode, w.next(self.n))
     }
 
     pub fn of(&self, w: &WindowRef) -> f32 {
@@ -656,21 +660,14 @@ pub const BIFURCATION_TO_MM: f64 = 16.0;
 /// it). A real rig's episodes (no anatomy) and episodes without axis
 /// positions have none.
 pub fn bifurcation_spans(cache: &FeatureCache, episodes: &[usize]) -> Result<Spans> {
-    let mut phantoms: BTreeMap<u64, crate::sim::Phantom> = BTreeMap::new();
     let mut spans = BTreeMap::new();
     for &e in episodes {
         let ep = &cache.index.episodes[e];
         let (Some(anatomy), Some(positions)) = (ep.anatomy, &ep.positions) else { continue };
-        if let std::collections::btree_map::Entry::Vacant(slot) = phantoms.entry(anatomy) {
-            let p = match anatomy {
-                0 => crate::sim::Phantom::default(),
-                n => crate::sim::anatomy::anatomy(n).map_err(|err| LearnError::file(&cache.dir, format!("names simulated anatomy {n}, which cannot be drawn ({err})")))?.0,
-            };
-            slot.insert(p);
-        }
-        let Some(p) = phantoms.get(&anatomy) else { continue };
-        let path = p.path_to(p.target(ep.scenario).vessel);
-        let junctions: Vec<f64> = path.windows(2).map(|w| p.vessels[w[0]].end_mm()).collect();
+        // The simulator keeps each anatomy it has drawn, so an episode's costs nothing after its anatomy's first.
+        let sim = crate::sim::SimConfig { anatomy, ..Default::default() };
+        let p = sim.phantom().map_err(|err| LearnError::file(&cache.dir, format!("names simulated anatomy {anatomy}, which cannot be drawn ({err})")))?;
+        let junctions: Vec<f64> = p.bifurcations_to(ep.scenario).iter().map(|b| b.depth_mm).collect();
         let near = |depth: f64| junctions.iter().any(|&j| depth > j - BIFURCATION_FROM_MM && depth < j - BIFURCATION_TO_MM);
         let mut list = Vec::new();
         let mut open: Option<usize> = None;
@@ -780,11 +777,10 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     if o.goal_skip && (o.model == super::model::ModelKind::Lstm || o.variant == Variant::NoGoal) {
         return Err(LearnError::Input("--goal-skip feeds the goal to a DINO-CVA head's MLP; the LSTM and the no-goal variant read no goal".into()));
     }
-    if !(o.bifurcation_weight.is_finite() && o.bifurcation_weight > 0.0) {
-        return Err(LearnError::Input(format!("--bifurcation-weight {} should be a number above 0 (1: every window alike)", o.bifurcation_weight)));
-    }
-    if !(o.takeover_weight.is_finite() && o.takeover_weight > 0.0) {
-        return Err(LearnError::Input(format!("--takeover-weight {} should be a number above 0 (1: every window alike)", o.takeover_weight)));
+    for (flag, w) in [("--bifurcation-weight", o.bifurcation_weight), ("--takeover-weight", o.takeover_weight)] {
+        if !(w.is_finite() && w > 0.0) {
+            return Err(LearnError::Input(format!("{flag} {w} should be a number above 0 (1: every window alike)")));
+        }
     }
     if !(o.goal_noise.is_finite() && o.goal_noise >= 0.0) {
         return Err(LearnError::Input(format!("--goal-noise {} should be 0 or more (z-units of the goal)", o.goal_noise)));
@@ -932,18 +928,18 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         + &if step > 1 { format!("|window-step {step}") } else { String::new() }
         + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() }
         + &if o.bifurcation_weight != 1.0 { format!("|bifurcation {}", o.bifurcation_weight) } else { String::new() };
-    let mut sets = Vec::new();
+    // Each set's place in `sets`, which is its count's in `weights.weighted`.
+    let (mut sets, mut takeover_set, mut bifurcation_set) = (Vec::new(), None, None);
     if o.takeover_weight != 1.0 {
         let lead = (o.takeover_lead_s * rec_fps).round().max(1.0) as usize;
+        takeover_set = Some(sets.len());
         sets.push((o.takeover_weight, takeover_spans(cache, &train_eps, lead)?));
     }
     if o.bifurcation_weight != 1.0 {
+        bifurcation_set = Some(sets.len());
         sets.push((o.bifurcation_weight, bifurcation_spans(cache, &train_eps)?));
     }
     let weights = (!sets.is_empty()).then(|| WindowWeights::new(sets, &train_ws, n));
-    // Which set each count of `weights.weighted` is.
-    let takeover_set = (o.takeover_weight != 1.0).then_some(0);
-    let bifurcation_set = (o.bifurcation_weight != 1.0).then_some(usize::from(o.takeover_weight != 1.0));
     let ahead_weights = (head.horizon > 1).then(|| horizon_weights(head.horizon as usize, o.first_weight));
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };

@@ -960,7 +960,7 @@ mod tests {
         let first = ticks.iter().position(|k| k.intervention).unwrap();
         assert_eq!(c.takeovers.as_deref(), Some(&[first as u32][..]));
         // --takeover-weight: the windows whose target lies in the lead before it weigh more.
-        use super::super::train::{BIFURCATION_FROM_MM, BIFURCATION_TO_MM, WindowRef, WindowWeights, bifurcation_spans, takeover_spans};
+        use super::super::train::{BIFURCATION_FROM_MM, BIFURCATION_TO_MM, WindowRef, WindowWeights, bifurcation_spans, covers, takeover_spans};
         let n = 8;
         let ws: Vec<WindowRef> = (0..c.ticks() - n).map(|start| WindowRef::at(0, start, 0)).collect();
         let tw = WindowWeights::new(vec![(4.0, takeover_spans(&cache, &[0], 30).unwrap())], &ws, n);
@@ -978,11 +978,9 @@ mod tests {
         // before a bifurcation of the target's route in its anatomy,
         // and no others; a window in both sets takes the larger weight.
         let spans = bifurcation_spans(&cache, &[0]).unwrap();
-        let phantom = crate::sim::Phantom::default();
-        let route = phantom.path_to(phantom.target(c.scenario).vessel);
-        let junctions: Vec<f64> = route.windows(2).map(|w| phantom.vessels[w[0]].end_mm()).collect();
+        let junctions: Vec<f64> = crate::sim::Phantom::default().bifurcations_to(c.scenario).iter().map(|b| b.depth_mm).collect();
         let depths = c.positions.as_ref().expect("positions cached");
-        let covered = |t: usize| spans.get(&0).is_some_and(|s| s.iter().any(|&(a, b)| t >= a && t < b));
+        let covered = |t: usize| covers(&spans, 0, t);
         let mut inside = 0;
         for (t, at) in depths.iter().enumerate() {
             let near = junctions.iter().any(|&j| (at[0] as f64) > j - BIFURCATION_FROM_MM && (at[0] as f64) < j - BIFURCATION_TO_MM);

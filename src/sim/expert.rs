@@ -72,12 +72,13 @@ impl Expert {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let site = phantom.target(target);
         let path = phantom.path_to(site.vessel);
-        let junctions = path
-            .windows(2)
-            .map(|w| {
-                let child = &phantom.vessels[w[1]];
+        let junctions = phantom
+            .bifurcations_to(target)
+            .into_iter()
+            .map(|b| {
+                let child = &phantom.vessels[b.into];
                 let (knob_deg, rotation_deg) = aim(cfg, child.deviation, child.elevation);
-                Junction { depth_mm: phantom.vessels[w[0]].end_mm(), knob_deg, rotation_deg }
+                Junction { depth_mm: b.depth_mm, knob_deg, rotation_deg }
             })
             .collect();
         let dt = 1.0 / cfg.fps;

@@ -117,6 +117,17 @@ impl Default for Phantom {
     }
 }
 
+/// One bifurcation on a target's route (`Phantom::bifurcations_to`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Bifurcation {
+    /// The vessel the route leaves (an index into `vessels`).
+    pub from: usize,
+    /// The branch it goes into.
+    pub into: usize,
+    /// Insertion depth where the way divides.
+    pub depth_mm: f64,
+}
+
 impl Phantom {
     fn build(specs: &[Spec]) -> Self {
         Self::build_at(specs, ENTRY)
@@ -175,6 +186,13 @@ impl Phantom {
         }
         path.reverse();
         path
+    }
+
+    /// The bifurcations on the route to target `t`, entry first: the vessel
+    /// the route leaves, the branch it takes, and the insertion depth where
+    /// the way divides (the end of the vessel it leaves).
+    pub fn bifurcations_to(&self, t: Target) -> Vec<Bifurcation> {
+        self.path_to(self.target(t).vessel).windows(2).map(|w| Bifurcation { from: w[0], into: w[1], depth_mm: self.vessels[w[0]].end_mm() }).collect()
     }
 
     /// Centreline point at insertion depth `depth_mm` along a path of vessels.

@@ -94,11 +94,10 @@ pub fn junction_table(cfg: &SimConfig, from: u64, count: u64) -> Result<String, 
     for n in from..from + count {
         let (phantom, _) = super::anatomy::anatomy(n)?;
         for t in Target::all() {
-            let path = phantom.path_to(phantom.target(t).vessel);
-            for (j, w) in path.windows(2).enumerate() {
-                let (parent, child) = (&phantom.vessels[w[0]], &phantom.vessels[w[1]]);
+            for (j, b) in phantom.bifurcations_to(t).iter().enumerate() {
+                let (parent, child) = (&phantom.vessels[b.from], &phantom.vessels[b.into]);
                 let (knob, rotation) = super::expert::aim(cfg, child.deviation, child.elevation);
-                csv += &format!("{n},{t},{},{},{},{:.1},{:.1},{:.1}\n", j + 1, parent.name, child.name, parent.end_mm(), knob, rotation);
+                csv += &format!("{n},{t},{},{},{},{:.1},{:.1},{:.1}\n", j + 1, parent.name, child.name, b.depth_mm, knob, rotation);
             }
         }
     }
