@@ -44,7 +44,12 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
     let input = model.state_input();
     let g = goal_frames(cache);
     cache.check_step(step, &model.label())?;
-    let ws = windows(cache, episodes, n, stride, step);
+    let mut ws = windows(cache, episodes, n, stride, step);
+    if step > 1 {
+        // As training's validation: a window at its own rate may be longer
+        // than most episodes, whose ticks are then in pre-roll windows only.
+        ws.extend(super::train::preroll_windows(cache, episodes, n, stride, step));
+    }
     let mut out = Predictions::default();
     for chunk in ws.chunks(64) {
         let b = make_batch(cache, chunk, n, &input, &g, goals, model.frame_input(), None);

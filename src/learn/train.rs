@@ -83,18 +83,30 @@ impl WindowRef {
 }
 
 /// The pre-roll windows of the episodes (`pre` = N down to 1, every
-/// `stride`): without them no window shows the rig at rest before the first
-/// command, and a policy started from rest stays at rest (all-zero states
-/// occur only at the end of a demonstration, on the target). `pre` = N is
-/// the window a policy sees when autonomy is engaged at the entry (every
-/// position at rest) and its target is the demonstration's first command.
+/// `stride` ticks of their newest frame): without them no window shows the
+/// rig at rest before the first command, and a policy started from rest
+/// stays at rest (all-zero states occur only at the end of a demonstration,
+/// on the target). `pre` = N is the window a policy sees when autonomy is
+/// engaged at the entry (every position at rest) and its target is the
+/// demonstration's first command. A window at its own rate (`step` > 1)
+/// can be longer than an episode (50 frames 12 ticks apart: 20 s): such an
+/// episode is all pre-roll, so every episode gives the pre-roll windows
+/// whose newest frame has a tick after it, not only those longer than a
+/// window.
 pub fn preroll_windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize, step: usize) -> Vec<WindowRef> {
     let mut out = Vec::new();
     let step = step.max(1);
+    // `stride` counts ticks, as for the recorded windows; one frame of
+    // pre-roll is `step` ticks.
+    let every = stride.max(1).div_ceil(step);
     for &e in episodes {
-        if cache.index.episodes[e].ticks() > n.saturating_sub(1) * step + 1 {
-            out.extend((1..=n).rev().step_by(stride.max(1)).map(|pre| WindowRef { episode: e, start: 0, pre, step }));
+        let ticks = cache.index.episodes[e].ticks();
+        if ticks < 2 || n == 0 {
+            continue;
         }
+        // The newest frame, at tick (n - 1 - pre) * step, needs a target after it.
+        let fewest = (n - 1).saturating_sub((ticks - 2) / step).max(1);
+        out.extend((fewest..=n).rev().step_by(every).map(|pre| WindowRef { episode: e, start: 0, pre, step }));
     }
     out
 }
@@ -834,7 +846,13 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     if o.preroll {
         train_ws.extend(preroll_windows(cache, &train_eps, n, o.stride, step));
     }
-    let val_ws = windows(cache, &val_eps, n, o.val_stride, step);
+    let mut val_ws = windows(cache, &val_eps, n, o.val_stride, step);
+    if o.preroll && step > 1 {
+        // A window at its own rate may be longer than most episodes: their
+        // ticks are then only in pre-roll windows, and validation reads them
+        // too (at every frame the demo's validation stays as it was).
+        val_ws.extend(preroll_windows(cache, &val_eps, n, o.val_stride, step));
+    }
     if train_ws.is_empty() || val_ws.is_empty() {
         return Err(LearnError::file(&o.data, format!("gives {} training and {} validation windows of {n} ticks; record longer or more episodes", train_ws.len(), val_ws.len())));
     }
@@ -1411,6 +1429,18 @@ mod tests {
         let pre3 = preroll_windows(&cache, &tr[..1], 8, 1, 3);
         assert_eq!((pre3[0].next(8), pre3[1].next(8), pre3[2].next(8)), (0, 1, 4));
         assert_eq!((pre3[2].tick(5), pre3[2].tick(6), pre3[2].tick(7)), (None, Some(0), Some(3)));
+        // A window longer than its episode (8 frames a quarter of it apart)
+        // has no recorded window: its ticks are all pre-roll, one window per
+        // frame step up to the last frame with a tick after it.
+        let q = ep0.ticks() / 4;
+        assert!(windows(&cache, &tr[..1], 8, q, q).is_empty());
+        let all_pre = preroll_windows(&cache, &tr[..1], 8, q, q);
+        let next: Vec<usize> = all_pre.iter().map(|w| w.next(8)).collect();
+        assert_eq!(&next[..3], &[0, 1, q + 1]);
+        assert!(next.windows(2).skip(1).all(|p| p[1] == p[0] + q), "{next:?}");
+        assert!(next.last().is_some_and(|&t| t < ep0.ticks() && t + q >= ep0.ticks()), "{next:?} of {}", ep0.ticks());
+        // Every other one at a stride of two frame steps.
+        assert_eq!(preroll_windows(&cache, &tr[..1], 8, 2 * q, q).len(), all_pre.len().div_ceil(2));
         // With the axis positions: six numbers a tick, the last three the
         // recorded positions z-scored (the pre-roll at the first tick's).
         let ep = &cache.index.episodes[tr[0]];
