@@ -3,15 +3,15 @@
 # "The paper preset on a CPU"; manual/results.md, release 15): DINO-CVA with
 # the synthetic ViT-S/14 at 224 and the paper's head, a 50-frame window at
 # 2.5 fps (every 12th frame: 20 s) and a 30-tick chunk, trained on 135
-# demonstrations in the default anatomy, one DAgger round, and its trials in
+# demonstrations in the default anatomy, two DAgger rounds, and the trials in
 # lockstep and in real time.
 #
 #   scripts/paper.sh WORK      # WORK: a folder with about 3 GB free
 #
-# On 2 cores (AMD EPYC, AVX2 and FMA, no AVX-512) it takes about 80 minutes:
-# generation 20 s, the feature cache 10 minutes (5,477 frames), the first
-# training 17, the rollouts 8, their frames 6, the fine-tune about 25, each
-# trial of 27 runs 5 in lockstep and 14 in real time. Every step skips what
+# On 2 cores (AMD EPYC, AVX2 and FMA, no AVX-512) it takes about 100 minutes:
+# generation 20 s, the feature cache 10 minutes (5,477 frames), p3 17, each
+# round's rollouts 7 and their frames 3, p6 19, p7 about 15, each trial of 9
+# runs 1.5 in lockstep and 4.5 in real time. Every step skips what
 # is already there, so a stopped run goes on where it was.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -33,14 +33,24 @@ recipe=(--preset paper --split episode --threads 2 --horizon 30 --positions --go
   --epochs 5 --patience 3 --lr 3e-4 --seed 1 --out p3
 
 # DAgger: p3 drives, the scripted expert labels every tick and takes over 2 s
-# after the tip enters a wrong branch; then fine-tune on everything.
+# after the tip enters a wrong branch. p3 (lr 3e-4) stays at the mean; its
+# rollouts still show the way back, and p6 trains on them and the
+# demonstrations at the paper's lr 9e-5.
 [ -e .ro1 ] || { "$bin" trial --checkpoint p3 --targets all --runs 4 --seed 100 --timeout-s 30 --threads 2 \
   --relabel demos/ro1 --takeover-after 2 --out t-ro1; touch .ro1; }
-[ -e p4/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init p3 \
-  --takeover-weight 4 --takeover-lead 2 --bifurcation-weight 4 --epochs 3 --patience 3 --lr 2e-4 --seed 2 --out p4
+[ -e p6/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --window-fps 2.5 \
+  --takeover-weight 4 --takeover-lead 2 --epochs 4 --patience 4 --lr 9e-5 --seed 1 --out p6
+# A round of p6's own rollouts, then a fine-tune on everything.
+[ -e .ro2 ] || { "$bin" trial --checkpoint p6 --targets all --runs 4 --seed 110 --timeout-s 30 --threads 2 \
+  --relabel demos/ro2 --takeover-after 2 --out t-ro2; touch .ro2; }
+[ -e p7/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init p6 \
+  --takeover-weight 4 --takeover-lead 2 --epochs 2 --patience 3 --lr 9e-5 --seed 2 --out p7
 
 # Trials: chosen on seed 7, reported on seeds that played no part.
-for s in 7 201 202 203; do
-  [ -e "t-p4-s$s/trials.csv" ] || "$bin" trial --checkpoint p4 --targets all --runs 3 --seed "$s" --timeout-s 30 --threads 2 --out "t-p4-s$s"
+for c in p6 p7; do
+  [ -e "t-$c-s7/trials.csv" ] || "$bin" trial --checkpoint "$c" --targets all --runs 1 --seed 7 --timeout-s 30 --threads 2 --out "t-$c-s7"
 done
-[ -e t-p4-rt/trials.csv ] || "$bin" trial --checkpoint p4 --targets all --runs 3 --seed 204 --timeout-s 30 --mode realtime --threads 1 --out t-p4-rt
+for s in 201 202 203; do
+  [ -e "t-p7-s$s/trials.csv" ] || "$bin" trial --checkpoint p7 --targets all --runs 1 --seed "$s" --timeout-s 30 --threads 2 --out "t-p7-s$s"
+done
+[ -e t-p7-rt/trials.csv ] || "$bin" trial --checkpoint p7 --targets all --runs 1 --seed 204 --timeout-s 30 --mode realtime --threads 1 --out t-p7-rt
