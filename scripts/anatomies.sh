@@ -16,11 +16,8 @@
 # and its trials and evaluation 40, the no-states policy and the probes 25). Every step
 # skips what is already there, so a stopped run goes on where it was.
 set -euo pipefail
-root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:?usage: scripts/anatomies.sh WORK (a folder for the datasets, caches and checkpoints)}"
-export VIRTUAL_ENV="$root/.venv" PATH="$root/.venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
-bin="${CATHNAV:-$root/target/release/cathnav}"
-[ -x "$bin" ] || { echo "anatomies.sh: $bin is not built: run 'make console' (or set CATHNAV)" >&2; exit 1; }
+source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
 mkdir -p "$work"
 demos="$work/demos" cache="$work/cache" trials="$work/trials"
 

@@ -14,11 +14,8 @@
 # runs 1.5 in lockstep and 4.5 in real time. Every step skips what
 # is already there, so a stopped run goes on where it was.
 set -euo pipefail
-root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:?usage: scripts/paper.sh WORK (a folder for the dataset, its cache and the checkpoints)}"
-export VIRTUAL_ENV="$root/.venv" PATH="$root/.venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
-bin="${CATHNAV:-$root/target/release/cathnav}"
-[ -x "$bin" ] || { echo "paper.sh: $bin is not built: run 'make console' (or set CATHNAV)" >&2; exit 1; }
+source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
 mkdir -p "$work"
 cd "$work"
 

@@ -10,7 +10,7 @@ use tch::Tensor;
 use super::cache::FeatureCache;
 use super::metrics::{Metrics, metrics};
 use super::model::Model;
-use super::train::{Goals, WindowRef, goal_frames, make_batch, windows};
+use super::train::{Goals, WindowRef, goal_frames, held_out_windows, make_batch};
 use super::{LearnError, Result};
 use crate::rig::Target;
 
@@ -44,12 +44,7 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
     let input = model.state_input();
     let g = goal_frames(cache);
     cache.check_step(step, &model.label())?;
-    let mut ws = windows(cache, episodes, n, stride, step);
-    if step > 1 {
-        // As training's validation: a window at its own rate may be longer
-        // than most episodes, whose ticks are then in pre-roll windows only.
-        ws.extend(super::train::preroll_windows(cache, episodes, n, stride, step));
-    }
+    let ws = held_out_windows(cache, episodes, n, stride, step, true);
     let mut out = Predictions::default();
     for chunk in ws.chunks(64) {
         let b = make_batch(cache, chunk, n, &input, &g, goals, model.frame_input(), None);

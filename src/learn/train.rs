@@ -101,14 +101,27 @@ pub fn preroll_windows(cache: &FeatureCache, episodes: &[usize], n: usize, strid
     let every = stride.max(1).div_ceil(step);
     for &e in episodes {
         let ticks = cache.index.episodes[e].ticks();
-        if ticks < 2 || n == 0 {
+        if ticks < 2 {
             continue;
         }
         // The newest frame, at tick (n - 1 - pre) * step, needs a target after it.
-        let fewest = (n - 1).saturating_sub((ticks - 2) / step).max(1);
+        let fewest = n.saturating_sub(1).saturating_sub((ticks - 2) / step).max(1);
         out.extend((fewest..=n).rev().step_by(every).map(|pre| WindowRef { episode: e, start: 0, pre, step }));
     }
     out
+}
+
+/// The windows validation and teacher-forced evaluation read: every
+/// recorded one, and for a window at its own rate (`step` > 1, often longer
+/// than an episode, whose ticks are then only in pre-roll windows) the
+/// pre-roll ones too, where training has them; at every frame the demo's
+/// figures stay as they were.
+pub fn held_out_windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize, step: usize, preroll: bool) -> Vec<WindowRef> {
+    let mut ws = windows(cache, episodes, n, stride, step);
+    if preroll && step > 1 {
+        ws.extend(preroll_windows(cache, episodes, n, stride, step));
+    }
+    ws
 }
 
 /// The episodes of a split, as indices into the cache.
@@ -846,13 +859,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     if o.preroll {
         train_ws.extend(preroll_windows(cache, &train_eps, n, o.stride, step));
     }
-    let mut val_ws = windows(cache, &val_eps, n, o.val_stride, step);
-    if o.preroll && step > 1 {
-        // A window at its own rate may be longer than most episodes: their
-        // ticks are then only in pre-roll windows, and validation reads them
-        // too (at every frame the demo's validation stays as it was).
-        val_ws.extend(preroll_windows(cache, &val_eps, n, o.val_stride, step));
-    }
+    let val_ws = held_out_windows(cache, &val_eps, n, o.val_stride, step, o.preroll);
     if train_ws.is_empty() || val_ws.is_empty() {
         return Err(LearnError::file(&o.data, format!("gives {} training and {} validation windows of {n} ticks; record longer or more episodes", train_ws.len(), val_ws.len())));
     }
