@@ -3,15 +3,16 @@
 # "The paper preset on a CPU"; manual/results.md, release 15): DINO-CVA with
 # the synthetic ViT-S/14 at 224 and the paper's head, a 50-frame window at
 # 2.5 fps (every 12th frame: 20 s) and a 30-tick chunk, trained on 135
-# demonstrations in the default anatomy, two DAgger rounds, and the trials in
+# demonstrations in the default anatomy, five DAgger rounds, and the trials in
 # lockstep and in real time.
 #
-#   scripts/paper.sh WORK      # WORK: a folder with about 3 GB free
+#   scripts/paper.sh WORK      # WORK: a folder with about 15 GB free (each round leaves its own cache)
 #
-# On 2 cores (AMD EPYC, AVX2 and FMA, no AVX-512) it takes about 100 minutes:
+# On 2 cores (AMD EPYC, AVX2 and FMA, no AVX-512) it takes about 4 hours:
 # generation 20 s, the feature cache 10 minutes (5,477 frames), p3 17, each
-# round's rollouts 7 and their frames 3, p6 19, p7 about 15, each trial of 9
-# runs 1.5 in lockstep and 4.5 in real time. Every step skips what
+# round's rollouts 7 and their frames 3 to 5.5, p6 19, p7 about 15, p8 to
+# p10 17 to 21 each, each trial of 9 runs 1.5 (30 s timeout) to 4 (60 s) in
+# lockstep and 4.5 to 9 in real time. Every step skips what
 # is already there, so a stopped run goes on where it was.
 set -euo pipefail
 work="${1:?usage: scripts/paper.sh WORK (a folder for the dataset, its cache and the checkpoints)}"
@@ -43,11 +44,37 @@ recipe=(--preset paper --split episode --threads 2 --horizon 30 --positions --go
 [ -e p7/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init p6 \
   --takeover-weight 4 --takeover-lead 2 --epochs 2 --patience 3 --lr 9e-5 --seed 2 --out p7
 
-# Trials: chosen on seed 7, reported on seeds that played no part.
+# Three more rounds, each of the last policy's own rollouts: 18 as it drives and
+# 18 with its translation a quarter faster (more wrong branches to learn the
+# way back from), then a 2-epoch fine-tune on everything. Round k uses seeds
+# 100+10k and 101+10k and writes p(k+5): p8, p9, p10.
+last=p7
+for k in 3 4 5; do
+  next="p$((k + 5))"; s=$((100 + 10 * k))
+  [ -e ".ro$k" ] || {
+    "$bin" trial --checkpoint "$last" --targets all --runs 2 --seed "$s" --timeout-s 30 --threads 2 \
+      --relabel "demos/ro$k" --takeover-after 2 --out "t-ro${k}a"
+    "$bin" trial --checkpoint "$last" --targets all --runs 2 --seed "$((s + 1))" --timeout-s 30 --threads 2 \
+      --relabel "demos/ro${k}g" --takeover-after 2 --translation-gain 1.25 --out "t-ro${k}b"
+    touch ".ro$k"; }
+  "$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
+  [ -e "$next/policy.toml" ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init "$last" \
+    --takeover-weight 4 --takeover-lead 2 --epochs 2 --patience 3 --lr 9e-5 --seed "$k" --out "$next"
+  last="$next"
+done
+
+# Trials: chosen on seed 7 (the simulator's 60 s timeout), reported on seeds
+# that played no part.
 for c in p6 p7; do
   [ -e "t-$c-s7/trials.csv" ] || "$bin" trial --checkpoint "$c" --targets all --runs 1 --seed 7 --timeout-s 30 --threads 2 --out "t-$c-s7"
 done
-for s in 201 202 203; do
-  [ -e "t-p7-s$s/trials.csv" ] || "$bin" trial --checkpoint p7 --targets all --runs 1 --seed "$s" --timeout-s 30 --threads 2 --out "t-p7-s$s"
+for c in p7 p8 p9 p10; do
+  [ -e "t-$c-s7d/trials.csv" ] || "$bin" trial --checkpoint "$c" --targets all --runs 1 --seed 7 --threads 2 --out "t-$c-s7d"
 done
+[ -e s89/policy.toml ] || "$bin" average-policy --checkpoint p8 p9 --out s89
+[ -e t-s89-s7d/trials.csv ] || "$bin" trial --checkpoint s89 --targets all --runs 1 --seed 7 --threads 2 --out t-s89-s7d
+# p9, chosen on seed 7, on fresh seeds: lockstep and real time.
+[ -e t-p9-s201d/trials.csv ] || "$bin" trial --checkpoint p9 --targets all --runs 3 --seed 201 --threads 2 --out t-p9-s201d
+[ -e t-p9-rtd/trials.csv ] || "$bin" trial --checkpoint p9 --targets all --runs 1 --seed 204 --mode realtime --threads 1 --out t-p9-rtd
+[ -e t-p7-s201/trials.csv ] || "$bin" trial --checkpoint p7 --targets all --runs 3 --seed 201 --timeout-s 30 --threads 2 --out t-p7-s201
 [ -e t-p7-rt/trials.csv ] || "$bin" trial --checkpoint p7 --targets all --runs 1 --seed 204 --timeout-s 30 --mode realtime --threads 1 --out t-p7-rt
