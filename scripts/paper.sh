@@ -3,8 +3,8 @@
 # "The paper preset on a CPU"; manual/results.md, release 15): DINO-CVA with
 # the synthetic ViT-S/14 at 224 and the paper's head, a 50-frame window at
 # 2.5 fps (every 12th frame: 20 s) and a 30-tick chunk, trained on 135
-# demonstrations in the default anatomy, five DAgger rounds, and the trials in
-# lockstep and in real time.
+# demonstrations in the default anatomy, five DAgger rounds (p9, after the
+# fourth, is policies/paper), and the trials in lockstep and in real time.
 #
 #   scripts/paper.sh WORK      # WORK: a folder with about 15 GB free (each round leaves its own cache)
 #
