@@ -63,18 +63,20 @@ for k in 3 4 5; do
   last="$next"
 done
 
-# Trials: chosen on seed 7 (the simulator's 60 s timeout), reported on seeds
-# that played no part.
-for c in p6 p7; do
-  [ -e "t-$c-s7/trials.csv" ] || "$bin" trial --checkpoint "$c" --targets all --runs 1 --seed 7 --timeout-s 30 --threads 2 --out "t-$c-s7"
-done
-for c in p7 p8 p9 p10; do
-  [ -e "t-$c-s7d/trials.csv" ] || "$bin" trial --checkpoint "$c" --targets all --runs 1 --seed 7 --threads 2 --out "t-$c-s7d"
-done
+# Trials: chosen on seed 7, reported on seeds that played no part. p6 and p7
+# first ran with `--timeout-s 30`; from p7 on, also with the simulator's 60 s
+# (the `d` folders), as the demo's figures were.
+trial() {  # trial OUT ARGS...: a trial into OUT, unless OUT already holds one
+  local out="$1"; shift
+  [ -e "$out/trials.csv" ] || "$bin" trial --targets all "$@" --out "$out"
+}
+for c in p6 p7; do trial "t-$c-s7" --checkpoint "$c" --runs 1 --seed 7 --timeout-s 30 --threads 2; done
+for c in p7 p8 p9 p10; do trial "t-$c-s7d" --checkpoint "$c" --runs 1 --seed 7 --threads 2; done
 [ -e s89/policy.toml ] || "$bin" average-policy --checkpoint p8 p9 --out s89
-[ -e t-s89-s7d/trials.csv ] || "$bin" trial --checkpoint s89 --targets all --runs 1 --seed 7 --threads 2 --out t-s89-s7d
-# p9, chosen on seed 7, on fresh seeds: lockstep and real time.
-[ -e t-p9-s201d/trials.csv ] || "$bin" trial --checkpoint p9 --targets all --runs 3 --seed 201 --threads 2 --out t-p9-s201d
-[ -e t-p9-rtd/trials.csv ] || "$bin" trial --checkpoint p9 --targets all --runs 1 --seed 204 --mode realtime --threads 1 --out t-p9-rtd
-[ -e t-p7-s201/trials.csv ] || "$bin" trial --checkpoint p7 --targets all --runs 3 --seed 201 --timeout-s 30 --threads 2 --out t-p7-s201
-[ -e t-p7-rt/trials.csv ] || "$bin" trial --checkpoint p7 --targets all --runs 1 --seed 204 --timeout-s 30 --mode realtime --threads 1 --out t-p7-rt
+trial t-s89-s7d --checkpoint s89 --runs 1 --seed 7 --threads 2
+# p9 (policies/paper), chosen on seed 7, on fresh seeds: lockstep, and real
+# time on one thread beside the simulator.
+trial t-p9-s201d --checkpoint p9 --runs 3 --seed 201 --threads 2
+trial t-p9-rtd --checkpoint p9 --runs 1 --seed 204 --mode realtime --threads 1
+trial t-p7-s201 --checkpoint p7 --runs 3 --seed 201 --timeout-s 30 --threads 2
+trial t-p7-rt --checkpoint p7 --runs 1 --seed 204 --timeout-s 30 --mode realtime --threads 1
