@@ -372,6 +372,7 @@ fn every_command_family_exits_2_for_bad_input() {
         vec!["predict", "--checkpoint", "/nonexistent", "--goal", p, "--states", p, "--frames", p],
         vec!["init-policy", "--preset", "huge", "--out", "/tmp/cathnav-never"],
         vec!["average-policy", "--checkpoint", "/nonexistent-a", "/nonexistent-b", "--out", "/tmp/cathnav-never"],
+        vec!["pack-policy", "--checkpoint", "/nonexistent", "--out", "/tmp/cathnav-never"],
         vec!["bench", "policy", "--threads", "0"],
         vec!["replay", "/nonexistent.mcap"],
         vec!["run", "--rig", "usb", "--seconds", "1"],

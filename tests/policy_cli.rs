@@ -112,4 +112,13 @@ fn average_policy_writes_a_loadable_average_and_refuses_a_used_folder() {
     // One checkpoint: clap's error names the option.
     let (ok, _, err) = run(&["average-policy", "--checkpoint", &ck("a"), "--out", &ck("one")]);
     assert!(!ok && err.contains("--checkpoint"), "{err}");
+    // Packed: a smaller file that inspects as the same policy; a used folder refused.
+    let (ok, out, err) = run(&["pack-policy", "--checkpoint", &ck("avg"), "--out", &ck("packed")]);
+    assert!(ok && out.contains("float16") && out.contains("largest change"), "{out}{err}");
+    let size = |n: &str| std::fs::metadata(dir.path().join(n).join("policy.safetensors")).unwrap().len();
+    assert!(size("packed") * 10 < size("avg") * 6, "{} against {}", size("packed"), size("avg"));
+    let (ok, out, err) = run(&["inspect", &ck("packed")]);
+    assert!(ok && out.contains("preset small"), "{out}{err}");
+    let (ok, _, err) = run(&["pack-policy", "--checkpoint", &ck("avg"), "--out", &ck("packed")]);
+    assert!(!ok && err.contains("already holds"), "{err}");
 }

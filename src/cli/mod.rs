@@ -53,6 +53,8 @@ pub enum Command {
     InitPolicy(policy::InitPolicyArgs),
     /// Averages the weights of checkpoints fine-tuned from one another (a model soup).
     AveragePolicy(policy::AveragePolicyArgs),
+    /// Writes a checkpoint with its head's weights in float16: half the file, loading into float32.
+    PackPolicy(policy::PackPolicyArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(policy::BenchCommand),
@@ -362,6 +364,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Predict(a) => policy::predict(a),
         Command::InitPolicy(a) => policy::init_policy(a),
         Command::AveragePolicy(a) => policy::average_policy(a),
+        Command::PackPolicy(a) => policy::pack_policy(a),
         Command::Bench(policy::BenchCommand::Console(a)) => console::bench(a),
         Command::Bench(c) => policy::bench(c),
         Command::Replay(a) => runtime::replay(a),

@@ -84,6 +84,16 @@ pub struct AveragePolicyArgs {
     pub out: PathBuf,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct PackPolicyArgs {
+    /// The checkpoint to pack.
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: PathBuf,
+    /// Where the packed checkpoint goes (a new or empty folder).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+}
+
 #[derive(clap::Subcommand, Debug)]
 pub enum BenchCommand {
     /// Per-step latency of the policy: encoder, head (cached vs plain), engine, plain step.
@@ -292,6 +302,19 @@ pub fn average_policy(a: AveragePolicyArgs) -> anyhow::Result<()> {
     let p = Policy::average(&a.checkpoint, Device::Cpu)?;
     p.save(&a.out)?;
     println!("wrote the average of {} checkpoints to {}", a.checkpoint.len(), a.out.display());
+    Ok(())
+}
+
+/// Writes a checkpoint with its head's weights in float16: half the file
+/// (for the repository, or a copy over a slow link); they load back into
+/// float32. Says how far the rounding moved the weights.
+pub fn pack_policy(a: PackPolicyArgs) -> anyhow::Result<()> {
+    super::refuse_used_folder(&a.out, false, "packed policy")?;
+    let p = Policy::load(&a.checkpoint, Device::Cpu)?;
+    p.save_as(&a.out, tch::Kind::Half)?;
+    let packed = Policy::load(&a.out, Device::Cpu)?;
+    let moved = p.head.max_weight_difference(&packed.head)?;
+    println!("wrote {} with its head's weights in float16 (largest change of a weight {moved:.2e})", a.out.display());
     Ok(())
 }
 

@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use super::encoder::{Encoder, EncoderConfig, EncoderSource};
 use super::error::{PolicyError, Result};
@@ -366,6 +366,12 @@ impl Policy {
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
+        self.save_as(dir, Kind::Float)
+    }
+
+    /// `save`, with the head's weights in `kind` (`Kind::Half` for a packed
+    /// checkpoint: half the file, loading back into float32).
+    pub fn save_as(&self, dir: &Path, kind: Kind) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| PolicyError::Write { file: dir.to_path_buf(), reason: format!("cannot create the folder: {e}") })?;
         let fs = dir.join(FRAME_STATS_NAME);
         let mut toml = self.toml.clone();
@@ -378,7 +384,7 @@ impl Policy {
             None if fs.is_file() => std::fs::remove_file(&fs).map_err(|e| PolicyError::Write { file: fs.clone(), reason: format!("cannot remove the stale file: {e}") })?,
             None => {}
         }
-        self.head.save(&dir.join(WEIGHTS_NAME))
+        self.head.save_as(&dir.join(WEIGHTS_NAME), kind)
     }
 
     /// The weight average of checkpoints fine-tuned from one another (a
@@ -588,6 +594,36 @@ mod tests {
         let goal = Tensor::randn([32], (tch::Kind::Float, Device::Cpu));
         let s = vec![TickState::from(JoystickState::new(0.5, 0.1, 0.0)); 3];
         assert_eq!(p.predict_tokens(&tokens, &s, &goal).unwrap(), q.predict_tokens(&tokens, &s, &goal).unwrap());
+    }
+
+    #[test]
+    fn a_packed_checkpoint_holds_float16_loads_into_float32_and_an_integer_weight_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = small();
+        let (full, packed) = (dir.path().join("full"), dir.path().join("packed"));
+        p.save(&full).unwrap();
+        p.save_as(&packed, Kind::Half).unwrap();
+        let file: BTreeMap<String, Tensor> = Tensor::read_safetensors(packed.join(WEIGHTS_NAME)).unwrap().into_iter().collect();
+        assert!(file.values().all(|t| t.kind() == Kind::Half));
+        let size = |d: &Path| std::fs::metadata(d.join(WEIGHTS_NAME)).unwrap().len() as f64;
+        assert!(size(&packed) < 0.6 * size(&full), "{} against {}", size(&packed), size(&full));
+        let q = Policy::load(&packed, Device::Cpu).unwrap();
+        assert!(q.head.vs.variables().values().all(|t| t.kind() == Kind::Float));
+        // float16 keeps 11 bits: each weight within its rounding, the answer close.
+        let moved = p.head.max_weight_difference(&q.head).unwrap();
+        assert!(moved > 0.0 && moved < 1e-3, "{moved}");
+        let tokens = Tensor::randn([3, 17, 32], (Kind::Float, Device::Cpu));
+        let goal = Tensor::randn([32], (Kind::Float, Device::Cpu));
+        let s = vec![TickState::from(JoystickState::new(0.5, 0.1, 0.0)); 3];
+        let (a, b) = (p.predict_tokens(&tokens, &s, &goal).unwrap(), q.predict_tokens(&tokens, &s, &goal).unwrap());
+        assert!((a.translation - b.translation).abs() < 1e-2 && (a.rotation - b.rotation).abs() < 1e-2 && (a.knob - b.knob).abs() < 1e-2, "{a:?} against {b:?}");
+        // A weight in integers is no packed checkpoint: refused, naming the file and the tensor.
+        let mut ints: Vec<(String, Tensor)> = file.into_iter().collect();
+        ints[0].1 = ints[0].1.to_kind(Kind::Int);
+        Tensor::write_safetensors(&ints, packed.join(WEIGHTS_NAME)).unwrap();
+        let Err(e) = Policy::load(&packed, Device::Cpu) else { panic!("integer weights loaded") };
+        let e = e.to_string();
+        assert!(e.contains(WEIGHTS_NAME) && e.contains(&ints[0].0) && e.contains("float16"), "{e}");
     }
 
     #[test]

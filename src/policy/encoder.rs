@@ -283,9 +283,11 @@ impl Encoder {
             if c.name == "pos_embed" || source.is_none() {
                 source = Some(src);
             }
-            if t.kind() != Kind::Float {
+            // Weights published in float16 or bfloat16 load into float32.
+            if !matches!(t.kind(), Kind::Float | Kind::Half | Kind::BFloat16) {
                 return Err(PolicyError::Dtype { file: path.to_path_buf(), name, found: format!("{:?}", t.kind()) });
             }
+            let t = t.to_kind(Kind::Float);
             match c.part {
                 Part::Whole => {
                     whole.insert(c.name, t);
@@ -647,9 +649,12 @@ mod tests {
         let shape = write("shape.safetensors", &|k, t| Some(if k == "norm.weight" { Tensor::ones([7], (Kind::Float, Device::Cpu)) } else { t.shallow_clone() }));
         let e = Encoder::load(&shape, Some(EncoderConfig::TINY), Device::Cpu).err().unwrap().to_string();
         assert!(e.contains("norm.weight") && e.contains("shape"), "{e}");
-        let dtype = write("dtype.safetensors", &|k, t| Some(if k == "norm.bias" { t.to_kind(Kind::Half) } else { t.shallow_clone() }));
+        // float16 loads into float32; integers are no weights.
+        let half = write("half.safetensors", &|k, t| Some(if k == "norm.bias" { t.to_kind(Kind::Half) } else { t.shallow_clone() }));
+        assert!(Encoder::load(&half, Some(EncoderConfig::TINY), Device::Cpu).is_ok());
+        let dtype = write("dtype.safetensors", &|k, t| Some(if k == "norm.bias" { t.to_kind(Kind::Int) } else { t.shallow_clone() }));
         let e = Encoder::load(&dtype, Some(EncoderConfig::TINY), Device::Cpu).err().unwrap().to_string();
-        assert!(e.contains("norm.bias") && e.contains("float32"), "{e}");
+        assert!(e.contains("norm.bias") && e.contains("float32, float16 or bfloat16"), "{e}");
         let bytes = std::fs::read(fixture("encoder_official.safetensors")).unwrap();
         let cut = dir.path().join("cut.safetensors");
         std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();

@@ -10,7 +10,7 @@ pub enum PolicyError {
     Missing { file: PathBuf, name: String },
     #[error("{file}: tensor `{name}` has shape {found:?}, expected {expected:?} (fix: the configuration in policy.toml must match the weights)")]
     Shape { file: PathBuf, name: String, found: Vec<i64>, expected: Vec<i64> },
-    #[error("{file}: tensor `{name}` is {found}, expected float32 (fix: save the weights as float32)")]
+    #[error("{file}: tensor `{name}` is {found}, expected float32, float16 or bfloat16 (fix: save the weights in one of them)")]
     Dtype { file: PathBuf, name: String, found: String },
     #[error("{file}: unexpected tensor `{name}`; the file holds a different model (fix: check the preset and the file)")]
     Unexpected { file: PathBuf, name: String },

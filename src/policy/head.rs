@@ -483,8 +483,10 @@ impl Head {
         Ok(Head { config, vs, p })
     }
 
-    /// Loads `policy.safetensors`: every tensor present, float32, of the
-    /// configured shape, and nothing else (as PyTorch's strict load).
+    /// Loads `policy.safetensors`: every tensor present, of the configured
+    /// shape, and nothing else (as PyTorch's strict load). float32, or
+    /// float16 / bfloat16 (a packed checkpoint, `cathnav pack-policy`),
+    /// which load into float32: the head always computes in float32.
     pub fn load(path: &Path, config: HeadConfig, device: Device) -> Result<Head> {
         let mut head = Head::new(config, device)?;
         let raw = Tensor::read_safetensors(path).map_err(|e| PolicyError::Read { file: path.to_path_buf(), reason: e.to_string() })?;
@@ -492,9 +494,10 @@ impl Head {
         let _g = tch::no_grad_guard();
         for (name, shape) in head.config.expected() {
             let Some(t) = file.remove(&name) else { return Err(PolicyError::Missing { file: path.to_path_buf(), name }) };
-            if t.kind() != Kind::Float {
+            if !matches!(t.kind(), Kind::Float | Kind::Half | Kind::BFloat16) {
                 return Err(PolicyError::Dtype { file: path.to_path_buf(), name, found: format!("{:?}", t.kind()) });
             }
+            let t = t.to_kind(Kind::Float);
             if t.size() != shape {
                 return Err(PolicyError::Shape { file: path.to_path_buf(), name, found: t.size(), expected: shape });
             }
@@ -512,8 +515,14 @@ impl Head {
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
+        self.save_as(path, Kind::Float)
+    }
+
+    /// Writes the weights in `kind` (float16 halves the file; they load
+    /// back into float32).
+    pub fn save_as(&self, path: &Path, kind: Kind) -> Result<()> {
         let vars = self.vs.variables();
-        let v: Vec<(String, Tensor)> = self.config.expected().into_iter().filter_map(|(n, _)| vars.get(&n).map(|t| (n, t.to_device(Device::Cpu)))).collect();
+        let v: Vec<(String, Tensor)> = self.config.expected().into_iter().filter_map(|(n, _)| vars.get(&n).map(|t| (n, t.to_device(Device::Cpu).to_kind(kind)))).collect();
         Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Write { file: path.to_path_buf(), reason: e.to_string() })
     }
 
@@ -534,6 +543,18 @@ impl Head {
             v.f_copy_(&(sum / count).to_kind(v.kind()))?;
         }
         Ok(())
+    }
+
+    /// The largest absolute difference between a weight of this head and
+    /// the same weight of `other` (a head of the same configuration).
+    pub fn max_weight_difference(&self, other: &Head) -> Result<f64> {
+        let theirs = other.vs.variables();
+        let mut most = 0f64;
+        for (name, v) in self.vs.variables() {
+            let Some(o) = theirs.get(&name).filter(|o| o.size() == v.size()) else { return Err(PolicyError::Input(format!("head variable {name}: missing or of another shape in the other head"))) };
+            most = most.max((&v - o.to_device(v.device())).abs().max().double_value(&[]));
+        }
+        Ok(most)
     }
 
     pub fn parameter_count(&self) -> i64 {
