@@ -194,6 +194,13 @@ pub struct TrainArgs {
     /// steer by copying its last command (0: the paper's training).
     #[arg(long, default_value_t = 0.0)]
     pub history_noise: f64,
+    /// In about half the training windows, hold the newest K states
+    /// (commands and axis positions) at the one before them, so that the
+    /// start of a turn must come from the frames and the goal, not from
+    /// copying it out of the history (0: off, the paper's training). K
+    /// counts the window's frames: at 2.5 fps, 2 hides 0.8 s.
+    #[arg(long, value_name = "K", default_value_t = 0)]
+    pub history_hold: usize,
     /// Show each training window the goal image of a random training
     /// demonstration of its target (its last frame) instead of always the
     /// first one's, so the policy does not learn one rendering of the goal.
@@ -494,6 +501,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         stop_after: a.stop_after,
         preroll: !a.no_preroll,
         history_noise: a.history_noise,
+        history_hold: a.history_hold,
         goal_augment: a.goal_augment,
         goal_norm: a.goal_norm,
         goal_noise: a.goal_noise,

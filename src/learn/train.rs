@@ -397,6 +397,9 @@ pub struct TrainOptions {
     /// (z-units): one offset per window and axis, and a tenth of it per tick.
     /// The target stays clean. 0: the paper's training.
     pub history_noise: f64,
+    /// Hold the newest this many states of about half the training windows
+    /// at the one before them (`hold_history`; 0: off, the paper's training).
+    pub history_hold: usize,
     /// Each training window's goal is the last frame of a random training
     /// demonstration of its target (else always the first one's).
     pub goal_augment: bool,
@@ -552,6 +555,24 @@ pub fn perturb_history(states: &Tensor, sigma: f64) -> Tensor {
         noise = Tensor::cat(&[noise, Tensor::zeros([s[0], s[1], s[2] - 3], opts)], 2);
     }
     states + noise
+}
+
+/// States [B, n, F] whose newest `k` positions, in about half the windows,
+/// hold the value of the position before them (every feature: commands
+/// and axis positions). Where the expert begins a turn, such a window's
+/// history shows none yet, so the turn's start must come from the frames
+/// and the goal; copying it from the history is no longer enough.
+pub fn hold_history(states: &Tensor, k: usize) -> Tensor {
+    let s = states.size();
+    let n = s[1];
+    let k = (k as i64).min(n - 1);
+    if k <= 0 {
+        return states.shallow_clone();
+    }
+    let before = states.narrow(1, n - 1 - k, 1).expand([s[0], k, s[2]], false);
+    let held = Tensor::cat(&[states.narrow(1, 0, n - k), before], 1);
+    let which = Tensor::rand([s[0], 1, 1], (Kind::Float, states.device())).lt(0.5);
+    held.where_self(&which, states)
 }
 
 /// Goal CLS tokens [B, d] with noise of `sigma` z-units added, per window
@@ -943,6 +964,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         if o.goal_norm == GoalNorm::Pooled { "|goal-pooled" } else { "" },
         if o.goal_noise > 0.0 { format!("|goal-noise {}", o.goal_noise) } else { String::new() }
     ) + &if o.horizon > 1 { format!("|horizon {}", o.horizon) } else { String::new() }
+        + &if o.history_hold > 0 { format!("|history-hold {}", o.history_hold) } else { String::new() }
         + &if o.first_weight != 1.0 { format!("|first-weight {}", o.first_weight) } else { String::new() }
         + &o.mlp.as_ref().map(|m| format!("|mlp {m:?}")).unwrap_or_default()
         + if o.goal_skip { "|goal-skip" } else { "" }
@@ -1020,6 +1042,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
             let mut b = make_batch(cache, bw, n, &input, &goals, &Goals::True, inputs, None);
             if o.history_noise > 0.0 {
                 b.states = perturb_history(&b.states, o.history_noise);
+            }
+            if o.history_hold > 0 {
+                b.states = hold_history(&b.states, o.history_hold);
             }
             if augment {
                 let (goal, drawn) = augmented_goals(cache, bw, &pool, &goals, patches, &mut goal_rng);
@@ -1146,6 +1171,9 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     }
     set("preroll", o.preroll.into());
     set("history_noise", o.history_noise.into());
+    if o.history_hold > 0 {
+        set("history_hold", (o.history_hold as i64).into());
+    }
     set("goal_augment", o.goal_augment.into());
     if o.goal_norm == GoalNorm::Pooled {
         set("goal_norm", "pooled".into());
@@ -1255,6 +1283,30 @@ mod tests {
         assert_eq!(d.narrow(2, 3, 3).abs().max().double_value(&[]), 0.0);
     }
 
+    #[test]
+    fn history_hold_freezes_the_newest_states_of_about_half_the_windows() {
+        tch::manual_seed(5);
+        // Window b, position t, feature f holds 1000 b + 10 t + f: every value tells where it came from.
+        let (b, n, f) = (200i64, 50i64, 6i64);
+        let states = (Tensor::arange(b, (Kind::Float, Device::Cpu)).view([b, 1, 1]) * 1000.0 + Tensor::arange(n, (Kind::Float, Device::Cpu)).view([1, n, 1]) * 10.0 + Tensor::arange(f, (Kind::Float, Device::Cpu)).view([1, 1, f])).contiguous();
+        let held = hold_history(&states, 2);
+        let changed: Vec<bool> = (0..b).map(|i| held.get(i).not_equal_tensor(&states.get(i)).any().int64_value(&[]) == 1).collect();
+        let count = changed.iter().filter(|c| **c).count();
+        assert!((70..130).contains(&count), "{count} of {b} windows held");
+        for (i, &c) in changed.iter().enumerate() {
+            let (h, s) = (held.get(i as i64), states.get(i as i64));
+            // Positions 0..47 always as they were; 48 and 49 hold position 47's values when held.
+            assert!(h.narrow(0, 0, n - 2).equal(&s.narrow(0, 0, n - 2)));
+            let newest = h.narrow(0, n - 2, 2);
+            let want = if c { s.narrow(0, n - 3, 1).expand([2, f], false) } else { s.narrow(0, n - 2, 2) };
+            assert!(newest.equal(&want), "window {i}");
+        }
+        assert!(hold_history(&states, 0).equal(&states));
+        // More than the window holds: all but its first position.
+        let all = hold_history(&states, 99);
+        assert_eq!(all.size(), states.size());
+    }
+
     /// True in a process of this test alone (then run the test's body);
     /// otherwise runs the test binary again for this test alone, checks that
     /// it passed, and gives false. Dropout draws from libtorch's one global
@@ -1295,6 +1347,7 @@ mod tests {
             stop_after: None,
             preroll: true,
             history_noise: 0.0,
+            history_hold: 0,
             goal_augment: false,
             goal_norm: GoalNorm::Feature,
             goal_noise: 0.0,
