@@ -133,14 +133,15 @@ fn train_eval_and_trial_on_a_small_dataset() {
     let named = tmp.path().join("named");
     let mut args = vec!["train"];
     args.extend(common);
-    // It also weighs the windows before each bifurcation of the route three times.
-    args.extend(["--goal-target", "--bifurcation-weight", "3", "--init", c, "--out", named.to_str().unwrap(), "--epochs", "1"]);
+    // It also weighs the windows before each bifurcation of the route three
+    // times, and holds the newest 2 states of half its windows.
+    args.extend(["--goal-target", "--bifurcation-weight", "3", "--history-hold", "2", "--init", c, "--out", named.to_str().unwrap(), "--epochs", "1"]);
     let out = ok(&args);
     let line = out.lines().find(|l| l.contains("set the tip for a bifurcation and weigh 3")).unwrap_or_else(|| panic!("{out}"));
     let weighted: usize = line.split_whitespace().next().and_then(|k| k.parse().ok()).unwrap_or_else(|| panic!("{line}"));
     assert!(weighted > 0, "{line}");
     let toml = std::fs::read_to_string(named.join("policy.toml")).unwrap();
-    assert!(toml.contains("goal_target = true") && toml.contains("bifurcation_weight = 3"), "{toml}");
+    assert!(toml.contains("goal_target = true") && toml.contains("bifurcation_weight = 3") && toml.contains("history_hold = 2"), "{toml}");
     assert!(ok(&["inspect", named.to_str().unwrap()]).contains("goal target"));
     let out = ok(&["trial", "--checkpoint", named.to_str().unwrap(), "--targets", "P2", "--runs", "1", "--timeout-s", "1"]);
     assert!(out.contains("| P2 | 1 |"), "{out}");
