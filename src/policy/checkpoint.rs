@@ -506,6 +506,17 @@ fn spread_ok(table: &str, mean: &[f32], std: &[f32]) -> std::result::Result<(), 
     Ok(())
 }
 
+/// A weight read from a file, in float32: float16 and bfloat16 (a packed
+/// checkpoint, or weights published so) convert; anything else (integers,
+/// doubles) is refused, naming the file and the tensor.
+pub(crate) fn float32_or(file: &Path, name: &str, t: Tensor) -> Result<Tensor> {
+    match t.kind() {
+        Kind::Float => Ok(t),
+        Kind::Half | Kind::BFloat16 => Ok(t.to_kind(Kind::Float)),
+        other => Err(PolicyError::Dtype { file: file.to_path_buf(), name: name.to_string(), found: format!("{other:?}") }),
+    }
+}
+
 /// Every value of a tensor read from a file finite (NaN or infinite
 /// weights would reach the gate as the first autonomous command).
 pub(crate) fn finite_or(file: &Path, name: &str, t: &Tensor) -> Result<()> {

@@ -283,11 +283,7 @@ impl Encoder {
             if c.name == "pos_embed" || source.is_none() {
                 source = Some(src);
             }
-            // Weights published in float16 or bfloat16 load into float32.
-            if !matches!(t.kind(), Kind::Float | Kind::Half | Kind::BFloat16) {
-                return Err(PolicyError::Dtype { file: path.to_path_buf(), name, found: format!("{:?}", t.kind()) });
-            }
-            let t = t.to_kind(Kind::Float);
+            let t = super::checkpoint::float32_or(path, &name, t)?;
             match c.part {
                 Part::Whole => {
                     whole.insert(c.name, t);

@@ -494,10 +494,7 @@ impl Head {
         let _g = tch::no_grad_guard();
         for (name, shape) in head.config.expected() {
             let Some(t) = file.remove(&name) else { return Err(PolicyError::Missing { file: path.to_path_buf(), name }) };
-            if !matches!(t.kind(), Kind::Float | Kind::Half | Kind::BFloat16) {
-                return Err(PolicyError::Dtype { file: path.to_path_buf(), name, found: format!("{:?}", t.kind()) });
-            }
-            let t = t.to_kind(Kind::Float);
+            let t = super::checkpoint::float32_or(path, &name, t)?;
             if t.size() != shape {
                 return Err(PolicyError::Shape { file: path.to_path_buf(), name, found: t.size(), expected: shape });
             }
