@@ -175,6 +175,37 @@ fn train_eval_and_trial_on_a_small_dataset() {
     assert!(out.contains("| DINO-CVA | Translation |"), "{out}");
     let out = ok(&["trial", "--checkpoint", pc, "--targets", "P1", "--runs", "1", "--timeout-s", "2", "--out", tmp.path().join("pos-trials").to_str().unwrap()]);
     assert!(out.contains("| P1 | 1 |"), "{out}");
+    // The depth also as waves, fine-tuned from it (their projection starts
+    // at zero): trains, says so, drives; a fine-tune of it without them, and
+    // waves without the positions, are refused.
+    let waves = tmp.path().join("waves");
+    let mut args = vec!["train"];
+    args.extend(common);
+    // The waves' projection at its own learning rate.
+    args.extend(["--positions", "--horizon", "3", "--first-weight", "2", "--mlp", "24,12", "--goal-skip", "--depth-waves", "4", "--new-lr", "2e-3", "--init", pc, "--out", waves.to_str().unwrap(), "--epochs", "1"]);
+    ok(&args);
+    let toml = std::fs::read_to_string(waves.join("policy.toml")).unwrap();
+    assert!(toml.contains("depth_waves = 4") && toml.contains("new_lr = 0.002"), "{toml}");
+    assert!(ok(&["inspect", waves.to_str().unwrap()]).contains("depth waves"));
+    let out = ok(&["trial", "--checkpoint", waves.to_str().unwrap(), "--targets", "P1", "--runs", "1", "--timeout-s", "2"]);
+    assert!(out.contains("| P1 | 1 |"), "{out}");
+    let mut args = vec!["train"];
+    args.extend(common);
+    let back = tmp.path().join("no-waves");
+    args.extend(["--positions", "--horizon", "3", "--first-weight", "2", "--mlp", "24,12", "--goal-skip", "--init", waves.to_str().unwrap(), "--out", back.to_str().unwrap(), "--epochs", "1"]);
+    let (good, _, err) = cathnav(&args);
+    assert!(!good && err.contains("--depth-waves 4"), "{err}");
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--depth-waves", "4", "--out", back.to_str().unwrap(), "--epochs", "1"]);
+    let (good, _, err) = cathnav(&args);
+    assert!(!good && err.contains("--positions"), "{err}");
+    // A fine-tune that adds nothing has nothing for --new-lr.
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--positions", "--horizon", "3", "--first-weight", "2", "--mlp", "24,12", "--goal-skip", "--depth-waves", "4", "--new-lr", "2e-3", "--init", waves.to_str().unwrap(), "--out", back.to_str().unwrap(), "--epochs", "1"]);
+    let (good, _, err) = cathnav(&args);
+    assert!(!good && err.contains("--new-lr") && err.contains("adds nothing"), "{err}");
     // A window at 10 fps of the 30 fps recordings: frames three ticks
     // apart, the policy planning 6 ticks; it evaluates and drives.
     let slow = tmp.path().join("ten-fps");

@@ -251,6 +251,20 @@ pub struct TrainArgs {
     /// state is the command alone; such a policy needs telemetry to drive.
     #[arg(long)]
     pub positions: bool,
+    /// With --positions: the depth also as K sines and cosines (periods 2,
+    /// 1, 1/2, .. of its standard deviation; 8 reach about a millimetre and
+    /// a half on the paper's dataset), through a projection that starts at
+    /// zero, so a fine-tune starts as its --init. Where a side branch begins
+    /// is a sharp function of the depth. Beyond the paper; see training.md,
+    /// *Depth waves*
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i64).range(0..=12))]
+    pub depth_waves: i64,
+    /// With --init: the learning rate of what the fine-tune adds to the
+    /// checkpoint (the projections that start at zero, such as
+    /// --depth-waves'), instead of --lr, annealed as --lr is. At --lr a
+    /// projection started at zero stays near it for a short fine-tune
+    #[arg(long, requires = "init")]
+    pub new_lr: Option<f64>,
     /// The head predicts this many commands per window, the next one and
     /// those after it, all trained; the proposal is the first. Beyond the
     /// paper (1): a turn's first ticks then show where it is going.
@@ -511,6 +525,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         goal_patches: a.goal_patches,
         goal_target: a.goal_target,
         positions: a.positions,
+        depth_waves: a.depth_waves,
+        new_lr: a.new_lr,
         horizon: a.horizon as usize,
         window_fps: a.window_fps,
         first_weight: a.first_weight,

@@ -255,6 +255,10 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     if c.goal_patches {
         println!("goal patches: every frame token also reads the goal image's token at its patch");
     }
+    if c.depth_waves > 0 {
+        let periods = crate::policy::head::depth_wave_periods(c.depth_waves);
+        println!("depth waves: the depth also as {} sines and cosines, periods {} down to {} of its standard deviation", c.depth_waves, periods.first().unwrap_or(&0.0), periods.last().unwrap_or(&0.0));
+    }
     if c.goal_target {
         println!("goal target: the goal also names its target (P1..P9), a learned vector per target");
     }

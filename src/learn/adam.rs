@@ -15,12 +15,15 @@ pub struct Adam {
     /// First and second moments, by variable name.
     pub m: BTreeMap<String, Tensor>,
     pub v: BTreeMap<String, Tensor>,
+    /// Per-variable multipliers of `lr` (absent: 1): the projections a
+    /// fine-tune adds learn at their own rate (`train --new-lr`).
+    pub scale: BTreeMap<String, f64>,
 }
 
 impl Adam {
     pub fn new(lr: f64, vars: &BTreeMap<String, Tensor>) -> Adam {
         let z = |t: &Tensor| t.zeros_like();
-        Adam { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, step: 0, m: vars.iter().map(|(k, t)| (k.clone(), z(t))).collect(), v: vars.iter().map(|(k, t)| (k.clone(), z(t))).collect() }
+        Adam { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, step: 0, m: vars.iter().map(|(k, t)| (k.clone(), z(t))).collect(), v: vars.iter().map(|(k, t)| (k.clone(), z(t))).collect(), scale: BTreeMap::new() }
     }
 
     /// One update of every variable that has a gradient; gradients are then zeroed.
@@ -39,7 +42,8 @@ impl Adam {
                 let _ = v.g_mul_scalar_(self.beta2).g_add_(&(&g * &g * (1.0 - self.beta2)));
                 let denom = (&*v / bc2).sqrt() + self.eps;
                 let mut p = p.shallow_clone();
-                let _ = p.g_sub_(&(&*m / &denom * (self.lr / bc1)));
+                let lr = self.lr * self.scale.get(name).copied().unwrap_or(1.0);
+                let _ = p.g_sub_(&(&*m / &denom * (lr / bc1)));
             }
             // Every gradient is zeroed here, so the next backward starts clean.
             let mut g = g;
@@ -109,5 +113,18 @@ mod tests {
         }
         let v: Vec<f32> = Vec::try_from(p.detach().to_device(Device::Cpu)).unwrap();
         assert!((v[0] - 0.7015863).abs() < 1e-5 && (v[1] + 1.7006234).abs() < 1e-5, "{v:?}");
+    }
+
+    #[test]
+    fn a_scaled_variable_takes_steps_that_much_larger() {
+        // Adam's first step is lr * sign(gradient) whatever its size.
+        let (a, b) = (Tensor::from_slice(&[1.0f32]).set_requires_grad(true), Tensor::from_slice(&[1.0f32]).set_requires_grad(true));
+        let vars: BTreeMap<String, Tensor> = [("a".to_string(), a.shallow_clone()), ("b".to_string(), b.shallow_clone())].into();
+        let mut opt = Adam::new(0.01, &vars);
+        opt.scale.insert("b".into(), 20.0);
+        (&a * &a + &b * &b).sum(Kind::Float).backward();
+        opt.step(&vars);
+        let (da, db) = (1.0 - a.double_value(&[0]), 1.0 - b.double_value(&[0]));
+        assert!((da - 0.01).abs() < 1e-6 && (db - 0.2).abs() < 1e-5, "{da} {db}");
     }
 }

@@ -504,13 +504,14 @@ pub fn model_of(toml: &PolicyToml) -> ModelKind {
 
 /// Copies every variable of `vs` from a safetensors file (all must be there).
 pub fn load_vars(vs: &nn::VarStore, path: &PathBuf) -> Result<()> {
-    load_vars_except(vs, path, &|_| false)
+    load_vars_except(vs, path, &|_| false).map(drop)
 }
 
 /// `load_vars`, where a variable that `may_lack` names may be missing from
 /// the file (it keeps its value). A tensor of the file that `vs` lacks is
 /// refused, as PyTorch's strict load: it would be dropped unseen.
-pub fn load_vars_except(vs: &nn::VarStore, path: &PathBuf, may_lack: &dyn Fn(&str) -> bool) -> Result<()> {
+/// Returns the names `may_lack` let it leave out (at their start).
+pub fn load_vars_except(vs: &nn::VarStore, path: &PathBuf, may_lack: &dyn Fn(&str) -> bool) -> Result<Vec<String>> {
     let raw = Tensor::read_safetensors(path).map_err(|e| LearnError::file(path, format!("cannot read the weights: {e}")))?;
     let file: BTreeMap<String, Tensor> = raw.into_iter().collect();
     let vars = vs.variables();
@@ -518,9 +519,11 @@ pub fn load_vars_except(vs: &nn::VarStore, path: &PathBuf, may_lack: &dyn Fn(&st
         return Err(LearnError::file(path, format!("holds tensor `{name}`, which this model has not")));
     }
     let _g = tch::no_grad_guard();
+    let mut left = Vec::new();
     for (name, mut v) in vars {
         let Some(t) = file.get(&name) else {
             if may_lack(&name) {
+                left.push(name);
                 continue;
             }
             return Err(LearnError::file(path, format!("tensor `{name}` is missing")));
@@ -531,7 +534,7 @@ pub fn load_vars_except(vs: &nn::VarStore, path: &PathBuf, may_lack: &dyn Fn(&st
         crate::policy::checkpoint::finite_or(path, &name, t)?;
         v.copy_(&t.to_kind(v.kind()));
     }
-    Ok(())
+    Ok(left)
 }
 
 #[cfg(test)]

@@ -445,13 +445,19 @@ pub struct TrainOptions {
     pub goal_patches: bool,
     /// The goal names its target too (`HeadConfig::goal_target`).
     pub goal_target: bool,
+    /// The depth also as this many Fourier features (`HeadConfig::depth_waves`; 0: none).
+    pub depth_waves: i64,
+    /// With `init`: the learning rate of the variables new to the fine-tune
+    /// (the projections that start at zero) instead of `lr`.
+    pub new_lr: Option<f64>,
 }
 
 /// Loads `init`'s weights and normalisation into the fresh `model` (the
-/// same kind, variant and head); returns the state input to train with.
+/// same kind, variant and head); returns the state input to train with and
+/// the names of the variables new to it (the projections that start at zero).
 /// `token_stats`: bring its goal and frame statistics too (not with
 /// `--restat`, which keeps those the model was given from the dataset).
-fn start_from(model: &mut Model, init: &Path, variant: Variant, token_stats: bool) -> Result<StateInput> {
+fn start_from(model: &mut Model, init: &Path, variant: Variant, token_stats: bool) -> Result<(StateInput, Vec<String>)> {
     let from = Model::load(init, Device::Cpu)?;
     let file = init.join(crate::policy::checkpoint::TOML_NAME);
     let from_variant = match &from {
@@ -475,11 +481,16 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant, token_stats: boo
                 return Err(LearnError::file(&file, format!("{what} to fine-tune it")));
             }
         }
+        // A head with depth waves may start from one without them (their
+        // projection starts at zero), not from one with another count.
+        if f.depth_waves > 0 && f.depth_waves != m.depth_waves {
+            return Err(LearnError::file(&file, format!("reads the depth as {} waves; give --depth-waves {} to fine-tune it", f.depth_waves, f.depth_waves)));
+        }
     }
     // A goal-query (or goal-patches) head may start from one without it:
     // its projection stays at its zero start, so the fine-tune begins from
     // the same answers.
-    super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &crate::policy::head::starts_at_zero)
+    let new = super::model::load_vars_except(model.vs(), &init.join(crate::policy::checkpoint::WEIGHTS_NAME), &crate::policy::head::starts_at_zero)
         .map_err(|e| LearnError::Input(format!("{e} (--init needs a checkpoint of the same preset, encoder and head options)")))?;
     model.toml_mut().stats = from.stats();
     model.toml_mut().position_stats = from.toml().position_stats;
@@ -487,7 +498,7 @@ fn start_from(model: &mut Model, init: &Path, variant: Variant, token_stats: boo
         policy.set_goal_stats(f.toml.goal_stats.clone())?;
         policy.set_frame_stats(f.head.frame_stats().as_ref())?;
     }
-    Ok(model.state_input())
+    Ok((model.state_input(), new))
 }
 
 /// Every training demonstration's goal image (its last frame), by target
@@ -811,9 +822,13 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         goal_relative: o.goal_relative,
         goal_patches: o.goal_patches,
         goal_target: o.goal_target,
+        depth_waves: o.depth_waves,
         ..head
     };
-    head.check().map_err(|e| LearnError::Input(format!("--mlp: {e}")))?;
+    if o.depth_waves > 0 && !o.positions {
+        return Err(LearnError::Input(format!("--depth-waves {} gives the head the depth it reads as waves; add --positions", o.depth_waves)));
+    }
+    head.check().map_err(|e| LearnError::Input(format!("--mlp or --depth-waves: {e}")))?;
     if !(o.first_weight.is_finite() && o.first_weight > 0.0) {
         return Err(LearnError::Input(format!("--first-weight {} should be a number above 0", o.first_weight)));
     }
@@ -933,11 +948,25 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         policy.set_frame_stats(stats.as_ref())?;
     }
     let mut input = model.state_input();
+    let mut new_vars = Vec::new();
     if let Some(init) = &o.init {
-        input = start_from(&mut model, init, o.variant, !o.restat)?;
+        (input, new_vars) = start_from(&mut model, init, o.variant, !o.restat)?;
     }
     let vars: BTreeMap<String, Tensor> = model.vs().variables().into_iter().collect();
     let mut adam = Adam::new(o.lr, &vars);
+    // --new-lr: what the fine-tune adds (at zero) learns at its own rate,
+    // cosine-annealed as the rest (a ratio to --lr).
+    if let Some(new_lr) = o.new_lr {
+        if !(new_lr.is_finite() && new_lr > 0.0) {
+            return Err(LearnError::Input(format!("--new-lr {new_lr} should be a learning rate above 0")));
+        }
+        if new_vars.is_empty() {
+            return Err(LearnError::Input(format!("--new-lr {new_lr} is the learning rate of what the fine-tune adds to its --init, and it adds nothing; drop --new-lr or add a head option (e.g. --depth-waves)")));
+        }
+        for name in &new_vars {
+            adam.scale.insert(name.clone(), new_lr / o.lr);
+        }
+    }
     // --goal-noise: the spreads the goal is z-scored with.
     let goal_std = match (&model, o.goal_noise > 0.0) {
         (Model::Dino { policy, .. }, true) => policy.toml.goal_stats.as_ref().map(|g| Tensor::from_slice(&g.std)),
@@ -972,6 +1001,8 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         + if o.goal_relative { "|goal-relative" } else { "" }
         + if o.goal_patches { "|goal-patches" } else { "" }
         + if o.goal_target { "|goal-target" } else { "" }
+        + &if o.depth_waves > 0 { format!("|depth-waves {}", o.depth_waves) } else { String::new() }
+        + &o.new_lr.map(|v| format!("|new-lr {v}")).unwrap_or_default()
         + &if step > 1 { format!("|window-step {step}") } else { String::new() }
         + &if o.takeover_weight != 1.0 { format!("|takeover {} {}", o.takeover_weight, o.takeover_lead_s) } else { String::new() }
         + &if o.bifurcation_weight != 1.0 { format!("|bifurcation {}", o.bifurcation_weight) } else { String::new() };
@@ -1197,6 +1228,9 @@ fn write_checkpoint(model: &mut Model, o: &TrainOptions, st: &TrainState, final_
     if o.bifurcation_weight != 1.0 {
         set("bifurcation_weight", o.bifurcation_weight.into());
     }
+    if let Some(v) = o.new_lr {
+        set("new_lr", v.into());
+    }
     set("epochs_max", (o.epochs as i64).into());
     set("patience", (o.patience as i64).into());
     set("seed", (o.seed as i64).into());
@@ -1356,6 +1390,8 @@ mod tests {
             goal_relative: false,
             goal_patches: false,
             goal_target: false,
+            depth_waves: 0,
+            new_lr: None,
             positions: false,
             horizon: 1,
             window_fps: None,

@@ -586,7 +586,7 @@ mod tests {
         // Away from initial values so LayerNorm and embeddings matter.
         let _g = tch::no_grad_guard();
         for (n, v) in p.head.vs.variables() {
-            if n.starts_with("ln_") || n.starts_with("pos_") || n.starts_with("goal_proj") {
+            if n.starts_with("ln_") || n.starts_with("pos_") || n.starts_with("goal_proj") || n.starts_with("depth_wave_proj") {
                 let mut v = v;
                 v.copy_(&(v.randn_like() * 0.5 + 0.5));
             }
@@ -664,6 +664,12 @@ mod tests {
         // A fresh goal-query head starts with a zero projection: the paper's queries.
         let fresh = Policy::new("small", HeadConfig { goal_query: true, ..HeadConfig::small() }, EncoderSource::Synthetic { seed: 2, config: EncoderConfig::TINY }, Device::Cpu).unwrap();
         assert_eq!(fresh.head.vs.variables()["goal_proj.weight"].abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn a_depth_waves_engine_equals_the_plain_forward() {
+        // The projection randomised (`small_with`), so the waves move the answer.
+        engine_equals_the_plain_forward_with(HeadConfig { positions: true, depth_waves: 6, ..HeadConfig::small() });
     }
 
     fn engine_equals_the_plain_forward(positions: bool) {

@@ -228,6 +228,7 @@ mod tests {
             goal_relative: false,
             goal_patches: false,
             goal_target: false,
+            depth_waves: 0,
         };
         let h = Head::new(cfg, Device::Cpu).unwrap();
         let _g = tch::no_grad_guard();

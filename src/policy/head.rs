@@ -83,6 +83,28 @@ pub struct HeadConfig {
     /// bifurcation and the frames only where it is. Starts at zero.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub goal_target: bool,
+    /// With `positions`: the z-scored depth also enters every state query
+    /// as `depth_waves` sines and cosines (periods 2, 1, 1/2, .. of the
+    /// depth's standard deviation), through `depth_wave_proj` added to
+    /// `axis_proj`'s. Beyond the paper: where a side branch begins is a
+    /// sharp function of the depth (the expert starts the turn within a
+    /// millimetre or two of the same depth every time), which a linear
+    /// projection of one number gives the network only slowly; Fourier
+    /// features give it at once. Starts at zero, so a fine-tune starts as
+    /// its --init. 0: none (older checkpoints).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub depth_waves: i64,
+}
+
+fn is_zero(v: &i64) -> bool {
+    *v == 0
+}
+
+/// The periods of a `depth_waves` head's features, in the z-scored depth:
+/// 2, 1, 1/2, ... (the paper preset's depth spreads 83 mm a unit: 165 mm
+/// down to 1.3 mm for 8 waves).
+pub fn depth_wave_periods(waves: i64) -> Vec<f64> {
+    (0..waves.max(0)).map(|k| 2f64.powi(1 - k as i32)).collect()
 }
 
 fn one() -> i64 {
@@ -111,6 +133,7 @@ impl HeadConfig {
             goal_relative: false,
             goal_patches: false,
             goal_target: false,
+            depth_waves: 0,
         }
     }
     /// For CPU tests and quick trials; pairs with `EncoderConfig::TINY`.
@@ -131,6 +154,7 @@ impl HeadConfig {
             goal_relative: false,
             goal_patches: false,
             goal_target: false,
+            depth_waves: 0,
         }
     }
     /// The demo policy's (pairs with `EncoderConfig::DEMO`): the paper's
@@ -152,6 +176,7 @@ impl HeadConfig {
             goal_relative: false,
             goal_patches: false,
             goal_target: false,
+            depth_waves: 0,
         }
     }
     pub fn preset(name: &str) -> Result<Self> {
@@ -184,6 +209,10 @@ impl HeadConfig {
         bounded("[head] temporal_heads", self.temporal_heads, 1, 64)?;
         bounded("[head] ffn", self.ffn, 1, 8192)?;
         bounded("[head] horizon", self.horizon, 1, 60)?;
+        bounded("[head] depth_waves", self.depth_waves, 0, 12)?;
+        if self.depth_waves > 0 && !self.positions {
+            return Err(PolicyError::Input(format!("[head] depth_waves = {} needs positions = true (the waves are of the depth the head reads)", self.depth_waves)));
+        }
         if self.mlp.len() > 8 {
             return Err(PolicyError::Input(format!("[head] mlp has {} hidden layers; at most 8", self.mlp.len())));
         }
@@ -210,6 +239,10 @@ impl HeadConfig {
         if self.positions {
             add("axis_proj.weight", vec![d, 3]);
             add("axis_proj.bias", vec![d]);
+        }
+        if self.positions && self.depth_waves > 0 {
+            add("depth_wave_proj.weight", vec![d, 2 * self.depth_waves]);
+            add("depth_wave_proj.bias", vec![d]);
         }
         if self.goal_query {
             add("goal_proj.weight", vec![d, d]);
@@ -314,6 +347,11 @@ pub struct HeadParams {
     pub state_proj: (Tensor, Tensor),
     /// The axis positions' projection (`HeadConfig::positions`).
     pub axis_proj: Option<(Tensor, Tensor)>,
+    /// The depth's Fourier features' projection (`HeadConfig::depth_waves`)
+    /// and the features' angular frequencies 2 pi / period (kept as numbers,
+    /// not a tensor, so a bf16 copy of the head does not round them).
+    pub depth_wave_proj: Option<(Tensor, Tensor)>,
+    pub depth_freqs: Vec<f32>,
     /// The goal embedding's projection into the queries (`HeadConfig::goal_query`).
     pub goal_proj: Option<(Tensor, Tensor)>,
     /// The goal's patch tokens' projection into the frame tokens (`HeadConfig::goal_patches`).
@@ -641,11 +679,11 @@ impl Head {
 }
 
 /// The projections beyond the paper that start at zero (`goal_proj`,
-/// `goal_patch_proj`, `goal_target`), so a head with them starts as the
+/// `goal_patch_proj`, `goal_target`, `depth_wave_proj`), so a head with them starts as the
 /// paper's and a fine-tune from a head without them starts from that head's
 /// answers.
 pub fn starts_at_zero(name: &str) -> bool {
-    name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.") || name.starts_with("goal_target.")
+    name.starts_with("goal_proj.") || name.starts_with("goal_patch_proj.") || name.starts_with("goal_target.") || name.starts_with("depth_wave_proj.")
 }
 
 fn config_fan_in(c: &HeadConfig, name: &str) -> f64 {
@@ -661,6 +699,8 @@ impl HeadParams {
             pos_s: f(&self.pos_s),
             state_proj: p2(&self.state_proj),
             axis_proj: self.axis_proj.as_ref().map(p2),
+            depth_wave_proj: self.depth_wave_proj.as_ref().map(p2),
+            depth_freqs: self.depth_freqs.clone(),
             goal_proj: self.goal_proj.as_ref().map(p2),
             goal_patch_proj: self.goal_patch_proj.as_ref().map(p2),
             goal_target: self.goal_target.as_ref().map(f),
@@ -695,6 +735,11 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         pos_s: get("pos_s")?,
         state_proj: pair("state_proj")?,
         axis_proj: if c.positions { Some(pair("axis_proj")?) } else { None },
+        depth_wave_proj: if c.positions && c.depth_waves > 0 { Some(pair("depth_wave_proj")?) } else { None },
+        depth_freqs: match c.positions {
+            true => depth_wave_periods(c.depth_waves).iter().map(|p| (2.0 * std::f64::consts::PI / p) as f32).collect(),
+            false => Vec::new(),
+        },
         goal_proj: if c.goal_query { Some(pair("goal_proj")?) } else { None },
         goal_patch_proj: if c.goal_patches { Some(pair("goal_patch_proj")?) } else { None },
         goal_target: if c.goal_target { Some(get("goal_target.weight")?) } else { None },
@@ -739,11 +784,24 @@ pub fn queries_with(p: &HeadParams, states: &Tensor, goal_term: Option<&Tensor>)
         Some(a) => e + states.narrow(-1, 3, 3).linear(&a.0, Some(&a.1)),
         None => e,
     };
+    let e = match &p.depth_wave_proj {
+        Some(w) => e + depth_waves(&states.narrow(-1, 3, 1), &p.depth_freqs).to_kind(w.0.kind()).linear(&w.0, Some(&w.1)),
+        None => e,
+    };
     let e = match goal_term {
         Some(g) => e + g.unsqueeze(1),
         None => e,
     };
     ln(&e, &p.ln_s)
+}
+
+/// The Fourier features of the z-scored depth [B, N, 1] at angular
+/// frequencies `freqs` [K]: [B, N, 2K] in float32, the sines then the
+/// cosines (computed in float32 whatever the head's kind: the finest
+/// period is a hundredth of the depth's range).
+pub fn depth_waves(depth: &Tensor, freqs: &[f32]) -> Tensor {
+    let a = depth.to_kind(Kind::Float) * Tensor::from_slice(freqs).to_device(depth.device());
+    Tensor::cat(&[a.sin(), a.cos()], -1)
 }
 
 /// The plain form: every token of every frame normalised and projected.
@@ -905,6 +963,7 @@ mod tests {
             goal_relative: false,
             goal_patches: false,
             goal_target: false,
+            depth_waves: 0,
         }
     }
     fn io() -> BTreeMap<String, Tensor> {
@@ -992,5 +1051,39 @@ mod tests {
         let e = write(&|k, t| Some(if k == "pos_f" { t.to_kind(Kind::Double) } else { t.shallow_clone() }));
         assert!(e.contains("pos_f") && e.contains("float32"), "{e}");
         assert!(HeadConfig::preset("huge").err().unwrap().to_string().contains("huge"));
+    }
+
+    #[test]
+    fn depth_waves_start_at_zero_then_read_the_depth_finely() {
+        tch::manual_seed(3);
+        let plain = HeadConfig { positions: true, ..fixture_config() };
+        let waves = HeadConfig { depth_waves: 8, ..plain.clone() };
+        assert_eq!(waves.parameter_count() - plain.parameter_count(), 32 * 16 + 32);
+        assert_eq!(depth_wave_periods(8), vec![2.0, 1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625]);
+        let a = Head::new(plain, Device::Cpu).unwrap();
+        let b = Head::new(waves, Device::Cpu).unwrap();
+        let _g = tch::no_grad_guard();
+        let theirs = b.vs.variables();
+        assert_eq!(theirs["depth_wave_proj.weight"].abs().sum(Kind::Float).double_value(&[]), 0.0, "starts at zero");
+        for (name, t) in a.vs.variables() {
+            theirs[&name].shallow_clone().copy_(&t);
+        }
+        let frames = Tensor::randn([2, 6, 5, 32], (Kind::Float, Device::Cpu));
+        let goal = Tensor::randn([2, 32], (Kind::Float, Device::Cpu));
+        let states = Tensor::randn([2, 6, 6], (Kind::Float, Device::Cpu));
+        let answer = |h: &Head, s: &Tensor| h.forward(&frames, s, &goal, false).unwrap();
+        assert_eq!(max_diff(&answer(&a, &states), &answer(&b, &states)), 0.0, "with its projection at zero, as the head without waves");
+        theirs["depth_wave_proj.weight"].shallow_clone().copy_(&(Tensor::randn([32, 16], (Kind::Float, Device::Cpu)) * 0.1));
+        // A fiftieth of the depth's spread (1.7 mm on the paper's dataset):
+        // the waves move the answer far more than the linear projection alone.
+        let nudged = states.copy();
+        let _ = nudged.narrow(2, 3, 1).g_add_scalar_(0.02);
+        let (da, db) = (max_diff(&answer(&a, &states), &answer(&a, &nudged)), max_diff(&answer(&b, &states), &answer(&b, &nudged)));
+        assert!(db > 5.0 * da, "a 0.02 change of the depth moved the answer {da} without waves, {db} with");
+        // Waves need the depth.
+        let e = HeadConfig { depth_waves: 4, ..fixture_config() }.check().err().unwrap().to_string();
+        assert!(e.contains("depth_waves = 4") && e.contains("positions"), "{e}");
+        let e = HeadConfig { depth_waves: 13, positions: true, ..fixture_config() }.check().err().unwrap().to_string();
+        assert!(e.contains("depth_waves"), "{e}");
     }
 }
