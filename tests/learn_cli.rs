@@ -218,8 +218,18 @@ fn train_eval_and_trial_on_a_small_dataset() {
     assert!(out.contains("| P1 | 1 |") && out.contains("plans 10.0 per second"), "{out}");
     let out = ok(&["eval", "--checkpoint", slow.to_str().unwrap(), "--data", d, "--split", "episode", "--stride", "4"]);
     assert!(out.contains("| DINO-CVA | Translation |"), "{out}");
-    let (good, _, err) = cathnav(&["eval", "--checkpoint", slow.to_str().unwrap(), "--data", d, "--split", "episode", "--free-running"]);
-    assert!(!good && err.contains("free-running") && err.contains("10 fps"), "{err}");
+    // Free-running as it drives: a plan per window frame, its first 3
+    // commands the states of the ticks up to the next; at the bifurcations too.
+    let out = ok(&["eval", "--checkpoint", slow.to_str().unwrap(), "--data", d, "--split", "episode", "--stride", "4", "--free-running", "--ablations"]);
+    assert!(out.contains("free-running (outputs fed back as states)") && out.contains("| DINO-CVA | free-running |"), "{out}");
+    // A window at 10 fps planning 1 command cannot fill the 3 ticks between its frames.
+    let short = tmp.path().join("ten-fps-one");
+    let mut args = vec!["train"];
+    args.extend(common);
+    args.extend(["--window-fps", "10", "--out", short.to_str().unwrap(), "--epochs", "1"]);
+    ok(&args);
+    let (good, _, err) = cathnav(&["eval", "--checkpoint", short.to_str().unwrap(), "--data", d, "--split", "episode", "--free-running"]);
+    assert!(!good && err.contains("free-running") && err.contains("10 fps") && err.contains("--horizon 3"), "{err}");
     let seven = tmp.path().join("seven");
     let mut args = vec!["train"];
     args.extend(common);

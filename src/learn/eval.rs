@@ -104,11 +104,13 @@ pub fn window_step(model: &Model, rec_fps: f64) -> Result<usize> {
 
 /// Free-running: the first window holds recorded states; from then on each
 /// prediction becomes the state of its tick (frames stay the recorded ones).
-/// All episodes step together, one batch per tick: windows of every tick, so
-/// a model whose window reads every `step`-th frame (`window_step`) is refused.
+/// All episodes step together, one batch per tick. A model whose window
+/// reads every `step`-th frame (`window_step`) runs as it drives: one plan
+/// per window frame, its chunk's first `step` commands the states of the
+/// ticks up to the next (`free_running_chunks`).
 pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], step: usize, goals: &Goals) -> Result<Predictions> {
-    if step != 1 {
-        return Err(LearnError::Input(format!("the free-running evaluation feeds a window of every tick; {} reads one at {} fps (its teacher-forced figures stand; run `cathnav trial` for the closed loop)", model.label(), model.toml().fps)));
+    if step > 1 {
+        return free_running_chunks(model, cache, episodes, step, goals);
     }
     let _g = tch::no_grad_guard();
     let n = model.seq_len() as usize;
@@ -144,6 +146,76 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], ste
         out.tick.extend(n..n + p.len());
         out.pred.extend(p);
         out.truth.extend(t);
+    }
+    Ok(out)
+}
+
+/// `free_running` for a window at its own rate (frames `step` ticks apart):
+/// each episode starts at rest (the pre-roll window, its newest frame the
+/// first tick's, that tick's state recorded); every `step` ticks the model
+/// plans from a window of the states so far, and its chunk's first `step`
+/// commands (clamped to the stick) become the states of the ticks after,
+/// each a prediction of its tick, as `trial` drives with `--replan-every`
+/// the window's step. A head whose chunk is shorter than `step` cannot fill
+/// the ticks between and is refused.
+fn free_running_chunks(model: &Model, cache: &FeatureCache, episodes: &[usize], step: usize, goals: &Goals) -> Result<Predictions> {
+    let horizon = match model {
+        Model::Dino { policy, .. } => policy.head.config.horizon.max(1) as usize,
+        Model::Lstm { .. } => 1,
+    };
+    if horizon < step {
+        return Err(LearnError::Input(format!(
+            "the free-running evaluation of {} (a window at {} fps: frames {step} ticks apart) drives each tick between its frames with its plan, and it plans {horizon} command(s); train it with --horizon {step} or more, or leave out --free-running",
+            model.label(),
+            model.toml().fps
+        )));
+    }
+    let _g = tch::no_grad_guard();
+    let n = model.seq_len() as usize;
+    let input = model.state_input();
+    let g = goal_frames(cache);
+    cache.check_step(step, &model.label())?;
+    let eps: Vec<usize> = episodes.iter().copied().filter(|&e| cache.index.episodes[e].ticks() > 1).collect();
+    // Each episode's states so far, tick by tick: the first recorded, then planned.
+    let mut hist: Vec<Vec<[f32; 3]>> = eps.iter().map(|&e| cache.index.episodes[e].states[..1].to_vec()).collect();
+    let mut per_ep: BTreeMap<usize, Predictions> = BTreeMap::new();
+    for k in 0.. {
+        let newest = k * step;
+        let live: Vec<usize> = (0..eps.len()).filter(|&i| newest + 1 < cache.index.episodes[eps[i]].ticks()).collect();
+        if live.is_empty() {
+            break;
+        }
+        // Newest frame at `newest`: the pre-roll window until the episode fills one.
+        let w = |e: usize| match k.checked_sub(n - 1) {
+            None => WindowRef { episode: e, start: 0, pre: n - 1 - k, step },
+            Some(j) => WindowRef { episode: e, start: j * step, pre: 0, step },
+        };
+        let ws: Vec<WindowRef> = live.iter().map(|&i| w(eps[i])).collect();
+        let over: Vec<Vec<[f32; 3]>> = ws.iter().zip(&live).map(|(w, &i)| (0..n).map(|p| w.tick(p).map_or([0.0; 3], |t| hist[i][t])).collect()).collect();
+        let b = make_batch(cache, &ws, n, &input, &g, goals, model.frame_input(), Some(&over));
+        let y = rows(&model.forward(&b, false)?);
+        for (r, &i) in live.iter().enumerate() {
+            let ep = &cache.index.episodes[eps[i]];
+            let e = per_ep.entry(eps[i]).or_default();
+            for j in 0..step {
+                let t = newest + 1 + j;
+                if t >= ep.ticks() {
+                    break;
+                }
+                let p = y[r * horizon + j];
+                hist[i].push(p.map(|v| v.clamp(-1.0, 1.0)));
+                e.pred.push(p);
+                e.truth.push(ep.states[t]);
+                e.tick.push(t);
+            }
+        }
+    }
+    let mut out = Predictions::default();
+    for (e, p) in per_ep {
+        out.episode.extend(std::iter::repeat_n(e, p.pred.len()));
+        out.tick.extend(p.tick);
+        out.pred.extend(p.pred);
+        out.truth.extend(p.truth);
     }
     Ok(out)
 }
