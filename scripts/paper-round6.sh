@@ -6,15 +6,18 @@
 # then two fine-tunes that add to the head what it lacked:
 #   q14: --depth-waves 8 (the depth as Fourier features), --new-lr 2e-3
 #   q15: q14 and --goal-target (the goal names its target), --new-lr 4e-4
-# (q15 is policies/paper), and the trials that chose and report them.
+# then a seventh DAgger round: 50 rollouts of q15 weighted to what it
+# misses, and a fine-tune of q15 on everything, q17 (policies/paper), and
+# the trials that chose and report them.
 #
 #   scripts/paper-round6.sh WORK    # WORK: a folder with about 3 GB free
 #
-# On 2 cores (AMD EPYC, AVX-512) it takes about 2 hours 20 minutes: the
-# demonstrations 30 s, the rollouts 16 minutes, the feature cache 22
-# (8,998 frames), each fine-tune 14, each 9-run trial 3, each fresh
-# 27-run trial 14, the real-time trial 10. Every step skips what is
-# already there, so a stopped run goes on where it was.
+# On 2 cores (AMD EPYC, AVX-512) it takes about 3 hours: the
+# demonstrations 30 s, each round's rollouts 3 to 16 minutes, the feature
+# cache 22 (8,998 frames) and 7 more for round 7's (11,847), each fine-tune
+# 14 to 20, each 9-run trial 3, each fresh 27-run trial 6 to 14, the
+# real-time trial 10. Every step skips what is already there, so a stopped
+# run goes on where it was.
 set -euo pipefail
 work="${1:?usage: scripts/paper-round6.sh WORK (a folder for the dataset, its cache and the checkpoints)}"
 source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
@@ -32,18 +35,31 @@ T=(--timeout-s 30 --threads 2 --takeover-after 2)
 
 recipe=(--preset paper --split episode --threads 2 --horizon 30 --positions --goal-query
         --history-noise 0.5 --window-stride 12 --val-stride 24
-        --takeover-weight 4 --takeover-lead 2 --epochs 2 --patience 3 --lr 9e-5 --seed 6)
+        --takeover-weight 4 --takeover-lead 2 --epochs 2 --patience 3 --lr 9e-5)
 [ -e q14/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init p9 \
-  --depth-waves 8 --new-lr 2e-3 --out q14
+  --depth-waves 8 --new-lr 2e-3 --seed 6 --out q14
 [ -e q15/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q14 \
-  --depth-waves 8 --goal-target --new-lr 4e-4 --out q15
+  --depth-waves 8 --goal-target --new-lr 4e-4 --seed 6 --out q15
+# Round 7: q15's rollouts, two thirds to the targets it missed on seeds 205-206.
+[ -e .r7a ] || { "$bin" trial --checkpoint q15 --targets P2,P5,P6,P7 --runs 4 --seed 180 "${T[@]}" --relabel demos/r7a --out t-r7a; touch .r7a; }
+[ -e .r7b ] || { "$bin" trial --checkpoint q15 --targets P2,P5,P6,P7 --runs 4 --seed 181 "${T[@]}" --relabel demos/r7b --translation-gain 1.25 --out t-r7b; touch .r7b; }
+[ -e .r7c ] || { "$bin" trial --checkpoint q15 --targets all --runs 2 --seed 182 "${T[@]}" --relabel demos/r7c --out t-r7c; touch .r7c; }
+"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
+[ -e q17/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q15 \
+  --depth-waves 8 --goal-target --seed 7 --out q17
 
 trial() {  # trial OUT ARGS...: a trial into OUT, unless OUT already holds one
   local out="$1"; shift
   [ -e "$out/trials.csv" ] || "$bin" trial --targets all "$@" --out "$out"
 }
-# Chosen on seed 7, reported on seeds that played no part in choosing.
-for c in p9 q14 q15; do trial "t-$c-s7d" --checkpoint "$c" --runs 1 --seed 7 --threads 2; done
+# Chosen on seed 7 (and q15 against q17, tied there, on seed 8), reported
+# on seeds that played no part in choosing.
+for c in p9 q14 q15 q17; do trial "t-$c-s7d" --checkpoint "$c" --runs 1 --seed 7 --threads 2; done
+for c in q15 q17; do trial "t-$c-s8" --checkpoint "$c" --runs 2 --seed 8 --threads 2; done
 for s in 205 206; do trial "t-q15-s$s" --checkpoint q15 --runs 3 --seed "$s" --threads 2; done
+# q17's round chose its rollouts' targets by q15's misses on 205 and 206,
+# so q17's fresh seed is 208; 205 is beside q15's.
+for s in 208 205; do trial "t-q17-s$s" --checkpoint q17 --runs 3 --seed "$s" --threads 2; done
 trial t-q14-s205 --checkpoint q14 --runs 3 --seed 205 --threads 2
 trial t-q15-s207rt --checkpoint q15 --runs 1 --seed 207 --mode realtime --threads 1
+trial t-q17-s209rt --checkpoint q17 --runs 1 --seed 209 --mode realtime --threads 1
