@@ -91,9 +91,6 @@ pub fn at_bifurcations(p: &Predictions, spans: &super::train::Spans) -> Option<A
     (n > 0).then(|| AtBifurcations { windows: n, same_way: same as f64 / n as f64, knob_mse: se / n as f64 })
 }
 
-/// One episode's true states and predictions, tick by tick.
-type TruePredicted = (Vec<[f32; 3]>, Vec<[f32; 3]>);
-
 /// Every how many ticks of recordings at `rec_fps` a model's window reads a frame.
 pub fn window_step(model: &Model, rec_fps: f64) -> Result<usize> {
     match model {
@@ -120,7 +117,7 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], ste
     // The states each episode has seen so far (recorded, then predicted).
     let mut hist: Vec<Vec<[f32; 3]>> = eps.iter().map(|&e| cache.index.episodes[e].states[..n].to_vec()).collect();
     let longest = eps.iter().map(|&e| cache.index.episodes[e].ticks()).max().unwrap_or(0);
-    let mut per_ep: BTreeMap<usize, TruePredicted> = BTreeMap::new();
+    let mut per_ep: BTreeMap<usize, Predictions> = BTreeMap::new();
     for start in 0..longest.saturating_sub(n) {
         let live: Vec<usize> = (0..eps.len()).filter(|&i| start + n < cache.index.episodes[eps[i]].ticks()).collect();
         if live.is_empty() {
@@ -135,19 +132,24 @@ pub fn free_running(model: &Model, cache: &FeatureCache, episodes: &[usize], ste
             let p = y[k].map(|v| v.clamp(-1.0, 1.0));
             hist[i].push(p);
             let e = per_ep.entry(eps[i]).or_default();
-            e.0.push(y[k]);
-            e.1.push(cache.index.episodes[eps[i]].states[start + n]);
+            e.pred.push(y[k]);
+            e.truth.push(cache.index.episodes[eps[i]].states[start + n]);
+            e.tick.push(start + n);
         }
     }
+    Ok(in_episode_order(per_ep))
+}
+
+/// Each episode's predictions (pred, truth, tick), one after another.
+fn in_episode_order(per_ep: BTreeMap<usize, Predictions>) -> Predictions {
     let mut out = Predictions::default();
-    for (e, (p, t)) in per_ep {
-        out.episode.extend(std::iter::repeat_n(e, p.len()));
-        // The first prediction is of the tick after the first window.
-        out.tick.extend(n..n + p.len());
-        out.pred.extend(p);
-        out.truth.extend(t);
+    for (e, p) in per_ep {
+        out.episode.extend(std::iter::repeat_n(e, p.pred.len()));
+        out.tick.extend(p.tick);
+        out.pred.extend(p.pred);
+        out.truth.extend(p.truth);
     }
-    Ok(out)
+    out
 }
 
 /// `free_running` for a window at its own rate (frames `step` ticks apart):
@@ -210,14 +212,7 @@ fn free_running_chunks(model: &Model, cache: &FeatureCache, episodes: &[usize], 
             }
         }
     }
-    let mut out = Predictions::default();
-    for (e, p) in per_ep {
-        out.episode.extend(std::iter::repeat_n(e, p.pred.len()));
-        out.tick.extend(p.tick);
-        out.pred.extend(p.pred);
-        out.truth.extend(p.truth);
-    }
-    Ok(out)
+    Ok(in_episode_order(per_ep))
 }
 
 /// The targets of the episodes, for the report.
