@@ -194,6 +194,11 @@ impl HeadConfig {
         if self.positions { 6 } else { 3 }
     }
 
+    /// The head reads the depth as waves (`depth_waves`, which needs the positions).
+    pub fn reads_depth_waves(&self) -> bool {
+        self.positions && self.depth_waves > 0
+    }
+
     /// The first thing wrong with these dimensions, checked before anything
     /// is allocated: each within the sizes a checkpoint of this project can
     /// have (the paper's head is dim 384, window 50, 257 tokens, 8 heads, 4
@@ -240,7 +245,7 @@ impl HeadConfig {
             add("axis_proj.weight", vec![d, 3]);
             add("axis_proj.bias", vec![d]);
         }
-        if self.positions && self.depth_waves > 0 {
+        if self.reads_depth_waves() {
             add("depth_wave_proj.weight", vec![d, 2 * self.depth_waves]);
             add("depth_wave_proj.bias", vec![d]);
         }
@@ -735,8 +740,8 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         pos_s: get("pos_s")?,
         state_proj: pair("state_proj")?,
         axis_proj: if c.positions { Some(pair("axis_proj")?) } else { None },
-        depth_wave_proj: if c.positions && c.depth_waves > 0 { Some(pair("depth_wave_proj")?) } else { None },
-        depth_freqs: match c.positions {
+        depth_wave_proj: if c.reads_depth_waves() { Some(pair("depth_wave_proj")?) } else { None },
+        depth_freqs: match c.reads_depth_waves() {
             true => depth_wave_periods(c.depth_waves).iter().map(|p| (2.0 * std::f64::consts::PI / p) as f32).collect(),
             false => Vec::new(),
         },
