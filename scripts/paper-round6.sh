@@ -7,16 +7,18 @@
 #   q14: --depth-waves 8 (the depth as Fourier features), --new-lr 2e-3
 #   q15: q14 and --goal-target (the goal names its target), --new-lr 4e-4
 # then a seventh DAgger round: 50 rollouts of q15 weighted to what it
-# misses, and a fine-tune of q15 on everything, q17 (policies/paper), and
-# the trials that chose and report them.
+# misses, and a fine-tune of q15 on everything, q17; an eighth round: 50
+# rollouts of q17 weighted to P2, q18 (q17 fine-tuned on them) and q19
+# (the same with --takeover-lead 4); s1718, the average of q17 and q18
+# (policies/paper); and the trials that chose and report them.
 #
 #   scripts/paper-round6.sh WORK    # WORK: a folder with about 3 GB free
 #
-# On 2 cores (AMD EPYC, AVX-512) it takes about 3 hours: the
+# On 2 cores (AMD EPYC, AVX-512) it takes about 4 hours: the
 # demonstrations 30 s, each round's rollouts 3 to 16 minutes, the feature
-# cache 22 (8,998 frames) and 7 more for round 7's (11,847), each fine-tune
-# 14 to 20, each 9-run trial 3, each fresh 27-run trial 6 to 14, the
-# real-time trial 10. Every step skips what is already there, so a stopped
+# cache 22 (8,998 frames), 7 more for round 7's (11,847) and 4 for round
+# 8's (14,256), each fine-tune 14 to 20, each 9-run trial 2 to 3, each
+# 27-run trial 4 to 14, each real-time trial 5 to 10. Every step skips what is already there, so a stopped
 # run goes on where it was.
 set -euo pipefail
 work="${1:?usage: scripts/paper-round6.sh WORK (a folder for the dataset, its cache and the checkpoints)}"
@@ -47,6 +49,21 @@ recipe=(--preset paper --split episode --threads 2 --horizon 30 --positions --go
 "$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
 [ -e q17/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q15 \
   --depth-waves 8 --goal-target --seed 7 --out q17
+# Round 8: q17's rollouts, weighted to P2 (its misses on seeds 8, 205, 208), then P4 and P7.
+[ -e .r8a ] || { "$bin" trial --checkpoint q17 --targets P2 --runs 8 --seed 183 "${T[@]}" --relabel demos/r8a --out t-r8a; touch .r8a; }
+[ -e .r8b ] || { "$bin" trial --checkpoint q17 --targets P2,P4,P7 --runs 4 --seed 184 "${T[@]}" --relabel demos/r8b --translation-gain 1.25 --out t-r8b; touch .r8b; }
+[ -e .r8c ] || { "$bin" trial --checkpoint q17 --targets P2,P4,P7 --runs 4 --seed 185 "${T[@]}" --relabel demos/r8c --out t-r8c; touch .r8c; }
+[ -e .r8d ] || { "$bin" trial --checkpoint q17 --targets all --runs 2 --seed 186 "${T[@]}" --relabel demos/r8d --out t-r8d; touch .r8d; }
+"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
+[ -e q18/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q17 \
+  --depth-waves 8 --goal-target --seed 8 --out q18
+# q19: the same with the weighting's lead at 4 s (the recipe's 2 s cover only the ticks
+# inside the wrong branch, as the expert takes over 2 s after the turn that missed).
+lead4=() prev=
+for a in "${recipe[@]}"; do [ "$prev" = --takeover-lead ] && a=4; lead4+=("$a"); prev="$a"; done
+[ -e q19/policy.toml ] || "$bin" train --data demos --cache cache "${lead4[@]}" --init q17 \
+  --depth-waves 8 --goal-target --seed 8 --out q19
+[ -e s1718/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 --out s1718
 
 trial() {  # trial OUT ARGS...: a trial into OUT, unless OUT already holds one
   local out="$1"; shift
@@ -63,3 +80,8 @@ for s in 208 205; do trial "t-q17-s$s" --checkpoint q17 --runs 3 --seed "$s" --t
 trial t-q14-s205 --checkpoint q14 --runs 3 --seed 205 --threads 2
 trial t-q15-s207rt --checkpoint q15 --runs 1 --seed 207 --mode realtime --threads 1
 trial t-q17-s209rt --checkpoint q17 --runs 1 --seed 209 --mode realtime --threads 1
+# Round 8, chosen on seeds 7 and 8 (27 runs each policy): s1718 (policies/paper).
+for c in q18 q19 s1718; do trial "t-$c-s7d" --checkpoint "$c" --runs 1 --seed 7 --threads 2; done
+for c in q18 q19 s1718; do trial "t-$c-s8" --checkpoint "$c" --runs 2 --seed 8 --threads 2; done
+for s in 210 211; do trial "t-s1718-s$s" --checkpoint s1718 --runs 3 --seed "$s" --threads 2; done
+trial t-s1718-s212rt --checkpoint s1718 --runs 2 --seed 212 --mode realtime --threads 1
