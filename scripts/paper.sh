@@ -4,7 +4,8 @@
 # the synthetic ViT-S/14 at 224 and the paper's head, a 50-frame window at
 # 2.5 fps (every 12th frame: 20 s) and a 30-tick chunk, trained on 135
 # demonstrations in the default anatomy, five DAgger rounds (p9, after the
-# fourth, is policies/paper), and the trials in lockstep and in real time.
+# fourth, was policies/paper; scripts/paper-round6.sh goes on from it to
+# today's), and the trials in lockstep and in real time.
 #
 #   scripts/paper.sh WORK      # WORK: a folder with about 15 GB free (each round leaves its own cache)
 #
@@ -74,7 +75,7 @@ for c in p6 p7; do trial "t-$c-s7" --checkpoint "$c" --runs 1 --seed 7 --timeout
 for c in p7 p8 p9 p10; do trial "t-$c-s7d" --checkpoint "$c" --runs 1 --seed 7 --threads 2; done
 [ -e s89/policy.toml ] || "$bin" average-policy --checkpoint p8 p9 --out s89
 trial t-s89-s7d --checkpoint s89 --runs 1 --seed 7 --threads 2
-# p9 (policies/paper), chosen on seed 7, on fresh seeds: lockstep, and real
+# p9 (then policies/paper), chosen on seed 7, on fresh seeds: lockstep, and real
 # time on one thread beside the simulator.
 trial t-p9-s201d --checkpoint p9 --runs 3 --seed 201 --threads 2
 trial t-p9-rtd --checkpoint p9 --runs 1 --seed 204 --mode realtime --threads 1
