@@ -10,16 +10,17 @@
 # misses, and a fine-tune of q15 on everything, q17; an eighth round: 50
 # rollouts of q17 weighted to P2, q18 (q17 fine-tuned on them) and q19
 # (the same with --takeover-lead 4); s1718, the average of q17 and q18
-# (policies/paper); and the trials that chose and report them.
+# (policies/paper); a ninth round (q20, s20) that did not improve on it;
+# and the trials that chose and report them.
 #
-#   scripts/paper-round6.sh WORK    # WORK: a folder with about 3 GB free
+#   scripts/paper-round6.sh WORK    # WORK: a folder with about 14 GB free (each round's cache stays)
 #
 # On 2 cores (AMD EPYC, AVX-512) it takes about 4 hours: the
 # demonstrations 30 s, each round's rollouts 3 to 16 minutes, the feature
-# cache 22 (8,998 frames), 7 more for round 7's (11,847) and 4 for round
-# 8's (14,256), each fine-tune 14 to 20, each 9-run trial 2 to 3, each
-# 27-run trial 4 to 14, each real-time trial 5 to 10. Every step skips what is already there, so a stopped
-# run goes on where it was.
+# cache 22 (8,998 frames), then 7, 4 and 5 more for rounds 7, 8 and 9
+# (11,847, 14,256, 16,189), each fine-tune 14 to 20, each 9-run trial 2 to
+# 3, each 27-run trial 4 to 14, each real-time trial 5 to 10. Every step
+# skips what is already there, so a stopped run goes on where it was.
 set -euo pipefail
 work="${1:?usage: scripts/paper-round6.sh WORK (a folder for the dataset, its cache and the checkpoints)}"
 source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
@@ -85,3 +86,12 @@ for c in q18 q19 s1718; do trial "t-$c-s7d" --checkpoint "$c" --runs 1 --seed 7 
 for c in q18 q19 s1718; do trial "t-$c-s8" --checkpoint "$c" --runs 2 --seed 8 --threads 2; done
 for s in 210 211; do trial "t-s1718-s$s" --checkpoint s1718 --runs 3 --seed "$s" --threads 2; done
 trial t-s1718-s212rt --checkpoint s1718 --runs 2 --seed 212 --mode realtime --threads 1
+# Round 9 from s1718 (it did not improve on it: s20 tied s1718 on seed 9).
+[ -e .r9a ] || { "$bin" trial --checkpoint s1718 --targets P2,P5 --runs 6 --seed 187 "${T[@]}" --relabel demos/r9a --out t-r9a; touch .r9a; }
+[ -e .r9b ] || { "$bin" trial --checkpoint s1718 --targets P2,P5 --runs 4 --seed 188 "${T[@]}" --relabel demos/r9b --translation-gain 1.25 --out t-r9b; touch .r9b; }
+[ -e .r9c ] || { "$bin" trial --checkpoint s1718 --targets all --runs 2 --seed 189 "${T[@]}" --relabel demos/r9c --out t-r9c; touch .r9c; }
+"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
+[ -e q20/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init s1718 \
+  --depth-waves 8 --goal-target --seed 9 --out q20
+[ -e s20/policy.toml ] || "$bin" average-policy --checkpoint s1718 q20 --out s20
+for c in s20 q20 s1718; do trial "t-$c-s9" --checkpoint "$c" --runs 2 --seed 9 --threads 2; done
