@@ -95,3 +95,6 @@ trial t-s1718-s212rt --checkpoint s1718 --runs 2 --seed 212 --mode realtime --th
   --depth-waves 8 --goal-target --seed 9 --out q20
 [ -e s20/policy.toml ] || "$bin" average-policy --checkpoint s1718 q20 --out s20
 for c in s20 q20 s1718; do trial "t-$c-s9" --checkpoint "$c" --runs 2 --seed 9 --threads 2; done
+# Two more fresh seeds for s1718, run last.
+trial t-s1718-s213rt --checkpoint s1718 --runs 2 --seed 213 --mode realtime --threads 1
+trial t-s1718-s214 --checkpoint s1718 --runs 3 --seed 214 --threads 2
