@@ -30,38 +30,41 @@ cd "$work"
 # p9: policies/paper as commit cb1e5db shipped it (and until q15 replaced it).
 [ -e p9/policy.toml ] || { git -C "$root" archive cb1e5db policies/paper | tar -x; mv policies/paper p9; rmdir policies; }
 [ -e .generated ] || { "$bin" sim generate --episodes 15 --targets all --seed 31 --out demos; touch .generated; }
-T=(--timeout-s 30 --threads 2 --takeover-after 2)
-[ -e .r6a ] || { "$bin" trial --checkpoint p9 --targets P5,P6,P7 --runs 6 --seed 170 "${T[@]}" --relabel demos/r6a --out t-r6a; touch .r6a; }
-[ -e .r6b ] || { "$bin" trial --checkpoint p9 --targets P5,P6,P7 --runs 6 --seed 171 "${T[@]}" --relabel demos/r6b --translation-gain 1.25 --out t-r6b; touch .r6b; }
-[ -e .r6c ] || { "$bin" trial --checkpoint p9 --targets all --runs 2 --seed 172 "${T[@]}" --relabel demos/r6c --out t-r6c; touch .r6c; }
+rollouts() {  # rollouts NAME ARGS...: relabelled rollouts into demos/NAME (its trial in t-NAME), once
+  local name="$1"; shift
+  [ -e ".$name" ] || { "$bin" trial "$@" --timeout-s 30 --threads 2 --takeover-after 2 --relabel "demos/$name" --out "t-$name"; touch ".$name"; }
+}
+rollouts r6a --checkpoint p9 --targets P5,P6,P7 --runs 6 --seed 170
+rollouts r6b --checkpoint p9 --targets P5,P6,P7 --runs 6 --seed 171 --translation-gain 1.25
+rollouts r6c --checkpoint p9 --targets all --runs 2 --seed 172
 "$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
 
-recipe=(--preset paper --split episode --threads 2 --horizon 30 --positions --goal-query
+base=(--preset paper --split episode --threads 2 --horizon 30 --positions --goal-query
         --history-noise 0.5 --window-stride 12 --val-stride 24
-        --takeover-weight 4 --takeover-lead 2 --epochs 2 --patience 3 --lr 9e-5)
+        --takeover-weight 4 --epochs 2 --patience 3 --lr 9e-5)
+recipe=("${base[@]}" --takeover-lead 2)
+lead4=("${base[@]}" --takeover-lead 4)  # q19's, below
 [ -e q14/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init p9 \
   --depth-waves 8 --new-lr 2e-3 --seed 6 --out q14
 [ -e q15/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q14 \
   --depth-waves 8 --goal-target --new-lr 4e-4 --seed 6 --out q15
 # Round 7: q15's rollouts, two thirds to the targets it missed on seeds 205-206.
-[ -e .r7a ] || { "$bin" trial --checkpoint q15 --targets P2,P5,P6,P7 --runs 4 --seed 180 "${T[@]}" --relabel demos/r7a --out t-r7a; touch .r7a; }
-[ -e .r7b ] || { "$bin" trial --checkpoint q15 --targets P2,P5,P6,P7 --runs 4 --seed 181 "${T[@]}" --relabel demos/r7b --translation-gain 1.25 --out t-r7b; touch .r7b; }
-[ -e .r7c ] || { "$bin" trial --checkpoint q15 --targets all --runs 2 --seed 182 "${T[@]}" --relabel demos/r7c --out t-r7c; touch .r7c; }
+rollouts r7a --checkpoint q15 --targets P2,P5,P6,P7 --runs 4 --seed 180
+rollouts r7b --checkpoint q15 --targets P2,P5,P6,P7 --runs 4 --seed 181 --translation-gain 1.25
+rollouts r7c --checkpoint q15 --targets all --runs 2 --seed 182
 "$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
 [ -e q17/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q15 \
   --depth-waves 8 --goal-target --seed 7 --out q17
 # Round 8: q17's rollouts, weighted to P2 (its misses on seeds 8, 205, 208), then P4 and P7.
-[ -e .r8a ] || { "$bin" trial --checkpoint q17 --targets P2 --runs 8 --seed 183 "${T[@]}" --relabel demos/r8a --out t-r8a; touch .r8a; }
-[ -e .r8b ] || { "$bin" trial --checkpoint q17 --targets P2,P4,P7 --runs 4 --seed 184 "${T[@]}" --relabel demos/r8b --translation-gain 1.25 --out t-r8b; touch .r8b; }
-[ -e .r8c ] || { "$bin" trial --checkpoint q17 --targets P2,P4,P7 --runs 4 --seed 185 "${T[@]}" --relabel demos/r8c --out t-r8c; touch .r8c; }
-[ -e .r8d ] || { "$bin" trial --checkpoint q17 --targets all --runs 2 --seed 186 "${T[@]}" --relabel demos/r8d --out t-r8d; touch .r8d; }
+rollouts r8a --checkpoint q17 --targets P2 --runs 8 --seed 183
+rollouts r8b --checkpoint q17 --targets P2,P4,P7 --runs 4 --seed 184 --translation-gain 1.25
+rollouts r8c --checkpoint q17 --targets P2,P4,P7 --runs 4 --seed 185
+rollouts r8d --checkpoint q17 --targets all --runs 2 --seed 186
 "$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
 [ -e q18/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q17 \
   --depth-waves 8 --goal-target --seed 8 --out q18
 # q19: the same with the weighting's lead at 4 s (the recipe's 2 s cover only the ticks
 # inside the wrong branch, as the expert takes over 2 s after the turn that missed).
-lead4=() prev=
-for a in "${recipe[@]}"; do [ "$prev" = --takeover-lead ] && a=4; lead4+=("$a"); prev="$a"; done
 [ -e q19/policy.toml ] || "$bin" train --data demos --cache cache "${lead4[@]}" --init q17 \
   --depth-waves 8 --goal-target --seed 8 --out q19
 [ -e s1718/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 --out s1718
@@ -87,9 +90,9 @@ for c in q18 q19 s1718; do trial "t-$c-s8" --checkpoint "$c" --runs 2 --seed 8 -
 for s in 210 211; do trial "t-s1718-s$s" --checkpoint s1718 --runs 3 --seed "$s" --threads 2; done
 trial t-s1718-s212rt --checkpoint s1718 --runs 2 --seed 212 --mode realtime --threads 1
 # Round 9 from s1718 (it did not improve on it: s20 tied s1718 on seed 9).
-[ -e .r9a ] || { "$bin" trial --checkpoint s1718 --targets P2,P5 --runs 6 --seed 187 "${T[@]}" --relabel demos/r9a --out t-r9a; touch .r9a; }
-[ -e .r9b ] || { "$bin" trial --checkpoint s1718 --targets P2,P5 --runs 4 --seed 188 "${T[@]}" --relabel demos/r9b --translation-gain 1.25 --out t-r9b; touch .r9b; }
-[ -e .r9c ] || { "$bin" trial --checkpoint s1718 --targets all --runs 2 --seed 189 "${T[@]}" --relabel demos/r9c --out t-r9c; touch .r9c; }
+rollouts r9a --checkpoint s1718 --targets P2,P5 --runs 6 --seed 187
+rollouts r9b --checkpoint s1718 --targets P2,P5 --runs 4 --seed 188 --translation-gain 1.25
+rollouts r9c --checkpoint s1718 --targets all --runs 2 --seed 189
 "$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
 [ -e q20/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init s1718 \
   --depth-waves 8 --goal-target --seed 9 --out q20
