@@ -353,10 +353,11 @@ pub struct HeadParams {
     /// The axis positions' projection (`HeadConfig::positions`).
     pub axis_proj: Option<(Tensor, Tensor)>,
     /// The depth's Fourier features' projection (`HeadConfig::depth_waves`)
-    /// and the features' angular frequencies 2 pi / period (kept as numbers,
-    /// not a tensor, so a bf16 copy of the head does not round them).
+    /// and the features' angular frequencies 2 pi / period [K], built once
+    /// (not every step) and kept in float32 by `map`, so a bf16 copy of the
+    /// head does not round them.
     pub depth_wave_proj: Option<(Tensor, Tensor)>,
-    pub depth_freqs: Vec<f32>,
+    pub depth_freqs: Option<Tensor>,
     /// The goal embedding's projection into the queries (`HeadConfig::goal_query`).
     pub goal_proj: Option<(Tensor, Tensor)>,
     /// The goal's patch tokens' projection into the frame tokens (`HeadConfig::goal_patches`).
@@ -699,13 +700,14 @@ impl HeadParams {
     pub fn map(&self, f: &dyn Fn(&Tensor) -> Tensor) -> HeadParams {
         let p2 = |p: &(Tensor, Tensor)| (f(&p.0), f(&p.1));
         let m = |m: &Mha| Mha { in_w: f(&m.in_w), in_b: f(&m.in_b), out_w: f(&m.out_w), out_b: f(&m.out_b), heads: m.heads };
+        let pos_f = f(&self.pos_f);
         HeadParams {
-            pos_f: f(&self.pos_f),
+            depth_freqs: self.depth_freqs.as_ref().map(|t| t.to_device(pos_f.device())),
+            pos_f,
             pos_s: f(&self.pos_s),
             state_proj: p2(&self.state_proj),
             axis_proj: self.axis_proj.as_ref().map(p2),
             depth_wave_proj: self.depth_wave_proj.as_ref().map(p2),
-            depth_freqs: self.depth_freqs.clone(),
             goal_proj: self.goal_proj.as_ref().map(p2),
             goal_patch_proj: self.goal_patch_proj.as_ref().map(p2),
             goal_target: self.goal_target.as_ref().map(f),
@@ -723,7 +725,7 @@ impl HeadParams {
     }
 }
 
-fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadParams> {
+fn params(vs: &nn::VarStore, c: &HeadConfig, device: Device) -> Result<HeadParams> {
     let vars = vs.variables();
     let get = |n: &str| vars.get(n).map(|t| t.shallow_clone()).ok_or_else(|| PolicyError::Input(format!("head variable {n} missing")));
     let pair = |p: &str| -> Result<(Tensor, Tensor)> { Ok((get(&format!("{p}.weight"))?, get(&format!("{p}.bias"))?)) };
@@ -741,10 +743,10 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, _device: Device) -> Result<HeadPara
         state_proj: pair("state_proj")?,
         axis_proj: if c.positions { Some(pair("axis_proj")?) } else { None },
         depth_wave_proj: if c.reads_depth_waves() { Some(pair("depth_wave_proj")?) } else { None },
-        depth_freqs: match c.reads_depth_waves() {
-            true => depth_wave_periods(c.depth_waves).iter().map(|p| (2.0 * std::f64::consts::PI / p) as f32).collect(),
-            false => Vec::new(),
-        },
+        depth_freqs: c.reads_depth_waves().then(|| {
+            let freqs: Vec<f32> = depth_wave_periods(c.depth_waves).iter().map(|p| (2.0 * std::f64::consts::PI / p) as f32).collect();
+            Tensor::from_slice(&freqs).to_device(device)
+        }),
         goal_proj: if c.goal_query { Some(pair("goal_proj")?) } else { None },
         goal_patch_proj: if c.goal_patches { Some(pair("goal_patch_proj")?) } else { None },
         goal_target: if c.goal_target { Some(get("goal_target.weight")?) } else { None },
@@ -789,9 +791,9 @@ pub fn queries_with(p: &HeadParams, states: &Tensor, goal_term: Option<&Tensor>)
         Some(a) => e + states.narrow(-1, 3, 3).linear(&a.0, Some(&a.1)),
         None => e,
     };
-    let e = match &p.depth_wave_proj {
-        Some(w) => e + depth_waves(&states.narrow(-1, 3, 1), &p.depth_freqs).to_kind(w.0.kind()).linear(&w.0, Some(&w.1)),
-        None => e,
+    let e = match (&p.depth_wave_proj, &p.depth_freqs) {
+        (Some(w), Some(freqs)) => e + depth_waves(&states.narrow(-1, 3, 1), freqs).to_kind(w.0.kind()).linear(&w.0, Some(&w.1)),
+        _ => e,
     };
     let e = match goal_term {
         Some(g) => e + g.unsqueeze(1),
@@ -801,11 +803,11 @@ pub fn queries_with(p: &HeadParams, states: &Tensor, goal_term: Option<&Tensor>)
 }
 
 /// The Fourier features of the z-scored depth [B, N, 1] at angular
-/// frequencies `freqs` [K]: [B, N, 2K] in float32, the sines then the
-/// cosines (computed in float32 whatever the head's kind: the finest
-/// period is a hundredth of the depth's range).
-pub fn depth_waves(depth: &Tensor, freqs: &[f32]) -> Tensor {
-    let a = depth.to_kind(Kind::Float) * Tensor::from_slice(freqs).to_device(depth.device());
+/// frequencies `freqs` [K] (float32, on the depth's device): [B, N, 2K] in
+/// float32, the sines then the cosines (computed in float32 whatever the
+/// head's kind: the finest period is a hundredth of the depth's range).
+pub fn depth_waves(depth: &Tensor, freqs: &Tensor) -> Tensor {
+    let a = depth.to_kind(Kind::Float) * freqs;
     Tensor::cat(&[a.sin(), a.cos()], -1)
 }
 
@@ -1085,6 +1087,12 @@ mod tests {
         let _ = nudged.narrow(2, 3, 1).g_add_scalar_(0.02);
         let (da, db) = (max_diff(&answer(&a, &states), &answer(&a, &nudged)), max_diff(&answer(&b, &states), &answer(&b, &nudged)));
         assert!(db > 5.0 * da, "a 0.02 change of the depth moved the answer {da} without waves, {db} with");
+        // The frequencies are built once, in float32, and a bf16 copy of the head keeps them so.
+        let half = b.params_as(Kind::BFloat16).unwrap();
+        let freqs = half.depth_freqs.as_ref().expect("a depth_waves head keeps its frequencies");
+        assert_eq!((freqs.kind(), freqs.size()), (Kind::Float, vec![8]));
+        assert!((freqs.double_value(&[7]) - 2.0 * std::f64::consts::PI / 0.015625).abs() < 1e-3, "the finest wave's frequency, unrounded");
+        assert!(a.params_as(Kind::BFloat16).unwrap().depth_freqs.is_none(), "a head without waves has none");
         // Waves need the depth.
         let e = HeadConfig { depth_waves: 4, ..fixture_config() }.check().err().unwrap().to_string();
         assert!(e.contains("depth_waves = 4") && e.contains("positions"), "{e}");
