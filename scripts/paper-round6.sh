@@ -11,11 +11,12 @@
 # rollouts of q17 weighted to P2, q18 (q17 fine-tuned on them) and q19
 # (the same with --takeover-lead 4); s1718, the average of q17 and q18
 # (policies/paper); a ninth round (q20, s20) that did not improve on it;
-# and the trials that chose and report them.
+# the trials that chose and report them; and on seeds 10 and 11 more
+# soups, a sibling of q18 (q21), ensembling, older entries and bf16.
 #
 #   scripts/paper-round6.sh WORK    # WORK: a folder with about 14 GB free (each round's cache stays)
 #
-# On 2 cores (AMD EPYC, AVX-512) it takes about 4 hours: the
+# On 2 cores (AMD EPYC, AVX-512) it takes about 5 hours: the
 # demonstrations 30 s, each round's rollouts 3 to 16 minutes, the feature
 # cache 22 (8,998 frames), then 7, 4 and 5 more for rounds 7, 8 and 9
 # (11,847, 14,256, 16,189), each fine-tune 14 to 20, each 9-run trial 2 to
@@ -101,3 +102,20 @@ for c in s20 q20 s1718; do trial "t-$c-s9" --checkpoint "$c" --runs 2 --seed 9 -
 # Two more fresh seeds for s1718, run last.
 trial t-s1718-s213rt --checkpoint s1718 --runs 2 --seed 213 --mode realtime --threads 1
 trial t-s1718-s214 --checkpoint s1718 --runs 3 --seed 214 --threads 2
+# Seeds 10 and 11 (results.md, "Seeds 10 and 11"): more soups, q17's sibling q21, ensembling, a plan every
+# 24 ticks and bf16, against s1718; none beat it.
+[ -e a3/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 q20 --out a3
+[ -e a4/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 q19 q20 --out a4
+[ -e q21/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q17 \
+  --depth-waves 8 --goal-target --seed 10 --out q21
+[ -e b3/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 q21 --out b3
+[ -e b2/policy.toml ] || "$bin" average-policy --checkpoint q17 q21 --out b2
+for c in a3 a4 b3 b2 s1718; do trial "t-$c-s10" --checkpoint "$c" --runs 3 --seed 10 --threads 2; done
+trial t-s1718-s11 --checkpoint s1718 --runs 3 --seed 11 --threads 2
+for s in 10 11; do
+  for m in 0.1 0.03; do trial "t-s1718-e$m-s$s" --checkpoint s1718 --ensemble "$m" --runs 3 --seed "$s" --threads 2; done
+  trial "t-s1718-rp24-s$s" --checkpoint s1718 --replan-every 24 --runs 3 --seed "$s" --threads 2
+done
+trial t-s1718-bf-s10 --checkpoint s1718 --precision bf16 --runs 3 --seed 10 --threads 2
+trial t-s1718-bf-s10rt --checkpoint s1718 --precision bf16 --mode realtime --runs 2 --seed 10 --threads 1
+trial t-s1718-s10rt --checkpoint s1718 --mode realtime --runs 2 --seed 10 --threads 1
