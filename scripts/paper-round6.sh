@@ -10,13 +10,16 @@
 # misses, and a fine-tune of q15 on everything, q17; an eighth round: 50
 # rollouts of q17 weighted to P2, q18 (q17 fine-tuned on them) and q19
 # (the same with --takeover-lead 4); s1718, the average of q17 and q18
-# (policies/paper); a ninth round (q20, s20) that did not improve on it;
-# the trials that chose and report them; and on seeds 10 and 11 more
-# soups, a sibling of q18 (q21), ensembling, older entries and bf16.
+# (policies/paper until round 10); a ninth round (q20, s20) that did not
+# improve on it; the trials that chose and report them; on seeds 10 and 11
+# more soups, a sibling of q18 (q21), ensembling, older entries and bf16;
+# and a tenth round: 30 more expert demonstrations of P2, P4 and P5, q22
+# (with --bifurcation-weight 3) and c3, the average of q17, q18 and q22
+# (policies/paper).
 #
 #   scripts/paper-round6.sh WORK    # WORK: a folder with about 14 GB free (each round's cache stays)
 #
-# On 2 cores (AMD EPYC, AVX-512) it takes about 5 hours: the
+# On 2 cores (AMD EPYC, AVX-512) it takes about 6 hours: the
 # demonstrations 30 s, each round's rollouts 3 to 16 minutes, the feature
 # cache 22 (8,998 frames), then 7, 4 and 5 more for rounds 7, 8 and 9
 # (11,847, 14,256, 16,189), each fine-tune 14 to 20, each 9-run trial 2 to
@@ -119,3 +122,16 @@ done
 trial t-s1718-bf-s10 --checkpoint s1718 --precision bf16 --runs 3 --seed 10 --threads 2
 trial t-s1718-bf-s10rt --checkpoint s1718 --precision bf16 --mode realtime --runs 2 --seed 10 --threads 1
 trial t-s1718-s10rt --checkpoint s1718 --mode realtime --runs 2 --seed 10 --threads 1
+# Round 10: 10 more expert demonstrations each of P2, P4 and P5 (demos/x10), q22 = q17 fine-tuned on all 357
+# episodes with --bifurcation-weight 3, and c3 = the average of q17, q18 and q22 (policies/paper): 52 of 54 on
+# seeds 10 and 11, then reported on fresh seeds 215 to 218.
+[ -e .x10 ] || { "$bin" sim generate --episodes 10 --targets P2,P4,P5 --seed 32 --out demos/x10; touch .x10; }
+"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
+[ -e q22/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q17 \
+  --depth-waves 8 --goal-target --bifurcation-weight 3 --seed 11 --out q22
+[ -e c2/policy.toml ] || "$bin" average-policy --checkpoint q17 q22 --out c2
+[ -e c3/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 q22 --out c3
+for c in c3 c2; do trial "t-$c-s10" --checkpoint "$c" --runs 3 --seed 10 --threads 2; done
+trial t-c3-s11 --checkpoint c3 --runs 3 --seed 11 --threads 2
+for s in 215 216 217; do trial "t-c3-s$s" --checkpoint c3 --runs 3 --seed "$s" --threads 2; done
+trial t-c3-s218rt --checkpoint c3 --runs 2 --seed 218 --mode realtime --threads 1
