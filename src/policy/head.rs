@@ -352,12 +352,8 @@ pub struct HeadParams {
     pub state_proj: (Tensor, Tensor),
     /// The axis positions' projection (`HeadConfig::positions`).
     pub axis_proj: Option<(Tensor, Tensor)>,
-    /// The depth's Fourier features' projection (`HeadConfig::depth_waves`)
-    /// and the features' angular frequencies 2 pi / period [K], built once
-    /// (not every step) and kept in float32 by `map`, so a bf16 copy of the
-    /// head does not round them.
-    pub depth_wave_proj: Option<(Tensor, Tensor)>,
-    pub depth_freqs: Option<Tensor>,
+    /// The depth's Fourier features (`HeadConfig::depth_waves`).
+    pub depth_waves: Option<DepthWaves>,
     /// The goal embedding's projection into the queries (`HeadConfig::goal_query`).
     pub goal_proj: Option<(Tensor, Tensor)>,
     /// The goal's patch tokens' projection into the frame tokens (`HeadConfig::goal_patches`).
@@ -696,18 +692,26 @@ fn config_fan_in(c: &HeadConfig, name: &str) -> f64 {
     c.expected().iter().find(|(n, _)| n == &name.replace(".bias", ".weight")).map(|(_, s)| s[1] as f64).unwrap_or(1.0)
 }
 
+/// A `depth_waves` head's projection of the depth's Fourier features, and
+/// their angular frequencies 2 pi / period [K]: built once (not every step)
+/// and kept in float32 by `HeadParams::map`, so a bf16 copy of the head
+/// does not round them.
+pub struct DepthWaves {
+    pub proj: (Tensor, Tensor),
+    pub freqs: Tensor,
+}
+
 impl HeadParams {
     pub fn map(&self, f: &dyn Fn(&Tensor) -> Tensor) -> HeadParams {
         let p2 = |p: &(Tensor, Tensor)| (f(&p.0), f(&p.1));
         let m = |m: &Mha| Mha { in_w: f(&m.in_w), in_b: f(&m.in_b), out_w: f(&m.out_w), out_b: f(&m.out_b), heads: m.heads };
         let pos_f = f(&self.pos_f);
         HeadParams {
-            depth_freqs: self.depth_freqs.as_ref().map(|t| t.to_device(pos_f.device())),
+            depth_waves: self.depth_waves.as_ref().map(|w| DepthWaves { proj: p2(&w.proj), freqs: w.freqs.to_device(pos_f.device()) }),
             pos_f,
             pos_s: f(&self.pos_s),
             state_proj: p2(&self.state_proj),
             axis_proj: self.axis_proj.as_ref().map(p2),
-            depth_wave_proj: self.depth_wave_proj.as_ref().map(p2),
             goal_proj: self.goal_proj.as_ref().map(p2),
             goal_patch_proj: self.goal_patch_proj.as_ref().map(p2),
             goal_target: self.goal_target.as_ref().map(f),
@@ -742,11 +746,13 @@ fn params(vs: &nn::VarStore, c: &HeadConfig, device: Device) -> Result<HeadParam
         pos_s: get("pos_s")?,
         state_proj: pair("state_proj")?,
         axis_proj: if c.positions { Some(pair("axis_proj")?) } else { None },
-        depth_wave_proj: if c.reads_depth_waves() { Some(pair("depth_wave_proj")?) } else { None },
-        depth_freqs: c.reads_depth_waves().then(|| {
-            let freqs: Vec<f32> = depth_wave_periods(c.depth_waves).iter().map(|p| (2.0 * std::f64::consts::PI / p) as f32).collect();
-            Tensor::from_slice(&freqs).to_device(device)
-        }),
+        depth_waves: match c.reads_depth_waves() {
+            true => {
+                let freqs: Vec<f32> = depth_wave_periods(c.depth_waves).iter().map(|p| (2.0 * std::f64::consts::PI / p) as f32).collect();
+                Some(DepthWaves { proj: pair("depth_wave_proj")?, freqs: Tensor::from_slice(&freqs).to_device(device) })
+            }
+            false => None,
+        },
         goal_proj: if c.goal_query { Some(pair("goal_proj")?) } else { None },
         goal_patch_proj: if c.goal_patches { Some(pair("goal_patch_proj")?) } else { None },
         goal_target: if c.goal_target { Some(get("goal_target.weight")?) } else { None },
@@ -791,9 +797,9 @@ pub fn queries_with(p: &HeadParams, states: &Tensor, goal_term: Option<&Tensor>)
         Some(a) => e + states.narrow(-1, 3, 3).linear(&a.0, Some(&a.1)),
         None => e,
     };
-    let e = match (&p.depth_wave_proj, &p.depth_freqs) {
-        (Some(w), Some(freqs)) => e + depth_waves(&states.narrow(-1, 3, 1), freqs).to_kind(w.0.kind()).linear(&w.0, Some(&w.1)),
-        _ => e,
+    let e = match &p.depth_waves {
+        Some(w) => e + depth_waves(&states.narrow(-1, 3, 1), &w.freqs).to_kind(w.proj.0.kind()).linear(&w.proj.0, Some(&w.proj.1)),
+        None => e,
     };
     let e = match goal_term {
         Some(g) => e + g.unsqueeze(1),
@@ -1089,10 +1095,10 @@ mod tests {
         assert!(db > 5.0 * da, "a 0.02 change of the depth moved the answer {da} without waves, {db} with");
         // The frequencies are built once, in float32, and a bf16 copy of the head keeps them so.
         let half = b.params_as(Kind::BFloat16).unwrap();
-        let freqs = half.depth_freqs.as_ref().expect("a depth_waves head keeps its frequencies");
+        let freqs = &half.depth_waves.as_ref().expect("a depth_waves head keeps its frequencies").freqs;
         assert_eq!((freqs.kind(), freqs.size()), (Kind::Float, vec![8]));
         assert!((freqs.double_value(&[7]) - 2.0 * std::f64::consts::PI / 0.015625).abs() < 1e-3, "the finest wave's frequency, unrounded");
-        assert!(a.params_as(Kind::BFloat16).unwrap().depth_freqs.is_none(), "a head without waves has none");
+        assert!(a.params_as(Kind::BFloat16).unwrap().depth_waves.is_none(), "a head without waves has none");
         // Waves need the depth.
         let e = HeadConfig { depth_waves: 4, ..fixture_config() }.check().err().unwrap().to_string();
         assert!(e.contains("depth_waves = 4") && e.contains("positions"), "{e}");
