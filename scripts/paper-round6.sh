@@ -38,40 +38,51 @@ rollouts() {  # rollouts NAME ARGS...: relabelled rollouts into demos/NAME (its 
   local name="$1"; shift
   [ -e ".$name" ] || { "$bin" trial "$@" --timeout-s 30 --threads 2 --takeover-after 2 --relabel "demos/$name" --out "t-$name"; touch ".$name"; }
 }
+recache() {  # the new frames of demos into the feature cache
+  "$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
+}
+finetune() {  # finetune OUT ARGS...: train into OUT on demos, unless OUT holds a policy
+  local out="$1"; shift
+  [ -e "$out/policy.toml" ] || "$bin" train --data demos --cache cache "$@" --out "$out"
+}
+soup() {  # soup OUT CHECKPOINT...: their average into OUT, unless OUT holds a policy
+  local out="$1"; shift
+  [ -e "$out/policy.toml" ] || "$bin" average-policy --checkpoint "$@" --out "$out"
+}
 rollouts r6a --checkpoint p9 --targets P5,P6,P7 --runs 6 --seed 170
 rollouts r6b --checkpoint p9 --targets P5,P6,P7 --runs 6 --seed 171 --translation-gain 1.25
 rollouts r6c --checkpoint p9 --targets all --runs 2 --seed 172
-"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
+recache
 
 base=(--preset paper --split episode --threads 2 --horizon 30 --positions --goal-query
         --history-noise 0.5 --window-stride 12 --val-stride 24
         --takeover-weight 4 --epochs 2 --patience 3 --lr 9e-5)
 recipe=("${base[@]}" --takeover-lead 2)
 lead4=("${base[@]}" --takeover-lead 4)  # q19's, below
-[ -e q14/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init p9 \
-  --depth-waves 8 --new-lr 2e-3 --seed 6 --out q14
-[ -e q15/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q14 \
-  --depth-waves 8 --goal-target --new-lr 4e-4 --seed 6 --out q15
+finetune q14 "${recipe[@]}" --init p9 \
+  --depth-waves 8 --new-lr 2e-3 --seed 6
+finetune q15 "${recipe[@]}" --init q14 \
+  --depth-waves 8 --goal-target --new-lr 4e-4 --seed 6
 # Round 7: q15's rollouts, two thirds to the targets it missed on seeds 205-206.
 rollouts r7a --checkpoint q15 --targets P2,P5,P6,P7 --runs 4 --seed 180
 rollouts r7b --checkpoint q15 --targets P2,P5,P6,P7 --runs 4 --seed 181 --translation-gain 1.25
 rollouts r7c --checkpoint q15 --targets all --runs 2 --seed 182
-"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
-[ -e q17/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q15 \
-  --depth-waves 8 --goal-target --seed 7 --out q17
+recache
+finetune q17 "${recipe[@]}" --init q15 \
+  --depth-waves 8 --goal-target --seed 7
 # Round 8: q17's rollouts, weighted to P2 (its misses on seeds 8, 205, 208), then P4 and P7.
 rollouts r8a --checkpoint q17 --targets P2 --runs 8 --seed 183
 rollouts r8b --checkpoint q17 --targets P2,P4,P7 --runs 4 --seed 184 --translation-gain 1.25
 rollouts r8c --checkpoint q17 --targets P2,P4,P7 --runs 4 --seed 185
 rollouts r8d --checkpoint q17 --targets all --runs 2 --seed 186
-"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
-[ -e q18/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q17 \
-  --depth-waves 8 --goal-target --seed 8 --out q18
+recache
+finetune q18 "${recipe[@]}" --init q17 \
+  --depth-waves 8 --goal-target --seed 8
 # q19: the same with the weighting's lead at 4 s (the recipe's 2 s cover only the ticks
 # inside the wrong branch, as the expert takes over 2 s after the turn that missed).
-[ -e q19/policy.toml ] || "$bin" train --data demos --cache cache "${lead4[@]}" --init q17 \
-  --depth-waves 8 --goal-target --seed 8 --out q19
-[ -e s1718/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 --out s1718
+finetune q19 "${lead4[@]}" --init q17 \
+  --depth-waves 8 --goal-target --seed 8
+soup s1718 q17 q18
 
 trial() {  # trial OUT ARGS...: a trial into OUT, unless OUT already holds one
   local out="$1"; shift
@@ -97,22 +108,22 @@ trial t-s1718-s212rt --checkpoint s1718 --runs 2 --seed 212 --mode realtime --th
 rollouts r9a --checkpoint s1718 --targets P2,P5 --runs 6 --seed 187
 rollouts r9b --checkpoint s1718 --targets P2,P5 --runs 4 --seed 188 --translation-gain 1.25
 rollouts r9c --checkpoint s1718 --targets all --runs 2 --seed 189
-"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
-[ -e q20/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init s1718 \
-  --depth-waves 8 --goal-target --seed 9 --out q20
-[ -e s20/policy.toml ] || "$bin" average-policy --checkpoint s1718 q20 --out s20
+recache
+finetune q20 "${recipe[@]}" --init s1718 \
+  --depth-waves 8 --goal-target --seed 9
+soup s20 s1718 q20
 for c in s20 q20 s1718; do trial "t-$c-s9" --checkpoint "$c" --runs 2 --seed 9 --threads 2; done
 # Two more fresh seeds for s1718, run last.
 trial t-s1718-s213rt --checkpoint s1718 --runs 2 --seed 213 --mode realtime --threads 1
 trial t-s1718-s214 --checkpoint s1718 --runs 3 --seed 214 --threads 2
 # Seeds 10 and 11 (results.md, "Seeds 10 and 11"): more soups, q17's sibling q21, ensembling, a plan every
 # 24 ticks and bf16, against s1718; none beat it.
-[ -e a3/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 q20 --out a3
-[ -e a4/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 q19 q20 --out a4
-[ -e q21/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q17 \
-  --depth-waves 8 --goal-target --seed 10 --out q21
-[ -e b3/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 q21 --out b3
-[ -e b2/policy.toml ] || "$bin" average-policy --checkpoint q17 q21 --out b2
+soup a3 q17 q18 q20
+soup a4 q17 q18 q19 q20
+finetune q21 "${recipe[@]}" --init q17 \
+  --depth-waves 8 --goal-target --seed 10
+soup b3 q17 q18 q21
+soup b2 q17 q21
 for c in a3 a4 b3 b2 s1718; do trial "t-$c-s10" --checkpoint "$c" --runs 3 --seed 10 --threads 2; done
 trial t-s1718-s11 --checkpoint s1718 --runs 3 --seed 11 --threads 2
 for s in 10 11; do
@@ -126,11 +137,11 @@ trial t-s1718-s10rt --checkpoint s1718 --mode realtime --runs 2 --seed 10 --thre
 # episodes with --bifurcation-weight 3, and c3 = the average of q17, q18 and q22 (policies/paper): 52 of 54 on
 # seeds 10 and 11, then reported on fresh seeds 215 to 218.
 [ -e .x10 ] || { "$bin" sim generate --episodes 10 --targets P2,P4,P5 --seed 32 --out demos/x10; touch .x10; }
-"$bin" cache --data demos --cache cache --preset paper --frame-step 12 --threads 2
-[ -e q22/policy.toml ] || "$bin" train --data demos --cache cache "${recipe[@]}" --init q17 \
-  --depth-waves 8 --goal-target --bifurcation-weight 3 --seed 11 --out q22
-[ -e c2/policy.toml ] || "$bin" average-policy --checkpoint q17 q22 --out c2
-[ -e c3/policy.toml ] || "$bin" average-policy --checkpoint q17 q18 q22 --out c3
+recache
+finetune q22 "${recipe[@]}" --init q17 \
+  --depth-waves 8 --goal-target --bifurcation-weight 3 --seed 11
+soup c2 q17 q22
+soup c3 q17 q18 q22
 for c in c3 c2; do trial "t-$c-s10" --checkpoint "$c" --runs 3 --seed 10 --threads 2; done
 trial t-c3-s11 --checkpoint c3 --runs 3 --seed 11 --threads 2
 for s in 215 216 217; do trial "t-c3-s$s" --checkpoint c3 --runs 3 --seed "$s" --threads 2; done
