@@ -139,17 +139,27 @@ fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
     assert!(!log_files.is_empty(), "no log file written");
 }
 
+/// Every terminating signal (INT, TERM, HUP, QUIT) to a console that is
+/// recording: the rig is stopped, the recording closed (its last tick the
+/// stopping one, the reason the signal), the terminal given back, and the
+/// exit status is 128 + N.
 #[test]
-fn sigterm_and_sighup_restore_the_terminal() {
-    for sig in ["TERM", "HUP"] {
-        let logs = tempfile::tempdir().unwrap();
-        let marker = format!("--seed {}", 4000 + std::process::id() % 1000 + if sig == "HUP" { 1 } else { 0 });
-        let cmd = format!("env -u LD_LIBRARY_PATH CATHNAV_LOG_DIR={} {} console {marker}; echo console exit=$?; sleep 30", logs.path().display(), env!("CARGO_BIN_EXE_cathnav"));
-        let name = format!("cathnav-sig-{sig}-{}", std::process::id());
-        let Some(t) = Tmux::start_named(&name, &cmd, 90, 28) else { return };
-        t.wait_for("MANUAL");
+fn every_ending_signal_stops_closes_the_recording_and_restores_the_terminal() {
+    use cathnav::record::reader::{Item, read_all};
+    use cathnav::rig::Mode;
+    for (sig, n) in [("INT", libc::SIGINT), ("TERM", libc::SIGTERM), ("HUP", libc::SIGHUP), ("QUIT", libc::SIGQUIT)] {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let recordings = root.join("rec");
+        let config = root.join("config.toml");
+        std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", recordings.display())).unwrap();
+        let marker = format!("--seed {}", 4000 + std::process::id() % 1000 + n as u32);
+        let Some(t) = console_in_tmux(&format!("sig-{sig}"), root, &config, &marker, "echo console exit=$?; sleep 30") else { return };
+        t.wait_for("session up");
+        t.keys(&["r"]);
+        t.wait_for("● REC");
         // Anchored: the tmux server's own command line holds the same words.
-        let pattern = format!("^{} console {marker}$", env!("CARGO_BIN_EXE_cathnav"));
+        let pattern = format!("^{} console --config {} {marker}$", env!("CARGO_BIN_EXE_cathnav"), config.display());
         let pids = Command::new("pgrep").args(["-f", &pattern]).output().unwrap();
         let pids = String::from_utf8_lossy(&pids.stdout).split_whitespace().map(String::from).collect::<Vec<_>>();
         assert!(!pids.is_empty(), "console process not found");
@@ -158,10 +168,67 @@ fn sigterm_and_sighup_restore_the_terminal() {
         }
         // The shell around the console prints how it ended, on the main screen.
         let s = t.wait_for("console exit=");
-        assert!(s.contains("console exit=0"), "SIG{sig}: the console exits cleanly:\n{s}");
-        let s = t.screen();
-        assert!(!s.contains("MANUAL"), "SIG{sig}: the alternate screen was not left:\n{s}");
+        assert!(s.contains(&format!("console exit={}", 128 + n)), "SIG{sig}: the exit status says the signal:\n{s}");
+        assert!(!s.contains("MANUAL") && !s.contains("● REC"), "SIG{sig}: the alternate screen was not left:\n{s}");
+        let files = files_under(&recordings);
+        assert!(!files.iter().any(|f| f.to_string_lossy().ends_with(".partial")), "SIG{sig}: a .partial is left: {files:?}");
+        let mcap: Vec<_> = files.iter().filter(|f| f.extension().is_some_and(|x| x == "mcap")).collect();
+        assert_eq!(mcap.len(), 1, "SIG{sig}: {files:?}");
+        let (_, items, _) = read_all(mcap[0]).unwrap();
+        let last = items.iter().rev().find_map(|i| if let Item::Tick(t) = i { Some(*t) } else { None }).unwrap();
+        assert_eq!(last.mode, Mode::Stopped, "SIG{sig}: the last tick is the stopping one");
+        let named = items.iter().any(|i| matches!(i, Item::Event(e) if e.text.contains(&format!("SIG{sig}"))));
+        assert!(named, "SIG{sig}: the recording names the signal");
     }
+}
+
+fn files_under(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(files_under(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// The second sweep's class 1 over a real terminal: 1,100 bytes of held
+/// keys arrive in one write (a stalled SSH link) with the stop key last.
+/// The stop acts at once, without another key to wake the console, and the
+/// stale keys move nothing; a bracketed paste is ignored as text.
+#[test]
+fn a_burst_of_input_is_read_whole_and_the_stop_in_it_acts_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let config = root.join("config.toml");
+    std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", root.join("rec").display())).unwrap();
+    let Some(t) = console_in_tmux("burst", root, &config, "", "echo console exit=$?; sleep 30") else { return };
+    t.wait_for("session up");
+    t.wait_for_banner("MANUAL");
+    let burst = format!("{} ", "w".repeat(1099));
+    t.keys(&["-l", &burst]);
+    let t0 = Instant::now();
+    loop {
+        let s = t.screen();
+        if s.lines().next().is_some_and(|l| l.contains("STOPPED")) {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(5), "the stop at the end of a 1,100-byte burst did not act:\n{s}");
+        sleep(Duration::from_millis(50));
+    }
+    let s = t.wait_for("keys arrived at once");
+    let depth_line = s.lines().find(|l| l.contains(" mm (max")).unwrap_or_default().to_string();
+    assert!(depth_line.contains(" 0.0 mm"), "the stale keys moved the catheter: {depth_line}\n{s}");
+    // A paste (bracketed: the console asks the terminal for it) is text, not keys.
+    tmux(&t.name).args(["set-buffer", &"rng1".repeat(50)]).status().unwrap();
+    tmux(&t.name).args(["paste-buffer", "-p", "-t", &t.name]).status().unwrap();
+    let s = t.wait_for("pasted text ignored (200 characters)");
+    assert!(!s.contains("● REC"), "a paste started a recording:\n{s}");
+    t.keys(&["q"]);
+    t.wait_for("console exit=0");
 }
 
 /// The whole operator's round on the simulated rig, read off the screen at

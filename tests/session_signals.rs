@@ -2,7 +2,9 @@
 //! process on a pty: SIGKILL (the firmware's watchdog stops the motors),
 //! SIGSTOP (the watchdog trips; after SIGCONT the session sees the rig's
 //! fault and stops, latched), SIGHUP (an SSH hang-up: the session brings the
-//! rig to rest itself and exits).
+//! rig to rest itself and exits 129), and every terminating signal to a
+//! recording run (the same one ending: zero, stopped, the stopping tick
+//! recorded, the recording closed naming the signal, exit 128 + N).
 
 #![allow(clippy::unwrap_used)] // tests: a panic is the failure
 
@@ -116,10 +118,10 @@ fn console_signals_leave_the_motors_stopped() {
     armed(&emu, &mut s);
     signal(&s, libc::SIGHUP);
     let status = s.wait().unwrap();
-    assert!(status.success(), "{status:?}");
+    assert_eq!(status.code(), Some(128 + libc::SIGHUP), "ended by SIGHUP: {status:?}");
     let mut out = String::new();
     std::io::Read::read_to_string(s.stdout.as_mut().unwrap(), &mut out).unwrap();
-    assert!(out.contains("signal: bringing the rig to rest"), "{out}");
+    assert!(out.contains("signal: SIGHUP (the terminal hung up): bringing the rig to rest"), "{out}");
     assert!(emu.until(5, |l| l.contains("fault STOP")).is_some(), "the console sent STOP");
     drop(emu);
 
@@ -154,4 +156,66 @@ fn console_signals_leave_the_motors_stopped() {
     std::io::Read::read_to_string(s.stdout.as_mut().unwrap(), &mut out).unwrap();
     assert!(out.contains("rig link lost"), "{out}");
     assert!(out.contains("-> STOPPED"), "{out}");
+}
+
+/// The recordings in `dir`: (closed, still partial).
+fn recordings_in(dir: &std::path::Path) -> (Vec<std::path::PathBuf>, Vec<std::path::PathBuf>) {
+    let mut closed = Vec::new();
+    let mut partial = Vec::new();
+    for e in walk(dir) {
+        let name = e.to_string_lossy().to_string();
+        if name.ends_with(".mcap.partial") {
+            partial.push(e);
+        } else if name.ends_with(".mcap") {
+            closed.push(e);
+        }
+    }
+    (closed, partial)
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
+    }
+    out
+}
+
+#[test]
+fn every_ending_signal_stops_the_rig_closes_the_recording_and_names_itself() {
+    use cathnav::record::reader::{Item, read_all};
+    use cathnav::rig::{JoystickState, Mode};
+    for (sig, name) in [(libc::SIGINT, "SIGINT"), (libc::SIGTERM, "SIGTERM"), (libc::SIGHUP, "SIGHUP"), (libc::SIGQUIT, "SIGQUIT")] {
+        let dir = tempfile::tempdir().unwrap();
+        let rec = dir.path().join("rec");
+        let mut s = Command::new(BIN).args(["run", "--pad", "none", "--drive", "0.4,0,0", "--seconds", "60", "--record"]).arg(&rec).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        // Driving and recording: the episode's file is open.
+        let t0 = Instant::now();
+        while recordings_in(&rec).1.is_empty() && t0.elapsed() < Duration::from_secs(30) {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        assert!(!recordings_in(&rec).1.is_empty(), "{name}: the run never started recording");
+        std::thread::sleep(Duration::from_millis(700));
+        signal(&s, sig);
+        let status = s.wait().unwrap();
+        let mut out = String::new();
+        std::io::Read::read_to_string(s.stdout.as_mut().unwrap(), &mut out).unwrap();
+        std::io::Read::read_to_string(s.stderr.as_mut().unwrap(), &mut out).unwrap();
+        assert_eq!(status.code(), Some(128 + sig), "{name}: exit 128 + N: {status:?}\n{out}");
+        assert!(out.contains(&format!("signal: {name}")), "{name}: named: {out}");
+        let (closed, partial) = recordings_in(&rec);
+        assert!(partial.is_empty(), "{name}: no .partial left: {partial:?}");
+        assert_eq!(closed.len(), 1, "{name}: {closed:?}");
+        let (_, items, recovered) = read_all(&closed[0]).unwrap();
+        assert!(!recovered, "{name}: closed properly, not recovered");
+        let ticks: Vec<_> = items.iter().filter_map(|i| if let Item::Tick(t) = i { Some(t) } else { None }).collect();
+        assert!(ticks.iter().any(|t| t.commanded != JoystickState::ZERO), "{name}: it was driving");
+        let last = ticks.last().unwrap();
+        assert_eq!(last.mode, Mode::Stopped, "{name}: the last tick is the stopping one");
+        assert_eq!(last.commanded, JoystickState::ZERO, "{name}");
+        let events: Vec<_> = items.iter().filter_map(|i| if let Item::Event(e) = i { Some(e.text.clone()) } else { None }).collect();
+        assert!(events.iter().any(|e| e.contains(name)), "{name}: the reason is the signal: {events:?}");
+        assert!(!events.iter().any(|e| e.contains("stop key")), "{name}: {events:?}");
+    }
 }

@@ -151,7 +151,12 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
     {
         tracing::info!("session ended: {} ticks, {} overruns, jitter p50 {:.2} p99 {:.2} ms", r.ticks, r.overruns, r.jitter_p50_ms, r.jitter_p99_ms);
     }
-    result.context("the console's terminal")
+    let ending = result.context("the console's terminal")?;
+    // Ended by a signal or the terminal going: the status says so (the rig is at rest).
+    if ending.exit_code() != 0 {
+        return Err(super::exit::Ended(ending).into());
+    }
+    Ok(())
 }
 
 /// The rig in words for the banner, and the name of its goal library: on

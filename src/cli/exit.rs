@@ -6,6 +6,7 @@
 //! | 1 | the run itself failed: a goal missed, a device lost, a disk full, libtorch failed |
 //! | 2 | bad input: a file, a value or a flag (clap's own errors are 2 too) |
 //! | 101 | a panic: a bug in cathnav, never the user's input |
+//! | 128 + N | ended by signal N (129 SIGHUP, 130 SIGINT, 131 SIGQUIT, 143 SIGTERM), the rig at rest first |
 //!
 //! Every library room says which of its errors are bad input; this is the
 //! one place that turns them into a code.
@@ -33,6 +34,13 @@ pub struct BadInput(pub String);
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct RunFailed(pub String);
+
+/// The run was ended by a signal or by its terminal going: the rig was
+/// brought to rest and every recording closed first. The exit status is a
+/// shell's for the signal (128 + its number).
+#[derive(Debug, thiserror::Error)]
+#[error("ended by {0}: the rig was brought to rest and any recording closed")]
+pub struct Ended(pub crate::control::Ending);
 
 /// Returns early with a `BadInput`, formatted like `anyhow::bail!`.
 macro_rules! bad_input {
@@ -90,6 +98,9 @@ pub fn message(e: &anyhow::Error) -> String {
 
 /// The exit code for an error that ended a command.
 pub fn code(e: &anyhow::Error) -> u8 {
+    if let Some(Ended(how)) = e.chain().find_map(|c| c.downcast_ref::<Ended>()) {
+        return how.exit_code();
+    }
     if is_bad_input(e) { BAD_INPUT } else { FAILED }
 }
 

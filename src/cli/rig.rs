@@ -145,6 +145,8 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
         }
         RigCommand::Jog { port, lock_dir, translation, ms } => {
             let dir = lock_dir.unwrap_or_else(default_lock_dir);
+            // A signal mid-jog stops the axis (STOP, not the watchdog) and says so.
+            let sig = crate::control::Signals::install()?;
             let mut s = open_serial(&port, &dir, Instant::now())?;
             let g = RigGeometry::default();
             let now = Instant::now();
@@ -152,8 +154,14 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
             s.link.send(Message::Arm, now)?;
             let t0 = Instant::now();
             let mut tick = t0;
+            let mut ended = None;
             while t0.elapsed() < Duration::from_millis(ms) {
                 let now = Instant::now();
+                ended = sig.take();
+                if ended.is_some() {
+                    s.link.motion(JoystickState::ZERO, now)?;
+                    break;
+                }
                 s.link.motion(JoystickState::new(translation, 0.0, 0.0), now)?;
                 for e in s.link.poll(now) {
                     match e {
@@ -172,7 +180,19 @@ pub fn run(c: RigCommand) -> anyhow::Result<()> {
                 println!("after jog: state {:?} fault {} steps {:?}", st.state, st.fault, st.positions);
             }
             println!("link {:?}", s.link.counters());
-            Ok(())
+            match ended {
+                // Ctrl-Z mid-jog: the axis stopped, then suspended; the jog is over.
+                Some(e) if !e.ends() => {
+                    println!("signal: {e}: the jog stopped; suspending");
+                    crate::control::ending::suspend_now();
+                    Ok(())
+                }
+                Some(e) => {
+                    println!("signal: {e}: the jog stopped");
+                    Err(super::exit::Ended(e).into())
+                }
+                None => Ok(()),
+            }
         }
     }
 }

@@ -2,16 +2,15 @@
 //! the control loop without the console, through the same session.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
 use crate::control::bench::{run_jitter_bench, run_override_bench, write_small_checkpoint};
+use crate::control::ending::suspend_now;
 use crate::control::runtime::POLICY_LOAD_FAILED;
 use crate::control::session::{SessionCommand, TickUpdate};
-use crate::control::{ReplayTarget, Request, Runtime, Session, SessionConfig};
+use crate::control::{Ending, ReplayTarget, Request, Runtime, Session, SessionConfig, Signals};
 use crate::rig::{EventKind, JoystickState, Mode, Target};
 
 /// The devices, as on every command that drives a rig.
@@ -157,14 +156,28 @@ fn parse_speed(s: &str) -> Result<f32, String> {
     }
 }
 
-/// SIGINT, SIGTERM and SIGHUP (an SSH hang-up) end the run cleanly: the rig
-/// is brought to rest and any recording is closed.
-fn hangup_flag() -> anyhow::Result<Arc<AtomicBool>> {
-    let f = Arc::new(AtomicBool::new(false));
-    for s in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP] {
-        signal_hook::flag::register(s, f.clone()).context("installing signal handlers")?;
+/// INT, TERM, HUP (an SSH hang-up) and QUIT end a headless run through the
+/// session's one ending (zero, stopped, the stopping tick recorded, the
+/// recording closed naming the signal); TSTP stops the rig, then suspends.
+fn signals() -> anyhow::Result<Signals> {
+    Signals::install().context("installing signal handlers")
+}
+
+/// Between ticks: the ending signal that came, if one did. A suspension is
+/// carried out here: the rig stopped first (`send`), then the process
+/// stops until continued, and the run goes on stopped.
+fn ending_signal(s: &Signals, send: &mut dyn FnMut(SessionCommand)) -> Option<Ending> {
+    match s.take() {
+        Some(Ending::Sigtstp) => {
+            send(SessionCommand::End(Ending::Sigtstp));
+            // The session stops the rig as the command arrives; a moment for the wire.
+            std::thread::sleep(Duration::from_millis(50));
+            println!("signal: {}: the rig is stopped; suspending", Ending::Sigtstp);
+            suspend_now();
+            None
+        }
+        other => other,
     }
-    Ok(f)
 }
 
 fn describe(u: &TickUpdate) -> String {
@@ -189,7 +202,7 @@ pub fn replay(a: ReplayArgs) -> anyhow::Result<()> {
     // Checked at the door: a missing or unreadable recording is the input's
     // fault (exit 2), named with the reader's own reason.
     crate::record::EpisodeReader::open(&a.recording)?;
-    let stop = hangup_flag()?;
+    let sig = signals()?;
     let mut cfg = a.devices.config()?;
     cfg.replay_to = a.to;
     let (h, j) = Session::spawn(cfg)?;
@@ -199,13 +212,17 @@ pub fn replay(a: ReplayArgs) -> anyhow::Result<()> {
     let mut started = false;
     let mut last_print = Instant::now();
     let mut last: Option<TickUpdate> = None;
+    let mut ended = None;
     let t0 = Instant::now();
     loop {
         for e in h.drain_events() {
             println!("{:9.3}s  {}", e.time.seconds() - 0.0, e.text);
         }
-        if stop.load(Ordering::Relaxed) {
-            println!("signal: stopping the replay");
+        if let Some(e) = ending_signal(&sig, &mut |c| {
+            let _ = h.send(c);
+        }) {
+            println!("signal: {e}: stopping the replay");
+            ended = Some(e);
             break;
         }
         if let Some(u) = h.take_update() {
@@ -225,10 +242,13 @@ pub fn replay(a: ReplayArgs) -> anyhow::Result<()> {
         }
         std::thread::sleep(Duration::from_millis(5));
     }
-    h.send(SessionCommand::Shutdown)?;
+    h.send(ended.map_or(SessionCommand::Shutdown, SessionCommand::End))?;
     let report = j.join().map_err(|_| anyhow::anyhow!("the loop thread panicked"))?;
     for e in h.drain_events() {
         println!("{:9.3}s  {}", e.time.seconds(), e.text);
+    }
+    if let Some(e) = ended {
+        return Err(super::exit::Ended(e).into());
     }
     let Some(u) = last else { anyhow::bail!("the session published nothing") };
     if !started {
@@ -262,7 +282,8 @@ struct RunSummary {
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<()> {
-    let stop = hangup_flag()?;
+    let sig = signals()?;
+    let mut ended: Option<Ending> = None;
     let mut cfg = a.devices.config()?;
     cfg.goal = Some(a.target);
     cfg.lockstep = a.lockstep;
@@ -331,11 +352,18 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             if !a.json && u.record.tick % 30 == 0 {
                 println!("{}", describe(&u));
             }
-            if done(&u, engaged) || stop.load(Ordering::Relaxed) {
+            if done(&u, engaged) {
+                break;
+            }
+            ended = ending_signal(&sig, &mut |c| rt.handle(c));
+            if ended.is_some() {
                 break;
             }
         }
-        rt.handle(SessionCommand::Shutdown);
+        if let Some(e) = ended {
+            println!("signal: {e}: bringing the rig to rest");
+        }
+        rt.handle(ended.map_or(SessionCommand::Shutdown, SessionCommand::End));
         let u = rt.step();
         count(&u, &mut s);
         s.events = rt.take_events().into_iter().map(|e| format!("{:.3}s {}", e.time.seconds(), e.text)).collect();
@@ -350,7 +378,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             // at once on a stale proposal. A policy that cannot load ends the
             // run at once; the wait is bounded by --seconds and by signals.
             let mut failed = None;
-            while t0.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
+            while t0.elapsed().as_secs_f64() < seconds && sig.ending().is_none() {
                 let new = h.drain_events();
                 failed = new.iter().find(|e| e.kind == EventKind::Fault && e.text.starts_with(POLICY_LOAD_FAILED)).map(|e| e.text.clone());
                 events.extend(new);
@@ -378,7 +406,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         let start = Instant::now();
         let mut engaged = false;
         let mut last_print = Instant::now();
-        while start.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
+        while start.elapsed().as_secs_f64() < seconds {
+            ended = ending_signal(&sig, &mut |c| {
+                let _ = h.send(c);
+            });
+            if ended.is_some() {
+                break;
+            }
             events.extend(h.drain_events());
             if let Some(u) = h.take_update() {
                 engaged |= engaged_by(&u);
@@ -393,10 +427,11 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             }
             std::thread::sleep(Duration::from_millis(2));
         }
-        if stop.load(Ordering::Relaxed) {
-            println!("signal: bringing the rig to rest");
+        ended = ended.or_else(|| sig.ending());
+        if let Some(e) = ended {
+            println!("signal: {e}: bringing the rig to rest");
         }
-        h.send(SessionCommand::Shutdown)?;
+        h.send(ended.map_or(SessionCommand::Shutdown, SessionCommand::End))?;
         let report = j.join().map_err(|_| anyhow::anyhow!("the loop thread panicked"))?;
         events.extend(h.drain_events());
         if let Some(u) = h.take_update() {
@@ -433,6 +468,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         if let Some(p) = &s.recording {
             println!("recorded {}", p.display());
         }
+    }
+    if let Some(e) = ended {
+        return Err(super::exit::Ended(e).into());
     }
     // An autonomous run is for its goal: missing it is the run failing (exit 1).
     if a.autonomous && !s.goal_reached {
@@ -486,7 +524,11 @@ pub fn bench(c: BenchLoopCommand) -> anyhow::Result<()> {
             cfg.loop_cfg.fps = fps;
             cfg.sim.fps = fps;
             cfg.policy = policy;
-            let r = run_jitter_bench(cfg, seconds).map_err(anyhow::Error::msg)?;
+            let sig = signals()?;
+            let (r, ended) = run_jitter_bench(cfg, seconds, || sig.ending()).map_err(anyhow::Error::msg)?;
+            if let Some(e) = ended {
+                return Err(super::exit::Ended(e).into());
+            }
             if json {
                 println!("{}", serde_json::json!({"ticks": r.ticks, "overruns": r.overruns, "jitter_p50_ms": r.jitter_p50_ms, "jitter_p99_ms": r.jitter_p99_ms, "jitter_max_ms": r.jitter_max_ms}));
             } else {

@@ -12,8 +12,8 @@ use ratatui::layout::Rect;
 use super::camera::CameraState;
 use super::keys::{Action, KeyMap};
 use super::theme::{ColourDepth, Theme};
-use crate::control::Request;
 use crate::control::session::{EpisodeOutcome, SessionCommand, TickUpdate};
+use crate::control::{Ending, Request};
 use crate::rig::{Axis, AxisLimits, AxisPositions, Event, EventKind, Frame, Mode, Target, Timestamp};
 
 /// How many ticks of each axis the trend lines keep.
@@ -67,9 +67,23 @@ pub enum Msg {
     },
     Recordings(Vec<RecordingEntry>),
     GoalImage(Target, Arc<Frame>),
-    /// SIGTERM or SIGHUP: stop the rig and leave.
-    Signal(&'static str),
+    /// What the terminal delivered in one turn, in order: every key read
+    /// (the stop key and Ctrl-C act first), and how many characters came
+    /// as a bracketed paste (ignored: the console takes keys, not text).
+    Input {
+        keys: Vec<KeyEvent>,
+        pasted: usize,
+    },
+    /// A signal, the terminal gone or failed: stop the rig and leave (or,
+    /// for SIGTSTP, stop and suspend).
+    End(Ending),
 }
+
+/// More keys than this in one turn are a burst (a paste into a terminal
+/// without bracketed paste, or a stalled SSH link delivering held keys at
+/// once): keys pressed that long ago must not move the catheter now, so
+/// only the stop key and Ctrl-C act. A person types a few keys a turn.
+pub const BURST_KEYS: usize = 24;
 
 /// What `update` asks the shell to do.
 #[derive(Clone, Debug, PartialEq)]
@@ -77,6 +91,9 @@ pub enum Effect {
     Session(SessionCommand),
     /// Read the recordings folder and answer with `Msg::Recordings`.
     ScanRecordings,
+    /// The rig is stopped: give the terminal back and suspend the process
+    /// (SIGTSTP's default); take the terminal again when continued.
+    Suspend,
 }
 
 /// What the console knows about the rig at start (the session's words).
@@ -142,6 +159,8 @@ pub struct App {
     pub theme: Theme,
     pub depth: ColourDepth,
     pub quit: bool,
+    /// Why the console ended (its exit status follows from it).
+    pub ending: Option<Ending>,
 }
 
 fn note(kind: EventKind, text: impl Into<String>) -> Event {
@@ -178,6 +197,7 @@ impl App {
             theme: Theme::builtin_default(),
             depth: ColourDepth::TrueColour,
             quit: false,
+            ending: None,
         }
     }
 
@@ -220,18 +240,9 @@ fn send(c: SessionCommand) -> Effect {
 /// The one place the console's state changes.
 pub fn update(app: &mut App, msg: Msg) -> Vec<Effect> {
     match msg {
-        Msg::Key(k) => match app.keys.action(&k) {
-            Some((action, release)) => on_action(app, action, release),
-            None => {
-                // A key that does nothing says so, once: not silently ignored.
-                let name = super::keys::KeySpec::from_event(&k).map(|s| s.name()).unwrap_or_default();
-                if k.kind == ratatui::crossterm::event::KeyEventKind::Press && !name.is_empty() && app.unmapped_seen.insert(name.clone()) {
-                    let help = app.keys.first_key("help");
-                    app.note(EventKind::Info, format!("{name} does nothing here ({help} lists the keys)"));
-                }
-                Vec::new()
-            }
-        },
+        Msg::Input { keys, pasted } => on_input(app, keys, pasted),
+        Msg::Key(k) => on_key(app, &k),
+        Msg::End(e) => end(app, e),
         Msg::Tick { now_s } => {
             app.now_s = now_s;
             let area = super::view::camera_area(app);
@@ -271,17 +282,116 @@ pub fn update(app: &mut App, msg: Msg) -> Vec<Effect> {
             app.goal_images[t.index()] = Some(f);
             Vec::new()
         }
-        Msg::Signal(name) => {
-            app.note(EventKind::Warning, format!("{name}: stopping the rig and leaving"));
-            quit(app)
+    }
+}
+
+/// One key, through the key map (the terminal's own signal keys first).
+fn on_key(app: &mut App, k: &KeyEvent) -> Vec<Effect> {
+    if let Some(e) = signal_key(k) {
+        return end(app, e);
+    }
+    match app.keys.action(k) {
+        Some((action, release)) => on_action(app, action, release),
+        None => {
+            // A key that does nothing says so, once: not silently ignored.
+            let name = super::keys::KeySpec::from_event(k).map(|s| s.name()).unwrap_or_default();
+            if k.kind == ratatui::crossterm::event::KeyEventKind::Press && !name.is_empty() && app.unmapped_seen.insert(name.clone()) {
+                let help = app.keys.first_key("help");
+                app.note(EventKind::Info, format!("{name} does nothing here ({help} lists the keys)"));
+            }
+            Vec::new()
         }
     }
 }
 
+/// In raw mode the terminal sends Ctrl-\ and Ctrl-Z as keys, not as
+/// SIGQUIT and SIGTSTP: the console acts on them as on the signals.
+fn signal_key(k: &KeyEvent) -> Option<Ending> {
+    use ratatui::crossterm::event::{KeyCode, KeyEventKind, KeyModifiers};
+    if k.kind == KeyEventKind::Release || !k.modifiers.contains(KeyModifiers::CONTROL) {
+        return None;
+    }
+    match k.code {
+        // 0x1C arrives as Ctrl-4; a terminal reporting keys in full says Ctrl-\.
+        KeyCode::Char('\\' | '4') => Some(Ending::Sigquit),
+        KeyCode::Char('z' | 'Z') => Some(Ending::Sigtstp),
+        _ => None,
+    }
+}
+
+/// Whether the key stops first: the stop key, Ctrl-C and the signal keys.
+fn acts_first(app: &App, k: &KeyEvent) -> bool {
+    use ratatui::crossterm::event::{KeyCode, KeyModifiers};
+    let ctrl_c = k.modifiers.contains(KeyModifiers::CONTROL) && matches!(k.code, KeyCode::Char('c' | 'C'));
+    ctrl_c || signal_key(k).is_some() || matches!(app.keys.action(k), Some((Action::Stop, false)))
+}
+
+/// All the input of one turn. The stop key, Ctrl-C and the signal keys act
+/// before anything else in it; a paste is ignored; a burst of keys is
+/// ignored but for those; the rest act in order, a run of one held stick
+/// key as one press (it sets the stick, it does not add up).
+fn on_input(app: &mut App, keys: Vec<KeyEvent>, pasted: usize) -> Vec<Effect> {
+    let mut out = Vec::new();
+    let (first, rest): (Vec<KeyEvent>, Vec<KeyEvent>) = keys.into_iter().partition(|k| acts_first(app, k));
+    for k in &first {
+        out.extend(on_key(app, k));
+        if app.quit {
+            return out;
+        }
+    }
+    if pasted > 0 {
+        app.note(EventKind::Warning, format!("pasted text ignored ({pasted} characters): the console takes keys, not text"));
+    }
+    if rest.len() > BURST_KEYS {
+        // Keys held in a stalled link or pasted: moving on them now would be moving on the past.
+        out.push(send(SessionCommand::CentreStick));
+        app.note(EventKind::Warning, format!("{} keys arrived at once (a paste or a stalled link) and were ignored; only the stop key and Ctrl-C act in a burst", rest.len()));
+        return out;
+    }
+    let mut last: Option<&KeyEvent> = None;
+    for k in &rest {
+        let repeat = last.is_some_and(|p| p.code == k.code && p.modifiers == k.modifiers && p.kind == k.kind) && matches!(app.keys.action(k), Some((Action::Stick(..), _)));
+        last = Some(k);
+        if !repeat {
+            out.extend(on_key(app, k));
+        }
+        if app.quit {
+            break;
+        }
+    }
+    out
+}
+
+/// The operator left: the rig comes to rest (the stopping tick recorded)
+/// before the terminal is given back.
 fn quit(app: &mut App) -> Vec<Effect> {
+    end(app, Ending::OperatorQuit)
+}
+
+/// Every ending of the console, through the session's one ending path.
+fn end(app: &mut App, e: Ending) -> Vec<Effect> {
+    app.dialog = None;
+    if !e.ends() {
+        app.note(EventKind::Warning, format!("{e}: the rig is stopped before the console is suspended; re-arm when back"));
+        return vec![send(SessionCommand::CentreStick), send(SessionCommand::End(e)), Effect::Suspend];
+    }
+    if e != Ending::OperatorQuit {
+        app.note(EventKind::Warning, format!("{e}: stopping the rig and leaving"));
+    }
     app.quit = true;
-    // The rig comes to rest before the terminal is given back.
-    vec![send(SessionCommand::CentreStick), send(SessionCommand::Loop(Request::Stop)), send(SessionCommand::Shutdown)]
+    app.ending = Some(e);
+    vec![send(SessionCommand::CentreStick), send(SessionCommand::End(e))]
+}
+
+/// Opens a question. Asked while the pilot or a replay drives, the
+/// operator has the catheter back first: nothing moves while they read.
+fn ask(app: &mut App, q: Question) -> Vec<Effect> {
+    app.dialog = Some(Dialog::Ask(q));
+    if matches!(app.mode(), Mode::Autonomous | Mode::Replay) {
+        app.note(EventKind::Intervention, "handed back to the operator while the question is open");
+        return vec![send(SessionCommand::CentreStick), send(SessionCommand::Loop(Request::Disengage))];
+    }
+    Vec::new()
 }
 
 fn on_update(app: &mut App, u: TickUpdate) {
@@ -417,10 +527,10 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
         Action::Discard | Action::ReRecord => {
             if app.latest.recording.last.is_none() {
                 app.note(EventKind::Info, "no closed episode to discard");
+                Vec::new()
             } else {
-                app.dialog = Some(Dialog::Ask(if action == Action::Discard { Question::Discard } else { Question::ReRecord }));
+                ask(app, if action == Action::Discard { Question::Discard } else { Question::ReRecord })
             }
-            Vec::new()
         }
         Action::Replay => match mode {
             Mode::Replay => {
@@ -482,10 +592,7 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
             Vec::new()
         }
         // Leaving would close a recording or end autonomy: asked first.
-        Action::Back | Action::Quit if app.recording_open() || mode == Mode::Autonomous => {
-            app.dialog = Some(Dialog::Ask(Question::Quit));
-            Vec::new()
-        }
+        Action::Back | Action::Quit if app.recording_open() || mode == Mode::Autonomous => ask(app, Question::Quit),
         Action::Back | Action::Quit => quit(app),
     }
 }
@@ -721,11 +828,12 @@ mod tests {
         assert!(!a.show_help && !a.quit);
         let e = key(&mut a, KeyCode::Esc);
         assert!(a.quit);
-        assert_eq!(e.last(), Some(&s(SessionCommand::Shutdown)));
-        assert!(e.contains(&s(SessionCommand::Loop(Request::Stop))));
+        assert_eq!(e, vec![s(SessionCommand::CentreStick), s(SessionCommand::End(Ending::OperatorQuit))]);
+        assert_eq!(a.ending.map(Ending::exit_code), Some(0));
         let mut b = app();
-        let e = update(&mut b, Msg::Signal("SIGHUP"));
-        assert!(b.quit && e.contains(&s(SessionCommand::Shutdown)));
+        let e = update(&mut b, Msg::End(Ending::Sighup));
+        assert!(b.quit && e.contains(&s(SessionCommand::End(Ending::Sighup))));
+        assert_eq!(b.ending, Some(Ending::Sighup), "the exit status names the signal");
     }
 
     /// Recording or in autonomy, one Esc or q does not end the session: a
@@ -738,7 +846,7 @@ mod tests {
             u.recording = RecordingStatus { open: Some("recordings/ep-0001.mcap".into()), ..Default::default() };
             update(a, Msg::Update(Box::new(u)));
         };
-        let quits = |e: &[Effect]| e.contains(&s(SessionCommand::Shutdown));
+        let quits = |e: &[Effect]| e.iter().any(|e| matches!(e, Effect::Session(SessionCommand::End(_))));
         for first in [KeyCode::Esc, KeyCode::Char('q')] {
             for (second, leaves) in [(KeyCode::Esc, true), (KeyCode::Char('q'), true), (KeyCode::Char('y'), true), (KeyCode::Enter, true), (KeyCode::Char('n'), false)] {
                 for autonomous in [false, true] {
@@ -766,9 +874,101 @@ mod tests {
         // A signal does not ask.
         let mut a = app();
         recording(&mut a);
-        assert!(quits(&update(&mut a, Msg::Signal("SIGTERM"))) && a.quit);
+        assert!(quits(&update(&mut a, Msg::End(Ending::Sigterm))) && a.quit);
         // Neither recording nor autonomous: q leaves at once, as before.
         let mut a = app();
         assert!(quits(&ch(&mut a, 'q')) && a.quit);
+    }
+
+    fn keys(text: &str) -> Vec<KeyEvent> {
+        text.chars().map(|c| KeyEvent::from(KeyCode::Char(c))).collect()
+    }
+    fn input(a: &mut App, keys: Vec<KeyEvent>, pasted: usize) -> Vec<Effect> {
+        update(a, Msg::Input { keys, pasted })
+    }
+    fn ctrl(c: char) -> KeyEvent {
+        KeyEvent::new(KeyCode::Char(c), ratatui::crossterm::event::KeyModifiers::CONTROL)
+    }
+    fn stick_presses(e: &[Effect]) -> usize {
+        e.iter().filter(|e| matches!(e, Effect::Session(SessionCommand::StickKey(StickKey::Press(..))))).count()
+    }
+
+    /// The second sweep's class 1: the stop is never queued behind anything.
+    #[test]
+    fn the_stop_key_acts_first_in_a_turn_s_input_and_a_burst_moves_nothing() {
+        // Held keys delivered at once by a stalled link, the stop among them:
+        // the stop is the first thing done, and the stale keys move nothing.
+        let mut a = app();
+        let mut burst = keys(&"w".repeat(600));
+        burst.push(KeyEvent::from(KeyCode::Char(' ')));
+        burst.extend(keys(&"w".repeat(400)));
+        let e = input(&mut a, burst, 0);
+        assert_eq!(e[..2], [s(SessionCommand::CentreStick), s(SessionCommand::Loop(Request::Stop))]);
+        assert_eq!(stick_presses(&e), 0, "a burst does not drive");
+        assert!(a.events.iter().any(|e| e.text.contains("1000 keys arrived at once")), "said once, with the count");
+        // A pasted 10,000 characters of text start nothing (no recording, no reset, no goal image).
+        let mut a = app();
+        let e = input(&mut a, keys(&"rng1w".repeat(2000)), 0);
+        assert!(e.iter().all(|e| *e == s(SessionCommand::CentreStick)), "{:?}", &e[..e.len().min(4)]);
+        let e = input(&mut a, Vec::new(), 10_000);
+        assert!(e.is_empty());
+        assert!(a.events.iter().any(|e| e.text.contains("pasted text ignored (10000 characters)")));
+        // A person's few keys act in order; one held stick key repeating is one press.
+        let mut a = app();
+        let e = input(&mut a, keys("wwwwd"), 0);
+        assert_eq!(stick_presses(&e), 2, "{e:?}");
+        // Ctrl-C in a burst still acts: it asks to leave (recording), and a second leaves.
+        let mut a = app();
+        let mut u = a.latest.clone();
+        u.recording = RecordingStatus { open: Some("recordings/ep.mcap".into()), ..Default::default() };
+        update(&mut a, Msg::Update(Box::new(u)));
+        let mut burst = keys(&"x".repeat(100));
+        burst.push(ctrl('c'));
+        input(&mut a, burst, 0);
+        assert_eq!(a.dialog, Some(Dialog::Ask(Question::Quit)));
+    }
+
+    /// A question opened while the pilot drives hands back first.
+    #[test]
+    fn a_question_opened_in_autonomy_hands_back_first() {
+        for k in [ctrl('c'), KeyEvent::from(KeyCode::Char('q')), KeyEvent::from(KeyCode::Esc)] {
+            let mut a = app();
+            in_mode(&mut a, Mode::Autonomous);
+            let e = update(&mut a, Msg::Key(k));
+            assert_eq!(e, vec![s(SessionCommand::CentreStick), s(SessionCommand::Loop(Request::Disengage))], "{k:?}");
+            assert_eq!(a.dialog, Some(Dialog::Ask(Question::Quit)));
+            assert!(!a.quit);
+        }
+        // Discarding in autonomy: the same.
+        let mut a = app();
+        let mut u = a.latest.clone();
+        u.recording = RecordingStatus { last: Some("recordings/ep.mcap".into()), ..Default::default() };
+        u.record.mode = Mode::Autonomous;
+        update(&mut a, Msg::Update(Box::new(u)));
+        assert!(ch(&mut a, 'u').contains(&s(SessionCommand::Loop(Request::Disengage))));
+        // In manual nothing is sent.
+        let mut a = app();
+        let mut u = a.latest.clone();
+        u.recording = RecordingStatus { open: Some("recordings/ep.mcap".into()), ..Default::default() };
+        update(&mut a, Msg::Update(Box::new(u)));
+        assert!(ch(&mut a, 'q').is_empty());
+    }
+
+    /// Ctrl-\ and Ctrl-Z in raw mode are the terminal's SIGQUIT and SIGTSTP.
+    #[test]
+    fn the_terminal_s_signal_keys_end_or_suspend_through_the_one_ending() {
+        let mut a = app();
+        in_mode(&mut a, Mode::Autonomous);
+        let e = update(&mut a, Msg::Key(ctrl('4')));
+        assert_eq!(e, vec![s(SessionCommand::CentreStick), s(SessionCommand::End(Ending::Sigquit))]);
+        assert!(a.quit && a.ending == Some(Ending::Sigquit));
+        let mut a = app();
+        let e = update(&mut a, Msg::Key(ctrl('\\')));
+        assert!(e.contains(&s(SessionCommand::End(Ending::Sigquit))));
+        let mut a = app();
+        in_mode(&mut a, Mode::Autonomous);
+        let e = update(&mut a, Msg::Key(ctrl('z')));
+        assert_eq!(e, vec![s(SessionCommand::CentreStick), s(SessionCommand::End(Ending::Sigtstp)), Effect::Suspend], "stopped before suspended");
+        assert!(!a.quit);
     }
 }

@@ -15,12 +15,10 @@ mod snapshots;
 
 use std::io;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use futures_util::StreamExt;
-use ratatui::crossterm::event::{Event as TermEvent, EventStream, KeyboardEnhancementFlags, PopKeyboardEnhancementFlags, PushKeyboardEnhancementFlags};
+use ratatui::crossterm::event::{DisableBracketedPaste, EnableBracketedPaste, Event as TermEvent, KeyboardEnhancementFlags, PopKeyboardEnhancementFlags, PushKeyboardEnhancementFlags};
 use ratatui::crossterm::execute;
 use ratatui::crossterm::terminal::supports_keyboard_enhancement;
 
@@ -29,9 +27,10 @@ pub use keys::{Action, KeyMap};
 pub use theme::{ColourDepth, Theme};
 
 use crate::config::Config;
-use crate::control::Request;
+use crate::control::ending::suspend_now;
 use crate::control::session::{SessionCommand, SessionHandle};
-use crate::rig::{EventKind, Frame, Target};
+use crate::control::{Ending, Signals};
+use crate::rig::{EventKind, Frame, Mode, Target};
 
 /// The console redraws at most this often (and only when something changed).
 pub const REDRAW_HZ: f64 = 30.0;
@@ -96,13 +95,11 @@ pub fn load_goal_images(dir: &Path) -> Vec<(Target, Arc<Frame>)> {
 }
 
 /// Runs the console on `handle` until the operator quits or a signal comes.
-/// The terminal is restored on return, on panic, SIGTERM and SIGHUP, and the
-/// rig is told to stop before.
-pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<()> {
-    let signalled = Arc::new(AtomicUsize::new(0));
-    for (i, sig) in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP, signal_hook::consts::SIGINT].into_iter().enumerate() {
-        signal_hook::flag::register_usize(sig, signalled.clone(), i + 1)?;
-    }
+/// Whatever ends it (the quit key, INT, TERM, HUP, QUIT, the terminal
+/// going, a panic) the rig is stopped and any recording closed before the
+/// terminal is restored. The answer is what ended it, for the exit status.
+pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<Ending> {
+    let signals = Signals::install()?;
     let handle = Arc::new(Mutex::new(handle));
     // A panic stops the rig first (then ratatui's hook restores the terminal).
     // try_init: a terminal that cannot be set up is an error, not a panic.
@@ -113,13 +110,14 @@ pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<()> {
         std::panic::set_hook(Box::new(move |info| {
             if let Ok(g) = h.try_lock() {
                 let _ = g.send(SessionCommand::CentreStick);
-                let _ = g.send(SessionCommand::Loop(Request::Stop));
-                let _ = g.send(SessionCommand::Shutdown);
+                let _ = g.send(SessionCommand::End(Ending::ConsoleFailed));
             }
             prev(info);
         }));
     }
     let enhanced = supports_keyboard_enhancement().unwrap_or(false) && execute!(io::stdout(), PushKeyboardEnhancementFlags(KeyboardEnhancementFlags::REPORT_EVENT_TYPES)).is_ok();
+    // A paste comes as one event, not as keystrokes (it is ignored).
+    let _ = execute!(io::stdout(), EnableBracketedPaste);
     let mut opts = opts;
     opts.setup.key_releases = enhanced;
     let no_colour = std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty());
@@ -146,21 +144,40 @@ pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<()> {
     for (t, f) in load_goal_images(&goal_dir) {
         update(&mut app, Msg::GoalImage(t, f));
     }
-    let result = tokio::runtime::Builder::new_current_thread().enable_time().build().and_then(|rt| rt.block_on(event_loop(&mut terminal, &mut app, &handle, &signalled, &opts.config.recordings)));
+    let input = spawn_input_thread()?;
+    let shell = Shell { handle: &handle, signals: &signals, recordings: &opts.config.recordings, enhanced };
+    let result = tokio::runtime::Builder::new_current_thread().enable_time().build().and_then(|rt| rt.block_on(event_loop(&mut terminal, &mut app, &shell, input)));
     // Whatever ended the loop, the rig is at rest before the terminal is given back.
     if !app.quit {
-        let effects = update(&mut app, Msg::Signal("console error"));
-        perform(&mut app, &handle, effects, &opts.config.recordings);
+        let effects = update(&mut app, Msg::End(Ending::ConsoleFailed));
+        shell.perform(&mut app, effects);
     }
-    wait_for_session_end(&handle, Duration::from_millis(500));
+    wait_for_session_end(&handle, Duration::from_millis(1500));
+    leave_terminal(enhanced);
+    result.map(|()| app.ending.unwrap_or(Ending::ConsoleFailed))
+}
+
+/// Gives the terminal back as it was (a suspension, or the end).
+fn leave_terminal(enhanced: bool) {
     if enhanced {
         let _ = execute!(io::stdout(), PopKeyboardEnhancementFlags);
     }
+    let _ = execute!(io::stdout(), DisableBracketedPaste);
     ratatui::restore();
-    result
 }
 
-/// Waits a little for the session to end after Shutdown (it closes the recording and stops the rig).
+/// Takes the terminal again after a suspension.
+fn enter_terminal(terminal: &mut ratatui::DefaultTerminal, enhanced: bool) -> io::Result<()> {
+    ratatui::crossterm::terminal::enable_raw_mode()?;
+    execute!(io::stdout(), ratatui::crossterm::terminal::EnterAlternateScreen, EnableBracketedPaste)?;
+    if enhanced {
+        let _ = execute!(io::stdout(), PushKeyboardEnhancementFlags(KeyboardEnhancementFlags::REPORT_EVENT_TYPES));
+    }
+    terminal.clear()
+}
+
+/// Waits a little for the session to end after its ending (it records the
+/// stopping tick, closes the recording and stops the rig).
 fn wait_for_session_end(handle: &Mutex<SessionHandle>, within: Duration) {
     let start = Instant::now();
     while start.elapsed() < within {
@@ -172,71 +189,198 @@ fn wait_for_session_end(handle: &Mutex<SessionHandle>, within: Duration) {
     }
 }
 
-fn perform(app: &mut App, handle: &Mutex<SessionHandle>, effects: Vec<Effect>, recordings: &Path) {
-    let mut queue = effects;
-    while !queue.is_empty() {
-        let mut next = Vec::new();
-        for e in queue {
-            match e {
-                Effect::Session(c) => {
-                    let shutdown = c == SessionCommand::Shutdown;
-                    let sent = handle.lock().map(|h| h.send(c).is_ok()).unwrap_or(false);
-                    if !sent && !shutdown && !app.quit {
-                        app.note(EventKind::Fault, "the session has ended: quit (q) and start the console again");
+/// Everything the terminal delivered in one read, as the loop takes it.
+type InputBatch = io::Result<Vec<TermEvent>>;
+
+/// The most events one batch holds (a paste of megabytes is many batches,
+/// each a burst).
+const BATCH_MAX: usize = 4096;
+
+/// Reads the terminal on a thread of its own: each batch is all the input
+/// that had arrived (a burst is read whole, never left queued until the
+/// next key). crossterm's /dev/tty source (the `use-dev-tty` feature) polls
+/// level-triggered: its default source read 1 KB at a time on an
+/// edge-triggered poll and left the rest of a burst in the kernel until
+/// another key came.
+fn spawn_input_thread() -> io::Result<tokio::sync::mpsc::UnboundedReceiver<InputBatch>> {
+    use ratatui::crossterm::event::{poll, read};
+    let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+    std::thread::Builder::new().name("console-input".into()).spawn(move || {
+        loop {
+            let batch = read().map(|first| {
+                let mut batch = vec![first];
+                // What is already there (a burst arrives within a millisecond).
+                while batch.len() < BATCH_MAX && poll(Duration::from_millis(1)).unwrap_or(false) {
+                    match read() {
+                        Ok(e) => batch.push(e),
+                        Err(_) => break,
                     }
                 }
-                Effect::ScanRecordings => next.extend(update(app, Msg::Recordings(scan_recordings(recordings)))),
+                batch
+            });
+            let failed = batch.is_err();
+            if tx.send(batch).is_err() || failed {
+                return;
             }
         }
-        queue = next;
+    })?;
+    Ok(rx)
+}
+
+/// What the console's shell holds to carry out effects.
+struct Shell<'a> {
+    handle: &'a Mutex<SessionHandle>,
+    signals: &'a Signals,
+    recordings: &'a Path,
+    enhanced: bool,
+}
+
+impl Shell<'_> {
+    /// Carries out the effects; says whether one asked to suspend.
+    fn perform(&self, app: &mut App, effects: Vec<Effect>) -> bool {
+        let mut queue = effects;
+        let mut suspend = false;
+        while !queue.is_empty() {
+            let mut next = Vec::new();
+            for e in queue {
+                match e {
+                    Effect::Session(c) => {
+                        let ending = matches!(c, SessionCommand::Shutdown | SessionCommand::End(_));
+                        let sent = self.handle.lock().map(|h| h.send(c).is_ok()).unwrap_or(false);
+                        if !sent && !ending && !app.quit {
+                            app.note(EventKind::Fault, "the session has ended: quit (q) and start the console again");
+                        }
+                    }
+                    Effect::ScanRecordings => next.extend(update(app, Msg::Recordings(scan_recordings(self.recordings)))),
+                    Effect::Suspend => suspend = true,
+                }
+            }
+            queue = next;
+        }
+        suspend
+    }
+
+    /// The rig is stopped (the session confirms it, or 300 ms pass): the
+    /// terminal goes back to the shell and the process stops until continued.
+    fn suspend(&self, terminal: &mut ratatui::DefaultTerminal, app: &mut App) -> io::Result<()> {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_millis(300) {
+            let u = self.handle.lock().ok().and_then(|h| h.take_update());
+            if let Some(u) = u {
+                let stopped = u.record.mode == Mode::Stopped;
+                update(app, Msg::Update(Box::new(u)));
+                if stopped {
+                    break;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        leave_terminal(self.enhanced);
+        println!("cathnav: suspended with the rig stopped; `fg` brings the console back (re-arm to drive)");
+        suspend_now();
+        enter_terminal(terminal, self.enhanced)?;
+        app.camera.invalidate();
+        app.note(EventKind::Info, "back from the suspension: the rig is stopped; re-arm to drive");
+        Ok(())
     }
 }
 
-async fn event_loop(terminal: &mut ratatui::DefaultTerminal, app: &mut App, handle: &Mutex<SessionHandle>, signalled: &AtomicUsize, recordings: &Path) -> io::Result<()> {
+/// Splits a turn's terminal events into the input message and resizes.
+fn input_message(events: Vec<TermEvent>) -> (Msg, Option<(u16, u16)>) {
+    let mut keys = Vec::new();
+    let mut pasted = 0;
+    let mut resize = None;
+    for e in events {
+        match e {
+            TermEvent::Key(k) => keys.push(k),
+            TermEvent::Paste(text) => pasted += text.chars().count(),
+            TermEvent::Resize(w, h) => resize = Some((w, h)),
+            _ => {}
+        }
+    }
+    (Msg::Input { keys, pasted }, resize)
+}
+
+async fn event_loop(terminal: &mut ratatui::DefaultTerminal, app: &mut App, shell: &Shell<'_>, mut input: tokio::sync::mpsc::UnboundedReceiver<InputBatch>) -> io::Result<()> {
     let start = Instant::now();
     let effects = app.start();
-    perform(app, handle, effects, recordings);
-    let mut events = EventStream::new();
+    shell.perform(app, effects);
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / REDRAW_HZ));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let dirty = AtomicBool::new(true);
+    let mut dirty = true;
+    let mut input_open = true;
     while !app.quit {
-        let effects = tokio::select! {
-            ev = events.next() => match ev {
-                Some(Ok(TermEvent::Key(k))) => { dirty.store(true, Ordering::Relaxed); update(app, Msg::Key(k)) }
-                Some(Ok(TermEvent::Resize(w, h))) => { dirty.store(true, Ordering::Relaxed); update(app, Msg::Resize { width: w, height: h }) }
-                Some(Ok(_)) => Vec::new(),
-                Some(Err(e)) => return Err(e),
-                None => update(app, Msg::Signal("the terminal closed")),
-            },
+        let mut effects = tokio::select! {
+            batch = input.recv(), if input_open => {
+                // Every batch already there: all the input of this turn at once.
+                let mut events = Vec::new();
+                let mut ended = None;
+                let mut next = batch;
+                loop {
+                    match next {
+                        Some(Ok(b)) => events.extend(b),
+                        Some(Err(e)) => ended = Some(Err(e)),
+                        None => ended = Some(Ok(())),
+                    }
+                    match input.try_recv() {
+                        Ok(b) => next = Some(b),
+                        Err(_) => break,
+                    }
+                }
+                dirty = true;
+                let (msg, resize) = input_message(events);
+                let mut out = update(app, msg);
+                if let Some((width, height)) = resize {
+                    out.extend(update(app, Msg::Resize { width, height }));
+                }
+                match ended {
+                    Some(Err(e)) if !app.quit => {
+                        out.extend(update(app, Msg::End(Ending::ConsoleFailed)));
+                        shell.perform(app, out);
+                        return Err(e);
+                    }
+                    Some(_) => {
+                        input_open = false;
+                        out.extend(update(app, Msg::End(Ending::TerminalClosed)));
+                    }
+                    None => {}
+                }
+                out
+            }
             _ = tick.tick() => {
                 let mut out = Vec::new();
-                match signalled.swap(0, Ordering::Relaxed) {
-                    0 => {}
-                    1 => out.extend(update(app, Msg::Signal("SIGTERM"))),
-                    2 => out.extend(update(app, Msg::Signal("SIGHUP"))),
-                    _ => out.extend(update(app, Msg::Signal("SIGINT"))),
+                if let Some(e) = shell.signals.take() {
+                    out.extend(update(app, Msg::End(e)));
                 }
-                let (u, evs) = match handle.lock() {
+                let (u, evs) = match shell.handle.lock() {
                     Ok(h) => (h.take_update(), h.drain_events()),
                     Err(_) => (None, Vec::new()),
                 };
                 if let Some(u) = u {
                     out.extend(update(app, Msg::Update(Box::new(u))));
-                    dirty.store(true, Ordering::Relaxed);
+                    dirty = true;
                 }
                 for e in evs {
                     out.extend(update(app, Msg::Event(e)));
-                    dirty.store(true, Ordering::Relaxed);
+                    dirty = true;
                 }
                 out.extend(update(app, Msg::Tick { now_s: start.elapsed().as_secs_f64() }));
-                if dirty.swap(false, Ordering::Relaxed) {
+                if std::mem::take(&mut dirty) {
                     terminal.draw(|f| view::draw(app, f))?;
                 }
                 out
             }
         };
-        perform(app, handle, effects, recordings);
+        // A signal that came while the input was handled acts this turn too.
+        if !app.quit
+            && let Some(e) = shell.signals.take()
+        {
+            effects.extend(update(app, Msg::End(e)));
+        }
+        if shell.perform(app, effects) {
+            shell.suspend(terminal, app)?;
+            dirty = true;
+        }
     }
     Ok(())
 }

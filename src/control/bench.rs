@@ -207,10 +207,16 @@ pub fn run_override_bench(n: usize, checkpoint: Option<&Path>, lock_dir: &Path, 
     Ok(out)
 }
 
-/// Runs a session for `seconds` and reports its tick lateness.
-pub fn run_jitter_bench(cfg: SessionConfig, seconds: f64) -> Result<SessionReport, String> {
+/// Runs a session for `seconds` and reports its tick lateness; an ending
+/// signal (`ended` says which came) ends it early through the session's ending.
+pub fn run_jitter_bench(cfg: SessionConfig, seconds: f64, ended: impl Fn() -> Option<super::Ending>) -> Result<(SessionReport, Option<super::Ending>), String> {
     let (h, j) = Session::spawn(cfg).map_err(|e| e.to_string())?;
-    std::thread::sleep(Duration::from_secs_f64(seconds));
-    let _ = h.send(SessionCommand::Shutdown);
-    j.join().map_err(|_| "the loop thread panicked".to_string())
+    let t0 = std::time::Instant::now();
+    let mut why = None;
+    while t0.elapsed().as_secs_f64() < seconds && why.is_none() {
+        std::thread::sleep(Duration::from_millis(10).min(Duration::from_secs_f64(seconds)));
+        why = ended();
+    }
+    let _ = h.send(why.map_or(SessionCommand::Shutdown, SessionCommand::End));
+    j.join().map(|r| (r, why)).map_err(|_| "the loop thread panicked".to_string())
 }

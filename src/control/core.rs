@@ -59,6 +59,9 @@ pub enum Request {
     /// Back to manual from autonomy or replay, at the operator's wish.
     Disengage,
     Stop,
+    /// The process is ending (or suspending): zero command and stopped, the
+    /// ending as the reason (not the stop key's).
+    End(super::ending::Ending),
     ReArm,
     PolicyLoaded(bool),
 }
@@ -301,6 +304,16 @@ impl ControlLoop {
             }
             Request::Stop => {
                 self.set_mode(Mode::Stopped, Some(Fault::OperatorStop));
+                self.gate.reset();
+                Ok(())
+            }
+            Request::End(e) => {
+                // Already stopped (by the stop key, a fault): the ending is
+                // still the last reason, so the record says why it ended.
+                if self.mode == Mode::Stopped {
+                    self.last_reason = Some(Fault::Ended(e));
+                }
+                self.set_mode(Mode::Stopped, Some(Fault::Ended(e)));
                 self.gate.reset();
                 Ok(())
             }

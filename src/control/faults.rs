@@ -4,6 +4,8 @@ use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
+pub use super::ending::Ending;
+
 /// Something went wrong (or the operator took over).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -36,6 +38,9 @@ pub enum Fault {
     /// (beyond 1 + `range_margin`): the recording is damaged, and a damaged
     /// recording must not drive the rig at full speed.
     ReplayOutOfRange,
+    /// The process is ending (a signal, the terminal gone, the operator
+    /// leaving) or suspending: zero command and stopped, with the reason.
+    Ended(Ending),
 }
 
 /// What a fault does.
@@ -51,7 +56,7 @@ pub enum FaultAction {
 }
 
 impl Fault {
-    pub const ALL: [Fault; 13] = [
+    pub const ALL: [Fault; 14] = [
         Fault::Override,
         Fault::OperatorStop,
         Fault::StaleFrame,
@@ -65,6 +70,7 @@ impl Fault {
         Fault::RigFault,
         Fault::RecordingFailed,
         Fault::ReplayOutOfRange,
+        Fault::Ended(Ending::Sighup),
     ];
 
     /// The fault table: the one place that decides what a fault does.
@@ -86,6 +92,7 @@ impl Fault {
             Fault::RigFault => Stop,
             Fault::RecordingFailed => Ignore,
             Fault::ReplayOutOfRange => HandBack,
+            Fault::Ended(_) => Stop,
         }
     }
 
@@ -104,6 +111,7 @@ impl Fault {
             Fault::RigFault => "the rig reports a fault",
             Fault::RecordingFailed => "recording stopped on a write error",
             Fault::ReplayOutOfRange => "the recording holds a command that is not a number or past full deflection (damaged); replay ended",
+            Fault::Ended(e) => e.describe(),
         }
     }
 }

@@ -20,6 +20,7 @@ use super::bridge::PilotBridge;
 use super::camio::CameraThread;
 use super::clock::{Clock, MockClock};
 use super::core::{ControlLoop, LoopConfig, LoopEvent, Request, TickInputs, TickOutcome};
+use super::ending::Ending;
 use super::episodes::Episodes;
 use super::faults::Fault;
 use super::open::new_sim;
@@ -209,7 +210,7 @@ impl Runtime {
         let now_s = self.clock.now().as_secs_f64();
         match c {
             SessionCommand::Loop(r) => {
-                if matches!(r, Request::Disengage | Request::Stop) {
+                if matches!(r, Request::Disengage | Request::Stop | Request::End(_)) {
                     self.cancel_engage();
                 }
                 match r {
@@ -246,6 +247,7 @@ impl Runtime {
             SessionCommand::ReplayStep => self.replay_step(),
             SessionCommand::LoadPolicy(dir) => self.load_policy(dir),
             SessionCommand::Shutdown => self.shutdown(),
+            SessionCommand::End(e) => self.end(e),
         }
     }
 
@@ -277,14 +279,41 @@ impl Runtime {
         }
     }
 
+    /// The one way a session ends (or suspends) for a reason: the stick let
+    /// go, zero command and stopped with the reason, that stopping tick run
+    /// (so a recording's last tick is it), then, for an ending, the
+    /// recording closed naming the reason and the session over. A
+    /// suspension stops and records but leaves the session (and its
+    /// recording) open: re-arming takes the operator.
+    fn end(&mut self, e: Ending) {
+        if self.ended {
+            return;
+        }
+        self.stick.centre();
+        self.cancel_engage();
+        self.request(Request::End(e));
+        let u = self.step();
+        debug_assert_eq!(u.record.mode, Mode::Stopped);
+        if e.ends() {
+            self.note(EventKind::ModeChange, format!("{e}: the rig is stopped and the session ends"));
+            self.shutdown_because(&format!("the session ended: {e}"));
+        } else {
+            self.note(EventKind::ModeChange, format!("{e}: the rig is stopped; re-arm to drive on"));
+        }
+    }
+
     fn shutdown(&mut self) {
+        self.shutdown_because("the session ended");
+    }
+
+    fn shutdown_because(&mut self, why: &str) {
         if self.ended {
             return;
         }
         self.stick.centre();
         self.send_command(JoystickState::ZERO);
         self.rig.stop();
-        if self.stop_recording("the session ended", EpisodeOutcome::Unmarked) {
+        if self.stop_recording(why, EpisodeOutcome::Unmarked) {
             // Wait (briefly) for the episode to be closed, so its event is the last word.
             let t0 = std::time::Instant::now();
             while t0.elapsed() < Duration::from_secs(5) {

@@ -60,6 +60,10 @@ pub enum SessionCommand {
     LoadPolicy(PathBuf),
     /// Bring the rig to rest, close any recording, and end the session.
     Shutdown,
+    /// A signal, the terminal gone or the operator leaving: stop with that
+    /// reason (the stopping tick recorded), close any recording naming it,
+    /// and end the session; SIGTSTP's stops and leaves the session open.
+    End(super::ending::Ending),
 }
 
 /// The loop's health, as the status line shows it.
