@@ -126,7 +126,9 @@ pub struct CacheArgs {
     /// The head preset the encoder pairs with: paper (ViT-S/14), demo, small.
     #[arg(long, default_value = "demo")]
     pub preset: String,
-    /// Encoder: `synthetic:SEED` (the preset's shape) or a DINOv2 weights file.
+    /// Encoder: `synthetic:SEED` (the preset's shape), a DINOv2 weights
+    /// file, or `truth` (the simulator's ground truth in place of frame
+    /// tokens: the ceiling of perception, simulated recordings only).
     #[arg(long)]
     pub encoder: Option<String>,
     /// Encode a frame every N ticks (and each episode's last), for windows
@@ -153,6 +155,8 @@ pub struct TrainArgs {
     /// An ablation of Table III to train instead of the full model.
     #[arg(long, value_enum, default_value = "full")]
     pub variant: Variant,
+    /// Encoder: `synthetic:SEED`, a DINOv2 weights file, or `truth` (the
+    /// simulator's ground truth in place of frame tokens: the ceiling).
     #[arg(long)]
     pub encoder: Option<String>,
     /// The checkpoint folder to write (and resume from).
@@ -440,6 +444,8 @@ fn encoder_of(preset: &str, spec: Option<&str>) -> anyhow::Result<EncoderSource>
     let config = EncoderConfig::for_preset(preset);
     match spec {
         None => Ok(EncoderSource::Synthetic { seed: 1, config }),
+        // The ceiling: the simulator's ground truth in place of frame tokens.
+        Some("truth") => Ok(EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config }),
         Some(s) => match s.strip_prefix("synthetic:") {
             Some(seed) => Ok(EncoderSource::Synthetic { seed: seed.parse().with_context(|| format!("encoder `{s}`: the seed must be a whole number"))?, config }),
             None => {

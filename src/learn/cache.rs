@@ -379,6 +379,17 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             anatomy: info.meta.anatomy(),
         };
         let relabelled = info.meta.labels == crate::record::Labels::Stick;
+        // The ceiling's cache: each frame's tokens are the simulator's truth
+        // of it, rebuilt from the ticks (no frame is decoded).
+        let mut truth = match source {
+            EncoderSource::Truth { .. } if info.meta.source != "simulator" => {
+                return Err(LearnError::file(&info.path, format!("was recorded on {}, not the simulated rig: ground-truth tokens (`--encoder truth`) need simulated recordings", info.meta.source)));
+            }
+            EncoderSource::Truth { .. } => Some(crate::sim::truth::TruthReplay::new(&info.meta.config_json, info.meta.seed, info.meta.scenario).map_err(|e| LearnError::file(&info.path, e))?),
+            _ => None,
+        };
+        // A frame's truth is its following tick's (the positions the frame shows).
+        let (mut awaiting, mut truth_tokens, mut skipped_truth): (Option<bool>, Vec<f32>, Option<Vec<f32>>) = (None, Vec::new(), None);
         let mut labels = Vec::new();
         let mut pending: Vec<Frame> = Vec::new();
         let encode = |pending: &mut Vec<Frame>, out: &mut std::fs::File| -> Result<u64> {
@@ -403,7 +414,17 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 Item::Frame(f) => {
                     read += 1;
                     have_frame = true;
-                    if !(read - 1).is_multiple_of(frame_step) {
+                    let keep = (read - 1).is_multiple_of(frame_step);
+                    if truth.is_some() {
+                        awaiting = Some(keep);
+                        if keep {
+                            skipped_truth = None;
+                            ep.frames += 1;
+                            progress.advance(1);
+                        }
+                        continue;
+                    }
+                    if !keep {
                         // Decoded only if it turns out to be the last (the goal image).
                         skipped = Some(f);
                         continue;
@@ -416,7 +437,17 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                         progress.advance(k);
                     }
                 }
-                Item::Tick(t) if have_frame => {
+                Item::Tick(t) if have_frame || truth.is_some() => {
+                    if let Some(tr) = &mut truth {
+                        tr.follow(t.positions);
+                        if let Some(keep) = awaiting.take() {
+                            let tok = tr.tokens(p, d).map_err(|e| LearnError::file(&info.path, e))?;
+                            if keep { truth_tokens.extend(tok) } else { skipped_truth = Some(tok) }
+                        }
+                        if !have_frame {
+                            continue;
+                        }
+                    }
                     ep.states.push(t.commanded.to_array());
                     if let Some(p) = &mut ep.positions {
                         p.push(crate::policy::checkpoint::position_array(&t.positions));
@@ -431,6 +462,28 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 }
                 _ => {}
             }
+        }
+        if let Some(tr) = &mut truth {
+            // A last frame with no tick after it shows the catheter as it stands.
+            if let Some(keep) = awaiting.take() {
+                let tok = tr.tokens(p, d).map_err(|e| LearnError::file(&info.path, e))?;
+                if keep { truth_tokens.extend(tok) } else { skipped_truth = Some(tok) }
+            }
+            if let Some(tok) = skipped_truth.take() {
+                truth_tokens.extend(tok);
+                ep.frames += 1;
+                if let Some(last) = ep.frame_of_tick.last_mut() {
+                    *last = (ep.frames - 1) as u32;
+                }
+            }
+            if truth_tokens.len() != ep.frames as usize * (p * d) as usize {
+                return Err(LearnError::file(&info.path, format!("{} frames but {} frames of ground truth", ep.frames, truth_tokens.len() / (p * d).max(1) as usize)));
+            }
+            let t = Tensor::from_slice(&truth_tokens).to_kind(Kind::Half).contiguous();
+            let n = t.numel();
+            let mut buf = vec![0u8; n * 2];
+            t.copy_data_u8(&mut buf, n);
+            out.write_all(&buf).map_err(|e| LearnError::write(&tokens_path, format!("cannot write: {e} (free disk space)")))?;
         }
         if let Some(f) = skipped {
             // The episode's last frame, its goal image: encoded, and its tick's frame.
@@ -497,6 +550,42 @@ mod tests {
 
     fn dataset(dir: &Path, targets: &str) -> Dataset {
         super::super::test_dataset(dir, 1, targets)
+    }
+
+    /// The ceiling's cache: each frame's tokens are the simulator's truth
+    /// of it, rebuilt from the recorded ticks, equal to a live run's of the
+    /// same seed frame for frame (what the lockstep trial feeds the head).
+    #[test]
+    fn a_truth_cache_holds_each_frame_s_ground_truth_as_a_live_run_has_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = dataset(&tmp.path().join("data"), "P4");
+        let src = EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config: EncoderConfig::DEMO };
+        let root = tmp.path().join("cache");
+        let c = FeatureCache::open_or_build(&ds, &root, &src, &mut Quiet).unwrap();
+        let e = &c.index.episodes[0];
+        let meta = &ds.episodes[0].meta;
+        let cfg: crate::sim::SimConfig = serde_json::from_str(&meta.config_json).unwrap();
+        let ph = cfg.phantom().unwrap();
+        let mut live = crate::sim::ExpertEpisode::new(cfg, ph.clone(), meta.scenario, meta.seed, false).unwrap();
+        let mut view = crate::sim::truth::TruthView::new(&cfg, ph, meta.seed, meta.scenario);
+        let (p, d) = (EncoderConfig::DEMO.tokens(), EncoderConfig::DEMO.dim);
+        let mut n = 0;
+        while let Some(t) = live.next_tick() {
+            let want = Tensor::from_slice(&view.tokens(&t.state, p, d).unwrap()).reshape([p, d]).to_kind(Kind::Half).to_kind(Kind::Float);
+            let got = c.gather(&[e.frame(t.index as usize)]).get(0);
+            assert!(got.equal(&want), "tick {}", t.index);
+            n += 1;
+        }
+        assert_eq!(n, e.ticks());
+        // Sparse: the same truth at every third tick and the last.
+        let third = FeatureCache::open_or_build_every(&ds, &root, &src, 3, &mut Quiet).unwrap();
+        let t3 = &third.index.episodes[0];
+        for tick in (0..e.ticks()).step_by(3).chain([e.ticks() - 1]) {
+            assert!(c.gather(&[e.frame(tick)]).equal(&third.gather(&[t3.frame(tick)])), "tick {tick}");
+        }
+        // A truth encoder refuses pictures.
+        let enc = Encoder::from_source(&src, Path::new("."), Device::Cpu).unwrap();
+        assert!(enc.is_truth() && enc.forward(&Tensor::zeros([1, 3, 112, 112], (Kind::Float, Device::Cpu))).is_err());
     }
 
     /// Every third frame (and each episode's last) for a window at 10 fps

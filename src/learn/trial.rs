@@ -29,6 +29,7 @@ use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
 use crate::record::{EpisodeRecorder, ImageFormat, Labels};
 use crate::rig::{CommandSource, Event, EventKind, Frame, JoystickState, Target, TickRecord};
 use crate::sim::geom::Vec2;
+use crate::sim::truth::TruthView;
 use crate::sim::{CameraConfig, Expert, Phantom, SimConfig, SimRig, goal_view, sub_seed};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
@@ -45,6 +46,40 @@ trait StepPolicy {
     fn push(&mut self, frame: &Frame, state: TickState) -> Result<()>;
     /// The plan for the ticks after the newest frame (one command, or a horizon head's K).
     fn plan(&mut self) -> Result<Vec<JoystickState>>;
+    /// The ground-truth tokens' shape (tokens, dim) for a pilot that reads
+    /// the simulator's truth in place of frames (`EncoderSource::Truth`).
+    fn truth_shape(&self) -> Option<(i64, i64)> {
+        None
+    }
+    /// Adds frame k as its ground-truth tokens [P, d], and tick k's state.
+    fn push_truth(&mut self, _tokens: &Tensor, _state: TickState) -> Result<()> {
+        Err(LearnError::Input("this pilot reads camera frames, not ground truth".into()))
+    }
+}
+
+/// The ceiling: the head reading the simulator's truth of each frame.
+struct TruthStepper {
+    core: EngineCore,
+    shape: (i64, i64),
+}
+impl StepPolicy for TruthStepper {
+    fn push(&mut self, _frame: &Frame, _state: TickState) -> Result<()> {
+        Err(LearnError::Input(crate::policy::encoder::TRUTH_ONLY.into()))
+    }
+    fn plan(&mut self) -> Result<Vec<JoystickState>> {
+        Ok(self.core.plan()?)
+    }
+    fn truth_shape(&self) -> Option<(i64, i64)> {
+        Some(self.shape)
+    }
+    fn push_truth(&mut self, tokens: &Tensor, state: TickState) -> Result<()> {
+        Ok(self.core.push_tokens(tokens, state)?)
+    }
+}
+
+/// Ground-truth tokens as the cache keeps them (through f16), [P, d].
+fn truth_tensor(v: Vec<f32>, (p, d): (i64, i64)) -> Tensor {
+    Tensor::from_slice(&v).reshape([p, d]).to_kind(Kind::Half).to_kind(Kind::Float)
 }
 
 struct DinoStepper(EngineCore);
@@ -258,11 +293,12 @@ pub fn run_trials(model: &Model, o: &TrialOptions, mut on_run: impl FnMut(&RunRe
             // target): a policy that reaches the target from one render of
             // it and not from another is fragile, and one goal for every run
             // would hide that (the rig's seed alone changes only the camera's noise).
-            let goal = goal_view(&o.sim, phantom.clone(), t, sub_seed(o.seed, &format!("goal/{t}/{r}")))?;
+            let goal_seed = sub_seed(o.seed, &format!("goal/{t}/{r}"));
+            let goal = goal_view(&o.sim, phantom.clone(), t, goal_seed)?;
             let goal = seen(&goal, o.frames_as_recorded)?.into_owned();
             let seed = sub_seed(o.seed, &format!("trial/{t}/{r}"));
             let res = match o.mode {
-                TrialMode::Lockstep => lockstep(model, o, &phantom, t, &goal, r, seed)?,
+                TrialMode::Lockstep => lockstep(model, o, &phantom, t, (&goal, goal_seed), r, seed)?,
                 TrialMode::Realtime => realtime(model, o, &phantom, t, &goal, r, seed)?,
             };
             on_run(&res);
@@ -493,8 +529,16 @@ impl RunResult {
     }
 }
 
-fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, goal: &Frame, run: usize, seed: u64) -> Result<RunResult> {
+fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, (goal, goal_seed): (&Frame, u64), run: usize, seed: u64) -> Result<RunResult> {
     let mut pilot: Box<dyn StepPolicy> = match model {
+        Model::Dino { policy, .. } if policy.encoder.is_truth() => {
+            // The goal's truth: the catheter where the scripted expert leaves it, under the goal run's camera.
+            let shape = (policy.encoder.config.tokens(), policy.encoder.config.dim);
+            let at = crate::sim::goal_state(&o.sim, phantom.clone(), t, goal_seed)?;
+            let tokens = TruthView::new(&o.sim, phantom.clone(), goal_seed, t).tokens(&at, shape.0, shape.1).map_err(LearnError::Input)?;
+            let core = EngineCore::new(policy, &truth_tensor(tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
+            Box::new(TruthStepper { core, shape })
+        }
         Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_tokens(policy, goal)?, Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?)),
         Model::Lstm { lstm, toml } => Box::new(LstmStepper { lstm, stats: toml.stats, states: Vec::new() }),
     };
@@ -527,10 +571,23 @@ fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
     let mut cpu = Vec::new();
+    // A ceiling pilot reads each frame's truth, taken as it is rendered (before the tick moves the rig).
+    let shape = pilot.truth_shape();
+    let mut view = shape.map(|_| TruthView::new(&o.sim, phantom.clone(), seed, t));
+    let mut truth_now = |r: &Run| -> Result<Option<Tensor>> {
+        match (&mut view, shape) {
+            (Some(v), Some(sh)) => Ok(Some(truth_tensor(v.tokens(&r.rig.state(), sh.0, sh.1).map_err(LearnError::Input)?, sh))),
+            _ => Ok(None),
+        }
+    };
     // Tick 0 in manual mode with a zero stick: the camera is seen, then the operator engages.
     r.rig.render(&mut r.frame);
+    let truth = truth_now(&r)?;
     let c0 = r.tick(clock.now(), None)?;
-    pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c0)?;
+    match &truth {
+        Some(tok) => pilot.push_truth(tok, c0)?,
+        None => pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c0)?,
+    }
     let mut next = Proposal::new(1, &pilot.plan()?, Duration::ZERO);
     let mut plans = 1u64;
     r.lp.request(Request::EngageAutonomy { goal: t, confirmed: true }).map_err(|e| LearnError::Input(format!("the control loop refused autonomy: {e}")))?;
@@ -539,6 +596,7 @@ fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t
     while !reached && k < max_ticks && r.lp.mode() == Mode::Autonomous {
         clock.advance(dt);
         r.rig.render(&mut r.frame);
+        let truth = truth_now(&r)?;
         // The simulator waited for the policy: its answer is on time.
         let c = r.tick(clock.now(), Some(next))?;
         reached = r.rig.reached(t);
@@ -553,7 +611,10 @@ fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t
         }
         let (s, c0) = (Instant::now(), thread_cpu_ms());
         if push {
-            pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c)?;
+            match &truth {
+                Some(tok) => pilot.push_truth(tok, c)?,
+                None => pilot.push(&*seen(&r.frame, o.frames_as_recorded)?, c)?,
+            }
         }
         if replan {
             // Planned from tick `at`'s frame: its first command is for the next tick.
@@ -582,6 +643,9 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let Model::Dino { policy, .. } = model else {
         return Err(LearnError::Input("real-time trials run DINO-CVA checkpoints (the LSTM has no worker thread); use --mode lockstep".into()));
     };
+    if policy.encoder.is_truth() {
+        return Err(LearnError::Input(crate::policy::encoder::TRUTH_ONLY.into()));
+    }
     let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, Some(t), o.device, o.precision)?;
     let clock = Arc::new(SystemClock::new());
     let mut r = Run::new(o, phantom, t, run, seed, clock.clone(), plan_rules(model))?;
@@ -870,6 +934,24 @@ mod tests {
         let e = Cadence::of(10.0, 30.0, 4).unwrap_err().to_string();
         assert!(e.contains("multiple of") && e.contains('3'), "{e}");
         assert!(Cadence::of(7.0, 30.0, 1).is_err());
+    }
+
+    /// The ceiling: a head on ground-truth tokens runs in lockstep, fed the
+    /// truth of each frame; real time (a camera) refuses it by name.
+    #[test]
+    fn a_ground_truth_policy_drives_in_lockstep_and_real_time_refuses_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let src = crate::policy::encoder::EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config: crate::policy::EncoderConfig::TINY };
+        Policy::new("small", crate::policy::HeadConfig::small(), src, Device::Cpu).unwrap().save(tmp.path()).unwrap();
+        let model = Model::load(tmp.path(), Device::Cpu).unwrap();
+        let Model::Dino { policy, .. } = &model else { panic!("DINO-CVA") };
+        assert!(policy.encoder.is_truth());
+        let o = TrialOptions { targets: vec![Target::new(3).unwrap()], traces: false, ..one_run(1.0) };
+        let runs = run_trials(&model, &o, |_| {}).unwrap();
+        assert_eq!(runs.len(), 1);
+        assert!(runs[0].time_s > 0.5, "it drove to the timeout: {:?}", runs[0]);
+        let e = run_trials(&model, &TrialOptions { mode: TrialMode::Realtime, ..o }, |_| {}).unwrap_err().to_string();
+        assert!(e.contains("ground truth"), "{e}");
     }
 
     /// One lockstep run on the default simulator; tests change what they test.

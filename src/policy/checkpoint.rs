@@ -304,7 +304,7 @@ impl PolicyToml {
             }
             spread_ok("[goal_stats]", &g.mean, &g.std)?;
         }
-        if let EncoderSource::Synthetic { config, .. } | EncoderSource::File { config: Some(config), .. } = &self.encoder {
+        if let Some(config) = self.encoder.config() {
             config.check().map_err(|e| format!("[encoder]: {e}"))?;
         }
         Ok(())

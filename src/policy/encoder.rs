@@ -142,6 +142,31 @@ pub enum EncoderSource {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         config: Option<EncoderConfig>,
     },
+    /// The simulator's ground truth in place of frame tokens
+    /// (`sim::truth::TruthView::tokens`, layout `version`): the ceiling of
+    /// perception, on a simulated rig in lockstep only. `config` gives the
+    /// tokens' shape (its weights are none).
+    Truth { version: u32, config: EncoderConfig },
+}
+
+/// The layout of the ground-truth tokens (`EncoderSource::Truth`).
+pub const TRUTH_VERSION: u32 = 1;
+
+/// Why a ground-truth policy cannot see a camera.
+pub const TRUTH_ONLY: &str = "this policy reads the simulator's ground truth (encoder kind `truth`), not camera frames: run it with `cathnav trial --mode lockstep` on the simulated rig";
+
+impl EncoderSource {
+    /// Its tokens' shape, where the source says it.
+    pub fn config(&self) -> Option<EncoderConfig> {
+        match self {
+            EncoderSource::Synthetic { config, .. } | EncoderSource::Truth { config, .. } => Some(*config),
+            EncoderSource::File { config, .. } => *config,
+        }
+    }
+
+    pub fn is_truth(&self) -> bool {
+        matches!(self, EncoderSource::Truth { .. })
+    }
 }
 
 /// How the position embeddings are resampled to the input's patch grid.
@@ -220,6 +245,8 @@ pub struct Encoder {
     norm: (Tensor, Tensor),
     device: Device,
     kind: Kind,
+    /// Ground truth stands in for it: it refuses images (`TRUTH_ONLY`).
+    truth: bool,
 }
 
 /// Reads a weights file into named tensors (safetensors; `.pth`/`.pt` through
@@ -345,6 +372,14 @@ impl Encoder {
         match src {
             EncoderSource::Synthetic { seed, config } => Self::synthetic(*seed, *config, device),
             EncoderSource::File { path, config } => Self::load(&base.join(path), *config, device),
+            EncoderSource::Truth { config, .. } => {
+                config.check()?;
+                // Its shape alone: no blocks to run, and images are refused.
+                let mut e = Self::synthetic(0, EncoderConfig { depth: 0, ..*config }, device)?;
+                e.config = *config;
+                e.truth = true;
+                Ok(e)
+            }
         }
     }
 
@@ -371,7 +406,7 @@ impl Encoder {
                 Block { norm1: pair(&b("norm1")), qkv: pair(&b("attn.qkv")), proj: pair(&b("attn.proj")), ls1: get(&b("ls1.gamma")), norm2: pair(&b("norm2")), fc1: pair(&b("mlp.fc1")), fc2: pair(&b("mlp.fc2")), ls2: get(&b("ls2.gamma")) }
             })
             .collect();
-        Ok(Encoder { config, interpolation, cls: get("cls_token"), pos, patch: pair("patch_embed.proj"), blocks, norm: pair("norm"), weights: w, device, kind: Kind::Float })
+        Ok(Encoder { config, interpolation, cls: get("cls_token"), pos, patch: pair("patch_embed.proj"), blocks, norm: pair("norm"), weights: w, device, kind: Kind::Float, truth: false })
     }
 
     /// A copy computing in `kind` (Float or BFloat16) on `device`.
@@ -389,6 +424,7 @@ impl Encoder {
             norm: p(&self.norm),
             device,
             kind,
+            truth: self.truth,
         }
     }
 
@@ -403,6 +439,11 @@ impl Encoder {
     }
     pub fn kind(&self) -> Kind {
         self.kind
+    }
+
+    /// Ground truth stands in for this encoder (`EncoderSource::Truth`).
+    pub fn is_truth(&self) -> bool {
+        self.truth
     }
 
     /// The canonical weights (official names), e.g. to save a synthetic encoder.
@@ -424,6 +465,9 @@ impl Encoder {
     // `t += ..` on a Tensor adds in place; the residual sums stay out of place.
     #[allow(clippy::assign_op_pattern)]
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.truth {
+            return Err(PolicyError::Input(TRUTH_ONLY.into()));
+        }
         let c = self.config;
         let s = x.size();
         if s.len() != 4 || s[1] != 3 || s[2] != c.image || s[3] != c.image {

@@ -113,7 +113,31 @@ impl Catheter {
             v *= cfg.catheter.contact_slowdown;
         }
         let travel = cfg.limits.translation_mm;
-        let mut depth = travel.clamp(self.positions.translation_mm + v * dt);
+        let (depth, dead_end) = self.walk_to(cfg, phantom, travel.clamp(self.positions.translation_mm + v * dt));
+        self.positions.translation_mm = depth;
+
+        let contact = v > 0.0 && (dead_end || self.tip_pressed(cfg, phantom));
+        if contact && !self.in_contact {
+            self.contacts += 1;
+        }
+        self.in_contact = contact;
+    }
+
+    /// Puts the catheter at recorded positions, as the step that reached
+    /// them did (rotation and knob first, then the depth through the
+    /// junctions on the way): replaying a simulated recording's ticks in
+    /// order rebuilds each tick's catheter, branches included.
+    pub fn follow(&mut self, cfg: &SimConfig, phantom: &Phantom, p: AxisPositions) {
+        self.positions.rotation_deg = p.rotation_deg;
+        self.positions.knob_deg = p.knob_deg;
+        let (depth, _) = self.walk_to(cfg, phantom, p.translation_mm);
+        self.positions.translation_mm = depth;
+    }
+
+    /// Moves the tip to insertion depth `depth` along its path: into the
+    /// branch it points into at each bifurcation, out of those it backs out
+    /// of. Returns the depth reached and whether a vessel's end stopped it.
+    fn walk_to(&mut self, cfg: &SimConfig, phantom: &Phantom, mut depth: f64) -> (f64, bool) {
         let mut dead_end = false;
         // Advance through bifurcations: the tip enters the branch it points into.
         loop {
@@ -134,13 +158,7 @@ impl Catheter {
         while self.path.len() > 1 && depth < phantom.vessels[self.vessel()].start_mm {
             self.path.pop();
         }
-        self.positions.translation_mm = depth;
-
-        let contact = v > 0.0 && (dead_end || self.tip_pressed(cfg, phantom));
-        if contact && !self.in_contact {
-            self.contacts += 1;
-        }
-        self.in_contact = contact;
+        (depth, dead_end)
     }
 
     /// The free tip would sit outside the lumen: it presses on the wall.

@@ -9,6 +9,7 @@ pub mod geom;
 pub mod phantom;
 pub mod render;
 pub mod sheet;
+pub mod truth;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -421,6 +422,14 @@ pub fn goal_view(cfg: &SimConfig, phantom: Arc<Phantom>, target: Target, seed: u
     let mut f = Frame::default();
     ep.rig.render(&mut f);
     Ok(f)
+}
+
+/// The catheter as the scripted expert leaves it at `target` (`goal_view`'s
+/// state, without the picture): the goal's ground truth.
+pub fn goal_state(cfg: &SimConfig, phantom: Arc<Phantom>, target: Target, seed: u64) -> Result<CatheterState, SimError> {
+    let mut ep = ExpertEpisode::new(*cfg, phantom, target, seed, false)?;
+    while ep.next_tick().is_some() {}
+    Ok(ep.rig.state())
 }
 
 impl ExpertEpisode {

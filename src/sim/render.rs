@@ -42,6 +42,18 @@ impl CameraPose {
         ((t.sx * x + t.kx * y + t.tx) as f64, (t.ky * x + t.sy * y + t.ty) as f64)
     }
 
+    /// The world point (mm) at pixel coordinates `(x, y)`: `project`'s inverse.
+    pub fn unproject(&self, (x, y): (f64, f64)) -> Vec2 {
+        let t = self.transform;
+        let (a, b, c, d) = (t.sx as f64, t.kx as f64, t.ky as f64, t.sy as f64);
+        let (u, v) = (x - t.tx as f64, y - t.ty as f64);
+        let det = a * d - b * c;
+        if det.abs() < 1e-12 {
+            return Vec2::new(0.0, 0.0);
+        }
+        Vec2::new((d * u - b * v) / det, (a * v - c * u) / det)
+    }
+
     /// Pixels per millimetre.
     pub fn scale(&self) -> f64 {
         (self.transform.sx as f64).hypot(self.transform.ky as f64)
