@@ -650,8 +650,8 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     println!("{md}");
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        std::fs::write(out.join("table.md"), &md).with_context(|| format!("writing {}", out.join("table.md").display()))?;
-        std::fs::write(out.join("table.csv"), &csv).with_context(|| format!("writing {}", out.join("table.csv").display()))?;
+        crate::atomic::write(&out.join("table.md"), &md).with_context(|| format!("writing {}", out.join("table.md").display()))?;
+        crate::atomic::write(&out.join("table.csv"), &csv).with_context(|| format!("writing {}", out.join("table.csv").display()))?;
         for (label, p) in &figs {
             let slug: String = label.to_lowercase().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '-' }).collect();
             let name = format!("fig6-{}-{}.png", a.split.name(), slug.split('-').filter(|p| !p.is_empty()).collect::<Vec<_>>().join("-"));
@@ -755,9 +755,9 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     println!("{md}");
     if let Some(out) = &a.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        std::fs::write(out.join("trials.md"), &md)?;
-        std::fs::write(out.join("trials.csv"), trial::csv(&results))?;
-        std::fs::write(out.join("trials.json"), serde_json::to_string_pretty(&s)?)?;
+        crate::atomic::write(&out.join("trials.md"), &md)?;
+        crate::atomic::write(&out.join("trials.csv"), trial::csv(&results))?;
+        crate::atomic::write(&out.join("trials.json"), serde_json::to_string_pretty(&s)?)?;
         // Tracks are drawn over one phantom: one anatomy's.
         if anatomies.len() == 1 {
             let sim = crate::sim::SimConfig { anatomy: anatomies[0], ..sim };
@@ -767,7 +767,7 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
             let dir = out.join("traces");
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             for r in &results {
-                std::fs::write(dir.join(format!("{}-run{}.csv", r.target, r.run)), trial::trace_csv(&r.trace))?;
+                crate::atomic::write(&dir.join(format!("{}-run{}.csv", r.target, r.run)), trial::trace_csv(&r.trace))?;
             }
         }
         println!("wrote {}", out.display());

@@ -429,7 +429,7 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             println!("wrote {} ({} anatomies from {from}, four across; every one drivable: the expert reaches all nine targets)", path.display(), draws.len());
             let table = out.join("junctions.csv");
             let csv = sim::sheet::junction_table(&cfg, from, count)?;
-            std::fs::write(&table, csv).with_context(|| format!("writing {}", table.display()))?;
+            crate::atomic::write(&table, csv).with_context(|| format!("writing {}", table.display()))?;
             println!("wrote {} (the bifurcations of every target's route: depth, the expert's knob and rotation aim)", table.display());
             Ok(())
         }

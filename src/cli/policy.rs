@@ -173,7 +173,7 @@ pub fn encode(a: EncodeArgs) -> anyhow::Result<()> {
         all.push(enc.encode_images(&imgs)?.to_device(Device::Cpu));
     }
     let tokens = Tensor::cat(&all, 0);
-    Tensor::write_safetensors(&[("tokens", &tokens)], &a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    crate::atomic::write_with(&a.out, |tmp| Tensor::write_safetensors(&[("tokens", &tokens)], tmp)).with_context(|| format!("writing {}", a.out.display()))?;
     println!("wrote {} ({:?} float32 tokens)", a.out.display(), tokens.size());
     Ok(())
 }

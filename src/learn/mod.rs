@@ -81,7 +81,7 @@ pub(crate) fn write_file(path: &std::path::Path, bytes: impl AsRef<[u8]>) -> Res
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d).map_err(|e| LearnError::write(d, format!("cannot create the folder: {e}")))?;
     }
-    std::fs::write(path, bytes).map_err(|e| LearnError::write(path, format!("cannot write: {e}")))
+    crate::atomic::write(path, bytes).map_err(|e| LearnError::write(path, format!("cannot write: {e}")))
 }
 
 /// A small simulated dataset for tests: `episodes` per target of `targets`.

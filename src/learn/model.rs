@@ -438,9 +438,10 @@ impl Model {
             Model::Dino { policy, .. } => Ok(policy.save(dir)?),
             Model::Lstm { lstm, toml } => {
                 let text = toml::to_string_pretty(toml).map_err(|e| LearnError::file(dir.join(TOML_NAME), e.to_string()))?;
-                super::write_file(&dir.join(TOML_NAME), text)?;
                 let vars: Vec<(String, Tensor)> = lstm.vs.variables().into_iter().collect();
-                Tensor::write_safetensors(&vars, dir.join(WEIGHTS_NAME)).map_err(|e| LearnError::write(dir.join(WEIGHTS_NAME), e.to_string()))
+                let weights = dir.join(WEIGHTS_NAME);
+                crate::atomic::write_with(&weights, |tmp| Tensor::write_safetensors(&vars, tmp)).map_err(|e| LearnError::write(&weights, e.to_string()))?;
+                super::write_file(&dir.join(TOML_NAME), text)
             }
         }
     }

@@ -123,7 +123,7 @@ pub fn trajectories(background: &[u8], w: u32, h: u32, tracks: &[Track], title: 
         root.present().map_err(|e| err(path, e))?;
     }
     let img = image::RgbImage::from_raw(w, h, buf).ok_or_else(|| err(path, "picture size"))?;
-    img.save(path).map_err(|e| err(path, e))
+    crate::atomic::write_with(path, |tmp| img.save(tmp)).map_err(|e| err(path, e))
 }
 
 /// One point of a success curve: x, the success rate and its 95 % interval.

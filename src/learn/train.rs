@@ -1027,7 +1027,10 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         if saved.fingerprint != fingerprint {
             return Err(LearnError::file(&o.out, "holds a run with other settings or data; choose another --out or start over with --restart"));
         }
-        let t: BTreeMap<String, Tensor> = Tensor::read_safetensors(resume.join("state.safetensors")).map_err(|e| LearnError::file(resume.join("state.safetensors"), e.to_string()))?.into_iter().collect();
+        let t: BTreeMap<String, Tensor> = Tensor::read_safetensors(resume.join("state.safetensors"))
+            .map_err(|e| LearnError::file(resume.join("state.safetensors"), format!("is not a whole resume point ({e}); --restart trains afresh (cathnav writes it whole since release 16: this one is from an older build or another program)")))?
+            .into_iter()
+            .collect();
         let _g = tch::no_grad_guard();
         for (k, v) in &vars {
             if let Some(s) = t.get(&format!("p.{k}")) {
@@ -1160,7 +1163,9 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         let mut named: Vec<(String, Tensor)> = vars.iter().map(|(k, v)| (format!("p.{k}"), v.detach())).collect();
         named.extend(adam.state());
         std::fs::create_dir_all(&resume).map_err(|e| LearnError::write(&resume, e.to_string()))?;
-        Tensor::write_safetensors(&named, resume.join("state.safetensors")).map_err(|e| LearnError::write(resume.join("state.safetensors"), e.to_string()))?;
+        // Whole or not at all: a crash here leaves the last epoch's resume point.
+        let state = resume.join("state.safetensors");
+        crate::atomic::write_with(&state, |tmp| Tensor::write_safetensors(&named, tmp)).map_err(|e| LearnError::write(&state, e.to_string()))?;
         super::write_file(&resume.join("state.json"), serde_json::to_string_pretty(&st).unwrap_or_default())?;
     }
     if let Some(b) = bar {

@@ -378,13 +378,15 @@ impl Policy {
         toml.frame_stats = self.head.frame_stats().is_some();
         let file = dir.join(TOML_NAME);
         let text = toml::to_string_pretty(&toml).map_err(|e| PolicyError::Write { file: file.clone(), reason: e.to_string() })?;
-        std::fs::write(&file, text).map_err(|e| PolicyError::Write { file: file.clone(), reason: e.to_string() })?;
+        // Each file whole or not at all (`atomic`); policy.toml, which says
+        // what the folder holds, last.
+        self.head.save_as(&dir.join(WEIGHTS_NAME), kind)?;
         match self.head.frame_stats() {
-            Some(s) => Tensor::write_safetensors(&[("mean", s.mean), ("std", s.std)], &fs).map_err(|e| PolicyError::Write { file: fs.clone(), reason: e.to_string() })?,
+            Some(s) => crate::atomic::write_with(&fs, |tmp| Tensor::write_safetensors(&[("mean", s.mean), ("std", s.std)], tmp)).map_err(|e| PolicyError::Write { file: fs.clone(), reason: e.to_string() })?,
             None if fs.is_file() => std::fs::remove_file(&fs).map_err(|e| PolicyError::Write { file: fs.clone(), reason: format!("cannot remove the stale file: {e}") })?,
             None => {}
         }
-        self.head.save_as(&dir.join(WEIGHTS_NAME), kind)
+        crate::atomic::write(&file, text).map_err(|e| PolicyError::Write { file: file.clone(), reason: e.to_string() })
     }
 
     /// The weight average of checkpoints fine-tuned from one another (a

@@ -458,7 +458,7 @@ impl Encoder {
     /// Writes the weights in official names (safetensors).
     pub fn save(&self, path: &Path) -> Result<()> {
         let v: Vec<(&str, &Tensor)> = self.weights.iter().map(|(k, t)| (k.as_str(), t)).collect();
-        Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Write { file: path.to_path_buf(), reason: e.to_string() })
+        crate::atomic::write_with(path, |tmp| Tensor::write_safetensors(&v, tmp)).map_err(|e| PolicyError::Write { file: path.to_path_buf(), reason: e.to_string() })
     }
 
     /// Normalised images [B, 3, image, image] -> tokens [B, tokens, dim] (float32 out).

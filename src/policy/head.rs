@@ -560,7 +560,7 @@ impl Head {
     pub fn save_as(&self, path: &Path, kind: Kind) -> Result<()> {
         let vars = self.vs.variables();
         let v: Vec<(String, Tensor)> = self.config.expected().into_iter().filter_map(|(n, _)| vars.get(&n).map(|t| (n, t.to_device(Device::Cpu).to_kind(kind)))).collect();
-        Tensor::write_safetensors(&v, path).map_err(|e| PolicyError::Write { file: path.to_path_buf(), reason: e.to_string() })
+        crate::atomic::write_with(path, |tmp| Tensor::write_safetensors(&v, tmp)).map_err(|e| PolicyError::Write { file: path.to_path_buf(), reason: e.to_string() })
     }
 
     /// Sets every weight to its mean over this head and `others` (heads of

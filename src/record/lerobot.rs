@@ -361,10 +361,11 @@ pub fn export_dataset(ds: &Dataset, out: &Path, mut progress: impl FnMut(usize, 
         "index": st_index.json(false),
         "task_index": st_task.json(false),
     });
-    for (name, v) in [("info.json", info), ("stats.json", stats)] {
+    // info.json last: it marks a whole export (a rerun after a crash writes it again).
+    for (name, v) in [("stats.json", stats), ("info.json", info)] {
         let p = out.join("meta").join(name);
         let text = serde_json::to_string_pretty(&v).map_err(|e| RecordError::Export { path: p.clone(), message: e.to_string() })?;
-        std::fs::write(&p, text).map_err(ioerr(&p))?;
+        crate::atomic::write(&p, text).map_err(ioerr(&p))?;
     }
     Ok(ExportSummary { out: out.to_path_buf(), episodes: episodes_rows.len(), frames: index as u64, tasks })
 }

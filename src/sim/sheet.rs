@@ -108,7 +108,7 @@ pub fn save_png(img: &RgbImage, path: &Path) -> Result<(), SheetError> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|source| SheetError::Folder { path: dir.to_path_buf(), source })?;
     }
-    img.save(path).map_err(|source| SheetError::Write { path: path.to_path_buf(), source })
+    crate::atomic::write_with(path, |tmp| img.save(tmp)).map_err(|e| SheetError::Write { path: path.to_path_buf(), source: image::ImageError::IoError(e) })
 }
 
 /// Writes every `every`th frame of one expert run to `dir` as
