@@ -114,7 +114,7 @@ pub fn default_path() -> PathBuf {
 impl Config {
     /// Reads `path`; a missing file at the default place is the defaults.
     pub fn load(path: &Path, must_exist: bool) -> Result<Self, ConfigError> {
-        let text = match std::fs::read_to_string(path) {
+        let text = match crate::files::read_to_string(path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound && !must_exist => return Ok(Self::default()),
             Err(e) => return Err(ConfigError::Read { file: path.to_path_buf(), source: e }),
@@ -131,14 +131,20 @@ impl Config {
 
     fn check(&self, file: &Path) -> Result<(), ConfigError> {
         let bad = |key: String, value: String, problem: String, fix: String| ConfigError::Value { file: file.to_path_buf(), key, value, problem, fix };
-        if !(self.camera.fps.is_finite() && self.camera.fps > 0.0 && self.camera.fps <= 60.0) {
-            return Err(bad("camera.fps".into(), self.camera.fps.to_string(), "out of range".into(), "a number of frames per second from 0.5 to 60 (default 5)".into()));
+        let fps = crate::ranges::config("console.camera.fps");
+        if !fps.holds(self.camera.fps) {
+            return Err(bad("camera.fps".into(), self.camera.fps.to_string(), "out of range".into(), format!("{} frames per second (default 5)", fps.words())));
         }
         if !["auto", "halfblocks", "sixel", "kitty"].contains(&self.camera.protocol.as_str()) {
             return Err(bad("camera.protocol".into(), format!("\"{}\"", self.camera.protocol), "unknown protocol".into(), "one of \"halfblocks\" (default), \"auto\", \"sixel\", \"kitty\"".into()));
         }
-        if !(0.0..crate::devices::pad::MAX_DEAD_ZONE).contains(&self.pad.dead_zone) {
-            return Err(bad("pad.dead_zone".into(), self.pad.dead_zone.to_string(), "out of range".into(), "a deflection from 0 up to (not including) 0.9 (default 0.1)".into()));
+        let dead = crate::ranges::config("console.pad.dead_zone");
+        if !dead.holds(f64::from(self.pad.dead_zone)) {
+            return Err(bad("pad.dead_zone".into(), self.pad.dead_zone.to_string(), "out of range".into(), format!("{} (a deflection; default 0.1)", dead.words())));
+        }
+        // The keyboard's stop is the one action that must keep a key.
+        if self.keys.get("stop").is_some_and(|k| k.iter().all(|k| k.trim().is_empty())) {
+            return Err(bad("keys.stop".into(), "[]".into(), "leaves the keyboard with no stop".into(), "bind at least one key, e.g. stop = [\"Space\"] (the default)".into()));
         }
         Ok(())
     }
@@ -184,6 +190,10 @@ mod tests {
         assert!(e.contains("config.toml") && e.contains("colour") && e.contains("fix:"), "{e}");
         let e = parse("[pad]\nstop = \"launch\"\n").unwrap_err().to_string();
         assert!(e.contains("config.toml") && e.contains("launch") && e.contains("fix:"), "{e}");
+        let e = parse("[keys]\nstop = []\n").unwrap_err().to_string();
+        assert!(e.contains("keys.stop") && e.contains("no stop") && e.contains("fix:"), "{e}");
+        let e = parse("[camera]\nfps = nan\n").unwrap_err().to_string();
+        assert!(e.contains("camera.fps") && e.contains("from 0.5 to 60"), "{e}");
         let c = parse("[pad]\nstop = \"x\"\n").unwrap();
         assert_eq!(c.pad.stop, crate::devices::pad::PadButton::X);
     }

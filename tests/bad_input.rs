@@ -165,17 +165,17 @@ fn run_with_a_policy_that_cannot_load_ends_at_once_with_its_error() {
 fn flags_that_mean_nothing_are_refused_by_their_parsers() {
     let ck = "/nonexistent-ck";
     for (args, words) in [
-        (vec!["trial", "--checkpoint", ck, "--runs", "0"], vec!["--runs", "1 or more"]),
+        (vec!["trial", "--checkpoint", ck, "--runs", "0"], vec!["--runs", "a whole number from 1 to"]),
         (vec!["trial", "--checkpoint", ck, "--threads", "0"], vec!["--threads", "1 to 256"]),
         (vec!["trial", "--checkpoint", ck, "--targets", "P1,P1"], vec!["--targets", "P1 is named twice"]),
         (vec!["trial", "--checkpoint", ck, "--targets", "P0"], vec!["--targets", "'P0' is not a target"]),
-        (vec!["trial", "--checkpoint", ck, "--seed", "-1"], vec!["--seed", "not a seed"]),
-        (vec!["train", "--data", "d", "--split", "episode", "--out", "o", "--batch", "0"], vec!["--batch", "1 or more"]),
-        (vec!["train", "--data", "d", "--split", "episode", "--out", "o", "--epochs", "0"], vec!["--epochs", "1 or more"]),
+        (vec!["trial", "--checkpoint", ck, "--seed", "-1"], vec!["--seed", "a whole number from 0 to 18446744073709551615"]),
+        (vec!["train", "--data", "d", "--split", "episode", "--out", "o", "--batch", "0"], vec!["--batch", "a whole number from 1 to 65536"]),
+        (vec!["train", "--data", "d", "--split", "episode", "--out", "o", "--epochs", "0"], vec!["--epochs", "a whole number from 1 to"]),
         (vec!["replay", "x.mcap", "--speed", "0"], vec!["--speed", "0.1 to 10"]),
         (vec!["replay", "x.mcap", "--speed", "100"], vec!["--speed", "0.1 to 10"]),
         (vec!["replay", "x.mcap", "--speed", "nan"], vec!["--speed", "0.1 to 10"]),
-        (vec!["sim", "generate", "--out", "o", "--episodes", "0"], vec!["--episodes", "1 or more"]),
+        (vec!["sim", "generate", "--out", "o", "--episodes", "0"], vec!["--episodes", "a whole number from 1 to"]),
         (vec!["sim", "generate", "--out", "o", "--targets", "P3,P1..P4"], vec!["--targets", "P3 is named twice"]),
     ] {
         refused(&args, &words);
@@ -399,4 +399,93 @@ fn a_run_that_misses_its_goal_exits_1_after_its_summary() {
     let (code, text) = run(&["run", "--pad", "none", "--policy", ck.to_str().unwrap(), "--autonomous", "--lockstep", "--target", "P5", "--seconds", "1"]);
     assert_eq!(code, 1, "{text}");
     assert!(text.contains("goal not reached") && text.contains("goal P5 not reached"), "{text}");
+}
+
+/// Issue 43, class 4: every command that writes a folder or a library
+/// takes its lock first, and a second writer is told the first one's pid
+/// (exit 1: the output is busy, the input is fine). The first writer here
+/// is this test process, holding the lock as any cathnav does.
+#[test]
+fn a_second_writer_of_an_output_is_refused_with_the_first_ones_pid() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), "ck");
+    let ck2 = checkpoint(dir.path(), "ck2");
+    let out = dir.path().join("out");
+    let o = out.to_str().unwrap();
+    let held = cathnav::output::lock(&out, "--out", "folder").unwrap();
+    let pid = format!("pid {}", std::process::id());
+    for args in [
+        vec!["init-policy", "--preset", "small", "--out", o],
+        vec!["train", "--data", "/nonexistent-data", "--split", "episode", "--preset", "small", "--out", o],
+        vec!["average-policy", "--checkpoint", ck.to_str().unwrap(), ck2.to_str().unwrap(), "--out", o],
+        vec!["pack-policy", "--checkpoint", ck.to_str().unwrap(), "--out", o],
+        vec!["sim", "generate", "--episodes", "1", "--targets", "P1", "--out", o],
+        vec!["export", "lerobot", "--out", o, ck.to_str().unwrap()],
+        vec!["trial", "--checkpoint", ck.to_str().unwrap(), "--runs", "1", "--out", o],
+    ] {
+        let (code, text) = run(&args);
+        assert_eq!(code, 1, "{args:?}: {text}");
+        assert!(text.contains("another cathnav is writing it") && text.contains(&pid), "{args:?}: {text}");
+    }
+    assert!(!out.exists(), "a refused writer wrote nothing");
+    drop(held);
+    let (code, text) = run(&["init-policy", "--preset", "small", "--out", o]);
+    assert_eq!(code, 0, "{text}");
+    assert!(!dir.path().join(".out.lock").exists(), "the lock file goes with its writer");
+}
+
+/// Issue 43, class 5: nothing is overwritten without asking, by the same
+/// rule everywhere: refused, the message names `--force`, and `--force`
+/// exists and does it.
+#[test]
+fn every_out_refuses_what_is_there_and_names_the_force_that_it_takes() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), "ck");
+    let ck2 = checkpoint(dir.path(), "ck2");
+    let weights = ck2.join("policy.safetensors");
+    let before = std::fs::read(&weights).unwrap();
+    let img = dir.path().join("frame.png");
+    image::RgbImage::new(32, 32).save(&img).unwrap();
+    let (c, c2, w) = (ck.to_str().unwrap(), ck2.to_str().unwrap(), weights.to_str().unwrap());
+    for args in
+        [vec!["encode", "--encoder", "synthetic-tiny:1", "--out", w, img.to_str().unwrap()], vec!["average-policy", "--checkpoint", c, c, "--out", c2], vec!["pack-policy", "--checkpoint", c, "--out", c2], vec!["export", "lerobot", "--out", c2, c]]
+    {
+        refused(&args, &["nothing was written", "add --force"]);
+        assert_eq!(std::fs::read(&weights).unwrap(), before, "{args:?} wrote over the trained weights");
+    }
+    let (code, text) = run(&["pack-policy", "--checkpoint", c, "--out", c2, "--force"]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("--force: writing the packed policy over"), "{text}");
+}
+
+fn mkfifo(p: &Path) {
+    let c = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+}
+
+/// Issue 43, class 6: a FIFO named like a recording is refused at once by
+/// every reader, and a dataset with a link loop and a second name for an
+/// episode counts each episode once.
+#[test]
+fn no_read_blocks_on_what_is_not_a_file_and_links_count_each_episode_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, ep) = one_episode(dir.path());
+    std::os::unix::fs::symlink(&data, data.join("loop")).unwrap();
+    std::os::unix::fs::symlink(&ep, data.join("again.mcap")).unwrap();
+    let export = dir.path().join("export");
+    let (code, text) = run_within(&["export", "lerobot", "--out", export.to_str().unwrap(), data.to_str().unwrap()], Duration::from_secs(60));
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("(1 episodes"), "{text}");
+    let pipes = dir.path().join("pipes");
+    std::fs::create_dir_all(&pipes).unwrap();
+    let fifo = pipes.join("x.mcap");
+    mkfifo(&fifo);
+    let f = fifo.to_str().unwrap();
+    let p = pipes.to_str().unwrap();
+    for args in [vec!["inspect", f], vec!["inspect", p, "--splits"], vec!["replay", "--pad", "none", f], vec!["cache", "--data", p]] {
+        let (code, text) = run_within(&args, Duration::from_secs(60));
+        assert_eq!(code, 2, "{args:?}: {text}");
+        assert!(text.contains("x.mcap") && (text.contains("FIFO") || text.contains("not a regular file")), "{args:?}: {text}");
+    }
 }

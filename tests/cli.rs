@@ -53,7 +53,7 @@ fn a_bad_sim_config_names_the_file() {
     let out = cathnav().args(["sim", "run", "--target", "P1", "--sim-config"]).arg(&p).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("fps = -3") && err.contains("between 1 and 240"), "{err}");
+    assert!(err.contains("fps = -3") && err.contains("from 1 to 240"), "{err}");
     let out = cathnav().args(["sim", "run", "--target", "P1", "--sim-config", "/nonexistent/rig.toml"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("/nonexistent/rig.toml"), "{err}");

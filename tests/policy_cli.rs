@@ -75,7 +75,7 @@ fn encode_writes_tokens_of_the_encoders_shape() {
     // A weights file in Hugging Face names works too (fixture, tiny config read off it).
     let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoder_hf.safetensors");
     // (Its configuration is read off the weights: 224 input, so 16x16 patches.)
-    let (ok, _, err) = run(&["encode", "--encoder", fx.to_str().unwrap(), "--out", out.to_str().unwrap(), &a]);
+    let (ok, _, err) = run(&["encode", "--encoder", fx.to_str().unwrap(), "--force", "--out", out.to_str().unwrap(), &a]);
     assert!(ok, "{err}");
     assert_eq!(tch::Tensor::read_safetensors(&out).unwrap()[0].1.size(), vec![1, 257, 32]);
 }

@@ -239,3 +239,29 @@ with open(sys.argv[1], "rb") as f:
     assert_eq!(v["counts"]["/events"], s.events);
     assert_eq!(v["meta"]["cathnav.episode"]["scenario"], "P3");
 }
+
+/// Issue 43, item 9: export by the operator's mark, and the mark in the
+/// exported episodes table.
+#[test]
+fn export_by_mark_keeps_only_the_marked_episodes_and_says_each_ones_mark() {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small_config(dir.path());
+    let data = dir.path().join("data");
+    run_ok(&["sim", "generate", "--sim-config", cfg.to_str().unwrap(), "--episodes", "1", "--targets", "P1,P2", "--out", data.to_str().unwrap()]);
+    cathnav::record::mark_outcome(&data.join("P2-ep000.mcap"), cathnav::record::EpisodeOutcome::Succeeded).unwrap();
+    let out = dir.path().join("good");
+    let text = run_ok(&["export", "lerobot", "--outcome", "succeeded", "--out", out.to_str().unwrap(), data.to_str().unwrap()]);
+    assert!(text.contains("1 of 2 episodes") && text.contains("(1 episodes"), "{text}");
+    let e = SerializedFileReader::new(std::fs::File::open(out.join("meta/episodes/chunk-000/file-000.parquet")).unwrap()).unwrap();
+    let rows: Vec<String> = e.get_row_iter(None).unwrap().map(|r| r.unwrap().to_string()).collect();
+    assert_eq!(rows.len(), 1);
+    assert!(rows[0].contains("outcome: \"succeeded\""), "{rows:?}");
+    // None marked so: refused, with the counts, nothing written.
+    let none = dir.path().join("none");
+    let o = cathnav().args(["export", "lerobot", "--outcome", "failed", "--out", none.to_str().unwrap(), data.to_str().unwrap()]).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{text}");
+    assert!(text.contains("1 succeeded, 0 failed, 1 unmarked"), "{text}");
+    assert!(!none.join("meta").exists());
+}

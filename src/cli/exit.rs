@@ -57,6 +57,7 @@ pub fn is_bad_input(e: &anyhow::Error) -> bool {
             || c.downcast_ref::<RecordError>().is_some_and(RecordError::is_bad_input)
             || c.downcast_ref::<LearnError>().is_some_and(LearnError::is_bad_input)
             || c.downcast_ref::<PolicyError>().is_some_and(PolicyError::is_bad_input)
+            || c.downcast_ref::<crate::output::OutputError>().is_some_and(crate::output::OutputError::is_bad_input)
             || c.is::<ConfigError>()
             || c.is::<crate::rig::BadTargets>()
             || c.is::<crate::rig::BadTarget>()

@@ -35,6 +35,9 @@ pub enum LearnCommand {
     /// Success against the number of training anatomies (or any count), a
     /// plot from the trials.csv of `trial --out` runs.
     Curve(CurveArgs),
+    /// Trains a perception on the simulator's labels of every frame: a CNN
+    /// that reads the frame and the goal and gives the ceiling's tokens.
+    TrainPerception(TrainPerceptionArgs),
 }
 
 pub fn run(c: LearnCommand) -> anyhow::Result<()> {
@@ -45,7 +48,79 @@ pub fn run(c: LearnCommand) -> anyhow::Result<()> {
         LearnCommand::Trial(a) => trial(a),
         LearnCommand::TrainBench(a) => train_bench(a),
         LearnCommand::Curve(a) => curve(a),
+        LearnCommand::TrainPerception(a) => train_perception(a),
     }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainPerceptionArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Which episodes train and which validate (anatomy: whole anatomies held out).
+    #[arg(long, value_enum, default_value = "anatomy")]
+    pub split: SplitKind,
+    /// The folder for perception.safetensors, perception.toml and report.md.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Write over an --out folder that already holds files.
+    #[arg(long)]
+    pub force: bool,
+    #[arg(long, default_value_t = 6, value_parser = super::count::<usize>)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 64, value_parser = super::count::<usize>)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 1, value_parser = super::seed, allow_negative_numbers = true)]
+    pub seed: u64,
+    /// Read a frame every N ticks (and each episode's last).
+    #[arg(long, value_name = "N", default_value_t = 6, value_parser = clap::value_parser!(u64).range(1..=60))]
+    pub frame_step: u64,
+    /// The pictures' size, pixels (a multiple of 8).
+    #[arg(long, default_value_t = 64)]
+    pub size: i64,
+    /// The first layer's channels.
+    #[arg(long, default_value_t = 32)]
+    pub channels: i64,
+    /// Random shift augmentation, pixels either way (0: none).
+    #[arg(long, default_value_t = 2)]
+    pub shift: i64,
+    /// The patch channels' weight in the loss.
+    #[arg(long, default_value_t = 1.0)]
+    pub patch_weight: f64,
+}
+
+pub fn train_perception(a: TrainPerceptionArgs) -> anyhow::Result<()> {
+    use crate::learn::perception::{self, PerceptionConfig, PerceptionTraining};
+    tch::set_num_threads(a.data.threads.max(1));
+    let _out = super::claim_out(&a.out, a.force, "perception")?;
+    let ds = open_dataset(&a.data)?;
+    let config = PerceptionConfig { size: a.size, channels: a.channels, ..Default::default() };
+    let t0 = Instant::now();
+    let read = |name: SplitName| -> anyhow::Result<perception::Samples> {
+        let eps = ds.split_checked(a.split, name)?;
+        let bar = super::record::bar(eps.len() as u64, &format!("reading the {} frames", name.name()));
+        let s = perception::samples(&eps, config, a.frame_step, &mut |done, _| bar.set_position(done as u64))?;
+        bar.finish_and_clear();
+        Ok(s)
+    };
+    let train_set = read(SplitName::Train)?;
+    let val_set = read(SplitName::Val)?;
+    println!("{} training frames ({} anatomies), {} validation frames ({} anatomies), read in {:.0} s", train_set.len(), distinct(&train_set.anatomies), val_set.len(), distinct(&val_set.anatomies), t0.elapsed().as_secs_f64());
+    let o = PerceptionTraining { epochs: a.epochs, batch: a.batch, lr: a.lr, seed: a.seed, shift: a.shift, patch_weight: a.patch_weight };
+    let t1 = Instant::now();
+    let (p, seen) = perception::train(&train_set, &val_set, config, o, Device::Cpu, &mut |line| println!("{line}"))?;
+    p.save(&a.out)?;
+    let title = format!("Perception on the {} split's validation set ({} frames, anatomies held out of training), trained {:.1} min", a.split.name(), val_set.len(), t1.elapsed().as_secs_f64() / 60.0);
+    let md = perception::markdown(&title, &seen);
+    crate::atomic::write(&a.out.join("report.md"), &md).with_context(|| format!("writing {}", a.out.join("report.md").display()))?;
+    println!("{md}");
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+fn distinct(v: &[u64]) -> usize {
+    v.iter().collect::<std::collections::BTreeSet<_>>().len()
 }
 
 #[derive(clap::Args, Debug)]
@@ -67,6 +142,9 @@ pub struct CurveArgs {
     /// The PNG to write
     #[arg(long, value_name = "PNG")]
     pub out: PathBuf,
+    /// Write over --out if it exists.
+    #[arg(long)]
+    pub force: bool,
 }
 
 fn curve_point(s: &str) -> Result<(f64, PathBuf), String> {
@@ -83,7 +161,7 @@ pub fn curve(a: CurveArgs) -> anyhow::Result<()> {
     use crate::learn::plots::{CurvePoint, wilson};
     let read = |(x, dir): &(f64, PathBuf)| -> anyhow::Result<CurvePoint> {
         let file = dir.join("trials.csv");
-        let text = std::fs::read_to_string(&file).with_context(|| format!("cannot read {} (a folder `cathnav trial --out` wrote)", file.display()))?;
+        let text = crate::files::read_to_string(&file).with_context(|| format!("cannot read {} (a folder `cathnav trial --out` wrote)", file.display()))?;
         let (k, n) = trial::reached_in_csv(&text).map_err(|e| anyhow::anyhow!("{} {e}", file.display()))?;
         if n == 0 {
             bail!("{} holds no run", file.display());
@@ -96,6 +174,8 @@ pub fn curve(a: CurveArgs) -> anyhow::Result<()> {
     if !a.seen.is_empty() {
         series.push(("training anatomies".to_string(), a.seen.iter().map(read).collect::<anyhow::Result<Vec<_>>>()?));
     }
+    // Claimed once the points are read (a second or two): a bad point is named first.
+    let _out = super::claim_out_file(&a.out, a.force, "plot")?;
     crate::learn::plots::curve(&series, &a.title, &a.x_label, &a.out)?;
     println!("wrote {}", a.out.display());
     Ok(())
@@ -183,8 +263,9 @@ pub struct TrainArgs {
     /// Every how many ticks a validation window starts (1 or more).
     #[arg(long, default_value_t = 5, value_parser = super::count::<usize>)]
     pub val_stride: usize,
-    /// Ignore a resumable run in --out and start over.
-    #[arg(long)]
+    /// Ignore a resumable run in --out and start over (also `--force`, the
+    /// flag every other `--out` takes).
+    #[arg(long, visible_alias = "force")]
     pub restart: bool,
     /// Stop after this many epochs (resume later with the same command).
     #[arg(long)]
@@ -335,9 +416,12 @@ pub struct EvalArgs {
     /// Every how many ticks a test window starts (1 or more).
     #[arg(long, default_value_t = 1, value_parser = super::count::<usize>)]
     pub stride: usize,
-    /// Folder for table.md, table.csv and the PNG figures.
+    /// Folder for table.md, table.csv and the PNG figures (new or empty).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Write over an --out folder that already holds files.
+    #[arg(long, requires = "out")]
+    pub force: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -357,9 +441,16 @@ pub struct TrialArgs {
     /// Give up a run after this long (s) [default: the simulator's episode timeout].
     #[arg(long, value_parser = super::parse_seconds)]
     pub timeout_s: Option<f64>,
-    /// Folder for trials.md, trials.csv, trials.json and trajectories.png.
+    /// Folder for trials.md, trials.csv, trials.json and trajectories.png (new or empty).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Write over an --out folder that already holds files.
+    #[arg(long, requires = "out")]
+    pub force: bool,
+    /// A trained perception (`train-perception --out`) whose tokens of each
+    /// frame and the goal feed a head trained on ground truth (`--encoder truth`).
+    #[arg(long, value_name = "DIR")]
+    pub perception: Option<PathBuf>,
     /// Also write each run's tick-by-tick trace beside the scripted
     /// expert's answer (`--out`/traces/P4-run0.csv).
     #[arg(long, requires = "out")]
@@ -491,9 +582,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     HeadConfig::preset(&a.preset)?;
     // A folder with a run to resume is train's own; anything else in it
     // (another checkpoint, recordings) is not written over without --restart.
-    if !a.out.join(train::RESUME_DIR).join("state.json").is_file() {
-        super::refuse_used_folder_unless(&a.out, a.restart, "--restart", "trained checkpoint")?;
-    }
+    // A second `train` into the same folder is refused with the first's pid.
+    let _out = if a.out.join(train::RESUME_DIR).join("state.json").is_file() { super::claim_library(&a.out, "--out", "trained checkpoint")? } else { super::claim_out_unless(&a.out, a.restart, "--restart", "trained checkpoint")? };
     let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
     // A window at a divisor of the recordings' rate needs only its frames encoded.
@@ -562,6 +652,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.data.threads.max(1));
+    // Claimed first: an evaluation of an hour is not refused at its end.
+    let _out = a.out.as_deref().map(|o| super::claim_out(o, a.force, "evaluation tables")).transpose()?;
     let ds = open_dataset(&a.data)?;
     let models: Vec<(PathBuf, Model)> = a.checkpoint.iter().map(|c| Ok((c.clone(), Model::load(c, Device::Cpu)?))).collect::<anyhow::Result<_>>()?;
     // Every model with frames must share one encoder: that is the cache.
@@ -664,6 +756,9 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
 
 pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
+    // Claimed first: trials of an hour are not refused at their end.
+    let _out = a.out.as_deref().map(|o| super::claim_out(o, a.force, "trial tables")).transpose()?;
+    let _relabel = a.relabel.as_deref().map(|d| super::claim_library(d, "--relabel", "relabelled rollouts")).transpose()?;
     if !(a.translation_gain.is_finite() && a.translation_gain > 0.0) {
         super::exit::bad_input!("--translation-gain {} should be a number above 0 (1: the policy as trained)", a.translation_gain);
     }
@@ -698,6 +793,7 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
                 Model::Lstm { .. } => None,
             })
             .unwrap_or(crate::policy::Precision::F32),
+        perception: a.perception.as_deref().map(|d| crate::learn::perception::Perception::load(d, Device::Cpu).map(std::sync::Arc::new)).transpose()?,
     };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
     let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot, takeover_after_s: a.takeover_after.unwrap_or(0.0) }), ..o };

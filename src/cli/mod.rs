@@ -144,6 +144,9 @@ pub enum SimCommand {
         /// With --frames: every how many ticks a frame is written (1 or more).
         #[arg(long, default_value_t = 10, value_parser = count::<u64>)]
         every: u64,
+        /// Write over pictures already in --out.
+        #[arg(long)]
+        force: bool,
         #[command(flatten)]
         sim: SimArgs,
     },
@@ -158,6 +161,9 @@ pub enum SimCommand {
         /// How many (1 to 64).
         #[arg(long, default_value_t = 12, value_parser = clap::value_parser!(u64).range(1..=64))]
         count: u64,
+        /// Write over a picture and table already in --out.
+        #[arg(long)]
+        force: bool,
         #[command(flatten)]
         sim: SimArgs,
     },
@@ -196,31 +202,27 @@ pub(crate) fn parse_seconds(s: &str) -> Result<f64, String> {
     }
 }
 
-/// Refuses an output folder that already holds something (nothing is
-/// overwritten without `--force`); with `force`, says what it replaces.
-pub(crate) fn refuse_used_folder(dir: &std::path::Path, force: bool, what: &str) -> anyhow::Result<()> {
-    refuse_used_folder_unless(dir, force, "--force", what)
+/// Claims an output folder (`crate::output`): no other writer holds it,
+/// and one that already holds something is refused unless `--force` (then
+/// the message says what it replaces). Held until the value is dropped.
+pub(crate) fn claim_out(dir: &std::path::Path, force: bool, what: &str) -> anyhow::Result<crate::output::Claim> {
+    claim_out_unless(dir, force, "--force", what)
 }
 
-/// `refuse_used_folder` where the flag that writes over it is `flag`.
-pub(crate) fn refuse_used_folder_unless(dir: &std::path::Path, force: bool, flag: &str, what: &str) -> anyhow::Result<()> {
-    if dir.exists() && !dir.is_dir() {
-        exit::bad_input!("--out {}: is a file, not a folder; choose a folder for the {what}", dir.display());
-    }
-    let mut names: Vec<String> = match std::fs::read_dir(dir) {
-        Ok(d) => d.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect(),
-        Err(_) => return Ok(()),
-    };
-    if names.is_empty() {
-        return Ok(());
-    }
-    names.sort();
-    let shown = if names.len() > 4 { format!("{} and {} more", names[..4].join(", "), names.len() - 4) } else { names.join(", ") };
-    if force {
-        eprintln!("cathnav: {flag}: writing the {what} over {} (it held {shown})", dir.display());
-        return Ok(());
-    }
-    exit::bad_input!("--out {}: already holds {shown}; nothing was written. Choose a new or empty folder, or add {flag} to write the {what} over it", dir.display())
+/// `claim_out` where the flag that writes over it is `flag`.
+pub(crate) fn claim_out_unless(dir: &std::path::Path, force: bool, flag: &str, what: &str) -> anyhow::Result<crate::output::Claim> {
+    Ok(crate::output::folder(dir, "--out", what, crate::output::Existing::Refuse { force, flag })?)
+}
+
+/// Claims an output file (`--out FILE`): as `claim_out`.
+pub(crate) fn claim_out_file(file: &std::path::Path, force: bool, what: &str) -> anyhow::Result<crate::output::Claim> {
+    Ok(crate::output::file(file, "--out", what, force)?)
+}
+
+/// Claims a library a command adds to (a dataset, a folder of rollouts):
+/// locked against a second writer, what is there kept.
+pub(crate) fn claim_library(dir: &std::path::Path, flag: &str, what: &str) -> anyhow::Result<crate::output::Claim> {
+    Ok(crate::output::folder(dir, flag, what, crate::output::Existing::Add)?)
 }
 
 /// A count: a whole number of 1 or more (0 runs, batches or threads would
@@ -266,7 +268,10 @@ pub fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    let cli = Cli::parse();
+    let cli = match try_parse_from(std::env::args_os()) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
     if runs_a_policy(cli.command.as_ref()) {
         short_openmp_spin();
         keep_freed_memory();
@@ -348,6 +353,21 @@ fn keep_freed_memory() {
     }
 }
 
+/// The command tree, every numeric flag with its range (`crate::ranges`).
+pub fn command() -> clap::Command {
+    crate::ranges::apply(<Cli as clap::CommandFactory>::command())
+}
+
+/// Parses a command line against `command()`: what `main` does.
+pub fn try_parse_from<I, T>(args: I) -> Result<Cli, clap::Error>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    let m = command().try_get_matches_from(args)?;
+    <Cli as clap::FromArgMatches>::from_arg_matches(&m)
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command.unwrap_or(Command::Console(ConsoleArgs { seed: 1, ..Default::default() })) {
         Command::Console(a) => console::run(a),
@@ -403,7 +423,10 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        SimCommand::Show { out, seed, frames, every, sim } => {
+        SimCommand::Show { out, seed, frames, every, force, sim } => {
+            let run = frames.map(|t| format!("run-{t}-seed{seed}"));
+            let names: Vec<&str> = std::iter::once("targets.png").chain(run.as_deref()).collect();
+            let _out = crate::output::files_in(&out, &names, "--out", "pictures", force)?;
             let cfg = sim.load()?;
             let phantom = cfg.phantom()?;
             let (img, outcomes) = sim::sheet::contact_sheet(&cfg, &phantom, seed)?;
@@ -418,7 +441,8 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        SimCommand::Anatomies { out, from, count, sim } => {
+        SimCommand::Anatomies { out, from, count, force, sim } => {
+            let _out = crate::output::files_in(&out, &["anatomies.png", "junctions.csv"], "--out", "picture and table", force)?;
             let cfg = sim.load()?;
             let (img, draws) = sim::sheet::anatomy_sheet(&cfg, from, count)?;
             let path = out.join("anatomies.png");
@@ -443,7 +467,6 @@ fn run_sim(c: SimCommand) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use clap::Parser;
 
     /// `trial --timeout-s` and `bench console --seconds` refuse what `run --seconds` refuses.
     #[test]
@@ -453,11 +476,100 @@ mod tests {
                 let mut argv: Vec<String> = std::iter::once("cathnav").chain(args.iter().copied()).map(String::from).collect();
                 let last = argv.pop().unwrap_or_default();
                 argv.push(format!("{last}={bad}"));
-                let e = super::Cli::try_parse_from(&argv).expect_err(bad).to_string();
-                assert!(e.contains("positive number of seconds"), "{argv:?}: {e}");
+                let e = super::try_parse_from(&argv).expect_err(bad).to_string();
+                assert!(e.contains("a number above 0, at most 86400"), "{argv:?}: {e}");
             }
         }
-        assert!(super::Cli::try_parse_from(["cathnav", "trial", "--checkpoint", "c", "--timeout-s", "20"]).is_ok());
-        assert!(super::Cli::try_parse_from(["cathnav", "bench", "console", "--seconds", "2.5"]).is_ok());
+        assert!(super::try_parse_from(["cathnav", "trial", "--checkpoint", "c", "--timeout-s", "20"]).is_ok());
+        assert!(super::try_parse_from(["cathnav", "bench", "console", "--seconds", "2.5"]).is_ok());
+    }
+
+    /// Every (sub)command's path from the root, with its command.
+    fn leaves(c: &clap::Command, path: Vec<String>, out: &mut Vec<(Vec<String>, clap::Command)>) {
+        out.push((path.clone(), c.clone()));
+        for s in c.get_subcommands() {
+            let mut p = path.clone();
+            p.push(s.get_name().to_string());
+            leaves(s, p, out);
+        }
+    }
+
+    /// Issue 43, class 7: every numeric flag of every command has a range in
+    /// `crate::ranges`, its default lies in it, and NaN, infinities, 0,
+    /// negatives and 2^64 are refused with the range in the message (or
+    /// taken, where the range holds them); nothing panics.
+    #[test]
+    fn every_numeric_flag_of_every_command_takes_only_its_range() {
+        let mut all = Vec::new();
+        leaves(&super::command(), vec!["cathnav".into()], &mut all);
+        let mut numeric = 0;
+        let missing: Vec<String> = all
+            .iter()
+            .flat_map(|(p, c)| {
+                c.get_arguments()
+                    .filter(|a| crate::ranges::is_numeric(a) && crate::ranges::flag(c.get_name(), a.get_long().unwrap_or_default()).is_none())
+                    .map(move |a| format!("{} --{} (default {:?})", p.join(" "), a.get_long().unwrap_or_default(), a.get_default_values()))
+            })
+            .collect();
+        assert!(missing.is_empty(), "numeric flags with no range in ranges::FLAGS:\n{}", missing.join("\n"));
+        for (path, c) in &all {
+            // Defaults go through the same parser: one out of range would fail every run.
+            if let Err(e) = super::try_parse_from(path) {
+                assert_ne!(e.kind(), clap::error::ErrorKind::ValueValidation, "{path:?}: a default is out of range: {e}");
+            }
+            for arg in c.get_arguments().filter(|a| crate::ranges::is_numeric(a)) {
+                let long = arg.get_long().unwrap_or_default();
+                let range = crate::ranges::flag(c.get_name(), long).unwrap_or_else(|| panic!("{path:?} --{long} has no range in ranges::FLAGS"));
+                numeric += 1;
+                let help = arg.get_help().map(|h| h.to_string()).unwrap_or_default();
+                assert!(help.contains(&range.words()), "--help of {path:?} --{long} shows no range: {help}");
+                for v in ["NaN", "nan", "inf", "-inf", "infinity", "0", "-1", "-0.5", "18446744073709551616", "1e400", "2.5", "soon", ""] {
+                    let mut argv = path.clone();
+                    argv.push(format!("--{long}={v}"));
+                    let took = match range {
+                        crate::ranges::Range::Whole { .. } => range.parse_whole(v).is_ok(),
+                        crate::ranges::Range::Real { .. } => range.parse_real(v).is_ok(),
+                    };
+                    match super::try_parse_from(&argv) {
+                        Err(e) if e.kind() == clap::error::ErrorKind::ValueValidation => {
+                            assert!(!took, "{argv:?} refused in range: {e}");
+                            assert!(e.to_string().contains(&range.words()), "{argv:?}: {e}");
+                        }
+                        _ => assert!(took, "{argv:?} was taken, out of {}", range.words()),
+                    }
+                }
+            }
+        }
+        assert!(numeric > 60, "only {numeric} numeric flags found");
+        // The sweep's own cases.
+        for (argv, words) in [
+            (vec!["cathnav", "rig", "emulator", "--seconds", "NaN"], "above 0"),
+            (vec!["cathnav", "train", "--data", "d", "--out", "o", "--lr", "NaN"], "above 0, at most 1"),
+            (vec!["cathnav", "train", "--data", "d", "--out", "o", "--lr", "0"], "above 0, at most 1"),
+            (vec!["cathnav", "train", "--data", "d", "--out", "o", "--history-noise", "NaN"], "from 0 to 10"),
+            (vec!["cathnav", "trial", "--checkpoint", "c", "--runs", "-1"], "from 1 to"),
+        ] {
+            let e = super::try_parse_from(&argv).expect_err("out of range").to_string();
+            assert!(e.contains(words) && !e.contains("unexpected argument"), "{argv:?}: {e}");
+        }
+    }
+
+    /// Issue 43, class 5: one rule for every `--out`: each command that has
+    /// one has the flag that writes over it, spelt `--force` (train's
+    /// `--restart` answers to it too).
+    #[test]
+    fn every_command_with_an_out_takes_force() {
+        let mut all = Vec::new();
+        leaves(&super::command(), vec!["cathnav".into()], &mut all);
+        let mut outs = 0;
+        for (path, c) in &all {
+            // `sim generate` adds to its dataset and writes over nothing.
+            if c.get_name() != "generate" && c.get_arguments().any(|a| a.get_long() == Some("out")) {
+                outs += 1;
+                let force = c.get_arguments().any(|a| a.get_long() == Some("force") || a.get_visible_aliases().is_some_and(|v| v.contains(&"force")));
+                assert!(force, "{path:?} has --out but no --force");
+            }
+        }
+        assert!(outs >= 12, "only {outs} commands with --out");
     }
 }

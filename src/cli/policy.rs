@@ -21,6 +21,9 @@ pub struct EncodeArgs {
     /// Output safetensors file; holds `tokens` [n, tokens, dim] (f32).
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
+    /// Write over --out if it exists.
+    #[arg(long)]
+    pub force: bool,
     #[arg(long, default_value = "auto", value_parser = parse_device)]
     pub device: Device,
     #[arg(required = true, value_name = "IMAGE")]
@@ -82,6 +85,9 @@ pub struct AveragePolicyArgs {
     /// Where the averaged checkpoint goes (a new or empty folder).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Write over a folder that already holds files.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -92,6 +98,9 @@ pub struct PackPolicyArgs {
     /// Where the packed checkpoint goes (a new or empty folder).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+    /// Write over a folder that already holds files.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(clap::Subcommand, Debug)]
@@ -167,6 +176,7 @@ fn read_image(p: &Path) -> anyhow::Result<image::RgbImage> {
 
 pub fn encode(a: EncodeArgs) -> anyhow::Result<()> {
     let enc = open_encoder(&a.encoder, a.device)?;
+    let _out = super::claim_out_file(&a.out, a.force, "tokens")?;
     let mut all = Vec::new();
     for chunk in a.images.chunks(8) {
         let imgs = chunk.iter().map(|p| read_image(p)).collect::<anyhow::Result<Vec<_>>>()?;
@@ -179,7 +189,7 @@ pub fn encode(a: EncodeArgs) -> anyhow::Result<()> {
 }
 
 pub fn read_states(p: &Path) -> anyhow::Result<Vec<JoystickState>> {
-    let text = std::fs::read_to_string(p).with_context(|| format!("states {}: cannot read it", p.display()))?;
+    let text = crate::files::read_to_string(p).with_context(|| format!("states {}: cannot read it", p.display()))?;
     let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
     let header: Vec<String> = lines.next().map(|(_, l)| l.split(',').map(|s| s.trim().to_string()).collect()).unwrap_or_default();
     if header != ["translation", "rotation", "knob"] {
@@ -293,7 +303,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
 
 pub fn init_policy(a: InitPolicyArgs) -> anyhow::Result<()> {
     let config = HeadConfig::preset(&a.preset)?;
-    super::refuse_used_folder(&a.out, a.force, "untrained policy")?;
+    let _out = super::claim_out(&a.out, a.force, "untrained policy")?;
     let spec = a.encoder.unwrap_or_else(|| if a.preset == "paper" { "synthetic:1".into() } else { "synthetic-tiny:1".into() });
     tch::manual_seed(a.seed);
     let p = Policy::new(&a.preset, config, encoder_source(&spec)?, Device::Cpu)?;
@@ -303,7 +313,7 @@ pub fn init_policy(a: InitPolicyArgs) -> anyhow::Result<()> {
 }
 
 pub fn average_policy(a: AveragePolicyArgs) -> anyhow::Result<()> {
-    super::refuse_used_folder(&a.out, false, "averaged policy")?;
+    let _out = super::claim_out(&a.out, a.force, "averaged policy")?;
     let p = Policy::average(&a.checkpoint, Device::Cpu)?;
     p.save(&a.out)?;
     println!("wrote the average of {} checkpoints to {}", a.checkpoint.len(), a.out.display());
@@ -314,7 +324,7 @@ pub fn average_policy(a: AveragePolicyArgs) -> anyhow::Result<()> {
 /// (for the repository, or a copy over a slow link); they load back into
 /// float32. Says how far the rounding moved the weights.
 pub fn pack_policy(a: PackPolicyArgs) -> anyhow::Result<()> {
-    super::refuse_used_folder(&a.out, false, "packed policy")?;
+    let _out = super::claim_out(&a.out, a.force, "packed policy")?;
     let p = Policy::load(&a.checkpoint, Device::Cpu)?;
     p.save_as(&a.out, tch::Kind::Half)?;
     let packed = Policy::load(&a.out, Device::Cpu)?;

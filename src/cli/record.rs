@@ -31,6 +31,9 @@ pub struct InspectArgs {
     /// recording's (a copy beside it would count as a second episode there).
     #[arg(long, value_name = "FILE", requires = "repair")]
     pub out: Option<PathBuf>,
+    /// With --repair: write over --out if it exists.
+    #[arg(long, requires = "out")]
+    pub force: bool,
 }
 
 #[derive(clap::Subcommand, Debug)]
@@ -40,6 +43,13 @@ pub enum ExportCommand {
         /// The dataset folder to create (new or empty).
         #[arg(long, value_name = "DIR")]
         out: PathBuf,
+        /// Write over a folder that already holds files.
+        #[arg(long)]
+        force: bool,
+        /// Export only the episodes marked so (the console's `m` mark), e.g.
+        /// `succeeded` or `succeeded,unmarked`; default: all of them.
+        #[arg(long, value_delimiter = ',', value_parser = outcome_word)]
+        outcome: Vec<record::EpisodeOutcome>,
         /// Recordings that are not whole: skip them, or export what of
         /// them can be read.
         #[arg(long, value_enum, default_value = "skip")]
@@ -147,9 +157,10 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     // clap gives --repair and --out together or not at all.
-    if let Some(out) = &a.out {
-        repair_target_ok(&a.path, out)?;
-    }
+    let _out = match &a.out {
+        Some(out) => Some(repair_target_ok(&a.path, out, a.force)?),
+        None => None,
+    };
     let s = EpisodeReader::open(&a.path)?.summarize()?;
     print_summary(&s);
     if let Some(out) = &a.out {
@@ -167,15 +178,17 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
 
 /// A repaired copy goes to a new file in another folder than the damaged
 /// one: beside it, a dataset would hold the episode twice, in two splits.
-fn repair_target_ok(path: &Path, out: &Path) -> anyhow::Result<()> {
+fn repair_target_ok(path: &Path, out: &Path, force: bool) -> anyhow::Result<crate::output::Claim> {
     let dir = |p: &Path| std::fs::canonicalize(p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."))).ok();
-    if out.exists() {
-        super::exit::bad_input!("--out {}: already exists; nothing was written. Give a new file for the repaired copy", out.display());
-    }
     if dir(path).is_some() && dir(path) == dir(out) {
         super::exit::bad_input!("--out {}: is in the recording's own folder, where a dataset would count the copy as a second episode; write it to another folder (then move it over {} if it should replace it)", out.display(), path.display());
     }
-    Ok(())
+    let claim = super::claim_out_file(out, force, "repaired copy")?;
+    if force && out.exists() {
+        // The recorder writes only new files; the old copy goes first.
+        std::fs::remove_file(out).with_context(|| format!("--out {}: cannot remove it to write the copy over it", out.display()))?;
+    }
+    Ok(claim)
 }
 
 fn print_summary(s: &record::RecordingSummary) {
@@ -225,12 +238,34 @@ fn print_summary(s: &record::RecordingSummary) {
     }
 }
 
+fn outcome_word(s: &str) -> Result<record::EpisodeOutcome, String> {
+    record::EpisodeOutcome::from_word(s).ok_or_else(|| format!("`{s}` is not an outcome: give succeeded, failed or unmarked"))
+}
+
 pub fn export(c: ExportCommand) -> anyhow::Result<()> {
     match c {
-        ExportCommand::Lerobot { out, recordings, damaged } => {
-            super::refuse_used_folder(&out, false, "LeRobot dataset")?;
+        ExportCommand::Lerobot { out, recordings, damaged, force, outcome } => {
+            let _out = super::claim_out(&out, force, "LeRobot dataset")?;
             let mut ds = record::Dataset::from_files(&recordings)?;
             screened(&mut ds, damaged)?;
+            if !outcome.is_empty() {
+                let before = ds.episodes.len();
+                let marks: Vec<_> = ds.episodes.iter().map(|e| record::outcome_of(&e.path)).collect();
+                let mut keep = marks.iter().map(|m| outcome.contains(m));
+                ds.episodes.retain(|_| keep.next().unwrap_or(false));
+                let wanted = outcome.iter().map(|o| o.word()).collect::<Vec<_>>().join(",");
+                if ds.episodes.is_empty() {
+                    let count = |o: record::EpisodeOutcome| marks.iter().filter(|m| **m == o).count();
+                    use record::EpisodeOutcome as O;
+                    super::exit::bad_input!(
+                        "--outcome {wanted}: none of the {before} episodes is marked so ({} succeeded, {} failed, {} unmarked); nothing was written. Mark episodes in the console, or choose another outcome",
+                        count(O::Succeeded),
+                        count(O::Failed),
+                        count(O::Unmarked)
+                    );
+                }
+                println!("--outcome {wanted}: {} of {before} episodes", ds.episodes.len());
+            }
             let bar = bar(0, "exporting");
             let s = record::lerobot::export_dataset(&ds, &out, |done, total| {
                 bar.set_length(total as u64);
@@ -264,7 +299,7 @@ pub(crate) fn screened(ds: &mut record::Dataset, policy: record::Damaged) -> any
     Ok(())
 }
 
-fn bar(len: u64, what: &str) -> ProgressBar {
+pub(crate) fn bar(len: u64, what: &str) -> ProgressBar {
     let b = ProgressBar::new(len);
     let style = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episodes, {elapsed} (eta {eta})").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> ");
     b.set_style(style);
@@ -295,6 +330,8 @@ fn episode_name(cfg: &SimConfig, t: Target, e: u32, seed: u64) -> (String, u64) 
 
 pub fn generate(a: GenerateArgs, cfg: SimConfig) -> anyhow::Result<()> {
     let targets = parse_targets(&a.targets)?;
+    // Two generators into one dataset would record the same episodes.
+    let _out = super::claim_library(&a.out, "--out", "dataset")?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating the dataset folder {}", a.out.display()))?;
     let (first, last) = a.anatomies.unwrap_or((cfg.anatomy, cfg.anatomy));
     // Every episode of the run, in one order; a shard takes every Nth.

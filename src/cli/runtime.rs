@@ -547,10 +547,9 @@ fn tempfile_dir() -> anyhow::Result<PathBuf> {
 
 #[cfg(test)]
 mod tests {
-    use clap::Parser;
 
     fn run_args(args: &[&str]) -> super::RunArgs {
-        let cli = crate::cli::Cli::try_parse_from(["cathnav", "run"].iter().chain(args)).unwrap();
+        let cli = crate::cli::try_parse_from(["cathnav", "run"].iter().chain(args)).unwrap();
         match cli.command {
             Some(crate::cli::Command::Run(a)) => a,
             other => panic!("{other:?}"),
@@ -564,8 +563,8 @@ mod tests {
         assert_eq!(run_args(&["--until-done", "--seconds", "5"]).run_seconds(), 5.0);
         assert_eq!(run_args(&["--seconds", "2.5"]).run_seconds(), 2.5);
         for bad in ["-5", "0", "NaN", "inf", "soon"] {
-            let e = crate::cli::Cli::try_parse_from(["cathnav".to_string(), "run".into(), format!("--seconds={bad}")]).expect_err(bad).to_string();
-            assert!(e.contains("positive number of seconds"), "{bad}: {e}");
+            let e = crate::cli::try_parse_from(["cathnav".to_string(), "run".into(), format!("--seconds={bad}")]).expect_err(bad).to_string();
+            assert!(e.contains("a number above 0"), "{bad}: {e}");
         }
     }
 }

@@ -169,7 +169,7 @@ impl Theme {
             }
         } else {
             let path = config_dir.join("themes").join(format!("{name}.toml"));
-            match std::fs::read_to_string(&path) {
+            match crate::files::read_to_string(&path) {
                 Ok(text) => match Self::parse(&text) {
                     Ok(t) => (t, None),
                     Err(e) => (Self::builtin_default(), Some(format!("theme {}: {e}; using the default theme (fix the file, or copy themes/default.toml from the source)", path.display()))),

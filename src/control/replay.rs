@@ -53,11 +53,14 @@ pub(super) struct Replayer {
     loading: Option<(PathBuf, Pending<Result<Recording, RecordError>>)>,
     /// Play as soon as the recording that is loading has loaded.
     start_when_loaded: bool,
+    /// The speed asked for, kept for a recording still loading (`replay
+    /// --speed` asks before the recording has loaded).
+    speed: f32,
 }
 
 impl Replayer {
     pub fn new(to: ReplayTarget) -> Self {
-        Self { to, recording: None, loading: None, start_when_loaded: false }
+        Self { to, recording: None, loading: None, start_when_loaded: false, speed: 1.0 }
     }
 
     /// This tick's recorded command (zero while paused); none past the end.
@@ -172,7 +175,8 @@ impl Runtime {
             Poll::Gone => Err("the reader ended".to_string()),
         };
         match r {
-            Ok(rec) => {
+            Ok(mut rec) => {
+                rec.speed = self.replay.speed;
                 let text = format!("replay loaded: {} ({} ticks)", p.display(), rec.ticks.len());
                 self.replay.recording = Some(rec);
                 self.note(EventKind::Info, text);
@@ -188,8 +192,10 @@ impl Runtime {
     }
 
     pub(super) fn replay_speed(&mut self, s: f32) {
+        let s = if s.is_finite() { s.clamp(0.1, 10.0) } else { 1.0 };
+        self.replay.speed = s;
         if let Some(r) = &mut self.replay.recording {
-            r.speed = if s.is_finite() { s.clamp(0.1, 10.0) } else { 1.0 };
+            r.speed = s;
         }
     }
 

@@ -196,6 +196,7 @@ fn a_recording_replays_through_the_same_gate_to_the_rig_or_only_to_the_view() {
     drop(rt); // the recorder closes the episode
     let file = walk(dir.path()).into_iter().find(|p| p.extension().is_some_and(|e| e == "mcap")).expect("a closed recording");
 
+    let mut played = 0;
     for to in [ReplayTarget::Rig, ReplayTarget::View] {
         let mut cfg = lockstep(None);
         cfg.replay_to = to;
@@ -221,7 +222,20 @@ fn a_recording_replays_through_the_same_gate_to_the_rig_or_only_to_the_view() {
             }
         }
         assert_eq!(u.record.mode, Mode::Manual, "the replay ended in manual");
+        played = got.len();
     }
+    // `replay --speed 2` asks while the recording is still loading: it
+    // plays in half the ticks (the speed was dropped, issue 43 item 8).
+    let mut rt = Runtime::new(lockstep(None)).unwrap();
+    rt.step();
+    rt.handle(SessionCommand::LoadReplay(file.clone()));
+    rt.handle(SessionCommand::ReplaySpeed(2.0));
+    rt.handle(SessionCommand::Loop(Request::StartReplay));
+    let mut fast = 0usize;
+    while rt.step().record.mode == Mode::Replay {
+        fast += 1;
+    }
+    assert!(fast.abs_diff(played / 2) <= 2, "{fast} ticks at speed 2, {played} at 1");
 }
 
 fn walk(d: &Path) -> Vec<std::path::PathBuf> {

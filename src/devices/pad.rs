@@ -113,8 +113,8 @@ impl Default for PadMapping {
 pub enum PadMapError {
     #[error("pad map {file}: {msg}; see manual/real-rig.md for the keys")]
     Parse { file: String, msg: String },
-    #[error("pad map: dead_zone {0} must be a deflection from 0 up to (not including) 0.9 (default 0.1)")]
-    DeadZone(f32),
+    #[error("pad map: dead_zone {0} is out of range: give {1} (a deflection; default 0.1)")]
+    DeadZone(f32, String),
     #[error("pad map: {0:?} drives two axes; give each axis its own input")]
     Shared(PadAxis),
 }
@@ -128,8 +128,9 @@ impl PadMapping {
     }
 
     pub fn validate(&self) -> Result<(), PadMapError> {
-        if !(0.0..MAX_DEAD_ZONE).contains(&self.dead_zone) {
-            return Err(PadMapError::DeadZone(self.dead_zone));
+        let range = crate::ranges::config("console.pad.dead_zone");
+        if !range.holds(f64::from(self.dead_zone)) {
+            return Err(PadMapError::DeadZone(self.dead_zone, range.words()));
         }
         let b = [self.translation.input, self.rotation.input, self.knob.input];
         for i in 0..3 {
@@ -449,9 +450,9 @@ mod tests {
         // One bound for the dead zone everywhere: the pad map's is the config's.
         for dz in ["1.5", "0.95", "0.9"] {
             let e = PadMapping::from_toml(&format!("dead_zone = {dz}"), "p.toml").unwrap_err();
-            assert!(e.to_string().contains("up to (not including) 0.9"), "{e}");
+            assert!(e.to_string().contains("a number from 0, below 0.9"), "{e}");
             let c = crate::config::Config::parse(&format!("[pad]\ndead_zone = {dz}\n"), std::path::Path::new("c.toml")).unwrap_err();
-            assert!(c.to_string().contains("up to (not including) 0.9"), "{c}");
+            assert!(c.to_string().contains("a number from 0, below 0.9"), "{c}");
         }
         assert!(PadMapping::from_toml("dead_zone = 0.85", "p.toml").is_ok());
         let e = PadMapping::from_toml("[knob]\ninput = \"left_stick_y\"", "p.toml").unwrap_err();

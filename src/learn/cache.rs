@@ -147,7 +147,7 @@ fn cache_key_and_contents(ds: &Dataset, encoder: &EncoderSource, frame_step: u64
     for e in &ds.episodes {
         let name = e.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         crc = crc32c::crc32c_append(crc, name.as_bytes());
-        let mut f = std::fs::File::open(&e.path).map_err(|err| LearnError::file(&e.path, format!("cannot read: {err}")))?;
+        let mut f = crate::files::open(&e.path).map_err(|err| LearnError::file(&e.path, format!("cannot read: {err}")))?;
         let (mut own, mut len) = (0u32, 0u64);
         loop {
             let n = f.read(&mut buf).map_err(|err| LearnError::file(&e.path, format!("cannot read: {err}")))?;
@@ -240,7 +240,13 @@ impl FeatureCache {
         let (key, contents) = cache_key_and_contents(ds, source, frame_step)?;
         let dir = root.join(&key);
         if !dir.join(COMPLETE_NAME).is_file() {
-            build(ds, &contents, &dir, &key, source, frame_step, progress)?;
+            // One builder per cache folder: a second run building the same
+            // cache at once is refused with the first's pid.
+            std::fs::create_dir_all(root).map_err(|e| LearnError::write(root, format!("cannot create the cache folder: {e}")))?;
+            let _building = crate::output::lock(&dir, "the feature cache", "dataset or --cache folder")?;
+            if !dir.join(COMPLETE_NAME).is_file() {
+                build(ds, &contents, &dir, &key, source, frame_step, progress)?;
+            }
         }
         Self::open(&dir)
     }
@@ -301,7 +307,7 @@ impl FeatureCache {
 }
 
 fn read_index(path: &Path) -> Result<CacheIndex> {
-    let text = std::fs::read_to_string(path).map_err(|e| LearnError::file(path, format!("cannot read: {e}")))?;
+    let text = crate::files::read_to_string(path).map_err(|e| LearnError::file(path, format!("cannot read: {e}")))?;
     serde_json::from_str(&text).map_err(|e| LearnError::file(path, format!("is not a cache index ({e}); delete the cache folder to rebuild it")))
 }
 

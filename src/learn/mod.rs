@@ -7,6 +7,7 @@ pub mod cache;
 pub mod eval;
 pub mod metrics;
 pub mod model;
+pub mod perception;
 pub mod plots;
 pub mod train;
 pub mod trial;
@@ -53,6 +54,9 @@ pub enum LearnError {
     Write { path: PathBuf, message: String },
     #[error("{0}")]
     Input(String),
+    /// Another run writes the same output (a feature cache being built).
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
 }
 
 impl LearnError {
@@ -69,6 +73,7 @@ impl LearnError {
             LearnError::Policy(e) => e.is_bad_input(),
             LearnError::Sim(e) => e.is_bad_input(),
             LearnError::File { .. } | LearnError::Input(_) => true,
+            LearnError::Output(e) => e.is_bad_input(),
             _ => false,
         }
     }

@@ -439,6 +439,7 @@ impl Model {
             Model::Lstm { lstm, toml } => {
                 let text = toml::to_string_pretty(toml).map_err(|e| LearnError::file(dir.join(TOML_NAME), e.to_string()))?;
                 let vars: Vec<(String, Tensor)> = lstm.vs.variables().into_iter().collect();
+                std::fs::create_dir_all(dir).map_err(|e| LearnError::write(dir, format!("cannot create the folder: {e}")))?;
                 let weights = dir.join(WEIGHTS_NAME);
                 crate::atomic::write_with(&weights, |tmp| Tensor::write_safetensors(&vars, tmp)).map_err(|e| LearnError::write(&weights, e.to_string()))?;
                 super::write_file(&dir.join(TOML_NAME), text)

@@ -1022,7 +1022,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     let resume = o.out.join(RESUME_DIR);
     let mut st = TrainState { fingerprint: fingerprint.clone(), best_val: f64::INFINITY, ..Default::default() };
     if !o.restart && resume.join("state.json").is_file() {
-        let text = std::fs::read_to_string(resume.join("state.json")).map_err(|e| LearnError::file(resume.join("state.json"), e.to_string()))?;
+        let text = crate::files::read_to_string(&resume.join("state.json")).map_err(|e| LearnError::file(resume.join("state.json"), e.to_string()))?;
         let saved: TrainState = serde_json::from_str(&text).map_err(|e| LearnError::file(resume.join("state.json"), format!("unreadable ({e}); start over with --restart")))?;
         if saved.fingerprint != fingerprint {
             return Err(LearnError::file(&o.out, "holds a run with other settings or data; choose another --out or start over with --restart"));

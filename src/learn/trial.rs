@@ -21,6 +21,7 @@ use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
 use super::model::{Lstm, Model};
+use super::perception::Perception;
 use super::plots::{Track, trajectories};
 use super::{LearnError, Result};
 use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, PlanRules, Proposal, Request, SystemClock, Telemetry, TickInputs};
@@ -74,6 +75,25 @@ impl StepPolicy for TruthStepper {
     }
     fn push_truth(&mut self, tokens: &Tensor, state: TickState) -> Result<()> {
         Ok(self.core.push_tokens(tokens, state)?)
+    }
+}
+
+/// A head on truth-shaped tokens fed a trained perception's tokens of each
+/// camera frame and the goal image (`learn::perception`): what the ceiling
+/// becomes when the truth must be seen.
+struct PerceptionStepper {
+    core: EngineCore,
+    shape: (i64, i64),
+    perception: Arc<Perception>,
+    goal: Frame,
+}
+impl StepPolicy for PerceptionStepper {
+    fn push(&mut self, frame: &Frame, state: TickState) -> Result<()> {
+        let v = self.perception.tokens(frame, &self.goal, self.shape.0, self.shape.1)?;
+        Ok(self.core.push_tokens(&truth_tensor(v, self.shape), state)?)
+    }
+    fn plan(&mut self) -> Result<Vec<JoystickState>> {
+        Ok(self.core.plan()?)
     }
 }
 
@@ -234,6 +254,9 @@ pub struct TrialOptions {
     pub device: Device,
     /// The engine's arithmetic (bf16: the encoder in bf16 where the CPU has it natively).
     pub precision: Precision,
+    /// A trained perception that sees, for a head trained on ground-truth
+    /// tokens: its tokens of each frame and the goal stand in for the truth.
+    pub perception: Option<Arc<Perception>>,
 }
 
 /// When the lockstep pilot sees a frame and when it plans.
@@ -531,6 +554,17 @@ impl RunResult {
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, (goal, goal_seed): (&Frame, u64), run: usize, seed: u64) -> Result<RunResult> {
     let mut pilot: Box<dyn StepPolicy> = match model {
+        Model::Dino { policy, .. } if policy.encoder.is_truth() && o.perception.is_some() => {
+            let shape = (policy.encoder.config.tokens(), policy.encoder.config.dim);
+            let perception = o.perception.clone().ok_or_else(|| LearnError::Input("no perception".into()))?;
+            let goal = seen(goal, o.frames_as_recorded)?.into_owned();
+            let tokens = perception.tokens(&goal, &goal, shape.0, shape.1)?;
+            let core = EngineCore::new(policy, &truth_tensor(tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
+            Box::new(PerceptionStepper { core, shape, perception, goal })
+        }
+        Model::Dino { .. } | Model::Lstm { .. } if o.perception.is_some() => {
+            return Err(LearnError::Input("--perception feeds a head trained on ground-truth tokens (`train --encoder truth`); this checkpoint reads its own encoder's tokens".into()));
+        }
         Model::Dino { policy, .. } if policy.encoder.is_truth() => {
             // The goal's truth: the catheter where the scripted expert leaves it, under the goal run's camera.
             let shape = (policy.encoder.config.tokens(), policy.encoder.config.dim);
@@ -970,6 +1004,7 @@ mod tests {
             replan_every: 1,
             device: Device::Cpu,
             precision: Precision::F32,
+            perception: None,
         }
     }
 

@@ -273,7 +273,7 @@ impl PolicyToml {
     }
 
     pub fn read(file: &Path) -> Result<PolicyToml> {
-        let text = std::fs::read_to_string(file).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: format!("cannot read: {e}") })?;
+        let text = crate::files::read_to_string(file).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: format!("cannot read: {e}") })?;
         // The whole error, not its message alone: it shows the line and the
         // table (a missing `std` says which statistics lack it).
         let t: PolicyToml = toml::from_str(&text).map_err(|e| PolicyError::Config { file: file.to_path_buf(), reason: e.to_string().trim_end().to_string() })?;

@@ -99,17 +99,16 @@ pub struct Dataset {
     pub episodes: Vec<EpisodeInfo>,
 }
 
+/// Every recording under `dir`, each once: links into a parent folder or to
+/// a recording already found add nothing (`files::walk`). A FIFO or device
+/// named `*.mcap` is refused by name, never opened.
 fn find_recordings(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), RecordError> {
-    let rd = std::fs::read_dir(dir).map_err(|source| RecordError::Open { path: dir.to_path_buf(), source })?;
-    for entry in rd {
-        let entry = entry.map_err(|source| RecordError::Open { path: dir.to_path_buf(), source })?;
-        let p = entry.path();
-        if p.is_dir() {
-            find_recordings(&p, out)?;
-        } else if p.extension().is_some_and(|e| e == "mcap") {
-            out.push(p);
-        }
+    let (files, others) = crate::files::walk(dir, &|p| p.extension().is_some_and(|e| e == "mcap")).map_err(|source| RecordError::Open { path: dir.to_path_buf(), source })?;
+    if let Some(p) = others.first() {
+        let more = if others.len() > 1 { format!(" (and {} more like it)", others.len() - 1) } else { String::new() };
+        return Err(RecordError::Dataset { path: p.clone(), message: format!("is not a regular file (a FIFO, a device or a socket named like a recording){more}; move it out of the dataset") });
     }
+    out.extend(files);
     Ok(())
 }
 
@@ -143,7 +142,8 @@ impl Dataset {
     /// metadata. A damaged or foreign file is an error naming it.
     pub fn open(root: &Path) -> Result<Self, RecordError> {
         let mut paths = Vec::new();
-        if root.is_file() {
+        if !root.is_dir() {
+            // A file, or something that is not one: the reader says which.
             paths.push(root.to_path_buf());
         } else {
             find_recordings(root, &mut paths)?;

@@ -49,6 +49,7 @@ const EPISODES_SCHEMA: &str = "message lerobot_episodes {
   required int64 meta/episodes/chunk_index;
   required int64 meta/episodes/file_index;
   required int64 anatomy;
+  required binary outcome (STRING);
 }";
 
 const TASKS_SCHEMA: &str = "message lerobot_tasks {
@@ -142,7 +143,8 @@ fn finish(w: SerializedFileWriter<File>, path: &Path) -> Result<(), RecordError>
 
 /// A row of meta/episodes: index, task, length, first and one past the last
 /// frame index, and the simulated anatomy (-1 for a real rig's episode).
-type EpisodeRow = (i64, String, i64, i64, i64, i64);
+/// index, task, length, from, to, anatomy, outcome (the operator's mark).
+type EpisodeRow = (i64, String, i64, i64, i64, i64, &'static str);
 
 /// Exports the recordings (files or folders of them) to `out`.
 /// `progress(done, total)` is called after each episode.
@@ -275,7 +277,7 @@ pub fn export_dataset(ds: &Dataset, out: &Path, mut progress: impl FnMut(usize, 
                 st_image.max[c] = st_image.max[c].max(mx[c] as f64 / 255.0);
             }
         }
-        episodes_rows.push((ep_index as i64, task, n as i64, index, index + n as i64, e.meta.anatomy().map_or(-1, |a| a as i64)));
+        episodes_rows.push((ep_index as i64, task, n as i64, index, index + n as i64, e.meta.anatomy().map_or(-1, |a| a as i64), super::outcome_of(&e.path).word()));
         index += n as i64;
         progress(ep_index + 1, total);
     }
@@ -299,6 +301,8 @@ pub fn export_dataset(ds: &Dataset, out: &Path, mut progress: impl FnMut(usize, 
         col::<Int64Type>(&mut rg, &ep_path, &vec![0; m], None, None)?;
         col::<Int64Type>(&mut rg, &ep_path, &vec![0; m], None, None)?;
         col::<Int64Type>(&mut rg, &ep_path, &ints(&|r| r.5), None, None)?;
+        let outcomes: Vec<ByteArray> = episodes_rows.iter().map(|r| ByteArray::from(r.6)).collect();
+        col::<ByteArrayType>(&mut rg, &ep_path, &outcomes, None, None)?;
         rg.close().map_err(perr(&ep_path))?;
     }
     finish(epw, &ep_path)?;

@@ -288,7 +288,7 @@ pub fn outcome_sidecar(p: &Path) -> PathBuf {
 /// A recording's mark: its outcome record (read from the summary's index,
 /// without reading the data), else an old sidecar, else unmarked.
 pub fn outcome_of(path: &Path) -> EpisodeOutcome {
-    reader::indexed_outcome(path).or_else(|| std::fs::read_to_string(outcome_sidecar(path)).ok().and_then(|w| EpisodeOutcome::from_word(&w))).unwrap_or_default()
+    reader::indexed_outcome(path).or_else(|| crate::files::read_to_string(&outcome_sidecar(path)).ok().and_then(|w| EpisodeOutcome::from_word(&w))).unwrap_or_default()
 }
 
 /// Marks a closed recording: a copy with the outcome record is written

@@ -144,7 +144,7 @@ enum Step {
 impl EpisodeReader {
     /// Opens a recording and reads its metadata.
     pub fn open(path: &Path) -> Result<Self, RecordError> {
-        let file = File::open(path).map_err(|source| RecordError::Open { path: path.to_path_buf(), source })?;
+        let file = crate::files::open(path).map_err(|source| RecordError::Open { path: path.to_path_buf(), source })?;
         let summary = Raw::summary(path, &file);
         let mut r = Raw {
             source: BufReader::with_capacity(1 << 20, file),
@@ -488,7 +488,7 @@ pub fn check_whole(path: &Path) -> Result<(), String> {
     if path.extension().is_some_and(|e| e == "partial") {
         return Err("never closed (still .partial): a crash or a recording in progress".into());
     }
-    let file = File::open(path).map_err(|e| e.to_string())?;
+    let file = crate::files::open(path).map_err(|e| e.to_string())?;
     let mut source = BufReader::with_capacity(1 << 20, file);
     let opts = LinearReaderOptions::default().with_emit_chunks(true).with_validate_data_section_crc(true).with_record_length_limit(1 << 30);
     let mut lin = LinearReader::new_with_options(opts);
@@ -583,7 +583,7 @@ pub fn copy_with(path: &Path, out: &Path, last: impl FnOnce(&mut super::EpisodeR
 /// The outcome record of a closed recording, found through its summary's
 /// metadata index (none for a file without a summary).
 pub fn indexed_outcome(path: &Path) -> Option<super::EpisodeOutcome> {
-    let file = File::open(path).ok()?;
+    let file = crate::files::open(path).ok()?;
     if path.extension().is_some_and(|e| e == "partial") {
         return None;
     }

@@ -691,6 +691,7 @@ fn lerobot_export_reads_back() {
     assert_eq!(get(&erows[1], "dataset_from_index"), Field::Long(9));
     assert_eq!(get(&erows[1], "length"), Field::Long(10));
     assert_eq!(get(&erows[1], "anatomy"), Field::Long(0), "the episode's simulated anatomy");
+    assert_eq!(get(&erows[1], "outcome"), Field::Str("unmarked".into()), "the operator's mark");
     // Frames of the wrong size (metadata says 8x8, frames are 8x6) are refused.
     let odd = dir.path().join("odd");
     std::fs::create_dir_all(&odd).unwrap();

@@ -55,6 +55,8 @@ impl crate::rig::emulator::Mechanism for SimDrive {
 pub enum SimError {
     #[error("simulator setting {field} = {value} is out of range: {fix}")]
     BadConfig { field: &'static str, value: String, fix: &'static str },
+    #[error("simulator setting {field} = {value} is out of range: give {range}")]
+    BadRange { field: &'static str, value: String, range: String },
     #[error("cannot read simulator config {path}: {source}")]
     ReadConfig { path: String, source: std::io::Error },
     #[error("simulator config {path} is not valid: {message}")]
@@ -66,7 +68,7 @@ pub enum SimError {
 impl SimError {
     /// A setting or file the user gave (all of them, today): exit code 2.
     pub fn is_bad_input(&self) -> bool {
-        matches!(self, SimError::BadConfig { .. } | SimError::ReadConfig { .. } | SimError::ParseConfig { .. } | SimError::Anatomy(_))
+        matches!(self, SimError::BadConfig { .. } | SimError::BadRange { .. } | SimError::ReadConfig { .. } | SimError::ParseConfig { .. } | SimError::Anatomy(_))
     }
 }
 
@@ -190,7 +192,7 @@ impl SimConfig {
 
     /// Reads a TOML file of simulator settings (any left out keep their defaults).
     pub fn load(path: &Path) -> Result<Self, SimError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SimError::ReadConfig { path: path.display().to_string(), source })?;
+        let text = crate::files::read_to_string(path).map_err(|source| SimError::ReadConfig { path: path.display().to_string(), source })?;
         let cfg: SimConfig = toml::from_str(&text).map_err(|e| SimError::ParseConfig { path: path.display().to_string(), message: e.to_string() })?;
         cfg.validate()?;
         Ok(cfg)
@@ -201,25 +203,37 @@ impl SimConfig {
             if ok { Ok(()) } else { Err(SimError::BadConfig { field, value: value.to_string(), fix }) }
         }
         let c = &self.camera;
-        check(self.fps > 0.0 && self.fps <= 240.0, "fps", self.fps, "use a rate between 1 and 240 Hz")?;
-        check((16..=4096).contains(&c.width), "camera.width", c.width, "use 16 to 4096 pixels")?;
-        check((16..=4096).contains(&c.height), "camera.height", c.height, "use 16 to 4096 pixels")?;
-        check((0.0..=64.0).contains(&c.noise), "camera.noise", c.noise, "use 0 to 64 grey levels")?;
-        check((0.0..=1.0).contains(&c.lighting), "camera.lighting", c.lighting, "use 0 to 1")?;
-        for (f, v) in [("speeds.translation_mm_s", self.speeds.translation_mm_s), ("speeds.rotation_deg_s", self.speeds.rotation_deg_s), ("speeds.knob_deg_s", self.speeds.knob_deg_s)] {
-            check(v > 0.0 && v.is_finite(), f, v, "use a positive speed")?;
+        let k = &self.catheter;
+        // Every numeric key's range is in `crate::ranges::CONFIG`.
+        for (key, v) in [
+            ("fps", self.fps),
+            ("camera.width", f64::from(c.width)),
+            ("camera.height", f64::from(c.height)),
+            ("camera.noise", c.noise),
+            ("camera.lighting", c.lighting),
+            ("camera.jitter_mm", c.jitter_mm),
+            ("camera.jitter_deg", c.jitter_deg),
+            ("camera.jitter_scale", c.jitter_scale),
+            ("camera.colour_jitter", c.colour_jitter),
+            ("speeds.translation_mm_s", self.speeds.translation_mm_s),
+            ("speeds.rotation_deg_s", self.speeds.rotation_deg_s),
+            ("speeds.knob_deg_s", self.speeds.knob_deg_s),
+            ("catheter.diameter_mm", k.diameter_mm),
+            ("catheter.bend_length_mm", k.bend_length_mm),
+            ("catheter.max_bend_deg", k.max_bend_deg),
+            ("catheter.contact_slowdown", k.contact_slowdown),
+            ("reach_radius_mm", self.reach_radius_mm),
+            ("episode_timeout_s", self.episode_timeout_s),
+        ] {
+            let r = crate::ranges::config(key);
+            if !r.holds(v) {
+                return Err(SimError::BadRange { field: key, value: v.to_string(), range: r.words() });
+            }
         }
         let l = &self.limits;
-        check(l.translation_mm.min == 0.0 && l.translation_mm.max > 0.0, "limits.translation_mm", format!("{:?}", l.translation_mm), "travel starts at 0 mm (tip at the entry)")?;
-        check(l.knob_deg.min < 0.0 && l.knob_deg.max > 0.0, "limits.knob_deg", format!("{:?}", l.knob_deg), "the knob's stops lie either side of 0 (straight)")?;
-        check(l.rotation_deg.min < 0.0 && l.rotation_deg.max > 0.0, "limits.rotation_deg", format!("{:?}", l.rotation_deg), "rotation limits lie either side of 0")?;
-        let k = &self.catheter;
-        check(k.diameter_mm > 0.0 && k.diameter_mm < 8.0, "catheter.diameter_mm", k.diameter_mm, "use 0 to 8 mm")?;
-        check(k.bend_length_mm > 0.0, "catheter.bend_length_mm", k.bend_length_mm, "use a positive length")?;
-        check(k.max_bend_deg > 0.0 && k.max_bend_deg <= 180.0, "catheter.max_bend_deg", k.max_bend_deg, "use 1 to 180 degrees")?;
-        check((0.0..=1.0).contains(&k.contact_slowdown), "catheter.contact_slowdown", k.contact_slowdown, "use 0 to 1")?;
-        check(self.reach_radius_mm > 0.0, "reach_radius_mm", self.reach_radius_mm, "use a positive radius")?;
-        check(self.episode_timeout_s > 0.0, "episode_timeout_s", self.episode_timeout_s, "use a positive time")?;
+        check(l.translation_mm.min == 0.0 && l.translation_mm.max > 0.0 && l.translation_mm.max.is_finite(), "limits.translation_mm", format!("{:?}", l.translation_mm), "travel starts at 0 mm (tip at the entry)")?;
+        check(l.knob_deg.min < 0.0 && l.knob_deg.max > 0.0 && l.knob_deg.min.is_finite() && l.knob_deg.max.is_finite(), "limits.knob_deg", format!("{:?}", l.knob_deg), "the knob's stops lie either side of 0 (straight)")?;
+        check(l.rotation_deg.min < 0.0 && l.rotation_deg.max > 0.0 && l.rotation_deg.min.is_finite() && l.rotation_deg.max.is_finite(), "limits.rotation_deg", format!("{:?}", l.rotation_deg), "rotation limits lie either side of 0")?;
         Ok(())
     }
 
