@@ -139,8 +139,17 @@ pub fn lock(path: &Path, flag: &str, kind: &'static str) -> Result<Claim, Output
         match file.try_lock() {
             Ok(()) => {}
             Err(TryLockError::WouldBlock) => {
+                // The holder writes who it is just after it locks: a moment's wait reads it.
                 let mut s = String::new();
-                let _ = file.read_to_string(&mut s);
+                for _ in 0..10 {
+                    s.clear();
+                    let _ = file.seek(SeekFrom::Start(0));
+                    let _ = file.read_to_string(&mut s);
+                    if toml::from_str::<Writer>(&s).is_ok() {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(20));
+                }
                 return Err(match toml::from_str::<Writer>(&s) {
                     Ok(w) => OutputError::Held { flag: flag.to_string(), path: path.to_path_buf(), kind, writer: Box::new(w) },
                     Err(_) => OutputError::HeldUnknown { flag: flag.to_string(), path: path.to_path_buf(), kind, lock },

@@ -38,6 +38,9 @@ pub enum LearnCommand {
     /// Trains a perception on the simulator's labels of every frame: a CNN
     /// that reads the frame and the goal and gives the ceiling's tokens.
     TrainPerception(TrainPerceptionArgs),
+    /// Draws what a trained perception sees beside the truth, on frames of
+    /// anatomies it never trained on (a PNG).
+    ShowPerception(ShowPerceptionArgs),
 }
 
 pub fn run(c: LearnCommand) -> anyhow::Result<()> {
@@ -49,6 +52,7 @@ pub fn run(c: LearnCommand) -> anyhow::Result<()> {
         LearnCommand::TrainBench(a) => train_bench(a),
         LearnCommand::Curve(a) => curve(a),
         LearnCommand::TrainPerception(a) => train_perception(a),
+        LearnCommand::ShowPerception(a) => show_perception(a),
     }
 }
 
@@ -88,6 +92,50 @@ pub struct TrainPerceptionArgs {
     /// The patch channels' weight in the loss.
     #[arg(long, default_value_t = 1.0)]
     pub patch_weight: f64,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ShowPerceptionArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// The perception (`train-perception --out`).
+    #[arg(long, value_name = "DIR")]
+    pub perception: PathBuf,
+    /// The split whose test part is drawn (anatomy: anatomies it never trained on).
+    #[arg(long, value_enum, default_value = "anatomy")]
+    pub split: SplitKind,
+    /// The PNG to write.
+    #[arg(long, value_name = "PNG")]
+    pub out: PathBuf,
+    /// Write over --out if it exists.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Draws, on frames of anatomies the perception never saw, what it sees beside the truth.
+pub fn show_perception(a: ShowPerceptionArgs) -> anyhow::Result<()> {
+    tch::set_num_threads(a.data.threads.max(1));
+    let _out = super::claim_out_file(&a.out, a.force, "picture")?;
+    let p = crate::learn::perception::Perception::load(&a.perception, Device::Cpu)?;
+    let ds = open_dataset(&a.data)?;
+    // Three episodes of different test anatomies, four frames each.
+    let mut picked: Vec<&crate::record::EpisodeInfo> = Vec::new();
+    for e in ds.split_checked(a.split, SplitName::Test)? {
+        if picked.len() < 3 && picked.iter().all(|p| p.meta.anatomy() != e.meta.anatomy()) {
+            picked.push(e);
+        }
+    }
+    // How well it sees the test anatomies, which chose nothing (the epoch was the validation part's).
+    let test = ds.split_checked(a.split, SplitName::Test)?;
+    let set = crate::learn::perception::samples(&test, p.config, 6, &mut |_, _| {})?;
+    let seen = crate::learn::perception::evaluate(&p, &set, 256)?;
+    let title = format!("Perception {} on the {} split's test set ({} episodes, {} frames, every sixth; anatomies it never trained on)", a.perception.display(), a.split.name(), test.len(), set.len());
+    println!("{}", crate::learn::perception::markdown(&title, &seen));
+    let img = crate::learn::perception::sheet(&picked, &p, 4)?;
+    crate::sim::sheet::save_png(&img, &a.out)?;
+    let names: Vec<String> = picked.iter().map(|e| format!("{} ({})", e.meta.episode_id, e.meta.anatomy().map_or("real".into(), |n| format!("anatomy {n}")))).collect();
+    println!("wrote {} (four frames each of {}; the truth green, the perception's magenta: tip ring and heading, next bifurcation square, target cross, bars: the distance to the next bifurcation)", a.out.display(), names.join(", "));
+    Ok(())
 }
 
 pub fn train_perception(a: TrainPerceptionArgs) -> anyhow::Result<()> {
@@ -536,7 +584,14 @@ fn encoder_of(preset: &str, spec: Option<&str>) -> anyhow::Result<EncoderSource>
     match spec {
         None => Ok(EncoderSource::Synthetic { seed: 1, config }),
         // The ceiling: the simulator's ground truth in place of frame tokens.
-        Some("truth") => Ok(EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config }),
+        Some("truth") => Ok(EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config, seen_by: None }),
+        // Two stages: the truth's layout as a trained perception sees it.
+        Some(s) if s.starts_with("perception:") => {
+            let dir = PathBuf::from(&s["perception:".len()..]);
+            let dir = std::fs::canonicalize(&dir).unwrap_or(dir);
+            crate::learn::perception::Perception::load(&dir, Device::Cpu)?;
+            Ok(EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config, seen_by: Some(dir) })
+        }
         Some(s) => match s.strip_prefix("synthetic:") {
             Some(seed) => Ok(EncoderSource::Synthetic { seed: seed.parse().with_context(|| format!("encoder `{s}`: the seed must be a whole number"))?, config }),
             None => {
@@ -793,7 +848,7 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
                 Model::Lstm { .. } => None,
             })
             .unwrap_or(crate::policy::Precision::F32),
-        perception: a.perception.as_deref().map(|d| crate::learn::perception::Perception::load(d, Device::Cpu).map(std::sync::Arc::new)).transpose()?,
+        perception: a.perception.as_deref().map(|d| crate::learn::perception::Perception::load(d, Device::Cpu).map(std::rc::Rc::new)).transpose()?,
     };
     let pilot = a.checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| a.checkpoint.display().to_string());
     let o = TrialOptions { relabel: a.relabel.clone().map(|dir| trial::Relabel { dir, pilot, takeover_after_s: a.takeover_after.unwrap_or(0.0) }), ..o };

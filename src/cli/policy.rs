@@ -278,7 +278,10 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     match &t.encoder {
         EncoderSource::Synthetic { seed, config } => println!("encoder: synthetic, seed {seed}, dim {} depth {} ({} tokens)", config.dim, config.depth, config.tokens()),
         EncoderSource::File { path, .. } => println!("encoder: {} ({}, dim {} depth {})", path.display(), p.encoder.interpolation_name(), p.encoder.config.dim, p.encoder.config.depth),
-        EncoderSource::Truth { version, config } => println!("encoder: the simulator's ground truth (layout {version}, {} tokens of {}): lockstep trials on the simulated rig only", config.tokens(), config.dim),
+        EncoderSource::Truth { seen_by: Some(p), version, config } => {
+            println!("encoder: the ground truth's layout as the perception {} sees it (layout {version}, {} tokens of {}): lockstep trials on the simulated rig", p.display(), config.tokens(), config.dim)
+        }
+        EncoderSource::Truth { version, config, .. } => println!("encoder: the simulator's ground truth (layout {version}, {} tokens of {}): lockstep trials on the simulated rig only", config.tokens(), config.dim),
     }
     println!("parameters: frozen {frozen}, trainable {trainable}");
     println!("stats: mean {:?}  std {:?}", t.stats.mean, t.stats.std);

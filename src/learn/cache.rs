@@ -324,6 +324,8 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
     std::fs::create_dir_all(dir).map_err(|e| LearnError::write(dir, format!("cannot create the cache folder: {e}")))?;
     let encoder = Encoder::from_source(source, Path::new("."), Device::Cpu)?;
     let (p, d) = (encoder.config.tokens(), encoder.config.dim);
+    // Two stages: a trained perception's tokens of each frame and the episode's goal.
+    let perception = source.seen_by().map(|dir| super::perception::Perception::load(dir, Device::Cpu)).transpose()?;
     let index_path = dir.join(INDEX_NAME);
     let mut index = match read_index(&index_path) {
         Ok(i) if i.key == key && i.tokens == p && i.dim == d && i.frame_step == frame_step => i,
@@ -388,6 +390,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
         // The ceiling's cache: each frame's tokens are the simulator's truth
         // of it, rebuilt from the ticks (no frame is decoded).
         let mut truth = match source {
+            EncoderSource::Truth { seen_by: Some(_), .. } => None,
             EncoderSource::Truth { .. } if info.meta.source != "simulator" => {
                 return Err(LearnError::file(&info.path, format!("was recorded on {}, not the simulated rig: ground-truth tokens (`--encoder truth`) need simulated recordings", info.meta.source)));
             }
@@ -398,12 +401,26 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
         let (mut awaiting, mut truth_tokens, mut skipped_truth): (Option<bool>, Vec<f32>, Option<Vec<f32>>) = (None, Vec::new(), None);
         let mut labels = Vec::new();
         let mut pending: Vec<Frame> = Vec::new();
-        let encode = |pending: &mut Vec<Frame>, out: &mut std::fs::File| -> Result<u64> {
+        // The episode's last frame so far: a perception's goal image.
+        let mut last_frame: Option<crate::record::reader::EncodedFrame> = None;
+        let encode = |pending: &mut Vec<Frame>, out: &mut std::fs::File, goal: Option<&Frame>| -> Result<u64> {
             if pending.is_empty() {
                 return Ok(0);
             }
-            let xs: Vec<Tensor> = pending.iter().map(|f| preprocess(&f.to_image(), encoder.config.image)).collect();
-            let t = encoder.forward(&Tensor::stack(&xs, 0))?.to_kind(Kind::Half).contiguous();
+            let t = match (&perception, goal) {
+                (Some(seer), Some(goal)) => {
+                    let xs: Vec<Tensor> = pending.iter().map(|f| seer.input(f, goal)).collect();
+                    let mut parts = Vec::new();
+                    for chunk in xs.chunks(ENCODE_BATCH.max(1)) {
+                        parts.push(seer.tokens_of(&Tensor::stack(chunk, 0), d));
+                    }
+                    Tensor::cat(&parts, 0).to_kind(Kind::Half).contiguous()
+                }
+                _ => {
+                    let xs: Vec<Tensor> = pending.iter().map(|f| preprocess(&f.to_image(), encoder.config.image)).collect();
+                    encoder.forward(&Tensor::stack(&xs, 0))?.to_kind(Kind::Half).contiguous()
+                }
+            };
             let n = t.numel();
             let mut buf = vec![0u8; n * 2];
             t.copy_data_u8(&mut buf, n);
@@ -420,6 +437,9 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 Item::Frame(f) => {
                     read += 1;
                     have_frame = true;
+                    if perception.is_some() {
+                        last_frame = Some(f.clone());
+                    }
                     let keep = (read - 1).is_multiple_of(frame_step);
                     if truth.is_some() {
                         awaiting = Some(keep);
@@ -438,8 +458,9 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                     skipped = None;
                     pending.push(f.decode(r.path(), r.meta())?);
                     ep.frames += 1;
-                    if pending.len() >= ENCODE_BATCH {
-                        let k = encode(&mut pending, &mut out)?;
+                    // A perception waits for the goal (the episode's last frame).
+                    if pending.len() >= ENCODE_BATCH && perception.is_none() {
+                        let k = encode(&mut pending, &mut out, None)?;
                         progress.advance(k);
                     }
                 }
@@ -499,7 +520,11 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 *last = (ep.frames - 1) as u32;
             }
         }
-        let k = encode(&mut pending, &mut out)?;
+        let goal = match &last_frame {
+            Some(f) => Some(f.decode(r.path(), r.meta())?),
+            None => None,
+        };
+        let k = encode(&mut pending, &mut out, goal.as_ref())?;
         progress.advance(k);
         out.flush().map_err(|e| LearnError::write(&tokens_path, format!("cannot write: {e}")))?;
         out.sync_data().map_err(|e| LearnError::write(&tokens_path, format!("cannot sync: {e}")))?;
@@ -565,7 +590,7 @@ mod tests {
     fn a_truth_cache_holds_each_frame_s_ground_truth_as_a_live_run_has_it() {
         let tmp = tempfile::tempdir().unwrap();
         let ds = dataset(&tmp.path().join("data"), "P4");
-        let src = EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config: EncoderConfig::DEMO };
+        let src = EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config: EncoderConfig::DEMO, seen_by: None };
         let root = tmp.path().join("cache");
         let c = FeatureCache::open_or_build(&ds, &root, &src, &mut Quiet).unwrap();
         let e = &c.index.episodes[0];
@@ -592,6 +617,35 @@ mod tests {
         // A truth encoder refuses pictures.
         let enc = Encoder::from_source(&src, Path::new("."), Device::Cpu).unwrap();
         assert!(enc.is_truth() && enc.forward(&Tensor::zeros([1, 3, 112, 112], (Kind::Float, Device::Cpu))).is_err());
+    }
+
+    /// Two stages: a cache of a perception's tokens holds, for each frame,
+    /// what the perception sees in it beside the episode's goal image (its
+    /// last frame), as the trials feed it.
+    #[test]
+    fn a_perception_cache_holds_what_the_perception_sees_in_each_frame() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = dataset(&tmp.path().join("data"), "P2");
+        let seer = tmp.path().join("p");
+        let cfg = crate::learn::perception::PerceptionConfig { size: 64, channels: 4, grid: 8, hidden: 16 };
+        crate::learn::perception::Perception::new(cfg, Device::Cpu).unwrap().save(&seer).unwrap();
+        let src = EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config: EncoderConfig::DEMO, seen_by: Some(seer.clone()) };
+        let c = FeatureCache::open_or_build(&ds, &tmp.path().join("cache"), &src, &mut Quiet).unwrap();
+        let e = &c.index.episodes[0];
+        let mut r = EpisodeReader::open(&ds.episodes[0].path).unwrap();
+        let mut frames = Vec::new();
+        while let Some(item) = r.next_item() {
+            if let Item::Frame(f) = item.unwrap() {
+                frames.push(f.decode(r.path(), r.meta()).unwrap());
+            }
+        }
+        let p = crate::learn::perception::Perception::load(&seer, Device::Cpu).unwrap();
+        let (tp, d) = (EncoderConfig::DEMO.tokens(), EncoderConfig::DEMO.dim);
+        let goal = frames.last().unwrap();
+        for k in [0, frames.len() / 2] {
+            let want = Tensor::from_slice(&p.tokens(&frames[k], goal, tp, d).unwrap()).reshape([tp, d]).to_kind(Kind::Half).to_kind(Kind::Float);
+            assert!(c.gather(&[e.frame(k)]).get(0).allclose(&want, 1e-3, 1e-3, false), "frame {k}");
+        }
     }
 
     /// Every third frame (and each episode's last) for a window at 10 fps

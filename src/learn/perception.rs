@@ -154,12 +154,36 @@ impl Perception {
         let _g = tch::no_grad_guard();
         let x = x.to_device(self.vs.device()).to_kind(Kind::Float) / 255.0;
         let (f, p) = self.forward(&x);
+        let f = Self::as_truth_takes(&f);
+        // The heats lie in 0..1 and the lumen in -1..1, as the truth's; far
+        // from the tip a heat is 0 and outside every vessel the lumen -1,
+        // exactly, as the head saw them (a patch's spread can be the floor's).
+        let heat = p.narrow(1, 0, 3).clamp(0.0, 1.0);
+        let heat = heat.where_self(&heat.ge(0.05), &Tensor::zeros_like(&heat));
+        let lumen = p.narrow(1, 3, 1).clamp(-1.0, 1.0);
+        let lumen = lumen.where_self(&lumen.gt(-0.9), &Tensor::full_like(&lumen, -1.0));
+        let p = Tensor::cat(&[heat, lumen], 1);
         let b = f.size()[0];
         let g = self.config.grid;
         let feats = f.unsqueeze(1).expand([b, 1 + g * g, FEATURES as i64], false);
         let patches = Tensor::cat(&[Tensor::zeros([b, PATCH_CHANNELS as i64, 1], (Kind::Float, f.device())), p.flatten(2, -1)], 2).transpose(1, 2);
         let pad = Tensor::zeros([b, 1 + g * g, dim - MIN_DIM], (Kind::Float, f.device()));
         Tensor::cat(&[feats, patches, pad], 2).to_device(Device::Cpu)
+    }
+
+    /// The predicted features as the truth takes them: each in its range,
+    /// and the two yes-or-no ones (on the route: -1 or 1; past the last
+    /// bifurcation: 0 or 1) decided. A head trained on the truth saw only
+    /// those values: "on the route" was 1 in every demonstration, so its
+    /// normalisation has the floor's spread (0.02), and a prediction of 0.9
+    /// read as five spreads off: the head proposed 44 mm/s and handed back.
+    fn as_truth_takes(f: &Tensor) -> Tensor {
+        let f = f.clamp(-1.0, 1.0);
+        let on_route = f.narrow(1, 4, 1).sign();
+        let on_route = on_route.where_self(&on_route.ne(0.0), &Tensor::ones_like(&on_route));
+        let past_last = f.narrow(1, 6, 1).gt(0.5).to_kind(Kind::Float);
+        let to_target = f.narrow(1, 15, 1).clamp(0.0, 1.0);
+        Tensor::cat(&[f.narrow(1, 0, 4), on_route, f.narrow(1, 5, 1), past_last, f.narrow(1, 7, 8), to_target], 1)
     }
 
     /// One frame's tokens, as `TruthView::tokens` gives them (flat, [P * dim]).
@@ -256,18 +280,17 @@ pub fn samples(episodes: &[&EpisodeInfo], config: PerceptionConfig, frame_step: 
         }
         let mut truth = TruthReplay::new(&info.meta.config_json, info.meta.seed, info.meta.scenario).map_err(|e| LearnError::file(&info.path, e))?;
         let mut r = EpisodeReader::open(&info.path)?;
-        let (mut read, mut awaiting, mut last): (u64, Option<Vec<u8>>, Option<Frame>) = (0, None, None);
+        let (mut read, mut awaiting, mut last): (u64, Option<Vec<u8>>, Option<crate::record::EncodedFrame>) = (0, None, None);
         let ep = goals.len() as i64 / (3 * s as i64 * s as i64);
         while let Some(item) = r.next_item() {
             match item? {
                 Item::Frame(f) => {
                     read += 1;
-                    let keep = (read - 1).is_multiple_of(frame_step);
-                    let frame = f.decode(r.path(), r.meta())?;
-                    if keep {
-                        awaiting = Some(small(&frame));
+                    // Decoded only if kept, or (at the end) the last: the goal image.
+                    if (read - 1).is_multiple_of(frame_step) {
+                        awaiting = Some(small(&f.decode(r.path(), r.meta())?));
                     }
-                    last = Some(frame);
+                    last = Some(f);
                 }
                 Item::Tick(t) => {
                     // A frame's truth is its following tick's (the positions it shows).
@@ -283,6 +306,7 @@ pub fn samples(episodes: &[&EpisodeInfo], config: PerceptionConfig, frame_step: 
             }
         }
         let Some(goal) = last else { continue };
+        let goal = goal.decode(r.path(), r.meta())?;
         if let Some(px) = awaiting.take() {
             let tok = truth.tokens(p, d).map_err(|e| LearnError::file(&info.path, e))?;
             take(&tok, &mut feats, &mut patches);
@@ -472,6 +496,111 @@ pub fn markdown(title: &str, seen: &Seen) -> String {
     md
 }
 
+/// One frame's picture for the sheet: the frame with the truth (green) and
+/// the perception's prediction (magenta) drawn over it: the tip (a ring)
+/// and its heading (a line), the route's next bifurcation (a square), the
+/// target (a cross); a bar along the bottom shows the distance to the next
+/// bifurcation (true above, predicted below, 60 mm full width).
+fn drawn(frame: &Frame, truth: &[f32], seen: &[f32]) -> image::RgbImage {
+    let mut img = frame.to_image();
+    let (w, h) = (img.width() as f64, img.height() as f64);
+    let put = |img: &mut image::RgbImage, x: f64, y: f64, c: [u8; 3]| {
+        if x >= 0.0 && y >= 0.0 && x < w && y < h {
+            img.put_pixel(x as u32, y as u32, image::Rgb(c));
+        }
+    };
+    for (f, c) in [(truth, [40u8, 230, 60]), (seen, [240u8, 40, 220])] {
+        let (tx, ty) = (f[0] as f64 * w, f[1] as f64 * h);
+        for k in 0..48 {
+            let a = k as f64 / 48.0 * std::f64::consts::TAU;
+            for r in [5.0, 6.0] {
+                put(&mut img, tx + r * a.cos(), ty + r * a.sin(), c);
+            }
+        }
+        for k in 0..14 {
+            put(&mut img, tx + f[2] as f64 * (6.0 + k as f64), ty + f[3] as f64 * (6.0 + k as f64), c);
+        }
+        if f[6] < 0.5 {
+            let (bx, by) = (tx + f[7] as f64 * w / 4.0, ty + f[8] as f64 * h / 4.0);
+            for k in -4..=4 {
+                for (dx, dy) in [(k as f64, -4.0), (k as f64, 4.0), (-4.0, k as f64), (4.0, k as f64)] {
+                    put(&mut img, bx + dx, by + dy, c);
+                }
+            }
+        }
+        let (gx, gy) = (tx + f[13] as f64 * w / 2.0, ty + f[14] as f64 * h / 2.0);
+        for k in -5..=5 {
+            put(&mut img, gx + k as f64, gy + k as f64, c);
+            put(&mut img, gx + k as f64, gy - k as f64, c);
+        }
+    }
+    for (row, f, c) in [(h - 8.0, truth, [40u8, 230, 60]), (h - 4.0, seen, [240u8, 40, 220])] {
+        let len = ((f[5] as f64).clamp(0.0, 1.0) * w).round();
+        for x in 0..len as i64 {
+            for dy in 0..3 {
+                put(&mut img, x as f64, row + dy as f64, c);
+            }
+        }
+    }
+    img
+}
+
+/// A sheet of `per_episode` frames (evenly through each episode) of the
+/// given episodes: what the perception sees beside the truth (`drawn`),
+/// four across.
+pub fn sheet(episodes: &[&EpisodeInfo], p: &Perception, per_episode: usize) -> Result<image::RgbImage> {
+    let g = p.config.grid;
+    let (tokens, dim) = (1 + g * g, MIN_DIM);
+    let mut tiles = Vec::new();
+    for info in episodes {
+        let mut truth = TruthReplay::new(&info.meta.config_json, info.meta.seed, info.meta.scenario).map_err(|e| LearnError::file(&info.path, e))?;
+        let mut r = EpisodeReader::open(&info.path)?;
+        // Two passes: the goal (the last frame) first, then the frames.
+        let mut goal = None;
+        let mut frames = 0usize;
+        while let Some(item) = r.next_item() {
+            if let Item::Frame(f) = item? {
+                frames += 1;
+                goal = Some(f);
+            }
+        }
+        let Some(goal) = goal else { continue };
+        let goal = goal.decode(r.path(), r.meta())?;
+        let picks: Vec<usize> = (0..per_episode).map(|i| (i * 2 + 1) * frames / (per_episode * 2)).collect();
+        let mut r = EpisodeReader::open(&info.path)?;
+        let (mut read, mut awaiting) = (0usize, None::<Frame>);
+        while let Some(item) = r.next_item() {
+            match item? {
+                Item::Frame(f) => {
+                    read += 1;
+                    if picks.contains(&(read - 1)) {
+                        awaiting = Some(f.decode(r.path(), r.meta())?);
+                    }
+                }
+                Item::Tick(t) => {
+                    truth.follow(t.positions);
+                    if let Some(frame) = awaiting.take() {
+                        let want = truth.tokens(tokens, dim).map_err(|e| LearnError::file(&info.path, e))?;
+                        let got = p.tokens(&frame, &goal, tokens, dim)?;
+                        tiles.push(drawn(&frame, &want[..FEATURES], &got[..FEATURES]));
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    let Some(first) = tiles.first() else { return Err(LearnError::Input("no frame to draw".into())) };
+    let (tw, th) = (first.width(), first.height());
+    let across = tiles.len().min(4) as u32;
+    let rows = tiles.len().div_ceil(4) as u32;
+    let mut out = image::RgbImage::from_pixel(across * (tw + 4), rows * (th + 4), image::Rgb([255, 255, 255]));
+    for (i, t) in tiles.iter().enumerate() {
+        let (x, y) = ((i as u32 % 4) * (tw + 4), (i as u32 / 4) * (th + 4));
+        image::imageops::overlay(&mut out, t, i64::from(x), i64::from(y));
+    }
+    Ok(out)
+}
+
 /// Where the weights of a perception folder are (for messages).
 pub fn weights_of(dir: &Path) -> PathBuf {
     dir.join(WEIGHTS_NAME)
@@ -520,5 +649,9 @@ mod tests {
         assert!(seen.feature_mse < before.feature_mse, "{} -> {}", before.feature_mse, seen.feature_mse);
         assert!(p.metrics.contains_key("val_r2 next bifurcation (mm along the route)"));
         assert!(markdown("t", &seen).contains("branch turn sin"));
+        // What it sees, drawn beside the truth: two frames of each episode.
+        let img = sheet(&refs, &p, 2).unwrap();
+        assert_eq!((img.width(), img.height()), (4 * (224 + 4), 224 + 4));
     }
 }
+

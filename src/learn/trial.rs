@@ -84,7 +84,7 @@ impl StepPolicy for TruthStepper {
 struct PerceptionStepper {
     core: EngineCore,
     shape: (i64, i64),
-    perception: Arc<Perception>,
+    perception: std::rc::Rc<Perception>,
     goal: Frame,
 }
 impl StepPolicy for PerceptionStepper {
@@ -256,7 +256,7 @@ pub struct TrialOptions {
     pub precision: Precision,
     /// A trained perception that sees, for a head trained on ground-truth
     /// tokens: its tokens of each frame and the goal stand in for the truth.
-    pub perception: Option<Arc<Perception>>,
+    pub perception: Option<std::rc::Rc<Perception>>,
 }
 
 /// When the lockstep pilot sees a frame and when it plans.
@@ -554,9 +554,13 @@ impl RunResult {
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, (goal, goal_seed): (&Frame, u64), run: usize, seed: u64) -> Result<RunResult> {
     let mut pilot: Box<dyn StepPolicy> = match model {
-        Model::Dino { policy, .. } if policy.encoder.is_truth() && o.perception.is_some() => {
+        Model::Dino { policy, .. } if policy.encoder.is_truth() && (o.perception.is_some() || policy.toml.encoder.seen_by().is_some()) => {
             let shape = (policy.encoder.config.tokens(), policy.encoder.config.dim);
-            let perception = o.perception.clone().ok_or_else(|| LearnError::Input("no perception".into()))?;
+            let perception = match (&o.perception, policy.toml.encoder.seen_by()) {
+                (Some(p), _) => p.clone(),
+                (None, Some(dir)) => std::rc::Rc::new(Perception::load(dir, Device::Cpu)?),
+                (None, None) => return Err(LearnError::Input("no perception".into())),
+            };
             let goal = seen(goal, o.frames_as_recorded)?.into_owned();
             let tokens = perception.tokens(&goal, &goal, shape.0, shape.1)?;
             let core = EngineCore::new(policy, &truth_tensor(tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
@@ -975,7 +979,7 @@ mod tests {
     #[test]
     fn a_ground_truth_policy_drives_in_lockstep_and_real_time_refuses_it() {
         let tmp = tempfile::tempdir().unwrap();
-        let src = crate::policy::encoder::EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config: crate::policy::EncoderConfig::TINY };
+        let src = crate::policy::encoder::EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config: crate::policy::EncoderConfig::TINY, seen_by: None };
         Policy::new("small", crate::policy::HeadConfig::small(), src, Device::Cpu).unwrap().save(tmp.path()).unwrap();
         let model = Model::load(tmp.path(), Device::Cpu).unwrap();
         let Model::Dino { policy, .. } = &model else { panic!("DINO-CVA") };
@@ -984,8 +988,20 @@ mod tests {
         let runs = run_trials(&model, &o, |_| {}).unwrap();
         assert_eq!(runs.len(), 1);
         assert!(runs[0].time_s > 0.5, "it drove to the timeout: {:?}", runs[0]);
-        let e = run_trials(&model, &TrialOptions { mode: TrialMode::Realtime, ..o }, |_| {}).unwrap_err().to_string();
+        let e = run_trials(&model, &TrialOptions { mode: TrialMode::Realtime, ..o.clone() }, |_| {}).unwrap_err().to_string();
         assert!(e.contains("ground truth"), "{e}");
+        // A trained perception sees in the truth's place: the same head drives on its tokens of each frame.
+        let cfg = crate::learn::perception::PerceptionConfig { size: 32, channels: 4, grid: 4, hidden: 16 };
+        let p = std::rc::Rc::new(Perception::new(cfg, Device::Cpu).unwrap());
+        let seeing = TrialOptions { perception: Some(p.clone()), ..o.clone() };
+        let runs = run_trials(&model, &seeing, |_| {}).unwrap();
+        assert!(runs[0].time_s > 0.5, "{:?}", runs[0]);
+        // A head that reads its own encoder's tokens has no use for it: refused by name.
+        let frames = tempfile::tempdir().unwrap();
+        let src = crate::policy::encoder::EncoderSource::Synthetic { seed: 1, config: crate::policy::EncoderConfig::TINY };
+        Policy::new("small", crate::policy::HeadConfig::small(), src, Device::Cpu).unwrap().save(frames.path()).unwrap();
+        let e = run_trials(&Model::load(frames.path(), Device::Cpu).unwrap(), &seeing, |_| {}).unwrap_err().to_string();
+        assert!(e.contains("--perception") && e.contains("--encoder truth"), "{e}");
     }
 
     /// One lockstep run on the default simulator; tests change what they test.

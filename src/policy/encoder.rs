@@ -146,7 +146,15 @@ pub enum EncoderSource {
     /// (`sim::truth::TruthView::tokens`, layout `version`): the ceiling of
     /// perception, on a simulated rig in lockstep only. `config` gives the
     /// tokens' shape (its weights are none).
-    Truth { version: u32, config: EncoderConfig },
+    Truth {
+        version: u32,
+        config: EncoderConfig,
+        /// The truth as a trained perception sees it from the frame and the
+        /// goal image (`learn::perception`, its folder), not the simulator's
+        /// own: a head trained on these drives on what a camera shows.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        seen_by: Option<PathBuf>,
+    },
 }
 
 /// The layout of the ground-truth tokens (`EncoderSource::Truth`).
@@ -166,6 +174,14 @@ impl EncoderSource {
 
     pub fn is_truth(&self) -> bool {
         matches!(self, EncoderSource::Truth { .. })
+    }
+
+    /// The perception that sees the truth for this source, if one does.
+    pub fn seen_by(&self) -> Option<&Path> {
+        match self {
+            EncoderSource::Truth { seen_by: Some(p), .. } => Some(p),
+            _ => None,
+        }
     }
 }
 
