@@ -1,26 +1,39 @@
 #!/usr/bin/env bash
 # Issue 41, item 3, two stages (manual/results.md, "A perception that
 # learns"): a CNN trained on the simulator's labels of every frame
-# (`train-perception`: anatomies 0..29 train, 30..39 choose the epoch), its
-# tokens then fed to the ceiling's head t30 (trained on ground truth) in
-# place of the truth, closed loop on held-out anatomies 40..49 (seed 7),
-# fresh ones 50..59 (seed 11) and the training anatomies 0..9 (seed 100):
-# seeds and anatomies that chose nothing.
+# (`train-perception`: anatomies 0..29 train, 30..39 choose the epoch), then
+# the ceiling's head and schedule trained on its cached tokens
+# (`--encoder perception:p1`), closed loop on held-out anatomies 40..49
+# (seed 7) and fresh ones 50..59 (seed 11): anatomies and seeds that chose
+# nothing.
 #
-#   scripts/perception.sh WORK [train-perception flags]   # WORK: ceiling.sh's folder (demos and t30 reused, or made)
+#   scripts/perception.sh WORK   # WORK: ceiling.sh's folder (its demos reused, or made)
+#
+# On 2 cores: the perception 7 minutes, its cache 7, the head 12 to 20,
+# each trial of 90 runs about 10.
 set -euo pipefail
-work="${1:?usage: scripts/perception.sh WORK [train-perception flags]}"
-shift
+work="${1:?usage: scripts/perception.sh WORK}"
 source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
-# The demonstrations and the ceiling's head, as ceiling.sh makes them (its trials too).
-[ -e "$work/t30/policy.toml" ] && grep -q '^finished = true' "$work/t30/policy.toml" || "$root/scripts/ceiling.sh" "$work"
-demos="$work/demos" trials="$work/trials"
-[ -e "$work/p1/report.md" ] || "$bin" train-perception --data "$demos" --split anatomy --threads 2 --out "$work/p1" "$@"
+mkdir -p "$work"
+demos="$work/demos" cache="$work/cache" trials="$work/trials"
+if [ ! -e "$work/.generated" ]; then
+  "$bin" sim generate --episodes 2 --anatomies 0..29 --seed 1 --out "$demos"
+  "$bin" sim generate --episodes 1 --anatomies 30..49 --seed 2 --out "$demos"
+  touch "$work/.generated"
+fi
+[ -e "$work/p1/report.md" ] || "$bin" train-perception --data "$demos" --split anatomy --threads 2 --out "$work/p1"
+[ -e "$work/p1-seen.png" ] || "$bin" show-perception --data "$demos" --perception "$work/p1" --out "$work/p1-seen.png"
+if ! { [ -e "$work/s30/policy.safetensors" ] && grep -q '^finished = true' "$work/s30/policy.toml"; }; then
+  "$bin" train --data "$demos" --cache "$cache" --preset demo --encoder "perception:$work/p1" --split anatomy --threads 2 \
+    --window-stride 8 --val-stride 24 --epochs 4 --patience 4 --lr 5e-4 --seed 31 \
+    --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches --goal-target \
+    --out "$work/s30"
+fi
 trial() {
   local out=$1
   shift
-  [ -e "$out/trials.csv" ] || "$bin" trial --checkpoint "$work/t30" --perception "$work/p1" --frames-as-recorded --targets all --runs 1 --timeout-s 30 --out "$out" "$@"
+  [ -e "$out/trials.csv" ] || "$bin" trial --checkpoint "$work/s30" --frames-as-recorded --targets all --runs 1 --timeout-s 30 --out "$out" "$@"
 }
-trial "$trials/p1-heldout" --seed 7 --anatomies 40..49
-trial "$trials/p1-fresh" --seed 11 --anatomies 50..59
-trial "$trials/p1-seen" --seed 100 --anatomies 0..9
+trial "$trials/s30-heldout" --seed 7 --anatomies 40..49
+trial "$trials/s30-fresh" --seed 11 --anatomies 50..59
+python3 "$root/scripts/junction-choices.py" "s30=$trials/s30-heldout"

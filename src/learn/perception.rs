@@ -654,4 +654,3 @@ mod tests {
         assert_eq!((img.width(), img.height()), (4 * (224 + 4), 224 + 4));
     }
 }
-
