@@ -21,13 +21,7 @@ source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
 mkdir -p "$work"
 demos="$work/demos" cache="$work/cache" trials="$work/trials"
 
-# Demonstrations: two per target in anatomies 0..29 (training), one in
-# 30..49 (validation and test of the anatomy split).
-if [ ! -e "$work/.generated" ]; then
-  "$bin" sim generate --episodes 2 --anatomies 0..29 --seed 1 --out "$demos"
-  "$bin" sim generate --episodes 1 --anatomies 30..49 --seed 2 --out "$demos"
-  touch "$work/.generated"
-fi
+demonstrations "$work"
 
 # Subsets whose anatomy split trains on the first K anatomies: K of them,
 # then K/3 validation (30..) and K/3 test (40..) anatomies.

@@ -18,11 +18,7 @@ source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
 mkdir -p "$work"
 demos="$work/demos" cache="$work/cache" trials="$work/trials"
 
-if [ ! -e "$work/.generated" ]; then
-  "$bin" sim generate --episodes 2 --anatomies 0..29 --seed 1 --out "$demos"
-  "$bin" sim generate --episodes 1 --anatomies 30..49 --seed 2 --out "$demos"
-  touch "$work/.generated"
-fi
+demonstrations "$work"
 
 # m30p's head and inputs, from scratch (the demo's statistics are an
 # encoder's tokens'), with the no-states policy's from-scratch schedule.

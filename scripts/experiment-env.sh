@@ -5,3 +5,15 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export VIRTUAL_ENV="$root/.venv" PATH="$root/.venv/bin:$PATH" LIBTORCH_USE_PYTORCH=1
 bin="${CATHNAV:-$root/target/release/cathnav}"
 [ -x "$bin" ] || { echo "$(basename "$0"): $bin is not built: run 'make console' (or set CATHNAV)" >&2; exit 1; }
+
+# The anatomy experiments' demonstrations (anatomies.sh, ceiling.sh,
+# perception.sh): two per target in anatomies 0..29 (training), one in
+# 30..49 (validation and test of the anatomy split), made once per WORK.
+demonstrations() {
+  local work=$1
+  if [ ! -e "$work/.generated" ]; then
+    "$bin" sim generate --episodes 2 --anatomies 0..29 --seed 1 --out "$work/demos"
+    "$bin" sim generate --episodes 1 --anatomies 30..49 --seed 2 --out "$work/demos"
+    touch "$work/.generated"
+  fi
+}

@@ -16,11 +16,7 @@ work="${1:?usage: scripts/perception.sh WORK}"
 source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
 mkdir -p "$work"
 demos="$work/demos" cache="$work/cache" trials="$work/trials"
-if [ ! -e "$work/.generated" ]; then
-  "$bin" sim generate --episodes 2 --anatomies 0..29 --seed 1 --out "$demos"
-  "$bin" sim generate --episodes 1 --anatomies 30..49 --seed 2 --out "$demos"
-  touch "$work/.generated"
-fi
+demonstrations "$work"
 [ -e "$work/p1/report.md" ] || "$bin" train-perception --data "$demos" --split anatomy --threads 2 --out "$work/p1"
 [ -e "$work/p1-seen.png" ] || "$bin" show-perception --data "$demos" --perception "$work/p1" --out "$work/p1-seen.png"
 if ! { [ -e "$work/s30/policy.safetensors" ] && grep -q '^finished = true' "$work/s30/policy.toml"; }; then

@@ -100,18 +100,78 @@ impl Existing<'_> {
 #[derive(Debug)]
 pub struct Claim {
     pub path: PathBuf,
-    lock: Option<(File, PathBuf)>,
+    _held: HeldFile,
 }
 
-impl Drop for Claim {
+/// A lock file held with an exclusive `flock`: the rig's (`rig::lock`) and
+/// every output's. Dropping it removes the file, then unlocks.
+#[derive(Debug)]
+pub struct HeldFile {
+    file: File,
+    pub path: PathBuf,
+}
+
+impl Drop for HeldFile {
     fn drop(&mut self) {
-        if let Some((file, path)) = self.lock.take() {
-            // Remove first, unlock after (on close): a writer that opened
-            // the file in between finds its inode gone and tries again.
-            let _ = std::fs::remove_file(&path);
-            let _ = file.unlock();
-        }
+        // Remove first, unlock after (on close): a taker that opened the
+        // file in between finds its inode gone and tries again.
+        let _ = std::fs::remove_file(&self.path);
+        let _ = self.file.unlock();
     }
+}
+
+/// What `take` found.
+pub enum Taken<T> {
+    /// The lock is ours; `previous` names whoever a stale file named.
+    Mine { held: HeldFile, previous: Option<T> },
+    /// Someone holds it: who, if its file says.
+    Theirs(Option<T>),
+}
+
+/// Takes the exclusive `flock` of the lock file `path` and writes `me` in
+/// it, or reads who holds it. The kernel drops a lock when its holder dies,
+/// so a stale file is taken over without guessing from pids.
+pub fn take<T: Serialize + serde::de::DeserializeOwned>(path: &Path, me: &T) -> std::io::Result<Taken<T>> {
+    // A holder may remove the file between our open and our flock; then we
+    // would hold a lock on a file nobody else sees, so we try again.
+    for _ in 0..8 {
+        let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(path)?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(TryLockError::WouldBlock) => {
+                // The holder writes who it is just after it locks: a moment's wait reads it.
+                let mut s = String::new();
+                for _ in 0..10 {
+                    s.clear();
+                    let _ = file.seek(SeekFrom::Start(0));
+                    let _ = file.read_to_string(&mut s);
+                    if toml::from_str::<T>(&s).is_ok() {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(20));
+                }
+                return Ok(Taken::Theirs(toml::from_str::<T>(&s).ok()));
+            }
+            Err(TryLockError::Error(e)) => return Err(e),
+        }
+        let same = match (file.metadata(), std::fs::metadata(path)) {
+            (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
+            _ => false,
+        };
+        if !same {
+            continue;
+        }
+        let mut old = String::new();
+        let _ = file.read_to_string(&mut old);
+        let previous = toml::from_str::<T>(&old).ok();
+        let text = toml::to_string(me).unwrap_or_default();
+        file.set_len(0)?;
+        file.seek(SeekFrom::Start(0))?;
+        file.write_all(text.as_bytes())?;
+        file.sync_all()?;
+        return Ok(Taken::Mine { held: HeldFile { file, path: path.to_path_buf() }, previous });
+    }
+    Err(std::io::Error::other("its lock file kept changing under us"))
 }
 
 /// The lock file of an output: `.NAME.lock` beside it, in its parent
@@ -132,45 +192,11 @@ pub fn lock_path(path: &Path) -> std::io::Result<PathBuf> {
 pub fn lock(path: &Path, flag: &str, kind: &'static str) -> Result<Claim, OutputError> {
     let io = |e: std::io::Error| OutputError::Io { flag: flag.to_string(), path: path.to_path_buf(), message: e.to_string() };
     let lock = lock_path(path).map_err(io)?;
-    // A holder may remove the file between our open and our flock; then we
-    // would hold a lock on a file nobody else sees, so we try again.
-    for _ in 0..8 {
-        let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&lock).map_err(io)?;
-        match file.try_lock() {
-            Ok(()) => {}
-            Err(TryLockError::WouldBlock) => {
-                // The holder writes who it is just after it locks: a moment's wait reads it.
-                let mut s = String::new();
-                for _ in 0..10 {
-                    s.clear();
-                    let _ = file.seek(SeekFrom::Start(0));
-                    let _ = file.read_to_string(&mut s);
-                    if toml::from_str::<Writer>(&s).is_ok() {
-                        break;
-                    }
-                    std::thread::sleep(std::time::Duration::from_millis(20));
-                }
-                return Err(match toml::from_str::<Writer>(&s) {
-                    Ok(w) => OutputError::Held { flag: flag.to_string(), path: path.to_path_buf(), kind, writer: Box::new(w) },
-                    Err(_) => OutputError::HeldUnknown { flag: flag.to_string(), path: path.to_path_buf(), kind, lock },
-                });
-            }
-            Err(TryLockError::Error(e)) => return Err(io(e)),
-        }
-        let same = match (file.metadata(), std::fs::metadata(&lock)) {
-            (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
-            _ => false,
-        };
-        if !same {
-            continue;
-        }
-        let text = toml::to_string(&Writer::me()).unwrap_or_default();
-        file.set_len(0).map_err(io)?;
-        file.seek(SeekFrom::Start(0)).map_err(io)?;
-        file.write_all(text.as_bytes()).map_err(io)?;
-        return Ok(Claim { path: path.to_path_buf(), lock: Some((file, lock)) });
+    match take(&lock, &Writer::me()).map_err(io)? {
+        Taken::Mine { held, .. } => Ok(Claim { path: path.to_path_buf(), _held: held }),
+        Taken::Theirs(Some(w)) => Err(OutputError::Held { flag: flag.to_string(), path: path.to_path_buf(), kind, writer: Box::new(w) }),
+        Taken::Theirs(None) => Err(OutputError::HeldUnknown { flag: flag.to_string(), path: path.to_path_buf(), kind, lock }),
     }
-    Err(io(std::io::Error::other("its lock file kept changing under us")))
 }
 
 /// Claims a folder the command writes (a checkpoint, an export, a table's

@@ -401,8 +401,6 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
         let (mut awaiting, mut truth_tokens, mut skipped_truth): (Option<bool>, Vec<f32>, Option<Vec<f32>>) = (None, Vec::new(), None);
         let mut labels = Vec::new();
         let mut pending: Vec<Frame> = Vec::new();
-        // The episode's last frame so far: a perception's goal image.
-        let mut last_frame: Option<crate::record::reader::EncodedFrame> = None;
         let encode = |pending: &mut Vec<Frame>, out: &mut std::fs::File, goal: Option<&Frame>| -> Result<u64> {
             if pending.is_empty() {
                 return Ok(0);
@@ -437,9 +435,6 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 Item::Frame(f) => {
                     read += 1;
                     have_frame = true;
-                    if perception.is_some() {
-                        last_frame = Some(f.clone());
-                    }
                     let keep = (read - 1).is_multiple_of(frame_step);
                     if truth.is_some() {
                         awaiting = Some(keep);
@@ -520,10 +515,9 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                 *last = (ep.frames - 1) as u32;
             }
         }
-        let goal = match &last_frame {
-            Some(f) => Some(f.decode(r.path(), r.meta())?),
-            None => None,
-        };
+        // A perception's pending frames end with the episode's last (kept or
+        // added above): its goal image.
+        let goal = if perception.is_some() { pending.last().cloned() } else { None };
         let k = encode(&mut pending, &mut out, goal.as_ref())?;
         progress.advance(k);
         out.flush().map_err(|e| LearnError::write(&tokens_path, format!("cannot write: {e}")))?;

@@ -15,7 +15,7 @@
 //!
 //! Weight names are module paths (`c1.weight`, `patch.bias`, `fc2.weight`).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, OptimizerConfig};
@@ -97,6 +97,12 @@ impl std::fmt::Debug for Perception {
     }
 }
 
+/// A picture at the network's size, packed RGB (HWC): training and seeing resize alike.
+fn resized(f: &Frame, size: i64) -> Vec<u8> {
+    let s = size as u32;
+    image::imageops::resize(&f.to_image(), s, s, image::imageops::FilterType::Triangle).into_raw()
+}
+
 fn conv(p: nn::Path, i: i64, o: i64, stride: i64) -> nn::Conv2D {
     nn::conv2d(p, i, o, 3, nn::ConvConfig { stride, padding: 1, ..Default::default() })
 }
@@ -140,11 +146,8 @@ impl Perception {
 
     /// A frame and its goal as the network's input [6, S, S], uint8.
     pub fn input(&self, frame: &Frame, goal: &Frame) -> Tensor {
-        let s = self.config.size as u32;
-        let small = |f: &Frame| {
-            let img = image::imageops::resize(&f.to_image(), s, s, image::imageops::FilterType::Triangle);
-            Tensor::from_slice(img.as_raw()).view([s as i64, s as i64, 3]).permute([2, 0, 1])
-        };
+        let s = self.config.size;
+        let small = |f: &Frame| Tensor::from_slice(&resized(f, s)).view([s, s, 3]).permute([2, 0, 1]);
         Tensor::cat(&[small(frame), small(goal)], 0)
     }
 
@@ -261,7 +264,7 @@ impl Samples {
 /// and the simulator's truth of it (derived from the recorded ticks).
 pub fn samples(episodes: &[&EpisodeInfo], config: PerceptionConfig, frame_step: u64, progress: &mut dyn FnMut(usize, usize)) -> Result<Samples> {
     let (s, g) = (config.size as u32, config.grid);
-    let small = |f: &Frame| image::imageops::resize(&f.to_image(), s, s, image::imageops::FilterType::Triangle).into_raw();
+    let small = |f: &Frame| resized(f, config.size);
     let (mut frames, mut goals, mut episode, mut feats, mut patches, mut anatomies) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let p = 1 + g * g;
     let d = MIN_DIM;
@@ -599,11 +602,6 @@ pub fn sheet(episodes: &[&EpisodeInfo], p: &Perception, per_episode: usize) -> R
         image::imageops::overlay(&mut out, t, i64::from(x), i64::from(y));
     }
     Ok(out)
-}
-
-/// Where the weights of a perception folder are (for messages).
-pub fn weights_of(dir: &Path) -> PathBuf {
-    dir.join(WEIGHTS_NAME)
 }
 
 #[cfg(test)]

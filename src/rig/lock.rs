@@ -3,10 +3,9 @@
 //! `flock`, which the kernel drops when the holder dies, so a stale file left
 //! by a killed console is taken over without guessing from pids.
 
-use std::fs::{File, OpenOptions, TryLockError};
-use std::io::{Read, Seek, SeekFrom, Write};
-use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
+
+use crate::output::Taken;
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -52,8 +51,7 @@ pub enum LockError {
 /// The held lock; dropping it releases the rig and removes the file.
 #[derive(Debug)]
 pub struct RigLock {
-    file: File,
-    path: PathBuf,
+    held: crate::output::HeldFile,
     pub holder: Holder,
     /// The holder of a stale lock that was taken over, if any.
     pub took_over: Option<Holder>,
@@ -84,57 +82,21 @@ impl RigLock {
     pub fn acquire(dir: &Path, port: &str) -> Result<RigLock, LockError> {
         let path = lock_path(dir, port);
         let io = |source| LockError::Io { file: path.clone(), source };
-        // A holder may remove the file between our open and our flock; then
-        // we hold a lock on a file nobody else sees, so we try again.
-        for _ in 0..8 {
-            let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(io)?;
-            match file.try_lock() {
-                Ok(()) => {}
-                Err(TryLockError::WouldBlock) => {
-                    let mut s = String::new();
-                    let _ = file.read_to_string(&mut s);
-                    return Err(match toml::from_str::<Holder>(&s) {
-                        Ok(h) => LockError::Held { port: port.to_string(), holder: Box::new(h) },
-                        Err(_) => LockError::HeldUnknown { port: port.to_string(), file: path.clone() },
-                    });
+        let holder = Holder::me(port);
+        match crate::output::take(&path, &holder).map_err(io)? {
+            Taken::Mine { held, previous: took_over } => {
+                if let Some(h) = &took_over {
+                    tracing::warn!("took over a stale rig lock from {h}");
                 }
-                Err(TryLockError::Error(e)) => return Err(io(e)),
+                Ok(RigLock { held, holder, took_over })
             }
-            let same = match (file.metadata(), std::fs::metadata(&path)) {
-                (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
-                _ => false,
-            };
-            if !same {
-                continue;
-            }
-            let mut old = String::new();
-            let _ = file.read_to_string(&mut old);
-            let took_over = toml::from_str::<Holder>(&old).ok();
-            let holder = Holder::me(port);
-            let text = toml::to_string(&holder).unwrap_or_default();
-            file.set_len(0).map_err(io)?;
-            file.seek(SeekFrom::Start(0)).map_err(io)?;
-            file.write_all(text.as_bytes()).map_err(io)?;
-            file.sync_all().map_err(io)?;
-            if let Some(h) = &took_over {
-                tracing::warn!("took over a stale rig lock from {h}");
-            }
-            return Ok(RigLock { file, path, holder, took_over });
+            Taken::Theirs(Some(h)) => Err(LockError::Held { port: port.to_string(), holder: Box::new(h) }),
+            Taken::Theirs(None) => Err(LockError::HeldUnknown { port: port.to_string(), file: path.clone() }),
         }
-        Err(io(std::io::Error::other("the lock file kept changing under us")))
     }
 
     pub fn path(&self) -> &Path {
-        &self.path
-    }
-}
-
-impl Drop for RigLock {
-    fn drop(&mut self) {
-        // Remove first, unlock after (on close), so nobody locks a file that
-        // is about to vanish without noticing (acquire checks the inode).
-        let _ = std::fs::remove_file(&self.path);
-        let _ = self.file.unlock();
+        &self.held.path
     }
 }
 
