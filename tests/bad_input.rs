@@ -390,6 +390,20 @@ fn every_command_family_exits_2_for_bad_input() {
     }
 }
 
+/// Issue 43 item 8: `run --autonomous` in real time engages once its policy
+/// has loaded and filled its window; it idled the whole --seconds (its idle
+/// policy was never fed, so the first answer it waited for never came).
+#[test]
+fn run_autonomous_in_real_time_engages_instead_of_idling_its_seconds() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), "untrained");
+    let (_, text) = run_within(&["run", "--pad", "none", "--policy", ck.to_str().unwrap(), "--autonomous", "--target", "P5", "--seconds", "8", "--json"], Duration::from_secs(90));
+    let json = text.find("{\n").and_then(|a| text.find("\n}").map(|b| &text[a..b + 2])).unwrap_or_else(|| panic!("no JSON summary: {text}"));
+    let v: serde_json::Value = serde_json::from_str(json).unwrap();
+    let auto = v["autonomous_ticks"].as_u64().unwrap();
+    assert!(auto > 0, "never engaged in 8 s: {text}");
+}
+
 /// Exit code 1 is the run itself failing on good input: an autonomous run
 /// whose goal is not reached (it used to exit 0), after its summary.
 #[test]

@@ -373,16 +373,18 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         let t0 = Instant::now();
         let mut events = Vec::new();
         if a.policy.is_some() {
-            // Until the worker answers, not only until it has loaded: engaged
-            // before its first (slow, warming-up) answers, the loop hands back
-            // at once on a stale proposal. A policy that cannot load ends the
+            // Until the policy has loaded. An idle policy in manual is not
+            // run (the bridge feeds it only while it may be needed), so
+            // waiting here for its first answer waited the whole --seconds:
+            // the engage below warms it, fills its window and engages on
+            // its first fresh proposal. A policy that cannot load ends the
             // run at once; the wait is bounded by --seconds and by signals.
             let mut failed = None;
             while t0.elapsed().as_secs_f64() < seconds && sig.ending().is_none() {
                 let new = h.drain_events();
                 failed = new.iter().find(|e| e.kind == EventKind::Fault && e.text.starts_with(POLICY_LOAD_FAILED)).map(|e| e.text.clone());
                 events.extend(new);
-                if failed.is_some() || h.take_update().is_some_and(|u| u.policy.is_some_and(|p| p.proposal.is_some())) {
+                if failed.is_some() || h.take_update().is_some_and(|u| u.policy.is_some()) {
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(20));
@@ -392,7 +394,6 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
                 let _ = j.join();
                 return policy_failed(why);
             }
-            std::thread::sleep(Duration::from_millis(500));
         }
         if a.record.is_some() {
             h.send(SessionCommand::StartRecording { operator: None })?;
@@ -413,7 +414,15 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             if ended.is_some() {
                 break;
             }
-            events.extend(h.drain_events());
+            let new = h.drain_events();
+            // An engage that gave up (the window stopped filling, no fresh
+            // proposal) does not come back by itself: the run is over.
+            let gave_up = a.autonomous && !engaged && new.iter().any(|e| crate::control::bridge::engage_gave_up(&e.text));
+            events.extend(new);
+            if gave_up {
+                println!("autonomy did not engage: {}", events.iter().rev().find(|e| crate::control::bridge::engage_gave_up(&e.text)).map_or("", |e| e.text.as_str()));
+                break;
+            }
             if let Some(u) = h.take_update() {
                 engaged |= engaged_by(&u);
                 count(&u, &mut s);

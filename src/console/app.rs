@@ -142,6 +142,9 @@ pub struct App {
     /// The commanded state of each axis, newest last.
     pub trend: [VecDeque<f32>; 3],
     pub events: VecDeque<Event>,
+    /// How many events the events pane is scrolled back from the newest
+    /// (0: it follows the newest).
+    pub events_back: usize,
     pub goal: Target,
     pub goal_images: [Option<Arc<Frame>>; 9],
     pub show_camera: bool,
@@ -183,6 +186,7 @@ impl App {
             velocity: [0.0; 3],
             trend: Default::default(),
             events: VecDeque::new(),
+            events_back: 0,
             goal,
             goal_images: Default::default(),
             show_camera,
@@ -227,9 +231,14 @@ impl App {
         // after its own first note, though they happened before it.
         let at = self.events.iter().rposition(|x| x.time.monotonic_ns <= e.time.monotonic_ns).map_or(0, |i| i + 1);
         self.events.insert(at, e);
+        // Scrolled back, the pane holds still while new events come.
+        if self.events_back > 0 {
+            self.events_back += 1;
+        }
         while self.events.len() > EVENTS_KEPT {
             self.events.pop_front();
         }
+        self.events_back = self.events_back.min(self.events.len().saturating_sub(1));
     }
 }
 
@@ -581,6 +590,17 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
                 (false, _) => format!("camera hidden ({k} shows it)"),
             };
             app.note(EventKind::Info, text);
+            Vec::new()
+        }
+        Action::EventsOlder | Action::EventsNewer => {
+            // A page is the pane's height less one line kept for context.
+            let page = super::view::events_rows(app).saturating_sub(1).max(1);
+            app.events_back = if action == Action::EventsOlder { app.events_back + page } else { app.events_back.saturating_sub(page) };
+            app.events_back = app.events_back.min(app.events.len().saturating_sub(1));
+            Vec::new()
+        }
+        Action::EventsNewest => {
+            app.events_back = 0;
             Vec::new()
         }
         Action::ToggleHelp => {

@@ -91,6 +91,8 @@ impl Feed {
                 rate_hz: 30.0,
                 planned_ahead: 14,
                 age_ms: 33.0,
+                engaging: None,
+                window_s: 2.0,
             }),
             faults: Vec::new(),
             contact: false,

@@ -143,35 +143,54 @@ pub fn fit(w: u32, h: u32, area: Rect) -> Rect {
 /// Shades from dark to light, for a terminal without colour (`NO_COLOR`).
 pub const SHADES: [char; 5] = [' ', '░', '▒', '▓', '█'];
 
-/// The picture in grey shades made of characters, with no colour at all:
+/// The picture in shades made of characters, with no colour at all:
 /// legible where colours are off (`NO_COLOR`), where half blocks in
-/// colour would be noise. Each cell is the mean brightness of its two pixels.
+/// colour would be noise. A cell's shade is how far its two pixels are
+/// from the picture's background (the median brightness and colourfulness):
+/// blank background, light vessels, a dense catheter. Brightness
+/// alone showed no vessels: the phantom's pale pink and its grey
+/// background are within 4 % of each other in luma.
 pub fn shaded(f: &Frame, area: Rect, buf: &mut Buffer) -> Rect {
     let r = fit(f.width, f.height, area);
-    if r.width == 0 {
+    if r.width == 0 || f.width == 0 || f.height == 0 {
         return r;
     }
     let (sx, sy) = (f.width as f64 / r.width as f64, f.height as f64 / (r.height as f64 * 2.0));
-    // Stretch the picture's own range over the shades: a dim phantom still shows its vessels.
-    let luma = |x: u32, y: u32| {
-        let p = f.pixel(x.min(f.width - 1), y.min(f.height - 1));
-        (p[0] as u32 * 299 + p[1] as u32 * 587 + p[2] as u32 * 114) / 1000
-    };
+    let px = |x: u32, y: u32| f.pixel(x.min(f.width - 1), y.min(f.height - 1));
     let mut cells = Vec::with_capacity(r.width as usize * r.height as usize);
     for cy in 0..r.height {
         for cx in 0..r.width {
             let x = ((cx as f64 + 0.5) * sx) as u32;
-            let (y0, y1) = (((cy as f64 * 2.0 + 0.5) * sy) as u32, ((cy as f64 * 2.0 + 1.5) * sy) as u32);
-            cells.push((luma(x, y0) + luma(x, y1)) / 2);
+            let (a, b) = (px(x, ((cy as f64 * 2.0 + 0.5) * sy) as u32), px(x, ((cy as f64 * 2.0 + 1.5) * sy) as u32));
+            cells.push([0, 1, 2].map(|c| (a[c] as f32 + b[c] as f32) / 2.0));
         }
     }
-    let (lo, hi) = (cells.iter().copied().min().unwrap_or(0), cells.iter().copied().max().unwrap_or(255));
-    let span = (hi - lo).max(1);
-    for (i, v) in cells.into_iter().enumerate() {
+    // Brightness and colourfulness (max - min channel) apart: a pale
+    // vessel differs from grey in colour, the catheter in brightness, and
+    // lighting's slow gradient moves brightness only a little.
+    let feature = |p: &[f32; 3]| (0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2], p.iter().copied().fold(f32::MIN, f32::max) - p.iter().copied().fold(f32::MAX, f32::min));
+    let (mut lumas, mut chromas): (Vec<f32>, Vec<f32>) = cells.iter().map(feature).unzip();
+    lumas.sort_by(f32::total_cmp);
+    chromas.sort_by(f32::total_cmp);
+    let background = (lumas[lumas.len() / 2], chromas[chromas.len() / 2]);
+    let distance: Vec<f32> = cells
+        .iter()
+        .map(|p| {
+            let (l, c) = feature(p);
+            ((0.5 * (l - background.0)).powi(2) + (2.0 * (c - background.1)).powi(2)).sqrt()
+        })
+        .collect();
+    // Stretched to the picture's own range (its 98th percentile, so a few
+    // bright marks do not flatten everything else into one shade).
+    let mut sorted = distance.clone();
+    sorted.sort_by(f32::total_cmp);
+    let top = sorted[(sorted.len() * 98 / 100).min(sorted.len() - 1)].max(8.0);
+    for (i, d) in distance.into_iter().enumerate() {
         let (cx, cy) = ((i % r.width as usize) as u16, (i / r.width as usize) as u16);
-        let level = ((v - lo) * (SHADES.len() as u32 - 1) + span / 2) / span;
+        // Within a few levels of the background is the background (noise).
+        let level = if d < 0.2 * top { 0 } else { 1 + ((d / top).min(1.0) * (SHADES.len() - 2) as f32).round() as usize };
         if let Some(cell) = buf.cell_mut((r.x + cx, r.y + cy)) {
-            cell.set_char(SHADES[level as usize]);
+            cell.set_char(SHADES[level.min(SHADES.len() - 1)]);
         }
     }
     r
@@ -224,6 +243,24 @@ pub fn thumbnail(f: &Frame, area: Rect, buf: &mut Buffer, depth: ColourDepth, mo
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 43 item 8: under NO_COLOR the simulated camera shows its
+    /// vessels (it showed a blank picture with the catheter: the phantom's
+    /// pink and its grey background have almost the same brightness).
+    #[test]
+    fn the_shaded_picture_shows_the_vessels_without_colour() {
+        let cfg = crate::sim::SimConfig::default();
+        let mut rig = crate::sim::SimRig::new(cfg, cfg.phantom().unwrap(), 1).unwrap();
+        let mut frame = Frame::default();
+        rig.render(&mut frame);
+        let area = Rect::new(0, 0, 40, 20);
+        let mut buf = Buffer::empty(area);
+        let r = shaded(&frame, area, &mut buf);
+        let cells: Vec<&str> = (r.y..r.y + r.height).flat_map(|y| (r.x..r.x + r.width).map(move |x| (x, y))).map(|(x, y)| buf[(x, y)].symbol()).collect();
+        let drawn = cells.iter().filter(|c| **c != " ").count() as f64 / cells.len() as f64;
+        // The vessel tree covers about a fifth of the picture.
+        assert!((0.08..0.5).contains(&drawn), "{:.0} % of the cells drawn:\n{}", drawn * 100.0, cells.chunks(r.width as usize).map(|l| l.concat()).collect::<Vec<_>>().join("\n"));
+    }
 
     fn frame(t: u64) -> Frame {
         let mut f = Frame::new(64, 48);

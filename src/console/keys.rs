@@ -47,6 +47,10 @@ pub enum Action {
     /// Yes to the question on screen.
     Confirm,
     ToggleCamera,
+    /// The events pane: older, newer, back to the newest.
+    EventsOlder,
+    EventsNewer,
+    EventsNewest,
     ToggleHelp,
     /// Close what is open (help, a question, the list).
     Back,
@@ -89,6 +93,9 @@ pub fn table() -> Vec<(String, Action, Vec<&'static str>, &'static str)> {
         ("disengage".into(), Disengage, vec!["m", "M"], "back to manual"),
         ("confirm".into(), Confirm, vec!["y", "Y"], "yes to the question"),
         ("camera".into(), ToggleCamera, vec!["c", "C"], "show / hide the camera"),
+        ("events-older".into(), EventsOlder, vec!["PageUp"], "events: scroll to older"),
+        ("events-newer".into(), EventsNewer, vec!["PageDown"], "events: scroll to newer"),
+        ("events-newest".into(), EventsNewest, vec!["End"], "events: back to the newest"),
         ("help".into(), ToggleHelp, vec!["?", "h", "F1"], "this help"),
         ("back".into(), Back, vec!["Esc"], "close overlay; else quit"),
         ("quit".into(), Quit, vec!["q", "Q", "Ctrl-c"], "quit (rig stopped first)"),

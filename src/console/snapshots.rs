@@ -8,6 +8,7 @@ use ratatui::crossterm::event::{KeyCode, KeyEvent};
 use super::app::{Msg, update};
 use super::bench::fixture;
 use super::view;
+use crate::control::Fault;
 use crate::rig::Mode;
 
 fn screen(app: &super::App) -> Terminal<TestBackend> {
@@ -191,4 +192,94 @@ fn wall_contact_shows_on_the_gauges() {
     u.contact = true;
     update(&mut app, Msg::Update(Box::new(u)));
     assert!(text(&screen(&app)).contains("WALL CONTACT"));
+}
+
+fn banner(app: &super::App) -> String {
+    text(&screen(app)).lines().next().unwrap_or_default().to_string()
+}
+
+/// Issue 43 item 8: what holds the operator's stick at zero in a mode that
+/// looks like driving is on the banner, not on a calm green MANUAL: a lost
+/// rig link (it said `the rig reports a fault`), a camera that stopped,
+/// and an engage that waits for the policy's window to fill.
+#[test]
+fn what_holds_the_stick_is_on_the_banner_in_the_stopped_colour() {
+    let mut app = fixture(Mode::Manual, 160, 48, 10);
+    let calm = screen(&app).backend().buffer()[(2, 0)].bg;
+    assert_eq!(calm, app.theme.banner_manual.1);
+    let base = app.latest.clone();
+
+    let mut u = base.clone();
+    u.health.rig_ok = false;
+    u.health.rig = "lost: the port failed: end of file".into();
+    update(&mut app, Msg::Update(Box::new(u)));
+    let b = banner(&app);
+    assert!(b.contains("RIG LINK LOST: THE PORT FAILED"), "{b}");
+    assert_eq!(screen(&app).backend().buffer()[(2, 0)].bg, app.theme.banner_stopped.1);
+
+    let mut u = base.clone();
+    u.faults = vec![Fault::StaleFrame];
+    update(&mut app, Msg::Update(Box::new(u)));
+    let b = banner(&app);
+    assert!(b.contains("NO CAMERA FRAMES: the stick is held at zero"), "{b}");
+    assert_eq!(screen(&app).backend().buffer()[(2, 0)].bg, app.theme.banner_stopped.1);
+
+    let mut u = base.clone();
+    u.policy =
+        Some(crate::control::session::PolicyStatus { window: 50, warm: 12, window_s: 20.0, engaging: crate::rig::Target::new(3).ok(), latency_p50_ms: f32::NAN, latency_p99_ms: f32::NAN, rate_hz: f32::NAN, age_ms: f32::NAN, ..Default::default() });
+    update(&mut app, Msg::Update(Box::new(u)));
+    let s = text(&screen(&app));
+    let b = s.lines().next().unwrap();
+    assert!(b.contains("ENGAGING P3: the policy's window is filling, 12/50 frames (about 15 s)"), "{b}");
+    assert!(s.contains("window 12/50 · filling"), "{s}");
+}
+
+/// Issue 43 item 8: no text is cut at a pane's edge: a position of
+/// -130.0 deg keeps its `(max 180)`, a long event wraps, and the
+/// re-record question's answer line shows under a long file name.
+#[test]
+fn no_text_is_cut_at_a_pane_edge() {
+    for (w, h) in [(80, 24), (160, 48)] {
+        let mut app = fixture(Mode::Manual, w, h, 10);
+        let mut u = app.latest.clone();
+        u.record.positions.knob_deg = -130.0;
+        u.recording.last = Some("recordings/P3/P3-2026-12-25-01-02-03-456-a-long-operator-name-and-more.mcap".into());
+        update(&mut app, Msg::Update(Box::new(u)));
+        let long = "policy: cannot set the goal: the goal image is 640 x 480 where the checkpoint was trained on 224 x 224; capture a new goal image with g, or give the goal library of the policy's own rig, and engage again: the end";
+        let at = app.latest.record.time;
+        update(&mut app, Msg::Event(crate::rig::Event::new(at, crate::rig::EventKind::Fault, long)));
+        let s = text(&screen(&app));
+        assert!(s.contains("-130.0 deg (max 180)"), "{w}x{h}:\n{s}");
+        assert!(s.contains("again: the end"), "the event's end shows at {w}x{h}:\n{s}");
+        update(&mut app, Msg::Key(KeyEvent::from(KeyCode::Char('R'))));
+        let s = text(&screen(&app));
+        assert!(s.contains("Enter: yes") && s.contains("a-long-operator") && s.contains("a new episode starts"), "{w}x{h}:\n{s}");
+        // Every row is the screen's width: nothing drawn past an edge.
+        assert!(s.lines().all(|l| l.chars().count() <= w as usize), "{s}");
+    }
+}
+
+/// Issue 43 item 9: the events pane scrolls (it showed only the newest),
+/// holds still while scrolled as new events come, and comes back with End.
+#[test]
+fn the_events_pane_scrolls_back_and_comes_back() {
+    let mut app = fixture(Mode::Manual, 80, 24, 10);
+    let at = app.latest.record.time;
+    for i in 0..60 {
+        update(&mut app, Msg::Event(crate::rig::Event::new(at, crate::rig::EventKind::Info, format!("numbered event {i:02}"))));
+    }
+    let s = text(&screen(&app));
+    assert!(s.contains("numbered event 59") && !s.contains("numbered event 40"), "{s}");
+    for _ in 0..4 {
+        update(&mut app, Msg::Key(KeyEvent::from(KeyCode::PageUp)));
+    }
+    let s = text(&screen(&app));
+    assert!(!s.contains("numbered event 59") && s.contains("newer below"), "{s}");
+    let shown: Vec<String> = s.lines().filter(|l| l.contains("numbered event")).map(String::from).collect();
+    update(&mut app, Msg::Event(crate::rig::Event::new(at, crate::rig::EventKind::Info, "numbered event 60")));
+    let again: Vec<String> = text(&screen(&app)).lines().filter(|l| l.contains("numbered event")).map(String::from).collect();
+    assert_eq!(shown, again, "scrolled back, the pane holds still");
+    update(&mut app, Msg::Key(KeyEvent::from(KeyCode::End)));
+    let s = text(&screen(&app));
+    assert!(s.contains("numbered event 60") && s.contains("PageUp older"), "{s}");
 }

@@ -226,8 +226,27 @@ fn draw_banner(app: &App, f: &mut TermFrame, r: Rect) {
     }
     parts.push(format!("rig {}", app.setup.rig));
     let goal = u.goal.unwrap_or(app.goal);
+    // What stops the operator's stick in a mode that looks like driving: said
+    // first, on a banner that is not the mode's calm colour.
+    let mut alarm = false;
+    if !u.health.rig_ok && app.connected {
+        alarm = true;
+        parts.insert(1, format!("RIG LINK {}", u.health.rig.to_uppercase()));
+    }
+    let camera_stale = u.faults.contains(&crate::control::faults::Fault::StaleFrame);
+    if camera_stale && mode == Mode::Manual {
+        alarm = true;
+        parts.insert(1, "NO CAMERA FRAMES: the stick is held at zero until they come again".into());
+    }
     match mode {
-        Mode::Manual => parts.push(format!("goal {goal}{}", if u.goal_reached { " REACHED" } else { "" })),
+        Mode::Manual => match u.policy.as_ref().and_then(|p| p.engaging.map(|g| (g, p))) {
+            Some((g, p)) if p.warm < p.window => {
+                let left = (p.window - p.warm) as f32 * p.window_s / p.window.max(1) as f32;
+                parts.push(format!("ENGAGING {g}: the policy's window is filling, {}/{} frames (about {left:.0} s); any stick key cancels", p.warm, p.window));
+            }
+            Some((g, _)) => parts.push(format!("ENGAGING {g}: waiting for a fresh proposal; any stick key cancels")),
+            None => parts.push(format!("goal {goal}{}", if u.goal_reached { " REACHED" } else { "" })),
+        },
         Mode::Autonomous => {
             parts.push(format!("policy drives to {goal}{}", if u.goal_reached { " REACHED" } else { "" }));
             parts.push("any stick key takes over".into());
@@ -250,7 +269,8 @@ fn draw_banner(app: &App, f: &mut TermFrame, r: Rect) {
         parts.push(format!("last hand-back: {reason}"));
     }
     let text = format!(" {} ", parts.join(" · "));
-    f.render_widget(Paragraph::new(text).style(app.theme.banner(mode)), r);
+    let style = if alarm && mode != Mode::Stopped { app.theme.banner(Mode::Stopped) } else { app.theme.banner(mode) };
+    f.render_widget(Paragraph::new(text).style(style), r);
 }
 
 fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
@@ -261,7 +281,9 @@ fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
     let shown = recorded.unwrap_or(u.record);
     let w = inner(r).width as usize;
     let label = 12;
-    let bar_w = (w.saturating_sub(label + 8 + if w > 70 { 12 } else { 0 })).clamp(6, 60) & !1;
+    // The widest line is the position's: label, bar, " -130.0 deg" and
+    // " (max 180)" (it was cut at the pane's edge: `-130.0 deg (max 18`).
+    let bar_w = (w.saturating_sub(label + 23)).clamp(6, 60) & !1;
     let mut lines = Vec::new();
     for (i, axis) in Axis::ALL.iter().enumerate() {
         let v = shown.commanded.get(*axis);
@@ -275,11 +297,14 @@ fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
         let pos = shown.positions.get(*axis);
         let frac = if range.span() > 0.0 { (pos - range.min) / range.span() } else { 0.5 };
         let near = !(range.min + 0.02 * range.span()..=range.max - 0.02 * range.span()).contains(&pos);
+        let at = format!(" {pos:.1} {}", axis.unit());
+        let max = format!(" (max {:.0})", range.max);
+        let fits = label + bar_w + 1 + at.chars().count() + max.chars().count() <= w;
         lines.push(Line::from(vec![
             Span::styled(format!("{:>label$}", format!("{:.0} ", range.min)), t.fg(t.dim)),
             Span::styled(position_bar(frac, bar_w + 1), t.fg(if near { t.warning } else { t.position })),
-            Span::raw(format!(" {pos:.1} {}", axis.unit())),
-            Span::styled(format!(" (max {:.0})", range.max), t.fg(t.dim)),
+            Span::raw(at),
+            Span::styled(if fits { max } else { String::new() }, t.fg(t.dim)),
         ]));
         if lines_per_axis >= 3 {
             // The whole window (four seconds) in the bar's width, oldest left.
@@ -455,7 +480,11 @@ fn autonomy_lines(app: &App, _compact: bool) -> Vec<Line<'static>> {
                 l.push(Line::styled(format!("idle in manual ({} warms it)", k("engage")), t.fg(t.dim)));
                 l.push(Line::raw(""));
             }
-            l.push(Line::raw(format!("window {}/{} · kept up {}", p.warm, p.window, p.kept_up_ticks)));
+            if p.engaging.is_some() && p.warm < p.window {
+                l.push(Line::styled(format!("window {}/{} · filling", p.warm, p.window), t.fg(t.warning)));
+            } else {
+                l.push(Line::raw(format!("window {}/{} · kept up {}", p.warm, p.window, p.kept_up_ticks)));
+            }
         }
         None => {
             l.push(Line::raw(format!("{} (not loaded)", app.setup.policy.display())));
@@ -507,27 +536,80 @@ fn summary_lines(app: &App) -> Vec<Line<'static>> {
     l
 }
 
+/// Rows of events the events pane shows on this screen.
+pub fn events_rows(app: &App) -> usize {
+    layout_with(app.size, app.show_camera, app.camera_small).events.height.saturating_sub(2) as usize
+}
+
+/// `text` in rows of at most `width` characters, broken at spaces where it can be.
+fn wrap_text(text: &str, width: usize) -> Vec<String> {
+    let width = width.max(1);
+    let mut rows = Vec::new();
+    let mut row = String::new();
+    for word in text.split(' ') {
+        let (rn, wn) = (row.chars().count(), word.chars().count());
+        if rn > 0 && rn + 1 + wn > width {
+            rows.push(std::mem::take(&mut row));
+        }
+        if !row.is_empty() {
+            row.push(' ');
+        }
+        row.push_str(word);
+        // A word longer than a row (a path) is cut into rows of its own.
+        while row.chars().count() > width {
+            let head: String = row.chars().take(width).collect();
+            row = row.chars().skip(width).collect();
+            rows.push(head);
+        }
+    }
+    if !row.is_empty() || rows.is_empty() {
+        rows.push(row);
+    }
+    rows
+}
+
+/// The events, newest at the bottom, each wrapped to the pane's width (no
+/// text cut at its edge); scrolled back with the events keys, which the
+/// title then names.
 fn draw_events(app: &App, f: &mut TermFrame, r: Rect) {
     let t = &app.theme;
     let shown = r.height.saturating_sub(2) as usize;
-    let lines: Vec<Line> = app
-        .events
-        .iter()
-        .rev()
-        .take(shown)
-        .rev()
-        .map(|e| {
-            let style = match e.kind {
-                EventKind::Warning | EventKind::Fault => t.fg(t.warning),
-                EventKind::ModeChange | EventKind::Intervention => t.fg(t.title),
-                EventKind::GoalReached => t.fg(t.good),
-                EventKind::Recording => t.fg(t.recording),
-                EventKind::Info => t.fg(t.text),
-            };
-            Line::from(vec![Span::styled(format!("{:8.2}s ", e.time.seconds()), t.fg(t.dim)), Span::styled(e.text.clone(), style)])
-        })
-        .collect();
-    f.render_widget(Paragraph::new(lines).block(block(app, " events ")), r);
+    const STAMP: usize = 10;
+    let width = (r.width.saturating_sub(2) as usize).saturating_sub(STAMP).max(8);
+    let newest = app.events.len().saturating_sub(app.events_back);
+    let mut rows: Vec<Line> = Vec::new();
+    for e in app.events.iter().take(newest).rev() {
+        if rows.len() >= shown {
+            break;
+        }
+        let style = match e.kind {
+            EventKind::Warning | EventKind::Fault => t.fg(t.warning),
+            EventKind::ModeChange | EventKind::Intervention => t.fg(t.title),
+            EventKind::GoalReached => t.fg(t.good),
+            EventKind::Recording => t.fg(t.recording),
+            EventKind::Info => t.fg(t.text),
+        };
+        let mut lines: Vec<Line> = wrap_text(&e.text, width)
+            .into_iter()
+            .enumerate()
+            .map(|(i, text)| {
+                let stamp = if i == 0 { format!("{:8.2}s ", e.time.seconds()) } else { " ".repeat(STAMP) };
+                Line::from(vec![Span::styled(stamp, t.fg(t.dim)), Span::styled(text, style)])
+            })
+            .collect();
+        // The newest rows first, so an event taller than what is left shows its start.
+        let room = shown - rows.len();
+        lines.truncate(room);
+        lines.reverse();
+        rows.extend(lines);
+    }
+    rows.reverse();
+    let title = if app.events_back > 0 {
+        format!(" events · {} newer below · {} newer, {} newest ", app.events_back, app.keys.first_key("events-newer"), app.keys.first_key("events-newest"))
+    } else {
+        format!(" events · {} older ", app.keys.first_key("events-older"))
+    };
+    f.render_widget(Paragraph::new(rows).block(block(app, &title)), r);
 }
 
 fn draw_status(app: &App, f: &mut TermFrame, r: Rect) {
@@ -576,12 +658,21 @@ fn draw_question(app: &App, f: &mut TermFrame, q: Question) {
             (" leave the console? ", why)
         }
     };
-    let mut lines: Vec<Line> = body.into_iter().map(Line::raw).collect();
+    // Wrapped here, so the box is as tall as its wrapped text: a long file
+    // name pushed the answer line out of a box sized by unwrapped lines.
+    let width = 60.min(f.area().width).saturating_sub(2) as usize;
+    let mut lines: Vec<Line> = body.iter().flat_map(|b| wrap_text(b, width)).map(Line::raw).collect();
     lines.push(Line::raw(""));
-    lines.push(Line::styled(format!("{} / Enter: yes    any other key: no", app.keys.first_key("confirm")), t.fg(t.key).add_modifier(Modifier::BOLD)));
+    let answer = format!("{} / Enter: yes    any other key: no", app.keys.first_key("confirm"));
+    lines.extend(wrap_text(&answer, width).into_iter().map(|a| Line::styled(a, t.fg(t.key).add_modifier(Modifier::BOLD))));
     let r = centred(f.area(), 60, lines.len() as u16 + 2);
+    // Too little room for all of it: the answer line is what must show.
+    let keep = r.height.saturating_sub(2) as usize;
+    if lines.len() > keep {
+        lines.drain(..lines.len() - keep);
+    }
     f.render_widget(Clear, r);
-    f.render_widget(Paragraph::new(lines).wrap(Wrap { trim: false }).block(block(app, title)), r);
+    f.render_widget(Paragraph::new(lines).block(block(app, title)), r);
 }
 
 fn draw_replay_list(app: &App, f: &mut TermFrame) {

@@ -23,8 +23,17 @@ use crate::worker::{Pending, Poll};
 /// How the event that a policy failed to load begins (headless runs end on it).
 pub const POLICY_LOAD_FAILED: &str = "cannot load the policy";
 
-/// How long an engage waits for a fresh proposal on a full window.
+/// Whether an event says a waiting engage was given up (headless runs end on it).
+pub fn engage_gave_up(event: &str) -> bool {
+    event.starts_with("engaging ") && event.contains(" cancelled: ")
+}
+
+/// How long an engage waits for a fresh proposal once the window is full.
 pub const ENGAGE_WAIT_S: f64 = 5.0;
+
+/// A window that gets no new frame for this long (or three of its frame
+/// intervals, if longer) has stopped filling: the camera gives no frames.
+const FILL_STALL_S: f64 = 1.0;
 
 /// How long the pilot stays fed after the operator opens the engage question.
 pub const WARM_FOR_S: f64 = 30.0;
@@ -57,6 +66,9 @@ pub(super) struct PilotBridge {
     warm_until_s: f64,
     /// Consecutive new frames fed: the window is warm once it holds `window()` of them.
     fed_in_a_row: u64,
+    /// When the last frame was fed, and when the window last became full (s).
+    last_fed_s: Option<f64>,
+    full_since_s: Option<f64>,
     lockstep: bool,
     /// The pilot's window sees every `frame_step`-th tick's frame (its fps over the loop's).
     frame_step: u64,
@@ -77,6 +89,8 @@ impl PilotBridge {
             kept_up: 0,
             warm_until_s: f64::NEG_INFINITY,
             fed_in_a_row: 0,
+            last_fed_s: None,
+            full_since_s: None,
             lockstep,
             frame_step: 1,
         }
@@ -95,6 +109,51 @@ impl PilotBridge {
         self.lockstep || self.pilot.as_ref().is_some_and(|p| self.fed_in_a_row >= p.window() as u64)
     }
 
+    /// The window's frames, and how many it holds now.
+    fn fill(&self) -> (u64, u64) {
+        let n = self.pilot.as_ref().map_or(1, |p| p.window() as u64);
+        (self.fed_in_a_row.min(n), n)
+    }
+
+    /// Seconds between the window's frames (it sees every `frame_step`-th tick).
+    fn frame_interval_s(&self, loop_fps: f64) -> f64 {
+        self.frame_step as f64 / loop_fps.max(1e-9)
+    }
+
+    /// The window starts again from empty.
+    fn empty_window(&mut self) {
+        self.fed_in_a_row = 0;
+        self.full_since_s = None;
+    }
+
+    /// Why a waiting engage gives up now, if it does: the window stopped
+    /// filling (the camera), or it is full and no fresh proposal came in
+    /// `ENGAGE_WAIT_S`. A window that is still filling is waited for, for
+    /// as long as it takes at its own rate (the paper policy's 50 frames at
+    /// 2.5 fps: 20 s).
+    fn engage_gives_up(&self, since_s: f64, now_s: f64, loop_fps: f64) -> Option<EngageGiveUp> {
+        let (have, need) = self.fill();
+        let interval = self.frame_interval_s(loop_fps);
+        if have < need {
+            let last = self.last_fed_s.unwrap_or(since_s).max(since_s);
+            let quiet = now_s - last;
+            return (quiet > FILL_STALL_S.max(3.0 * interval)).then_some(EngageGiveUp::Stalled { have, need, quiet_s: quiet });
+        }
+        let full = self.full_since_s.unwrap_or(since_s).max(since_s);
+        (now_s - full > ENGAGE_WAIT_S).then_some(EngageGiveUp::NoFreshProposal)
+    }
+}
+
+/// Why an engage that waited was given up.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum EngageGiveUp {
+    /// The window stopped filling: no new camera frame for `quiet_s`.
+    Stalled { have: u64, need: u64, quiet_s: f64 },
+    /// The window is full, yet no fresh proposal came.
+    NoFreshProposal,
+}
+
+impl PilotBridge {
     /// Answers per second over the last `RATE_SPAN_S` (NaN with fewer than two).
     fn rate_hz(&self, now_s: f64) -> f32 {
         let recent: Vec<f64> = self.answer_times.iter().copied().filter(|t| now_s - t <= RATE_SPAN_S).collect();
@@ -124,6 +183,8 @@ impl PilotBridge {
             rate_hz: if fresh { self.rate_hz(now_s) } else { f32::NAN },
             planned_ahead: if fresh { ahead } else { 0 },
             age_ms,
+            engaging: self.engage_when_fresh.map(|(g, _)| g),
+            window_s: (p.window() as f64 * self.frame_step as f64 * tick_s) as f32,
         })
     }
 }
@@ -151,7 +212,7 @@ impl Runtime {
         self.bridge.pilot = Some(p);
         self.bridge.awaiting = None;
         self.bridge.proposal = None;
-        self.bridge.fed_in_a_row = 0;
+        self.bridge.empty_window();
         let _ = self.control.request(Request::PolicyLoaded(true));
         self.loop_events();
         true
@@ -251,7 +312,7 @@ impl Runtime {
         let lockstep = self.bridge.lockstep;
         let Some(p) = &mut self.bridge.pilot else { return };
         if !wanted {
-            self.bridge.fed_in_a_row = 0;
+            self.bridge.empty_window();
             return;
         }
         let Some(f) = frame.filter(|_| frame_is_new || lockstep) else { return };
@@ -259,13 +320,19 @@ impl Runtime {
         if !tick.is_multiple_of(self.bridge.frame_step) {
             return;
         }
+        let window = p.window() as u64;
         match p.submit(tick, f, sent, positions) {
             Ok(()) => {
-                self.bridge.awaiting = Some(tick);
-                self.bridge.fed_in_a_row += 1;
+                let b = &mut self.bridge;
+                b.awaiting = Some(tick);
+                b.fed_in_a_row += 1;
+                b.last_fed_s = Some(now_s);
+                if b.full_since_s.is_none() && b.fed_in_a_row >= window {
+                    b.full_since_s = Some(now_s);
+                }
             }
             Err(e) => {
-                self.bridge.fed_in_a_row = 0;
+                self.bridge.empty_window();
                 self.note(EventKind::Fault, format!("policy: {e}"));
             }
         }
@@ -290,9 +357,17 @@ impl Runtime {
         if self.goal != Some(goal) {
             self.set_goal(goal);
         }
-        if !self.bridge.lockstep && self.bridge.pilot.is_some() && self.control.mode() == Mode::Manual && !self.proposal_fresh(self.bridge.proposal) {
+        if !self.bridge.lockstep && self.bridge.pilot.is_some() && self.control.mode() == Mode::Manual && self.control.frames_fresh() && !self.proposal_fresh(self.bridge.proposal) {
             self.bridge.engage_when_fresh = Some((goal, self.clock.now().as_secs_f64()));
-            self.note(EventKind::Info, format!("engaging {goal} as soon as the policy has a fresh proposal on a full window; any stick key or pad input cancels"));
+            let (have, need) = self.bridge.fill();
+            let what = if have < need && need > 1 {
+                let left_s = (need - have) as f64 * self.bridge.frame_interval_s(self.loop_cfg.fps);
+                let fps = 1.0 / self.bridge.frame_interval_s(self.loop_cfg.fps);
+                format!("once the policy's window has filled ({have} of {need} frames at {fps:.1} fps: about {left_s:.1} s more) and it has a fresh proposal")
+            } else {
+                "as soon as the policy has a fresh proposal on its full window".to_string()
+            };
+            self.note(EventKind::Info, format!("engaging {goal} {what}; any stick key or pad input cancels"));
         } else {
             self.request(r);
         }
@@ -310,7 +385,6 @@ impl Runtime {
     pub(super) fn engage_if_fresh(&mut self, inputs: &TickInputs, now_s: f64) {
         let Some((goal, since)) = self.bridge.engage_when_fresh else { return };
         let operator = !inputs.keyboard.is_zero() || !inputs.pad.stick.is_zero() || inputs.pad.button;
-        let window_s = self.bridge.pilot.as_ref().map_or(0.0, |p| p.window() as f64 / self.loop_cfg.fps.max(1.0));
         let why_not = if operator {
             Some("the operator drove".to_string())
         } else if self.control.mode() != Mode::Manual || self.bridge.pilot.is_none() {
@@ -319,11 +393,18 @@ impl Runtime {
             self.bridge.engage_when_fresh = None;
             self.request(Request::EngageAutonomy { goal, confirmed: true });
             return;
-        } else if now_s - since > ENGAGE_WAIT_S + window_s {
-            let [p50] = self.bridge.latency.percentiles([50.0]);
-            Some(format!("the policy gave no fresh proposal in {:.0} s (latency p50 {p50:.0} ms, a tick is {:.0} ms): close other programs, or use a smaller policy or a GPU", ENGAGE_WAIT_S + window_s, self.loop_cfg.tick().as_secs_f64() * 1e3))
         } else {
-            None
+            match self.bridge.engage_gives_up(since, now_s, self.loop_cfg.fps) {
+                Some(EngageGiveUp::Stalled { have, need, quiet_s }) => Some(format!("the policy's window stopped filling at {have} of {need} frames: no new camera frame for {quiet_s:.1} s (check the camera)")),
+                Some(EngageGiveUp::NoFreshProposal) => {
+                    let [p50] = self.bridge.latency.percentiles([50.0]);
+                    Some(format!(
+                        "the policy's window is full but it gave no fresh proposal in {ENGAGE_WAIT_S:.0} s (latency p50 {p50:.0} ms, a tick is {:.0} ms): close other programs, or use a smaller policy or a GPU",
+                        self.loop_cfg.tick().as_secs_f64() * 1e3
+                    ))
+                }
+                None => None,
+            }
         };
         if let Some(why) = why_not {
             self.bridge.engage_when_fresh = None;

@@ -29,6 +29,9 @@ pub struct Telemetry {
     pub at: Duration,
     /// The rig reports a latched fault of its own.
     pub rig_fault: bool,
+    /// The link to the rig is lost (port failed, or no STATUS): this
+    /// telemetry is the last that came, and stale however recent it looks.
+    pub link_lost: bool,
 }
 
 use super::plan::Plans;
@@ -76,6 +79,8 @@ pub enum Refusal {
     NoPolicy,
     #[error("no camera frames: the policy cannot see")]
     NoCamera,
+    #[error("the camera gives no new frames: the policy cannot see (check the camera; the stick is held at zero until frames come again)")]
+    CameraStale,
     #[error("only from manual mode (now {0:?})")]
     WrongMode(Mode),
     #[error("not stopped: nothing to re-arm")]
@@ -239,6 +244,11 @@ impl ControlLoop {
         self.plans.ahead(self.tick.saturating_sub(1))
     }
 
+    /// Whether the last tick had a fresh camera frame (or there was never a camera).
+    pub fn frames_fresh(&self) -> bool {
+        !self.active.contains(&Fault::StaleFrame)
+    }
+
     /// Whether the next tick would drive on `p` without handing back for a
     /// stale or slow proposal: what an engage waits for.
     pub fn would_take(&self, p: &Proposal) -> bool {
@@ -280,6 +290,8 @@ impl ControlLoop {
                     Err(Refusal::NoPolicy)
                 } else if !self.frames_seen {
                     Err(Refusal::NoCamera)
+                } else if !self.frames_fresh() {
+                    Err(Refusal::CameraStale)
                 } else {
                     self.goal = Some(goal);
                     self.set_mode(Mode::Autonomous, None);
@@ -367,7 +379,9 @@ impl ControlLoop {
                 faults.push(Fault::RigFault);
             }
         }
-        if now.saturating_sub(self.last_telemetry) > budget(self.cfg.telemetry_budget_ms) {
+        // A lost link stops at once, as what it is (not as the rig's own fault).
+        let lost = input.telemetry.is_some_and(|t| t.link_lost);
+        if lost || now.saturating_sub(self.last_telemetry) > budget(self.cfg.telemetry_budget_ms) {
             faults.push(Fault::StaleTelemetry);
         }
         let frame_fresh = input.frame_at.is_some_and(|t| now.saturating_sub(t) <= budget(self.cfg.frame_budget_ms));

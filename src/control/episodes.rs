@@ -122,14 +122,24 @@ impl Runtime {
         self.episodes.recorder.send(RecMsg::DiscardLast);
     }
 
-    /// The newest frame becomes `t`'s goal image (saved to the goal library on the recorder's thread).
+    /// The frame on the screen becomes `t`'s goal image (saved to the goal
+    /// library on the recorder's thread): the camera's newest, or, in a
+    /// replay to the view, the recording's frame at the cursor (pause and
+    /// step to the frame that shows the goal, then capture it).
     pub(super) fn capture_goal(&mut self, t: Target) {
-        let Some(f) = self.last_frame.clone() else {
-            self.note(EventKind::Warning, "no camera frame to capture as a goal");
-            return;
+        let replayed = (self.control.mode() == crate::rig::Mode::Replay && self.replay.to == super::replay::ReplayTarget::View).then(|| self.replay.frame().zip(self.replay.where_shown())).flatten();
+        let (f, from) = match replayed {
+            Some((f, at)) => (f, format!(" from the recording's {at}")),
+            None => match self.last_frame.clone() {
+                Some(f) => (f, String::new()),
+                None => {
+                    self.note(EventKind::Warning, "no camera frame to capture as a goal");
+                    return;
+                }
+            },
         };
         self.episodes.goals.insert(t, (*f).clone());
-        let what = format!("goal image for {t} captured");
+        let what = format!("goal image for {t} captured{from}");
         match &self.episodes.goal_library {
             Some(dir) => self.episodes.recorder.send(RecMsg::SaveGoal { path: dir.join(format!("{t}.png")), frame: f.clone(), what }),
             None => self.note(EventKind::Info, what),

@@ -3,7 +3,7 @@
 //! mock. The loop owns the decisions; threads own the I/O.
 
 pub mod bench;
-mod bridge;
+pub mod bridge;
 pub mod camio;
 pub mod clock;
 pub mod core;

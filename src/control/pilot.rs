@@ -94,6 +94,7 @@ pub struct ScriptedPilot {
     rx: Receiver<Answer>,
     name: String,
     fps: Option<f64>,
+    window: usize,
 }
 
 impl ScriptedPilot {
@@ -119,12 +120,17 @@ impl ScriptedPilot {
                 }
             }
         });
-        Self { tx, rx, name: name.into(), fps: None }
+        Self { tx, rx, name: name.into(), fps: None, window: 1 }
     }
 
     /// The same pilot, its window at `fps` (a policy.toml's `fps`).
     pub fn with_window_fps(self, fps: f64) -> Self {
         Self { fps: Some(fps), ..self }
+    }
+
+    /// The same pilot with a window of `frames` frames (a policy.toml's `window`).
+    pub fn with_window(self, frames: usize) -> Self {
+        Self { window: frames.max(1), ..self }
     }
 
     /// A pilot that always proposes `s` at once.
@@ -151,5 +157,8 @@ impl Pilot for ScriptedPilot {
     }
     fn window_fps(&self) -> Option<f64> {
         self.fps
+    }
+    fn window(&self) -> usize {
+        self.window
     }
 }

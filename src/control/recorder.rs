@@ -302,7 +302,8 @@ fn run(rx: Receiver<RecMsg>, shared: &Mutex<RecorderState>, dir: &Path, full_aft
                 lock(shared).events.push((EventKind::Recording, text));
             }
             RecMsg::SaveGoal { path, frame, what } => {
-                let r = path.parent().map_or(Ok(()), std::fs::create_dir_all).map_err(|e| e.to_string()).and_then(|()| frame.to_image().save(&path).map_err(|e| e.to_string()));
+                let r =
+                    path.parent().map_or(Ok(()), std::fs::create_dir_all).map_err(|e| e.to_string()).and_then(|()| crate::atomic::write_with(&path, |tmp| frame.to_image().save_with_format(tmp, image::ImageFormat::Png)).map_err(|e| e.to_string()));
                 let text = match r {
                     Ok(()) => format!("{what} ({})", path.display()),
                     Err(e) => format!("{what} (not saved to {}: {e})", path.display()),

@@ -91,6 +91,12 @@ impl Replayer {
         Some((r, (r.cursor.floor() as usize).min(r.ticks.len().saturating_sub(1))))
     }
 
+    /// Where the cursor is, in words: "tick 123 of P3-….mcap".
+    pub fn where_shown(&self) -> Option<String> {
+        let (r, i) = self.shown()?;
+        Some(format!("tick {i} of {}", r.path.file_name().map_or_else(|| r.path.display().to_string(), |n| n.to_string_lossy().into_owned())))
+    }
+
     /// The frame recorded at the cursor.
     pub fn frame(&self) -> Option<Arc<Frame>> {
         let (r, i) = self.shown()?;

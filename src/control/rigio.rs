@@ -42,6 +42,12 @@ pub trait SessionRig: Send {
     /// The simulated catheter behind the rig, if there is one: the camera
     /// renders it, goals are viewed and checked on it, a reset rebuilds it.
     fn simulated(&self) -> Option<SharedSim>;
+    /// Tests: the rig loses power as a board would (an emulator stops and
+    /// its port goes away); false where there is nothing to unplug.
+    #[cfg(test)]
+    fn pull_plug(&mut self) -> bool {
+        false
+    }
     /// Draws the rig's picture into `f` on the loop's thread; false where a
     /// camera thread must supply pictures instead.
     fn render(&self, _f: &mut Frame) -> bool {
@@ -74,7 +80,7 @@ impl SessionRig for LoopSim {
         false
     }
     fn telemetry(&self, now: Duration) -> Option<Telemetry> {
-        Some(Telemetry { positions: lock_sim(&self.0).rig.state().positions, at: now, rig_fault: false })
+        Some(Telemetry { positions: lock_sim(&self.0).rig.state().positions, at: now, rig_fault: false, link_lost: false })
     }
     fn take_events(&mut self) -> Vec<(EventKind, String)> {
         Vec::new()
@@ -203,6 +209,10 @@ impl SessionRig for LinkThread {
     fn simulated(&self) -> Option<SharedSim> {
         self.sim.clone()
     }
+    #[cfg(test)]
+    fn pull_plug(&mut self) -> bool {
+        self.emulator.take().is_some_and(|e| e.shutdown().is_ok())
+    }
 }
 
 fn lock(s: &Mutex<LinkState>) -> std::sync::MutexGuard<'_, LinkState> {
@@ -231,7 +241,11 @@ fn run(mut link: Box<dyn RigLink + Send>, rx: Receiver<RigCmd>, shared: Arc<Mute
                     RigCmd::Stop => link.stop(now),
                     RigCmd::Home(a) => link.home(a, now),
                 };
-                if let Err(e) = r {
+                // A write to a lost link fails every tick: the loss is
+                // reported once, as the link's event, not 30 times a second.
+                if let Err(e) = r
+                    && link.lost().is_none()
+                {
                     lock(&shared).events.push((EventKind::Fault, format!("rig: {e}")));
                 }
             }
@@ -260,16 +274,17 @@ fn run(mut link: Box<dyn RigLink + Send>, rx: Receiver<RigCmd>, shared: Arc<Mute
                     }
                     // STOP is ours and RESET is power-up: neither is news.
                     let rig_fault = s.state == RigState::Fault && !matches!(s.fault, RigFaultCode::Stop | RigFaultCode::Reset) && arm_sent.is_none();
-                    st.telemetry = Some(Telemetry { positions: g.positions(s.positions), at: clock.now(), rig_fault });
+                    st.telemetry = Some(Telemetry { positions: g.positions(s.positions), at: clock.now(), rig_fault, link_lost: !st.ok });
                 }
                 LinkEvent::Fault(f) => st.events.push((EventKind::Fault, format!("rig fault: {f}"))),
                 LinkEvent::Lost(c) => {
                     st.ok = false;
                     st.describe = format!("lost: {c}");
                     st.events.push((EventKind::Fault, format!("rig link lost: {c}")));
-                    // Stop at once, without waiting for the telemetry budget.
+                    // Stop at once, without waiting for the telemetry budget,
+                    // and say it is the link (not the rig's own fault).
                     if let Some(t) = &mut st.telemetry {
-                        t.rig_fault = true;
+                        t.link_lost = true;
                     }
                 }
                 LinkEvent::Resumed => {

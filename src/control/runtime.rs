@@ -194,6 +194,10 @@ impl Runtime {
         if to == Mode::Stopped {
             self.rig.stop();
         }
+        // A recording holds one episode of driving, not a replay of another.
+        if to == Mode::Replay && self.stop_recording("recording stopped: a replay began", EpisodeOutcome::Unmarked) {
+            self.note(EventKind::Info, "recording stopped: a replay began (a recording holds one episode of driving; start a new one after the replay)");
+        }
         if to != Mode::Replay {
             self.replay.rewind();
         }
@@ -216,6 +220,12 @@ impl Runtime {
                 match r {
                     Request::EngageAutonomy { goal, .. } => self.engage(r, goal),
                     Request::StartReplay => self.start_replay(r),
+                    // A lost link is not re-armed: the loop would drive for
+                    // a tick on telemetry that is not coming, then stop again.
+                    Request::ReArm if !self.rig.healthy() => {
+                        let why = self.rig.describe();
+                        self.note(EventKind::Warning, format!("refused: the rig link is {why}; re-arm once the rig answers again (check its cable and power; `cathnav rig status` names the port's holder)"));
+                    }
                     Request::ReArm => {
                         if self.request(r) {
                             self.rig.arm();
@@ -259,7 +269,11 @@ impl Runtime {
         self.seed = self.seed.wrapping_add(1);
         match new_sim(&self.sim_cfg, self.seed) {
             Ok(rig) => {
-                s.lock().unwrap_or_else(|e| e.into_inner()).rig = rig;
+                // The open episode ended where the catheter was taken out.
+                if self.stop_recording("recording stopped: a new episode began (reset)", EpisodeOutcome::Unmarked) {
+                    self.note(EventKind::Info, "recording stopped: a new episode began from the entry (start a new recording for it)");
+                }
+                s.lock().unwrap_or_else(|e| e.into_inner()).place(rig);
                 self.goal_reached = false;
                 self.stick.centre();
                 self.render_inline();

@@ -130,6 +130,10 @@ pub struct PolicyStatus {
     pub planned_ahead: u64,
     /// Age of the newest proposal's frame, ms (NaN when idle).
     pub age_ms: f32,
+    /// An engage waits for this goal (the window filling, or a fresh proposal).
+    pub engaging: Option<Target>,
+    /// Seconds a full window spans (its frames at its own rate).
+    pub window_s: f32,
 }
 
 /// What the session publishes after every tick (the newest one only).

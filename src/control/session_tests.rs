@@ -607,3 +607,198 @@ fn a_window_slower_than_the_loop_sees_every_nth_frame_and_an_odd_rate_is_refused
     assert!(ev.iter().any(|e| e.contains("cannot load the policy") && e.contains("7 fps")), "{ev:?}");
     assert!(!rt.policy_state().0, "no policy installed");
 }
+
+/// A session over the emulator on a pty, with the simulated camera, run in
+/// real time tick by tick (`sleep` between the steps).
+fn over_the_emulator() -> Runtime {
+    let mut cfg = SessionConfig::from_choices("emulator", "sim", "none").unwrap();
+    cfg.sim.camera.width = 64;
+    cfg.sim.camera.height = 64;
+    cfg.model_input = 64;
+    cfg.lock_dir = tempfile::tempdir().unwrap().keep();
+    Runtime::new(cfg).unwrap()
+}
+
+fn live_steps(rt: &mut Runtime, n: usize) -> TickUpdate {
+    let mut u = rt.step();
+    for _ in 1..n {
+        std::thread::sleep(rt.loop_config().tick());
+        u = rt.step();
+    }
+    u
+}
+
+/// `n` on the emulator puts the catheter back at the entry and the
+/// firmware's counters with it: telemetry (which the recording and the
+/// policy read) agrees with the picture again. Before, the firmware kept
+/// counting from where the last episode ended (53 to 202 mm off).
+#[test]
+fn a_new_episode_on_the_emulator_puts_its_motors_back_at_the_entry_too() {
+    let mut rt = over_the_emulator();
+    live_steps(&mut rt, 10);
+    rt.handle(SessionCommand::KeyReleases(true));
+    rt.handle(SessionCommand::StickKey(StickKey::Press(Axis::Translation, 1.0)));
+    let u = live_steps(&mut rt, 45);
+    assert!(u.record.positions.translation_mm > 5.0, "the catheter advanced: {:?}", u.record.positions);
+    rt.handle(SessionCommand::StickKey(StickKey::Release(Axis::Translation, 1.0)));
+    live_steps(&mut rt, 5);
+    rt.handle(SessionCommand::ResetEpisode);
+    let u = live_steps(&mut rt, 10);
+    let sim = rt.rig.simulated().unwrap().lock().unwrap().rig.state().positions;
+    assert!(u.record.positions.translation_mm.abs() < 1.0 && sim.translation_mm.abs() < 1.0, "telemetry {:?}, the picture's catheter {sim:?}", u.record.positions);
+}
+
+/// The rig's port fails (the board loses power): one event says the link is
+/// lost, not one a tick; the stop's reason is the link, not the rig's own
+/// fault; and the re-arm key is refused while nothing answers (it re-armed
+/// a dead link for a tick, which then stopped again).
+#[test]
+fn a_lost_link_is_said_once_as_a_lost_link_and_is_not_re_armed() {
+    let mut rt = over_the_emulator();
+    let u = live_steps(&mut rt, 15);
+    assert_eq!(u.record.mode, Mode::Manual, "{:?}", u.last_reason);
+    rt.take_events();
+    assert!(rt.rig.pull_plug());
+    let u = live_steps(&mut rt, 60);
+    assert_eq!((u.record.mode, u.last_reason), (Mode::Stopped, Some(Fault::StaleTelemetry)));
+    assert!(!u.health.rig_ok && u.health.rig.starts_with("lost"), "{:?}", u.health);
+    let ev = texts(&mut rt);
+    let about_the_rig = ev.iter().filter(|e| e.contains("rig")).count();
+    assert!(about_the_rig <= 3, "the loss is said once (with the stop), not every tick: {ev:?}");
+    assert!(ev.iter().any(|e| e.contains("rig link lost")), "{ev:?}");
+    assert!(!ev.iter().any(|e| e.contains("reports a fault")), "a lost link is not the rig's own fault: {ev:?}");
+    rt.handle(SessionCommand::Loop(Request::ReArm));
+    let u = live_steps(&mut rt, 3);
+    assert_eq!(u.record.mode, Mode::Stopped, "a dead link stays stopped");
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|e| e.contains("refused: the rig link is lost")), "{ev:?}");
+    assert!(!ev.iter().any(|e| e.contains("-> MANUAL")), "not re-armed even for a tick: {ev:?}");
+}
+
+/// Issue 43 item 8: a window slower than the loop (16 frames at 2.5 fps:
+/// 6.4 s to fill, as the paper policy's 50 take 20 s) is waited for at its
+/// own rate, the wait says the window is filling and how full it is, and
+/// it engages once full. The old wait (5 s plus the window's frames at the
+/// loop's 30 fps: 5.5 s) gave up first and blamed latency.
+#[test]
+fn engaging_waits_for_a_slow_window_to_fill_and_says_how_full_it_is() {
+    let p = ScriptedPilot::constant(JoystickState::new(0.2, 0.0, 0.0)).with_window_fps(2.5).with_window(16);
+    let (h, j, _pad) = realtime(p, Injections::default());
+    until(&h, 2.0, |u| u.frame.is_some()).expect("frames");
+    h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
+    let filling = until(&h, 2.0, |u| u.policy.as_ref().is_some_and(|p| p.engaging.is_some() && p.warm >= 2)).expect("an engage that waits");
+    let p = filling.policy.unwrap();
+    assert_eq!((p.window, p.engaging), (16, Some(goal())));
+    assert!((p.window_s - 6.4).abs() < 0.05, "{p:?}");
+    let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
+    assert!(ev.iter().any(|e| e.contains("window has filled") && e.contains("of 16 frames at 2.5 fps")), "{ev:?}");
+    let u = until(&h, 12.0, |u| u.record.mode == Mode::Autonomous).expect("engaged once the window was full");
+    assert_eq!(u.last_reason, None);
+    let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
+    assert!(!ev.iter().any(|e| e.contains("cancelled")), "{ev:?}");
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+}
+
+/// A camera that stops: an engage asked then is refused at once, naming
+/// the camera (it waited 7 s and blamed latency), and one that was waiting
+/// for the window to fill gives up when the window stops filling.
+#[test]
+fn a_camera_that_stops_refuses_the_engage_at_once_and_ends_a_waiting_one() {
+    let p = || ScriptedPilot::constant(JoystickState::new(0.2, 0.0, 0.0)).with_window_fps(2.5).with_window(16);
+    let (h, j, _pad) = realtime(p(), Injections { camera_freeze_after: Some(15), ..Default::default() });
+    until(&h, 3.0, |u| u.faults.contains(&Fault::StaleFrame)).expect("the camera froze");
+    h.drain_events();
+    h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
+    assert!(ev.iter().any(|e| e.contains("refused: the camera gives no new frames")), "{ev:?}");
+    assert!(until(&h, 0.5, |u| u.policy.as_ref().is_some_and(|p| p.engaging.is_some())).is_none(), "no engage waits on a dead camera");
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+
+    // Frozen after about two seconds of a 6.4 s fill.
+    let (h, j, _pad) = realtime(p(), Injections { camera_freeze_after: Some(60), ..Default::default() });
+    until(&h, 2.0, |u| u.frame.is_some()).expect("frames");
+    h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
+    let t0 = Instant::now();
+    let mut ev = Vec::new();
+    while t0.elapsed() < Duration::from_secs(6) && !ev.iter().any(|e: &String| e.contains("cancelled")) {
+        ev.extend(h.drain_events().into_iter().map(|e| e.text));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(ev.iter().any(|e| e.contains("cancelled: the policy's window stopped filling at") && e.contains("no new camera frame")), "{ev:?}");
+    assert!(super::bridge::engage_gave_up(ev.iter().find(|e| e.contains("cancelled")).unwrap()));
+    assert_eq!(until(&h, 1.0, |_| true).unwrap().record.mode, Mode::Manual);
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+}
+
+/// Issue 43 items 8 and 9: `g` in a paused replay to the view saves the
+/// recording's frame it shows (it showed the replayed frame and saved the
+/// live one), which is how a goal image is taken from a recording; and a
+/// recording does not go on across a replay or a new episode (`n`).
+#[test]
+fn a_goal_captured_in_a_replay_is_the_recorded_frame_and_a_replay_or_a_reset_ends_the_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = lockstep(None);
+    cfg.recordings = dir.path().join("recordings");
+    let mut rt = Runtime::new(cfg).unwrap();
+    rt.handle(SessionCommand::KeyReleases(true));
+    rt.step();
+    rt.handle(SessionCommand::StartRecording { operator: Some("test".into()) });
+    rt.handle(SessionCommand::StickKey(StickKey::Press(Axis::Translation, 1.0)));
+    for _ in 0..40 {
+        rt.step();
+    }
+    rt.handle(SessionCommand::StopRecording { outcome: super::session::EpisodeOutcome::Succeeded });
+    drop(rt);
+    let file = walk(&dir.path().join("recordings")).into_iter().find(|p| p.extension().is_some_and(|e| e == "mcap")).expect("a closed recording");
+
+    let mut cfg = lockstep(None);
+    cfg.replay_to = ReplayTarget::View;
+    cfg.recordings = dir.path().join("recordings");
+    cfg.goal_library = Some(dir.path().join("goals"));
+    let mut rt = Runtime::new(cfg).unwrap();
+    let live = rt.step().frame.unwrap();
+    rt.handle(SessionCommand::StartRecording { operator: Some("test".into()) });
+    assert!(recording_open_becomes(&mut rt, true), "recording");
+    rt.handle(SessionCommand::LoadReplay(file));
+    rt.handle(SessionCommand::Loop(Request::StartReplay));
+    let mut u = rt.step();
+    for _ in 0..30 {
+        u = rt.step();
+    }
+    assert_eq!(u.record.mode, Mode::Replay);
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|e| e.contains("recording stopped: a replay began")), "{ev:?}");
+    assert!(recording_open_becomes(&mut rt, false), "no recording across a replay");
+    assert_eq!(rt.step().record.mode, Mode::Replay);
+    rt.handle(SessionCommand::ReplayPause(true));
+    let shown = rt.step().frame.unwrap();
+    assert_ne!(shown.content_hash(), live.content_hash(), "the replayed frame is not the live one");
+    rt.handle(SessionCommand::CaptureGoal(goal()));
+    drop(rt); // the recorder saves the goal before it ends
+    let saved = crate::rig::Frame::open_image(&dir.path().join("goals").join(format!("{}.png", goal()))).expect("the goal image saved");
+    assert_eq!(saved.rgb, shown.rgb, "the goal saved is the frame shown");
+
+    let mut cfg = lockstep(None);
+    cfg.recordings = dir.path().join("recordings");
+    let mut rt = Runtime::new(cfg).unwrap();
+    rt.step();
+    rt.handle(SessionCommand::StartRecording { operator: Some("test".into()) });
+    rt.step();
+    rt.handle(SessionCommand::ResetEpisode);
+    let u = rt.step();
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|e| e.contains("recording stopped: a new episode began")), "{ev:?}");
+    assert!(u.recording.open.is_none() || recording_open_becomes(&mut rt, false), "no recording across a new episode");
+}
+
+/// Steps (the recorder answers on its own thread) until the recording is open or closed, as asked.
+fn recording_open_becomes(rt: &mut Runtime, open: bool) -> bool {
+    (0..400).any(|_| {
+        std::thread::sleep(Duration::from_millis(5));
+        rt.step().recording.open.is_some() == open
+    })
+}

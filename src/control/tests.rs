@@ -37,7 +37,7 @@ impl Bench {
             pad: PadSample { connected: true, ..Default::default() },
             keyboard: JoystickState::ZERO,
             frame_at: Some(now),
-            telemetry: Some(Telemetry { positions: self.positions, at: now, rig_fault: false }),
+            telemetry: Some(Telemetry { positions: self.positions, at: now, rig_fault: false, link_lost: false }),
             proposal: Some(Proposal::one(JoystickState::new(0.2, 0.1, -0.2), self.lp.next_index(), Duration::from_millis(10))),
             replay: Some(JoystickState::new(0.2, 0.0, 0.1)),
         }

@@ -431,7 +431,7 @@ impl Run {
             }
             (_, _, p) => p,
         };
-        let inputs = TickInputs { frame_at: Some(now), telemetry: Some(Telemetry { positions: before.positions, at: now, rig_fault: false }), proposal, ..Default::default() };
+        let inputs = TickInputs { frame_at: Some(now), telemetry: Some(Telemetry { positions: before.positions, at: now, rig_fault: false, link_lost: false }), proposal, ..Default::default() };
         let was = self.lp.mode();
         let out = self.lp.tick(&inputs);
         if let (Some(p), None) = (out.plan, self.taken_over) {

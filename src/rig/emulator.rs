@@ -152,6 +152,17 @@ impl Firmware {
         self.steppers.iter().all(|s| s.velocity == 0.0)
     }
 
+    /// The mechanism was put back where the firmware powered up (the
+    /// simulated rig's new episode): counters at zero, the motors still.
+    pub fn place_at_start(&mut self) {
+        for (s, start) in self.steppers.iter_mut().zip(self.cfg.start_above_switch) {
+            s.position = 0.0;
+            s.above_switch = start as f64;
+            s.velocity = 0.0;
+        }
+        self.setpoint = [0.0; 3];
+    }
+
     pub fn positions(&self) -> [i32; 3] {
         self.steppers.each_ref().map(|s| s.position.round() as i32)
     }
@@ -374,6 +385,12 @@ pub trait Mechanism: Send {
     /// Moves the mechanism up to `now` (the firmware's clock) with the
     /// motors at `velocity`, in fractions of their full speed.
     fn advance(&mut self, velocity: JoystickState, now: Duration);
+    /// Whether the mechanism was put back at its start since the last call
+    /// (the simulated rig's new episode): the firmware's step counters then
+    /// start again from zero, or telemetry and the picture disagree.
+    fn take_placed(&mut self) -> bool {
+        false
+    }
 }
 
 /// A mechanism the emulator moves and others watch (a camera renders it).
@@ -383,8 +400,11 @@ pub type SharedMechanism = std::sync::Arc<std::sync::Mutex<dyn Mechanism>>;
 /// port fails. Reads in 1 ms slices so the watchdog is exact to about 1 ms.
 /// `start` is the firmware's power-up: its clock reads `start.elapsed()`.
 pub fn serve<P: Read + Write>(port: &mut P, fw: &mut Firmware, mut mechanism: Option<&mut dyn Mechanism>, start: Instant, stop: impl FnMut(&Firmware) -> bool) -> io::Result<()> {
-    let advance = |fw: &Firmware, now: Duration| {
+    let advance = |fw: &mut Firmware, now: Duration| {
         if let Some(m) = mechanism.as_deref_mut() {
+            if m.take_placed() {
+                fw.place_at_start();
+            }
             m.advance(fw.velocity_fractions(), now);
         }
     };
@@ -393,7 +413,7 @@ pub fn serve<P: Read + Write>(port: &mut P, fw: &mut Firmware, mut mechanism: Op
 
 /// The firmware's main loop, shared by `serve` and `EmulatorThread`: read
 /// what came, run the firmware's clock, move the simulated rig, answer.
-fn serve_loop<P: Read + Write>(port: &mut P, fw: &mut Firmware, start: Instant, mut stop: impl FnMut(&Firmware) -> bool, mut advance: impl FnMut(&Firmware, Duration), flush_each: bool) -> io::Result<()> {
+fn serve_loop<P: Read + Write>(port: &mut P, fw: &mut Firmware, start: Instant, mut stop: impl FnMut(&Firmware) -> bool, mut advance: impl FnMut(&mut Firmware, Duration), flush_each: bool) -> io::Result<()> {
     let mut buf = [0u8; 512];
     while !stop(fw) {
         let n = match port.read(&mut buf) {
@@ -466,11 +486,15 @@ impl EmulatorThread {
                 }
                 let mut fw = Firmware::new(cfg);
                 fw.tap = tap;
-                let advance = |fw: &Firmware, now: Duration| {
+                let advance = |fw: &mut Firmware, now: Duration| {
                     if let Some(m) = &mechanism {
                         // A poisoned lock means a renderer panicked: keep
                         // serving the firmware regardless.
-                        m.lock().unwrap_or_else(|e| e.into_inner()).advance(fw.velocity_fractions(), now);
+                        let mut m = m.lock().unwrap_or_else(|e| e.into_inner());
+                        if m.take_placed() {
+                            fw.place_at_start();
+                        }
+                        m.advance(fw.velocity_fractions(), now);
                     }
                 };
                 serve_loop(&mut master, &mut fw, Instant::now(), |_| stop.requested(), advance, false)

@@ -33,15 +33,28 @@ pub struct SimDrive {
     /// emulator moves it): a camera on another thread renders just after
     /// the loop's tick, not at a moment of its own.
     pub moved_at: Option<std::time::Instant>,
+    /// The catheter was put back at the entry: motors that count their own
+    /// steps (the emulator's) are to count from there again.
+    placed: bool,
 }
 
 impl SimDrive {
     pub fn new(rig: SimRig) -> Self {
-        Self { rig, next_at: std::time::Duration::ZERO, moved_at: None }
+        Self { rig, next_at: std::time::Duration::ZERO, moved_at: None, placed: false }
+    }
+
+    /// A new episode: this catheter, at its entry, in place of the old one.
+    pub fn place(&mut self, rig: SimRig) {
+        self.rig = rig;
+        self.placed = true;
     }
 }
 
 impl crate::rig::emulator::Mechanism for SimDrive {
+    fn take_placed(&mut self) -> bool {
+        std::mem::take(&mut self.placed)
+    }
+
     fn advance(&mut self, velocity: JoystickState, now: std::time::Duration) {
         let dt = std::time::Duration::from_secs_f64(self.rig.config().dt());
         while self.next_at <= now {
