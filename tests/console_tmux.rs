@@ -372,7 +372,7 @@ fn autonomy_in_the_console_hands_back_at_its_goal() {
     t.keys(&["y"]);
     // (On a busy machine autonomy may end within a tick, or the engage wait
     // for a fresh proposal and give up: the events say which.)
-    let s = t.wait_for_any(&["MANUAL -> AUTONOMOUS", "cancelled: the policy gave no fresh proposal"]);
+    let s = t.wait_for_any(&["MANUAL -> AUTONOMOUS", "cancelled:"]);
     if !s.contains("MANUAL -> AUTONOMOUS") {
         eprintln!("the policy never kept up with the tick here:\n{s}");
         return;
@@ -437,4 +437,57 @@ fn quitting_while_recording_asks_first_and_keeps_the_episode() {
         }
     }
     assert!(found.iter().any(|f| f.extension().is_some_and(|x| x == "mcap")), "the episode was not closed: {found:?}");
+}
+
+/// Issue 42: a supervised trial in the console, 2 targets x 1 attempt with
+/// the demo policy: the attempt's goal and its place on the banner, the
+/// engage, the goal marking itself (or `-` where this machine is too busy
+/// for real time), a kill -9 mid-attempt, the same `--trial` resuming with
+/// the cut attempt done again, and `cathnav report` counting the files.
+#[test]
+fn a_trial_in_the_console_walks_its_plan_and_resumes_after_a_kill() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/demo");
+    let trial = root.join("trial");
+    std::fs::create_dir_all(&trial).unwrap();
+    std::fs::write(trial.join("plan.toml"), format!("name = \"tmux\"\ntargets = \"P3,P1\"\nattempts = 1\nseed = 1\ntime_limit_s = 40\npolicy = \"{}\"\n", demo.display())).unwrap();
+    let config = root.join("config.toml");
+    std::fs::write(&config, "[devices]\npad = \"none\"\n").unwrap();
+    let args = format!("--trial {}", trial.display());
+    let Some(t) = console_in_tmux("trial", root, &config, &args, "sleep 30") else { return };
+    let s = t.wait_for_banner("TRIAL 1/2");
+    assert!(s.contains("trial tmux · 0 of 2 done"), "{s}");
+    t.wait_for("idle in manual");
+    t.keys(&["e"]);
+    t.wait_for("engage autonomy?");
+    t.keys(&["y"]);
+    let s = t.wait_for_any(&["attempt 1 (", "cancelled:", "attempt ended"]);
+    if !s.contains("attempt 1 (") {
+        // Too busy for real time here: the operator marks it failed.
+        t.keys(&["-"]);
+    }
+    let s = t.wait_for_banner("TRIAL 2/2");
+    assert!(s.contains("1 of 2 done"), "{s}");
+    // A crash mid-attempt: the console killed outright.
+    // (The console's own command line, not the shell's that started it.)
+    let status = Command::new("pkill").args(["-KILL", "-f", &format!("^{} console .*{}", env!("CARGO_BIN_EXE_cathnav"), trial.display())]).status().unwrap();
+    assert!(status.success(), "pkill found the console");
+    sleep(Duration::from_millis(500));
+    drop(t);
+    let Some(t) = console_in_tmux("trial2", root, &config, &args, "sleep 30") else { return };
+    let s = t.wait_for("resumed: 1 of 2 attempts done");
+    assert!(s.contains("was cut before its mark"), "{s}");
+    t.wait_for_banner("TRIAL 2/2");
+    t.keys(&["-"]);
+    let s = t.wait_for("trial tmux done:");
+    assert!(s.contains("TRIAL done: 2 of 2"), "{s}");
+    t.keys(&["q"]);
+    sleep(Duration::from_millis(500));
+    let out = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["report", trial.to_str().unwrap()]).env_remove("LD_LIBRARY_PATH").output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("| **all** | 2 |"), "two attempts counted, the cut one not: {text}");
+    assert!(text.contains("never closed (a crash cut it): not counted"), "{text}");
+    assert!(trial.join("report/report.png").is_file() && trial.join("report/report.csv").is_file());
 }

@@ -39,6 +39,11 @@ pub struct ConsoleArgs {
     /// The policy checkpoint autonomy loads (overrides the config's policy).
     #[arg(long, value_name = "DIR")]
     pub policy: Option<PathBuf>,
+    /// Walk a supervised trial: a folder holding `plan.toml` (or the plan
+    /// file). Its episodes and progress live in that folder; the same
+    /// `--trial` again resumes at the next attempt (manual/trials.md).
+    #[arg(long, value_name = "DIR")]
+    pub trial: Option<PathBuf>,
     #[command(flatten)]
     pub sim: super::SimArgs,
 }
@@ -121,6 +126,7 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
     {
         super::exit::bad_input!("--policy {}: not a checkpoint (no {} in it); give a checkpoint folder, e.g. policies/demo", p.display(), crate::policy::checkpoint::TOML_NAME);
     }
+    let (cfg, trial) = open_trial(&a, cfg)?;
     let sim = a.sim.load()?;
     // Checked before any device opens: without a terminal there is nothing
     // to draw on (it used to panic twice and exit 101).
@@ -132,7 +138,9 @@ pub fn run(a: ConsoleArgs) -> anyhow::Result<()> {
     let log_file = log.as_ref().map(|(_, d)| crate::logging::todays_file(d).display().to_string());
     tracing::info!("console starting: rig {} camera {} pad {}", cfg.devices.rig, cfg.devices.camera, cfg.devices.pad);
     let goal = a.target.unwrap_or(Target::new(1).map_err(anyhow::Error::msg)?);
-    let (handle, join) = spawn_session(&cfg, sim, a.seed, goal, log_file.clone())?;
+    let goal = trial.as_ref().and_then(|(t, _)| t.progress.next_index(t.progress.order.len()).map(|i| t.progress.order[i].0)).unwrap_or(goal);
+    let (trial, _claim) = trial.unzip();
+    let (handle, join) = spawn_session(&cfg, sim, a.seed, goal, log_file.clone(), trial)?;
     let setup = AppSetup {
         rig: rig_label(&cfg, &sim),
         limits: sim.limits,
@@ -167,8 +175,36 @@ fn rig_label(cfg: &Config, sim: &crate::sim::SimConfig) -> String {
 }
 
 /// The session on the configured devices (errors name the device and the fix).
-fn spawn_session(cfg: &Config, sim: crate::sim::SimConfig, seed: u64, goal: Target, log_file: Option<String>) -> anyhow::Result<(SessionHandle, Option<std::thread::JoinHandle<SessionReport>>)> {
+/// `--trial`: the plan read and checked against the session (its policy
+/// becomes the console's; its rig must be the session's), and the trial's
+/// folder claimed (two consoles never walk one trial).
+fn open_trial(a: &ConsoleArgs, mut cfg: Config) -> anyhow::Result<(Config, Option<(crate::control::trial_plan::TrialSetup, crate::output::Claim)>)> {
+    let Some(path) = &a.trial else { return Ok((cfg, None)) };
+    let t = match crate::control::trial_plan::TrialSetup::open(path) {
+        Ok(t) => t,
+        Err(e) => super::exit::bad_input!("--trial {}: {e}", path.display()),
+    };
+    if let Some(r) = &t.plan.rig
+        && *r != cfg.devices.rig
+    {
+        super::exit::bad_input!("--trial {}: the plan is for rig `{r}` and this session's is `{}`; give --rig {r}, or change the plan's rig", path.display(), cfg.devices.rig);
+    }
+    if let Some(p) = &t.plan.policy {
+        if a.policy.as_ref().is_some_and(|q| q != p) {
+            super::exit::bad_input!("--trial {}: the plan names the policy {} and --policy another; leave --policy out (the plan's policy is the trial's)", path.display(), p.display());
+        }
+        if !p.join(crate::policy::checkpoint::TOML_NAME).is_file() {
+            super::exit::bad_input!("--trial {}: the plan's policy {} is not a checkpoint (no {} in it)", path.display(), p.display(), crate::policy::checkpoint::TOML_NAME);
+        }
+        cfg.policy = p.clone();
+    }
+    let claim = super::claim_library(&t.dir, "--trial", "a trial")?;
+    Ok((cfg, Some((t, claim))))
+}
+
+fn spawn_session(cfg: &Config, sim: crate::sim::SimConfig, seed: u64, goal: Target, log_file: Option<String>, trial: Option<crate::control::trial_plan::TrialSetup>) -> anyhow::Result<(SessionHandle, Option<std::thread::JoinHandle<SessionReport>>)> {
     let mut sc = SessionConfig::from_choices(&cfg.devices.rig, &cfg.devices.camera, &cfg.devices.pad)?;
+    sc.trial = trial;
     sc.sim = sim;
     sc.seed = seed;
     sc.goal = Some(goal);

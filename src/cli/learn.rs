@@ -41,6 +41,27 @@ pub enum LearnCommand {
     /// Draws what a trained perception sees beside the truth, on frames of
     /// anatomies it never trained on (a PNG).
     ShowPerception(ShowPerceptionArgs),
+    /// A trial's table from its files alone: a console trial's folder, a
+    /// folder of recordings, or a `trial --out` folder; per target, with
+    /// Wilson intervals, takeovers, time to goal and wall contacts; as CSV
+    /// and a PNG (manual/trials.md).
+    Report(ReportArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ReportArgs {
+    /// The trial's folder (its episodes are counted), a folder of
+    /// recordings, or a `cathnav trial --out` folder (its trials.csv).
+    pub dir: PathBuf,
+    /// A second trial's folder, set beside the first (two policies).
+    #[arg(long, value_name = "DIR2")]
+    pub against: Option<PathBuf>,
+    /// Where report.md, report.csv and report.png go [default: DIR/report].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Write over a report already in --out.
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn run(c: LearnCommand) -> anyhow::Result<()> {
@@ -53,7 +74,52 @@ pub fn run(c: LearnCommand) -> anyhow::Result<()> {
         LearnCommand::Curve(a) => curve(a),
         LearnCommand::TrainPerception(a) => train_perception(a),
         LearnCommand::ShowPerception(a) => show_perception(a),
+        LearnCommand::Report(a) => report(a),
     }
+}
+
+fn report(a: ReportArgs) -> anyhow::Result<()> {
+    use crate::learn::report;
+    let read = |d: &std::path::Path| -> anyhow::Result<(String, report::Attempts)> {
+        let name = d.file_name().map_or_else(|| d.display().to_string(), |n| n.to_string_lossy().into_owned());
+        match report::read(d) {
+            Ok(at) => Ok((name, at)),
+            Err(e) => super::exit::bad_input!("{e}"),
+        }
+    };
+    let first = read(&a.dir)?;
+    let second = a.against.as_deref().map(read).transpose()?;
+    let out = a.out.clone().unwrap_or_else(|| a.dir.join("report"));
+    let _claim = crate::output::files_in(&out, &["report.md", "report.csv", "report.png"], "--out", "trial report", a.force)?;
+    let t1 = report::table(&first.1.rows);
+    let t2 = second.as_ref().map(|(_, at)| report::table(&at.rows));
+    let title = match &second {
+        None => format!("Trial report: {} ({} attempts, from its {})", first.0, first.1.rows.len(), first.1.kind),
+        Some((n, at)) => format!("Trial reports: {} ({} attempts) against {n} ({} attempts)", first.0, first.1.rows.len(), at.rows.len()),
+    };
+    let against = second.as_ref().zip(t2.as_deref()).map(|((n, _), t)| (n.as_str(), t));
+    let mut md = report::markdown(&title, (&first.0, &t1), against);
+    for (name, at) in std::iter::once(&first).chain(second.iter()) {
+        for (f, why) in &at.skipped {
+            md += &format!(
+                "
+- {name}: {} {why}",
+                f.display()
+            );
+        }
+    }
+    let mut reports: Vec<(&str, &[report::ReportRow])> = vec![(&first.0, &t1)];
+    if let (Some((n, _)), Some(t)) = (&second, &t2) {
+        reports.push((n, t));
+    }
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    crate::atomic::write(&out.join("report.md"), &md).with_context(|| format!("writing {}", out.join("report.md").display()))?;
+    crate::atomic::write(&out.join("report.csv"), report::csv(&reports)).with_context(|| format!("writing {}", out.join("report.csv").display()))?;
+    let png = out.join("report.png");
+    crate::atomic::write_with(&png, |tmp| report::plot(&reports, &title, tmp)).with_context(|| format!("writing {}", png.display()))?;
+    println!("{md}");
+    println!("\nwrote {}", out.display());
+    Ok(())
 }
 
 #[derive(clap::Args, Debug)]
@@ -92,6 +158,11 @@ pub struct TrainPerceptionArgs {
     /// The patch channels' weight in the loss.
     #[arg(long, default_value_t = 1.0)]
     pub patch_weight: f64,
+    /// What chooses the epoch kept: `all` (features and patches, as the
+    /// loss weighs them) or `features` (the features alone: the patches'
+    /// error can rise while what the head needs most still improves).
+    #[arg(long, value_enum, default_value_t = crate::learn::perception::ChooseBy::All)]
+    pub choose_by: crate::learn::perception::ChooseBy,
 }
 
 #[derive(clap::Args, Debug)]
@@ -155,7 +226,7 @@ pub fn train_perception(a: TrainPerceptionArgs) -> anyhow::Result<()> {
     let train_set = read(SplitName::Train)?;
     let val_set = read(SplitName::Val)?;
     println!("{} training frames ({} anatomies), {} validation frames ({} anatomies), read in {:.0} s", train_set.len(), distinct(&train_set.anatomies), val_set.len(), distinct(&val_set.anatomies), t0.elapsed().as_secs_f64());
-    let o = PerceptionTraining { epochs: a.epochs, batch: a.batch, lr: a.lr, seed: a.seed, shift: a.shift, patch_weight: a.patch_weight };
+    let o = PerceptionTraining { epochs: a.epochs, batch: a.batch, lr: a.lr, seed: a.seed, shift: a.shift, patch_weight: a.patch_weight, choose_by: a.choose_by };
     let t1 = Instant::now();
     let (p, seen) = perception::train(&train_set, &val_set, config, o, Device::Cpu, &mut |line| println!("{line}"))?;
     p.save(&a.out)?;
@@ -430,10 +501,12 @@ pub struct TrainArgs {
     pub goal_query: bool,
     /// The loss weight of a relabelled rollout's windows in the
     /// `--takeover-lead` seconds before the expert took over (where the
-    /// policy was heading into the wrong branch). 1: every window alike.
+    /// policy was heading into the wrong branch), and of a console trial's
+    /// windows in the seconds after the operator took over (their
+    /// correction). 1: every window alike.
     #[arg(long, default_value_t = 1.0)]
     pub takeover_weight: f64,
-    /// Seconds before each expert takeover that `--takeover-weight` covers.
+    /// Seconds before each expert takeover (after each operator's) that `--takeover-weight` covers.
     #[arg(long, default_value_t = 2.0)]
     pub takeover_lead: f64,
     /// The loss weight of a simulated episode's windows whose target lies
@@ -694,7 +767,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     }
     println!("trained {} epochs{}; best validation MSE {:.5} at epoch {}; {:.1} windows/s", r.epochs_run, if r.stopped_early { " (early stop)" } else { "" }, r.best_val, r.best_epoch, r.windows_per_s);
     if let Some(k) = r.takeover_windows {
-        println!("{k} training windows lie within {} s before an expert takeover and weigh {}", a.takeover_lead, a.takeover_weight);
+        println!("{k} training windows lie within {} s of a takeover (before an expert's, after an operator's) and weigh {}", a.takeover_lead, a.takeover_weight);
     }
     if let Some(k) = r.bifurcation_windows {
         println!("{k} training windows lie where the expert begins to set the tip for a bifurcation and weigh {}", a.bifurcation_weight);

@@ -618,6 +618,10 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
 }
 
 fn mark(app: &mut App, outcome: EpisodeOutcome) -> Vec<Effect> {
+    // In a trial the mark is the attempt's: it is counted and the next begins.
+    if app.latest.trial.is_some() {
+        return vec![send(SessionCommand::MarkAttempt(outcome))];
+    }
     if app.latest.recording.last.is_none() && !app.recording_open() {
         app.note(EventKind::Info, "no episode to mark");
         return Vec::new();

@@ -97,6 +97,7 @@ impl Feed {
             faults: Vec::new(),
             contact: false,
             marks: None,
+            trial: None,
         })
     }
 }

@@ -283,3 +283,33 @@ fn the_events_pane_scrolls_back_and_comes_back() {
     let s = text(&screen(&app));
     assert!(s.contains("numbered event 60") && s.contains("PageUp older"), "{s}");
 }
+
+/// Issue 42: a trial's live tally where the goals are, the attempt under
+/// way on the banner, and `+` marking the attempt (not the last recording).
+#[test]
+fn a_trial_shows_its_tally_and_its_attempt_and_plus_marks_the_attempt() {
+    use crate::control::trial_plan::{AttemptOutcome, AttemptRecord, CurrentStatus, TrialStatus, tally};
+    let mut app = fixture(Mode::Autonomous, 160, 48, 10);
+    let t = |n| crate::rig::Target::new(n).unwrap();
+    let rec = |target, outcome, takeovers, time_s| AttemptRecord { index: 0, target, attempt: 1, outcome, reason: String::new(), takeovers, time_s, wall_contacts: 0, episode: None };
+    let records = [rec(t(1), AttemptOutcome::Reached, 0, 14.0), rec(t(3), AttemptOutcome::ReachedAfterTakeover, 1, 22.0), rec(t(1), AttemptOutcome::Failed, 0, 60.0)];
+    let mut u = app.latest.clone();
+    u.trial = Some(TrialStatus {
+        name: "demo P1 P3".into(),
+        dir: "trials/demo".into(),
+        done: 3,
+        total: 4,
+        current: Some(CurrentStatus { index: 3, target: t(3), attempt: 2, phase: "running".into(), elapsed_s: 12.4, takeovers: 0 }),
+        tally: tally(&[t(1), t(3)], &records),
+        time_limit_s: 60.0,
+    });
+    update(&mut app, Msg::Update(Box::new(u)));
+    let s = text(&screen(&app));
+    assert!(s.lines().next().unwrap().contains("TRIAL 4/4: P3 #2 running 12/60 s"), "{s}");
+    assert!(s.contains("trial demo P1 P3 · 3 of 4 done"), "{s}");
+    assert!(s.lines().any(|l| l.contains("P1") && l.contains("       2        1               0       1          0        14.0 s")), "{s}");
+    assert!(s.lines().any(|l| l.contains("all") && l.contains("       3        2               1       1          1        18.0 s")), "{s}");
+    insta::assert_snapshot!("trial_160x48", s);
+    let fx = update(&mut app, Msg::Key(KeyEvent::from(KeyCode::Char('+'))));
+    assert!(fx.iter().any(|e| matches!(e, super::app::Effect::Session(crate::control::session::SessionCommand::MarkAttempt(crate::control::session::EpisodeOutcome::Succeeded)))), "{fx:?}");
+}

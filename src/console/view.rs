@@ -167,7 +167,11 @@ pub fn draw(app: &App, f: &mut TermFrame) {
     }
     draw_gauges(app, f, a.gauges, a.axis_lines);
     if let Some(g) = a.goals {
-        draw_goals(app, f, g);
+        if app.latest.trial.is_some() {
+            draw_trial(app, f, g);
+        } else {
+            draw_goals(app, f, g);
+        }
     }
     if let Some([r, p, au]) = a.panes {
         let b = block(app, " recording ");
@@ -225,6 +229,9 @@ fn draw_banner(app: &App, f: &mut TermFrame, r: Rect) {
         parts.push("waiting for the session".into());
     }
     parts.push(format!("rig {}", app.setup.rig));
+    if let Some(tr) = &u.trial {
+        parts.push(attempt_text(tr));
+    }
     let goal = u.goal.unwrap_or(app.goal);
     // What stops the operator's stick in a mode that looks like driving: said
     // first, on a banner that is not the mode's calm colour.
@@ -321,6 +328,40 @@ fn draw_gauges(app: &App, f: &mut TermFrame, r: Rect, lines_per_axis: u16) {
         b = b.title(Span::styled(" WALL CONTACT: advance slowed ", t.fg(t.warning).add_modifier(Modifier::BOLD | Modifier::REVERSED)));
     }
     f.render_widget(Paragraph::new(lines).block(b), r);
+}
+
+/// The attempt under way, in a few words (the banner and the summary).
+fn attempt_text(t: &crate::control::trial_plan::TrialStatus) -> String {
+    match &t.current {
+        Some(c) => {
+            let clock = if c.elapsed_s > 0.0 { format!(" {:.0}/{:.0} s", c.elapsed_s, t.time_limit_s) } else { String::new() };
+            format!("TRIAL {}/{}: {} #{} {}{clock}", c.index + 1, t.total, c.target, c.attempt, c.phase)
+        }
+        None => format!("TRIAL done: {} of {} attempts", t.done, t.total),
+    }
+}
+
+/// A trial's live tally, per target, where the goals are otherwise.
+fn draw_trial(app: &App, f: &mut TermFrame, r: Rect) {
+    let t = &app.theme;
+    let Some(tr) = &app.latest.trial else { return };
+    let k = |n: &str| app.keys.first_key(n);
+    let title = format!(" trial {} · {} of {} done · {} per attempt from the engage ", tr.name, tr.done, tr.total, mmss(tr.time_limit_s));
+    let mut l = vec![Line::styled(format!("{:<7}{:>9}{:>9}{:>16}{:>8}{:>11}{:>14}", "target", "attempts", "reached", "after takeover", "failed", "takeovers", "time to goal"), t.fg(t.title))];
+    for row in &tr.tally {
+        let name = row.target.map_or_else(|| "all".to_string(), |g| g.to_string());
+        let time = if row.mean_time_s.is_finite() { format!("{:.1} s", row.mean_time_s) } else { "-".into() };
+        let style = if row.target.is_none() { t.fg(t.text).add_modifier(Modifier::BOLD) } else { t.fg(t.text) };
+        l.push(Line::styled(format!("{name:<7}{:>9}{:>9}{:>16}{:>8}{:>11}{time:>14}", row.attempts, row.reached, row.after_takeover, row.failed, row.takeovers), style));
+    }
+    l.push(Line::raw(""));
+    let now = match &tr.current {
+        Some(c) => format!("now: attempt {} of {}: {} #{} · {} · takeovers {}", c.index + 1, tr.total, c.target, c.attempt, c.phase, c.takeovers),
+        None => format!("all {} attempts done: `cathnav report {}` makes the table", tr.total, tr.dir.display()),
+    };
+    l.push(Line::styled(now, t.fg(t.good)));
+    l.push(Line::styled(format!("{} engage · {} reached · {} failed · a takeover is counted, drive on or re-engage", k("engage"), k("mark-succeeded"), k("mark-failed")), t.fg(t.key)));
+    f.render_widget(Paragraph::new(l).wrap(Wrap { trim: false }).block(block(app, &title)), r);
 }
 
 fn draw_goals(app: &App, f: &mut TermFrame, r: Rect) {
@@ -527,8 +568,12 @@ fn summary_lines(app: &App) -> Vec<Line<'static>> {
         Some(p) => vec![Span::styled("auto   ", t.fg(t.title)), Span::raw(format!("p50 {} ms · {} · window {}/{} · kept up {}", latency(p.latency_p50_ms), plan_text(p), p.warm, p.window, p.kept_up_ticks,))],
         None => vec![Span::styled("auto   ", t.fg(t.title)), Span::raw(format!("{} engage (asks) · {}", k("engage"), app.setup.policy.display()))],
     }));
-    l.push(Line::from(match &u.replay {
-        Some(rp) if app.mode() == Mode::Replay => {
+    l.push(Line::from(match (&u.replay, &u.trial) {
+        (_, Some(tr)) => {
+            let all = tr.tally.last().cloned().unwrap_or_default();
+            vec![Span::styled("trial  ", t.fg(t.title)), Span::raw(format!("{} · reached {} of {} ({} after a takeover)", attempt_text(tr), all.reached, all.attempts, all.after_takeover))]
+        }
+        (Some(rp), _) if app.mode() == Mode::Replay => {
             vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} {}/{} ×{} {}{}", file_name(&rp.path), rp.tick, rp.ticks, rp.speed, if rp.paused { "paused" } else { "playing" }, if rp.to_rig { " to the rig" } else { " (view only)" }))]
         }
         _ => vec![Span::styled("replay ", t.fg(t.title)), Span::raw(format!("{} choose · {}", k("replay"), recordings_count(app.recordings.len())))],

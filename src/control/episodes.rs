@@ -73,13 +73,18 @@ impl Episodes {
 
 impl Runtime {
     pub(super) fn start_recording(&mut self, operator: Option<String>) {
+        self.start_recording_as(operator, None);
+    }
+
+    /// Opens an episode named `name` (a trial's attempt), or by the time.
+    pub(super) fn start_recording_as(&mut self, operator: Option<String>, name: Option<String>) {
         if self.episodes.since.is_some() {
             self.note(EventKind::Warning, "already recording");
             return;
         }
         let Some(target) = self.goal.or_else(|| Target::all().next()) else { return };
         let wall = Timestamp::wall_now_ns();
-        let id = format!("{target}-{}-{:03}", crate::rig::lock::utc(wall / 1_000_000_000).replace([' ', ':'], "-"), (wall / 1_000_000) % 1000);
+        let id = name.unwrap_or_else(|| format!("{target}-{}-{:03}", crate::rig::lock::utc(wall / 1_000_000_000).replace([' ', ':'], "-"), (wall / 1_000_000) % 1000));
         let path = self.episodes.recordings.join(format!("{target}")).join(format!("{id}.mcap"));
         let size = self.last_frame.as_ref().map_or(224, |f| f.width);
         let simulated = self.rig.simulated().is_some();

@@ -21,6 +21,7 @@ pub mod rigio;
 pub mod runtime;
 pub mod session;
 mod thread;
+pub mod trial_plan;
 
 pub use crate::rig::{CommandSource, Mode};
 pub use clock::{Clock, MockClock, SystemClock};

@@ -122,6 +122,8 @@ pub struct SessionConfig {
     pub wire_tap: Option<Sender<(Instant, [i16; 3])>>,
     pub inject: Injections,
     pub log_file: Option<PathBuf>,
+    /// A supervised trial to walk (its episodes go to its own folder).
+    pub trial: Option<super::trial_plan::TrialSetup>,
 }
 
 impl Default for SessionConfig {
@@ -147,6 +149,7 @@ impl Default for SessionConfig {
             wire_tap: None,
             inject: Injections::default(),
             log_file: None,
+            trial: None,
         }
     }
 }
@@ -228,6 +231,9 @@ impl Runtime {
         let pad = PadThread::spawn(feed, cfg.pad_mapping.clone());
         let mut control = ControlLoop::new(cfg.loop_cfg, clock.clone());
         let _ = control.take_events();
+        if let Some(t) = &cfg.trial {
+            cfg.recordings = t.episodes_dir();
+        }
         let episodes = Episodes::new(cfg.recordings, cfg.operator, cfg.goal_library, cfg.inject.recording_full_after);
         let mut rt = Self {
             mock,
@@ -256,6 +262,7 @@ impl Runtime {
             events: Vec::new(),
             ended: false,
             log_file: cfg.log_file,
+            trial: None,
             control,
             clock,
         };
@@ -268,6 +275,11 @@ impl Runtime {
         }
         if let Some(p) = cfg.policy {
             rt.handle(SessionCommand::LoadPolicy(p));
+        }
+        if let Some(t) = cfg.trial.take() {
+            let (w, actions) = super::trial_plan::TrialWalker::new(t);
+            rt.trial = Some(w);
+            rt.trial_actions(actions);
         }
         Ok(rt)
     }

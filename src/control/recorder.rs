@@ -38,6 +38,12 @@ pub enum RecMsg {
         frame: Arc<Frame>,
         what: String,
     },
+    /// Writes a small file whole (a trial's progress); a failure is an event naming `what`.
+    WriteFile {
+        path: PathBuf,
+        bytes: Vec<u8>,
+        what: String,
+    },
 }
 
 /// What the loop shows of the recorder.
@@ -309,6 +315,12 @@ fn run(rx: Receiver<RecMsg>, shared: &Mutex<RecorderState>, dir: &Path, full_aft
                     Err(e) => format!("{what} (not saved to {}: {e})", path.display()),
                 };
                 lock(shared).events.push((EventKind::Info, text));
+            }
+            RecMsg::WriteFile { path, bytes, what } => {
+                let r = path.parent().map_or(Ok(()), std::fs::create_dir_all).and_then(|()| crate::atomic::write(&path, &bytes));
+                if let Err(e) = r {
+                    lock(shared).events.push((EventKind::Fault, format!("{what} not saved to {}: {e}", path.display())));
+                }
             }
         }
     }

@@ -106,6 +106,7 @@ pub struct Runtime {
     pub(super) events: Vec<Event>,
     pub(super) ended: bool,
     pub(super) log_file: Option<PathBuf>,
+    pub(super) trial: Option<super::trial_plan::TrialWalker>,
 }
 
 impl Runtime {
@@ -245,10 +246,20 @@ impl Runtime {
             SessionCommand::ResetEpisode => self.reset_episode(),
             SessionCommand::Home => self.home(),
             SessionCommand::WarmPolicy => self.warm_pilot(),
+            SessionCommand::StartRecording { .. } | SessionCommand::StopRecording { .. } if self.trial.is_some() => {
+                self.note(EventKind::Warning, "refused: the trial records each attempt itself (+ marks it reached, - failed)");
+            }
             SessionCommand::StartRecording { operator } => self.start_recording(operator),
             SessionCommand::StopRecording { outcome } => {
                 self.stop_recording("recording stopped by the operator", outcome);
             }
+            SessionCommand::MarkAttempt(o) => match &mut self.trial {
+                Some(w) => {
+                    let a = w.mark(o, now_s);
+                    self.trial_actions(a);
+                }
+                None => self.mark_last_recording(o),
+            },
             SessionCommand::DiscardLastRecording => self.discard_last_recording(),
             SessionCommand::MarkLastRecording(o) => self.mark_last_recording(o),
             SessionCommand::LoadReplay(p) => self.load_replay(p),
@@ -261,7 +272,7 @@ impl Runtime {
         }
     }
 
-    fn reset_episode(&mut self) {
+    pub(super) fn reset_episode(&mut self) {
         let Some(s) = self.rig.simulated() else {
             self.note(EventKind::Warning, "reset: only the simulated rig goes back to its entry by itself");
             return;
@@ -463,9 +474,69 @@ impl Runtime {
             plan: outcome.plan,
         };
         self.episodes.record(frame.as_ref(), record);
+        let contact_before = self.contact;
         self.watch_catheter();
+        self.walk_trial(super::trial_plan::TrialTick {
+            now_s: now.as_secs_f64(),
+            mode: self.control.mode(),
+            intervention: record.intervention,
+            goal_reached: self.goal_reached,
+            contact_began: self.contact && !contact_before,
+            simulated: self.rig.simulated().is_some(),
+        });
         self.render_inline();
         self.update(outcome, record, inputs)
+    }
+
+    /// The trial's walker sees this tick; what it asks for is done.
+    fn walk_trial(&mut self, t: super::trial_plan::TrialTick) {
+        if let Some(w) = &mut self.trial {
+            let a = w.tick(t);
+            self.trial_actions(a);
+        }
+    }
+
+    pub(super) fn trial_actions(&mut self, actions: Vec<super::trial_plan::TrialAction>) {
+        use super::trial_plan::TrialAction as A;
+        for a in actions {
+            match a {
+                A::Begin { target, episode } => {
+                    if self.control.mode() == Mode::Autonomous {
+                        self.request(super::core::Request::Disengage);
+                    }
+                    self.set_goal(target);
+                    if self.rig.simulated().is_some() {
+                        self.reset_episode();
+                        // The same goal as the last attempt's is still a new
+                        // start: the pilot hears it again (its episode begins).
+                        let img = self.goal_image(target);
+                        if let Some(p) = &mut self.bridge.pilot
+                            && let Err(e) = p.set_goal(target, &img)
+                        {
+                            let text = format!("policy: cannot set the goal: {e}");
+                            self.note(EventKind::Fault, text);
+                        }
+                    } else {
+                        let home = "the home key (o)";
+                        self.note(EventKind::Info, format!("put the catheter back at the start: {home} retracts every axis to home (manual mode), then engage"));
+                    }
+                    self.start_recording_as(None, Some(episode));
+                }
+                A::Disengage => {
+                    self.request(super::core::Request::Disengage);
+                }
+                A::CloseRecording(outcome, note) => {
+                    self.stop_recording(&note, outcome);
+                }
+                A::Save(text) => {
+                    if let Some(w) = &self.trial {
+                        let path = w.setup.dir.join(super::trial_plan::PROGRESS_FILE);
+                        self.episodes.recorder.send(super::recorder::RecMsg::WriteFile { path, bytes: text.into_bytes(), what: "the trial's progress".into() });
+                    }
+                }
+                A::Note(text) => self.note(EventKind::Info, text),
+            }
+        }
     }
 
     /// On a rig with a simulated catheter: wall contact (an event when it
@@ -530,6 +601,7 @@ impl Runtime {
             contact: self.contact,
             // Marks belong to the live picture, not a recorded one.
             marks: self.marks.filter(|_| !(replaying && self.replay.to == ReplayTarget::View)),
+            trial: self.trial.as_ref().map(|w| w.status(now.as_secs_f64())),
         }
     }
 

@@ -51,6 +51,8 @@ pub enum SessionCommand {
     DiscardLastRecording,
     /// Mark the last closed episode after the fact.
     MarkLastRecording(EpisodeOutcome),
+    /// In a trial: mark the attempt under way (it is counted and closed).
+    MarkAttempt(EpisodeOutcome),
     /// Open a recording for replay; `Loop(Request::StartReplay)` plays it.
     LoadReplay(PathBuf),
     ReplaySpeed(f32),
@@ -156,6 +158,8 @@ pub struct TickUpdate {
     pub contact: bool,
     /// Where the tip and the goal's target are in `frame` (the simulated rig knows).
     pub marks: Option<CameraMarks>,
+    /// The supervised trial being walked, if any.
+    pub trial: Option<super::trial_plan::TrialStatus>,
 }
 
 /// Points to mark on the camera, as fractions of the frame's width and height.

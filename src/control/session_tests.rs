@@ -802,3 +802,141 @@ fn recording_open_becomes(rt: &mut Runtime, open: bool) -> bool {
         rt.step().recording.open.is_some() == open
     })
 }
+
+/// The scripted expert as a pilot (lockstep tests of what a policy that
+/// reaches its goals does): it reads the simulated catheter it drives.
+struct ExpertPilot {
+    sim: super::rigio::SharedSim,
+    expert: Option<crate::sim::Expert>,
+    answers: std::collections::VecDeque<crate::policy::Answer>,
+}
+
+impl super::pilot::Pilot for ExpertPilot {
+    fn submit(&mut self, tick: u64, _f: &crate::rig::Frame, _sent: JoystickState, _p: Option<crate::rig::AxisPositions>) -> Result<(), String> {
+        let s = self.sim.lock().unwrap();
+        let (cfg, state) = (*s.rig.config(), s.rig.state());
+        let stick = self.expert.as_mut().map_or(JoystickState::ZERO, |e| e.act(&cfg, &state));
+        self.answers.push_back(crate::policy::Answer { tick, plan: vec![stick], latency: Duration::ZERO, frames_encoded: 1 });
+        Ok(())
+    }
+    fn latest(&mut self) -> Option<Result<crate::policy::Answer, String>> {
+        self.answers.drain(..).next_back().map(Ok)
+    }
+    fn wait(&mut self, _t: Duration) -> Option<Result<crate::policy::Answer, String>> {
+        self.answers.pop_front().map(Ok)
+    }
+    fn set_goal(&mut self, target: Target, _goal: &crate::rig::Frame) -> Result<(), String> {
+        let s = self.sim.lock().unwrap();
+        self.expert = Some(crate::sim::Expert::new(s.rig.config(), s.rig.phantom(), target, 5));
+        Ok(())
+    }
+    fn describe(&self) -> String {
+        "the scripted expert".into()
+    }
+}
+
+/// Issue 42: a trial of 2 targets x 2 attempts walked by the session on
+/// the simulated rig: each attempt from the entry, recorded under the
+/// plan's name, ended and marked at its goal by itself, a takeover counted
+/// (reached after a takeover), a crash mid-attempt (the attempt cut, done
+/// again), the same trial resumed at its next attempt, nothing counted twice.
+#[test]
+fn a_trial_walks_its_plan_marks_its_goals_and_resumes_after_a_crash() {
+    use super::trial_plan::{AttemptOutcome, PROGRESS_FILE, Progress, TrialSetup};
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("plan.toml"), "name = \"two by two\"\ntargets = \"P1,P3\"\nattempts = 2\nseed = 3\ntime_limit_s = 40\n").unwrap();
+    let open = || {
+        let mut cfg = lockstep(None);
+        cfg.trial = Some(TrialSetup::open(dir.path()).unwrap());
+        let mut rt = Runtime::new(cfg).unwrap();
+        let sim = rt.rig.simulated().unwrap();
+        assert!(rt.install_pilot(Box::new(ExpertPilot { sim, expert: None, answers: Default::default() })));
+        rt
+    };
+    // Runs the attempt under way: engaged, optionally taken over once, until it is counted.
+    let attempt = |rt: &mut Runtime, take_over: bool| {
+        let u = rt.step();
+        let t = u.trial.unwrap();
+        let (done, target) = (t.done, t.current.unwrap().target);
+        assert_eq!(u.goal, Some(target), "the attempt's goal is the session's");
+        rt.handle(SessionCommand::Loop(Request::EngageAutonomy { goal: target, confirmed: true }));
+        for i in 0..1500 {
+            if take_over && i == 60 {
+                rt.handle(SessionCommand::StickKey(StickKey::Press(Axis::Rotation, 1.0)));
+                rt.step();
+                rt.handle(SessionCommand::StickKey(StickKey::Release(Axis::Rotation, 1.0)));
+                rt.handle(SessionCommand::CentreStick);
+                rt.step();
+                rt.handle(SessionCommand::Loop(Request::EngageAutonomy { goal: target, confirmed: true }));
+            }
+            if rt.step().trial.unwrap().done > done {
+                return target;
+            }
+        }
+        panic!("attempt at {target} not counted: {:?}", texts(rt));
+    };
+    let mut rt = open();
+    rt.handle(SessionCommand::KeyReleases(true));
+    attempt(&mut rt, false);
+    attempt(&mut rt, true);
+    // The third begins and the console goes (a crash, as far as the trial knows).
+    let u = rt.step();
+    assert_eq!(u.trial.as_ref().unwrap().done, 2);
+    rt.handle(SessionCommand::Loop(Request::EngageAutonomy { goal: u.trial.unwrap().current.unwrap().target, confirmed: true }));
+    for _ in 0..30 {
+        rt.step();
+    }
+    drop(rt);
+    std::thread::sleep(Duration::from_millis(200));
+
+    let mut rt = open();
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|e| e.contains("attempt 3") && e.contains("cut")), "{ev:?}");
+    assert!(ev.iter().any(|e| e.contains("resumed: 2 of 4 attempts done")), "{ev:?}");
+    let u = rt.step();
+    assert_eq!(u.trial.as_ref().unwrap().current.as_ref().unwrap().index, 2, "the cut attempt again");
+    rt.handle(SessionCommand::MarkAttempt(super::session::EpisodeOutcome::Failed));
+    attempt(&mut rt, false);
+    let u = rt.step();
+    let t = u.trial.unwrap();
+    assert!(t.current.is_none() && t.done == 4, "{t:?}");
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|e| e.contains("trial two by two done: 3 of 4 reached (1 after a takeover)")), "{ev:?}");
+    drop(rt);
+    std::thread::sleep(Duration::from_millis(200));
+
+    let p: Progress = toml::from_str(&std::fs::read_to_string(dir.path().join(PROGRESS_FILE)).unwrap()).unwrap();
+    let outcomes: Vec<AttemptOutcome> = p.attempts.iter().map(|a| a.outcome).collect();
+    assert_eq!(outcomes, [AttemptOutcome::Reached, AttemptOutcome::ReachedAfterTakeover, AttemptOutcome::Cut, AttemptOutcome::Failed, AttemptOutcome::Reached]);
+    assert_eq!(p.attempts[1].takeovers, 1);
+    // One recording per attempt, each under the plan's name, the cut one kept.
+    let mut files: Vec<String> = walk(&dir.path().join("episodes")).iter().filter(|f| f.extension().is_some_and(|e| e == "mcap")).map(|f| f.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    files.sort();
+    assert_eq!(files.len(), 5, "{files:?}");
+    assert!(files.iter().any(|f| f.starts_with("a03-") && f.contains("-redo1")), "{files:?}");
+    for r in &p.attempts {
+        let path = dir.path().join(r.episode.as_ref().unwrap());
+        let outcome = crate::record::outcome_of(&path);
+        let want = match r.outcome {
+            AttemptOutcome::Reached | AttemptOutcome::ReachedAfterTakeover => super::session::EpisodeOutcome::Succeeded,
+            AttemptOutcome::Failed => super::session::EpisodeOutcome::Failed,
+            AttemptOutcome::Cut => super::session::EpisodeOutcome::Unmarked,
+        };
+        assert_eq!(outcome, want, "{path:?} marked in the file as the progress says");
+    }
+    // The report counts from the files alone what the trial counted, and an
+    // independent reader (Python's mcap) counts the same.
+    let at = crate::learn::report::read(dir.path()).unwrap();
+    assert_eq!((at.rows.len(), at.skipped.len()), (4, 1), "the cut episode is not counted: {:?}", at.skipped);
+    let table = crate::learn::report::table(&at.rows);
+    let all = table.last().unwrap();
+    assert_eq!((all.attempts, all.reached, all.after_takeover, all.takeovers), (4, 3, 1, 1));
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    let out = std::process::Command::new(&python).arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/report-check.py")).arg(dir.path()).output().expect("the project's Python (scripts/setup.sh installs it)");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let counted: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for r in &table[..table.len() - 1] {
+        let c = &counted[r.name()];
+        assert_eq!((c["attempts"].as_u64(), c["reached"].as_u64(), c["takeovers"].as_u64()), (Some(r.attempts as u64), Some(r.reached as u64), Some(r.takeovers as u64)), "{}: {counted}", r.name());
+    }
+}

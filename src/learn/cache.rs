@@ -68,6 +68,11 @@ pub struct CachedEpisode {
     /// its goal image is the same target's in the same anatomy.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub anatomy: Option<u64>,
+    /// The ticks a policy drove, as spans [from, to) (a console trial's
+    /// episode, before each takeover): no one's labels. None for an episode
+    /// the operator or an expert drove throughout.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_ticks: Option<Vec<(u32, u32)>>,
 }
 
 impl CachedEpisode {
@@ -77,6 +82,22 @@ impl CachedEpisode {
     /// The global frame index of tick `t`.
     pub fn frame(&self, t: usize) -> i64 {
         (self.first_frame + self.frame_of_tick[t] as u64) as i64
+    }
+    /// Whether the ticks `from..from + k` (clamped to the episode) all have
+    /// a label: not a policy's own command (a console trial's ticks before
+    /// a takeover). A window whose targets include one is not trained on.
+    pub fn labelled(&self, from: usize, k: usize) -> bool {
+        let Some(spans) = &self.policy_ticks else { return true };
+        let last = self.ticks().saturating_sub(1);
+        (0..k.max(1)).all(|j| {
+            let t = (from + j).min(last) as u32;
+            !spans.iter().any(|(a, b)| (*a..*b).contains(&t))
+        })
+    }
+    /// An episode that only ever trains (no goal image of its target): a
+    /// relabelled rollout, or one a policy drove in part.
+    pub fn rollout(&self) -> bool {
+        self.labels.is_some() || self.policy_ticks.is_some()
     }
     /// The training target of the window whose next tick is `t`: the
     /// operator's stick there in a relabelled rollout, else the state sent.
@@ -385,8 +406,14 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             positions: Some(Vec::new()),
             takeovers: Some(Vec::new()),
             anatomy: info.meta.anatomy(),
+            policy_ticks: None,
         };
         let relabelled = info.meta.labels == crate::record::Labels::Stick;
+        // An episode a policy drove in part (a console trial's, with the
+        // operator's takeovers): the operator's ticks are labels, the
+        // policy's own commands never (its ticks' targets are NaN and no
+        // window learns them).
+        let mut policy_spans: Vec<(u32, u32)> = Vec::new();
         // The ceiling's cache: each frame's tokens are the simulator's truth
         // of it, rebuilt from the ticks (no frame is decoded).
         let mut truth = match source {
@@ -476,6 +503,12 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                     }
                     if relabelled {
                         labels.push(t.joystick.to_array());
+                    } else if t.source == crate::rig::CommandSource::Policy {
+                        let k = ep.states.len() as u32 - 1;
+                        match policy_spans.last_mut() {
+                            Some(last) if last.1 == k => last.1 = k + 1,
+                            _ => policy_spans.push((k, k + 1)),
+                        }
                     }
                     if let (true, Some(k)) = (takeover.begins(t.intervention), &mut ep.takeovers) {
                         k.push(ep.frame_of_tick.len() as u32);
@@ -524,6 +557,9 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
         out.sync_data().map_err(|e| LearnError::write(&tokens_path, format!("cannot sync: {e}")))?;
         if relabelled {
             ep.labels = Some(labels);
+        }
+        if !policy_spans.is_empty() {
+            ep.policy_ticks = Some(policy_spans);
         }
         first_frame += ep.frames;
         index.episodes.push(ep);

@@ -44,7 +44,9 @@ pub fn teacher_forced(model: &Model, cache: &FeatureCache, episodes: &[usize], s
     let input = model.state_input();
     let g = goal_frames(cache);
     cache.check_step(step, &model.label())?;
-    let ws = held_out_windows(cache, episodes, n, stride, step, true);
+    let mut ws = held_out_windows(cache, episodes, n, stride, step, true);
+    // A policy's own commands are no truth to measure against.
+    ws.retain(|w| cache.index.episodes[w.episode].labelled(w.next(n), 1));
     let mut out = Predictions::default();
     for chunk in ws.chunks(64) {
         let b = make_batch(cache, chunk, n, &input, &g, goals, model.frame_input(), None);

@@ -9,6 +9,7 @@ pub mod metrics;
 pub mod model;
 pub mod perception;
 pub mod plots;
+pub mod report;
 pub mod train;
 pub mod trial;
 pub mod xattn;

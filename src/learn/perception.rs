@@ -338,6 +338,17 @@ pub struct PerceptionTraining {
     pub shift: i64,
     /// The patch channels' weight in the loss beside the features'.
     pub patch_weight: f64,
+    pub choose_by: ChooseBy,
+}
+
+/// What chooses the epoch a training keeps, on the validation set.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum ChooseBy {
+    /// Features and patches, weighed as in the loss.
+    #[default]
+    All,
+    /// The features alone.
+    Features,
 }
 
 /// How well it sees, on a set it did not train on.
@@ -443,7 +454,10 @@ pub fn train(train: &Samples, val: &Samples, config: PerceptionConfig, o: Percep
             count += chunk.len();
         }
         let seen = evaluate(&p, val, 256)?;
-        let score = seen.feature_mse + o.patch_weight * seen.patch_mse;
+        let score = match o.choose_by {
+            ChooseBy::All => seen.feature_mse + o.patch_weight * seen.patch_mse,
+            ChooseBy::Features => seen.feature_mse,
+        };
         let secs = t0.elapsed().as_secs_f64();
         log(format!(
             "epoch {:>2}/{}  train loss {:.5}  val features MSE {:.5}  patches MSE {:.5}  R2 next bifurcation {:.3}  branch turn sin {:.3}  tip x {:.3}  ({:.0} frames/s)",
@@ -642,7 +656,7 @@ mod tests {
         let set = samples(&refs, cfg, 10, &mut |_, _| {}).unwrap();
         assert!(set.len() > 10, "{}", set.len());
         let before = evaluate(&Perception::new(cfg, Device::Cpu).unwrap(), &set, 64).unwrap();
-        let o = PerceptionTraining { epochs: 8, batch: 8, lr: 2e-3, seed: 1, shift: 1, patch_weight: 1.0 };
+        let o = PerceptionTraining { epochs: 8, batch: 8, lr: 2e-3, seed: 1, shift: 1, patch_weight: 1.0, choose_by: ChooseBy::Features };
         let (p, seen) = train(&set, &set, cfg, o, Device::Cpu, &mut |_| {}).unwrap();
         assert!(seen.feature_mse < before.feature_mse, "{} -> {}", before.feature_mse, seen.feature_mse);
         assert!(p.metrics.contains_key("val_r2 next bifurcation (mm along the route)"));

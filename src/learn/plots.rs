@@ -10,7 +10,7 @@ use super::eval::Predictions;
 use super::{LearnError, Result};
 
 /// A TrueType font from the system, registered once for plotters' text.
-fn font_ready() -> bool {
+pub(crate) fn font_ready() -> bool {
     static READY: OnceLock<bool> = OnceLock::new();
     *READY.get_or_init(|| {
         let candidates = [

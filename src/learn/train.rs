@@ -194,7 +194,7 @@ pub fn goal_key(e: &super::cache::CachedEpisode) -> GoalKey {
 /// relabelled rollout may end anywhere, so it gives none.
 pub fn goal_frames(cache: &FeatureCache) -> BTreeMap<GoalKey, i64> {
     let mut g = BTreeMap::new();
-    for e in cache.index.episodes.iter().filter(|e| e.labels.is_none()) {
+    for e in cache.index.episodes.iter().filter(|e| !e.rollout()) {
         g.entry(goal_key(e)).or_insert_with(|| e.last_frame());
     }
     g
@@ -507,7 +507,7 @@ pub fn goal_pool(cache: &FeatureCache, episodes: &[usize]) -> BTreeMap<GoalKey, 
     let mut pool: BTreeMap<GoalKey, Vec<i64>> = BTreeMap::new();
     for &e in episodes {
         let ep = &cache.index.episodes[e];
-        if ep.labels.is_none() {
+        if !ep.rollout() {
             pool.entry(goal_key(ep)).or_default().push(ep.last_frame());
         }
     }
@@ -690,12 +690,16 @@ pub fn takeover_spans(cache: &FeatureCache, episodes: &[usize], lead: usize) -> 
     let mut known = false;
     for &e in episodes {
         let ep = &cache.index.episodes[e];
-        if ep.labels.is_none() {
+        if !ep.rollout() {
             continue;
         }
         let Some(k) = &ep.takeovers else { continue };
         known = true;
-        spans.insert(e, k.iter().map(|&t| ((t as usize).saturating_sub(lead), t as usize)).collect::<Vec<_>>());
+        // An expert's rollout: the ticks leading to its takeover (where it
+        // says what the policy should have done). An operator's takeover of
+        // a policy (a console trial): the operator's correction after it.
+        let span = |t: usize| if t > 0 && !ep.labelled(t - 1, 1) { (t, t + lead) } else { (t.saturating_sub(lead), t) };
+        spans.insert(e, k.iter().map(|&t| span(t as usize)).collect::<Vec<_>>());
     }
     if !known {
         return Err(LearnError::file(&cache.dir, "keeps no expert takeovers for --takeover-weight (no relabelled rollout in the training split, or the cache is older than them: delete that cache folder and it is rebuilt)"));
@@ -895,7 +899,12 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
     if o.preroll {
         train_ws.extend(preroll_windows(cache, &train_eps, n, o.stride, step));
     }
-    let val_ws = held_out_windows(cache, &val_eps, n, o.val_stride, step, o.preroll);
+    let mut val_ws = held_out_windows(cache, &val_eps, n, o.val_stride, step, o.preroll);
+    // A policy's own commands are no one's labels (a console trial's ticks
+    // before a takeover): their windows are left out of both sets.
+    let k = o.horizon.max(1);
+    train_ws.retain(|w| cache.index.episodes[w.episode].labelled(w.next(n), k));
+    val_ws.retain(|w| cache.index.episodes[w.episode].labelled(w.next(n), k));
     if train_ws.is_empty() || val_ws.is_empty() {
         return Err(LearnError::file(&o.data, format!("gives {} training and {} validation windows of {n} ticks; record longer or more episodes", train_ws.len(), val_ws.len())));
     }
@@ -1408,6 +1417,56 @@ mod tests {
             bifurcation_weight: 1.0,
             takeover_lead_s: 2.0,
         }
+    }
+
+    /// Issue 42 item 4: an episode a policy drove until the operator took
+    /// over (a console trial's) trains on the operator's ticks only: the
+    /// policy's own commands are no labels, no window's target is one, and
+    /// `--takeover-weight` weighs the operator's correction after the takeover.
+    #[test]
+    fn a_console_trial_episode_trains_on_the_operators_ticks_only() {
+        use crate::record::reader::{EpisodeReader, Item};
+        use crate::rig::{CommandSource, Mode};
+        let tmp = tempfile::tempdir().unwrap();
+        let data = tmp.path().join("data");
+        let ds = super::super::test_dataset(&data, 1, "P1");
+        let file = ds.episodes[0].path.clone();
+        let copy = tmp.path().join("policy-then-operator.mcap");
+        let mut r = EpisodeReader::open(&file).unwrap();
+        let mut rec = crate::record::EpisodeRecorder::create(&copy, r.meta().clone()).unwrap();
+        let mut i = 0u64;
+        let mut half = None;
+        while let Some(item) = r.next_item() {
+            match item.unwrap() {
+                Item::Frame(f) => rec.writer().write_encoded(f.time, &f.format, &f.data).unwrap(),
+                Item::Tick(mut t) => {
+                    let h = 60;
+                    (t.mode, t.source, t.intervention) = if i < h { (Mode::Autonomous, CommandSource::Policy, false) } else { (Mode::Manual, CommandSource::Operator, i == h) };
+                    if i == h {
+                        half = Some(i as usize);
+                    }
+                    rec.write_tick(&t).unwrap();
+                    i += 1;
+                }
+                Item::Event(e) => rec.write_event(&e).unwrap(),
+            }
+        }
+        rec.close().unwrap();
+        std::fs::rename(&copy, &file).unwrap();
+        let ds = crate::record::dataset::Dataset::open(&data).unwrap();
+        let src = EncoderSource::Synthetic { seed: 1, config: EncoderConfig::TINY };
+        let cache = FeatureCache::open_or_build(&ds, &tmp.path().join("cache"), &src, &mut super::super::cache::Quiet).unwrap();
+        let ep = &cache.index.episodes[0];
+        let h = half.unwrap();
+        assert_eq!(ep.policy_ticks, Some(vec![(0, h as u32)]), "the ticks the policy drove");
+        assert!(!ep.labelled(h - 1, 1) && ep.labelled(h, 1) && ep.rollout(), "the policy's tick has no label, the operator's has");
+        let mut ws = windows(&cache, &[0], 8, 1, 1);
+        let before = ws.len();
+        ws.retain(|w| ep.labelled(w.next(8), 3));
+        assert!(ws.len() < before && !ws.is_empty(), "{} of {before} windows kept", ws.len());
+        assert!(ws.iter().all(|w| w.next(8) >= h), "no window's target is a policy tick");
+        let spans = takeover_spans(&cache, &[0], 10).unwrap();
+        assert_eq!(spans[&0], vec![(h, h + 10)], "the operator's correction after the takeover is weighed");
     }
 
     /// A feature cache whose tokens are NaN (a damaged disk) is named as
