@@ -462,6 +462,18 @@ fn a_trial_in_the_console_walks_its_plan_and_resumes_after_a_kill() {
     t.keys(&["e"]);
     t.wait_for("engage autonomy?");
     t.keys(&["y"]);
+    // One takeover by a stick key, then the engage again.
+    let s = t.wait_for_any(&["MANUAL -> AUTONOMOUS", "cancelled:"]);
+    let took_over = s.contains("MANUAL -> AUTONOMOUS");
+    if took_over {
+        sleep(Duration::from_millis(800));
+        t.keys(&["a"]);
+        t.wait_for("operator took over");
+        sleep(Duration::from_millis(300));
+        t.keys(&["e"]);
+        t.wait_for("engage autonomy?");
+        t.keys(&["y"]);
+    }
     let s = t.wait_for_any(&["attempt 1 (", "cancelled:", "attempt ended"]);
     if !s.contains("attempt 1 (") {
         // Too busy for real time here: the operator marks it failed.
@@ -490,4 +502,10 @@ fn a_trial_in_the_console_walks_its_plan_and_resumes_after_a_kill() {
     assert!(text.contains("| **all** | 2 |"), "two attempts counted, the cut one not: {text}");
     assert!(text.contains("never closed (a crash cut it): not counted"), "{text}");
     assert!(trial.join("report/report.png").is_file() && trial.join("report/report.csv").is_file());
+    if took_over {
+        // The takeover is in the file (the tick's intervention flag), and the report counts it.
+        let csv = std::fs::read_to_string(trial.join("report/report.csv")).unwrap();
+        let all: Vec<&str> = csv.lines().find(|l| l.starts_with("trial,all,")).unwrap().split(',').collect();
+        assert!(all[8].parse::<u32>().unwrap() >= 1, "{csv}");
+    }
 }

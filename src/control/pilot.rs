@@ -83,7 +83,9 @@ pub fn load_engine(dir: &Path, target: Option<Target>, goal: &Frame) -> Result<E
     let policy = Policy::load(dir, device).map_err(|e| e.to_string())?;
     let rules = PlanRules::of(&policy.toml.runtime);
     let precision = policy.toml.runtime.precision.unwrap_or(Precision::F32);
-    let engine = PolicyEngine::spawn(policy, goal, target, device, precision).map_err(|e| e.to_string())?;
+    // A head trained behind a perception (`[encoder] seen_by`) sees through it.
+    let seer = crate::learn::perception::Perception::seer_for(&policy).map_err(|e| e.to_string())?;
+    let engine = PolicyEngine::spawn_with(policy, seer, goal, target, device, precision).map_err(|e| e.to_string())?;
     Ok(EnginePilot { engine, name: dir.display().to_string(), rules })
 }
 

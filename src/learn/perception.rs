@@ -199,6 +199,15 @@ impl Perception {
         Vec::<f32>::try_from(&t).map_err(LearnError::from)
     }
 
+    /// The seer a policy with `[encoder] seen_by` needs in the real-time
+    /// engine (None for a policy that reads its own encoder's tokens).
+    pub fn seer_for(policy: &crate::policy::Policy) -> Result<Option<Box<dyn crate::policy::engine::Seer>>> {
+        match policy.toml.encoder.seen_by() {
+            Some(dir) => Ok(Some(Box::new(Perception::load(dir, Device::Cpu)?))),
+            None => Ok(None),
+        }
+    }
+
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| LearnError::write(dir, format!("cannot create the folder: {e}")))?;
         let weights = dir.join(WEIGHTS_NAME);
@@ -616,6 +625,12 @@ pub fn sheet(episodes: &[&EpisodeInfo], p: &Perception, per_episode: usize) -> R
         image::imageops::overlay(&mut out, t, i64::from(x), i64::from(y));
     }
     Ok(out)
+}
+
+impl crate::policy::engine::Seer for Perception {
+    fn see(&self, frame: &Frame, goal: &Frame, tokens: i64, dim: i64) -> std::result::Result<Vec<f32>, String> {
+        self.tokens(frame, goal, tokens, dim).map_err(|e| e.to_string())
+    }
 }
 
 #[cfg(test)]

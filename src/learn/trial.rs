@@ -681,10 +681,13 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
     let Model::Dino { policy, .. } = model else {
         return Err(LearnError::Input("real-time trials run DINO-CVA checkpoints (the LSTM has no worker thread); use --mode lockstep".into()));
     };
-    if policy.encoder.is_truth() {
+    // A head on truth-shaped tokens sees in real time only through the
+    // perception it was trained behind (`[encoder] seen_by`).
+    if policy.encoder.is_truth() && policy.toml.encoder.seen_by().is_none() {
         return Err(LearnError::Input(crate::policy::encoder::TRUTH_ONLY.into()));
     }
-    let engine = PolicyEngine::spawn(worker_policy(policy)?, goal, Some(t), o.device, o.precision)?;
+    let seer = Perception::seer_for(policy)?;
+    let engine = PolicyEngine::spawn_with(worker_policy(policy)?, seer, goal, Some(t), o.device, o.precision)?;
     let clock = Arc::new(SystemClock::new());
     let mut r = Run::new(o, phantom, t, run, seed, clock.clone(), plan_rules(model))?;
     // Real time: the pilot answers at the rate it reaches; its window sees every frame_step-th frame.
@@ -996,6 +999,16 @@ mod tests {
         let seeing = TrialOptions { perception: Some(p.clone()), ..o.clone() };
         let runs = run_trials(&model, &seeing, |_| {}).unwrap();
         assert!(runs[0].time_s > 0.5, "{:?}", runs[0]);
+        // A head trained behind that perception (`[encoder] seen_by`) runs in
+        // real time too: the engine sees each camera frame through it.
+        let seer_dir = tmp.path().join("seer");
+        p.save(&seer_dir).unwrap();
+        let behind = tmp.path().join("behind");
+        let src = crate::policy::encoder::EncoderSource::Truth { version: crate::policy::encoder::TRUTH_VERSION, config: crate::policy::EncoderConfig::TINY, seen_by: Some(seer_dir) };
+        Policy::new("small", crate::policy::HeadConfig::small(), src, Device::Cpu).unwrap().save(&behind).unwrap();
+        let seen_model = Model::load(&behind, Device::Cpu).unwrap();
+        let runs = run_trials(&seen_model, &TrialOptions { mode: TrialMode::Realtime, ..o.clone() }, |_| {}).unwrap();
+        assert!(runs[0].time_s > 0.5 && runs[0].handed_back.is_none(), "{:?}", runs[0]);
         // A head that reads its own encoder's tokens has no use for it: refused by name.
         let frames = tempfile::tempdir().unwrap();
         let src = crate::policy::encoder::EncoderSource::Synthetic { seed: 1, config: crate::policy::EncoderConfig::TINY };

@@ -486,6 +486,52 @@ enum Input {
     Goal(Frame, Option<Target>),
 }
 
+/// Sees a camera frame, with the goal image beside it, as the head's
+/// frame tokens [P, d]: a trained perception (`learn::perception`) in front
+/// of a head trained on its cached tokens (`[encoder] seen_by`). The engine
+/// knows only this; the loader gives it one.
+pub trait Seer: Send {
+    fn see(&self, frame: &Frame, goal: &Frame, tokens: i64, dim: i64) -> std::result::Result<Vec<f32>, String>;
+}
+
+/// What turns a frame into the head's tokens in the worker: the policy's
+/// own encoder, or a seer with the goal image it reads beside each frame.
+enum Eyes {
+    Own,
+    Seer { seer: Box<dyn Seer>, goal: Frame, shape: (i64, i64) },
+}
+
+impl Eyes {
+    /// The goal's tokens [P, d] as the head reads them (a new goal image is kept for the seer).
+    fn goal_tokens(&mut self, core: &EngineCore, goal: &Frame) -> Result<Tensor> {
+        match self {
+            Eyes::Own => Ok(core.encoder().encode_images(&[goal.to_image()])?.get(0)),
+            Eyes::Seer { seer, goal: kept, shape } => {
+                *kept = goal.clone();
+                seen_tensor(seer.as_ref(), goal, goal, *shape)
+            }
+        }
+    }
+
+    fn push(&self, core: &mut EngineCore, frames: &[(&Frame, TickState)]) -> Result<()> {
+        match self {
+            Eyes::Own => core.push_frames(frames),
+            Eyes::Seer { seer, goal, shape } => {
+                for (f, s) in frames {
+                    core.push_tokens(&seen_tensor(seer.as_ref(), f, goal, *shape)?, *s)?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// A seer's tokens of `frame` as the cache kept them (through f16) [P, d].
+fn seen_tensor(seer: &dyn Seer, frame: &Frame, goal: &Frame, (p, d): (i64, i64)) -> Result<Tensor> {
+    let v = seer.see(frame, goal, p, d).map_err(PolicyError::Input)?;
+    Ok(Tensor::from_slice(&v).reshape([p, d]).to_kind(Kind::Half).to_kind(Kind::Float))
+}
+
 /// The policy worker thread.
 pub struct PolicyEngine {
     // The channel closes before the worker is joined (fields drop in order).
@@ -504,10 +550,23 @@ impl PolicyEngine {
     /// Starts the worker: `policy` moves to it; `goal` is the goal image,
     /// of `target` where that is known (a `goal_target` head reads it).
     pub fn spawn(policy: Policy, goal: &Frame, target: Option<Target>, device: Device, want: Precision) -> Result<PolicyEngine> {
+        Self::spawn_with(policy, None, goal, target, device, want)
+    }
+
+    /// As `spawn`, with `seer` in front of the head (a policy whose frame
+    /// tokens a trained perception gives; `[encoder] seen_by`).
+    pub fn spawn_with(policy: Policy, seer: Option<Box<dyn Seer>>, goal: &Frame, target: Option<Target>, device: Device, want: Precision) -> Result<PolicyEngine> {
         let (precision, note) = choose_precision(want, device);
         let window = policy.head.config.seq_len.max(1) as usize;
         let fps = policy.toml.fps;
-        let goal_tokens = policy.encoder.encode_images(&[goal.to_image()])?.get(0);
+        let shape = (policy.encoder.config.tokens(), policy.encoder.config.dim);
+        let (mut eyes, goal_tokens) = match seer {
+            None => (Eyes::Own, policy.encoder.encode_images(&[goal.to_image()])?.get(0)),
+            Some(seer) => {
+                let t = seen_tensor(seer.as_ref(), goal, goal, shape)?;
+                (Eyes::Seer { seer, goal: goal.clone(), shape }, t)
+            }
+        };
         let mut core = EngineCore::new(&policy, &goal_tokens, target, device, precision)?;
         drop(policy);
         let (tx, in_rx) = mpsc::channel::<Input>();
@@ -528,7 +587,7 @@ impl PolicyEngine {
                 for i in batch {
                     match i {
                         Input::Goal(f, target) => {
-                            if let Err(e) = core.encoder().encode_images(&[f.to_image()]).and_then(|t| core.set_goal(&t.get(0), target)) {
+                            if let Err(e) = eyes.goal_tokens(&core, &f).and_then(|t| core.set_goal(&t, target)) {
                                 let _ = out_tx.send(Err(e));
                             }
                         }
@@ -537,7 +596,7 @@ impl PolicyEngine {
                 }
                 let Some(&(tick, _, _, at)) = ticks.last() else { continue };
                 let pairs: Vec<(&Frame, TickState)> = ticks.iter().map(|(_, f, s, _)| (f, *s)).collect();
-                let r = core.push_frames(&pairs).and_then(|()| core.plan()).map(|plan| Answer { tick, plan, latency: at.elapsed(), frames_encoded: pairs.len() });
+                let r = eyes.push(&mut core, &pairs).and_then(|()| core.plan()).map(|plan| Answer { tick, plan, latency: at.elapsed(), frames_encoded: pairs.len() });
                 if out_tx.send(r).is_err() {
                     return;
                 }
