@@ -17,7 +17,8 @@ cfg="$(mktemp -d)"
 printf '[devices]\npad = "none"\n' > "$cfg/config.toml"
 t new-session -d -s trial -x 160 -y 48 "env -u LD_LIBRARY_PATH XDG_DATA_HOME=$cfg $bin console --config $cfg/config.toml --trial $dir $*; sleep 5"
 trap 't kill-server 2>/dev/null || true; rm -rf "$cfg"' EXIT
-banner() { t capture-pane -p -t trial | head -1; }
+# (sed, not head: a reader that stops early would end capture-pane with SIGPIPE, and pipefail the script.)
+banner() { t capture-pane -p -t trial | sed -n 1p; }
 screen() { t capture-pane -p -t trial; }
 last="" since=0
 while t has-session -t trial 2>/dev/null; do
@@ -31,7 +32,7 @@ while t has-session -t trial 2>/dev/null; do
   key="$(grep -o 'TRIAL [0-9]*/[0-9]*: P[0-9] #[0-9]* [a-z]*' <<<"$b" || true)"
   # (An engage that gave up leaves the attempt waiting: asked again after 30 s.)
   if [[ "$b" == *"waiting for the engage"* && ( "$key" != "$last" || $((SECONDS - since)) -gt 30 ) && "$b" != *ENGAGING* ]]; then
-    if screen | grep -q "idle in manual\|window"; then
+    if screen | grep -c "idle in manual\|window" >/dev/null; then
       t send-keys -t trial e; sleep 0.3; t send-keys -t trial y
       last="$key" since=$SECONDS
     fi

@@ -406,6 +406,11 @@ fn ask(app: &mut App, q: Question) -> Vec<Effect> {
 fn on_update(app: &mut App, u: TickUpdate) {
     let first = !app.connected;
     app.connected = true;
+    // In a trial the attempt sets the goal: the engage question and the
+    // goal pane follow it.
+    if let Some(c) = u.trial.as_ref().and_then(|t| t.current.as_ref()) {
+        app.goal = c.target;
+    }
     let now = (u.record.time, u.record.positions);
     if let Some((t0, p0)) = app.prev {
         let dt = now.0.monotonic_ns.saturating_sub(t0.monotonic_ns) as f64 * 1e-9;
@@ -506,6 +511,10 @@ fn on_action(app: &mut App, action: Action, release: bool) -> Vec<Effect> {
             } else {
                 Vec::new()
             }
+        }
+        Action::Goal(t) if app.latest.trial.is_some() => {
+            app.note(EventKind::Warning, format!("{t}: in a trial each attempt's goal is the plan's"));
+            Vec::new()
         }
         Action::Goal(t) => {
             app.goal = t;

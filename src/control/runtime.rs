@@ -218,7 +218,13 @@ impl Runtime {
                 if matches!(r, Request::Disengage | Request::Stop | Request::End(_)) {
                     self.cancel_engage();
                 }
+                // In a trial the attempt's goal is the only one to engage for.
+                let attempt = self.trial.as_ref().and_then(|w| w.current_target());
                 match r {
+                    Request::EngageAutonomy { goal, .. } if attempt.is_some_and(|t| t != goal) => {
+                        let t = attempt.map(|t| t.to_string()).unwrap_or_default();
+                        self.note(EventKind::Warning, format!("refused: this attempt's goal is {t} (the trial's plan sets it), not {goal}"));
+                    }
                     Request::EngageAutonomy { goal, .. } => self.engage(r, goal),
                     Request::StartReplay => self.start_replay(r),
                     // A lost link is not re-armed: the loop would drive for
@@ -241,6 +247,9 @@ impl Runtime {
             SessionCommand::StickKey(k) => self.stick.key(k, now_s),
             SessionCommand::CentreStick => self.stick.centre(),
             SessionCommand::KeyReleases(b) => self.stick.releases_reported = b,
+            SessionCommand::SetGoal(t) if self.trial.as_ref().and_then(|w| w.current_target()).is_some_and(|a| a != t) => {
+                self.note(EventKind::Warning, format!("refused: goal {t}: in a trial each attempt's goal is the plan's"));
+            }
             SessionCommand::SetGoal(t) => self.set_goal(t),
             SessionCommand::CaptureGoal(t) => self.capture_goal(t),
             SessionCommand::ResetEpisode => self.reset_episode(),

@@ -877,6 +877,16 @@ fn a_trial_walks_its_plan_marks_its_goals_and_resumes_after_a_crash() {
     };
     let mut rt = open();
     rt.handle(SessionCommand::KeyReleases(true));
+    // The attempt's goal is the only one to engage for (the console's own
+    // goal once drove attempt 2, for P7, to P1 and counted it as P7's).
+    let t = rt.step().trial.unwrap().current.unwrap().target;
+    let other = Target::all().find(|g| *g != t).unwrap();
+    rt.handle(SessionCommand::SetGoal(other));
+    rt.handle(SessionCommand::Loop(Request::EngageAutonomy { goal: other, confirmed: true }));
+    let u = rt.step();
+    assert_eq!((u.record.mode, u.goal), (Mode::Manual, Some(t)));
+    let ev = texts(&mut rt);
+    assert!(ev.iter().any(|e| e.contains(&format!("refused: this attempt's goal is {t}"))) && ev.iter().any(|e| e.contains("in a trial each attempt's goal is the plan's")), "{ev:?}");
     attempt(&mut rt, false);
     attempt(&mut rt, true);
     // The third begins and the console goes (a crash, as far as the trial knows).
