@@ -7,15 +7,17 @@
 #   scripts/console-trial.sh TRIAL_DIR [console flags...]   # TRIAL_DIR holds plan.toml
 #
 # Real time: an attempt takes its own length (the demo: 10 to 30 s).
-set -euo pipefail
+set -uo pipefail
 dir="${1:?usage: scripts/console-trial.sh TRIAL_DIR [console flags...]}"
 shift
-source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
+source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh" || exit 1
+# No `set -e` in a polling loop: one failed look at the screen must not end
+# the script (its exit kills the tmux server, and the console with it).
 sock="cathnav-trial-$$"
 t() { tmux -L "$sock" "$@"; }
 cfg="$(mktemp -d)"
 printf '[devices]\npad = "none"\n' > "$cfg/config.toml"
-t new-session -d -s trial -x 160 -y 48 "env -u LD_LIBRARY_PATH XDG_DATA_HOME=$cfg $bin console --config $cfg/config.toml --trial $dir $*; sleep 5"
+t new-session -d -s trial -x 160 -y 48 "env -u LD_LIBRARY_PATH XDG_DATA_HOME=$cfg $bin console --config $cfg/config.toml --trial $dir $*; sleep 1"
 trap 't kill-server 2>/dev/null || true; rm -rf "$cfg"' EXIT
 # (sed, not head: a reader that stops early would end capture-pane with SIGPIPE, and pipefail the script.)
 banner() { t capture-pane -p -t trial | sed -n 1p; }
@@ -26,6 +28,8 @@ while t has-session -t trial 2>/dev/null; do
   if [[ "$b" == *"TRIAL done"* ]]; then
     sleep 1
     t send-keys -t trial q
+    # The console closes what it holds and ends; the pane then ends too.
+    for _ in $(seq 100); do t has-session -t trial 2>/dev/null || break; sleep 0.1; done
     break
   fi
   # One action per attempt state: engage once when it waits, mark once when it ended.
@@ -46,5 +50,4 @@ while t has-session -t trial 2>/dev/null; do
   fi
   sleep 0.3
 done
-sleep 1
 "$bin" report "$dir" --force

@@ -509,3 +509,37 @@ fn a_trial_in_the_console_walks_its_plan_and_resumes_after_a_kill() {
         assert!(all[8].parse::<u32>().unwrap() >= 1, "{csv}");
     }
 }
+
+/// The terminal itself goes (a killed tmux, a dropped SSH link: the pty
+/// closes and SIGHUP comes): the rig is stopped, the recording closed whole
+/// and the process ends. The console's first draw after the signal failed
+/// and returned before the ending reached the session: the session drove on
+/// with its recording open and the process waited on it for ever.
+#[test]
+fn the_terminal_gone_stops_the_rig_closes_the_recording_and_ends() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let config = root.join("config.toml");
+    std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", root.join("rec").display())).unwrap();
+    let Some(t) = console_in_tmux("gone", root, &config, "", "sleep 30") else { return };
+    t.wait_for("idle in manual");
+    t.keys(&["r"]);
+    t.wait_for("● REC");
+    let _ = tmux(&t.name).arg("kill-server").status();
+    let pattern = format!("^{} console --config {}", env!("CARGO_BIN_EXE_cathnav"), config.display());
+    let start = Instant::now();
+    let ended = loop {
+        let alive = Command::new("pgrep").args(["-f", &pattern]).output().map(|o| o.status.success()).unwrap_or(false);
+        if !alive {
+            break true;
+        }
+        if start.elapsed() > Duration::from_secs(15) {
+            let _ = Command::new("pkill").args(["-KILL", "-f", &pattern]).status();
+            break false;
+        }
+        sleep(Duration::from_millis(100));
+    };
+    let files = files_under(&root.join("rec"));
+    assert!(ended, "the console still runs 15 s after its terminal went: {files:?}");
+    assert!(files.iter().any(|f| f.extension().is_some_and(|e| e == "mcap")) && !files.iter().any(|f| f.to_string_lossy().ends_with(".partial")), "the recording closed whole: {files:?}");
+}

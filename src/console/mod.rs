@@ -147,11 +147,10 @@ pub fn run(handle: SessionHandle, opts: ConsoleOptions) -> io::Result<Ending> {
     let input = spawn_input_thread()?;
     let shell = Shell { handle: &handle, signals: &signals, recordings: &opts.config.recordings, enhanced };
     let result = tokio::runtime::Builder::new_current_thread().enable_time().build().and_then(|rt| rt.block_on(event_loop(&mut terminal, &mut app, &shell, input)));
-    // Whatever ended the loop, the rig is at rest before the terminal is given back.
-    if !app.quit {
-        let effects = update(&mut app, Msg::End(Ending::ConsoleFailed));
-        shell.perform(&mut app, effects);
-    }
+    // Whatever ended the loop, the rig is at rest before the terminal is
+    // given back: the ending is sent again (the session takes the first).
+    let effects = if app.quit { vec![Effect::Session(SessionCommand::End(app.ending.unwrap_or(Ending::ConsoleFailed)))] } else { update(&mut app, Msg::End(Ending::ConsoleFailed)) };
+    shell.perform(&mut app, effects);
     wait_for_session_end(&handle, Duration::from_millis(1500));
     leave_terminal(enhanced);
     result.map(|()| app.ending.unwrap_or(Ending::ConsoleFailed))
@@ -365,8 +364,17 @@ async fn event_loop(terminal: &mut ratatui::DefaultTerminal, app: &mut App, shel
                     dirty = true;
                 }
                 out.extend(update(app, Msg::Tick { now_s: start.elapsed().as_secs_f64() }));
-                if std::mem::take(&mut dirty) {
-                    terminal.draw(|f| view::draw(app, f))?;
+                if std::mem::take(&mut dirty)
+                    && let Err(e) = terminal.draw(|f| view::draw(app, f))
+                {
+                    // The terminal is gone (a hung-up SSH link, a killed
+                    // tmux): what this turn asked (a signal's ending) is
+                    // carried out before the error ends the loop. Returning
+                    // first left the session driving, its recording open,
+                    // and the process waiting on it for ever.
+                    out.extend(update(app, Msg::End(app.ending.unwrap_or(Ending::ConsoleFailed))));
+                    shell.perform(app, out);
+                    return Err(e);
                 }
                 out
             }
