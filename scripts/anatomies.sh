@@ -42,7 +42,7 @@ subset 15
 # its own anatomy's demonstrations of the target (--goal-augment).
 train() {
   local data=$1 out=$2 epochs=$3
-  [ -e "$out/policy.safetensors" ] && grep -q '^finished = true' "$out/policy.toml" && return
+  finished "$out" && return
   "$bin" train --data "$data" --cache "$cache" --preset demo --split anatomy --threads 2 \
     --window-stride 8 --val-stride 24 --epochs "$epochs" --patience "$epochs" --lr 3e-4 --seed 21 \
     --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment \
@@ -85,7 +85,7 @@ trial "$work/lstm30" "$trials/lstm-heldout"
 train_patches() {
   local out=$1 init=$2 epochs=$3 stride=$4 lr=$5 seed=$6
   shift 6
-  [ -e "$out/policy.safetensors" ] && grep -q '^finished = true' "$out/policy.toml" && return
+  finished "$out" && return
   "$bin" train --data "$demos" --cache "$cache" --preset demo --split anatomy --threads 2 \
     --window-stride "$stride" --val-stride 24 --epochs "$epochs" --patience "$epochs" --lr "$lr" --seed "$seed" \
     --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches \
@@ -122,7 +122,7 @@ fi
 round() {
   local out=$1 epochs=$2
   shift 2
-  [ -e "$out/policy.safetensors" ] && grep -q '^finished = true' "$out/policy.toml" && return
+  finished "$out" && return
   "$bin" train --data "$r1data" --cache "$cache" --preset demo --split anatomy --threads 2 \
     --window-stride 12 --val-stride 24 --epochs "$epochs" --patience 2 --lr 2e-4 --seed 200 \
     --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches \

@@ -22,12 +22,7 @@ demonstrations "$work"
 
 # m30p's head and inputs, from scratch (the demo's statistics are an
 # encoder's tokens'), with the no-states policy's from-scratch schedule.
-if ! { [ -e "$work/t30/policy.safetensors" ] && grep -q '^finished = true' "$work/t30/policy.toml"; }; then
-  "$bin" train --data "$demos" --cache "$cache" --preset demo --encoder truth --split anatomy --threads 2 \
-    --window-stride 8 --val-stride 24 --epochs 5 --patience 5 --lr 5e-4 --seed 31 \
-    --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches --goal-target \
-    --out "$work/t30"
-fi
+finished "$work/t30" || "$bin" train --data "$demos" --cache "$cache" --encoder truth "${T30_HEAD[@]}" --epochs 5 --patience 5 --out "$work/t30"
 
 trial() {
   local out=$1

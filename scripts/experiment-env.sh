@@ -17,3 +17,14 @@ demonstrations() {
     touch "$work/.generated"
   fi
 }
+
+# The ceiling's head (t30, ceiling.sh), which perception.sh's two-stage
+# policies train again on a perception's tokens: everything but the
+# encoder, the schedule's length and the output.
+T30_HEAD=(--preset demo --split anatomy --threads 2 --window-stride 8 --val-stride 24 --lr 5e-4 --seed 31
+  --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches --goal-target)
+
+# Whether a checkpoint folder holds a finished training.
+finished() {
+  [ -e "$1/policy.safetensors" ] && grep -q '^finished = true' "$1/policy.toml"
+}

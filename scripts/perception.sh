@@ -18,31 +18,33 @@ source "$(dirname "${BASH_SOURCE[0]}")/experiment-env.sh"
 mkdir -p "$work"
 demos="$work/demos" cache="$work/cache" trials="$work/trials"
 demonstrations "$work"
-[ -e "$work/p1/report.md" ] || "$bin" train-perception --data "$demos" --split anatomy --threads 2 --out "$work/p1"
-[ -e "$work/p1-seen.png" ] || "$bin" show-perception --data "$demos" --perception "$work/p1" --out "$work/p1-seen.png"
-if ! { [ -e "$work/s30/policy.safetensors" ] && grep -q '^finished = true' "$work/s30/policy.toml"; }; then
-  "$bin" train --data "$demos" --cache "$cache" --preset demo --encoder "perception:$work/p1" --split anatomy --threads 2 \
-    --window-stride 8 --val-stride 24 --epochs 4 --patience 4 --lr 5e-4 --seed 31 \
-    --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches --goal-target \
-    --out "$work/s30"
-fi
-trial() {
-  local out=$1
-  shift
-  [ -e "$out/trials.csv" ] || "$bin" trial --checkpoint "$work/s30" --frames-as-recorded --targets all --runs 1 --timeout-s 30 --out "$out" "$@"
-}
-trial "$trials/s30-heldout" --seed 7 --anatomies 40..49
-trial "$trials/s30-fresh" --seed 11 --anatomies 50..59
-python3 "$root/scripts/junction-choices.py" "s30=$trials/s30-heldout"
 
+# One perception (train-perception's extra flags after its name), what it
+# sees drawn, and t30's head trained on its cached tokens (4 epochs).
+two_stages() {
+  local p=$1 head=$2
+  shift 2
+  [ -e "$work/$p/report.md" ] || "$bin" train-perception --data "$demos" --split anatomy --threads 2 "$@" --out "$work/$p"
+  [ -e "$work/$p-seen.png" ] || "$bin" show-perception --data "$demos" --perception "$work/$p" --out "$work/$p-seen.png"
+  finished "$work/$head" || "$bin" train --data "$demos" --cache "$cache" --encoder "perception:$work/$p" "${T30_HEAD[@]}" --epochs 4 --patience 4 --out "$work/$head"
+}
+# A head's trials on held-out anatomies 40..49 (seed 7) and fresh ones 50..59
+# (seed 11), with trial's extra flags after its name.
+trials_of() {
+  local head=$1 out
+  shift
+  local extra=("$@")
+  for run in "heldout --seed 7 --anatomies 40..49" "fresh --seed 11 --anatomies 50..59"; do
+    set -- $run
+    out="$trials/$head-$1"
+    shift
+    [ -e "$out/trials.csv" ] || "$bin" trial --checkpoint "$work/$head" --frames-as-recorded --targets all --runs 1 --timeout-s 30 --out "$out" "$@" "${extra[@]}"
+  done
+}
+two_stages p1 s30
+trials_of s30
 # p3: twelve epochs, the epoch chosen on the features alone (R2 0.84 on 40..49).
-[ -e "$work/p3/report.md" ] || "$bin" train-perception --data "$demos" --split anatomy --threads 2 --epochs 12 --choose-by features --out "$work/p3"
-[ -e "$work/p3-seen.png" ] || "$bin" show-perception --data "$demos" --perception "$work/p3" --out "$work/p3-seen.png"
-if ! { [ -e "$work/s30p3/policy.safetensors" ] && grep -q '^finished = true' "$work/s30p3/policy.toml"; }; then
-  "$bin" train --data "$demos" --cache "$cache" --preset demo --encoder "perception:$work/p3" --split anatomy --threads 2 \
-    --window-stride 8 --val-stride 24 --epochs 4 --patience 4 --lr 5e-4 --seed 31 \
-    --positions --horizon 15 --history-noise 0.5 --goal-query --goal-augment --goal-patches --goal-target \
-    --out "$work/s30p3"
-fi
-[ -e "$trials/s30p3-heldout/trials.csv" ] || "$bin" trial --checkpoint "$work/s30p3" --frames-as-recorded --targets all --runs 1 --timeout-s 30 --seed 7 --anatomies 40..49 --threads 2 --out "$trials/s30p3-heldout"
+two_stages p3 s30p3 --epochs 12 --choose-by features
+trials_of s30p3 --threads 2
+python3 "$root/scripts/junction-choices.py" "s30=$trials/s30-heldout" "s30p3=$trials/s30p3-heldout"
 "$bin" report "$trials/s30p3-heldout" --against "$trials/s30-heldout" --force
