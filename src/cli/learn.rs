@@ -112,9 +112,8 @@ fn report(a: ReportArgs) -> anyhow::Result<()> {
     if let (Some((n, _)), Some(t)) = (&second, &t2) {
         reports.push((n, t));
     }
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    crate::atomic::write(&out.join("report.md"), &md).with_context(|| format!("writing {}", out.join("report.md").display()))?;
-    crate::atomic::write(&out.join("report.csv"), report::csv(&reports)).with_context(|| format!("writing {}", out.join("report.csv").display()))?;
+    crate::learn::write_file(&out.join("report.md"), &md)?;
+    crate::learn::write_file(&out.join("report.csv"), report::csv(&reports))?;
     let png = out.join("report.png");
     crate::atomic::write_with(&png, |tmp| report::plot(&reports, &title, tmp)).with_context(|| format!("writing {}", png.display()))?;
     println!("{md}");

@@ -106,7 +106,8 @@ impl PilotBridge {
     }
 
     fn window_warm(&self) -> bool {
-        self.lockstep || self.pilot.as_ref().is_some_and(|p| self.fed_in_a_row >= p.window() as u64)
+        let (have, need) = self.fill();
+        self.lockstep || (self.pilot.is_some() && have >= need)
     }
 
     /// The window's frames, and how many it holds now.
@@ -166,6 +167,7 @@ impl PilotBridge {
     /// `tick` is the tick just run; `ahead` the ticks its newest chunk plans past it.
     pub fn status(&self, proposal: Option<Proposal>, now_s: f64, tick: u64, tick_s: f64, ahead: u64) -> Option<PolicyStatus> {
         let p = self.pilot.as_ref()?;
+        let (warm, window) = self.fill();
         let fresh = self.last_answer_s.is_some_and(|t| now_s - t <= LATENCY_FRESH_S);
         let [l50, l99] = if fresh { self.latency.percentiles([50.0, 99.0]).map(|v| v as f32) } else { [f32::NAN; 2] };
         let age_ms = match proposal {
@@ -178,8 +180,8 @@ impl PilotBridge {
             latency_p50_ms: l50,
             latency_p99_ms: l99,
             kept_up_ticks: self.kept_up,
-            window: p.window() as u64,
-            warm: self.fed_in_a_row.min(p.window() as u64),
+            window,
+            warm,
             rate_hz: if fresh { self.rate_hz(now_s) } else { f32::NAN },
             planned_ahead: if fresh { ahead } else { 0 },
             age_ms,

@@ -167,6 +167,12 @@ impl Runtime {
         self.goal_reached = false;
         // The chunks held steered for the old goal.
         self.control.forget_plans();
+        self.goal_to_pilot(t);
+        self.note(EventKind::Info, format!("goal {t}"));
+    }
+
+    /// The pilot hears goal `t` with its image (a fault event if it cannot take it).
+    pub(super) fn goal_to_pilot(&mut self, t: Target) {
         let img = self.goal_image(t);
         if let Some(p) = &mut self.bridge.pilot
             && let Err(e) = p.set_goal(t, &img)
@@ -174,7 +180,6 @@ impl Runtime {
             let text = format!("policy: cannot set the goal: {e}");
             self.note(EventKind::Fault, text);
         }
-        self.note(EventKind::Info, format!("goal {t}"));
     }
 
     /// The goal image for `t`: captured, from the goal library, or (on the

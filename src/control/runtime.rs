@@ -518,13 +518,7 @@ impl Runtime {
                         self.reset_episode();
                         // The same goal as the last attempt's is still a new
                         // start: the pilot hears it again (its episode begins).
-                        let img = self.goal_image(target);
-                        if let Some(p) = &mut self.bridge.pilot
-                            && let Err(e) = p.set_goal(target, &img)
-                        {
-                            let text = format!("policy: cannot set the goal: {e}");
-                            self.note(EventKind::Fault, text);
-                        }
+                        self.goal_to_pilot(target);
                     } else {
                         let home = "the home key (o)";
                         self.note(EventKind::Info, format!("put the catheter back at the start: {home} retracts every axis to home (manual mode), then engage"));

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use plotters::prelude::*;
 
 use super::plots::wilson;
+use super::trial::csv_fields;
 use super::{LearnError, Result};
 use crate::record::EpisodeOutcome;
 use crate::record::reader::{EpisodeReader, Item};
@@ -112,34 +113,15 @@ fn episode(path: &Path) -> std::result::Result<Option<AttemptRow>, String> {
     Ok(Some(AttemptRow { target, reached: outcome == EpisodeOutcome::Succeeded, takeovers, time_s, wall_contacts: contacts, hand_backs, source: path.to_path_buf() }))
 }
 
-/// A CSV line's fields (quoted fields may hold commas).
-fn fields(line: &str) -> Vec<String> {
-    let (mut out, mut cur, mut quoted) = (Vec::new(), String::new(), false);
-    let mut chars = line.chars().peekable();
-    while let Some(c) = chars.next() {
-        match c {
-            '"' if quoted && chars.peek() == Some(&'"') => {
-                cur.push('"');
-                chars.next();
-            }
-            '"' => quoted = !quoted,
-            ',' if !quoted => out.push(std::mem::take(&mut cur)),
-            c => cur.push(c),
-        }
-    }
-    out.push(cur);
-    out
-}
-
 fn read_trials_csv(path: &Path) -> Result<Attempts> {
     let text = crate::files::read_to_string(path).map_err(|e| LearnError::file(path, format!("cannot read it: {e}")))?;
     let mut lines = text.lines();
-    let head = fields(lines.next().unwrap_or_default());
+    let head = csv_fields(lines.next().unwrap_or_default());
     let col = |name: &str| head.iter().position(|h| h == name).ok_or_else(|| LearnError::file(path, format!("has no `{name}` column: not a `cathnav trial --out` table")));
     let (ct, cr, cs, cw, ch) = (col("target")?, col("reached")?, col("time_s")?, col("wall_contacts")?, col("handed_back")?);
     let mut out = Attempts { kind: "trials.csv", ..Default::default() };
     for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let f = fields(line);
+        let f = csv_fields(line);
         let get = |c: usize| f.get(c).map(String::as_str).unwrap_or_default();
         let bad = |what: &str| LearnError::file(path, format!("line {}: {what}", i + 2));
         let target: Target = get(ct).parse().map_err(|_| bad("no target"))?;
@@ -355,6 +337,6 @@ mod tests {
         let two = markdown("t", ("a", &t), Some(("b", &t[..1])));
         assert!(two.contains("| P3 | 1 | 0 | 0.0 % (0-79) | 1.00 | - | - | - | - | - | - |"), "{two}");
         assert_eq!(csv(&[("a", &t)]).lines().count(), 4);
-        assert_eq!(fields("P2,0,1,false,\"left, external\",3"), ["P2", "0", "1", "false", "left, external", "3"]);
+        assert_eq!(csv_fields("P2,0,1,false,\"left, external\",3"), ["P2", "0", "1", "false", "left, external", "3"]);
     }
 }

@@ -26,7 +26,7 @@ use super::plots::{Track, trajectories};
 use super::{LearnError, Result};
 use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, PlanRules, Proposal, Request, SystemClock, Telemetry, TickInputs};
 use crate::policy::checkpoint::{Policy, StateStats, TickState};
-use crate::policy::engine::{EngineCore, PolicyEngine, Precision};
+use crate::policy::engine::{EngineCore, PolicyEngine, Precision, as_cached};
 use crate::record::{EpisodeRecorder, ImageFormat, Labels};
 use crate::rig::{CommandSource, Event, EventKind, Frame, JoystickState, Target, TickRecord};
 use crate::sim::geom::Vec2;
@@ -90,16 +90,11 @@ struct PerceptionStepper {
 impl StepPolicy for PerceptionStepper {
     fn push(&mut self, frame: &Frame, state: TickState) -> Result<()> {
         let v = self.perception.tokens(frame, &self.goal, self.shape.0, self.shape.1)?;
-        Ok(self.core.push_tokens(&truth_tensor(v, self.shape), state)?)
+        Ok(self.core.push_tokens(&as_cached(&v, self.shape), state)?)
     }
     fn plan(&mut self) -> Result<Vec<JoystickState>> {
         Ok(self.core.plan()?)
     }
-}
-
-/// Ground-truth tokens as the cache keeps them (through f16), [P, d].
-fn truth_tensor(v: Vec<f32>, (p, d): (i64, i64)) -> Tensor {
-    Tensor::from_slice(&v).reshape([p, d]).to_kind(Kind::Half).to_kind(Kind::Float)
 }
 
 struct DinoStepper(EngineCore);
@@ -563,7 +558,7 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
             };
             let goal = seen(goal, o.frames_as_recorded)?.into_owned();
             let tokens = perception.tokens(&goal, &goal, shape.0, shape.1)?;
-            let core = EngineCore::new(policy, &truth_tensor(tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
+            let core = EngineCore::new(policy, &as_cached(&tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
             Box::new(PerceptionStepper { core, shape, perception, goal })
         }
         Model::Dino { .. } | Model::Lstm { .. } if o.perception.is_some() => {
@@ -574,7 +569,7 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
             let shape = (policy.encoder.config.tokens(), policy.encoder.config.dim);
             let at = crate::sim::goal_state(&o.sim, phantom.clone(), t, goal_seed)?;
             let tokens = TruthView::new(&o.sim, phantom.clone(), goal_seed, t).tokens(&at, shape.0, shape.1).map_err(LearnError::Input)?;
-            let core = EngineCore::new(policy, &truth_tensor(tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
+            let core = EngineCore::new(policy, &as_cached(&tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
             Box::new(TruthStepper { core, shape })
         }
         Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_tokens(policy, goal)?, Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?)),
@@ -614,7 +609,7 @@ fn drive(pilot: &mut dyn StepPolicy, o: &TrialOptions, phantom: &Arc<Phantom>, t
     let mut view = shape.map(|_| TruthView::new(&o.sim, phantom.clone(), seed, t));
     let mut truth_now = |r: &Run| -> Result<Option<Tensor>> {
         match (&mut view, shape) {
-            (Some(v), Some(sh)) => Ok(Some(truth_tensor(v.tokens(&r.rig.state(), sh.0, sh.1).map_err(LearnError::Input)?, sh))),
+            (Some(v), Some(sh)) => Ok(Some(as_cached(&v.tokens(&r.rig.state(), sh.0, sh.1).map_err(LearnError::Input)?, sh))),
             _ => Ok(None),
         }
     };
@@ -846,6 +841,26 @@ pub fn csv(results: &[RunResult]) -> String {
     s
 }
 
+/// A `trials.csv` line's fields, as `csv` writes them (a quoted text may
+/// hold commas and doubled quotes).
+pub fn csv_fields(line: &str) -> Vec<String> {
+    let (mut out, mut cur, mut quoted) = (Vec::new(), String::new(), false);
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '"' if quoted && chars.peek() == Some(&'"') => {
+                cur.push('"');
+                chars.next();
+            }
+            '"' => quoted = !quoted,
+            ',' if !quoted => out.push(std::mem::take(&mut cur)),
+            c => cur.push(c),
+        }
+    }
+    out.push(cur);
+    out
+}
+
 /// How many runs of a `trials.csv` (as `csv` writes it) reached their
 /// target, of how many; an error names the line that is not one.
 pub fn reached_in_csv(text: &str) -> std::result::Result<(usize, usize), String> {
@@ -855,8 +870,7 @@ pub fn reached_in_csv(text: &str) -> std::result::Result<(usize, usize), String>
     }
     let (mut k, mut n) = (0, 0);
     for (i, l) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        // The first four fields are never quoted.
-        match l.split(',').nth(3) {
+        match csv_fields(l).get(3).map(String::as_str) {
             Some("true") => k += 1,
             Some("false") => {}
             _ => return Err(format!("line {} has no reached field (true or false)", i + 2)),

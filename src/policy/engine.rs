@@ -526,10 +526,16 @@ impl Eyes {
     }
 }
 
-/// A seer's tokens of `frame` as the cache kept them (through f16) [P, d].
+/// Tokens [P, d] as a feature cache keeps them (through f16), so a head
+/// reads in a run what it was trained on.
+pub fn as_cached(v: &[f32], (p, d): (i64, i64)) -> Tensor {
+    Tensor::from_slice(v).reshape([p, d]).to_kind(Kind::Half).to_kind(Kind::Float)
+}
+
+/// A seer's tokens of `frame` as the cache kept them [P, d].
 fn seen_tensor(seer: &dyn Seer, frame: &Frame, goal: &Frame, (p, d): (i64, i64)) -> Result<Tensor> {
     let v = seer.see(frame, goal, p, d).map_err(PolicyError::Input)?;
-    Ok(Tensor::from_slice(&v).reshape([p, d]).to_kind(Kind::Half).to_kind(Kind::Float))
+    Ok(as_cached(&v, (p, d)))
 }
 
 /// The policy worker thread.
