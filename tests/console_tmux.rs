@@ -439,32 +439,46 @@ fn quitting_while_recording_asks_first_and_keeps_the_episode() {
     assert!(found.iter().any(|f| f.extension().is_some_and(|x| x == "mcap")), "the episode was not closed: {found:?}");
 }
 
-/// Issue 42: a supervised trial in the console, 2 targets x 1 attempt with
+/// Issue 42: a supervised trial in the console, 2 targets x 2 attempts with
 /// the demo policy: the attempt's goal and its place on the banner, the
-/// engage, the goal marking itself (or `-` where this machine is too busy
-/// for real time), a kill -9 mid-attempt, the same `--trial` resuming with
-/// the cut attempt done again, and `cathnav report` counting the files.
+/// engage, one takeover by a stick key and the engage again, the goal
+/// marking itself (or `-` where this machine is too busy for real time), a
+/// kill -9 mid-attempt, the same `--trial` resuming with the cut attempt done
+/// again, `cathnav report` counting the files, and a short training run on
+/// the trial's episodes beside demonstrations whose labels are exactly the
+/// operator's corrections, counted here from the files by another rule.
 #[test]
-fn a_trial_in_the_console_walks_its_plan_and_resumes_after_a_kill() {
+fn a_trial_in_the_console_walks_its_plan_resumes_after_a_kill_and_trains_on_its_takeovers() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
     let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/demo");
     let trial = root.join("trial");
     std::fs::create_dir_all(&trial).unwrap();
-    std::fs::write(trial.join("plan.toml"), format!("name = \"tmux\"\ntargets = \"P3,P1\"\nattempts = 1\nseed = 1\ntime_limit_s = 40\npolicy = \"{}\"\n", demo.display())).unwrap();
+    std::fs::write(trial.join("plan.toml"), format!("name = \"tmux\"\ntargets = \"P3,P1\"\nattempts = 2\nseed = 1\ntime_limit_s = 40\npolicy = \"{}\"\n", demo.display())).unwrap();
     let config = root.join("config.toml");
     std::fs::write(&config, "[devices]\npad = \"none\"\n").unwrap();
     let args = format!("--trial {}", trial.display());
     let Some(t) = console_in_tmux("trial", root, &config, &args, "sleep 30") else { return };
-    let s = t.wait_for_banner("TRIAL 1/2");
-    assert!(s.contains("trial tmux · 0 of 2 done"), "{s}");
-    t.wait_for("idle in manual");
-    t.keys(&["e"]);
-    t.wait_for("engage autonomy?");
-    t.keys(&["y"]);
-    // One takeover by a stick key, then the engage again.
-    let s = t.wait_for_any(&["MANUAL -> AUTONOMOUS", "cancelled:"]);
-    let took_over = s.contains("MANUAL -> AUTONOMOUS");
+    let s = t.wait_for_banner("TRIAL 1/4");
+    assert!(s.contains("trial tmux · 0 of 4 done"), "{s}");
+    // Engages the attempt on the banner; true once the policy drives.
+    let engage = |t: &Tmux| {
+        t.wait_for("idle in manual");
+        t.keys(&["e"]);
+        t.wait_for("engage autonomy?");
+        t.keys(&["y"]);
+        t.wait_for_any(&["MANUAL -> AUTONOMOUS", "cancelled:"]).contains("MANUAL -> AUTONOMOUS")
+    };
+    // Waits for the attempt to end; `-` where it could not reach its goal.
+    let finish = |t: &Tmux, n: usize| {
+        let s = t.wait_for_any(&[&format!("attempt {n} ("), "cancelled:", "attempt ended"]);
+        if !s.contains(&format!("attempt {n} (")) {
+            // Too busy for real time here: the operator marks it failed.
+            t.keys(&["-"]);
+        }
+    };
+    // Attempt 1: one takeover by a stick key, then the engage again.
+    let took_over = engage(&t);
     if took_over {
         sleep(Duration::from_millis(800));
         t.keys(&["a"]);
@@ -474,32 +488,36 @@ fn a_trial_in_the_console_walks_its_plan_and_resumes_after_a_kill() {
         t.wait_for("engage autonomy?");
         t.keys(&["y"]);
     }
-    let s = t.wait_for_any(&["attempt 1 (", "cancelled:", "attempt ended"]);
-    if !s.contains("attempt 1 (") {
-        // Too busy for real time here: the operator marks it failed.
-        t.keys(&["-"]);
-    }
-    let s = t.wait_for_banner("TRIAL 2/2");
-    assert!(s.contains("1 of 2 done"), "{s}");
-    // A crash mid-attempt: the console killed outright.
+    finish(&t, 1);
+    t.wait_for_banner("TRIAL 2/4");
+    engage(&t);
+    finish(&t, 2);
+    let s = t.wait_for_banner("TRIAL 3/4");
+    assert!(s.contains("2 of 4 done"), "{s}");
+    // A crash mid-attempt: the console killed outright, the policy driving.
+    engage(&t);
+    sleep(Duration::from_millis(500));
     // (The console's own command line, not the shell's that started it.)
     let status = Command::new("pkill").args(["-KILL", "-f", &format!("^{} console .*{}", env!("CARGO_BIN_EXE_cathnav"), trial.display())]).status().unwrap();
     assert!(status.success(), "pkill found the console");
     sleep(Duration::from_millis(500));
     drop(t);
     let Some(t) = console_in_tmux("trial2", root, &config, &args, "sleep 30") else { return };
-    let s = t.wait_for("resumed: 1 of 2 attempts done");
+    let s = t.wait_for("resumed: 2 of 4 attempts done");
     assert!(s.contains("was cut before its mark"), "{s}");
-    t.wait_for_banner("TRIAL 2/2");
+    // The cut attempt again, then the last: the operator marks both failed.
+    t.wait_for_banner("TRIAL 3/4");
+    t.keys(&["-"]);
+    t.wait_for_banner("TRIAL 4/4");
     t.keys(&["-"]);
     let s = t.wait_for("trial tmux done:");
-    assert!(s.contains("TRIAL done: 2 of 2"), "{s}");
+    assert!(s.contains("TRIAL done: 4 of 4"), "{s}");
     t.keys(&["q"]);
     sleep(Duration::from_millis(500));
     let out = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["report", trial.to_str().unwrap()]).env_remove("LD_LIBRARY_PATH").output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
-    assert!(text.contains("| **all** | 2 |"), "two attempts counted, the cut one not: {text}");
+    assert!(text.contains("| **all** | 4 |"), "four attempts counted, the cut one not: {text}");
     assert!(text.contains("never closed (a crash cut it): not counted"), "{text}");
     assert!(trial.join("report/report.png").is_file() && trial.join("report/report.csv").is_file());
     if took_over {
@@ -508,6 +526,54 @@ fn a_trial_in_the_console_walks_its_plan_and_resumes_after_a_kill() {
         let all: Vec<&str> = csv.lines().find(|l| l.starts_with("trial,all,")).unwrap().split(',').collect();
         assert!(all[8].parse::<u32>().unwrap() >= 1, "{csv}");
     }
+
+    // A short training run on the trial's episodes beside demonstrations
+    // (P5 validates with --split scenario, so every trial episode trains).
+    let data = root.join("data");
+    let demos = data.join("demos");
+    let run = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(args).env_remove("LD_LIBRARY_PATH").output().unwrap();
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(out.status.success(), "cathnav {args:?}: {text}");
+        text
+    };
+    run(&["sim", "generate", "--episodes", "1", "--targets", "P1,P3,P5", "--seed", "3", "--out", demos.to_str().unwrap()]);
+    std::os::unix::fs::symlink(trial.join("episodes"), data.join("trial")).unwrap();
+    let ck = root.join("from-trial");
+    let text = run(&["train", "--data", data.to_str().unwrap(), "--split", "scenario", "--preset", "small", "--window-stride", "4", "--val-stride", "4", "--threads", "2", "--epochs", "1", "--takeover-weight", "3", "--out", ck.to_str().unwrap()]);
+    assert!(ck.join("policy.toml").is_file(), "{text}");
+    // The labels, counted from the ticks: an operator's tick (not the
+    // takeover's own, which commands nothing) after the policy has driven,
+    // with a tick that moves the rig at or after it before the policy
+    // drives again.
+    let (mut episodes, mut labels, mut ticks) = (0usize, 0usize, 0usize);
+    for f in files_under(&trial.join("episodes")).into_iter().filter(|f| f.extension().is_some_and(|e| e == "mcap")) {
+        let Ok(mut r) = cathnav::record::reader::EpisodeReader::open(&f) else { continue };
+        let mut all = Vec::new();
+        while let Some(item) = r.next_item() {
+            if let Ok(cathnav::record::reader::Item::Tick(t)) = item {
+                all.push((t.source, t.commanded.to_array().iter().any(|v| *v != 0.0)));
+            }
+        }
+        let policy = |s| s == cathnav::rig::CommandSource::Policy;
+        if !all.iter().any(|(s, _)| policy(*s)) {
+            continue;
+        }
+        episodes += 1;
+        ticks += all.len();
+        for (i, (s, _)) in all.iter().enumerate() {
+            let driven_before = all[..i].iter().any(|(s, _)| policy(*s));
+            let moves_later = all[i..].iter().take_while(|(s, _)| !policy(*s)).any(|(_, m)| *m);
+            if *s == cathnav::rig::CommandSource::Operator && driven_before && moves_later {
+                labels += 1;
+            }
+        }
+    }
+    let line = text.lines().find(|l| l.contains("episodes a policy drove in part")).unwrap_or_else(|| panic!("{text}"));
+    let said: Vec<usize> = line.split(|c: char| !c.is_ascii_digit()).filter_map(|w| w.parse().ok()).collect();
+    assert_eq!((said[0], said[1]), (episodes, labels), "{line}");
+    assert!(said[1] + said[2] <= ticks, "{line}: {ticks} ticks in all");
+    assert!(!took_over || labels > 0, "the takeover's correction trains: {line}");
 }
 
 /// The terminal itself goes (a killed tmux, a dropped SSH link: the pty

@@ -768,6 +768,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     if let Some(k) = r.takeover_windows {
         println!("{k} training windows lie within {} s of a takeover (before an expert's, after an operator's) and weigh {}", a.takeover_lead, a.takeover_weight);
     }
+    if let Some(t) = r.trial_labels {
+        println!("{} episodes a policy drove in part (console trials): {} of their ticks are the operator's corrections and train; {} are no labels (the policy's own, and the operator's waits for an engage)", t.episodes, t.labels, t.no_labels);
+    }
     if let Some(k) = r.bifurcation_windows {
         println!("{k} training windows lie where the expert begins to set the tip for a bifurcation and weigh {}", a.bifurcation_weight);
     }

@@ -68,14 +68,69 @@ pub struct CachedEpisode {
     /// its goal image is the same target's in the same anatomy.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub anatomy: Option<u64>,
-    /// The ticks a policy drove, as spans [from, to) (a console trial's
-    /// episode, before each takeover): no one's labels. None for an episode
-    /// the operator or an expert drove throughout.
+    /// The ticks that are no one's labels, as spans [from, to), in an
+    /// episode a policy drove in part (a console trial's): those the policy
+    /// drove, and the operator's waits around them (`settle_labels`). None
+    /// for an episode the operator or an expert drove throughout.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy_ticks: Option<Vec<(u32, u32)>>,
 }
 
+/// Widens the spans a policy drove (sorted, [from, to) over `states`, the
+/// commands sent) to every tick of the episode that is no correction: the
+/// ticks before its first engage (the operator waits at the start: the
+/// policy's episode, not a correction of it), and the still ticks (nothing
+/// commanded) just before each later engage and at the episode's end (the
+/// operator waits for the engage's window, or has handed back). What is
+/// left are the operator's ticks from each takeover to the last one that
+/// moved the rig: HG-DAgger's intervention segments (Kelly et al. 2019).
+/// Idempotent, so it serves a fresh build, a donor's copy and an older index.
+/// `policy` may also hold ticks no operator commanded: they join the spans.
+pub fn settle_labels(states: &[[f32; 3]], policy: &[(u32, u32)]) -> Vec<(u32, u32)> {
+    let still = |t: u32| states.get(t as usize).is_some_and(|s| s.iter().all(|v| *v == 0.0));
+    let n = states.len() as u32;
+    let mut out: Vec<(u32, u32)> = Vec::with_capacity(policy.len() + 1);
+    for (i, &(mut a, b)) in policy.iter().enumerate() {
+        if i == 0 {
+            a = 0;
+        }
+        while a > 0 && still(a - 1) && out.last().is_none_or(|l| l.1 < a) {
+            a -= 1;
+        }
+        match out.last_mut() {
+            Some(l) if l.1 >= a => l.1 = l.1.max(b),
+            _ => out.push((a, b)),
+        }
+    }
+    if let Some(last) = out.last().map(|l| l.1) {
+        let mut end = n;
+        while end > last && still(end - 1) {
+            end -= 1;
+        }
+        if end < n {
+            match out.last_mut() {
+                Some(l) if l.1 >= end => l.1 = n,
+                _ => out.push((end, n)),
+            }
+        }
+    }
+    out
+}
+
 impl CachedEpisode {
+    /// `policy_ticks` widened to every tick that is no correction (`settle_labels`).
+    fn settle_labels(&mut self) {
+        if let Some(spans) = &self.policy_ticks {
+            self.policy_ticks = Some(settle_labels(&self.states, spans));
+        }
+    }
+    /// The ticks that are labels in an episode a policy drove in part (the
+    /// operator's corrections), and those that are not: None for any other.
+    pub fn label_ticks(&self) -> Option<(usize, usize)> {
+        let spans = self.policy_ticks.as_ref()?;
+        let none: usize = spans.iter().map(|(a, b)| (b - a) as usize).sum();
+        Some((self.ticks().saturating_sub(none), none))
+    }
     pub fn ticks(&self) -> usize {
         self.states.len()
     }
@@ -329,7 +384,10 @@ impl FeatureCache {
 
 fn read_index(path: &Path) -> Result<CacheIndex> {
     let text = crate::files::read_to_string(path).map_err(|e| LearnError::file(path, format!("cannot read: {e}")))?;
-    serde_json::from_str(&text).map_err(|e| LearnError::file(path, format!("is not a cache index ({e}); delete the cache folder to rebuild it")))
+    let mut index: CacheIndex = serde_json::from_str(&text).map_err(|e| LearnError::file(path, format!("is not a cache index ({e}); delete the cache folder to rebuild it")))?;
+    // An index from before the waits were widened reads as a new one does.
+    index.episodes.iter_mut().for_each(CachedEpisode::settle_labels);
+    Ok(index)
 }
 
 fn write_index(path: &Path, index: &CacheIndex) -> Result<()> {
@@ -380,6 +438,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             }
             out.sync_data().map_err(|err| LearnError::write(&tokens_path, format!("cannot sync: {err}")))?;
             let mut ep = CachedEpisode { path: info.path.clone(), first_frame, anatomy: info.meta.anatomy(), ..e.clone() };
+            ep.settle_labels();
             if ep.positions.is_none() || ep.takeovers.is_none() {
                 // A donor from before positions (or takeovers) were kept: read them (no frame is decoded).
                 let (positions, takeovers) = tick_extras(&info.path)?;
@@ -414,6 +473,7 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
         // policy's own commands never (its ticks' targets are NaN and no
         // window learns them).
         let mut policy_spans: Vec<(u32, u32)> = Vec::new();
+        let mut unmanned: Vec<(u32, u32)> = Vec::new();
         // The ceiling's cache: each frame's tokens are the simulator's truth
         // of it, rebuilt from the ticks (no frame is decoded).
         let mut truth = match source {
@@ -503,11 +563,14 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
                     }
                     if relabelled {
                         labels.push(t.joystick.to_array());
-                    } else if t.source == crate::rig::CommandSource::Policy {
+                    } else if t.source != crate::rig::CommandSource::Operator {
+                        // The policy's ticks, and those no one commanded (the
+                        // takeover's own tick is stopped) or another did.
+                        let spans = if t.source == crate::rig::CommandSource::Policy { &mut policy_spans } else { &mut unmanned };
                         let k = ep.states.len() as u32 - 1;
-                        match policy_spans.last_mut() {
+                        match spans.last_mut() {
                             Some(last) if last.1 == k => last.1 = k + 1,
-                            _ => policy_spans.push((k, k + 1)),
+                            _ => spans.push((k, k + 1)),
                         }
                     }
                     if let (true, Some(k)) = (takeover.begins(t.intervention), &mut ep.takeovers) {
@@ -559,7 +622,10 @@ fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, source: &Enco
             ep.labels = Some(labels);
         }
         if !policy_spans.is_empty() {
-            ep.policy_ticks = Some(policy_spans);
+            // In such an episode only the operator's ticks may be labels.
+            policy_spans.extend(unmanned);
+            policy_spans.sort_unstable();
+            ep.policy_ticks = Some(settle_labels(&ep.states, &policy_spans));
         }
         first_frame += ep.frames;
         index.episodes.push(ep);
@@ -611,6 +677,27 @@ mod tests {
 
     fn dataset(dir: &Path, targets: &str) -> Dataset {
         super::super::test_dataset(dir, 1, targets)
+    }
+
+    /// A console trial's episode: the operator waits (still) 3 ticks, the
+    /// policy drives 4, the operator corrects 3 (moving, still, moving),
+    /// waits 2 for the engage, the policy drives 2, the operator corrects 2
+    /// and then stands 2. Only the corrections are labels, the still tick
+    /// inside one included; settling again changes nothing.
+    #[test]
+    fn only_the_operators_corrections_are_labels_in_a_console_trial() {
+        let (z, m) = ([0.0f32; 3], [0.5f32, 0.0, 0.0]);
+        let states = [z, z, z, m, m, m, m, m, z, m, z, z, m, m, m, m, z, z];
+        let policy = [(3, 7), (12, 14)];
+        let settled = settle_labels(&states, &policy);
+        assert_eq!(settled, vec![(0, 7), (10, 14), (16, 18)]);
+        assert_eq!(settle_labels(&states, &settled), settled, "idempotent");
+        // A correction to the very end keeps its last tick; no policy, no spans.
+        let moving = [m, m, m, m];
+        assert_eq!(settle_labels(&moving, &[(1, 2)]), vec![(0, 2)]);
+        assert!(settle_labels(&moving, &[]).is_empty());
+        // The engage right after the takeover's still tick: nothing between is a label.
+        assert_eq!(settle_labels(&[m, z, m], &[(0, 1), (2, 3)]), vec![(0, 3)]);
     }
 
     /// The ceiling's cache: each frame's tokens are the simulator's truth

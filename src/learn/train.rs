@@ -627,6 +627,29 @@ pub struct TrainReport {
     pub takeover_windows: Option<usize>,
     /// With `--bifurcation-weight`: the training windows where the expert begins to set the tip.
     pub bifurcation_windows: Option<usize>,
+    /// The episodes a policy drove in part (a console trial's), in the
+    /// training and validation splits: how many, their ticks that are labels
+    /// (the operator's corrections) and those that are not.
+    pub trial_labels: Option<TrialLabels>,
+}
+
+/// What a console trial's episodes give training (`CachedEpisode::label_ticks`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct TrialLabels {
+    pub episodes: usize,
+    pub labels: usize,
+    pub no_labels: usize,
+}
+
+/// The console trials' episodes among `eps`: None where there is none.
+pub fn trial_labels(cache: &FeatureCache, eps: &[usize]) -> Option<TrialLabels> {
+    let mut out = TrialLabels::default();
+    for (l, n) in eps.iter().filter_map(|&e| cache.index.episodes[e].label_ticks()) {
+        out.episodes += 1;
+        out.labels += l;
+        out.no_labels += n;
+    }
+    (out.episodes > 0).then_some(out)
 }
 
 pub const RESUME_DIR: &str = "resume";
@@ -1195,6 +1218,7 @@ pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<Tra
         resumed_from,
         takeover_windows: weights.as_ref().zip(takeover_set).map(|(w, i)| w.weighted[i]),
         bifurcation_windows: weights.as_ref().zip(bifurcation_set).map(|(w, i)| w.weighted[i]),
+        trial_labels: trial_labels(cache, &[train_eps.as_slice(), val_eps.as_slice()].concat()),
     })
 }
 
@@ -1458,7 +1482,13 @@ mod tests {
         let cache = FeatureCache::open_or_build(&ds, &tmp.path().join("cache"), &src, &mut super::super::cache::Quiet).unwrap();
         let ep = &cache.index.episodes[0];
         let h = half.unwrap();
-        assert_eq!(ep.policy_ticks, Some(vec![(0, h as u32)]), "the ticks the policy drove");
+        // The ticks the policy drove, and the still ones the expert ended on (the operator has stopped: no correction).
+        let spans = ep.policy_ticks.clone().unwrap();
+        assert_eq!(spans[0], (0, h as u32), "the ticks the policy drove");
+        assert!(spans[1..].iter().all(|&(a, b)| a as usize > h && b as usize == ep.ticks() && (a as usize..b as usize).all(|t| ep.states[t] == [0.0; 3])), "{spans:?}");
+        let (labels, none) = ep.label_ticks().unwrap();
+        assert_eq!(labels + none, ep.ticks());
+        assert_eq!(trial_labels(&cache, &[0]), Some(TrialLabels { episodes: 1, labels, no_labels: none }));
         assert!(!ep.labelled(h - 1, 1) && ep.labelled(h, 1) && ep.rollout(), "the policy's tick has no label, the operator's has");
         let mut ws = windows(&cache, &[0], 8, 1, 1);
         let before = ws.len();
