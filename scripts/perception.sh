@@ -48,3 +48,17 @@ two_stages p3 s30p3 --epochs 12 --choose-by features
 trials_of s30p3 --threads 2
 python3 "$root/scripts/junction-choices.py" "s30=$trials/s30-heldout" "s30p3=$trials/s30p3-heldout"
 "$bin" report "$trials/s30p3-heldout" --against "$trials/s30-heldout" --force
+
+# Item 4, data at scale: 70 more training anatomies (100..169, one
+# demonstration per target each) beside the 30 of the demonstrations, the
+# held-out ones kept by the folder's splits.toml; p100 sees their frames,
+# s100 is t30's head (on the 720 demonstrations, as s30p3) on its tokens.
+scale="$work/scale"
+mkdir -p "$scale"
+[ -e "$scale/base" ] || ln -s "$demos" "$scale/base"
+printf '# Anatomies 30..39 choose (the epoch), 40..49 test; every other anatomy trains.\n[anatomy]\nval = "30..39"\ntest = "40..49"\n' > "$scale/splits.toml"
+[ -e "$scale/.generated" ] || { "$bin" sim generate --episodes 1 --anatomies 100..169 --seed 3 --out "$scale/more" && touch "$scale/.generated"; }
+[ -e "$work/p100/report.md" ] || "$bin" train-perception --data "$scale" --split anatomy --threads 2 --epochs 12 --choose-by features --out "$work/p100"
+two_stages p100 s100
+trials_of s100 --threads 2
+

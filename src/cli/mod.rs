@@ -96,21 +96,7 @@ impl SimArgs {
     }
 }
 
-/// `A..B` (inclusive) or one number: the anatomies `sim generate` records in and `trial` runs in.
-pub(crate) fn anatomy_range(s: &str) -> Result<(u64, u64), String> {
-    let bad = || format!("'{s}' is not a range of anatomies: write A..B (inclusive, A <= B), e.g. 1..50, or one number");
-    let (a, b) = match s.split_once("..") {
-        Some((a, b)) => (a.trim().parse::<u64>().map_err(|_| bad())?, b.trim().parse::<u64>().map_err(|_| bad())?),
-        None => {
-            let n = s.trim().parse::<u64>().map_err(|_| bad())?;
-            (n, n)
-        }
-    };
-    if a > b || b - a >= 10_000 {
-        return Err(bad());
-    }
-    Ok((a, b))
-}
+pub(crate) use crate::record::dataset::anatomy_range;
 
 pub use console::ConsoleArgs;
 

@@ -637,6 +637,26 @@ impl crate::policy::engine::Seer for Perception {
 mod tests {
     use super::*;
 
+    /// cathnav's perception is PyTorch's (`scripts/reference/perception_reference.py`):
+    /// the same weight names, the raw features and patch channels, and the
+    /// tokens a head reads (the ranges and snaps of `tokens_of`) to 1e-4.
+    #[test]
+    fn matches_the_pytorch_reference() {
+        let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+        let mut p = Perception::new(PerceptionConfig { size: 32, channels: 4, grid: 4, hidden: 16 }, Device::Cpu).unwrap();
+        p.vs.load(fixtures.join("perception_small.safetensors")).unwrap();
+        let io: std::collections::BTreeMap<String, Tensor> = Tensor::read_safetensors(fixtures.join("perception_io.safetensors")).unwrap().into_iter().collect();
+        let diff = |a: &Tensor, b: &Tensor| {
+            assert_eq!(a.size(), b.size());
+            (a - b).abs().max().double_value(&[])
+        };
+        let x = &io["input"];
+        let (f, patches) = p.forward(&(x.to_kind(Kind::Float) / 255.0));
+        assert!(diff(&f, &io["features"]) < 1e-4 && diff(&patches, &io["patches"]) < 1e-4);
+        let t = p.tokens_of(x, MIN_DIM + 4);
+        assert!(diff(&t, &io["tokens"]) < 1e-4, "{}", diff(&t, &io["tokens"]));
+    }
+
     /// The tokens come out in the ceiling's layout (features on every row,
     /// the patch channels after them on the patch rows), and a saved
     /// perception loads to the same answer.

@@ -178,6 +178,11 @@ pub struct RunResult {
     /// chunks that drove a tick (0: every tick its newest plan's first command).
     pub plans_per_s: f64,
     pub mean_plan_entry: f64,
+    /// The 95th percentile of those entries: how old the command driving a
+    /// tick gets (entry k: k ticks after the tick its plan was made for).
+    pub plan_entry_p95: f64,
+    /// The policy step's 99th percentile, milliseconds (wall time).
+    pub step_ms_p99: f64,
     #[serde(skip)]
     pub track: Vec<Vec2>,
     /// Tick by tick: where the catheter was, what the loop sent and what the
@@ -360,8 +365,8 @@ struct Run {
     wrong_branch: Option<(String, f64)>,
     /// The deepest vessel of the way the tip reached before any wrong branch (its index in `way`).
     deepest_on_way: usize,
-    /// The chunk entries that drove the policy's ticks: their sum and count.
-    entries: (u64, u64),
+    /// The chunk entry that drove each of the policy's ticks.
+    entries: Vec<u16>,
 }
 
 impl Run {
@@ -405,7 +410,7 @@ impl Run {
             way,
             wrong_branch: None,
             deepest_on_way: 0,
-            entries: (0, 0),
+            entries: Vec::new(),
         })
     }
     /// Whether the pilot's proposals are still asked for (not once the expert took over).
@@ -430,7 +435,7 @@ impl Run {
         let was = self.lp.mode();
         let out = self.lp.tick(&inputs);
         if let (Some(p), None) = (out.plan, self.taken_over) {
-            self.entries = (self.entries.0 + p.entry as u64, self.entries.1 + 1);
+            self.entries.push(p.entry);
         }
         if let Some(sh) = &mut self.shadow {
             sh.hold(out.command);
@@ -528,7 +533,9 @@ impl Run {
             step_ms_p50: p50,
             step_cpu_ms_p50: cpu50,
             plans_per_s,
-            mean_plan_entry: self.entries.0 as f64 / self.entries.1.max(1) as f64,
+            mean_plan_entry: self.entries.iter().map(|&e| e as f64).sum::<f64>() / self.entries.len().max(1) as f64,
+            plan_entry_p95: crate::stats::percentiles(self.entries.iter().map(|&e| e as f64).collect(), [95.0])[0],
+            step_ms_p99: crate::stats::percentiles(steps.to_vec(), [99.0])[0],
             track: self.track,
             trace: self.trace,
             wrong_branch: self.wrong_branch,
@@ -798,7 +805,16 @@ pub fn plan_line(results: &[RunResult]) -> String {
     let n = results.len().max(1) as f64;
     let rate = results.iter().map(|r| r.plans_per_s).sum::<f64>() / n;
     let entry = results.iter().map(|r| r.mean_plan_entry).sum::<f64>() / n;
-    format!("plans {rate:.1} per second on average; chunk entry driving a tick {entry:.2} on average (0: each tick its newest plan's first command)")
+    // Over runs: the median run's step and the worst run's tails.
+    let p50 = crate::stats::median(&results.iter().map(|r| r.step_ms_p50).collect::<Vec<_>>());
+    let worst = |f: fn(&RunResult) -> f64| results.iter().map(f).filter(|v| v.is_finite()).fold(0.0, f64::max);
+    let stale = results.iter().filter(|r| r.handed_back.as_deref().is_some_and(|h| h.starts_with("StaleProposal") || h.starts_with("PolicyTooSlow"))).count();
+    format!(
+        "plans {rate:.1} per second on average; chunk entry driving a tick {entry:.2} on average, p95 at most {:.0} (0: each tick its newest plan's first command); policy step p50 {p50:.1} ms, p99 at most {:.1} ms; {stale} of {} runs handed back for a stale or slow plan",
+        worst(|r| r.plan_entry_p95),
+        worst(|r| r.step_ms_p99),
+        results.len()
+    )
 }
 
 /// Success per anatomy, a line each, and the spread over anatomies (for
@@ -825,8 +841,9 @@ pub fn anatomy_lines(results: &[RunResult]) -> String {
 pub fn csv(results: &[RunResult]) -> String {
     // Text fields are quoted: a hand-back's reason holds commas.
     let quote = |t: &str| if t.is_empty() { String::new() } else { format!("\"{}\"", t.replace('"', "\"\"")) };
-    let mut s =
-        String::from("target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,bifurcations,bifurcations_right,handed_back,step_ms_p50,step_cpu_ms_p50,anatomy,plans_per_s,mean_plan_entry\n");
+    let mut s = String::from(
+        "target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,bifurcations,bifurcations_right,handed_back,step_ms_p50,step_cpu_ms_p50,anatomy,plans_per_s,mean_plan_entry,plan_entry_p95,step_ms_p99\n",
+    );
     for r in results {
         let near = r.ended_near.map(|t| t.to_string()).unwrap_or_default();
         let (wb, wb_s) = r.wrong_branch.as_ref().map(|(v, t)| (quote(v), format!("{t:.2}"))).unwrap_or_default();
@@ -834,8 +851,8 @@ pub fn csv(results: &[RunResult]) -> String {
         let cpu = if r.step_cpu_ms_p50.is_finite() { format!("{:.3}", r.step_cpu_ms_p50) } else { String::new() };
         let _ = writeln!(
             s,
-            "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu},{},{:.2},{:.2}",
-            r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50, r.anatomy, r.plans_per_s, r.mean_plan_entry
+            "{},{},{},{},{:.3},{},{:.3},{:.2},{near},{wb},{wb_s},{},{},{hb},{:.3},{cpu},{},{:.2},{:.2},{:.0},{:.3}",
+            r.target, r.run, r.seed, r.reached, r.time_s, r.wall_contacts, r.mean_centreline_mm, r.closest_mm, r.bifurcations, r.bifurcations_right, r.step_ms_p50, r.anatomy, r.plans_per_s, r.mean_plan_entry, r.plan_entry_p95, r.step_ms_p99
         );
     }
     s
@@ -979,6 +996,8 @@ mod tests {
         let mut slow = Counting::default();
         let b = drive(&mut slow, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(30.0, 30.0, 5).unwrap()).unwrap();
         assert!((b.mean_plan_entry - 2.0).abs() < 0.2, "entries 0..4 of each chunk: {}", b.mean_plan_entry);
+        assert_eq!((a.plan_entry_p95, b.plan_entry_p95), (0.0, 4.0), "the oldest entries: the chunk's fifth");
+        assert!(plan_line(&[a.clone(), b.clone()]).contains("p95 at most 4"), "{}", plan_line(&[a.clone(), b.clone()]));
         assert!((b.plans_per_s - 6.0).abs() < 0.5, "{}", b.plans_per_s);
         assert_eq!(slow.pushes, every.pushes, "the window still sees every frame");
         assert!(slow.plans * 4 < every.plans, "{} plans against {}", slow.plans, every.plans);
@@ -1213,6 +1232,8 @@ mod tests {
             step_cpu_ms_p50: 1.0,
             plans_per_s: 30.0,
             mean_plan_entry: 0.0,
+            plan_entry_p95: 0.0,
+            step_ms_p99: 1.0,
             track: vec![],
             trace: vec![],
         };

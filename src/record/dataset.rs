@@ -28,7 +28,8 @@ pub enum SplitKind {
     Episode,
     /// Unseen anatomies: of the simulated anatomies in the dataset (by
     /// number), the first three fifths train, the next fifth validates, the
-    /// last fifth tests; every target in each. Real-rig episodes train.
+    /// last fifth tests (or as the folder's splits.toml names them); every
+    /// target in each. Real-rig episodes train.
     Anatomy,
 }
 
@@ -97,6 +98,77 @@ pub struct Dataset {
     pub root: PathBuf,
     /// Sorted by scenario, then episode id: the order every split uses.
     pub episodes: Vec<EpisodeInfo>,
+    /// The anatomy split the folder's `splits.toml` names, if it has one.
+    pub anatomy_split: Option<AnatomySplit>,
+}
+
+/// The file in a dataset folder that names which anatomies validate and
+/// test with `--split anatomy` (every other anatomy trains), in place of the
+/// three fifths, one and one by number: a dataset grown by more training
+/// anatomies keeps its held-out ones.
+pub const SPLITS_NAME: &str = "splits.toml";
+
+/// `[anatomy] val = "A..B"`, `test = "C..D"` (inclusive ranges).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AnatomySplit {
+    pub val: (u64, u64),
+    pub test: (u64, u64),
+}
+
+impl AnatomySplit {
+    pub fn of(&self, anatomy: u64) -> SplitName {
+        let within = |(a, b): (u64, u64)| (a..=b).contains(&anatomy);
+        if within(self.test) {
+            SplitName::Test
+        } else if within(self.val) {
+            SplitName::Val
+        } else {
+            SplitName::Train
+        }
+    }
+
+    /// Reads `dir/splits.toml`; None where there is none.
+    pub fn read(dir: &Path) -> Result<Option<Self>, RecordError> {
+        #[derive(serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct File {
+            anatomy: Ranges,
+        }
+        #[derive(serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Ranges {
+            val: String,
+            test: String,
+        }
+        let path = dir.join(SPLITS_NAME);
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let bad = |message: String| RecordError::Dataset { path: path.clone(), message };
+        let text = crate::files::read_to_string(&path).map_err(|e| bad(format!("cannot be read: {e}")))?;
+        let f: File = toml::from_str(&text).map_err(|e| bad(format!("is not a dataset's splits ({}); write [anatomy] val = \"30..39\" and test = \"40..49\"", e.message())))?;
+        let (val, test) = (anatomy_range(&f.anatomy.val).map_err(&bad)?, anatomy_range(&f.anatomy.test).map_err(&bad)?);
+        if val.0 <= test.1 && test.0 <= val.1 {
+            return Err(bad(format!("names anatomies {}..{} to validate and {}..{} to test: they overlap; give each its own", val.0, val.1, test.0, test.1)));
+        }
+        Ok(Some(Self { val, test }))
+    }
+}
+
+/// `A..B` (inclusive) or one number: the anatomies `sim generate` records in and `trial` runs in.
+pub fn anatomy_range(s: &str) -> Result<(u64, u64), String> {
+    let bad = || format!("'{s}' is not a range of anatomies: write A..B (inclusive, A <= B), e.g. 1..50, or one number");
+    let (a, b) = match s.split_once("..") {
+        Some((a, b)) => (a.trim().parse::<u64>().map_err(|_| bad())?, b.trim().parse::<u64>().map_err(|_| bad())?),
+        None => {
+            let n = s.trim().parse::<u64>().map_err(|_| bad())?;
+            (n, n)
+        }
+    };
+    if a > b || b - a >= 10_000 {
+        return Err(bad());
+    }
+    Ok((a, b))
 }
 
 /// Every recording under `dir`, each once: links into a parent folder or to
@@ -157,7 +229,8 @@ impl Dataset {
             episodes.push(EpisodeInfo { meta: r.meta().clone(), path: p });
         }
         episodes.sort_by(|a, b| (a.meta.scenario, &a.meta.episode_id, &a.path).cmp(&(b.meta.scenario, &b.meta.episode_id, &b.path)));
-        Ok(Self { root: root.to_path_buf(), episodes })
+        let anatomy_split = if root.is_dir() { AnatomySplit::read(root)? } else { None };
+        Ok(Self { root: root.to_path_buf(), episodes, anatomy_split })
     }
 
     /// Builds a dataset from recordings given one by one.
@@ -181,7 +254,12 @@ impl Dataset {
             }
         }
         episodes.sort_by(|a, b| (a.meta.scenario, &a.meta.episode_id, &a.path).cmp(&(b.meta.scenario, &b.meta.episode_id, &b.path)));
-        Ok(Self { root: files.first().cloned().unwrap_or_default(), episodes })
+        // The first folder's splits, as its own dataset would take them.
+        let anatomy_split = match files.first().filter(|f| f.is_dir()) {
+            Some(d) => AnatomySplit::read(d)?,
+            None => None,
+        };
+        Ok(Self { root: files.first().cloned().unwrap_or_default(), episodes, anatomy_split })
     }
 
     /// The episodes of one split, in dataset order. A relabelled rollout
@@ -239,6 +317,9 @@ impl Dataset {
     /// split's fifths, over anatomies instead of episodes).
     pub fn anatomies_in(&self, name: SplitName) -> Vec<u64> {
         let all = self.anatomies();
+        if let Some(s) = &self.anatomy_split {
+            return all.into_iter().filter(|a| s.of(*a) == name).collect();
+        }
         all.iter().enumerate().filter(|(i, _)| episode_split(*i, all.len()) == name).map(|(_, a)| *a).collect()
     }
 

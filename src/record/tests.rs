@@ -580,6 +580,17 @@ fn the_anatomy_split_holds_out_whole_anatomies() {
     assert_eq!(ids(SplitName::Test), ["a4-P2", "a4-P8"], "the rollout of a held-out anatomy is in no split");
     let table = dataset::splits_table(&ds).unwrap();
     assert!(table.contains("Anatomy"), "{table}");
+    // The folder's splits.toml names the held-out anatomies: a dataset grown
+    // by more training anatomies keeps its validation and test ones.
+    let splits = dir.path().join(dataset::SPLITS_NAME);
+    std::fs::write(&splits, "[anatomy]\nval = \"1\"\ntest = \"2..3\"\n").unwrap();
+    let ds = Dataset::open(dir.path()).unwrap();
+    assert_eq!((ds.anatomies_in(SplitName::Train), ds.anatomies_in(SplitName::Val), ds.anatomies_in(SplitName::Test)), (vec![0, 4], vec![1], vec![2, 3]));
+    for (text, says) in [("[anatomy]\nval = \"1..2\"\ntest = \"2..3\"\n", "overlap"), ("[anatomy]\nval = \"9..1\"\ntest = \"2\"\n", "is not a range"), ("[anatomy]\nval = \"1\"\n", "is not a dataset's splits (missing field `test`)")] {
+        std::fs::write(&splits, text).unwrap();
+        let err = Dataset::open(dir.path()).err().unwrap().to_string();
+        assert!(err.contains(says) && err.contains("splits.toml"), "{err}");
+    }
 }
 
 #[test]
@@ -734,7 +745,7 @@ fn a_relabelled_rollout_only_ever_trains_and_leaves_the_demonstrations_split_as_
     eps.insert(2, info(1, "P1-ep001a-relabel", Labels::Stick));
     eps.push(info(6, "P6-relabel-s1-r000", Labels::Stick));
     eps.push(info(6, "P6-ep000", Labels::Commanded));
-    let ds = Dataset { root: PathBuf::from("d"), episodes: eps };
+    let ds = Dataset { root: PathBuf::from("d"), episodes: eps, anatomy_split: None };
     let ids = |kind, name| ds.split(kind, name).iter().map(|e| e.meta.episode_id.clone()).collect::<Vec<_>>();
     // Episode split: the five demonstrations of P1 split 3/1/1 as without the rollouts; every rollout trains.
     assert_eq!(ids(SplitKind::Episode, SplitName::Train), ["P1-ep000", "P1-ep001", "P1-ep001a-relabel", "P1-ep002", "P1-relabel-s1-r000", "P6-relabel-s1-r000", "P6-ep000"]);
