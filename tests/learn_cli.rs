@@ -253,3 +253,34 @@ fn train_eval_and_trial_on_a_small_dataset() {
     let (good, _, err) = cathnav(&["train", "--data", d, "--split", "scenario", "--preset", "small", "--out", tmp.path().join("x").to_str().unwrap()]);
     assert!(!good && err.contains("P5"), "{err}");
 }
+
+/// Issue 41, two stages through the binary: a perception records the
+/// anatomies that trained it; `show-perception` says whether its test
+/// anatomies are among them (a folder's `splits.toml` can make them so:
+/// in-sample), and `train` on its tokens notes a head trained on the
+/// perception's own anatomies, whose tokens are cleaner than any new
+/// anatomy's (manual/results.md, s100).
+#[test]
+fn a_perception_records_its_anatomies_and_a_head_on_them_is_told() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let d = data.to_str().unwrap();
+    ok(&["sim", "generate", "--episodes", "1", "--targets", "P1", "--anatomies", "0..4", "--seed", "5", "--out", d]);
+    let p = tmp.path().join("p");
+    ok(&["train-perception", "--data", d, "--split", "anatomy", "--epochs", "1", "--channels", "4", "--frame-step", "12", "--out", p.to_str().unwrap()]);
+    let toml = std::fs::read_to_string(p.join("perception.toml")).unwrap();
+    assert!(toml.contains("trained_on = [\n    0,\n    1,\n    2,\n]") || toml.contains("trained_on = [0, 1, 2]"), "{toml}");
+    let png = tmp.path().join("seen.png");
+    let out = ok(&["show-perception", "--data", d, "--perception", p.to_str().unwrap(), "--out", png.to_str().unwrap()]);
+    assert!(out.contains("anatomies it never trained on"), "{out}");
+    // The same frames, a test part the perception trained on.
+    let inside = tmp.path().join("inside");
+    std::fs::create_dir(&inside).unwrap();
+    std::os::unix::fs::symlink(&data, inside.join("base")).unwrap();
+    std::fs::write(inside.join("splits.toml"), "[anatomy]\nval = \"4\"\ntest = \"1..2\"\n").unwrap();
+    let out = ok(&["show-perception", "--data", inside.to_str().unwrap(), "--perception", p.to_str().unwrap(), "--out", tmp.path().join("in.png").to_str().unwrap(), "--force"]);
+    assert!(out.contains("anatomies 1..2 of them trained it: seen in-sample"), "{out}");
+    let enc = format!("perception:{}", p.display());
+    let out = ok(&["train", "--data", d, "--split", "anatomy", "--preset", "demo", "--encoder", &enc, "--window-stride", "16", "--val-stride", "32", "--threads", "2", "--epochs", "1", "--out", tmp.path().join("head").to_str().unwrap()]);
+    assert!(out.contains("note: 3 of the head's training anatomies (0..2) also trained the perception"), "{out}");
+}

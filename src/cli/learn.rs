@@ -199,7 +199,13 @@ pub fn show_perception(a: ShowPerceptionArgs) -> anyhow::Result<()> {
     let test = ds.split_checked(a.split, SplitName::Test)?;
     let set = crate::learn::perception::samples(&test, p.config, 6, &mut |_, _| {})?;
     let seen = crate::learn::perception::evaluate(&p, &set, 256)?;
-    let title = format!("Perception {} on the {} split's test set ({} episodes, {} frames, every sixth; anatomies it never trained on)", a.perception.display(), a.split.name(), test.len(), set.len());
+    let tested: Vec<u64> = test.iter().filter_map(|e| e.meta.anatomy()).collect();
+    let which = match crate::learn::perception::trained_among(&p, &tested) {
+        Some(both) if both.is_empty() => "anatomies it never trained on".to_string(),
+        Some(both) => format!("anatomies {} of them trained it: seen in-sample", crate::learn::perception::ranges(&both)),
+        None => "which anatomies trained it is not recorded".to_string(),
+    };
+    let title = format!("Perception {} on the {} split's test set ({} episodes, {} frames, every sixth; {which})", a.perception.display(), a.split.name(), test.len(), set.len());
     println!("{}", crate::learn::perception::markdown(&title, &seen));
     let img = crate::learn::perception::sheet(&picked, &p, 4)?;
     crate::sim::sheet::save_png(&img, &a.out)?;
@@ -227,7 +233,11 @@ pub fn train_perception(a: TrainPerceptionArgs) -> anyhow::Result<()> {
     println!("{} training frames ({} anatomies), {} validation frames ({} anatomies), read in {:.0} s", train_set.len(), distinct(&train_set.anatomies), val_set.len(), distinct(&val_set.anatomies), t0.elapsed().as_secs_f64());
     let o = PerceptionTraining { epochs: a.epochs, batch: a.batch, lr: a.lr, seed: a.seed, shift: a.shift, patch_weight: a.patch_weight, choose_by: a.choose_by };
     let t1 = Instant::now();
-    let (p, seen) = perception::train(&train_set, &val_set, config, o, Device::Cpu, &mut |line| println!("{line}"))?;
+    let (mut p, seen) = perception::train(&train_set, &val_set, config, o, Device::Cpu, &mut |line| println!("{line}"))?;
+    // Which anatomies it has seen: a head trained on them, or a test on them, is in-sample.
+    p.trained_on = ds.split(a.split, SplitName::Train).iter().filter_map(|e| e.meta.anatomy()).collect();
+    p.trained_on.sort_unstable();
+    p.trained_on.dedup();
     p.save(&a.out)?;
     let title = format!("Perception on the {} split's validation set ({} frames, anatomies held out of training), trained {:.1} min", a.split.name(), val_set.len(), t1.elapsed().as_secs_f64() / 60.0);
     let md = perception::markdown(&title, &seen);
@@ -713,6 +723,20 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let _out = if a.out.join(train::RESUME_DIR).join("state.json").is_file() { super::claim_library(&a.out, "--out", "trained checkpoint")? } else { super::claim_out_unless(&a.out, a.restart, "--restart", "trained checkpoint")? };
     let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
+    if let Some(dir) = src.seen_by() {
+        // Two stages: a head on the perception's own training anatomies learns
+        // tokens cleaner than any new anatomy gives (manual/results.md, s100).
+        let p = crate::learn::perception::Perception::load(dir, Device::Cpu)?;
+        let heads: Vec<u64> = ds.split(a.split, SplitName::Train).iter().filter_map(|e| e.meta.anatomy()).collect();
+        if let Some(both) = crate::learn::perception::trained_among(&p, &heads).filter(|b| !b.is_empty()) {
+            println!(
+                "note: {} of the head's training anatomies ({}) also trained the perception {}: its tokens there are cleaner than in a new anatomy, and the head learns to trust them (train the head on anatomies the perception never saw)",
+                both.len(),
+                crate::learn::perception::ranges(&both),
+                dir.display()
+            );
+        }
+    }
     // A window at a divisor of the recordings' rate needs only its frames encoded.
     let window = train::window_of(&ds, a.window_fps, a.init.as_deref(), a.model)?;
     let cache = open_cache(&a.data, &ds, &src, window.step as u64)?;

@@ -75,11 +75,19 @@ struct PerceptionToml {
     /// What it was trained on, and how well it did (for `inspect` and the notes).
     #[serde(default)]
     metrics: std::collections::BTreeMap<String, f64>,
+    /// The simulated anatomies whose frames trained it (empty: not recorded).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    trained_on: Vec<u64>,
 }
 
 pub struct Perception {
     pub config: PerceptionConfig,
     pub metrics: std::collections::BTreeMap<String, f64>,
+    /// The simulated anatomies whose frames trained it (empty: not recorded,
+    /// or a real rig's frames only). Its tokens of these are cleaner than of
+    /// any other: a head trained on them learns a precision it will not meet
+    /// in a new anatomy (manual/results.md, s100).
+    pub trained_on: Vec<u64>,
     vs: nn::VarStore,
     c1: nn::Conv2D,
     c2: nn::Conv2D,
@@ -117,6 +125,7 @@ impl Perception {
         Ok(Self {
             config,
             metrics: Default::default(),
+            trained_on: Vec::new(),
             c1: conv(&r / "c1", 6, a, 2),
             c2: conv(&r / "c2", a, b, 2),
             c3: conv(&r / "c3", b, b, 1),
@@ -213,7 +222,7 @@ impl Perception {
         let weights = dir.join(WEIGHTS_NAME);
         let vars: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
         crate::atomic::write_with(&weights, |tmp| Tensor::write_safetensors(&vars, tmp)).map_err(|e| LearnError::write(&weights, e.to_string()))?;
-        let toml = PerceptionToml { format: 1, version: VERSION, config: self.config, metrics: self.metrics.clone() };
+        let toml = PerceptionToml { format: 1, version: VERSION, config: self.config, metrics: self.metrics.clone(), trained_on: self.trained_on.clone() };
         let text = toml::to_string_pretty(&toml).map_err(|e| LearnError::file(dir.join(TOML_NAME), e.to_string()))?;
         super::write_file(&dir.join(TOML_NAME), text)
     }
@@ -228,6 +237,7 @@ impl Perception {
         t.config.check().map_err(|e| LearnError::file(&toml_path, e))?;
         let mut p = Self::new(t.config, device)?;
         p.metrics = t.metrics;
+        p.trained_on = t.trained_on;
         let weights = dir.join(WEIGHTS_NAME);
         p.vs.load(&weights).map_err(|e| LearnError::file(&weights, format!("does not load: {e}")))?;
         for (name, v) in p.vs.variables() {
@@ -237,6 +247,33 @@ impl Perception {
         }
         Ok(p)
     }
+}
+
+/// Of `anatomies`, those that trained the perception: (how many, which
+/// in a short list). None where it does not record what trained it.
+pub fn trained_among(p: &Perception, anatomies: &[u64]) -> Option<Vec<u64>> {
+    if p.trained_on.is_empty() {
+        return None;
+    }
+    let mut both: Vec<u64> = anatomies.iter().copied().filter(|a| p.trained_on.binary_search(a).is_ok()).collect();
+    both.sort_unstable();
+    both.dedup();
+    Some(both)
+}
+
+/// Anatomies as ranges: `0..29, 100..169`.
+pub fn ranges(anatomies: &[u64]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut it = anatomies.iter().copied().peekable();
+    while let Some(a) = it.next() {
+        let mut b = a;
+        while it.peek() == Some(&(b + 1)) {
+            b += 1;
+            it.next();
+        }
+        out.push(if a == b { a.to_string() } else { format!("{a}..{b}") });
+    }
+    out.join(", ")
 }
 
 /// Frames with their labels, for training and validation.
@@ -678,6 +715,12 @@ mod tests {
         p.save(dir.path()).unwrap();
         let q = Perception::load(dir.path(), Device::Cpu).unwrap();
         assert_eq!(q.tokens(&frame, &goal, 17, 24).unwrap(), t);
+        assert_eq!(trained_among(&q, &[1, 2]), None, "nothing recorded: nothing said");
+        let mut r = q;
+        r.trained_on = vec![0, 1, 2, 7, 8, 9];
+        r.save(dir.path()).unwrap();
+        let r = Perception::load(dir.path(), Device::Cpu).unwrap();
+        assert_eq!((trained_among(&r, &[9, 3, 1, 9]), ranges(&r.trained_on)), (Some(vec![1, 9]), "0..2, 7..9".to_string()));
     }
 
     /// Trained on a few frames of simulated episodes, it learns: the loss
