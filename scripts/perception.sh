@@ -62,3 +62,15 @@ printf '# Anatomies 30..39 choose (the epoch), 40..49 test; every other anatomy 
 two_stages p100 s100
 trials_of s100 --threads 2
 
+
+# The cross-fitting test: t30's head on p100's tokens of anatomies p100
+# never trained on (200..229, two demonstrations per target each), beside
+# the held-out ones (links to 30..49 of the demonstrations), so the head
+# learns on tokens as noisy as those it meets in a new anatomy.
+xfit="$work/xfit"
+mkdir -p "$xfit/held"
+for f in "$demos"/a00[34]?-*.mcap; do ln -sf "$f" "$xfit/held/"; done
+printf '# The head trains on anatomies p100 never saw (200..229); 30..39 choose, 40..49 test.\n[anatomy]\nval = "30..39"\ntest = "40..49"\n' > "$xfit/splits.toml"
+[ -e "$xfit/.generated" ] || { "$bin" sim generate --episodes 2 --anatomies 200..229 --seed 4 --out "$xfit/new" && touch "$xfit/.generated"; }
+finished "$work/x100" || "$bin" train --data "$xfit" --cache "$cache" --encoder "perception:$work/p100" "${T30_HEAD[@]}" --epochs 4 --patience 4 --out "$work/x100"
+trials_of x100 --threads 2

@@ -724,13 +724,14 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
     if let Some(dir) = src.seen_by() {
-        // Two stages: a head on the perception's own training anatomies learns
-        // tokens cleaner than any new anatomy gives (manual/results.md, s100).
+        // Two stages: the perception's own training anatomies give tokens
+        // cleaner than any new one (manual/results.md, s100 and x100): figures
+        // there are in-sample.
         let p = crate::learn::perception::Perception::load(dir, Device::Cpu)?;
         let heads: Vec<u64> = ds.split(a.split, SplitName::Train).iter().filter_map(|e| e.meta.anatomy()).collect();
         if let Some(both) = crate::learn::perception::trained_among(&p, &heads).filter(|b| !b.is_empty()) {
             println!(
-                "note: {} of the head's training anatomies ({}) also trained the perception {}: its tokens there are cleaner than in a new anatomy, and the head learns to trust them (train the head on anatomies the perception never saw)",
+                "note: {} of the head's training anatomies ({}) also trained the perception {}: its tokens there are cleaner than in a new anatomy, so its validation and trials there are in-sample (manual/results.md, s100 and x100)",
                 both.len(),
                 crate::learn::perception::ranges(&both),
                 dir.display()

@@ -85,8 +85,8 @@ pub struct Perception {
     pub metrics: std::collections::BTreeMap<String, f64>,
     /// The simulated anatomies whose frames trained it (empty: not recorded,
     /// or a real rig's frames only). Its tokens of these are cleaner than of
-    /// any other: a head trained on them learns a precision it will not meet
-    /// in a new anatomy (manual/results.md, s100).
+    /// any other, so what is measured on them is in-sample (manual/results.md,
+    /// s100 and x100).
     pub trained_on: Vec<u64>,
     vs: nn::VarStore,
     c1: nn::Conv2D,
