@@ -99,6 +99,14 @@ fn console_in_tmux(name: &str, root: &std::path::Path, config: &std::path::Path,
     Tmux::start_named(&format!("cathnav-{name}-{}", std::process::id()), &cmd, 160, 48)
 }
 
+/// A console config in `root` that records into `root/rec`, with no pad:
+/// (the config's path, the recordings folder).
+fn recording_config(root: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let (config, recordings) = (root.join("config.toml"), root.join("rec"));
+    std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", recordings.display())).unwrap();
+    (config, recordings)
+}
+
 #[test]
 fn console_opens_on_the_simulated_rig_takes_keys_and_quits() {
     let logs = tempfile::tempdir().unwrap();
@@ -150,9 +158,7 @@ fn every_ending_signal_stops_closes_the_recording_and_restores_the_terminal() {
     for (sig, n) in [("INT", libc::SIGINT), ("TERM", libc::SIGTERM), ("HUP", libc::SIGHUP), ("QUIT", libc::SIGQUIT)] {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path();
-        let recordings = root.join("rec");
-        let config = root.join("config.toml");
-        std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", recordings.display())).unwrap();
+        let (config, recordings) = recording_config(root);
         let marker = format!("--seed {}", 4000 + std::process::id() % 1000 + n as u32);
         let Some(t) = console_in_tmux(&format!("sig-{sig}"), root, &config, &marker, "echo console exit=$?; sleep 30") else { return };
         t.wait_for("session up");
@@ -203,8 +209,7 @@ fn files_under(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
 fn a_burst_of_input_is_read_whole_and_the_stop_in_it_acts_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let config = root.join("config.toml");
-    std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", root.join("rec").display())).unwrap();
+    let (config, _) = recording_config(root);
     let Some(t) = console_in_tmux("burst", root, &config, "", "echo console exit=$?; sleep 30") else { return };
     t.wait_for("session up");
     t.wait_for_banner("MANUAL");
@@ -414,9 +419,7 @@ fn the_camera_at_80x24_without_colour_is_grey_shades_on_request() {
 fn quitting_while_recording_asks_first_and_keeps_the_episode() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let recordings = root.join("rec");
-    let config = root.join("config.toml");
-    std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", recordings.display())).unwrap();
+    let (config, recordings) = recording_config(root);
     let Some(t) = console_in_tmux("quit", root, &config, "", "echo console exit=$?; sleep 30") else { return };
     t.wait_for("session up");
     t.keys(&["r"]);
@@ -585,8 +588,7 @@ fn a_trial_in_the_console_walks_its_plan_resumes_after_a_kill_and_trains_on_its_
 fn the_terminal_gone_stops_the_rig_closes_the_recording_and_ends() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let config = root.join("config.toml");
-    std::fs::write(&config, format!("recordings = \"{}\"\n[devices]\npad = \"none\"\n", root.join("rec").display())).unwrap();
+    let (config, recordings) = recording_config(root);
     let Some(t) = console_in_tmux("gone", root, &config, "", "sleep 30") else { return };
     t.wait_for("idle in manual");
     t.keys(&["r"]);
@@ -605,7 +607,7 @@ fn the_terminal_gone_stops_the_rig_closes_the_recording_and_ends() {
         }
         sleep(Duration::from_millis(100));
     };
-    let files = files_under(&root.join("rec"));
+    let files = files_under(&recordings);
     assert!(ended, "the console still runs 15 s after its terminal went: {files:?}");
     assert!(files.iter().any(|f| f.extension().is_some_and(|e| e == "mcap")) && !files.iter().any(|f| f.to_string_lossy().ends_with(".partial")), "the recording closed whole: {files:?}");
 }

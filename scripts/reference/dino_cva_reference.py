@@ -33,16 +33,18 @@ OUT = os.path.join(os.path.dirname(__file__), "..", "..", "tests", "fixtures")
 
 
 def write_safetensors(tensors, path):
-    """Minimal safetensors writer (f32 only), so the script needs only torch."""
+    """Minimal safetensors writer (uint8 stays U8, anything else F32), so the
+    script needs only torch."""
     if save_file is not None:
         save_file({k: v.contiguous() for k, v in tensors.items()}, path)
         return
     header, blobs, off = {}, [], 0
     for k in sorted(tensors):
-        t = tensors[k].detach().to(torch.float32).contiguous()
+        u8 = tensors[k].dtype == torch.uint8
+        t = tensors[k].detach().contiguous() if u8 else tensors[k].detach().to(torch.float32).contiguous()
         flat = t.flatten().tolist()
-        b = struct.pack(f"<{len(flat)}f", *flat)  # no numpy needed
-        header[k] = {"dtype": "F32", "shape": list(t.shape), "data_offsets": [off, off + len(b)]}
+        b = struct.pack(f"<{len(flat)}{'B' if u8 else 'f'}", *flat)  # no numpy needed
+        header[k] = {"dtype": "U8" if u8 else "F32", "shape": list(t.shape), "data_offsets": [off, off + len(b)]}
         blobs.append(b)
         off += len(b)
     h = json.dumps(header, separators=(",", ":")).encode()

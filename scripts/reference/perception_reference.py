@@ -93,26 +93,12 @@ class Perception(nn.Module):
 
 
 # The safetensors format by hand (the project's venv has torch, not the
-# safetensors package): an 8-byte header length, a JSON header, the data.
-DTYPES = {"F32": (torch.float32, 4), "U8": (torch.uint8, 1)}
+# safetensors package): the writer is the paper model's reference's; the
+# reader, an 8-byte header length, a JSON header, the data.
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from dino_cva_reference import write_safetensors as save_file  # noqa: E402
 
-
-def save_file(tensors, path):
-    header, blobs, off = {}, [], 0
-    for k in sorted(tensors):
-        t = tensors[k].contiguous()
-        name = next(n for n, (d, _) in DTYPES.items() if d == t.dtype)
-        b = bytes(t.flatten().view(torch.uint8).tolist())
-        header[k] = {"dtype": name, "shape": list(t.shape), "data_offsets": [off, off + len(b)]}
-        blobs.append(b)
-        off += len(b)
-    h = json.dumps(header, separators=(",", ":")).encode()
-    h += b" " * ((8 - len(h) % 8) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(h)))
-        f.write(h)
-        for b in blobs:
-            f.write(b)
+DTYPES = {"F32": torch.float32, "U8": torch.uint8}
 
 
 def load_file(path):
@@ -124,7 +110,7 @@ def load_file(path):
     for k, v in header.items():
         if k == "__metadata__":
             continue
-        dtype, _ = DTYPES[v["dtype"]]
+        dtype = DTYPES[v["dtype"]]
         a, b = v["data_offsets"]
         raw = bytearray(data[8 + n + a : 8 + n + b])
         out[k] = torch.frombuffer(raw, dtype=torch.uint8).view(dtype).reshape(v["shape"]).clone()

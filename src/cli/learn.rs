@@ -199,8 +199,8 @@ pub fn show_perception(a: ShowPerceptionArgs) -> anyhow::Result<()> {
     let test = ds.split_checked(a.split, SplitName::Test)?;
     let set = crate::learn::perception::samples(&test, p.config, 6, &mut |_, _| {})?;
     let seen = crate::learn::perception::evaluate(&p, &set, 256)?;
-    let tested: Vec<u64> = test.iter().filter_map(|e| e.meta.anatomy()).collect();
-    let which = match crate::learn::perception::trained_among(&p, &tested) {
+    let tested = ds.split_anatomies(a.split, SplitName::Test);
+    let which = match crate::learn::perception::trained_among(&p.trained_on, &tested) {
         Some(both) if both.is_empty() => "anatomies it never trained on".to_string(),
         Some(both) => format!("anatomies {} of them trained it: seen in-sample", crate::learn::perception::ranges(&both)),
         None => "which anatomies trained it is not recorded".to_string(),
@@ -235,9 +235,7 @@ pub fn train_perception(a: TrainPerceptionArgs) -> anyhow::Result<()> {
     let t1 = Instant::now();
     let (mut p, seen) = perception::train(&train_set, &val_set, config, o, Device::Cpu, &mut |line| println!("{line}"))?;
     // Which anatomies it has seen: a head trained on them, or a test on them, is in-sample.
-    p.trained_on = ds.split(a.split, SplitName::Train).iter().filter_map(|e| e.meta.anatomy()).collect();
-    p.trained_on.sort_unstable();
-    p.trained_on.dedup();
+    p.trained_on = ds.split_anatomies(a.split, SplitName::Train);
     p.save(&a.out)?;
     let title = format!("Perception on the {} split's validation set ({} frames, anatomies held out of training), trained {:.1} min", a.split.name(), val_set.len(), t1.elapsed().as_secs_f64() / 60.0);
     let md = perception::markdown(&title, &seen);
@@ -727,9 +725,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         // Two stages: the perception's own training anatomies give tokens
         // cleaner than any new one (manual/results.md, s100 and x100): figures
         // there are in-sample.
-        let p = crate::learn::perception::Perception::load(dir, Device::Cpu)?;
-        let heads: Vec<u64> = ds.split(a.split, SplitName::Train).iter().filter_map(|e| e.meta.anatomy()).collect();
-        if let Some(both) = crate::learn::perception::trained_among(&p, &heads).filter(|b| !b.is_empty()) {
+        let trained_on = crate::learn::perception::Perception::trained_on_of(dir)?;
+        let heads = ds.split_anatomies(a.split, SplitName::Train);
+        if let Some(both) = crate::learn::perception::trained_among(&trained_on, &heads).filter(|b| !b.is_empty()) {
             println!(
                 "note: {} of the head's training anatomies ({}) also trained the perception {}: its tokens there are cleaner than in a new anatomy, so its validation and trials there are in-sample (manual/results.md, s100 and x100)",
                 both.len(),

@@ -227,7 +227,8 @@ impl Perception {
         super::write_file(&dir.join(TOML_NAME), text)
     }
 
-    pub fn load(dir: &Path, device: Device) -> Result<Self> {
+    /// `perception.toml`, checked: its layout this build's, its shape one it builds.
+    fn read_toml(dir: &Path) -> Result<PerceptionToml> {
         let toml_path = dir.join(TOML_NAME);
         let text = crate::files::read_to_string(&toml_path).map_err(|e| LearnError::file(&toml_path, format!("cannot read it ({e}); give a folder `cathnav train-perception --out` wrote")))?;
         let t: PerceptionToml = toml::from_str(&text).map_err(|e| LearnError::file(&toml_path, e.to_string()))?;
@@ -235,6 +236,17 @@ impl Perception {
             return Err(LearnError::file(&toml_path, format!("its tokens are layout {}, this build reads {VERSION}; train it again", t.version)));
         }
         t.config.check().map_err(|e| LearnError::file(&toml_path, e))?;
+        Ok(t)
+    }
+
+    /// The anatomies that trained the perception in `dir` (`trained_on`),
+    /// read without its weights.
+    pub fn trained_on_of(dir: &Path) -> Result<Vec<u64>> {
+        Ok(Self::read_toml(dir)?.trained_on)
+    }
+
+    pub fn load(dir: &Path, device: Device) -> Result<Self> {
+        let t = Self::read_toml(dir)?;
         let mut p = Self::new(t.config, device)?;
         p.metrics = t.metrics;
         p.trained_on = t.trained_on;
@@ -249,13 +261,13 @@ impl Perception {
     }
 }
 
-/// Of `anatomies`, those that trained the perception: (how many, which
-/// in a short list). None where it does not record what trained it.
-pub fn trained_among(p: &Perception, anatomies: &[u64]) -> Option<Vec<u64>> {
-    if p.trained_on.is_empty() {
+/// Of `anatomies`, those in `trained_on` (a perception's, sorted), sorted
+/// and each once. None where it does not record what trained it.
+pub fn trained_among(trained_on: &[u64], anatomies: &[u64]) -> Option<Vec<u64>> {
+    if trained_on.is_empty() {
         return None;
     }
-    let mut both: Vec<u64> = anatomies.iter().copied().filter(|a| p.trained_on.binary_search(a).is_ok()).collect();
+    let mut both: Vec<u64> = anatomies.iter().copied().filter(|a| trained_on.binary_search(a).is_ok()).collect();
     both.sort_unstable();
     both.dedup();
     Some(both)
@@ -715,12 +727,13 @@ mod tests {
         p.save(dir.path()).unwrap();
         let q = Perception::load(dir.path(), Device::Cpu).unwrap();
         assert_eq!(q.tokens(&frame, &goal, 17, 24).unwrap(), t);
-        assert_eq!(trained_among(&q, &[1, 2]), None, "nothing recorded: nothing said");
+        assert_eq!(trained_among(&q.trained_on, &[1, 2]), None, "nothing recorded: nothing said");
         let mut r = q;
         r.trained_on = vec![0, 1, 2, 7, 8, 9];
         r.save(dir.path()).unwrap();
         let r = Perception::load(dir.path(), Device::Cpu).unwrap();
-        assert_eq!((trained_among(&r, &[9, 3, 1, 9]), ranges(&r.trained_on)), (Some(vec![1, 9]), "0..2, 7..9".to_string()));
+        assert_eq!(Perception::trained_on_of(dir.path()).unwrap(), r.trained_on);
+        assert_eq!((trained_among(&r.trained_on, &[9, 3, 1, 9]), ranges(&r.trained_on)), (Some(vec![1, 9]), "0..2, 7..9".to_string()));
     }
 
     /// Trained on a few frames of simulated episodes, it learns: the loss

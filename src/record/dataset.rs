@@ -315,6 +315,14 @@ impl Dataset {
 
     /// The anatomies of one split of the anatomy protocol (the episode
     /// split's fifths, over anatomies instead of episodes).
+    /// The simulated anatomies of a split's episodes, sorted, each once.
+    pub fn split_anatomies(&self, kind: SplitKind, name: SplitName) -> Vec<u64> {
+        let mut out: Vec<u64> = self.split(kind, name).iter().filter_map(|e| e.meta.anatomy()).collect();
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
     pub fn anatomies_in(&self, name: SplitName) -> Vec<u64> {
         let all = self.anatomies();
         if let Some(s) = &self.anatomy_split {
