@@ -612,6 +612,13 @@ pub struct TrialArgs {
     /// real time). Default: every frame its window sees (every tick at 30 fps).
     #[arg(long, value_name = "R", default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
     pub replan_every: u64,
+    /// Plans a second (overrides policy.toml's `[runtime] plan_hz`): a
+    /// whole multiple of the window's fps that divides the loop's (10 for a
+    /// 2.5 fps window: a plan every third tick, the window anchored at the
+    /// newest frame). Default: the policy's plan_hz, else in real time as
+    /// often as the engine's step allows, in lockstep the window's rate.
+    #[arg(long, value_name = "HZ")]
+    pub plan_hz: Option<f64>,
     /// Where the policy runs: cpu, or cuda (a GPU; `cathnav doctor` says whether libtorch sees one).
     #[arg(long, default_value = "cpu", value_parser = super::policy::parse_device)]
     pub device: tch::Device,
@@ -916,6 +923,18 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         super::exit::bad_input!("--translation-gain {} should be a number above 0 (1: the policy as trained)", a.translation_gain);
     }
     let mut model = Model::load(&a.checkpoint, Device::Cpu)?;
+    let sim = a.sim.load()?;
+    if let Some(hz) = a.plan_hz {
+        let Model::Dino { policy, .. } = &mut model else { super::exit::bad_input!("--plan-hz is for a DINO-CVA policy; {} is an LSTM", a.checkpoint.display()) };
+        let r = crate::policy::checkpoint::RuntimeSection { plan_hz: Some(hz), ..policy.toml.runtime.clone() };
+        if let Some(reason) = r.problem(policy.head.config.horizon) {
+            super::exit::bad_input!("--plan-hz {hz}: {} ({})", reason.replace("[runtime] plan_hz", "the plan rate"), a.checkpoint.display());
+        }
+        if let Err(e) = crate::policy::engine::spacing_for(hz, policy.toml.fps, sim.fps) {
+            super::exit::bad_input!("--plan-hz {hz}: {e}");
+        }
+        policy.toml.runtime = r;
+    }
     if let Some(m) = a.ensemble {
         let Model::Dino { policy, .. } = &mut model else { super::exit::bad_input!("--ensemble is for a DINO-CVA policy with a horizon; {} is an LSTM", a.checkpoint.display()) };
         let r = crate::policy::checkpoint::RuntimeSection { ensemble: Some(m), ..policy.toml.runtime.clone() };
@@ -924,7 +943,6 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         }
         policy.toml.runtime = r;
     }
-    let sim = a.sim.load()?;
     let targets = parse_targets(&a.targets)?;
     let o = TrialOptions {
         targets,

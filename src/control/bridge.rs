@@ -72,6 +72,9 @@ pub(super) struct PilotBridge {
     lockstep: bool,
     /// The pilot's window sees every `frame_step`-th tick's frame (its fps over the loop's).
     frame_step: u64,
+    /// The pilot is fed (and plans) `spacing` times per window frame:
+    /// every `frame_step / spacing`-th tick.
+    spacing: u64,
 }
 
 impl PilotBridge {
@@ -93,6 +96,7 @@ impl PilotBridge {
             full_since_s: None,
             lockstep,
             frame_step: 1,
+            spacing: 1,
         }
     }
 
@@ -110,15 +114,29 @@ impl PilotBridge {
         self.lockstep || (self.pilot.is_some() && have >= need)
     }
 
-    /// The window's frames, and how many it holds now.
+    /// The frames fed in a row, and how many fill the window: its N frames
+    /// at `spacing` fed frames apart, the newest the last fed.
     fn fill(&self) -> (u64, u64) {
         let n = self.pilot.as_ref().map_or(1, |p| p.window() as u64);
-        (self.fed_in_a_row.min(n), n)
+        let need = (n - 1) * self.spacing + 1;
+        (self.fed_in_a_row.min(need), need)
     }
 
-    /// Seconds between the window's frames (it sees every `frame_step`-th tick).
+    /// The window's frames it holds now, of its N (what the operator is shown).
+    fn window_frames(&self) -> (u64, u64) {
+        let n = self.pilot.as_ref().map_or(1, |p| p.window() as u64);
+        let have = self.fill().0;
+        (if have == 0 { 0 } else { ((have - 1) / self.spacing.max(1) + 1).min(n) }, n)
+    }
+
+    /// Ticks between two fed frames.
+    fn feed_step(&self) -> u64 {
+        (self.frame_step / self.spacing.max(1)).max(1)
+    }
+
+    /// Seconds between two fed frames (every `feed_step`-th tick).
     fn frame_interval_s(&self, loop_fps: f64) -> f64 {
-        self.frame_step as f64 / loop_fps.max(1e-9)
+        self.feed_step() as f64 / loop_fps.max(1e-9)
     }
 
     /// The window starts again from empty.
@@ -138,7 +156,7 @@ impl PilotBridge {
         if have < need {
             let last = self.last_fed_s.unwrap_or(since_s).max(since_s);
             let quiet = now_s - last;
-            return (quiet > FILL_STALL_S.max(3.0 * interval)).then_some(EngageGiveUp::Stalled { have, need, quiet_s: quiet });
+            return (quiet > FILL_STALL_S.max(3.0 * interval)).then_some(EngageGiveUp::Stalled { quiet_s: quiet });
         }
         let full = self.full_since_s.unwrap_or(since_s).max(since_s);
         (now_s - full > ENGAGE_WAIT_S).then_some(EngageGiveUp::NoFreshProposal)
@@ -149,7 +167,7 @@ impl PilotBridge {
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum EngageGiveUp {
     /// The window stopped filling: no new camera frame for `quiet_s`.
-    Stalled { have: u64, need: u64, quiet_s: f64 },
+    Stalled { quiet_s: f64 },
     /// The window is full, yet no fresh proposal came.
     NoFreshProposal,
 }
@@ -167,7 +185,7 @@ impl PilotBridge {
     /// `tick` is the tick just run; `ahead` the ticks its newest chunk plans past it.
     pub fn status(&self, proposal: Option<Proposal>, now_s: f64, tick: u64, tick_s: f64, ahead: u64) -> Option<PolicyStatus> {
         let p = self.pilot.as_ref()?;
-        let (warm, window) = self.fill();
+        let (warm, window) = self.window_frames();
         let fresh = self.last_answer_s.is_some_and(|t| now_s - t <= LATENCY_FRESH_S);
         let [l50, l99] = if fresh { self.latency.percentiles([50.0, 99.0]).map(|v| v as f32) } else { [f32::NAN; 2] };
         let age_ms = match proposal {
@@ -202,7 +220,16 @@ impl Runtime {
                 return false;
             }
         };
-        self.bridge.frame_step = step;
+        let spacing = p.spacing().max(1) as u64;
+        if !step.is_multiple_of(spacing) {
+            let e = format!("it plans {spacing} times per window frame, which does not divide the loop's {step} ticks per window frame (set [runtime] plan_hz to a rate that divides the loop's)");
+            self.policy_refused(&p.describe(), &e);
+            return false;
+        }
+        (self.bridge.frame_step, self.bridge.spacing) = (step, spacing);
+        if let Some(note) = p.plan_note() {
+            self.note(EventKind::Info, note);
+        }
         if let Some(g) = self.goal {
             let img = self.goal_image(g);
             if let Err(e) = p.set_goal(g, &img) {
@@ -225,8 +252,8 @@ impl Runtime {
             self.request(Request::Disengage);
         }
         let goal = self.goal.map(|g| self.goal_image(g)).unwrap_or_else(|| Frame::new(224, 224));
-        let (d, target) = (dir.clone(), self.goal);
-        match Pending::spawn("policy-load", move || load_engine(&d, target, &goal).map(|p| Box::new(p) as Box<dyn Pilot>)) {
+        let (d, target, loop_fps) = (dir.clone(), self.goal, self.loop_cfg.fps);
+        match Pending::spawn("policy-load", move || load_engine(&d, target, &goal, loop_fps).map(|p| Box::new(p) as Box<dyn Pilot>)) {
             Ok(job) => {
                 self.note(EventKind::Info, format!("loading policy {}", dir.display()));
                 self.bridge.loading = Some((dir, job));
@@ -312,24 +339,25 @@ impl Runtime {
         let now_s = self.clock.now().as_secs_f64();
         let wanted = self.bridge.wanted(self.control.mode(), now_s);
         let lockstep = self.bridge.lockstep;
+        let (need, feed_step) = (self.bridge.fill().1, self.bridge.feed_step());
         let Some(p) = &mut self.bridge.pilot else { return };
         if !wanted {
             self.bridge.empty_window();
             return;
         }
         let Some(f) = frame.filter(|_| frame_is_new || lockstep) else { return };
-        // A window slower than the loop sees every frame_step-th tick's frame.
-        if !tick.is_multiple_of(self.bridge.frame_step) {
+        // A window slower than the loop sees every frame_step-th tick's
+        // frame; a pilot planning between them is fed every feed_step-th.
+        if !tick.is_multiple_of(feed_step) {
             return;
         }
-        let window = p.window() as u64;
         match p.submit(tick, f, sent, positions) {
             Ok(()) => {
                 let b = &mut self.bridge;
                 b.awaiting = Some(tick);
                 b.fed_in_a_row += 1;
                 b.last_fed_s = Some(now_s);
-                if b.full_since_s.is_none() && b.fed_in_a_row >= window {
+                if b.full_since_s.is_none() && b.fed_in_a_row >= need {
                     b.full_since_s = Some(now_s);
                 }
             }
@@ -364,8 +392,8 @@ impl Runtime {
             let (have, need) = self.bridge.fill();
             let what = if have < need && need > 1 {
                 let left_s = (need - have) as f64 * self.bridge.frame_interval_s(self.loop_cfg.fps);
-                let fps = 1.0 / self.bridge.frame_interval_s(self.loop_cfg.fps);
-                format!("once the policy's window has filled ({have} of {need} frames at {fps:.1} fps: about {left_s:.1} s more) and it has a fresh proposal")
+                let ((frames, n), fps) = (self.bridge.window_frames(), self.loop_cfg.fps / self.bridge.frame_step as f64);
+                format!("once the policy's window has filled ({frames} of {n} frames at {fps:.1} fps: about {left_s:.1} s more) and it has a fresh proposal")
             } else {
                 "as soon as the policy has a fresh proposal on its full window".to_string()
             };
@@ -397,7 +425,10 @@ impl Runtime {
             return;
         } else {
             match self.bridge.engage_gives_up(since, now_s, self.loop_cfg.fps) {
-                Some(EngageGiveUp::Stalled { have, need, quiet_s }) => Some(format!("the policy's window stopped filling at {have} of {need} frames: no new camera frame for {quiet_s:.1} s (check the camera)")),
+                Some(EngageGiveUp::Stalled { quiet_s }) => {
+                    let (have, n) = self.bridge.window_frames();
+                    Some(format!("the policy's window stopped filling at {have} of {n} frames: no new camera frame for {quiet_s:.1} s (check the camera)"))
+                }
                 Some(EngageGiveUp::NoFreshProposal) => {
                     let [p50] = self.bridge.latency.percentiles([50.0]);
                     Some(format!(

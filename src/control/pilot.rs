@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use super::plan::PlanRules;
 use crate::policy::checkpoint::TickState;
-use crate::policy::{Answer, Policy, PolicyEngine, Precision};
+use crate::policy::{Answer, EngineSettings, PlanRate, Policy, PolicyEngine, Precision};
 use crate::rig::{AxisPositions, Frame, JoystickState, Target};
 
 /// Anything that proposes commands from frames.
@@ -34,6 +34,15 @@ pub trait Pilot: Send {
     }
     /// The frame rate its window runs at (None: every frame the loop has).
     fn window_fps(&self) -> Option<f64> {
+        None
+    }
+    /// Plans per window frame: it is fed `spacing` frames per window frame
+    /// and plans on each, its window anchored at the newest.
+    fn spacing(&self) -> usize {
+        1
+    }
+    /// How often it plans and why (the engine's budget), for the events.
+    fn plan_note(&self) -> Option<String> {
         None
     }
 }
@@ -74,18 +83,33 @@ impl Pilot for EnginePilot {
     fn window_fps(&self) -> Option<f64> {
         Some(self.engine.fps)
     }
+    fn spacing(&self) -> usize {
+        self.engine.spacing
+    }
+    fn plan_note(&self) -> Option<String> {
+        let e = &self.engine;
+        let hz = e.fps * e.spacing as f64;
+        let why = match e.step_ms {
+            Some(ms) => format!("its step measured {ms:.0} ms at load, {} precision; set [runtime] plan_hz to fix the rate", format!("{:?}", e.precision).to_lowercase()),
+            None => "[runtime] plan_hz, or the window's rate".to_string(),
+        };
+        Some(format!("the policy plans {hz:.1} times a second, {} per window frame ({why})", e.spacing))
+    }
 }
 
 /// Loads a checkpoint and starts its engine with `goal` as the goal image
-/// (of `target`, where one is chosen).
-pub fn load_engine(dir: &Path, target: Option<Target>, goal: &Frame) -> Result<EnginePilot, String> {
+/// (of `target`, where one is chosen), for a loop at `loop_fps`: it plans
+/// at `[runtime] plan_hz`, or as often as its step measured here allows.
+pub fn load_engine(dir: &Path, target: Option<Target>, goal: &Frame, loop_fps: f64) -> Result<EnginePilot, String> {
     let device = tch::Device::Cpu;
     let policy = Policy::load(dir, device).map_err(|e| e.to_string())?;
     let rules = PlanRules::of(&policy.toml.runtime);
     let precision = policy.toml.runtime.precision.unwrap_or(Precision::F32);
+    let plan = PlanRate::of(policy.toml.runtime.plan_hz, PlanRate::Budget);
     // A head trained behind a perception (`[encoder] seen_by`) sees through it.
     let seer = crate::learn::perception::Perception::seer_for(&policy).map_err(|e| e.to_string())?;
-    let engine = PolicyEngine::spawn_with(policy, seer, goal, target, device, precision).map_err(|e| e.to_string())?;
+    let settings = EngineSettings { device, precision, plan, loop_fps };
+    let engine = PolicyEngine::spawn_with(policy, seer, goal, target, settings).map_err(|e| e.to_string())?;
     Ok(EnginePilot { engine, name: dir.display().to_string(), rules })
 }
 
@@ -97,6 +121,7 @@ pub struct ScriptedPilot {
     name: String,
     fps: Option<f64>,
     window: usize,
+    spacing: usize,
 }
 
 impl ScriptedPilot {
@@ -122,7 +147,12 @@ impl ScriptedPilot {
                 }
             }
         });
-        Self { tx, rx, name: name.into(), fps: None, window: 1 }
+        Self { tx, rx, name: name.into(), fps: None, window: 1, spacing: 1 }
+    }
+
+    /// The same pilot fed `k` frames per window frame (an engine planning between them).
+    pub fn with_spacing(self, k: usize) -> Self {
+        Self { spacing: k.max(1), ..self }
     }
 
     /// The same pilot, its window at `fps` (a policy.toml's `fps`).
@@ -162,5 +192,8 @@ impl Pilot for ScriptedPilot {
     }
     fn window(&self) -> usize {
         self.window
+    }
+    fn spacing(&self) -> usize {
+        self.spacing
     }
 }

@@ -700,6 +700,53 @@ fn engaging_waits_for_a_slow_window_to_fill_and_says_how_full_it_is() {
     j.join().unwrap();
 }
 
+/// Issue 44 item 1: a pilot planning 4 times per window frame (a 2.5 fps
+/// window planned at 10 Hz) is fed every third tick, not every twelfth, and
+/// the engage waits for its window's 4 frames at their spacing behind the
+/// newest (13 fed frames); one whose plans do not come at whole ticks is refused.
+#[test]
+fn a_pilot_planning_between_window_frames_is_fed_every_third_tick_and_fills_its_window_at_its_spacing() {
+    let fed = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let log = fed.clone();
+    let p = ScriptedPilot::planning(
+        "between",
+        move |t| {
+            log.lock().unwrap().push(t);
+            vec![JoystickState::new(0.2, 0.0, 0.0); 12]
+        },
+        |_| Duration::ZERO,
+    )
+    .with_window_fps(2.5)
+    .with_window(4)
+    .with_spacing(4);
+    let (h, j, _pad) = realtime(p, Injections::default());
+    until(&h, 2.0, |u| u.frame.is_some()).expect("frames");
+    h.send(SessionCommand::Loop(Request::EngageAutonomy { goal: goal(), confirmed: true })).unwrap();
+    let filling = until(&h, 2.0, |u| u.policy.as_ref().is_some_and(|p| p.engaging.is_some())).expect("an engage that waits");
+    let p = filling.policy.unwrap();
+    assert_eq!(p.window, 4, "the status counts the window's frames, not the fed ones: {p:?}");
+    assert!((p.window_s - 1.6).abs() < 0.05, "4 frames at 2.5 fps: {p:?}");
+    let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
+    assert!(ev.iter().any(|e| e.contains("window has filled") && e.contains("of 4 frames at 2.5 fps")), "{ev:?}");
+    until(&h, 6.0, |u| u.record.mode == Mode::Autonomous).expect("engaged once 13 frames were fed");
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+    let ticks = fed.lock().unwrap().clone();
+    assert!(ticks.len() >= 13, "{ticks:?}");
+    assert!(ticks.iter().all(|t| t % 3 == 0), "fed every third tick: {ticks:?}");
+    assert!(ticks.windows(2).any(|w| w[1] - w[0] == 3), "and planned on each: {ticks:?}");
+
+    // 5 plans per window frame do not divide its 12 ticks: refused, naming the key.
+    let p = ScriptedPilot::constant(JoystickState::ZERO).with_window_fps(2.5).with_spacing(5);
+    let (h, j, _pad) = realtime(p, Injections::default());
+    until(&h, 2.0, |u| u.frame.is_some()).expect("frames");
+    std::thread::sleep(Duration::from_millis(100));
+    let ev: Vec<String> = h.drain_events().into_iter().map(|e| e.text).collect();
+    assert!(ev.iter().any(|e| e.contains("cannot load the policy") && e.contains("plan_hz")), "{ev:?}");
+    h.send(SessionCommand::Shutdown).unwrap();
+    j.join().unwrap();
+}
+
 /// A camera that stops: an engage asked then is refused at once, naming
 /// the camera (it waited 7 s and blamed latency), and one that was waiting
 /// for the window to fill gives up when the window stops filling.

@@ -26,7 +26,7 @@ use super::plots::{Track, trajectories};
 use super::{LearnError, Result};
 use crate::control::{Clock, ControlLoop, LoopConfig, MockClock, Mode, PlanRules, Proposal, Request, SystemClock, Telemetry, TickInputs};
 use crate::policy::checkpoint::{Policy, StateStats, TickState};
-use crate::policy::engine::{EngineCore, PolicyEngine, Precision, as_cached};
+use crate::policy::engine::{EngineCore, EngineSettings, PlanRate, PolicyEngine, Precision, as_cached};
 use crate::record::{EpisodeRecorder, ImageFormat, Labels};
 use crate::rig::{CommandSource, Event, EventKind, Frame, JoystickState, Target, TickRecord};
 use crate::sim::geom::Vec2;
@@ -262,15 +262,22 @@ pub struct TrialOptions {
 /// When the lockstep pilot sees a frame and when it plans.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Cadence {
-    /// Every how many ticks a frame joins the window (the loop's fps over the policy's).
+    /// Every how many ticks a frame joins the engine's ring (the loop's fps
+    /// over the policy's, over the plans per window frame).
     pub frame_step: u64,
     pub replan_every: u64,
 }
 
 impl Cadence {
-    /// For a policy whose window runs at `policy_fps` in a loop at `loop_fps`.
-    pub fn of(policy_fps: f64, loop_fps: f64, replan_every: u64) -> Result<Cadence> {
-        let frame_step = crate::policy::engine::frame_step(policy_fps, loop_fps).map_err(LearnError::Input)?;
+    /// For a policy whose window runs at `policy_fps` in a loop at
+    /// `loop_fps`, planning `spacing` times per window frame.
+    pub fn of(policy_fps: f64, loop_fps: f64, replan_every: u64, spacing: usize) -> Result<Cadence> {
+        let window_step = crate::policy::engine::frame_step(policy_fps, loop_fps).map_err(LearnError::Input)?;
+        let spacing = spacing.max(1) as u64;
+        if !window_step.is_multiple_of(spacing) {
+            return Err(LearnError::Input(format!("{spacing} plans per window frame do not divide the window's step of {window_step} ticks")));
+        }
+        let frame_step = window_step / spacing;
         let replan_every = replan_every.max(frame_step);
         if !replan_every.is_multiple_of(frame_step) {
             return Err(LearnError::Input(format!("--replan-every {replan_every} should be a multiple of the policy's frame step {frame_step} (its window sees every {frame_step}th frame)")));
@@ -555,6 +562,12 @@ impl RunResult {
 }
 
 fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, (goal, goal_seed): (&Frame, u64), run: usize, seed: u64) -> Result<RunResult> {
+    let spacing = lockstep_spacing(model, o)?;
+    let core = |policy: &Policy, goal: &Tensor| -> Result<EngineCore> {
+        let mut c = EngineCore::new(policy, goal, Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
+        c.set_spacing(spacing);
+        Ok(c)
+    };
     let mut pilot: Box<dyn StepPolicy> = match model {
         Model::Dino { policy, .. } if policy.encoder.is_truth() && (o.perception.is_some() || policy.toml.encoder.seen_by().is_some()) => {
             let shape = (policy.encoder.config.tokens(), policy.encoder.config.dim);
@@ -565,7 +578,7 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
             };
             let goal = seen(goal, o.frames_as_recorded)?.into_owned();
             let tokens = perception.tokens(&goal, &goal, shape.0, shape.1)?;
-            let core = EngineCore::new(policy, &as_cached(&tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
+            let core = core(policy, &as_cached(&tokens, shape))?;
             Box::new(PerceptionStepper { core, shape, perception, goal })
         }
         Model::Dino { .. } | Model::Lstm { .. } if o.perception.is_some() => {
@@ -576,20 +589,32 @@ fn lockstep(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
             let shape = (policy.encoder.config.tokens(), policy.encoder.config.dim);
             let at = crate::sim::goal_state(&o.sim, phantom.clone(), t, goal_seed)?;
             let tokens = TruthView::new(&o.sim, phantom.clone(), goal_seed, t).tokens(&at, shape.0, shape.1).map_err(LearnError::Input)?;
-            let core = EngineCore::new(policy, &as_cached(&tokens, shape), Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?;
+            let core = core(policy, &as_cached(&tokens, shape))?;
             Box::new(TruthStepper { core, shape })
         }
-        Model::Dino { policy, .. } => Box::new(DinoStepper(EngineCore::new(policy, &goal_tokens(policy, goal)?, Some(t), o.device, crate::policy::engine::choose_precision(o.precision, o.device).0)?)),
+        Model::Dino { policy, .. } => Box::new(DinoStepper(core(policy, &goal_tokens(policy, goal)?)?)),
         Model::Lstm { lstm, toml } => Box::new(LstmStepper { lstm, stats: toml.stats, states: Vec::new() }),
     };
-    drive(pilot.as_mut(), o, phantom, t, run, seed, plan_rules(model), cadence(model, o)?)
+    drive(pilot.as_mut(), o, phantom, t, run, seed, plan_rules(model), cadence(model, o, spacing)?)
 }
 
-/// How often a frame joins the window and how often the pilot plans.
-fn cadence(model: &Model, o: &TrialOptions) -> Result<Cadence> {
+/// Plans per window frame in lockstep: `[runtime] plan_hz` (or `--plan-hz`), else the window's rate.
+fn lockstep_spacing(model: &Model, o: &TrialOptions) -> Result<usize> {
     match model {
-        Model::Dino { policy, .. } => Cadence::of(policy.toml.fps, o.sim.fps, o.replan_every),
-        Model::Lstm { .. } => Cadence::of(o.sim.fps, o.sim.fps, o.replan_every),
+        Model::Dino { policy, .. } => match policy.toml.runtime.plan_hz {
+            Some(hz) => crate::policy::engine::spacing_for(hz, policy.toml.fps, o.sim.fps).map_err(LearnError::Input),
+            None => Ok(1),
+        },
+        Model::Lstm { .. } => Ok(1),
+    }
+}
+
+/// How often a frame joins the ring and how often the pilot plans, for a
+/// pilot planning `spacing` times per window frame.
+fn cadence(model: &Model, o: &TrialOptions, spacing: usize) -> Result<Cadence> {
+    match model {
+        Model::Dino { policy, .. } => Cadence::of(policy.toml.fps, o.sim.fps, o.replan_every, spacing),
+        Model::Lstm { .. } => Cadence::of(o.sim.fps, o.sim.fps, o.replan_every, 1),
     }
 }
 
@@ -689,11 +714,13 @@ fn realtime(model: &Model, o: &TrialOptions, phantom: &Arc<Phantom>, t: Target, 
         return Err(LearnError::Input(crate::policy::encoder::TRUTH_ONLY.into()));
     }
     let seer = Perception::seer_for(policy)?;
-    let engine = PolicyEngine::spawn_with(worker_policy(policy)?, seer, goal, Some(t), o.device, o.precision)?;
+    let settings = EngineSettings { device: o.device, precision: o.precision, plan: PlanRate::of(policy.toml.runtime.plan_hz, PlanRate::Budget), loop_fps: o.sim.fps };
+    let engine = PolicyEngine::spawn_with(worker_policy(policy)?, seer, goal, Some(t), settings)?;
     let clock = Arc::new(SystemClock::new());
     let mut r = Run::new(o, phantom, t, run, seed, clock.clone(), plan_rules(model))?;
-    // Real time: the pilot answers at the rate it reaches; its window sees every frame_step-th frame.
-    let step = cadence(model, o)?.frame_step;
+    // Real time: the pilot answers at the rate it reaches; it is fed every
+    // frame_step-th frame (its window's, or more often where it plans between them).
+    let step = cadence(model, o, engine.spacing)?.frame_step;
     let dt = Duration::from_secs_f64(1.0 / o.sim.fps);
     let max_ticks = (o.timeout_s * o.sim.fps).ceil() as u64;
     let mut steps = Vec::new();
@@ -991,10 +1018,10 @@ mod tests {
         let ph = Arc::new(Phantom::default());
         let t = Target::new(3).unwrap();
         let mut every = Counting::default();
-        let a = drive(&mut every, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(30.0, 30.0, 1).unwrap()).unwrap();
+        let a = drive(&mut every, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(30.0, 30.0, 1, 1).unwrap()).unwrap();
         assert_eq!((a.mean_plan_entry, a.plans_per_s.round()), (0.0, 30.0), "every tick its own plan's first command");
         let mut slow = Counting::default();
-        let b = drive(&mut slow, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(30.0, 30.0, 5).unwrap()).unwrap();
+        let b = drive(&mut slow, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(30.0, 30.0, 5, 1).unwrap()).unwrap();
         assert!((b.mean_plan_entry - 2.0).abs() < 0.2, "entries 0..4 of each chunk: {}", b.mean_plan_entry);
         assert_eq!((a.plan_entry_p95, b.plan_entry_p95), (0.0, 4.0), "the oldest entries: the chunk's fifth");
         assert!(plan_line(&[a.clone(), b.clone()]).contains("p95 at most 4"), "{}", plan_line(&[a.clone(), b.clone()]));
@@ -1003,11 +1030,11 @@ mod tests {
         assert!(slow.plans * 4 < every.plans, "{} plans against {}", slow.plans, every.plans);
         // A window at 10 fps sees every third frame and plans there.
         let mut third = Counting::default();
-        let c = drive(&mut third, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(10.0, 30.0, 1).unwrap()).unwrap();
+        let c = drive(&mut third, &o, &ph, t, 0, 1, PlanRules::default(), Cadence::of(10.0, 30.0, 1, 1).unwrap()).unwrap();
         assert!((c.plans_per_s - 10.0).abs() < 0.6 && third.pushes == third.plans, "{} plans/s, {} pushes, {} plans", c.plans_per_s, third.pushes, third.plans);
-        let e = Cadence::of(10.0, 30.0, 4).unwrap_err().to_string();
+        let e = Cadence::of(10.0, 30.0, 4, 1).unwrap_err().to_string();
         assert!(e.contains("multiple of") && e.contains('3'), "{e}");
-        assert!(Cadence::of(7.0, 30.0, 1).is_err());
+        assert!(Cadence::of(7.0, 30.0, 1, 1).is_err());
     }
 
     /// The ceiling: a head on ground-truth tokens runs in lockstep, fed the

@@ -185,6 +185,13 @@ pub struct RuntimeSection {
     /// Absent: f32.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub precision: Option<super::engine::Precision>,
+    /// Plans a second in real time, a whole multiple of the window's `fps`
+    /// (10 for a 2.5 fps window: a plan at every third tick of a 30 Hz
+    /// loop, the window's frames at their trained spacing behind the newest).
+    /// Absent: the engine measures its step at load and plans as often as
+    /// it keeps up (lockstep trials: at the window's rate).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plan_hz: Option<f64>,
 }
 
 impl RuntimeSection {
@@ -197,8 +204,11 @@ impl RuntimeSection {
         match self.ensemble {
             Some(m) if !m.is_finite() || m.abs() > 10.0 => Some(format!("[runtime] ensemble = {m} should be a number between -10 and 10 (0.1 is a usual choice)")),
             Some(_) if horizon < 2 => Some("[runtime] ensemble needs a head with a horizon of 2 or more (its [head] horizon is 1); remove the key".into()),
-            _ => match self.max_age_ms {
-                Some(0) => Some("[runtime] max_age_ms = 0 would make every proposal stale; give the age in milliseconds (for example 300) or remove the key".into()),
+            _ => match (self.max_age_ms, self.plan_hz) {
+                (Some(0), _) => Some("[runtime] max_age_ms = 0 would make every proposal stale; give the age in milliseconds (for example 300) or remove the key".into()),
+                (_, Some(hz)) if !(hz.is_finite() && hz > 0.0 && hz <= 240.0) => {
+                    Some(format!("[runtime] plan_hz = {hz} should be plans a second between the window's fps and the loop's (10 for a 2.5 fps window), or removed to let the engine choose"))
+                }
                 _ => None,
             },
         }

@@ -492,13 +492,31 @@ impl Encoder {
         let _g = tch::no_grad_guard();
         let x = x.to_device(self.device).to_kind(self.kind);
         let b = s[0];
-        let t = x.conv2d(&self.patch.0, Some(&self.patch.1), [c.patch, c.patch], [0, 0], [1, 1], 1).flatten(2, 3).transpose(1, 2);
+        // bf16 on the CPU: the patches as one product (the bf16 convolution
+        // is slower, 1.07 against 0.61 ms at one thread), and attention as two products
+        // around a softmax (libtorch's bf16 flash attention for CPUs runs at a
+        // fifth of the product's rate: 2.8 against 1.1 ms a block at one thread). f32
+        // keeps libtorch's own, which are faster there.
+        let split = self.kind == Kind::BFloat16 && self.device == Device::Cpu;
+        let t = if split {
+            let g = c.image / c.patch;
+            let patches = x.reshape([b, 3, g, c.patch, g, c.patch]).permute([0, 2, 4, 1, 3, 5]).reshape([b, g * g, 3 * c.patch * c.patch]);
+            patches.linear(&self.patch.0.reshape([c.dim, -1]), Some(&self.patch.1))
+        } else {
+            x.conv2d(&self.patch.0, Some(&self.patch.1), [c.patch, c.patch], [0, 0], [1, 1], 1).flatten(2, 3).transpose(1, 2)
+        };
         let mut t = Tensor::cat(&[self.cls.expand([b, 1, c.dim], false), t], 1) + &self.pos;
         let (n, h, hd) = (c.tokens(), c.heads, c.dim / c.heads);
+        let scale = 1.0 / (hd as f64).sqrt();
         for blk in &self.blocks {
             let y = t.layer_norm([c.dim], Some(&blk.norm1.0), Some(&blk.norm1.1), LN_EPS, false);
             let qkv = y.linear(&blk.qkv.0, Some(&blk.qkv.1)).reshape([b, n, 3, h, hd]).permute([2, 0, 3, 1, 4]);
-            let a = Tensor::scaled_dot_product_attention::<Tensor>(&qkv.get(0), &qkv.get(1), &qkv.get(2), None, 0.0, false, None, false);
+            let a = if split {
+                let scores = (qkv.get(0) * scale).matmul(&qkv.get(1).transpose(-1, -2));
+                scores.softmax(-1, self.kind).matmul(&qkv.get(2))
+            } else {
+                Tensor::scaled_dot_product_attention::<Tensor>(&qkv.get(0), &qkv.get(1), &qkv.get(2), None, 0.0, false, None, false)
+            };
             let a = a.transpose(1, 2).reshape([b, n, c.dim]).linear(&blk.proj.0, Some(&blk.proj.1));
             t = t + a * &blk.ls1;
             let y = t.layer_norm([c.dim], Some(&blk.norm2.0), Some(&blk.norm2.1), LN_EPS, false);

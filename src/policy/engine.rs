@@ -63,26 +63,29 @@ pub struct EngineCore {
     encoder: Encoder,
     params: HeadParams,
     dec: Decomposed,
-    /// Cached frames, each written twice (slots s and s + N) so that the
-    /// window, oldest first, is always the contiguous slots
-    /// `start..start + N`: no copy to rotate, and causal blocks are slices.
+    /// Cached frames, `seq_len * spacing` slots, each frame written once:
+    /// the window, oldest first, is every `spacing`-th slot back from the
+    /// newest (`window_slots`), so a plan can come at every pushed frame
+    /// with the window's frames at their trained spacing behind it.
     ring: Ring,
+    /// Pushed frames between two of the window's frames: 1 plans at the
+    /// window's own rate; k plans k times as often, anchored at the newest.
+    spacing: usize,
     /// The CPU attention's buffers and the window's slot index, kept
     /// between steps.
     scratch: std::sync::Mutex<(AttendScratch, Vec<usize>)>,
-    /// z-scored state rows (`StateInput::width` numbers each, slot after
-    /// slot), doubled the same way, so the window's rows are one slice.
+    /// z-scored state rows (`StateInput::width` numbers each, slot after slot).
     states: Vec<f32>,
-    /// Window start (the oldest frame's slot); frames pushed so far.
-    start: usize,
+    /// The newest frame's slot; frames pushed so far.
+    newest: usize,
     pushed: u64,
     /// The goal image's CLS tokens [1, d] (with its target's vector, for a
     /// `goal_target` head given the target).
     goal_cls: Tensor,
     /// A `goal_patches` head's goal term of the frame tokens [P, d]
     /// (`head::goal_patch_term`), and the window's normalised frame tokens
-    /// before it, doubled as the ring [2N, P, d], to rebuild the ring when
-    /// the goal changes.
+    /// before it, slot for slot as the ring [S, P, d], to rebuild the ring
+    /// when the goal changes.
     patch_term: Option<Tensor>,
     normed: Option<Tensor>,
     /// What the head reads as the goal: `goal_cls`, or for a
@@ -106,14 +109,26 @@ struct Ring {
     /// centred embedding, fc.ec_j [2N, N, P]: with |fc|^2, the LayerNorm's
     /// 1/sigma of a frame at any position, without reading its tokens again
     /// each step (the [N, P, d] pass this replaces read 20 MB a step for
-    /// the paper preset).
+    /// the paper preset). [S, N, P] for S slots.
     fe: Tensor,
-    /// |fc|^2 per token [2N, P].
+    /// |fc|^2 per token [S, P].
     fc2: Tensor,
-    /// A_f for keys and values, head-major [h, 2N, P, hd], so attention
+    /// A_f for keys and values, head-major [h, S, P, hd], so attention
     /// reads each head's frames without a copy.
     ak: Tensor,
     av: Tensor,
+}
+
+impl Ring {
+    /// An empty ring of `seq_len * spacing` slots, with a goal-patches
+    /// head's normalised tokens beside it and the state rows.
+    fn empty(c: &HeadConfig, spacing: usize, width: usize, (kind, device): (Kind, Device)) -> (Ring, Option<Tensor>, Vec<f32>) {
+        let slots = c.seq_len * spacing as i64;
+        let hm = || Tensor::zeros([c.heads, slots, c.tokens, c.dim / c.heads], (kind, device));
+        let ring = Ring { fe: Tensor::zeros([slots, c.seq_len, c.tokens], (kind, device)), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
+        let normed = c.goal_patches.then(|| Tensor::zeros([slots, c.tokens, c.dim], (kind, device)));
+        (ring, normed, vec![0.0; slots as usize * width])
+    }
 }
 
 /// Queries per causal block: block c attends only to the frames up to its
@@ -134,22 +149,19 @@ impl EngineCore {
         let params = policy.head.params_as(kind)?.map(&|t| t.to_device(device));
         let dec = Decomposed::new(&params);
         let c = policy.head.config.clone();
-        let slots = 2 * c.seq_len;
-        let z = |w: i64| Tensor::zeros([slots, c.tokens, w], (kind, device));
-        let hm = || Tensor::zeros([c.heads, slots, c.tokens, c.dim / c.heads], (kind, device));
-        let ring = Ring { fe: Tensor::zeros([slots, c.seq_len, c.tokens], (kind, device)), fc2: Tensor::zeros([slots, c.tokens], (kind, device)), ak: hm(), av: hm() };
         let input = policy.state_input();
-        let normed = c.goal_patches.then(|| z(c.dim));
+        let (ring, normed, states) = Ring::empty(&c, 1, input.width(), (kind, device));
         let mut core = EngineCore {
-            states: vec![0.0; slots as usize * input.width()],
+            states,
             config: c,
             input,
             encoder: policy.encoder.to(device, enc_kind),
             params,
             dec,
             ring,
+            spacing: 1,
             scratch: Default::default(),
-            start: 0,
+            newest: 0,
             pushed: 0,
             goal_cls: Tensor::new(),
             patch_term: None,
@@ -167,6 +179,37 @@ impl EngineCore {
 
     pub fn encoder(&self) -> &Encoder {
         &self.encoder
+    }
+
+    /// Pushed frames between two of the window's frames (1: the window's own rate).
+    pub fn spacing(&self) -> usize {
+        self.spacing
+    }
+
+    /// Plans `spacing` times per window frame: the ring is made again for
+    /// `seq_len * spacing` frames, and the window starts empty.
+    pub fn set_spacing(&mut self, spacing: usize) {
+        let spacing = spacing.max(1);
+        let (ring, normed, states) = Ring::empty(&self.config, spacing, self.input.width(), (self.kind, self.device));
+        (self.ring, self.normed, self.states, self.spacing, self.newest, self.pushed) = (ring, normed, states, spacing, 0, 0);
+    }
+
+    /// Slots in the ring.
+    fn slots(&self) -> usize {
+        self.config.seq_len as usize * self.spacing
+    }
+
+    /// The window's slots, oldest first: every `spacing`-th slot back from
+    /// the newest. Slots not yet written hold the first frame (a short
+    /// window is padded at the front with its first frame and state).
+    fn window_slots(&self) -> Vec<usize> {
+        let (n, m) = (self.config.seq_len as usize, self.slots());
+        (0..n).map(|j| (self.newest + m - (n - 1 - j) * self.spacing) % m).collect()
+    }
+
+    fn window_index(&self) -> Tensor {
+        let v: Vec<i64> = self.window_slots().into_iter().map(|s| s as i64).collect();
+        Tensor::from_slice(&v).to_device(self.device)
     }
 
     /// A new goal: the goal image's tokens [P, d], or its CLS tokens [d]
@@ -202,7 +245,7 @@ impl EngineCore {
         let (Some(normed), Some(term)) = (&self.normed, &self.patch_term) else { return };
         let c = self.dec.frame(&(normed + term.unsqueeze(0)));
         let (p, h) = (self.config.tokens, self.config.heads);
-        let (slots, hd) = (2 * self.config.seq_len, self.config.dim / h);
+        let (slots, hd) = (self.slots() as i64, self.config.dim / h);
         self.ring.fe.copy_(&self.dec.ec.matmul(&c.fc.transpose(-1, -2)));
         self.ring.fc2.copy_(&c.fc2);
         self.ring.ak.copy_(&c.ak.reshape([slots, p, h, hd]).permute([2, 0, 1, 3]));
@@ -234,11 +277,11 @@ impl EngineCore {
             None => tokens.shallow_clone(),
         };
         let c = self.dec.frame(&with_goal);
-        let n = self.config.seq_len as usize;
-        // The first frame fills the whole window (a short window is padded
-        // at the front with its first frame and state). Later frames go to
-        // the slot after the window's end, and the window moves on by one.
-        let slots: Vec<usize> = if self.pushed == 0 { (0..2 * n).collect() } else { vec![self.start, self.start + n] };
+        // The first frame fills every slot (a short window is padded at the
+        // front with its first frame and state). Later frames go to the
+        // slot after the newest, over the oldest.
+        let m = self.slots();
+        let slots: Vec<usize> = if self.pushed == 0 { (0..m).collect() } else { vec![(self.newest + 1) % m] };
         let (p, h) = (self.config.tokens, self.config.heads);
         let hd = self.config.dim / h;
         let (ak, av) = (c.ak.reshape([p, h, hd]).transpose(0, 1), c.av.reshape([p, h, hd]).transpose(0, 1));
@@ -254,11 +297,7 @@ impl EngineCore {
             }
             self.states[s * z.len()..(s + 1) * z.len()].copy_from_slice(&z);
         }
-        if self.pushed > 0 {
-            // Slot `start` (and its twin) now hold the newest frame: the
-            // window is start+1 .. start+1+N.
-            self.start = (self.start + 1) % n;
-        }
+        self.newest = if self.pushed == 0 { 0 } else { slots[0] };
         self.pushed += 1;
         if newest_cls.is_some() {
             self.newest_cls = newest_cls;
@@ -300,9 +339,11 @@ impl EngineCore {
     /// cached dots: the frame at position j against position j's embedding.
     fn window_inv(&self) -> Tensor {
         let c = &self.config;
-        let (n, w0) = (c.seq_len, self.start as i64);
-        let fc2 = self.ring.fc2.narrow(0, w0, n);
-        let dot = self.ring.fe.narrow(0, w0, n).diagonal(0, 0, 1).tr(); // [n, P]
+        let idx = self.window_index();
+        let fc2 = self.ring.fc2.index_select(0, &idx);
+        // Frame idx[j]'s dots with position j's embedding, gathered alone.
+        let positions = Tensor::arange(c.seq_len, (Kind::Int64, self.device));
+        let dot = self.ring.fe.index(&[Some(idx), Some(positions)]); // [n, P]
         ((fc2 + dot * 2.0 + self.dec.ec2.unsqueeze(-1)) / c.dim as f64 + head::HEAD_LN_EPS).rsqrt()
     }
 
@@ -311,8 +352,8 @@ impl EngineCore {
         let c = &self.config;
         let n = c.seq_len;
         let width = self.input.width();
-        let window = &self.states[self.start * width..(self.start + n as usize) * width];
-        let st = Tensor::from_slice(window).reshape([1, n, width as i64]).to_device(self.device).to_kind(self.kind);
+        let window: Vec<f32> = self.window_slots().into_iter().flat_map(|s| self.states[s * width..(s + 1) * width].iter().copied()).collect();
+        let st = Tensor::from_slice(&window).reshape([1, n, width as i64]).to_device(self.device).to_kind(self.kind);
         let w = self.params.xattn.in_w.chunk(3, 0);
         let b = self.params.xattn.in_b.chunk(3, 0);
         head::queries_with(&self.params, &st, self.goal_term.as_ref()).linear(&w[0], Some(&b[0])) * (1.0 / ((c.dim / c.heads) as f64).sqrt())
@@ -334,14 +375,14 @@ impl EngineCore {
         let mut guard = self.scratch.lock().map_err(|_| PolicyError::Input("the engine's attention buffers were poisoned by a failed step".into()))?;
         let (scratch, idx) = &mut *guard;
         idx.clear();
-        idx.extend(self.start..self.start + n as usize);
+        idx.extend(self.window_slots());
         let x = super::kernel::Inputs {
             b: 1,
             n: n as usize,
             p: c.tokens as usize,
             d: d as usize,
             heads: c.heads as usize,
-            f: 2 * n as usize,
+            f: self.slots(),
             q: slice(&q)?,
             ak: slice(&self.ring.ak)?,
             av: slice(&self.ring.av)?,
@@ -367,11 +408,11 @@ impl EngineCore {
         let c = &self.config;
         let (n, p, d, h) = (c.seq_len, c.tokens, c.dim, c.heads);
         let hd = d / h;
-        let w0 = self.start as i64;
+        let idx = self.window_index();
         let dec = &self.dec;
-        // The window, oldest first: contiguous views of the doubled ring.
-        let ak = self.ring.ak.narrow(1, w0, n).reshape([h, n * p, hd]);
-        let av = self.ring.av.narrow(1, w0, n).reshape([h, n * p, hd]);
+        // The window, oldest first, gathered from the ring.
+        let ak = self.ring.ak.index_select(1, &idx).reshape([h, n * p, hd]);
+        let av = self.ring.av.index_select(1, &idx).reshape([h, n * p, hd]);
         // The per-token factor 1/sigma for every token at its position.
         let inv = self.window_inv(); // [n, P]
         // Scaled queries, per head [h, n, hd].
@@ -454,6 +495,48 @@ pub fn frame_step(policy_fps: f64, loop_fps: f64) -> std::result::Result<u64, St
     }
     Ok(step as u64)
 }
+
+/// How often a policy plans.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum PlanRate {
+    /// At the window's own frames (every `frame_step`-th tick).
+    Window,
+    /// This many plans a second (`[runtime] plan_hz`, `--plan-hz`).
+    Hz(f64),
+    /// As often as the engine's step, measured at load, keeps up (`budget_spacing`).
+    Budget,
+}
+
+impl PlanRate {
+    /// A checkpoint's `[runtime] plan_hz`, else `absent`.
+    pub fn of(plan_hz: Option<f64>, absent: PlanRate) -> PlanRate {
+        plan_hz.map_or(absent, PlanRate::Hz)
+    }
+}
+
+/// Plans per window frame (the engine's spacing) for plans at `hz` with a
+/// window at `policy_fps` in a loop at `loop_fps`: a whole multiple of the
+/// window's rate that divides the loop's, so that plans come at whole ticks.
+pub fn spacing_for(hz: f64, policy_fps: f64, loop_fps: f64) -> std::result::Result<usize, String> {
+    let step = frame_step(policy_fps, loop_fps)?;
+    let k = hz / policy_fps;
+    if k.is_finite() && k >= 1.0 - 1e-6 && (k - k.round()).abs() < 1e-6 && step.is_multiple_of(k.round() as u64) {
+        return Ok(k.round() as usize);
+    }
+    let allowed: Vec<String> = (1..=step).filter(|d| step.is_multiple_of(*d)).map(|d| format!("{}", d as f64 * policy_fps)).collect();
+    Err(format!("plans at {hz} Hz do not fit a window at {policy_fps} fps in a {loop_fps} Hz loop: plans a second must be one of {} (a whole multiple of the window's rate that divides the loop's)", allowed.join(", ")))
+}
+
+/// The most plans per window frame that a step of `step_ms` keeps up with
+/// (a plan's interval at least `BUDGET_HEADROOM` steps), at least 1.
+pub fn budget_spacing(step_ms: f64, frame_step: u64, loop_fps: f64) -> usize {
+    let tick_ms = 1e3 / loop_fps.max(1e-9);
+    (1..=frame_step.max(1)).rev().filter(|k| frame_step.is_multiple_of(*k)).find(|k| (frame_step / k) as f64 * tick_ms >= BUDGET_HEADROOM * step_ms).unwrap_or(1) as usize
+}
+
+/// A plan's interval over the step the budget allows: the margin for the
+/// simulator, the camera and a step slower than the one measured at load.
+pub const BUDGET_HEADROOM: f64 = 1.3;
 
 /// The plain form's mask, re-exported for the benchmark.
 pub fn plain_mask(n: i64, p: i64) -> Tensor {
@@ -550,18 +633,57 @@ pub struct PolicyEngine {
     pub window: usize,
     /// The window's frame rate (policy.toml's `fps`).
     pub fps: f64,
+    /// Plans per window frame: the loop submits `spacing` frames per
+    /// window frame, and each is planned on (`EngineCore::spacing`).
+    pub spacing: usize,
+    /// The step measured at load, where the budget chose the spacing (ms).
+    pub step_ms: Option<f64>,
+}
+
+/// Where the engine runs, in what arithmetic, and how often it plans in a
+/// loop at `loop_fps`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EngineSettings {
+    pub device: Device,
+    pub precision: Precision,
+    pub plan: PlanRate,
+    pub loop_fps: f64,
+}
+
+impl EngineSettings {
+    /// Plans at the window's own frames, in a loop at the window's rate.
+    pub fn window_rate(device: Device, precision: Precision) -> EngineSettings {
+        EngineSettings { device, precision, plan: PlanRate::Window, loop_fps: f64::NAN }
+    }
+}
+
+/// The engine's step as the budget counts it (ms): one new frame seen and
+/// one plan, the median of three after one to warm up. The window is left
+/// dirty; `set_spacing` empties it.
+fn measure_step(eyes: &Eyes, core: &mut EngineCore, frame: &Frame) -> Result<f64> {
+    let state = TickState::new(JoystickState::ZERO, crate::rig::AxisPositions::default());
+    let mut ms = Vec::new();
+    for _ in 0..4 {
+        let t = Instant::now();
+        eyes.push(core, &[(frame, state)])?;
+        core.plan()?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(crate::stats::median(&ms[1..]))
 }
 
 impl PolicyEngine {
     /// Starts the worker: `policy` moves to it; `goal` is the goal image,
     /// of `target` where that is known (a `goal_target` head reads it).
     pub fn spawn(policy: Policy, goal: &Frame, target: Option<Target>, device: Device, want: Precision) -> Result<PolicyEngine> {
-        Self::spawn_with(policy, None, goal, target, device, want)
+        Self::spawn_with(policy, None, goal, target, EngineSettings::window_rate(device, want))
     }
 
     /// As `spawn`, with `seer` in front of the head (a policy whose frame
-    /// tokens a trained perception gives; `[encoder] seen_by`).
-    pub fn spawn_with(policy: Policy, seer: Option<Box<dyn Seer>>, goal: &Frame, target: Option<Target>, device: Device, want: Precision) -> Result<PolicyEngine> {
+    /// tokens a trained perception gives; `[encoder] seen_by`), planning
+    /// as `settings` say (the budget measures the step here, at load).
+    pub fn spawn_with(policy: Policy, seer: Option<Box<dyn Seer>>, goal: &Frame, target: Option<Target>, settings: EngineSettings) -> Result<PolicyEngine> {
+        let (device, want) = (settings.device, settings.precision);
         let (precision, note) = choose_precision(want, device);
         let window = policy.head.config.seq_len.max(1) as usize;
         let fps = policy.toml.fps;
@@ -575,6 +697,16 @@ impl PolicyEngine {
         };
         let mut core = EngineCore::new(&policy, &goal_tokens, target, device, precision)?;
         drop(policy);
+        let (spacing, step_ms) = match settings.plan {
+            PlanRate::Window => (1, None),
+            PlanRate::Hz(hz) => (spacing_for(hz, fps, settings.loop_fps).map_err(PolicyError::Input)?, None),
+            PlanRate::Budget => {
+                let ms = measure_step(&eyes, &mut core, goal)?;
+                let step = frame_step(fps, settings.loop_fps).map_err(PolicyError::Input)?;
+                (budget_spacing(ms, step, settings.loop_fps), Some(ms))
+            }
+        };
+        core.set_spacing(spacing);
         let (tx, in_rx) = mpsc::channel::<Input>();
         let (out_tx, rx) = mpsc::channel();
         let worker = crate::worker::Worker::spawn("policy", move |_| {
@@ -609,7 +741,7 @@ impl PolicyEngine {
             }
         })
         .map_err(|e| PolicyError::Input(format!("cannot start the policy thread: {e}")))?;
-        Ok(PolicyEngine { tx: Some(tx), rx, _worker: worker, precision, note, window, fps })
+        Ok(PolicyEngine { tx: Some(tx), rx, _worker: worker, precision, note, window, fps, spacing, step_ms })
     }
 
     /// Feeds one tick (never blocks).
@@ -909,6 +1041,82 @@ mod tests {
             let diff = (&plain - core.fused_with_block(block).unwrap()).abs().max().double_value(&[]);
             assert!(diff <= 1e-4, "blocks of {block}: fused states differ by {diff}");
         }
+    }
+
+    #[test]
+    fn an_engine_planning_between_window_frames_equals_the_plain_forward_on_the_window_anchored_at_the_newest() {
+        // Spacing 3: every pushed frame is planned on, the window its
+        // newest frame and every third before it (a short one padded with the first).
+        for config in [HeadConfig::small(), HeadConfig { goal_patches: true, ..HeadConfig::small() }] {
+            let p = small_with(config.clone());
+            let goal = if config.goal_patches { Tensor::randn([17, 32], (Kind::Float, Device::Cpu)) } else { Tensor::randn([32], (Kind::Float, Device::Cpu)) };
+            let mut core = EngineCore::new(&p, &goal, None, Device::Cpu, Precision::F32).unwrap();
+            core.set_spacing(3);
+            assert_eq!(core.spacing(), 3);
+            let n = p.head.config.seq_len as usize;
+            let (mut all_t, mut all_s) = (Vec::new(), Vec::new());
+            for step in 0..(3 * n + 4) {
+                let t = Tensor::randn([17, 32], (Kind::Float, Device::Cpu));
+                let s: TickState = JoystickState::new(0.05 * step as f32 % 1.0, 0.1, -0.2).into();
+                core.push_tokens(&t, s).unwrap();
+                all_t.push(t);
+                all_s.push(s);
+                let newest = all_t.len() - 1;
+                let picks: Vec<usize> = (0..n).rev().map(|back| newest.saturating_sub(3 * back)).collect();
+                // Before the ring has filled, the positions before the first frame hold the first frame.
+                let win = Tensor::stack(&picks.iter().map(|&i| all_t[i].shallow_clone()).collect::<Vec<_>>(), 0);
+                let states: Vec<TickState> = picks.iter().map(|&i| all_s[i]).collect();
+                let plain = p.predict_tokens(&win, &states, &goal).unwrap();
+                let fast = core.predict().unwrap();
+                let d = [(plain.translation - fast.translation).abs(), (plain.rotation - fast.rotation).abs(), (plain.knob - fast.knob).abs()];
+                assert!(d.iter().all(|&x| x <= 1e-4), "goal patches {}, push {step}: plain {plain:?} engine {fast:?}", config.goal_patches);
+                if step == 3 * n + 3 {
+                    // libtorch's blocks read the same gathered window.
+                    let blocks = core.predict_with_block(QUERY_BLOCK).unwrap();
+                    assert!((blocks.translation - fast.translation).abs() <= 1e-4, "{blocks:?} {fast:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn plan_rates_fit_whole_ticks_and_the_budget_keeps_a_margin_over_the_step() {
+        // A 2.5 fps window in a 30 Hz loop: 12 ticks per window frame.
+        assert_eq!(spacing_for(10.0, 2.5, 30.0), Ok(4));
+        assert_eq!(spacing_for(2.5, 2.5, 30.0), Ok(1));
+        assert_eq!(spacing_for(30.0, 2.5, 30.0), Ok(12));
+        let e = spacing_for(12.5, 2.5, 30.0).unwrap_err();
+        assert!(e.contains("2.5, 5, 7.5, 10, 15, 30"), "{e}");
+        assert!(spacing_for(1.0, 2.5, 30.0).is_err(), "slower than the window's frames");
+        // 33.3 ms ticks: a 60 ms step plans every third tick (100 ms >= 78 ms), not every second (67 ms).
+        assert_eq!(budget_spacing(60.0, 12, 30.0), 4);
+        assert_eq!(budget_spacing(20.0, 12, 30.0), 12, "a fast step plans every tick");
+        assert_eq!(budget_spacing(900.0, 12, 30.0), 1, "a step slower than the window still plans at its frames");
+        assert_eq!(budget_spacing(100.0, 1, 30.0), 1);
+    }
+
+    #[test]
+    fn the_engine_measures_its_step_at_load_and_plans_as_often_as_it_allows() {
+        let mut p = small();
+        p.toml.fps = 2.5;
+        let goal = Frame::new(64, 48);
+        let budget = EngineSettings { plan: PlanRate::Budget, loop_fps: 30.0, ..EngineSettings::window_rate(Device::Cpu, Precision::F32) };
+        let eng = PolicyEngine::spawn_with(p, None, &goal, None, budget).unwrap();
+        let ms = eng.step_ms.expect("measured at load");
+        assert!(ms > 0.0 && ms.is_finite(), "{ms}");
+        assert_eq!(eng.spacing, budget_spacing(ms, 12, 30.0), "the budget's rule on its own measurement");
+        // The window starts empty after the measurement: the first tick fills it.
+        eng.submit(1, Frame::new(64, 48), JoystickState::ZERO.into()).unwrap();
+        assert!(eng.recv_timeout(Duration::from_secs(10)).unwrap().is_ok());
+        let mut p = small();
+        p.toml.fps = 2.5;
+        let fixed = EngineSettings { plan: PlanRate::Hz(10.0), ..budget };
+        let eng = PolicyEngine::spawn_with(p, None, &goal, None, fixed).unwrap();
+        assert_eq!((eng.spacing, eng.step_ms), (4, None));
+        let mut p = small();
+        p.toml.fps = 2.5;
+        let e = PolicyEngine::spawn_with(p, None, &goal, None, EngineSettings { plan: PlanRate::Hz(7.0), ..budget }).err().unwrap().to_string();
+        assert!(e.contains("7") && e.contains("2.5, 5, 7.5, 10, 15, 30"), "{e}");
     }
 
     #[test]

@@ -13,7 +13,7 @@ pub mod names;
 
 pub use checkpoint::{Policy, PolicyToml, StateStats};
 pub use encoder::{Encoder, EncoderConfig, EncoderSource};
-pub use engine::{Answer, EngineCore, PolicyEngine, Precision};
+pub use engine::{Answer, EngineCore, EngineSettings, PlanRate, PolicyEngine, Precision};
 pub use error::PolicyError;
 pub use head::{Head, HeadConfig};
 
