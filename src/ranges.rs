@@ -144,6 +144,7 @@ pub const FLAGS: &[(&str, Range)] = &[
     ("fps", from_to(1.0, 240.0)),
     ("camera-fps", from_to(0.5, 60.0)),
     ("window-fps", from_to(0.1, 240.0)),
+    ("plan-hz", above_to(0.0, 240.0)),
     ("speed", from_to(0.1, 10.0)),
     // Times.
     ("seconds", SECONDS),

@@ -227,9 +227,6 @@ impl Runtime {
             return false;
         }
         (self.bridge.frame_step, self.bridge.spacing) = (step, spacing);
-        if let Some(note) = p.plan_note() {
-            self.note(EventKind::Info, note);
-        }
         if let Some(g) = self.goal {
             let img = self.goal_image(g);
             if let Err(e) = p.set_goal(g, &img) {
@@ -284,8 +281,10 @@ impl Runtime {
         match r {
             Ok(p) => {
                 self.bridge.path = dir.clone();
+                // How often it plans, and why, on the same line (one event).
+                let plans = p.plan_note().map(|n| format!("; {n}")).unwrap_or_default();
                 if self.install_pilot(p) {
-                    self.note(EventKind::Info, format!("policy loaded: {}", dir.display()));
+                    self.note(EventKind::Info, format!("policy loaded: {}{plans}", dir.display()));
                 }
             }
             Err(e) => self.policy_refused(&dir.display().to_string(), &e),

@@ -90,10 +90,10 @@ impl Pilot for EnginePilot {
         let e = &self.engine;
         let hz = e.fps * e.spacing as f64;
         let why = match e.step_ms {
-            Some(ms) => format!("its step measured {ms:.0} ms at load, {} precision; set [runtime] plan_hz to fix the rate", format!("{:?}", e.precision).to_lowercase()),
-            None => "[runtime] plan_hz, or the window's rate".to_string(),
+            Some(ms) => format!("its step {ms:.0} ms at load, {}; [runtime] plan_hz fixes it", format!("{:?}", e.precision).to_lowercase()),
+            None => "[runtime] plan_hz".to_string(),
         };
-        Some(format!("the policy plans {hz:.1} times a second, {} per window frame ({why})", e.spacing))
+        Some(format!("plans {hz:.1} a second ({why})"))
     }
 }
 

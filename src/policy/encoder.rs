@@ -265,6 +265,12 @@ pub struct Encoder {
     truth: bool,
 }
 
+/// Whether the encoder runs bf16 on a CPU, where its attention is two
+/// products around a softmax and its scales are folded into the weights.
+fn splits_attention(kind: Kind, device: Device) -> bool {
+    kind == Kind::BFloat16 && device == Device::Cpu
+}
+
 /// Reads a weights file into named tensors (safetensors; `.pth`/`.pt` through
 /// libtorch where it can read them).
 pub fn read_tensors(path: &Path) -> Result<Vec<(String, Tensor)>> {
@@ -429,6 +435,25 @@ impl Encoder {
     pub fn to(&self, device: Device, kind: Kind) -> Encoder {
         let c = |t: &Tensor| t.to_device(device).to_kind(kind);
         let p = |t: &(Tensor, Tensor)| (c(&t.0), c(&t.1));
+        let split = splits_attention(kind, device);
+        let block = |b: &Block| {
+            if !split {
+                return Block { norm1: p(&b.norm1), qkv: p(&b.qkv), proj: p(&b.proj), ls1: c(&b.ls1), norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&b.fc2), ls2: c(&b.ls2) };
+            }
+            // bf16 on a CPU: attention's 1/sqrt(head width) folded into the
+            // query rows of qkv, and each layer scale into the product before
+            // it (in f32, then rounded once), so that no pass over the tokens
+            // only multiplies. `forward` then skips them.
+            let _g = tch::no_grad_guard();
+            let dim = self.config.dim;
+            let scale = 1.0 / ((dim / self.config.heads) as f64).sqrt();
+            let f = |t: &Tensor| t.to_kind(Kind::Float);
+            let q_rows = Tensor::cat(&[Tensor::full([dim], scale, (Kind::Float, b.qkv.1.device())), Tensor::ones([2 * dim], (Kind::Float, b.qkv.1.device()))], 0);
+            let qkv = (f(&b.qkv.0) * q_rows.unsqueeze(1), f(&b.qkv.1) * &q_rows);
+            let proj = (f(&b.proj.0) * f(&b.ls1).unsqueeze(1), f(&b.proj.1) * f(&b.ls1));
+            let fc2 = (f(&b.fc2.0) * f(&b.ls2).unsqueeze(1), f(&b.fc2.1) * f(&b.ls2));
+            Block { norm1: p(&b.norm1), qkv: p(&qkv), proj: p(&proj), ls1: c(&b.ls1.ones_like()), norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&fc2), ls2: c(&b.ls2.ones_like()) }
+        };
         Encoder {
             config: self.config,
             interpolation: self.interpolation,
@@ -436,7 +461,7 @@ impl Encoder {
             cls: c(&self.cls),
             pos: c(&self.pos),
             patch: p(&self.patch),
-            blocks: self.blocks.iter().map(|b| Block { norm1: p(&b.norm1), qkv: p(&b.qkv), proj: p(&b.proj), ls1: c(&b.ls1), norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&b.fc2), ls2: c(&b.ls2) }).collect(),
+            blocks: self.blocks.iter().map(block).collect(),
             norm: p(&self.norm),
             device,
             kind,
@@ -497,7 +522,7 @@ impl Encoder {
         // around a softmax (libtorch's bf16 flash attention for CPUs runs at a
         // fifth of the product's rate: 2.8 against 1.1 ms a block at one thread). f32
         // keeps libtorch's own, which are faster there.
-        let split = self.kind == Kind::BFloat16 && self.device == Device::Cpu;
+        let split = splits_attention(self.kind, self.device);
         let t = if split {
             let g = c.image / c.patch;
             let patches = x.reshape([b, 3, g, c.patch, g, c.patch]).permute([0, 2, 4, 1, 3, 5]).reshape([b, g * g, 3 * c.patch * c.patch]);
@@ -507,21 +532,20 @@ impl Encoder {
         };
         let mut t = Tensor::cat(&[self.cls.expand([b, 1, c.dim], false), t], 1) + &self.pos;
         let (n, h, hd) = (c.tokens(), c.heads, c.dim / c.heads);
-        let scale = 1.0 / (hd as f64).sqrt();
         for blk in &self.blocks {
             let y = t.layer_norm([c.dim], Some(&blk.norm1.0), Some(&blk.norm1.1), LN_EPS, false);
             let qkv = y.linear(&blk.qkv.0, Some(&blk.qkv.1)).reshape([b, n, 3, h, hd]).permute([2, 0, 3, 1, 4]);
             let a = if split {
-                let scores = (qkv.get(0) * scale).matmul(&qkv.get(1).transpose(-1, -2));
-                scores.softmax(-1, self.kind).matmul(&qkv.get(2))
+                // The query rows come scaled (`to`).
+                qkv.get(0).matmul(&qkv.get(1).transpose(-1, -2)).softmax(-1, self.kind).matmul(&qkv.get(2))
             } else {
                 Tensor::scaled_dot_product_attention::<Tensor>(&qkv.get(0), &qkv.get(1), &qkv.get(2), None, 0.0, false, None, false)
             };
             let a = a.transpose(1, 2).reshape([b, n, c.dim]).linear(&blk.proj.0, Some(&blk.proj.1));
-            t = t + a * &blk.ls1;
+            t = if split { t + a } else { t + a * &blk.ls1 };
             let y = t.layer_norm([c.dim], Some(&blk.norm2.0), Some(&blk.norm2.1), LN_EPS, false);
             let y = y.linear(&blk.fc1.0, Some(&blk.fc1.1)).gelu("none").linear(&blk.fc2.0, Some(&blk.fc2.1));
-            t = t + y * &blk.ls2;
+            t = if split { t + y } else { t + y * &blk.ls2 };
         }
         Ok(t.layer_norm([c.dim], Some(&self.norm.0), Some(&self.norm.1), LN_EPS, false).to_kind(Kind::Float))
     }
@@ -680,6 +704,29 @@ mod tests {
         assert_eq!(EncoderConfig::VITS14.tokens(), 257);
         let e = Encoder::synthetic(7, EncoderConfig::VITS14, Device::Cpu).unwrap();
         assert_eq!(e.parameter_count(), 22_056_576);
+    }
+
+    #[test]
+    fn the_bf16_encoder_with_its_folded_scales_gives_the_f32_tokens() {
+        if !crate::policy::engine::cpu_has_bf16() {
+            eprintln!("skipped: this CPU has no native bf16");
+            return;
+        }
+        let e = Encoder::synthetic(3, EncoderConfig::TINY, Device::Cpu).unwrap();
+        let _g = tch::no_grad_guard();
+        // Layer scales away from 1, so that folding them matters.
+        let mut e = e;
+        for b in &mut e.blocks {
+            b.ls1 = b.ls1.rand_like() + 0.5;
+            b.ls2 = b.ls2.rand_like() * 2.0;
+        }
+        let x = Tensor::randn([2, 3, 56, 56], (Kind::Float, Device::Cpu));
+        let (a, b) = (e.forward(&x).unwrap(), e.to(Device::Cpu, Kind::BFloat16).forward(&x).unwrap());
+        // bf16 keeps 8 bits of mantissa: every token within a few parts in a hundred.
+        let cos = Tensor::cosine_similarity(&a, &b, -1, 1e-8).min().double_value(&[]);
+        assert!(cos > 0.995, "worst token's cosine {cos}");
+        let rel = ((&a - &b).norm() / a.norm()).double_value(&[]);
+        assert!(rel < 0.03, "relative error {rel}");
     }
 
     #[test]
