@@ -106,6 +106,26 @@ fn checkpoint_numbers_and_keys_are_checked_at_load() {
 }
 
 #[test]
+fn a_plan_rate_is_checked_at_load_and_inspect_says_how_often_a_policy_plans() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = checkpoint(dir.path(), "plans");
+    let (code, text) = run(&["inspect", ck.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("runtime: plans as often as its step allows in real time"), "{text}");
+    let f = ck.join("policy.toml");
+    let toml = std::fs::read_to_string(&f).unwrap();
+    assert!(!toml.contains("[runtime]"), "{toml}");
+    std::fs::write(&f, format!("{toml}\n[runtime]\nplan_hz = 0.0\n")).unwrap();
+    refused(&["inspect", ck.to_str().unwrap()], &["policy.toml", "plan_hz = 0", "plans a second"]);
+    std::fs::write(&f, format!("{toml}\n[runtime]\nplan_hz = 30.0\n")).unwrap();
+    let (code, text) = run(&["inspect", ck.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("runtime: plans 30 a second ([runtime] plan_hz)"), "{text}");
+    // A rate whose plans do not fall on whole ticks, for this window at 30 fps.
+    refused(&["trial", "--checkpoint", ck.to_str().unwrap(), "--runs", "1", "--plan-hz", "7"], &["--plan-hz 7", "plans a second must be one of 30"]);
+}
+
+#[test]
 fn a_checkpoint_trained_with_frame_statistics_refuses_to_load_without_them() {
     let dir = tempfile::tempdir().unwrap();
     let ck = checkpoint(dir.path(), "ck");

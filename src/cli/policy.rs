@@ -244,7 +244,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
             "parameters": {"frozen": frozen, "trainable": trainable},
             "stats": t.stats, "training": t.training, "metrics": t.metrics,
             "goal_normalised": t.goal_stats.is_some(), "frames_normalised": p.head.p.frame_norm.is_some(),
-            "position_stats": t.position_stats,
+            "position_stats": t.position_stats, "runtime": t.runtime,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
@@ -283,6 +283,13 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
         }
         EncoderSource::Truth { version, config, .. } => println!("encoder: the simulator's ground truth (layout {version}, {} tokens of {}): lockstep trials on the simulated rig only", config.tokens(), config.dim),
     }
+    let r = &t.runtime;
+    let plans = match r.plan_hz {
+        Some(hz) => format!("plans {hz} a second ([runtime] plan_hz)"),
+        None => "plans as often as its step allows in real time (measured at load), at the window's rate in lockstep".to_string(),
+    };
+    let precision = r.precision.map_or("f32".to_string(), |p| format!("{p:?}").to_lowercase());
+    println!("runtime: {plans}; {precision}{}", r.ensemble.map(|m| format!("; ensemble {m}")).unwrap_or_default());
     println!("parameters: frozen {frozen}, trainable {trainable}");
     println!("stats: mean {:?}  std {:?}", t.stats.mean, t.stats.std);
     match (&t.position_stats, c.positions) {
