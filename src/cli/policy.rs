@@ -288,7 +288,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
         Some(hz) => format!("plans {hz} a second ([runtime] plan_hz)"),
         None => "plans as often as its step allows in real time (measured at load), at the window's rate in lockstep".to_string(),
     };
-    let precision = r.precision.map_or("f32".to_string(), |p| format!("{p:?}").to_lowercase());
+    let precision = r.precision.unwrap_or(crate::policy::Precision::F32).name();
     println!("runtime: {plans}; {precision}{}", r.ensemble.map(|m| format!("; ensemble {m}")).unwrap_or_default());
     println!("parameters: frozen {frozen}, trainable {trainable}");
     println!("stats: mean {:?}  std {:?}", t.stats.mean, t.stats.std);
@@ -369,7 +369,7 @@ fn measure_alternately<const N: usize>(what: [&str; N], precision: Precision, st
     Ok(std::array::from_fn(|i| {
         let t = &mut t[i];
         let [p50_ms, p99_ms] = crate::stats::percentiles(t.clone(), [50.0, 99.0]);
-        let r = Row { what: what[i].into(), precision: format!("{precision:?}").to_lowercase(), steps: t.len(), p50_ms, p99_ms };
+        let r = Row { what: what[i].into(), precision: precision.name().into(), steps: t.len(), p50_ms, p99_ms };
         // Progress on stderr: a paper-size run takes minutes.
         eprintln!("  {} {}: p50 {:.2} ms, p99 {:.2} ms", r.what, r.precision, r.p50_ms, r.p99_ms);
         r
@@ -439,7 +439,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         let floor_ms = enc_cfg.flops() / rate * 1e3;
         eprintln!("  {prec:?}: {:.0} GFLOP/s at that shape; the encoder's {:.2} GFLOP take at least {floor_ms:.1} ms at that rate", rate / 1e9, enc_cfg.flops() / 1e9);
         rows.push(gemm);
-        rows.push(Row { what: "encoder floor at that rate (its FLOPs / the product's rate)".into(), precision: format!("{prec:?}").to_lowercase(), steps: 0, p50_ms: floor_ms, p99_ms: floor_ms });
+        rows.push(Row { what: "encoder floor at that rate (its FLOPs / the product's rate)".into(), precision: prec.name().into(), steps: 0, p50_ms: floor_ms, p99_ms: floor_ms });
         // And at a large square product's rate (2048 cubed): the machine's
         // best, not only the encoder's shape.
         let big = 2048i64;
@@ -453,7 +453,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         let large_floor_ms = enc_cfg.flops() / large_rate * 1e3;
         eprintln!("  {prec:?}: {:.0} GFLOP/s at 2048 cubed; the encoder takes at least {large_floor_ms:.1} ms at that rate", large_rate / 1e9);
         rows.push(large);
-        rows.push(Row { what: "encoder floor at the 2048-cubed rate".into(), precision: format!("{prec:?}").to_lowercase(), steps: 0, p50_ms: large_floor_ms, p99_ms: large_floor_ms });
+        rows.push(Row { what: "encoder floor at the 2048-cubed rate".into(), precision: prec.name().into(), steps: 0, p50_ms: large_floor_ms, p99_ms: large_floor_ms });
         for _ in 0..n {
             core.push_frames(&[(&frame, TickState::new(JoystickState::new(0.5, 0.0, 0.1), Default::default()))])?;
         }
@@ -506,7 +506,7 @@ pub fn bench(c: BenchCommand) -> anyhow::Result<()> {
         }
         let per_step = (crate::stats::minor_page_faults() - before) as f64 / k as f64;
         eprintln!("  {prec:?}: {per_step:.0} page faults per engine step (new memory touched), over {k} steps");
-        rows.push(Row { what: "page faults per engine step (new memory touched)".into(), precision: format!("{prec:?}").to_lowercase(), steps: k, p50_ms: per_step, p99_ms: per_step });
+        rows.push(Row { what: "page faults per engine step (new memory touched)".into(), precision: prec.name().into(), steps: k, p50_ms: per_step, p99_ms: per_step });
         let window = x.repeat([n, 1, 1, 1]);
         rows.push(measure("plain step (encode whole window + plain head)", prec, a.plain_steps, || {
             let mut ts = Vec::new();

@@ -90,7 +90,7 @@ impl Pilot for EnginePilot {
         let e = &self.engine;
         let hz = e.fps * e.spacing as f64;
         let why = match e.step_ms {
-            Some(ms) => format!("its step {ms:.0} ms at load, {}; [runtime] plan_hz fixes it", format!("{:?}", e.precision).to_lowercase()),
+            Some(ms) => format!("its step {ms:.0} ms at load, {}; [runtime] plan_hz fixes it", e.precision.name()),
             None => "[runtime] plan_hz".to_string(),
         };
         Some(format!("plans {hz:.1} a second ({why})"))

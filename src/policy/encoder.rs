@@ -241,11 +241,12 @@ struct Block {
     norm1: (Tensor, Tensor),
     qkv: (Tensor, Tensor),
     proj: (Tensor, Tensor),
-    ls1: Tensor,
+    /// The layer scales; None where `to` folded them into the product before.
+    ls1: Option<Tensor>,
     norm2: (Tensor, Tensor),
     fc1: (Tensor, Tensor),
     fc2: (Tensor, Tensor),
-    ls2: Tensor,
+    ls2: Option<Tensor>,
 }
 
 /// The frozen encoder, ready to run.
@@ -425,7 +426,7 @@ impl Encoder {
         let blocks = (0..config.depth)
             .map(|i| {
                 let b = |s: &str| format!("blocks.{i}.{s}");
-                Block { norm1: pair(&b("norm1")), qkv: pair(&b("attn.qkv")), proj: pair(&b("attn.proj")), ls1: get(&b("ls1.gamma")), norm2: pair(&b("norm2")), fc1: pair(&b("mlp.fc1")), fc2: pair(&b("mlp.fc2")), ls2: get(&b("ls2.gamma")) }
+                Block { norm1: pair(&b("norm1")), qkv: pair(&b("attn.qkv")), proj: pair(&b("attn.proj")), ls1: Some(get(&b("ls1.gamma"))), norm2: pair(&b("norm2")), fc1: pair(&b("mlp.fc1")), fc2: pair(&b("mlp.fc2")), ls2: Some(get(&b("ls2.gamma"))) }
             })
             .collect();
         Ok(Encoder { config, interpolation, cls: get("cls_token"), pos, patch: pair("patch_embed.proj"), blocks, norm: pair("norm"), weights: w, device, kind: Kind::Float, truth: false })
@@ -437,22 +438,22 @@ impl Encoder {
         let p = |t: &(Tensor, Tensor)| (c(&t.0), c(&t.1));
         let split = splits_attention(kind, device);
         let block = |b: &Block| {
-            if !split {
-                return Block { norm1: p(&b.norm1), qkv: p(&b.qkv), proj: p(&b.proj), ls1: c(&b.ls1), norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&b.fc2), ls2: c(&b.ls2) };
-            }
+            let (Some(ls1), Some(ls2), true) = (&b.ls1, &b.ls2, split) else {
+                return Block { norm1: p(&b.norm1), qkv: p(&b.qkv), proj: p(&b.proj), ls1: b.ls1.as_ref().map(c), norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&b.fc2), ls2: b.ls2.as_ref().map(c) };
+            };
             // bf16 on a CPU: attention's 1/sqrt(head width) folded into the
             // query rows of qkv, and each layer scale into the product before
             // it (in f32, then rounded once), so that no pass over the tokens
-            // only multiplies. `forward` then skips them.
+            // only multiplies.
             let _g = tch::no_grad_guard();
             let dim = self.config.dim;
             let scale = 1.0 / ((dim / self.config.heads) as f64).sqrt();
             let f = |t: &Tensor| t.to_kind(Kind::Float);
             let q_rows = Tensor::cat(&[Tensor::full([dim], scale, (Kind::Float, b.qkv.1.device())), Tensor::ones([2 * dim], (Kind::Float, b.qkv.1.device()))], 0);
             let qkv = (f(&b.qkv.0) * q_rows.unsqueeze(1), f(&b.qkv.1) * &q_rows);
-            let proj = (f(&b.proj.0) * f(&b.ls1).unsqueeze(1), f(&b.proj.1) * f(&b.ls1));
-            let fc2 = (f(&b.fc2.0) * f(&b.ls2).unsqueeze(1), f(&b.fc2.1) * f(&b.ls2));
-            Block { norm1: p(&b.norm1), qkv: p(&qkv), proj: p(&proj), ls1: c(&b.ls1.ones_like()), norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&fc2), ls2: c(&b.ls2.ones_like()) }
+            let proj = (f(&b.proj.0) * f(ls1).unsqueeze(1), f(&b.proj.1) * f(ls1));
+            let fc2 = (f(&b.fc2.0) * f(ls2).unsqueeze(1), f(&b.fc2.1) * f(ls2));
+            Block { norm1: p(&b.norm1), qkv: p(&qkv), proj: p(&proj), ls1: None, norm2: p(&b.norm2), fc1: p(&b.fc1), fc2: p(&fc2), ls2: None }
         };
         Encoder {
             config: self.config,
@@ -542,10 +543,16 @@ impl Encoder {
                 Tensor::scaled_dot_product_attention::<Tensor>(&qkv.get(0), &qkv.get(1), &qkv.get(2), None, 0.0, false, None, false)
             };
             let a = a.transpose(1, 2).reshape([b, n, c.dim]).linear(&blk.proj.0, Some(&blk.proj.1));
-            t = if split { t + a } else { t + a * &blk.ls1 };
+            t = match &blk.ls1 {
+                Some(ls) => t + a * ls,
+                None => t + a,
+            };
             let y = t.layer_norm([c.dim], Some(&blk.norm2.0), Some(&blk.norm2.1), LN_EPS, false);
             let y = y.linear(&blk.fc1.0, Some(&blk.fc1.1)).gelu("none").linear(&blk.fc2.0, Some(&blk.fc2.1));
-            t = if split { t + y } else { t + y * &blk.ls2 };
+            t = match &blk.ls2 {
+                Some(ls) => t + y * ls,
+                None => t + y,
+            };
         }
         Ok(t.layer_norm([c.dim], Some(&self.norm.0), Some(&self.norm.1), LN_EPS, false).to_kind(Kind::Float))
     }
@@ -717,8 +724,8 @@ mod tests {
         // Layer scales away from 1, so that folding them matters.
         let mut e = e;
         for b in &mut e.blocks {
-            b.ls1 = b.ls1.rand_like() + 0.5;
-            b.ls2 = b.ls2.rand_like() * 2.0;
+            b.ls1 = b.ls1.as_ref().map(|t| t.rand_like() + 0.5);
+            b.ls2 = b.ls2.as_ref().map(|t| t.rand_like() * 2.0);
         }
         let x = Tensor::randn([2, 3, 56, 56], (Kind::Float, Device::Cpu));
         let (a, b) = (e.forward(&x).unwrap(), e.to(Device::Cpu, Kind::BFloat16).forward(&x).unwrap());

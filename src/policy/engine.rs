@@ -24,6 +24,16 @@ pub enum Precision {
     Bf16,
 }
 
+impl Precision {
+    /// Its name as flags and policy.toml write it (`f32`, `bf16`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
 /// Whether this CPU computes bf16 natively (AVX512-BF16 or AMX on x86, BF16 on arm64).
 pub fn cpu_has_bf16() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -187,11 +197,15 @@ impl EngineCore {
     }
 
     /// Plans `spacing` times per window frame: the ring is made again for
-    /// `seq_len * spacing` frames, and the window starts empty.
+    /// `seq_len * spacing` frames where that changes it, and the window
+    /// starts empty (the next frame fills every slot).
     pub fn set_spacing(&mut self, spacing: usize) {
         let spacing = spacing.max(1);
-        let (ring, normed, states) = Ring::empty(&self.config, spacing, self.input.width(), (self.kind, self.device));
-        (self.ring, self.normed, self.states, self.spacing, self.newest, self.pushed) = (ring, normed, states, spacing, 0, 0);
+        if spacing != self.spacing {
+            let (ring, normed, states) = Ring::empty(&self.config, spacing, self.input.width(), (self.kind, self.device));
+            (self.ring, self.normed, self.states, self.spacing) = (ring, normed, states, spacing);
+        }
+        (self.newest, self.pushed) = (0, 0);
     }
 
     /// Slots in the ring.
