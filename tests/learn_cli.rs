@@ -284,3 +284,121 @@ fn a_perception_records_its_anatomies_and_a_head_on_them_is_told() {
     let out = ok(&["train", "--data", d, "--split", "anatomy", "--preset", "demo", "--encoder", &enc, "--window-stride", "16", "--val-stride", "32", "--threads", "2", "--epochs", "1", "--out", tmp.path().join("head").to_str().unwrap()]);
     assert!(out.contains("note: 3 of the head's training anatomies (0..2) also trained the perception"), "{out}");
 }
+
+/// A recipe (manual/recipes.md): the steps it stands for run in order into
+/// its folder; a flag overrides its key, and its first training is the one
+/// the same flags train; a killed recipe resumes at its step; the seeds that
+/// report choose nothing; the policy carries its recipe.
+#[test]
+fn a_recipe_trains_as_its_flags_do_chooses_on_its_own_seeds_and_resumes_after_a_kill() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let d = data.to_str().unwrap();
+    ok(&["sim", "generate", "--episodes", "2", "--targets", "P1", "--seed", "3", "--out", d]);
+    let flags = tmp.path().join("flags");
+    ok(&["train", "--data", d, "--split", "episode", "--preset", "small", "--window-stride", "4", "--val-stride", "4", "--threads", "2", "--epochs", "2", "--lr", "2e-3", "--out", flags.to_str().unwrap()]);
+
+    let recipe = tmp.path().join("tour.toml");
+    let text = r#"
+name = "test tour"
+[data]
+split = "episode"
+[[data.generate]]
+episodes = 2
+targets = "P1"
+seed = 3
+[model]
+preset = "small"
+[schedule]
+epochs = 1
+lr = 2e-3
+window_stride = 4
+val-stride = 4
+[[round]]
+rollouts = [{ targets = "missed", runs = 1, seed = 101, timeout_s = 2 }]
+train = { epochs = 1 }
+average = true
+[choose]
+seeds = [7]
+targets = "P1"
+timeout_s = 2
+[report]
+seeds = [301]
+runs = 1
+targets = "P1"
+timeout_s = 2
+"#;
+    std::fs::write(&recipe, text).unwrap();
+    let r = recipe.to_str().unwrap();
+    let work = tmp.path().join("work");
+    let w = work.to_str().unwrap();
+    // Killed while it trains its base: it resumes there, the steps before it not run again.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["train", "--recipe", r, "--out", w, "--epochs", "2"]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let state = work.join("recipe-state.json");
+    let t0 = std::time::Instant::now();
+    while !std::fs::read_to_string(&state).is_ok_and(|s| s.contains("gen-1")) && t0.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!work.join("policy").exists(), "killed before its end");
+    let (good, out, err) = cathnav(&["train", "--recipe", r, "--out", w, "--epochs", "2"]);
+    assert!(good, "{out}\n{err}");
+    assert!(err.contains("step 1 of ") && err.contains("gen-1: done"), "the demonstrations are not made again:\n{err}");
+    // The override (--epochs 2 over the recipe's 1) reached the base, which the same flags trained alike.
+    let weights = |dir: &Path| std::fs::read(dir.join("policy.safetensors")).unwrap();
+    assert!(weights(&work.join("base")) == weights(&flags), "a recipe and the flags it replaces train the same weights");
+    // Every step ran: the round's rollouts, fine-tune, average and choices, the report.
+    for dir in ["demos/r1-rollouts-1", "r1", "r1-avg", "trials/choose-base-s7", "trials/choose-r1-s7", "trials/choose-r1-avg-s7", "report/lockstep-s301", "policy"] {
+        assert!(work.join(dir).is_dir(), "{dir} is missing");
+    }
+    // The seeds that choose never report and those that report never choose.
+    let st: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    let choices = st["choices"].as_array().unwrap();
+    assert_eq!(choices.len(), 1, "{st}");
+    assert_eq!(choices[0]["seeds"], serde_json::json!([7]));
+    assert!(!std::fs::read_dir(work.join("trials")).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().contains("s301")), "a reporting seed chose");
+    let report = std::fs::read_to_string(work.join("report.md")).unwrap();
+    assert!(report.contains("Seeds that choose: 7") && report.contains("Seeds that report: 301") && report.contains("| r1 | 7 | r1-avg |"), "{report}");
+    assert!(report.contains("lockstep, seeds 301:") && report.contains("of 1 runs reached"), "{report}");
+    // The policy carries its recipe, as resolved (the override in it); inspect says so.
+    let kept = std::fs::read_to_string(work.join("policy/recipe.toml")).unwrap();
+    assert!(kept.contains("epochs = 2"), "{kept}");
+    let out = ok(&["inspect", work.join("policy").to_str().unwrap()]);
+    assert!(out.contains("recipe: test tour") && out.contains("chosen on seeds 7; reported on seeds 301"), "{out}");
+    // Run once more: nothing to do; with another override it is another recipe, refused.
+    let (good, _, err) = cathnav(&["train", "--recipe", r, "--out", w, "--epochs", "2"]);
+    assert!(good && !err.contains("so far"), "{err}");
+    let (good, _, err) = cathnav(&["train", "--recipe", r, "--out", w]);
+    assert!(!good && err.contains("another recipe") && err.contains("epochs"), "{err}");
+
+    // A real rig's round: a recipe that starts from a policy and trains on
+    // recorded folders (the console's takeovers), with nothing to choose or report.
+    let rig = tmp.path().join("rig.toml");
+    let start = work.join("policy");
+    std::fs::write(
+        &rig,
+        format!("name = \"rig\"\nstart = \"{}\"\n[data]\nsplit = \"episode\"\n[model]\npreset = \"small\"\n[schedule]\nwindow_stride = 4\nval_stride = 4\n[[round]]\nrecorded = [\"{d}\"]\ntrain = {{ epochs = 1 }}\n", start.display()),
+    )
+    .unwrap();
+    let rig_out = tmp.path().join("rig");
+    let (good, out, err) = cathnav(&["train", "--recipe", rig.to_str().unwrap(), "--out", rig_out.to_str().unwrap()]);
+    assert!(good, "{out}\n{err}");
+    assert!(std::fs::read_link(rig_out.join("demos/r1-rec-1")).is_ok_and(|l| l == std::fs::canonicalize(&data).unwrap()), "the recorded folder is linked in");
+    let toml = std::fs::read_to_string(rig_out.join("policy/policy.toml")).unwrap();
+    assert!(toml.contains(&format!("init = \"{}\"", start.display())), "the round fine-tuned the start: {toml}");
+    assert!(!rig_out.join("report").exists() && std::fs::read_to_string(rig_out.join("report.md")).unwrap().contains("Seeds that report: none"));
+
+    // A reporting seed that chooses is refused before anything runs, naming the file.
+    let bad = tmp.path().join("bad.toml");
+    std::fs::write(&bad, text.replace("seeds = [301]", "seeds = [7]")).unwrap();
+    let fresh = tmp.path().join("fresh");
+    let (good, _, err) = cathnav(&["train", "--recipe", bad.to_str().unwrap(), "--out", fresh.to_str().unwrap()]);
+    assert!(!good && err.contains("bad.toml") && err.contains("[report] seed 7 is also a choosing seed"), "{err}");
+    assert!(!fresh.exists());
+    // A key a command does not have is named with its table, before anything runs.
+    std::fs::write(&bad, text.replace("timeout_s = 2\n[report]", "timeout_s = 2\nwings = 3\n[report]")).unwrap();
+    let (good, _, err) = cathnav(&["train", "--recipe", bad.to_str().unwrap(), "--out", fresh.to_str().unwrap()]);
+    assert!(!good && err.contains("bad.toml") && err.contains("[choose]") && err.contains("`wings`"), "{err}");
+    assert!(!fresh.exists());
+}

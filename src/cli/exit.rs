@@ -59,6 +59,7 @@ pub fn is_bad_input(e: &anyhow::Error) -> bool {
             || c.downcast_ref::<PolicyError>().is_some_and(PolicyError::is_bad_input)
             || c.downcast_ref::<crate::output::OutputError>().is_some_and(crate::output::OutputError::is_bad_input)
             || c.is::<ConfigError>()
+            || c.is::<crate::learn::recipe::RecipeError>()
             || c.is::<crate::rig::BadTargets>()
             || c.is::<crate::rig::BadTarget>()
             || c.downcast_ref::<SimError>().is_some_and(SimError::is_bad_input)

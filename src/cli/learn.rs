@@ -349,10 +349,16 @@ fn gcd(a: u64, b: u64) -> u64 {
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
+    /// A training recipe (TOML; manual/recipes.md): the data, the model, the
+    /// losses, the schedule, the DAgger rounds, the seeds that choose and
+    /// those that report, run step by step into --out (a killed one resumes
+    /// there). Flags beside it override its keys.
+    #[arg(long, value_name = "FILE")]
+    pub recipe: Option<PathBuf>,
     #[command(flatten)]
-    pub data: DataArgs,
-    #[arg(long, value_enum)]
-    pub split: SplitKind,
+    pub data: TrainDataArgs,
+    #[arg(long, value_enum, required_unless_present = "recipe")]
+    pub split: Option<SplitKind>,
     /// paper (the paper's head, ViT-S/14 tokens), demo (CPU real-time), small (tests).
     #[arg(long, default_value = "demo")]
     pub preset: String,
@@ -523,6 +529,29 @@ pub struct TrainArgs {
     /// *Bifurcation weighting*
     #[arg(long, default_value_t = 1.0)]
     pub bifurcation_weight: f64,
+    /// With --recipe: the flags given on the command line (their ids and
+    /// raw values), which override the recipe's keys.
+    #[arg(skip)]
+    pub given: Vec<(String, Vec<String>)>,
+}
+
+/// `train`'s data flags: as `DataArgs`, but `--data` comes from the recipe where one is given.
+#[derive(clap::Args, Debug, Clone)]
+pub struct TrainDataArgs {
+    /// The dataset: a folder of recordings (`cathnav sim generate --out DIR`).
+    #[arg(long, value_name = "DIR", required_unless_present = "recipe")]
+    pub data: Option<PathBuf>,
+    /// Where feature caches live [default: DATA/.cathnav-cache].
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// Recordings that are not whole (cut short, never closed, failing
+    /// their CRC): skip them, or use what of them can be read. Either way
+    /// each is named.
+    #[arg(long, value_enum, default_value = "skip")]
+    pub damaged: Damaged,
+    /// libtorch threads, 1 to 256 (keep 1-2 on a shared machine).
+    #[arg(long, default_value_t = 2, value_parser = super::threads)]
+    pub threads: i32,
 }
 
 #[derive(clap::Args, Debug)]
@@ -719,21 +748,26 @@ pub fn cache(a: CacheArgs) -> anyhow::Result<()> {
 }
 
 pub fn train(a: TrainArgs) -> anyhow::Result<()> {
+    if a.recipe.is_some() {
+        return super::recipe::run(&a);
+    }
+    let (Some(data), Some(split)) = (a.data.data.clone(), a.split) else { super::exit::bad_input!("train needs --data DIR and --split (or --recipe FILE)") };
+    let d = DataArgs { data, cache: a.data.cache.clone(), damaged: a.data.damaged, threads: a.data.threads };
     crate::learn::keep_freed_memory();
-    tch::set_num_threads(a.data.threads.max(1));
+    tch::set_num_threads(d.threads.max(1));
     HeadConfig::preset(&a.preset)?;
     // A folder with a run to resume is train's own; anything else in it
     // (another checkpoint, recordings) is not written over without --restart.
     // A second `train` into the same folder is refused with the first's pid.
     let _out = if a.out.join(train::RESUME_DIR).join("state.json").is_file() { super::claim_library(&a.out, "--out", "trained checkpoint")? } else { super::claim_out_unless(&a.out, a.restart, "--restart", "trained checkpoint")? };
-    let ds = open_dataset(&a.data)?;
+    let ds = open_dataset(&d)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
     if let Some(dir) = src.seen_by() {
         // Two stages: the perception's own training anatomies give tokens
         // cleaner than any new one (manual/results.md, s100 and x100): figures
         // there are in-sample.
         let trained_on = crate::learn::perception::Perception::trained_on_of(dir)?;
-        let heads = ds.split_anatomies(a.split, SplitName::Train);
+        let heads = ds.split_anatomies(split, SplitName::Train);
         if let Some(both) = crate::learn::perception::trained_among(&trained_on, &heads).filter(|b| !b.is_empty()) {
             println!(
                 "note: {} of the head's training anatomies ({}) also trained the perception {}: its tokens there are cleaner than in a new anatomy, so its validation and trials there are in-sample (manual/results.md, s100 and x100)",
@@ -745,11 +779,11 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     }
     // A window at a divisor of the recordings' rate needs only its frames encoded.
     let window = train::window_of(&ds, a.window_fps, a.init.as_deref(), a.model)?;
-    let cache = open_cache(&a.data, &ds, &src, window.step as u64)?;
+    let cache = open_cache(&d, &ds, &src, window.step as u64)?;
     let o = TrainOptions {
-        data: a.data.data.clone(),
-        cache_root: a.data.cache.clone().unwrap_or_else(|| default_cache_root(&a.data.data)),
-        split: a.split,
+        data: d.data.clone(),
+        cache_root: d.cache.clone().unwrap_or_else(|| default_cache_root(&d.data)),
+        split,
         preset: a.preset.clone(),
         model: a.model,
         variant: a.variant,

@@ -5,6 +5,7 @@ mod console;
 pub mod exit;
 mod learn;
 mod policy;
+mod recipe;
 pub mod record;
 mod rig;
 mod runtime;
@@ -341,7 +342,16 @@ fn keep_freed_memory() {
 
 /// The command tree, every numeric flag with its range (`crate::ranges`).
 pub fn command() -> clap::Command {
-    crate::ranges::apply(<Cli as clap::CommandFactory>::command())
+    let cmd = crate::ranges::apply(<Cli as clap::CommandFactory>::command());
+    // `train --help` shows what a first training needs; the head's options
+    // and the losses' weights are a recipe's keys (manual/recipes.md), and
+    // flags still, left out of the help.
+    cmd.mut_subcommand("train", |mut c| {
+        for id in crate::learn::recipe::HIDDEN_FLAGS {
+            c = c.mut_arg(*id, |a| a.hide(true));
+        }
+        c.after_help("More keys, each also a flag: the head's options (--goal-query, --depth-waves, --mlp, ...) and the losses' weights (--takeover-weight, --history-noise, ...): manual/recipes.md, *Keys*, and manual/training.md.")
+    })
 }
 
 /// Parses a command line against `command()`: what `main` does.
@@ -350,8 +360,22 @@ where
     I: IntoIterator<Item = T>,
     T: Into<std::ffi::OsString> + Clone,
 {
-    let m = command().try_get_matches_from(args)?;
-    <Cli as clap::FromArgMatches>::from_arg_matches(&m)
+    let cmd = command();
+    let m = cmd.clone().try_get_matches_from(args)?;
+    let mut cli = <Cli as clap::FromArgMatches>::from_arg_matches(&m)?;
+    // A recipe's keys are overridden by the flags the user typed, not by every default.
+    if let Some(Command::Learn(learn::LearnCommand::Train(a))) = &mut cli.command
+        && a.recipe.is_some()
+        && let (Some(("train", tm)), Some(tc)) = (m.subcommand(), cmd.find_subcommand("train"))
+    {
+        a.given = tc
+            .get_arguments()
+            .map(|arg| arg.get_id().as_str())
+            .filter(|id| !["recipe", "out"].contains(id) && tm.value_source(id) == Some(clap::parser::ValueSource::CommandLine))
+            .map(|id| (id.to_string(), tm.get_raw(id).map(|v| v.map(|s| s.to_string_lossy().into_owned()).collect()).unwrap_or_default()))
+            .collect();
+    }
+    Ok(cli)
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {

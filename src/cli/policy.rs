@@ -245,6 +245,7 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
             "stats": t.stats, "training": t.training, "metrics": t.metrics,
             "goal_normalised": t.goal_stats.is_some(), "frames_normalised": p.head.p.frame_norm.is_some(),
             "position_stats": t.position_stats, "runtime": t.runtime,
+            "recipe": recipe_of(&a.path).and_then(|r| r.ok()).and_then(|r| serde_json::to_value(&r).ok()),
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
@@ -290,6 +291,18 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
     };
     let precision = r.precision.unwrap_or(crate::policy::Precision::F32).name();
     println!("runtime: {plans}; {precision}{}", r.ensemble.map(|m| format!("; ensemble {m}")).unwrap_or_default());
+    match recipe_of(&a.path) {
+        Some(Ok(r)) => println!(
+            "recipe: {} ({}): {} rounds; chosen on seeds {}; reported on seeds {}",
+            if r.name.is_empty() { "unnamed" } else { &r.name },
+            a.path.join(crate::learn::recipe::RECIPE_NAME).display(),
+            r.rounds.len(),
+            list(&r.choose.as_ref().map(|c| c.seeds.clone()).unwrap_or_default()),
+            list(&r.reporting_seeds())
+        ),
+        Some(Err(e)) => println!("recipe: {e}"),
+        None => {}
+    }
     println!("parameters: frozen {frozen}, trainable {trainable}");
     println!("stats: mean {:?}  std {:?}", t.stats.mean, t.stats.std);
     match (&t.position_stats, c.positions) {
@@ -309,6 +322,16 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
         println!("metric {k} = {v}");
     }
     Ok(())
+}
+
+/// The recipe that made a checkpoint (`train --recipe` copies it in), if it has one.
+fn recipe_of(dir: &std::path::Path) -> Option<Result<crate::learn::recipe::Recipe, crate::learn::recipe::RecipeError>> {
+    let p = dir.join(crate::learn::recipe::RECIPE_NAME);
+    p.is_file().then(|| crate::learn::recipe::Recipe::load(&p))
+}
+
+fn list(s: &[u64]) -> String {
+    if s.is_empty() { "none".into() } else { s.iter().map(u64::to_string).collect::<Vec<_>>().join(", ") }
 }
 
 pub fn init_policy(a: InitPolicyArgs) -> anyhow::Result<()> {

@@ -9,6 +9,7 @@ pub mod metrics;
 pub mod model;
 pub mod perception;
 pub mod plots;
+pub mod recipe;
 pub mod report;
 pub mod train;
 pub mod trial;
