@@ -118,6 +118,7 @@ pub const FLAGS: &[(&str, Range)] = &[
     ("count", whole(1, 64)),
     ("frame-step", whole(1, 60)),
     ("horizon", whole(1, 60)),
+    ("cache-step", whole(1, 60)),
     ("replan-every", whole(1, 64)),
     ("history-hold", whole(0, 1000)),
     ("depth-waves", whole(0, 12)),

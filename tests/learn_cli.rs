@@ -298,6 +298,17 @@ fn a_recipe_trains_as_its_flags_do_chooses_on_its_own_seeds_and_resumes_after_a_
     let flags = tmp.path().join("flags");
     ok(&["train", "--data", d, "--split", "episode", "--preset", "small", "--window-stride", "4", "--val-stride", "4", "--threads", "2", "--epochs", "2", "--lr", "2e-3", "--out", flags.to_str().unwrap()]);
 
+    // A window at 10 fps (every third tick) on a cache of every frame: its
+    // windows' newest frames fall between the window's frames too; a cache
+    // step that does not divide the window's is refused.
+    let fine = tmp.path().join("fine");
+    let mut args = vec!["train", "--data", d, "--split", "episode", "--preset", "small", "--window-stride", "4", "--val-stride", "4", "--epochs", "1", "--window-fps", "10", "--out", fine.to_str().unwrap()];
+    let (good, _, err) = cathnav(&[args.as_slice(), &["--cache-step", "2"]].concat());
+    assert!(!good && err.contains("--cache-step 2") && err.contains("a divisor of 3"), "{err}");
+    args.extend(["--cache-step", "1"]);
+    let (good, out, err) = cathnav(&args);
+    assert!(good && !err.contains("encodes every"), "{out}\n{err}");
+
     let recipe = tmp.path().join("tour.toml");
     let text = r#"
 name = "test tour"

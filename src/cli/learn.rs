@@ -495,6 +495,14 @@ pub struct TrainArgs {
     /// checkpoint's, else the recordings' (every frame).
     #[arg(long, value_name = "F")]
     pub window_fps: Option<f64>,
+    /// Encode every Nth frame of the recordings (a divisor of the window's
+    /// step) instead of the window's own: training windows whose newest
+    /// frame falls between the window's frames, as an engine planning
+    /// between them sees (with a --window-stride that is no multiple of the
+    /// step, e.g. 15 at a step of 12, every phase is trained). Default: the
+    /// window's step.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=60))]
+    pub cache_step: Option<u64>,
     /// With --horizon: the first command's weight in the loss against each
     /// later command's 1, so the proposal stays accurate while the rest
     /// teaches the plan.
@@ -779,7 +787,11 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     }
     // A window at a divisor of the recordings' rate needs only its frames encoded.
     let window = train::window_of(&ds, a.window_fps, a.init.as_deref(), a.model)?;
-    let cache = open_cache(&d, &ds, &src, window.step as u64)?;
+    let cache_step = a.cache_step.unwrap_or(window.step as u64);
+    if !(window.step as u64).is_multiple_of(cache_step) {
+        super::exit::bad_input!("--cache-step {cache_step}: the window's frames are {} ticks apart ({} fps of {} fps recordings); give a divisor of {}", window.step, window.fps, window.rec_fps, window.step);
+    }
+    let cache = open_cache(&d, &ds, &src, cache_step)?;
     let o = TrainOptions {
         data: d.data.clone(),
         cache_root: d.cache.clone().unwrap_or_else(|| default_cache_root(&d.data)),

@@ -181,7 +181,7 @@ pub struct Report {
 /// step with `train`'s flags: a new flag must be placed.
 pub const MODEL_KEYS: &[&str] = &["preset", "model", "variant", "encoder", "horizon", "window_fps", "mlp", "goal_relative", "goal_patches", "goal_target", "goal_norm", "positions", "depth_waves", "goal_skip", "goal_query", "restat"];
 pub const LOSS_KEYS: &[&str] = &["history_noise", "history_hold", "goal_augment", "goal_noise", "first_weight", "takeover_weight", "takeover_lead", "bifurcation_weight"];
-pub const SCHEDULE_KEYS: &[&str] = &["epochs", "batch", "lr", "new_lr", "patience", "seed", "batching", "window_stride", "val_stride", "no_preroll"];
+pub const SCHEDULE_KEYS: &[&str] = &["epochs", "batch", "lr", "new_lr", "patience", "seed", "batching", "window_stride", "val_stride", "no_preroll", "cache_step"];
 pub const DATA_KEYS: &[&str] = &["split", "damaged"];
 /// `train`'s keys the recipe sets itself (its folders, its chain of checkpoints, its threads).
 pub const RECIPE_SETS: &[&str] = &["data", "cache", "out", "init", "restart", "stop_after", "threads", "recipe"];

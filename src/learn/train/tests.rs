@@ -328,9 +328,13 @@ fn splits_stats_windows_and_resume() {
     let ahead: Vec<f32> = Vec::try_from(ahead_targets(&cache, &[w3], 8, 3).reshape([-1])).unwrap();
     assert_eq!(ahead, [ep0.states[24], ep0.states[25], ep0.states[26]].concat());
     // Its pre-roll: at rest before the episode, three ticks a frame.
+    // The cache holds every frame, so the newest frame falls at every tick,
+    // between the window's frames too (as an engine planning at each sees it).
     let pre3 = preroll_windows(&cache, &tr[..1], 8, 1, 3);
-    assert_eq!((pre3[0].next(8), pre3[1].next(8), pre3[2].next(8)), (0, 1, 4));
-    assert_eq!((pre3[2].tick(5), pre3[2].tick(6), pre3[2].tick(7)), (None, Some(0), Some(3)));
+    assert_eq!(pre3.iter().take(5).map(|w| w.next(8)).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
+    assert_eq!((pre3[4].tick(5), pre3[4].tick(6), pre3[4].tick(7)), (None, Some(0), Some(3)));
+    assert_eq!((pre3[2].tick(6), pre3[2].tick(7)), (None, Some(1)), "between the window's frames: tick 1 newest, at rest before it");
+    assert_eq!(pre3.len(), 1 + 7 * 3, "one a tick until the oldest position is recorded");
     // A window longer than its episode (8 frames a quarter of it apart)
     // has no recorded window: its ticks are all pre-roll, one window per
     // frame step up to the last frame with a tick after it.
@@ -342,7 +346,7 @@ fn splits_stats_windows_and_resume() {
     assert!(next.windows(2).skip(1).all(|p| p[1] == p[0] + q), "{next:?}");
     assert!(next.last().is_some_and(|&t| t < ep0.ticks() && t + q >= ep0.ticks()), "{next:?} of {}", ep0.ticks());
     // Every other one at a stride of two frame steps.
-    assert_eq!(preroll_windows(&cache, &tr[..1], 8, 2 * q, q).len(), all_pre.len().div_ceil(2));
+    assert_eq!(preroll_windows(&cache, &tr[..1], 8, 2 * q, q).len(), 1 + (all_pre.len() - 1).div_ceil(2));
     // With the axis positions: six numbers a tick, the last three the
     // recorded positions z-scored (the pre-roll at the first tick's).
     let ep = &cache.index.episodes[tr[0]];

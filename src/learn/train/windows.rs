@@ -44,9 +44,30 @@ impl WindowRef {
 /// episode is all pre-roll, so every episode gives the pre-roll windows
 /// whose newest frame has a tick after it, not only those longer than a
 /// window.
+///
+/// A cache finer than the window (`train --cache-step`) gives pre-roll
+/// windows whose newest frame lies between the window's frames too, every
+/// `stride` ticks (rounded up to the cache's), as an engine planning between
+/// the window's frames sees the rig's first seconds.
 pub fn preroll_windows(cache: &FeatureCache, episodes: &[usize], n: usize, stride: usize, step: usize) -> Vec<WindowRef> {
     let mut out = Vec::new();
     let step = step.max(1);
+    let align = (cache.index.frame_step.max(1) as usize).min(step);
+    if align < step {
+        let every = stride.max(1).div_ceil(align) * align;
+        for &e in episodes {
+            let ticks = cache.index.episodes[e].ticks();
+            if ticks < 2 {
+                continue;
+            }
+            // Every position at rest, then the newest frame at tick t (with a
+            // tick after it) while older positions are still before the episode.
+            out.push(WindowRef { episode: e, start: 0, pre: n, step });
+            let last = (ticks - 2).min((n.saturating_sub(1) * step).saturating_sub(1));
+            out.extend((0..=last).step_by(every).map(|t| WindowRef { episode: e, start: t % step, pre: n - 1 - t / step, step }));
+        }
+        return out;
+    }
     // `stride` counts ticks, as for the recorded windows; one frame of
     // pre-roll is `step` ticks.
     let every = stride.max(1).div_ceil(step);
