@@ -343,6 +343,10 @@ timeout_s = 2
     let r = recipe.to_str().unwrap();
     let work = tmp.path().join("work");
     let w = work.to_str().unwrap();
+    // A dry run lists the steps' commands and runs nothing.
+    let out = ok(&["train", "--recipe", r, "--out", w, "--dry-run"]);
+    assert!(out.contains("10 steps into") && out.contains("r1-rollouts-1 (rollouts): cathnav trial --checkpoint") && out.contains("(those missed on the choosing seeds)"), "{out}");
+    assert!(!work.exists(), "a dry run writes nothing");
     // Killed while it trains its base: it resumes there, the steps before it not run again.
     let mut child = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["train", "--recipe", r, "--out", w, "--epochs", "2"]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
     let state = work.join("recipe-state.json");

@@ -355,6 +355,9 @@ pub struct TrainArgs {
     /// there). Flags beside it override its keys.
     #[arg(long, value_name = "FILE")]
     pub recipe: Option<PathBuf>,
+    /// With --recipe: check it and print its steps' commands, run nothing.
+    #[arg(long, requires = "recipe")]
+    pub dry_run: bool,
     #[command(flatten)]
     pub data: TrainDataArgs,
     #[arg(long, value_enum, required_unless_present = "recipe")]

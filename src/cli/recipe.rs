@@ -29,6 +29,7 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
         match id.as_str() {
             "threads" => r.threads = raw.first().and_then(|v| v.parse().ok()).unwrap_or(r.threads),
             "restart" => bad_input!("--restart with --recipe: a recipe resumes in --out; to start it over, give a new --out (or move {} aside)", a.out.display()),
+            "dry_run" => {}
             "data" | "cache" | "init" | "stop_after" => bad_input!("--{} with --recipe: the recipe sets it ({}); leave the flag out", id.replace('_', "-"), recipe_sets(id)),
             _ => r.set(id, value_of(id, raw), file)?,
         }
@@ -36,10 +37,17 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     r.check(file)?;
     let text = r.to_toml();
     let dir = a.out.clone();
-    let _claim = claim_work(&dir, &text, file)?;
-    let mut w = Walk { dir: dir.clone(), file: file.clone(), recipe: r, dry: true, state: State::read(&dir)?, planned: Vec::new(), started: Instant::now(), round: None };
+    let _claim = if a.dry_run { None } else { Some(claim_work(&dir, &text, file)?) };
+    let mut w = Walk { dir: dir.clone(), file: file.clone(), recipe: r, dry: true, state: State::read(&dir)?, planned: Vec::new(), started: Instant::now(), round: None, shown: Vec::new() };
     // Every step's command parsed first: a bad key is named now, not hours in.
     w.walk()?;
+    if a.dry_run {
+        println!("{} ({}): {} steps into {}", if w.recipe.name.is_empty() { "the recipe" } else { &w.recipe.name }, file.display(), w.planned.len(), dir.display());
+        for (i, (id, kind, argv)) in w.shown.iter().enumerate() {
+            println!("{:>3}. {id} ({kind}): {argv}", i + 1);
+        }
+        return Ok(());
+    }
     w.dry = false;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     crate::atomic::write(&dir.join(RECIPE_NAME), &text).with_context(|| format!("writing {}", dir.join(RECIPE_NAME).display()))?;
@@ -102,6 +110,8 @@ struct Walk {
     started: Instant,
     /// The round being run, and how many there are (for the progress line).
     round: Option<(usize, usize)>,
+    /// Each step's id, kind and command, from the dry walk (for --dry-run).
+    shown: Vec<(String, &'static str, String)>,
 }
 
 impl Walk {
@@ -144,7 +154,8 @@ impl Walk {
                 let id = format!("{rn}-rollouts-{}", j + 1);
                 let (relabel, out) = (self.demos().join(&id), self.dir.join("trials").join(&id));
                 let mut t = t.clone();
-                if t.get("targets").and_then(|v| v.as_str()) == Some("missed") {
+                let missed = t.get("targets").and_then(|v| v.as_str()) == Some("missed");
+                if missed {
                     let missed = tally.as_ref().map(Tally::missed).unwrap_or_default();
                     let names = if missed.is_empty() { "all".to_string() } else { missed.iter().map(|t| t.to_string()).collect::<Vec<_>>().join(",") };
                     t.insert("targets".into(), names.into());
@@ -155,6 +166,9 @@ impl Walk {
                 let mut argv = self.trial_argv(&cur, &out, &t, &format!("round {rn} rollouts {}", j + 1))?;
                 argv.extend(["--relabel".to_string(), path(&relabel)]);
                 self.step(&id, "rollouts", argv, &[relabel, out])?;
+                if let (true, true, Some(last)) = (self.dry, missed, self.shown.last_mut()) {
+                    last.2 = last.2.replace("--targets=all", "--targets=(those missed on the choosing seeds)");
+                }
             }
             let out = self.dir.join(rn);
             let argv = self.train_argv(&out, &r.round_keys(round), Some(&cur), &format!("round {rn} train"))?;
@@ -250,6 +264,7 @@ impl Walk {
     fn copy_policy(&mut self, from: &Path, name: &str, to: &Path) -> anyhow::Result<()> {
         if self.dry {
             self.planned.push(("policy".into(), "copy"));
+            self.shown.push(("policy".into(), "copy", format!("the policy chosen last copied to {} with its recipe", to.display())));
             return Ok(());
         }
         eprintln!("recipe {}: {name} goes on: copied to {} with its recipe", self.recipe.name, to.display());
@@ -283,6 +298,7 @@ impl Walk {
         if self.dry {
             self.parse_checked(&argv, &format!("step {id} (`{}`)", shown(&argv[1..])))?;
             self.planned.push((id.to_string(), kind));
+            self.shown.push((id.to_string(), kind, shown(&argv)));
             return Ok(());
         }
         let n = self.planned.len();

@@ -184,7 +184,7 @@ pub const LOSS_KEYS: &[&str] = &["history_noise", "history_hold", "goal_augment"
 pub const SCHEDULE_KEYS: &[&str] = &["epochs", "batch", "lr", "new_lr", "patience", "seed", "batching", "window_stride", "val_stride", "no_preroll", "cache_step"];
 pub const DATA_KEYS: &[&str] = &["split", "damaged"];
 /// `train`'s keys the recipe sets itself (its folders, its chain of checkpoints, its threads).
-pub const RECIPE_SETS: &[&str] = &["data", "cache", "out", "init", "restart", "stop_after", "threads", "recipe"];
+pub const RECIPE_SETS: &[&str] = &["data", "cache", "out", "init", "restart", "stop_after", "threads", "recipe", "dry_run"];
 /// `trial`'s and `sim generate`'s keys the recipe sets itself.
 pub const STEP_SETS: &[&str] = &["checkpoint", "out", "relabel", "force", "threads", "traces"];
 
