@@ -345,7 +345,7 @@ timeout_s = 2
     let w = work.to_str().unwrap();
     // A dry run lists the steps' commands and runs nothing.
     let out = ok(&["train", "--recipe", r, "--out", w, "--dry-run"]);
-    assert!(out.contains("10 steps into") && out.contains("r1-rollouts-1 (rollouts): cathnav trial --checkpoint") && out.contains("(those missed on the choosing seeds)"), "{out}");
+    assert!(out.contains("9 steps into") && out.contains("r1-rollouts-1 (rollouts): cathnav trial --checkpoint") && out.contains("(those missed on the choosing seeds)"), "{out}");
     assert!(!work.exists(), "a dry run writes nothing");
     // Killed while it trains its base: it resumes there, the steps before it not run again.
     let mut child = Command::new(env!("CARGO_BIN_EXE_cathnav")).args(["train", "--recipe", r, "--out", w, "--epochs", "2"]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
@@ -376,6 +376,9 @@ timeout_s = 2
     let report = std::fs::read_to_string(work.join("report.md")).unwrap();
     assert!(report.contains("Seeds that choose: 7") && report.contains("Seeds that report: 301") && report.contains("| r1 | 7 | r1-avg |"), "{report}");
     assert!(report.contains("lockstep, seeds 301:") && report.contains("of 1 runs reached"), "{report}");
+    // inspect on the work folder says where the recipe stands.
+    let out = ok(&["inspect", w]);
+    assert!(out.contains("9 of 9 steps done") && out.contains("finished: the policy") && out.contains("round r1 on seeds 7: base 0 of 1") && out.contains("r1-avg goes on"), "{out}");
     // The policy carries its recipe, as resolved (the override in it); inspect says so.
     let kept = std::fs::read_to_string(work.join("policy/recipe.toml")).unwrap();
     assert!(kept.contains("epochs = 2"), "{kept}");

@@ -384,6 +384,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sim(c) => run_sim(c),
         Command::Rig(c) => rig::run(c),
         Command::Inspect(a) if a.path.join(crate::policy::checkpoint::TOML_NAME).is_file() => policy::inspect(policy::InspectArgs { path: a.path, json: a.json }),
+        Command::Inspect(a) if a.path.join(crate::learn::recipe::STATE_NAME).is_file() && !a.splits => recipe::inspect(&a.path),
         Command::Inspect(a) if a.path.is_dir() && !a.splits => {
             exit::bad_input!("{}: a folder that is not a checkpoint (no {}); for a dataset folder add --splits, for a recording give its .mcap file", a.path.display(), crate::policy::checkpoint::TOML_NAME)
         }

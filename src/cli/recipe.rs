@@ -42,9 +42,16 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     // Every step's command parsed first: a bad key is named now, not hours in.
     w.walk()?;
     if a.dry_run {
-        println!("{} ({}): {} steps into {}", if w.recipe.name.is_empty() { "the recipe" } else { &w.recipe.name }, file.display(), w.planned.len(), dir.display());
-        for (i, (id, kind, argv)) in w.shown.iter().enumerate() {
-            println!("{:>3}. {id} ({kind}): {argv}", i + 1);
+        let n = w.shown.iter().filter(|(_, k, _)| *k != "copy").count();
+        println!("{} ({}): {n} steps into {}", if w.recipe.name.is_empty() { "the recipe" } else { &w.recipe.name }, file.display(), dir.display());
+        let mut i = 0;
+        for (id, kind, argv) in &w.shown {
+            if *kind == "copy" {
+                println!("     then {argv}");
+                continue;
+            }
+            i += 1;
+            println!("{i:>3}. {id} ({kind}): {argv}");
         }
         return Ok(());
     }
@@ -56,6 +63,29 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     crate::atomic::write(&dir.join("report.md"), &report).with_context(|| format!("writing {}", dir.join("report.md").display()))?;
     println!("{report}");
     println!("the policy: {}; the report: {}", policy.display(), dir.join("report.md").display());
+    Ok(())
+}
+
+/// `cathnav inspect DIR` on a recipe's work folder: where it stands.
+pub fn inspect(dir: &Path) -> anyhow::Result<()> {
+    let file = dir.join(RECIPE_NAME);
+    let r = Recipe::load(&file)?;
+    let st = State::read(dir)?;
+    let mut w = Walk { dir: dir.to_path_buf(), file: file.clone(), recipe: r, dry: true, state: State::default(), planned: Vec::new(), started: Instant::now(), round: None, shown: Vec::new() };
+    w.walk()?;
+    let total: f64 = st.steps.values().map(|s| s.secs).sum();
+    // The policy's copy is no step of its own in the state (it is redone each run).
+    let steps: Vec<&(String, &str)> = w.planned.iter().filter(|(_, k)| *k != "copy").collect();
+    let done = steps.iter().filter(|(id, _)| st.steps.contains_key(id)).count();
+    println!("recipe {} ({}): {done} of {} steps done, {} of work", if w.recipe.name.is_empty() { "(unnamed)" } else { &w.recipe.name }, file.display(), steps.len(), human(total));
+    match steps.iter().find(|(id, _)| !st.steps.contains_key(id)) {
+        Some((id, kind)) => println!("next: {id} ({kind}); run the recipe's command again to go on"),
+        None => println!("finished: the policy {}, the report {}", dir.join("policy").display(), dir.join("report.md").display()),
+    }
+    for c in &st.choices {
+        let line: Vec<String> = c.candidates.iter().map(|(n, t)| format!("{n} {} of {}", t.reached(), t.runs())).collect();
+        println!("round {} on seeds {}: {}; {} goes on", c.round, seeds(&c.seeds), line.join(", "), c.chosen);
+    }
     Ok(())
 }
 
@@ -301,8 +331,10 @@ impl Walk {
             self.shown.push((id.to_string(), kind, shown(&argv)));
             return Ok(());
         }
-        let n = self.planned.len();
-        let i = self.planned.iter().position(|(p, _)| p == id).map(|i| i + 1).unwrap_or(0);
+        // The policy's copy is no step of its own (it is redone each run).
+        let steps: Vec<&String> = self.planned.iter().filter(|(_, k)| *k != "copy").map(|(p, _)| p).collect();
+        let n = steps.len();
+        let i = steps.iter().position(|p| *p == id).map(|i| i + 1).unwrap_or(0);
         let name = self.recipe.name.clone();
         if let Some(s) = self.state.steps.get(id) {
             eprintln!("recipe {name}: step {i} of {n}, {id}: done ({})", human(s.secs));
