@@ -184,7 +184,7 @@ pub struct ShowPerceptionArgs {
 
 /// Draws, on frames of anatomies the perception never saw, what it sees beside the truth.
 pub fn show_perception(a: ShowPerceptionArgs) -> anyhow::Result<()> {
-    tch::set_num_threads(a.data.threads.max(1));
+    tch::set_num_threads(a.data.with.threads.max(1));
     let _out = super::claim_out_file(&a.out, a.force, "picture")?;
     let p = crate::learn::perception::Perception::load(&a.perception, Device::Cpu)?;
     let ds = open_dataset(&a.data)?;
@@ -216,7 +216,7 @@ pub fn show_perception(a: ShowPerceptionArgs) -> anyhow::Result<()> {
 
 pub fn train_perception(a: TrainPerceptionArgs) -> anyhow::Result<()> {
     use crate::learn::perception::{self, PerceptionConfig, PerceptionTraining};
-    tch::set_num_threads(a.data.threads.max(1));
+    tch::set_num_threads(a.data.with.threads.max(1));
     let _out = super::claim_out(&a.out, a.force, "perception")?;
     let ds = open_dataset(&a.data)?;
     let config = PerceptionConfig { size: a.size, channels: a.channels, ..Default::default() };
@@ -312,6 +312,13 @@ pub struct DataArgs {
     /// The dataset: a folder of recordings (`cathnav sim generate --out DIR`).
     #[arg(long, value_name = "DIR")]
     pub data: PathBuf,
+    #[command(flatten)]
+    pub with: DataOptions,
+}
+
+/// What every dataset command takes beside its `--data`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DataOptions {
     /// Where feature caches live [default: DATA/.cathnav-cache].
     #[arg(long, value_name = "DIR")]
     pub cache: Option<PathBuf>,
@@ -552,17 +559,8 @@ pub struct TrainDataArgs {
     /// The dataset: a folder of recordings (`cathnav sim generate --out DIR`).
     #[arg(long, value_name = "DIR", required_unless_present = "recipe")]
     pub data: Option<PathBuf>,
-    /// Where feature caches live [default: DATA/.cathnav-cache].
-    #[arg(long, value_name = "DIR")]
-    pub cache: Option<PathBuf>,
-    /// Recordings that are not whole (cut short, never closed, failing
-    /// their CRC): skip them, or use what of them can be read. Either way
-    /// each is named.
-    #[arg(long, value_enum, default_value = "skip")]
-    pub damaged: Damaged,
-    /// libtorch threads, 1 to 256 (keep 1-2 on a shared machine).
-    #[arg(long, default_value_t = 2, value_parser = super::threads)]
-    pub threads: i32,
+    #[command(flatten)]
+    pub with: DataOptions,
 }
 
 #[derive(clap::Args, Debug)]
@@ -732,7 +730,7 @@ fn encoder_of(preset: &str, spec: Option<&str>) -> anyhow::Result<EncoderSource>
 
 /// The dataset's cache, encoding a frame every `frame_step` ticks (1: every frame).
 fn open_cache(d: &DataArgs, ds: &Dataset, src: &EncoderSource, frame_step: u64) -> anyhow::Result<FeatureCache> {
-    let root = d.cache.clone().unwrap_or_else(|| default_cache_root(&d.data));
+    let root = d.with.cache.clone().unwrap_or_else(|| default_cache_root(&d.data));
     let started = Instant::now();
     let c = FeatureCache::open_or_build_every(ds, &root, src, frame_step, &mut Bar(None))?;
     if frame_step > 1 {
@@ -745,12 +743,12 @@ fn open_cache(d: &DataArgs, ds: &Dataset, src: &EncoderSource, frame_step: u64) 
 /// The dataset, screened for damaged recordings as `--damaged` says.
 fn open_dataset(d: &DataArgs) -> anyhow::Result<Dataset> {
     let mut ds = Dataset::open(&d.data)?;
-    super::record::screened(&mut ds, d.damaged)?;
+    super::record::screened(&mut ds, d.with.damaged)?;
     Ok(ds)
 }
 
 pub fn cache(a: CacheArgs) -> anyhow::Result<()> {
-    tch::set_num_threads(a.data.threads.max(1));
+    tch::set_num_threads(a.data.with.threads.max(1));
     let ds = open_dataset(&a.data)?;
     let src = encoder_of(&a.preset, a.encoder.as_deref())?;
     let c = open_cache(&a.data, &ds, &src, a.frame_step)?;
@@ -763,9 +761,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         return super::recipe::run(&a);
     }
     let (Some(data), Some(split)) = (a.data.data.clone(), a.split) else { super::exit::bad_input!("train needs --data DIR and --split (or --recipe FILE)") };
-    let d = DataArgs { data, cache: a.data.cache.clone(), damaged: a.data.damaged, threads: a.data.threads };
+    let d = DataArgs { data, with: a.data.with.clone() };
     crate::learn::keep_freed_memory();
-    tch::set_num_threads(d.threads.max(1));
+    tch::set_num_threads(d.with.threads.max(1));
     HeadConfig::preset(&a.preset)?;
     // A folder with a run to resume is train's own; anything else in it
     // (another checkpoint, recordings) is not written over without --restart.
@@ -797,7 +795,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let cache = open_cache(&d, &ds, &src, cache_step)?;
     let o = TrainOptions {
         data: d.data.clone(),
-        cache_root: d.cache.clone().unwrap_or_else(|| default_cache_root(&d.data)),
+        cache_root: d.with.cache.clone().unwrap_or_else(|| default_cache_root(&d.data)),
         split,
         preset: a.preset.clone(),
         model: a.model,
@@ -860,7 +858,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
-    tch::set_num_threads(a.data.threads.max(1));
+    tch::set_num_threads(a.data.with.threads.max(1));
     // Claimed first: an evaluation of an hour is not refused at its end.
     let _out = a.out.as_deref().map(|o| super::claim_out(o, a.force, "evaluation tables")).transpose()?;
     let ds = open_dataset(&a.data)?;

@@ -297,8 +297,8 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
             if r.name.is_empty() { "unnamed" } else { &r.name },
             a.path.join(crate::learn::recipe::RECIPE_NAME).display(),
             r.rounds.len(),
-            list(&r.choose.as_ref().map(|c| c.seeds.clone()).unwrap_or_default()),
-            list(&r.reporting_seeds())
+            crate::learn::recipe::seed_list(&r.choose.as_ref().map(|c| c.seeds.clone()).unwrap_or_default()),
+            crate::learn::recipe::seed_list(&r.reporting_seeds())
         ),
         Some(Err(e)) => println!("recipe: {e}"),
         None => {}
@@ -328,10 +328,6 @@ pub fn inspect(a: InspectArgs) -> anyhow::Result<()> {
 fn recipe_of(dir: &std::path::Path) -> Option<Result<crate::learn::recipe::Recipe, crate::learn::recipe::RecipeError>> {
     let p = dir.join(crate::learn::recipe::RECIPE_NAME);
     p.is_file().then(|| crate::learn::recipe::Recipe::load(&p))
-}
-
-fn list(s: &[u64]) -> String {
-    if s.is_empty() { "none".into() } else { s.iter().map(u64::to_string).collect::<Vec<_>>().join(", ") }
 }
 
 pub fn init_policy(a: InitPolicyArgs) -> anyhow::Result<()> {

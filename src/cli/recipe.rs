@@ -38,11 +38,11 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
     let text = r.to_toml();
     let dir = a.out.clone();
     let _claim = if a.dry_run { None } else { Some(claim_work(&dir, &text, file)?) };
-    let mut w = Walk { dir: dir.clone(), file: file.clone(), recipe: r, dry: true, state: State::read(&dir)?, planned: Vec::new(), started: Instant::now(), round: None, shown: Vec::new() };
+    let mut w = Walk::dry(&dir, file, r, State::read(&dir)?);
     // Every step's command parsed first: a bad key is named now, not hours in.
     w.walk()?;
     if a.dry_run {
-        let n = w.shown.iter().filter(|(_, k, _)| *k != "copy").count();
+        let n = w.numbered().count();
         println!("{} ({}): {n} steps into {}", if w.recipe.name.is_empty() { "the recipe" } else { &w.recipe.name }, file.display(), dir.display());
         let mut i = 0;
         for (id, kind, argv) in &w.shown {
@@ -70,12 +70,11 @@ pub fn run(a: &TrainArgs) -> anyhow::Result<()> {
 pub fn inspect(dir: &Path) -> anyhow::Result<()> {
     let file = dir.join(RECIPE_NAME);
     let r = Recipe::load(&file)?;
-    let st = State::read(dir)?;
-    let mut w = Walk { dir: dir.to_path_buf(), file: file.clone(), recipe: r, dry: true, state: State::default(), planned: Vec::new(), started: Instant::now(), round: None, shown: Vec::new() };
+    let mut w = Walk::dry(dir, &file, r, State::read(dir)?);
     w.walk()?;
+    let st = &w.state;
     let total: f64 = st.steps.values().map(|s| s.secs).sum();
-    // The policy's copy is no step of its own in the state (it is redone each run).
-    let steps: Vec<&(String, &str)> = w.planned.iter().filter(|(_, k)| *k != "copy").collect();
+    let steps: Vec<&(String, &str)> = w.numbered().collect();
     let done = steps.iter().filter(|(id, _)| st.steps.contains_key(id)).count();
     println!("recipe {} ({}): {done} of {} steps done, {} of work", if w.recipe.name.is_empty() { "(unnamed)" } else { &w.recipe.name }, file.display(), steps.len(), human(total));
     match steps.iter().find(|(id, _)| !st.steps.contains_key(id)) {
@@ -84,7 +83,7 @@ pub fn inspect(dir: &Path) -> anyhow::Result<()> {
     }
     for c in &st.choices {
         let line: Vec<String> = c.candidates.iter().map(|(n, t)| format!("{n} {} of {}", t.reached(), t.runs())).collect();
-        println!("round {} on seeds {}: {}; {} goes on", c.round, seeds(&c.seeds), line.join(", "), c.chosen);
+        println!("round {} on seeds {}: {}; {} goes on", c.round, recipe::seed_list(&c.seeds), line.join(", "), c.chosen);
     }
     Ok(())
 }
@@ -145,6 +144,17 @@ struct Walk {
 }
 
 impl Walk {
+    /// A walk that parses every step's command and runs none (`dry` off runs them).
+    fn dry(dir: &Path, file: &Path, recipe: Recipe, state: State) -> Walk {
+        Walk { dir: dir.to_path_buf(), file: file.to_path_buf(), recipe, dry: true, state, planned: Vec::new(), started: Instant::now(), round: None, shown: Vec::new() }
+    }
+
+    /// The planned steps that count: the policy's copy is no step of its
+    /// own (it is redone each run, and the state does not keep it).
+    fn numbered(&self) -> impl Iterator<Item = &(String, &'static str)> {
+        self.planned.iter().filter(|(_, k)| *k != "copy")
+    }
+
     fn demos(&self) -> PathBuf {
         self.dir.join("demos")
     }
@@ -223,7 +233,7 @@ impl Walk {
                 self.state.choices.retain(|x| x.round != *rn);
                 self.state.choices.push(c);
                 self.state.write(&self.dir).with_context(|| format!("writing {}", self.dir.join(recipe::STATE_NAME).display()))?;
-                eprintln!("recipe {}: round {rn} chose {n} ({} of {} on seeds {})", self.recipe.name, t.reached(), t.runs(), seeds(&choose.seeds));
+                eprintln!("recipe {}: round {rn} chose {n} ({} of {} on seeds {})", self.recipe.name, t.reached(), t.runs(), recipe::seed_list(&choose.seeds));
             }
             (cur, name, tally) = (p, n, Some(t));
         }
@@ -331,10 +341,8 @@ impl Walk {
             self.shown.push((id.to_string(), kind, shown(&argv)));
             return Ok(());
         }
-        // The policy's copy is no step of its own (it is redone each run).
-        let steps: Vec<&String> = self.planned.iter().filter(|(_, k)| *k != "copy").map(|(p, _)| p).collect();
-        let n = steps.len();
-        let i = steps.iter().position(|p| *p == id).map(|i| i + 1).unwrap_or(0);
+        let n = self.numbered().count();
+        let i = self.numbered().position(|(p, _)| p == id).map(|i| i + 1).unwrap_or(0);
         let name = self.recipe.name.clone();
         if let Some(s) = self.state.steps.get(id) {
             eprintln!("recipe {name}: step {i} of {n}, {id}: done ({})", human(s.secs));
@@ -345,7 +353,7 @@ impl Walk {
                 std::fs::remove_dir_all(p).with_context(|| format!("removing {} (a step cut short)", p.display()))?;
             }
         }
-        let left: Vec<&str> = self.planned.iter().filter(|(p, _)| !self.state.steps.contains_key(p)).map(|(_, k)| *k).filter(|k| *k != "copy").collect();
+        let left: Vec<&str> = self.numbered().filter(|(p, _)| !self.state.steps.contains_key(p)).map(|(_, k)| *k).collect();
         let (secs, unknown) = self.state.left(&left);
         let eta = match (self.state.steps.is_empty(), unknown) {
             (true, _) => "time left not yet known".to_string(),
@@ -441,9 +449,9 @@ impl Walk {
         let _ = writeln!(
             md,
             "- Seeds that choose: {} ([choose]); the demonstrations' and rollouts' seeds: {}.\n- Seeds that report: {}; they chose nothing (the recipe refuses a reporting seed that is any of the above).\n",
-            if choosing.is_empty() { "none (each round's fine-tune goes on)".into() } else { seeds(&choosing) },
-            seeds(&r.choosing_seeds().into_iter().map(|(s, _)| s).filter(|s| !choosing.contains(s)).collect::<Vec<_>>()),
-            if r.reporting_seeds().is_empty() { "none ([report] is not set)".into() } else { seeds(&r.reporting_seeds()) }
+            if choosing.is_empty() { "none (each round's fine-tune goes on)".into() } else { recipe::seed_list(&choosing) },
+            recipe::seed_list(&r.choosing_seeds().into_iter().map(|(s, _)| s).filter(|s| !choosing.contains(s)).collect::<Vec<_>>()),
+            if r.reporting_seeds().is_empty() { "none ([report] is not set)".into() } else { recipe::seed_list(&r.reporting_seeds()) }
         );
         let _ = writeln!(md, "## Steps\n\n| Step | Kind | Minutes |\n|---|---|---:|");
         for (id, kind) in &self.planned {
@@ -455,7 +463,7 @@ impl Walk {
             let _ = writeln!(md, "\n## Choices, on the choosing seeds\n\n| Round | Seeds | Candidate | Reached | Hand-backs | Goes on |\n|---|---|---|---:|---:|---|");
             for c in &self.state.choices {
                 for (n, t) in &c.candidates {
-                    let _ = writeln!(md, "| {} | {} | {n} | {} of {} | {} | {} |", c.round, seeds(&c.seeds), t.reached(), t.runs(), t.handbacks, if *n == c.chosen { "yes" } else { "" });
+                    let _ = writeln!(md, "| {} | {} | {n} | {} of {} | {} | {} |", c.round, recipe::seed_list(&c.seeds), t.reached(), t.runs(), t.handbacks, if *n == c.chosen { "yes" } else { "" });
                 }
             }
         }
@@ -471,7 +479,8 @@ impl Walk {
                     md.push('\n');
                 }
                 if !list.is_empty() {
-                    let _ = writeln!(md, "**{mode}, seeds {}: {} of {} runs reached their target ({:.1} %), {} hand-backs**\n", seeds(list), all.reached(), all.runs(), 100.0 * all.reached() as f64 / all.runs().max(1) as f64, all.handbacks);
+                    let _ =
+                        writeln!(md, "**{mode}, seeds {}: {} of {} runs reached their target ({:.1} %), {} hand-backs**\n", recipe::seed_list(list), all.reached(), all.runs(), 100.0 * all.reached() as f64 / all.runs().max(1) as f64, all.handbacks);
                 }
             }
         }
@@ -499,10 +508,6 @@ fn human(secs: f64) -> String {
 
 fn path(p: &Path) -> String {
     p.display().to_string()
-}
-
-fn seeds(s: &[u64]) -> String {
-    if s.is_empty() { "none".into() } else { s.iter().map(u64::to_string).collect::<Vec<_>>().join(", ") }
 }
 
 /// A command as the user would type it.

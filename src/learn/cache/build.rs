@@ -21,14 +21,12 @@ pub(super) fn build(ds: &Dataset, contents: &[String], dir: &Path, key: &str, so
     let keep = index.episodes.iter().zip(&ds.episodes).take_while(|(c, e)| c.episode_id == e.meta.episode_id && c.path.file_name() == e.path.file_name()).count();
     index.episodes.truncate(keep);
     let tokens_path = dir.join(TOKENS_NAME);
-    let mut w = Tokens { encoder, perception, p, d, frame_step, out: None, path: tokens_path.clone() };
-    let frame_bytes = w.frame_bytes();
     let done_frames: u64 = index.episodes.iter().map(|e| e.frames).sum();
     let mut out = OpenOptions::new().create(true).write(true).truncate(false).open(&tokens_path).map_err(|e| LearnError::write(&tokens_path, format!("cannot open: {e}")))?;
-    out.set_len(done_frames * frame_bytes).map_err(|e| LearnError::file(&tokens_path, format!("cannot resize: {e}")))?;
+    out.set_len(done_frames * frame_bytes(p, d)).map_err(|e| LearnError::file(&tokens_path, format!("cannot resize: {e}")))?;
     use std::io::Seek;
     out.seek(std::io::SeekFrom::End(0)).map_err(|e| LearnError::file(&tokens_path, format!("cannot seek: {e}")))?;
-    w.out = Some(out);
+    let mut w = Tokens { encoder, perception, p, d, frame_step, out, path: tokens_path };
     // Ticks are a good estimate of frames (one each) and need no decoding.
     let total: u64 = done_frames + ds.episodes[keep..].len() as u64 * 500 / frame_step;
     progress.start(total.max(done_frames), done_frames);
@@ -54,28 +52,23 @@ struct Tokens {
     p: i64,
     d: i64,
     frame_step: u64,
-    out: Option<std::fs::File>,
+    out: std::fs::File,
     path: PathBuf,
 }
 
+/// A frame's tokens in the file: float16.
+fn frame_bytes(p: i64, d: i64) -> u64 {
+    (p * d) as u64 * 2
+}
+
 impl Tokens {
-    fn frame_bytes(&self) -> u64 {
-        (self.p * self.d) as u64 * 2
-    }
-
-    fn file(&mut self) -> Result<&mut std::fs::File> {
-        let path = self.path.clone();
-        self.out.as_mut().ok_or_else(|| LearnError::write(path, "not open"))
-    }
-
     /// Tokens in float16, appended.
     fn write(&mut self, t: &Tensor) -> Result<()> {
         let t = t.to_kind(Kind::Half).contiguous();
         let n = t.numel();
         let mut buf = vec![0u8; n * 2];
         t.copy_data_u8(&mut buf, n);
-        let path = self.path.clone();
-        self.file()?.write_all(&buf).map_err(|e| LearnError::write(path, format!("cannot write: {e} (free disk space)")))
+        self.out.write_all(&buf).map_err(|e| LearnError::write(&self.path, format!("cannot write: {e} (free disk space)")))
     }
 
     /// The frames pending, encoded (by the perception with the goal, else by the encoder) and appended.
@@ -101,26 +94,23 @@ impl Tokens {
     }
 
     fn sync(&mut self) -> Result<()> {
-        let path = self.path.clone();
-        let f = self.file()?;
-        f.flush().map_err(|e| LearnError::write(&path, format!("cannot write: {e}")))?;
-        f.sync_data().map_err(|e| LearnError::write(&path, format!("cannot sync: {e}")))
+        self.out.flush().map_err(|e| LearnError::write(&self.path, format!("cannot write: {e}")))?;
+        self.out.sync_data().map_err(|e| LearnError::write(&self.path, format!("cannot sync: {e}")))
     }
 
     /// An episode encoded before (in another cache of the same encoder): its tokens copied.
     fn copy_from(&mut self, from: &Path, e: &CachedEpisode, info: &crate::record::dataset::EpisodeInfo, first_frame: u64, progress: &mut dyn Progress) -> Result<CachedEpisode> {
         use std::io::Seek;
-        let frame_bytes = self.frame_bytes();
+        let frame_bytes = frame_bytes(self.p, self.d);
         let src_path = from.join(TOKENS_NAME);
         let mut src = std::fs::File::open(&src_path).map_err(|err| LearnError::file(&src_path, format!("cannot read: {err}")))?;
         src.seek(std::io::SeekFrom::Start(e.first_frame * frame_bytes)).map_err(|err| LearnError::file(&src_path, format!("cannot seek: {err}")))?;
         let want = e.frames * frame_bytes;
-        let path = self.path.clone();
-        let copied = std::io::copy(&mut Read::by_ref(&mut src).take(want), self.file()?).map_err(|err| LearnError::write(&path, format!("cannot write: {err} (free disk space)")))?;
+        let copied = std::io::copy(&mut Read::by_ref(&mut src).take(want), &mut self.out).map_err(|err| LearnError::write(&self.path, format!("cannot write: {err} (free disk space)")))?;
         if copied != want {
             return Err(LearnError::file(&src_path, "is shorter than its index says; delete that cache folder"));
         }
-        self.file()?.sync_data().map_err(|err| LearnError::write(&path, format!("cannot sync: {err}")))?;
+        self.out.sync_data().map_err(|err| LearnError::write(&self.path, format!("cannot sync: {err}")))?;
         let mut ep = CachedEpisode { path: info.path.clone(), first_frame, anatomy: info.meta.anatomy(), ..e.clone() };
         ep.settle_labels();
         if ep.positions.is_none() || ep.takeovers.is_none() {

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::rig::Target;
+pub use crate::learn::trial::{Tally, tally_of_csv};
 
 /// A recipe that cannot be used: the file, where in it, and the fix.
 #[derive(Debug, thiserror::Error)]
@@ -431,60 +431,6 @@ impl Recipe {
     }
 }
 
-/// A trial's runs as `trials.csv` has them: per target, reached and runs.
-#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Tally {
-    pub by_target: BTreeMap<String, (usize, usize)>,
-    pub handbacks: usize,
-}
-
-impl Tally {
-    pub fn reached(&self) -> usize {
-        self.by_target.values().map(|(k, _)| k).sum()
-    }
-    pub fn runs(&self) -> usize {
-        self.by_target.values().map(|(_, n)| n).sum()
-    }
-    /// The targets with a run that missed.
-    pub fn missed(&self) -> Vec<Target> {
-        self.by_target.iter().filter(|(_, (k, n))| k < n).filter_map(|(t, _)| t.parse().ok()).collect()
-    }
-    pub fn add(&mut self, other: &Tally) {
-        for (t, (k, n)) in &other.by_target {
-            let e = self.by_target.entry(t.clone()).or_default();
-            e.0 += k;
-            e.1 += n;
-        }
-        self.handbacks += other.handbacks;
-    }
-}
-
-/// Reads a `trials.csv` (as `trial --out` writes it) into a tally; the error names the line.
-pub fn tally_of_csv(text: &str) -> Result<Tally, String> {
-    let mut lines = text.lines();
-    let header = lines.next().unwrap_or_default();
-    if !header.starts_with("target,run,seed,reached,") {
-        return Err("does not start with trials.csv's header (target,run,seed,reached,...)".into());
-    }
-    let handed = header.split(',').position(|h| h == "handed_back");
-    let mut t = Tally::default();
-    for (i, l) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let f = crate::learn::trial::csv_fields(l);
-        let reached = match f.get(3).map(String::as_str) {
-            Some("true") => 1,
-            Some("false") => 0,
-            _ => return Err(format!("line {} has no reached field (true or false)", i + 2)),
-        };
-        let e = t.by_target.entry(f[0].clone()).or_default();
-        e.0 += reached;
-        e.1 += 1;
-        if handed.and_then(|h| f.get(h)).is_some_and(|v| !v.is_empty()) {
-            t.handbacks += 1;
-        }
-    }
-    Ok(t)
-}
-
 /// One round's choice: each candidate's tally on the choosing seeds, and the one that goes on.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Choice {
@@ -560,6 +506,11 @@ impl State {
             .sum();
         (secs, unknown)
     }
+}
+
+/// Seeds as a report lists them: "7, 8", or "none".
+pub fn seed_list(s: &[u64]) -> String {
+    if s.is_empty() { "none".into() } else { s.iter().map(u64::to_string).collect::<Vec<_>>().join(", ") }
 }
 
 /// The first line at which two resolved recipes differ (to say why a work folder is refused).

@@ -107,7 +107,7 @@ fn a_tally_reads_trials_csv_and_names_what_was_missed() {
     let csv = "target,run,seed,reached,time_s,wall_contacts,mean_centreline_mm,closest_mm,ended_near,wrong_branch,wrong_branch_s,bifurcations,bifurcations_right,handed_back,step_ms_p50\nP1,0,1,true,1,0,0,0,,,,0,0,,1\nP2,0,1,false,1,0,0,0,,,,0,0,\"stale plan\",1\nP2,1,1,true,1,0,0,0,,,,0,0,,1\n";
     let t = tally_of_csv(csv).unwrap();
     assert_eq!((t.reached(), t.runs(), t.handbacks), (2, 3, 1));
-    assert_eq!(t.missed(), vec!["P2".parse::<Target>().unwrap()]);
+    assert_eq!(t.missed(), vec!["P2".parse::<crate::rig::Target>().unwrap()]);
     assert!(tally_of_csv("x,y\n").unwrap_err().contains("header"));
 }
 

@@ -6,7 +6,7 @@ use super::*;
 /// Trains a model on an opened cache; writes the best checkpoint to `o.out`.
 pub fn train(o: &TrainOptions, ds: &Dataset, cache: &FeatureCache) -> Result<TrainReport> {
     let head = head_of(o, cache)?;
-    check_options(o, cache)?;
+    check_options(o, cache, &head)?;
     let n = head.seq_len as usize;
     let sets = Sets::of(o, ds, cache, n)?;
     let goals = goal_frames(cache);
@@ -114,8 +114,7 @@ fn head_of(o: &TrainOptions, cache: &FeatureCache) -> Result<HeadConfig> {
 }
 
 /// What no flag's parser can check alone: options that need each other, or exclude each other.
-fn check_options(o: &TrainOptions, cache: &FeatureCache) -> Result<()> {
-    let head = head_of(o, cache)?;
+fn check_options(o: &TrainOptions, cache: &FeatureCache, head: &HeadConfig) -> Result<()> {
     if o.depth_waves > 0 && !o.positions {
         return Err(LearnError::Input(format!("--depth-waves {} gives the head the depth it reads as waves; add --positions", o.depth_waves)));
     }

@@ -145,20 +145,61 @@ pub fn csv_fields(line: &str) -> Vec<String> {
 /// How many runs of a `trials.csv` (as `csv` writes it) reached their
 /// target, of how many; an error names the line that is not one.
 pub fn reached_in_csv(text: &str) -> std::result::Result<(usize, usize), String> {
+    tally_of_csv(text).map(|t| (t.reached(), t.runs()))
+}
+
+/// A trial's runs as `trials.csv` has them: per target, reached and runs.
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Tally {
+    pub by_target: std::collections::BTreeMap<String, (usize, usize)>,
+    pub handbacks: usize,
+}
+
+impl Tally {
+    pub fn reached(&self) -> usize {
+        self.by_target.values().map(|(k, _)| k).sum()
+    }
+    pub fn runs(&self) -> usize {
+        self.by_target.values().map(|(_, n)| n).sum()
+    }
+    /// The targets with a run that missed.
+    pub fn missed(&self) -> Vec<Target> {
+        self.by_target.iter().filter(|(_, (k, n))| k < n).filter_map(|(t, _)| t.parse().ok()).collect()
+    }
+    pub fn add(&mut self, other: &Tally) {
+        for (t, (k, n)) in &other.by_target {
+            let e = self.by_target.entry(t.clone()).or_default();
+            e.0 += k;
+            e.1 += n;
+        }
+        self.handbacks += other.handbacks;
+    }
+}
+
+/// Reads a `trials.csv` (as `trial --out` writes it) into a tally; the error names the line.
+pub fn tally_of_csv(text: &str) -> std::result::Result<Tally, String> {
     let mut lines = text.lines();
-    if !lines.next().is_some_and(|h| h.starts_with("target,run,seed,reached,")) {
+    let header = lines.next().unwrap_or_default();
+    if !header.starts_with("target,run,seed,reached,") {
         return Err("does not start with trials.csv's header (target,run,seed,reached,...)".into());
     }
-    let (mut k, mut n) = (0, 0);
+    let handed = header.split(',').position(|h| h == "handed_back");
+    let mut t = Tally::default();
     for (i, l) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        match csv_fields(l).get(3).map(String::as_str) {
-            Some("true") => k += 1,
-            Some("false") => {}
+        let f = crate::learn::trial::csv_fields(l);
+        let reached = match f.get(3).map(String::as_str) {
+            Some("true") => 1,
+            Some("false") => 0,
             _ => return Err(format!("line {} has no reached field (true or false)", i + 2)),
+        };
+        let e = t.by_target.entry(f[0].clone()).or_default();
+        e.0 += reached;
+        e.1 += 1;
+        if handed.and_then(|h| f.get(h)).is_some_and(|v| !v.is_empty()) {
+            t.handbacks += 1;
         }
-        n += 1;
     }
-    Ok((k, n))
+    Ok(t)
 }
 
 /// Every trial's tip path over an ideal picture of the phantom.
