@@ -420,3 +420,22 @@ timeout_s = 2
     assert!(!good && err.contains("bad.toml") && err.contains("[choose]") && err.contains("`wings`"), "{err}");
     assert!(!fresh.exists());
 }
+
+/// The recipes the repository ships (the README's tour among them) stay
+/// valid as the flags change: every key parses as its command's flag, the
+/// reporting seeds choose nothing, and a dry run writes nothing.
+#[test]
+fn every_recipe_in_the_repository_passes_its_dry_run_and_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut recipes: Vec<_> = std::fs::read_dir(root.join("recipes")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "toml")).collect();
+    recipes.sort();
+    assert!(recipes.iter().any(|p| p.ends_with("tour.toml")), "the README's tour recipe is missing: {recipes:?}");
+    for recipe in &recipes {
+        let out = tmp.path().join(recipe.file_stem().unwrap());
+        let (ok, stdout, stderr) = cathnav(&["train", "--recipe", recipe.to_str().unwrap(), "--out", out.to_str().unwrap(), "--dry-run"]);
+        assert!(ok, "{}: the dry run failed:\n{stdout}\n{stderr}", recipe.display());
+        assert!(stdout.contains("report-"), "{}: the dry run lists no report step:\n{stdout}", recipe.display());
+        assert!(!out.exists(), "{}: the dry run wrote {}", recipe.display(), out.display());
+    }
+}
