@@ -165,7 +165,3 @@ fn open_dataset(d: &DataArgs) -> anyhow::Result<Dataset> {
     super::record::screened(&mut ds, d.with.damaged)?;
     Ok(ds)
 }
-
-fn gcd(a: u64, b: u64) -> u64 {
-    if b == 0 { a } else { gcd(b, a % b) }
-}

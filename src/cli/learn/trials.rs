@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use tch::Device;
 
-use super::{DataArgs, gcd, open_cache, open_dataset};
+use super::{DataArgs, open_cache, open_dataset};
 use crate::learn::eval::{free_running, targets_of, teacher_forced};
 use crate::learn::metrics::{self, Row};
 use crate::learn::model::{Model, Variant};
@@ -367,4 +367,8 @@ pub fn trial(a: TrialArgs) -> anyhow::Result<()> {
         println!("recorded {} relabelled rollouts in {} (the expert took over {taken} of them on a wrong branch)", results.len(), dir.display());
     }
     Ok(())
+}
+
+fn gcd(a: u64, b: u64) -> u64 {
+    if b == 0 { a } else { gcd(b, a % b) }
 }
